@@ -1,0 +1,164 @@
+"""Kinematic single-track (bicycle) model, batched over leading axes, float32.
+
+States are ``(x_m, y_m, theta_rad, v_mps)`` and controls ``(accel_mps2, steer_rad)`` in the
+REP-103 convention (x forward, y left, angles counter-clockwise). The supervision uses the
+fixed-velocity form with pose ``(x, y, theta)`` and the steering angle as the only action.
+
+Integration follows the reference implementation (``method.md`` section 1): the heading is
+updated FIRST and the position then moves along the new heading,
+
+    theta' = wrap(theta + v / L * tan(delta) * dt)
+    x'     = x + v * cos(theta') * dt
+    y'     = y + v * sin(theta') * dt
+    v'     = clip(v + a * dt, v_min, v_max)
+
+so the full model with ``a = 0`` reproduces the fixed-velocity form exactly, which is what lets
+CFU-MPPI hand sampled steering sequences to the MPPI refinement unchanged. Each step moves the
+position along a straight chord, which is why a swept-segment check is exact for this model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "BicycleParams",
+    "wrap_angle",
+    "step",
+    "step_fixed_speed",
+    "rollout",
+    "rollout_fixed_speed",
+    "inverse_steering",
+    "steering_bins",
+]
+
+F32 = np.float32
+
+
+@dataclass(frozen=True)
+class BicycleParams:
+    """Vehicle parameters in SI units (defaults: the F1TENTH-size car of the reference)."""
+
+    wheelbase_m: float = field(default=0.324, metadata={"range": (1e-3, None)})
+    max_steer_rad: float = field(default=0.5236, metadata={"range": (1e-3, 1.5)})
+    max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, None)})
+    min_speed_mps: float = field(default=0.0, metadata={"range": (None, None)})
+    max_speed_mps: float = field(default=2.5, metadata={"range": (0.0, None)})
+
+    def __post_init__(self) -> None:
+        if self.min_speed_mps > self.max_speed_mps:
+            raise ValueError(
+                f"min_speed_mps ({self.min_speed_mps}) exceeds max_speed_mps ({self.max_speed_mps})"
+            )
+
+
+def wrap_angle(theta: np.ndarray) -> np.ndarray:
+    """Wrap angles to [-pi, pi)."""
+    theta = np.asarray(theta)
+    two_pi = theta.dtype.type(2.0 * np.pi) if theta.dtype.kind == "f" else 2.0 * np.pi
+    return (theta + np.pi) % two_pi - np.pi
+
+
+def step(states: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams) -> np.ndarray:
+    """One step of the full model.
+
+    Args:
+        states: ``(..., 4)`` ``(x, y, theta, v)``.
+        controls: ``(..., 2)`` ``(accel, steer)``; clamped to the limits of ``params``.
+        dt_s: time step.
+    Returns:
+        ``(..., 4)`` next states, float32.
+    """
+    states = np.asarray(states, dtype=F32)
+    controls = np.asarray(controls, dtype=F32)
+    accel = np.clip(controls[..., 0], -params.max_accel_mps2, params.max_accel_mps2)
+    steer = np.clip(controls[..., 1], -params.max_steer_rad, params.max_steer_rad)
+    v = states[..., 3]
+    theta = wrap_angle(states[..., 2] + v / F32(params.wheelbase_m) * np.tan(steer) * F32(dt_s))
+    out = np.empty(np.broadcast_shapes(states.shape, controls.shape[:-1] + (4,)), dtype=F32)
+    out[..., 0] = states[..., 0] + v * np.cos(theta) * F32(dt_s)
+    out[..., 1] = states[..., 1] + v * np.sin(theta) * F32(dt_s)
+    out[..., 2] = theta
+    out[..., 3] = np.clip(v + accel * F32(dt_s), params.min_speed_mps, params.max_speed_mps)
+    return out
+
+
+def step_fixed_speed(
+    poses: np.ndarray, steer_rad: np.ndarray, speed_mps: float | np.ndarray, dt_s: float, wheelbase_m: float
+) -> np.ndarray:
+    """One step of the fixed-velocity form (no clamping: supervision uses in-range bins).
+
+    Args:
+        poses: ``(..., 3)`` ``(x, y, theta)``.
+        steer_rad: steering angles broadcastable to ``poses.shape[:-1]``.
+        speed_mps: scalar or broadcastable speed.
+    Returns:
+        ``(..., 3)`` next poses, float32.
+    """
+    poses = np.asarray(poses, dtype=F32)
+    steer_rad = np.asarray(steer_rad, dtype=F32)
+    speed = np.asarray(speed_mps, dtype=F32)
+    theta = wrap_angle(poses[..., 2] + speed / F32(wheelbase_m) * np.tan(steer_rad) * F32(dt_s))
+    shape = np.broadcast_shapes(poses.shape[:-1], steer_rad.shape, speed.shape)
+    out = np.empty(shape + (3,), dtype=F32)
+    out[..., 0] = poses[..., 0] + speed * np.cos(theta) * F32(dt_s)
+    out[..., 1] = poses[..., 1] + speed * np.sin(theta) * F32(dt_s)
+    out[..., 2] = theta
+    return out
+
+
+def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams) -> np.ndarray:
+    """Roll out control sequences.
+
+    Args:
+        state0: ``(4,)`` or ``(K, 4)`` start state(s).
+        controls: ``(K, T, 2)`` control sequences.
+    Returns:
+        ``(K, T + 1, 4)`` states including the start.
+    """
+    controls = np.asarray(controls, dtype=F32)
+    k, t = controls.shape[:2]
+    out = np.empty((k, t + 1, 4), dtype=F32)
+    out[:, 0] = np.broadcast_to(np.asarray(state0, dtype=F32), (k, 4))
+    for i in range(t):
+        out[:, i + 1] = step(out[:, i], controls[:, i], dt_s, params)
+    return out
+
+
+def rollout_fixed_speed(
+    pose0: np.ndarray, steer_rad: np.ndarray, speed_mps: float, dt_s: float, wheelbase_m: float
+) -> np.ndarray:
+    """Roll out steering sequences ``(K, T)`` at a fixed speed; returns ``(K, T + 1, 3)``."""
+    steer_rad = np.asarray(steer_rad, dtype=F32)
+    k, t = steer_rad.shape
+    out = np.empty((k, t + 1, 3), dtype=F32)
+    out[:, 0] = np.broadcast_to(np.asarray(pose0, dtype=F32), (k, 3))
+    for i in range(t):
+        out[:, i + 1] = step_fixed_speed(out[:, i], steer_rad[:, i], speed_mps, dt_s, wheelbase_m)
+    return out
+
+
+def inverse_steering(
+    pose_from: np.ndarray, pose_to: np.ndarray, dt_s: float, wheelbase_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Speed and steering that carry ``pose_from`` to ``pose_to`` in one fixed-speed step.
+
+    ``v = |p' - p| / dt`` and ``delta = atan(wrap(theta' - theta) * L / (v * dt))``, as the
+    reference computes it between cell centres. Returns ``(speed_mps, steer_rad)``.
+    """
+    pose_from = np.asarray(pose_from, dtype=np.float64)
+    pose_to = np.asarray(pose_to, dtype=np.float64)
+    dist = np.hypot(pose_to[..., 0] - pose_from[..., 0], pose_to[..., 1] - pose_from[..., 1])
+    dtheta = wrap_angle(pose_to[..., 2] - pose_from[..., 2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        steer = np.where(dist > 0, np.arctan(dtheta * wheelbase_m / np.maximum(dist, 1e-12)), 0.0)
+    return (dist / dt_s).astype(F32), steer.astype(F32)
+
+
+def steering_bins(n_actions: int, max_steer_rad: float) -> np.ndarray:
+    """``n_actions`` steering angles evenly spaced in ``[-max, +max]`` (float32)."""
+    if n_actions < 2:
+        raise ValueError(f"n_actions must be >= 2, got {n_actions}")
+    return np.linspace(-max_steer_rad, max_steer_rad, n_actions, dtype=F32)

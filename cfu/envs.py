@@ -1,0 +1,408 @@
+"""Seeded environment generators: BARN-style cellular-automata maps and concave polygons.
+
+* :func:`generate_barn_grid` re-implements the BARN generator from its description
+  (``data/barn/README.md`` of the shared material): random fill with walls on the first and last
+  row, synchronous smoothing, then acceptance by left-right connectivity and an A* path on the
+  Jackal C-space (every path cell keeps a free 5 x 5 window).
+* :func:`generate_polygon_env` builds VisDiff-like concave polygons: random vertices untangled
+  into a simple polygon by 2-opt, scaled to about 5 m, rasterised with the interior free; the
+  start/goal pair maximises the link diameter over a visibility graph of clear points and the
+  start heading follows the A* path.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
+
+from .maps import GridGeometry, MapTask, OccupancyGrid, barn_grid_to_map, bilinear, load_npz, save_npz
+
+__all__ = [
+    "BarnSettings",
+    "barn_setting_for_world",
+    "generate_barn_grid",
+    "PolygonSettings",
+    "Environment",
+    "generate_polygon_env",
+    "generate_barn_env",
+    "astar",
+    "save_environment",
+    "load_environment",
+]
+
+
+# ----------------------------------------------------------------------------------------------
+# Grid search
+# ----------------------------------------------------------------------------------------------
+
+_MOVES = [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0)] + [
+    (dr, dc, math.sqrt(2.0)) for dr in (-1, 1) for dc in (-1, 1)
+]
+
+
+def astar(free: np.ndarray, start: tuple[int, int], goals: set[tuple[int, int]] | tuple[int, int]) -> list[tuple[int, int]] | None:
+    """8-connected A* (octile costs, no corner cutting) on a boolean grid; ``None`` if unreachable.
+
+    ``goals`` may be a single cell or a set of cells; the heuristic is the octile distance to
+    the nearest goal column/row box, which stays admissible for a set.
+    """
+    if isinstance(goals, tuple):
+        goals = {goals}
+    goals = {g for g in goals if free[g]}
+    if not free[start] or not goals:
+        return None
+    h, w = free.shape
+    g_rows = np.array([g[0] for g in goals])
+    g_cols = np.array([g[1] for g in goals])
+    r_lo, r_hi, c_lo, c_hi = g_rows.min(), g_rows.max(), g_cols.min(), g_cols.max()
+
+    def heuristic(r: int, c: int) -> float:
+        dr = max(r_lo - r, 0, r - r_hi)
+        dc = max(c_lo - c, 0, c - c_hi)
+        return max(dr, dc) + (math.sqrt(2.0) - 1.0) * min(dr, dc)
+
+    best = {start: 0.0}
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+    heap = [(heuristic(*start), 0.0, start)]
+    while heap:
+        _, cost, cell = heapq.heappop(heap)
+        if cell in goals:
+            path = [cell]
+            while cell in parent:
+                cell = parent[cell]
+                path.append(cell)
+            return path[::-1]
+        if cost > best.get(cell, math.inf):
+            continue
+        r, c = cell
+        for dr, dc, step in _MOVES:
+            nr, nc = r + dr, c + dc
+            if not (0 <= nr < h and 0 <= nc < w) or not free[nr, nc]:
+                continue
+            if dr and dc and not (free[r + dr, c] and free[r, c + dc]):
+                continue
+            new = cost + step
+            if new < best.get((nr, nc), math.inf):
+                best[(nr, nc)] = new
+                parent[(nr, nc)] = cell
+                heapq.heappush(heap, (new + heuristic(nr, nc), new, (nr, nc)))
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# BARN-style cellular automata
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BarnSettings:
+    """Parameters of the BARN generator (the data set uses fill in {.15,.2,.25,.3} x smooth in {2,3,4})."""
+
+    fill_pct: float = field(default=0.25, metadata={"range": (0.0, 1.0)})
+    smooth_iter: int = field(default=3, metadata={"range": (0, 20)})
+    rows: int = field(default=30, metadata={"range": (5, None)})
+    cols: int = field(default=30, metadata={"range": (5, None)})
+    cspace_radius_cells: int = field(default=2, metadata={"range": (0, 10)})  # 5 x 5 free window
+    max_tries: int = field(default=2000, metadata={"range": (1, None)})
+
+
+def barn_setting_for_world(i: int) -> BarnSettings:
+    """The setting world ``i`` of the 300-world BARN data set appears to use."""
+    return BarnSettings(fill_pct=0.15 + 0.05 * (i // 75), smooth_iter=2 + (i // 25) % 3)
+
+
+def _smooth(grid: np.ndarray) -> np.ndarray:
+    """One synchronous smoothing pass: >= 5 of 8 filled neighbours -> 1, <= 1 -> 0.
+
+    Out-of-map cells above and below count as filled, left and right as free.
+    """
+    padded = np.pad(grid.astype(np.int16), ((1, 1), (0, 0)), constant_values=1)
+    padded = np.pad(padded, ((0, 0), (1, 1)), constant_values=0)
+    counts = sum(
+        padded[1 + dr : 1 + dr + grid.shape[0], 1 + dc : 1 + dc + grid.shape[1]]
+        for dr in (-1, 0, 1)
+        for dc in (-1, 0, 1)
+        if dr or dc
+    )
+    out = grid.copy()
+    out[counts >= 5] = 1
+    out[counts <= 1] = 0
+    return out
+
+
+def _cspace_free(grid: np.ndarray, radius: int) -> np.ndarray:
+    """Cells whose (2r+1)^2 window is free; out-of-map columns count as free, rows as walls."""
+    if radius == 0:
+        return grid == 0
+    padded = np.pad(grid.astype(bool), ((radius, radius), (0, 0)), constant_values=True)
+    padded = np.pad(padded, ((0, 0), (radius, radius)), constant_values=False)
+    size = 2 * radius + 1
+    blocked = ndimage.maximum_filter(padded, size=size, mode="constant", cval=0)
+    return ~blocked[radius:-radius, radius:-radius]
+
+
+def _largest_region_touching(free: np.ndarray, col: int) -> np.ndarray:
+    """Mask of the largest 4-connected free region with a cell in column ``col``."""
+    labels, _ = ndimage.label(free)
+    ids = np.unique(labels[:, col])
+    ids = ids[ids > 0]
+    if ids.size == 0:
+        return np.zeros_like(free)
+    sizes = ndimage.sum(free, labels, index=ids)
+    return labels == ids[int(np.argmax(sizes))]
+
+
+def _connect_regions(grid: np.ndarray, left: np.ndarray, right: np.ndarray, radius: int) -> np.ndarray:
+    """Carve an L-shaped C-space corridor from the left region's rightmost cell along its row,
+    then along the column of the right region's leftmost cell; clear the obstacles under it."""
+    ra, ca = max(zip(*np.nonzero(left)), key=lambda rc: (rc[1], -rc[0]))
+    rb, cb = min(zip(*np.nonzero(right)), key=lambda rc: (rc[1], rc[0]))
+    corridor = [(ra, c) for c in range(min(ca, cb), max(ca, cb) + 1)]
+    corridor += [(r, cb) for r in range(min(ra, rb), max(ra, rb) + 1)]
+    out = grid.copy()
+    rows, cols = grid.shape
+    for r, c in corridor:
+        out[max(1, r - radius) : min(rows - 1, r + radius + 1), max(0, c - radius) : min(cols, c + radius + 1)] = 0
+    return out
+
+
+def generate_barn_grid(rng: np.random.Generator, settings: BarnSettings = BarnSettings()) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """One BARN-style grid (``int64``, 1 = obstacle) and its A* path ``[(row, col), ...]``.
+
+    Like the original generator, a map whose largest left and right C-space regions do not
+    meet is repaired by clearing a corridor between them rather than thrown away (rejecting
+    would bias the data set towards sparse maps and cannot reproduce BARN's statistics); draws
+    with no C-space cell in the first or last column, or no A* path, are redrawn.
+    """
+    rows, cols = settings.rows, settings.cols
+    radius = settings.cspace_radius_cells
+    for _ in range(settings.max_tries):
+        grid = (rng.random((rows, cols)) < settings.fill_pct).astype(np.int64)
+        grid[0] = grid[-1] = 1
+        for _ in range(settings.smooth_iter):
+            grid = _smooth(grid)
+        grid[0] = grid[-1] = 1
+        cfree = _cspace_free(grid, radius)
+        left = _largest_region_touching(cfree, 0)
+        right = _largest_region_touching(cfree, cols - 1)
+        if not left.any() or not right.any():
+            continue
+        if not (left & right).any():
+            grid = _connect_regions(grid, left, right, radius)
+            cfree = _cspace_free(grid, radius)
+            left = _largest_region_touching(cfree, 0)
+        starts = np.flatnonzero(left[:, 0])
+        ends = np.flatnonzero(left[:, -1])
+        if starts.size == 0 or ends.size == 0:
+            continue
+        start = (int(rng.choice(starts)), 0)
+        goal = (int(rng.choice(ends)), cols - 1)
+        path = astar(cfree, start, goal)
+        if path is None:
+            continue
+        return grid, path
+    raise RuntimeError(f"no acceptable BARN grid in {settings.max_tries} tries with {settings}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Environments
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Environment:
+    """A global map with its navigation tasks and how it was made."""
+
+    name: str
+    kind: str
+    grid: OccupancyGrid
+    tasks: list[MapTask]
+    meta: dict = field(default_factory=dict)
+
+
+def generate_barn_env(rng: np.random.Generator, settings: BarnSettings, name: str = "barn") -> Environment:
+    grid, path = generate_barn_grid(rng, settings)
+    occ, task = barn_grid_to_map(grid)
+    return Environment(
+        name,
+        "barn",
+        occ,
+        [MapTask(task.start, task.goal, name)],
+        {"settings": asdict(settings), "barn_grid": grid.tolist(), "barn_path": [list(p) for p in path]},
+    )
+
+
+@dataclass(frozen=True)
+class PolygonSettings:
+    """VisDiff-like concave polygon environments."""
+
+    n_vertices: int = field(default=25, metadata={"range": (3, 200)})
+    size_m: float = field(default=5.0, metadata={"range": (0.5, None)})
+    resolution_m: float = field(default=0.05, metadata={"range": (0.005, 1.0)})
+    margin_m: float = field(default=0.5, metadata={"range": (0.0, None)})
+    clearance_m: float = field(default=0.25, metadata={"range": (0.0, None)})
+    candidate_spacing_m: float = field(default=0.25, metadata={"range": (0.01, None)})
+    min_link_distance: int = field(default=2, metadata={"range": (1, None)})
+    heading_lookahead_m: float = field(default=0.5, metadata={"range": (0.0, None)})
+    max_tries: int = field(default=200, metadata={"range": (1, None)})
+
+
+def _segments_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Proper intersection of segments ab and cd (broadcast over leading axes)."""
+
+    def orient(p, q, r):
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    return (orient(a, b, c) * orient(a, b, d) < 0) & (orient(c, d, a) * orient(c, d, b) < 0)
+
+
+def untangle_2opt(points: np.ndarray, max_passes: int = 10_000) -> np.ndarray:
+    """Reorder a closed tour of points until no two edges cross (2-opt; each move shortens it)."""
+    order = np.arange(len(points))
+    n = len(points)
+    for _ in range(max_passes):
+        p = points[order]
+        a, b = p, np.roll(p, -1, axis=0)
+        cross = _segments_cross(a[:, None], b[:, None], a[None, :], b[None, :])
+        idx = np.argwhere(np.triu(cross, k=2))
+        if idx.size == 0:
+            return points[order]
+        i, j = idx[0]
+        order[i + 1 : j + 1] = order[i + 1 : j + 1][::-1]
+    raise RuntimeError("2-opt did not converge")
+
+
+def _points_in_polygon(px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Even-odd rule for points (any shape) against a simple polygon ``(V, 2)``."""
+    inside = np.zeros(px.shape, dtype=bool)
+    x0, y0 = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    for a, b, c, d in zip(x0, y0, x1, y1):
+        straddle = (b > py) != (d > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = a + (py - b) * (c - a) / (d - b)
+        inside ^= straddle & (px < xc)
+    return inside
+
+
+def _visibility_links(points: np.ndarray, sdf: np.ndarray, geometry: GridGeometry, clearance: float) -> np.ndarray:
+    """Boolean adjacency: the straight segment between two points keeps ``clearance``."""
+    n = len(points)
+    i, j = np.triu_indices(n, k=1)
+    length = np.hypot(*(points[j] - points[i]).T)
+    steps = np.maximum(2, np.ceil(length / (0.5 * geometry.resolution_m)).astype(int))
+    max_steps = int(steps.max()) if steps.size else 2
+    adj = np.zeros((n, n), dtype=bool)
+    chunk = max(1, 2_000_000 // max_steps)
+    t = np.linspace(0.0, 1.0, max_steps, dtype=np.float32)
+    for s in range(0, len(i), chunk):
+        ii, jj = i[s : s + chunk], j[s : s + chunk]
+        pts = points[ii, None, :] + (points[jj, None, :] - points[ii, None, :]) * t[None, :, None]
+        clear = (bilinear(sdf, geometry, pts) > clearance).all(axis=1)
+        adj[ii[clear], jj[clear]] = True
+    return adj | adj.T
+
+
+def generate_polygon_env(rng: np.random.Generator, settings: PolygonSettings = PolygonSettings(), name: str = "polygon") -> Environment:
+    """A concave polygon map with the two max-link-diameter tasks (both directions)."""
+    for _ in range(settings.max_tries):
+        pts = rng.random((settings.n_vertices, 2))
+        poly = untangle_2opt(pts)
+        poly = poly - poly.min(axis=0)
+        poly = poly * (settings.size_m / poly.max())
+        res = settings.resolution_m
+        margin = settings.margin_m
+        w = int(math.ceil((poly[:, 0].max() + 2 * margin) / res))
+        h = int(math.ceil((poly[:, 1].max() + 2 * margin) / res))
+        poly = poly + margin
+        geometry = GridGeometry((h, w), res, (0.0, 0.0))
+        rr, cc = np.mgrid[0:h, 0:w]
+        xy = geometry.pixel_to_world(rr, cc)
+        occupied = ~_points_in_polygon(xy[..., 0], xy[..., 1], poly)
+        grid = OccupancyGrid(occupied, geometry)
+        clear = grid.sdf > settings.clearance_m
+        labels, n = ndimage.label(clear)
+        if n == 0:
+            continue
+        sizes = ndimage.sum(clear, labels, index=np.arange(1, n + 1))
+        main = labels == (1 + int(np.argmax(sizes)))
+        step = max(1, int(round(settings.candidate_spacing_m / res)))
+        cand_r, cand_c = np.nonzero(main[::step, ::step])
+        cand_r, cand_c = cand_r * step, cand_c * step
+        if cand_r.size < 2:
+            continue
+        cand = geometry.pixel_to_world(cand_r, cand_c).astype(np.float32)
+        adj = _visibility_links(cand, grid.sdf, geometry, settings.clearance_m)
+        links = shortest_path(csr_matrix(adj.astype(np.float64)), unweighted=True, directed=False)
+        links[~np.isfinite(links)] = -1
+        best = links.max()
+        if best < settings.min_link_distance:
+            continue
+        # Among the pairs at the link diameter take the one farthest apart.
+        pairs = np.argwhere(links == best)
+        dist = np.hypot(*(cand[pairs[:, 0]] - cand[pairs[:, 1]]).T)
+        a, b = pairs[int(np.argmax(dist))]
+        path = astar(main, (int(cand_r[a]), int(cand_c[a])), (int(cand_r[b]), int(cand_c[b])))
+        if path is None:  # pragma: no cover - visibility implies grid connectivity
+            continue
+        path_xy = geometry.pixel_to_world(np.array([p[0] for p in path]), np.array([p[1] for p in path]))
+        tasks = []
+        for p_xy in (path_xy, path_xy[::-1]):
+            heading = _path_heading(p_xy, settings.heading_lookahead_m)
+            tasks.append(
+                MapTask((float(p_xy[0, 0]), float(p_xy[0, 1]), heading), (float(p_xy[-1, 0]), float(p_xy[-1, 1])), name)
+            )
+        meta = {
+            "settings": asdict(settings),
+            "polygon": poly.tolist(),
+            "link_diameter": int(best),
+            "astar_length_m": float(np.hypot(*np.diff(path_xy, axis=0).T).sum()),
+        }
+        return Environment(name, "polygon", grid, tasks, meta)
+    raise RuntimeError(f"no acceptable polygon environment in {settings.max_tries} tries")
+
+
+def _path_heading(path_xy: np.ndarray, lookahead_m: float) -> float:
+    """Heading from the first path point to the first point at least ``lookahead_m`` away."""
+    d = np.hypot(*(path_xy - path_xy[0]).T)
+    far = np.flatnonzero(d >= lookahead_m)
+    target = path_xy[far[0]] if far.size else path_xy[-1]
+    return float(math.atan2(target[1] - path_xy[0, 1], target[0] - path_xy[0, 0]))
+
+
+# ----------------------------------------------------------------------------------------------
+# Storage
+# ----------------------------------------------------------------------------------------------
+
+
+def save_environment(env: Environment, path: str | Path) -> None:
+    """Save an environment as ``.npz`` (grid, tasks, JSON metadata)."""
+    starts = np.array([t.start for t in env.tasks], dtype=np.float64).reshape(-1, 3)
+    goals = np.array([t.goal for t in env.tasks], dtype=np.float64).reshape(-1, 2)
+    save_npz(
+        path,
+        env.grid,
+        starts=starts,
+        goals=goals,
+        name=np.array(env.name),
+        kind=np.array(env.kind),
+        meta=np.array(json.dumps(env.meta)),
+    )
+
+
+def load_environment(path: str | Path) -> Environment:
+    grid, extra = load_npz(path)
+    starts = extra.get("starts", np.zeros((0, 3)))
+    goals = extra.get("goals", np.zeros((0, 2)))
+    name = str(extra.get("name", Path(path).stem))
+    tasks = [MapTask(tuple(map(float, s)), tuple(map(float, g)), name) for s, g in zip(starts, goals)]
+    meta = json.loads(str(extra["meta"])) if "meta" in extra else {}
+    return Environment(name, str(extra.get("kind", "map")), grid, tasks, meta)

@@ -1,0 +1,73 @@
+"""``cfu envs``: generate and save seeded environments with PNG previews."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .envs import (
+    BarnSettings,
+    Environment,
+    PolygonSettings,
+    barn_setting_for_world,
+    generate_barn_env,
+    generate_polygon_env,
+    save_environment,
+)
+from .progress import progress
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kind", choices=("barn", "polygon"), default="barn", help="generator (default: barn)")
+    p.add_argument("-n", "--count", type=int, default=10, help="number of environments (default: 10)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; environment i uses seed + i (default: 0)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--fill", type=float, default=None, help="BARN fill fraction (default: the BARN data set's schedule)")
+    p.add_argument("--smooth", type=int, default=None, help="BARN smoothing passes (default: the schedule)")
+    p.add_argument("--no-preview", action="store_true", help="skip the PNG previews")
+
+
+def environment(kind: str, index: int, seed: int, fill: float | None = None, smooth: int | None = None) -> Environment:
+    """The ``index``-th environment of a seeded family (same inputs, same map)."""
+    rng = np.random.default_rng([seed, index])
+    name = f"{kind}_{index:04d}"
+    if kind == "barn":
+        settings = barn_setting_for_world(index % 300)
+        if fill is not None or smooth is not None:
+            settings = BarnSettings(fill if fill is not None else settings.fill_pct, smooth if smooth is not None else settings.smooth_iter)
+        return generate_barn_env(rng, settings, name)
+    if kind == "polygon":
+        return generate_polygon_env(rng, PolygonSettings(), name)
+    raise ValueError(f"unknown environment kind {kind!r}")
+
+
+def save_preview(env: Environment, path: Path) -> None:
+    from .plotting import plot_environment
+
+    plot_environment(env, path)
+
+
+def run(args: argparse.Namespace) -> int:
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = []
+    t0 = time.perf_counter()
+    for i in progress(range(args.count), desc=f"{args.kind} environments"):
+        path = out / f"{args.kind}_{i:04d}.npz"
+        if path.exists():  # resumable: same seed, same file
+            manifest.append({"index": i, "file": path.name})
+            continue
+        env = environment(args.kind, i, args.seed, args.fill, args.smooth)
+        save_environment(env, path)
+        if not args.no_preview:
+            save_preview(env, path.with_suffix(".png"))
+        manifest.append({"index": i, "file": path.name, "tasks": [[*t.start, *t.goal] for t in env.tasks]})
+    (out / "manifest.json").write_text(
+        json.dumps({"kind": args.kind, "seed": args.seed, "count": args.count, "environments": manifest}, indent=1)
+    )
+    print(f"wrote {args.count} {args.kind} environments to {out} in {time.perf_counter() - t0:.1f} s")
+    return 0

@@ -1,0 +1,526 @@
+"""Occupancy grids, signed distance fields, lookups, collision checks and map loaders.
+
+Conventions (REP-103, and the local map of ``method.md`` section 2):
+
+* ``data[row, col]`` with row 0 at the TOP (largest y), as images and ROS map images are stored.
+* ``origin_xy_m`` is the world position of the lower-left CORNER of the grid (ROS map_server).
+* Pixel centres sit at integer continuous coordinates: ``col = (x - ox)/res - 0.5`` and
+  ``row = (H - 1) - ((y - oy)/res - 0.5)``. For a robot-centred 121 x 121 map at 0.05 m this
+  gives ``col = 60 + x/res`` and ``row = 60 - y/res`` with the robot at pixel (60, 60).
+* SDF in metres, > 0 in free space: ``(edt(free) - edt(occupied)) * res``. Its zero crossing
+  lies on the boundary between a free and an occupied pixel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "MapFormatError",
+    "GridGeometry",
+    "OccupancyGrid",
+    "MapTask",
+    "signed_distance",
+    "bilinear",
+    "nearest",
+    "segment_collides",
+    "footprint_points",
+    "footprint_occupancy",
+    "barn_grid_to_map",
+    "load_barn_grid",
+    "load_ros_map",
+    "load_movingai_map",
+    "load_map",
+    "save_npz",
+    "load_npz",
+]
+
+F32 = np.float32
+SQRT2 = math.sqrt(2.0)
+
+
+class MapFormatError(ValueError):
+    """A map file is malformed; the message names the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class GridGeometry:
+    """Where a raster lies in the world."""
+
+    shape: tuple[int, int]
+    resolution_m: float
+    origin_xy_m: tuple[float, float] = (0.0, 0.0)
+
+    @staticmethod
+    def centred(size_cells: int, resolution_m: float) -> "GridGeometry":
+        """Square grid whose centre pixel's centre is the world origin (robot-centred map)."""
+        if size_cells % 2 != 1:
+            raise ValueError(f"a centred grid needs an odd size, got {size_cells}")
+        half = (size_cells / 2.0) * resolution_m
+        return GridGeometry((size_cells, size_cells), resolution_m, (-half, -half))
+
+    @property
+    def extent_m(self) -> tuple[float, float, float, float]:
+        """``(x_min, x_max, y_min, y_max)`` of the grid's outer boundary."""
+        ox, oy = self.origin_xy_m
+        h, w = self.shape
+        return (ox, ox + w * self.resolution_m, oy, oy + h * self.resolution_m)
+
+    def world_to_pixel(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Continuous ``(row, col)`` of world points ``(..., 2)``; pixel centres are integers."""
+        xy = np.asarray(xy)
+        inv = 1.0 / self.resolution_m
+        col = (xy[..., 0] - self.origin_xy_m[0]) * inv - 0.5
+        row = (self.shape[0] - 1) - ((xy[..., 1] - self.origin_xy_m[1]) * inv - 0.5)
+        return row, col
+
+    def pixel_to_world(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """World ``(..., 2)`` of (continuous) pixel coordinates."""
+        row = np.asarray(row, dtype=np.float64)
+        col = np.asarray(col, dtype=np.float64)
+        x = self.origin_xy_m[0] + (col + 0.5) * self.resolution_m
+        y = self.origin_xy_m[1] + ((self.shape[0] - 1 - row) + 0.5) * self.resolution_m
+        return np.stack([x, y], axis=-1)
+
+    def world_to_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Integer ``(row, col)`` of the pixel containing each point, and an inside-grid mask."""
+        row, col = self.world_to_pixel(xy)
+        r = np.floor(row + 0.5).astype(np.int64)
+        c = np.floor(col + 0.5).astype(np.int64)
+        inside = (r >= 0) & (r < self.shape[0]) & (c >= 0) & (c < self.shape[1])
+        return r, c, inside
+
+
+def signed_distance(occupied: np.ndarray, resolution_m: float) -> np.ndarray:
+    """Euclidean signed distance in metres (float32), positive in free space.
+
+    A grid with no obstacle gets a large positive constant (its diagonal length) so that
+    lookups in open space never report a collision.
+    """
+    occupied = np.asarray(occupied, dtype=bool)
+    if not occupied.any():
+        return np.full(occupied.shape, math.hypot(*occupied.shape) * resolution_m, dtype=F32)
+    if occupied.all():
+        return np.full(occupied.shape, -math.hypot(*occupied.shape) * resolution_m, dtype=F32)
+    outside = ndimage.distance_transform_edt(~occupied)
+    inside = ndimage.distance_transform_edt(occupied)
+    return ((outside - inside) * resolution_m).astype(F32)
+
+
+def bilinear(values: np.ndarray, geometry: GridGeometry, xy: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of a 2-D float field at world points ``(..., 2)``, clamped at the border.
+
+    Written for speed (it is the inner loop of supervision): float32 arithmetic, flat ``take``
+    gathers, no float64 temporaries.
+    """
+    h, w = values.shape
+    if h < 2 or w < 2:
+        return nearest(values, geometry, xy, outside=float(values.ravel()[0]))
+    xy = np.asarray(xy, dtype=F32)
+    inv = F32(1.0 / geometry.resolution_m)
+    col = xy[..., 0] * inv + F32(-geometry.origin_xy_m[0] / geometry.resolution_m - 0.5)
+    row = F32((h - 1) + geometry.origin_xy_m[1] / geometry.resolution_m + 0.5) - xy[..., 1] * inv
+    np.clip(col, 0, w - 1, out=col)
+    np.clip(row, 0, h - 1, out=row)
+    c0 = np.minimum(col.astype(np.int32), w - 2)
+    r0 = np.minimum(row.astype(np.int32), h - 2)
+    col -= c0
+    row -= r0
+    idx = r0 * w + c0
+    flat = np.ascontiguousarray(values, dtype=F32).ravel()
+    v00 = flat.take(idx)
+    v01 = flat.take(idx + 1)
+    idx += w
+    v10 = flat.take(idx)
+    v11 = flat.take(idx + 1)
+    v01 -= v00
+    v01 *= col
+    v00 += v01
+    v11 -= v10
+    v11 *= col
+    v10 += v11
+    v10 -= v00
+    v10 *= row
+    v00 += v10
+    return v00
+
+
+def nearest(values: np.ndarray, geometry: GridGeometry, xy: np.ndarray, outside: float = 0.0) -> np.ndarray:
+    """Nearest-pixel lookup at world points ``(..., 2)``; ``outside`` for points off the grid."""
+    r, c, inside = geometry.world_to_index(xy)
+    out = np.full(r.shape, outside, dtype=values.dtype)
+    out[inside] = values[r[inside], c[inside]]
+    return out
+
+
+def segment_collides(
+    sdf: np.ndarray,
+    geometry: GridGeometry,
+    p0: np.ndarray,
+    p1: np.ndarray,
+    n_interior: int = 8,
+    inflation_m: float = 0.0,
+    sdf_p0: np.ndarray | None = None,
+) -> np.ndarray:
+    """Whether straight segments ``p0 -> p1`` (``(N, 2)`` each) touch ``sdf <= inflation_m``.
+
+    Checks the end point and ``n_interior`` evenly spaced interior points (the reference's
+    test), but first clears every segment whose end-point distances prove it safe: the bilinear
+    SDF of a 1-Lipschitz grid is sqrt(2)-Lipschitz, so a segment of length ``l`` with
+    ``sdf(p0) + sdf(p1) > sqrt(2) * l + 2 * inflation`` cannot reach the inflated obstacle.
+    The result is identical to checking all points; only the cost differs.
+    """
+    p0 = np.asarray(p0, dtype=F32)
+    p1 = np.asarray(p1, dtype=F32)
+    d0 = bilinear(sdf, geometry, p0) if sdf_p0 is None else sdf_p0
+    d1 = bilinear(sdf, geometry, p1)
+    hit = d1 <= inflation_m
+    length = np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1])
+    unsure = ~hit & (d0 + d1 <= SQRT2 * length + 2.0 * inflation_m)
+    if n_interior > 0 and unsure.any():
+        idx = np.flatnonzero(unsure)
+        frac = (np.arange(1, n_interior + 1, dtype=F32) / F32(n_interior + 1))[None, :, None]
+        a = p0[idx][:, None, :]
+        pts = a + (p1[idx][:, None, :] - a) * frac
+        hit[idx] = (bilinear(sdf, geometry, pts) <= inflation_m).any(axis=1)
+    return hit
+
+
+def footprint_points(length_m: float, width_m: float, rear_offset_m: float, spacing_m: float) -> np.ndarray:
+    """Points ``(P, 2)`` covering a rectangular footprint in the body frame.
+
+    The body frame has its origin at the reference point (rear axle for the bicycle model); the
+    rectangle spans ``x in [-rear_offset, length - rear_offset]`` and ``y in [-width/2, width/2]``.
+    """
+    nx = max(1, int(math.ceil(length_m / spacing_m)))
+    ny = max(1, int(math.ceil(width_m / spacing_m)))
+    xs = (np.arange(nx) + 0.5) * (length_m / nx) - rear_offset_m
+    ys = (np.arange(ny) + 0.5) * (width_m / ny) - width_m / 2.0
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    return np.stack([gx.ravel(), gy.ravel()], axis=-1).astype(F32)
+
+
+def footprint_occupancy(
+    costmap: np.ndarray, geometry: GridGeometry, poses: np.ndarray, points: np.ndarray, outside: float = 0.0
+) -> np.ndarray:
+    """Mean costmap value over the footprint at each pose (``(..., 3)`` -> ``(...)``).
+
+    The fraction of the footprint area that is occupied when ``costmap`` is binary; the paper's
+    ``O(x_t)`` compared against the collision threshold.
+    """
+    poses = np.asarray(poses, dtype=F32)
+    c = np.cos(poses[..., 2])[..., None]
+    s = np.sin(poses[..., 2])[..., None]
+    px = poses[..., 0:1] + c * points[:, 0] - s * points[:, 1]
+    py = poses[..., 1:2] + s * points[:, 0] + c * points[:, 1]
+    vals = nearest(costmap, geometry, np.stack([px, py], axis=-1), outside=outside)
+    return vals.mean(axis=-1)
+
+
+@dataclass
+class OccupancyGrid:
+    """A boolean occupancy grid with its geometry; the SDF is computed once, on first use."""
+
+    occupied: np.ndarray
+    geometry: GridGeometry
+
+    def __post_init__(self) -> None:
+        self.occupied = np.ascontiguousarray(self.occupied, dtype=bool)
+        if self.occupied.ndim != 2:
+            raise ValueError(f"occupancy must be 2-D, got shape {self.occupied.shape}")
+        if tuple(self.occupied.shape) != tuple(self.geometry.shape):
+            raise ValueError(f"occupancy shape {self.occupied.shape} != geometry {self.geometry.shape}")
+
+    @classmethod
+    def from_array(
+        cls, occupied: np.ndarray, resolution_m: float, origin_xy_m: tuple[float, float] = (0.0, 0.0)
+    ) -> "OccupancyGrid":
+        occupied = np.asarray(occupied, dtype=bool)
+        return cls(occupied, GridGeometry(tuple(occupied.shape), float(resolution_m), tuple(origin_xy_m)))
+
+    @property
+    def resolution_m(self) -> float:
+        return self.geometry.resolution_m
+
+    @cached_property
+    def sdf(self) -> np.ndarray:
+        return signed_distance(self.occupied, self.geometry.resolution_m)
+
+    def sdf_at(self, xy: np.ndarray) -> np.ndarray:
+        return bilinear(self.sdf, self.geometry, xy)
+
+    def occupied_at(self, xy: np.ndarray, outside: bool = True) -> np.ndarray:
+        return nearest(self.occupied, self.geometry, xy, outside=outside)
+
+
+@dataclass(frozen=True)
+class MapTask:
+    """A navigation task on a map: start pose ``(x, y, theta)`` and goal ``(x, y)`` in metres."""
+
+    start: tuple[float, float, float]
+    goal: tuple[float, float]
+    name: str = ""
+
+
+# ----------------------------------------------------------------------------------------------
+# Loaders
+# ----------------------------------------------------------------------------------------------
+
+BARN_CELL_M = 0.15
+
+
+@dataclass(frozen=True)
+class BarnConversion:
+    """How a 30 x 30 BARN grid becomes a navigation map (the C-Free-Uniform authors' choices)."""
+
+    upsample: int = 3  # 0.15 m -> 0.05 m, nearest
+    pad_m: float = 2.0  # free space added left and right
+    border_cells: int = 1  # obstacle border around everything
+    goal_ahead_m: float = 6.5  # start (0, 0, 0), goal straight ahead
+
+
+def barn_grid_to_map(grid: np.ndarray, conversion: BarnConversion = BarnConversion()) -> tuple[OccupancyGrid, MapTask]:
+    """Upsample, pad and border a BARN grid (1 = obstacle, ``[row, col]``, robot travels +col).
+
+    The world frame puts the start at the origin facing +x, 1 m before the obstacle field
+    (the centre of the left pad), and the goal ``goal_ahead_m`` ahead, 1 m past the field's far
+    edge: the two pads are symmetric around the field.
+    """
+    grid = np.asarray(grid)
+    if grid.ndim != 2 or grid.size == 0:
+        raise MapFormatError(f"BARN grid must be a non-empty 2-D array, got shape {grid.shape}")
+    if not np.isin(np.unique(grid), (0, 1)).all():
+        raise MapFormatError("BARN grid must contain only 0 (free) and 1 (obstacle)")
+    up = conversion.upsample
+    res = BARN_CELL_M / up
+    fine = np.kron(grid.astype(bool), np.ones((up, up), dtype=bool))
+    pad = int(round(conversion.pad_m / res))
+    fine = np.pad(fine, ((0, 0), (pad, pad)), constant_values=False)
+    b = conversion.border_cells
+    fine = np.pad(fine, ((b, b), (b, b)), constant_values=True)
+    h, w = fine.shape
+    # Start at the centre of the left pad; the field spans x in [pad/2, pad/2 + field_w].
+    x_left_interior = -conversion.pad_m / 2.0
+    origin = (x_left_interior - b * res, -h * res / 2.0)
+    occ = OccupancyGrid(fine, GridGeometry((h, w), res, origin))
+    return occ, MapTask(start=(0.0, 0.0, 0.0), goal=(conversion.goal_ahead_m, 0.0), name="barn")
+
+
+def load_barn_grid(path: str | Path, conversion: BarnConversion = BarnConversion()) -> tuple[OccupancyGrid, MapTask]:
+    """Load a BARN ``grid_*.npy`` and convert it as the authors did."""
+    path = Path(path)
+    try:
+        grid = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise MapFormatError(f"{path}: cannot read as a .npy array ({exc})") from exc
+    try:
+        occ, task = barn_grid_to_map(grid, conversion)
+    except MapFormatError as exc:
+        raise MapFormatError(f"{path}: {exc}") from exc
+    return occ, MapTask(task.start, task.goal, name=path.stem)
+
+
+def _read_pgm(path: Path) -> np.ndarray:
+    """Read a binary (P5) or ASCII (P2) PGM into an ``(H, W)`` array scaled to 0..255 floats."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise MapFormatError(f"{path}: cannot read image ({exc})") from exc
+    tokens: list[bytes] = []
+    pos = 0
+    # Header: magic, width, height, maxval, with '#' comments, then one whitespace byte.
+    while len(tokens) < 4:
+        while pos < len(data) and data[pos : pos + 1].isspace():
+            pos += 1
+        if pos < len(data) and data[pos : pos + 1] == b"#":
+            while pos < len(data) and data[pos : pos + 1] not in (b"\n", b"\r"):
+                pos += 1
+            continue
+        start = pos
+        while pos < len(data) and not data[pos : pos + 1].isspace() and data[pos : pos + 1] != b"#":
+            pos += 1
+        if start == pos:
+            raise MapFormatError(f"{path}: truncated PGM header")
+        tokens.append(data[start:pos])
+    magic = tokens[0]
+    if magic not in (b"P5", b"P2"):
+        raise MapFormatError(f"{path}: not a PGM image (magic {magic!r}; only P5/P2 are supported)")
+    try:
+        width, height, maxval = (int(t) for t in tokens[1:4])
+    except ValueError as exc:
+        raise MapFormatError(f"{path}: bad PGM header values {tokens[1:4]!r}") from exc
+    if width <= 0 or height <= 0 or not 0 < maxval < 65536:
+        raise MapFormatError(f"{path}: bad PGM size {width}x{height} or maxval {maxval}")
+    if magic == b"P5":
+        pos += 1
+        dtype = np.dtype(">u2") if maxval > 255 else np.dtype("u1")
+        need = width * height * dtype.itemsize
+        if len(data) - pos < need:
+            raise MapFormatError(f"{path}: PGM pixel data truncated ({len(data) - pos} of {need} bytes)")
+        pixels = np.frombuffer(data, dtype=dtype, count=width * height, offset=pos)
+    else:
+        try:
+            pixels = np.array(data[pos:].split(), dtype=np.int64)
+        except ValueError as exc:
+            raise MapFormatError(f"{path}: bad ASCII PGM pixel value") from exc
+        if pixels.size < width * height:
+            raise MapFormatError(f"{path}: PGM pixel data truncated ({pixels.size} of {width * height})")
+        pixels = pixels[: width * height]
+    return pixels.reshape(height, width).astype(np.float64) * (255.0 / maxval)
+
+
+def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> OccupancyGrid:
+    """Load a ROS map_server ``map.yaml`` and its PGM, honouring ``negate``, the thresholds and ``origin``.
+
+    ``p = (255 - value) / 255`` (``value / 255`` when negated); ``p > occupied_thresh`` is an
+    obstacle, ``p < free_thresh`` free, anything between unknown (an obstacle by default:
+    the planner must not drive into space it has not seen).
+    """
+    import yaml
+
+    yaml_path = Path(yaml_path)
+    try:
+        meta = yaml.safe_load(yaml_path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise MapFormatError(f"{yaml_path}: cannot parse ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise MapFormatError(f"{yaml_path}: expected a mapping of map_server keys")
+    for key in ("image", "resolution", "origin"):
+        if key not in meta:
+            raise MapFormatError(f"{yaml_path}: missing key '{key}'")
+    try:
+        resolution = float(meta["resolution"])
+        origin = [float(v) for v in meta["origin"]]
+        negate = int(meta.get("negate", 0))
+        occ_th = float(meta.get("occupied_thresh", 0.65))
+        free_th = float(meta.get("free_thresh", 0.196))
+    except (TypeError, ValueError) as exc:
+        raise MapFormatError(f"{yaml_path}: bad value ({exc})") from exc
+    if resolution <= 0:
+        raise MapFormatError(f"{yaml_path}: 'resolution' must be > 0, got {resolution}")
+    if len(origin) != 3:
+        raise MapFormatError(f"{yaml_path}: 'origin' must be [x, y, yaw], got {meta['origin']!r}")
+    if abs(origin[2]) > 1e-9:
+        raise MapFormatError(f"{yaml_path}: 'origin' yaw {origin[2]} is not supported (only 0)")
+    if negate not in (0, 1):
+        raise MapFormatError(f"{yaml_path}: 'negate' must be 0 or 1, got {negate}")
+    if not 0.0 <= free_th <= occ_th <= 1.0:
+        raise MapFormatError(f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1")
+    mode = meta.get("mode", "trinary")
+    if mode not in ("trinary", "scale", "raw"):
+        raise MapFormatError(f"{yaml_path}: unknown 'mode' {mode!r}")
+    image = Path(str(meta["image"]))
+    if not image.is_absolute():
+        image = yaml_path.parent / image
+    if image.suffix.lower() != ".pgm":
+        raise MapFormatError(f"{yaml_path}: image '{image.name}' is not a PGM (only .pgm is supported)")
+    value = _read_pgm(image)
+    if mode == "raw":
+        occupied = value >= occ_th * 100.0
+        unknown = np.zeros_like(occupied)
+    else:
+        p = value / 255.0 if negate else (255.0 - value) / 255.0
+        occupied = p > occ_th
+        unknown = (p >= free_th) & ~occupied
+    if unknown_is_occupied:
+        occupied = occupied | unknown
+    return OccupancyGrid(occupied, GridGeometry(occupied.shape, resolution, (origin[0], origin[1])))
+
+
+MOVINGAI_FREE = frozenset(".GS")
+MOVINGAI_BLOCKED = frozenset("@OTW")
+
+
+def load_movingai_map(path: str | Path, cell_size_m: float) -> OccupancyGrid:
+    """Load a MovingAI benchmark ``.map`` (octile): '.', 'G', 'S' passable; '@', 'O', 'T', 'W' not."""
+    path = Path(path)
+    if cell_size_m <= 0:
+        raise ValueError(f"cell_size_m must be > 0, got {cell_size_m}")
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFormatError(f"{path}: cannot read ({exc})") from exc
+    header: dict[str, str] = {}
+    i = 0
+    while i < len(lines) and lines[i].strip().lower() != "map":
+        parts = lines[i].split()
+        if len(parts) == 2:
+            header[parts[0].lower()] = parts[1]
+        elif parts:
+            raise MapFormatError(f"{path}:{i + 1}: bad header line {lines[i]!r}")
+        i += 1
+    if i == len(lines):
+        raise MapFormatError(f"{path}: no 'map' line")
+    try:
+        height, width = int(header["height"]), int(header["width"])
+    except (KeyError, ValueError) as exc:
+        raise MapFormatError(f"{path}: header needs integer 'height' and 'width'") from exc
+    rows = [ln.rstrip("\r\n") for ln in lines[i + 1 : i + 1 + height]]
+    if len(rows) != height:
+        raise MapFormatError(f"{path}: expected {height} map rows, found {len(rows)}")
+    occ = np.zeros((height, width), dtype=bool)
+    for r, row in enumerate(rows):
+        if len(row) != width:
+            raise MapFormatError(f"{path}:{i + 2 + r}: row has {len(row)} cells, expected {width}")
+        bad = set(row) - MOVINGAI_FREE - MOVINGAI_BLOCKED
+        if bad:
+            raise MapFormatError(f"{path}:{i + 2 + r}: unknown terrain {sorted(bad)!r}")
+        occ[r] = [ch in MOVINGAI_BLOCKED for ch in row]
+    return OccupancyGrid(occ, GridGeometry(occ.shape, cell_size_m, (0.0, 0.0)))
+
+
+def save_npz(path: str | Path, grid: OccupancyGrid, **extra: np.ndarray) -> None:
+    """Save a grid (and optional arrays) as a compressed ``.npz``."""
+    np.savez_compressed(
+        path,
+        occupied=np.packbits(grid.occupied, axis=None),
+        shape=np.array(grid.geometry.shape),
+        resolution_m=np.array(grid.geometry.resolution_m),
+        origin_xy_m=np.array(grid.geometry.origin_xy_m),
+        **extra,
+    )
+
+
+def load_npz(path: str | Path) -> tuple[OccupancyGrid, dict[str, np.ndarray]]:
+    """Inverse of :func:`save_npz`; returns the grid and the extra arrays."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise MapFormatError(f"{path}: cannot read as .npz ({exc})") from exc
+    try:
+        shape = tuple(int(v) for v in data.pop("shape"))
+        bits = np.unpackbits(data.pop("occupied"))[: shape[0] * shape[1]].reshape(shape)
+        geom = GridGeometry(shape, float(data.pop("resolution_m")), tuple(float(v) for v in data.pop("origin_xy_m")))
+    except (KeyError, ValueError) as exc:
+        raise MapFormatError(f"{path}: not a saved occupancy grid ({exc})") from exc
+    return OccupancyGrid(bits.astype(bool), geom), data
+
+
+def load_map(path: str | Path, cell_size_m: float | None = None) -> tuple[OccupancyGrid, MapTask | None]:
+    """Load any supported map by its extension: ``.yaml`` (ROS), ``.npy`` (BARN), ``.map`` (MovingAI), ``.npz``."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in (".yaml", ".yml"):
+        return load_ros_map(path), None
+    if suffix == ".npy":
+        return load_barn_grid(path)
+    if suffix == ".map":
+        if cell_size_m is None:
+            raise ValueError(f"{path}: a MovingAI map needs a cell size (cell_size_m)")
+        return load_movingai_map(path, cell_size_m), None
+    if suffix == ".npz":
+        grid, extra = load_npz(path)
+        task = None
+        if "start" in extra and "goal" in extra:
+            task = MapTask(tuple(float(v) for v in extra["start"]), tuple(float(v) for v in extra["goal"]), path.stem)
+        return grid, task
+    raise MapFormatError(f"{path}: unknown map format '{suffix}' (use .yaml, .npy, .map or .npz)")
+

@@ -1,0 +1,243 @@
+"""Simulated 2-D LiDAR and robot-centred local maps (occupancy, SDF, costmap).
+
+The same functions take real scans: :func:`scan_points` turns ``(ranges, angles)`` of any
+source (the simulated LiDAR here, the RPLIDAR driver on the robot) into points, and
+:func:`build_local_map` turns points in the robot frame into the local map the sampler and the
+controller use: ``121 x 121`` cells at 0.05 m, robot at the centre facing +x, hits rasterised
+and dilated by one cell, SDF by Euclidean distance transform, costmap by inflation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import NamedTuple
+
+import numpy as np
+from scipy import ndimage
+
+from .maps import GridGeometry, OccupancyGrid, signed_distance
+
+__all__ = [
+    "LidarSpec",
+    "LocalMapSpec",
+    "Scan",
+    "LocalMap",
+    "simulate_scan",
+    "scan_points",
+    "transform_points",
+    "relative_pose",
+    "compose_pose",
+    "rasterise_points",
+    "build_local_map",
+    "local_map_from_scan",
+    "oracle_local_map",
+]
+
+F32 = np.float32
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """A 360-degree 2-D LiDAR (paper: 720 beams / 4 m; training set-up: 180 beams / 3 m)."""
+
+    n_beams: int = field(default=720, metadata={"range": (1, 100_000)})
+    max_range_m: float = field(default=4.0, metadata={"range": (0.01, None)})
+    min_range_m: float = field(default=0.05, metadata={"range": (0.0, None)})
+    range_noise_std_m: float = field(default=0.0, metadata={"range": (0.0, None)})
+    angle_offset_rad: float = 0.0
+
+    @property
+    def angles_rad(self) -> np.ndarray:
+        return (self.angle_offset_rad + np.arange(self.n_beams) * (2.0 * np.pi / self.n_beams)).astype(F32)
+
+
+@dataclass(frozen=True)
+class LocalMapSpec:
+    """The robot-centred local map (``method.md`` section 2 and 7)."""
+
+    size_cells: int = field(default=121, metadata={"range": (3, 4001)})
+    resolution_m: float = field(default=0.05, metadata={"range": (1e-3, 1.0)})
+    hit_dilation_cells: int = field(default=1, metadata={"range": (0, 20)})
+    inflation_radius_cells: int = field(default=3, metadata={"range": (0, 50)})
+
+    @property
+    def geometry(self) -> GridGeometry:
+        return GridGeometry.centred(self.size_cells, self.resolution_m)
+
+    @property
+    def half_extent_m(self) -> float:
+        return (self.size_cells - 1) / 2.0 * self.resolution_m
+
+
+class Scan(NamedTuple):
+    """One revolution: ranges (``inf`` or 0 = no return), angles counter-clockwise in the sensor frame."""
+
+    ranges_m: np.ndarray
+    angles_rad: np.ndarray
+    stamp_s: float = 0.0
+
+
+@dataclass
+class LocalMap:
+    """Robot-centred local map: occupancy (bool), SDF (m, > 0 free) and costmap (0..1)."""
+
+    occupancy: np.ndarray
+    sdf: np.ndarray
+    costmap: np.ndarray
+    geometry: GridGeometry
+
+
+# ----------------------------------------------------------------------------------------------
+# Frames
+# ----------------------------------------------------------------------------------------------
+
+
+def transform_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points ``(N, 2)`` in a frame at ``pose = (x, y, theta)`` -> the parent frame."""
+    x, y, th = (float(v) for v in pose[:3])
+    c, s = math.cos(th), math.sin(th)
+    out = np.empty_like(points, dtype=F32)
+    out[:, 0] = x + c * points[:, 0] - s * points[:, 1]
+    out[:, 1] = y + s * points[:, 0] + c * points[:, 1]
+    return out
+
+
+def relative_pose(reference: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """``pose`` expressed in the frame of ``reference`` (both ``(x, y, theta)``; batched)."""
+    reference = np.asarray(reference, dtype=np.float64)
+    pose = np.asarray(pose, dtype=np.float64)
+    dx = pose[..., 0] - reference[..., 0]
+    dy = pose[..., 1] - reference[..., 1]
+    c, s = np.cos(reference[..., 2]), np.sin(reference[..., 2])
+    dth = (pose[..., 2] - reference[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, dth], axis=-1)
+
+
+def compose_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a (+) b``: the pose ``b`` given in frame ``a``, expressed in ``a``'s parent frame."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    th = (a[..., 2] + b[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1], a[..., 1] + s * b[..., 0] + c * b[..., 1], th], axis=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# LiDAR
+# ----------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=16)
+def _march_steps(max_range_m: float, step_m: float) -> np.ndarray:
+    return (np.arange(1, int(math.ceil(max_range_m / step_m)) + 1) * step_m).astype(F32)
+
+
+def simulate_scan(
+    grid: OccupancyGrid,
+    pose: np.ndarray,
+    spec: LidarSpec = LidarSpec(),
+    rng: np.random.Generator | None = None,
+    stamp_s: float = 0.0,
+) -> Scan:
+    """Ray-cast a scan from ``pose = (x, y, theta)`` of the sensor in ``grid``'s frame.
+
+    Rays march at half the grid resolution and stop at the first occupied pixel; the range is
+    the midpoint of the last step (error <= res/4). Space outside the grid returns nothing.
+    """
+    geom = grid.geometry
+    step_m = 0.5 * geom.resolution_m
+    t = _march_steps(spec.max_range_m, step_m)
+    angles = spec.angles_rad
+    phi = angles + F32(pose[2])
+    cx, cy = F32(pose[0]), F32(pose[1])
+    xs = cx + np.cos(phi)[:, None] * t[None, :]
+    ys = cy + np.sin(phi)[:, None] * t[None, :]
+    inv = F32(1.0 / geom.resolution_m)
+    col = np.floor((xs - F32(geom.origin_xy_m[0])) * inv).astype(np.int32)
+    row = (geom.shape[0] - 1) - np.floor((ys - F32(geom.origin_xy_m[1])) * inv).astype(np.int32)
+    inside = (row >= 0) & (row < geom.shape[0]) & (col >= 0) & (col < geom.shape[1])
+    hit = np.zeros(xs.shape, dtype=bool)
+    hit[inside] = grid.occupied[row[inside], col[inside]]
+    first = hit.argmax(axis=1)
+    any_hit = hit[np.arange(len(first)), first]
+    ranges = np.where(any_hit, t[first] - F32(0.5 * step_m), F32(np.inf)).astype(F32)
+    if spec.range_noise_std_m > 0 and rng is not None:
+        noisy = ranges + rng.normal(0.0, spec.range_noise_std_m, size=ranges.shape).astype(F32)
+        ranges = np.where(np.isfinite(ranges), np.maximum(noisy, F32(0.0)), ranges)
+    ranges = np.where(ranges < spec.min_range_m, F32(np.inf), ranges)
+    return Scan(ranges, angles, stamp_s)
+
+
+def scan_points(ranges_m: np.ndarray, angles_rad: np.ndarray, min_range_m: float = 0.0, max_range_m: float = np.inf) -> np.ndarray:
+    """Valid returns as points ``(M, 2)`` in the sensor frame.
+
+    A return is valid if it is finite and in ``(min_range, max_range]``; 0 (the RPLIDAR's "no
+    return"), ``inf`` and NaN are dropped.
+    """
+    r = np.asarray(ranges_m, dtype=F32)
+    a = np.asarray(angles_rad, dtype=F32)
+    if r.shape != a.shape:
+        raise ValueError(f"ranges {r.shape} and angles {a.shape} differ in shape")
+    ok = np.isfinite(r) & np.isfinite(a) & (r > max(min_range_m, 0.0)) & (r <= max_range_m)
+    r, a = r[ok], a[ok]
+    return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1).astype(F32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Local maps
+# ----------------------------------------------------------------------------------------------
+
+
+def rasterise_points(points: np.ndarray, spec: LocalMapSpec) -> np.ndarray:
+    """Occupancy of the local map from robot-frame points, dilated by ``hit_dilation_cells``."""
+    geom = spec.geometry
+    occ = np.zeros(geom.shape, dtype=bool)
+    if len(points):
+        r, c, inside = geom.world_to_index(points)
+        occ[r[inside], c[inside]] = True
+    d = spec.hit_dilation_cells
+    if d > 0 and occ.any():
+        occ = ndimage.binary_dilation(occ, structure=np.ones((2 * d + 1, 2 * d + 1), dtype=bool))
+    return occ
+
+
+def build_local_map(occupancy: np.ndarray, spec: LocalMapSpec) -> LocalMap:
+    """SDF and costmap (pixels within the inflation radius of an obstacle cost 1) of a local occupancy."""
+    sdf = signed_distance(occupancy, spec.resolution_m)
+    inflation_m = spec.inflation_radius_cells * spec.resolution_m + 1e-6
+    costmap = (sdf <= inflation_m).astype(F32)
+    return LocalMap(occupancy, sdf, costmap, spec.geometry)
+
+
+def local_map_from_scan(
+    ranges_m: np.ndarray,
+    angles_rad: np.ndarray,
+    spec: LocalMapSpec = LocalMapSpec(),
+    sensor_pose_in_robot: np.ndarray = np.zeros(3),
+    min_range_m: float = 0.0,
+    max_range_m: float = np.inf,
+) -> LocalMap:
+    """Scan -> robot-frame points (through the mounting transform) -> local map."""
+    pts = scan_points(ranges_m, angles_rad, min_range_m, max_range_m)
+    if np.any(np.asarray(sensor_pose_in_robot) != 0):
+        pts = transform_points(pts, np.asarray(sensor_pose_in_robot))
+    return build_local_map(rasterise_points(pts, spec), spec)
+
+
+@lru_cache(maxsize=8)
+def _local_pixel_centres(spec: LocalMapSpec) -> np.ndarray:
+    geom = spec.geometry
+    rr, cc = np.mgrid[0 : geom.shape[0], 0 : geom.shape[1]]
+    return geom.pixel_to_world(rr, cc).reshape(-1, 2).astype(F32)
+
+
+def oracle_local_map(grid: OccupancyGrid, pose: np.ndarray, spec: LocalMapSpec = LocalMapSpec()) -> LocalMap:
+    """Ground-truth local map: the global map resampled into the robot frame at ``pose``.
+
+    Space outside the global map counts as occupied (maps are closed worlds).
+    """
+    world = transform_points(_local_pixel_centres(spec), np.asarray(pose))
+    occ = grid.occupied_at(world, outside=True).reshape(spec.geometry.shape)
+    return build_local_map(occ, spec)
