@@ -23,7 +23,7 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from .maps import GridGeometry, MapTask, OccupancyGrid, barn_grid_to_map, bilinear, load_npz, save_npz
+from .maps import BarnConversion, GridGeometry, MapTask, OccupancyGrid, barn_grid_to_map, bilinear, load_npz, save_npz
 
 __all__ = [
     "BarnSettings",
@@ -33,6 +33,7 @@ __all__ = [
     "Environment",
     "generate_polygon_env",
     "generate_barn_env",
+    "barn_env_from_grid",
     "astar",
     "save_environment",
     "load_environment",
@@ -228,16 +229,19 @@ class Environment:
     meta: dict = field(default_factory=dict)
 
 
-def generate_barn_env(rng: np.random.Generator, settings: BarnSettings, name: str = "barn") -> Environment:
-    grid, path = generate_barn_grid(rng, settings)
+def barn_env_from_grid(grid: np.ndarray, name: str) -> Environment:
+    """An environment from a BARN grid (e.g. a real ``grid_*.npy``), converted as the authors did."""
     occ, task = barn_grid_to_map(grid)
     return Environment(
-        name,
-        "barn",
-        occ,
-        [MapTask(task.start, task.goal, name)],
-        {"settings": asdict(settings), "barn_grid": grid.tolist(), "barn_path": [list(p) for p in path]},
+        name, "barn", occ, [MapTask(task.start, task.goal, name)], {"field_bounds_m": list(BarnConversion().field_bounds_m(grid.shape))}
     )
+
+
+def generate_barn_env(rng: np.random.Generator, settings: BarnSettings, name: str = "barn") -> Environment:
+    grid, path = generate_barn_grid(rng, settings)
+    env = barn_env_from_grid(grid, name)
+    env.meta.update(settings=asdict(settings), barn_grid=grid.tolist(), barn_path=[list(p) for p in path])
+    return env
 
 
 @dataclass(frozen=True)

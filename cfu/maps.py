@@ -284,6 +284,13 @@ class BarnConversion:
     border_cells: int = 1  # obstacle border around everything
     goal_ahead_m: float = 6.5  # start (0, 0, 0), goal straight ahead
 
+    def field_bounds_m(self, grid_shape: tuple[int, int]) -> tuple[float, float, float, float]:
+        """``(x0, x1, y0, y1)`` of the obstacle field between the walls of the first and last row."""
+        rows, cols = grid_shape
+        half_h = rows * BARN_CELL_M / 2.0
+        x0 = self.pad_m / 2.0
+        return (x0, x0 + cols * BARN_CELL_M, -half_h + BARN_CELL_M, half_h - BARN_CELL_M)
+
 
 def barn_grid_to_map(grid: np.ndarray, conversion: BarnConversion = BarnConversion()) -> tuple[OccupancyGrid, MapTask]:
     """Upsample, pad and border a BARN grid (1 = obstacle, ``[row, col]``, robot travels +col).

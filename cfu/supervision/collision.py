@@ -44,17 +44,28 @@ class SdfChecker:
         return centres_sdf > SQRT2 * (radius_m + self.res) + self.inflation_m
 
     def steps_collide(self, p0: np.ndarray, d0: np.ndarray, p1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Collision of steps ``p0 -> p1`` (``(N, 2)``) given ``d0 = sdf(p0)``; returns ``(hit, sdf(p1))``."""
+        """Collision of steps ``p0 -> p1`` (``(N, 2)``) given ``d0 = sdf(p0)``; returns ``(hit, sdf(p1))``.
+
+        Interior points are looked up only where neither end point's distance certifies them:
+        point ``q`` at fraction ``f`` is safe if ``sdf(p0) > sqrt(2) (f l + res) + inflation`` or
+        ``sdf(p1) > sqrt(2) ((1 - f) l + res) + inflation``.
+        """
         d1 = self.at(p1)
         hit = d1 <= self.inflation_m
-        if self.segment_points > 0:
+        n = self.segment_points
+        if n > 0:
             length = np.sqrt(((p1 - p0) ** 2).sum(axis=-1))
             unsure = ~hit & (d0 + d1 <= SQRT2 * (length + 2.0 * self.res) + 2.0 * self.inflation_m)
             if unsure.any():
                 idx = np.flatnonzero(unsure)
-                n = self.segment_points
-                frac = (np.arange(1, n + 1, dtype=F32) / F32(n + 1))[None, :, None]
-                a = p0[idx][:, None, :]
-                pts = a + (p1[idx][:, None, :] - a) * frac
-                hit[idx] = (self.at(pts) <= self.inflation_m).any(axis=1)
+                frac = np.arange(1, n + 1, dtype=F32) / F32(n + 1)
+                l = length[idx, None]
+                margin = F32(SQRT2 * self.res + self.inflation_m)
+                need = (d0[idx, None] <= SQRT2 * frac * l + margin) & (d1[idx, None] <= SQRT2 * (1 - frac) * l + margin)
+                seg, k = np.nonzero(need)
+                if len(seg):
+                    a = p0[idx[seg]]
+                    pts = a + (p1[idx[seg]] - a) * frac[k, None]
+                    bad = self.at(pts) <= self.inflation_m
+                    hit[idx[seg[bad]]] = True
         return hit, d1

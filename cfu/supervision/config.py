@@ -36,7 +36,7 @@ class SupervisionConfig:
     check_cell_centre: bool = True
     check_edges: bool = True
     perturbation_divisor: float = field(default=2.01, metadata={"range": (2.0, None)})
-    reps_per_cell: int = field(default=8, metadata={"range": (1, 100_000)})
+    reps_per_cell: int = field(default=16, metadata={"range": (1, 100_000)})
     rep_subdivisions: int = field(default=4, metadata={"range": (1, 64)})
 
     @property

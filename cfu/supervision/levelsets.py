@@ -1,19 +1,29 @@
 """Reachable level sets (open space: C-Uniform) and safe level sets (with a local SDF: CFU).
 
 For t = 1..T every continuous representative of level t-1 is propagated with every action;
-steps that collide (end point or swept chord) are discarded; cells already visited at an
-earlier level are dropped (minimum arrival time); ``L[t]`` is the set of remaining cells whose
-centre is collision-free. The number of continuous states grows as ``A^t``; it is bounded by
+steps that collide (end point or swept chord) are discarded; ``L[t]`` holds the cells reached
+for the first time (minimum arrival time: levels are disjoint) whose
+centre is collision-free. Every collision-free state propagates, also one whose cell was
+reached earlier or whose cell centre collides: it is a distinct safe continuous state with its
+own successors; only its cell is not a new node.
+The number of continuous states grows as ``A^t``; it is bounded by
 keeping, per cell, at most ``reps_per_cell`` representatives from distinct sub-cells of a grid
 ``rep_subdivisions`` times finer than the cells. Every cell that a survivor reaches keeps at
 least one representative, so no cell of a level is lost; the bound only thins states inside a
 cell (``tests/test_supervision.py`` measures what that costs against finer settings).
+
+Thinning picks different representatives when obstacles remove some candidates, so a handful
+of cells (about 0.02 % in cluttered scenes) could be reached with obstacles that the thinned
+open-space construction never reaches. Safe level sets are therefore restricted to the
+open-space domain (the cells of the open-space level sets, the C-Uniform reachable set), which
+makes them a subset of it by construction, as the definition requires.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -22,7 +32,7 @@ from ..maps import GridGeometry
 from .collision import SdfChecker
 from .config import Discretisation, SupervisionConfig
 
-__all__ = ["LevelSets", "compute_level_sets", "bound_representatives"]
+__all__ = ["LevelSets", "compute_level_sets", "open_space_level_sets", "bound_representatives"]
 
 F32 = np.float32
 
@@ -85,23 +95,25 @@ def compute_level_sets(
     config: SupervisionConfig,
     sdf: np.ndarray | None = None,
     geometry: GridGeometry | None = None,
-    start: tuple[float, float, float] = (0.0, 0.0, 0.0),
     chunk_states: int = 1 << 20,
 ) -> LevelSets:
-    """Level sets from ``start`` (open space when ``sdf`` is None)."""
+    """Level sets from the origin facing +x: open space when ``sdf`` is None, else safe level
+    sets restricted to the open-space domain."""
     t0 = time.perf_counter()
     disc = Discretisation.for_config(config)
     checker = None
+    level_of = np.full(disc.volume_size, -1, dtype=np.int8)
     if sdf is not None:
         if geometry is None:
             raise ValueError("an SDF needs its geometry")
         checker = SdfChecker(sdf, geometry, config.inflation_m, config.segment_points, config.check_segments)
-    level_of = np.full(disc.volume_size, -1, dtype=np.int8)
+        # Cells outside the open-space domain are marked as visited at level -2: never new.
+        level_of[open_space_level_sets(config).level_volume() < 0] = -2
     dth = config.heading_increments_rad.astype(F32)
     vdt = F32(config.step_m)
     n_act = config.n_actions
 
-    x0 = np.asarray(start, dtype=F32).reshape(1, 3)
+    x0 = np.zeros((1, 3), dtype=F32)
     c0 = disc.index(x0)
     if checker is not None:
         d_start = checker.at(x0[:, :2])
@@ -136,26 +148,27 @@ def compute_level_sets(
             idx = disc.index(nxt)
             flat, inside = disc.flat(idx)
             ok &= inside
-            ok &= level_of[flat] < 0
             kept_states.append(nxt[ok])
             kept_flat.append(flat[ok])
             kept_sdf.append(d1[ok])
         states = np.concatenate(kept_states) if kept_states else np.zeros((0, 3), F32)
         flat = np.concatenate(kept_flat) if kept_flat else np.zeros(0, np.int64)
         dist = np.concatenate(kept_sdf) if kept_sdf else np.zeros(0, F32)
+        # New cells form L[t]; a cell reached earlier keeps its (minimum) level, but its states
+        # still propagate: they are distinct continuous states whose successors may be new.
         mark = np.zeros(disc.volume_size, dtype=bool)
-        mark[flat] = True
+        mark[flat[level_of[flat] == -1]] = True
         level_flat = np.flatnonzero(mark)
         level_cells = disc.unflat(level_flat)
         if checker is not None and config.check_cell_centre and len(level_cells):
             centre_ok = checker.at(disc.centre(level_cells)[:, :2]) > config.inflation_m
             level_flat, level_cells = level_flat[centre_ok], level_cells[centre_ok]
-            mark[:] = False
-            mark[level_flat] = True
-            keep = mark[flat]
-            states, flat, dist = states[keep], flat[keep], dist[keep]
         level_of[level_flat] = t
         cells.append(level_cells)
+        # Every collision-free state continues, also one in a cell whose centre collides (the
+        # cell is no node, but the state is safe); only states outside the domain stop.
+        keep = level_of[flat] != -2
+        states, flat, dist = states[keep], flat[keep], dist[keep]
         if len(level_cells) == 0:
             n_reps.extend([0] * (config.steps + 1 - t))
             cells.extend([level_cells] * (config.steps - t))
@@ -167,3 +180,9 @@ def compute_level_sets(
         else:
             n_reps.append(0)
     return LevelSets(config, disc, cells, n_reps, time.perf_counter() - t0)
+
+
+@lru_cache(maxsize=4)
+def open_space_level_sets(config: SupervisionConfig) -> LevelSets:
+    """The open-space level sets of a configuration, computed once per process."""
+    return compute_level_sets(config)

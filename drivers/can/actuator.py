@@ -1,0 +1,388 @@
+"""Actuators over python-can: (steering angle, speed or acceleration) -> CAN frames, with limits.
+
+:class:`Actuator` is the one interface the runtime uses; :func:`make_actuator` picks the protocol from
+``ActuatorConfig.protocol``: ``"vesc"`` (:class:`VescActuator`) or ``"generic"``
+(:class:`GenericFrameActuator`). The runtime calls :meth:`Actuator.command` every control period and
+each call sends one frame set *now*; nothing is sent periodically behind its back (``send_periodic``
+on socketcan lives in the kernel and keeps sending the last command if the program hangs, which
+defeats the actuator's own timeout).
+
+Steering: ``steer_rad`` (REP-103: positive = left) is clipped to ``max_steer_rad``, mirrored if
+``invert_steering`` and offset by ``steer_trim_rad``, then converted to actuator units. Speed is
+clipped to ``[-max_reverse_speed_mps, max_speed_mps]``, acceleration to
+``[-max_decel_mps2, max_accel_mps2]``. A non-finite command is refused with a brake (and counted).
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+import can
+
+from .._util import RateLimitedLogger
+from .generic import GenericFrameCodec, GenericFrameConfig, make_generic_codec
+from .vesc import (
+    VescCommand,
+    VescFrameError,
+    decode_status,
+    encode_servo_pos,
+    encode_set_current,
+    encode_set_current_brake,
+    encode_set_rpm,
+    split_arbitration_id,
+)
+
+__all__ = [
+    "VescConfig",
+    "ActuatorConfig",
+    "Actuator",
+    "ActuatorStats",
+    "VescTelemetry",
+    "VescActuator",
+    "GenericFrameActuator",
+    "make_actuator",
+    "steer_to_servo",
+    "servo_to_steer",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VescConfig:
+    """VESC motor controller + servo output.
+
+    Attributes:
+        controller_id: the VESC's CAN id (255 = broadcast).
+        sender_id: our id, sent in PROCESS_SHORT_BUFFER.
+        throttle_mode: "rpm" (SET_RPM from ``speed_mps``) or "current" (SET_CURRENT from
+            ``accel_mps2``; no reverse in this mode).
+        erpm_per_mps: electrical rpm per m/s (pole pairs x gear ratio x 60 / wheel circumference).
+        max_erpm: absolute ERPM cap.
+        stop_below_mps: in rpm mode, |speed| below this sends SET_CURRENT_BRAKE instead of SET_RPM.
+        current_per_mps2: motor current per m/s^2 (current mode; also the fake ECU's inverse).
+        max_current_a: SET_CURRENT cap.
+        brake_current_a: SET_CURRENT_BRAKE used by ``brake()`` and the cap of deceleration braking.
+        servo_center / servo_gain_per_rad / servo_min / servo_max: servo position (0..1) =
+            center + gain * steer_rad, clipped.
+        timeout_s: the VESC's own command timeout (firmware default 1.0 s; set 0.2-0.3 s in the VESC
+            configuration). The fake ECU emulates it.
+    """
+
+    controller_id: int = field(default=1, metadata={"range": (0, 255)})
+    sender_id: int = field(default=0x42, metadata={"range": (0, 255)})
+    throttle_mode: Literal["rpm", "current"] = "rpm"
+    erpm_per_mps: float = field(default=4000.0, metadata={"range": (1e-3, None)})
+    max_erpm: float = field(default=40000.0, metadata={"range": (0.0, None)})
+    stop_below_mps: float = field(default=0.02, metadata={"range": (0.0, None)})
+    current_per_mps2: float = field(default=5.0, metadata={"range": (1e-3, None)})
+    max_current_a: float = field(default=20.0, metadata={"range": (0.0, 500.0)})
+    brake_current_a: float = field(default=10.0, metadata={"range": (0.0, 500.0)})
+    servo_center: float = field(default=0.5, metadata={"range": (0.0, 1.0)})
+    servo_gain_per_rad: float = 1.0
+    servo_min: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
+    servo_max: float = field(default=1.0, metadata={"range": (0.0, 1.0)})
+    timeout_s: float = field(default=1.0, metadata={"range": (0.001, 60.0)})
+
+    def __post_init__(self) -> None:
+        if self.servo_min > self.servo_max:
+            raise ValueError("vesc.servo_min must be <= vesc.servo_max")
+        if self.servo_gain_per_rad == 0:
+            raise ValueError("vesc.servo_gain_per_rad must not be 0")
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    """Actuator limits and protocol.
+
+    Attributes:
+        protocol: "vesc" or "generic".
+        max_steer_rad: |steering| limit (rad, at the wheels).
+        steer_trim_rad: added after the limit (mechanical centre offset).
+        invert_steering: mirror the steering sign (linkage).
+        max_speed_mps / max_reverse_speed_mps: speed limits (reverse 0 = never reverse).
+        max_accel_mps2 / max_decel_mps2: acceleration limits.
+        read_telemetry: ``command()`` drains the bus for status frames; set False when another reader
+            (a ``can.Notifier``) owns the bus and register ``actuator.handle_message`` with it.
+        send_timeout_s: ``bus.send`` timeout.
+    """
+
+    protocol: Literal["vesc", "generic"] = "vesc"
+    max_steer_rad: float = field(default=0.4, metadata={"range": (0.0, 1.6)})
+    steer_trim_rad: float = field(default=0.0, metadata={"range": (-0.5, 0.5)})
+    invert_steering: bool = False
+    max_speed_mps: float = field(default=2.0, metadata={"range": (0.0, 50.0)})
+    max_reverse_speed_mps: float = field(default=0.0, metadata={"range": (0.0, 50.0)})
+    max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, 50.0)})
+    max_decel_mps2: float = field(default=5.0, metadata={"range": (0.0, 50.0)})
+    read_telemetry: bool = True
+    send_timeout_s: float = field(default=0.01, metadata={"range": (0.0, 1.0)})
+    vesc: VescConfig = field(default_factory=VescConfig)
+    generic: GenericFrameConfig = field(default_factory=GenericFrameConfig)
+
+
+@dataclass
+class ActuatorStats:
+    commands: int = 0
+    brakes: int = 0
+    frames_sent: int = 0
+    send_errors: int = 0
+    rejected_commands: int = 0  # non-finite input, answered with a brake
+    telemetry_frames: int = 0
+    bad_telemetry_frames: int = 0
+
+
+@dataclass(frozen=True)
+class VescTelemetry:
+    """Decoded VESC STATUS. ``speed_mps = erpm / erpm_per_mps``; ``stamp_s`` = monotonic arrival."""
+
+    controller_id: int
+    erpm: int
+    current_a: float
+    duty: float
+    speed_mps: float
+    stamp_s: float
+
+
+def steer_to_servo(steer_rad: float, cfg: ActuatorConfig) -> float:
+    """Steering angle -> VESC servo position 0..1 (limits, inversion, trim, servo clip)."""
+    s = _effective_steer(steer_rad, cfg)
+    v = cfg.vesc
+    return min(max(v.servo_center + v.servo_gain_per_rad * s, v.servo_min), v.servo_max)
+
+
+def servo_to_steer(pos: float, cfg: ActuatorConfig) -> float:
+    """Inverse of :func:`steer_to_servo` (within the limits)."""
+    v = cfg.vesc
+    s = (pos - v.servo_center) / v.servo_gain_per_rad - cfg.steer_trim_rad
+    return -s if cfg.invert_steering else s
+
+
+def _effective_steer(steer_rad: float, cfg: ActuatorConfig) -> float:
+    s = min(max(steer_rad, -cfg.max_steer_rad), cfg.max_steer_rad)
+    if cfg.invert_steering:
+        s = -s
+    return s + cfg.steer_trim_rad
+
+
+class Actuator(abc.ABC):
+    """Steering + throttle over a python-can bus (the bus is owned by the caller)."""
+
+    def __init__(self, config: ActuatorConfig, bus: can.BusABC):
+        self.config = config
+        self.bus = bus
+        self.stats = ActuatorStats()
+        self.last_frames: tuple[can.Message, ...] = ()
+        self._last_steer_rad = 0.0
+        self._closed = False
+        self._rlog = RateLimitedLogger(log)
+
+    @property
+    def telemetry(self) -> Optional[VescTelemetry]:
+        """Latest decoded status from the actuator (None if it sends none or nothing arrived)."""
+        return None
+
+    def command(self, steer_rad: float, speed_mps: Optional[float] = None,
+                accel_mps2: Optional[float] = None) -> None:
+        """Convert with limits and send one frame set now.
+
+        ``speed_mps`` is required by speed-controlled protocols (VESC "rpm", generic "speed"),
+        ``accel_mps2`` by acceleration-controlled ones (VESC "current", generic "accel"); the other
+        argument is ignored. Raises ValueError if the needed one is missing, RuntimeError after close().
+        """
+        if self._closed:
+            raise RuntimeError("actuator is closed")
+        if self.config.read_telemetry:
+            self.poll()
+        try:
+            steer = float(steer_rad)
+            speed = None if speed_mps is None else float(speed_mps)
+            accel = None if accel_mps2 is None else float(accel_mps2)
+            finite = all(math.isfinite(v) for v in (steer, speed, accel) if v is not None)
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
+            self.stats.rejected_commands += 1
+            self._rlog.log(logging.ERROR, "nonfinite", "non-finite actuator command %r: braking",
+                           (steer_rad, speed_mps, accel_mps2))
+            self._brake_frames()
+            return
+        steer = min(max(steer, -self.config.max_steer_rad), self.config.max_steer_rad)
+        frames = self._command_frames(steer, speed, accel)
+        self._last_steer_rad = steer
+        self.stats.commands += 1
+        self._send(frames)
+
+    def brake(self) -> None:
+        """Zero throttle / brake, steering held at the last commanded value."""
+        if self._closed:
+            return
+        if self.config.read_telemetry:
+            self.poll()
+        self._brake_frames()
+
+    def close(self) -> None:
+        """Brake once and stop using the bus (the bus itself is not shut down). Idempotent."""
+        if self._closed:
+            return
+        try:
+            self._brake_frames()
+        finally:
+            self._closed = True
+
+    def poll(self) -> None:
+        """Drain pending received frames into :attr:`telemetry` (non-blocking, bounded)."""
+        for _ in range(256):
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError as exc:
+                self._rlog.log(logging.WARNING, "recv", "CAN receive failed: %s", exc)
+                return
+            if msg is None:
+                return
+            self.handle_message(msg)
+
+    def handle_message(self, msg: can.Message) -> None:
+        """Process one received frame (usable as a ``can.Notifier`` listener callable)."""
+
+    def __call__(self, msg: can.Message) -> None:
+        self.handle_message(msg)
+
+    # helpers
+
+    def _brake_frames(self) -> None:
+        self.stats.brakes += 1
+        self._send(self._brake_frame_set(self._last_steer_rad))
+
+    def _send(self, frames: list[can.Message]) -> None:
+        sent = []
+        for msg in frames:
+            try:
+                self.bus.send(msg, timeout=self.config.send_timeout_s)
+                self.stats.frames_sent += 1
+                sent.append(msg)
+            except can.CanError as exc:
+                self.stats.send_errors += 1
+                self._rlog.log(logging.ERROR, "send", "CAN send failed: %s", exc)
+        self.last_frames = tuple(sent)
+
+    def _speed(self, speed_mps: float) -> float:
+        return min(max(speed_mps, -self.config.max_reverse_speed_mps), self.config.max_speed_mps)
+
+    def _accel(self, accel_mps2: float) -> float:
+        return min(max(accel_mps2, -self.config.max_decel_mps2), self.config.max_accel_mps2)
+
+    @abc.abstractmethod
+    def _command_frames(self, steer_rad: float, speed_mps: Optional[float],
+                        accel_mps2: Optional[float]) -> list[can.Message]: ...
+
+    @abc.abstractmethod
+    def _brake_frame_set(self, steer_rad: float) -> list[can.Message]: ...
+
+
+class VescActuator(Actuator):
+    """VESC: SET_RPM (rpm mode) or SET_CURRENT / SET_CURRENT_BRAKE (current mode) + servo frame.
+
+    Each command sends two frames: throttle, then PROCESS_SHORT_BUFFER + COMM_SET_SERVO_POS.
+    STATUS frames from ``controller_id`` update :attr:`telemetry`.
+    """
+
+    def __init__(self, config: ActuatorConfig, bus: can.BusABC):
+        super().__init__(config, bus)
+        self._telemetry: Optional[VescTelemetry] = None
+
+    @property
+    def telemetry(self) -> Optional[VescTelemetry]:
+        return self._telemetry
+
+    def _servo(self, steer_rad: float) -> can.Message:
+        v = self.config.vesc
+        return encode_servo_pos(v.controller_id, v.sender_id, steer_to_servo(steer_rad, self.config))
+
+    def _command_frames(self, steer_rad: float, speed_mps: Optional[float],
+                        accel_mps2: Optional[float]) -> list[can.Message]:
+        v = self.config.vesc
+        if v.throttle_mode == "rpm":
+            if speed_mps is None:
+                raise ValueError("VESC throttle_mode 'rpm' needs speed_mps")
+            speed = self._speed(speed_mps)
+            if abs(speed) < v.stop_below_mps:
+                throttle = encode_set_current_brake(v.controller_id, v.brake_current_a)
+            else:
+                erpm = min(max(speed * v.erpm_per_mps, -v.max_erpm), v.max_erpm)
+                throttle = encode_set_rpm(v.controller_id, erpm)
+        else:
+            if accel_mps2 is None:
+                raise ValueError("VESC throttle_mode 'current' needs accel_mps2")
+            accel = self._accel(accel_mps2)
+            if accel >= 0:
+                throttle = encode_set_current(v.controller_id, min(accel * v.current_per_mps2, v.max_current_a))
+            else:
+                throttle = encode_set_current_brake(v.controller_id,
+                                                    min(-accel * v.current_per_mps2, v.brake_current_a))
+        return [throttle, self._servo(steer_rad)]
+
+    def _brake_frame_set(self, steer_rad: float) -> list[can.Message]:
+        v = self.config.vesc
+        return [encode_set_current_brake(v.controller_id, v.brake_current_a), self._servo(steer_rad)]
+
+    def handle_message(self, msg: can.Message) -> None:
+        if not msg.is_extended_id:
+            return
+        cid, cmd = split_arbitration_id(msg.arbitration_id)
+        if cmd != VescCommand.STATUS or cid != self.config.vesc.controller_id:
+            return
+        try:
+            st = decode_status(msg)
+        except VescFrameError as exc:
+            self.stats.bad_telemetry_frames += 1
+            self._rlog.log(logging.WARNING, "status", "bad VESC STATUS dropped: %s", exc)
+            return
+        self.stats.telemetry_frames += 1
+        self._telemetry = VescTelemetry(st.controller_id, st.erpm, st.current_a, st.duty,
+                                        st.erpm / self.config.vesc.erpm_per_mps, time.monotonic())
+
+
+class GenericFrameActuator(Actuator):
+    """One generic frame per command (see :mod:`drivers.can.generic`), alive counter +1 each frame."""
+
+    def __init__(self, config: ActuatorConfig, bus: can.BusABC):
+        super().__init__(config, bus)
+        self.codec: GenericFrameCodec = make_generic_codec(config.generic)
+        self._counter = 0
+
+    def _frame(self, steer_rad: float, throttle: float) -> can.Message:
+        msg = self.codec.encode(_effective_steer(steer_rad, self.config), throttle, self._counter)
+        self._counter = (self._counter + 1) % self.codec.counter_modulo
+        return msg
+
+    def _command_frames(self, steer_rad: float, speed_mps: Optional[float],
+                        accel_mps2: Optional[float]) -> list[can.Message]:
+        g = self.config.generic
+        if g.throttle_quantity == "speed":
+            if speed_mps is None:
+                raise ValueError("generic throttle_quantity 'speed' needs speed_mps")
+            throttle = self._speed(speed_mps)
+        else:
+            if accel_mps2 is None:
+                raise ValueError("generic throttle_quantity 'accel' needs accel_mps2")
+            throttle = self._accel(accel_mps2)
+        return [self._frame(steer_rad, throttle)]
+
+    def _brake_frame_set(self, steer_rad: float) -> list[can.Message]:
+        return [self._frame(steer_rad, self.config.generic.brake_throttle)]
+
+
+def make_actuator(config: ActuatorConfig, bus: can.BusABC) -> Actuator:
+    """The actuator for ``config.protocol`` on ``bus`` (``can.Bus(interface="socketcan", channel="can0")``
+    on the robot, ``interface="virtual"`` in tests and simulation)."""
+    if config.protocol == "vesc":
+        return VescActuator(config, bus)
+    if config.protocol == "generic":
+        return GenericFrameActuator(config, bus)
+    raise ValueError(f"unknown actuator protocol {config.protocol!r} (expected 'vesc' or 'generic')")

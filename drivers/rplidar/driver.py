@@ -1,0 +1,611 @@
+"""Asyncio driver for the RPLIDAR S2 over pyserial (1,000,000 baud, 8N1).
+
+Start-up (:meth:`RPLidarS2.start`): open the port, STOP (a running scan would mix bytes into the
+replies) and flush, GET_INFO, GET_HEALTH (on ERROR: RESET, wait, check again), GET_SAMPLERATE,
+GET_LIDAR_CONF scan-mode enumeration (count, then name / us per sample / max distance / answer type
+per mode, and the typical mode), HQ_MOTOR_SPEED_CTRL ``motor_rpm``, then the scan: EXPRESS_SCAN with
+the mode id for dense modes (answer 0x85), plain SCAN for standard modes (0x81). Mode ids are never
+hard-coded; ``RPLidarConfig.scan_mode`` names a mode, ``None`` takes the device's typical mode.
+
+Streaming: a background task reads what the port has every ``read_interval_s`` (woken early by the
+event loop's reader callback when the stream was idle), decodes it (:mod:`drivers.rplidar.protocol`),
+cuts revolutions (:mod:`drivers.rplidar.scan`) and publishes :class:`LidarScan` objects: CCW (REP-103)
+angles in the sensor frame, ``angle_ccw = (2*pi - angle_cw) mod 2*pi``.
+
+Health: the S2 cannot answer GET_HEALTH while it scans, so health is read at every (re)start; while
+scanning, the stream itself is watched: no valid point for ``read_timeout_s`` (``start_timeout_s``
+right after a scan starts) counts a timeout and restarts the device.
+
+Failures: a read error / EOF (device unplugged), a timeout or a failed start-up closes the port
+(sending STOP and motor idle, best effort) and reconnects to ``port`` every ``reconnect_delay_s``
+until it answers again, forever, until :meth:`RPLidarS2.stop`. With a udev rule the stable name
+(``/dev/rplidar``) re-appears when the adapter is plugged back in. Only the *first* start raises
+(:class:`RPLidarError`) when there is no device.
+
+Stop (:meth:`RPLidarS2.stop`, ``async with`` exit, task cancellation, any crash of the task): STOP,
+HQ_MOTOR_SPEED_CTRL 0 (motor idle), close. Idempotent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import AsyncIterator, Optional, Union
+
+import serial
+
+from .._util import RateLimitedLogger
+from .protocol import (
+    AnswerType,
+    Command,
+    ConfType,
+    DeviceHealth,
+    DeviceInfo,
+    DenseCapsuleDecoder,
+    HealthStatus,
+    ProtocolError,
+    ResponseDescriptor,
+    SampleRate,
+    ScanMode,
+    SendMode,
+    StandardNodeDecoder,
+    decode_lidar_conf_payload,
+    encode_express_scan_request,
+    encode_lidar_conf_request,
+    encode_motor_speed_request,
+    encode_request,
+)
+from .scan import LidarScan, RevolutionAssembler, scan_from_revolution
+
+__all__ = ["RPLidarConfig", "RPLidarS2", "RPLidarError", "RPLidarStats"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RPLidarConfig:
+    """RPLIDAR S2 driver configuration (SI units; times in seconds).
+
+    Attributes:
+        port: serial device; a udev rule for the CP2102 bridge (10c4:ea60) gives ``/dev/rplidar``.
+        baudrate: 1,000,000 for the S2.
+        scan_mode: a mode *name* as the device enumerates it (case-insensitive, e.g. "DenseBoost");
+            ``None`` = the device's typical mode.
+        motor_rpm: HQ_MOTOR_SPEED_CTRL value; 600 rpm = 10 Hz revolutions.
+        max_range_m / min_range_m: ranges outside become ``inf`` (no return) in a :class:`LidarScan`.
+        reconnect_delay_s: wait between reconnection attempts.
+        read_timeout_s: no valid point for this long while scanning -> restart (stream health).
+        start_timeout_s: the same right after a scan starts (the motor spins up).
+        command_timeout_s: wait for each start-up reply.
+        stop_settle_s: after STOP, wait this long, then flush the input.
+        reset_wait_s: after RESET (health ERROR), wait this long (libraries wait ~0.5 s).
+        read_interval_s: pacing of reads while streaming (bounds wake-ups; adds at most this latency).
+        max_gap_s: a revolution with a gap this long between two points is dropped.
+        scan_queue_size: scans buffered per :meth:`RPLidarS2.scans` consumer (oldest dropped).
+        write_timeout_s: pyserial write timeout (a stuck port must not block the event loop).
+        require_s2: refuse a device whose GET_INFO model is not an S2 (``model >> 4 == 7``); else warn.
+        reset_on_health_error: send RESET once when GET_HEALTH reports ERROR.
+    """
+
+    port: str = "/dev/rplidar"
+    baudrate: int = field(default=1_000_000, metadata={"range": (9600, 4_000_000)})
+    scan_mode: Optional[str] = None
+    motor_rpm: int = field(default=600, metadata={"range": (0, 65535)})
+    max_range_m: float = field(default=30.0, metadata={"range": (0.01, None)})
+    min_range_m: float = field(default=0.0, metadata={"range": (0.0, None)})
+    reconnect_delay_s: float = field(default=1.0, metadata={"range": (0.0, 60.0)})
+    read_timeout_s: float = field(default=1.0, metadata={"range": (0.01, 60.0)})
+    start_timeout_s: float = field(default=3.0, metadata={"range": (0.01, 60.0)})
+    command_timeout_s: float = field(default=1.0, metadata={"range": (0.01, 60.0)})
+    stop_settle_s: float = field(default=0.05, metadata={"range": (0.0, 5.0)})
+    reset_wait_s: float = field(default=0.6, metadata={"range": (0.0, 10.0)})
+    read_interval_s: float = field(default=0.005, metadata={"range": (0.0, 0.1)})
+    max_gap_s: float = field(default=0.05, metadata={"range": (0.001, 10.0)})
+    scan_queue_size: int = field(default=2, metadata={"range": (1, 1000)})
+    write_timeout_s: float = field(default=0.1, metadata={"range": (0.001, 10.0)})
+    require_s2: bool = False
+    reset_on_health_error: bool = True
+
+
+class RPLidarError(RuntimeError):
+    """The device is absent, does not answer as an RPLIDAR, or refuses to start."""
+
+
+class _Disconnected(Exception):
+    pass
+
+
+class _Timeout(Exception):
+    pass
+
+
+@dataclass
+class RPLidarStats:
+    """Counters since the driver was created (a snapshot; see :attr:`RPLidarS2.stats`)."""
+
+    bytes_read: int = 0
+    capsules: int = 0  # dense capsules accepted
+    nodes: int = 0  # standard nodes accepted
+    points: int = 0
+    checksum_errors: int = 0
+    sync_errors: int = 0
+    invalid_nodes: int = 0
+    resyncs: int = 0
+    bytes_skipped: int = 0
+    pairs_discarded: int = 0
+    scans: int = 0
+    scans_dropped: int = 0  # a consumer's queue was full
+    revolutions_discarded: int = 0  # partial (start-up, gap, no wrap)
+    junk_bytes: int = 0  # skipped before a response descriptor
+    timeouts: int = 0
+    disconnects: int = 0
+    reconnects: int = 0
+    start_failures: int = 0
+    health_warnings: int = 0
+
+
+_DECODER_COUNTERS = {
+    "bytes_read": "bytes_in",
+    "capsules": "capsules",
+    "nodes": "nodes",
+    "points": "points",
+    "checksum_errors": "checksum_errors",
+    "sync_errors": "sync_errors",
+    "invalid_nodes": "invalid_nodes",
+    "resyncs": "resyncs",
+    "bytes_skipped": "bytes_skipped",
+    "pairs_discarded": "pairs_discarded",
+}
+
+
+class RPLidarS2:
+    """RPLIDAR S2 driver (see the module docstring). ``async with RPLidarS2(cfg) as lidar: ...``.
+
+    Public state: :attr:`latest` (most recent :class:`LidarScan` or None), :attr:`info`
+    (:class:`DeviceInfo`), :attr:`health` (:class:`DeviceHealth`, read at each start),
+    :attr:`sample_rate`, :attr:`modes` (enumerated :class:`ScanMode` tuple), :attr:`mode` (the
+    running one), :attr:`stats` (:class:`RPLidarStats`), :attr:`state`.
+    """
+
+    def __init__(self, config: Optional[RPLidarConfig] = None):
+        self.config = config or RPLidarConfig()
+        self.latest: Optional[LidarScan] = None
+        self.info: Optional[DeviceInfo] = None
+        self.health: Optional[DeviceHealth] = None
+        self.sample_rate: Optional[SampleRate] = None
+        self.modes: tuple[ScanMode, ...] = ()
+        self.typical_mode_id: Optional[int] = None
+        self.mode: Optional[ScanMode] = None
+        self.state = "idle"  # idle | starting | scanning | reconnecting | stopped
+        self._stats = RPLidarStats()
+        self._decoder: Optional[Union[DenseCapsuleDecoder, StandardNodeDecoder]] = None
+        self._assembler = RevolutionAssembler(self.config.max_gap_s)
+        self._ser: Optional[serial.Serial] = None
+        self._rx = bytearray()
+        self._task: Optional[asyncio.Task] = None
+        self._loop: Optional[asyncio.AbstractEventLoop] = None
+        self._subscribers: set[asyncio.Queue] = set()
+        self._stopping = False
+        self._sequence = 0
+        self._last_stamp = -math.inf
+        self._rlog = RateLimitedLogger(log)
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def stats(self) -> RPLidarStats:
+        """A snapshot of the counters (decoder counters included)."""
+        snap = RPLidarStats(**vars(self._stats))
+        if self._decoder is not None:
+            for ours, theirs in _DECODER_COUNTERS.items():
+                setattr(snap, ours, getattr(snap, ours) + getattr(self._decoder, theirs, 0))
+        snap.revolutions_discarded += self._assembler.discarded
+        return snap
+
+    @property
+    def connected(self) -> bool:
+        return self._ser is not None
+
+    async def start(self) -> None:
+        """Open the port, run the start-up sequence and begin streaming in the background.
+
+        Raises:
+            RPLidarError: the port cannot be opened or the device does not answer / start.
+        """
+        if self._task is not None and not self._task.done():
+            return
+        self._loop = asyncio.get_running_loop()
+        self._stopping = False
+        self.state = "starting"
+        try:
+            await self._connect()
+        except BaseException:
+            self.state = "stopped"
+            raise
+        self._task = self._loop.create_task(self._run(), name="RPLidarS2")
+
+    async def stop(self) -> None:
+        """STOP, motor idle, close; end every :meth:`scans` iterator. Idempotent, safe on every path."""
+        self._stopping = True
+        task, self._task = self._task, None
+        if task is not None and not task.done():
+            task.cancel()
+            try:
+                await task
+            except BaseException:  # cancelled or crashed: the port is closed below either way
+                pass
+        self._close_port(graceful=True)
+        self.state = "stopped"
+        for q in list(self._subscribers):
+            self._offer(q, None)
+
+    def close(self) -> None:
+        """Synchronous emergency stop (e.g. from an atexit hook): STOP, motor idle, close the port.
+
+        Prefer ``await stop()``, which also ends the background task.
+        """
+        self._stopping = True
+        self._close_port(graceful=True)
+        self.state = "stopped"
+
+    async def __aenter__(self) -> "RPLidarS2":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    async def scans(self) -> AsyncIterator[LidarScan]:
+        """Full revolutions as they complete; survives disconnects; ends after :meth:`stop`.
+
+        Each iterator has its own queue of ``scan_queue_size`` (a slow consumer loses the oldest scans,
+        counted in ``stats.scans_dropped``).
+        """
+        if self._stopping or self.state == "stopped":
+            return
+        q: asyncio.Queue = asyncio.Queue(maxsize=self.config.scan_queue_size)
+        self._subscribers.add(q)
+        try:
+            while True:
+                item = await q.get()
+                if item is None:
+                    return
+                yield item
+        finally:
+            self._subscribers.discard(q)
+
+    # ------------------------------------------------------------------ connection
+
+    async def _connect(self) -> None:
+        cfg = self.config
+        try:
+            self._ser = serial.Serial(
+                port=cfg.port,
+                baudrate=cfg.baudrate,
+                timeout=0,
+                write_timeout=cfg.write_timeout_s,
+                exclusive=True,
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            self._ser = None
+            self._stats.start_failures += 1
+            raise RPLidarError(f"cannot open RPLIDAR port {cfg.port}: {exc}") from exc
+        try:
+            await self._start_device()
+        except (_Timeout, _Disconnected, ProtocolError, RPLidarError) as exc:
+            self._close_port(graceful=True)
+            self._stats.start_failures += 1
+            if isinstance(exc, RPLidarError):
+                raise
+            raise RPLidarError(f"RPLIDAR at {cfg.port} did not start: {exc}") from exc
+        except BaseException:
+            self._close_port(graceful=True)
+            raise
+
+    async def _start_device(self) -> None:
+        cfg = self.config
+        await self._stop_and_flush()
+        self.info = DeviceInfo.decode(await self._command(encode_request(Command.GET_INFO), AnswerType.DEVINFO, 20))
+        if not self.info.is_s2:
+            msg = f"device model 0x{self.info.model:02X} is not an RPLIDAR S2 (model >> 4 != 7)"
+            if cfg.require_s2:
+                raise RPLidarError(msg)
+            self._rlog.log(logging.WARNING, "model", "%s; continuing", msg)
+        health = await self._get_health()
+        if health.status == HealthStatus.ERROR and cfg.reset_on_health_error:
+            log.warning("RPLIDAR health ERROR (code 0x%04X): sending RESET", health.error_code)
+            self._write(encode_request(Command.RESET))
+            await asyncio.sleep(cfg.reset_wait_s)
+            await self._stop_and_flush()
+            health = await self._get_health()
+        if health.status == HealthStatus.ERROR:
+            raise RPLidarError(f"RPLIDAR health ERROR (error code 0x{health.error_code:04X})")
+        if health.status != HealthStatus.OK:
+            self._stats.health_warnings += 1
+            self._rlog.log(logging.WARNING, "health", "RPLIDAR health %s (error code 0x%04X)",
+                           health.status_name, health.error_code)
+        self.sample_rate = SampleRate.decode(
+            await self._command(encode_request(Command.GET_SAMPLERATE), AnswerType.SAMPLE_RATE, 4))
+        self.modes, self.typical_mode_id = await self._enumerate_modes()
+        mode = self._select_mode()
+        self._write(encode_motor_speed_request(cfg.motor_rpm))
+        if mode.answer_type == AnswerType.MEASUREMENT:
+            self._write(encode_request(Command.SCAN))
+            want = ResponseDescriptor(5, SendMode.MULTIPLE, AnswerType.MEASUREMENT)
+            decoder: Union[DenseCapsuleDecoder, StandardNodeDecoder] = StandardNodeDecoder(mode.sample_period_s)
+        else:
+            self._write(encode_express_scan_request(mode.mode_id))
+            want = ResponseDescriptor(84, SendMode.MULTIPLE, AnswerType.MEASUREMENT_DENSE_CAPSULED)
+            decoder = DenseCapsuleDecoder(mode.sample_period_s)
+        desc = await self._read_descriptor(cfg.command_timeout_s)
+        if desc != want:
+            raise RPLidarError(f"scan start answered {desc}, expected {want}")
+        self.mode = mode
+        self._swap_decoder(decoder)
+        self._assembler.reset()
+        log.info("RPLIDAR %s (model 0x%02X, firmware %s, hardware %d, serial %s) scanning in %s (id %d, %.0f Hz)",
+                 self.config.port, self.info.model, self.info.firmware, self.info.hardware,
+                 self.info.serial_number, mode.name, mode.mode_id, mode.sample_rate_hz)
+
+    def _swap_decoder(self, decoder: Union[DenseCapsuleDecoder, StandardNodeDecoder]) -> None:
+        old = self._decoder
+        if old is not None:
+            for ours, theirs in _DECODER_COUNTERS.items():
+                setattr(self._stats, ours, getattr(self._stats, ours) + getattr(old, theirs, 0))
+        self._decoder = decoder
+
+    async def _get_health(self) -> DeviceHealth:
+        payload = await self._command(encode_request(Command.GET_HEALTH), AnswerType.DEVHEALTH, 3)
+        self.health = DeviceHealth.decode(payload)
+        return self.health
+
+    async def _conf(self, conf_type: int, mode: Optional[int] = None) -> bytes:
+        payload = await self._command(encode_lidar_conf_request(conf_type, mode), AnswerType.GET_LIDAR_CONF, None)
+        return decode_lidar_conf_payload(payload, conf_type)
+
+    async def _enumerate_modes(self) -> tuple[tuple[ScanMode, ...], int]:
+        def u(data: bytes, size: int, what: str) -> int:
+            if len(data) < size:
+                raise ProtocolError(f"GET_LIDAR_CONF {what}: {len(data)} bytes, expected {size}")
+            return int.from_bytes(data[:size], "little")
+
+        count = u(await self._conf(ConfType.SCAN_MODE_COUNT), 2, "mode count")
+        if not 0 < count <= 64:
+            raise ProtocolError(f"implausible scan-mode count {count}")
+        modes = []
+        for mode_id in range(count):
+            name = (await self._conf(ConfType.SCAN_MODE_NAME, mode_id)).split(b"\x00", 1)[0]
+            us_q8 = u(await self._conf(ConfType.SCAN_MODE_US_PER_SAMPLE, mode_id), 4, "us per sample")
+            dist_q8 = u(await self._conf(ConfType.SCAN_MODE_MAX_DISTANCE, mode_id), 4, "max distance")
+            ans = u(await self._conf(ConfType.SCAN_MODE_ANS_TYPE, mode_id), 1, "answer type")
+            modes.append(ScanMode(mode_id, name.decode("ascii", "replace"), us_q8 / 256.0, dist_q8 / 256.0, ans))
+        typical = u(await self._conf(ConfType.SCAN_MODE_TYPICAL), 2, "typical mode")
+        return tuple(modes), typical
+
+    def _select_mode(self) -> ScanMode:
+        names = ", ".join(f"{m.name} (id {m.mode_id}, answer 0x{m.answer_type:02X})" for m in self.modes)
+        wanted = self.config.scan_mode
+        if wanted is not None:
+            for m in self.modes:
+                if m.name.strip().lower() == wanted.strip().lower():
+                    if not m.supported:
+                        raise RPLidarError(f"scan mode {m.name!r} has answer type 0x{m.answer_type:02X}, which this "
+                                           f"driver does not decode (0x81 and 0x85 only); device modes: {names}")
+                    return m
+            raise RPLidarError(f"scan mode {wanted!r} not offered by the device; device modes: {names}")
+        for m in self.modes:
+            if m.mode_id == self.typical_mode_id and m.supported:
+                return m
+        fallback = sorted((m for m in self.modes if m.supported),
+                          key=lambda m: m.answer_type != AnswerType.MEASUREMENT_DENSE_CAPSULED)
+        if not fallback:
+            raise RPLidarError(f"no scan mode this driver decodes; device modes: {names}")
+        log.warning("typical mode %s is not decodable; using %s", self.typical_mode_id, fallback[0].name)
+        return fallback[0]
+
+    # ------------------------------------------------------------------ I/O primitives
+
+    def _write(self, data: bytes) -> None:
+        if self._ser is None:
+            raise _Disconnected("port closed")
+        try:
+            self._ser.write(data)
+        except serial.SerialTimeoutException as exc:
+            raise _Timeout(f"write timed out: {exc}") from exc
+        except (serial.SerialException, OSError) as exc:
+            raise _Disconnected(f"write failed: {exc}") from exc
+
+    def _read_now(self) -> bytes:
+        if self._ser is None:
+            raise _Disconnected("port closed")
+        try:
+            return self._ser.read(65536)
+        except (serial.SerialException, OSError) as exc:
+            raise _Disconnected(f"read failed: {exc}") from exc
+
+    async def _wait_readable(self, timeout_s: float) -> None:
+        """Wait until the port is readable (or timeout_s). Raises asyncio.TimeoutError."""
+        assert self._loop is not None and self._ser is not None
+        fut = self._loop.create_future()
+        try:
+            fd = self._ser.fileno()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise _Disconnected(str(exc)) from exc
+
+        def ready() -> None:
+            if not fut.done():
+                fut.set_result(None)
+
+        self._loop.add_reader(fd, ready)
+        try:
+            await asyncio.wait_for(fut, max(0.0, timeout_s))
+        finally:
+            self._loop.remove_reader(fd)
+
+    async def _read_some(self, deadline: float) -> bytes:
+        data = self._read_now()
+        if data:
+            return data
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return b""
+        try:
+            await self._wait_readable(remaining)
+        except asyncio.TimeoutError:
+            return b""
+        return self._read_now()
+
+    async def _fill(self, n: int, deadline: float, what: str) -> None:
+        while len(self._rx) < n:
+            data = await self._read_some(deadline)
+            if data:
+                self._rx += data
+            elif time.monotonic() >= deadline:
+                raise _Timeout(f"no answer to {what} within {self.config.command_timeout_s} s")
+
+    async def _read_descriptor(self, timeout_s: float, what: str = "request") -> ResponseDescriptor:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            idx = self._rx.find(b"\xa5\x5a")
+            if idx >= 0:
+                if idx:
+                    self._stats.junk_bytes += idx
+                    del self._rx[:idx]
+                if len(self._rx) >= 7:
+                    raw = bytes(self._rx[:7])
+                    del self._rx[:7]
+                    return ResponseDescriptor.decode(raw)
+            else:
+                keep = 1 if self._rx.endswith(b"\xa5") else 0
+                self._stats.junk_bytes += len(self._rx) - keep
+                del self._rx[: len(self._rx) - keep]
+            await self._fill(len(self._rx) + 1, deadline, what)
+
+    async def _command(self, request: bytes, data_type: int, size: Optional[int]) -> bytes:
+        what = f"command 0x{request[1]:02X}"
+        self._write(request)
+        desc = await self._read_descriptor(self.config.command_timeout_s, what)
+        if desc.data_type != data_type or desc.send_mode != SendMode.SINGLE:
+            raise ProtocolError(f"{what} answered type 0x{desc.data_type:02X} mode {desc.send_mode}, "
+                                f"expected type 0x{data_type:02X} single")
+        if (size is not None and desc.size != size) or desc.size > 1024:
+            raise ProtocolError(f"{what} answered {desc.size} bytes, expected {size}")
+        await self._fill(desc.size, time.monotonic() + self.config.command_timeout_s, what)
+        payload = bytes(self._rx[: desc.size])
+        del self._rx[: desc.size]
+        return payload
+
+    async def _stop_and_flush(self) -> None:
+        self._write(encode_request(Command.STOP))
+        await asyncio.sleep(self.config.stop_settle_s)
+        self._rx.clear()
+        try:
+            assert self._ser is not None
+            self._ser.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise _Disconnected(f"flush failed: {exc}") from exc
+        data = self._read_now()  # anything still in flight
+        self._stats.junk_bytes += len(data)
+
+    def _close_port(self, graceful: bool) -> None:
+        ser, self._ser = self._ser, None
+        self._rx.clear()
+        if ser is None:
+            return
+        if graceful:
+            try:
+                ser.write(encode_request(Command.STOP) + encode_motor_speed_request(0))
+            except Exception:  # the device may be gone; closing matters more
+                pass
+        try:
+            ser.close()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ streaming task
+
+    async def _run(self) -> None:
+        cfg = self.config
+        try:
+            while not self._stopping:
+                self.state = "scanning"
+                try:
+                    await self._stream()
+                except _Disconnected as exc:
+                    self._stats.disconnects += 1
+                    log.warning("RPLIDAR %s disconnected (%s); reconnecting", cfg.port, exc)
+                except _Timeout as exc:
+                    self._stats.timeouts += 1
+                    log.warning("RPLIDAR %s: %s; restarting", cfg.port, exc)
+                except asyncio.CancelledError:
+                    raise
+                except Exception:  # a bug must not end the lidar for good: log it and restart
+                    log.exception("RPLIDAR stream failed unexpectedly; restarting")
+                self._close_port(graceful=True)
+                self.state = "reconnecting"
+                while not self._stopping:
+                    await asyncio.sleep(cfg.reconnect_delay_s)
+                    try:
+                        await self._connect()
+                    except RPLidarError as exc:
+                        self._rlog.log(logging.WARNING, "reconnect", "RPLIDAR reconnect failed: %s", exc)
+                        continue
+                    self._stats.reconnects += 1
+                    log.info("RPLIDAR %s reconnected", cfg.port)
+                    break
+        finally:
+            self._close_port(graceful=True)
+
+    async def _stream(self) -> None:
+        cfg = self.config
+        decoder = self._decoder
+        assert decoder is not None
+        last_valid = time.monotonic()
+        got_points = False
+        pending = bytes(self._rx)  # bytes read together with the scan descriptor
+        self._rx.clear()
+        while True:
+            data = pending + self._read_now()
+            pending = b""
+            now = time.monotonic()
+            if data:
+                batch = decoder.feed(data, now)
+                if len(batch):
+                    last_valid = now
+                    got_points = True
+                    for rev in self._assembler.push(batch):
+                        self._publish(rev)
+            limit = cfg.read_timeout_s if got_points else cfg.start_timeout_s
+            if now - last_valid > limit:
+                raise _Timeout(f"no valid scan data for {limit} s")
+            if data and cfg.read_interval_s > 0:
+                await asyncio.sleep(cfg.read_interval_s)
+            else:
+                try:
+                    await self._wait_readable(limit - (now - last_valid) + 1e-3)
+                except asyncio.TimeoutError:
+                    pass
+
+    def _publish(self, rev) -> None:  # rev: Revolution
+        scan = scan_from_revolution(rev, self._sequence, self.config.max_range_m, self.config.min_range_m)
+        if scan.stamp_s < self._last_stamp:  # estimates never go backwards across restarts
+            scan = LidarScan(scan.ranges_m, scan.angles_rad, self._last_stamp, scan.duration_s, scan.sequence)
+        self._last_stamp = scan.stamp_s
+        self._sequence += 1
+        self._stats.scans += 1
+        self.latest = scan
+        for q in list(self._subscribers):
+            self._offer(q, scan)
+
+    def _offer(self, q: asyncio.Queue, item: Optional[LidarScan]) -> None:
+        if q.full():
+            try:
+                q.get_nowait()
+                if item is not None:
+                    self._stats.scans_dropped += 1
+            except asyncio.QueueEmpty:
+                pass
+        q.put_nowait(item)

@@ -1,0 +1,791 @@
+"""RPLIDAR S2 serial protocol: a pure codec over bytes (no I/O).
+
+Everything here is deterministic and side-effect free apart from the decoders' own counters, so the
+asyncio driver (:mod:`drivers.rplidar.driver`), the fake device (:mod:`drivers.rplidar.fake`) and the
+tests share one implementation of the wire format (``shared/spec/hardware.md`` section 1).
+
+Conventions
+-----------
+* All multi-byte fields are little-endian.
+* Angles here are the **device's clockwise** degrees in ``[0, 360)``; the conversion to the
+  counter-clockwise REP-103 sensor frame happens once, in :mod:`drivers.rplidar.scan`.
+* Distances are millimetres as the device sends them; 0 means "no return".
+
+Stream decoders
+---------------
+:class:`DenseCapsuleDecoder` (answer type 0x85, 84-byte capsules) and :class:`StandardNodeDecoder`
+(answer type 0x81, 5-byte nodes) take arbitrary byte chunks and return a :class:`PointBatch`. They
+never raise on malformed input: bad bytes are counted and dropped, and the decoder resynchronises.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Optional
+
+import numpy as np
+
+__all__ = [
+    "SYNC_BYTE",
+    "SYNC_BYTE2",
+    "DESCRIPTOR_LEN",
+    "DENSE_CAPSULE_LEN",
+    "DENSE_POINTS_PER_CAPSULE",
+    "STANDARD_NODE_LEN",
+    "Command",
+    "AnswerType",
+    "ConfType",
+    "SendMode",
+    "HealthStatus",
+    "ProtocolError",
+    "xor_checksum",
+    "encode_request",
+    "Request",
+    "RequestParser",
+    "ResponseDescriptor",
+    "DeviceInfo",
+    "DeviceHealth",
+    "SampleRate",
+    "ScanMode",
+    "encode_lidar_conf_request",
+    "encode_lidar_conf_payload",
+    "decode_lidar_conf_payload",
+    "encode_express_scan_request",
+    "encode_motor_speed_request",
+    "encode_dense_capsules",
+    "encode_standard_nodes",
+    "PointBatch",
+    "DenseCapsuleDecoder",
+    "StandardNodeDecoder",
+    "max_capsule_pair_diff_deg",
+]
+
+SYNC_BYTE = 0xA5
+SYNC_BYTE2 = 0x5A
+DESCRIPTOR_LEN = 7
+DENSE_CAPSULE_LEN = 84
+DENSE_POINTS_PER_CAPSULE = 40
+STANDARD_NODE_LEN = 5
+_Q6_FULL_TURN = 360 * 64  # angles in 1/64 degree
+
+
+class Command(IntEnum):
+    """Request command bytes. ``cmd & 0x80`` means the request carries a payload."""
+
+    STOP = 0x25
+    RESET = 0x40
+    SCAN = 0x20
+    FORCE_SCAN = 0x21
+    EXPRESS_SCAN = 0x82
+    GET_INFO = 0x50
+    GET_HEALTH = 0x52
+    GET_SAMPLERATE = 0x59
+    GET_LIDAR_CONF = 0x84
+    HQ_MOTOR_SPEED_CTRL = 0xA8
+
+
+class AnswerType(IntEnum):
+    """The type byte of a response descriptor."""
+
+    DEVINFO = 0x04
+    DEVHEALTH = 0x06
+    SAMPLE_RATE = 0x15
+    GET_LIDAR_CONF = 0x20
+    MEASUREMENT = 0x81  # standard 5-byte nodes
+    MEASUREMENT_CAPSULED = 0x82  # legacy express capsules (not decoded here)
+    MEASUREMENT_HQ = 0x83  # HQ nodes (not decoded here)
+    MEASUREMENT_CAPSULED_ULTRA = 0x84  # ultra capsules (not decoded here)
+    MEASUREMENT_DENSE_CAPSULED = 0x85  # dense capsules, the S2's DenseBoost
+
+
+class ConfType(IntEnum):
+    """GET_LIDAR_CONF configuration entry types."""
+
+    SCAN_MODE_COUNT = 0x70  # u16
+    SCAN_MODE_US_PER_SAMPLE = 0x71  # u32 Q8 microseconds, per mode
+    SCAN_MODE_MAX_DISTANCE = 0x74  # u32 Q8 metres, per mode
+    SCAN_MODE_ANS_TYPE = 0x75  # u8 answer type, per mode
+    SCAN_MODE_TYPICAL = 0x7C  # u16 mode id
+    SCAN_MODE_NAME = 0x7F  # NUL-terminated ASCII, per mode
+
+
+class SendMode(IntEnum):
+    SINGLE = 0
+    MULTIPLE = 1  # packets of `size` bytes repeat until STOP
+
+
+class HealthStatus(IntEnum):
+    OK = 0
+    WARNING = 1
+    ERROR = 2
+
+
+class ProtocolError(ValueError):
+    """Bytes that do not form the expected protocol element."""
+
+
+def xor_checksum(data: bytes) -> int:
+    """XOR of every byte (the request checksum, and the dense-capsule checksum over b2..b83)."""
+    if not data:
+        return 0
+    return int(np.bitwise_xor.reduce(np.frombuffer(bytes(data), np.uint8)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Requests (host -> device)
+
+
+def encode_request(command: int, payload: bytes = b"") -> bytes:
+    """Bytes of one request.
+
+    ``A5 cmd`` for commands without the 0x80 bit; otherwise ``A5 cmd size payload... checksum`` with
+    checksum = XOR of every preceding byte.
+    """
+    command = int(command)
+    if not 0 <= command <= 0xFF:
+        raise ValueError(f"command must be a byte, got {command}")
+    if command & 0x80 == 0:
+        if payload:
+            raise ValueError(f"command 0x{command:02X} carries no payload")
+        return bytes((SYNC_BYTE, command))
+    if len(payload) > 0xFF:
+        raise ValueError(f"payload too long ({len(payload)} > 255 bytes)")
+    head = bytes((SYNC_BYTE, command, len(payload))) + bytes(payload)
+    return head + bytes((xor_checksum(head),))
+
+
+@dataclass(frozen=True)
+class Request:
+    """One decoded request: ``command`` byte and ``payload`` (empty for payload-less commands)."""
+
+    command: int
+    payload: bytes = b""
+
+    def encode(self) -> bytes:
+        return encode_request(self.command, self.payload)
+
+
+class RequestParser:
+    """Incremental parser of the host -> device byte stream (used by the fake device).
+
+    Bytes before a sync byte are skipped (counted in ``junk_bytes``); a request with a bad checksum is
+    dropped (counted in ``bad_checksums``), as the device ignores it.
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.junk_bytes = 0
+        self.bad_checksums = 0
+
+    def feed(self, data: bytes) -> list[Request]:
+        self._buf += data
+        out: list[Request] = []
+        buf = self._buf
+        while buf:
+            if buf[0] != SYNC_BYTE:
+                idx = buf.find(bytes((SYNC_BYTE,)))
+                drop = len(buf) if idx < 0 else idx
+                self.junk_bytes += drop
+                del buf[:drop]
+                continue
+            if len(buf) < 2:
+                break
+            cmd = buf[1]
+            if cmd & 0x80 == 0:
+                out.append(Request(cmd))
+                del buf[:2]
+                continue
+            if len(buf) < 3:
+                break
+            size = buf[2]
+            total = 3 + size + 1
+            if len(buf) < total:
+                break
+            frame = bytes(buf[:total])
+            if xor_checksum(frame[:-1]) != frame[-1]:
+                self.bad_checksums += 1
+                del buf[:1]  # resync on the next sync byte
+                continue
+            out.append(Request(cmd, frame[3:-1]))
+            del buf[:total]
+        return out
+
+
+def encode_lidar_conf_request(conf_type: int, mode: Optional[int] = None) -> bytes:
+    """GET_LIDAR_CONF request: payload ``u32 type`` and, for per-mode entries, ``u16 mode``."""
+    payload = struct.pack("<I", int(conf_type))
+    if mode is not None:
+        payload += struct.pack("<H", int(mode))
+    return encode_request(Command.GET_LIDAR_CONF, payload)
+
+
+def encode_express_scan_request(working_mode: int) -> bytes:
+    """EXPRESS_SCAN request ``A5 82 05 mode 00 00 00 00 cs`` (mode = the enumerated mode id)."""
+    return encode_request(Command.EXPRESS_SCAN, struct.pack("<BI", int(working_mode), 0))
+
+
+def encode_motor_speed_request(rpm: int) -> bytes:
+    """HQ_MOTOR_SPEED_CTRL ``{u16 rpm}`` (S-series; 0 = motor idle). 600 rpm -> ``A5 A8 02 58 02 55``."""
+    return encode_request(Command.HQ_MOTOR_SPEED_CTRL, struct.pack("<H", int(rpm)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Responses (device -> host)
+
+
+@dataclass(frozen=True)
+class ResponseDescriptor:
+    """``A5 5A`` + u32 (size: 30 bits | send_mode: 2 bits << 30) + type byte."""
+
+    size: int
+    send_mode: int
+    data_type: int
+
+    def encode(self) -> bytes:
+        if not 0 <= self.size < (1 << 30):
+            raise ValueError(f"size out of range: {self.size}")
+        word = self.size | ((self.send_mode & 0x3) << 30)
+        return struct.pack("<BBIB", SYNC_BYTE, SYNC_BYTE2, word, self.data_type)
+
+    @classmethod
+    def decode(cls, data: bytes) -> "ResponseDescriptor":
+        if len(data) != DESCRIPTOR_LEN:
+            raise ProtocolError(f"descriptor must be {DESCRIPTOR_LEN} bytes, got {len(data)}")
+        s1, s2, word, dtype = struct.unpack("<BBIB", data)
+        if s1 != SYNC_BYTE or s2 != SYNC_BYTE2:
+            raise ProtocolError(f"descriptor sync bytes {s1:02X} {s2:02X} != A5 5A")
+        return cls(size=word & 0x3FFFFFFF, send_mode=word >> 30, data_type=dtype)
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """GET_INFO payload (20 bytes). ``model >> 4 == 7`` for an S2 (a real S2 reported 0x71)."""
+
+    model: int
+    firmware_major: int
+    firmware_minor: int
+    hardware: int
+    serial_number: str  # 32 upper-case hex digits
+
+    PAYLOAD_LEN = 20
+
+    @property
+    def is_s2(self) -> bool:
+        return self.model >> 4 == 7
+
+    @property
+    def firmware(self) -> str:
+        return f"{self.firmware_major}.{self.firmware_minor:02d}"
+
+    def encode(self) -> bytes:
+        serial = bytes.fromhex(self.serial_number)
+        if len(serial) != 16:
+            raise ValueError("serial_number must be 32 hex digits")
+        return struct.pack("<BBBB", self.model, self.firmware_minor, self.firmware_major, self.hardware) + serial
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "DeviceInfo":
+        if len(payload) != cls.PAYLOAD_LEN:
+            raise ProtocolError(f"GET_INFO payload must be 20 bytes, got {len(payload)}")
+        model, fw_minor, fw_major, hw = struct.unpack("<BBBB", payload[:4])
+        return cls(model, fw_major, fw_minor, hw, payload[4:20].hex().upper())
+
+
+@dataclass(frozen=True)
+class DeviceHealth:
+    """GET_HEALTH payload: status (0 OK, 1 warning, 2 error) and a u16 error code."""
+
+    status: int
+    error_code: int = 0
+
+    PAYLOAD_LEN = 3
+
+    @property
+    def ok(self) -> bool:
+        return self.status == HealthStatus.OK
+
+    @property
+    def status_name(self) -> str:
+        try:
+            return HealthStatus(self.status).name
+        except ValueError:
+            return f"UNKNOWN({self.status})"
+
+    def encode(self) -> bytes:
+        return struct.pack("<BH", self.status, self.error_code)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "DeviceHealth":
+        if len(payload) != cls.PAYLOAD_LEN:
+            raise ProtocolError(f"GET_HEALTH payload must be 3 bytes, got {len(payload)}")
+        status, code = struct.unpack("<BH", payload)
+        return cls(status, code)
+
+
+@dataclass(frozen=True)
+class SampleRate:
+    """GET_SAMPLERATE payload: microseconds per sample in standard and express scans."""
+
+    standard_us: int
+    express_us: int
+
+    PAYLOAD_LEN = 4
+
+    def encode(self) -> bytes:
+        return struct.pack("<HH", self.standard_us, self.express_us)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "SampleRate":
+        if len(payload) != cls.PAYLOAD_LEN:
+            raise ProtocolError(f"GET_SAMPLERATE payload must be 4 bytes, got {len(payload)}")
+        return cls(*struct.unpack("<HH", payload))
+
+
+@dataclass(frozen=True)
+class ScanMode:
+    """One scan mode as enumerated with GET_LIDAR_CONF (ids are never hard-coded)."""
+
+    mode_id: int
+    name: str
+    us_per_sample: float
+    max_distance_m: float
+    answer_type: int
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return 1e6 / self.us_per_sample if self.us_per_sample > 0 else 0.0
+
+    @property
+    def sample_period_s(self) -> float:
+        return self.us_per_sample * 1e-6
+
+    @property
+    def supported(self) -> bool:
+        """Whether this codec decodes the mode's answer type (0x81 standard, 0x85 dense)."""
+        return self.answer_type in (AnswerType.MEASUREMENT, AnswerType.MEASUREMENT_DENSE_CAPSULED)
+
+
+def encode_lidar_conf_payload(conf_type: int, data: bytes) -> bytes:
+    """GET_LIDAR_CONF response payload: the echoed u32 type, then the entry's data."""
+    return struct.pack("<I", int(conf_type)) + bytes(data)
+
+
+def decode_lidar_conf_payload(payload: bytes, expected_type: int) -> bytes:
+    """The data part of a GET_LIDAR_CONF response, after checking the echoed type."""
+    if len(payload) < 4:
+        raise ProtocolError(f"GET_LIDAR_CONF payload shorter than 4 bytes ({len(payload)})")
+    (echoed,) = struct.unpack("<I", payload[:4])
+    if echoed != expected_type:
+        raise ProtocolError(f"GET_LIDAR_CONF echoed type 0x{echoed:X}, expected 0x{expected_type:X}")
+    return bytes(payload[4:])
+
+
+def max_capsule_pair_diff_deg(sample_period_s: float) -> float:
+    """Largest start-angle step between consecutive dense capsules that is still trusted.
+
+    ``360 * 40 * us_per_sample / 1e6 * 100`` degrees: 45 deg at 31.25 us per sample.
+    """
+    return 360.0 * DENSE_POINTS_PER_CAPSULE * sample_period_s * 100.0
+
+
+# --------------------------------------------------------------------------------------------------
+# Encoders used by the fake device (vectorised: a whole revolution at a time)
+
+
+def encode_dense_capsules(start_angle_q6: np.ndarray, distances_mm: np.ndarray, start_flags: np.ndarray) -> bytes:
+    """Dense capsules (answer type 0x85) as bytes.
+
+    Args:
+        start_angle_q6: (K,) int, start angle of each capsule in 1/64 degree (device clockwise), < 23040.
+        distances_mm: (K, 40) int, distances in mm (0 = no return), clipped to u16.
+        start_flags: (K,) bool, the S bit (first capsule after a scan start).
+    Returns:
+        ``K * 84`` bytes.
+    """
+    starts = np.asarray(start_angle_q6, dtype=np.int64).reshape(-1)
+    k = starts.shape[0]
+    dist = np.clip(np.asarray(distances_mm, dtype=np.int64).reshape(k, DENSE_POINTS_PER_CAPSULE), 0, 0xFFFF)
+    flags = np.asarray(start_flags, dtype=bool).reshape(k)
+    out = np.empty((k, DENSE_CAPSULE_LEN), dtype=np.uint8)
+    word = (starts & 0x7FFF) | (flags.astype(np.int64) << 15)
+    out[:, 2] = word & 0xFF
+    out[:, 3] = word >> 8
+    out[:, 4:] = dist.astype("<u2").view(np.uint8).reshape(k, 2 * DENSE_POINTS_PER_CAPSULE)
+    cs = np.bitwise_xor.reduce(out[:, 2:], axis=1)
+    out[:, 0] = 0xA0 | (cs & 0x0F)
+    out[:, 1] = 0x50 | (cs >> 4)
+    return out.tobytes()
+
+
+def encode_standard_nodes(
+    angle_q6: np.ndarray, distance_q2: np.ndarray, quality: np.ndarray, start_flags: np.ndarray
+) -> bytes:
+    """Standard 5-byte nodes (answer type 0x81) as bytes.
+
+    Args:
+        angle_q6: (M,) int, clockwise angle in 1/64 degree.
+        distance_q2: (M,) int, distance in 1/4 mm (0 = invalid).
+        quality: (M,) int, 0..63.
+        start_flags: (M,) bool, S = first point of a new revolution.
+    """
+    ang = np.asarray(angle_q6, dtype=np.int64).reshape(-1)
+    m = ang.shape[0]
+    dist = np.clip(np.asarray(distance_q2, dtype=np.int64).reshape(m), 0, 0xFFFF)
+    qual = np.clip(np.asarray(quality, dtype=np.int64).reshape(m), 0, 63)
+    s = np.asarray(start_flags, dtype=bool).reshape(m).astype(np.int64)
+    out = np.empty((m, STANDARD_NODE_LEN), dtype=np.uint8)
+    out[:, 0] = (qual << 2) | ((1 - s) << 1) | s
+    a = ((ang & 0x7FFF) << 1) | 1
+    out[:, 1] = a & 0xFF
+    out[:, 2] = a >> 8
+    out[:, 3] = dist & 0xFF
+    out[:, 4] = dist >> 8
+    return out.tobytes()
+
+
+# --------------------------------------------------------------------------------------------------
+# Stream decoders
+
+
+@dataclass(frozen=True)
+class PointBatch:
+    """Points decoded from one chunk of the stream, in arrival order.
+
+    Attributes:
+        angle_deg: (M,) float64, device clockwise angle in [0, 360).
+        distance_mm: (M,) float32, 0 = no return.
+        stamp_s: (M,) float64, estimated monotonic time each sample was measured.
+        new_revolution: (M,) bool, True where a point starts a new revolution.
+    """
+
+    angle_deg: np.ndarray
+    distance_mm: np.ndarray
+    stamp_s: np.ndarray
+    new_revolution: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.angle_deg.shape[0])
+
+    @staticmethod
+    def empty() -> "PointBatch":
+        return PointBatch(
+            np.empty(0, np.float64), np.empty(0, np.float32), np.empty(0, np.float64), np.empty(0, bool)
+        )
+
+    @staticmethod
+    def concat(batches: list["PointBatch"]) -> "PointBatch":
+        batches = [b for b in batches if len(b)]
+        if not batches:
+            return PointBatch.empty()
+        if len(batches) == 1:
+            return batches[0]
+        return PointBatch(
+            np.concatenate([b.angle_deg for b in batches]),
+            np.concatenate([b.distance_mm for b in batches]),
+            np.concatenate([b.stamp_s for b in batches]),
+            np.concatenate([b.new_revolution for b in batches]),
+        )
+
+
+_EMPTY_U8 = np.empty(0, np.uint8)
+_FRAC40 = np.arange(DENSE_POINTS_PER_CAPSULE, dtype=np.float64) / DENSE_POINTS_PER_CAPSULE
+_LAG40 = np.arange(DENSE_POINTS_PER_CAPSULE - 1, -1, -1, dtype=np.float64)  # samples before the last one
+
+
+def _header_candidates(buf: np.ndarray, start: int) -> np.ndarray:
+    """Positions p >= start where buf[p] and buf[p+1] carry the dense-capsule sync nibbles 0xA_, 0x5_."""
+    if buf.shape[0] - start < 2:
+        return np.empty(0, np.int64)
+    a = (buf[start:-1] & 0xF0) == 0xA0
+    b = (buf[start + 1 :] & 0xF0) == 0x50
+    return np.flatnonzero(a & b) + start
+
+
+class DenseCapsuleDecoder:
+    """Incremental decoder of dense capsules (answer type 0x85).
+
+    ``feed(chunk, stamp_s)`` returns the points that became available. Per ``hardware.md``:
+
+    * A capsule is accepted only if its sync nibbles (0xA_, 0x5_) match and its checksum (XOR of
+      b2..b83, split over the two low nibbles) is right. Otherwise the bytes are dropped one at a time
+      until a capsule that passes both is found (resync), and the previous-capsule state is reset.
+    * Points are emitted one capsule late: capsule k-1's 40 distances are spread linearly from its own
+      start angle to capsule k's start angle (+360 deg if it wrapped). A pair more than
+      :func:`max_capsule_pair_diff_deg` apart is discarded. The first capsule, the first after S = 1
+      and the first after a checksum error or resync yield no points.
+    * ``new_revolution`` marks the points where the interpolated angle wraps past 0.
+
+    Timing: ``stamp_s`` is the arrival time of the chunk's last byte. The capsules of one chunk are
+    assumed to have arrived one capsule period (40 samples) apart, the last at ``stamp_s``; arrival
+    times never go backwards. The sample i of a capsule is stamped ``arrival - (39 - i) * period``.
+
+    Counters: ``bytes_in``, ``capsules`` (accepted), ``checksum_errors`` (sync nibbles right,
+    checksum wrong, at the expected position), ``sync_errors`` (sync nibbles wrong at the expected
+    position), ``resyncs`` (times the decoder re-locked), ``bytes_skipped``, ``pairs_discarded``
+    (angle step too large), ``points``.
+    """
+
+    def __init__(self, sample_period_s: float = 31.25e-6):
+        self.sample_period_s = float(sample_period_s)
+        self._max_diff_q6 = max_capsule_pair_diff_deg(self.sample_period_s) * 64.0
+        self._buf = _EMPTY_U8
+        self._locked = True  # a stream starts at a capsule boundary (after the descriptor)
+        self._prev_row: Optional[np.ndarray] = None  # (84,) uint8, the capsule waiting for its successor
+        self._prev_time = 0.0
+        self._last_arrival = -np.inf
+        self._last_angle_deg: Optional[float] = None
+        self.bytes_in = 0
+        self.capsules = 0
+        self.checksum_errors = 0
+        self.sync_errors = 0
+        self.resyncs = 0
+        self.bytes_skipped = 0
+        self.pairs_discarded = 0
+        self.points = 0
+
+    def reset(self) -> None:
+        """Forget buffered bytes and chain state (a new scan starts)."""
+        self._buf = _EMPTY_U8
+        self._locked = True
+        self._prev_row = None
+        self._last_angle_deg = None
+
+    @property
+    def buffered_bytes(self) -> int:
+        return int(self._buf.shape[0])
+
+    def feed(self, data: bytes, stamp_s: float) -> PointBatch:
+        self.bytes_in += len(data)
+        if data:
+            new = np.frombuffer(data, np.uint8)
+            buf = np.concatenate((self._buf, new)) if self._buf.shape[0] else new
+        else:
+            buf = self._buf
+        segments: list[tuple[np.ndarray, bool]] = []  # (rows (g, 84), chain broken before them)
+        broken = False
+        pos = 0
+        n = buf.shape[0]
+        while n - pos >= DENSE_CAPSULE_LEN:
+            if not self._locked:
+                cands = _header_candidates(buf, pos)
+                cands = cands[cands <= n - DENSE_CAPSULE_LEN]
+                found = -1
+                for p in cands:  # usually the first candidate is right
+                    row = buf[p : p + DENSE_CAPSULE_LEN]
+                    if self._capsule_ok(row):
+                        found = int(p)
+                        break
+                if found < 0:
+                    # keep the last bytes: a capsule may start there
+                    keep_from = max(pos, n - DENSE_CAPSULE_LEN + 1)
+                    self.bytes_skipped += keep_from - pos
+                    pos = keep_from
+                    break
+                self.bytes_skipped += found - pos
+                pos = found
+                self._locked = True
+                self.resyncs += 1
+                broken = True
+            k = (n - pos) // DENSE_CAPSULE_LEN
+            block = buf[pos : pos + k * DENSE_CAPSULE_LEN].reshape(k, DENSE_CAPSULE_LEN)
+            b0 = block[:, 0]
+            b1 = block[:, 1]
+            hdr_ok = ((b0 & 0xF0) == 0xA0) & ((b1 & 0xF0) == 0x50)
+            cs = np.bitwise_xor.reduce(block[:, 2:], axis=1)
+            ok = hdr_ok & (cs == ((b0 & 0x0F) | ((b1 & 0x0F) << 4)))
+            good = k if bool(ok.all()) else int(np.argmin(ok))
+            if good:
+                segments.append((block[:good], broken))
+                broken = False
+                pos += good * DENSE_CAPSULE_LEN
+            if good < k:
+                if hdr_ok[good]:
+                    self.checksum_errors += 1
+                else:
+                    self.sync_errors += 1
+                self._locked = False
+                broken = True
+                pos += 1
+                self.bytes_skipped += 1
+        self._buf = buf[pos:].copy() if pos < n else _EMPTY_U8
+        if broken:
+            segments.append((np.empty((0, DENSE_CAPSULE_LEN), np.uint8), True))
+        if not segments:
+            return PointBatch.empty()
+        return self._emit(segments, stamp_s)
+
+    @staticmethod
+    def _capsule_ok(row: np.ndarray) -> bool:
+        if (row[0] & 0xF0) != 0xA0 or (row[1] & 0xF0) != 0x50:
+            return False
+        cs = int(np.bitwise_xor.reduce(row[2:]))
+        return cs == ((int(row[0]) & 0x0F) | ((int(row[1]) & 0x0F) << 4))
+
+    def _emit(self, segments: list[tuple[np.ndarray, bool]], stamp_s: float) -> PointBatch:
+        total = sum(rows.shape[0] for rows, _ in segments)
+        self.capsules += total
+        period = DENSE_POINTS_PER_CAPSULE * self.sample_period_s
+        # arrival estimate of each accepted capsule, the newest at stamp_s, never going backwards
+        arrivals = stamp_s - period * np.arange(total - 1, -1, -1, dtype=np.float64)
+        arrivals = np.maximum(arrivals, self._last_arrival)
+        if total:
+            self._last_arrival = float(arrivals[-1])
+        out: list[PointBatch] = []
+        i0 = 0
+        for rows, broken in segments:
+            if broken:
+                self._prev_row = None
+            g = rows.shape[0]
+            if g == 0:
+                continue
+            times = arrivals[i0 : i0 + g]
+            i0 += g
+            word = rows[:, 2].astype(np.int64) | (rows[:, 3].astype(np.int64) << 8)
+            start_q6 = word & 0x7FFF
+            sflag = (word >> 15).astype(bool)
+            if self._prev_row is not None:
+                pw = int(self._prev_row[2]) | (int(self._prev_row[3]) << 8)
+                cur_rows = np.concatenate((self._prev_row[None, :], rows[:-1]))
+                cur_start = np.concatenate(([pw & 0x7FFF], start_q6[:-1]))
+                cur_time = np.concatenate(([self._prev_time], times[:-1]))
+                nxt_start = start_q6
+                nxt_s = sflag
+            else:
+                cur_rows = rows[:-1]
+                cur_start = start_q6[:-1]
+                cur_time = times[:-1]
+                nxt_start = start_q6[1:]
+                nxt_s = sflag[1:]
+            self._prev_row = rows[-1].copy()
+            self._prev_time = float(times[-1])
+            if cur_rows.shape[0] == 0:
+                continue
+            diff = nxt_start - cur_start
+            diff = np.where(diff < 0, diff + _Q6_FULL_TURN, diff)
+            keep = (~nxt_s) & (diff <= self._max_diff_q6)
+            # pairs broken by S=1 are not "discarded for angle"; count only the angle rejections
+            self.pairs_discarded += int(np.count_nonzero((~nxt_s) & (diff > self._max_diff_q6)))
+            if not keep.all():
+                cur_rows = cur_rows[keep]
+                cur_start = cur_start[keep]
+                cur_time = cur_time[keep]
+                diff = diff[keep]
+            p = cur_rows.shape[0]
+            if p == 0:
+                continue
+            dist = np.ascontiguousarray(cur_rows[:, 4:]).view("<u2").astype(np.float32)  # (p, 40)
+            ang = (cur_start[:, None] + diff[:, None] * _FRAC40[None, :]) / 64.0
+            ang = np.mod(ang, 360.0).reshape(-1)
+            stamps = (cur_time[:, None] - _LAG40[None, :] * self.sample_period_s).reshape(-1)
+            out.append(self._with_revolutions(ang, dist.reshape(-1), stamps))
+        batch = PointBatch.concat(out)
+        self.points += len(batch)
+        return batch
+
+    def _with_revolutions(self, ang: np.ndarray, dist: np.ndarray, stamps: np.ndarray) -> PointBatch:
+        prev = np.empty_like(ang)
+        prev[1:] = ang[:-1]
+        prev[0] = self._last_angle_deg if self._last_angle_deg is not None else np.inf
+        new_rev = ang < prev
+        if self._last_angle_deg is None:
+            new_rev[0] = False  # unknown history: the first point does not prove a wrap
+        self._last_angle_deg = float(ang[-1])
+        return PointBatch(ang, dist, stamps, new_rev)
+
+
+class StandardNodeDecoder:
+    """Incremental decoder of standard 5-byte nodes (answer type 0x81, plain SCAN).
+
+    A node is valid iff ``S != !S`` (b0 bits 0, 1), the check bit C (b1 bit 0) is 1 and the angle is
+    below 360 deg. Nodes carry no checksum, so after an invalid node the decoder drops one byte and
+    re-locks only on ``lock_nodes`` consecutive valid nodes (which it then emits). Nodes with
+    distance 0 are returned with distance 0 (no return). S = 1 starts a new revolution.
+
+    ``stamp_s`` handling mirrors :class:`DenseCapsuleDecoder` with one sample period per node.
+    Counters: ``bytes_in``, ``nodes``, ``invalid_nodes``, ``resyncs``, ``bytes_skipped``, ``points``.
+    """
+
+    def __init__(self, sample_period_s: float = 62.5e-6, lock_nodes: int = 3):
+        self.sample_period_s = float(sample_period_s)
+        self.lock_nodes = int(lock_nodes)
+        self._buf = _EMPTY_U8
+        self._locked = True
+        self._last_arrival = -np.inf
+        self.bytes_in = 0
+        self.nodes = 0
+        self.invalid_nodes = 0
+        self.resyncs = 0
+        self.bytes_skipped = 0
+        self.points = 0
+
+    def reset(self) -> None:
+        self._buf = _EMPTY_U8
+        self._locked = True
+
+    @property
+    def buffered_bytes(self) -> int:
+        return int(self._buf.shape[0])
+
+    @staticmethod
+    def _valid(block: np.ndarray) -> np.ndarray:
+        b0 = block[:, 0]
+        b1 = block[:, 1]
+        s_ok = ((b0 ^ (b0 >> 1)) & 1) == 1
+        c_ok = (b1 & 1) == 1
+        angle_q6 = (b1.astype(np.int64) | (block[:, 2].astype(np.int64) << 8)) >> 1
+        return s_ok & c_ok & (angle_q6 < _Q6_FULL_TURN)
+
+    def feed(self, data: bytes, stamp_s: float) -> PointBatch:
+        self.bytes_in += len(data)
+        if data:
+            new = np.frombuffer(data, np.uint8)
+            buf = np.concatenate((self._buf, new)) if self._buf.shape[0] else new
+        else:
+            buf = self._buf
+        n = buf.shape[0]
+        pos = 0
+        rows_out: list[np.ndarray] = []
+        L = STANDARD_NODE_LEN
+        while n - pos >= L:
+            k = (n - pos) // L
+            if not self._locked:
+                if k < self.lock_nodes:
+                    break  # wait for enough bytes to judge this alignment
+                probe = buf[pos : pos + self.lock_nodes * L].reshape(self.lock_nodes, L)
+                if not bool(self._valid(probe).all()):
+                    pos += 1
+                    self.bytes_skipped += 1
+                    continue
+                self._locked = True
+                self.resyncs += 1
+            block = buf[pos : pos + k * L].reshape(k, L)
+            ok = self._valid(block)
+            good = k if bool(ok.all()) else int(np.argmin(ok))
+            if good:
+                rows_out.append(block[:good])
+                pos += good * L
+            if good < k:
+                self.invalid_nodes += 1
+                self._locked = False
+                pos += 1
+                self.bytes_skipped += 1
+        self._buf = buf[pos:].copy() if pos < n else _EMPTY_U8
+        if not rows_out:
+            return PointBatch.empty()
+        rows = np.concatenate(rows_out) if len(rows_out) > 1 else rows_out[0]
+        m = rows.shape[0]
+        self.nodes += m
+        self.points += m
+        arrivals = stamp_s - self.sample_period_s * np.arange(m - 1, -1, -1, dtype=np.float64)
+        arrivals = np.maximum(arrivals, self._last_arrival)
+        self._last_arrival = float(arrivals[-1])
+        angle_q6 = (rows[:, 1].astype(np.int64) | (rows[:, 2].astype(np.int64) << 8)) >> 1
+        dist_q2 = rows[:, 3].astype(np.int64) | (rows[:, 4].astype(np.int64) << 8)
+        return PointBatch(
+            angle_q6 / 64.0,
+            (dist_q2 / 4.0).astype(np.float32),
+            arrivals,
+            (rows[:, 0] & 1).astype(bool),
+        )

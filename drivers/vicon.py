@@ -1,0 +1,495 @@
+"""Vicon Tracker "UDP Object Stream": codec, asyncio receiver behind :class:`PoseSource`, fake sender.
+
+Wire format (``shared/spec/hardware.md`` section 2; third-party parsers agree, no official spec):
+``<IB`` = u32 frame_number, u8 item count; then per item ``<BH`` = u8 item_id (0 = object), u16
+item_data_size, then item_data_size bytes. An object item (size 72) is ``<24s6d``: name (NUL padded),
+tx, ty, tz in mm, rx, ry, rz in rad ("Euler XYZ"). One object = 80 bytes with its item header.
+Unknown item ids are skipped by their size; bytes after the declared items are ignored.
+
+Unverified, hence configurable (:class:`ViconConfig`):
+
+* the Euler convention. ``"xyz_intrinsic"``: R = Rx(rx) Ry(ry) Rz(rz) (rotate about x, then the new
+  y, then the new z); ``"xyz_extrinsic"``: R = Rz(rz) Ry(ry) Rx(rx) (about the fixed axes x, y, z);
+  ``"z"``: yaw = rz. Heading is the direction of the body x axis in the world xy-plane,
+  ``atan2(R[1,0], R[0,0])``; for a level robot (rx = ry = 0) all three give rz.
+* how occlusion is reported: an object that is absent, non-finite or (``zero_pose_is_occluded``)
+  exactly all-zero does not update the pose; staleness is left to the consumer via
+  :attr:`Pose2D.stamp_s` (arrival time) and ``frame_number`` progress.
+
+Frame numbers: a packet whose frame number does not exceed the last accepted one is a duplicate or
+out of order and is dropped; if nothing was accepted for ``frame_reset_after_s``, a smaller frame
+number is taken as a Tracker restart.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import logging
+import math
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import AsyncIterator, Callable, Literal, Optional, Sequence, Union
+
+from ._util import RateLimitedLogger
+
+__all__ = [
+    "DEFAULT_PORT",
+    "ViconPacketError",
+    "ViconObject",
+    "ObjectStreamFrame",
+    "encode_object_stream",
+    "parse_object_stream",
+    "yaw_from_euler_xyz",
+    "Pose2D",
+    "PoseSource",
+    "ViconConfig",
+    "ViconStats",
+    "ViconReceiver",
+    "FakeViconSender",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT = 51001
+_HEADER = struct.Struct("<IB")
+_ITEM_HEADER = struct.Struct("<BH")
+_OBJECT = struct.Struct("<24s6d")
+OBJECT_ITEM_ID = 0
+OBJECT_ITEM_SIZE = _OBJECT.size  # 72
+
+EulerConvention = Literal["xyz_intrinsic", "xyz_extrinsic", "z"]
+
+
+class ViconPacketError(ValueError):
+    """A datagram that is not a well-formed UDP Object Stream packet."""
+
+
+@dataclass(frozen=True)
+class ViconObject:
+    """One object item: translation in mm and rotation in rad ("Euler XYZ"), as sent."""
+
+    name: str
+    translation_mm: tuple[float, float, float]
+    rotation_rad: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ObjectStreamFrame:
+    frame_number: int
+    objects: tuple[ViconObject, ...]
+    skipped_items: int = 0  # items with an unknown id
+
+    def find(self, name: str) -> Optional[ViconObject]:
+        for obj in self.objects:
+            if obj.name == name:
+                return obj
+        return None
+
+
+ObjectLike = Union[ViconObject, tuple]
+
+
+def encode_object_stream(frame_number: int, objects: Sequence[ObjectLike],
+                         extra_items: Sequence[tuple[int, bytes]] = ()) -> bytes:
+    """One UDP Object Stream datagram.
+
+    Args:
+        frame_number: u32.
+        objects: :class:`ViconObject` or ``(name, (tx, ty, tz) mm, (rx, ry, rz) rad)`` tuples.
+        extra_items: ``(item_id, data)`` items appended after the objects (unknown types, for tests).
+    """
+    parts = []
+    count = 0
+    for obj in objects:
+        if not isinstance(obj, ViconObject):
+            name, t, r = obj
+            obj = ViconObject(str(name), tuple(map(float, t)), tuple(map(float, r)))  # type: ignore[arg-type]
+        raw = obj.name.encode("ascii")
+        if len(raw) > 24:
+            raise ValueError(f"object name longer than 24 bytes: {obj.name!r}")
+        parts.append(_ITEM_HEADER.pack(OBJECT_ITEM_ID, OBJECT_ITEM_SIZE))
+        parts.append(_OBJECT.pack(raw, *obj.translation_mm, *obj.rotation_rad))
+        count += 1
+    for item_id, data in extra_items:
+        parts.append(_ITEM_HEADER.pack(item_id, len(data)) + bytes(data))
+        count += 1
+    if count > 255:
+        raise ValueError("at most 255 items per packet")
+    return _HEADER.pack(frame_number & 0xFFFFFFFF, count) + b"".join(parts)
+
+
+def parse_object_stream(data: bytes) -> ObjectStreamFrame:
+    """Parse one datagram. Raises :class:`ViconPacketError` on a truncated or inconsistent packet."""
+    if len(data) < _HEADER.size:
+        raise ViconPacketError(f"packet of {len(data)} bytes is shorter than the 5-byte header")
+    frame_number, items = _HEADER.unpack_from(data, 0)
+    pos = _HEADER.size
+    objects = []
+    skipped = 0
+    for i in range(items):
+        if pos + _ITEM_HEADER.size > len(data):
+            raise ViconPacketError(f"item {i} of {items}: header truncated at byte {pos}")
+        item_id, size = _ITEM_HEADER.unpack_from(data, pos)
+        pos += _ITEM_HEADER.size
+        if pos + size > len(data):
+            raise ViconPacketError(f"item {i} of {items}: {size} data bytes declared, {len(data) - pos} left")
+        if item_id == OBJECT_ITEM_ID:
+            if size < OBJECT_ITEM_SIZE:
+                raise ViconPacketError(f"object item {i} has {size} data bytes, expected {OBJECT_ITEM_SIZE}")
+            raw_name, tx, ty, tz, rx, ry, rz = _OBJECT.unpack_from(data, pos)
+            name = raw_name.split(b"\x00", 1)[0].decode("ascii", "replace")
+            objects.append(ViconObject(name, (tx, ty, tz), (rx, ry, rz)))
+        else:
+            skipped += 1
+        pos += size
+    return ObjectStreamFrame(frame_number, tuple(objects), skipped)
+
+
+def yaw_from_euler_xyz(rx: float, ry: float, rz: float, convention: EulerConvention = "xyz_intrinsic") -> float:
+    """Heading (rad, CCW about world z, in (-pi, pi]) of the body x axis for the given Euler angles."""
+    if convention == "z":
+        return math.atan2(math.sin(rz), math.cos(rz))
+    cx, sx = math.cos(rx), math.sin(rx)
+    cy, sy = math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
+    if convention == "xyz_intrinsic":  # R = Rx Ry Rz
+        r00 = cy * cz
+        r10 = cx * sz + sx * sy * cz
+    elif convention == "xyz_extrinsic":  # R = Rz Ry Rx
+        r00 = cz * cy
+        r10 = sz * cy
+    else:
+        raise ValueError(f"unknown Euler convention {convention!r}")
+    return math.atan2(r10, r00)
+
+
+def _wrap_pi(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    """Planar pose in the Vicon world frame (REP-103: x, y in metres, yaw CCW in rad, (-pi, pi]).
+
+    ``stamp_s`` is ``time.monotonic()`` at arrival; ``frame_number`` is the Tracker's.
+    """
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    stamp_s: float
+    frame_number: int
+
+
+class PoseSource(abc.ABC):
+    """A source of :class:`Pose2D` (Vicon here; the DataStream SDK or a simulator elsewhere)."""
+
+    @abc.abstractmethod
+    async def start(self) -> None: ...
+
+    @abc.abstractmethod
+    async def stop(self) -> None: ...
+
+    @abc.abstractmethod
+    def latest(self) -> Optional[Pose2D]:
+        """The most recent pose, or None before the first one. Check ``stamp_s`` for staleness."""
+
+    async def poses(self) -> AsyncIterator[Pose2D]:
+        """New poses as they arrive (optional; the default polls :meth:`latest` at 200 Hz)."""
+        last: Optional[Pose2D] = None
+        while True:
+            p = self.latest()
+            if p is not None and p is not last:
+                last = p
+                yield p
+            await asyncio.sleep(0.005)
+
+    async def __aenter__(self) -> "PoseSource":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+
+@dataclass(frozen=True)
+class ViconConfig:
+    """Vicon UDP Object Stream receiver.
+
+    Attributes:
+        host / port: bind address (Tracker sends to a configured address; default port 51001;
+            port 0 = any free port, for tests).
+        object_name: the Tracker object to follow (exact, case-sensitive).
+        euler_convention: see the module docstring [unverified].
+        yaw_offset_rad: added to the heading (object model axis vs. robot x axis).
+        frame_reset_after_s: accept a smaller frame number after this long without an accepted frame.
+        zero_pose_is_occluded: an exactly all-zero pose does not update [unverified occlusion report].
+        receive_buffer_bytes: SO_RCVBUF request (0 = system default).
+    """
+
+    host: str = "0.0.0.0"
+    port: int = field(default=DEFAULT_PORT, metadata={"range": (0, 65535)})
+    object_name: str = "robot"
+    euler_convention: EulerConvention = "xyz_intrinsic"
+    yaw_offset_rad: float = field(default=0.0, metadata={"range": (-math.pi, math.pi)})
+    frame_reset_after_s: float = field(default=0.5, metadata={"range": (0.0, 60.0)})
+    zero_pose_is_occluded: bool = True
+    receive_buffer_bytes: int = field(default=0, metadata={"range": (0, 1 << 26)})
+
+
+@dataclass
+class ViconStats:
+    packets: int = 0
+    malformed: int = 0
+    accepted: int = 0  # poses published
+    out_of_order: int = 0  # duplicate or older frame numbers
+    restarts: int = 0  # frame numbers reset (Tracker restarted)
+    missing: int = 0  # well-formed packets without our object
+    occluded: int = 0  # our object, but a non-finite or all-zero pose
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: "ViconReceiver"):
+        self._owner = owner
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        self._owner.handle_datagram(data, time.monotonic())
+
+    def error_received(self, exc: Exception) -> None:
+        log.debug("Vicon socket error: %s", exc)
+
+
+class ViconReceiver(PoseSource):
+    """Asyncio receiver of the UDP Object Stream for one object.
+
+    :meth:`handle_datagram` is the whole per-packet logic (also usable without a socket). It never
+    raises: malformed packets are counted in :attr:`stats` and logged at most every few seconds.
+    """
+
+    def __init__(self, config: Optional[ViconConfig] = None):
+        self.config = config or ViconConfig()
+        self.stats = ViconStats()
+        self._latest: Optional[Pose2D] = None
+        self._last_frame: Optional[int] = None
+        self._last_accept_s = -math.inf
+        self._transport: Optional[asyncio.DatagramTransport] = None
+        self._waiters: set[asyncio.Queue] = set()
+        self._rlog = RateLimitedLogger(log)
+
+    async def start(self) -> None:
+        if self._transport is not None:
+            return
+        loop = asyncio.get_running_loop()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if self.config.receive_buffer_bytes:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.config.receive_buffer_bytes)
+            sock.bind((self.config.host, self.config.port))
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
+
+    async def stop(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        for q in list(self._waiters):
+            _offer_latest(q, None)
+
+    @property
+    def local_address(self) -> Optional[tuple[str, int]]:
+        """The bound (host, port), e.g. to learn the port when ``port`` is 0."""
+        if self._transport is None:
+            return None
+        return self._transport.get_extra_info("sockname")[:2]
+
+    def latest(self) -> Optional[Pose2D]:
+        return self._latest
+
+    async def poses(self) -> AsyncIterator[Pose2D]:
+        """Each accepted pose (a slow consumer gets the newest one; ends after :meth:`stop`)."""
+        q: asyncio.Queue = asyncio.Queue(maxsize=1)
+        self._waiters.add(q)
+        try:
+            while True:
+                item = await q.get()
+                if item is None:
+                    return
+                yield item
+        finally:
+            self._waiters.discard(q)
+
+    def handle_datagram(self, data: bytes, stamp_s: float) -> Optional[Pose2D]:
+        """Process one datagram received at ``stamp_s``; returns the new pose if one was accepted."""
+        self.stats.packets += 1
+        try:
+            frame = parse_object_stream(data)
+        except ViconPacketError as exc:
+            self.stats.malformed += 1
+            self._rlog.log(logging.WARNING, "malformed", "malformed Vicon packet dropped: %s", exc)
+            return None
+        obj = frame.find(self.config.object_name)
+        if obj is None:
+            self.stats.missing += 1
+            return None
+        cfg = self.config
+        if self._last_frame is not None and frame.frame_number <= self._last_frame:
+            if stamp_s - self._last_accept_s < cfg.frame_reset_after_s:
+                self.stats.out_of_order += 1
+                return None
+            self.stats.restarts += 1
+        values = obj.translation_mm + obj.rotation_rad
+        if not all(math.isfinite(v) for v in values) or (cfg.zero_pose_is_occluded and not any(values)):
+            self.stats.occluded += 1
+            return None
+        tx, ty, _tz = obj.translation_mm
+        yaw = yaw_from_euler_xyz(*obj.rotation_rad, convention=cfg.euler_convention)
+        pose = Pose2D(tx * 1e-3, ty * 1e-3, _wrap_pi(yaw + cfg.yaw_offset_rad), stamp_s, frame.frame_number)
+        self._last_frame = frame.frame_number
+        self._last_accept_s = stamp_s
+        self._latest = pose
+        self.stats.accepted += 1
+        for q in list(self._waiters):
+            _offer_latest(q, pose)
+        return pose
+
+
+def _offer_latest(q: asyncio.Queue, item: object) -> None:
+    if q.full():
+        try:
+            q.get_nowait()
+        except asyncio.QueueEmpty:
+            pass
+    q.put_nowait(item)
+
+
+PoseProvider = Callable[[], Optional[tuple[float, float, float]]]
+
+
+class FakeViconSender:
+    """Sends real UDP Object Stream packets to ``(host, port)``.
+
+    Args:
+        host, port: destination (the receiver's bound address).
+        pose_provider: returns ``(x_m, y_m, yaw_rad)`` or ``None`` (object absent: occluded).
+        rate_hz: send rate of the background thread (:meth:`start`); :meth:`send_once` sends now.
+        object_name: name in the packets; ``extra_objects`` are other objects included in each packet.
+        z_m: height sent.
+        start_frame: first frame number.
+
+    Faults: :meth:`send_malformed` (a truncated packet), :meth:`send_raw`, :meth:`pause` /
+    :meth:`resume`, ``repeat_frame_number`` (send the same frame number again: a frozen Tracker).
+    The rotation is sent as ``(0, 0, yaw)``, identical in every Euler convention.
+    """
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        pose_provider: PoseProvider,
+        rate_hz: float = 100.0,
+        object_name: str = "robot",
+        extra_objects: Sequence[ObjectLike] = (),
+        z_m: float = 0.0,
+        start_frame: int = 1,
+    ):
+        self.address = (host, int(port))
+        self.pose_provider = pose_provider
+        self.rate_hz = float(rate_hz)
+        self.object_name = object_name
+        self.extra_objects = tuple(extra_objects)
+        self.z_m = float(z_m)
+        self.frame_number = int(start_frame)
+        self.repeat_frame_number = False
+        self.packets_sent = 0
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._paused = threading.Event()
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+
+    def packet(self, frame_number: Optional[int] = None) -> bytes:
+        """The next packet's bytes (without sending it)."""
+        pose = self.pose_provider()
+        objects: list[ObjectLike] = []
+        if pose is not None:
+            x, y, yaw = pose
+            objects.append((self.object_name, (x * 1e3, y * 1e3, self.z_m * 1e3), (0.0, 0.0, yaw)))
+        objects.extend(self.extra_objects)
+        return encode_object_stream(self.frame_number if frame_number is None else frame_number, objects)
+
+    def send_once(self) -> int:
+        """Send one packet now; returns its frame number."""
+        fn = self.frame_number
+        self.send_raw(self.packet(fn))
+        if not self.repeat_frame_number:
+            self.frame_number = (self.frame_number + 1) & 0xFFFFFFFF
+        return fn
+
+    def send_raw(self, data: bytes) -> None:
+        self._sock.sendto(data, self.address)
+        self.packets_sent += 1
+
+    def send_malformed(self, kind: str = "truncated") -> None:
+        """Send a broken packet: ``"truncated"`` (a cut object item), ``"short"`` (3 bytes) or
+        ``"bad_size"`` (an object item declaring 10 data bytes)."""
+        if kind == "truncated":
+            data = self.packet()[:40]
+        elif kind == "short":
+            data = b"\x01\x00\x00"
+        elif kind == "bad_size":
+            data = _HEADER.pack(self.frame_number, 1) + _ITEM_HEADER.pack(OBJECT_ITEM_ID, 10) + bytes(10)
+        else:
+            raise ValueError(f"unknown malformed kind {kind!r}")
+        self.send_raw(data)
+
+    def pause(self) -> None:
+        self._paused.set()
+
+    def resume(self) -> None:
+        self._paused.clear()
+
+    def start(self) -> "FakeViconSender":
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="FakeViconSender", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        self._sock.close()
+
+    def __enter__(self) -> "FakeViconSender":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            if not self._paused.is_set():
+                try:
+                    self.send_once()
+                except OSError as exc:
+                    log.debug("FakeViconSender send failed: %s", exc)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell behind: do not burst
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
