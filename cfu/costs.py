@@ -1,0 +1,141 @@
+"""Trajectory costs of the paper (Sec. Experiments), each term a small configurable part.
+
+``C(tau) = sum_t (l_dist(x_t) + l_obs(x_t)) + l_term(x_T)`` with an early exit: accumulation
+stops at the first state whose footprint occupancy exceeds the collision threshold (its
+penalty stays) or that enters the goal tolerance. Everything works on whole batches of rollouts
+``(K, T + 1, >= 3)`` in the local (robot) frame.
+
+The footprint occupancy ``O(x)`` (the fraction of the robot's rectangle covered by the local
+costmap) is modelled by ``n`` equal discs along the body axis, each as wide as the robot (the
+multi-circle footprint of TEB and other planners): the costmap is box-averaged once per cycle
+(an ``O(HW)`` filter whose box has the disc's area) and a state's occupancy is the mean of ``n``
+gathers. That is one filter plus ``3 K T`` gathers per cycle instead of ``K T P`` point lookups
+(``maps.footprint_occupancy``, the exact point-sampled value, which the tests compare it with).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .maps import GridGeometry, footprint_points
+
+__all__ = ["FootprintSpec", "CostConfig", "FootprintTable", "TrajectoryCost", "CostTerms"]
+
+F32 = np.float32
+
+
+@dataclass(frozen=True)
+class FootprintSpec:
+    """A rectangle in the body frame (origin at the rear axle, x forward)."""
+
+    length_m: float = field(default=0.50, metadata={"range": (0.01, 10.0)})
+    width_m: float = field(default=0.30, metadata={"range": (0.01, 10.0)})
+    rear_offset_m: float = field(default=0.10, metadata={"range": (0.0, 10.0)})
+    discs: int = field(default=0, metadata={"range": (0, 64)})  # 0: ceil(length / width) + 1
+
+    def points(self, spacing_m: float = 0.05) -> np.ndarray:
+        """Points covering the rectangle (for exact collision checks)."""
+        return footprint_points(self.length_m, self.width_m, self.rear_offset_m, spacing_m)
+
+    def disc_centres(self) -> np.ndarray:
+        """``(n, 2)`` body-frame centres of the footprint discs, evenly from back to front."""
+        n = self.discs or int(math.ceil(self.length_m / self.width_m)) + 1
+        r = min(self.width_m, self.length_m) / 2.0
+        xs = np.linspace(-self.rear_offset_m + r, self.length_m - self.rear_offset_m - r, n)
+        return np.stack([xs, np.zeros(n)], axis=-1).astype(F32)
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """Weights of the paper's cost (reference values)."""
+
+    w_dist: float = field(default=1.0, metadata={"range": (0.0, None)})
+    w_term: float = field(default=5.0, metadata={"range": (0.0, None)})
+    w_occupancy: float = field(default=100.0, metadata={"range": (0.0, None)})
+    collision_threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
+    collision_penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+    goal_tolerance_m: float = field(default=0.15, metadata={"range": (0.0, None)})
+    early_exit: bool = True
+    footprint: FootprintSpec = FootprintSpec()
+
+
+class FootprintTable:
+    """Footprint occupancy for one local costmap (see the module docstring)."""
+
+    def __init__(self, costmap: np.ndarray, geometry: GridGeometry, spec: FootprintSpec):
+        self.geometry = geometry
+        res = geometry.resolution_m
+        diameter = min(spec.width_m, spec.length_m)
+        box = max(1, int(round(diameter * math.sqrt(math.pi) / 2.0 / res)))  # box of the disc's area
+        # Outside the local map counts as free: the local map is all the robot knows.
+        self.table = ndimage.uniform_filter(costmap.astype(F32), size=box, mode="constant", cval=0.0)
+        self._flat = self.table.reshape(-1)
+        self.centres = spec.disc_centres()
+
+    def occupancy(self, poses: np.ndarray) -> np.ndarray:
+        """``O(x)`` for poses ``(..., >= 3)``, the mean over the footprint discs."""
+        g = self.geometry
+        h, w = g.shape
+        inv = 1.0 / g.resolution_m
+        c = np.cos(poses[..., 2])
+        s = np.sin(poses[..., 2])
+        total = np.zeros(poses.shape[:-1], dtype=F32)
+        col0 = poses[..., 0] * F32(inv) - F32(g.origin_xy_m[0] * inv + 0.5)
+        row0 = F32((h - 1) + g.origin_xy_m[1] * inv + 0.5) - poses[..., 1] * F32(inv)
+        for cx, cy in self.centres:
+            col = np.rint(col0 + (c * cx - s * cy) * F32(inv)).astype(np.int32)
+            row = np.rint(row0 - (s * cx + c * cy) * F32(inv)).astype(np.int32)
+            inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+            idx = np.clip(row, 0, h - 1) * w + np.clip(col, 0, w - 1)
+            total += np.where(inside, self._flat.take(idx), F32(0.0))
+        return total / F32(len(self.centres))
+
+
+@dataclass
+class CostTerms:
+    """Per-rollout total cost and what happened to each rollout."""
+
+    total: np.ndarray  # (K,)
+    collided: np.ndarray  # (K,) bool: some state's occupancy exceeded the threshold
+    reached: np.ndarray  # (K,) bool: entered the goal tolerance before colliding
+    first_collision: np.ndarray  # (K,) step index or T + 1
+
+
+class TrajectoryCost:
+    """The paper's cost for a goal in the local frame and one cycle's footprint table."""
+
+    def __init__(self, config: CostConfig, footprint: FootprintTable, goal_xy: np.ndarray):
+        self.config = config
+        self.footprint = footprint
+        self.goal = np.asarray(goal_xy, dtype=F32)
+
+    def __call__(self, states: np.ndarray) -> CostTerms:
+        """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum)."""
+        cfg = self.config
+        d2 = (states[..., 0] - self.goal[0]) ** 2 + (states[..., 1] - self.goal[1]) ** 2
+        occ = self.footprint.occupancy(states)
+        collide = occ > cfg.collision_threshold
+        at_goal = d2 <= cfg.goal_tolerance_m**2
+        step_cost = cfg.w_dist * d2 + np.where(collide, F32(cfg.collision_penalty), cfg.w_occupancy * occ)
+        k, t1 = d2.shape
+        if cfg.early_exit:
+            # A state counts while no earlier state collided or reached the goal.
+            stop = collide | at_goal
+            before = np.zeros_like(stop)
+            before[:, 1:] = np.cumsum(stop[:, :-1], axis=1, dtype=np.int32) > 0
+            active = ~before
+        else:
+            active = np.ones_like(collide)
+        total = (step_cost * active).sum(axis=1, dtype=F32)
+        ended_early = (collide | at_goal) & active
+        survived = ~ended_early.any(axis=1)
+        total = total + np.where(survived, cfg.w_term * d2[:, -1], F32(0.0))
+        hit = collide & active
+        first = np.where(hit.any(axis=1), hit.argmax(axis=1), t1)
+        goal_hit = at_goal & active
+        reached = goal_hit.any(axis=1) & (np.where(goal_hit.any(axis=1), goal_hit.argmax(axis=1), t1) < first)
+        return CostTerms(total.astype(F32), hit.any(axis=1), reached, first)

@@ -1,0 +1,233 @@
+"""onnxruntime on the robot path: one session factory, model metadata checks, ONNX samplers.
+
+No torch here. :func:`make_session` is the single place sessions are made (runtime, latency
+benchmark, evaluation): providers TensorRT -> CUDA -> CPU as available, explicit thread counts,
+and a real warm-up inference that proves which provider actually runs (the list of available
+providers is fixed at compile time and says nothing about the machine).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .samplers import FieldPolicy, PolicySampler, Rollouts, SampleRequest
+from .dynamics import BicycleParams
+
+__all__ = [
+    "SessionConfig",
+    "SessionInfo",
+    "ModelMetadata",
+    "ModelMismatch",
+    "make_session",
+    "OnnxSampler",
+    "onnx_field_sampler",
+    "default_model_dir",
+]
+
+log = logging.getLogger(__name__)
+F32 = np.float32
+PREFERRED_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+
+
+def default_model_dir() -> Path:
+    """The shipped default model (inside the package, so a plain install has it)."""
+    return Path(__file__).resolve().parent / "models" / "default"
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    providers: tuple[str, ...] = PREFERRED_PROVIDERS
+    intra_op_threads: int = field(default=2, metadata={"range": (0, 256)})
+    inter_op_threads: int = field(default=1, metadata={"range": (0, 256)})
+    allow_spinning: bool = False  # the control loop shares its cores with the drivers
+    trt_fp16: bool = True
+    trt_engine_cache_dir: str = ""  # "" = next to the model, in <model>.trt_cache
+    trt_max_workspace_bytes: int = field(default=1 << 30, metadata={"range": (1 << 20, None)})
+
+
+class ModelMismatch(ValueError):
+    """A model's metadata disagrees with the configuration; the message names the field."""
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    graph: str
+    head: str
+    action_bins_rad: tuple[float, ...]
+    cell_thresholds: tuple[float, float, float]
+    train_speed_mps: float
+    train_dt_s: float
+    train_horizon_s: float
+    wheelbase_m: float
+    max_steer_rad: float
+    map_size: int
+    map_resolution_m: float
+    sampler_steps: int
+    field_size: int
+    field_headings: int
+    model_version: str
+
+    @classmethod
+    def from_props(cls, props: dict[str, str], source: str = "model") -> "ModelMetadata":
+        try:
+            return cls(
+                graph=props["graph"],
+                head=props["head"],
+                action_bins_rad=tuple(json.loads(props["action_bins_rad"])),
+                cell_thresholds=tuple(json.loads(props["cell_thresholds"])),
+                train_speed_mps=float(props["train_speed_mps"]),
+                train_dt_s=float(props["train_dt_s"]),
+                train_horizon_s=float(props["train_horizon_s"]),
+                wheelbase_m=float(props["wheelbase_m"]),
+                max_steer_rad=float(props["max_steer_rad"]),
+                map_size=int(props["map_size"]),
+                map_resolution_m=float(props["map_resolution_m"]),
+                sampler_steps=int(props["sampler_steps"]),
+                field_size=int(props["field_size"]),
+                field_headings=int(props["field_headings"]),
+                model_version=props["model_version"],
+            )
+        except KeyError as exc:
+            raise ModelMismatch(f"{source}: metadata has no '{exc.args[0]}' (was it written by export-model?)") from exc
+        except (ValueError, TypeError) as exc:
+            raise ModelMismatch(f"{source}: malformed metadata ({exc})") from exc
+
+    def check(self, source: str = "model", **expected) -> None:
+        """Refuse a model whose metadata differs from ``expected`` (``field=value`` pairs)."""
+        for key, want in expected.items():
+            have = getattr(self, key)
+            if isinstance(want, float) or isinstance(have, float):
+                ok = math.isclose(float(have), float(want), rel_tol=1e-6, abs_tol=1e-9)
+            else:
+                ok = have == want
+            if not ok:
+                raise ModelMismatch(f"{source}: metadata field '{key}' is {have!r}, the configuration needs {want!r}")
+
+
+@dataclass
+class SessionInfo:
+    session: object
+    provider: str
+    providers_tried: tuple[str, ...]
+    intra_op_threads: int
+    warmup_ms: float
+    metadata: ModelMetadata | None
+    path: Path
+
+    def run(self, feeds: dict[str, np.ndarray], outputs: list[str] | None = None):
+        return self.session.run(outputs, feeds)
+
+
+def _dummy_feeds(session) -> dict[str, np.ndarray]:
+    feeds = {}
+    for inp in session.get_inputs():
+        shape = [d if isinstance(d, int) else 8 for d in inp.shape]
+        if inp.name in ("speed",):
+            feeds[inp.name] = np.full(shape, 1.0, F32)
+        elif inp.name in ("dt",):
+            feeds[inp.name] = np.full(shape, 0.1, F32)
+        elif inp.name in ("uniforms",):
+            feeds[inp.name] = np.full(shape, 0.5, F32)
+        else:
+            feeds[inp.name] = np.zeros(shape, F32)
+    return feeds
+
+
+def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> SessionInfo:
+    """An onnxruntime session on the best provider that really runs, warmed up once.
+
+    Raises ``FileNotFoundError`` for a missing file and :class:`ModelMismatch` for a file that is
+    not a usable model (the runtime turns both into a clear refusal).
+    """
+    import onnxruntime as ort
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model not found: {path}")
+    available = set(ort.get_available_providers())
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = config.intra_op_threads
+    opts.inter_op_num_threads = config.inter_op_threads
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if config.allow_spinning else "0")
+    opts.log_severity_level = 3
+    tried = []
+    for provider in [p for p in config.providers if p in available] or ["CPUExecutionProvider"]:
+        tried.append(provider)
+        providers: list = [provider]
+        if provider == "TensorrtExecutionProvider":
+            cache = config.trt_engine_cache_dir or str(path.with_suffix(".trt_cache"))
+            Path(cache).mkdir(parents=True, exist_ok=True)
+            providers = [(provider, {"trt_fp16_enable": config.trt_fp16, "trt_engine_cache_enable": True, "trt_engine_cache_path": cache, "trt_max_workspace_size": config.trt_max_workspace_bytes})]
+        try:
+            sess = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
+            t0 = time.perf_counter()
+            sess.run(None, _dummy_feeds(sess))
+            warm = (time.perf_counter() - t0) * 1000.0
+        except Exception as exc:  # a provider that fails at run time is skipped, the next tried
+            if provider == "CPUExecutionProvider":
+                raise ModelMismatch(f"{path}: onnxruntime cannot run this model ({exc})") from exc
+            log.warning("%s failed on %s (%s); trying the next provider", provider, path.name, exc)
+            continue
+        actual = sess.get_providers()[0]
+        props = sess.get_modelmeta().custom_metadata_map
+        meta = ModelMetadata.from_props(props, str(path)) if props else None
+        return SessionInfo(sess, actual, tuple(tried), config.intra_op_threads, warm, meta, path)
+    raise ModelMismatch(f"{path}: no execution provider could run the model (tried {tried})")
+
+
+class OnnxSampler:
+    """CFU sampling through the exported, unrolled sampler graph: one session call per cycle."""
+
+    name = "cfu"
+
+    def __init__(self, info: SessionInfo, params: BicycleParams, jitter_std_rad: float = math.radians(0.25)):
+        if info.metadata is None or info.metadata.graph != "sampler":
+            raise ModelMismatch(f"{info.path}: not a sampler graph (export it with export-model)")
+        self.info = info
+        self.meta = info.metadata
+        self.params = params
+        self.jitter_std_rad = jitter_std_rad
+        self.meta.check(str(info.path), max_steer_rad=params.max_steer_rad, wheelbase_m=params.wheelbase_m)
+
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+        if request.steps != self.meta.sampler_steps:
+            raise ModelMismatch(f"{self.info.path}: metadata field 'sampler_steps' is {self.meta.sampler_steps}, the request needs {request.steps}")
+        if request.local_map is None:
+            raise ValueError("the CFU sampler needs a local map")
+        t = request.steps
+        feeds = {
+            "sdf": np.ascontiguousarray(request.local_map.sdf, dtype=F32)[None],
+            "uniforms": rng.random((k, t), dtype=F32),
+            "jitter": rng.standard_normal((k, t), dtype=F32) * F32(self.jitter_std_rad),
+            "speed": np.array([request.speed_mps], F32),
+            "dt": np.array([request.dt_s], F32),
+        }
+        steer, poses = self.info.run(feeds)
+        controls = np.zeros((k, t, 2), F32)
+        controls[..., 1] = steer
+        states = np.empty((k, t + 1, 4), F32)
+        states[..., :3] = poses
+        states[..., 3] = request.speed_mps
+        return Rollouts(controls, states)
+
+
+def onnx_field_sampler(info: SessionInfo, params: BicycleParams) -> PolicySampler:
+    """CFU sampling from the exported policy field (any horizon): ORT computes the field, numpy samples."""
+    meta = info.metadata
+    if meta is None or meta.graph != "field":
+        raise ModelMismatch(f"{info.path}: not a field graph")
+
+    def field_fn(sdf: np.ndarray) -> np.ndarray:
+        return info.run({"sdf": np.ascontiguousarray(sdf, dtype=F32)[None]})[0]
+
+    policy = FieldPolicy(field_fn, meta.cell_thresholds[0], len(meta.action_bins_rad))
+    return PolicySampler(policy, np.asarray(meta.action_bins_rad, F32), params, name="cfu")

@@ -1,0 +1,260 @@
+"""Trajectory samplers behind one interface: Gaussian (MPPI), NLN (Log-MPPI), C-Uniform, CFU.
+
+Every sampler takes a :class:`SampleRequest` (start speed, horizon, time step, local map, the
+nominal sequence for the perturbation samplers) and returns :class:`Rollouts`: ``K`` control
+sequences ``(K, T, 2)`` of ``(accel, steer)`` and their states ``(K, T + 1, 4)`` in the local
+frame (the robot at the origin facing +x).
+
+C-Uniform and CFU sample steering only, at the current speed (``accel = 0``): the policy's
+action distribution is looked up for each state, an action bin is drawn by inverse CDF from a
+uniform, a tiny jitter is added, and the exact fixed-speed dynamics propagate it. That is also
+how a sampler trained at (2.5 m/s, 0.2 s, 1.2 s) is used at other speeds, steps and horizons
+(operational scaling): the policy is a function of the state, wherever the dynamics take it.
+
+NLN noise (Log-MPPI): ``eps = sigma * z * L`` with ``z ~ N(0, 1)`` and an independent lognormal
+factor ``L = exp(mu_LN + sigma_LN z')`` of mean ``ln_mean`` and standard deviation ``ln_std``
+(defaults 1 and 2: ``sigma_LN = sqrt(ln 5)``, ``mu_LN = -sigma_LN^2 / 2``). It is zero-mean and
+heavy-tailed with standard deviation ``sigma * sqrt(ln_mean^2 + ln_std^2)`` = 2.24 sigma
+(:meth:`NLNSampler.effective_std`): most samples stay closer to the nominal than Gaussian ones,
+a few go much farther.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from .dynamics import BicycleParams, rollout, step_fixed_speed
+from .perception import LocalMap
+from .supervision.config import SupervisionConfig
+from .supervision.policy import PolicyTable
+
+__all__ = [
+    "SampleRequest",
+    "Rollouts",
+    "Sampler",
+    "GaussianSampler",
+    "NLNSampler",
+    "PolicySampler",
+    "TablePolicy",
+    "FieldPolicy",
+    "CallablePolicy",
+    "sample_steering",
+]
+
+F32 = np.float32
+
+
+@dataclass
+class SampleRequest:
+    """What a sampler needs for one control cycle."""
+
+    speed_mps: float
+    dt_s: float
+    steps: int
+    local_map: LocalMap | None = None
+    nominal: np.ndarray | None = None  # (T, 2) for the perturbation samplers
+
+
+@dataclass
+class Rollouts:
+    controls: np.ndarray  # (K, T, 2) accel [m/s^2], steer [rad]
+    states: np.ndarray  # (K, T + 1, 4) x, y, theta, v
+    noise: np.ndarray | None = None  # (K, T, 2) applied perturbations (after clamping), if any
+
+    def __len__(self) -> int:
+        return len(self.controls)
+
+
+class Sampler(Protocol):
+    name: str
+
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts: ...
+
+
+def _clamp(controls: np.ndarray, params: BicycleParams) -> np.ndarray:
+    out = np.empty_like(controls)
+    np.clip(controls[..., 0], -params.max_accel_mps2, params.max_accel_mps2, out=out[..., 0])
+    np.clip(controls[..., 1], -params.max_steer_rad, params.max_steer_rad, out=out[..., 1])
+    return out
+
+
+@dataclass
+class GaussianSampler:
+    """MPPI: ``U_k = clamp(U_nominal + eps_k)``, ``eps_k ~ N(0, diag(sigma^2))``."""
+
+    params: BicycleParams = BicycleParams()
+    sigma: tuple[float, float] = (0.5, 0.1)
+    name: str = "mppi"
+
+    def noise(self, k: int, t: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.standard_normal((k, t, 2), dtype=F32) * np.asarray(self.sigma, dtype=F32)
+
+    def effective_std(self) -> np.ndarray:
+        return np.asarray(self.sigma, dtype=np.float64)
+
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+        t = request.steps
+        nominal = np.zeros((t, 2), F32) if request.nominal is None else np.asarray(request.nominal, F32)
+        controls = _clamp(nominal[None] + self.noise(k, t, rng), self.params)
+        states = rollout(np.array([0.0, 0.0, 0.0, request.speed_mps], F32), controls, request.dt_s, self.params)
+        return Rollouts(controls, states, controls - nominal[None])
+
+
+@dataclass
+class NLNSampler(GaussianSampler):
+    """Log-MPPI: normal-lognormal perturbations (see the module docstring)."""
+
+    ln_mean: float = 1.0
+    ln_std: float = 2.0
+    name: str = "log-mppi"
+
+    @property
+    def _ln_params(self) -> tuple[float, float]:
+        s2 = math.log(1.0 + (self.ln_std / self.ln_mean) ** 2)
+        return math.log(self.ln_mean) - 0.5 * s2, math.sqrt(s2)
+
+    def noise(self, k: int, t: int, rng: np.random.Generator) -> np.ndarray:
+        mu, s = self._ln_params
+        z = rng.standard_normal((k, t, 2), dtype=F32)
+        ln = np.exp(F32(mu) + F32(s) * rng.standard_normal((k, t, 2), dtype=F32))
+        return z * ln * np.asarray(self.sigma, dtype=F32)
+
+    def effective_std(self) -> np.ndarray:
+        return np.asarray(self.sigma, dtype=np.float64) * math.sqrt(self.ln_mean**2 + self.ln_std**2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy samplers (C-Uniform, CFU)
+# ----------------------------------------------------------------------------------------------
+
+
+class TablePolicy:
+    """C-Uniform: the open-space policy table (level-restricted when the dynamics match)."""
+
+    def __init__(self, table: PolicyTable):
+        self.table = table
+        self.n_actions = table.config.n_actions
+
+    def prepare(self, local_map: LocalMap | None) -> None:  # map-independent
+        pass
+
+    def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
+        rows = self.table.lookup(poses, step if restrict_level else None)
+        return self.table._cdf[np.where(rows >= 0, rows, len(self.table))]
+
+
+class FieldPolicy:
+    """CFU with a policy-field head: a per-map CDF table ``(n, n, Hb, A)`` on the cell grid,
+    blended linearly between the two nearest heading bins."""
+
+    def __init__(self, field_fn: Callable[[np.ndarray], np.ndarray], cell_xy_m: float, n_actions: int):
+        self.field_fn = field_fn  # sdf (H, W) -> probabilities (n, n, Hb, A)
+        self.cell_xy_m = cell_xy_m
+        self.n_actions = n_actions
+        self._cdf: np.ndarray | None = None
+
+    def prepare(self, local_map: LocalMap | None) -> None:
+        if local_map is None:
+            raise ValueError("the CFU sampler needs a local map")
+        probs = self.field_fn(local_map.sdf)
+        cdf = np.cumsum(probs, axis=-1, dtype=F32)
+        cdf /= np.maximum(cdf[..., -1:], F32(1e-12))
+        self._cdf = cdf
+        n, _, hb, a = cdf.shape
+        self._flat = cdf.reshape(n * n * hb, a)
+        self._n, self._hb = n, hb
+
+    def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
+        n, hb = self._n, self._hb
+        half = (n - 1) // 2
+        # floor(x + 0.5), as the exported graph computes it (ONNX Round is not TensorRT-safe).
+        col = np.clip(np.floor(poses[:, 0] / F32(self.cell_xy_m) + F32(0.5)).astype(np.int64) + half, 0, n - 1)
+        row = np.clip(half - np.floor(poses[:, 1] / F32(self.cell_xy_m) + F32(0.5)).astype(np.int64), 0, n - 1)
+        u = np.mod(poses[:, 2], 2 * np.pi) * (hb / (2 * np.pi))
+        h0 = np.floor(u)
+        w = (u - h0).astype(F32)[:, None]
+        h0 = h0.astype(np.int64) % hb
+        base = (row * n + col) * hb
+        c0 = self._flat[base + h0]
+        c1 = self._flat[base + (h0 + 1) % hb]
+        return c0 + (c1 - c0) * w
+
+
+class CallablePolicy:
+    """CFU with a per-state head: ``prepare`` encodes the map once, ``probs_fn`` runs per step."""
+
+    def __init__(self, encode_fn: Callable[[np.ndarray], object], probs_fn: Callable[[object, np.ndarray], np.ndarray], n_actions: int):
+        self.encode_fn, self.probs_fn, self.n_actions = encode_fn, probs_fn, n_actions
+        self._ctx = None
+
+    def prepare(self, local_map: LocalMap | None) -> None:
+        if local_map is None:
+            raise ValueError("the CFU sampler needs a local map")
+        self._ctx = self.encode_fn(local_map.sdf)
+
+    def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
+        cdf = np.cumsum(self.probs_fn(self._ctx, poses), axis=-1, dtype=F32)
+        return cdf / np.maximum(cdf[:, -1:], F32(1e-12))
+
+
+def sample_steering(
+    policy,
+    k: int,
+    steps: int,
+    speed_mps: float,
+    dt_s: float,
+    params: BicycleParams,
+    bins: np.ndarray,
+    uniforms: np.ndarray,
+    jitter: np.ndarray,
+    restrict_level: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Draw steering sequences ``(K, T)`` and poses ``(K, T + 1, 3)`` from a policy.
+
+    ``uniforms`` ``(K, T)`` in [0, 1) drive the inverse-CDF draws; ``jitter`` ``(K, T)`` [rad] is
+    added to the drawn bin before clamping. Fixed ``uniforms`` give the same samples on every
+    backend (numpy here, onnxruntime or TensorRT for the exported graph).
+    """
+    poses = np.zeros((k, steps + 1, 3), dtype=F32)
+    steer = np.empty((k, steps), dtype=F32)
+    a = len(bins) - 1
+    for t in range(steps):
+        cdf = policy.cdf(poses[:, t], t, restrict_level)
+        idx = np.minimum((cdf < uniforms[:, t : t + 1]).sum(axis=1), a)
+        steer[:, t] = np.clip(bins[idx] + jitter[:, t], -params.max_steer_rad, params.max_steer_rad)
+        poses[:, t + 1] = step_fixed_speed(poses[:, t], steer[:, t], speed_mps, dt_s, params.wheelbase_m)
+    return steer, poses
+
+
+@dataclass
+class PolicySampler:
+    """C-Uniform or CFU: steering sequences from a tabulated or learned policy at the current speed."""
+
+    policy: object
+    bins: np.ndarray
+    params: BicycleParams = BicycleParams()
+    name: str = "cfu"
+    jitter_std_rad: float = math.radians(0.25)
+    trained_for: SupervisionConfig | None = None  # restrict lookups to level t when the dynamics match
+
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+        self.policy.prepare(request.local_map)
+        t = request.steps
+        uniforms = rng.random((k, t), dtype=F32)
+        jitter = rng.standard_normal((k, t), dtype=F32) * F32(self.jitter_std_rad)
+        restrict = (
+            self.trained_for is not None
+            and abs(self.trained_for.speed_mps - request.speed_mps) < 1e-6
+            and abs(self.trained_for.dt_s - request.dt_s) < 1e-9
+        )
+        steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter, restrict)
+        controls = np.zeros((k, t, 2), F32)
+        controls[..., 1] = steer
+        states = np.empty((k, t + 1, 4), F32)
+        states[..., :3] = poses
+        states[..., 3] = request.speed_mps
+        return Rollouts(controls, states)

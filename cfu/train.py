@@ -1,0 +1,383 @@
+"""``cfu train``: fit the CFU sampler to the max-flow supervision.
+
+Loss: ``KL(target || prediction)`` per supervised state. Adam (lr 3e-4, weight decay 1e-4),
+ReduceLROnPlateau (factor 0.3, patience 2), early stopping (patience 5) on the validation KL,
+up to 100 epochs or a wall-clock budget. A step draws ``scenes_per_batch`` scenes (one U-Net pass
+each) and their supervised states: all of them for the field head, whose per-state cost is a
+lookup, ``batch_states / scenes_per_batch`` of them for the MLP head (the paper's batch of 450
+states). The start state carries ``start_copies`` extra copies (the reference adds 100 Gaussian
+copies, sigma = threshold / 6): jittered inputs for the MLP head, an equivalent row weight for the
+field head, whose lookup maps every such copy to the start cell.
+
+Outputs in ``--out``: ``last.pt`` (resume point), ``best.pt``, ``metrics.json``, ``loss.png`` and
+``card.md`` / ``card.json`` (data, seeds, configuration, metrics, commit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .configuration import from_mapping
+from .progress import progress
+from .supervision.config import Discretisation, SupervisionConfig
+from .supervision.shards import SceneRecord
+
+__all__ = ["TrainConfig", "SceneTensors", "train", "load_checkpoint", "add_arguments", "run"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "field-small"
+    epochs: int = field(default=100, metadata={"range": (1, 10_000)})
+    patience: int = field(default=5, metadata={"range": (1, 1000)})
+    lr: float = field(default=3e-4, metadata={"range": (0.0, 1.0)})
+    weight_decay: float = field(default=1e-4, metadata={"range": (0.0, 1.0)})
+    plateau_factor: float = field(default=0.3, metadata={"range": (0.0, 1.0)})
+    plateau_patience: int = field(default=2, metadata={"range": (0, 1000)})
+    scenes_per_batch: int = field(default=4, metadata={"range": (1, 1024)})
+    batch_states: int = field(default=450, metadata={"range": (2, 10**7)})
+    start_copies: int = field(default=100, metadata={"range": (0, 10**6)})
+    seed: int = 0
+    threads: int = field(default=0, metadata={"range": (0, 1024)})  # 0 = all cores
+    max_minutes: float = field(default=0.0, metadata={"range": (0.0, None)})  # 0 = no budget
+    max_train_scenes: int = field(default=0, metadata={"range": (0, None)})  # 0 = all
+
+
+class SceneTensors:
+    """Supervised scenes as flat arrays: SDFs ``(S, H, W)``, states ``(N, 3)``, targets ``(N, A)``."""
+
+    def __init__(self, records: list[SceneRecord], supervision: SupervisionConfig, resolution_m: float = 0.05):
+        from .maps import signed_distance
+
+        if not records:
+            raise ValueError("no scenes")
+        disc = Discretisation.for_config(supervision)
+        self.keys = [r.key for r in records]
+        self.sdf = np.stack([signed_distance(r.occupancy, resolution_m) for r in records]).astype(np.float32)
+        self.offsets = np.concatenate([[0], np.cumsum([len(r.policy_cells) for r in records])]).astype(np.int64)
+        self.states = disc.centre(np.concatenate([r.policy_cells for r in records]).astype(np.int64))
+        self.level = np.concatenate([r.policy_level for r in records]).astype(np.int64)
+        self.targets = np.concatenate([r.policy_probs for r in records]).astype(np.float16)
+        self.start_row = np.array([self.offsets[i] + int(np.flatnonzero(r.policy_level == 0)[0]) for i, r in enumerate(records)])
+        self.n_levels = int(self.level.max()) + 1
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def rows(self, scene: int) -> slice:
+        return slice(int(self.offsets[scene]), int(self.offsets[scene + 1]))
+
+
+def _kl_rows(log_q, target):
+    """Per-row KL(target || q) in nats."""
+    import torch
+
+    p = target
+    return (torch.where(p > 0, p * (torch.log(p.clamp_min(1e-12)) - log_q), torch.zeros_like(p))).sum(dim=1)
+
+
+def _batch(data: SceneTensors, scenes: np.ndarray, cfg: TrainConfig, head: str, thresholds, rng: np.random.Generator):
+    """States, targets, weights and the scene index of each state for one step."""
+    states, targets, weights, batch = [], [], [], []
+    per_scene = max(2, cfg.batch_states // len(scenes))
+    for b, s in enumerate(scenes):
+        sl = data.rows(int(s))
+        idx = np.arange(sl.start, sl.stop)
+        w = np.ones(len(idx), np.float32)
+        if head == "mlp":
+            idx = rng.choice(idx, size=min(per_scene, len(idx)), replace=False)
+            w = np.ones(len(idx), np.float32)
+            if cfg.start_copies:
+                start = data.start_row[s]
+                jitter = rng.normal(0.0, 1.0, (cfg.start_copies, 3)) * (np.asarray(thresholds) / 6.0)
+                states.append((data.states[start] + jitter).astype(np.float32))
+                targets.append(np.repeat(data.targets[start : start + 1], cfg.start_copies, axis=0))
+                weights.append(np.ones(cfg.start_copies, np.float32))
+                batch.append(np.full(cfg.start_copies, b))
+        else:
+            w[data.start_row[s] - sl.start] += cfg.start_copies
+        states.append(data.states[idx])
+        targets.append(data.targets[idx])
+        weights.append(w)
+        batch.append(np.full(len(idx), b))
+    return (np.concatenate(states), np.concatenate(targets).astype(np.float32), np.concatenate(weights), np.concatenate(batch))
+
+
+def evaluate_kl(model, data: SceneTensors, scenes_per_pass: int = 8) -> dict:
+    """Validation KL: mean over all rows, and per level."""
+    import torch
+
+    model.eval()
+    total = np.zeros(data.n_levels)
+    count = np.zeros(data.n_levels)
+    with torch.no_grad():
+        for s0 in range(0, len(data), scenes_per_pass):
+            scenes = np.arange(s0, min(len(data), s0 + scenes_per_pass))
+            ctx = model.encode(torch.from_numpy(data.sdf[scenes]))
+            for b, s in enumerate(scenes):
+                sl = data.rows(int(s))
+                st = torch.from_numpy(data.states[sl])
+                kl = _kl_rows(model.log_probs(ctx[b : b + 1], st), torch.from_numpy(data.targets[sl].astype(np.float32)))
+                lv = data.level[sl]
+                np.add.at(total, lv, kl.numpy())
+                np.add.at(count, lv, 1)
+    per_level = (total / np.maximum(count, 1)).tolist()
+    return {"kl": float(total.sum() / max(count.sum(), 1)), "kl_per_level": [round(v, 5) for v in per_level], "rows": int(count.sum())}
+
+
+def git_commit() -> dict:
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--", "cfu"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": rev or None, "dirty": dirty}
+
+
+def machine() -> dict:
+    import os
+
+    import torch
+
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+
+
+def load_checkpoint(path: str | Path):
+    """A trained sampler from a checkpoint: ``(model in eval mode, checkpoint dict)``."""
+    import torch
+
+    from .model import CFUSampler, ModelConfig
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    for key in ("model_config", "state_dict", "supervision"):
+        if key not in ckpt:
+            raise ValueError(f"{path}: not a CFU checkpoint (missing '{key}')")
+    model = CFUSampler(ModelConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    return model, ckpt
+
+
+def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | None = None, log=print) -> dict:
+    """Train (or resume) into ``out``; returns the final metrics."""
+    import torch
+
+    from .dataset import load_split
+    from .model import PRESETS, CFUSampler, ModelConfig, count_parameters
+
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = json.loads((data_dir / "manifest.json").read_text())
+    supervision = SupervisionConfig(**manifest["settings"]["supervision"])
+    if cfg.preset not in PRESETS:
+        raise SystemExit(f"unknown preset {cfg.preset!r}; choose from {sorted(PRESETS)}")
+    mcfg = replace(PRESETS[cfg.preset], n_actions=supervision.n_actions, cell_xy_m=supervision.cell_xy_m, **(model_overrides or {}))
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+
+    t_load = time.perf_counter()
+    train_records = load_split(data_dir, "train")
+    if cfg.max_train_scenes:
+        train_records = train_records[: cfg.max_train_scenes]
+    train_data = SceneTensors(train_records, supervision)
+    val_data = SceneTensors(load_split(data_dir, "val"), supervision)
+    log(f"data: {len(train_data)} train / {len(val_data)} val scenes, {len(train_data.states)} train states ({time.perf_counter() - t_load:.1f} s)")
+
+    model = CFUSampler(mcfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.plateau_factor, patience=cfg.plateau_patience)
+    state = {"epoch": 0, "best_kl": math.inf, "best_epoch": -1, "history": [], "seconds": 0.0, "bad_epochs": 0}
+    last = out / "last.pt"
+    if last.exists():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        budget = ("epochs", "max_minutes", "threads")  # may change between runs
+        same = {k: v for k, v in asdict(cfg).items() if k not in budget} == {
+            k: v for k, v in ckpt["train_config"].items() if k not in budget
+        }
+        if ckpt["model_config"] != mcfg.to_dict() or not same:
+            raise SystemExit(f"{last} was trained with another configuration; use another --out")
+        model.load_state_dict(ckpt["state_dict"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        state = ckpt["state"]
+        rng = np.random.default_rng(cfg.seed + 1000 * state["epoch"])
+        torch.manual_seed(cfg.seed + 1000 * state["epoch"])
+        log(f"resumed from {last} at epoch {state['epoch']}")
+
+    def checkpoint(path: Path, metrics: dict) -> None:
+        torch.save(
+            {
+                "model_config": mcfg.to_dict(),
+                "state_dict": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "train_config": asdict(cfg),
+                "supervision": asdict(supervision),
+                "data": {"dir": str(data_dir), "settings": manifest["settings"]},
+                "state": state,
+                "metrics": metrics,
+            },
+            path.with_suffix(".tmp"),
+        )
+        path.with_suffix(".tmp").replace(path)
+
+    t_start = time.perf_counter() - state["seconds"]
+    stop_reason = "epochs"
+    while state["epoch"] < cfg.epochs:
+        epoch = state["epoch"]
+        model.train()
+        order = rng.permutation(len(train_data))
+        batches = [order[i : i + cfg.scenes_per_batch] for i in range(0, len(order), cfg.scenes_per_batch)]
+        losses = []
+        for scenes in progress(batches, desc=f"epoch {epoch}", disable=None):
+            st, tg, w, b = _batch(train_data, scenes, cfg, mcfg.head, supervision.thresholds, rng)
+            ctx = model.encode(torch.from_numpy(train_data.sdf[scenes]))
+            logq = model.log_probs(ctx, torch.from_numpy(st), torch.from_numpy(b))
+            wt = torch.from_numpy(w)
+            loss = (_kl_rows(logq, torch.from_numpy(tg)) * wt).sum() / wt.sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        val = evaluate_kl(model, val_data)
+        sched.step(val["kl"])
+        state["seconds"] = time.perf_counter() - t_start
+        record = {"epoch": epoch, "train_loss": float(np.mean(losses)), **val, "lr": opt.param_groups[0]["lr"], "seconds": round(state["seconds"], 1)}
+        state["history"].append(record)
+        log(f"epoch {epoch}: train {record['train_loss']:.4f}  val KL {val['kl']:.4f}  lr {record['lr']:.2e}  {record['seconds']:.0f} s")
+        state["epoch"] = epoch + 1
+        if val["kl"] < state["best_kl"] - 1e-5:
+            state["best_kl"], state["best_epoch"], state["bad_epochs"] = val["kl"], epoch, 0
+            checkpoint(out / "best.pt", record)
+        else:
+            state["bad_epochs"] += 1
+        checkpoint(last, record)
+        _write_metrics(out, state, mcfg, cfg)
+        if state["bad_epochs"] >= cfg.patience:
+            stop_reason = "early stopping"
+            break
+        if cfg.max_minutes and state["seconds"] > 60 * cfg.max_minutes:
+            stop_reason = "time budget"
+            break
+    best = state["history"][state["best_epoch"]] if state["best_epoch"] >= 0 else {}
+    summary = {
+        "stop_reason": stop_reason,
+        "epochs": state["epoch"],
+        "best_epoch": state["best_epoch"],
+        "best_val": best,
+        "train_seconds": round(state["seconds"], 1),
+        "parameters": count_parameters(model),
+        "model_config": mcfg.to_dict(),
+        "train_config": asdict(cfg),
+        "data": {"dir": str(data_dir), "train_scenes": len(train_data), "val_scenes": len(val_data), "settings": manifest["settings"]},
+        **git_commit(),
+        "machine": machine(),
+    }
+    _write_card(out, summary)
+    return summary
+
+
+def _write_metrics(out: Path, state: dict, mcfg, cfg: TrainConfig) -> None:
+    (out / "metrics.json").write_text(json.dumps({"history": state["history"], "best_epoch": state["best_epoch"]}, indent=1))
+    try:
+        from .plotting import _plt
+    except ImportError:  # pragma: no cover
+        return
+    plt = _plt()
+    h = state["history"]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].plot([r["epoch"] for r in h], [r["train_loss"] for r in h], label="train (weighted KL)")
+    ax[0].plot([r["epoch"] for r in h], [r["kl"] for r in h], label="validation KL")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("KL [nats]")
+    ax[0].legend()
+    if h:
+        per = np.array([r["kl_per_level"] for r in h])
+        for t in range(per.shape[1]):
+            ax[1].plot([r["epoch"] for r in h], per[:, t], label=f"level {t}")
+        ax[1].set_xlabel("epoch")
+        ax[1].set_ylabel("validation KL per level")
+        ax[1].legend(fontsize=7)
+    fig.suptitle(f"{cfg.preset} ({mcfg.head} head)")
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=90)
+    plt.close(fig)
+
+
+def _write_card(out: Path, summary: dict) -> None:
+    (out / "card.json").write_text(json.dumps(summary, indent=1))
+    best = summary["best_val"]
+    lines = [
+        f"# Training card: {summary['train_config']['preset']}",
+        "",
+        f"- commit: `{summary['commit']}`{' (uncommitted changes)' if summary['dirty'] else ''}",
+        f"- machine: {summary['machine']['cpu']}, {summary['machine']['cores']} cores; torch {summary['machine']['torch']}",
+        f"- data: `{summary['data']['dir']}` ({summary['data']['train_scenes']} train / {summary['data']['val_scenes']} val scenes; "
+        f"source {summary['data']['settings']['source']}, seed {summary['data']['settings']['seed']})",
+        f"- parameters: {summary['parameters']:,}",
+        f"- stopped: {summary['stop_reason']} after {summary['epochs']} epochs, {summary['train_seconds'] / 60:.1f} min",
+        f"- best epoch {summary['best_epoch']}: validation KL {best.get('kl', float('nan')):.4f} nats; per level {best.get('kl_per_level')}",
+        "",
+        "## Configuration",
+        "```json",
+        json.dumps({"model": summary["model_config"], "train": summary["train_config"]}, indent=1),
+        "```",
+    ]
+    (out / "card.md").write_text("\n".join(lines) + "\n")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="data set folder (cfu dataset --out)")
+    p.add_argument("--out", type=Path, required=True, help="run folder (re-run to resume)")
+    p.add_argument("--preset", default="field-small", help="model preset: paper, mlp-small, field, field-small")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--max-minutes", type=float, default=0.0, help="stop after this wall time (0 = none)")
+    p.add_argument("--scenes-per-batch", type=int, default=4)
+    p.add_argument("--batch-states", type=int, default=450, help="states per step for the MLP head")
+    p.add_argument("--max-train-scenes", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a model field, e.g. field_headings=8")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .model import ModelConfig
+
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key] = json.loads(value)
+    if overrides:
+        from_mapping(ModelConfig, overrides)  # validates names, types and ranges
+    cfg = TrainConfig(
+        preset=args.preset,
+        epochs=args.epochs,
+        max_minutes=args.max_minutes,
+        scenes_per_batch=args.scenes_per_batch,
+        batch_states=args.batch_states,
+        max_train_scenes=args.max_train_scenes,
+        seed=args.seed,
+        threads=args.threads,
+    )
+    summary = train(args.data, args.out, cfg, overrides)
+    print(json.dumps({k: summary[k] for k in ("stop_reason", "epochs", "best_epoch", "best_val", "train_seconds")}, indent=1))
+    return 0

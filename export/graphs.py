@@ -1,0 +1,157 @@
+"""Export-friendly torch graphs around a trained :class:`cfu.model.CFUSampler`.
+
+* :class:`PolicyGraph` - ``(sdf, states) -> probs``: the per-state policy (U-Net included).
+* :class:`FieldGraph` - ``sdf -> probs (n, n, Hb, A)``: the policy field (field head only).
+* :class:`SamplerGraph` - ``(sdf, uniforms, jitter, speed, dt) -> (steer, poses)``: the whole
+  T-step sampler unrolled: inverse-CDF sampling from given uniforms and fixed-speed bicycle
+  propagation in the graph, so a rollout is one engine call and every backend draws the same
+  actions for the same uniforms.
+
+Only operators TensorRT parses are used (``../shared/spec/onnx-tensorrt.md``): no GridSample
+(four gathers), no CumSum (a GEMM with a triangular matrix), no Multinomial/Random* (uniforms
+are inputs), no Loop/If (Python unrolls the steps), no Round or Mod (floor-based formulas).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from cfu.model import CFUSampler, bilinear_lookup
+
+__all__ = ["PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap_pi(theta: torch.Tensor) -> torch.Tensor:
+    """Wrap to [-pi, pi) with floor only (ONNX Mod is not TensorRT-friendly)."""
+    shifted = theta + math.pi
+    return shifted - torch.floor(shifted / TWO_PI) * TWO_PI - math.pi
+
+
+class PolicyGraph(nn.Module):
+    def __init__(self, model: CFUSampler):
+        super().__init__()
+        self.model = model.eval()
+
+    def forward(self, sdf: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        ctx = self.model.encode(sdf)
+        if self.model.config.head == "mlp":
+            return self.model.probs(ctx, states)
+        return _field_probs_export(self.model, _field_cdf(self.model, ctx, as_probs=True), states)
+
+
+class FieldGraph(nn.Module):
+    def __init__(self, model: CFUSampler):
+        super().__init__()
+        if model.config.head != "field":
+            raise ValueError("the field graph needs a model with the field head")
+        self.model = model.eval()
+
+    def forward(self, sdf: torch.Tensor) -> torch.Tensor:
+        cfg = self.model.config
+        n, hb, a = cfg.field_size, cfg.field_headings, cfg.n_actions
+        return self.model.field_table(self.model.encode(sdf)).reshape(n, n, hb, a)
+
+
+def _field_cdf(model: CFUSampler, logits: torch.Tensor, as_probs: bool = False) -> torch.Tensor:
+    """Flat ``(n * n * Hb, A)`` probabilities (or CDFs via a triangular GEMM) of map 0."""
+    a = model.config.n_actions
+    probs = torch.softmax(logits[0].permute(2, 3, 0, 1), dim=-1).reshape(-1, a)
+    if as_probs:
+        return probs
+    tri = torch.triu(torch.ones(a, a, dtype=probs.dtype))
+    return probs @ tri
+
+
+def _field_rows(model: CFUSampler, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Flat row indices of the two heading bins around each pose, and the blend weight."""
+    cfg = model.config
+    n = cfg.field_size
+    half = (n - 1) // 2
+    hb = cfg.field_headings
+    ix = torch.floor(poses[:, 0] / cfg.cell_xy_m + 0.5)
+    iy = torch.floor(poses[:, 1] / cfg.cell_xy_m + 0.5)
+    col = torch.clamp(ix + half, 0, n - 1)
+    row = torch.clamp(half - iy, 0, n - 1)
+    u = poses[:, 2] - torch.floor(poses[:, 2] / TWO_PI) * TWO_PI  # [0, 2 pi)
+    u = u * (hb / TWO_PI)
+    h0 = torch.floor(u)
+    w = (u - h0).unsqueeze(1)
+    h0 = h0 - torch.floor(h0 / hb) * hb  # guards u == hb after rounding
+    h1 = h0 + 1 - torch.floor((h0 + 1) / hb) * hb
+    base = (row * n + col) * hb
+    return (base + h0).long(), (base + h1).long(), w
+
+
+def _field_probs_export(model: CFUSampler, probs_flat: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    r0, r1, w = _field_rows(model, poses)
+    p0, p1 = probs_flat[r0], probs_flat[r1]
+    return p0 + (p1 - p0) * w
+
+
+class SamplerGraph(nn.Module):
+    """The unrolled T-step CFU sampler (start pose: the local origin facing +x).
+
+    Inputs: ``sdf (1, H, W)`` [m], ``uniforms (K, T)`` in [0, 1), ``jitter (K, T)`` [rad],
+    ``speed (1,)`` [m/s], ``dt (1,)`` [s]. Outputs: ``steer (K, T)`` [rad] and ``poses
+    (K, T + 1, 3)``.
+    """
+
+    def __init__(self, model: CFUSampler, steps: int, bins: torch.Tensor, wheelbase_m: float, max_steer_rad: float):
+        super().__init__()
+        self.model = model.eval()
+        self.steps = steps
+        self.register_buffer("bins", bins.float().reshape(-1))
+        self.wheelbase_m = float(wheelbase_m)
+        self.max_steer_rad = float(max_steer_rad)
+        a = len(self.bins)
+        self.register_buffer("tri", torch.triu(torch.ones(a, a)))
+
+    def _cdf_fn(self, ctx: torch.Tensor):
+        model = self.model
+        if model.config.head == "field":
+            cdf_flat = _field_cdf(model, ctx)
+
+            def cdf(poses: torch.Tensor) -> torch.Tensor:
+                r0, r1, w = _field_rows(model, poses)
+                c0, c1 = cdf_flat[r0], cdf_flat[r1]
+                return c0 + (c1 - c0) * w
+
+            return cdf
+
+        def cdf(poses: torch.Tensor) -> torch.Tensor:
+            cfg = model.config
+            half = (cfg.map_size - 1) / 2.0
+            f = bilinear_lookup(ctx, half - poses[:, 1] / cfg.map_resolution_m, half + poses[:, 0] / cfg.map_resolution_m)
+            s = torch.stack([poses[:, 0], poses[:, 1], torch.sin(poses[:, 2]), torch.cos(poses[:, 2])], dim=-1)
+            probs = torch.softmax(model.mlp(torch.cat([f, model.embed(s)], dim=-1)), dim=-1)
+            return probs @ self.tri
+
+        return cdf
+
+    def forward(self, sdf, uniforms, jitter, speed, dt):
+        ctx = self.model.encode(sdf)
+        cdf_of = self._cdf_fn(ctx)
+        a = self.bins.shape[0]
+        x = torch.zeros_like(uniforms[:, 0])
+        y = torch.zeros_like(x)
+        th = torch.zeros_like(x)
+        step_len = speed * dt
+        turn = speed * dt / self.wheelbase_m
+        poses = [torch.stack([x, y, th], dim=-1)]
+        steers = []
+        for t in range(self.steps):
+            cdf = cdf_of(poses[-1])
+            idx = (cdf < uniforms[:, t : t + 1]).to(torch.float32).sum(dim=1)
+            idx = torch.clamp(idx, max=a - 1).long()
+            steer = torch.clamp(self.bins[idx] + jitter[:, t], -self.max_steer_rad, self.max_steer_rad)
+            th = wrap_pi(th + turn * torch.tan(steer))
+            x = x + step_len * torch.cos(th)
+            y = y + step_len * torch.sin(th)
+            steers.append(steer)
+            poses.append(torch.stack([x, y, th], dim=-1))
+        return torch.stack(steers, dim=1), torch.stack(poses, dim=1)

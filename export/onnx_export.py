@@ -1,0 +1,155 @@
+"""Checkpoint -> ONNX (policy, unrolled sampler, policy field), with metadata, then verification.
+
+The TorchScript exporter (``dynamo=False``) writes opset 17 directly (TensorRT 8.6 / JetPack
+6.0). torch 2.13's dynamo exporter has no opset-17 implementations and its down-conversion
+fails on Pad, so it serves opset >= 18 only (TensorRT 10 / JetPack 6.1+). Opset >= 20 is
+refused for any graph with GridSample (the mode rename that TensorRT silently turns into
+nearest); the opset actually written is checked after every export.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import onnx
+import torch
+
+from cfu.model import CFUSampler
+from cfu.supervision.config import SupervisionConfig
+
+from .graphs import FieldGraph, PolicyGraph, SamplerGraph
+
+__all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "MODEL_VERSION"]
+
+MODEL_VERSION = "cfu-onboard/1"
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    opset: int = field(default=17, metadata={"range": (13, 23)})
+    steps: int = field(default=12, metadata={"range": (1, 200)})  # unrolled sampler steps (runtime horizon / dt)
+    example_k: int = field(default=512, metadata={"range": (2, 65536)})
+    max_k: int = field(default=65536, metadata={"range": (2, 1 << 20)})
+    graphs: tuple[str, ...] = ("policy", "sampler", "field")
+    exporter: str = field(default="auto", metadata={"choices": ("auto", "torchscript", "dynamo")})
+
+
+def model_metadata(model: CFUSampler, supervision: SupervisionConfig, steps: int, graph: str) -> dict[str, str]:
+    """The key/value pairs written to ``metadata_props`` (all strings; JSON where structured)."""
+    cfg = model.config
+    return {
+        "model_version": MODEL_VERSION,
+        "graph": graph,
+        "head": cfg.head,
+        "action_bins_rad": json.dumps([round(float(v), 7) for v in supervision.actions_rad]),
+        "cell_thresholds": json.dumps([supervision.cell_xy_m, supervision.cell_xy_m, round(supervision.cell_theta_rad, 9)]),
+        "train_speed_mps": str(supervision.speed_mps),
+        "train_dt_s": str(supervision.dt_s),
+        "train_horizon_s": str(round(supervision.horizon_s, 9)),
+        "wheelbase_m": str(supervision.wheelbase_m),
+        "max_steer_rad": str(supervision.max_steer_rad),
+        "map_size": str(cfg.map_size),
+        "map_resolution_m": str(cfg.map_resolution_m),
+        "field_size": str(cfg.field_size),
+        "field_headings": str(cfg.field_headings),
+        "sampler_steps": str(steps),
+        "model_config": json.dumps(cfg.to_dict()),
+    }
+
+
+def _set_metadata(path: Path, meta: dict[str, str]) -> None:
+    m = onnx.load(str(path))
+    del m.metadata_props[:]
+    for k, v in meta.items():
+        entry = m.metadata_props.add()
+        entry.key, entry.value = k, v
+    m.producer_name = "cfu-onboard export-model"
+    onnx.save(m, str(path))
+
+
+def _declare_outputs(path: Path, shapes: dict[str, tuple]) -> None:
+    """Write the known output shapes into the graph (``"K"`` stays symbolic); strict shape
+    inference in :mod:`export.verify` then proves the graph agrees with them."""
+    m = onnx.load(str(path))
+    for out in m.graph.output:
+        if out.name not in shapes:
+            continue
+        dims = out.type.tensor_type.shape.dim
+        del dims[:]
+        for d in shapes[out.name]:
+            dim = dims.add()
+            if isinstance(d, str):
+                dim.dim_param = d
+            else:
+                dim.dim_value = int(d)
+    onnx.save(m, str(path))
+
+
+def _export(module: torch.nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str], dynamic: dict[str, dict[int, str]], cfg: ExportConfig) -> None:
+    exporter = cfg.exporter
+    if exporter == "auto":
+        exporter = "torchscript" if cfg.opset <= 17 else "dynamo"
+    if exporter == "torchscript":
+        torch.onnx.export(
+            module, args, str(path), input_names=inputs, output_names=outputs, dynamic_axes=dynamic,
+            opset_version=cfg.opset, dynamo=False, do_constant_folding=True,
+        )
+    else:
+        dim = torch.export.Dim("K", min=2, max=cfg.max_k)
+        shapes = {name: ({axis: dim for axis in dynamic[name]} if name in dynamic else None) for name in inputs}
+        torch.onnx.export(module, args, str(path), input_names=inputs, output_names=outputs, dynamic_shapes=shapes, opset_version=cfg.opset, dynamo=True)
+    written = onnx.load(str(path), load_external_data=False)
+    opset = next((o.version for o in written.opset_import if o.domain in ("", "ai.onnx")), None)
+    if opset != cfg.opset:
+        raise RuntimeError(f"{path.name}: asked for opset {cfg.opset}, the exporter wrote {opset}")
+    ops = {n.op_type for n in written.graph.node}
+    if "GridSample" in ops and opset >= 20:
+        path.unlink()
+        raise ValueError(f"{path.name}: refusing opset {opset} with GridSample (TensorRT falls back to nearest)")
+
+
+def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir: str | Path, cfg: ExportConfig = ExportConfig()) -> dict[str, Path]:
+    """Export the requested graphs of ``model`` to ``out_dir``; returns ``{graph: path}``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    cfgm = model.config
+    k = cfg.example_k
+    sdf = torch.rand(1, cfgm.map_size, cfgm.map_size) * 2.0
+    written: dict[str, Path] = {}
+    with torch.no_grad():
+        for graph in cfg.graphs:
+            path = out / f"{graph}.onnx"
+            a = cfgm.n_actions
+            if graph == "policy":
+                states = torch.rand(k, 3) * torch.tensor([3.0, 3.0, 2 * math.pi]) - torch.tensor([0.0, 1.5, math.pi])
+                _export(PolicyGraph(model), (sdf, states), path, ["sdf", "states"], ["probs"], {"states": {0: "K"}, "probs": {0: "K"}}, cfg)
+                _declare_outputs(path, {"probs": ("K", a)})
+            elif graph == "sampler":
+                g = SamplerGraph(model, cfg.steps, torch.from_numpy(supervision.actions_rad), supervision.wheelbase_m, supervision.max_steer_rad)
+                args = (sdf, torch.rand(k, cfg.steps), torch.zeros(k, cfg.steps), torch.tensor([supervision.speed_mps]), torch.tensor([0.1]))
+                _export(g, args, path, ["sdf", "uniforms", "jitter", "speed", "dt"], ["steer", "poses"],
+                        {"uniforms": {0: "K"}, "jitter": {0: "K"}, "steer": {0: "K"}, "poses": {0: "K"}}, cfg)
+                _declare_outputs(path, {"steer": ("K", cfg.steps), "poses": ("K", cfg.steps + 1, 3)})
+            elif graph == "field":
+                if cfgm.head != "field":
+                    continue
+                _export(FieldGraph(model), (sdf,), path, ["sdf"], ["probs"], {}, cfg)
+                n = cfgm.field_size
+                _declare_outputs(path, {"probs": (n, n, cfgm.field_headings, a)})
+            else:
+                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field)")
+            _set_metadata(path, model_metadata(model, supervision, cfg.steps, graph))
+            written[graph] = path
+    return written
+
+
+def load_for_export(checkpoint: str | Path) -> tuple[CFUSampler, SupervisionConfig, dict]:
+    from cfu.train import load_checkpoint
+
+    model, ckpt = load_checkpoint(checkpoint)
+    return model, SupervisionConfig(**ckpt["supervision"]), ckpt
+
