@@ -351,7 +351,7 @@ class ViconReceiver(PoseSource):
             return None
         tx, ty, _tz = obj.translation_mm
         yaw = yaw_from_euler_xyz(*obj.rotation_rad, convention=cfg.euler_convention)
-        pose = Pose2D(tx * 1e-3, ty * 1e-3, _wrap_pi(yaw + cfg.yaw_offset_rad), stamp_s, frame.frame_number)
+        pose = Pose2D(tx / 1000.0, ty / 1000.0, _wrap_pi(yaw + cfg.yaw_offset_rad), stamp_s, frame.frame_number)
         self._last_frame = frame.frame_number
         self._last_accept_s = stamp_s
         self._latest = pose

@@ -84,7 +84,7 @@ class VescConfig:
     max_current_a: float = field(default=20.0, metadata={"range": (0.0, 500.0)})
     brake_current_a: float = field(default=10.0, metadata={"range": (0.0, 500.0)})
     servo_center: float = field(default=0.5, metadata={"range": (0.0, 1.0)})
-    servo_gain_per_rad: float = 1.0
+    servo_gain_per_rad: float = field(default=1.0, metadata={"range": (None, None)})  # sign = linkage
     servo_min: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
     servo_max: float = field(default=1.0, metadata={"range": (0.0, 1.0)})
     timeout_s: float = field(default=1.0, metadata={"range": (0.001, 60.0)})

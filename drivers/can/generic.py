@@ -67,7 +67,7 @@ class GenericFrameConfig:
     steer_scale: float = field(default=10000.0, metadata={"range": (1e-6, None)})
     throttle_quantity: Literal["speed", "accel"] = "speed"
     throttle_scale: float = field(default=1000.0, metadata={"range": (1e-6, None)})
-    brake_throttle: float = 0.0
+    brake_throttle: float = field(default=0.0, metadata={"range": (None, None)})
     counter_bits: int = field(default=8, metadata={"range": (1, 8)})
     crc_polynomial: int = field(default=0x1D, metadata={"range": (1, 0xFF)})
     crc_init: int = field(default=0xFF, metadata={"range": (0, 0xFF)})
@@ -80,10 +80,12 @@ class GenericFrameConfig:
     dbc_throttle_signal: str = "throttle"
     dbc_counter_signal: str = "alive_counter"
     dbc_crc_signal: str = "crc"
-    dbc_steer_per_rad: float = 1.0
-    dbc_throttle_per_unit: float = 1.0
+    dbc_steer_per_rad: float = field(default=1.0, metadata={"range": (None, None)})
+    dbc_throttle_per_unit: float = field(default=1.0, metadata={"range": (None, None)})
 
     def __post_init__(self) -> None:
+        if self.dbc_steer_per_rad == 0 or self.dbc_throttle_per_unit == 0:
+            raise ValueError("generic.dbc_steer_per_rad and generic.dbc_throttle_per_unit must not be 0")
         if not self.is_extended and self.arbitration_id > 0x7FF:
             raise ValueError(f"arbitration_id 0x{self.arbitration_id:X} needs is_extended: true")
 
@@ -183,7 +185,7 @@ class RawFrameCodec(GenericFrameCodec):
 def _import_cantools() -> Any:
     try:
         import cantools  # type: ignore[import-not-found]
-    except ImportError as exc:  # pragma: no cover - depends on the install
+    except ImportError as exc:
         raise ImportError(
             "a DBC-described CAN frame (generic.dbc_path) needs cantools: pip install cfu-onboard[dbc]"
         ) from exc

@@ -58,7 +58,7 @@ from .protocol import (
     encode_motor_speed_request,
     encode_request,
 )
-from .scan import LidarScan, RevolutionAssembler, scan_from_revolution
+from .scan import LidarScan, Revolution, RevolutionAssembler, scan_from_revolution
 
 __all__ = ["RPLidarConfig", "RPLidarS2", "RPLidarError", "RPLidarStats"]
 
@@ -82,7 +82,9 @@ class RPLidarConfig:
         command_timeout_s: wait for each start-up reply.
         stop_settle_s: after STOP, wait this long, then flush the input.
         reset_wait_s: after RESET (health ERROR), wait this long (libraries wait ~0.5 s).
-        read_interval_s: pacing of reads while streaming (bounds wake-ups; adds at most this latency).
+        read_interval_s: pacing of reads while streaming: wake-ups (CPU) against latency. Each read
+            takes what arrived meanwhile (~670 bytes per 10 ms at 32 kHz); keep it well below the 60 ms
+            that fill the kernel's 4 KiB tty buffer, past which a USB adapter drops bytes.
         max_gap_s: a revolution with a gap this long between two points is dropped.
         scan_queue_size: scans buffered per :meth:`RPLidarS2.scans` consumer (oldest dropped).
         write_timeout_s: pyserial write timeout (a stuck port must not block the event loop).
@@ -102,7 +104,7 @@ class RPLidarConfig:
     command_timeout_s: float = field(default=1.0, metadata={"range": (0.01, 60.0)})
     stop_settle_s: float = field(default=0.05, metadata={"range": (0.0, 5.0)})
     reset_wait_s: float = field(default=0.6, metadata={"range": (0.0, 10.0)})
-    read_interval_s: float = field(default=0.005, metadata={"range": (0.0, 0.1)})
+    read_interval_s: float = field(default=0.01, metadata={"range": (0.0, 0.05)})
     max_gap_s: float = field(default=0.05, metadata={"range": (0.001, 10.0)})
     scan_queue_size: int = field(default=2, metadata={"range": (1, 1000)})
     write_timeout_s: float = field(default=0.1, metadata={"range": (0.001, 10.0)})
@@ -550,7 +552,7 @@ class RPLidarS2:
                     await asyncio.sleep(cfg.reconnect_delay_s)
                     try:
                         await self._connect()
-                    except RPLidarError as exc:
+                    except Exception as exc:  # RPLidarError, or anything odd: keep trying until stop()
                         self._rlog.log(logging.WARNING, "reconnect", "RPLIDAR reconnect failed: %s", exc)
                         continue
                     self._stats.reconnects += 1
@@ -589,7 +591,7 @@ class RPLidarS2:
                 except asyncio.TimeoutError:
                     pass
 
-    def _publish(self, rev) -> None:  # rev: Revolution
+    def _publish(self, rev: Revolution) -> None:
         scan = scan_from_revolution(rev, self._sequence, self.config.max_range_m, self.config.min_range_m)
         if scan.stamp_s < self._last_stamp:  # estimates never go backwards across restarts
             scan = LidarScan(scan.ranges_m, scan.angles_rad, self._last_stamp, scan.duration_s, scan.sequence)

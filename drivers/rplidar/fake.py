@@ -588,3 +588,30 @@ class FakeS2:
             written = 0
         self.stats.bytes_sent += written
         self.stats.overrun_bytes += len(data) - written
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m drivers.rplidar --link /tmp/rplidar``: run a fake S2 until killed (or --seconds).
+
+    Prints the port to open on the first line, and the fake's counters on exit.
+    """
+    import argparse
+    import signal
+
+    ap = argparse.ArgumentParser(description="Fake RPLIDAR S2 on a pseudo-terminal")
+    ap.add_argument("--link", default=None, help="symlink to create to the pty slave (e.g. /tmp/rplidar)")
+    ap.add_argument("--points-per-rev", type=int, default=3200)
+    ap.add_argument("--rate-hz", type=float, default=10.0)
+    ap.add_argument("--range-m", type=float, default=4.0, help="radius of the circular world")
+    ap.add_argument("--seconds", type=float, default=None, help="exit after this long")
+    args = ap.parse_args(argv)
+    n = args.points_per_rev
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with FakeS2(lambda: np.full(n, args.range_m), n, args.rate_hz, link_path=args.link) as fake:
+        print(fake.port_name, flush=True)
+        stop.wait(args.seconds)
+        print(fake.stats, flush=True)
+    return 0
+

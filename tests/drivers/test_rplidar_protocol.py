@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from drivers.rplidar.protocol import (
-    AnswerType,
     Command,
     DenseCapsuleDecoder,
     DeviceHealth,
@@ -141,7 +140,8 @@ def test_lidar_conf_payload_checks_the_echoed_type():
 def test_dense_encoder_matches_hand_built_capsule():
     dists = list(range(1000, 1040))
     assert encode_dense_capsules(np.array([640]), np.array([dists]), np.array([False])) == hand_capsule(10.0, dists)
-    assert encode_dense_capsules(np.array([640]), np.array([dists]), np.array([True])) == hand_capsule(10.0, dists, True)
+    flagged = encode_dense_capsules(np.array([640]), np.array([dists]), np.array([True]))
+    assert flagged == hand_capsule(10.0, dists, True)
 
 
 def test_max_pair_diff_is_45_deg_at_densboost_rate():

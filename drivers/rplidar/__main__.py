@@ -1,0 +1,5 @@
+"""``python -m drivers.rplidar --link /tmp/rplidar``: run a fake RPLIDAR S2 on a pty (see ``fake.main``)."""
+
+from .fake import main
+
+raise SystemExit(main())

@@ -1,0 +1,333 @@
+"""CAN actuators and the fake ECU over python-can's virtual bus."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import struct
+
+import can
+import pytest
+
+from drivers.can import ActuatorConfig, FakeEcu, GenericFrameConfig, VescConfig, make_actuator
+from drivers.can.actuator import GenericFrameActuator, VescActuator, servo_to_steer, steer_to_servo
+from drivers.can.generic import GenericFrameError, RawFrameCodec, crc8
+from drivers.can.vesc import (
+    VescCommand,
+    VescFrameError,
+    decode_command,
+    decode_status,
+    encode_servo_pos,
+    encode_set_current,
+    encode_set_current_brake,
+    encode_set_rpm,
+    encode_status,
+)
+
+_channels = itertools.count()
+
+
+@pytest.fixture
+def buses():
+    """Two virtual buses on a fresh channel: (the actuator's, the ECU's)."""
+    ch = f"drivers-test-{next(_channels)}"
+    a = can.Bus(interface="virtual", channel=ch)
+    b = can.Bus(interface="virtual", channel=ch)
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+# ---------------------------------------------------------------- VESC codec
+
+
+def test_vesc_frames_are_byte_exact():
+    m = encode_servo_pos(1, 0x42, 0.5)
+    assert (m.arbitration_id, m.is_extended_id, bytes(m.data)) == (0x801, True, bytes.fromhex("42020C01F4"))
+    m = encode_set_rpm(1, 6000)
+    assert (m.arbitration_id, bytes(m.data)) == (0x301, struct.pack(">i", 6000))
+    m = encode_set_current(7, -2.5)
+    assert (m.arbitration_id, bytes(m.data)) == (0x107, struct.pack(">i", -2500))
+    m = encode_set_current_brake(7, 10.0)
+    assert (m.arbitration_id, bytes(m.data)) == (0x207, struct.pack(">i", 10000))
+    st = decode_status(encode_status(3, -12345, 4.2, -0.25))
+    assert (st.controller_id, st.erpm, st.current_a, st.duty) == (3, -12345, 4.2, -0.25)
+    assert encode_status(3, 1, 0, 0).arbitration_id == 0x903
+
+
+def test_vesc_decoding_rejects_bad_payloads():
+    with pytest.raises(VescFrameError):
+        decode_status(can.Message(arbitration_id=0x901, is_extended_id=True, data=b"\x00" * 7))
+    with pytest.raises(VescFrameError):
+        decode_command(can.Message(arbitration_id=0x301, is_extended_id=True, data=b"\x00" * 3))
+    assert decode_command(can.Message(arbitration_id=0x301, is_extended_id=False, data=b"\x00" * 4)) is None
+    f = decode_command(encode_set_rpm(1, -4000))
+    assert (f.controller_id, f.command, f.value) == (1, VescCommand.SET_RPM, -4000.0)
+
+
+def test_crc8_reference_values():
+    assert crc8(b"123456789") == 0x4B  # CRC-8/SAE-J1850
+    assert crc8(b"123456789", poly=0x07, init=0x00, xor_out=0x00) == 0xF4  # CRC-8/SMBUS
+    assert crc8(b"123456789", poly=0x2F, init=0xFF, xor_out=0xFF) == 0xDF  # CRC-8/AUTOSAR
+
+
+# ---------------------------------------------------------------- VESC actuator + ECU
+
+
+def vesc_config(**kw) -> ActuatorConfig:
+    return ActuatorConfig(protocol="vesc", max_steer_rad=0.4, max_speed_mps=2.0, max_reverse_speed_mps=1.0,
+                          vesc=VescConfig(controller_id=5, erpm_per_mps=4000.0, servo_center=0.5,
+                                          servo_gain_per_rad=-1.0, timeout_s=0.25, **kw))
+
+
+def test_vesc_rpm_mode_round_trip_with_limits(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    assert isinstance(act, VescActuator) and ecu.timeout_s == 0.25
+    act.command(0.1, speed_mps=1.5)
+    assert [m.arbitration_id for m in act.last_frames] == [0x305, 0x805]
+    st = ecu.poll(now_s=10.0)
+    assert st.speed_mps == 1.5 and st.erpm == 6000 and st.steer_rad == pytest.approx(0.1)
+    assert not st.throttle_released and st.last_frame_s == 10.0 and st.frames_ok == 2
+    act.command(1.0, speed_mps=9.0)  # beyond both limits
+    st = ecu.poll(now_s=10.05)
+    assert st.speed_mps == 2.0 and st.steer_rad == pytest.approx(0.4)
+    assert steer_to_servo(1.0, cfg) == pytest.approx(0.1)  # gain -1: left is a smaller servo value
+    act.command(-0.2, speed_mps=-5.0)
+    st = ecu.poll(now_s=10.1)
+    assert st.speed_mps == -1.0 and st.steer_rad == pytest.approx(-0.2)
+    act.command(0.0, speed_mps=0.0)  # below stop_below_mps: brake current, not SET_RPM 0
+    st = ecu.poll(now_s=10.15)
+    assert st.braking and st.speed_mps == 0.0 and st.brake_current_a == cfg.vesc.brake_current_a
+
+
+def test_vesc_current_mode(buses):
+    cfg = dataclasses.replace(vesc_config(throttle_mode="current", current_per_mps2=4.0, max_current_a=10.0),
+                              max_accel_mps2=5.0, max_decel_mps2=2.0)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, accel_mps2=1.5)
+    st = ecu.poll(now_s=0.0)
+    assert st.current_a == pytest.approx(6.0) and st.accel_mps2 == pytest.approx(1.5)
+    act.command(0.0, accel_mps2=4.0)  # 16 A requested, capped at 10 A
+    assert ecu.poll(now_s=0.01).current_a == pytest.approx(10.0)
+    act.command(0.0, accel_mps2=-9.0)  # decel limit 2 m/s^2 -> 8 A brake (cap 10 A)
+    st = ecu.poll(now_s=0.02)
+    assert st.braking and st.brake_current_a == pytest.approx(8.0) and st.accel_mps2 == pytest.approx(-2.0)
+    with pytest.raises(ValueError):
+        act.command(0.0, speed_mps=1.0)  # current mode needs an acceleration
+
+
+def test_ecu_releases_throttle_after_its_timeout_and_steering_holds(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    assert ecu.poll(now_s=0.0).throttle_released  # nothing commanded yet
+    act.command(0.3, speed_mps=1.0)
+    ecu.poll(now_s=1.0)
+    assert not ecu.poll(now_s=1.25).throttle_released  # exactly at the timeout: still held
+    st = ecu.poll(now_s=1.2501)
+    assert st.throttle_released and st.speed_mps is None and st.releases == 1
+    assert st.steer_rad == pytest.approx(0.3)
+    act.command(0.3, speed_mps=1.0)  # a fresh command re-arms
+    st = ecu.poll(now_s=2.0)
+    assert not st.throttle_released and st.speed_mps == 1.0
+
+
+def test_brake_holds_the_last_steering(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(-0.25, speed_mps=1.0)
+    act.brake()
+    st = ecu.poll(now_s=0.0)
+    assert st.braking and st.steer_rad == pytest.approx(-0.25)
+    act.close()
+    act.close()  # idempotent
+    with pytest.raises(RuntimeError):
+        act.command(0.0, speed_mps=1.0)
+    assert ecu.poll(now_s=0.01).braking  # close() braked once more
+
+
+def test_non_finite_command_brakes(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.1, speed_mps=1.0)
+    act.command(math.nan, speed_mps=1.0)
+    act.command(0.1, speed_mps=math.inf)
+    st = ecu.poll(now_s=0.0)
+    assert st.braking and act.stats.rejected_commands == 2 and st.steer_rad == pytest.approx(0.1)
+
+
+def test_status_telemetry_reaches_the_actuator(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    assert act.telemetry is None
+    ecu.send_status(1.25, current_a=3.5, duty=0.2)
+    ecu_bus.send(can.Message(arbitration_id=0x909, is_extended_id=True, data=bytes(8)))  # another VESC
+    ecu_bus.send(can.Message(arbitration_id=0x905, is_extended_id=True, data=bytes(4)))  # too short
+    act.command(0.0, speed_mps=1.0)  # command() drains the bus
+    t = act.telemetry
+    assert (t.controller_id, t.erpm, t.current_a, t.duty, t.speed_mps) == (5, 5000, 3.5, 0.2, 1.25)
+    assert act.stats.telemetry_frames == 1 and act.stats.bad_telemetry_frames == 1
+
+
+def test_ecu_ignores_other_controllers_and_counts_bad_frames(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    ecu = FakeEcu(ecu_bus, cfg)
+    act_bus.send(encode_set_rpm(6, 4000))  # another controller id
+    act_bus.send(can.Message(arbitration_id=0x305, is_extended_id=True, data=b"\x01\x02"))  # bad length
+    act_bus.send(encode_set_rpm(255, 4000))  # broadcast: accepted
+    st = ecu.poll(now_s=0.0)
+    assert (st.frames_ignored, st.frames_bad, st.frames_ok) == (1, 1, 1) and st.speed_mps == 1.0
+
+
+def test_servo_mapping_inverse():
+    cfg = dataclasses.replace(vesc_config(), steer_trim_rad=0.02, invert_steering=True)
+    for s in (-0.3, 0.0, 0.17):
+        assert servo_to_steer(steer_to_servo(s, cfg), cfg) == pytest.approx(s)
+
+
+# ---------------------------------------------------------------- generic frame
+
+
+def generic_config(**kw) -> ActuatorConfig:
+    g = GenericFrameConfig(arbitration_id=0x123, steer_scale=10000.0, throttle_scale=1000.0, **kw)
+    return ActuatorConfig(protocol="generic", max_steer_rad=0.5, max_speed_mps=3.0, generic=g)
+
+
+def test_generic_frame_layout():
+    cfg = generic_config()
+    codec = RawFrameCodec(cfg.generic)
+    m = codec.encode(0.25, -1.5, 7)
+    body = struct.pack("<hhB", 2500, -1500, 7)
+    assert (m.arbitration_id, m.is_extended_id) == (0x123, False)
+    assert bytes(m.data) == body + bytes((crc8(body),))
+    be = RawFrameCodec(dataclasses.replace(cfg.generic, byte_order="big", dlc=8, counter_bits=4))
+    m = be.encode(0.25, -1.5, 17)
+    body = struct.pack(">hhB", 2500, -1500, 1)
+    assert bytes(m.data) == body + bytes((crc8(body + b"\x00\x00"),)) + b"\x00\x00"
+    bad = bytearray(m.data)
+    bad[0] ^= 1
+    with pytest.raises(GenericFrameError):
+        be.decode(can.Message(arbitration_id=0x123, data=bytes(bad)))
+
+
+def test_generic_actuator_and_ecu(buses):
+    cfg = generic_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    assert isinstance(act, GenericFrameActuator) and ecu.timeout_s == 0.2
+    act.command(0.1, speed_mps=1.2)
+    act.command(0.9, speed_mps=7.0)  # limited
+    st = ecu.poll(now_s=5.0)
+    assert st.frames_ok == 2 and st.steer_rad == pytest.approx(0.5) and st.speed_mps == pytest.approx(3.0)
+    counters = [m.data[4] for m in (act.last_frames,)[0]]
+    assert counters == [1]
+    act.brake()
+    st = ecu.poll(now_s=5.1)
+    assert st.speed_mps == 0.0 and st.steer_rad == pytest.approx(0.5)
+    st = ecu.poll(now_s=5.31)
+    assert st.throttle_released and st.speed_mps is None
+
+
+def test_generic_ecu_rejects_bad_crc_and_repeated_counter(buses):
+    cfg = generic_config()
+    act_bus, ecu_bus = buses
+    codec = RawFrameCodec(cfg.generic)
+    ecu = FakeEcu(ecu_bus, cfg)
+    good = codec.encode(0.1, 1.0, 3)
+    bad = bytearray(good.data)
+    bad[2] ^= 0x40
+    act_bus.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=bytes(bad)))
+    act_bus.send(good)
+    act_bus.send(good)  # same alive counter: a stuck sender
+    act_bus.send(codec.encode(0.2, 1.0, 4))
+    st = ecu.poll(now_s=0.0)
+    assert (st.frames_bad, st.frames_stale, st.frames_ok) == (1, 1, 2)
+    assert st.steer_rad == pytest.approx(0.2)
+
+
+def test_generic_accel_quantity(buses):
+    cfg = generic_config(throttle_quantity="accel", brake_throttle=-3.0)
+    cfg = dataclasses.replace(cfg, max_accel_mps2=2.0, max_decel_mps2=4.0)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, accel_mps2=5.0)
+    assert ecu.poll(now_s=0.0).accel_mps2 == pytest.approx(2.0)
+    act.brake()
+    assert ecu.poll(now_s=0.01).accel_mps2 == pytest.approx(-3.0)
+    with pytest.raises(ValueError):
+        act.command(0.0, speed_mps=1.0)
+
+
+DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: HOST MCU
+
+BO_ 291 DriveCmd: 8 HOST
+ SG_ steer : 0|16@1- (0.001,0) [-0.6|0.6] "rad" MCU
+ SG_ throttle : 16|16@1- (0.01,0) [-5|5] "m/s" MCU
+ SG_ alive_counter : 32|4@1+ (1,0) [0|15] "" MCU
+ SG_ mode : 36|4@1+ (1,0) [0|15] "" MCU
+ SG_ crc : 56|8@1+ (1,0) [0|255] "" MCU
+"""
+
+
+def test_dbc_described_frame(buses, tmp_path):
+    pytest.importorskip("cantools")
+    path = tmp_path / "drive.dbc"
+    path.write_text(DBC)
+    g = GenericFrameConfig(dbc_path=str(path), dbc_message="DriveCmd")
+    cfg = ActuatorConfig(protocol="generic", max_steer_rad=0.5, max_speed_mps=3.0, generic=g)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.123, speed_mps=1.5)
+    (msg,) = act.last_frames
+    assert msg.arbitration_id == 291 and len(msg.data) == 8
+    raw = bytes(msg.data)
+    assert struct.unpack_from("<hh", raw, 0) == (123, 150) and raw[4] & 0x0F == 0
+    assert raw[7] == crc8(raw[:7])
+    st = ecu.poll(now_s=0.0)
+    assert st.frames_ok == 1 and st.steer_rad == pytest.approx(0.123) and st.speed_mps == pytest.approx(1.5)
+    for _ in range(16):
+        act.command(0.0, speed_mps=0.5)
+    st = ecu.poll(now_s=0.01)
+    assert st.frames_ok == 17 and st.frames_stale == 0  # the 4-bit counter wrapped and kept advancing
+
+
+def test_config_fields_carry_ranges():
+    for cls in (ActuatorConfig, VescConfig, GenericFrameConfig):
+        for f in dataclasses.fields(cls):
+            if f.type in ("int", "float"):
+                assert "range" in f.metadata, f"{cls.__name__}.{f.name}"
+
+
+def test_missing_cantools_names_the_extra(monkeypatch, tmp_path):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "cantools", None)  # makes `import cantools` raise ImportError
+    cfg = ActuatorConfig(protocol="generic", generic=GenericFrameConfig(dbc_path=str(tmp_path / "x.dbc")))
+    with pytest.raises(ImportError, match=r"pip install cfu-onboard\[dbc\]"):
+        make_actuator(cfg, ListBusStub())
+
+
+class ListBusStub(can.BusABC):
+    def __init__(self):
+        super().__init__(channel="stub")
+        self._is_shutdown = True  # nothing to release
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+    def send(self, msg, timeout=None):
+        pass

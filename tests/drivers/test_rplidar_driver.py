@@ -1,0 +1,360 @@
+"""RPLidarS2 against FakeS2 over a real pseudo-terminal (pyserial on the slave side).
+
+Timeouts here only stop a hung test; no assertion depends on timing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import os
+import time
+
+import numpy as np
+import pytest
+import serial
+
+from drivers.rplidar import FakeS2, LidarScan, RPLidarConfig, RPLidarError, RPLidarS2
+from drivers.rplidar.protocol import Command, DeviceInfo, Request, encode_express_scan_request
+from drivers.serial_pty import open_raw_pty
+
+N = 3200
+HANG_S = 20.0  # only to stop a hung test
+
+
+def world(n: int = N) -> np.ndarray:
+    """Ranges (m) at CCW angles 2*pi*i/n: a distinct value per angle, a few no-returns."""
+    i = np.arange(n)
+    r = 1.0 + 3.0 * i / n
+    r[::97] = np.inf
+    return r
+
+
+def expected_ranges(n: int = N) -> np.ndarray:
+    r = world(n)
+    return np.where(np.isfinite(r), np.round(r * 1000.0) / 1000.0, np.inf)
+
+
+def fast_config(port: str, **kw) -> RPLidarConfig:
+    base = dict(port=port, stop_settle_s=0.01, reconnect_delay_s=0.05, read_timeout_s=0.3,
+                start_timeout_s=0.5, command_timeout_s=0.5, reset_wait_s=0.05)
+    base.update(kw)
+    return RPLidarConfig(**base)
+
+
+async def collect(lidar: RPLidarS2, n: int, timeout_s: float = HANG_S) -> list[LidarScan]:
+    async def run():
+        out = []
+        async for scan in lidar.scans():
+            out.append(scan)
+            if len(out) == n:
+                return out
+        return out
+
+    return await asyncio.wait_for(run(), timeout_s)
+
+
+async def wait_until(pred, timeout_s: float = HANG_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached before the hang guard")
+        await asyncio.sleep(0.01)
+
+
+def check_scan_against_world(scan: LidarScan, n: int = N, angle_tol_rad: float = 2e-6) -> None:
+    """Every point of the scan is a point of the world: right angle, right range."""
+    assert scan.angles_rad.dtype == np.float32 and scan.ranges_m.dtype == np.float32
+    assert np.all(np.diff(scan.angles_rad) > 0)
+    assert np.all((scan.angles_rad >= 0) & (scan.angles_rad < 2 * math.pi))
+    idx = np.rint(scan.angles_rad.astype(np.float64) * n / (2 * math.pi)).astype(int) % n
+    np.testing.assert_allclose(scan.angles_rad, (2 * math.pi * idx / n), atol=angle_tol_rad)
+    exp = expected_ranges(n)[idx]
+    assert np.array_equal(np.isinf(scan.ranges_m), np.isinf(exp))
+    fin = np.isfinite(exp)
+    np.testing.assert_allclose(scan.ranges_m[fin], exp[fin], atol=1e-6)
+
+
+def test_startup_sequence_full_scans_and_clean_stop(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            lidar = RPLidarS2(fast_config(link))
+            await lidar.start()
+            assert lidar.info is not None and lidar.info.is_s2 and lidar.info.model == 0x71
+            assert lidar.health is not None and lidar.health.ok
+            assert [m.name for m in lidar.modes] == ["Standard", "DenseBoost"]
+            assert lidar.mode is not None and lidar.mode.name == "DenseBoost"
+            assert lidar.mode.us_per_sample == pytest.approx(31.25)
+            scans = await collect(lidar, 3)
+            startup = fake.requests
+            await lidar.stop()
+            await lidar.stop()  # idempotent
+            await wait_until(lambda: fake.motor_rpm == 0)  # the fake thread has read the last bytes
+            return scans, startup, fake.requests, fake.motor_rpm, fake.scanning, lidar
+
+    scans, startup, reqs, rpm, scanning, lidar = asyncio.run(main())
+    cmds = [r.command for r in startup]
+    assert cmds[:4] == [Command.STOP, Command.GET_INFO, Command.GET_HEALTH, Command.GET_SAMPLERATE]
+    conf = [r for r in startup if r.command == Command.GET_LIDAR_CONF]
+    assert len(conf) == 1 + 4 * 2 + 1  # count, 4 entries per mode, typical
+    assert Request(Command.HQ_MOTOR_SPEED_CTRL, (600).to_bytes(2, "little")) in startup
+    express = [r for r in startup if r.command == Command.EXPRESS_SCAN]
+    assert len(express) == 1 and express[0].encode() == encode_express_scan_request(1)  # DenseBoost's id
+    assert cmds.index(Command.HQ_MOTOR_SPEED_CTRL) < cmds.index(Command.EXPRESS_SCAN)
+    # clean stop: STOP, then motor idle
+    assert reqs[-2:] == [Request(Command.STOP), Request(Command.HQ_MOTOR_SPEED_CTRL, b"\x00\x00")]
+    assert rpm == 0 and scanning is None
+    for s in scans:
+        assert len(s) == N
+        check_scan_against_world(s)
+        assert 0 < s.duration_s < 1.0
+    assert [s.sequence for s in scans] == [0, 1, 2]
+    assert all(b.stamp_s > a.stamp_s for a, b in zip(scans, scans[1:]))
+    st = lidar.stats
+    assert st.scans >= 3 and st.checksum_errors == 0 and st.capsules >= 3 * 80
+    assert lidar.state == "stopped" and not lidar.connected
+
+
+def test_async_with_stops_on_exception(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            with pytest.raises(RuntimeError, match="consumer failed"):
+                async with RPLidarS2(fast_config(link)) as lidar:
+                    await collect(lidar, 1)
+                    raise RuntimeError("consumer failed")
+            await wait_until(lambda: fake.motor_rpm == 0)
+            return fake.requests
+
+    reqs = asyncio.run(main())
+    assert reqs[-2:] == [Request(Command.STOP), Request(Command.HQ_MOTOR_SPEED_CTRL, b"\x00\x00")]
+
+
+def test_consumer_cancellation_then_stop(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            lidar = RPLidarS2(fast_config(link))
+            await lidar.start()
+            consumer = asyncio.ensure_future(collect(lidar, 1000))
+            await wait_until(lambda: lidar.latest is not None)
+            consumer.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await consumer
+            assert lidar.state == "scanning"  # a consumer leaving does not stop the lidar
+            ends = asyncio.ensure_future(collect(lidar, 1000))
+            await asyncio.sleep(0)
+            await lidar.stop()
+            remaining = await asyncio.wait_for(ends, HANG_S)  # the iterator ends after stop()
+            await wait_until(lambda: fake.motor_rpm == 0)
+            return remaining
+
+    assert isinstance(asyncio.run(main()), list)
+
+
+def test_no_device_raises_a_clear_error(tmp_path):
+    missing = str(tmp_path / "nothing-here")
+    with pytest.raises(RPLidarError, match="nothing-here"):
+        asyncio.run(RPLidarS2(fast_config(missing)).start())
+
+
+def test_silent_device_raises(tmp_path):
+    master, slave, path = open_raw_pty()  # a serial port where nothing answers
+    try:
+        with pytest.raises(RPLidarError, match="did not start"):
+            asyncio.run(RPLidarS2(fast_config(path, command_timeout_s=0.2)).start())
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_configured_standard_mode_uses_plain_scan(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            async with RPLidarS2(fast_config(link, scan_mode="standard")) as lidar:
+                scans = await collect(lidar, 2)
+                return scans, fake.commands(), lidar.mode, lidar.stats
+
+    scans, cmds, mode, stats = asyncio.run(main())
+    assert mode.name == "Standard" and Command.SCAN in cmds and Command.EXPRESS_SCAN not in cmds
+    for s in scans:
+        assert len(s) == N // 2
+        check_scan_against_world(s, angle_tol_rad=math.radians(1 / 128))  # nodes carry q6 angles
+    assert stats.nodes > 0 and stats.capsules == 0
+
+
+def test_unknown_mode_name_lists_the_device_modes(tmp_path):
+    link = str(tmp_path / "rplidar")
+    with FakeS2(world, link_path=link):
+        with pytest.raises(RPLidarError, match="DenseBoost"):
+            asyncio.run(RPLidarS2(fast_config(link, scan_mode="Nope")).start())
+
+
+def test_not_an_s2_is_refused_when_required(tmp_path):
+    link = str(tmp_path / "rplidar")
+    info = DeviceInfo(0x61, 1, 29, 7, "00" * 16)
+    with FakeS2(world, link_path=link, info=info):
+        with pytest.raises(RPLidarError, match="not an RPLIDAR S2"):
+            asyncio.run(RPLidarS2(fast_config(link, require_s2=True)).start())
+
+
+def test_health_error_sends_reset_and_recovers(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            fake.set_health(2, 0x1234)
+            async with RPLidarS2(fast_config(link)) as lidar:
+                scans = await collect(lidar, 1)
+                return scans, fake.commands(), lidar.health
+
+    scans, cmds, health = asyncio.run(main())
+    assert Command.RESET in cmds and cmds.count(Command.GET_HEALTH) == 2
+    assert health.ok and len(scans[0]) == N
+
+
+def test_persistent_health_error_refuses_to_start(tmp_path):
+    link = str(tmp_path / "rplidar")
+    with FakeS2(world, link_path=link) as fake:
+        fake.set_health(2, 0x1234, sticky=True)
+        with pytest.raises(RPLidarError, match="0x1234"):
+            asyncio.run(RPLidarS2(fast_config(link)).start())
+
+
+def test_health_warning_is_reported_and_scanning_continues(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            fake.set_health(1, 7)
+            async with RPLidarS2(fast_config(link)) as lidar:
+                await collect(lidar, 1)
+                return lidar.health, lidar.stats
+
+    health, stats = asyncio.run(main())
+    assert (health.status, health.error_code) == (1, 7) and stats.health_warnings == 1
+
+
+def test_corrupted_dropped_and_junk_bytes_never_yield_bad_points(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link, seed=3) as fake:
+            async with RPLidarS2(fast_config(link)) as lidar:
+                await collect(lidar, 1)
+                scans = []
+                for fault in range(6):
+                    if fault % 3 == 0:
+                        fake.corrupt_next(3)
+                    elif fault % 3 == 1:
+                        fake.drop_next(7)
+                    else:
+                        fake.inject(bytes(range(0xA0, 0xB0)) + b"\x5a\x55" * 20)
+                    scans += await collect(lidar, 2)
+                return scans, lidar.stats, lidar.state
+
+    scans, stats, state = asyncio.run(main())
+    assert state == "scanning" and stats.reconnects == 0  # faults are absorbed, not a restart
+    assert stats.checksum_errors + stats.sync_errors >= 6 and stats.resyncs >= 6
+    assert min(len(s) for s in scans) < N  # damaged revolutions lost a few capsules...
+    for s in scans:
+        check_scan_against_world(s)  # ...but carry no wrong point
+
+
+def test_stalled_stream_times_out_and_restarts(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            async with RPLidarS2(fast_config(link)) as lidar:
+                await collect(lidar, 1)
+                fake.stall(1.0)
+                await wait_until(lambda: lidar.stats.timeouts >= 1)
+                scans = await collect(lidar, 2)
+                return scans, lidar.stats, fake.commands()
+
+    scans, stats, cmds = asyncio.run(main())
+    assert stats.timeouts >= 1 and stats.reconnects >= 1
+    assert cmds.count(Command.GET_INFO) >= 2  # the start-up sequence ran again
+    for s in scans:
+        check_scan_against_world(s)
+
+
+def test_disconnect_and_reconnect_at_the_same_path(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            async with RPLidarS2(fast_config(link)) as lidar:
+                first = await collect(lidar, 1)
+                old_slave = fake.slave_path
+                fake.disconnect()
+                await wait_until(lambda: lidar.state == "reconnecting")
+                assert not os.path.exists(link)
+                await wait_until(lambda: lidar.stats.start_failures >= 2)  # failed attempts while unplugged
+                fake.reconnect()
+                after = await collect(lidar, 2)
+                return first, after, lidar.stats, fake.commands(), old_slave, fake.slave_path
+
+    first, after, stats, cmds, old, new = asyncio.run(main())
+    assert stats.disconnects >= 1 and stats.reconnects == 1 and stats.start_failures >= 2
+    assert Command.EXPRESS_SCAN in cmds and cmds[0] == Command.STOP  # the new pty got a full start-up
+    assert after[0].sequence > first[0].sequence and after[0].stamp_s > first[0].stamp_s
+    for s in after:
+        check_scan_against_world(s)
+
+
+def test_fake_answers_raw_bytes_over_pyserial(tmp_path):
+    """The fake on its own, driven by hand-written bytes: GET_INFO and a dense scan start."""
+    with FakeS2(world) as fake:
+        ser = serial.Serial(fake.port_name, 1_000_000, timeout=0)
+        try:
+            ser.write(bytes.fromhex("A550"))
+            got = b""
+            deadline = time.monotonic() + HANG_S
+            while len(got) < 27 and time.monotonic() < deadline:
+                got += ser.read(64)
+                time.sleep(0.005)
+            assert got[:7] == bytes.fromhex("A55A1400000004") and got[7] == 0x71
+            ser.write(encode_express_scan_request(1))
+            got = b""
+            while len(got) < 7 + 84 and time.monotonic() < deadline:
+                got += ser.read(4096)
+                time.sleep(0.005)
+            assert got[:7] == bytes.fromhex("A55A5400004085")
+            assert got[7] & 0xF0 == 0xA0 and got[8] & 0xF0 == 0x50
+            assert got[10] & 0x80  # S bit on the first capsule after the start
+            ser.write(bytes.fromhex("A525"))
+        finally:
+            ser.close()
+
+
+def test_config_fields_carry_ranges():
+    for f in dataclasses.fields(RPLidarConfig):
+        if f.type in ("int", "float"):
+            assert "range" in f.metadata, f.name
+
+
+def test_sync_close_sends_stop_and_motor_idle(tmp_path):
+    link = str(tmp_path / "rplidar")
+
+    async def main():
+        with FakeS2(world, link_path=link) as fake:
+            lidar = RPLidarS2(fast_config(link))
+            await lidar.start()
+            await collect(lidar, 1)
+            lidar.close()  # e.g. from an atexit hook
+            await wait_until(lambda: fake.motor_rpm == 0)
+            await lidar.stop()  # ends the background task; nothing left to send
+            return fake.requests, lidar.state
+
+    reqs, state = asyncio.run(main())
+    assert reqs[-2:] == [Request(Command.STOP), Request(Command.HQ_MOTOR_SPEED_CTRL, b"\x00\x00")]
+    assert state == "stopped"
