@@ -1,0 +1,113 @@
+"""One control cycle's computation, free of I/O: scan + poses -> local map -> CFU-MPPI -> command.
+
+The scan is put into the robot frame through the LiDAR mounting transform, using the robot's
+pose at the scan's mid time (interpolated between pose samples), and then into the current
+robot frame, so the robot's motion during the revolution and since does not smear the map.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cfu.controllers import Controller, ControlResult, make_controller
+from cfu.inference import OnnxSampler, SessionInfo, default_model_dir, make_session
+from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
+
+from .config import RobotConfig
+from .estimation import PoseBuffer, StampedPose
+
+__all__ = ["Planner", "PlanResult", "model_path", "build_controller"]
+
+log = logging.getLogger(__name__)
+F32 = np.float32
+
+
+def model_path(config: RobotConfig) -> Path:
+    return Path(config.model.path) if config.model.path else default_model_dir() / "sampler.onnx"
+
+
+def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | None]:
+    """The configured controller; CFU variants get the ONNX sampler (metadata checked against the
+    configuration: a mismatch raises :class:`cfu.inference.ModelMismatch` naming the field)."""
+    name = config.control.controller
+    mpc = config.control.mpc
+    session = cfu = cu = None
+    if name.startswith("cfu-"):
+        session = make_session(model_path(config), config.model.session)
+        meta = session.metadata
+        if meta is None:
+            from cfu.inference import ModelMismatch
+
+            raise ModelMismatch(f"{session.path}: no metadata (export it with export-model)")
+        meta.check(
+            str(session.path),
+            graph="sampler",
+            sampler_steps=mpc.steps,
+            map_size=config.control.local_map.size_cells,
+            map_resolution_m=config.control.local_map.resolution_m,
+            wheelbase_m=mpc.vehicle.wheelbase_m,
+            max_steer_rad=mpc.vehicle.max_steer_rad,
+        )
+        cfu = OnnxSampler(session, mpc.vehicle)
+    elif name.startswith("cu-"):
+        from cfu.samplers import PolicySampler, TablePolicy
+        from cfu.supervision.config import SupervisionConfig
+        from cfu.supervision.pipeline import default_cache_dir
+        from cfu.supervision.policy import PolicyTable
+
+        sup = SupervisionConfig(wheelbase_m=mpc.vehicle.wheelbase_m, max_steer_rad=mpc.vehicle.max_steer_rad)
+        path = default_cache_dir() / f"cuniform_{sup.dynamics_key()}.npz"
+        if not path.exists():
+            raise FileNotFoundError(f"{name} needs the C-Uniform table {path}: compute it once with `cfu supervise --open-space`")
+        cu = PolicySampler(TablePolicy(PolicyTable.load(path)), sup.actions_rad, mpc.vehicle, name="cu", trained_for=sup)
+    return make_controller(name, mpc, cu_sampler=cu, cfu_sampler=cfu, seed=config.control.seed), session
+
+
+@dataclass
+class PlanResult:
+    steer_rad: float
+    speed_mps: float  # target speed for the actuator: v + a * dt
+    accel_mps2: float
+    arrived: bool
+    goal_local: np.ndarray
+    local_map: LocalMap | None
+    control: ControlResult | None
+    seconds: dict
+
+
+class Planner:
+    def __init__(self, config: RobotConfig, controller: Controller):
+        self.config = config
+        self.controller = controller
+        m = config.lidar.mount
+        self.mount = np.array([m.x_m, m.y_m, m.yaw_rad])
+
+    def local_map(self, ranges_m: np.ndarray, angles_rad: np.ndarray, scan_time_s: float, poses: PoseBuffer, now_pose: StampedPose) -> LocalMap:
+        """Local map in the robot frame at ``now_pose`` from a scan taken around ``scan_time_s``."""
+        lid = self.config.lidar
+        pts = scan_points(ranges_m, angles_rad, lid.min_range_m, lid.max_range_m)
+        pts = transform_points(pts, self.mount)  # sensor -> robot at scan time
+        at_scan = poses.at(scan_time_s) or now_pose
+        rel = relative_pose(np.array([now_pose.x_m, now_pose.y_m, now_pose.yaw_rad]), np.array([at_scan.x_m, at_scan.y_m, at_scan.yaw_rad]))
+        pts = transform_points(pts, rel)  # robot at scan time -> robot now
+        spec = self.config.control.local_map
+        return build_local_map(rasterise_points(pts, spec), spec)
+
+    def plan(self, local_map: LocalMap, now_pose: StampedPose, speed_mps: float, goal_xy: tuple[float, float]) -> PlanResult:
+        t0 = time.perf_counter()
+        goal_local = relative_pose(np.array([now_pose.x_m, now_pose.y_m, now_pose.yaw_rad]), np.array([goal_xy[0], goal_xy[1], 0.0]))[:2]
+        if float(np.hypot(*goal_local)) <= self.config.control.goal_tolerance_m:
+            return PlanResult(0.0, 0.0, 0.0, True, goal_local, local_map, None, {"plan": time.perf_counter() - t0})
+        res = self.controller.command(float(speed_mps), goal_local.astype(F32), local_map)
+        dt = self.config.period_s
+        target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, self.config.control.mpc.vehicle.max_speed_mps))
+        seconds = {**res.seconds, "plan": time.perf_counter() - t0}
+        if not math.isfinite(res.steer_rad) or not math.isfinite(target):
+            log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)
+        return PlanResult(res.steer_rad, target, res.accel_mps2, False, goal_local, local_map, res, seconds)

@@ -1,0 +1,147 @@
+"""The safety layer between the controller and the actuator.
+
+* Per-source staleness: a scan older than ``lidar.stale_after_s`` or a pose older than
+  ``pose.stale_after_s`` (or none yet) latches a fault: brake, hold the steering.
+* A latched fault clears only when every source is fresh again AND the robot is re-armed
+  explicitly (SIGUSR1 to the service, :meth:`SafetySupervisor.request_rearm`) - or, in
+  simulation, automatically (``safety.auto_rearm``). The first arming after start-up is
+  automatic once all sources are fresh (``arm_on_start``).
+* Commands are guarded: NaN/inf -> fault; steering limited in range and in rate
+  (``max_steer_rate_radps``); speed limited in range and per-period change
+  (``max_speed_step_mps``).
+
+The deadman (:class:`Deadman`) runs in its own thread so that it still brakes when the event
+loop itself is stuck; the actuator's own timeout and the systemd watchdog are the layers below.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+__all__ = ["Command", "SafetySupervisor", "Deadman"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Command:
+    steer_rad: float
+    speed_mps: float
+    brake: bool = False
+    reason: str = ""
+
+
+@dataclass
+class SafetySupervisor:
+    max_steer_rad: float
+    max_speed_mps: float
+    max_steer_rate_radps: float
+    max_speed_step_mps: float
+    period_s: float
+    stale_after_s: dict[str, float]
+    auto_rearm: bool = False
+    arm_on_start: bool = True
+    faults: set[str] = field(default_factory=set)
+    armed: bool = False
+    counters: dict[str, int] = field(default_factory=dict)
+    _rearm_requested: bool = False
+    _ever_armed: bool = False
+    _last_steer: float = 0.0
+    _last_speed: float = 0.0
+
+    def _count(self, key: str) -> None:
+        self.counters[key] = self.counters.get(key, 0) + 1
+
+    def latch(self, reason: str) -> None:
+        if reason not in self.faults:
+            log.warning("safety fault latched: %s", reason)
+            self._count(f"fault:{reason.split(':')[0]}")
+        self.faults.add(reason)
+        self.armed = False
+
+    def request_rearm(self) -> None:
+        self._rearm_requested = True
+
+    def update_sources(self, now_s: float, stamps: dict[str, float | None]) -> list[str]:
+        """Check each source's age; latch the stale ones; arm when allowed. Returns the stale ones."""
+        stale = [src for src, limit in self.stale_after_s.items() if stamps.get(src) is None or now_s - stamps[src] > limit]
+        for src in stale:
+            self.latch(f"stale:{src}")
+        if not stale and not self.armed:
+            first = self.arm_on_start and not self._ever_armed
+            if self.auto_rearm or self._rearm_requested or first:
+                self.faults.clear()
+                self.armed = self._ever_armed = True
+                self._rearm_requested = False
+                log.info("safety armed")
+        return stale
+
+    def guard(self, steer_rad: float, speed_mps: float) -> Command:
+        """The command to send for the controller's ``(steer, speed)``: limited, or a brake."""
+        if not (math.isfinite(steer_rad) and math.isfinite(speed_mps)):
+            self.latch("non-finite command")
+        if not self.armed:
+            return self.brake_command("not armed: " + ", ".join(sorted(self.faults)) if self.faults else "not armed")
+        max_ds = self.max_steer_rate_radps * self.period_s
+        steer = min(max(steer_rad, -self.max_steer_rad), self.max_steer_rad)
+        steer = min(max(steer, self._last_steer - max_ds), self._last_steer + max_ds)
+        speed = min(max(speed_mps, 0.0), self.max_speed_mps)
+        speed = min(max(speed, self._last_speed - self.max_speed_step_mps), self._last_speed + self.max_speed_step_mps)
+        if steer != steer_rad or speed != speed_mps:
+            self._count("limited")
+        self._last_steer, self._last_speed = steer, speed
+        return Command(steer, speed)
+
+    def brake_command(self, reason: str) -> Command:
+        """Brake with the steering held where it is."""
+        self._last_speed = 0.0
+        self._count("brake")
+        return Command(self._last_steer, 0.0, brake=True, reason=reason)
+
+
+class Deadman:
+    """A thread that calls ``on_trip`` when :meth:`feed` has not been called for ``timeout_s``.
+
+    Trips once per stall (again only after a feed); independent of the asyncio loop.
+    """
+
+    def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic):
+        self.timeout_s = timeout_s
+        self.on_trip = on_trip
+        self.clock = clock
+        self._last = clock()
+        self._tripped = False
+        self.trips = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="deadman", daemon=True)
+
+    def start(self) -> "Deadman":
+        self._last = self.clock()
+        self._thread.start()
+        return self
+
+    def feed(self) -> None:
+        self._last = self.clock()
+        self._tripped = False
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        period = min(self.timeout_s / 4.0, 0.05)
+        while not self._stop.wait(period):
+            if not self._tripped and self.clock() - self._last > self.timeout_s:
+                self._tripped = True
+                self.trips += 1
+                log.error("deadman: control loop silent for %.0f ms, braking", (self.clock() - self._last) * 1000)
+                try:
+                    self.on_trip()
+                except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
+                    log.exception("deadman brake failed")
