@@ -19,6 +19,7 @@ position along a straight chord, which is why a swept-segment check is exact for
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,7 +43,7 @@ class BicycleParams:
     """Vehicle parameters in SI units (defaults: the F1TENTH-size car of the reference)."""
 
     wheelbase_m: float = field(default=0.324, metadata={"range": (1e-3, None)})
-    max_steer_rad: float = field(default=0.5236, metadata={"range": (1e-3, 1.5)})
+    max_steer_rad: float = field(default=math.radians(30.0), metadata={"range": (1e-3, 1.5)})
     max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, None)})
     min_speed_mps: float = field(default=0.0, metadata={"range": (None, None)})
     max_speed_mps: float = field(default=2.5, metadata={"range": (0.0, None)})

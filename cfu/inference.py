@@ -104,7 +104,7 @@ class ModelMetadata:
         for key, want in expected.items():
             have = getattr(self, key)
             if isinstance(want, float) or isinstance(have, float):
-                ok = math.isclose(float(have), float(want), rel_tol=1e-6, abs_tol=1e-9)
+                ok = math.isclose(float(have), float(want), rel_tol=1e-4, abs_tol=1e-9)
             else:
                 ok = have == want
             if not ok:

@@ -20,7 +20,7 @@ from cfu.inference import OnnxSampler, SessionInfo, default_model_dir, make_sess
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
 
 from .config import RobotConfig
-from .estimation import PoseBuffer, StampedPose
+from .estimation import StampedPose
 
 __all__ = ["Planner", "PlanResult", "model_path", "build_controller"]
 
@@ -88,12 +88,12 @@ class Planner:
         m = config.lidar.mount
         self.mount = np.array([m.x_m, m.y_m, m.yaw_rad])
 
-    def local_map(self, ranges_m: np.ndarray, angles_rad: np.ndarray, scan_time_s: float, poses: PoseBuffer, now_pose: StampedPose) -> LocalMap:
-        """Local map in the robot frame at ``now_pose`` from a scan taken around ``scan_time_s``."""
+    def local_map(self, ranges_m: np.ndarray, angles_rad: np.ndarray, at_scan: StampedPose, now_pose: StampedPose) -> LocalMap:
+        """Local map in the robot frame at ``now_pose`` from a scan taken at pose ``at_scan``
+        (the robot's pose at the scan's mid time, :meth:`PoseBuffer.at`)."""
         lid = self.config.lidar
         pts = scan_points(ranges_m, angles_rad, lid.min_range_m, lid.max_range_m)
         pts = transform_points(pts, self.mount)  # sensor -> robot at scan time
-        at_scan = poses.at(scan_time_s) or now_pose
         rel = relative_pose(np.array([now_pose.x_m, now_pose.y_m, now_pose.yaw_rad]), np.array([at_scan.x_m, at_scan.y_m, at_scan.yaw_rad]))
         pts = transform_points(pts, rel)  # robot at scan time -> robot now
         spec = self.config.control.local_map

@@ -1,0 +1,58 @@
+# CFU-Onboard on the robot: RPLIDAR S2 (serial), Vicon (UDP), VESC (CAN), Jetson AGX Orin.
+# Units are SI. Every key is validated on load; `cfu-onboard check-config config/robot.yaml`.
+lidar:
+  driver:
+    port: /dev/rplidar          # udev rule for the CP2102 bridge (docs/jetson.md)
+    scan_mode: null             # null = the device's typical mode (DenseBoost on an S2)
+    motor_rpm: 600              # 10 Hz
+  mount:                        # LiDAR pose in the robot frame (rear axle, x forward, y left)
+    x_m: 0.20
+    y_m: 0.0
+    yaw_rad: 0.0
+  stale_after_s: 0.25
+  min_range_m: 0.15
+  max_range_m: 12.0
+pose:
+  source: vicon
+  vicon:
+    host: 0.0.0.0
+    port: 51001
+    object_name: robot
+  stale_after_s: 0.3
+actuator:
+  bus:
+    interface: socketcan
+    channel: can0
+    bitrate: 500000
+  actuator:
+    protocol: vesc
+    max_steer_rad: 0.5236
+    max_speed_mps: 2.5
+    vesc:
+      controller_id: 1
+      throttle_mode: rpm
+      erpm_per_mps: 4000.0      # calibrate: pole pairs x gear ratio x 60 / wheel circumference
+      timeout_s: 0.25           # set the same in the VESC configuration
+model:
+  path: ""                      # "" = the shipped default model (cfu/models/default/sampler.onnx)
+  session:
+    intra_op_threads: 2
+    trt_fp16: true
+    trt_engine_cache_dir: /var/cache/cfu-onboard/trt
+control:
+  rate_hz: 10.0
+  controller: cfu-mppi
+  goal_xy_m: [6.0, 4.0]
+  goal_tolerance_m: 0.3
+  mpc:
+    budget: 2048
+    horizon_s: 1.2
+    dt_s: 0.1
+safety:
+  max_steer_rate_radps: 4.0
+  max_speed_step_mps: 0.35
+  deadman_timeout_s: 0.35
+  auto_rearm: false             # after a fault: fresh data AND `systemctl kill -s USR1 cfu-onboard`
+log:
+  run_dir: /var/lib/cfu-onboard/last-run
+  scan_decimation: 1

@@ -1,0 +1,32 @@
+# The simulated robot (`cfu-onboard --sim`): the real runtime against the protocol fakes.
+# The LiDAR port, Vicon address and CAN channel are replaced by the fakes' at run time.
+lidar:
+  mount: {x_m: 0.20, y_m: 0.0, yaw_rad: 0.0}
+  stale_after_s: 0.25
+actuator:
+  actuator:
+    protocol: vesc
+    max_steer_rad: 0.5236
+    max_speed_mps: 2.5
+    vesc: {throttle_mode: rpm, erpm_per_mps: 4000.0}
+control:
+  rate_hz: 10.0
+  controller: cfu-mppi
+  goal_tolerance_m: 0.3
+  mpc:
+    budget: 2048
+    horizon_s: 1.2
+    dt_s: 0.1
+model:
+  session:
+    providers: [CPUExecutionProvider]
+    intra_op_threads: 1
+sim:
+  world: config/worlds/s_turn.yaml
+  start_pose: [1.0, 1.0, 0.0]
+  goal_xy_m: [9.0, 5.0]
+  lidar_points_per_rev: 1600
+  lidar_max_range_m: 8.0
+  time_limit_s: 60.0
+log:
+  scan_decimation: 1

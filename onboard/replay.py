@@ -1,0 +1,65 @@
+"""``cfu-onboard replay``: feed a run log's scans and poses back through the controller.
+
+The log holds the configuration, every scan, every pose and, per control cycle, the inputs the
+controller saw (pose now and at the scan's mid time, speed, scan sequence) and the command it
+planned. Replaying rebuilds the same controller with the same seed and plans again from the
+logged inputs; with identical inputs and random draws the commands agree exactly, so any
+difference points at nondeterminism or at a changed controller.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cfu.configuration import from_mapping
+
+from .config import RobotConfig
+from .estimation import StampedPose
+from .planner import Planner, build_controller
+
+__all__ = ["replay", "read_log"]
+
+
+def read_log(path: str | Path) -> list[dict]:
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a torn last line
+    return rows
+
+
+def replay(path: str | Path, atol: float = 1e-5) -> dict:
+    rows = read_log(path)
+    header = next((r for r in rows if r["type"] == "config"), None)
+    if header is None:
+        raise ValueError(f"{path}: no config record (not a cfu-onboard run log)")
+    config = from_mapping(RobotConfig, header["config"])
+    goal = tuple(header["goal_xy_m"]) if header.get("goal_xy_m") else None
+    controller, _ = build_controller(config)
+    planner = Planner(config, controller)
+    scans: dict[int, dict] = {}
+    compared, agree, max_diff = 0, 0, 0.0
+    for r in rows:
+        if r["type"] == "scan":
+            scans[r["sequence"]] = r
+        elif r["type"] == "cycle" and "planned" in r:
+            scan = scans.get(r["scan_sequence"])
+            if scan is None:
+                continue  # scans were decimated in the log
+            ranges = np.array([np.inf if v is None else v for v in scan["ranges_m"]], np.float32)
+            angles = np.array(scan["angles_rad"], np.float32)
+            now = StampedPose(r["pose_stamp_s"], *r["pose"])
+            at_scan = StampedPose(scan["stamp_s"], *r["pose_at_scan"])
+            lm = planner.local_map(ranges, angles, at_scan, now)
+            res = planner.plan(lm, now, r["speed"], goal)
+            diff = max(abs(res.steer_rad - r["planned"][0]), abs(res.speed_mps - r["planned"][1]))
+            max_diff = max(max_diff, diff)
+            compared += 1
+            agree += diff <= atol
+    return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff, "log": str(path)}

@@ -1,0 +1,136 @@
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from cfu.inference import ModelMismatch, OnnxSampler, SessionConfig, make_session, onnx_field_sampler
+from cfu.dynamics import BicycleParams
+from cfu.model import CFUSampler, PRESETS
+from cfu.samplers import FieldPolicy, SampleRequest, sample_steering
+from cfu.supervision.config import SupervisionConfig
+from export.onnx_export import ExportConfig, export_checkpoint
+from export.verify import check_graph, parity
+
+SUP = SupervisionConfig()
+CPU = SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=1)
+
+
+def _tiny(head: str) -> CFUSampler:
+    torch.manual_seed(0)
+    preset = "field-small" if head == "field" else "mlp-small"
+    model = CFUSampler(replace(PRESETS[preset], unet_base=4, feature_channels=8, field_hidden=8, mlp_width=32, field_headings=8))
+    # Make the distributions non-trivial: random BatchNorm statistics.
+    for m in model.modules():
+        if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    return model.eval()
+
+
+@pytest.fixture(scope="module", params=["field", "mlp"])
+def exported(request, tmp_path_factory):
+    model = _tiny(request.param)
+    out = tmp_path_factory.mktemp(f"export_{request.param}")
+    graphs = ("policy", "sampler", "field") if request.param == "field" else ("policy", "sampler")
+    paths = export_checkpoint(model, SUP, out, ExportConfig(steps=12, graphs=graphs))
+    return model, paths
+
+
+def test_graphs_pass_the_tensorrt_checks(exported):
+    _, paths = exported
+    for name, path in paths.items():
+        report = check_graph(path)
+        assert report.ok, (name, report.problems)
+        assert report.opset == 17
+        assert "GridSample" not in report.ops and "Loop" not in report.ops
+        dynamic = {d for dims in report.inputs.values() for d in dims if isinstance(d, str)}
+        assert dynamic <= {"K"}
+
+
+def test_metadata_is_written(exported):
+    model, paths = exported
+    m = onnx.load(str(paths["sampler"]))
+    props = {p.key: p.value for p in m.metadata_props}
+    assert json.loads(props["action_bins_rad"]) == pytest.approx(SUP.actions_rad.tolist(), abs=1e-6)
+    assert float(props["train_speed_mps"]) == 2.5 and float(props["train_dt_s"]) == 0.2
+    assert props["sampler_steps"] == "12" and props["map_size"] == "121" and props["head"] == model.config.head
+    info = make_session(paths["sampler"], CPU)
+    assert info.provider == "CPUExecutionProvider" and info.warmup_ms > 0
+    assert info.metadata.sampler_steps == 12
+
+
+def test_onnxruntime_matches_pytorch(exported):
+    model, paths = exported
+    report = parity(model, SUP, paths, k=2048)
+    for name, r in report.items():
+        assert r["ok"], (name, r)
+    assert report["sampler"]["sequence_agreement"] >= 0.999
+
+
+def test_onnx_sampler_equals_the_numpy_field_sampler(exported):
+    model, paths = exported
+    if "field" not in paths:
+        pytest.skip("MLP head has no field graph")
+    sampler = OnnxSampler(make_session(paths["sampler"], CPU), BicycleParams())
+    field = onnx_field_sampler(make_session(paths["field"], CPU), BicycleParams())
+    rng = np.random.default_rng(0)
+    occ = rng.random((121, 121)) < 0.02
+    from cfu.maps import signed_distance
+    from cfu.perception import LocalMap
+
+    sdf = signed_distance(occ, 0.05)
+    u = rng.random((1024, 12), dtype=np.float32)
+    j = np.zeros((1024, 12), np.float32)
+    steer_onnx, poses_onnx = sampler.info.run({"sdf": sdf[None], "uniforms": u, "jitter": j, "speed": np.array([2.0], np.float32), "dt": np.array([0.1], np.float32)})
+    policy: FieldPolicy = field.policy
+    policy.prepare(LocalMap(occ, sdf, sdf, None))
+    steer_np, poses_np = sample_steering(policy, 1024, 12, 2.0, 0.1, BicycleParams(), SUP.actions_rad, u, j)
+    assert np.isclose(steer_np, steer_onnx, atol=1e-6).all(axis=1).mean() >= 0.999
+    np.testing.assert_allclose(poses_np[:, 1], poses_onnx[:, 1], atol=1e-5)
+
+
+def test_runtime_refuses_a_model_whose_metadata_does_not_match(exported):
+    _, paths = exported
+    info = make_session(paths["sampler"], CPU)
+    with pytest.raises(ModelMismatch, match="max_steer_rad"):
+        OnnxSampler(info, BicycleParams(max_steer_rad=0.4))
+    sampler = OnnxSampler(info, BicycleParams())
+    with pytest.raises(ModelMismatch, match="sampler_steps"):
+        sampler.sample(SampleRequest(1.0, 0.1, 24, None), 8, np.random.default_rng(0))
+    with pytest.raises(ModelMismatch, match="wheelbase_m"):
+        info.metadata.check("m", wheelbase_m=0.5)
+
+
+def test_session_factory_errors(tmp_path: Path):
+    with pytest.raises(FileNotFoundError):
+        make_session(tmp_path / "missing.onnx", CPU)
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(Exception):
+        make_session(tmp_path / "junk.onnx", CPU)
+
+
+def test_checks_catch_forbidden_operators(tmp_path: Path):
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 4])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["N", 4])
+    axis = helper.make_tensor("axis", TensorProto.INT64, [], [1])
+    node = helper.make_node("CumSum", ["x", "axis"], ["y"])
+    graph = helper.make_graph([node], "g", [x], [y], initializer=[axis])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(model, str(tmp_path / "bad.onnx"))
+    report = check_graph(tmp_path / "bad.onnx")
+    assert not report.ok
+    assert any("CumSum" in p for p in report.problems)
+    assert any("dynamic dimension 'N'" in p for p in report.problems)
+
+
+def test_export_cli_refuses_opset_20(tmp_path: Path):
+    from export.cli import main
+
+    assert main([str(tmp_path / "x.pt"), "--out", str(tmp_path), "--opset", "20"]) == 2
+    assert main([str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2

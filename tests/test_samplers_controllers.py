@@ -1,0 +1,151 @@
+import math
+
+import numpy as np
+import pytest
+
+from cfu.controllers import CONTROLLER_NAMES, Controller, ControllerConfig, make_controller, mppi_weights
+from cfu.costs import CostConfig, FootprintSpec, FootprintTable, TrajectoryCost
+from cfu.dynamics import BicycleParams
+from cfu.maps import GridGeometry, MapTask, OccupancyGrid, footprint_occupancy
+from cfu.navigation import EpisodeConfig, run_episode
+from cfu.perception import LocalMapSpec, build_local_map
+from cfu.samplers import GaussianSampler, NLNSampler, PolicySampler, SampleRequest, TablePolicy
+from cfu.supervision.config import Discretisation, SupervisionConfig
+from cfu.supervision.levelsets import open_space_level_sets
+from cfu.supervision.pipeline import open_space_table
+
+SUP = SupervisionConfig()
+
+
+@pytest.fixture(scope="module")
+def cu_sampler(tmp_path_factory):
+    table = open_space_table(SUP, tmp_path_factory.mktemp("cache"))
+    return PolicySampler(TablePolicy(table), SUP.actions_rad, BicycleParams(), name="cu", trained_for=SUP)
+
+
+def _empty_local_map():
+    return build_local_map(np.zeros((121, 121), bool), LocalMapSpec())
+
+
+def test_mppi_update_equals_softmax_weighted_mean_of_perturbations():
+    cfg = ControllerConfig(budget=256, n_opt=1)
+    ctrl = make_controller("mppi", cfg, seed=3)
+    lm = _empty_local_map()
+    nominal_before = ctrl.nominal.copy()
+    # Re-draw the same samples the controller draws, from the same seed.
+    rng = np.random.default_rng(3)
+    samples = ctrl.perturb.sample(SampleRequest(1.0, cfg.dt_s, cfg.steps, lm, nominal_before), cfg.budget, rng)
+    table = FootprintTable(lm.costmap, lm.geometry, cfg.cost.footprint)
+    costs = TrajectoryCost(cfg.cost, table, np.array([3.0, 1.0], np.float32))(samples.states).total
+    w = np.exp(-(costs - costs.min()) / cfg.temperature)
+    w /= w.sum()
+    expected = nominal_before + (w[:, None, None] * samples.noise).sum(axis=0)
+    expected[:, 1] = np.clip(expected[:, 1], -cfg.vehicle.max_steer_rad, cfg.vehicle.max_steer_rad)
+    res = ctrl.command(1.0, np.array([3.0, 1.0], np.float32), lm)
+    np.testing.assert_allclose(res.nominal, expected, atol=1e-5)
+    np.testing.assert_allclose(mppi_weights(costs, cfg.temperature), w, atol=1e-6)
+
+
+def test_nln_noise_has_the_documented_moments():
+    s = NLNSampler(sigma=(0.5, 0.1))
+    eps = s.noise(200_000, 1, np.random.default_rng(0)).reshape(-1, 2)
+    assert (np.abs(eps.mean(axis=0)) < 0.03 * s.effective_std()).all()
+    np.testing.assert_allclose(eps.std(axis=0), s.effective_std(), rtol=0.06)
+    assert s.effective_std()[1] == pytest.approx(0.1 * math.sqrt(5.0))
+    g = GaussianSampler(sigma=(0.5, 0.1)).noise(200_000, 1, np.random.default_rng(0)).reshape(-1, 2)
+    np.testing.assert_allclose(g.std(axis=0), [0.5, 0.1], rtol=0.01)
+    # Heavier tails than the Gaussian of the same standard deviation.
+    z = eps[:, 1] / eps[:, 1].std()
+    assert (np.abs(z) > 4).mean() > 10 * 6.3e-5
+
+
+def test_cuniform_samples_stay_in_the_level_sets(cu_sampler):
+    rng = np.random.default_rng(1)
+    ro = cu_sampler.sample(SampleRequest(SUP.speed_mps, SUP.dt_s, SUP.steps, None), 5000, rng)
+    disc = Discretisation.for_config(SUP)
+    levels = open_space_level_sets(SUP)
+    known = [set(map(tuple, c.tolist())) for c in levels.cells]
+    union_upto = [set().union(*known[: t + 1]) for t in range(len(known))]
+    for t in range(1, SUP.steps + 1):
+        cells = map(tuple, disc.index(ro.states[:, t, :3]).tolist())
+        inside = np.mean([c in union_upto[t] for c in cells])
+        assert inside >= 0.99, (t, inside)
+    # The table's rows were found for (nearly) every state on the way.
+    found = cu_sampler.policy.table.lookup(ro.states[:, : SUP.steps, :3].reshape(-1, 3))
+    assert (found >= 0).mean() > 0.97
+
+
+def test_cost_terms_early_exit_and_penalty():
+    occ = np.zeros((121, 121), bool)
+    occ[:, 80:] = True  # a wall 1 m ahead
+    lm = build_local_map(occ, LocalMapSpec())
+    cfg = CostConfig()
+    cost = TrajectoryCost(cfg, FootprintTable(lm.costmap, lm.geometry, cfg.footprint), np.array([3.0, 0.0], np.float32))
+    xs = np.linspace(0, 2.0, 13, dtype=np.float32)
+    into_wall = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs), np.ones_like(xs)], -1)[None]
+    sideways = into_wall.copy()
+    sideways[..., 0] = 0.0
+    sideways[..., 1] = np.linspace(0, 1.0, 13)
+    terms = cost(np.concatenate([into_wall, sideways]))
+    assert terms.collided[0] and not terms.collided[1]
+    assert terms.total[0] >= cfg.collision_penalty
+    assert terms.first_collision[0] < 12
+    # Footprint occupancy agrees with the exact point-sampled value of maps.footprint_occupancy.
+    poses = np.c_[np.linspace(-1, 1.5, 50), np.zeros(50), np.linspace(-1, 1, 50)].astype(np.float32)
+    approx = FootprintTable(lm.costmap, lm.geometry, cfg.footprint).occupancy(poses)
+    exact = footprint_occupancy(lm.costmap, lm.geometry, poses, cfg.footprint.points())
+    assert np.abs(approx - exact).mean() < 0.08
+    assert ((approx > cfg.collision_threshold) == (exact > cfg.collision_threshold)).mean() > 0.9
+
+
+def _room(obstacle: bool) -> OccupancyGrid:
+    occ = np.zeros((140, 220), bool)
+    occ[0] = occ[-1] = True
+    occ[:, 0] = occ[:, -1] = True
+    if obstacle:
+        rr, cc = np.mgrid[0:140, 0:220]
+        occ |= np.hypot(rr - 70, cc - 110) < 9  # a 0.45 m disc on the straight line
+    return OccupancyGrid(occ, GridGeometry(occ.shape, 0.05, (0.0, 0.0)))
+
+
+@pytest.fixture(scope="module")
+def cfu_sampler(cu_sampler):
+    """The shipped default CFU model when present (it always is on main), else the C-Uniform table."""
+    from cfu.inference import SessionConfig, default_model_dir, make_session, onnx_field_sampler
+
+    path = default_model_dir() / "field.onnx"
+    if not path.exists():
+        return cu_sampler
+    return onnx_field_sampler(make_session(path, SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=1)), BicycleParams())
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+@pytest.mark.parametrize("obstacle", [False, True], ids=["open", "obstacle"])
+def test_each_controller_reaches_the_goal(name, obstacle, cu_sampler, cfu_sampler):
+    grid = _room(obstacle)
+    task = MapTask((1.5, 3.5, 0.0), (9.0, 3.5))
+    cfg = ControllerConfig(budget=512)
+    ctrl = make_controller(name, cfg, cu_sampler=cu_sampler, cfu_sampler=cfu_sampler, seed=0)
+    res = run_episode(grid, task, ctrl, EpisodeConfig(perception="oracle", max_time_s=20.0, record=True))
+    assert res.outcome == "success", (name, res.outcome, res.trajectory[-1])
+    states = res.trajectory
+    assert (states[:, 3] <= cfg.vehicle.max_speed_mps + 1e-5).all() and (states[:, 3] >= cfg.vehicle.min_speed_mps - 1e-5).all()
+
+
+def test_commands_respect_the_limits(cu_sampler):
+    cfg = ControllerConfig(budget=256, sigma=(5.0, 2.0))  # wild noise: the clamp has work to do
+    for name in ("mppi", "log-mppi", "cu-mppi"):
+        ctrl = make_controller(name, cfg, cu_sampler=cu_sampler, seed=1)
+        lm = _empty_local_map()
+        for _ in range(5):
+            r = ctrl.command(2.0, np.array([0.0, 3.0], np.float32), lm)
+            assert abs(r.steer_rad) <= cfg.vehicle.max_steer_rad + 1e-6
+            assert abs(r.accel_mps2) <= cfg.vehicle.max_accel_mps2 + 1e-6
+            assert np.all(np.abs(r.nominal[:, 1]) <= cfg.vehicle.max_steer_rad + 1e-6)
+
+
+def test_hybrid_needs_an_initialiser():
+    with pytest.raises(ValueError, match="initialiser"):
+        Controller("cfu-mppi", ControllerConfig())
+    with pytest.raises(ValueError, match="unknown controller"):
+        Controller("nope", ControllerConfig())
