@@ -111,21 +111,36 @@ def step_fixed_speed(
 
 
 def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams) -> np.ndarray:
-    """Roll out control sequences.
+    """Roll out control sequences (the same arithmetic as :func:`step`, batched for speed).
 
     Args:
         state0: ``(4,)`` or ``(K, 4)`` start state(s).
-        controls: ``(K, T, 2)`` control sequences.
+        controls: ``(K, T, 2)`` control sequences; clamped to the limits of ``params``.
     Returns:
         ``(K, T + 1, 4)`` states including the start.
     """
     controls = np.asarray(controls, dtype=F32)
     k, t = controls.shape[:2]
-    out = np.empty((k, t + 1, 4), dtype=F32)
-    out[:, 0] = np.broadcast_to(np.asarray(state0, dtype=F32), (k, 4))
+    dt = F32(dt_s)
+    # Whole-horizon control transforms first, then a per-step loop over contiguous (K,) rows.
+    accel_dt = np.clip(controls[..., 0], -params.max_accel_mps2, params.max_accel_mps2).T * dt
+    turn = np.tan(np.clip(controls[..., 1], -params.max_steer_rad, params.max_steer_rad)).T * F32(dt_s / params.wheelbase_m)
+    s0 = np.broadcast_to(np.asarray(state0, dtype=F32), (k, 4))
+    out = np.empty((4, t + 1, k), dtype=F32)
+    x, y, th, v = (np.array(s0[:, i]) for i in range(4))
+    out[:, 0] = s0.T
+    two_pi, pi = F32(2 * np.pi), F32(np.pi)
     for i in range(t):
-        out[:, i + 1] = step(out[:, i], controls[:, i], dt_s, params)
-    return out
+        th = th + v * turn[i]
+        th += pi
+        th %= two_pi
+        th -= pi
+        vdt = v * dt
+        x = x + vdt * np.cos(th)
+        y = y + vdt * np.sin(th)
+        v = np.clip(v + accel_dt[i], params.min_speed_mps, params.max_speed_mps)
+        out[0, i + 1], out[1, i + 1], out[2, i + 1], out[3, i + 1] = x, y, th, v
+    return np.ascontiguousarray(out.transpose(2, 1, 0))
 
 
 def rollout_fixed_speed(

@@ -257,7 +257,7 @@ def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | N
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         val = evaluate_kl(model, val_data)
         sched.step(val["kl"])
         state["seconds"] = time.perf_counter() - t_start

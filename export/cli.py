@@ -14,11 +14,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Export a CFU checkpoint to ONNX (policy, unrolled sampler, policy field), "
         "check it for TensorRT and compare onnxruntime with PyTorch.",
     )
-    p.add_argument("checkpoint", type=Path, help="a .pt checkpoint written by `cfu train`")
+    p.add_argument("checkpoint", type=Path, nargs="?", help="a .pt checkpoint written by `cfu train`")
+    p.add_argument("--random-init", metavar="PRESET", default=None,
+                   help="export an untrained network of this preset instead (for latency measurements only, e.g. 'paper')")
     p.add_argument("--out", type=Path, required=True, help="output folder for the .onnx files and report.json")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (17: TensorRT 8.6 / JetPack 6.0; 18: TensorRT 10)")
     p.add_argument("--steps", type=int, default=12, help="steps of the unrolled sampler (horizon / dt; default 12)")
-    p.add_argument("--graphs", default="policy,sampler,field", help="comma-separated: policy, sampler, field")
+    p.add_argument("--graphs", default="policy,sampler,field,encoder,head", help="comma-separated: policy, sampler, field, encoder, head")
     p.add_argument("--exporter", choices=("auto", "torchscript", "dynamo"), default="auto")
     p.add_argument("--max-opset", type=int, default=18, help="highest opset the TensorRT check accepts")
     p.add_argument("--no-verify", action="store_true", help="skip the checks and the parity run")
@@ -34,11 +36,23 @@ def main(argv: list[str] | None = None) -> int:
     from .onnx_export import ExportConfig, export_checkpoint, load_for_export
     from .verify import check_graph, parity
 
-    try:
-        model, supervision, _ckpt = load_for_export(args.checkpoint)
-    except (OSError, ValueError, KeyError, RuntimeError) as exc:
-        print(f"export-model: {args.checkpoint}: {exc}", file=sys.stderr)
+    if args.random_init:
+        from cfu.model import PRESETS, CFUSampler
+        from cfu.supervision.config import SupervisionConfig
+
+        if args.random_init not in PRESETS:
+            print(f"export-model: unknown preset {args.random_init!r} ({sorted(PRESETS)})", file=sys.stderr)
+            return 2
+        model, supervision = CFUSampler(PRESETS[args.random_init]).eval(), SupervisionConfig()
+    elif args.checkpoint is None:
+        print("export-model: give a checkpoint (or --random-init PRESET)", file=sys.stderr)
         return 2
+    else:
+        try:
+            model, supervision, _ckpt = load_for_export(args.checkpoint)
+        except (OSError, ValueError, KeyError, RuntimeError) as exc:
+            print(f"export-model: {args.checkpoint}: {exc}", file=sys.stderr)
+            return 2
     graphs = tuple(g.strip() for g in args.graphs.split(",") if g.strip())
     cfg = ExportConfig(opset=args.opset, steps=args.steps, graphs=graphs, exporter=args.exporter)
     paths = export_checkpoint(model, supervision, args.out, cfg)

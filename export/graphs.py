@@ -21,7 +21,7 @@ from torch import nn
 
 from cfu.model import CFUSampler, bilinear_lookup
 
-__all__ = ["PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
+__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
 
 TWO_PI = 2.0 * math.pi
 
@@ -30,6 +30,35 @@ def wrap_pi(theta: torch.Tensor) -> torch.Tensor:
     """Wrap to [-pi, pi) with floor only (ONNX Mod is not TensorRT-friendly)."""
     shifted = theta + math.pi
     return shifted - torch.floor(shifted / TWO_PI) * TWO_PI - math.pi
+
+
+class EncoderGraph(nn.Module):
+    """``sdf -> U-Net features (1, C, H, W)``: the once-per-map part of either head."""
+
+    def __init__(self, model: CFUSampler):
+        super().__init__()
+        self.model = model.eval()
+
+    def forward(self, sdf: torch.Tensor) -> torch.Tensor:
+        cfg = self.model.config
+        x = self.model.normalise(sdf).unsqueeze(1)
+        pad = cfg.padded_size - cfg.map_size
+        lo = pad // 2
+        x = torch.nn.functional.pad(x, (lo, pad - lo, lo, pad - lo), value=1.0)
+        return self.model.unet(x)[:, :, lo : lo + cfg.map_size, lo : lo + cfg.map_size]
+
+
+class HeadGraph(nn.Module):
+    """``(features, states) -> probs``: one per-state policy step of the MLP head."""
+
+    def __init__(self, model: CFUSampler):
+        super().__init__()
+        if model.config.head != "mlp":
+            raise ValueError("the head graph is the MLP head's per-state step")
+        self.model = model.eval()
+
+    def forward(self, features: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        return self.model.probs(features, states)
 
 
 class PolicyGraph(nn.Module):

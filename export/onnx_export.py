@@ -20,7 +20,7 @@ import torch
 from cfu.model import CFUSampler
 from cfu.supervision.config import SupervisionConfig
 
-from .graphs import FieldGraph, PolicyGraph, SamplerGraph
+from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph
 
 __all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "MODEL_VERSION"]
 
@@ -134,6 +134,16 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
                 _export(g, args, path, ["sdf", "uniforms", "jitter", "speed", "dt"], ["steer", "poses"],
                         {"uniforms": {0: "K"}, "jitter": {0: "K"}, "steer": {0: "K"}, "poses": {0: "K"}}, cfg)
                 _declare_outputs(path, {"steer": ("K", cfg.steps), "poses": ("K", cfg.steps + 1, 3)})
+            elif graph == "encoder":
+                _export(EncoderGraph(model), (sdf,), path, ["sdf"], ["features"], {}, cfg)
+                _declare_outputs(path, {"features": (1, cfgm.feature_channels, cfgm.map_size, cfgm.map_size)})
+            elif graph == "head":
+                if cfgm.head != "mlp":
+                    continue
+                feats = torch.rand(1, cfgm.feature_channels, cfgm.map_size, cfgm.map_size)
+                states = torch.rand(k, 3) * 2.0
+                _export(HeadGraph(model), (feats, states), path, ["features", "states"], ["probs"], {"states": {0: "K"}, "probs": {0: "K"}}, cfg)
+                _declare_outputs(path, {"probs": ("K", a)})
             elif graph == "field":
                 if cfgm.head != "field":
                     continue
@@ -141,7 +151,7 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
                 n = cfgm.field_size
                 _declare_outputs(path, {"probs": (n, n, cfgm.field_headings, a)})
             else:
-                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field)")
+                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, encoder, head)")
             _set_metadata(path, model_metadata(model, supervision, cfg.steps, graph))
             written[graph] = path
     return written

@@ -109,7 +109,7 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
 
     from cfu.inference import SessionConfig, make_session
 
-    from .graphs import FieldGraph, PolicyGraph, SamplerGraph
+    from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph
 
     rng = np.random.default_rng(seed)
     cfg = model.config
@@ -124,6 +124,16 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             ref = PolicyGraph(model)(torch.from_numpy(sdf), torch.from_numpy(states)).numpy()
             got = make_session(paths["policy"], SessionConfig(providers=("CPUExecutionProvider",))).run({"sdf": sdf, "states": states})[0]
             out["policy"] = {"max_abs_diff": float(np.abs(ref - got).max()), "ok": bool(np.abs(ref - got).max() <= atol)}
+        if "encoder" in paths:
+            ref = EncoderGraph(model)(torch.from_numpy(sdf)).numpy()
+            got = make_session(paths["encoder"], SessionConfig(providers=("CPUExecutionProvider",))).run({"sdf": sdf})[0]
+            tol = atol * max(1.0, float(np.abs(ref).max()))  # features are unnormalised
+            out["encoder"] = {"max_abs_diff": float(np.abs(ref - got).max()), "ok": bool(np.abs(ref - got).max() <= tol)}
+            if "head" in paths:
+                st = np.c_[rng.uniform(-1.0, 3.0, k), rng.uniform(-3.0, 3.0, k), rng.uniform(-math.pi, math.pi, k)].astype(np.float32)
+                ref_p = HeadGraph(model)(torch.from_numpy(ref), torch.from_numpy(st)).numpy()
+                got_p = make_session(paths["head"], SessionConfig(providers=("CPUExecutionProvider",))).run({"features": ref, "states": st})[0]
+                out["head"] = {"max_abs_diff": float(np.abs(ref_p - got_p).max()), "ok": bool(np.abs(ref_p - got_p).max() <= atol)}
         if "field" in paths:
             ref = FieldGraph(model)(torch.from_numpy(sdf)).numpy()
             got = make_session(paths["field"], SessionConfig(providers=("CPUExecutionProvider",))).run({"sdf": sdf})[0]

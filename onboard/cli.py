@@ -57,7 +57,7 @@ def _load(path: Path | None, sim: bool):
         return load_config(path), path
     except ConfigError as exc:
         print(f"cfu-onboard: configuration error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from exc
+        return None, path
 
 
 async def _run_robot(config, goal, run_dir: Path | None, time_limit: float | None) -> int:
@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.command == "check-config":
         config, path = _load(args.file, False)
+        if config is None:
+            return 2
         print(f"{path}: ok")
         return 0
     if args.command == "replay":
@@ -107,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(report, indent=1))
         return 0 if report["agreement"] >= 0.99 else 1
     config, path = _load(args.config, args.sim)
+    if config is None:
+        return 2
     goal = tuple(args.goal) if args.goal else None
     if args.sim:
         from .sim import run_sim

@@ -105,18 +105,22 @@ class SafetySupervisor:
 
 
 class Deadman:
-    """A thread that calls ``on_trip`` when :meth:`feed` has not been called for ``timeout_s``.
-
-    Trips once per stall (again only after a feed); independent of the asyncio loop.
+    """A thread that calls ``on_trip`` when :meth:`feed` has not been called for ``timeout_s``,
+    and again every ``repeat_s`` while the stall lasts (a motor controller releases a brake it is
+    not told again within its own timeout). :attr:`trips` counts stalls. Independent of the
+    asyncio loop.
     """
 
-    def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic):
+    def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic, repeat_s: float = 0.05):
         self.timeout_s = timeout_s
         self.on_trip = on_trip
         self.clock = clock
+        self.repeat_s = repeat_s
         self._last = clock()
         self._tripped = False
+        self._last_call = -float("inf")
         self.trips = 0
+        self.calls = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="deadman", daemon=True)
 
@@ -135,13 +139,20 @@ class Deadman:
             self._thread.join(timeout=1.0)
 
     def _run(self) -> None:
-        period = min(self.timeout_s / 4.0, 0.05)
+        period = min(self.timeout_s / 4.0, self.repeat_s, 0.05)
         while not self._stop.wait(period):
-            if not self._tripped and self.clock() - self._last > self.timeout_s:
+            now = self.clock()
+            if now - self._last <= self.timeout_s:
+                continue
+            if not self._tripped:
                 self._tripped = True
                 self.trips += 1
-                log.error("deadman: control loop silent for %.0f ms, braking", (self.clock() - self._last) * 1000)
-                try:
-                    self.on_trip()
-                except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
-                    log.exception("deadman brake failed")
+                log.error("deadman: control loop silent for %.0f ms, braking", (now - self._last) * 1000)
+            elif now - self._last_call < self.repeat_s:
+                continue
+            self._last_call = now
+            self.calls += 1
+            try:
+                self.on_trip()
+            except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
+                log.exception("deadman brake failed")

@@ -215,14 +215,14 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         sender = FakeViconSender("127.0.0.1", port, vicon_pose, rate_hz=sim.vicon_rate_hz, object_name=cfg.pose.vicon.object_name)
         sender.start()
         plant.start()
-        if hooks is not None:
-            hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender})
 
         def watch(rt, record):
             if plant.collided:
                 rt.request_stop()
 
         runtime.on_cycle = watch
+        if hooks is not None:
+            hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender})
         summary = await runtime.run(time_limit_s=time_limit_s or sim.time_limit_s, install_signals=threading.current_thread() is threading.main_thread())
     finally:
         elapsed = time.monotonic() - t0

@@ -1,0 +1,183 @@
+import math
+import os
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from onboard.config import ConfigError, RobotConfig, config_from_dict, load_config
+from onboard.estimation import PoseBuffer, SpeedEstimator, StampedPose
+from onboard.safety import Deadman, SafetySupervisor
+from onboard.sdnotify import Notifier
+
+
+def _supervisor(**kw):
+    args = dict(max_steer_rad=0.5, max_speed_mps=2.0, max_steer_rate_radps=2.0, max_speed_step_mps=0.3, period_s=0.1, stale_after_s={"lidar": 0.25, "pose": 0.3})
+    args.update(kw)
+    return SafetySupervisor(**args)
+
+
+def test_sd_notify_datagrams(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    server.settimeout(1.0)
+    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"})
+    assert n.ping_interval_s == pytest.approx(1.0)
+    assert n.ready("starting")
+    assert server.recv(256) == b"READY=1\nSTATUS=starting"
+    n.watchdog()
+    assert server.recv(256) == b"WATCHDOG=1"
+    n.stopping()
+    assert server.recv(256) == b"STOPPING=1"
+    server.close()
+    assert not Notifier({}).watchdog()  # outside systemd: a no-op
+
+
+def test_sd_notify_abstract_namespace():
+    name = f"cfu-test-{os.getpid()}"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind("\0" + name)
+    server.settimeout(1.0)
+    Notifier({"NOTIFY_SOCKET": "@" + name}).status("hello")
+    assert server.recv(64) == b"STATUS=hello"
+    server.close()
+
+
+def test_staleness_brakes_and_latches_until_rearm():
+    s = _supervisor()
+    now = 10.0
+    assert s.update_sources(now, {"lidar": now - 0.05, "pose": now - 0.01}) == []
+    assert s.armed  # the first arming after start-up is automatic
+    assert not s.guard(0.1, 1.0).brake
+    stale = s.update_sources(now + 0.1, {"lidar": now - 0.3, "pose": now + 0.09})
+    assert stale == ["lidar"]
+    cmd = s.guard(0.2, 1.0)
+    assert cmd.brake and cmd.speed_mps == 0.0 and cmd.steer_rad == pytest.approx(0.1)  # steering held
+    # Fresh data alone does not clear the fault ...
+    s.update_sources(now + 0.2, {"lidar": now + 0.19, "pose": now + 0.19})
+    assert not s.armed and s.guard(0.0, 1.0).brake
+    # ... an explicit re-arm does.
+    s.request_rearm()
+    s.update_sources(now + 0.3, {"lidar": now + 0.29, "pose": now + 0.29})
+    assert s.armed and not s.guard(0.0, 0.2).brake
+    assert s.update_sources(now, {"lidar": None, "pose": now}) == ["lidar"]
+
+
+def test_guard_limits_rate_slew_range_and_nan():
+    s = _supervisor()
+    s.update_sources(0.0, {"lidar": 0.0, "pose": 0.0})
+    c = s.guard(5.0, 9.0)
+    assert c.steer_rad == pytest.approx(0.2)  # 2 rad/s x 0.1 s
+    assert c.speed_mps == pytest.approx(0.3)  # one speed step
+    for _ in range(10):
+        c = s.guard(5.0, 9.0)
+    assert c.steer_rad == pytest.approx(0.5) and c.speed_mps == pytest.approx(2.0)
+    c = s.guard(math.nan, 1.0)
+    assert c.brake and not s.armed
+    c = s.guard(0.0, math.inf)
+    assert c.brake
+
+
+def test_auto_rearm_in_simulation():
+    s = _supervisor(auto_rearm=True)
+    s.update_sources(0.0, {"lidar": 0.0, "pose": 0.0})
+    s.update_sources(1.0, {"lidar": 0.0, "pose": 1.0})
+    assert not s.armed
+    s.update_sources(1.1, {"lidar": 1.05, "pose": 1.05})
+    assert s.armed
+
+
+def test_deadman_trips_once_per_stall():
+    trips = []
+    d = Deadman(0.05, lambda: trips.append(time.monotonic())).start()
+    try:
+        for _ in range(10):
+            d.feed()
+            time.sleep(0.01)
+        assert not trips
+        deadline = time.monotonic() + 2.0
+        while not trips and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert d.trips == 1
+        time.sleep(0.3)
+        assert d.trips == 1  # one stall ...
+        assert len(trips) >= 3  # ... but the brake is repeated while it lasts
+        d.feed()
+        n = len(trips)
+        time.sleep(0.02)
+        assert len(trips) <= n + 1
+        deadline = time.monotonic() + 2.0
+        while d.trips < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert d.trips == 2
+    finally:
+        d.stop()
+
+
+def test_pose_interpolation_and_speed():
+    buf = PoseBuffer(1.0)
+    for i in range(11):
+        t = i * 0.01
+        buf.add(StampedPose(t, 2.0 * t, 0.0, math.pi - 0.05 + 0.01 * i))  # heading wraps through +-pi
+    p = buf.at(0.055)
+    assert p.x_m == pytest.approx(0.11)
+    assert abs(((p.yaw_rad - (math.pi - 0.05 + 0.055)) + math.pi) % (2 * math.pi) - math.pi) < 1e-9
+    assert buf.at(-1.0).stamp_s == 0.0 and buf.at(5.0).stamp_s == pytest.approx(0.1)
+    est = SpeedEstimator(tau_s=0.0)
+    for i in range(20):
+        t = i * 0.01
+        est.update_pose(StampedPose(t, 1.5 * t * math.cos(0.3), 1.5 * t * math.sin(0.3), 0.3))
+    assert est.speed_mps == pytest.approx(1.5, rel=1e-6)
+    est.update_telemetry(2.5, 0.19)
+    assert est.estimate(0.2) == pytest.approx(2.0)
+    assert est.estimate(5.0) == pytest.approx(1.5)  # stale telemetry is ignored
+
+
+def test_config_files_load_and_errors_name_the_key(tmp_path):
+    root = os.path.dirname(os.path.dirname(__file__))
+    for name in ("robot.yaml", "sim.yaml"):
+        assert isinstance(load_config(os.path.join(root, "config", name)), RobotConfig)
+    cases = [
+        ({"control": {"rate_hz": 0}}, "control.rate_hz"),
+        ({"control": {"ratehz": 5}}, "control.ratehz: unknown key"),
+        ({"lidar": {"driver": {"baudrate": "fast"}}}, "lidar.driver.baudrate"),
+        ({"control": {"controller": "pid"}}, "control.controller"),
+        ({"control": {"mpc": {"dt_s": 0.2}}}, "control.mpc.dt_s"),
+        ({"actuator": {"actuator": {"max_steer_rad": 0.3}}}, "control.mpc.vehicle.max_steer_rad"),
+        ({"pose": {"vicon": {"port": 70000}}}, "pose.vicon.port"),
+    ]
+    for data, key in cases:
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            config_from_dict(data)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("control: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+
+
+def test_bad_config_exits_2_and_never_touches_the_bus(tmp_path, capsys):
+    import can
+
+    from onboard.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("actuator:\n  bus: {interface: virtual, channel: cfu-test-bad}\ncontrol:\n  rate_hz: -3\n")
+    listener = can.Bus(interface="virtual", channel="cfu-test-bad")
+    try:
+        assert main(["--config", str(bad)]) == 2
+        assert main(["--sim", "--config", str(bad)]) == 2
+        assert listener.recv(timeout=0.2) is None  # no frame was ever sent
+    finally:
+        listener.shutdown()
+    assert "control.rate_hz" in capsys.readouterr().err
+
+
+def test_model_mismatch_is_refused_before_any_motion(tmp_path):
+    from onboard.cli import main
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("control:\n  mpc: {horizon_s: 2.0}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n"
+                   "  actuator: {max_steer_rad: 0.5236, max_speed_mps: 2.5}\n")
+    assert main(["--config", str(cfg)]) == 2  # the sampler graph is unrolled for 12 steps, not 20
