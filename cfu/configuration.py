@@ -121,8 +121,25 @@ def _check_meta(value: Any, meta: Mapping[str, Any], where: str) -> None:
         raise ConfigError(where, f"must be one of {list(choices)}, got {value!r}")
 
 
-def from_mapping(cls: type[T], data: Any, where: str = "") -> T:
-    """Build and validate ``cls`` from a mapping (missing keys keep their defaults)."""
+def _field_base(f: dataclasses.Field, base: Any) -> Any:
+    """The instance a nested mapping is merged into: the parent's value, else the field's default."""
+    if base is not None:
+        return getattr(base, f.name)
+    if dataclasses.is_dataclass(f.default) and not isinstance(f.default, type):
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        value = f.default_factory()  # type: ignore[misc]
+        return value if dataclasses.is_dataclass(value) else None
+    return None
+
+
+def from_mapping(cls: type[T], data: Any, where: str = "", base: T | None = None) -> T:
+    """Build and validate ``cls`` from a mapping.
+
+    Missing keys keep their values in ``base`` (or the class defaults); a nested mapping is
+    merged into the nested default instance, so ``actuator: {vesc: {controller_id: 2}}`` changes
+    one field and keeps the others.
+    """
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
@@ -135,11 +152,16 @@ def from_mapping(cls: type[T], data: Any, where: str = "") -> T:
     kwargs = {}
     for name, value in data.items():
         key = _join(where, name)
-        converted = _convert(value, hints[name], key)
+        tp = hints[name]
+        nested_base = _field_base(fields[name], base)
+        if dataclasses.is_dataclass(tp) and isinstance(value, Mapping) and nested_base is not None:
+            converted = from_mapping(tp, value, key, nested_base)
+        else:
+            converted = _convert(value, tp, key)
         _check_meta(converted, fields[name].metadata, key)
         kwargs[name] = converted
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError:
         raise
     except (TypeError, ValueError) as exc:

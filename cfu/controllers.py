@@ -112,7 +112,8 @@ class Controller:
         init_rollouts = init_costs = None
         if self.initialiser is not None:
             t1 = time.perf_counter()
-            request = SampleRequest(speed_mps, cfg.dt_s, steps, local_map)
+            # Steering sequences drawn at (nearly) zero speed would all be the same point.
+            request = SampleRequest(max(speed_mps, cfg.vehicle.min_speed_mps), cfg.dt_s, steps, local_map)
             init_rollouts = self.initialiser.sample(request, k_init, self.rng)
             seconds["init_sample"] = time.perf_counter() - t1
             t2 = time.perf_counter()

@@ -114,11 +114,20 @@ class TrajectoryCost:
         self.goal = np.asarray(goal_xy, dtype=F32)
 
     def __call__(self, states: np.ndarray) -> CostTerms:
-        """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum)."""
+        """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum).
+
+        Two choices beyond the paper's text: the start state is no collision (it is not a decision,
+        and counting it would make every rollout cost the same when the robot already touches the
+        inflated costmap), and a rollout that collides pays, besides the penalty, the distance
+        cost of its collision state for every remaining step and as terminal cost (it stays
+        there). Zeroing the rest, as the paper's early exit does, makes crashing cheaper than
+        driving on whenever the goal is far enough away.
+        """
         cfg = self.config
         d2 = (states[..., 0] - self.goal[0]) ** 2 + (states[..., 1] - self.goal[1]) ** 2
         occ = self.footprint.occupancy(states)
         collide = occ > cfg.collision_threshold
+        collide[:, 0] = False
         at_goal = d2 <= cfg.goal_tolerance_m**2
         step_cost = cfg.w_dist * d2 + np.where(collide, F32(cfg.collision_penalty), cfg.w_occupancy * occ)
         k, t1 = d2.shape
@@ -131,11 +140,16 @@ class TrajectoryCost:
         else:
             active = np.ones_like(collide)
         total = (step_cost * active).sum(axis=1, dtype=F32)
+        hit = collide & active
+        collided = hit.any(axis=1)
+        first = np.where(collided, hit.argmax(axis=1), t1)
+        if cfg.early_exit and collided.any():
+            rows = np.flatnonzero(collided)
+            remaining = (t1 - 1 - first[rows]).astype(F32)
+            total[rows] += d2[rows, first[rows]] * (cfg.w_dist * remaining + cfg.w_term)
         ended_early = (collide | at_goal) & active
         survived = ~ended_early.any(axis=1)
         total = total + np.where(survived, cfg.w_term * d2[:, -1], F32(0.0))
-        hit = collide & active
-        first = np.where(hit.any(axis=1), hit.argmax(axis=1), t1)
         goal_hit = at_goal & active
         reached = goal_hit.any(axis=1) & (np.where(goal_hit.any(axis=1), goal_hit.argmax(axis=1), t1) < first)
-        return CostTerms(total.astype(F32), hit.any(axis=1), reached, first)
+        return CostTerms(total.astype(F32), collided, reached, first)

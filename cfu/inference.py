@@ -50,6 +50,11 @@ class SessionConfig:
     trt_fp16: bool = True
     trt_engine_cache_dir: str = ""  # "" = next to the model, in <model>.trt_cache
     trt_max_workspace_bytes: int = field(default=1 << 30, metadata={"range": (1 << 20, None)})
+    # TensorRT builds an engine for the shapes it has seen: declare the sample axis' range and warm
+    # up at the size the controller uses, so no engine is rebuilt inside a control cycle.
+    min_k: int = field(default=64, metadata={"range": (1, 1 << 20)})
+    opt_k: int = field(default=1024, metadata={"range": (1, 1 << 20)})
+    max_k: int = field(default=4096, metadata={"range": (1, 1 << 20)})
 
 
 class ModelMismatch(ValueError):
@@ -125,10 +130,19 @@ class SessionInfo:
         return self.session.run(outputs, feeds)
 
 
-def _dummy_feeds(session) -> dict[str, np.ndarray]:
+def _profile(session_inputs, k: int) -> str:
+    """A TensorRT shape-profile string, e.g. ``uniforms:1024x12,jitter:1024x12``."""
+    parts = []
+    for inp in session_inputs:
+        if any(not isinstance(d, int) for d in inp.shape):
+            parts.append(inp.name + ":" + "x".join(str(d if isinstance(d, int) else k) for d in inp.shape))
+    return ",".join(parts)
+
+
+def _dummy_feeds(session, k: int = 8) -> dict[str, np.ndarray]:
     feeds = {}
     for inp in session.get_inputs():
-        shape = [d if isinstance(d, int) else 8 for d in inp.shape]
+        shape = [d if isinstance(d, int) else k for d in inp.shape]
         if inp.name in ("speed",):
             feeds[inp.name] = np.full(shape, 1.0, F32)
         elif inp.name in ("dt",):
@@ -166,11 +180,17 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
         if provider == "TensorrtExecutionProvider":
             cache = config.trt_engine_cache_dir or str(path.with_suffix(".trt_cache"))
             Path(cache).mkdir(parents=True, exist_ok=True)
-            providers = [(provider, {"trt_fp16_enable": config.trt_fp16, "trt_engine_cache_enable": True, "trt_engine_cache_path": cache, "trt_max_workspace_size": config.trt_max_workspace_bytes})]
+            import onnx  # only for the input shapes of the profile
+
+            inputs = [_Input(i.name, [d.dim_value or d.dim_param for d in i.type.tensor_type.shape.dim]) for i in onnx.load(str(path), load_external_data=False).graph.input]
+            trt = {"trt_fp16_enable": config.trt_fp16, "trt_engine_cache_enable": True, "trt_engine_cache_path": cache, "trt_max_workspace_size": config.trt_max_workspace_bytes}
+            if _profile(inputs, 1):
+                trt.update(trt_profile_min_shapes=_profile(inputs, config.min_k), trt_profile_opt_shapes=_profile(inputs, config.opt_k), trt_profile_max_shapes=_profile(inputs, config.max_k))
+            providers = [(provider, trt)]
         try:
             sess = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
             t0 = time.perf_counter()
-            sess.run(None, _dummy_feeds(sess))
+            sess.run(None, _dummy_feeds(sess, config.opt_k))
             warm = (time.perf_counter() - t0) * 1000.0
         except Exception as exc:  # a provider that fails at run time is skipped, the next tried
             if provider == "CPUExecutionProvider":
@@ -182,6 +202,12 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
         meta = ModelMetadata.from_props(props, str(path)) if props else None
         return SessionInfo(sess, actual, tuple(tried), config.intra_op_threads, warm, meta, path)
     raise ModelMismatch(f"{path}: no execution provider could run the model (tried {tried})")
+
+
+@dataclass(frozen=True)
+class _Input:
+    name: str
+    shape: list
 
 
 class OnnxSampler:

@@ -149,9 +149,11 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             steer, poses = info.run({"sdf": sdf, "uniforms": u, "jitter": j, "speed": speed, "dt": dt})
             same = np.isclose(steer, ref_steer, atol=1e-6).all(axis=1)
             first = np.isclose(steer[:, 0], ref_steer[:, 0], atol=1e-6)
+            pose_err = np.abs(poses - ref_poses).max(axis=(1, 2))
             out["sampler"] = {
                 "sequence_agreement": float(same.mean()),
                 "first_action_agreement": float(first.mean()),
-                "ok": bool(same.mean() >= 0.999),
+                "pose_max_abs_diff_m_agreeing": float(pose_err[same].max()) if same.any() else None,
+                "ok": bool(same.mean() >= 0.999 and (not same.any() or pose_err[same].max() <= 1e-4)),
             }
     return out

@@ -73,7 +73,9 @@ class CanBusConfig:
 @dataclass(frozen=True)
 class ActuatorSection:
     bus: CanBusConfig = CanBusConfig()
-    actuator: ActuatorConfig = ActuatorConfig()
+    # Limits that admit the controller's vehicle (30 deg, 2.5 m/s): the drivers' own defaults are
+    # more conservative and would fail validation against the MPC vehicle.
+    actuator: ActuatorConfig = ActuatorConfig(max_steer_rad=math.radians(30.0), max_speed_mps=2.5)
 
 
 @dataclass(frozen=True)

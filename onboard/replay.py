@@ -45,13 +45,17 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
     planner = Planner(config, controller)
     scans: dict[int, dict] = {}
     compared, agree, max_diff = 0, 0, 0.0
+    gap = None
     for r in rows:
         if r["type"] == "scan":
             scans[r["sequence"]] = r
         elif r["type"] == "cycle" and "planned" in r:
             scan = scans.get(r["scan_sequence"])
             if scan is None:
-                continue  # scans were decimated in the log
+                # The controller carries state (random draws, warm start) from cycle to cycle:
+                # past a missing input no later cycle can be compared.
+                gap = r["t"]
+                break
             ranges = np.array([np.inf if v is None else v for v in scan["ranges_m"]], np.float32)
             angles = np.array(scan["angles_rad"], np.float32)
             now = StampedPose(r["pose_stamp_s"], *r["pose"])
@@ -62,4 +66,4 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             max_diff = max(max_diff, diff)
             compared += 1
             agree += diff <= atol
-    return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff, "log": str(path)}
+    return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff, "stopped_at_missing_scan_t": gap, "log": str(path)}

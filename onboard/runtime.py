@@ -75,10 +75,12 @@ class RunLog:
     def write(self, kind: str, **fields) -> None:
         self._f.write(json.dumps({"type": kind, **fields}, separators=(",", ":")) + "\n")
 
-    def scan(self, scan) -> None:
-        self._scan_count += 1
-        if not self.log_scans or (self._scan_count - 1) % self.scan_decimation:
-            return
+    def scan(self, scan, force: bool = False) -> bool:
+        """Log a scan (decimated unless ``force``); returns whether it was written."""
+        if not force:
+            self._scan_count += 1
+            if not self.log_scans or (self._scan_count - 1) % self.scan_decimation:
+                return False
         self.write(
             "scan",
             stamp_s=scan.stamp_s,
@@ -87,6 +89,7 @@ class RunLog:
             ranges_m=[None if not math.isfinite(r) else float(r) for r in np.asarray(scan.ranges_m).tolist()],
             angles_rad=np.asarray(scan.angles_rad, dtype=np.float32).tolist(),
         )
+        return True
 
     def close(self) -> None:
         self._f.close()
@@ -130,14 +133,16 @@ class Runtime:
         self._last_status = -math.inf
         self._path_length = 0.0
         self._last_xy: tuple[float, float] | None = None
+        self._deadman_tripped = False
+        self._logged_scans: set[int] = set()
 
     # -- tasks -------------------------------------------------------------------------------------
 
     async def _lidar_task(self) -> None:
         async for scan in self.lidar.scans():
             self.scan = scan
-            if self.run_log:
-                self.run_log.scan(scan)
+            if self.run_log and self.run_log.scan(scan):
+                self._logged_scans.add(scan.sequence)
 
     async def _pose_task(self) -> None:
         async for p in self.pose_source.poses():
@@ -146,13 +151,21 @@ class Runtime:
             sp = StampedPose(p.stamp_s, p.x_m, p.y_m, p.yaw_rad)
             self.poses.add(sp)
             self.speed.update_pose(sp)
-            if self._last_xy is not None:
-                self._path_length += math.hypot(p.x_m - self._last_xy[0], p.y_m - self._last_xy[1])
-            self._last_xy = (p.x_m, p.y_m)
+            # Count displacement in steps of >= 2 cm so that pose noise does not add up.
+            if self._last_xy is None:
+                self._last_xy = (p.x_m, p.y_m)
+            else:
+                d = math.hypot(p.x_m - self._last_xy[0], p.y_m - self._last_xy[1])
+                if d >= 0.02:
+                    self._path_length += d
+                    self._last_xy = (p.x_m, p.y_m)
             if self.run_log:
                 self.run_log.write("pose", stamp_s=p.stamp_s, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, frame=p.frame_number)
 
     def _deadman_brake(self) -> None:
+        # Called from the deadman thread: brake now, and leave a flag the next tick turns into a
+        # latched fault (the supervisor itself is only touched on the event-loop thread).
+        self._deadman_tripped = True
         self.actuator.brake()
 
     def _send(self, cmd: Command) -> None:
@@ -225,13 +238,25 @@ class Runtime:
                 log.exception("control cycle failed")
                 self.safety.latch(f"cycle error: {type(exc).__name__}")
                 result = None
+            # The world may have moved on while the controller worked: check the sources again.
+            done = time.monotonic()
+            stale_now = self.safety.update_sources(done, {"lidar": scan.stamp_s, "pose": pose.stamp_s})
+            if self._deadman_tripped:
+                self._deadman_tripped = False
+                self.safety.latch("deadman")
             if result is None:
                 cmd = self.safety.brake_command("cycle error")
+            elif stale_now or done - tick > 2 * self.config.period_s:
+                record["stale"] = stale_now
+                cmd = self.safety.brake_command("stale after planning" if stale_now else "planning overran two periods")
             elif result.arrived:
                 self.arrived = True
                 cmd = self.safety.brake_command("arrived")
             else:
                 cmd = self.safety.guard(result.steer_rad, result.speed_mps)
+                if self.run_log and self.run_log.log_scans and scan.sequence not in self._logged_scans:
+                    self.run_log.scan(scan, force=True)  # replay needs every scan a plan used
+                    self._logged_scans.add(scan.sequence)
                 record.update(planned=[round(result.steer_rad, 6), round(result.speed_mps, 6)], speed=speed,
                               plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3), pose=[pose.x_m, pose.y_m, pose.yaw_rad], pose_stamp_s=pose.stamp_s,
                               pose_at_scan=[at_scan.x_m, at_scan.y_m, at_scan.yaw_rad], scan_stamp_s=scan.stamp_s, scan_sequence=scan.sequence)
@@ -257,7 +282,7 @@ class Runtime:
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.request_stop)
-            loop.add_signal_handler(signal.SIGUSR1, self.safety.request_rearm)
+            loop.add_signal_handler(signal.SIGUSR1, lambda: self.safety.request_rearm(time.monotonic()))
         t0 = time.monotonic()
         cpu0 = time.process_time()
         tasks: list[asyncio.Task] = []
@@ -310,6 +335,7 @@ class Runtime:
 
     async def _shutdown(self, tasks: list[asyncio.Task]) -> None:
         self.notifier.stopping()
+        self.notifier.close()
         try:
             for _ in range(3):  # a few frames, in case one is lost
                 self.actuator.brake()

@@ -49,7 +49,8 @@ class SafetySupervisor:
     faults: set[str] = field(default_factory=set)
     armed: bool = False
     counters: dict[str, int] = field(default_factory=dict)
-    _rearm_requested: bool = False
+    rearm_window_s: float = 1.0
+    _rearm_requested_at: float | None = None
     _ever_armed: bool = False
     _last_steer: float = 0.0
     _last_speed: float = 0.0
@@ -64,20 +65,30 @@ class SafetySupervisor:
         self.faults.add(reason)
         self.armed = False
 
-    def request_rearm(self) -> None:
-        self._rearm_requested = True
+    def request_rearm(self, now_s: float | None = None) -> None:
+        """Ask to clear latched faults. Honoured only while disarmed, and only if every source is
+        fresh within ``rearm_window_s`` of the request: a request never lingers to clear a later
+        fault by itself."""
+        if self.armed:
+            log.info("re-arm request ignored: already armed")
+            return
+        self._rearm_requested_at = time.monotonic() if now_s is None else now_s
 
     def update_sources(self, now_s: float, stamps: dict[str, float | None]) -> list[str]:
         """Check each source's age; latch the stale ones; arm when allowed. Returns the stale ones."""
         stale = [src for src, limit in self.stale_after_s.items() if stamps.get(src) is None or now_s - stamps[src] > limit]
         for src in stale:
             self.latch(f"stale:{src}")
+        req = self._rearm_requested_at
+        if req is not None and now_s - req > self.rearm_window_s:
+            log.warning("re-arm request expired: sources were not fresh within %.1f s", self.rearm_window_s)
+            self._rearm_requested_at = req = None
         if not stale and not self.armed:
             first = self.arm_on_start and not self._ever_armed
-            if self.auto_rearm or self._rearm_requested or first:
+            if self.auto_rearm or req is not None or first:
                 self.faults.clear()
                 self.armed = self._ever_armed = True
-                self._rearm_requested = False
+                self._rearm_requested_at = None
                 log.info("safety armed")
         return stale
 

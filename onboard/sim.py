@@ -19,6 +19,7 @@ import asyncio
 import json
 import logging
 import math
+import shutil
 import tempfile
 import threading
 import time
@@ -115,9 +116,17 @@ class Plant:
 
     def _run(self) -> None:
         next_t = time.monotonic()
+        n = 0
+        status_every = max(1, int(round(0.02 / self.dt)))  # the VESC's STATUS at 50 Hz
         while not self._stop.is_set():
             next_t += self.dt
             self.step(time.monotonic())
+            n += 1
+            if n % status_every == 0:
+                try:
+                    self.ecu.send_status(self.v)
+                except Exception:  # noqa: BLE001 - a protocol without STATUS frames
+                    pass
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
@@ -207,6 +216,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     run_log.write("sim", provider=session.provider if session else None, start_pose=list(sim.start_pose), world=str(world_path))
     runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, controller, goal, Notifier(), run_log)
     sender = None
+    summary = None
     t0 = time.monotonic()
     try:
         fake_lidar.start()
@@ -226,6 +236,9 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         summary = await runtime.run(time_limit_s=time_limit_s or sim.time_limit_s, install_signals=threading.current_thread() is threading.main_thread())
     finally:
         elapsed = time.monotonic() - t0
+        if summary is None:  # failed before the runtime ran: it did not close these
+            await receiver.stop()
+            run_log.close()
         if sender is not None:
             sender.close()
         # Let the plant coast to a stop under the brake before stopping it.
@@ -235,6 +248,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         actuator.close()
         for bus in (ecu_bus, act_bus):
             bus.shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
     x, y, _ = plant.pose()
     dist = math.hypot(goal[0] - x, goal[1] - y)
     traj = np.array(plant.trajectory) if plant.trajectory else np.zeros((0, 5))

@@ -149,3 +149,23 @@ def test_hybrid_needs_an_initialiser():
         Controller("cfu-mppi", ControllerConfig())
     with pytest.raises(ValueError, match="unknown controller"):
         Controller("nope", ControllerConfig())
+
+
+def test_crashing_is_never_cheaper_than_driving_on_and_the_start_is_no_collision():
+    occ = np.zeros((121, 121), bool)
+    occ[56:65, 50:61] = True  # x in [-0.5, 0.0], y in [-0.2, 0.2]: the robot's rear starts on it
+    lm = build_local_map(occ, LocalMapSpec())
+    cfg = CostConfig()
+    table = FootprintTable(lm.costmap, lm.geometry, cfg.footprint)
+    assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > cfg.collision_threshold  # the start touches it
+    far_goal = np.array([15.0, 0.0], np.float32)
+    cost = TrajectoryCost(cfg, table, far_goal)
+    xs = np.linspace(0, 3.0, 13, dtype=np.float32)
+    straight = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs), np.ones_like(xs)], -1)
+    into_wall = straight.copy()  # sideways along the block: collides at step 1
+    into_wall[:, 0] = 0.0
+    into_wall[:, 1] = -np.linspace(0, 1.5, 13)
+    into_wall[:, 2] = -np.pi / 2
+    terms = cost(np.stack([straight, into_wall]))
+    assert not terms.collided[0] and terms.collided[1]
+    assert terms.total[0] < terms.total[1]

@@ -1,0 +1,85 @@
+"""Data set -> training -> checkpoint -> export, on a tiny scale (seconds)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cfu.dataset import build_dataset, load_split, split_of
+from cfu.scenes import SceneSpec
+from cfu.supervision.config import SupervisionConfig
+from cfu.train import TrainConfig, evaluate_kl, load_checkpoint, train
+
+SUP = SupervisionConfig(steps=3)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    manifest = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), workers=1, scenes_per_shard=4)
+    return out, manifest
+
+
+def test_dataset_is_split_by_environment_and_resumable(tiny_dataset):
+    out, manifest = tiny_dataset
+    assert manifest["complete"] and manifest["scenes"] == 10
+    assert manifest["splits"] == {"train": 8, "val": 1, "test": 1}
+    recs = load_split(out, None)
+    by_env = {}
+    for r in recs:
+        by_env.setdefault(r.meta["env"], set()).add(r.meta["split"])
+        assert r.occupancy.shape == (121, 121)
+        np.testing.assert_allclose(r.policy_probs.astype(np.float32).sum(1), 1.0, atol=2e-3)
+        assert set(np.unique(r.policy_level)) <= {0, 1, 2}
+        assert r.meta["counts"][-1] > 0
+    assert all(len(s) == 1 for s in by_env.values())
+    assert [split_of(i, 10, 3) for i in range(10)].count("train") == 8
+    assert (out / "scenes.csv").exists() and (out / "summary.png").exists()
+    # Re-running the same command does no new work.
+    again = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), workers=1, scenes_per_shard=4)
+    assert "last_run" not in again or again["last_run"]["scenes"] == 0
+    with pytest.raises(SystemExit, match="other settings"):
+        build_dataset(out, "barn", n_envs=11, poses_per_env=1, seed=3, config=SUP, workers=1)
+
+
+@pytest.mark.parametrize("preset", ["field-small", "mlp-small"])
+def test_training_learns_checkpoints_resumes_and_exports(tiny_dataset, tmp_path, preset):
+    data, _ = tiny_dataset
+    overrides = {"unet_base": 4, "feature_channels": 8, "field_hidden": 8, "mlp_width": 32}
+    cfg = TrainConfig(preset=preset, epochs=3, lr=3e-3, threads=1, scenes_per_batch=2, seed=0)
+    summary = train(data, tmp_path, cfg, overrides, log=lambda *_: None)
+    hist = json.loads((tmp_path / "metrics.json").read_text())["history"]
+    assert len(hist) == 3 and hist[-1]["train_loss"] < hist[0]["train_loss"]  # it learns
+    assert len(hist[-1]["kl_per_level"]) == 3
+    for f in ("best.pt", "last.pt", "loss.png", "card.md", "card.json"):
+        assert (tmp_path / f).exists(), f
+    card = json.loads((tmp_path / "card.json").read_text())
+    assert card["data"]["train_scenes"] == 8 and card["train_config"]["seed"] == 0 and "commit" in card
+    # Resume with a larger budget continues from epoch 3.
+    cfg5 = TrainConfig(preset=preset, epochs=5, lr=3e-3, threads=1, scenes_per_batch=2, seed=0)
+    summary = train(data, tmp_path, cfg5, overrides, log=lambda *_: None)
+    assert summary["epochs"] == 5
+    assert len(json.loads((tmp_path / "metrics.json").read_text())["history"]) == 5
+    with pytest.raises(SystemExit, match="another configuration"):
+        train(data, tmp_path, TrainConfig(preset=preset, epochs=6, lr=1e-4, threads=1, scenes_per_batch=2), overrides, log=lambda *_: None)
+    model, ckpt = load_checkpoint(tmp_path / "best.pt")
+    from cfu.train import SceneTensors
+
+    val = SceneTensors(load_split(data, "val"), SupervisionConfig(**ckpt["supervision"]))
+    assert evaluate_kl(model, val)["kl"] == pytest.approx(ckpt["metrics"]["kl"], rel=1e-4)
+    from export.cli import main
+
+    assert main([str(tmp_path / "best.pt"), "--out", str(tmp_path / "onnx"), "--steps", "3"]) == 0
+    assert (tmp_path / "onnx" / "sampler.onnx").exists()
+
+
+def test_envs_command_writes_maps_and_previews(tmp_path):
+    from cfu.cli import main
+
+    assert main(["envs", "--kind", "barn", "-n", "2", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["barn_0000.npz", "barn_0000.png", "barn_0001.npz", "barn_0001.png", "manifest.json"]
+    from cfu.envs import load_environment
+
+    env = load_environment(tmp_path / "barn_0000.npz")
+    assert env.grid.occupied.shape == (92, 172) and env.tasks[0].goal == (6.5, 0.0)
