@@ -71,8 +71,10 @@ class FootprintTable:
         res = geometry.resolution_m
         diameter = min(spec.width_m, spec.length_m)
         box = max(1, int(round(diameter * math.sqrt(math.pi) / 2.0 / res)))  # box of the disc's area
-        # Outside the local map counts as free: the local map is all the robot knows.
-        self.table = ndimage.uniform_filter(costmap.astype(F32), size=box, mode="constant", cval=0.0)
+        # Outside the local map counts as free (the local map is all the robot knows): a zero
+        # border lets clipped indices of off-map points read 0 without a mask.
+        filtered = ndimage.uniform_filter(costmap.astype(F32), size=box, mode="constant", cval=0.0)
+        self.table = np.pad(filtered, 1)
         self._flat = self.table.reshape(-1)
         self.centres = spec.disc_centres()
 
@@ -80,19 +82,42 @@ class FootprintTable:
         """``O(x)`` for poses ``(..., >= 3)``, the mean over the footprint discs."""
         g = self.geometry
         h, w = g.shape
-        inv = 1.0 / g.resolution_m
-        c = np.cos(poses[..., 2])
-        s = np.sin(poses[..., 2])
-        total = np.zeros(poses.shape[:-1], dtype=F32)
-        col0 = poses[..., 0] * F32(inv) - F32(g.origin_xy_m[0] * inv + 0.5)
-        row0 = F32((h - 1) + g.origin_xy_m[1] * inv + 0.5) - poses[..., 1] * F32(inv)
-        for cx, cy in self.centres:
-            col = np.rint(col0 + (c * cx - s * cy) * F32(inv)).astype(np.int32)
-            row = np.rint(row0 - (s * cx + c * cy) * F32(inv)).astype(np.int32)
-            inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-            idx = np.clip(row, 0, h - 1) * w + np.clip(col, 0, w - 1)
-            total += np.where(inside, self._flat.take(idx), F32(0.0))
-        return total / F32(len(self.centres))
+        wp = w + 2
+        inv = F32(1.0 / g.resolution_m)
+        x, y, th = poses[..., 0], poses[..., 1], poses[..., 2]
+        # A rollout is a transposed view: compute on the contiguous transpose, hand back its view.
+        flip = x.ndim == 2 and not x.flags.c_contiguous and x.T.flags.c_contiguous
+        if flip:
+            x, y, th = x.T, y.T, th.T
+        c = np.cos(th)
+        c *= inv
+        s = np.sin(th)
+        s *= inv
+        # Continuous padded pixel coordinates of the reference point (+0.5: rounding by truncation).
+        col0 = x * inv
+        col0 += F32(1.5 - g.origin_xy_m[0] / g.resolution_m - 0.5)
+        row0 = y * -inv
+        row0 += F32((h - 1) + g.origin_xy_m[1] / g.resolution_m + 0.5 + 1.5)
+        total = np.zeros_like(c)
+        fc, fr = np.empty_like(c), np.empty_like(c)
+        ic, ir = np.empty(c.shape, np.int32), np.empty(c.shape, np.int32)
+        for cx, cy in self.centres:  # centres lie on the body axis (cy = 0) unless configured
+            np.multiply(c, F32(cx), out=fc)
+            np.multiply(s, F32(cx), out=fr)
+            if cy:
+                fc -= s * F32(cy)
+                fr += c * F32(cy)
+            fc += col0
+            np.subtract(row0, fr, out=fr)
+            np.clip(fc, 0, wp - 1, out=fc)
+            np.clip(fr, 0, h + 1, out=fr)
+            ic[...] = fc
+            ir[...] = fr
+            ir *= wp
+            ir += ic
+            total += self._flat.take(ir)
+        total /= F32(len(self.centres))
+        return total.T if flip else total
 
 
 @dataclass

@@ -117,7 +117,8 @@ def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: Bicyc
         state0: ``(4,)`` or ``(K, 4)`` start state(s).
         controls: ``(K, T, 2)`` control sequences; clamped to the limits of ``params``.
     Returns:
-        ``(K, T + 1, 4)`` states including the start.
+        ``(K, T + 1, 4)`` states including the start: a view of a ``(4, T + 1, K)`` array (one
+        contiguous row per state component and step, which is how the loop and the cost read it).
     """
     controls = np.asarray(controls, dtype=F32)
     k, t = controls.shape[:2]
@@ -140,7 +141,7 @@ def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: Bicyc
         y = y + vdt * np.sin(th)
         v = np.clip(v + accel_dt[i], params.min_speed_mps, params.max_speed_mps)
         out[0, i + 1], out[1, i + 1], out[2, i + 1], out[3, i + 1] = x, y, th, v
-    return np.ascontiguousarray(out.transpose(2, 1, 0))
+    return out.transpose(2, 1, 0)
 
 
 def rollout_fixed_speed(
