@@ -21,7 +21,7 @@ import numpy as np
 from .costs import CostConfig, FootprintTable, TrajectoryCost
 from .dynamics import BicycleParams, rollout
 from .perception import LocalMap
-from .samplers import GaussianSampler, NLNSampler, PolicySampler, Rollouts, SampleRequest
+from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedNormals, Rollouts, SampleRequest
 
 __all__ = ["ControllerConfig", "Controller", "ControlResult", "mppi_weights", "CONTROLLER_NAMES", "make_controller"]
 
@@ -43,6 +43,7 @@ class ControllerConfig:
     ln_mean: float = field(default=1.0, metadata={"range": (1e-6, None)})
     ln_std: float = field(default=2.0, metadata={"range": (0.0, None)})
     warm_start_candidate: bool = True  # hybrids also consider the shifted previous nominal
+    prefetch_noise: bool = False  # draw the next perturbations in a background thread
     vehicle: BicycleParams = BicycleParams(min_speed_mps=0.5, max_speed_mps=2.5)
     cost: CostConfig = CostConfig()
 
@@ -88,6 +89,10 @@ class Controller:
         kwargs = {"ln_mean": config.ln_mean, "ln_std": config.ln_std} if noise_cls is NLNSampler else {}
         self.perturb = noise_cls(params=config.vehicle, sigma=config.sigma, **kwargs)
         self.rng = rng or np.random.default_rng()
+        # The perturbations come from their own stream (drawn a block ahead in the background
+        # when ``prefetch_noise``): the same values either way.
+        stream = np.random.default_rng(self.rng.integers(1 << 62))
+        self.normals = PrefetchedNormals(stream) if config.prefetch_noise else stream
         self.nominal = np.zeros((config.steps, 2), F32)
 
     def reset(self) -> None:
@@ -129,7 +134,7 @@ class Controller:
         n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
         collision_free = np.nan
         for _ in range(n_iter):
-            samples = self.perturb.sample(SampleRequest(speed_mps, cfg.dt_s, steps, local_map, nominal), k_mppi, self.rng)
+            samples = self.perturb.sample(SampleRequest(speed_mps, cfg.dt_s, steps, local_map, nominal), k_mppi, self.normals)
             terms = cost(samples.states)
             w = mppi_weights(terms.total, cfg.temperature)
             nominal = nominal + np.tensordot(w, samples.noise, axes=1)

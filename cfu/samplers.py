@@ -43,6 +43,7 @@ __all__ = [
     "FieldPolicy",
     "CallablePolicy",
     "sample_steering",
+    "PrefetchedNormals",
 ]
 
 F32 = np.float32
@@ -73,6 +74,56 @@ class Sampler(Protocol):
     name: str
 
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts: ...
+
+
+class PrefetchedNormals:
+    """Standard normals drawn one block ahead in a background thread.
+
+    ``standard_normal(shape)`` returns the next block of its own generator's stream (the same
+    values, in the same order, as drawing them when asked) and starts drawing the next block of
+    that shape while the caller rolls out and scores the current one. The generator is used by
+    nothing else, so results stay reproducible; numpy releases the GIL while it fills the array.
+    """
+
+    def __init__(self, rng: np.random.Generator):
+        import threading
+
+        self._rng = rng
+        self._cv = threading.Condition()
+        self._want: tuple | None = None
+        self._ready: tuple[tuple, np.ndarray] | None = None
+        self._busy = False
+        self._thread = threading.Thread(target=self._run, name="normals", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._want is None:
+                    self._cv.wait()
+                shape, self._want = self._want, None
+                self._busy = True
+            block = self._rng.standard_normal(shape, dtype=F32)
+            with self._cv:
+                self._ready, self._busy = (shape, block), False
+                self._cv.notify_all()
+
+    def standard_normal(self, shape, dtype=F32) -> np.ndarray:
+        shape = tuple(shape)
+        with self._cv:
+            while self._busy or self._want is not None:
+                self._cv.wait()
+            ready, self._ready = self._ready, None
+        if ready is not None and ready[0] == shape:
+            block = ready[1]
+        else:
+            # Nothing, or another shape, was prefetched: that block is dropped (the same one in every
+            # run, so results stay reproducible) and this one is drawn now.
+            block = self._rng.standard_normal(shape, dtype=F32)
+        with self._cv:
+            self._want = shape
+            self._cv.notify_all()
+        return block.astype(dtype, copy=False)
 
 
 def _clamp(controls: np.ndarray, params: BicycleParams) -> np.ndarray:

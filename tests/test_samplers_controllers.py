@@ -32,8 +32,8 @@ def test_mppi_update_equals_softmax_weighted_mean_of_perturbations():
     ctrl = make_controller("mppi", cfg, seed=3)
     lm = _empty_local_map()
     nominal_before = ctrl.nominal.copy()
-    # Re-draw the same samples the controller draws, from the same seed.
-    rng = np.random.default_rng(3)
+    # Re-draw the same samples the controller draws, from the same seed (its perturbation stream).
+    rng = np.random.default_rng(np.random.default_rng(3).integers(1 << 62))
     samples = ctrl.perturb.sample(SampleRequest(1.0, cfg.dt_s, cfg.steps, lm, nominal_before), cfg.budget, rng)
     table = FootprintTable(lm.costmap, lm.geometry, cfg.cost.footprint)
     costs = TrajectoryCost(cfg.cost, table, np.array([3.0, 1.0], np.float32))(samples.states).total
@@ -44,6 +44,15 @@ def test_mppi_update_equals_softmax_weighted_mean_of_perturbations():
     res = ctrl.command(1.0, np.array([3.0, 1.0], np.float32), lm)
     np.testing.assert_allclose(res.nominal, expected, atol=1e-5)
     np.testing.assert_allclose(mppi_weights(costs, cfg.temperature), w, atol=1e-6)
+
+
+def test_prefetched_normals_are_the_same_stream():
+    from cfu.samplers import PrefetchedNormals
+
+    pool = PrefetchedNormals(np.random.default_rng(5))
+    ref = np.random.default_rng(5)
+    for _ in range(4):
+        np.testing.assert_array_equal(pool.standard_normal((64, 3, 2)), ref.standard_normal((64, 3, 2), dtype=np.float32))
 
 
 def test_nln_noise_has_the_documented_moments():

@@ -197,3 +197,53 @@ def test_watchdog_pings_stop_when_the_loop_stops(tmp_path, monkeypatch):
     assert sum(1 for ts in pings if ts < hang) >= 4
     assert not [ts for ts in pings if hang + 0.25 < ts < hang + 1.9]
     assert any(ts > hang + 2.1 for ts in pings)  # and they resume with healthy ticks
+
+
+STOP, MOTOR = 0x25, 0xA8
+
+
+@pytest.mark.parametrize("how", ["sigterm", "sigint", "exception"])
+def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, monkeypatch, how):
+    import signal
+
+    sock_path = str(tmp_path / "notify")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(sock_path)
+    monkeypatch.setenv("NOTIFY_SOCKET", sock_path)
+    seen = {}
+
+    def hooks(runtime, world):
+        loop = asyncio.get_running_loop()
+        seen["world"] = world
+        if how == "exception":
+            poses = runtime.pose_source.poses
+
+            async def failing():
+                async for p in poses():
+                    if time.monotonic() - t0 > 2.0:
+                        raise RuntimeError("pose source broke")
+                    yield p
+
+            t0 = time.monotonic()
+            runtime.pose_source.poses = failing
+        else:
+            sig = signal.SIGTERM if how == "sigterm" else signal.SIGINT
+            loop.call_later(2.0, os.kill, os.getpid(), sig)
+
+    result = asyncio.run(run_sim(_fault_config(time_limit_s=10.0), tmp_path, hooks=hooks))
+    server.settimeout(0.5)
+    msgs = []
+    try:
+        while True:
+            msgs.append(server.recv(512).decode())
+    except socket.timeout:
+        pass
+    server.close()
+    s = result.summary
+    assert s.outcome == ("error" if how == "exception" else "stopped")
+    assert s.duration_s < 6.0
+    world = seen["world"]
+    assert world["ecu"].state.braking or world["ecu"].state.speed_mps == 0.0
+    cmds = world["lidar"].commands()
+    assert STOP in cmds[len(cmds) // 2 :] and world["lidar"].motor_rpm == 0
+    assert "STOPPING=1" in msgs

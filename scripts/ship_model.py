@@ -1,0 +1,49 @@
+#!/usr/bin/env python3
+"""Make a trained run the shipped default model (cfu/models/default): a weights-only checkpoint,
+the ONNX graphs the runtime, the evaluation and the latency benchmark use, the training card,
+metrics and loss curve, and the export report. Run from the repository root.
+
+    python scripts/ship_model.py runs/field_small_h16 [--notes notes.md]
+"""
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+DEST = Path("cfu/models/default")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("run", type=Path)
+    p.add_argument("--notes", type=Path, default=None, help="Markdown appended to the card (why this head and size)")
+    args = p.parse_args()
+    ckpt = torch.load(args.run / "best.pt", map_location="cpu", weights_only=False)
+    if DEST.exists():
+        shutil.rmtree(DEST)
+    DEST.mkdir(parents=True)
+    slim = {k: ckpt[k] for k in ("model_config", "state_dict", "train_config", "supervision", "data", "metrics")}
+    torch.save(slim, DEST / "checkpoint.pt")
+    out = subprocess.run(
+        [sys.executable, "-m", "export.cli", str(DEST / "checkpoint.pt"), "--out", str(DEST), "--graphs", "sampler,field,encoder", "--steps", "12"],
+        capture_output=True, text=True,
+    )
+    if out.returncode != 0:
+        sys.exit(f"export failed:\n{out.stdout}\n{out.stderr}")
+    for name in ("card.md", "card.json", "metrics.json", "loss.png"):
+        shutil.copy(args.run / name, DEST / name)
+    if args.notes:
+        with open(DEST / "card.md", "a") as f:
+            f.write("\n" + args.notes.read_text())
+    report = json.loads((DEST / "report.json").read_text())
+    print(json.dumps({"ok": report["ok"], "parity": report["parity"], "files": sorted(p.name for p in DEST.iterdir()),
+                      "size_mb": round(sum(p.stat().st_size for p in DEST.iterdir()) / 1e6, 2)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
