@@ -68,10 +68,10 @@ def pytorch_mppi_cycle(lm, goal, cfg: ControllerConfig, k: int, threads: int):
     def running(s, u):
         d2 = ((s[:, :2] - goal_t) ** 2).sum(1)
         o = occupancy(s)
-        return cost.w_dist * d2 + torch.where(o > cost.collision_threshold, torch.full_like(o, cost.collision_penalty), cost.w_occupancy * o)
+        return cost.distance.weight * d2 + torch.where(o > cost.obstacle.threshold, torch.full_like(o, cost.obstacle.penalty), cost.obstacle.weight * o)
 
     def terminal(states, actions):
-        return cost.w_term * ((states[..., -1, :2] - goal_t) ** 2).sum(-1).reshape(-1)
+        return cost.terminal.weight * ((states[..., -1, :2] - goal_t) ** 2).sum(-1).reshape(-1)
 
     sigma = torch.diag(torch.tensor([cfg.sigma[0] ** 2, cfg.sigma[1] ** 2]))
     ctrl = MPPI(dynamics, running, 4, sigma, num_samples=k, horizon=cfg.steps, lambda_=cfg.temperature, terminal_state_cost=terminal,

@@ -2,7 +2,9 @@
 
 ``C(tau) = sum_t (l_dist(x_t) + l_obs(x_t)) + l_term(x_T)`` with an early exit: accumulation
 stops at the first state whose footprint occupancy exceeds the collision threshold (its
-penalty stays) or that enters the goal tolerance. Everything works on whole batches of rollouts
+penalty stays) or that enters the goal tolerance. The terms are the parts
+:class:`GoalDistanceCost`, :class:`FootprintObstacleCost` and :class:`TerminalCost`, each with
+its own YAML section under ``control.mpc.cost``. Everything works on whole batches of rollouts
 ``(K, T + 1, >= 3)`` in the local (robot) frame.
 
 The footprint occupancy ``O(x)`` (the fraction of the robot's rectangle covered by the local
@@ -23,7 +25,16 @@ from scipy import ndimage
 
 from .maps import GridGeometry, footprint_points
 
-__all__ = ["FootprintSpec", "CostConfig", "FootprintTable", "TrajectoryCost", "CostTerms"]
+__all__ = [
+    "FootprintSpec",
+    "GoalDistanceCost",
+    "TerminalCost",
+    "FootprintObstacleCost",
+    "CostConfig",
+    "FootprintTable",
+    "TrajectoryCost",
+    "CostTerms",
+]
 
 F32 = np.float32
 
@@ -50,14 +61,47 @@ class FootprintSpec:
 
 
 @dataclass(frozen=True)
-class CostConfig:
-    """Weights of the paper's cost (reference values)."""
+class GoalDistanceCost:
+    """``l_dist(x_t) = weight * |p_t - goal|^2`` for every counted state."""
 
-    w_dist: float = field(default=1.0, metadata={"range": (0.0, None)})
-    w_term: float = field(default=5.0, metadata={"range": (0.0, None)})
-    w_occupancy: float = field(default=100.0, metadata={"range": (0.0, None)})
-    collision_threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
-    collision_penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+    weight: float = field(default=1.0, metadata={"range": (0.0, None)})
+
+    def step(self, d2: np.ndarray) -> np.ndarray:
+        return F32(self.weight) * d2
+
+
+@dataclass(frozen=True)
+class TerminalCost:
+    """``l_term(x_T) = weight * |p_T - goal|^2``."""
+
+    weight: float = field(default=5.0, metadata={"range": (0.0, None)})
+
+    def final(self, d2_last: np.ndarray) -> np.ndarray:
+        return F32(self.weight) * d2_last
+
+
+@dataclass(frozen=True)
+class FootprintObstacleCost:
+    """``l_obs(x_t)``: the penalty when the footprint occupancy exceeds the threshold (a collision,
+    which ends the rollout), else ``weight * O(x_t)`` to keep clear of obstacles."""
+
+    threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
+    penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+    weight: float = field(default=100.0, metadata={"range": (0.0, None)})
+
+    def step(self, occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(cost, collides)`` per state."""
+        collide = occupancy > self.threshold
+        return np.where(collide, F32(self.penalty), F32(self.weight) * occupancy), collide
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """The paper's cost as small parts (reference values); each is a YAML section of its own."""
+
+    distance: GoalDistanceCost = GoalDistanceCost()
+    terminal: TerminalCost = TerminalCost()
+    obstacle: FootprintObstacleCost = FootprintObstacleCost()
     goal_tolerance_m: float = field(default=0.15, metadata={"range": (0.0, None)})
     early_exit: bool = True
     footprint: FootprintSpec = FootprintSpec()
@@ -150,11 +194,10 @@ class TrajectoryCost:
         """
         cfg = self.config
         d2 = (states[..., 0] - self.goal[0]) ** 2 + (states[..., 1] - self.goal[1]) ** 2
-        occ = self.footprint.occupancy(states)
-        collide = occ > cfg.collision_threshold
+        obstacle_cost, collide = cfg.obstacle.step(self.footprint.occupancy(states))
         collide[:, 0] = False
         at_goal = d2 <= cfg.goal_tolerance_m**2
-        step_cost = cfg.w_dist * d2 + np.where(collide, F32(cfg.collision_penalty), cfg.w_occupancy * occ)
+        step_cost = cfg.distance.step(d2) + obstacle_cost
         k, t1 = d2.shape
         if cfg.early_exit:
             # A state counts while no earlier state collided or reached the goal.
@@ -169,12 +212,15 @@ class TrajectoryCost:
         collided = hit.any(axis=1)
         first = np.where(collided, hit.argmax(axis=1), t1)
         if cfg.early_exit and collided.any():
+            # A collided rollout stays where it hit: its remaining steps and terminal cost are
+            # those of the collision state.
             rows = np.flatnonzero(collided)
+            d_hit = d2[rows, first[rows]]
             remaining = (t1 - 1 - first[rows]).astype(F32)
-            total[rows] += d2[rows, first[rows]] * (cfg.w_dist * remaining + cfg.w_term)
+            total[rows] += cfg.distance.step(d_hit) * remaining + cfg.terminal.final(d_hit)
         ended_early = (collide | at_goal) & active
         survived = ~ended_early.any(axis=1)
-        total = total + np.where(survived, cfg.w_term * d2[:, -1], F32(0.0))
+        total = total + np.where(survived, cfg.terminal.final(d2[:, -1]), F32(0.0))
         goal_hit = at_goal & active
         reached = goal_hit.any(axis=1) & (np.where(goal_hit.any(axis=1), goal_hit.argmax(axis=1), t1) < first)
         return CostTerms(total.astype(F32), collided, reached, first)

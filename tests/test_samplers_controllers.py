@@ -97,14 +97,14 @@ def test_cost_terms_early_exit_and_penalty():
     sideways[..., 1] = np.linspace(0, 1.0, 13)
     terms = cost(np.concatenate([into_wall, sideways]))
     assert terms.collided[0] and not terms.collided[1]
-    assert terms.total[0] >= cfg.collision_penalty
+    assert terms.total[0] >= cfg.obstacle.penalty
     assert terms.first_collision[0] < 12
     # Footprint occupancy agrees with the exact point-sampled value of maps.footprint_occupancy.
     poses = np.c_[np.linspace(-1, 1.5, 50), np.zeros(50), np.linspace(-1, 1, 50)].astype(np.float32)
     approx = FootprintTable(lm.costmap, lm.geometry, cfg.footprint).occupancy(poses)
     exact = footprint_occupancy(lm.costmap, lm.geometry, poses, cfg.footprint.points())
     assert np.abs(approx - exact).mean() < 0.08
-    assert ((approx > cfg.collision_threshold) == (exact > cfg.collision_threshold)).mean() > 0.9
+    assert ((approx > cfg.obstacle.threshold) == (exact > cfg.obstacle.threshold)).mean() > 0.9
 
 
 def _room(obstacle: bool) -> OccupancyGrid:
@@ -166,7 +166,7 @@ def test_crashing_is_never_cheaper_than_driving_on_and_the_start_is_no_collision
     lm = build_local_map(occ, LocalMapSpec())
     cfg = CostConfig()
     table = FootprintTable(lm.costmap, lm.geometry, cfg.footprint)
-    assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > cfg.collision_threshold  # the start touches it
+    assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > cfg.obstacle.threshold  # the start touches it
     far_goal = np.array([15.0, 0.0], np.float32)
     cost = TrajectoryCost(cfg, table, far_goal)
     xs = np.linspace(0, 3.0, 13, dtype=np.float32)
