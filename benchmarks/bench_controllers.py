@@ -84,7 +84,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--iters", type=int, default=300)
     p.add_argument("--threads", type=int, default=2, help="onnxruntime / torch intra-op threads")
-    p.add_argument("--model", default=str(default_model_dir() / "sampler.onnx"))
+    p.add_argument("--model", default=str(default_model_dir() / "sampler_T12.onnx"))
     p.add_argument("--json", default=None)
     args = p.parse_args()
     lm, goal = scene()

@@ -38,18 +38,27 @@ def main() -> None:
     goals = [tuple(grid.geometry.pixel_to_world(*free[rng.integers(len(free))]).tolist()) for _ in range(1000)]
     cfg = replace(cfg, safety=replace(cfg.safety, brake_on_arrival=False), sim=replace(cfg.sim, time_limit_s=60 * args.minutes), log=replace(cfg.log, log_scans=False))
 
+    counts = {"goals_reached": 0, "collisions": 0}
+
     def hooks(runtime, world):
         i = {"n": 0}
-        previous = runtime.on_cycle
+        plant = world["plant"]
 
         def on_cycle(rt, record):
             if rt.arrived:  # next goal
+                counts["goals_reached"] += 1
                 i["n"] += 1
                 rt.goal_xy = goals[i["n"] % len(goals)]
                 rt.arrived = False
-            previous(rt, record)
+            if plant.collided:  # the soak measures the runtime: put the robot back and go on
+                counts["collisions"] += 1
+                x, y = goals[(i["n"] + 500) % len(goals)]
+                with plant._lock:
+                    plant.x, plant.y, plant.v, plant.collided = x, y, 0.0, False
+                i["n"] += 1
+                rt.goal_xy = goals[i["n"] % len(goals)]
 
-        runtime.on_cycle = on_cycle
+        runtime.on_cycle = on_cycle  # replaces the simulator's stop-on-collision
         runtime.goal_xy = goals[0]
 
     t0 = time.monotonic()
@@ -66,7 +75,7 @@ def main() -> None:
         "latency_ms_p99": round(s.latency_ms_p99, 3),
         "latency_ms_max": round(s.latency_ms_max, 3),
         "cpu_percent_of_one_core": round(s.cpu_percent, 1),
-        "collided": result.collided,
+        **counts,
         "brakes": s.brakes,
         "faults": s.faults,
         "outcome": s.outcome,

@@ -34,7 +34,7 @@ actuator:
       erpm_per_mps: 4000.0      # calibrate: pole pairs x gear ratio x 60 / wheel circumference
       timeout_s: 0.25           # set the same in the VESC configuration
 model:
-  path: ""                      # "" = the shipped default model (cfu/models/default/sampler.onnx)
+  path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
   session:
     intra_op_threads: 2
     trt_fp16: true
@@ -46,7 +46,7 @@ control:
   goal_tolerance_m: 0.3
   mpc:
     budget: 2048
-    horizon_s: 1.2
+    horizon_s: 2.0               # 20 steps; the sampler was trained for 1.2 s (operational scaling)
     dt_s: 0.1
 safety:
   max_steer_rate_radps: 4.0

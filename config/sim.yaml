@@ -15,7 +15,7 @@ control:
   goal_tolerance_m: 0.3
   mpc:
     budget: 2048
-    horizon_s: 1.2
+    horizon_s: 2.0               # 20 steps; the sampler was trained for 1.2 s (operational scaling)
     dt_s: 0.1
 model:
   session:
@@ -23,8 +23,8 @@ model:
     intra_op_threads: 1
 sim:
   world: config/worlds/s_turn.yaml
-  start_pose: [1.0, 1.0, 0.0]
-  goal_xy_m: [9.0, 5.0]
+  start_pose: [1.0, 1.0, 0.6]
+  goal_xy_m: [9.0, 1.5]
   lidar_points_per_rev: 1600
   lidar_max_range_m: 8.0
   time_limit_s: 60.0

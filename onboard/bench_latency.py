@@ -33,6 +33,11 @@ F32 = np.float32
 KS = (128, 512, 1024, 2048, 4096)
 
 
+def _sampler_name(model_dir: Path) -> str:
+    """The 12-step (1.2 s at 0.1 s) sampler graph of a model folder."""
+    return "sampler_T12.onnx" if (model_dir / "sampler_T12.onnx").exists() else "sampler.onnx"
+
+
 def _time(fn, iters: int, warmup: int, max_seconds: float) -> dict:
     for _ in range(warmup):
         fn()
@@ -56,9 +61,30 @@ def _scene():
     return scan
 
 
+def _encoder_path(model_dir: Path) -> Path | None:
+    """The U-Net-only graph: shipped, or exported once from the folder's checkpoint (needs torch)."""
+    if (model_dir / "encoder.onnx").exists():
+        return model_dir / "encoder.onnx"
+    import hashlib
+
+    key = hashlib.sha256((model_dir / "checkpoint.pt").read_bytes()).hexdigest()[:16] if (model_dir / "checkpoint.pt").exists() else "none"
+    cache = Path.home() / ".cache" / "cfu-onboard" / f"encoder-{key}"
+    if (cache / "encoder.onnx").exists():
+        return cache / "encoder.onnx"
+    if not (model_dir / "checkpoint.pt").exists():
+        return None
+    try:
+        from export.onnx_export import ExportConfig, export_checkpoint, load_for_export
+    except ImportError:
+        return None
+    model, sup, _ = load_for_export(model_dir / "checkpoint.pt")
+    export_checkpoint(model, sup, cache, ExportConfig(graphs=("encoder",)))
+    return cache / "encoder.onnx"
+
+
 def paper_model_dir(cache: Path) -> Path | None:
     """An exported, untrained paper-size network (latency only), made once if torch is present."""
-    if (cache / "sampler.onnx").exists():
+    if (cache / _sampler_name(cache)).exists():
         return cache
     try:
         from cfu.model import PRESETS, CFUSampler
@@ -72,10 +98,10 @@ def paper_model_dir(cache: Path) -> Path | None:
 
 def run_benchmark(model_dir: Path, ks=KS, iters: int = 1000, warmup: int = 50, threads: int = 2, providers=None, max_seconds: float = 60.0, log=print) -> dict:
     cfg_sess = SessionConfig(intra_op_threads=threads, **({"providers": tuple(providers)} if providers else {}))
-    sampler_info = make_session(model_dir / "sampler.onnx", cfg_sess)
+    sampler_info = make_session(model_dir / _sampler_name(model_dir), cfg_sess)
     meta = sampler_info.metadata
     steps = meta.sampler_steps
-    encoder = make_session(model_dir / "encoder.onnx", cfg_sess) if (model_dir / "encoder.onnx").exists() else None
+    encoder = make_session(_encoder_path(model_dir), cfg_sess) if _encoder_path(model_dir) else None
     field = make_session(model_dir / "field.onnx", cfg_sess) if (model_dir / "field.onnx").exists() else None
     head = make_session(model_dir / "head.onnx", cfg_sess) if (model_dir / "head.onnx").exists() else None
     scan = _scene()
@@ -90,6 +116,8 @@ def run_benchmark(model_dir: Path, ks=KS, iters: int = 1000, warmup: int = 50, t
     if encoder is not None:
         log(f"[{model_dir.name}] U-Net")
         comp["unet"] = {"all": _time(lambda: encoder.run({"sdf": sdf}), iters, warmup, max_seconds)}
+    if field is not None:
+        comp["unet_plus_field_head"] = {"all": _time(lambda: field.run({"sdf": sdf}), iters, warmup, max_seconds)}
     rng = np.random.default_rng(0)
     comp["policy_step"], comp["rollout"], comp["mppi_refinement"], comp["control_cycle"] = {}, {}, {}, {}
     cfu = OnnxSampler(sampler_info, ControllerConfig().vehicle)

@@ -80,7 +80,7 @@ class ActuatorSection:
 
 @dataclass(frozen=True)
 class ModelSection:
-    path: str = ""  # "" = the shipped default model's sampler.onnx
+    path: str = ""  # "" = the shipped model's sampler_T<steps>.onnx (cfu/models/default)
     session: SessionConfig = SessionConfig()
 
 
@@ -90,6 +90,8 @@ class ControlSection:
     controller: str = field(default="cfu-mppi", metadata={"choices": CONTROLLER_NAMES})
     goal_xy_m: tuple[float, float] | None = None  # world frame; the command line may set it
     goal_tolerance_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
+    # Near the goal the speed command is capped at sqrt(2 a d) so that the robot can stop there.
+    goal_approach_decel_mps2: float = field(default=1.5, metadata={"range": (0.1, 20.0)})
     mpc: ControllerConfig = ControllerConfig()
     local_map: LocalMapSpec = LocalMapSpec()
     seed: int = 0
@@ -118,8 +120,8 @@ class SimSection:
     """The simulated robot (``cfu-onboard --sim``)."""
 
     world: str = "config/worlds/s_turn.yaml"
-    start_pose: tuple[float, float, float] = (1.0, 1.0, 0.0)
-    goal_xy_m: tuple[float, float] = (7.0, 5.0)
+    start_pose: tuple[float, float, float] = (1.0, 1.0, 0.6)
+    goal_xy_m: tuple[float, float] = (9.0, 1.5)
     plant_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 2000.0)})
     lidar_points_per_rev: int = field(default=1600, metadata={"range": (90, 4000)})
     lidar_max_range_m: float = field(default=8.0, metadata={"range": (0.5, 40.0)})

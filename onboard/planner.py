@@ -29,7 +29,10 @@ F32 = np.float32
 
 
 def model_path(config: RobotConfig) -> Path:
-    return Path(config.model.path) if config.model.path else default_model_dir() / "sampler.onnx"
+    """The configured sampler graph, or the shipped one unrolled for the configured horizon."""
+    if config.model.path:
+        return Path(config.model.path)
+    return default_model_dir() / f"sampler_T{config.control.mpc.steps}.onnx"
 
 
 def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | None]:
@@ -106,7 +109,11 @@ class Planner:
             return PlanResult(0.0, 0.0, 0.0, True, goal_local, local_map, None, {"plan": time.perf_counter() - t0})
         res = self.controller.command(float(speed_mps), goal_local.astype(F32), local_map)
         dt = self.config.period_s
-        target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, self.config.control.mpc.vehicle.max_speed_mps))
+        ctl = self.config.control
+        target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, ctl.mpc.vehicle.max_speed_mps))
+        # Approach the goal at a speed it can stop from (the controller's rollouts do not stop).
+        stop_dist = max(float(np.hypot(*goal_local)) - 0.5 * ctl.goal_tolerance_m, 0.0)
+        target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Write the simulated worlds in config/worlds as ROS map_server YAML + PGM (run from the repo root).
 
-s_turn: a 10 m x 6 m walled hall at 0.05 m: two staggered walls force an S through the middle,
-and boxes and posts clutter the way, like the paper's real-robot course (start bottom left, goal
-top right).
+s_turn: a 10 m x 6 m walled hall at 0.05 m: two staggered walls force an S through the middle
+(over the first, under the second), and boxes clutter the way, like the paper's real-robot
+course (start bottom left, goal bottom right).
 """
 
 from pathlib import Path
@@ -25,9 +25,9 @@ def s_turn() -> np.ndarray:
     occ = np.zeros((int(h / RES), int(w / RES)), bool)
     for r in ((0, 0, w, 0.1), (0, h - 0.1, w, h), (0, 0, 0.1, h), (w - 0.1, 0, w, h)):
         rect(occ, *r)
-    rect(occ, 3.0, 0.0, 3.2, 3.6)  # first wall from the floor: pass it above
-    rect(occ, 6.2, 2.4, 6.4, 6.0)  # second wall from the ceiling: pass it below
-    for x, y, s in ((1.8, 2.6, 0.3), (4.4, 1.2, 0.35), (4.8, 4.4, 0.3), (7.6, 1.5, 0.3), (8.3, 3.6, 0.35), (5.2, 2.8, 0.25)):
+    rect(occ, 3.4, 0.0, 3.6, 2.8)  # first wall from the floor: pass it above
+    rect(occ, 6.6, 3.2, 6.8, 6.0)  # second wall from the ceiling: pass it below
+    for x, y, s in ((2.0, 4.4, 0.3), (4.6, 1.0, 0.35), (5.0, 4.6, 0.3), (8.4, 4.0, 0.3), (5.4, 3.1, 0.25), (8.0, 2.6, 0.3)):
         rect(occ, x - s / 2, y - s / 2, x + s / 2, y + s / 2)
     return occ
 

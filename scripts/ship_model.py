@@ -29,19 +29,27 @@ def main() -> None:
     DEST.mkdir(parents=True)
     slim = {k: ckpt[k] for k in ("model_config", "state_dict", "train_config", "supervision", "data", "metrics")}
     torch.save(slim, DEST / "checkpoint.pt")
-    out = subprocess.run(
-        [sys.executable, "-m", "export.cli", str(DEST / "checkpoint.pt"), "--out", str(DEST), "--graphs", "sampler,field,encoder", "--steps", "12"],
-        capture_output=True, text=True,
-    )
-    if out.returncode != 0:
-        sys.exit(f"export failed:\n{out.stdout}\n{out.stderr}")
+    # One unrolled sampler per horizon the configurations use: 12 steps (the paper's 1.2 s at
+    # 0.1 s) and 20 steps (2.0 s, the default of config/robot.yaml and config/sim.yaml).
+    reports = {}
+    # (The U-Net-only encoder graph is left out to stay under 10 MB; cfu-bench-latency exports it
+    # from checkpoint.pt when torch is there, else times the field graph.)
+    for steps, graphs in ((12, "sampler,field"), (20, "sampler")):
+        out = subprocess.run(
+            [sys.executable, "-m", "export.cli", str(DEST / "checkpoint.pt"), "--out", str(DEST), "--graphs", graphs, "--steps", str(steps)],
+            capture_output=True, text=True,
+        )
+        if out.returncode != 0:
+            sys.exit(f"export failed:\n{out.stdout}\n{out.stderr}")
+        (DEST / "sampler.onnx").rename(DEST / f"sampler_T{steps}.onnx")
+        reports[f"T{steps}"] = json.loads((DEST / "report.json").read_text())
+    (DEST / "report.json").write_text(json.dumps(reports, indent=1))
     for name in ("card.md", "card.json", "metrics.json", "loss.png"):
         shutil.copy(args.run / name, DEST / name)
     if args.notes:
         with open(DEST / "card.md", "a") as f:
             f.write("\n" + args.notes.read_text())
-    report = json.loads((DEST / "report.json").read_text())
-    print(json.dumps({"ok": report["ok"], "parity": report["parity"], "files": sorted(p.name for p in DEST.iterdir()),
+    print(json.dumps({"ok": all(r["ok"] for r in reports.values()), "parity": {k: r["parity"] for k, r in reports.items()}, "files": sorted(p.name for p in DEST.iterdir()),
                       "size_mb": round(sum(p.stat().st_size for p in DEST.iterdir()) / 1e6, 2)}, indent=1))
 
 

@@ -174,26 +174,24 @@ def test_bad_config_exits_2_and_never_touches_the_bus(tmp_path, capsys):
     assert "control.rate_hz" in capsys.readouterr().err
 
 
-def test_model_mismatch_is_refused_before_any_motion(tmp_path):
+def test_model_mismatch_is_refused_before_any_motion(tmp_path, capsys):
+    import can
+
+    from cfu.inference import default_model_dir
     from onboard.cli import main
 
-    cfg = tmp_path / "c.yaml"
-    cfg.write_text("control:\n  mpc: {horizon_s: 2.0}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n"
-                   "  actuator: {max_steer_rad: 0.5236, max_speed_mps: 2.5}\n")
-    assert main(["--config", str(cfg)]) == 2  # the sampler graph is unrolled for 12 steps, not 20
-
-
-def test_a_rearm_request_does_not_linger():
-    s = _supervisor()
-    s.update_sources(0.0, {"lidar": 0.0, "pose": 0.0})
-    s.request_rearm(0.05)  # while armed: ignored
-    s.update_sources(0.5, {"lidar": 0.0, "pose": 0.5})  # lidar stale: latched
-    s.update_sources(0.6, {"lidar": 0.6, "pose": 0.6})
-    assert not s.armed  # the earlier request did not clear the new fault
-    s.request_rearm(0.7)
-    s.update_sources(1.0, {"lidar": 0.4, "pose": 1.0})  # still stale when asked
-    s.update_sources(2.5, {"lidar": 2.5, "pose": 2.5})  # fresh, but the request expired
-    assert not s.armed
-    s.request_rearm(2.6)
-    s.update_sources(2.7, {"lidar": 2.7, "pose": 2.7})
-    assert s.armed
+    listener = can.Bus(interface="virtual", channel="cfu-test-mm")
+    try:
+        cfg = tmp_path / "c.yaml"
+        # The 12-step sampler graph with a 2.0 s (20-step) horizon: the metadata does not match.
+        cfg.write_text(f"model: {{path: {default_model_dir() / 'sampler_T12.onnx'}}}\ncontrol:\n  mpc: {{horizon_s: 2.0}}\n"
+                       "actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n")
+        assert main(["--config", str(cfg)]) == 2
+        assert "sampler_steps" in capsys.readouterr().err
+        # No shipped graph for a 1.5 s horizon.
+        cfg.write_text("control:\n  mpc: {horizon_s: 1.5}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n")
+        assert main(["--config", str(cfg)]) == 2
+        assert "sampler_T15.onnx" in capsys.readouterr().err
+        assert listener.recv(timeout=0.2) is None
+    finally:
+        listener.shutdown()

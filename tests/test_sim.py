@@ -26,7 +26,7 @@ def _config(**sim):
 
 def _fault_config(**sim):
     """Plain MPPI at 1 m/s towards an open goal: the fault tests exercise the runtime, not the sampler."""
-    cfg = _config(goal_xy_m=(2.4, 5.2), **sim)
+    cfg = _config(goal_xy_m=(3.0, 5.4), **sim)
     mpc = cfg.control.mpc
     mpc = replace(mpc, budget=1024, vehicle=replace(mpc.vehicle, max_speed_mps=1.0))
     return replace(cfg, control=replace(cfg.control, controller="mppi", mpc=mpc))
