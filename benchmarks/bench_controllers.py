@@ -80,6 +80,28 @@ def pytorch_mppi_cycle(lm, goal, cfg: ControllerConfig, k: int, threads: int):
     return lambda: ctrl.command(state)
 
 
+def pytorch_mppi_disc_cycle(k: int, threads: int):
+    """pytorch-mppi with the cheap disc-obstacle cost the issue quotes (machine calibration)."""
+    import torch
+    from pytorch_mppi import MPPI
+
+    torch.set_num_threads(threads)
+    obs = torch.tensor([[2.0, 0.5], [3.0, -0.5]])
+    goal = torch.tensor([4.0, 0.5])
+
+    def dyn(s, u):
+        v = s[:, 3]
+        th = s[:, 2] + v / 0.324 * torch.tan(u[:, 1].clamp(-0.52, 0.52)) * 0.1
+        return torch.stack([s[:, 0] + v * torch.cos(th) * 0.1, s[:, 1] + v * torch.sin(th) * 0.1, th, (v + u[:, 0] * 0.1).clamp(0.5, 2.5)], 1)
+
+    def cost(s, u):
+        return ((s[:, :2] - goal) ** 2).sum(1) + 1000.0 * (torch.cdist(s[:, :2], obs).min(1).values < 0.4)
+
+    m = MPPI(dyn, cost, 4, torch.diag(torch.tensor([0.25, 0.01])), num_samples=k, horizon=12, lambda_=0.5)
+    state = torch.tensor([0.0, 0.0, 0.0, 1.5])
+    return lambda: m.command(state)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--iters", type=int, default=300)
@@ -107,6 +129,7 @@ def main() -> None:
         results["pytorch_mppi_K4096_T12"] = stats(timeit(peer, max(50, args.iters // 3)))
         peer128 = pytorch_mppi_cycle(lm, goal, cfg, 128, args.threads)
         results["pytorch_mppi_K128_T12"] = stats(timeit(peer128, max(50, args.iters // 3)))
+        results["pytorch_mppi_disc_cost_K4096_T12"] = stats(timeit(pytorch_mppi_disc_cycle(4096, args.threads), max(50, args.iters // 3)))
         results["speedup_vs_pytorch_mppi_K4096_p50"] = round(results["pytorch_mppi_K4096_T12"]["p50_ms"] / results["ours_mppi_K4096_T12"]["p50_ms"], 2)
         results["speedup_vs_pytorch_mppi_K4096_p99"] = round(results["pytorch_mppi_K4096_T12"]["p99_ms"] / results["ours_mppi_K4096_T12"]["p99_ms"], 2)
     except ImportError:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from typing import Callable
 
@@ -34,15 +32,9 @@ def stats(ms: np.ndarray) -> dict:
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__, "load_avg": os.getloadavg()}
+    from cfu.machine import describe
+
+    return describe()
 
 
 def dump(result: dict, path: str | None) -> None:

@@ -43,7 +43,7 @@ class ControllerConfig:
     ln_mean: float = field(default=1.0, metadata={"range": (1e-6, None)})
     ln_std: float = field(default=2.0, metadata={"range": (0.0, None)})
     warm_start_candidate: bool = True  # hybrids also consider the shifted previous nominal
-    prefetch_noise: bool = False  # draw the next perturbations in a background thread
+    prefetch_noise: bool = True  # draw the next perturbations in a background thread (same values)
     vehicle: BicycleParams = BicycleParams(min_speed_mps=0.5, max_speed_mps=2.5)
     cost: CostConfig = CostConfig()
 

@@ -199,18 +199,15 @@ class TrajectoryCost:
         at_goal = d2 <= cfg.goal_tolerance_m**2
         step_cost = cfg.distance.step(d2) + obstacle_cost
         k, t1 = d2.shape
-        if cfg.early_exit:
-            # A state counts while no earlier state collided or reached the goal.
-            stop = collide | at_goal
-            before = np.zeros_like(stop)
-            before[:, 1:] = np.cumsum(stop[:, :-1], axis=1, dtype=np.int32) > 0
-            active = ~before
-        else:
-            active = np.ones_like(collide)
-        total = (step_cost * active).sum(axis=1, dtype=F32)
+        stop = collide | at_goal
+        has_stop = stop.any(axis=1)
+        # The first state that collides or reaches the goal is counted; nothing after it is.
+        first_stop = np.where(has_stop, stop.argmax(axis=1), t1) if cfg.early_exit else np.full(k, t1)
+        active = np.arange(t1)[None, :] <= first_stop[:, None]
+        total = np.where(active, step_cost, F32(0.0)).sum(axis=1, dtype=F32)
         hit = collide & active
         collided = hit.any(axis=1)
-        first = np.where(collided, hit.argmax(axis=1), t1)
+        first = np.where(collided, first_stop, t1)
         if cfg.early_exit and collided.any():
             # A collided rollout stays where it hit: its remaining steps and terminal cost are
             # those of the collision state.
@@ -218,9 +215,7 @@ class TrajectoryCost:
             d_hit = d2[rows, first[rows]]
             remaining = (t1 - 1 - first[rows]).astype(F32)
             total[rows] += cfg.distance.step(d_hit) * remaining + cfg.terminal.final(d_hit)
-        ended_early = (collide | at_goal) & active
-        survived = ~ended_early.any(axis=1)
+        survived = ~has_stop if cfg.early_exit else np.ones(k, bool)
         total = total + np.where(survived, cfg.terminal.final(d2[:, -1]), F32(0.0))
-        goal_hit = at_goal & active
-        reached = goal_hit.any(axis=1) & (np.where(goal_hit.any(axis=1), goal_hit.argmax(axis=1), t1) < first)
+        reached = (at_goal & active).any(axis=1) & ~collided
         return CostTerms(total.astype(F32), collided, reached, first)

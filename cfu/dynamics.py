@@ -110,12 +110,13 @@ def step_fixed_speed(
     return out
 
 
-def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams) -> np.ndarray:
+def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams, clamped: bool = False) -> np.ndarray:
     """Roll out control sequences (the same arithmetic as :func:`step`, batched for speed).
 
     Args:
         state0: ``(4,)`` or ``(K, 4)`` start state(s).
-        controls: ``(K, T, 2)`` control sequences; clamped to the limits of ``params``.
+        controls: ``(K, T, 2)`` control sequences; clamped to the limits of ``params`` unless the
+            caller says they already are (``clamped=True``).
     Returns:
         ``(K, T + 1, 4)`` states including the start: a view of a ``(4, T + 1, K)`` array (one
         contiguous row per state component and step, which is how the loop and the cost read it).
@@ -124,8 +125,12 @@ def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: Bicyc
     k, t = controls.shape[:2]
     dt = F32(dt_s)
     # Whole-horizon control transforms first, then a per-step loop over contiguous (K,) rows.
-    accel_dt = np.clip(controls[..., 0], -params.max_accel_mps2, params.max_accel_mps2).T * dt
-    turn = np.tan(np.clip(controls[..., 1], -params.max_steer_rad, params.max_steer_rad)).T * F32(dt_s / params.wheelbase_m)
+    accel, steer = controls[..., 0], controls[..., 1]
+    if not clamped:
+        accel = np.clip(accel, -params.max_accel_mps2, params.max_accel_mps2)
+        steer = np.clip(steer, -params.max_steer_rad, params.max_steer_rad)
+    accel_dt = accel.T * dt
+    turn = np.tan(steer.T) * F32(dt_s / params.wheelbase_m)
     s0 = np.broadcast_to(np.asarray(state0, dtype=F32), (k, 4))
     out = np.empty((4, t + 1, k), dtype=F32)
     x, y, th, v = (np.array(s0[:, i]) for i in range(4))

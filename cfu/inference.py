@@ -238,12 +238,7 @@ class OnnxSampler:
             "dt": np.array([request.dt_s], F32),
         }
         steer, poses = self.info.run(feeds)
-        controls = np.zeros((k, t, 2), F32)
-        controls[..., 1] = steer
-        states = np.empty((k, t + 1, 4), F32)
-        states[..., :3] = poses
-        states[..., 3] = request.speed_mps
-        return Rollouts(controls, states)
+        return Rollouts.from_steering(steer, poses, request.speed_mps)
 
 
 def onnx_field_sampler(info: SessionInfo, params: BicycleParams) -> PolicySampler:

@@ -15,7 +15,6 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
-from scipy import ndimage
 
 from .maps import GridGeometry, OccupancyGrid, signed_distance
 
@@ -129,6 +128,15 @@ def compose_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
+def _padded_occupancy(grid: OccupancyGrid) -> np.ndarray:
+    """The grid's occupancy with a one-pixel free border, flattened (cached on the grid)."""
+    cached = getattr(grid, "_padded_flat", None)
+    if cached is None or cached.size != (grid.occupied.shape[0] + 2) * (grid.occupied.shape[1] + 2):
+        cached = np.pad(grid.occupied, 1, constant_values=False).reshape(-1)
+        grid._padded_flat = cached
+    return cached
+
+
 @lru_cache(maxsize=16)
 def _march_steps(max_range_m: float, step_m: float) -> np.ndarray:
     return (np.arange(1, int(math.ceil(max_range_m / step_m)) + 1) * step_m).astype(F32)
@@ -151,15 +159,23 @@ def simulate_scan(
     t = _march_steps(spec.max_range_m, step_m)
     angles = spec.angles_rad
     phi = angles + F32(pose[2])
-    cx, cy = F32(pose[0]), F32(pose[1])
-    xs = cx + np.cos(phi)[:, None] * t[None, :]
-    ys = cy + np.sin(phi)[:, None] * t[None, :]
+    h, w = geom.shape
     inv = F32(1.0 / geom.resolution_m)
-    col = np.floor((xs - F32(geom.origin_xy_m[0])) * inv).astype(np.int32)
-    row = (geom.shape[0] - 1) - np.floor((ys - F32(geom.origin_xy_m[1])) * inv).astype(np.int32)
-    inside = (row >= 0) & (row < geom.shape[0]) & (col >= 0) & (col < geom.shape[1])
-    hit = np.zeros(xs.shape, dtype=bool)
-    hit[inside] = grid.occupied[row[inside], col[inside]]
+    # Continuous pixel coordinates (+1 for a one-pixel free border, so that every sample outside
+    # the grid reads "free" after clipping, without a mask) advance linearly along each ray.
+    col0 = F32((pose[0] - geom.origin_xy_m[0]) / geom.resolution_m + 1.0)
+    row0 = F32(h - (pose[1] - geom.origin_xy_m[1]) / geom.resolution_m + 1.0)
+    k = t * inv
+    col = (np.cos(phi) * 1.0)[:, None] * k[None, :]
+    col += col0
+    row = (-np.sin(phi))[:, None] * k[None, :]
+    row += row0
+    np.clip(col, 0.0, w + 1.0, out=col)
+    np.clip(row, 0.0, h + 1.0, out=row)
+    idx = row.astype(np.int32)
+    idx *= w + 2
+    idx += col.astype(np.int32)
+    hit = _padded_occupancy(grid).take(idx)
     first = hit.argmax(axis=1)
     any_hit = hit[np.arange(len(first)), first]
     ranges = np.where(any_hit, t[first] - F32(0.5 * step_m), F32(np.inf)).astype(F32)
@@ -199,8 +215,21 @@ def rasterise_points(points: np.ndarray, spec: LocalMapSpec) -> np.ndarray:
         occ[r[inside], c[inside]] = True
     d = spec.hit_dilation_cells
     if d > 0 and occ.any():
-        occ = ndimage.binary_dilation(occ, structure=np.ones((2 * d + 1, 2 * d + 1), dtype=bool))
+        occ = _dilate_square(occ, d)
     return occ
+
+
+def _dilate_square(occ: np.ndarray, d: int) -> np.ndarray:
+    """Dilation by a (2d+1)^2 square as two separable passes of shifted ORs (cheaper than ndimage)."""
+    rows = occ.copy()
+    for k in range(1, d + 1):
+        rows[k:] |= occ[:-k]
+        rows[:-k] |= occ[k:]
+    out = rows.copy()
+    for k in range(1, d + 1):
+        out[:, k:] |= rows[:, :-k]
+        out[:, :-k] |= rows[:, k:]
+    return out
 
 
 def build_local_map(occupancy: np.ndarray, spec: LocalMapSpec) -> LocalMap:

@@ -69,6 +69,17 @@ class Rollouts:
     def __len__(self) -> int:
         return len(self.controls)
 
+    @classmethod
+    def from_steering(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> "Rollouts":
+        """Rollouts of steering sequences ``(K, T)`` driven at a constant speed (``accel = 0``)."""
+        k, t = steer.shape
+        controls = np.zeros((k, t, 2), F32)
+        controls[..., 1] = steer
+        states = np.empty((k, t + 1, 4), F32)
+        states[..., :3] = poses
+        states[..., 3] = speed_mps
+        return cls(controls, states)
+
 
 class Sampler(Protocol):
     name: str
@@ -142,7 +153,9 @@ class GaussianSampler:
     name: str = "mppi"
 
     def noise(self, k: int, t: int, rng: np.random.Generator) -> np.ndarray:
-        return rng.standard_normal((k, t, 2), dtype=F32) * np.asarray(self.sigma, dtype=F32)
+        z = rng.standard_normal((k, t, 2), dtype=F32)
+        z *= np.asarray(self.sigma, dtype=F32)
+        return z
 
     def effective_std(self) -> np.ndarray:
         return np.asarray(self.sigma, dtype=np.float64)
@@ -150,8 +163,10 @@ class GaussianSampler:
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
         t = request.steps
         nominal = np.zeros((t, 2), F32) if request.nominal is None else np.asarray(request.nominal, F32)
-        controls = _clamp(nominal[None] + self.noise(k, t, rng), self.params)
-        states = rollout(np.array([0.0, 0.0, 0.0, request.speed_mps], F32), controls, request.dt_s, self.params)
+        controls = self.noise(k, t, rng)
+        controls += nominal[None]
+        controls = _clamp(controls, self.params)
+        states = rollout(np.array([0.0, 0.0, 0.0, request.speed_mps], F32), controls, request.dt_s, self.params, clamped=True)
         return Rollouts(controls, states, controls - nominal[None])
 
 
@@ -303,9 +318,4 @@ class PolicySampler:
             and abs(self.trained_for.dt_s - request.dt_s) < 1e-9
         )
         steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter, restrict)
-        controls = np.zeros((k, t, 2), F32)
-        controls[..., 1] = steer
-        states = np.empty((k, t + 1, 4), F32)
-        states[..., :3] = poses
-        states[..., 3] = request.speed_mps
-        return Rollouts(controls, states)
+        return Rollouts.from_steering(steer, poses, request.speed_mps)

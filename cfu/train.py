@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -145,19 +144,11 @@ def git_commit() -> dict:
 
 
 def machine() -> dict:
-    import os
-
     import torch
 
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__}
+    from .machine import describe
+
+    return {**describe(), "torch": torch.__version__}
 
 
 def load_checkpoint(path: str | Path):

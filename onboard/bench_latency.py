@@ -39,8 +39,11 @@ def _sampler_name(model_dir: Path) -> str:
 
 
 def _time(fn, iters: int, warmup: int, max_seconds: float) -> dict:
-    for _ in range(warmup):
+    t_warm = time.perf_counter() + 0.1 * max_seconds
+    for i in range(warmup):
         fn()
+        if i >= 2 and time.perf_counter() > t_warm:  # slow components: a shorter warm-up
+            break
     times = []
     t_end = time.perf_counter() + max_seconds
     for _ in range(iters):
@@ -166,7 +169,7 @@ def _markdown(report: dict) -> str:
                     s = per.get(str(k))
                     cells.append("-" if s is None else f"{s['p50']:.2f} / {s['p99']:.2f} (n={s['n']})")
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        lines += ["", "Cells: p50 / p99 ms (any-K rows: p50 / p90 / p99 / max). policy_step: one step for K states (field head: a table lookup; MLP head: the MLP); rollout: the whole unrolled T-step sampler graph incl. the U-Net; mppi_refinement: one MPPI iteration with K/2 samples incl. costs; control_cycle: perception + CFU-MPPI at budget K.", ""]
+        lines += ["", "Cells: p50 / p99 ms (any-K rows: p50 / p90 / p99 / max). policy_step: one step for K states (field head: a table lookup; MLP head: the MLP); rollout: the whole unrolled T-step sampler graph (incl. the U-Net) for K samples; mppi_refinement: one MPPI iteration with K/2 samples incl. costs; control_cycle: perception + CFU-MPPI at budget K (K/2 CFU samples + K/2 MPPI samples).", ""]
     return "\n".join(lines) + "\n"
 
 
@@ -187,11 +190,9 @@ def main(argv: list[str] | None = None) -> int:
 
     ks = tuple(int(k) for k in args.ks.split(","))
     providers = args.providers.split(",") if args.providers else None
-    cpu = platform.processor()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    from cfu.machine import cpu_name
+
+    cpu = cpu_name()
     report = {
         "machine": {"platform": platform.platform(), "cpu": cpu, "machine": platform.machine()},
         "versions": {"onnxruntime": ort.__version__, "numpy": np.__version__, "python": platform.python_version(), "available_providers": ort.get_available_providers()},

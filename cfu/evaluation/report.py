@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import platform
 from collections import defaultdict
 from pathlib import Path
 
@@ -188,17 +187,10 @@ def write_tables(out: Path, name: str, meta: dict) -> dict:
 
 
 def _machine() -> str:
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
+    from ..machine import describe
 
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    m = describe()
+    return f"{m['cpu']}, {m['cores']} cores, Python {m['python']}"
 
 
 def write_report(out: Path, docs: Path) -> None:
