@@ -135,7 +135,9 @@ def build_dataset(
                 failed.append(res)
     wall = time.perf_counter() - t0
     records = load_records(out)
-    manifest = {"settings": settings, "complete": not failed, "failed": failed, **_summarise(records, out)}
+    from .machine import git_commit
+
+    manifest = {"settings": settings, "complete": not failed, "failed": failed, **git_commit(), **_summarise(records, out)}
     if items:
         manifest["last_run"] = {"scenes": len(items), "wall_s": round(wall, 1), "workers": workers or default_workers(), "backend": backend}
     manifest_path.write_text(json.dumps(manifest, indent=1))

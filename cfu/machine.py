@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 from pathlib import Path
 
-__all__ = ["cpu_name", "describe"]
+__all__ = ["cpu_name", "describe", "git_commit"]
 
 
 def cpu_name() -> str:
@@ -28,3 +29,14 @@ def describe() -> dict:
     except OSError:  # pragma: no cover - not on Linux
         load = None
     return {"cpu": cpu_name(), "cores": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(), "numpy": np.__version__, "load_avg": load}
+
+
+def git_commit() -> dict:
+    """The checkout's commit and whether ``cfu/`` has uncommitted changes (provenance of results)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--", "cfu"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": rev or None, "dirty": dirty}

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .configuration import from_mapping
+from .machine import describe, git_commit
 from .progress import progress
 from .supervision.config import Discretisation, SupervisionConfig
 from .supervision.shards import SceneRecord
@@ -133,20 +133,8 @@ def evaluate_kl(model, data: SceneTensors, scenes_per_pass: int = 8) -> dict:
     return {"kl": float(total.sum() / max(count.sum(), 1)), "kl_per_level": [round(v, 5) for v in per_level], "rows": int(count.sum())}
 
 
-def git_commit() -> dict:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--", "cfu"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip())
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": rev or None, "dirty": dirty}
-
-
 def machine() -> dict:
     import torch
-
-    from .machine import describe
 
     return {**describe(), "torch": torch.__version__}
 

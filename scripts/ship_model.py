@@ -3,7 +3,7 @@
 the ONNX graphs the runtime, the evaluation and the latency benchmark use, the training card,
 metrics and loss curve, and the export report. Run from the repository root.
 
-    python scripts/ship_model.py runs/field_small_h16 [--notes notes.md]
+    python scripts/ship_model.py runs/field_small_h16 [--notes notes.md]   # notes: why this head and size
 """
 
 import argparse

@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--ray-address", default=None)
     p.add_argument("--envs", type=int, default=None, help="override the number of environments")
+    p.add_argument("--budgets", default=None, help="navigation: comma-separated budgets (override)")
+    p.add_argument("--trials", type=int, default=None, help="navigation: trials per task (override)")
+    p.add_argument("--perceptions", default=None, help="navigation: lidar,oracle (override)")
     p.add_argument("--samplers", default="cfu,c-uniform,mppi,log-mppi")
     p.add_argument("--controllers", default=None, help="comma-separated subset of the six controllers")
     p.add_argument("--map", type=Path, action="append", default=[], help="navigation on your own map(s): a ROS map.yaml or a BARN grid_*.npy")
@@ -152,6 +155,13 @@ def _nav_env(ref):
 
 def run_navigation(args, scale: dict) -> ResultStore:
     store = ResultStore(args.out / "navigation" / "rows.jsonl")
+    scale = dict(scale)
+    if args.budgets:
+        scale["budgets"] = tuple(int(b) for b in args.budgets.split(","))
+    if args.trials:
+        scale["trials"] = args.trials
+    if args.perceptions:
+        scale["perceptions"] = tuple(args.perceptions.split(","))
     model = _model(args)
     from ..controllers import CONTROLLER_NAMES
 
@@ -192,7 +202,9 @@ def run(args: argparse.Namespace) -> int:
         elif name == "navigation":
             run_navigation(args, SCALES[name][int(full)])
         if name in SCALES:
-            write_tables(args.out, name, {"mode": "full" if full else "quick", **{k: v for k, v in SCALES[name][int(full)].items()}})
+            overrides = {k: str(getattr(args, k)) for k in ("envs", "budgets", "trials", "perceptions") if getattr(args, k, None)}
+            meta = {"mode": "full" if full else "quick", **SCALES[name][int(full)], **overrides, "overrides": overrides}
+            write_tables(args.out, name, meta)
     if args.experiment in ("figures", "all"):
         make_figures(args.out, _model(args))
     if args.experiment in ("report", "all"):
