@@ -8,7 +8,6 @@ flow ratio per transition, wall time per phase and peak RSS per scene.
 """
 
 import argparse
-import json
 import multiprocessing as mp
 import sys
 import time

@@ -271,7 +271,6 @@ def _segments_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) 
 def untangle_2opt(points: np.ndarray, max_passes: int = 10_000) -> np.ndarray:
     """Reorder a closed tour of points until no two edges cross (2-opt; each move shortens it)."""
     order = np.arange(len(points))
-    n = len(points)
     for _ in range(max_passes):
         p = points[order]
         a, b = p, np.roll(p, -1, axis=0)

@@ -160,7 +160,7 @@ def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | N
     import torch
 
     from .dataset import load_split
-    from .model import PRESETS, CFUSampler, ModelConfig, count_parameters
+    from .model import PRESETS, CFUSampler, count_parameters
 
     out.mkdir(parents=True, exist_ok=True)
     manifest = json.loads((data_dir / "manifest.json").read_text())

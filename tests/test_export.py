@@ -109,7 +109,7 @@ def test_session_factory_errors(tmp_path: Path):
     with pytest.raises(FileNotFoundError):
         make_session(tmp_path / "missing.onnx", CPU)
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
-    with pytest.raises(Exception):
+    with pytest.raises(ModelMismatch, match="junk.onnx"):
         make_session(tmp_path / "junk.onnx", CPU)
 
 

@@ -3,7 +3,6 @@ import os
 import socket
 import time
 
-import numpy as np
 import pytest
 
 from onboard.config import ConfigError, RobotConfig, config_from_dict, load_config

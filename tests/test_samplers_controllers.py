@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cfu.controllers import CONTROLLER_NAMES, Controller, ControllerConfig, make_controller, mppi_weights
-from cfu.costs import CostConfig, FootprintSpec, FootprintTable, TrajectoryCost
+from cfu.costs import CostConfig, FootprintTable, TrajectoryCost
 from cfu.dynamics import BicycleParams
 from cfu.maps import GridGeometry, MapTask, OccupancyGrid, footprint_occupancy
 from cfu.navigation import EpisodeConfig, run_episode

@@ -12,7 +12,6 @@ from cfu.supervision.graph import build_arcs, prune
 from cfu.supervision.levelsets import compute_level_sets
 from cfu.supervision.maxflow import transition_max_flow
 from cfu.supervision.pipeline import SupervisionRejected, open_space_table, supervise
-from cfu.supervision.policy import PolicyTable
 
 GEOM = GridGeometry.centred(121, 0.05)
 SMALL = SupervisionConfig(steps=4)  # the training settings, four levels: fast enough for every test

@@ -1,7 +1,6 @@
 """Data set -> training -> checkpoint -> export, on a tiny scale (seconds)."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -27,7 +27,7 @@ from ..scenes import LocalScene, SceneSpec, make_scene, sample_pose
 from ..supervision.config import Discretisation, SupervisionConfig
 from ..supervision.levelsets import open_space_level_sets
 from ..supervision.pipeline import SupervisionRejected, supervise
-from .common import SamplerSet, rollout_collides, sample_poses, scene_local_map
+from .common import rollout_collides, sample_poses, scene_local_map
 
 __all__ = ["SCALING_CONFIGS", "SamplerEvalConfig", "uniformity_metrics", "evaluate_scene", "eval_scene_for"]
 
