@@ -7,7 +7,7 @@
   propagation in the graph, so a rollout is one engine call and every backend draws the same
   actions for the same uniforms.
 
-Only operators TensorRT parses are used (``../shared/spec/onnx-tensorrt.md``): no GridSample
+Only operators TensorRT parses are used (see ``export/verify.py``, ``docs/jetson.md``): no GridSample
 (four gathers), no CumSum (a GEMM with a triangular matrix), no Multinomial/Random* (uniforms
 are inputs), no Loop/If (Python unrolls the steps), no Round or Mod (floor-based formulas).
 """
