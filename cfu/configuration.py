@@ -16,7 +16,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal, Mapping, TypeVar, get_args, get_origin, get_type_hints
 
-__all__ = ["ConfigError", "from_mapping", "to_mapping", "load_yaml", "replace_path"]
+__all__ = ["ConfigError", "from_mapping", "to_mapping", "load_yaml"]
 
 T = TypeVar("T")
 
@@ -194,10 +194,3 @@ def load_yaml(path: str | Path, cls: type[T]) -> T:
         raise ConfigError("", f"{path}: not valid YAML ({exc})") from exc
     return from_mapping(cls, data)
 
-
-def replace_path(obj: T, dotted: str, value: Any) -> T:
-    """Return a copy of a nested frozen dataclass with ``a.b.c`` replaced by ``value``."""
-    head, _, rest = dotted.partition(".")
-    if not rest:
-        return dataclasses.replace(obj, **{head: value})
-    return dataclasses.replace(obj, **{head: replace_path(getattr(obj, head), rest, value)})

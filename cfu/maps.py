@@ -237,13 +237,6 @@ class OccupancyGrid:
         if tuple(self.occupied.shape) != tuple(self.geometry.shape):
             raise ValueError(f"occupancy shape {self.occupied.shape} != geometry {self.geometry.shape}")
 
-    @classmethod
-    def from_array(
-        cls, occupied: np.ndarray, resolution_m: float, origin_xy_m: tuple[float, float] = (0.0, 0.0)
-    ) -> "OccupancyGrid":
-        occupied = np.asarray(occupied, dtype=bool)
-        return cls(occupied, GridGeometry(tuple(occupied.shape), float(resolution_m), tuple(origin_xy_m)))
-
     @property
     def resolution_m(self) -> float:
         return self.geometry.resolution_m

@@ -17,7 +17,7 @@ lookup is four gathers and a weighted sum.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -261,10 +261,6 @@ class CFUSampler(nn.Module):
     def field_table(self, logits: torch.Tensor) -> torch.Tensor:
         """Per-cell, per-heading-bin probabilities ``(B, n, n, Hb, A)`` (rows sum to 1)."""
         return F.softmax(logits.permute(0, 3, 4, 1, 2), dim=-1)
-
-    def with_config(self, **changes) -> "CFUSampler":  # pragma: no cover - convenience
-        return CFUSampler(replace(self.config, **changes))
-
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

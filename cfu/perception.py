@@ -65,10 +65,6 @@ class LocalMapSpec:
     def geometry(self) -> GridGeometry:
         return GridGeometry.centred(self.size_cells, self.resolution_m)
 
-    @property
-    def half_extent_m(self) -> float:
-        return (self.size_cells - 1) / 2.0 * self.resolution_m
-
 
 class Scan(NamedTuple):
     """One revolution: ranges (``inf`` or 0 = no return), angles counter-clockwise in the sensor frame."""

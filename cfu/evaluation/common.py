@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -152,10 +151,3 @@ class ResultStore:
     def __iter__(self) -> Iterator[dict]:
         return iter(self.rows.values())
 
-
-def mean_ci(values: list[float]) -> tuple[float, float]:
-    """Mean and 95 % normal-approximation half-width."""
-    v = np.asarray(values, dtype=np.float64)
-    if len(v) == 0:
-        return math.nan, math.nan
-    return float(v.mean()), float(1.96 * v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else 0.0

@@ -33,10 +33,8 @@ class SdfChecker:
         self.inflation_m = float(inflation_m)
         self.segment_points = int(segment_points) if check_segments else 0
         self.res = float(geometry.resolution_m)
-        self.lookups = 0
 
     def at(self, xy: np.ndarray) -> np.ndarray:
-        self.lookups += int(np.prod(xy.shape[:-1]))
         return bilinear(self.sdf, self.geometry, xy)
 
     def clear_radius(self, centres_sdf: np.ndarray, radius_m: float) -> np.ndarray:
