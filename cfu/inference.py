@@ -180,9 +180,10 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
         if provider == "TensorrtExecutionProvider":
             cache = config.trt_engine_cache_dir or str(path.with_suffix(".trt_cache"))
             Path(cache).mkdir(parents=True, exist_ok=True)
-            import onnx  # only for the input shapes of the profile
-
-            inputs = [_Input(i.name, [d.dim_value or d.dim_param for d in i.type.tensor_type.shape.dim]) for i in onnx.load(str(path), load_external_data=False).graph.input]
+            # The robot has no onnx package: read the input shapes through an unoptimised CPU session.
+            probe = ort.SessionOptions()
+            probe.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+            inputs = ort.InferenceSession(str(path), sess_options=probe, providers=["CPUExecutionProvider"]).get_inputs()
             trt = {"trt_fp16_enable": config.trt_fp16, "trt_engine_cache_enable": True, "trt_engine_cache_path": cache, "trt_max_workspace_size": config.trt_max_workspace_bytes}
             if _profile(inputs, 1):
                 trt.update(trt_profile_min_shapes=_profile(inputs, config.min_k), trt_profile_opt_shapes=_profile(inputs, config.opt_k), trt_profile_max_shapes=_profile(inputs, config.max_k))
@@ -202,12 +203,6 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
         meta = ModelMetadata.from_props(props, str(path)) if props else None
         return SessionInfo(sess, actual, tuple(tried), config.intra_op_threads, warm, meta, path)
     raise ModelMismatch(f"{path}: no execution provider could run the model (tried {tried})")
-
-
-@dataclass(frozen=True)
-class _Input:
-    name: str
-    shape: list
 
 
 class OnnxSampler:

@@ -7,9 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .envs import Environment
-from .maps import GridGeometry
+from .maps import GridGeometry, signed_distance
 from .perception import LidarSpec, LocalMapSpec, local_map_from_scan, oracle_local_map, simulate_scan
-from .maps import signed_distance
 
 __all__ = ["SceneSpec", "LocalScene", "sample_pose", "make_scene"]
 

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
+from typing import AsyncIterator, Generic, Optional, TypeVar
 
-__all__ = ["RateLimitedLogger"]
+__all__ = ["RateLimitedLogger", "Fanout"]
+
+T = TypeVar("T")
 
 
 class RateLimitedLogger:
@@ -32,3 +36,40 @@ class RateLimitedLogger:
             msg = msg + " (%d similar messages suppressed)"
             args = args + (skipped,)
         self._logger.log(level, msg, *args)
+
+
+class Fanout(Generic[T]):
+    """Hand every published item to each subscriber's queue of ``maxsize``; a slow subscriber
+    loses its oldest items, never the newest. :meth:`close` ends every subscription."""
+
+    def __init__(self, maxsize: int):
+        self.maxsize = maxsize
+        self._queues: set[asyncio.Queue] = set()
+
+    def publish(self, item: Optional[T]) -> int:
+        """Offer ``item`` (``None`` = end) to every subscriber; returns how many items were dropped."""
+        dropped = 0
+        for q in list(self._queues):
+            if q.full():
+                try:
+                    if q.get_nowait() is not None:
+                        dropped += 1
+                except asyncio.QueueEmpty:
+                    pass
+            q.put_nowait(item)
+        return dropped
+
+    def close(self) -> None:
+        self.publish(None)
+
+    async def subscribe(self) -> AsyncIterator[T]:
+        q: asyncio.Queue = asyncio.Queue(maxsize=self.maxsize)
+        self._queues.add(q)
+        try:
+            while True:
+                item = await q.get()
+                if item is None:
+                    return
+                yield item
+        finally:
+            self._queues.discard(q)

@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Literal, Optional, Sequence, Union
 
-from ._util import RateLimitedLogger
+from ._util import Fanout, RateLimitedLogger
 
 __all__ = [
     "DEFAULT_PORT",
@@ -277,7 +277,7 @@ class ViconReceiver(PoseSource):
         self._last_frame: Optional[int] = None
         self._last_accept_s = -math.inf
         self._transport: Optional[asyncio.DatagramTransport] = None
-        self._waiters: set[asyncio.Queue] = set()
+        self._poses: Fanout[Pose2D] = Fanout(1)
         self._rlog = RateLimitedLogger(log)
 
     async def start(self) -> None:
@@ -300,8 +300,7 @@ class ViconReceiver(PoseSource):
         if self._transport is not None:
             self._transport.close()
             self._transport = None
-        for q in list(self._waiters):
-            _offer_latest(q, None)
+        self._poses.close()
 
     @property
     def local_address(self) -> Optional[tuple[str, int]]:
@@ -315,16 +314,8 @@ class ViconReceiver(PoseSource):
 
     async def poses(self) -> AsyncIterator[Pose2D]:
         """Each accepted pose (a slow consumer gets the newest one; ends after :meth:`stop`)."""
-        q: asyncio.Queue = asyncio.Queue(maxsize=1)
-        self._waiters.add(q)
-        try:
-            while True:
-                item = await q.get()
-                if item is None:
-                    return
-                yield item
-        finally:
-            self._waiters.discard(q)
+        async for pose in self._poses.subscribe():
+            yield pose
 
     def handle_datagram(self, data: bytes, stamp_s: float) -> Optional[Pose2D]:
         """Process one datagram received at ``stamp_s``; returns the new pose if one was accepted."""
@@ -356,18 +347,8 @@ class ViconReceiver(PoseSource):
         self._last_accept_s = stamp_s
         self._latest = pose
         self.stats.accepted += 1
-        for q in list(self._waiters):
-            _offer_latest(q, pose)
+        self._poses.publish(pose)
         return pose
-
-
-def _offer_latest(q: asyncio.Queue, item: object) -> None:
-    if q.full():
-        try:
-            q.get_nowait()
-        except asyncio.QueueEmpty:
-            pass
-    q.put_nowait(item)
 
 
 PoseProvider = Callable[[], Optional[tuple[float, float, float]]]

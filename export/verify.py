@@ -118,26 +118,30 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
 
     sdf = signed_distance(occ, cfg.map_resolution_m)[None].astype(np.float32)
     out: dict[str, dict] = {}
+
+    def onnx_run(graph: str, feeds: dict) -> np.ndarray:
+        return make_session(paths[graph], SessionConfig(providers=("CPUExecutionProvider",))).run(feeds)[0]
+
+    def compare(graph: str, ref: np.ndarray, got: np.ndarray, tol: float = atol) -> None:
+        diff = float(np.abs(ref - got).max())
+        out[graph] = {"max_abs_diff": diff, "ok": bool(diff <= tol)}
+
+    def states() -> np.ndarray:
+        return np.c_[rng.uniform(-1.0, 3.0, k), rng.uniform(-3.0, 3.0, k), rng.uniform(-math.pi, math.pi, k)].astype(np.float32)
+
     with torch.no_grad():
         if "policy" in paths:
-            states = np.c_[rng.uniform(-1.0, 3.0, k), rng.uniform(-3.0, 3.0, k), rng.uniform(-math.pi, math.pi, k)].astype(np.float32)
-            ref = PolicyGraph(model)(torch.from_numpy(sdf), torch.from_numpy(states)).numpy()
-            got = make_session(paths["policy"], SessionConfig(providers=("CPUExecutionProvider",))).run({"sdf": sdf, "states": states})[0]
-            out["policy"] = {"max_abs_diff": float(np.abs(ref - got).max()), "ok": bool(np.abs(ref - got).max() <= atol)}
+            st = states()
+            compare("policy", PolicyGraph(model)(torch.from_numpy(sdf), torch.from_numpy(st)).numpy(), onnx_run("policy", {"sdf": sdf, "states": st}))
         if "encoder" in paths:
             ref = EncoderGraph(model)(torch.from_numpy(sdf)).numpy()
-            got = make_session(paths["encoder"], SessionConfig(providers=("CPUExecutionProvider",))).run({"sdf": sdf})[0]
-            tol = atol * max(1.0, float(np.abs(ref).max()))  # features are unnormalised
-            out["encoder"] = {"max_abs_diff": float(np.abs(ref - got).max()), "ok": bool(np.abs(ref - got).max() <= tol)}
+            # Features are unnormalised: the tolerance scales with their magnitude.
+            compare("encoder", ref, onnx_run("encoder", {"sdf": sdf}), atol * max(1.0, float(np.abs(ref).max())))
             if "head" in paths:
-                st = np.c_[rng.uniform(-1.0, 3.0, k), rng.uniform(-3.0, 3.0, k), rng.uniform(-math.pi, math.pi, k)].astype(np.float32)
-                ref_p = HeadGraph(model)(torch.from_numpy(ref), torch.from_numpy(st)).numpy()
-                got_p = make_session(paths["head"], SessionConfig(providers=("CPUExecutionProvider",))).run({"features": ref, "states": st})[0]
-                out["head"] = {"max_abs_diff": float(np.abs(ref_p - got_p).max()), "ok": bool(np.abs(ref_p - got_p).max() <= atol)}
+                st = states()
+                compare("head", HeadGraph(model)(torch.from_numpy(ref), torch.from_numpy(st)).numpy(), onnx_run("head", {"features": ref, "states": st}))
         if "field" in paths:
-            ref = FieldGraph(model)(torch.from_numpy(sdf)).numpy()
-            got = make_session(paths["field"], SessionConfig(providers=("CPUExecutionProvider",))).run({"sdf": sdf})[0]
-            out["field"] = {"max_abs_diff": float(np.abs(ref - got).max()), "ok": bool(np.abs(ref - got).max() <= atol)}
+            compare("field", FieldGraph(model)(torch.from_numpy(sdf)).numpy(), onnx_run("field", {"sdf": sdf}))
         if "sampler" in paths:
             info = make_session(paths["sampler"], SessionConfig(providers=("CPUExecutionProvider",)))
             steps = info.metadata.sampler_steps

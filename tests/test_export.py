@@ -61,6 +61,9 @@ def test_metadata_is_written(exported):
     info = make_session(paths["sampler"], CPU)
     assert info.provider == "CPUExecutionProvider" and info.warmup_ms > 0
     assert info.metadata.sampler_steps == 12
+    from cfu.inference import _profile
+
+    assert _profile(info.session.get_inputs(), 1024) == "uniforms:1024x12,jitter:1024x12"  # TensorRT profile
 
 
 def test_onnxruntime_matches_pytorch(exported):

@@ -84,7 +84,7 @@ def _sampler_item(item: tuple) -> list[dict]:
     env = _polygon_env(env_index)
     scene = eval_scene_for(env, env_index, pose_index, EVAL_SEED)
     built = _built_samplers(config_name, model, samplers)
-    cfg = SamplerEvalConfig(samples=samples, goals_per_map=goals or 10, samplers=samplers)
+    cfg = SamplerEvalConfig(samples=samples, goals_per_map=goals or 10)
     return evaluate_scene(scene, f"{env.name}/p{pose_index}", config_name, built, cfg, seed=EVAL_SEED + 97 * env_index + pose_index, single_frame=single)
 
 

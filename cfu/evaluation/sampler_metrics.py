@@ -49,7 +49,6 @@ class SamplerEvalConfig:
     budgets: tuple[int, ...] = (128, 256, 512, 1024, 2048, 4096)
     goals_per_map: int = field(default=10, metadata={"range": (1, 1000)})
     goal_tolerance_m: float = 0.15
-    samplers: tuple[str, ...] = ("cfu", "c-uniform", "mppi", "log-mppi")
 
 
 def uniformity_metrics(poses: np.ndarray, collides: np.ndarray, safe: list[np.ndarray], domain: list[np.ndarray], disc: Discretisation, epsilon: float = 1e-9) -> dict:

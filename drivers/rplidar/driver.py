@@ -37,7 +37,7 @@ from typing import AsyncIterator, Optional, Union
 
 import serial
 
-from .._util import RateLimitedLogger
+from .._util import Fanout, RateLimitedLogger
 from .protocol import (
     AnswerType,
     Command,
@@ -189,7 +189,7 @@ class RPLidarS2:
         self._rx = bytearray()
         self._task: Optional[asyncio.Task] = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
-        self._subscribers: set[asyncio.Queue] = set()
+        self._scans: Fanout[LidarScan] = Fanout(self.config.scan_queue_size)
         self._stopping = False
         self._sequence = 0
         self._last_stamp = -math.inf
@@ -241,8 +241,7 @@ class RPLidarS2:
                 pass
         self._close_port(graceful=True)
         self.state = "stopped"
-        for q in list(self._subscribers):
-            self._offer(q, None)
+        self._scans.close()
 
     def close(self) -> None:
         """Synchronous emergency stop (e.g. from an atexit hook): STOP, motor idle, close the port.
@@ -268,16 +267,8 @@ class RPLidarS2:
         """
         if self._stopping or self.state == "stopped":
             return
-        q: asyncio.Queue = asyncio.Queue(maxsize=self.config.scan_queue_size)
-        self._subscribers.add(q)
-        try:
-            while True:
-                item = await q.get()
-                if item is None:
-                    return
-                yield item
-        finally:
-            self._subscribers.discard(q)
+        async for scan in self._scans.subscribe():
+            yield scan
 
     # ------------------------------------------------------------------ connection
 
@@ -599,15 +590,4 @@ class RPLidarS2:
         self._sequence += 1
         self._stats.scans += 1
         self.latest = scan
-        for q in list(self._subscribers):
-            self._offer(q, scan)
-
-    def _offer(self, q: asyncio.Queue, item: Optional[LidarScan]) -> None:
-        if q.full():
-            try:
-                q.get_nowait()
-                if item is not None:
-                    self._stats.scans_dropped += 1
-            except asyncio.QueueEmpty:
-                pass
-        q.put_nowait(item)
+        self._stats.scans_dropped += self._scans.publish(scan)
