@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ModelConfig", "PRESETS", "CFUSampler", "bilinear_lookup", "field_index"]
+__all__ = ["ModelConfig", "PRESETS", "CFUSampler", "bilinear_lookup", "field_rows"]
 
 
 @dataclass(frozen=True)
@@ -149,15 +149,35 @@ def bilinear_lookup(features: torch.Tensor, rows: torch.Tensor, cols: torch.Tens
     return top + (bottom - top) * fr
 
 
-def field_index(xy: torch.Tensor, config: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Integer (row, col) of each state's supervision cell in the field grid (clamped)."""
-    n = config.field_size
+def _floor_mod(x: torch.Tensor, m: float) -> torch.Tensor:
+    return x - torch.floor(x / m) * m
+
+
+def field_rows(
+    states: torch.Tensor, config: ModelConfig, batch: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where the field head looks a state up: rows of its ``(B * n * n * Hb, A)`` table.
+
+    Returns the flat rows of the two heading bins around each state ``(N, 3)`` in its (clamped)
+    cell, and the weight ``(N, 1)`` of the second. Floor-only arithmetic (round half up, wrap by
+    floor), kept in float until the final index: the exported graphs run this very function, and
+    ONNX Round and Mod are not TensorRT-safe.
+    """
+    n, hb = config.field_size, config.field_headings
     half = (n - 1) // 2
-    ix = torch.round(xy[..., 0] / config.cell_xy_m)
-    iy = torch.round(xy[..., 1] / config.cell_xy_m)
-    col = (ix + half).clamp(0, n - 1).long()
-    row = (half - iy).clamp(0, n - 1).long()
-    return row, col
+    col = torch.clamp(torch.floor(states[:, 0] / config.cell_xy_m + 0.5) + half, 0, n - 1)
+    row = torch.clamp(half - torch.floor(states[:, 1] / config.cell_xy_m + 0.5), 0, n - 1)
+    u = _floor_mod(states[:, 2], 2 * math.pi) * (hb / (2 * math.pi))
+    h0 = torch.floor(u)
+    w = (u - h0).unsqueeze(1)
+    h0 = _floor_mod(h0, hb)  # u == hb after rounding
+    h1 = _floor_mod(h0 + 1, hb)
+    base = (row * n + col) * hb
+    r0, r1 = (base + h0).long(), (base + h1).long()
+    if batch is not None:
+        offset = batch.long() * (n * n * hb)
+        r0, r1 = r0 + offset, r1 + offset
+    return r0, r1, w
 
 
 class CFUSampler(nn.Module):
@@ -197,15 +217,20 @@ class CFUSampler(nn.Module):
         lo, hi = self.config.sdf_clip_m
         return (sdf.clamp(lo, hi) - lo) / (hi - lo) * 2.0 - 1.0
 
-    def encode(self, sdf: torch.Tensor) -> torch.Tensor:
-        """``sdf (B, H, W)`` in metres -> context for :meth:`probs`."""
+    def features(self, sdf: torch.Tensor) -> torch.Tensor:
+        """``sdf (B, H, W)`` in metres -> U-Net features ``(B, C, H, W)``."""
         cfg = self.config
         x = self.normalise(sdf).unsqueeze(1)
         pad = cfg.padded_size - cfg.map_size
         lo = pad // 2
         # Pad with "free space" (the SDF's clip maximum), as lookups outside the map clamp to it.
         x = F.pad(x, (lo, pad - lo, lo, pad - lo), value=1.0)
-        feats = self.unet(x)[:, :, lo : lo + cfg.map_size, lo : lo + cfg.map_size]
+        return self.unet(x)[:, :, lo : lo + cfg.map_size, lo : lo + cfg.map_size]
+
+    def encode(self, sdf: torch.Tensor) -> torch.Tensor:
+        """``sdf (B, H, W)`` in metres -> context for :meth:`probs`."""
+        cfg = self.config
+        feats = self.features(sdf)
         if cfg.head == "mlp":
             return feats
         logits = self.field_head(feats)  # (B, Hb*A, n, n)
@@ -234,29 +259,13 @@ class CFUSampler(nn.Module):
         s = torch.stack([states[:, 0], states[:, 1], torch.sin(states[:, 2]), torch.cos(states[:, 2])], dim=-1)
         return self.mlp(torch.cat([f, self.embed(s)], dim=-1))
 
-    def heading_blend(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The two heading bins around ``theta`` and the weight of the second (periodic)."""
-        hb = self.config.field_headings
-        u = torch.remainder(theta, 2 * math.pi) * (hb / (2 * math.pi))
-        h0 = torch.floor(u)
-        w = u - h0
-        h0 = h0.long() % hb
-        return h0, (h0 + 1) % hb, w
-
     def _field_probs(self, logits: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None) -> torch.Tensor:
-        cfg = self.config
-        hb, a, n = cfg.field_headings, cfg.n_actions, cfg.field_size
-        row, col = field_index(states[:, :2], self.config)
-        h0, h1, w = self.heading_blend(states[:, 2])
         # (B, n, n, Hb, A) flattened so that one gather fetches a row of A logits.
-        flat = logits.permute(0, 3, 4, 1, 2).reshape(-1, a)
-        cell = row * n + col
-        if batch is not None:
-            cell = cell + batch.long() * (n * n)
-        p0 = F.softmax(flat[cell * hb + h0], dim=-1)
-        p1 = F.softmax(flat[cell * hb + h1], dim=-1)
-        wq = w.unsqueeze(1)
-        return p0 * (1 - wq) + p1 * wq
+        flat = logits.permute(0, 3, 4, 1, 2).reshape(-1, self.config.n_actions)
+        r0, r1, w = field_rows(states, self.config, batch)
+        p0 = F.softmax(flat[r0], dim=-1)
+        p1 = F.softmax(flat[r1], dim=-1)
+        return p0 + (p1 - p0) * w
 
     def field_table(self, logits: torch.Tensor) -> torch.Tensor:
         """Per-cell, per-heading-bin probabilities ``(B, n, n, Hb, A)`` (rows sum to 1)."""

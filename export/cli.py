@@ -18,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random-init", metavar="PRESET", default=None,
                    help="export an untrained network of this preset instead (for latency measurements only, e.g. 'paper')")
     p.add_argument("--out", type=Path, required=True, help="output folder for the .onnx files and report.json")
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset (17: TensorRT 8.6 / JetPack 6.0; 18: TensorRT 10)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset, 13 to 19 (17: TensorRT 8.6 / JetPack 6.0; 18: TensorRT 10)")
     p.add_argument("--steps", type=int, default=12, help="steps of the unrolled sampler (horizon / dt; default 12)")
     p.add_argument("--graphs", default="policy,sampler,field,encoder,head", help="comma-separated: policy, sampler, field, encoder, head")
     p.add_argument("--exporter", choices=("auto", "torchscript", "dynamo"), default="auto")
@@ -29,12 +29,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.opset >= 20:
-        print(f"export-model: refusing opset {args.opset}: opset 20 renames GridSample's 'bilinear' mode and TensorRT "
-              "silently falls back to nearest; use 17 or 18", file=sys.stderr)
-        return 2
+    from cfu.configuration import ConfigError, from_mapping
+
     from .onnx_export import ExportConfig, export_checkpoint, load_for_export
     from .verify import check_graph, parity
+
+    graphs = tuple(g.strip() for g in args.graphs.split(",") if g.strip())
+    try:
+        cfg = from_mapping(ExportConfig, {"opset": args.opset, "steps": args.steps, "graphs": graphs, "exporter": args.exporter})
+    except ConfigError as exc:
+        print(f"export-model: {exc}", file=sys.stderr)
+        return 2
 
     if args.random_init:
         from cfu.model import PRESETS, CFUSampler
@@ -53,8 +58,6 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ValueError, KeyError, RuntimeError) as exc:
             print(f"export-model: {args.checkpoint}: {exc}", file=sys.stderr)
             return 2
-    graphs = tuple(g.strip() for g in args.graphs.split(",") if g.strip())
-    cfg = ExportConfig(opset=args.opset, steps=args.steps, graphs=graphs, exporter=args.exporter)
     paths = export_checkpoint(model, supervision, args.out, cfg)
     report: dict = {"files": {k: str(v) for k, v in paths.items()}, "opset": args.opset}
     ok = True

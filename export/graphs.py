@@ -19,7 +19,7 @@ import math
 import torch
 from torch import nn
 
-from cfu.model import CFUSampler, bilinear_lookup
+from cfu.model import CFUSampler, field_rows
 
 __all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
 
@@ -40,12 +40,7 @@ class EncoderGraph(nn.Module):
         self.model = model.eval()
 
     def forward(self, sdf: torch.Tensor) -> torch.Tensor:
-        cfg = self.model.config
-        x = self.model.normalise(sdf).unsqueeze(1)
-        pad = cfg.padded_size - cfg.map_size
-        lo = pad // 2
-        x = torch.nn.functional.pad(x, (lo, pad - lo, lo, pad - lo), value=1.0)
-        return self.model.unet(x)[:, :, lo : lo + cfg.map_size, lo : lo + cfg.map_size]
+        return self.model.features(sdf)
 
 
 class HeadGraph(nn.Module):
@@ -67,10 +62,7 @@ class PolicyGraph(nn.Module):
         self.model = model.eval()
 
     def forward(self, sdf: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        ctx = self.model.encode(sdf)
-        if self.model.config.head == "mlp":
-            return self.model.probs(ctx, states)
-        return _field_probs_export(self.model, _field_cdf(self.model, ctx, as_probs=True), states)
+        return self.model.probs(self.model.encode(sdf), states)
 
 
 class FieldGraph(nn.Module):
@@ -84,42 +76,6 @@ class FieldGraph(nn.Module):
         cfg = self.model.config
         n, hb, a = cfg.field_size, cfg.field_headings, cfg.n_actions
         return self.model.field_table(self.model.encode(sdf)).reshape(n, n, hb, a)
-
-
-def _field_cdf(model: CFUSampler, logits: torch.Tensor, as_probs: bool = False) -> torch.Tensor:
-    """Flat ``(n * n * Hb, A)`` probabilities (or CDFs via a triangular GEMM) of map 0."""
-    a = model.config.n_actions
-    probs = torch.softmax(logits[0].permute(2, 3, 0, 1), dim=-1).reshape(-1, a)
-    if as_probs:
-        return probs
-    tri = torch.triu(torch.ones(a, a, dtype=probs.dtype))
-    return probs @ tri
-
-
-def _field_rows(model: CFUSampler, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Flat row indices of the two heading bins around each pose, and the blend weight."""
-    cfg = model.config
-    n = cfg.field_size
-    half = (n - 1) // 2
-    hb = cfg.field_headings
-    ix = torch.floor(poses[:, 0] / cfg.cell_xy_m + 0.5)
-    iy = torch.floor(poses[:, 1] / cfg.cell_xy_m + 0.5)
-    col = torch.clamp(ix + half, 0, n - 1)
-    row = torch.clamp(half - iy, 0, n - 1)
-    u = poses[:, 2] - torch.floor(poses[:, 2] / TWO_PI) * TWO_PI  # [0, 2 pi)
-    u = u * (hb / TWO_PI)
-    h0 = torch.floor(u)
-    w = (u - h0).unsqueeze(1)
-    h0 = h0 - torch.floor(h0 / hb) * hb  # guards u == hb after rounding
-    h1 = h0 + 1 - torch.floor((h0 + 1) / hb) * hb
-    base = (row * n + col) * hb
-    return (base + h0).long(), (base + h1).long(), w
-
-
-def _field_probs_export(model: CFUSampler, probs_flat: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
-    r0, r1, w = _field_rows(model, poses)
-    p0, p1 = probs_flat[r0], probs_flat[r1]
-    return p0 + (p1 - p0) * w
 
 
 class SamplerGraph(nn.Module):
@@ -140,25 +96,22 @@ class SamplerGraph(nn.Module):
         a = len(self.bins)
         self.register_buffer("tri", torch.triu(torch.ones(a, a)))
 
+    @classmethod
+    def for_supervision(cls, model: CFUSampler, steps: int, supervision) -> SamplerGraph:
+        """The sampler over the action bins and vehicle that ``model`` was trained on."""
+        return cls(model, steps, torch.from_numpy(supervision.actions_rad), supervision.wheelbase_m, supervision.max_steer_rad)
+
     def _cdf_fn(self, ctx: torch.Tensor):
         model = self.model
-        if model.config.head == "field":
-            cdf_flat = _field_cdf(model, ctx)
-
-            def cdf(poses: torch.Tensor) -> torch.Tensor:
-                r0, r1, w = _field_rows(model, poses)
-                c0, c1 = cdf_flat[r0], cdf_flat[r1]
-                return c0 + (c1 - c0) * w
-
-            return cdf
+        if model.config.head == "mlp":
+            return lambda poses: model.probs(ctx, poses) @ self.tri
+        # the field's CDF table once per map, then two row gathers per step
+        cdf_flat = model.field_table(ctx).reshape(-1, self.tri.shape[0]) @ self.tri
 
         def cdf(poses: torch.Tensor) -> torch.Tensor:
-            cfg = model.config
-            half = (cfg.map_size - 1) / 2.0
-            f = bilinear_lookup(ctx, half - poses[:, 1] / cfg.map_resolution_m, half + poses[:, 0] / cfg.map_resolution_m)
-            s = torch.stack([poses[:, 0], poses[:, 1], torch.sin(poses[:, 2]), torch.cos(poses[:, 2])], dim=-1)
-            probs = torch.softmax(model.mlp(torch.cat([f, model.embed(s)], dim=-1)), dim=-1)
-            return probs @ self.tri
+            r0, r1, w = field_rows(poses, model.config)
+            c0, c1 = cdf_flat[r0], cdf_flat[r1]
+            return c0 + (c1 - c0) * w
 
         return cdf
 

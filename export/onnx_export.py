@@ -3,8 +3,8 @@
 The TorchScript exporter (``dynamo=False``) writes opset 17 directly (TensorRT 8.6 / JetPack
 6.0). torch 2.13's dynamo exporter has no opset-17 implementations and its down-conversion
 fails on Pad, so it serves opset >= 18 only (TensorRT 10 / JetPack 6.1+). Opset >= 20 is
-refused for any graph with GridSample (the mode rename that TensorRT silently turns into
-nearest); the opset actually written is checked after every export.
+refused (it renames GridSample's modes, which TensorRT silently turns into nearest); the opset
+actually written is checked after every export.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from cfu.model import CFUSampler
 from cfu.supervision.config import SupervisionConfig
 
 from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph
+from .verify import onnx_opset
 
 __all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "MODEL_VERSION"]
 
@@ -29,7 +30,7 @@ MODEL_VERSION = "cfu-onboard/1"
 
 @dataclass(frozen=True)
 class ExportConfig:
-    opset: int = field(default=17, metadata={"range": (13, 23)})
+    opset: int = field(default=17, metadata={"range": (13, 19)})  # see the module docstring
     steps: int = field(default=12, metadata={"range": (1, 200)})  # unrolled sampler steps (runtime horizon / dt)
     example_k: int = field(default=512, metadata={"range": (2, 65536)})
     max_k: int = field(default=65536, metadata={"range": (2, 1 << 20)})
@@ -60,20 +61,17 @@ def model_metadata(model: CFUSampler, supervision: SupervisionConfig, steps: int
     }
 
 
-def _set_metadata(path: Path, meta: dict[str, str]) -> None:
-    m = onnx.load(str(path))
+def _set_metadata(m: onnx.ModelProto, meta: dict[str, str]) -> None:
     del m.metadata_props[:]
     for k, v in meta.items():
         entry = m.metadata_props.add()
         entry.key, entry.value = k, v
     m.producer_name = "cfu-onboard export-model"
-    onnx.save(m, str(path))
 
 
-def _declare_outputs(path: Path, shapes: dict[str, tuple]) -> None:
+def _declare_outputs(m: onnx.ModelProto, shapes: dict[str, tuple]) -> None:
     """Write the known output shapes into the graph (``"K"`` stays symbolic); strict shape
     inference in :mod:`export.verify` then proves the graph agrees with them."""
-    m = onnx.load(str(path))
     for out in m.graph.output:
         if out.name not in shapes:
             continue
@@ -85,30 +83,38 @@ def _declare_outputs(path: Path, shapes: dict[str, tuple]) -> None:
                 dim.dim_param = d
             else:
                 dim.dim_value = int(d)
-    onnx.save(m, str(path))
 
 
-def _export(module: torch.nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str], dynamic: dict[str, dict[int, str]], cfg: ExportConfig) -> None:
+def _export(
+    module: torch.nn.Module,
+    args: tuple,
+    path: Path,
+    inputs: list[str],
+    outputs: dict[str, tuple],
+    dynamic: dict[str, dict[int, str]],
+    cfg: ExportConfig,
+    meta: dict[str, str],
+) -> None:
+    """Export ``module`` to ``path``, check the opset written, declare the ``outputs``' shapes, add ``meta``."""
     exporter = cfg.exporter
     if exporter == "auto":
         exporter = "torchscript" if cfg.opset <= 17 else "dynamo"
     if exporter == "torchscript":
         torch.onnx.export(
-            module, args, str(path), input_names=inputs, output_names=outputs, dynamic_axes=dynamic,
+            module, args, str(path), input_names=inputs, output_names=list(outputs), dynamic_axes=dynamic,
             opset_version=cfg.opset, dynamo=False, do_constant_folding=True,
         )
     else:
         dim = torch.export.Dim("K", min=2, max=cfg.max_k)
         shapes = {name: ({axis: dim for axis in dynamic[name]} if name in dynamic else None) for name in inputs}
-        torch.onnx.export(module, args, str(path), input_names=inputs, output_names=outputs, dynamic_shapes=shapes, opset_version=cfg.opset, dynamo=True)
-    written = onnx.load(str(path), load_external_data=False)
-    opset = next((o.version for o in written.opset_import if o.domain in ("", "ai.onnx")), None)
+        torch.onnx.export(module, args, str(path), input_names=inputs, output_names=list(outputs), dynamic_shapes=shapes, opset_version=cfg.opset, dynamo=True)
+    m = onnx.load(str(path))
+    opset = onnx_opset(m)
     if opset != cfg.opset:
         raise RuntimeError(f"{path.name}: asked for opset {cfg.opset}, the exporter wrote {opset}")
-    ops = {n.op_type for n in written.graph.node}
-    if "GridSample" in ops and opset >= 20:
-        path.unlink()
-        raise ValueError(f"{path.name}: refusing opset {opset} with GridSample (TensorRT falls back to nearest)")
+    _declare_outputs(m, outputs)
+    _set_metadata(m, meta)
+    onnx.save(m, str(path))
 
 
 def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir: str | Path, cfg: ExportConfig = ExportConfig()) -> dict[str, Path]:
@@ -124,35 +130,34 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
         for graph in cfg.graphs:
             path = out / f"{graph}.onnx"
             a = cfgm.n_actions
+            meta = model_metadata(model, supervision, cfg.steps, graph)
             if graph == "policy":
                 states = torch.rand(k, 3) * torch.tensor([3.0, 3.0, 2 * math.pi]) - torch.tensor([0.0, 1.5, math.pi])
-                _export(PolicyGraph(model), (sdf, states), path, ["sdf", "states"], ["probs"], {"states": {0: "K"}, "probs": {0: "K"}}, cfg)
-                _declare_outputs(path, {"probs": ("K", a)})
+                _export(PolicyGraph(model), (sdf, states), path, ["sdf", "states"], {"probs": ("K", a)},
+                        {"states": {0: "K"}, "probs": {0: "K"}}, cfg, meta)
             elif graph == "sampler":
-                g = SamplerGraph(model, cfg.steps, torch.from_numpy(supervision.actions_rad), supervision.wheelbase_m, supervision.max_steer_rad)
+                g = SamplerGraph.for_supervision(model, cfg.steps, supervision)
                 args = (sdf, torch.rand(k, cfg.steps), torch.zeros(k, cfg.steps), torch.tensor([supervision.speed_mps]), torch.tensor([0.1]))
-                _export(g, args, path, ["sdf", "uniforms", "jitter", "speed", "dt"], ["steer", "poses"],
-                        {"uniforms": {0: "K"}, "jitter": {0: "K"}, "steer": {0: "K"}, "poses": {0: "K"}}, cfg)
-                _declare_outputs(path, {"steer": ("K", cfg.steps), "poses": ("K", cfg.steps + 1, 3)})
+                _export(g, args, path, ["sdf", "uniforms", "jitter", "speed", "dt"],
+                        {"steer": ("K", cfg.steps), "poses": ("K", cfg.steps + 1, 3)},
+                        {"uniforms": {0: "K"}, "jitter": {0: "K"}, "steer": {0: "K"}, "poses": {0: "K"}}, cfg, meta)
             elif graph == "encoder":
-                _export(EncoderGraph(model), (sdf,), path, ["sdf"], ["features"], {}, cfg)
-                _declare_outputs(path, {"features": (1, cfgm.feature_channels, cfgm.map_size, cfgm.map_size)})
+                _export(EncoderGraph(model), (sdf,), path, ["sdf"],
+                        {"features": (1, cfgm.feature_channels, cfgm.map_size, cfgm.map_size)}, {}, cfg, meta)
             elif graph == "head":
                 if cfgm.head != "mlp":
                     continue
                 feats = torch.rand(1, cfgm.feature_channels, cfgm.map_size, cfgm.map_size)
                 states = torch.rand(k, 3) * 2.0
-                _export(HeadGraph(model), (feats, states), path, ["features", "states"], ["probs"], {"states": {0: "K"}, "probs": {0: "K"}}, cfg)
-                _declare_outputs(path, {"probs": ("K", a)})
+                _export(HeadGraph(model), (feats, states), path, ["features", "states"], {"probs": ("K", a)},
+                        {"states": {0: "K"}, "probs": {0: "K"}}, cfg, meta)
             elif graph == "field":
                 if cfgm.head != "field":
                     continue
-                _export(FieldGraph(model), (sdf,), path, ["sdf"], ["probs"], {}, cfg)
                 n = cfgm.field_size
-                _declare_outputs(path, {"probs": (n, n, cfgm.field_headings, a)})
+                _export(FieldGraph(model), (sdf,), path, ["sdf"], {"probs": (n, n, cfgm.field_headings, a)}, {}, cfg, meta)
             else:
                 raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, encoder, head)")
-            _set_metadata(path, model_metadata(model, supervision, cfg.steps, graph))
             written[graph] = path
     return written
 

@@ -58,11 +58,16 @@ def _dims(value_info) -> list:
     return [d.dim_param or d.dim_value for d in value_info.type.tensor_type.shape.dim]
 
 
+def onnx_opset(model: onnx.ModelProto) -> int:
+    """The default-domain opset a model imports (-1 if none)."""
+    return next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), -1)
+
+
 def check_graph(path: str | Path, max_opset: int = 18, dynamic_axes: tuple[str, ...] = ("K",)) -> CheckReport:
     """Static checks of one ONNX file; problems are listed, not raised."""
     path = Path(path)
     model = onnx.load(str(path))
-    opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), -1)
+    opset = onnx_opset(model)
     ops: dict[str, int] = {}
     for node in model.graph.node:
         ops[node.op_type] = ops.get(node.op_type, 0) + 1
@@ -145,7 +150,7 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
         if "sampler" in paths:
             info = make_session(paths["sampler"], SessionConfig(providers=("CPUExecutionProvider",)))
             steps = info.metadata.sampler_steps
-            g = SamplerGraph(model, steps, torch.from_numpy(supervision.actions_rad), supervision.wheelbase_m, supervision.max_steer_rad)
+            g = SamplerGraph.for_supervision(model, steps, supervision)
             u = rng.random((k, steps), dtype=np.float32)
             j = np.zeros((k, steps), np.float32)
             speed, dt = np.array([2.0], np.float32), np.array([0.1], np.float32)

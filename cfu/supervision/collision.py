@@ -57,9 +57,9 @@ class SdfChecker:
             if unsure.any():
                 idx = np.flatnonzero(unsure)
                 frac = np.arange(1, n + 1, dtype=F32) / F32(n + 1)
-                l = length[idx, None]
+                seg_len = length[idx, None]
                 margin = F32(SQRT2 * self.res + self.inflation_m)
-                need = (d0[idx, None] <= SQRT2 * frac * l + margin) & (d1[idx, None] <= SQRT2 * (1 - frac) * l + margin)
+                need = (d0[idx, None] <= SQRT2 * frac * seg_len + margin) & (d1[idx, None] <= SQRT2 * (1 - frac) * seg_len + margin)
                 seg, k = np.nonzero(need)
                 if len(seg):
                     a = p0[idx[seg]]

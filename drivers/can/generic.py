@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import functools
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Optional
 
 import can
@@ -132,6 +132,7 @@ class GenericFrameCodec:
 
     config: GenericFrameConfig
     counter_modulo: int
+    crc_byte: int  # the payload byte that holds the CRC8 of all the others
 
     def matches(self, msg: can.Message) -> bool:
         cfg = self.config
@@ -145,17 +146,29 @@ class GenericFrameCodec:
         raise NotImplementedError
 
     def _crc(self, data: bytes) -> int:
+        """CRC8 of every payload byte but the CRC byte."""
         cfg = self.config
-        return crc8(data, cfg.crc_polynomial, cfg.crc_init, cfg.crc_xor_out)
+        i = self.crc_byte
+        return crc8(bytes(data[:i]) + bytes(data[i + 1 :]), cfg.crc_polynomial, cfg.crc_init, cfg.crc_xor_out)
+
+    def _seal(self, data: bytearray) -> can.Message:
+        """Write the CRC into ``data`` and wrap it as this codec's frame."""
+        data[self.crc_byte] = self._crc(data)
+        cfg = self.config
+        return can.Message(arbitration_id=cfg.arbitration_id, is_extended_id=cfg.is_extended, data=bytes(data))
+
+    def _check_crc(self, data: bytes) -> None:
+        want = self._crc(data)
+        if data[self.crc_byte] != want:
+            raise GenericFrameError(f"CRC8 0x{data[self.crc_byte]:02X} != 0x{want:02X}")
 
 
 class RawFrameCodec(GenericFrameCodec):
     """The fixed layout of the module docstring."""
 
-    CRC_BYTE = 5
-
     def __init__(self, config: GenericFrameConfig):
         self.config = config
+        self.crc_byte = 5
         self.counter_modulo = 1 << config.counter_bits
         self._fmt = ("<" if config.byte_order == "little" else ">") + "hh"
 
@@ -165,17 +178,14 @@ class RawFrameCodec(GenericFrameCodec):
         struct.pack_into(self._fmt, data, 0, _clip_int16(steer_rad * cfg.steer_scale),
                          _clip_int16(throttle * cfg.throttle_scale))
         data[4] = counter % self.counter_modulo
-        data[self.CRC_BYTE] = self._crc(bytes(data[: self.CRC_BYTE] + data[self.CRC_BYTE + 1 :]))
-        return can.Message(arbitration_id=cfg.arbitration_id, is_extended_id=cfg.is_extended, data=bytes(data))
+        return self._seal(data)
 
     def decode(self, msg: can.Message) -> GenericCommand:
         cfg = self.config
         data = bytes(msg.data)
         if len(data) != cfg.dlc:
             raise GenericFrameError(f"generic frame has {len(data)} bytes, expected {cfg.dlc}")
-        want = self._crc(data[: self.CRC_BYTE] + data[self.CRC_BYTE + 1 :])
-        if data[self.CRC_BYTE] != want:
-            raise GenericFrameError(f"CRC8 0x{data[self.CRC_BYTE]:02X} != 0x{want:02X}")
+        self._check_crc(data)
         if data[4] >= self.counter_modulo:
             raise GenericFrameError(f"alive counter {data[4]} exceeds {self.counter_modulo - 1}")
         steer, thr = struct.unpack_from(self._fmt, data, 0)
@@ -214,9 +224,10 @@ class DbcFrameCodec(GenericFrameCodec):
         aligned = crc_sig.start % 8 == (0 if crc_sig.byte_order == "little_endian" else 7)
         if crc_sig.length != 8 or not aligned:
             raise ValueError(f"DBC CRC signal {crc_sig.name!r} must be 8 bits and byte-aligned")
-        self._crc_byte = crc_sig.start // 8
+        self.crc_byte = crc_sig.start // 8
         # frame id and length come from the DBC; keep the config's view consistent for matches()
-        self.config = _replace_id(config, self._message.frame_id, self._message.is_extended_frame)
+        self.config = replace(config, arbitration_id=self._message.frame_id,
+                              is_extended=bool(self._message.is_extended_frame))
         self.counter_modulo = 1 << self._signals[config.dbc_counter_signal].length
         self._length = self._message.length
 
@@ -238,18 +249,14 @@ class DbcFrameCodec(GenericFrameCodec):
         values[cfg.dbc_counter_signal] = counter % self.counter_modulo
         values[cfg.dbc_crc_signal] = 0
         data = bytearray(self._message.encode(values, scaling=True, strict=False))
-        data[self._crc_byte] = self._crc(bytes(data[: self._crc_byte] + data[self._crc_byte + 1 :]))
-        return can.Message(arbitration_id=self._message.frame_id, is_extended_id=self._message.is_extended_frame,
-                           data=bytes(data))
+        return self._seal(data)
 
     def decode(self, msg: can.Message) -> GenericCommand:
         cfg = self.config
         data = bytes(msg.data)
         if len(data) != self._length:
             raise GenericFrameError(f"frame has {len(data)} bytes, DBC says {self._length}")
-        want = self._crc(data[: self._crc_byte] + data[self._crc_byte + 1 :])
-        if data[self._crc_byte] != want:
-            raise GenericFrameError(f"CRC8 0x{data[self._crc_byte]:02X} != 0x{want:02X}")
+        self._check_crc(data)
         try:
             values = self._message.decode(data, decode_choices=False, scaling=True)
         except Exception as exc:  # cantools raises several types on odd payloads
@@ -259,12 +266,6 @@ class DbcFrameCodec(GenericFrameCodec):
             float(values[cfg.dbc_throttle_signal]) / cfg.dbc_throttle_per_unit,
             int(values[cfg.dbc_counter_signal]),
         )
-
-
-def _replace_id(config: GenericFrameConfig, frame_id: int, extended: bool) -> GenericFrameConfig:
-    import dataclasses
-
-    return dataclasses.replace(config, arbitration_id=frame_id, is_extended=bool(extended))
 
 
 def make_generic_codec(config: GenericFrameConfig) -> GenericFrameCodec:

@@ -503,7 +503,59 @@ def _header_candidates(buf: np.ndarray, start: int) -> np.ndarray:
     return np.flatnonzero(a & b) + start
 
 
-class DenseCapsuleDecoder:
+class _StreamDecoder:
+    """The byte buffer and arrival clock that both scan decoders share."""
+
+    def __init__(self, sample_period_s: float):
+        self.sample_period_s = float(sample_period_s)
+        self._buf = _EMPTY_U8
+        self._locked = True  # a stream starts at a record boundary (after the descriptor)
+        self._last_arrival = -np.inf
+        self.bytes_in = 0
+        self.resyncs = 0
+        self.bytes_skipped = 0
+        self.points = 0
+
+    def reset(self) -> None:
+        """Forget buffered bytes and chain state (a new scan starts)."""
+        self._buf = _EMPTY_U8
+        self._locked = True
+
+    @property
+    def buffered_bytes(self) -> int:
+        return int(self._buf.shape[0])
+
+    def _append(self, data: bytes) -> np.ndarray:
+        """The buffered bytes followed by ``data``."""
+        self.bytes_in += len(data)
+        if not data:
+            return self._buf
+        new = np.frombuffer(data, np.uint8)
+        return np.concatenate((self._buf, new)) if self._buf.shape[0] else new
+
+    def _keep(self, buf: np.ndarray, pos: int) -> None:
+        """Buffer what is left from ``pos`` on (copied: ``buf`` may alias the caller's bytes)."""
+        self._buf = buf[pos:].copy() if pos < buf.shape[0] else _EMPTY_U8
+
+    def _arrivals(self, count: int, period_s: float, stamp_s: float) -> np.ndarray:
+        """Arrival times of ``count`` records ``period_s`` apart, the newest at ``stamp_s``, never going back."""
+        arrivals = stamp_s - period_s * np.arange(count - 1, -1, -1, dtype=np.float64)
+        arrivals = np.maximum(arrivals, self._last_arrival)
+        if count:
+            self._last_arrival = float(arrivals[-1])
+        return arrivals
+
+
+def _capsule_checks(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per dense capsule (rows of ``block``): sync nibbles right, and sync nibbles and checksum right."""
+    b0 = block[:, 0]
+    b1 = block[:, 1]
+    hdr_ok = ((b0 & 0xF0) == 0xA0) & ((b1 & 0xF0) == 0x50)
+    cs = np.bitwise_xor.reduce(block[:, 2:], axis=1)
+    return hdr_ok, hdr_ok & (cs == ((b0 & 0x0F) | ((b1 & 0x0F) << 4)))
+
+
+class DenseCapsuleDecoder(_StreamDecoder):
     """Incremental decoder of dense capsules (answer type 0x85).
 
     ``feed(chunk, stamp_s)`` returns the points that became available. Per ``hardware.md``:
@@ -528,41 +580,23 @@ class DenseCapsuleDecoder:
     """
 
     def __init__(self, sample_period_s: float = 31.25e-6):
-        self.sample_period_s = float(sample_period_s)
+        super().__init__(sample_period_s)
         self._max_diff_q6 = max_capsule_pair_diff_deg(self.sample_period_s) * 64.0
-        self._buf = _EMPTY_U8
-        self._locked = True  # a stream starts at a capsule boundary (after the descriptor)
         self._prev_row: Optional[np.ndarray] = None  # (84,) uint8, the capsule waiting for its successor
         self._prev_time = 0.0
-        self._last_arrival = -np.inf
         self._last_angle_deg: Optional[float] = None
-        self.bytes_in = 0
         self.capsules = 0
         self.checksum_errors = 0
         self.sync_errors = 0
-        self.resyncs = 0
-        self.bytes_skipped = 0
         self.pairs_discarded = 0
-        self.points = 0
 
     def reset(self) -> None:
-        """Forget buffered bytes and chain state (a new scan starts)."""
-        self._buf = _EMPTY_U8
-        self._locked = True
+        super().reset()
         self._prev_row = None
         self._last_angle_deg = None
 
-    @property
-    def buffered_bytes(self) -> int:
-        return int(self._buf.shape[0])
-
     def feed(self, data: bytes, stamp_s: float) -> PointBatch:
-        self.bytes_in += len(data)
-        if data:
-            new = np.frombuffer(data, np.uint8)
-            buf = np.concatenate((self._buf, new)) if self._buf.shape[0] else new
-        else:
-            buf = self._buf
+        buf = self._append(data)
         segments: list[tuple[np.ndarray, bool]] = []  # (rows (g, 84), chain broken before them)
         broken = False
         pos = 0
@@ -573,8 +607,7 @@ class DenseCapsuleDecoder:
                 cands = cands[cands <= n - DENSE_CAPSULE_LEN]
                 found = -1
                 for p in cands:  # usually the first candidate is right
-                    row = buf[p : p + DENSE_CAPSULE_LEN]
-                    if self._capsule_ok(row):
+                    if _capsule_checks(buf[None, p : p + DENSE_CAPSULE_LEN])[1][0]:
                         found = int(p)
                         break
                 if found < 0:
@@ -590,11 +623,7 @@ class DenseCapsuleDecoder:
                 broken = True
             k = (n - pos) // DENSE_CAPSULE_LEN
             block = buf[pos : pos + k * DENSE_CAPSULE_LEN].reshape(k, DENSE_CAPSULE_LEN)
-            b0 = block[:, 0]
-            b1 = block[:, 1]
-            hdr_ok = ((b0 & 0xF0) == 0xA0) & ((b1 & 0xF0) == 0x50)
-            cs = np.bitwise_xor.reduce(block[:, 2:], axis=1)
-            ok = hdr_ok & (cs == ((b0 & 0x0F) | ((b1 & 0x0F) << 4)))
+            hdr_ok, ok = _capsule_checks(block)
             good = k if bool(ok.all()) else int(np.argmin(ok))
             if good:
                 segments.append((block[:good], broken))
@@ -609,29 +638,17 @@ class DenseCapsuleDecoder:
                 broken = True
                 pos += 1
                 self.bytes_skipped += 1
-        self._buf = buf[pos:].copy() if pos < n else _EMPTY_U8
+        self._keep(buf, pos)
         if broken:
             segments.append((np.empty((0, DENSE_CAPSULE_LEN), np.uint8), True))
         if not segments:
             return PointBatch.empty()
         return self._emit(segments, stamp_s)
 
-    @staticmethod
-    def _capsule_ok(row: np.ndarray) -> bool:
-        if (row[0] & 0xF0) != 0xA0 or (row[1] & 0xF0) != 0x50:
-            return False
-        cs = int(np.bitwise_xor.reduce(row[2:]))
-        return cs == ((int(row[0]) & 0x0F) | ((int(row[1]) & 0x0F) << 4))
-
     def _emit(self, segments: list[tuple[np.ndarray, bool]], stamp_s: float) -> PointBatch:
         total = sum(rows.shape[0] for rows, _ in segments)
         self.capsules += total
-        period = DENSE_POINTS_PER_CAPSULE * self.sample_period_s
-        # arrival estimate of each accepted capsule, the newest at stamp_s, never going backwards
-        arrivals = stamp_s - period * np.arange(total - 1, -1, -1, dtype=np.float64)
-        arrivals = np.maximum(arrivals, self._last_arrival)
-        if total:
-            self._last_arrival = float(arrivals[-1])
+        arrivals = self._arrivals(total, DENSE_POINTS_PER_CAPSULE * self.sample_period_s, stamp_s)
         out: list[PointBatch] = []
         i0 = 0
         for rows, broken in segments:
@@ -695,7 +712,7 @@ class DenseCapsuleDecoder:
         return PointBatch(ang, dist, stamps, new_rev)
 
 
-class StandardNodeDecoder:
+class StandardNodeDecoder(_StreamDecoder):
     """Incremental decoder of standard 5-byte nodes (answer type 0x81, plain SCAN).
 
     A node is valid iff ``S != !S`` (b0 bits 0, 1), the check bit C (b1 bit 0) is 1 and the angle is
@@ -708,25 +725,10 @@ class StandardNodeDecoder:
     """
 
     def __init__(self, sample_period_s: float = 62.5e-6, lock_nodes: int = 3):
-        self.sample_period_s = float(sample_period_s)
+        super().__init__(sample_period_s)
         self.lock_nodes = int(lock_nodes)
-        self._buf = _EMPTY_U8
-        self._locked = True
-        self._last_arrival = -np.inf
-        self.bytes_in = 0
         self.nodes = 0
         self.invalid_nodes = 0
-        self.resyncs = 0
-        self.bytes_skipped = 0
-        self.points = 0
-
-    def reset(self) -> None:
-        self._buf = _EMPTY_U8
-        self._locked = True
-
-    @property
-    def buffered_bytes(self) -> int:
-        return int(self._buf.shape[0])
 
     @staticmethod
     def _valid(block: np.ndarray) -> np.ndarray:
@@ -738,12 +740,7 @@ class StandardNodeDecoder:
         return s_ok & c_ok & (angle_q6 < _Q6_FULL_TURN)
 
     def feed(self, data: bytes, stamp_s: float) -> PointBatch:
-        self.bytes_in += len(data)
-        if data:
-            new = np.frombuffer(data, np.uint8)
-            buf = np.concatenate((self._buf, new)) if self._buf.shape[0] else new
-        else:
-            buf = self._buf
+        buf = self._append(data)
         n = buf.shape[0]
         pos = 0
         rows_out: list[np.ndarray] = []
@@ -771,16 +768,14 @@ class StandardNodeDecoder:
                 self._locked = False
                 pos += 1
                 self.bytes_skipped += 1
-        self._buf = buf[pos:].copy() if pos < n else _EMPTY_U8
+        self._keep(buf, pos)
         if not rows_out:
             return PointBatch.empty()
         rows = np.concatenate(rows_out) if len(rows_out) > 1 else rows_out[0]
         m = rows.shape[0]
         self.nodes += m
         self.points += m
-        arrivals = stamp_s - self.sample_period_s * np.arange(m - 1, -1, -1, dtype=np.float64)
-        arrivals = np.maximum(arrivals, self._last_arrival)
-        self._last_arrival = float(arrivals[-1])
+        arrivals = self._arrivals(m, self.sample_period_s, stamp_s)
         angle_q6 = (rows[:, 1].astype(np.int64) | (rows[:, 2].astype(np.int64) << 8)) >> 1
         dist_q2 = rows[:, 3].astype(np.int64) | (rows[:, 4].astype(np.int64) << 8)
         return PointBatch(
