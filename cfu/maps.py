@@ -14,6 +14,8 @@ Conventions (REP-103, and the local map of ``method.md`` section 2):
 from __future__ import annotations
 
 import math
+import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -21,8 +23,11 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from .configuration import ConfigError, read_yaml
+
 __all__ = [
     "MapFormatError",
+    "MIN_RESOLUTION_M",
     "GridGeometry",
     "OccupancyGrid",
     "MapTask",
@@ -326,8 +331,44 @@ def load_barn_grid(path: str | Path, conversion: BarnConversion = BarnConversion
     return occ, MapTask(task.start, task.goal, name=path.stem)
 
 
+# A cell smaller than this is a units mistake (mm for m), and 1/resolution would overflow lookups.
+MIN_RESOLUTION_M = 1e-4
+
+
+def _real(value: object, path: Path, name: str) -> float:
+    """``value`` (a YAML number or a 0-d numeric array) as a finite float; bools and text refused."""
+    arr = np.asarray(value)  # bool, str, None and ints beyond int64 get a non-numeric dtype
+    if arr.dtype.kind not in "iuf" or arr.ndim != 0:
+        raise MapFormatError(f"{path}: '{name}' must be a number, got {value!r}")
+    number = float(arr)
+    if not math.isfinite(number):
+        raise MapFormatError(f"{path}: '{name}' must be finite, got {number}")
+    return number
+
+
+def _reals(values: object, path: Path, name: str, count: int) -> list[float]:
+    """A list (or 1-D array) of exactly ``count`` finite numbers."""
+    if isinstance(values, np.ndarray) and values.ndim == 1:
+        values = list(values)
+    if not isinstance(values, (list, tuple)) or len(values) != count:
+        raise MapFormatError(f"{path}: '{name}' must be a list of {count} numbers, got {values!r}")
+    return [_real(v, path, f"{name}[{i}]") for i, v in enumerate(values)]
+
+
+def _resolution(value: object, path: Path, name: str) -> float:
+    """A cell size in metres: finite and at least :data:`MIN_RESOLUTION_M`."""
+    resolution = _real(value, path, name)
+    if resolution < MIN_RESOLUTION_M:
+        raise MapFormatError(f"{path}: '{name}' must be a cell size >= {MIN_RESOLUTION_M} m (> 0), got {resolution}")
+    return resolution
+
+
 def _read_pgm(path: Path) -> np.ndarray:
-    """Read a binary (P5) or ASCII (P2) PGM into an ``(H, W)`` array scaled to 0..255 floats."""
+    """Read a binary (P5) or ASCII (P2) PGM into an ``(H, W)`` array scaled to 0..255 floats.
+
+    The pixel data must match the header exactly (``W x H`` values, none above ``maxval``): a
+    mismatch means a wrong header, and a shifted image would put walls in the wrong place.
+    """
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -357,22 +398,36 @@ def _read_pgm(path: Path) -> np.ndarray:
         raise MapFormatError(f"{path}: bad PGM header values {tokens[1:4]!r}") from exc
     if width <= 0 or height <= 0 or not 0 < maxval < 65536:
         raise MapFormatError(f"{path}: bad PGM size {width}x{height} or maxval {maxval}")
+    count = width * height
     if magic == b"P5":
         pos += 1
         dtype = np.dtype(">u2") if maxval > 255 else np.dtype("u1")
-        need = width * height * dtype.itemsize
-        if len(data) - pos < need:
-            raise MapFormatError(f"{path}: PGM pixel data truncated ({len(data) - pos} of {need} bytes)")
-        pixels = np.frombuffer(data, dtype=dtype, count=width * height, offset=pos)
+        need = count * dtype.itemsize
+        have = len(data) - pos
+        if have < need:
+            raise MapFormatError(f"{path}: PGM pixel data truncated ({have} of {need} bytes for {width}x{height})")
+        if have > need:
+            raise MapFormatError(f"{path}: PGM has {have - need} bytes after the {width}x{height} pixels (wrong size in the header?)")
+        pixels = np.frombuffer(data, dtype=dtype, count=count, offset=pos)
     else:
         try:
             pixels = np.array(data[pos:].split(), dtype=np.int64)
-        except ValueError as exc:
+        except (ValueError, OverflowError) as exc:
             raise MapFormatError(f"{path}: bad ASCII PGM pixel value") from exc
-        if pixels.size < width * height:
-            raise MapFormatError(f"{path}: PGM pixel data truncated ({pixels.size} of {width * height})")
-        pixels = pixels[: width * height]
+        if pixels.size < count:
+            raise MapFormatError(f"{path}: PGM pixel data truncated ({pixels.size} of {count} values for {width}x{height})")
+        if pixels.size > count:
+            raise MapFormatError(f"{path}: PGM has {pixels.size - count} values after the {width}x{height} pixels (wrong size in the header?)")
+    if pixels.min() < 0 or pixels.max() > maxval:
+        raise MapFormatError(f"{path}: PGM pixel values must lie in 0..{maxval} (maxval), found {pixels.min()}..{pixels.max()}")
     return pixels.reshape(height, width).astype(np.float64) * (255.0 / maxval)
+
+
+def _threshold(meta: Mapping[str, object], key: str, default: float, path: Path) -> float:
+    value = _real(meta.get(key, default), path, key)
+    if not 0.0 <= value <= 1.0:
+        raise MapFormatError(f"{path}: '{key}' must be in [0, 1], got {value}")
+    return value
 
 
 def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> OccupancyGrid:
@@ -380,42 +435,36 @@ def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> Occ
 
     ``p = (255 - value) / 255`` (``value / 255`` when negated); ``p > occupied_thresh`` is an
     obstacle, ``p < free_thresh`` free, anything between unknown (an obstacle by default:
-    the planner must not drive into space it has not seen).
+    the planner must not drive into space it has not seen). The YAML is read as strictly as a
+    configuration (:func:`cfu.configuration.read_yaml`: no duplicated keys, no aliases).
     """
-    import yaml
-
     yaml_path = Path(yaml_path)
     try:
-        meta = yaml.safe_load(yaml_path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise MapFormatError(f"{yaml_path}: cannot parse ({exc})") from exc
+        meta = read_yaml(yaml_path)
+    except ConfigError as exc:
+        raise MapFormatError(f"{yaml_path}: cannot parse ({exc.detail})") from exc
     if not isinstance(meta, dict):
         raise MapFormatError(f"{yaml_path}: expected a mapping of map_server keys")
     for key in ("image", "resolution", "origin"):
         if key not in meta:
             raise MapFormatError(f"{yaml_path}: missing key '{key}'")
-    try:
-        resolution = float(meta["resolution"])
-        origin = [float(v) for v in meta["origin"]]
-        negate = int(meta.get("negate", 0))
-        occ_th = float(meta.get("occupied_thresh", 0.65))
-        free_th = float(meta.get("free_thresh", 0.196))
-    except (TypeError, ValueError) as exc:
-        raise MapFormatError(f"{yaml_path}: bad value ({exc})") from exc
-    if resolution <= 0:
-        raise MapFormatError(f"{yaml_path}: 'resolution' must be > 0, got {resolution}")
-    if len(origin) != 3:
-        raise MapFormatError(f"{yaml_path}: 'origin' must be [x, y, yaw], got {meta['origin']!r}")
+    resolution = _resolution(meta["resolution"], yaml_path, "resolution")
+    origin = _reals(meta["origin"], yaml_path, "origin", 3)
     if abs(origin[2]) > 1e-9:
         raise MapFormatError(f"{yaml_path}: 'origin' yaw {origin[2]} is not supported (only 0)")
-    if negate not in (0, 1):
-        raise MapFormatError(f"{yaml_path}: 'negate' must be 0 or 1, got {negate}")
-    if not 0.0 <= free_th <= occ_th <= 1.0:
-        raise MapFormatError(f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1")
+    negate = meta.get("negate", 0)
+    if type(negate) not in (int, bool) or negate not in (0, 1):
+        raise MapFormatError(f"{yaml_path}: 'negate' must be 0 or 1, got {negate!r}")
+    occ_th = _threshold(meta, "occupied_thresh", 0.65, yaml_path)
+    free_th = _threshold(meta, "free_thresh", 0.196, yaml_path)
+    if occ_th < free_th:
+        raise MapFormatError(f"{yaml_path}: 'occupied_thresh' {occ_th} must be >= 'free_thresh' {free_th}")
     mode = meta.get("mode", "trinary")
     if mode not in ("trinary", "scale", "raw"):
-        raise MapFormatError(f"{yaml_path}: unknown 'mode' {mode!r}")
-    image = Path(str(meta["image"]))
+        raise MapFormatError(f"{yaml_path}: unknown 'mode' {mode!r} (trinary, scale or raw)")
+    if not isinstance(meta["image"], str) or not meta["image"]:
+        raise MapFormatError(f"{yaml_path}: 'image' must be a file name, got {meta['image']!r}")
+    image = Path(meta["image"])
     if not image.is_absolute():
         image = yaml_path.parent / image
     if image.suffix.lower() != ".pgm":
@@ -437,21 +486,17 @@ MOVINGAI_FREE = frozenset(".GS")
 MOVINGAI_BLOCKED = frozenset("@OTW")
 
 
-def load_movingai_map(path: str | Path, cell_size_m: float) -> OccupancyGrid:
-    """Load a MovingAI benchmark ``.map`` (octile): '.', 'G', 'S' passable; '@', 'O', 'T', 'W' not."""
-    path = Path(path)
-    if cell_size_m <= 0:
-        raise ValueError(f"cell_size_m must be > 0, got {cell_size_m}")
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MapFormatError(f"{path}: cannot read ({exc})") from exc
+def _movingai_header(lines: list[str], path: Path) -> tuple[int, int, int]:
+    """``(height, width, index of the 'map' line)`` from a MovingAI header."""
     header: dict[str, str] = {}
     i = 0
     while i < len(lines) and lines[i].strip().lower() != "map":
         parts = lines[i].split()
         if len(parts) == 2:
-            header[parts[0].lower()] = parts[1]
+            name = parts[0].lower()
+            if name in header:
+                raise MapFormatError(f"{path}:{i + 1}: header line '{name}' repeated")
+            header[name] = parts[1]
         elif parts:
             raise MapFormatError(f"{path}:{i + 1}: bad header line {lines[i]!r}")
         i += 1
@@ -461,18 +506,39 @@ def load_movingai_map(path: str | Path, cell_size_m: float) -> OccupancyGrid:
         height, width = int(header["height"]), int(header["width"])
     except (KeyError, ValueError) as exc:
         raise MapFormatError(f"{path}: header needs integer 'height' and 'width'") from exc
-    rows = [ln.rstrip("\r\n") for ln in lines[i + 1 : i + 1 + height]]
+    if height < 1 or width < 1:
+        raise MapFormatError(f"{path}: header 'height' {height} and 'width' {width} must be >= 1")
+    return height, width, i
+
+
+def load_movingai_map(path: str | Path, cell_size_m: float) -> OccupancyGrid:
+    """Load a MovingAI benchmark ``.map`` (octile): '.', 'G', 'S' passable; '@', 'O', 'T', 'W' not.
+
+    The grid must be exactly the header's ``height`` rows of ``width`` cells (trailing blank
+    lines aside): a header that disagrees with its rows means a truncated or spliced file.
+    """
+    path = Path(path)
+    cell_size_m = _resolution(cell_size_m, path, "cell_size_m")
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFormatError(f"{path}: cannot read ({exc})") from exc
+    height, width, i = _movingai_header(lines, path)
+    first = i + 1  # index of the first map row
+    rows = lines[first : first + height]
     if len(rows) != height:
-        raise MapFormatError(f"{path}: expected {height} map rows, found {len(rows)}")
-    occ = np.zeros((height, width), dtype=bool)
+        raise MapFormatError(f"{path}: header 'height' is {height}, found {len(rows)} map rows")
+    extra = [n for n, ln in enumerate(lines[first + height :], start=first + height) if ln.strip()]
+    if extra:
+        raise MapFormatError(f"{path}:{extra[0] + 1}: more map rows than the header's 'height' {height}")
     for r, row in enumerate(rows):
         if len(row) != width:
-            raise MapFormatError(f"{path}:{i + 2 + r}: row has {len(row)} cells, expected {width}")
+            raise MapFormatError(f"{path}:{first + r + 1}: row has {len(row)} cells, expected {width}")
         bad = set(row) - MOVINGAI_FREE - MOVINGAI_BLOCKED
         if bad:
-            raise MapFormatError(f"{path}:{i + 2 + r}: unknown terrain {sorted(bad)!r}")
-        occ[r] = [ch in MOVINGAI_BLOCKED for ch in row]
-    return OccupancyGrid(occ, GridGeometry(occ.shape, cell_size_m, (0.0, 0.0)))
+            raise MapFormatError(f"{path}:{first + r + 1}: unknown terrain {sorted(bad)!r}")
+    occ = np.isin(np.array(list("".join(rows))), sorted(MOVINGAI_BLOCKED))
+    return OccupancyGrid(occ.reshape(height, width), GridGeometry((height, width), cell_size_m, (0.0, 0.0)))
 
 
 def save_npz(path: str | Path, grid: OccupancyGrid, **extra: np.ndarray) -> None:
@@ -487,21 +553,51 @@ def save_npz(path: str | Path, grid: OccupancyGrid, **extra: np.ndarray) -> None
     )
 
 
+NPZ_GRID_KEYS = ("occupied", "shape", "resolution_m", "origin_xy_m")
+
+
+def _npz_shape(value: np.ndarray, path: Path) -> tuple[int, int]:
+    if value.dtype.kind not in "iu" or value.shape != (2,) or (value < 1).any():
+        raise MapFormatError(f"{path}: 'shape' must be two positive integers (rows, cols), got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def _npz_occupancy(value: np.ndarray, shape: tuple[int, int], path: Path) -> np.ndarray:
+    """The occupancy as ``(H, W)`` bool: packed bits as :func:`save_npz` writes them, or a 2-D 0/1 array."""
+    cells = shape[0] * shape[1]
+    if value.ndim == 1:  # np.packbits(..., axis=None)
+        if value.dtype != np.uint8 or value.size != -(-cells // 8):
+            raise MapFormatError(
+                f"{path}: 'occupied' packed bits must be {-(-cells // 8)} uint8 bytes for shape {shape}, "
+                f"got {value.size} {value.dtype}"
+            )
+        return np.unpackbits(value)[:cells].reshape(shape).astype(bool)
+    if value.shape != shape:
+        raise MapFormatError(f"{path}: 'occupied' has shape {value.shape}, 'shape' says {shape}")
+    if value.dtype != bool and (value.dtype.kind not in "iu" or not np.isin(value, (0, 1)).all()):
+        raise MapFormatError(f"{path}: 'occupied' must be boolean (or 0/1 integers), got {value.dtype}")
+    return value.astype(bool)
+
+
 def load_npz(path: str | Path) -> tuple[OccupancyGrid, dict[str, np.ndarray]]:
-    """Inverse of :func:`save_npz`; returns the grid and the extra arrays."""
+    """Inverse of :func:`save_npz`; returns the grid and the extra arrays. The geometry is validated."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
+        archive = np.load(path, allow_pickle=False)
+        if not isinstance(archive, np.lib.npyio.NpzFile):  # a .npy under a .npz name
+            raise ValueError("a single array, not an archive of named arrays")
+        with archive:
+            data = {k: archive[k] for k in archive.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise MapFormatError(f"{path}: cannot read as .npz ({exc})") from exc
-    try:
-        shape = tuple(int(v) for v in data.pop("shape"))
-        bits = np.unpackbits(data.pop("occupied"))[: shape[0] * shape[1]].reshape(shape)
-        geom = GridGeometry(shape, float(data.pop("resolution_m")), tuple(float(v) for v in data.pop("origin_xy_m")))
-    except (KeyError, ValueError) as exc:
-        raise MapFormatError(f"{path}: not a saved occupancy grid ({exc})") from exc
-    return OccupancyGrid(bits.astype(bool), geom), data
+    missing = [k for k in NPZ_GRID_KEYS if k not in data]
+    if missing:
+        raise MapFormatError(f"{path}: not a saved occupancy grid (missing {missing})")
+    shape = _npz_shape(data.pop("shape"), path)
+    resolution = _resolution(data.pop("resolution_m"), path, "resolution_m")
+    origin = _reals(data.pop("origin_xy_m"), path, "origin_xy_m", 2)
+    occupied = _npz_occupancy(data.pop("occupied"), shape, path)
+    return OccupancyGrid(occupied, GridGeometry(shape, resolution, (origin[0], origin[1]))), data
 
 
 def load_map(path: str | Path, cell_size_m: float | None = None) -> tuple[OccupancyGrid, MapTask | None]:
@@ -520,7 +616,8 @@ def load_map(path: str | Path, cell_size_m: float | None = None) -> tuple[Occupa
         grid, extra = load_npz(path)
         task = None
         if "start" in extra and "goal" in extra:
-            task = MapTask(tuple(float(v) for v in extra["start"]), tuple(float(v) for v in extra["goal"]), path.stem)
+            start = _reals(extra["start"], path, "start", 3)
+            goal = _reals(extra["goal"], path, "goal", 2)
+            task = MapTask((start[0], start[1], start[2]), (goal[0], goal[1]), path.stem)
         return grid, task
     raise MapFormatError(f"{path}: unknown map format '{suffix}' (use .yaml, .npy, .map or .npz)")
-

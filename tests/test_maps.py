@@ -15,7 +15,9 @@ from cfu.maps import (
     load_barn_grid,
     load_map,
     load_movingai_map,
+    load_npz,
     load_ros_map,
+    save_npz,
     segment_collides,
     signed_distance,
 )
@@ -180,3 +182,199 @@ def test_movingai_map(tmp_path: Path):
 def test_occupancy_grid_validates_shape():
     with pytest.raises(ValueError, match="shape"):
         OccupancyGrid(np.zeros((3, 3), bool), GridGeometry((4, 4), 0.1))
+
+
+# ----------------------------------------------------------------------------------------------
+# Refusals: every one a MapFormatError naming the file and the field
+# ----------------------------------------------------------------------------------------------
+
+GOOD_ROS = {"image": "m.pgm", "resolution": "0.5", "origin": "[-1.0, 2.0, 0.0]"}
+
+
+def _ros_yaml(path: Path, **fields: str) -> Path:
+    """A map.yaml from GOOD_ROS with ``fields`` replaced (value None: key left out)."""
+    entries = {**GOOD_ROS, **fields}
+    path.write_text("".join(f"{k}: {v}\n" for k, v in entries.items() if v is not None))
+    return path
+
+
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"resolution": ".nan"}, "'resolution' must be finite"),
+        ({"resolution": ".inf"}, "'resolution' must be finite"),
+        ({"resolution": "-.inf"}, "'resolution' must be finite"),
+        ({"resolution": "0"}, "'resolution' must be a cell size"),
+        ({"resolution": "-0.05"}, "'resolution' must be a cell size"),
+        ({"resolution": "1.0e-9"}, "'resolution' must be a cell size"),
+        ({"resolution": "true"}, "'resolution' must be a number"),
+        ({"resolution": "'0.05'"}, "'resolution' must be a number"),
+        ({"origin": "[.nan, 0.0, 0.0]"}, r"'origin\[0\]' must be finite"),
+        ({"origin": "[0.0, .inf, 0.0]"}, r"'origin\[1\]' must be finite"),
+        ({"origin": "[0.0, 0.0, .nan]"}, r"'origin\[2\]' must be finite"),
+        ({"origin": "[0.0, 0.0]"}, "'origin' must be a list of 3 numbers"),
+        ({"origin": "0.0"}, "'origin' must be a list of 3 numbers"),
+        ({"negate": "0.5"}, "'negate' must be 0 or 1"),
+        ({"negate": "2"}, "'negate' must be 0 or 1"),
+        ({"free_thresh": "-0.1"}, r"'free_thresh' must be in \[0, 1\]"),
+        ({"occupied_thresh": "-0.5"}, r"'occupied_thresh' must be in \[0, 1\]"),
+        ({"occupied_thresh": "1.5"}, r"'occupied_thresh' must be in \[0, 1\]"),
+        ({"occupied_thresh": ".nan"}, "'occupied_thresh' must be finite"),
+        ({"occupied_thresh": "0.1", "free_thresh": "0.2"}, "'occupied_thresh' 0.1 must be >= 'free_thresh' 0.2"),
+        ({"mode": "binary"}, "unknown 'mode' 'binary'"),
+        ({"mode": "3"}, "unknown 'mode' 3"),
+        ({"image": "null"}, "'image' must be a file name"),
+        ({"resolution": "0.5\nresolution: 0.05"}, "resolution: duplicate key"),
+    ],
+)
+def test_ros_map_yaml_values_are_refused(tmp_path: Path, fields: dict, match: str):
+    _write_pgm(tmp_path / "m.pgm", np.zeros((2, 2), np.uint8))
+    path = _ros_yaml(tmp_path / "bad_map.yaml", **fields)
+    with pytest.raises(MapFormatError, match=match) as info:
+        load_ros_map(path)
+    assert str(info.value).startswith(f"{path}: ")
+
+
+def test_ros_map_accepts_the_edges_of_the_valid_ranges(tmp_path: Path):
+    _write_pgm(tmp_path / "m.pgm", np.array([[0, 255]], np.uint8))
+    path = _ros_yaml(tmp_path / "map.yaml", negate="false", free_thresh="0.0", occupied_thresh="1.0", mode="scale")
+    grid = load_ros_map(path, unknown_is_occupied=False)
+    np.testing.assert_array_equal(grid.occupied, [[False, False]])  # p = 1 is not > 1; p = 0 is not < 0 ...
+    np.testing.assert_array_equal(load_ros_map(path).occupied, [[True, True]])  # ... so both are unknown
+
+
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        (b"P5\n2 2\n255\n\x00\x00\x00\x00\x00", "1 bytes after the 2x2 pixels"),
+        (b"P5\n3 2\n255\n\x00\x00\x00\x00", r"truncated \(4 of 6 bytes"),
+        (b"P5\n2 2\n65535\n\x00\x00\x00\x00\x00\x00", r"truncated \(6 of 8 bytes"),
+        (b"P5\n2 2\n100\n\x00\xc8\x00\x00", r"values must lie in 0..100 \(maxval\), found 0..200"),
+        (b"P2\n2 2\n255\n0 0 0 0 0\n", "1 values after the 2x2 pixels"),
+        (b"P2\n2 2\n255\n0 0 0\n", r"truncated \(3 of 4 values"),
+        (b"P2\n2 2\n255\n0 -1 0 0\n", "values must lie in 0..255"),
+        (b"P2\n2 2\n255\n0 99999999999999999999999 0 0\n", "bad ASCII PGM pixel value"),
+        (b"P2\n0 2\n255\n", "bad PGM size 0x2"),
+        (b"P6\n2 2\n255\n", "not a PGM image"),
+        (b"P5\n2 2\n", "truncated PGM header"),
+    ],
+)
+def test_bad_pgm_is_refused(tmp_path: Path, data: bytes, match: str):
+    (tmp_path / "m.pgm").write_bytes(data)
+    with pytest.raises(MapFormatError, match=match) as info:
+        load_ros_map(_ros_yaml(tmp_path / "map.yaml"))
+    assert str(info.value).startswith(f"{tmp_path / 'm.pgm'}: ")
+
+
+def test_ascii_and_16_bit_pgm_load(tmp_path: Path):
+    (tmp_path / "m.pgm").write_bytes(b"P2\n# c\n3 1\n10\n0 5 10\n")
+    np.testing.assert_array_equal(load_ros_map(_ros_yaml(tmp_path / "map.yaml")).occupied, [[True, True, False]])
+    (tmp_path / "m.pgm").write_bytes(b"P5\n2 1\n65535\n\xff\xff\x00\x00")
+    np.testing.assert_array_equal(load_ros_map(_ros_yaml(tmp_path / "map.yaml")).occupied, [[False, True]])
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("type octile\nheight 2\nwidth 3\nmap\n...\n...\n...\n", "more map rows than the header's 'height' 2"),
+        ("type octile\nheight 4\nwidth 3\nmap\n...\n...\n...\n", "header 'height' is 4, found 3 map rows"),
+        ("type octile\nheight 3\nwidth 4\nmap\n...\n...\n...\n", "row has 3 cells, expected 4"),
+        ("type octile\nheight 3\nwidth 2\nmap\n...\n...\n...\n", "row has 3 cells, expected 2"),
+        ("type octile\nheight 3\nwidth 3\nmap\n...\n\n...\n", "row has 0 cells, expected 3"),
+        ("type octile\nheight 0\nwidth 3\nmap\n", "must be >= 1"),
+        ("type octile\nheight 3\nheight 2\nwidth 3\nmap\n...\n...\n", "'height' repeated"),
+        ("type octile\nheight three\nwidth 3\nmap\n", "integer 'height' and 'width'"),
+        ("type octile\nheight 1\nwidth 3\n", "no 'map' line"),
+    ],
+)
+def test_movingai_header_must_match_the_grid_exactly(tmp_path: Path, text: str, match: str):
+    (tmp_path / "bad.map").write_text(text)
+    with pytest.raises(MapFormatError, match=match) as info:
+        load_movingai_map(tmp_path / "bad.map", 0.25)
+    assert str(info.value).startswith(str(tmp_path / "bad.map"))
+
+
+def test_movingai_trailing_blank_lines_are_fine(tmp_path: Path):
+    (tmp_path / "a.map").write_text("type octile\nheight 2\nwidth 3\nmap\n@..\n..T\n\n\n")
+    grid = load_movingai_map(tmp_path / "a.map", 0.5)
+    np.testing.assert_array_equal(grid.occupied, [[1, 0, 0], [0, 0, 1]])
+    assert grid.geometry.shape == (2, 3)
+
+
+@pytest.mark.parametrize("cell", [math.nan, math.inf, 0.0, -0.25, 1e-9])
+def test_movingai_cell_size_is_validated(tmp_path: Path, cell: float):
+    (tmp_path / "a.map").write_text("type octile\nheight 1\nwidth 1\nmap\n.\n")
+    with pytest.raises(MapFormatError, match="'cell_size_m'"):
+        load_movingai_map(tmp_path / "a.map", cell)
+
+
+def _npz_fields(**override):
+    occupied = np.zeros((3, 4), bool)
+    occupied[0, 1] = occupied[2, 3] = True
+    fields = {
+        "occupied": np.packbits(occupied, axis=None),
+        "shape": np.array([3, 4]),
+        "resolution_m": np.array(0.1),
+        "origin_xy_m": np.array([1.0, -2.0]),
+    }
+    fields.update(override)
+    return {k: v for k, v in fields.items() if v is not None}, occupied
+
+
+def test_npz_round_trip_and_unpacked_occupancy(tmp_path: Path):
+    fields, occupied = _npz_fields()
+    grid = OccupancyGrid(occupied, GridGeometry((3, 4), 0.1, (1.0, -2.0)))
+    save_npz(tmp_path / "a.npz", grid, start=np.array([1.0, 2.0, 0.5]), goal=np.array([3.0, 4.0]))
+    loaded, task = load_map(tmp_path / "a.npz")
+    np.testing.assert_array_equal(loaded.occupied, occupied)
+    assert loaded.geometry == grid.geometry and task.start == (1.0, 2.0, 0.5) and task.goal == (3.0, 4.0)
+    for unpacked in (occupied, occupied.astype(np.uint8)):
+        np.savez(tmp_path / "b.npz", **{**fields, "occupied": unpacked})
+        np.testing.assert_array_equal(load_npz(tmp_path / "b.npz")[0].occupied, occupied)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ({"resolution_m": np.array(-1.0)}, "'resolution_m' must be a cell size"),
+        ({"resolution_m": np.array(0.0)}, "'resolution_m' must be a cell size"),
+        ({"resolution_m": np.array(np.nan)}, "'resolution_m' must be finite"),
+        ({"resolution_m": np.array(np.inf)}, "'resolution_m' must be finite"),
+        ({"resolution_m": np.array([0.1, 0.2])}, "'resolution_m' must be a number"),
+        ({"resolution_m": np.array("0.1")}, "'resolution_m' must be a number"),
+        ({"origin_xy_m": np.array([np.nan, 0.0])}, r"'origin_xy_m\[0\]' must be finite"),
+        ({"origin_xy_m": np.array([0.0, -np.inf])}, r"'origin_xy_m\[1\]' must be finite"),
+        ({"origin_xy_m": np.array([0.0, 0.0, 0.0])}, "'origin_xy_m' must be a list of 2 numbers"),
+        ({"shape": np.array([3.0, 4.0])}, "'shape' must be two positive integers"),
+        ({"shape": np.array([0, 4])}, "'shape' must be two positive integers"),
+        ({"shape": np.array([3, 4, 1])}, "'shape' must be two positive integers"),
+        ({"shape": np.array([30, 40])}, "packed bits must be 150 uint8 bytes"),
+        ({"shape": np.array([1, 4])}, "packed bits must be 1 uint8 bytes"),
+        ({"occupied": np.zeros((4, 3), bool)}, r"'occupied' has shape \(4, 3\), 'shape' says \(3, 4\)"),
+        ({"occupied": np.full((3, 4), 2)}, "'occupied' must be boolean"),
+        ({"occupied": np.full((3, 4), 0.5)}, "'occupied' must be boolean"),
+        ({"occupied": np.zeros((3, 4, 1), bool)}, "'occupied' has shape"),
+        ({"occupied": None}, r"missing \['occupied'\]"),
+        ({"resolution_m": None}, r"missing \['resolution_m'\]"),
+    ],
+)
+def test_npz_geometry_is_validated(tmp_path: Path, override: dict, match: str):
+    fields, _ = _npz_fields(**override)
+    np.savez(tmp_path / "bad.npz", **fields)
+    with pytest.raises(MapFormatError, match=match) as info:
+        load_map(tmp_path / "bad.npz")
+    assert str(info.value).startswith(f"{tmp_path / 'bad.npz'}: ")
+
+
+def test_npz_task_and_file_kind_are_validated(tmp_path: Path):
+    fields, _ = _npz_fields(start=np.array([0.0, np.nan, 0.0]), goal=np.array([1.0, 1.0]))
+    np.savez(tmp_path / "task.npz", **fields)
+    with pytest.raises(MapFormatError, match=r"'start\[1\]' must be finite"):
+        load_map(tmp_path / "task.npz")
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    (tmp_path / "array.npy").rename(tmp_path / "array.npz")
+    with pytest.raises(MapFormatError, match="array.npz: cannot read as .npz"):
+        load_npz(tmp_path / "array.npz")
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(MapFormatError, match="junk.npz: cannot read as .npz"):
+        load_npz(tmp_path / "junk.npz")
