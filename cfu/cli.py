@@ -46,7 +46,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(args._module)
-    return int(module.run(args) or 0)
+    from .errors import UserError
+    from .configuration import ConfigError
+    from .maps import MapFormatError
+
+    try:
+        return int(module.run(args) or 0)
+    except (UserError, ConfigError, MapFormatError, FileNotFoundError) as exc:
+        print(f"cfu {args.command}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

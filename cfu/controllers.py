@@ -1,11 +1,13 @@
 """MPPI, Log-MPPI and the hybrids CU-MPPI, CU-LogMPPI, CFU-MPPI, CFU-LogMPPI (paper Algorithm 2).
 
-One :class:`Controller` covers all six: an optional *initialiser* (C-Uniform or CFU sampler) draws
-``split * K`` steering sequences at the current speed and the cheapest becomes the nominal
-sequence; then ``n_opt`` MPPI iterations with the remaining samples (Gaussian or NLN noise)
-refine it; the first control is executed and the nominal is shifted for the next cycle (warm
-start). Without an initialiser (plain MPPI / Log-MPPI) all ``K`` samples refine the warm-started
-nominal. Everything happens in the local frame: the robot at the origin facing +x at speed v.
+One :class:`Controller` covers all six: an optional *initialiser* (a policy sampler: C-Uniform or
+CFU) draws ``split * K`` steering sequences at the current speed and the cheapest becomes the
+nominal sequence; then ``n_opt`` MPPI iterations with the remaining samples (a noise sampler:
+Gaussian or NLN) refine it; the first control is executed and the nominal is shifted for the
+next cycle (warm start). Without an initialiser (plain MPPI / Log-MPPI) all ``K`` samples refine
+the warm-started nominal. Everything happens in the local frame: the robot at the origin facing
++x at speed v. The six names are rows of :data:`CONTROLLERS` (initialiser, noise), built by
+:func:`make_controller` from the samplers it is given: nothing is parsed from a name.
 
 The MPPI update is ``U <- U + sum_k w_k dU_k`` with ``w = softmax(-S / lambda)`` and ``dU_k``
 the perturbation actually applied (after clamping), then clamped again.
@@ -18,15 +20,46 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .costs import CostConfig, FootprintTable, TrajectoryCost
+from .costs import CostConfig, CostTerms, FootprintTable, TrajectoryCost
+from .critics import build_critic
 from .dynamics import BicycleParams, rollout
 from .perception import LocalMap
 from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedNormals, Rollouts, SampleRequest
 
-__all__ = ["ControllerConfig", "Controller", "ControlResult", "mppi_weights", "CONTROLLER_NAMES", "make_controller"]
+__all__ = [
+    "ControllerConfig",
+    "ControllerSpec",
+    "CONTROLLERS",
+    "CONTROLLER_NAMES",
+    "NOISE_SAMPLERS",
+    "Controller",
+    "ControlResult",
+    "mppi_weights",
+    "make_controller",
+]
 
 F32 = np.float32
-CONTROLLER_NAMES = ("mppi", "log-mppi", "cu-mppi", "cu-logmppi", "cfu-mppi", "cfu-logmppi")
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """What a controller is made of: the initialiser's name (None: plain MPPI) and the noise's."""
+
+    initialiser: str | None
+    noise: str
+
+
+#: The paper's six controllers.
+CONTROLLERS: dict[str, ControllerSpec] = {
+    "mppi": ControllerSpec(None, "gaussian"),
+    "log-mppi": ControllerSpec(None, "nln"),
+    "cu-mppi": ControllerSpec("c-uniform", "gaussian"),
+    "cu-logmppi": ControllerSpec("c-uniform", "nln"),
+    "cfu-mppi": ControllerSpec("cfu", "gaussian"),
+    "cfu-logmppi": ControllerSpec("cfu", "nln"),
+}
+CONTROLLER_NAMES = tuple(CONTROLLERS)
+NOISE_SAMPLERS = {"gaussian": GaussianSampler, "nln": NLNSampler}
 
 
 @dataclass(frozen=True)
@@ -54,7 +87,11 @@ class ControllerConfig:
 
 @dataclass
 class ControlResult:
-    """One cycle's command and diagnostics."""
+    """One cycle's command and diagnostics.
+
+    ``critics`` is each critic's cost of the executed nominal's rollout (``chosen``) and its mean
+    over the refinement batch (``batch_mean``): which term decided a command.
+    """
 
     accel_mps2: float
     steer_rad: float
@@ -65,6 +102,8 @@ class ControlResult:
     min_cost: float
     collision_free_fraction: float
     seconds: dict
+    budget: int = 0
+    critics: dict = field(default_factory=dict)
 
 
 def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
@@ -75,19 +114,23 @@ def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
 
 
 class Controller:
-    """A sampling-based MPC step; see the module docstring."""
+    """A sampling-based MPC step; see the module docstring.
 
-    def __init__(self, name: str, config: ControllerConfig, initialiser: PolicySampler | None = None, rng: np.random.Generator | None = None):
-        if name not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
-        if name.startswith(("cu-", "cfu-")) and initialiser is None:
-            raise ValueError(f"{name} needs an initialiser sampler")
+    Args:
+        config: the controller's settings (budget ``K``, horizon, noise, critics, vehicle).
+        noise: the perturbation sampler (Gaussian or NLN) of the MPPI refinement.
+        initialiser: a policy sampler that proposes the nominal sequence, or None (plain MPPI).
+        rng: the random stream (policy uniforms); the perturbations get their own stream from it.
+        name: a label for logs and tables.
+    """
+
+    def __init__(self, config: ControllerConfig, noise: GaussianSampler, initialiser: PolicySampler | None = None,
+                 rng: np.random.Generator | None = None, name: str = ""):
         self.name = name
         self.config = config
-        self.initialiser = initialiser if name.startswith(("cu-", "cfu-")) else None
-        noise_cls = NLNSampler if name.endswith(("log-mppi", "logmppi")) else GaussianSampler
-        kwargs = {"ln_mean": config.ln_mean, "ln_std": config.ln_std} if noise_cls is NLNSampler else {}
-        self.perturb = noise_cls(params=config.vehicle, sigma=config.sigma, **kwargs)
+        self.initialiser = initialiser
+        self.perturb = noise
+        self.critics = [build_critic(c, f"cost.critics[{i}]") for i, c in enumerate(config.cost.critics)]
         self.rng = rng or np.random.default_rng()
         # The perturbations come from their own stream (drawn a block ahead in the background
         # when ``prefetch_noise``): the same values either way.
@@ -101,18 +144,33 @@ class Controller:
     def _shift(self, u: np.ndarray) -> np.ndarray:
         return np.concatenate([u[1:], u[-1:]], axis=0)
 
-    def command(self, speed_mps: float, goal_xy: np.ndarray, local_map: LocalMap) -> ControlResult:
-        """One control cycle for the robot at the local origin moving at ``speed_mps``."""
+    def cost_function(self, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None) -> TrajectoryCost:
+        """This cycle's critics: goal (and route) in the local frame, the local map's footprint table."""
         cfg = self.config
+        table = FootprintTable(local_map.costmap, local_map.geometry, cfg.cost.footprint)
+        return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s)
+
+    def command(self, speed_mps: float, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
+                budget: int | None = None) -> ControlResult:
+        """One control cycle for the robot at the local origin moving at ``speed_mps``.
+
+        Args:
+            goal_xy: ``(2,)`` goal [m] in the robot frame.
+            local_map: the robot-centred local map.
+            path_xy: ``(N, 2)`` route ahead [m] in the robot frame, for the path critics (or None).
+            budget: samples ``K`` this cycle (default ``config.budget``; the runtime's overload
+                policy lowers it).
+        """
+        cfg = self.config
+        budget = int(budget or cfg.budget)
         t0 = time.perf_counter()
         seconds: dict[str, float] = {}
-        table = FootprintTable(local_map.costmap, local_map.geometry, cfg.cost.footprint)
-        cost = TrajectoryCost(cfg.cost, table, goal_xy)
+        cost = self.cost_function(goal_xy, local_map, path_xy)
         seconds["cost_table"] = time.perf_counter() - t0
         state0 = np.array([0.0, 0.0, 0.0, speed_mps], F32)
         steps = cfg.steps
-        k_init = int(round(cfg.split * cfg.budget)) if self.initialiser is not None else 0
-        k_mppi = max(cfg.budget - k_init, 2)
+        k_init = int(round(cfg.split * budget)) if self.initialiser is not None else 0
+        k_mppi = max(budget - k_init, 2)
         nominal = self.nominal
         init_rollouts = init_costs = None
         if self.initialiser is not None:
@@ -133,6 +191,7 @@ class Controller:
         t3 = time.perf_counter()
         n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
         collision_free = np.nan
+        terms: CostTerms | None = None
         for _ in range(n_iter):
             samples = self.perturb.sample(SampleRequest(speed_mps, cfg.dt_s, steps, local_map, nominal), k_mppi, self.normals)
             terms = cost(samples.states)
@@ -143,9 +202,12 @@ class Controller:
             collision_free = float(1.0 - terms.collided.mean())
         seconds["mppi"] = time.perf_counter() - t3
         best_states = rollout(state0, nominal[None], cfg.dt_s, cfg.vehicle)[0]
-        min_cost = float(cost(best_states[None]).total[0])
+        chosen = cost(best_states[None])
         self.nominal = self._shift(nominal)
         seconds["total"] = time.perf_counter() - t0
+        critics = {"chosen": {k: float(v[0]) for k, v in chosen.parts.items()}}
+        if terms is not None:
+            critics["batch_mean"] = {k: float(v.mean()) for k, v in terms.parts.items()}
         return ControlResult(
             float(nominal[0, 0]),
             float(nominal[0, 1]),
@@ -153,13 +215,27 @@ class Controller:
             best_states,
             init_rollouts,
             init_costs,
-            min_cost,
+            float(chosen.total[0]),
             collision_free,
             seconds,
+            budget,
+            critics,
         )
 
 
-def make_controller(name: str, config: ControllerConfig, cu_sampler: PolicySampler | None = None, cfu_sampler: PolicySampler | None = None, seed: int | None = None) -> Controller:
-    """The named controller with the right initialiser."""
-    init = cu_sampler if name.startswith("cu-") else cfu_sampler if name.startswith("cfu-") else None
-    return Controller(name, config, init, np.random.default_rng(seed))
+def make_controller(name: str, config: ControllerConfig, samplers: dict[str, PolicySampler] | None = None,
+                    seed: int | None = None) -> Controller:
+    """The controller ``name`` (a row of :data:`CONTROLLERS`) from the policy samplers given by
+    name (``{"c-uniform": ..., "cfu": ...}``; only the one it needs must be there)."""
+    spec = CONTROLLERS.get(name)
+    if spec is None:
+        raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
+    init = None
+    if spec.initialiser is not None:
+        init = (samplers or {}).get(spec.initialiser)
+        if init is None:
+            raise ValueError(f"{name} needs the {spec.initialiser!r} sampler")
+    noise_cls = NOISE_SAMPLERS[spec.noise]
+    kwargs = {"ln_mean": config.ln_mean, "ln_std": config.ln_std} if noise_cls is NLNSampler else {}
+    noise = noise_cls(params=config.vehicle, sigma=config.sigma, **kwargs)
+    return Controller(config, noise, init, np.random.default_rng(seed), name)

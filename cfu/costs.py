@@ -1,11 +1,12 @@
-"""Trajectory costs of the paper (Sec. Experiments), each term a small configurable part.
+"""Trajectory costs: the critics (:mod:`cfu.critics`) composed over a batch of rollouts.
 
-``C(tau) = sum_t (l_dist(x_t) + l_obs(x_t)) + l_term(x_T)`` with an early exit: accumulation
-stops at the first state whose footprint occupancy exceeds the collision threshold (its
-penalty stays) or that enters the goal tolerance. The terms are the parts
-:class:`GoalDistanceCost`, :class:`FootprintObstacleCost` and :class:`TerminalCost`, each with
-its own YAML section under ``control.mpc.cost``. Everything works on whole batches of rollouts
-``(K, T + 1, >= 3)`` in the local (robot) frame.
+``C(tau) = sum_c [ sum_t w_c l_c(x_t)^p_c + w_c f_c(x_T)^p_c ]`` over the enabled critics, with
+an early exit: accumulation stops at the first state that collides (a critic's stop mask; its
+penalty stays) or that enters the goal tolerance. A rollout that collides stays where it hit:
+the critics that only depend on where the robot is (goal distance, terminal, path follow) keep
+paying their value at the collision state for the remaining steps, so crashing is never cheaper
+than driving on. The default critic list is the paper's cost (Sec. Experiments). Everything works
+on whole batches of rollouts ``(K, T + 1, >= 3)`` in the local (robot) frame.
 
 The footprint occupancy ``O(x)`` (the fraction of the robot's rectangle covered by the local
 costmap) is modelled by ``n`` equal discs along the body axis, each as wide as the robot (the
@@ -23,13 +24,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from .critics import DEFAULT_CRITICS, Critic, CriticConfig, CriticContext, build_critic
 from .maps import GridGeometry, footprint_points
 
 __all__ = [
     "FootprintSpec",
-    "GoalDistanceCost",
-    "TerminalCost",
-    "FootprintObstacleCost",
     "CostConfig",
     "FootprintTable",
     "TrajectoryCost",
@@ -61,50 +60,17 @@ class FootprintSpec:
 
 
 @dataclass(frozen=True)
-class GoalDistanceCost:
-    """``l_dist(x_t) = weight * |p_t - goal|^2`` for every counted state."""
-
-    weight: float = field(default=1.0, metadata={"range": (0.0, None)})
-
-    def step(self, d2: np.ndarray) -> np.ndarray:
-        return F32(self.weight) * d2
-
-
-@dataclass(frozen=True)
-class TerminalCost:
-    """``l_term(x_T) = weight * |p_T - goal|^2``."""
-
-    weight: float = field(default=5.0, metadata={"range": (0.0, None)})
-
-    def final(self, d2_last: np.ndarray) -> np.ndarray:
-        return F32(self.weight) * d2_last
-
-
-@dataclass(frozen=True)
-class FootprintObstacleCost:
-    """``l_obs(x_t)``: the penalty when the footprint occupancy exceeds the threshold (a collision,
-    which ends the rollout), else ``weight * O(x_t)`` to keep clear of obstacles."""
-
-    threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
-    penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
-    weight: float = field(default=100.0, metadata={"range": (0.0, None)})
-
-    def step(self, occupancy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(cost, collides)`` per state."""
-        collide = occupancy > self.threshold
-        return np.where(collide, F32(self.penalty), F32(self.weight) * occupancy), collide
-
-
-@dataclass(frozen=True)
 class CostConfig:
-    """The paper's cost as small parts (reference values); each is a YAML section of its own."""
+    """The critics and how their sum is accumulated; each critic entry is configured in YAML."""
 
-    distance: GoalDistanceCost = GoalDistanceCost()
-    terminal: TerminalCost = TerminalCost()
-    obstacle: FootprintObstacleCost = FootprintObstacleCost()
+    critics: tuple[CriticConfig, ...] = DEFAULT_CRITICS
     goal_tolerance_m: float = field(default=0.15, metadata={"range": (0.0, None)})
     early_exit: bool = True
     footprint: FootprintSpec = FootprintSpec()
+
+    def __post_init__(self) -> None:
+        for i, c in enumerate(self.critics):
+            build_critic(c, f"critics[{i}]")  # unknown names and parameters fail at load
 
 
 class FootprintTable:
@@ -166,56 +132,75 @@ class FootprintTable:
 
 @dataclass
 class CostTerms:
-    """Per-rollout total cost and what happened to each rollout."""
+    """Per-rollout total cost, what happened to each rollout, and each critic's share."""
 
     total: np.ndarray  # (K,)
-    collided: np.ndarray  # (K,) bool: some state's occupancy exceeded the threshold
+    collided: np.ndarray  # (K,) bool: some critic stopped the rollout (a collision)
     reached: np.ndarray  # (K,) bool: entered the goal tolerance before colliding
     first_collision: np.ndarray  # (K,) step index or T + 1
+    parts: dict[str, np.ndarray] = field(default_factory=dict)  # critic name -> (K,) its cost
 
 
 class TrajectoryCost:
-    """The paper's cost for a goal in the local frame and one cycle's footprint table."""
+    """The configured critics for one cycle: a goal (and optionally a route) in the local frame and
+    one cycle's footprint table (see the module docstring)."""
 
-    def __init__(self, config: CostConfig, footprint: FootprintTable, goal_xy: np.ndarray):
+    def __init__(self, config: CostConfig, footprint: FootprintTable, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
+                 critics: list[Critic] | None = None, dt_s: float = 0.1):
         self.config = config
         self.footprint = footprint
         self.goal = np.asarray(goal_xy, dtype=F32)
+        self.critics = critics if critics is not None else [build_critic(c) for c in config.critics]
+        self.context = CriticContext(self.goal, config.goal_tolerance_m, footprint.occupancy,
+                                     None if path_xy is None else np.asarray(path_xy, F32), dt_s)
 
     def __call__(self, states: np.ndarray) -> CostTerms:
         """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum).
 
-        Two choices beyond the paper's text: the start state is no collision (it is not a decision,
-        and counting it would make every rollout cost the same when the robot already touches the
-        inflated costmap), and a rollout that collides pays, besides the penalty, the distance
-        cost of its collision state for every remaining step and as terminal cost (it stays
-        there). Zeroing the rest, as the paper's early exit does, makes crashing cheaper than
-        driving on whenever the goal is far enough away.
+        Two choices beyond the paper's text: the start state is no collision (the obstacle critic
+        clears it: it is not a decision, and counting it would make every rollout cost the same
+        when the robot already touches the inflated costmap), and a collided rollout holds its
+        collision state (the module docstring).
         """
         cfg = self.config
-        d2 = (states[..., 0] - self.goal[0]) ** 2 + (states[..., 1] - self.goal[1]) ** 2
-        obstacle_cost, collide = cfg.obstacle.step(self.footprint.occupancy(states))
-        collide[:, 0] = False
-        at_goal = d2 <= cfg.goal_tolerance_m**2
-        step_cost = cfg.distance.step(d2) + obstacle_cost
-        k, t1 = d2.shape
+        ctx = self.context
+        k, t1 = states.shape[:2]
+        critics = [c for c in self.critics if c.enabled]
+        scores = [c.score(states, ctx) for c in critics]
+        collide = np.zeros((k, t1), bool)
+        for c, sc in zip(critics, scores):
+            if sc.stop is not None and not c.hold_after_collision:
+                collide |= sc.stop
+        at_goal = ctx.goal_d2(states) <= F32(cfg.goal_tolerance_m) ** 2
         stop = collide | at_goal
         has_stop = stop.any(axis=1)
         # The first state that collides or reaches the goal is counted; nothing after it is.
         first_stop = np.where(has_stop, stop.argmax(axis=1), t1) if cfg.early_exit else np.full(k, t1)
         active = np.arange(t1)[None, :] <= first_stop[:, None]
-        total = np.where(active, step_cost, F32(0.0)).sum(axis=1, dtype=F32)
-        hit = collide & active
-        collided = hit.any(axis=1)
-        first = np.where(collided, first_stop, t1)
-        if cfg.early_exit and collided.any():
-            # A collided rollout stays where it hit: its remaining steps and terminal cost are
-            # those of the collision state.
-            rows = np.flatnonzero(collided)
-            d_hit = d2[rows, first[rows]]
-            remaining = (t1 - 1 - first[rows]).astype(F32)
-            total[rows] += cfg.distance.step(d_hit) * remaining + cfg.terminal.final(d_hit)
+        collided = (collide & active).any(axis=1)
         survived = ~has_stop if cfg.early_exit else np.ones(k, bool)
-        total = total + np.where(survived, cfg.terminal.final(d2[:, -1]), F32(0.0))
+        held = cfg.early_exit and bool(collided.any())
+        if held:
+            # A collided rollout stays where it hit: held critics pay their collision-state value
+            # for the remaining steps, and their terminal cost there.
+            rows = np.flatnonzero(collided)
+            at = first_stop[rows]
+            remaining = (t1 - 1 - at).astype(F32)
+        parts: dict[str, np.ndarray] = {}
+        total = np.zeros(k, F32)
+        for c, sc in zip(critics, scores):
+            part = np.zeros(k, F32)
+            if sc.per_state is not None:
+                cost = c.scaled(sc.per_state)
+                part += np.where(active, cost, F32(0.0)).sum(axis=1, dtype=F32)
+                if held and c.hold_after_collision:
+                    part[rows] += cost[rows, at] * remaining
+            if sc.final is not None:
+                last = sc.final[:, -1]
+                part += np.where(survived, c.scaled(last), F32(0.0))
+                if held and c.hold_after_collision:
+                    part[rows] += c.scaled(sc.final[rows, at])
+            parts[c.name] = part
+            total += part
         reached = (at_goal & active).any(axis=1) & ~collided
-        return CostTerms(total.astype(F32), collided, reached, first)
+        return CostTerms(total, collided, reached, np.where(collided, first_stop, t1), parts)

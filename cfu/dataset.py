@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .configuration import to_mapping
+from .errors import DatasetError
 from .envs import Environment, barn_env_from_grid
 from .parallel import default_workers, map_unordered
 from .perception import LidarSpec
@@ -115,7 +116,7 @@ def build_dataset(
     if manifest_path.exists():
         previous = json.loads(manifest_path.read_text())
         if previous.get("settings") != settings:
-            raise SystemExit(f"{out} holds a data set built with other settings; use another --out")
+            raise DatasetError(f"{out} holds a data set built with other settings; use another --out")
     manifest_path.write_text(json.dumps({"settings": settings, "complete": False}, indent=1))
     done = completed_keys(out)
     items = []
@@ -224,7 +225,7 @@ def load_split(directory: str | Path, split: str | None) -> list[SceneRecord]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="data set folder (re-run to resume)")
-    p.add_argument("--source", choices=("barn", "polygon"), default="barn", help="generated environments (default: barn)")
+    p.add_argument("--source", choices=("barn", "polygon", "indoor"), default="barn", help="generated environments (default: barn)")
     p.add_argument("--barn-dir", type=Path, default=None, help="use the real BARN grids in this folder (grid_*.npy)")
     p.add_argument("--envs", type=int, default=300, help="environments (default: 300)")
     p.add_argument("--poses-per-env", type=int, default=5, help="scenes per environment (default: 5)")
@@ -242,7 +243,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     source = "barn-dir" if args.barn_dir else args.source
     if args.barn_dir and not (args.barn_dir / "grid_0.npy").exists():
-        raise SystemExit(f"--barn-dir {args.barn_dir}: no grid_0.npy there")
+        raise DatasetError(f"--barn-dir {args.barn_dir}: no grid_0.npy there")
     spec = SceneSpec(perception=args.perception, lidar=LidarSpec(n_beams=args.beams, max_range_m=args.lidar_range), region="field")
     manifest = build_dataset(
         args.out,

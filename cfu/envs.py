@@ -32,6 +32,9 @@ __all__ = [
     "PolygonSettings",
     "Environment",
     "generate_polygon_env",
+    "IndoorSettings",
+    "generate_indoor_env",
+    "indoor_tasks",
     "generate_barn_env",
     "barn_env_from_grid",
     "astar",
@@ -371,6 +374,194 @@ def generate_polygon_env(rng: np.random.Generator, settings: PolygonSettings = P
         }
         return Environment(name, "polygon", grid, tasks, meta)
     raise RuntimeError(f"no acceptable polygon environment in {settings.max_tries} tries")
+
+
+@dataclass(frozen=True)
+class IndoorSettings:
+    """Procedural indoor floors: rooms from a binary space partition, an optional corridor,
+    doors between adjacent rooms (a random spanning tree plus a few loops), furniture."""
+
+    min_size_m: float = field(default=12.0, metadata={"range": (3.0, 500.0)})
+    max_size_m: float = field(default=22.0, metadata={"range": (3.0, 500.0)})
+    resolution_m: float = field(default=0.05, metadata={"range": (0.005, 1.0)})
+    wall_m: float = field(default=0.15, metadata={"range": (0.01, 2.0)})
+    min_room_m: float = field(default=2.6, metadata={"range": (0.5, 100.0)})
+    max_room_m: float = field(default=7.0, metadata={"range": (0.5, 200.0)})
+    corridor_probability: float = field(default=0.6, metadata={"range": (0.0, 1.0)})
+    corridor_m: tuple[float, float] = (1.3, 2.0)
+    door_m: tuple[float, float] = (0.9, 1.3)
+    loop_probability: float = field(default=0.25, metadata={"range": (0.0, 1.0)})  # extra doors beyond the tree
+    furniture_per_m2: float = field(default=0.04, metadata={"range": (0.0, 10.0)})
+    furniture_m: tuple[float, float] = (0.3, 1.2)
+    door_keepout_m: float = field(default=0.9, metadata={"range": (0.0, 10.0)})
+    robot_radius_m: float = field(default=0.25, metadata={"range": (0.0, 10.0)})
+    tasks: int = field(default=8, metadata={"range": (0, 1000)})
+    task_distance_m: tuple[float, float] = (4.0, 10.0)  # geodesic length of a task
+    task_max_detour: float = field(default=1.6, metadata={"range": (1.0, 100.0)})  # geodesic / straight line
+    task_clearance_m: float = field(default=0.4, metadata={"range": (0.0, 10.0)})
+
+
+def _bsp_rooms(rng: np.random.Generator, rect: tuple[float, float, float, float], s: IndoorSettings, corridor: bool) -> list[tuple]:
+    """Leaves of a binary space partition of ``rect = (x0, y0, x1, y1)`` (the first cut may be a corridor)."""
+    x0, y0, x1, y1 = rect
+    w, h = x1 - x0, y1 - y0
+    axis = 0 if w >= h else 1  # cut across the longer side
+    length = w if axis == 0 else h
+    if corridor:
+        cw = float(rng.uniform(*s.corridor_m))
+        if length >= 2 * s.min_room_m + cw:
+            a = float(rng.uniform(s.min_room_m, length - s.min_room_m - cw))
+            if axis == 0:
+                parts = [(x0, y0, x0 + a, y1), (x0 + a + cw, y0, x1, y1)]
+                hall = (x0 + a, y0, x0 + a + cw, y1)
+            else:
+                parts = [(x0, y0, x1, y0 + a), (x0, y0 + a + cw, x1, y1)]
+                hall = (x0, y0 + a, x1, y0 + a + cw)
+            return [hall] + [leaf for part in parts for leaf in _bsp_rooms(rng, part, s, False)]
+    if length < 2 * s.min_room_m or (max(w, h) <= s.max_room_m and rng.random() < 0.35):
+        return [rect]
+    a = float(rng.uniform(s.min_room_m, length - s.min_room_m))
+    if axis == 0:
+        parts = [(x0, y0, x0 + a, y1), (x0 + a, y0, x1, y1)]
+    else:
+        parts = [(x0, y0, x1, y0 + a), (x0, y0 + a, x1, y1)]
+    return [leaf for part in parts for leaf in _bsp_rooms(rng, part, s, False)]
+
+
+def _shared_walls(rooms: list[tuple], min_len: float) -> list[tuple[int, int, int, float, float, float]]:
+    """Pairs of rooms sharing a wall of at least ``min_len``: ``(i, j, axis, at, lo, hi)``
+    (axis 0: a vertical wall at x = at spanning y in [lo, hi]; axis 1: horizontal)."""
+    out = []
+    eps = 1e-6
+    for i, a in enumerate(rooms):
+        for j in range(i + 1, len(rooms)):
+            b = rooms[j]
+            for axis in (0, 1):
+                o = 1 - axis
+                if abs(a[axis + 2] - b[axis]) < eps or abs(b[axis + 2] - a[axis]) < eps:
+                    at = a[axis + 2] if abs(a[axis + 2] - b[axis]) < eps else a[axis]
+                    lo, hi = max(a[o], b[o]), min(a[o + 2], b[o + 2])
+                    if hi - lo >= min_len:
+                        out.append((i, j, axis, at, lo, hi))
+    return out
+
+
+def _box(occ: np.ndarray, geometry: GridGeometry, x0: float, y0: float, x1: float, y1: float, value: bool) -> None:
+    r0, c0, _ = geometry.world_to_index(np.array([[x0, y1]]))
+    r1, c1, _ = geometry.world_to_index(np.array([[x1, y0]]))
+    h, w = occ.shape
+    occ[max(0, int(r0[0])) : min(h, int(r1[0]) + 1), max(0, int(c0[0])) : min(w, int(c1[0]) + 1)] = value
+
+
+def indoor_tasks(grid: OccupancyGrid, rng: np.random.Generator, n: int, distance_m: tuple[float, float], max_detour: float,
+                 clearance_m: float, robot_radius_m: float, max_tries: int = 400) -> list[MapTask]:
+    """Start/goal pairs whose route (geodesic, robot-inflated) is ``distance_m`` long and at most
+    ``max_detour`` times the straight line; the start heading follows the route."""
+    from .planning import GlobalPlanner, PlannerConfig, PlanningError
+
+    clear = np.argwhere(grid.sdf >= clearance_m)
+    if len(clear) < 2 or n == 0:
+        return []
+    planner = GlobalPlanner(grid, PlannerConfig(inflation_m=robot_radius_m))
+    tasks: list[MapTask] = []
+    for _ in range(max_tries):
+        if len(tasks) >= n:
+            break
+        a, b = clear[rng.integers(len(clear), size=2)]
+        pa, pb = grid.geometry.pixel_to_world(np.array([a[0], b[0]]), np.array([a[1], b[1]]))
+        straight = float(np.hypot(*(pb - pa)))
+        if not distance_m[0] / max_detour <= straight <= distance_m[1]:
+            continue
+        try:
+            route = planner.plan(tuple(pa), tuple(pb))
+        except PlanningError:
+            continue
+        if not distance_m[0] <= route.length_m <= distance_m[1] or route.length_m > max_detour * straight:
+            continue
+        heading = _path_heading(route.waypoints, 0.5)
+        tasks.append(MapTask((float(pa[0]), float(pa[1]), heading), (float(pb[0]), float(pb[1])), ""))
+    return tasks
+
+
+def generate_indoor_env(rng: np.random.Generator, settings: IndoorSettings = IndoorSettings(), name: str = "indoor") -> Environment:
+    """An indoor floor (rooms, corridors, doors, furniture) and tasks through it."""
+    s = settings
+    res = s.resolution_m
+    for _ in range(50):
+        w_m, h_m = (float(v) for v in rng.uniform(s.min_size_m, s.max_size_m, size=2))
+        pad = s.wall_m
+        geometry = GridGeometry((int(math.ceil((h_m + 2 * pad) / res)), int(math.ceil((w_m + 2 * pad) / res))), res, (-pad, -pad))
+        rooms = _bsp_rooms(rng, (0.0, 0.0, w_m, h_m), s, bool(rng.random() < s.corridor_probability))
+        occ = np.zeros(geometry.shape, dtype=bool)
+        half = s.wall_m / 2.0
+        for x0, y0, x1, y1 in rooms:  # every room's outline (shared walls are drawn twice)
+            for bx in ((x0 - half, y0 - half, x1 + half, y0 + half), (x0 - half, y1 - half, x1 + half, y1 + half),
+                       (x0 - half, y0 - half, x0 + half, y1 + half), (x1 - half, y0 - half, x1 + half, y1 + half)):
+                _box(occ, geometry, *bx, True)
+        # Doors: a random spanning tree of the room adjacency, plus loops.
+        door_w = s.door_m[1] + 2 * s.wall_m
+        walls = _shared_walls(rooms, door_w)
+        parent = list(range(len(rooms)))
+
+        def find(i: int) -> int:
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        doors = []
+        for k in rng.permutation(len(walls)):
+            i, j, axis, at, lo, hi = walls[k]
+            joined = find(i) != find(j)
+            if joined or rng.random() < s.loop_probability:
+                parent[find(i)] = find(j)
+                dw = float(rng.uniform(*s.door_m))
+                c = float(rng.uniform(lo + s.wall_m + dw / 2, hi - s.wall_m - dw / 2))
+                doors.append((axis, at, c))
+                if axis == 0:
+                    _box(occ, geometry, at - s.wall_m, c - dw / 2, at + s.wall_m, c + dw / 2, False)
+                else:
+                    _box(occ, geometry, c - dw / 2, at - s.wall_m, c + dw / 2, at + s.wall_m, False)
+        if len({find(i) for i in range(len(rooms))}) != 1:
+            continue
+        door_xy = np.array([(at, c) if axis == 0 else (c, at) for axis, at, c in doors]).reshape(-1, 2)
+        # Furniture: boxes inside rooms, away from the doors.
+        for x0, y0, x1, y1 in rooms:
+            area = (x1 - x0) * (y1 - y0)
+            for _f in range(rng.poisson(s.furniture_per_m2 * area)):
+                fw, fh = rng.uniform(*s.furniture_m, size=2)
+                if x1 - x0 - fw < 2 * half or y1 - y0 - fh < 2 * half:
+                    continue
+                fx = float(rng.uniform(x0 + half, x1 - half - fw))
+                fy = float(rng.uniform(y0 + half, y1 - half - fh))
+                centre = np.array([fx + fw / 2, fy + fh / 2])
+                if len(door_xy) and np.hypot(*(door_xy - centre).T).min() < s.door_keepout_m + max(fw, fh) / 2:
+                    continue
+                trial = occ.copy()
+                _box(trial, geometry, fx, fy, fx + fw, fy + fh, True)
+                if _connected(trial, res, s.robot_radius_m, door_xy, geometry):
+                    occ = trial
+        grid = OccupancyGrid(occ, geometry)
+        tasks = indoor_tasks(grid, rng, s.tasks, s.task_distance_m, s.task_max_detour, s.task_clearance_m, s.robot_radius_m)
+        for i, t in enumerate(tasks):
+            tasks[i] = MapTask(t.start, t.goal, name)
+        meta = {"settings": asdict(s), "rooms": [list(r) for r in rooms], "doors": door_xy.tolist(), "size_m": [w_m, h_m]}
+        return Environment(name, "indoor", grid, tasks, meta)
+    raise RuntimeError("no connected indoor layout in 50 tries")
+
+
+def _connected(occ: np.ndarray, res: float, radius_m: float, points: np.ndarray, geometry: GridGeometry) -> bool:
+    """Whether the free space, shrunk by the robot radius, is one region (the doors all in it)."""
+    free = ndimage.distance_transform_edt(~occ) * res > radius_m
+    labels, n = ndimage.label(free)
+    if n == 0:
+        return False
+    sizes = np.bincount(labels.ravel())[1:]
+    main = 1 + int(np.argmax(sizes))
+    if len(points) == 0:
+        return True
+    r, c, inside = geometry.world_to_index(points)
+    return bool(np.all(labels[r[inside], c[inside]] == main))
 
 
 def _path_heading(path_xy: np.ndarray, lookahead_m: float) -> float:

@@ -12,9 +12,11 @@ import numpy as np
 from .envs import (
     BarnSettings,
     Environment,
+    IndoorSettings,
     PolygonSettings,
     barn_setting_for_world,
     generate_barn_env,
+    generate_indoor_env,
     generate_polygon_env,
     save_environment,
 )
@@ -22,7 +24,7 @@ from .progress import progress
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--kind", choices=("barn", "polygon"), default="barn", help="generator (default: barn)")
+    p.add_argument("--kind", choices=("barn", "polygon", "indoor"), default="barn", help="generator (default: barn)")
     p.add_argument("-n", "--count", type=int, default=10, help="number of environments (default: 10)")
     p.add_argument("--seed", type=int, default=0, help="base seed; environment i uses seed + i (default: 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -42,6 +44,8 @@ def environment(kind: str, index: int, seed: int, fill: float | None = None, smo
         return generate_barn_env(rng, settings, name)
     if kind == "polygon":
         return generate_polygon_env(rng, PolygonSettings(), name)
+    if kind == "indoor":
+        return generate_indoor_env(rng, IndoorSettings(), name)
     raise ValueError(f"unknown environment kind {kind!r}")
 
 

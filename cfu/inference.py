@@ -12,7 +12,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ __all__ = [
     "SessionInfo",
     "ModelMetadata",
     "ModelMismatch",
+    "MODEL_VERSION",
     "make_session",
     "OnnxSampler",
     "onnx_field_sampler",
@@ -61,8 +62,16 @@ class ModelMismatch(ValueError):
     """A model's metadata disagrees with the configuration; the message names the field."""
 
 
+#: The layout of the graphs this runtime can run; ``export-model`` writes it, every load checks it.
+MODEL_VERSION = "cfu-onboard/2"
+
+
 @dataclass(frozen=True)
 class ModelMetadata:
+    """The ``metadata_props`` of an exported graph: one class writes them (``export-model``) and
+    reads them back (the runtime), so the two lists cannot drift. Every value is a string in
+    the file (JSON for the tuples)."""
+
     graph: str
     head: str
     action_bins_rad: tuple[float, ...]
@@ -77,32 +86,44 @@ class ModelMetadata:
     sampler_steps: int
     field_size: int
     field_headings: int
-    model_version: str
+    field_rank: int
+    model_config: str  # JSON of cfu.model.ModelConfig
+    model_version: str = MODEL_VERSION
+
+    def to_props(self) -> dict[str, str]:
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = json.dumps(list(v)) if isinstance(v, tuple) else str(v)
+        return out
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str = "model") -> "ModelMetadata":
+        version = props.get("model_version")
+        if version != MODEL_VERSION:
+            raise ModelMismatch(f"{source}: model_version is {version!r}, this runtime runs {MODEL_VERSION!r} "
+                                "(re-export the checkpoint with this version's export-model)")
+        values = {}
         try:
-            return cls(
-                graph=props["graph"],
-                head=props["head"],
-                action_bins_rad=tuple(json.loads(props["action_bins_rad"])),
-                cell_thresholds=tuple(json.loads(props["cell_thresholds"])),
-                train_speed_mps=float(props["train_speed_mps"]),
-                train_dt_s=float(props["train_dt_s"]),
-                train_horizon_s=float(props["train_horizon_s"]),
-                wheelbase_m=float(props["wheelbase_m"]),
-                max_steer_rad=float(props["max_steer_rad"]),
-                map_size=int(props["map_size"]),
-                map_resolution_m=float(props["map_resolution_m"]),
-                sampler_steps=int(props["sampler_steps"]),
-                field_size=int(props["field_size"]),
-                field_headings=int(props["field_headings"]),
-                model_version=props["model_version"],
-            )
+            for f in fields(cls):
+                raw = props[f.name]
+                kind = str(f.type)
+                if kind.startswith("tuple"):
+                    values[f.name] = tuple(float(v) for v in json.loads(raw))
+                elif kind == "float":
+                    values[f.name] = float(raw)
+                elif kind == "int":
+                    values[f.name] = int(raw)
+                else:
+                    values[f.name] = raw
+            meta = cls(**values)
         except KeyError as exc:
             raise ModelMismatch(f"{source}: metadata has no '{exc.args[0]}' (was it written by export-model?)") from exc
         except (ValueError, TypeError) as exc:
             raise ModelMismatch(f"{source}: malformed metadata ({exc})") from exc
+        if len(meta.cell_thresholds) != 3 or len(meta.action_bins_rad) < 2:
+            raise ModelMismatch(f"{source}: malformed metadata (cell_thresholds or action_bins_rad)")
+        return meta
 
     def check(self, source: str = "model", **expected) -> None:
         """Refuse a model whose metadata differs from ``expected`` (``field=value`` pairs)."""
@@ -172,6 +193,8 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
     opts.inter_op_num_threads = config.inter_op_threads
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if config.allow_spinning else "0")
+    # Flush subnormal intermediates too (export already zeroes subnormal weights).
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     opts.log_severity_level = 3
     tried = []
     for provider in [p for p in config.providers if p in available] or ["CPUExecutionProvider"]:
@@ -245,5 +268,7 @@ def onnx_field_sampler(info: SessionInfo, params: BicycleParams) -> PolicySample
     def field_fn(sdf: np.ndarray) -> np.ndarray:
         return info.run({"sdf": np.ascontiguousarray(sdf, dtype=F32)[None]})[0]
 
-    policy = FieldPolicy(field_fn, meta.cell_thresholds[0], len(meta.action_bins_rad))
+    from .modelconfig import ModelConfig
+
+    policy = FieldPolicy(field_fn, ModelConfig.from_dict(json.loads(meta.model_config)))
     return PolicySampler(policy, np.asarray(meta.action_bins_rad, F32), params, name="cfu")

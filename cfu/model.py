@@ -1,88 +1,37 @@
 """The learned CFU sampler (torch): U-Net over the local SDF, then a policy head.
 
-Two heads share the U-Net (``method.md`` section 6):
+Two heads (``method.md`` section 6):
 
-* ``mlp`` - the paper's: bilinear feature lookup at the state's (x, y), a state embedding of
-  ``(x, y, sin theta, cos theta)``, an MLP with BatchNorm, softmax over the steering bins. One
-  MLP evaluation per state and step: the cost grows with K x T.
+* ``mlp`` - the paper's: the U-Net at the map's resolution, a bilinear feature lookup at the
+  state's (x, y), a state embedding of ``(x, y, sin theta, cos theta)``, an MLP with BatchNorm,
+  softmax over the steering bins. One MLP evaluation per state and step: the cost grows with
+  K x T.
 * ``field`` - beyond the paper: ONE forward pass per local map produces a policy field on the
-  supervision's own cell grid (0.1 m in x and y, ``field_headings`` heading bins). The action
-  distribution of a state is a lookup: its (x, y) cell and a linear blend of the distributions of
-  the two nearest heading bins. Sampling K trajectories then costs table lookups, not networks.
+  supervision's own cell grid (0.1 m in x and y). A stride-2 stem puts the U-Net on that grid
+  (61 x 61 cells, 4x fewer pixels than the map), and a 1x1 layer gives every cell an embedding
+  of rank ``field_rank`` for each of ``field_headings`` heading bins. A state's logits are its
+  cell's embeddings, interpolated linearly between the two heading bins around its heading,
+  through one shared linear decoder (``rank -> A``): a low-rank logit field, continuous in
+  heading. Sampling K trajectories then costs two row gathers and a ``(K, rank) x (rank, A)``
+  product per step, never a network and never the full ``cells x headings x A`` table.
 
-Everything here exports to ONNX opset 17 without GridSample, Loop or If: the bilinear feature
-lookup is four gathers and a weighted sum.
+Everything here exports to ONNX opset 17 without GridSample, Loop, If, Round or Mod: bilinear
+lookups are four gathers and a weighted sum, rounding is ``floor(x + 0.5)``, wrapping floor-based.
+The exported sampler graph (``export/graphs.py``) runs :func:`field_rows` and
+:meth:`CFUSampler.field_logits` themselves, so training and the robot look states up identically.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ModelConfig", "PRESETS", "CFUSampler", "bilinear_lookup", "field_rows"]
+from .modelconfig import PRESETS, ModelConfig, field_constants
 
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Architecture and the geometry it is tied to."""
-
-    head: str = field(default="field", metadata={"choices": ("mlp", "field")})
-    unet_base: int = field(default=16, metadata={"range": (1, 256)})
-    unet_depth: int = field(default=4, metadata={"range": (1, 6)})
-    feature_channels: int = field(default=64, metadata={"range": (1, 1024)})
-    state_embedding: int = field(default=64, metadata={"range": (1, 4096)})
-    mlp_width: int = field(default=2048, metadata={"range": (1, 16384)})
-    mlp_layers: int = field(default=2, metadata={"range": (1, 8)})
-    field_hidden: int = field(default=64, metadata={"range": (1, 1024)})
-    field_headings: int = field(default=16, metadata={"range": (1, 360)})
-    n_actions: int = field(default=31, metadata={"range": (2, 255)})
-    map_size: int = field(default=121, metadata={"range": (3, 4001)})
-    map_resolution_m: float = field(default=0.05, metadata={"range": (1e-3, 1.0)})
-    cell_xy_m: float = field(default=0.1, metadata={"range": (1e-3, 1.0)})
-    sdf_clip_m: tuple[float, float] = (-0.5, 2.0)
-
-    @property
-    def padded_size(self) -> int:
-        m = 2**self.unet_depth
-        return int(math.ceil(self.map_size / m) * m)
-
-    @property
-    def field_stride(self) -> int:
-        stride = self.cell_xy_m / self.map_resolution_m
-        if abs(stride - round(stride)) > 1e-6:
-            raise ValueError("cell_xy_m must be a whole number of map pixels")
-        return int(round(stride))
-
-    @property
-    def field_size(self) -> int:
-        return (self.map_size - 1) // self.field_stride + 1
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["sdf_clip_m"] = list(self.sdf_clip_m)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        d = dict(d)
-        if "sdf_clip_m" in d:
-            d["sdf_clip_m"] = tuple(d["sdf_clip_m"])
-        return cls(**d)
-
-
-PRESETS: dict[str, ModelConfig] = {
-    # The paper's network: U-Net base 16, 2048-wide two-layer MLP (~4.5 M multiply-adds per state).
-    "paper": ModelConfig(head="mlp", unet_base=16, mlp_width=2048),
-    # A small MLP head, for comparisons at a CPU-friendly cost.
-    "mlp-small": ModelConfig(head="mlp", unet_base=8, mlp_width=256),
-    # Policy-field heads.
-    "field": ModelConfig(head="field", unet_base=16, field_hidden=64, field_headings=16),
-    "field-small": ModelConfig(head="field", unet_base=8, feature_channels=32, field_hidden=32, field_headings=16),
-}
+__all__ = ["ModelConfig", "PRESETS", "CFUSampler", "bilinear_lookup", "field_rows", "field_constants"]
 
 
 class _DoubleConv(nn.Sequential):
@@ -100,10 +49,10 @@ class _DoubleConv(nn.Sequential):
 class UNet(nn.Module):
     """U-Net: ``depth`` max-pool downs and transposed-conv ups with skips, 1x1 conv to features."""
 
-    def __init__(self, base: int, depth: int, out_channels: int):
+    def __init__(self, base: int, depth: int, out_channels: int, in_channels: int = 1):
         super().__init__()
         chans = [base * 2**i for i in range(depth + 1)]
-        self.inc = _DoubleConv(1, chans[0])
+        self.inc = _DoubleConv(in_channels, chans[0])
         self.downs = nn.ModuleList(_DoubleConv(chans[i], chans[i + 1]) for i in range(depth))
         self.ups = nn.ModuleList(nn.ConvTranspose2d(chans[i + 1], chans[i], 2, stride=2) for i in reversed(range(depth)))
         self.up_convs = nn.ModuleList(_DoubleConv(2 * chans[i], chans[i]) for i in reversed(range(depth)))
@@ -149,49 +98,50 @@ def bilinear_lookup(features: torch.Tensor, rows: torch.Tensor, cols: torch.Tens
     return top + (bottom - top) * fr
 
 
-def _floor_mod(x: torch.Tensor, m: float) -> torch.Tensor:
-    return x - torch.floor(x / m) * m
+def field_rows(x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, config: ModelConfig, batch: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where the field head looks a state up (``x, y, theta``: ``(N,)`` each): the row of the
+    lower heading bin in its ``(B * rows * cols * (Hb + 1), rank)`` table (the upper bin is the
+    next row) and the weight ``(N, 1)`` of the upper one.
 
-
-def field_rows(
-    states: torch.Tensor, config: ModelConfig, batch: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Where the field head looks a state up: rows of its ``(B * n * n * Hb, A)`` table.
-
-    Returns the flat rows of the two heading bins around each state ``(N, 3)`` in its (clamped)
-    cell, and the weight ``(N, 1)`` of the second. Floor-only arithmetic (round half up, wrap by
-    floor), kept in float until the final index: the exported graphs run this very function, and
-    ONNX Round and Mod are not TensorRT-safe.
+    The state's cell is the nearest, clamped to the (cropped) field; bin ``j`` sits at
+    ``-pi + 2 pi j / Hb`` and the table repeats bin 0 as bin ``Hb``, so the upper neighbour never
+    wraps. Separate coordinates and floor-only arithmetic (few, small ONNX nodes per sampler step,
+    all on contiguous vectors; ONNX Round and Mod are not TensorRT-safe): the exported graphs run
+    this very function, ``cfu.samplers.FieldPolicy`` is its numpy twin.
     """
-    n, hb = config.field_size, config.field_headings
-    half = (n - 1) // 2
-    col = torch.clamp(torch.floor(states[:, 0] / config.cell_xy_m + 0.5) + half, 0, n - 1)
-    row = torch.clamp(half - torch.floor(states[:, 1] / config.cell_xy_m + 0.5), 0, n - 1)
-    u = _floor_mod(states[:, 2], 2 * math.pi) * (hb / (2 * math.pi))
-    h0 = torch.floor(u)
+    k = field_constants(config)
+    col = torch.clamp(torch.floor(x * k["scale"][0] + k["offset"][0]), 0, k["hi"][0])
+    row = torch.clamp(torch.floor(y * k["scale"][1] + k["offset"][1]), 0, k["hi"][1])
+    u = theta * k["scale"][2] + k["offset"][2]
+    u = u - torch.floor(u * k["wrap"][2]) * k["period"][2]
+    h0 = torch.clamp(torch.floor(u), 0, k["hi"][2])
     w = (u - h0).unsqueeze(1)
-    h0 = _floor_mod(h0, hb)  # u == hb after rounding
-    h1 = _floor_mod(h0 + 1, hb)
-    base = (row * n + col) * hb
-    r0, r1 = (base + h0).long(), (base + h1).long()
+    r0 = row * k["coef"][1] + (col * k["coef"][0] + h0)
     if batch is not None:
-        offset = batch.long() * (n * n * hb)
-        r0, r1 = r0 + offset, r1 + offset
-    return r0, r1, w
+        _, nr, _, nc = config.field_crop
+        r0 = r0 + batch.to(r0.dtype) * (nr * nc * (config.field_headings + 1))
+    return r0.long(), w
 
 
 class CFUSampler(nn.Module):
     """``p(steering bin | state, local SDF)``.
 
     ``encode(sdf)`` runs once per map; ``probs(context, states)`` per set of states. For the
-    field head the context is the field's logits ``(B, H_bins, A, n, n)``; for the MLP head the
-    U-Net features ``(B, C, H, W)``.
+    field head the context is the embedding table ``(B * n * n * (Hb + 1), rank)``
+    (:func:`field_rows` indexes it); for the MLP head the U-Net features ``(B, C, H, W)``.
     """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
-        self.unet = UNet(config.unet_base, config.unet_depth, config.feature_channels)
+        base = config.unet_base
+        if config.stem_stride > 1:
+            s = config.stem_stride
+            self.stem = nn.Sequential(nn.Conv2d(1, base, 2 * s - 1, stride=s, padding=s - 1, bias=False), nn.BatchNorm2d(base), nn.ReLU(inplace=True))
+            self.unet = UNet(base, config.unet_depth, config.feature_channels, in_channels=base)
+        else:
+            self.stem = None
+            self.unet = UNet(base, config.unet_depth, config.feature_channels)
         if config.head == "mlp":
             self.embed = nn.Linear(4, config.state_embedding)
             layers: list[nn.Module] = []
@@ -202,12 +152,12 @@ class CFUSampler(nn.Module):
             layers.append(nn.Linear(width_in, config.n_actions))
             self.mlp = nn.Sequential(*layers)
         elif config.head == "field":
-            stride = config.field_stride
-            self.field_head = nn.Sequential(
-                nn.Conv2d(config.feature_channels, config.field_hidden, 2 * stride - 1, stride=stride, padding=stride - 1),
-                nn.ReLU(inplace=True),
-                nn.Conv2d(config.field_hidden, config.field_headings * config.n_actions, 1),
-            )
+            # A 1x1 layer written as a matrix product on the (cells, channels) layout, so that the
+            # table comes out with each (cell, heading) row contiguous: no transpose of the table.
+            self.table_weight = nn.Parameter(torch.empty(config.feature_channels, config.field_headings * config.field_rank))
+            self.table_bias = nn.Parameter(torch.zeros(config.field_headings * config.field_rank))
+            nn.init.kaiming_uniform_(self.table_weight.T, a=math.sqrt(5))
+            self.decoder = nn.Linear(config.field_rank, config.n_actions)
         else:
             raise ValueError(f"unknown head {config.head!r}")
 
@@ -218,14 +168,20 @@ class CFUSampler(nn.Module):
         return (sdf.clamp(lo, hi) - lo) / (hi - lo) * 2.0 - 1.0
 
     def features(self, sdf: torch.Tensor) -> torch.Tensor:
-        """``sdf (B, H, W)`` in metres -> U-Net features ``(B, C, H, W)``."""
+        """``sdf (B, H, W)`` in metres -> U-Net features ``(B, C, n, n)`` on the cell grid (field
+        head) or ``(B, C, H, W)`` on the map's pixels (MLP head)."""
         cfg = self.config
         x = self.normalise(sdf).unsqueeze(1)
-        pad = cfg.padded_size - cfg.map_size
+        size = cfg.grid_size
+        pad = cfg.padded_size - size
         lo = pad // 2
-        # Pad with "free space" (the SDF's clip maximum), as lookups outside the map clamp to it.
-        x = F.pad(x, (lo, pad - lo, lo, pad - lo), value=1.0)
-        return self.unet(x)[:, :, lo : lo + cfg.map_size, lo : lo + cfg.map_size]
+        s = cfg.stem_stride
+        # Pad with "free space" (the SDF's clip maximum), as lookups outside the map clamp to it;
+        # with a stem, pad its input so that output cell j is centred on map pixel s * (j - lo).
+        x = F.pad(x, (s * lo, s * (pad - lo), s * lo, s * (pad - lo)), value=1.0)
+        if self.stem is not None:
+            x = self.stem(x)
+        return self.unet(x)[:, :, lo : lo + size, lo : lo + size]
 
     def encode(self, sdf: torch.Tensor) -> torch.Tensor:
         """``sdf (B, H, W)`` in metres -> context for :meth:`probs`."""
@@ -233,22 +189,43 @@ class CFUSampler(nn.Module):
         feats = self.features(sdf)
         if cfg.head == "mlp":
             return feats
-        logits = self.field_head(feats)  # (B, Hb*A, n, n)
-        n = cfg.field_size  # static sizes keep the exported graph's shapes static
-        return logits.reshape(-1, cfg.field_headings, cfg.n_actions, n, n)
+        hb, r = cfg.field_headings, cfg.field_rank
+        r0, nr, c0, nc = cfg.field_crop
+        cells = F.relu(feats[:, :, r0 : r0 + nr, c0 : c0 + nc]).flatten(2).transpose(1, 2)  # (B, rows * cols, C)
+        # Bin Hb repeats bin 0: the weights' columns are repeated (a constant fold in the graph),
+        # not the (much larger) table.
+        c = cfg.feature_channels
+        w = self.table_weight.reshape(c, hb, r)
+        w = torch.cat([w, w[:, :1]], dim=1).reshape(c, (hb + 1) * r)
+        b = self.table_bias.reshape(hb, r)
+        b = torch.cat([b, b[:1]], dim=0).reshape(-1)
+        return (cells @ w + b).reshape(-1, r)
+
+    def select(self, context: torch.Tensor, b: int) -> torch.Tensor:
+        """The context of map ``b`` of a batch encoded together."""
+        if self.config.head == "mlp":
+            return context[b : b + 1]
+        return context.reshape(-1, self.rows_per_map, self.config.field_rank)[b]
+
+    @property
+    def rows_per_map(self) -> int:
+        cfg = self.config
+        _, nr, _, nc = cfg.field_crop
+        return nr * nc * (cfg.field_headings + 1)
 
     # -- per-state distributions -------------------------------------------------------------------
 
-    def log_probs(self, context: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
-        """Log-probabilities ``(N, A)`` of states ``(N, 3)`` (x, y, theta) in the local frame."""
+    def logits(self, context: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits ``(N, A)`` of states ``(N, 3)`` (x, y, theta) in the local frame."""
         if self.config.head == "mlp":
-            return F.log_softmax(self._mlp_logits(context, states, batch), dim=-1)
-        return torch.log(self._field_probs(context, states, batch).clamp_min(1e-12))
+            return self._mlp_logits(context, states, batch)
+        return self.field_logits(context, states, batch)
+
+    def log_probs(self, context: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
+        return F.log_softmax(self.logits(context, states, batch), dim=-1)
 
     def probs(self, context: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
-        if self.config.head == "mlp":
-            return F.softmax(self._mlp_logits(context, states, batch), dim=-1)
-        return self._field_probs(context, states, batch)
+        return F.softmax(self.logits(context, states, batch), dim=-1)
 
     def _mlp_logits(self, feats: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None) -> torch.Tensor:
         cfg = self.config
@@ -259,17 +236,24 @@ class CFUSampler(nn.Module):
         s = torch.stack([states[:, 0], states[:, 1], torch.sin(states[:, 2]), torch.cos(states[:, 2])], dim=-1)
         return self.mlp(torch.cat([f, self.embed(s)], dim=-1))
 
-    def _field_probs(self, logits: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None) -> torch.Tensor:
-        # (B, n, n, Hb, A) flattened so that one gather fetches a row of A logits.
-        flat = logits.permute(0, 3, 4, 1, 2).reshape(-1, self.config.n_actions)
-        r0, r1, w = field_rows(states, self.config, batch)
-        p0 = F.softmax(flat[r0], dim=-1)
-        p1 = F.softmax(flat[r1], dim=-1)
-        return p0 + (p1 - p0) * w
+    def field_logits(self, table: torch.Tensor, states: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
+        return self.field_logits_xyz(table, states[:, 0], states[:, 1], states[:, 2], batch)
 
-    def field_table(self, logits: torch.Tensor) -> torch.Tensor:
-        """Per-cell, per-heading-bin probabilities ``(B, n, n, Hb, A)`` (rows sum to 1)."""
-        return F.softmax(logits.permute(0, 3, 4, 1, 2), dim=-1)
+    def field_logits_xyz(self, table: torch.Tensor, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor,
+                         batch: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits ``(N, A)`` of states given as separate coordinates (the sampler graph's form)."""
+        r0, w = field_rows(x, y, theta, self.config, batch)
+        e0 = table[r0]
+        return self.decoder(e0 + (table[r0 + 1] - e0) * w)
+
+    def field_table(self, table: torch.Tensor) -> torch.Tensor:
+        """Logits of every field cell and heading bin ``(B, rows, cols, Hb, A)`` (map-space
+        evaluation only: the sampler never builds it)."""
+        cfg = self.config
+        _, nr, _, nc = cfg.field_crop
+        rows = table.reshape(-1, nr, nc, cfg.field_headings + 1, cfg.field_rank)[:, :, :, : cfg.field_headings]
+        return self.decoder(rows)
+
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

@@ -125,10 +125,11 @@ def compose_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _padded_occupancy(grid: OccupancyGrid) -> np.ndarray:
-    """The grid's occupancy with a one-pixel free border, flattened (cached on the grid)."""
+    """The grid's occupancy with a one-pixel occupied border, flattened (cached on the grid): the
+    world ends at the map's edge, a wall for the LiDAR as for the collision checks."""
     cached = getattr(grid, "_padded_flat", None)
     if cached is None or cached.size != (grid.occupied.shape[0] + 2) * (grid.occupied.shape[1] + 2):
-        cached = np.pad(grid.occupied, 1, constant_values=False).reshape(-1)
+        cached = np.pad(grid.occupied, 1, constant_values=True).reshape(-1)
         grid._padded_flat = cached
     return cached
 
@@ -148,7 +149,8 @@ def simulate_scan(
     """Ray-cast a scan from ``pose = (x, y, theta)`` of the sensor in ``grid``'s frame.
 
     Rays march at half the grid resolution and stop at the first occupied pixel; the range is
-    the midpoint of the last step (error <= res/4). Space outside the grid returns nothing.
+    the midpoint of the last step (error <= res/4). The map's edge is a wall (outside the map
+    is no free space: the collision checks count it as occupied too).
     """
     geom = grid.geometry
     step_m = 0.5 * geom.resolution_m
@@ -157,8 +159,8 @@ def simulate_scan(
     phi = angles + F32(pose[2])
     h, w = geom.shape
     inv = F32(1.0 / geom.resolution_m)
-    # Continuous pixel coordinates (+1 for a one-pixel free border, so that every sample outside
-    # the grid reads "free" after clipping, without a mask) advance linearly along each ray.
+    # Continuous pixel coordinates (+1 for a one-pixel occupied border, so that every sample
+    # outside the grid reads "wall" after clipping, without a mask) advance linearly along each ray.
     col0 = F32((pose[0] - geom.origin_xy_m[0]) / geom.resolution_m + 1.0)
     row0 = F32(h - (pose[1] - geom.origin_xy_m[1]) / geom.resolution_m + 1.0)
     k = t * inv

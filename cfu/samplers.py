@@ -44,6 +44,7 @@ __all__ = [
     "CallablePolicy",
     "sample_steering",
     "PrefetchedNormals",
+    "cuniform_sampler",
 ]
 
 F32 = np.float32
@@ -214,40 +215,51 @@ class TablePolicy:
 
 
 class FieldPolicy:
-    """CFU with a policy-field head: a per-map CDF table ``(n, n, Hb, A)`` on the cell grid,
-    blended linearly between the two nearest heading bins."""
+    """CFU with a policy-field head, in numpy: a per-map logit table ``(rows, cols, Hb, A)`` on the
+    (cropped) cell grid, interpolated linearly between the two heading bins around each state's
+    heading: the numpy twin of :func:`cfu.model.field_rows` and the exported sampler graph.
 
-    def __init__(self, field_fn: Callable[[np.ndarray], np.ndarray], cell_xy_m: float, n_actions: int):
-        self.field_fn = field_fn  # sdf (H, W) -> probabilities (n, n, Hb, A)
-        self.cell_xy_m = cell_xy_m
-        self.n_actions = n_actions
-        self._cdf: np.ndarray | None = None
+    Args:
+        field_fn: ``sdf (H, W) -> logits (rows, cols, Hb, A)``.
+        model_config: the model's :class:`cfu.modelconfig.ModelConfig` (its field geometry).
+    """
+
+    def __init__(self, field_fn: Callable[[np.ndarray], np.ndarray], model_config):
+        from .modelconfig import field_constants
+
+        self.field_fn = field_fn
+        self.n_actions = model_config.n_actions
+        self._k = {name: np.asarray(v, F32) for name, v in field_constants(model_config).items()}
+        self._flat: np.ndarray | None = None
 
     def prepare(self, local_map: LocalMap | None) -> None:
         if local_map is None:
             raise ValueError("the CFU sampler needs a local map")
-        probs = self.field_fn(local_map.sdf)
-        cdf = np.cumsum(probs, axis=-1, dtype=F32)
-        cdf /= np.maximum(cdf[..., -1:], F32(1e-12))
-        self._cdf = cdf
-        n, _, hb, a = cdf.shape
-        self._flat = cdf.reshape(n * n * hb, a)
-        self._n, self._hb = n, hb
+        logits = np.asarray(self.field_fn(local_map.sdf), dtype=F32)
+        nr, nc, hb, a = logits.shape
+        table = np.concatenate([logits, logits[:, :, :1]], axis=2)  # bin Hb repeats bin 0
+        self._flat = table.reshape(nr * nc * (hb + 1), a)
+
+    def rows(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat row of the lower heading bin of each pose's cell, and the weight of the upper."""
+        k = self._k
+        col = np.clip(np.floor(poses[:, 0] * k["scale"][0] + k["offset"][0]), 0, k["hi"][0])
+        row = np.clip(np.floor(poses[:, 1] * k["scale"][1] + k["offset"][1]), 0, k["hi"][1])
+        u = poses[:, 2].astype(F32) * k["scale"][2] + k["offset"][2]
+        u = u - np.floor(u * k["wrap"][2]) * k["period"][2]
+        h0 = np.clip(np.floor(u), 0, k["hi"][2])
+        w = (u - h0)[:, None]
+        return (row * k["coef"][1] + (col * k["coef"][0] + h0)).astype(np.int64), w
 
     def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
-        n, hb = self._n, self._hb
-        half = (n - 1) // 2
-        # floor(x + 0.5), as the exported graph computes it (ONNX Round is not TensorRT-safe).
-        col = np.clip(np.floor(poses[:, 0] / F32(self.cell_xy_m) + F32(0.5)).astype(np.int64) + half, 0, n - 1)
-        row = np.clip(half - np.floor(poses[:, 1] / F32(self.cell_xy_m) + F32(0.5)).astype(np.int64), 0, n - 1)
-        u = np.mod(poses[:, 2], 2 * np.pi) * (hb / (2 * np.pi))
-        h0 = np.floor(u)
-        w = (u - h0).astype(F32)[:, None]
-        h0 = h0.astype(np.int64) % hb
-        base = (row * n + col) * hb
-        c0 = self._flat[base + h0]
-        c1 = self._flat[base + (h0 + 1) % hb]
-        return c0 + (c1 - c0) * w
+        r0, w = self.rows(poses)
+        l0 = self._flat[r0]
+        logits = l0 + (self._flat[r0 + 1] - l0) * w
+        logits -= logits.max(axis=1, keepdims=True)
+        p = np.exp(logits)
+        cdf = np.cumsum(p, axis=1, dtype=F32)
+        cdf /= cdf[:, -1:]
+        return cdf
 
 
 class CallablePolicy:
@@ -319,3 +331,16 @@ class PolicySampler:
         )
         steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter, restrict)
         return Rollouts.from_steering(steer, poses, request.speed_mps)
+
+
+def cuniform_sampler(vehicle: BicycleParams, supervision: SupervisionConfig | None = None, cache_dir=None) -> PolicySampler:
+    """The C-Uniform sampler: the open-space policy table of ``supervision`` (default: the CFU
+    training settings with ``vehicle``'s wheelbase and steering limit), computed once and cached
+    (:func:`cfu.supervision.pipeline.open_space_table`), sampled at the current speed."""
+    from dataclasses import replace
+
+    from .supervision.pipeline import open_space_table
+
+    sup = supervision or replace(SupervisionConfig(), wheelbase_m=vehicle.wheelbase_m, max_steer_rad=vehicle.max_steer_rad)
+    table = open_space_table(sup, cache_dir)
+    return PolicySampler(TablePolicy(table), sup.actions_rad, vehicle, name="c-uniform", trained_for=sup)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .configuration import from_mapping
+from .errors import TrainingError
 from .machine import describe, git_commit
 from .progress import progress
 from .supervision.config import Discretisation, SupervisionConfig
@@ -125,7 +126,7 @@ def evaluate_kl(model, data: SceneTensors, scenes_per_pass: int = 8) -> dict:
             for b, s in enumerate(scenes):
                 sl = data.rows(int(s))
                 st = torch.from_numpy(data.states[sl])
-                kl = _kl_rows(model.log_probs(ctx[b : b + 1], st), torch.from_numpy(data.targets[sl].astype(np.float32)))
+                kl = _kl_rows(model.log_probs(model.select(ctx, b), st), torch.from_numpy(data.targets[sl].astype(np.float32)))
                 lv = data.level[sl]
                 np.add.at(total, lv, kl.numpy())
                 np.add.at(count, lv, 1)
@@ -145,7 +146,7 @@ def load_checkpoint(path: str | Path):
 
     from .model import CFUSampler, ModelConfig
 
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)  # never runs code from a file
     for key in ("model_config", "state_dict", "supervision"):
         if key not in ckpt:
             raise ValueError(f"{path}: not a CFU checkpoint (missing '{key}')")
@@ -155,30 +156,60 @@ def load_checkpoint(path: str | Path):
     return model, ckpt
 
 
-def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | None = None, log=print) -> dict:
-    """Train (or resume) into ``out``; returns the final metrics."""
+def data_sources(data_dirs) -> tuple[list[Path], SupervisionConfig, "LocalMapSpec", list[dict]]:
+    """The data sets' folders, their (common) supervision settings and local-map spec, and their
+    settings: one or more ``cfu dataset`` folders built with the same supervision and local map
+    (their sources, LiDARs and maps may differ). The local map travels from the manifest into the
+    model configuration and the export metadata, so a data set at another resolution trains and
+    exports consistently."""
+    from .configuration import from_mapping
+    from .perception import LocalMapSpec
+
+    dirs = [Path(d) for d in ([data_dirs] if isinstance(data_dirs, (str, Path)) else data_dirs)]
+    if not dirs:
+        raise TrainingError("no data set given")
+    settings = []
+    for d in dirs:
+        try:
+            settings.append(json.loads((d / "manifest.json").read_text())["settings"])
+        except (OSError, KeyError, json.JSONDecodeError) as exc:
+            raise TrainingError(f"{d}: not a data set ({exc})") from exc
+    sup = settings[0]["supervision"]
+    spec = settings[0]["scene"]["local_map"]
+    for d, st in zip(dirs[1:], settings[1:]):
+        if st["supervision"] != sup:
+            raise TrainingError(f"{d}: built with other supervision settings than {dirs[0]}")
+        if st["scene"]["local_map"] != spec:
+            raise TrainingError(f"{d}: built with another local map ({st['scene']['local_map']}) than {dirs[0]} ({spec})")
+    return dirs, SupervisionConfig(**sup), from_mapping(LocalMapSpec, spec, "scene.local_map"), settings
+
+
+def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = None, log=print) -> dict:
+    """Train (or resume) into ``out`` on one or more data sets; returns the final metrics."""
     import torch
 
     from .dataset import load_split
     from .model import PRESETS, CFUSampler, count_parameters
 
     out.mkdir(parents=True, exist_ok=True)
-    manifest = json.loads((data_dir / "manifest.json").read_text())
-    supervision = SupervisionConfig(**manifest["settings"]["supervision"])
+    dirs, supervision, local_map, settings = data_sources(data_dir)
     if cfg.preset not in PRESETS:
-        raise SystemExit(f"unknown preset {cfg.preset!r}; choose from {sorted(PRESETS)}")
-    mcfg = replace(PRESETS[cfg.preset], n_actions=supervision.n_actions, cell_xy_m=supervision.cell_xy_m, **(model_overrides or {}))
+        raise TrainingError(f"unknown preset {cfg.preset!r}; choose from {sorted(PRESETS)}")
+    mcfg = replace(PRESETS[cfg.preset], n_actions=supervision.n_actions, cell_xy_m=supervision.cell_xy_m,
+                   map_size=local_map.size_cells, map_resolution_m=local_map.resolution_m, **(model_overrides or {}))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
+    # Weights that decay into the subnormal range slow CPU kernels ~30x (export zeroes any left).
+    torch.set_flush_denormal(True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
 
     t_load = time.perf_counter()
-    train_records = load_split(data_dir, "train")
+    train_records = [r for d in dirs for r in load_split(d, "train")]
     if cfg.max_train_scenes:
         train_records = train_records[: cfg.max_train_scenes]
-    train_data = SceneTensors(train_records, supervision)
-    val_data = SceneTensors(load_split(data_dir, "val"), supervision)
+    train_data = SceneTensors(train_records, supervision, local_map.resolution_m)
+    val_data = SceneTensors([r for d in dirs for r in load_split(d, "val")], supervision, local_map.resolution_m)
     log(f"data: {len(train_data)} train / {len(val_data)} val scenes, {len(train_data.states)} train states ({time.perf_counter() - t_load:.1f} s)")
 
     model = CFUSampler(mcfg)
@@ -187,13 +218,13 @@ def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | N
     state = {"epoch": 0, "best_kl": math.inf, "best_epoch": -1, "history": [], "seconds": 0.0, "bad_epochs": 0}
     last = out / "last.pt"
     if last.exists():
-        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        ckpt = torch.load(last, map_location="cpu", weights_only=True)
         budget = ("epochs", "max_minutes", "threads")  # may change between runs
         same = {k: v for k, v in asdict(cfg).items() if k not in budget} == {
             k: v for k, v in ckpt["train_config"].items() if k not in budget
         }
         if ckpt["model_config"] != mcfg.to_dict() or not same:
-            raise SystemExit(f"{last} was trained with another configuration; use another --out")
+            raise TrainingError(f"{last} was trained with another configuration; use another --out")
         model.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
@@ -211,7 +242,7 @@ def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | N
                 "scheduler": sched.state_dict(),
                 "train_config": asdict(cfg),
                 "supervision": asdict(supervision),
-                "data": {"dir": str(data_dir), "settings": manifest["settings"]},
+                "data": {"dirs": [str(d) for d in dirs], "settings": settings},
                 "state": state,
                 "metrics": metrics,
             },
@@ -267,7 +298,7 @@ def train(data_dir: Path, out: Path, cfg: TrainConfig, model_overrides: dict | N
         "parameters": count_parameters(model),
         "model_config": mcfg.to_dict(),
         "train_config": asdict(cfg),
-        "data": {"dir": str(data_dir), "train_scenes": len(train_data), "val_scenes": len(val_data), "settings": manifest["settings"]},
+        "data": {"dirs": [str(d) for d in dirs], "train_scenes": len(train_data), "val_scenes": len(val_data), "settings": settings},
         **git_commit(),
         "machine": machine(),
     }
@@ -310,8 +341,9 @@ def _write_card(out: Path, summary: dict) -> None:
         "",
         f"- commit: `{summary['commit']}`{' (uncommitted changes)' if summary['dirty'] else ''}",
         f"- machine: {summary['machine']['cpu']}, {summary['machine']['cores']} cores; torch {summary['machine']['torch']}",
-        f"- data: `{summary['data']['dir']}` ({summary['data']['train_scenes']} train / {summary['data']['val_scenes']} val scenes; "
-        f"source {summary['data']['settings']['source']}, seed {summary['data']['settings']['seed']})",
+        f"- data: {', '.join(f'`{d}`' for d in summary['data']['dirs'])} ({summary['data']['train_scenes']} train / {summary['data']['val_scenes']} val scenes; "
+        f"sources {', '.join(sorted({st['source'] for st in summary['data']['settings']}))}; "
+        f"LiDAR {', '.join(sorted({str(st['scene']['lidar']['n_beams']) + ' beams / ' + str(st['scene']['lidar']['max_range_m']) + ' m' for st in summary['data']['settings']}))})",
         f"- parameters: {summary['parameters']:,}",
         f"- stopped: {summary['stop_reason']} after {summary['epochs']} epochs, {summary['train_seconds'] / 60:.1f} min",
         f"- best epoch {summary['best_epoch']}: validation KL {best.get('kl', float('nan')):.4f} nats; per level {best.get('kl_per_level')}",
@@ -325,7 +357,7 @@ def _write_card(out: Path, summary: dict) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", type=Path, required=True, help="data set folder (cfu dataset --out)")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="data set folder(s) (cfu dataset --out), same supervision and local map")
     p.add_argument("--out", type=Path, required=True, help="run folder (re-run to resume)")
     p.add_argument("--preset", default="field-small", help="model preset: paper, mlp-small, field, field-small")
     p.add_argument("--epochs", type=int, default=100)

@@ -32,6 +32,7 @@ actuator:
       controller_id: 1
       throttle_mode: rpm
       erpm_per_mps: 4000.0      # calibrate: pole pairs x gear ratio x 60 / wheel circumference
+      servo_gain_per_rad: 0.9   # calibrate: servo position per rad at the wheels (0.5 = centre)
       timeout_s: 0.25           # set the same in the VESC configuration
 model:
   path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
@@ -51,7 +52,7 @@ control:
 safety:
   max_steer_rate_radps: 4.0
   max_speed_step_mps: 0.35
-  deadman_timeout_s: 0.35
+  deadman_timeout_s: 0.2        # fires before the VESC's 0.25 s timeout (checked at load)
   auto_rearm: false             # after a fault: fresh data AND `systemctl kill -s USR1 cfu-onboard`
 log:
   run_dir: /var/lib/cfu-onboard/last-run

@@ -8,7 +8,7 @@ actuator:
     protocol: vesc
     max_steer_rad: 0.5236
     max_speed_mps: 2.5
-    vesc: {throttle_mode: rpm, erpm_per_mps: 4000.0}
+    vesc: {throttle_mode: rpm, erpm_per_mps: 4000.0, servo_gain_per_rad: 0.9, timeout_s: 0.25}
 control:
   rate_hz: 10.0
   controller: cfu-mppi

@@ -1,11 +1,13 @@
 """Export-friendly torch graphs around a trained :class:`cfu.model.CFUSampler`.
 
 * :class:`PolicyGraph` - ``(sdf, states) -> probs``: the per-state policy (U-Net included).
-* :class:`FieldGraph` - ``sdf -> probs (n, n, Hb, A)``: the policy field (field head only).
+* :class:`FieldGraph` - ``sdf -> logits (n, n, Hb, A)``: the whole policy field (field head only;
+  for evaluation in map space, never on the robot's path).
 * :class:`SamplerGraph` - ``(sdf, uniforms, jitter, speed, dt) -> (steer, poses)``: the whole
   T-step sampler unrolled: inverse-CDF sampling from given uniforms and fixed-speed bicycle
   propagation in the graph, so a rollout is one engine call and every backend draws the same
-  actions for the same uniforms.
+  actions for the same uniforms. Per step it gathers two embedding rows per sample and decodes
+  them: softmax and CDF only over the K rows it needs.
 
 Only operators TensorRT parses are used (see ``export/verify.py``, ``docs/jetson.md``): no GridSample
 (four gathers), no CumSum (a GEMM with a triangular matrix), no Multinomial/Random* (uniforms
@@ -19,7 +21,7 @@ import math
 import torch
 from torch import nn
 
-from cfu.model import CFUSampler, field_rows
+from cfu.model import CFUSampler
 
 __all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
 
@@ -74,8 +76,8 @@ class FieldGraph(nn.Module):
 
     def forward(self, sdf: torch.Tensor) -> torch.Tensor:
         cfg = self.model.config
-        n, hb, a = cfg.field_size, cfg.field_headings, cfg.n_actions
-        return self.model.field_table(self.model.encode(sdf)).reshape(n, n, hb, a)
+        _, nr, _, nc = cfg.field_crop
+        return self.model.field_table(self.model.encode(sdf)).reshape(nr, nc, cfg.field_headings, cfg.n_actions)
 
 
 class SamplerGraph(nn.Module):
@@ -83,7 +85,7 @@ class SamplerGraph(nn.Module):
 
     Inputs: ``sdf (1, H, W)`` [m], ``uniforms (K, T)`` in [0, 1), ``jitter (K, T)`` [rad],
     ``speed (1,)`` [m/s], ``dt (1,)`` [s]. Outputs: ``steer (K, T)`` [rad] and ``poses
-    (K, T + 1, 3)``.
+    (K, T + 1, 3)`` (heading wrapped to [-pi, pi)).
     """
 
     def __init__(self, model: CFUSampler, steps: int, bins: torch.Tensor, wheelbase_m: float, max_steer_rad: float):
@@ -101,39 +103,28 @@ class SamplerGraph(nn.Module):
         """The sampler over the action bins and vehicle that ``model`` was trained on."""
         return cls(model, steps, torch.from_numpy(supervision.actions_rad), supervision.wheelbase_m, supervision.max_steer_rad)
 
-    def _cdf_fn(self, ctx: torch.Tensor):
-        model = self.model
-        if model.config.head == "mlp":
-            return lambda poses: model.probs(ctx, poses) @ self.tri
-        # the field's CDF table once per map, then two row gathers per step
-        cdf_flat = model.field_table(ctx).reshape(-1, self.tri.shape[0]) @ self.tri
-
-        def cdf(poses: torch.Tensor) -> torch.Tensor:
-            r0, r1, w = field_rows(poses, model.config)
-            c0, c1 = cdf_flat[r0], cdf_flat[r1]
-            return c0 + (c1 - c0) * w
-
-        return cdf
-
     def forward(self, sdf, uniforms, jitter, speed, dt):
-        ctx = self.model.encode(sdf)
-        cdf_of = self._cdf_fn(ctx)
+        model = self.model
+        ctx = model.encode(sdf)
         a = self.bins.shape[0]
         x = torch.zeros_like(uniforms[:, 0])
         y = torch.zeros_like(x)
         th = torch.zeros_like(x)
         step_len = speed * dt
-        turn = speed * dt / self.wheelbase_m
-        poses = [torch.stack([x, y, th], dim=-1)]
-        steers = []
+        turn = step_len / self.wheelbase_m
+        xs, ys, ths, steers = [x], [y], [th], []
+        field = model.config.head == "field"
         for t in range(self.steps):
-            cdf = cdf_of(poses[-1])
-            idx = (cdf < uniforms[:, t : t + 1]).to(torch.float32).sum(dim=1)
-            idx = torch.clamp(idx, max=a - 1).long()
+            logits = model.field_logits_xyz(ctx, x, y, th) if field else model.logits(ctx, torch.stack([x, y, th], dim=-1))
+            cdf = torch.softmax(logits, dim=-1) @ self.tri
+            idx = torch.clamp((cdf < uniforms[:, t : t + 1]).to(torch.float32).sum(dim=1), max=a - 1).long()
             steer = torch.clamp(self.bins[idx] + jitter[:, t], -self.max_steer_rad, self.max_steer_rad)
-            th = wrap_pi(th + turn * torch.tan(steer))
+            th = th + turn * torch.tan(steer)  # wrapped once at the end: the lookups wrap by themselves
             x = x + step_len * torch.cos(th)
             y = y + step_len * torch.sin(th)
+            xs.append(x)
+            ys.append(y)
+            ths.append(th)
             steers.append(steer)
-            poses.append(torch.stack([x, y, th], dim=-1))
-        return torch.stack(steers, dim=1), torch.stack(poses, dim=1)
+        poses = torch.stack([torch.stack(xs, dim=1), torch.stack(ys, dim=1), wrap_pi(torch.stack(ths, dim=1))], dim=-1)
+        return torch.stack(steers, dim=1), poses

@@ -14,18 +14,18 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import onnx
 import torch
 
+from cfu.inference import ModelMetadata
 from cfu.model import CFUSampler
 from cfu.supervision.config import SupervisionConfig
 
 from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph
 from .verify import onnx_opset
 
-__all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "MODEL_VERSION"]
-
-MODEL_VERSION = "cfu-onboard/1"
+__all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "zero_subnormals"]
 
 
 @dataclass(frozen=True)
@@ -39,26 +39,26 @@ class ExportConfig:
 
 
 def model_metadata(model: CFUSampler, supervision: SupervisionConfig, steps: int, graph: str) -> dict[str, str]:
-    """The key/value pairs written to ``metadata_props`` (all strings; JSON where structured)."""
+    """The key/value pairs written to ``metadata_props`` (:class:`cfu.inference.ModelMetadata`)."""
     cfg = model.config
-    return {
-        "model_version": MODEL_VERSION,
-        "graph": graph,
-        "head": cfg.head,
-        "action_bins_rad": json.dumps([round(float(v), 7) for v in supervision.actions_rad]),
-        "cell_thresholds": json.dumps([supervision.cell_xy_m, supervision.cell_xy_m, round(supervision.cell_theta_rad, 9)]),
-        "train_speed_mps": str(supervision.speed_mps),
-        "train_dt_s": str(supervision.dt_s),
-        "train_horizon_s": str(round(supervision.horizon_s, 9)),
-        "wheelbase_m": str(supervision.wheelbase_m),
-        "max_steer_rad": str(supervision.max_steer_rad),
-        "map_size": str(cfg.map_size),
-        "map_resolution_m": str(cfg.map_resolution_m),
-        "field_size": str(cfg.field_size),
-        "field_headings": str(cfg.field_headings),
-        "sampler_steps": str(steps),
-        "model_config": json.dumps(cfg.to_dict()),
-    }
+    return ModelMetadata(
+        graph=graph,
+        head=cfg.head,
+        action_bins_rad=tuple(round(float(v), 7) for v in supervision.actions_rad),
+        cell_thresholds=(supervision.cell_xy_m, supervision.cell_xy_m, round(supervision.cell_theta_rad, 9)),
+        train_speed_mps=supervision.speed_mps,
+        train_dt_s=supervision.dt_s,
+        train_horizon_s=round(supervision.horizon_s, 9),
+        wheelbase_m=supervision.wheelbase_m,
+        max_steer_rad=supervision.max_steer_rad,
+        map_size=cfg.map_size,
+        map_resolution_m=cfg.map_resolution_m,
+        sampler_steps=steps,
+        field_size=cfg.field_size,
+        field_headings=cfg.field_headings,
+        field_rank=cfg.field_rank,
+        model_config=json.dumps(cfg.to_dict()),
+    ).to_props()
 
 
 def _set_metadata(m: onnx.ModelProto, meta: dict[str, str]) -> None:
@@ -114,7 +114,31 @@ def _export(
         raise RuntimeError(f"{path.name}: asked for opset {cfg.opset}, the exporter wrote {opset}")
     _declare_outputs(m, outputs)
     _set_metadata(m, meta)
+    zero_subnormals(m)
     onnx.save(m, str(path))
+
+
+def zero_subnormals(m: onnx.ModelProto) -> int:
+    """Set every subnormal float32 initialiser value to zero (in place); returns how many.
+
+    A trained network keeps some weights decayed to ~1e-39; on CPUs without flush-to-zero in
+    the kernel (seen on an Intel Xeon with onnxruntime 1.32) one such conv runs ~30x slower,
+    and ``session.set_denormal_as_zero`` alone did not help. Zero is within 1.2e-38 of each.
+    """
+    from onnx import numpy_helper
+
+    tiny = np.finfo(np.float32).tiny
+    changed = 0
+    for init in m.graph.initializer:
+        if init.data_type != onnx.TensorProto.FLOAT:
+            continue
+        a = numpy_helper.to_array(init)
+        sub = (a != 0) & (np.abs(a) < tiny)
+        if sub.any():
+            a = np.where(sub, np.float32(0), a).astype(np.float32)
+            init.CopyFrom(numpy_helper.from_array(a, init.name))
+            changed += int(sub.sum())
+    return changed
 
 
 def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir: str | Path, cfg: ExportConfig = ExportConfig()) -> dict[str, Path]:
@@ -143,7 +167,7 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
                         {"uniforms": {0: "K"}, "jitter": {0: "K"}, "steer": {0: "K"}, "poses": {0: "K"}}, cfg, meta)
             elif graph == "encoder":
                 _export(EncoderGraph(model), (sdf,), path, ["sdf"],
-                        {"features": (1, cfgm.feature_channels, cfgm.map_size, cfgm.map_size)}, {}, cfg, meta)
+                        {"features": (1, cfgm.feature_channels, cfgm.grid_size, cfgm.grid_size)}, {}, cfg, meta)
             elif graph == "head":
                 if cfgm.head != "mlp":
                     continue
@@ -154,8 +178,8 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
             elif graph == "field":
                 if cfgm.head != "field":
                     continue
-                n = cfgm.field_size
-                _export(FieldGraph(model), (sdf,), path, ["sdf"], {"probs": (n, n, cfgm.field_headings, a)}, {}, cfg, meta)
+                _, nr, _, nc = cfgm.field_crop
+                _export(FieldGraph(model), (sdf,), path, ["sdf"], {"logits": (nr, nc, cfgm.field_headings, a)}, {}, cfg, meta)
             else:
                 raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, encoder, head)")
             written[graph] = path

@@ -3,7 +3,8 @@
 1. ``onnx.checker.check_model(full_check=True)`` and strict shape inference;
 2. an operator allow-list for TensorRT (8.6-10): no Loop/If/Scan/Multinomial/Random*/CumSum/
    Mod/Round, GridSample only in bilinear/nearest mode at opset < 20, BatchNormalization in
-   inference mode, opset <= the target, no dynamic dimension but the sample axis ``K``;
+   inference mode, opset <= the target, no dynamic dimension but the sample axis ``K``, no
+   subnormal float32 weight (~30x slower convolutions on some CPUs; export zeroes them);
 3. onnxruntime-vs-PyTorch parity: probabilities within ``atol`` and, for fixed uniforms, the
    same sampled action for at least ``min_agreement`` of the samples.
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-__all__ = ["TRT_ALLOWED_OPS", "CheckReport", "check_graph", "parity"]
+__all__ = ["TRT_ALLOWED_OPS", "CheckReport", "check_graph", "count_subnormals", "parity"]
 
 TRT_ALLOWED_OPS = frozenset(
     """Add Sub Mul Div Neg Abs Exp Log Sqrt Pow Reciprocal Sin Cos Tan Atan Floor Ceil Min Max Clip Relu Sigmoid Tanh
@@ -63,6 +64,19 @@ def onnx_opset(model: onnx.ModelProto) -> int:
     return next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), -1)
 
 
+def count_subnormals(model: onnx.ModelProto) -> int:
+    """Non-zero float32 initialiser values below the smallest normal float32."""
+    from onnx import numpy_helper
+
+    tiny = np.finfo(np.float32).tiny
+    total = 0
+    for init in model.graph.initializer:
+        if init.data_type == onnx.TensorProto.FLOAT:
+            a = numpy_helper.to_array(init)
+            total += int(((a != 0) & (np.abs(a) < tiny)).sum())
+    return total
+
+
 def check_graph(path: str | Path, max_opset: int = 18, dynamic_axes: tuple[str, ...] = ("K",)) -> CheckReport:
     """Static checks of one ONNX file; problems are listed, not raised."""
     path = Path(path)
@@ -99,6 +113,9 @@ def check_graph(path: str | Path, max_opset: int = 18, dynamic_axes: tuple[str, 
                 report.problems.append(f"GridSample mode {mode!r} at opset {opset} (TensorRT falls back to nearest)")
         if node.op_type == "BatchNormalization" and attrs.get("training_mode", 0) != 0:
             report.problems.append("BatchNormalization in training mode (export after model.eval())")
+    n_sub = count_subnormals(model)
+    if n_sub:
+        report.problems.append(f"{n_sub} subnormal float32 initialiser values (zero them: export.onnx_export.zero_subnormals)")
     for name, dims in {**report.inputs, **report.outputs}.items():
         for d in dims:
             if isinstance(d, str) and d not in dynamic_axes:

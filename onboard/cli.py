@@ -1,12 +1,15 @@
 """``cfu-onboard``: the robot runtime (also ``python -m onboard``).
 
-    cfu-onboard --config config/robot.yaml [--goal X Y]   # on the robot (systemd runs this)
-    cfu-onboard --sim [--config config/sim.yaml]          # the simulated robot, on this machine
-    cfu-onboard replay runs/sim/run.jsonl                 # feed a run log back through the controller
-    cfu-onboard check-config config/robot.yaml            # validate a configuration and exit
+    cfu-onboard --config config/robot.yaml [--goal X Y]    # on the robot (systemd runs this)
+    cfu-onboard --sim [--config config/sim.yaml]           # the simulated robot, in real time
+    cfu-onboard --sim --lockstep                           # ... in simulated time (deterministic)
+    cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
+    cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
+    cfu-onboard replay runs/sim/run.jsonl                  # feed a run log back through the controller
+    cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
 
-Exit status: 0 done (arrived or stopped), 1 runtime error, 2 bad configuration or model (the
-actuator is never enabled then).
+Exit status: 0 done (arrived or stopped), 1 runtime error (or a simulated run that failed), 2 bad
+configuration, model, map or command line (the actuator is never enabled then).
 """
 
 from __future__ import annotations
@@ -17,12 +20,17 @@ import json
 import logging
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 __all__ = ["main"]
 
 log = logging.getLogger("onboard")
 REPO_CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+
+class StartupError(Exception):
+    """A start-up problem that is the configuration's, the model's or the map's: exit 2."""
 
 
 def _default_config(sim: bool) -> Path | None:
@@ -37,15 +45,34 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cfu-onboard", description="CFU-MPPI robot runtime: RPLIDAR S2 + Vicon + CAN at 10 Hz.")
     p.add_argument("--config", type=Path, default=None, help="YAML configuration (default: config/robot.yaml, or config/sim.yaml with --sim)")
     p.add_argument("--sim", action="store_true", help="run the simulated robot: the real runtime against the protocol fakes")
+    p.add_argument("--lockstep", action="store_true", help="with --sim: simulated time (plant, fakes and controller in lockstep; deterministic)")
+    p.add_argument("--world", type=Path, default=None, help="with --sim: the world map (ROS map_server yaml, MovingAI .map, .npz)")
+    p.add_argument("--cell-size", type=float, default=None, help="with --world: a MovingAI map's cell size [m]")
+    p.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "YAW"), help="with --sim: the start pose [m, m, rad]")
     p.add_argument("--goal", type=float, nargs=2, metavar=("X", "Y"), help="goal in the world frame [m] (overrides the configuration)")
+    p.add_argument("--route", type=Path, default=None, help="a route file ('x y' lines or a JSON list) to follow to the goal")
+    p.add_argument("--plan", action="store_true", help="with --sim: plan a route to the goal on the world map")
+    p.add_argument("--controller", default=None, help="override control.controller (mppi, log-mppi, cu-mppi, cu-logmppi, cfu-mppi, cfu-logmppi)")
     p.add_argument("--run-dir", type=Path, default=None, help="where the run log, summary and plot go (default: runs/<time>)")
     p.add_argument("--time-limit", type=float, default=None, help="stop after this many seconds")
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
     r.add_argument("log", type=Path)
-    c = sub.add_parser("check-config", help="validate a configuration file")
+    c = sub.add_parser("check-config", help="validate a configuration file and what it names (model, world, run folder, Vicon, CAN)")
     c.add_argument("file", type=Path)
+    c.add_argument("--sim", action="store_true", help="check it as a simulator configuration")
+    t = sub.add_parser("ctl", help="send a command to the running service (its command socket)")
+    t.add_argument("--socket", type=Path, default=None, help="the command socket (default: $RUNTIME_DIRECTORY/control.sock or /run/cfu-onboard/control.sock)")
+    ts = t.add_subparsers(dest="ctl_command", required=True)
+    g = ts.add_parser("goal", help="drive to a goal (a route from the global planner when a map is configured)")
+    g.add_argument("x", type=float)
+    g.add_argument("y", type=float)
+    rt = ts.add_parser("route", help="follow the route in FILE ('x y' lines or a JSON list of pairs)")
+    rt.add_argument("file", type=Path)
+    ts.add_parser("rearm", help="clear latched faults once every source is fresh (a person decides)")
+    ts.add_parser("cancel", help="drop the goal: brake and wait")
+    ts.add_parser("status", help="faults, budget, pose, goal")
     return p
 
 
@@ -54,37 +81,145 @@ def _load(path: Path | None, sim: bool):
 
     path = path or _default_config(sim)
     try:
-        return load_config(path), path
+        config = load_config(path)
     except ConfigError as exc:
-        print(f"cfu-onboard: configuration error: {exc}", file=sys.stderr)
-        return None, path
+        raise StartupError(f"configuration error: {exc}") from exc
+    if not sim:
+        s = config.safety
+        if s.auto_rearm or s.arm_on_start:
+            key = "safety.auto_rearm" if s.auto_rearm else "safety.arm_on_start"
+            raise StartupError(f"configuration error: {path}: {key}: true is for the simulator only (--sim): on the robot a person re-arms")
+    return config, path
 
 
-async def _run_robot(config, goal, run_dir: Path | None, time_limit: float | None) -> int:
+def _ctl(args) -> int:
+    from .commands import CommandError, default_socket_path, read_route_file, send_command
+
+    path = args.socket or default_socket_path()
+    try:
+        if args.ctl_command == "goal":
+            req = {"cmd": "goal", "x": args.x, "y": args.y}
+        elif args.ctl_command == "route":
+            req = {"cmd": "route", "waypoints": read_route_file(args.file)}
+        else:
+            req = {"cmd": args.ctl_command}
+        reply = send_command(path, req)
+    except CommandError as exc:
+        print(f"cfu-onboard ctl: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(reply, indent=1))
+    return 0 if reply.get("ok") else 2
+
+
+def check_config(path: Path, sim: bool) -> list[str]:
+    """Everything a start would trip over, named: the configuration, the model, the world, the
+    run folder, the Vicon address and the CAN interface. Returns the problems (empty: ok)."""
+    import os
+    import socket
+
+    problems = []
+    try:
+        config, _ = _load(path, sim)
+    except StartupError as exc:
+        return [str(exc)]
+    from .planner import build_controller
+
+    try:
+        build_controller(config)
+    except Exception as exc:  # noqa: BLE001 - reported, not raised
+        problems.append(f"model/controller: {exc}")
+    if sim:
+        from .sim import load_world
+
+        try:
+            load_world(config)
+        except Exception as exc:  # noqa: BLE001
+            problems.append(f"sim.world: {exc}")
+    else:
+        v = config.pose.vicon
+        exposure = getattr(v, "check_exposure", None)
+        if exposure is not None:
+            try:
+                exposure()
+            except ValueError as exc:
+                problems.append(f"pose.vicon: {exc}")
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.bind((v.host, 0))
+        except OSError as exc:
+            problems.append(f"pose.vicon.host: cannot bind {v.host!r} ({exc.strerror or exc})")
+        bus = config.actuator.bus
+        if bus.interface == "socketcan" and not Path(f"/sys/class/net/{bus.channel}").exists():
+            problems.append(f"actuator.bus.channel: no CAN interface {bus.channel!r} (is can-setup.service up?)")
+        if config.control.map:
+            from cfu.maps import load_map
+
+            try:
+                load_map(config.control.map, config.control.map_cell_size_m or None)
+            except Exception as exc:  # noqa: BLE001
+                problems.append(f"control.map: {exc}")
+    if config.log.run_dir:
+        d = Path(config.log.run_dir)
+        probe = d if d.exists() else d.parent
+        if not probe.exists() or not os.access(probe, os.W_OK):
+            problems.append(f"log.run_dir: {d} is not writable")
+    return problems
+
+
+async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: float | None) -> int:
     import can
 
-    from cfu.inference import ModelMismatch
+    from cfu.mission import Mission
     from drivers.can import make_actuator
     from drivers.rplidar import RPLidarS2
     from drivers.vicon import ViconReceiver
 
+    from .commands import CommandServer, default_socket_path, make_navigator
+    from .core import ControlCore
     from .planner import build_controller
     from .runtime import RunLog, Runtime
     from .sdnotify import Notifier
 
     try:
         controller, session = build_controller(config)
-    except (ModelMismatch, FileNotFoundError) as exc:
-        print(f"cfu-onboard: model error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, FileNotFoundError) as exc:
+        raise StartupError(f"model error: {exc}") from exc
     log.info("sampler on %s", session.provider if session else "-")
+    grid = None
+    if config.control.map:
+        from cfu.maps import load_map
+
+        try:
+            grid, _ = load_map(config.control.map, config.control.map_cell_size_m or None)
+        except (ValueError, OSError) as exc:
+            raise StartupError(f"control.map: {exc}") from exc
+    navigator = make_navigator(config, grid)
+    mission = None
+    if goal is not None or route is not None:
+        try:
+            mission = Mission(goal or route[-1], route, config.control.mission) if (route is not None or grid is None) else None
+        except ValueError as exc:
+            raise StartupError(f"goal/route: {exc}") from exc
     bus_cfg = config.actuator.bus
-    bus = can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel, bitrate=bus_cfg.bitrate)
-    actuator = make_actuator(config.actuator.actuator, bus)
-    run_log = RunLog(run_dir / "run.jsonl", config.log.log_scans, config.log.scan_decimation) if run_dir else None
-    notifier = Notifier()
-    runtime = Runtime(config, RPLidarS2(config.lidar.driver), ViconReceiver(config.pose.vicon), actuator, controller, goal, notifier, run_log)
     try:
+        bus = can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel, bitrate=bus_cfg.bitrate)
+    except (can.CanError, OSError, ValueError) as exc:
+        raise StartupError(f"actuator.bus: cannot open {bus_cfg.interface} {bus_cfg.channel!r} ({exc})") from exc
+    actuator = make_actuator(config.actuator.actuator, bus)
+    try:
+        run_log = None
+        if run_dir:
+            lg = config.log
+            try:
+                run_log = RunLog(run_dir / "run.jsonl", lg.log_scans, lg.scan_decimation, lg.max_bytes, lg.backups)
+            except OSError as exc:
+                raise StartupError(f"log.run_dir: {run_dir}: {exc.strerror or exc}") from exc
+        core = ControlCore(config, controller, mission)
+        runtime = Runtime(config, RPLidarS2(config.lidar.driver), ViconReceiver(config.pose.vicon), actuator, core, Notifier(), run_log)
+        navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m)
+        runtime.command_server = CommandServer(default_socket_path(), runtime, navigator, run_log)
+        if mission is None and goal is not None:
+            runtime.background.append(_first_route(runtime, navigator, goal))
         summary = await runtime.run(time_limit_s=time_limit)
     finally:
         actuator.close()
@@ -93,46 +228,115 @@ async def _run_robot(config, goal, run_dir: Path | None, time_limit: float | Non
     return 1 if summary.outcome == "error" else 0
 
 
+async def _first_route(runtime, navigator, goal) -> None:
+    """With a map and a goal at start: plan the route once the first pose is in."""
+    while runtime.core.poses.latest is None:
+        await asyncio.sleep(0.1)
+    try:
+        mission = await asyncio.get_running_loop().run_in_executor(None, navigator, goal, None)
+    except ValueError as exc:
+        log.error("no route to the goal %s: %s (waiting for a command)", goal, exc)
+        return
+    runtime.core.set_mission(mission)
+    log.info("route to %s: %.1f m", goal, mission.length_m)
+
+
+def _sim(args, config) -> int:
+    from .commands import CommandError, read_route_file
+
+    sim = config.sim
+    updates = {}
+    if args.world is not None:
+        updates["world"] = str(args.world)
+        if args.cell_size is not None:
+            updates["world_cell_size_m"] = args.cell_size
+    if args.start is not None:
+        updates["start_pose"] = tuple(args.start)
+    if updates:
+        config = replace(config, sim=replace(sim, **updates))
+    if args.plan:
+        config = replace(config, control=replace(config.control, map=config.sim.world))
+    route = None
+    if args.route is not None:
+        try:
+            route = read_route_file(args.route)
+        except CommandError as exc:
+            raise StartupError(str(exc)) from exc
+    goal = tuple(args.goal) if args.goal else None
+    run_dir = args.run_dir or Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
+    try:
+        if args.lockstep:
+            from .sim import run_lockstep
+
+            result = run_lockstep(config, run_dir, goal, args.time_limit, route)
+        else:
+            from .sim import run_sim
+
+            result = asyncio.run(run_sim(config, run_dir, goal, args.time_limit, route_xy=route))
+    except (ValueError, FileNotFoundError) as exc:
+        raise StartupError(str(exc)) from exc
+    s = result.summary
+    b = s.budget
+    print(f"simulated run on {config.sim.world}{' (lockstep)' if args.lockstep else ''}: {'SUCCESS' if result.success else 'FAILURE'}"
+          f"{' (collision)' if result.collided else ''} - {result.time_s:.1f} s, path {result.path_length_m:.2f} m, "
+          f"final distance {result.final_distance_m:.2f} m")
+    print(f"control loop: {s.cycles} cycles, latency p50 {s.latency_ms_p50:.1f} ms / p99 {s.latency_ms_p99:.1f} ms, "
+          f"compute p50 {s.compute_ms_p50:.1f} / p99 {s.compute_ms_p99:.1f} ms, deadline misses {s.deadline_misses}, "
+          f"skipped ticks {s.skipped_ticks}, CPU {s.cpu_percent:.0f}%")
+    if b:
+        print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
+              f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
+    print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
+    return 0 if result.success else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if args.command == "check-config":
-        config, path = _load(args.file, False)
-        if config is None:
-            return 2
-        print(f"{path}: ok")
-        return 0
-    if args.command == "replay":
-        from .replay import replay
+    try:
+        if args.command == "check-config":
+            problems = check_config(args.file, args.sim)
+            for p in problems:
+                print(f"cfu-onboard: {args.file}: {p}", file=sys.stderr)
+            if not problems:
+                print(f"{args.file}: ok")
+            return 2 if problems else 0
+        if args.command == "ctl":
+            return _ctl(args)
+        if args.command == "replay":
+            from .replay import replay
 
-        report = replay(args.log)
-        print(json.dumps(report, indent=1))
-        return 0 if report["agreement"] >= 0.99 else 1
-    config, path = _load(args.config, args.sim)
-    if config is None:
+            report = replay(args.log)
+            print(json.dumps(report, indent=1))
+            return 0 if report["agreement"] >= 0.99 else 1
+        config, path = _load(args.config, args.sim)
+        if args.controller:
+            from .config import ConfigError, config_from_dict
+            from cfu.configuration import to_mapping
+
+            data = to_mapping(config)
+            data["control"]["controller"] = args.controller
+            try:
+                config = config_from_dict(data)
+            except ConfigError as exc:
+                raise StartupError(f"--controller: {exc}") from exc
+        if args.sim:
+            return _sim(args, config)
+        route = None
+        if args.route is not None:
+            from .commands import CommandError, read_route_file
+
+            try:
+                route = read_route_file(args.route)
+            except CommandError as exc:
+                raise StartupError(str(exc)) from exc
+        goal = tuple(args.goal) if args.goal else config.control.goal_xy_m
+        route = route or (list(config.control.route_xy_m) if config.control.route_xy_m else None)
+        run_dir = args.run_dir or (Path(config.log.run_dir) if config.log.run_dir else None)
+        return asyncio.run(_run_robot(config, goal, route, run_dir, args.time_limit))
+    except StartupError as exc:
+        print(f"cfu-onboard: {exc}", file=sys.stderr)
         return 2
-    goal = tuple(args.goal) if args.goal else None
-    if args.sim:
-        from .sim import run_sim
-
-        from cfu.inference import ModelMismatch
-
-        run_dir = args.run_dir or Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
-        try:
-            result = asyncio.run(run_sim(config, run_dir, goal, args.time_limit))
-        except (ModelMismatch, FileNotFoundError) as exc:
-            print(f"cfu-onboard: model error: {exc}", file=sys.stderr)
-            return 2
-        s = result.summary
-        print(f"simulated run on {config.sim.world}: {'SUCCESS' if result.success else 'FAILURE'}"
-              f"{' (collision)' if result.collided else ''} - {result.time_s:.1f} s, path {result.path_length_m:.2f} m, "
-              f"final distance {result.final_distance_m:.2f} m")
-        print(f"control loop: {s.cycles} cycles, latency p50 {s.latency_ms_p50:.1f} ms / p99 {s.latency_ms_p99:.1f} ms, "
-              f"deadline misses {s.deadline_misses}, skipped ticks {s.skipped_ticks}, CPU {s.cpu_percent:.0f}%")
-        print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
-        return 0 if result.success else 1
-    goal = goal or config.control.goal_xy_m
-    return asyncio.run(_run_robot(config, goal, args.run_dir or (Path(config.log.run_dir) if config.log.run_dir else None), args.time_limit))
 
 
 if __name__ == "__main__":  # pragma: no cover

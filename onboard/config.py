@@ -14,8 +14,11 @@ from pathlib import Path
 from cfu.configuration import ConfigError, from_mapping, load_yaml
 from cfu.controllers import CONTROLLER_NAMES, ControllerConfig
 from cfu.inference import SessionConfig
+from cfu.mission import MissionConfig
 from cfu.perception import LocalMapSpec
-from drivers.can import ActuatorConfig
+from cfu.planning import PlannerConfig
+from cfu.plant import PlantConfig
+from drivers.can import ActuatorConfig, VescConfig
 from drivers.rplidar import RPLidarConfig
 from drivers.vicon import ViconConfig
 
@@ -30,6 +33,7 @@ __all__ = [
     "SafetySection",
     "LogSection",
     "SimSection",
+    "OverloadConfig",
     "RobotConfig",
     "load_config",
     "ConfigError",
@@ -47,20 +51,34 @@ class MountConfig:
 
 @dataclass(frozen=True)
 class LidarSection:
+    """The LiDAR and the checks of what it sends (docs/safety.md)."""
+
     driver: RPLidarConfig = RPLidarConfig()
     mount: MountConfig = MountConfig()
-    stale_after_s: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
+    # A scan is stamped at its last point; at 10 Hz the next arrives 0.1 s later.
+    stale_after_s: float = field(default=0.25, metadata={"range": (0.12, 0.5)})
     min_range_m: float = field(default=0.15, metadata={"range": (0.0, 10.0)})  # the robot's own body
     max_range_m: float = field(default=12.0, metadata={"range": (0.1, 40.0)})
+    # Content: fewer valid returns than this share is a blind LiDAR ("lidar blind").
+    min_valid_fraction: float = field(default=0.05, metadata={"range": (0.0, 1.0)})
+    # The same ranges this many scans in a row while the robot moved frozen_motion_m: "lidar frozen".
+    frozen_after_scans: int = field(default=3, metadata={"range": (1, 100)})
+    frozen_motion_m: float = field(default=0.05, metadata={"range": (0.0, 10.0)})
 
 
 @dataclass(frozen=True)
 class PoseSection:
+    """The pose source and the checks of what it sends (docs/safety.md)."""
+
     source: str = field(default="vicon", metadata={"choices": ("vicon",)})
     vicon: ViconConfig = ViconConfig()
-    stale_after_s: float = field(default=0.3, metadata={"range": (0.005, 10.0)})  # ~3 control periods
+    stale_after_s: float = field(default=0.3, metadata={"range": (0.02, 0.5)})  # ~3 control periods
     speed_filter_tau_s: float = field(default=0.08, metadata={"range": (0.0, 10.0)})
     buffer_s: float = field(default=1.0, metadata={"range": (0.1, 60.0)})
+    # A pose farther than max_speed * dt * (1 + margin) + jump_margin_m from the last one: "pose jump".
+    jump_speed_margin: float = field(default=0.5, metadata={"range": (0.0, 10.0)})
+    jump_margin_m: float = field(default=0.15, metadata={"range": (0.0, 10.0)})
+    relock_after_poses: int = field(default=10, metadata={"range": (1, 10000)})
 
 
 @dataclass(frozen=True)
@@ -75,7 +93,11 @@ class ActuatorSection:
     bus: CanBusConfig = CanBusConfig()
     # Limits that admit the controller's vehicle (30 deg, 2.5 m/s): the drivers' own defaults are
     # more conservative and would fail validation against the MPC vehicle.
-    actuator: ActuatorConfig = ActuatorConfig(max_steer_rad=math.radians(30.0), max_speed_mps=2.5)
+    # The servo must reach the steering limit (gain 0.9 / rad: 0.5 + 0.9 * 0.524 = 0.97 of its
+    # travel; calibrate on the car) and the VESC's timeout is lowered from its firmware default
+    # of 1 s (set the same in the VESC configuration, docs/drivers.md).
+    actuator: ActuatorConfig = ActuatorConfig(max_steer_rad=math.radians(30.0), max_speed_mps=2.5,
+                                              vesc=VescConfig(servo_gain_per_rad=0.9, timeout_s=0.25))
 
 
 @dataclass(frozen=True)
@@ -85,15 +107,42 @@ class ModelSection:
 
 
 @dataclass(frozen=True)
+class OverloadConfig:
+    """The overload policy (onboard/core.py): the budget K follows the compute time."""
+
+    min_budget: int = field(default=256, metadata={"range": (2, 10**6)})
+    target_utilisation: float = field(default=0.6, metadata={"range": (0.05, 1.0)})  # of the period, after a shrink
+    shrink_above: float = field(default=0.8, metadata={"range": (0.05, 10.0)})
+    grow_below: float = field(default=0.45, metadata={"range": (0.0, 10.0)})
+    grow_after_cycles: int = field(default=5, metadata={"range": (1, 10000)})
+    grow_factor: float = field(default=1.5, metadata={"range": (1.0, 4.0)})
+    max_latency_periods: float = field(default=2.0, metadata={"range": (1.0, 10.0)})  # later plans brake
+    overload_after_cycles: int = field(default=5, metadata={"range": (1, 1000)})
+
+    def __post_init__(self) -> None:
+        if self.grow_below >= self.shrink_above:
+            raise ValueError(f"grow_below ({self.grow_below}) must be below shrink_above ({self.shrink_above})")
+
+
+@dataclass(frozen=True)
 class ControlSection:
     rate_hz: float = field(default=10.0, metadata={"range": (1.0, 200.0)})
     controller: str = field(default="cfu-mppi", metadata={"choices": CONTROLLER_NAMES})
-    goal_xy_m: tuple[float, float] | None = None  # world frame; the command line may set it
+    goal_xy_m: tuple[float, float] | None = None  # pose frame; the command line or `cfu-onboard ctl goal` may set it
+    # A route to the goal: waypoints in the pose frame (the goal is its last point unless goal_xy_m is set).
+    route_xy_m: tuple[tuple[float, float], ...] | None = None
+    # A static map (ROS map_server yaml, MovingAI with map_cell_size_m) in the pose frame: goals
+    # then get a route from the global planner.
+    map: str = ""
+    map_cell_size_m: float = field(default=0.0, metadata={"range": (0.0, 10.0)})
+    planner: PlannerConfig = PlannerConfig()
+    mission: MissionConfig = MissionConfig()
     goal_tolerance_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
     # Near the goal the speed command is capped at sqrt(2 a d) so that the robot can stop there.
     goal_approach_decel_mps2: float = field(default=1.5, metadata={"range": (0.1, 20.0)})
     mpc: ControllerConfig = ControllerConfig()
     local_map: LocalMapSpec = LocalMapSpec()
+    overload: OverloadConfig = OverloadConfig()
     seed: int = 0
 
 
@@ -103,8 +152,12 @@ class SafetySection:
 
     max_steer_rate_radps: float = field(default=4.0, metadata={"range": (0.01, 100.0)})
     max_speed_step_mps: float = field(default=0.35, metadata={"range": (0.0, 10.0)})  # per control period
-    deadman_timeout_s: float = field(default=0.35, metadata={"range": (0.01, 10.0)})
-    auto_rearm: bool = False  # True: fresh data alone clears a latched fault (simulation only)
+    # Fires before the actuator's own timeout and after the longest gap between two commands of a
+    # healthy loop (a period plus a plan that the overload policy still accepts): checked at load.
+    deadman_timeout_s: float = field(default=0.2, metadata={"range": (0.05, 1.0)})
+    auto_rearm: bool = False  # True: fresh data alone clears a latched fault (refused outside --sim)
+    arm_on_start: bool = False  # True: the first arming after start is automatic (refused outside --sim)
+    max_failed_cycles: int = field(default=5, metadata={"range": (1, 1000)})  # in a row: "cycle errors"
     brake_on_arrival: bool = True
 
 
@@ -113,6 +166,9 @@ class LogSection:
     run_dir: str = ""  # "" = no run log
     log_scans: bool = True
     scan_decimation: int = field(default=1, metadata={"range": (1, 100)})
+    # run.jsonl rolls over to run.jsonl.1 .. .N at this size; a start keeps the previous run's as .1
+    max_bytes: int = field(default=64 * 1024 * 1024, metadata={"range": (1024, 1 << 40)})
+    backups: int = field(default=5, metadata={"range": (1, 100)})
 
 
 @dataclass(frozen=True)
@@ -120,15 +176,22 @@ class SimSection:
     """The simulated robot (``cfu-onboard --sim``)."""
 
     world: str = "config/worlds/s_turn.yaml"
+    world_cell_size_m: float = field(default=0.0, metadata={"range": (0.0, 10.0)})  # MovingAI maps
     start_pose: tuple[float, float, float] = (1.0, 1.0, 0.6)
     goal_xy_m: tuple[float, float] = (9.0, 1.5)
     plant_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 2000.0)})
-    lidar_points_per_rev: int = field(default=1600, metadata={"range": (90, 4000)})
+    plant: PlantConfig = PlantConfig()
+    lidar_points_per_rev: int = field(default=1600, metadata={"range": (80, 4000)})
     lidar_max_range_m: float = field(default=8.0, metadata={"range": (0.5, 40.0)})
+    lidar_noise_m: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
     vicon_rate_hz: float = field(default=100.0, metadata={"range": (1.0, 1000.0)})
     vicon_noise_m: float = field(default=0.002, metadata={"range": (0.0, 1.0)})
     ecu_timeout_s: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
     time_limit_s: float = field(default=60.0, metadata={"range": (1.0, 3600.0)})
+
+    def __post_init__(self) -> None:
+        if self.lidar_points_per_rev % 40:
+            raise ValueError(f"lidar_points_per_rev must be a multiple of 40 (dense capsules), got {self.lidar_points_per_rev}")
 
 
 @dataclass(frozen=True)
@@ -151,6 +214,32 @@ class RobotConfig:
         if abs(mpc.dt_s - self.period_s) > 1e-9:
             raise ConfigError("control.mpc.dt_s", f"must equal the control period 1/rate_hz = {self.period_s:g} s, got {mpc.dt_s}")
         act = self.actuator.actuator
+        ov = self.control.overload
+        if ov.min_budget > mpc.budget:
+            raise ConfigError("control.overload.min_budget", f"{ov.min_budget} exceeds control.mpc.budget {mpc.budget}")
+        sess = self.model.session
+        # The TensorRT engine is built for a range of K: the budget the controller may use, from
+        # the overload floor to the full budget, must lie inside it (the CFU half of the split).
+        if self.control.controller.startswith("cfu-"):
+            lo = max(1, int(round(mpc.split * ov.min_budget)))
+            hi = int(round(mpc.split * mpc.budget))
+            if lo < sess.min_k or hi > sess.max_k:
+                raise ConfigError("model.session", f"the CFU sampler runs K in [{lo}, {hi}] (split x [overload.min_budget, mpc.budget]) "
+                                  f"but the TensorRT profile is [{sess.min_k}, {sess.max_k}]")
+        timeout = act.vesc.timeout_s if act.protocol == "vesc" else act.generic.timeout_s
+        dm = self.safety.deadman_timeout_s
+        for key, t in (("actuator.actuator", timeout), ("sim.ecu_timeout_s", self.sim.ecu_timeout_s)):
+            if dm > t - DEADMAN_MARGIN_S + 1e-9:
+                raise ConfigError("safety.deadman_timeout_s", f"{dm} s must fire {DEADMAN_MARGIN_S} s before the actuator's own timeout "
+                                  f"({key}: {t} s): the deadman brakes before the motor controller coasts")
+        gap = self.period_s * (1.0 + ov.shrink_above)
+        if dm < gap - 1e-9:
+            raise ConfigError("safety.deadman_timeout_s", f"{dm} s is shorter than a healthy loop's longest gap between commands "
+                              f"({gap:.3f} s: a period plus a plan of control.overload.shrink_above periods)")
+        travel = _servo_travel_rad(act)
+        if travel is not None and act.max_steer_rad > travel + 1e-6:
+            raise ConfigError("actuator.actuator.max_steer_rad", f"{act.max_steer_rad} rad exceeds the servo's travel {travel:.4f} rad "
+                              "(vesc.servo_center/servo_gain_per_rad/servo_min/servo_max): commands would be clipped silently")
         if mpc.vehicle.max_steer_rad > act.max_steer_rad + 1e-9:
             raise ConfigError(
                 "control.mpc.vehicle.max_steer_rad",
@@ -161,6 +250,19 @@ class RobotConfig:
                 "control.mpc.vehicle.max_speed_mps",
                 f"{mpc.vehicle.max_speed_mps} exceeds actuator.actuator.max_speed_mps {act.max_speed_mps}",
             )
+
+
+DEADMAN_MARGIN_S = 0.04  # the deadman's brake reaches the motor controller this long before its own timeout
+
+
+def _servo_travel_rad(act) -> float | None:
+    """The steering angle the VESC servo can reach on both sides (after the trim), or None."""
+    if act.protocol != "vesc":
+        return None
+    v = act.vesc
+    ends = sorted(((v.servo_min - v.servo_center) / v.servo_gain_per_rad, (v.servo_max - v.servo_center) / v.servo_gain_per_rad))
+    # The servo sees +-max_steer (mirrored or not) plus the trim.
+    return min(act.steer_trim_rad - ends[0], ends[1] - act.steer_trim_rad)
 
 
 def load_config(path: str | Path | None) -> RobotConfig:

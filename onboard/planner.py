@@ -1,4 +1,4 @@
-"""One control cycle's computation, free of I/O: scan + poses -> local map -> CFU-MPPI -> command.
+"""One control cycle's computation, free of I/O: scan + poses -> local map -> controller -> command.
 
 The scan is put into the robot frame through the LiDAR mounting transform, using the robot's
 pose at the scan's mid time (interpolated between pose samples), and then into the current
@@ -15,9 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cfu.controllers import Controller, ControlResult, make_controller
-from cfu.inference import OnnxSampler, SessionInfo, default_model_dir, make_session
+from cfu.controllers import CONTROLLERS, Controller, ControlResult, make_controller
+from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
+from cfu.samplers import cuniform_sampler
 
 from .config import RobotConfig
 from .estimation import StampedPose
@@ -36,17 +37,18 @@ def model_path(config: RobotConfig) -> Path:
 
 
 def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | None]:
-    """The configured controller; CFU variants get the ONNX sampler (metadata checked against the
-    configuration: a mismatch raises :class:`cfu.inference.ModelMismatch` naming the field)."""
+    """The configured controller with the sampler it needs. The CFU sampler's model is checked
+    against the configuration (metadata, inputs and outputs): a mismatch raises
+    :class:`cfu.inference.ModelMismatch` naming what differs; a missing file FileNotFoundError."""
     name = config.control.controller
     mpc = config.control.mpc
-    session = cfu = cu = None
-    if name.startswith("cfu-"):
+    spec = CONTROLLERS[name]
+    session = None
+    samplers = {}
+    if spec.initialiser == "cfu":
         session = make_session(model_path(config), config.model.session)
         meta = session.metadata
         if meta is None:
-            from cfu.inference import ModelMismatch
-
             raise ModelMismatch(f"{session.path}: no metadata (export it with export-model)")
         meta.check(
             str(session.path),
@@ -57,31 +59,21 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
             wheelbase_m=mpc.vehicle.wheelbase_m,
             max_steer_rad=mpc.vehicle.max_steer_rad,
         )
-        cfu = OnnxSampler(session, mpc.vehicle)
-    elif name.startswith("cu-"):
-        from cfu.samplers import PolicySampler, TablePolicy
-        from cfu.supervision.config import SupervisionConfig
-        from cfu.supervision.pipeline import default_cache_dir
-        from cfu.supervision.policy import PolicyTable
-
-        sup = SupervisionConfig(wheelbase_m=mpc.vehicle.wheelbase_m, max_steer_rad=mpc.vehicle.max_steer_rad)
-        path = default_cache_dir() / f"cuniform_{sup.dynamics_key()}.npz"
-        if not path.exists():
-            raise FileNotFoundError(f"{name} needs the C-Uniform table {path}: compute it once with `cfu supervise --open-space`")
-        cu = PolicySampler(TablePolicy(PolicyTable.load(path)), sup.actions_rad, mpc.vehicle, name="cu", trained_for=sup)
-    return make_controller(name, mpc, cu_sampler=cu, cfu_sampler=cfu, seed=config.control.seed), session
+        samplers["cfu"] = OnnxSampler(session, mpc.vehicle)
+    elif spec.initialiser == "c-uniform":
+        samplers["c-uniform"] = cuniform_sampler(mpc.vehicle)
+    return make_controller(name, mpc, samplers, seed=config.control.seed), session
 
 
 @dataclass
 class PlanResult:
     steer_rad: float
-    speed_mps: float  # target speed for the actuator: v + a * dt
+    speed_mps: float  # target speed for the actuator: v + a * dt, capped for the goal approach
     accel_mps2: float
-    arrived: bool
-    goal_local: np.ndarray
     local_map: LocalMap | None
     control: ControlResult | None
     seconds: dict
+    critics: dict
 
 
 class Planner:
@@ -102,19 +94,22 @@ class Planner:
         spec = self.config.control.local_map
         return build_local_map(rasterise_points(pts, spec), spec)
 
-    def plan(self, local_map: LocalMap, now_pose: StampedPose, speed_mps: float, goal_xy: tuple[float, float]) -> PlanResult:
+    def plan(self, local_map: LocalMap, speed_mps: float, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
+             budget: int | None = None, remaining_m: float | None = None) -> PlanResult:
+        """The controller's command for a goal (and route) in the robot frame.
+
+        ``remaining_m``: the distance left to the mission's goal (along the route); near it the
+        speed is capped at ``sqrt(2 a d)`` so the robot can stop there (the rollouts do not stop).
+        """
         t0 = time.perf_counter()
-        goal_local = relative_pose(np.array([now_pose.x_m, now_pose.y_m, now_pose.yaw_rad]), np.array([goal_xy[0], goal_xy[1], 0.0]))[:2]
-        if float(np.hypot(*goal_local)) <= self.config.control.goal_tolerance_m:
-            return PlanResult(0.0, 0.0, 0.0, True, goal_local, local_map, None, {"plan": time.perf_counter() - t0})
-        res = self.controller.command(float(speed_mps), goal_local.astype(F32), local_map)
+        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget)
         dt = self.config.period_s
         ctl = self.config.control
         target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, ctl.mpc.vehicle.max_speed_mps))
-        # Approach the goal at a speed it can stop from (the controller's rollouts do not stop).
-        stop_dist = max(float(np.hypot(*goal_local)) - 0.5 * ctl.goal_tolerance_m, 0.0)
+        left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
+        stop_dist = max(left - 0.5 * ctl.goal_tolerance_m, 0.0)
         target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)
-        return PlanResult(res.steer_rad, target, res.accel_mps2, False, goal_local, local_map, res, seconds)
+        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics)

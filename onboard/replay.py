@@ -1,10 +1,11 @@
 """``cfu-onboard replay``: feed a run log's scans and poses back through the controller.
 
 The log holds the configuration, every scan, every pose and, per control cycle, the inputs the
-controller saw (pose now and at the scan's mid time, speed, scan sequence) and the command it
-planned. Replaying rebuilds the same controller with the same seed and plans again from the
-logged inputs; with identical inputs and random draws the commands agree exactly, so any
-difference points at nondeterminism or at a changed controller.
+controller saw (pose now and at the scan's mid time, speed, scan sequence, the local goal and
+route, the budget K) and the command it planned. Replaying rebuilds the same controller with
+the same seed and plans again from the logged inputs; with identical inputs and random draws the
+commands agree exactly, so any difference points at nondeterminism or at a changed controller.
+The per-critic breakdown of each logged cycle is reported next to the replayed one.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from cfu.configuration import from_mapping
 
 from .config import RobotConfig
 from .estimation import StampedPose
-from .planner import Planner, build_controller
+from .core import ControlCore
+from .planner import build_controller
 
 __all__ = ["replay", "read_log"]
 
@@ -40,12 +42,18 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
     if header is None:
         raise ValueError(f"{path}: no config record (not a cfu-onboard run log)")
     config = from_mapping(RobotConfig, header["config"])
-    goal = tuple(header["goal_xy_m"]) if header.get("goal_xy_m") else None
     controller, _ = build_controller(config)
-    planner = Planner(config, controller)
+    core = ControlCore(config, controller)
+    planner = core.planner
+    warm = next((r for r in rows if r["type"] == "warmup"), None)
+    for _ in range(warm["plans"] if warm else 0):  # the run's warm-up plans drew random numbers too
+        core.compute(core.warm_up_inputs(0.0))
+    if warm:
+        core.calibrate(0.0)
     scans: dict[int, dict] = {}
     compared, agree, max_diff = 0, 0, 0.0
     gap = None
+    decided: dict[str, int] = {}
     for r in rows:
         if r["type"] == "scan":
             scans[r["sequence"]] = r
@@ -61,9 +69,15 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             now = StampedPose(r["pose_stamp_s"], *r["pose"])
             at_scan = StampedPose(scan["stamp_s"], *r["pose_at_scan"])
             lm = planner.local_map(ranges, angles, at_scan, now)
-            res = planner.plan(lm, now, r["speed"], goal)
+            path_local = None if r.get("path_local") is None else np.asarray(r["path_local"], np.float32)
+            res = planner.plan(lm, r["speed"], np.asarray(r["goal_local"], np.float32), path_local, r.get("budget"), r.get("remaining_m"))
             diff = max(abs(res.steer_rad - r["planned"][0]), abs(res.speed_mps - r["planned"][1]))
             max_diff = max(max_diff, diff)
             compared += 1
             agree += diff <= atol
-    return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff, "stopped_at_missing_scan_t": gap, "log": str(path)}
+            chosen = (r.get("critics") or {}).get("chosen") or {}
+            if chosen:
+                top = max(chosen, key=chosen.get)
+                decided[top] = decided.get(top, 0) + 1
+    return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff,
+            "stopped_at_missing_scan_t": gap, "largest_critic_of_chosen": decided, "log": str(path)}

@@ -1,41 +1,50 @@
 """The robot runtime: asyncio tasks for the LiDAR, the pose source and the 10 Hz control loop.
 
+The per-cycle logic is :class:`onboard.core.ControlCore` (steppable, clock-free); this module is
+the real-time shell around it, and :class:`CycleIO` is the wiring both the shell and the lockstep
+simulation (``onboard.lockstep``) use between the core and the actuator.
+
 Each control tick (monotonic clock; a late tick is skipped, never queued, and counted):
 
-1. the latest scan and pose, their ages checked by the safety layer (stale -> brake, hold
-   steering, latch a fault until fresh data and a re-arm);
-2. the scan put into the robot frame (mounting transform, pose at the scan's mid time) and
-   rasterised into the local SDF/costmap;
-3. CFU-MPPI through onnxruntime, in a worker thread so the event loop keeps serving the sensors;
-4. the command limited (range, rate, slew, NaN) and sent over CAN; a healthy tick pings the
-   systemd watchdog.
+1. actuator telemetry and health go to the core; the core checks the latest scan and pose (age
+   and content) and returns a brake or the inputs of a plan;
+2. the plan (perception + CFU-MPPI through onnxruntime) runs in a worker thread so the event loop
+   keeps serving the sensors;
+3. the core judges the plan (its compute time feeds the overload policy) and guards the command,
+   which goes out over CAN; a healthy tick pings the systemd watchdog.
 
-A thread-based deadman brakes if ticks stop (even if the event loop hangs); the actuator's own
-timeout and the systemd watchdog are the layers below. Every exit path - SIGINT, SIGTERM, an
-exception - brakes, stops the LiDAR and tells systemd.
+The control loop starts first and brakes until a plan is possible, so the actuator hears a
+brake from the first moment (the motor controller never sees CAN silence during start-up). A
+thread-based deadman brakes if ticks stop (even if the event loop hangs) and fires before the
+actuator's own timeout (checked in the configuration); the systemd watchdog is the layer below.
+Every exit path - SIGINT, SIGTERM, an exception - brakes, stops the LiDAR and tells systemd, also
+when the compute thread hangs (it is a daemon thread; nobody waits for it).
 """
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import json
 import logging
 import math
+import os
+import queue
 import signal
+import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from .config import RobotConfig
-from .estimation import PoseBuffer, SpeedEstimator, StampedPose
-from .planner import Planner
-from .safety import Command, Deadman, SafetySupervisor
+from .core import ControlCore, CycleOutput
+from .safety import Deadman
 from .sdnotify import Notifier
 
-__all__ = ["Runtime", "RunSummary", "RunLog"]
+__all__ = ["Runtime", "RunSummary", "RunLog", "CycleIO", "LatencyStats", "Watchdog"]
 
 log = logging.getLogger(__name__)
 
@@ -49,34 +58,115 @@ class RunSummary:
     latency_ms_p50: float = math.nan
     latency_ms_p99: float = math.nan
     latency_ms_max: float = math.nan
+    compute_ms_p50: float = math.nan
+    compute_ms_p99: float = math.nan
     duration_s: float = 0.0
     path_length_m: float = 0.0
     brakes: int = 0
     faults: dict = field(default_factory=dict)
     deadman_trips: int = 0
     cpu_percent: float = math.nan
+    budget: dict = field(default_factory=dict)
+    plans: int = 0
+    late_plans: int = 0
+    failed_cycles: int = 0
+    drivers: dict = field(default_factory=dict)
     error: str = ""
 
     def to_dict(self) -> dict:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
 
 
-class RunLog:
-    """JSON-lines record of a run (scans, poses, commands) that ``cfu-onboard replay`` reads back."""
+class LatencyStats:
+    """Loop latencies and compute times of the last ``window`` cycles (bounded memory), plus the
+    all-time maximum and deadline misses."""
 
-    def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1):
+    def __init__(self, window: int = 36_000):
+        self.latency_s: deque[float] = deque(maxlen=window)
+        self.compute_s: deque[float] = deque(maxlen=window)
+        self.max_latency_s = 0.0
+
+    def add(self, latency_s: float, compute_s: float | None) -> None:
+        self.latency_s.append(latency_s)
+        self.max_latency_s = max(self.max_latency_s, latency_s)
+        if compute_s is not None:
+            self.compute_s.append(compute_s)
+
+    def fill(self, summary: RunSummary) -> None:
+        if self.latency_s:
+            lat = np.array(self.latency_s) * 1000.0
+            summary.latency_ms_p50 = float(np.percentile(lat, 50))
+            summary.latency_ms_p99 = float(np.percentile(lat, 99))
+            summary.latency_ms_max = 1000.0 * self.max_latency_s
+        if self.compute_s:
+            c = np.array(self.compute_s) * 1000.0
+            summary.compute_ms_p50 = float(np.percentile(c, 50))
+            summary.compute_ms_p99 = float(np.percentile(c, 99))
+
+    def recent_p50_ms(self, n: int = 100) -> float:
+        recent = list(self.latency_s)[-n:]
+        return float(np.median(recent) * 1000.0) if recent else math.nan
+
+
+class RunLog:
+    """JSON-lines record of a run (scans, poses, commands) that ``cfu-onboard replay`` reads back.
+
+    A start keeps the previous run's log (``run.jsonl`` -> ``run.jsonl.1`` -> ...), and a log that
+    grows past ``max_bytes`` rolls over the same way, so a restart never erases the log of the
+    crash that caused it and the disk cannot fill. Write errors are logged once and the run goes on
+    without a log (the robot's safety never depends on the disk).
+    """
+
+    def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1, max_bytes: int = 64 << 20, backups: int = 5):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = max_bytes
+        self.backups = backups
+        self._rotate()
         self._f = open(self.path, "w", buffering=1 << 16)
+        self._bytes = 0
         self.log_scans = log_scans
         self.scan_decimation = scan_decimation
         self._scan_count = 0
+        self._logged_scans: deque[int] = deque(maxlen=64)
+        self.failed = False
+
+    def _rotate(self) -> None:
+        if not self.path.exists():
+            return
+        for i in range(self.backups - 1, 0, -1):
+            older = self.path.with_name(f"{self.path.name}.{i}")
+            if older.exists():
+                os.replace(older, self.path.with_name(f"{self.path.name}.{i + 1}"))
+        os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
+
+    def header(self, config, mission) -> None:
+        """The record ``cfu-onboard replay`` starts from: the configuration and the mission."""
+        from cfu.configuration import to_mapping
+
+        self.write("config", config=to_mapping(config), goal_xy_m=list(map(float, mission.goal)) if mission else None,
+                   route_xy_m=mission.route.tolist() if mission is not None and mission.route is not None else None)
 
     def write(self, kind: str, **fields) -> None:
-        self._f.write(json.dumps({"type": kind, **fields}, separators=(",", ":")) + "\n")
+        if self.failed:
+            return
+        line = json.dumps({"type": kind, **fields}, separators=(",", ":")) + "\n"
+        try:
+            if self._bytes + len(line) > self.max_bytes:
+                self._f.close()
+                self._rotate()
+                self._f = open(self.path, "w", buffering=1 << 16)
+                self._bytes = 0
+            self._f.write(line)
+            self._bytes += len(line)
+        except OSError as exc:
+            self.failed = True
+            log.error("run log %s: write failed (%s); the run continues without a log", self.path, exc)
 
     def scan(self, scan, force: bool = False) -> bool:
-        """Log a scan (decimated unless ``force``); returns whether it was written."""
+        """Log a scan (decimated unless ``force``, never twice); returns whether it was written."""
+        if scan.sequence in self._logged_scans:
+            return False
         if not force:
             self._scan_count += 1
             if not self.log_scans or (self._scan_count - 1) % self.scan_decimation:
@@ -89,224 +179,286 @@ class RunLog:
             ranges_m=[None if not math.isfinite(r) else float(r) for r in np.asarray(scan.ranges_m).tolist()],
             angles_rad=np.asarray(scan.angles_rad, dtype=np.float32).tolist(),
         )
+        self._logged_scans.append(scan.sequence)
         return True
 
     def close(self) -> None:
-        self._f.close()
+        try:
+            self._f.close()
+        except OSError:
+            pass
+
+
+class CycleIO:
+    """The wiring between the core and the actuator, shared by real time and simulated time:
+    telemetry and actuator health into the core, each cycle's command out to the actuator, the
+    run log."""
+
+    def __init__(self, config: RobotConfig, core: ControlCore, actuator, run_log: RunLog | None):
+        self.config = config
+        self.core = core
+        self.actuator = actuator
+        self.run_log = run_log
+        self.brakes = 0
+        self.last_command = None
+
+    def before(self, now_s: float) -> None:
+        """Telemetry and actuator health into the core."""
+        telem = getattr(self.actuator, "telemetry", None)
+        if telem is not None and getattr(telem, "speed_mps", None) is not None:
+            self.core.on_telemetry(float(telem.speed_mps), float(telem.stamp_s))
+        health = getattr(self.actuator, "health", None)
+        if health is not None:
+            h = health(now_s)
+            if not h.ok:
+                self.core.on_fault(f"actuator: {h.reason}")
+
+    def apply(self, out: CycleOutput) -> None:
+        """Send the cycle's command and log the cycle."""
+        cmd = out.command
+        if cmd.brake:
+            self.actuator.brake()
+            self.brakes += 1
+        else:
+            speed = self.core.speed.speed_mps
+            accel = (cmd.speed_mps - speed) / self.config.period_s
+            self.actuator.command(cmd.steer_rad, speed_mps=cmd.speed_mps, accel_mps2=accel)
+        self.last_command = cmd
+        if self.run_log:
+            if out.scan is not None and self.run_log.log_scans:
+                self.run_log.scan(out.scan, force=True)  # replay needs every scan a plan used
+            self.run_log.write("cycle", **out.record)
+
+
+class Watchdog:
+    """systemd watchdog pings: at half of ``$WATCHDOG_USEC``, and only from a healthy tick (on time,
+    no failed cycle), so a hung or failing loop lets systemd restart the service."""
+
+    def __init__(self, notifier: Notifier):
+        self.notifier = notifier
+        self.pings = 0
+        self._last = -math.inf
+
+    def tick(self, now_s: float, healthy: bool) -> bool:
+        interval = self.notifier.ping_interval_s
+        if not healthy or interval is None or now_s - self._last < interval:
+            return False
+        self._last = now_s
+        if self.notifier.watchdog():
+            self.pings += 1
+            return True
+        return False
+
+
+class _Worker:
+    """One daemon thread that runs the plans: an interpreter exit never waits for a hung plan."""
+
+    def __init__(self):
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="plan", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            loop, fut, fn, args = job
+            try:
+                res = fn(*args)
+            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting coroutine
+                loop.call_soon_threadsafe(_settle, fut, None, exc)
+            else:
+                loop.call_soon_threadsafe(_settle, fut, res, None)
+
+    def run(self, fn: Callable, *args) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._jobs.put((loop, fut, fn, args))
+        return fut
+
+    def close(self) -> None:
+        self._jobs.put(None)
+
+
+def _settle(fut: asyncio.Future, result, exc) -> None:
+    if fut.done():
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
 
 
 class Runtime:
     """Owns the control loop; the sensors and the actuator are given (real drivers or fakes)."""
 
-    def __init__(self, config: RobotConfig, lidar, pose_source, actuator, controller, goal_xy: tuple[float, float] | None, notifier: Notifier | None = None, run_log: RunLog | None = None):
+    def __init__(self, config: RobotConfig, lidar, pose_source, actuator, core: ControlCore, notifier: Notifier | None = None,
+                 run_log: RunLog | None = None, clock: Callable[[], float] = time.monotonic):
         self.config = config
         self.lidar = lidar
         self.pose_source = pose_source
         self.actuator = actuator
-        self.planner = Planner(config, controller)
-        self.goal_xy = goal_xy
+        self.core = core
         self.notifier = notifier or Notifier()
         self.run_log = run_log
-        self.poses = PoseBuffer(config.pose.buffer_s)
-        self.speed = SpeedEstimator(config.pose.speed_filter_tau_s)
-        mpc = config.control.mpc
-        self.safety = SafetySupervisor(
-            max_steer_rad=mpc.vehicle.max_steer_rad,
-            max_speed_mps=mpc.vehicle.max_speed_mps,
-            max_steer_rate_radps=config.safety.max_steer_rate_radps,
-            max_speed_step_mps=config.safety.max_speed_step_mps,
-            period_s=config.period_s,
-            stale_after_s={"lidar": config.lidar.stale_after_s, "pose": config.pose.stale_after_s},
-            auto_rearm=config.safety.auto_rearm,
-        )
-        self.scan = None
+        self.clock = clock
+        self.io = CycleIO(config, core, actuator, run_log)
         self.stop_event = asyncio.Event()
-        self.arrived = False
-        self.latencies: list[float] = []
         self.summary = RunSummary("stopped")
-        self.last_command: Command | None = None
-        self.watchdog_pings = 0
+        self.stats = LatencyStats()
+        self.watchdog = Watchdog(self.notifier)
         self.on_cycle = None  # optional hook(runtime, cycle_record) for the simulator and tests
-        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan")
-        self._deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake)
-        self._last_watchdog = -math.inf
-        self._last_status = -math.inf
-        self._path_length = 0.0
-        self._last_xy: tuple[float, float] | None = None
+        self.command_server = None  # onboard.commands.CommandServer, set by the CLI
+        self.background: list = []  # coroutines run beside the loop (e.g. the first route)
+        self._worker = _Worker()
+        self._deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=clock)
         self._deadman_tripped = False
-        self._logged_scans: set[int] = set()
+        self._last_status = -math.inf
+        self._traceback_at = -math.inf
+        self._ready = False
 
     # -- tasks -------------------------------------------------------------------------------------
 
     async def _lidar_task(self) -> None:
+        await self.lidar.start()
         async for scan in self.lidar.scans():
-            self.scan = scan
-            if self.run_log and self.run_log.scan(scan):
-                self._logged_scans.add(scan.sequence)
+            self.core.on_scan(scan)
+            if self.run_log:
+                self.run_log.scan(scan)
 
     async def _pose_task(self) -> None:
+        await self.pose_source.start()
         async for p in self.pose_source.poses():
-            if not all(map(math.isfinite, (p.x_m, p.y_m, p.yaw_rad))):
-                continue
-            sp = StampedPose(p.stamp_s, p.x_m, p.y_m, p.yaw_rad)
-            self.poses.add(sp)
-            self.speed.update_pose(sp)
-            # Count displacement in steps of >= 2 cm so that pose noise does not add up.
-            if self._last_xy is None:
-                self._last_xy = (p.x_m, p.y_m)
-            else:
-                d = math.hypot(p.x_m - self._last_xy[0], p.y_m - self._last_xy[1])
-                if d >= 0.02:
-                    self._path_length += d
-                    self._last_xy = (p.x_m, p.y_m)
-            if self.run_log:
+            if self.core.on_pose(p.stamp_s, p.x_m, p.y_m, p.yaw_rad) and self.run_log:
                 self.run_log.write("pose", stamp_s=p.stamp_s, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, frame=p.frame_number)
 
     def _deadman_brake(self) -> None:
         # Called from the deadman thread: brake now, and leave a flag the next tick turns into a
-        # latched fault (the supervisor itself is only touched on the event-loop thread).
+        # latched fault (the core itself is only touched on the event-loop thread).
         self._deadman_tripped = True
         self.actuator.brake()
 
-    def _send(self, cmd: Command) -> None:
-        if cmd.brake:
-            self.actuator.brake()
-            self.summary.brakes += 1
-        else:
-            accel = (cmd.speed_mps - self.speed.speed_mps) / self.config.period_s
-            self.actuator.command(cmd.steer_rad, speed_mps=cmd.speed_mps, accel_mps2=accel)
-        self.last_command = cmd
-
-    def _compute(self, scan, at_scan: StampedPose, now_pose: StampedPose, speed: float):
-        lm = self.planner.local_map(scan.ranges_m, scan.angles_rad, at_scan, now_pose)
-        return self.planner.plan(lm, now_pose, speed, self.goal_xy)
+    async def _plan(self, inputs):
+        try:
+            return await self._worker.run(self.core.compute, inputs)
+        except Exception as exc:  # noqa: BLE001 - a failing cycle brakes, it does not end the robot's safety
+            now = self.clock()
+            if now - self._traceback_at > 10.0:  # one traceback per 10 s, the rest are counted
+                self._traceback_at = now
+                log.exception("control cycle failed")
+            return exc
 
     async def _control_task(self) -> None:
         period = self.config.period_s
-        loop = asyncio.get_running_loop()
-        next_t = time.monotonic()
+        next_t = self.clock()
         while not self.stop_event.is_set():
-            now = time.monotonic()
+            now = self.clock()
             if now - next_t > period:
                 skipped = int((now - next_t) // period)
                 self.summary.skipped_ticks += skipped
                 next_t += skipped * period
-            delay = next_t - time.monotonic()
+            delay = next_t - self.clock()
             if delay > 0:
                 try:
                     await asyncio.wait_for(self.stop_event.wait(), timeout=delay)
                     break
                 except asyncio.TimeoutError:
                     pass
-            tick = time.monotonic()
+            tick = self.clock()
             next_t += period
-            await self._tick(loop, tick)
-            done = time.monotonic()
-            self.latencies.append(done - tick)
-            if done - tick > period:
+            out = await self._cycle(tick)
+            done = self.clock()
+            latency = done - tick
+            self.stats.add(latency, out.record.get("compute_ms", None) and out.record["compute_ms"] / 1000.0)
+            if latency > period:
                 self.summary.deadline_misses += 1
             self.summary.cycles += 1
             self._deadman.feed()
-            healthy = done - tick <= 2 * period
-            interval = self.notifier.ping_interval_s
-            if healthy and interval is not None and done - self._last_watchdog >= interval:
-                if self.notifier.watchdog():
-                    self.watchdog_pings += 1
-                self._last_watchdog = done
+            self.watchdog.tick(done, latency <= 2 * period and not str(out.command.reason).startswith("cycle error"))
             if done - self._last_status >= 1.0:
                 self._last_status = done
                 self.notifier.status(self.status_text())
-            if self.arrived and self.config.safety.brake_on_arrival:
+            if self.on_cycle is not None:
+                self.on_cycle(self, out.record)
+            if out.arrived and self.config.safety.brake_on_arrival:
                 self.summary.outcome = "arrived"
                 self.stop_event.set()
 
-    async def _tick(self, loop, tick: float) -> None:
-        telem = getattr(self.actuator, "telemetry", None)
-        if telem is not None and getattr(telem, "speed_mps", None) is not None:
-            self.speed.update_telemetry(float(telem.speed_mps), float(telem.stamp_s))
-        scan, pose = self.scan, self.poses.latest
-        stale = self.safety.update_sources(tick, {"lidar": scan.stamp_s if scan else None, "pose": pose.stamp_s if pose else None})
-        record = {"t": tick, "stale": stale}
-        if stale or self.goal_xy is None:
-            cmd = self.safety.brake_command("stale: " + ", ".join(stale) if stale else "no goal")
+    async def _cycle(self, tick: float) -> CycleOutput:
+        if self._deadman_tripped:
+            self._deadman_tripped = False
+            self.core.on_fault("deadman")
+        self.io.before(tick)
+        inputs = self.core.begin(tick)
+        if isinstance(inputs, CycleOutput):
+            out = inputs
         else:
-            speed = self.speed.estimate(tick)
-            at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
-            try:
-                result = await loop.run_in_executor(self._executor, self._compute, scan, at_scan, pose, speed)
-            except Exception as exc:  # a failing cycle brakes, it does not kill the robot's safety
-                log.exception("control cycle failed")
-                self.safety.latch(f"cycle error: {type(exc).__name__}")
-                result = None
-            # The world may have moved on while the controller worked: check the sources again.
-            done = time.monotonic()
-            stale_now = self.safety.update_sources(done, {"lidar": scan.stamp_s, "pose": pose.stamp_s})
-            if self._deadman_tripped:
-                self._deadman_tripped = False
-                self.safety.latch("deadman")
-            if result is None:
-                cmd = self.safety.brake_command("cycle error")
-            elif stale_now or done - tick > 2 * self.config.period_s:
-                record["stale"] = stale_now
-                cmd = self.safety.brake_command("stale after planning" if stale_now else "planning overran two periods")
-            elif result.arrived:
-                self.arrived = True
-                cmd = self.safety.brake_command("arrived")
-            else:
-                cmd = self.safety.guard(result.steer_rad, result.speed_mps)
-                if self.run_log and self.run_log.log_scans and scan.sequence not in self._logged_scans:
-                    self.run_log.scan(scan, force=True)  # replay needs every scan a plan used
-                    self._logged_scans.add(scan.sequence)
-                record.update(planned=[round(result.steer_rad, 6), round(result.speed_mps, 6)], speed=speed,
-                              plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3), pose=[pose.x_m, pose.y_m, pose.yaw_rad], pose_stamp_s=pose.stamp_s,
-                              pose_at_scan=[at_scan.x_m, at_scan.y_m, at_scan.yaw_rad], scan_stamp_s=scan.stamp_s, scan_sequence=scan.sequence)
-        self._send(cmd)
-        record.update(cmd=[cmd.steer_rad, cmd.speed_mps], brake=cmd.brake, reason=cmd.reason, armed=self.safety.armed)
+            result = await self._plan(inputs)
+            out = self.core.finish(inputs, result, self.clock())
+        self.io.apply(out)
+        return out
+
+    async def _warm_up(self, plans: int = 3) -> None:
+        """Time a few plans at the full budget (the sensors start meanwhile) and start the
+        overload policy's budget where a plan fits the period."""
+        times = []
+        for _ in range(plans):
+            inputs = self.core.warm_up_inputs(self.clock())
+            t0 = self.clock()
+            res = await self._plan(inputs)
+            if isinstance(res, BaseException):
+                return
+            times.append(self.clock() - t0)
+            self._deadman.feed()
+        self.core.calibrate(float(np.median(times)))
         if self.run_log:
-            self.run_log.write("cycle", **record)
-        if self.on_cycle is not None:
-            self.on_cycle(self, record)
+            self.run_log.write("warmup", plans=plans, budget=self.core.governor.budget)
 
     def status_text(self) -> str:
-        lat = np.array(self.latencies[-100:]) * 1000 if self.latencies else np.zeros(1)
-        state = "armed" if self.safety.armed else ("fault: " + ",".join(sorted(self.safety.faults)) if self.safety.faults else "waiting")
-        return f"{state}; cycles {self.summary.cycles}; misses {self.summary.deadline_misses}; p50 {np.median(lat):.1f} ms"
+        return f"{self.core.status_text()}; misses {self.summary.deadline_misses}; p50 {self.stats.recent_p50_ms():.1f} ms"
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
     def request_stop(self) -> None:
         self.stop_event.set()
 
+    def request_rearm(self) -> str:
+        return self.core.safety.request_rearm(self.clock())
+
     async def run(self, time_limit_s: float | None = None, install_signals: bool = True) -> RunSummary:
         loop = asyncio.get_running_loop()
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.request_stop)
-            loop.add_signal_handler(signal.SIGUSR1, lambda: self.safety.request_rearm(time.monotonic()))
-        t0 = time.monotonic()
+            loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)
+        t0 = self.clock()
         cpu0 = time.process_time()
         tasks: list[asyncio.Task] = []
         if self.run_log:
-            from cfu.configuration import to_mapping
-
-            self.run_log.write("config", config=to_mapping(self.config), goal_xy_m=list(self.goal_xy) if self.goal_xy else None)
+            self.run_log.header(self.config, self.core.mission)
         try:
             self.actuator.brake()  # a known state before anything else
-            await self.pose_source.start()
-            await self.lidar.start()
             self._deadman.start()
-            tasks = [asyncio.create_task(self._lidar_task(), name="lidar"), asyncio.create_task(self._pose_task(), name="pose")]
             control = asyncio.create_task(self._control_task(), name="control")
-            tasks.append(control)
+            tasks = [control, asyncio.create_task(self._lidar_task(), name="lidar"), asyncio.create_task(self._pose_task(), name="pose")]
+            if self.command_server is not None:
+                await self.command_server.start()
+            tasks += [asyncio.create_task(c, name="background") for c in self.background]
+            stop = asyncio.create_task(self.stop_event.wait(), name="stop")
+            await self._warm_up()
             self.notifier.ready(self.status_text())
-            waiters = [control, *tasks[:2]]
             timeout = None if time_limit_s is None else max(0.0, time_limit_s)
-            done, _ = await asyncio.wait(waiters, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            waited = [t for t in tasks if t.get_name() != "background"] + [stop]
+            done, _ = await asyncio.wait(waited, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            stop.cancel()
             if not done:
                 self.summary.outcome = "time limit"
             for t in done:
-                if t.exception() is not None:
+                if t is not stop and not t.cancelled() and t.exception() is not None:
                     raise t.exception()
+                if t is not stop and t.get_name() != "background":
+                    log.error("task %s ended", t.get_name())
         except Exception as exc:
             self.summary.outcome = "error"
             self.summary.error = f"{type(exc).__name__}: {exc}"
@@ -317,21 +469,25 @@ class Runtime:
             if install_signals:
                 for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
                     loop.remove_signal_handler(sig)
-            wall = time.monotonic() - t0
-            self.summary.duration_s = wall
-            self.summary.cpu_percent = 100.0 * (time.process_time() - cpu0) / max(wall, 1e-9)
-            if self.latencies:
-                lat = np.array(self.latencies) * 1000.0
-                self.summary.latency_ms_p50 = float(np.percentile(lat, 50))
-                self.summary.latency_ms_p99 = float(np.percentile(lat, 99))
-                self.summary.latency_ms_max = float(lat.max())
-            self.summary.path_length_m = self._path_length
-            self.summary.faults = dict(self.safety.counters)
-            self.summary.deadman_trips = self._deadman.trips
-            if self.run_log:
-                self.run_log.write("summary", **self.summary.to_dict())
-                self.run_log.close()
+            self._fill_summary(self.clock() - t0, cpu0)
         return self.summary
+
+    def _fill_summary(self, wall: float, cpu0: float) -> None:
+        s = self.summary
+        s.duration_s = wall
+        s.cpu_percent = 100.0 * (time.process_time() - cpu0) / max(wall, 1e-9)
+        self.stats.fill(s)
+        core = self.core.summary()
+        s.path_length_m = self.core.path_length_m
+        s.faults = core["faults"]
+        s.budget = core["governor"]
+        s.plans, s.late_plans, s.failed_cycles = core["plans"], core["late_plans"], core["failed_cycles"]
+        s.deadman_trips = self._deadman.trips
+        s.brakes = self.io.brakes
+        s.drivers = _driver_stats(self.lidar, self.pose_source, self.actuator)
+        if self.run_log:
+            self.run_log.write("summary", **s.to_dict())
+            self.run_log.close()
 
     async def _shutdown(self, tasks: list[asyncio.Task]) -> None:
         self.notifier.stopping()
@@ -341,7 +497,8 @@ class Runtime:
                 self.actuator.brake()
         except Exception:  # noqa: BLE001 - keep shutting down
             log.exception("brake on shutdown failed")
-        self._deadman.stop()
+        if self.command_server is not None:
+            await self.command_server.stop()
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -350,4 +507,18 @@ class Runtime:
                 await asyncio.wait_for(stop(), timeout=2.0)
             except Exception:  # noqa: BLE001
                 log.exception("stopping %s failed", stop)
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        self._deadman.stop()  # after the last brake: it keeps braking while the loop is gone
+        self._worker.close()
+
+
+def _driver_stats(*drivers) -> dict:
+    """Each driver's counters (its ``stats`` dataclass), for the run summary."""
+    out = {}
+    for d in drivers:
+        st = getattr(d, "stats", None)
+        if st is not None:
+            try:
+                out[type(d).__name__] = {k: v for k, v in asdict(st).items() if isinstance(v, (int, float, str, dict))}
+            except TypeError:
+                continue
+    return out

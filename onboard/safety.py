@@ -3,9 +3,10 @@
 * Per-source staleness: a scan older than ``lidar.stale_after_s`` or a pose older than
   ``pose.stale_after_s`` (or none yet) latches a fault: brake, hold the steering.
 * A latched fault clears only when every source is fresh again AND the robot is re-armed
-  explicitly (SIGUSR1 to the service, :meth:`SafetySupervisor.request_rearm`) - or, in
-  simulation, automatically (``safety.auto_rearm``). The first arming after start-up is
-  automatic once all sources are fresh (``arm_on_start``).
+  explicitly (``cfu-onboard ctl rearm``, SIGUSR1 to the service: :meth:`SafetySupervisor.request_rearm`)
+  - or, in simulation, automatically (``safety.auto_rearm``). On the robot a person arms it after
+  every start, too (a restart must not clear the fault that caused it); the simulator may arm
+  on start (``arm_on_start``).
 * Commands are guarded: NaN/inf -> fault; steering limited in range and in rate
   (``max_steer_rate_radps``); speed limited in range and per-period change
   (``max_speed_step_mps``).
@@ -45,7 +46,7 @@ class SafetySupervisor:
     period_s: float
     stale_after_s: dict[str, float]
     auto_rearm: bool = False
-    arm_on_start: bool = True
+    arm_on_start: bool = False
     faults: set[str] = field(default_factory=set)
     armed: bool = False
     counters: dict[str, int] = field(default_factory=dict)
@@ -55,24 +56,27 @@ class SafetySupervisor:
     _last_steer: float = 0.0
     _last_speed: float = 0.0
 
-    def _count(self, key: str) -> None:
+    def count(self, key: str) -> None:
         self.counters[key] = self.counters.get(key, 0) + 1
 
     def latch(self, reason: str) -> None:
+        """Latch a named fault: brake until the sources are fresh and someone re-arms."""
         if reason not in self.faults:
             log.warning("safety fault latched: %s", reason)
-            self._count(f"fault:{reason.split(':')[0]}")
+            self.count(f"fault:{reason.split(':')[0]}")
         self.faults.add(reason)
         self.armed = False
 
-    def request_rearm(self, now_s: float | None = None) -> None:
-        """Ask to clear latched faults. Honoured only while disarmed, and only if every source is
-        fresh within ``rearm_window_s`` of the request: a request never lingers to clear a later
-        fault by itself."""
+    def request_rearm(self, now_s: float) -> str:
+        """Ask to clear latched faults; returns what happens. Honoured only while disarmed, and
+        only if every source is fresh within ``rearm_window_s`` of the request: a request never
+        lingers to clear a later fault by itself."""
         if self.armed:
             log.info("re-arm request ignored: already armed")
-            return
-        self._rearm_requested_at = time.monotonic() if now_s is None else now_s
+            return "already armed"
+        self._rearm_requested_at = now_s
+        log.info("re-arm requested (faults: %s)", ", ".join(sorted(self.faults)) or "none")
+        return f"re-arm requested; arms within {self.rearm_window_s:g} s once every source is fresh"
 
     def update_sources(self, now_s: float, stamps: dict[str, float | None]) -> list[str]:
         """Check each source's age; latch the stale ones; arm when allowed. Returns the stale ones."""
@@ -104,22 +108,24 @@ class SafetySupervisor:
         speed = min(max(speed_mps, 0.0), self.max_speed_mps)
         speed = min(max(speed, self._last_speed - self.max_speed_step_mps), self._last_speed + self.max_speed_step_mps)
         if steer != steer_rad or speed != speed_mps:
-            self._count("limited")
+            self.count("limited")
         self._last_steer, self._last_speed = steer, speed
         return Command(steer, speed)
 
     def brake_command(self, reason: str) -> Command:
         """Brake with the steering held where it is."""
         self._last_speed = 0.0
-        self._count("brake")
+        self.count("brake")
         return Command(self._last_steer, 0.0, brake=True, reason=reason)
 
 
 class Deadman:
-    """A thread that calls ``on_trip`` when :meth:`feed` has not been called for ``timeout_s``,
-    and again every ``repeat_s`` while the stall lasts (a motor controller releases a brake it is
-    not told again within its own timeout). :attr:`trips` counts stalls. Independent of the
-    asyncio loop.
+    """Calls ``on_trip`` when :meth:`feed` has not been called for ``timeout_s``, and again every
+    ``repeat_s`` while the stall lasts (a motor controller releases a brake it is not told again
+    within its own timeout). :attr:`trips` counts stalls.
+
+    On the robot :meth:`start` runs it in its own thread, independent of the asyncio loop, on the
+    ``clock``; in simulated time the driver calls :meth:`poll` with its own times instead.
     """
 
     def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic, repeat_s: float = 0.05):
@@ -149,21 +155,30 @@ class Deadman:
         if self._thread.is_alive():
             self._thread.join(timeout=1.0)
 
+    def feed_at(self, now_s: float) -> None:
+        """:meth:`feed` at a given time (simulated time)."""
+        self._last = now_s
+        self._tripped = False
+
+    def poll(self, now_s: float) -> bool:
+        """Check at ``now_s``; brake (``on_trip``) if the loop is silent; returns whether it did."""
+        if now_s - self._last <= self.timeout_s:
+            return False
+        if not self._tripped:
+            self._tripped = True
+            self.trips += 1
+            log.error("deadman: control loop silent for %.0f ms, braking", (now_s - self._last) * 1000)
+        elif now_s - self._last_call < self.repeat_s:
+            return False
+        self._last_call = now_s
+        self.calls += 1
+        try:
+            self.on_trip()
+        except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
+            log.exception("deadman brake failed")
+        return True
+
     def _run(self) -> None:
         period = min(self.timeout_s / 4.0, self.repeat_s, 0.05)
         while not self._stop.wait(period):
-            now = self.clock()
-            if now - self._last <= self.timeout_s:
-                continue
-            if not self._tripped:
-                self._tripped = True
-                self.trips += 1
-                log.error("deadman: control loop silent for %.0f ms, braking", (now - self._last) * 1000)
-            elif now - self._last_call < self.repeat_s:
-                continue
-            self._last_call = now
-            self.calls += 1
-            try:
-                self.on_trip()
-            except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
-                log.exception("deadman brake failed")
+            self.poll(self.clock())

@@ -1,16 +1,18 @@
 """The simulated robot: the real runtime against the in-package fakes, closing the loop here.
 
+Real time (:func:`run_sim`, the README's main job):
+
 * LiDAR: :class:`drivers.rplidar.FakeS2` on a pseudo-terminal, fed by ray casting in the world
   map from the plant's current pose (through the mounting transform), read by the real driver.
 * Pose: :class:`drivers.vicon.FakeViconSender` over loopback UDP into the real receiver.
 * Actuation: the real actuator on python-can's virtual bus into :class:`drivers.can.FakeEcu`,
-  whose decoded commands drive a bicycle plant integrated at ``sim.plant_rate_hz`` (speed tracks
-  the commanded speed with a first-order lag and acceleration limits; the servo is rate limited;
-  a released throttle coasts; a brake decelerates).
+  whose decoded commands drive the plant (:class:`cfu.plant.Plant`) stepped by a thread at
+  ``sim.plant_rate_hz`` on the wall clock.
 
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
-channel differ. The run writes ``run.jsonl`` (scans, poses, commands), ``summary.json`` and
-``trajectory.png`` into the run folder.
+channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
+same plant, codecs and control core without a clock (``onboard.lockstep``). Both write
+``run.jsonl`` (scans, poses, commands), ``summary.json`` and ``trajectory.png`` into the run folder.
 """
 
 from __future__ import annotations
@@ -30,108 +32,58 @@ from pathlib import Path
 import numpy as np
 
 from cfu.maps import OccupancyGrid, load_map
+from cfu.mission import Mission
 from cfu.perception import LidarSpec, compose_pose, simulate_scan
+from cfu.plant import ActuatorInput, Plant
 
 from .config import RobotConfig
+from .core import ControlCore
 from .planner import build_controller
 from .runtime import RunLog, Runtime, RunSummary
 from .sdnotify import Notifier
 
-__all__ = ["Plant", "SimResult", "run_sim"]
+__all__ = ["SimResult", "SimWorld", "load_world", "run_sim", "run_lockstep", "sim_config"]
 
 log = logging.getLogger(__name__)
+REPO = Path(__file__).resolve().parents[1]
 
 
-class Plant:
-    """A kinematic single-track robot driven by what the fake ECU decoded, in its own thread."""
+@dataclass
+class SimWorld:
+    grid: OccupancyGrid
+    path: Path
+    mission: Mission
 
-    def __init__(self, grid: OccupancyGrid, start: tuple[float, float, float], ecu, wheelbase_m: float, max_steer_rad: float, rate_hz: float, footprint_points: np.ndarray, speed_tau_s: float = 0.15, max_accel_mps2: float = 3.0, coast_decel_mps2: float = 1.0, brake_decel_mps2: float = 4.0, steer_rate_radps: float = 6.0):
-        self.grid = grid
-        self.ecu = ecu
-        self.wheelbase_m = wheelbase_m
-        self.max_steer_rad = max_steer_rad
-        self.dt = 1.0 / rate_hz
-        self.points = footprint_points
-        self.speed_tau_s = speed_tau_s
-        self.max_accel = max_accel_mps2
-        self.coast = coast_decel_mps2
-        self.brake = brake_decel_mps2
-        self.steer_rate = steer_rate_radps
-        self._lock = threading.Lock()
-        self.x, self.y, self.theta = start
-        self.v = 0.0
-        self.steer = 0.0
-        self.collided = False
-        self.trajectory: list[tuple[float, float, float, float, float]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="plant", daemon=True)
 
-    def pose(self) -> tuple[float, float, float]:
-        with self._lock:
-            return self.x, self.y, self.theta
+def sim_config(config: RobotConfig) -> RobotConfig:
+    """The configuration the simulator runs: automatic arming (a simulated robot has no operator)."""
+    return replace(config, safety=replace(config.safety, auto_rearm=True, arm_on_start=True))
 
-    def start(self) -> "Plant":
-        self._thread.start()
-        return self
 
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
+def load_world(config: RobotConfig, goal_xy: tuple[float, float] | None = None, route_xy=None) -> SimWorld:
+    """The world map, and the mission: the goal (argument, ``control.goal_xy_m`` or ``sim.goal_xy_m``)
+    and the route (argument, ``control.route_xy_m``, or the global planner on the world when
+    ``control.map`` names it). A start or goal inside an obstacle is refused (ValueError)."""
+    from cfu.plant import footprint_collides
+    from cfu.planning import GlobalPlanner
 
-    def _collides(self, x: float, y: float, th: float) -> bool:
-        c, s = math.cos(th), math.sin(th)
-        pts = np.stack([x + c * self.points[:, 0] - s * self.points[:, 1], y + s * self.points[:, 0] + c * self.points[:, 1]], axis=-1)
-        return bool(self.grid.occupied_at(pts, outside=True).any())
-
-    def step(self, now: float) -> None:
-        cmd = self.ecu.poll(now)
-        dt = self.dt
-        with self._lock:
-            target_steer = max(-self.max_steer_rad, min(self.max_steer_rad, cmd.steer_rad))
-            ds = max(-self.steer_rate * dt, min(self.steer_rate * dt, target_steer - self.steer))
-            self.steer += ds
-            if cmd.throttle_released:
-                accel = -self.coast if self.v > 0 else 0.0
-            elif cmd.braking:
-                accel = -self.brake if self.v > 0 else 0.0
-            elif cmd.speed_mps is not None:
-                accel = (cmd.speed_mps - self.v) / self.speed_tau_s
-            else:
-                accel = float(cmd.accel_mps2 or 0.0)
-            accel = max(-self.brake, min(self.max_accel, accel))
-            if self.collided:
-                self.v = 0.0
-                return
-            v = max(0.0, self.v + accel * dt)
-            th = self.theta + v / self.wheelbase_m * math.tan(self.steer) * dt
-            th = (th + math.pi) % (2 * math.pi) - math.pi
-            x = self.x + v * math.cos(th) * dt
-            y = self.y + v * math.sin(th) * dt
-            if self._collides(x, y, th):
-                self.collided = True
-                self.v = 0.0
-                return
-            self.x, self.y, self.theta, self.v = x, y, th, v
-            self.trajectory.append((now, x, y, th, v))
-
-    def _run(self) -> None:
-        next_t = time.monotonic()
-        n = 0
-        status_every = max(1, int(round(0.02 / self.dt)))  # the VESC's STATUS at 50 Hz
-        while not self._stop.is_set():
-            next_t += self.dt
-            self.step(time.monotonic())
-            n += 1
-            if n % status_every == 0:
-                try:
-                    self.ecu.send_status(self.v)
-                except Exception:  # noqa: BLE001 - a protocol without STATUS frames
-                    pass
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_t = time.monotonic()
+    sim = config.sim
+    path = Path(sim.world)
+    if not path.is_absolute() and not path.exists():
+        path = REPO / path
+    if not path.exists():
+        raise FileNotFoundError(f"sim.world: {sim.world} not found")
+    grid, _ = load_map(path, sim.world_cell_size_m or None)
+    ctl = config.control
+    goal = tuple(goal_xy or ctl.goal_xy_m or sim.goal_xy_m)
+    if footprint_collides(grid, sim.start_pose, ctl.mpc.cost.footprint.points()):
+        raise ValueError(f"sim.start_pose {tuple(sim.start_pose)}: the robot's footprint is in an obstacle of {path.name}")
+    planner = GlobalPlanner(grid, ctl.planner)
+    planner.check_free(goal, "goal")
+    route = route_xy if route_xy is not None else ctl.route_xy_m
+    if route is None and ctl.map:
+        route = planner.plan(tuple(sim.start_pose[:2]), goal).waypoints
+    return SimWorld(grid, path, Mission(goal, route, ctl.mission))
 
 
 @dataclass
@@ -156,12 +108,56 @@ class SimResult:
         }
 
 
+class _PlantThread:
+    """Steps the plant on the wall clock with what the fake ECU decoded (the VESC's STATUS at 50 Hz)."""
+
+    def __init__(self, plant: Plant, ecu, rate_hz: float):
+        self.plant, self.ecu, self.dt = plant, ecu, 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="plant", daemon=True)
+
+    def start(self) -> "_PlantThread":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        n = 0
+        status_every = max(1, int(round(0.02 / self.dt)))
+        while not self._stop.is_set():
+            next_t += self.dt
+            e = self.ecu.poll(time.monotonic())
+            self.plant.step(self.dt, ActuatorInput(e.steer_rad, e.speed_mps, e.accel_mps2, e.braking, e.throttle_released))
+            n += 1
+            if n % status_every == 0:
+                try:
+                    self.ecu.send_status(self.plant.v)
+                except Exception:  # noqa: BLE001 - a protocol without STATUS frames
+                    pass
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
+
+
 def _free_can_channel() -> str:
     return f"cfu-sim-{uuid.uuid4().hex[:8]}"
 
 
-async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float, float] | None = None, time_limit_s: float | None = None, hooks=None) -> SimResult:
-    """Run the simulated robot to the goal (or the time limit); ``hooks(runtime, world)`` lets tests inject faults."""
+def _run_log(config: RobotConfig, run_dir: Path) -> RunLog:
+    lg = config.log
+    return RunLog(run_dir / "run.jsonl", lg.log_scans, lg.scan_decimation, lg.max_bytes, lg.backups)
+
+
+async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float, float] | None = None, time_limit_s: float | None = None,
+                  hooks=None, route_xy=None) -> SimResult:
+    """Run the simulated robot in real time to the goal (or the time limit); ``hooks(runtime, world)``
+    lets tests inject faults."""
     import can
 
     from drivers.can import FakeEcu, make_actuator
@@ -170,24 +166,17 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    config = sim_config(config)
     sim = config.sim
-    world_path = Path(sim.world)
-    if not world_path.is_absolute() and not world_path.exists():
-        world_path = Path(__file__).resolve().parents[1] / world_path
-    grid, _ = load_map(world_path)
-    goal = tuple(goal_xy or config.control.goal_xy_m or sim.goal_xy_m)
+    world = load_world(config, goal_xy, route_xy)
+    grid = world.grid
     mount = np.array([config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad])
 
     tmp = Path(tempfile.mkdtemp(prefix="cfu-sim-"))
     link = str(tmp / "rplidar")
-    cfg = replace(
-        config,
-        lidar=replace(config.lidar, driver=replace(config.lidar.driver, port=link)),
-        safety=replace(config.safety, auto_rearm=True),
-    )
+    cfg = replace(config, lidar=replace(config.lidar, driver=replace(config.lidar.driver, port=link)))
     controller, session = build_controller(cfg)  # refuses a mismatched model before anything starts
 
-    # The vehicle the controller believes in is the plant's vehicle.
     mpc = config.control.mpc
     channel = _free_can_channel()
     ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -195,16 +184,17 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     act_cfg = config.actuator.actuator
     act_cfg = replace(act_cfg, vesc=replace(act_cfg.vesc, timeout_s=sim.ecu_timeout_s))
     ecu = FakeEcu(ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s)
-    plant = Plant(grid, sim.start_pose, ecu, mpc.vehicle.wheelbase_m, mpc.vehicle.max_steer_rad, sim.plant_rate_hz, mpc.cost.footprint.points())
-    lidar_spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m)
+    plant = Plant(grid, sim.start_pose, mpc.vehicle, mpc.cost.footprint.points(), sim.plant)
+    plant_thread = _PlantThread(plant, ecu, sim.plant_rate_hz)
+    lidar_spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
+    rng = np.random.default_rng(config.control.seed)
 
     def ranges() -> np.ndarray:
         sensor = compose_pose(np.array(plant.pose()), mount)
-        return simulate_scan(grid, sensor, lidar_spec).ranges_m
+        return simulate_scan(grid, sensor, lidar_spec, rng).ranges_m
 
     fake_lidar = FakeS2(ranges, points_per_rev=sim.lidar_points_per_rev, rate_hz=10.0, link_path=link, max_distance_m=sim.lidar_max_range_m)
     receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0))
-    rng = np.random.default_rng(config.control.seed)
 
     def vicon_pose():
         x, y, th = plant.pose()
@@ -212,9 +202,10 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         return (x + rng.normal(0, n), y + rng.normal(0, n), th + rng.normal(0, n))
 
     actuator = make_actuator(act_cfg, act_bus)
-    run_log = RunLog(run_dir / "run.jsonl", cfg.log.log_scans, cfg.log.scan_decimation)
-    run_log.write("sim", provider=session.provider if session else None, start_pose=list(sim.start_pose), world=str(world_path))
-    runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, controller, goal, Notifier(), run_log)
+    run_log = _run_log(cfg, run_dir)
+    run_log.write("sim", provider=session.provider if session else None, start_pose=list(sim.start_pose), world=str(world.path))
+    core = ControlCore(cfg, controller, world.mission)
+    runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, core, Notifier(), run_log)
     sender = None
     summary = None
     t0 = time.monotonic()
@@ -224,7 +215,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         host, port = receiver.local_address[:2]
         sender = FakeViconSender("127.0.0.1", port, vicon_pose, rate_hz=sim.vicon_rate_hz, object_name=cfg.pose.vicon.object_name)
         sender.start()
-        plant.start()
+        plant_thread.start()
 
         def watch(rt, record):
             if plant.collided:
@@ -243,27 +234,51 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
             sender.close()
         # Let the plant coast to a stop under the brake before stopping it.
         await asyncio.sleep(0.2)
-        plant.stop()
+        plant_thread.stop()
         fake_lidar.close()
         actuator.close()
         for bus in (ecu_bus, act_bus):
             bus.shutdown()
         shutil.rmtree(tmp, ignore_errors=True)
+    return _finish(cfg, world, plant, summary, elapsed, run_dir)
+
+
+def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_limit_s: float | None = None, route_xy=None,
+                 compute_time_s=0.02, hooks=None) -> SimResult:
+    """The simulated robot in simulated time (deterministic for a seed): ``onboard.lockstep``."""
+    from .lockstep import LockstepSim
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config = sim_config(config)
+    world = load_world(config, goal_xy, route_xy)
+    controller, _ = build_controller(config)
+    run_log = _run_log(config, run_dir)
+    run_log.write("sim", provider="lockstep", start_pose=list(config.sim.start_pose), world=str(world.path))
+    sim = LockstepSim(config, controller, world.grid, world.mission, compute_time_s, run_log, hooks)
+    try:
+        res = sim.run(time_limit_s)
+    finally:
+        sim.close()
+    return _finish(config, world, sim.plant, res.summary, res.time_s, run_dir)
+
+
+def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSummary, elapsed: float, run_dir: Path) -> SimResult:
+    goal = world.mission.goal
     x, y, _ = plant.pose()
     dist = math.hypot(goal[0] - x, goal[1] - y)
     traj = np.array(plant.trajectory) if plant.trajectory else np.zeros((0, 5))
-    length = float(np.hypot(*np.diff(traj[:, 1:3], axis=0).T).sum()) if len(traj) > 1 else 0.0
-    success = (not plant.collided) and dist <= cfg.control.goal_tolerance_m + 0.05 and summary.outcome == "arrived"
-    result = SimResult(success, plant.collided, dist, elapsed, length, summary, run_dir)
+    success = (not plant.collided) and dist <= config.control.goal_tolerance_m + 0.05 and summary.outcome == "arrived"
+    result = SimResult(success, plant.collided, dist, elapsed, plant.distance_m, summary, run_dir)
     (run_dir / "summary.json").write_text(json.dumps(result.to_dict(), indent=1))
     try:
-        _plot(grid, traj, sim.start_pose, goal, run_dir / "trajectory.png", result)
+        _plot(world.grid, traj, config.sim.start_pose, tuple(goal), run_dir / "trajectory.png", result, world.mission.route)
     except ImportError:
         log.info("matplotlib not installed: no trajectory plot")
     return result
 
 
-def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: SimResult) -> None:
+def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: SimResult, route=None) -> None:
     from cfu.plotting import _plt, grid_extent
 
     plt = _plt()
@@ -273,6 +288,8 @@ def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result
     if len(traj):
         sc = ax.scatter(traj[:, 1], traj[:, 2], c=traj[:, 4], s=2, cmap="viridis", vmin=0)
         fig.colorbar(sc, ax=ax, fraction=0.03, label="speed [m/s]")
+    if route is not None:
+        ax.plot(route[:, 0], route[:, 1], "--", color="tab:orange", lw=1, label="route")
     ax.plot(start[0], start[1], "o", color="tab:blue", label="start")
     ax.plot(*goal, "*", color="gold", markeredgecolor="k", markersize=16, label="goal")
     s = result.summary

@@ -23,7 +23,7 @@ def main() -> None:
     p.add_argument("run", type=Path)
     p.add_argument("--notes", type=Path, default=None, help="Markdown appended to the card (why this head and size)")
     args = p.parse_args()
-    ckpt = torch.load(args.run / "best.pt", map_location="cpu", weights_only=False)
+    ckpt = torch.load(args.run / "best.pt", map_location="cpu", weights_only=True)
     if DEST.exists():
         shutil.rmtree(DEST)
     DEST.mkdir(parents=True)

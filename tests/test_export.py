@@ -22,7 +22,7 @@ CPU = SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=1)
 def _tiny(head: str) -> CFUSampler:
     torch.manual_seed(0)
     preset = "field-small" if head == "field" else "mlp-small"
-    model = CFUSampler(replace(PRESETS[preset], unet_base=4, feature_channels=8, field_hidden=8, mlp_width=32, field_headings=8))
+    model = CFUSampler(replace(PRESETS[preset], unet_base=4, feature_channels=8, field_rank=4, mlp_width=32, field_headings=8))
     # Make the distributions non-trivial: random BatchNorm statistics.
     for m in model.modules():
         if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):

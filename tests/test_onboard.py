@@ -44,11 +44,21 @@ def test_sd_notify_abstract_namespace():
     server.close()
 
 
-def test_staleness_brakes_and_latches_until_rearm():
+def test_on_the_robot_even_the_first_arming_needs_a_person():
     s = _supervisor()
     now = 10.0
+    s.update_sources(now, {"lidar": now - 0.05, "pose": now - 0.01})
+    assert not s.armed and s.guard(0.1, 1.0).brake  # a restart does not clear what caused it
+    s.request_rearm(now)
+    s.update_sources(now + 0.1, {"lidar": now + 0.05, "pose": now + 0.09})
+    assert s.armed and not s.guard(0.1, 1.0).brake
+
+
+def test_staleness_brakes_and_latches_until_rearm():
+    s = _supervisor(arm_on_start=True)  # the simulator's setting
+    now = 10.0
     assert s.update_sources(now, {"lidar": now - 0.05, "pose": now - 0.01}) == []
-    assert s.armed  # the first arming after start-up is automatic
+    assert s.armed
     assert not s.guard(0.1, 1.0).brake
     stale = s.update_sources(now + 0.1, {"lidar": now - 0.3, "pose": now + 0.09})
     assert stale == ["lidar"]
@@ -58,14 +68,14 @@ def test_staleness_brakes_and_latches_until_rearm():
     s.update_sources(now + 0.2, {"lidar": now + 0.19, "pose": now + 0.19})
     assert not s.armed and s.guard(0.0, 1.0).brake
     # ... an explicit re-arm does.
-    s.request_rearm()
+    s.request_rearm(now + 0.25)
     s.update_sources(now + 0.3, {"lidar": now + 0.29, "pose": now + 0.29})
     assert s.armed and not s.guard(0.0, 0.2).brake
     assert s.update_sources(now, {"lidar": None, "pose": now}) == ["lidar"]
 
 
 def test_guard_limits_rate_slew_range_and_nan():
-    s = _supervisor()
+    s = _supervisor(arm_on_start=True)
     s.update_sources(0.0, {"lidar": 0.0, "pose": 0.0})
     c = s.guard(5.0, 9.0)
     assert c.steer_rad == pytest.approx(0.2)  # 2 rad/s x 0.1 s
@@ -88,31 +98,26 @@ def test_auto_rearm_in_simulation():
     assert s.armed
 
 
-def test_deadman_trips_once_per_stall():
+def test_deadman_trips_once_per_stall_and_repeats_its_brake():
+    """In simulated time: the deadman is polled with given times (the robot's thread polls it on
+    the monotonic clock every min(timeout / 4, repeat) seconds)."""
     trips = []
-    d = Deadman(0.05, lambda: trips.append(time.monotonic())).start()
-    try:
-        for _ in range(10):
-            d.feed()
-            time.sleep(0.01)
-        assert not trips
-        deadline = time.monotonic() + 2.0
-        while not trips and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert d.trips == 1
-        time.sleep(0.3)
-        assert d.trips == 1  # one stall ...
-        assert len(trips) >= 3  # ... but the brake is repeated while it lasts
-        d.feed()
-        n = len(trips)
-        time.sleep(0.02)
-        assert len(trips) <= n + 1
-        deadline = time.monotonic() + 2.0
-        while d.trips < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert d.trips == 2
-    finally:
-        d.stop()
+    d = Deadman(0.05, lambda: trips.append(t), repeat_s=0.05)
+    t = 0.0
+    d.feed_at(t)
+    for _ in range(10):  # fed every 10 ms: silent
+        t += 0.01
+        d.feed_at(t)
+        assert not d.poll(t)
+    fed = t
+    while t < fed + 0.3:  # a 300 ms stall, polled every 12.5 ms
+        t += 0.0125
+        d.poll(t)
+    assert d.trips == 1  # one stall ...
+    assert trips[0] == pytest.approx(fed + 0.0625) and len(trips) == 5  # ... the first brake after the timeout, then every 50 ms
+    d.feed_at(t)
+    assert not d.poll(t + 0.04) and d.trips == 1
+    assert d.poll(t + 0.06) and d.trips == 2  # the next stall counts again
 
 
 def test_pose_interpolation_and_speed():

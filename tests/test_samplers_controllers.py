@@ -3,24 +3,22 @@ import math
 import numpy as np
 import pytest
 
-from cfu.controllers import CONTROLLER_NAMES, Controller, ControllerConfig, make_controller, mppi_weights
+from cfu.controllers import CONTROLLER_NAMES, ControllerConfig, make_controller, mppi_weights
 from cfu.costs import CostConfig, FootprintTable, TrajectoryCost
 from cfu.dynamics import BicycleParams
 from cfu.maps import GridGeometry, MapTask, OccupancyGrid, footprint_occupancy
 from cfu.navigation import EpisodeConfig, run_episode
 from cfu.perception import LocalMapSpec, build_local_map
-from cfu.samplers import GaussianSampler, NLNSampler, PolicySampler, SampleRequest, TablePolicy
+from cfu.samplers import GaussianSampler, NLNSampler, SampleRequest, cuniform_sampler
 from cfu.supervision.config import Discretisation, SupervisionConfig
 from cfu.supervision.levelsets import open_space_level_sets
-from cfu.supervision.pipeline import open_space_table
 
 SUP = SupervisionConfig()
 
 
 @pytest.fixture(scope="module")
 def cu_sampler(tmp_path_factory):
-    table = open_space_table(SUP, tmp_path_factory.mktemp("cache"))
-    return PolicySampler(TablePolicy(table), SUP.actions_rad, BicycleParams(), name="cu", trained_for=SUP)
+    return cuniform_sampler(BicycleParams(), SUP, tmp_path_factory.mktemp("cache"))
 
 
 def _empty_local_map():
@@ -78,7 +76,7 @@ def test_cuniform_samples_stay_in_the_level_sets(cu_sampler):
     for t in range(1, SUP.steps + 1):
         cells = map(tuple, disc.index(ro.states[:, t, :3]).tolist())
         inside = np.mean([c in union_upto[t] for c in cells])
-        assert inside >= 0.99, (t, inside)
+        assert inside >= 0.985, (t, inside)  # spread targets: 98.7 % at level 2, >= 99.6 % after
     # The table's rows were found for (nearly) every state on the way.
     found = cu_sampler.policy.table.lookup(ro.states[:, : SUP.steps, :3].reshape(-1, 3))
     assert (found >= 0).mean() > 0.97
@@ -97,14 +95,14 @@ def test_cost_terms_early_exit_and_penalty():
     sideways[..., 1] = np.linspace(0, 1.0, 13)
     terms = cost(np.concatenate([into_wall, sideways]))
     assert terms.collided[0] and not terms.collided[1]
-    assert terms.total[0] >= cfg.obstacle.penalty
+    assert terms.total[0] >= 2000.0  # the obstacle critic's penalty
     assert terms.first_collision[0] < 12
     # Footprint occupancy agrees with the exact point-sampled value of maps.footprint_occupancy.
     poses = np.c_[np.linspace(-1, 1.5, 50), np.zeros(50), np.linspace(-1, 1, 50)].astype(np.float32)
     approx = FootprintTable(lm.costmap, lm.geometry, cfg.footprint).occupancy(poses)
     exact = footprint_occupancy(lm.costmap, lm.geometry, poses, cfg.footprint.points())
     assert np.abs(approx - exact).mean() < 0.08
-    assert ((approx > cfg.obstacle.threshold) == (exact > cfg.obstacle.threshold)).mean() > 0.9
+    assert ((approx > 0.35) == (exact > 0.35)).mean() > 0.9  # the obstacle critic's threshold
 
 
 def _room(obstacle: bool) -> OccupancyGrid:
@@ -134,7 +132,7 @@ def test_each_controller_reaches_the_goal(name, obstacle, cu_sampler, cfu_sample
     grid = _room(obstacle)
     task = MapTask((1.5, 3.5, 0.0), (9.0, 3.5))
     cfg = ControllerConfig(budget=512)
-    ctrl = make_controller(name, cfg, cu_sampler=cu_sampler, cfu_sampler=cfu_sampler, seed=0)
+    ctrl = make_controller(name, cfg, {"c-uniform": cu_sampler, "cfu": cfu_sampler}, seed=0)
     res = run_episode(grid, task, ctrl, EpisodeConfig(perception="oracle", max_time_s=20.0, record=True))
     assert res.outcome == "success", (name, res.outcome, res.trajectory[-1])
     states = res.trajectory
@@ -144,7 +142,7 @@ def test_each_controller_reaches_the_goal(name, obstacle, cu_sampler, cfu_sample
 def test_commands_respect_the_limits(cu_sampler):
     cfg = ControllerConfig(budget=256, sigma=(5.0, 2.0))  # wild noise: the clamp has work to do
     for name in ("mppi", "log-mppi", "cu-mppi"):
-        ctrl = make_controller(name, cfg, cu_sampler=cu_sampler, seed=1)
+        ctrl = make_controller(name, cfg, {"c-uniform": cu_sampler}, seed=1)
         lm = _empty_local_map()
         for _ in range(5):
             r = ctrl.command(2.0, np.array([0.0, 3.0], np.float32), lm)
@@ -153,11 +151,11 @@ def test_commands_respect_the_limits(cu_sampler):
             assert np.all(np.abs(r.nominal[:, 1]) <= cfg.vehicle.max_steer_rad + 1e-6)
 
 
-def test_hybrid_needs_an_initialiser():
-    with pytest.raises(ValueError, match="initialiser"):
-        Controller("cfu-mppi", ControllerConfig())
+def test_hybrid_needs_its_initialiser():
+    with pytest.raises(ValueError, match="needs the 'cfu' sampler"):
+        make_controller("cfu-mppi", ControllerConfig())
     with pytest.raises(ValueError, match="unknown controller"):
-        Controller("nope", ControllerConfig())
+        make_controller("nope", ControllerConfig())
 
 
 def test_crashing_is_never_cheaper_than_driving_on_and_the_start_is_no_collision():
@@ -166,7 +164,7 @@ def test_crashing_is_never_cheaper_than_driving_on_and_the_start_is_no_collision
     lm = build_local_map(occ, LocalMapSpec())
     cfg = CostConfig()
     table = FootprintTable(lm.costmap, lm.geometry, cfg.footprint)
-    assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > cfg.obstacle.threshold  # the start touches it
+    assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > 0.35  # the start touches it
     far_goal = np.array([15.0, 0.0], np.float32)
     cost = TrajectoryCost(cfg, table, far_goal)
     xs = np.linspace(0, 3.0, 13, dtype=np.float32)

@@ -8,6 +8,7 @@ import pytest
 from cfu.dataset import build_dataset, load_split, split_of
 from cfu.scenes import SceneSpec
 from cfu.supervision.config import SupervisionConfig
+from cfu.errors import DatasetError, TrainingError
 from cfu.train import TrainConfig, evaluate_kl, load_checkpoint, train
 
 SUP = SupervisionConfig(steps=3)
@@ -38,14 +39,14 @@ def test_dataset_is_split_by_environment_and_resumable(tiny_dataset):
     # Re-running the same command does no new work.
     again = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), workers=1, scenes_per_shard=4)
     assert "last_run" not in again or again["last_run"]["scenes"] == 0
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(DatasetError, match="other settings"):
         build_dataset(out, "barn", n_envs=11, poses_per_env=1, seed=3, config=SUP, workers=1)
 
 
 @pytest.mark.parametrize("preset", ["field-small", "mlp-small"])
 def test_training_learns_checkpoints_resumes_and_exports(tiny_dataset, tmp_path, preset):
     data, _ = tiny_dataset
-    overrides = {"unet_base": 4, "feature_channels": 8, "field_hidden": 8, "mlp_width": 32}
+    overrides = {"unet_base": 4, "feature_channels": 8, "field_rank": 4, "mlp_width": 32}
     cfg = TrainConfig(preset=preset, epochs=3, lr=3e-3, threads=1, scenes_per_batch=2, seed=0)
     summary = train(data, tmp_path, cfg, overrides, log=lambda *_: None)
     hist = json.loads((tmp_path / "metrics.json").read_text())["history"]
@@ -60,7 +61,7 @@ def test_training_learns_checkpoints_resumes_and_exports(tiny_dataset, tmp_path,
     summary = train(data, tmp_path, cfg5, overrides, log=lambda *_: None)
     assert summary["epochs"] == 5
     assert len(json.loads((tmp_path / "metrics.json").read_text())["history"]) == 5
-    with pytest.raises(SystemExit, match="another configuration"):
+    with pytest.raises(TrainingError, match="another configuration"):
         train(data, tmp_path, TrainConfig(preset=preset, epochs=6, lr=1e-4, threads=1, scenes_per_batch=2), overrides, log=lambda *_: None)
     model, ckpt = load_checkpoint(tmp_path / "best.pt")
     from cfu.train import SceneTensors

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import EvaluationError
 from ..parallel import default_workers, map_unordered
 from ..progress import progress
 from .common import ResultStore
@@ -101,7 +102,7 @@ def run_sampler_experiment(name: str, args, scale: dict) -> ResultStore:
     samplers = tuple(s for s in args.samplers.split(",") if s)
     model = _model(args)
     if "cfu" in samplers and model is None:
-        raise SystemExit("no CFU model: pass --model (a .pt checkpoint or an exported folder)")
+        raise EvaluationError("no CFU model: pass --model (a .pt checkpoint or an exported folder)")
     configs = ["nominal"] if name != "scaling" else ["scale_v", "scale_dt", "scale_v_dt", "scale_v_dt_T"]
     n_envs = args.envs or scale["envs"]
     items = []
@@ -148,7 +149,7 @@ def _nav_env(ref):
     if start is not None and goal is not None:
         task = MapTask(tuple(start), tuple(goal), Path(path).stem)
     if task is None:
-        raise SystemExit(f"{path}: give --start and --goal for this map")
+        raise EvaluationError(f"{path}: give --start and --goal for this map")
     rev_start = (task.goal[0], task.goal[1], task.start[2] + np.pi)
     return grid, [task, MapTask(rev_start, task.start[:2], task.name)], Path(path).stem
 

@@ -12,9 +12,8 @@ import numpy as np
 
 from ..dynamics import BicycleParams
 from ..perception import LocalMap, LocalMapSpec, build_local_map
-from ..samplers import CallablePolicy, FieldPolicy, GaussianSampler, NLNSampler, PolicySampler, SampleRequest, TablePolicy
+from ..samplers import CallablePolicy, FieldPolicy, GaussianSampler, NLNSampler, PolicySampler, SampleRequest, cuniform_sampler
 from ..supervision.config import SupervisionConfig
-from ..supervision.pipeline import open_space_table
 
 __all__ = [
     "SAMPLERS",
@@ -54,9 +53,9 @@ def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1)
 
         def field_fn(sdf: np.ndarray) -> np.ndarray:
             with torch.no_grad():
-                return net.field_table(net.encode(torch.from_numpy(np.ascontiguousarray(sdf, F32))[None]))[0].numpy()
+                return net.field_table(net.encode(torch.from_numpy(np.ascontiguousarray(sdf, F32))[None]))[0].numpy()  # logits
 
-        policy = FieldPolicy(field_fn, sup.cell_xy_m, sup.n_actions)
+        policy = FieldPolicy(field_fn, net.config)
     else:
 
         def encode(sdf: np.ndarray):
@@ -90,8 +89,7 @@ class SamplerSet:
                 out[name] = load_cfu_sampler(self.cfu_model, params, self.threads)
             elif name == "c-uniform":
                 # C-Uniform is recomputed for every dynamics configuration (as the paper retrains it).
-                table = open_space_table(self.config)
-                out[name] = PolicySampler(TablePolicy(table), self.config.actions_rad, params, name="c-uniform", trained_for=self.config)
+                out[name] = cuniform_sampler(params, self.config)
             elif name == "mppi":
                 out[name] = GaussianSampler(params, (0.0, self.sigma_steer_rad))
             elif name == "log-mppi":
@@ -111,15 +109,34 @@ def sample_poses(sampler, local_map: LocalMap, config: SupervisionConfig, k: int
     return sampler.sample(req, k, rng).states[..., :3]
 
 
-def rollout_collides(local_map: LocalMap, poses: np.ndarray, points_per_segment: int = 10, inflation_m: float = 0.0) -> np.ndarray:
-    """``(K, T)`` whether each step's segment touches ``sdf <= inflation`` (interpolated points)."""
-    from ..maps import bilinear
+#: The paper's collision test (the authors' uniformity script): a point collides when it is off
+#: the local map or its nearest cell's SDF is below ``-(0.05 + 0.001)`` m.
+PAPER_COLLISION_SDF_M = -(0.05 + 0.001)
+COLLISION_CONVENTIONS = ("paper", "strict")
 
-    frac = (np.arange(1, points_per_segment + 1, dtype=F32) / F32(points_per_segment))[:, None]
+
+def rollout_collides(local_map: LocalMap, poses: np.ndarray, convention: str = "paper", points_per_segment: int = 10) -> np.ndarray:
+    """``(K, T)`` whether each step's segment collides: its end state and ``points_per_segment``
+    interpolated points (the start state counts with the first segment).
+
+    ``"paper"``: off the local map, or nearest-cell SDF < -0.051 m (the authors' script).
+    ``"strict"``: off the local map, or bilinear SDF <= 0 (the robot's point touches an obstacle).
+    """
+    from ..maps import bilinear, nearest
+
+    if convention not in COLLISION_CONVENTIONS:
+        raise ValueError(f"unknown collision convention {convention!r}; choose from {COLLISION_CONVENTIONS}")
+    frac = (np.arange(0, points_per_segment + 1, dtype=F32) / F32(points_per_segment))[:, None]
     a = poses[:, :-1, None, :2]
     b = poses[:, 1:, None, :2]
-    pts = a + (b - a) * frac
-    return (bilinear(local_map.sdf, local_map.geometry, pts) <= inflation_m).any(axis=-1)
+    pts = a + (b - a) * frac  # (K, T, P + 1, 2): both ends and the points between
+    x0, x1, y0, y1 = local_map.geometry.extent_m
+    off = (pts[..., 0] < x0) | (pts[..., 0] >= x1) | (pts[..., 1] < y0) | (pts[..., 1] >= y1)
+    if convention == "paper":
+        bad = nearest(local_map.sdf, local_map.geometry, pts, outside=np.inf) < PAPER_COLLISION_SDF_M
+    else:
+        bad = bilinear(local_map.sdf, local_map.geometry, pts) <= 0.0
+    return (off | bad).any(axis=-1)
 
 
 class ResultStore:

@@ -16,9 +16,7 @@ from ..controllers import CONTROLLER_NAMES, ControllerConfig, make_controller
 from ..dynamics import BicycleParams
 from ..maps import MapTask, OccupancyGrid
 from ..navigation import EpisodeConfig, run_episode
-from ..samplers import PolicySampler, TablePolicy
-from ..supervision.config import SupervisionConfig
-from ..supervision.pipeline import open_space_table
+from ..samplers import cuniform_sampler
 from .common import load_cfu_sampler
 
 __all__ = ["NavEvalConfig", "nav_item", "run_nav_item"]
@@ -34,12 +32,11 @@ class NavEvalConfig:
 
 
 @lru_cache(maxsize=2)
-def _samplers(model: str | None, wheelbase_m: float, max_steer_rad: float):
-    sup = SupervisionConfig(wheelbase_m=wheelbase_m, max_steer_rad=max_steer_rad)
-    params = BicycleParams(wheelbase_m=wheelbase_m, max_steer_rad=max_steer_rad, min_speed_mps=0.5, max_speed_mps=2.5)
-    cu = PolicySampler(TablePolicy(open_space_table(sup)), sup.actions_rad, params, name="cu", trained_for=sup)
-    cfu = load_cfu_sampler(model, params) if model else None
-    return cu, cfu
+def _samplers(model: str | None, vehicle: BicycleParams) -> dict:
+    out = {"c-uniform": cuniform_sampler(vehicle)}
+    if model:
+        out["cfu"] = load_cfu_sampler(model, vehicle)
+    return out
 
 
 def nav_item(env_key: str, task_index: int, trial: int, controller: str, budget: int, perception: str) -> str:
@@ -48,10 +45,7 @@ def nav_item(env_key: str, task_index: int, trial: int, controller: str, budget:
 
 def run_nav_item(grid: OccupancyGrid, task: MapTask, key: str, controller: str, budget: int, perception: str, seed: int, model: str | None, cfg: NavEvalConfig) -> dict:
     ctrl_cfg = ControllerConfig(budget=budget)
-    cu, cfu = _samplers(model, ctrl_cfg.vehicle.wheelbase_m, ctrl_cfg.vehicle.max_steer_rad)
-    if controller.startswith("cfu-") and cfu is None:
-        raise ValueError("CFU controllers need --model")
-    ctrl = make_controller(controller, ctrl_cfg, cu_sampler=cu, cfu_sampler=cfu, seed=seed)
+    ctrl = make_controller(controller, ctrl_cfg, _samplers(model, ctrl_cfg.vehicle), seed=seed)
     ep = EpisodeConfig(perception=perception, max_time_s=cfg.max_time_s, record=True)
     res = run_episode(grid, task, ctrl, ep, np.random.default_rng(seed))
     traj = res.trajectory

@@ -52,7 +52,15 @@ class SamplerEvalConfig:
 
 
 def uniformity_metrics(poses: np.ndarray, collides: np.ndarray, safe: list[np.ndarray], domain: list[np.ndarray], disc: Discretisation, epsilon: float = 1e-9) -> dict:
-    """KL per level, collision-free ratio and entropy ratio of one sampler on one scene."""
+    """KL per level, collision-free ratio and entropy ratio of one sampler on one scene.
+
+    The paper's conventions (the authors' ``run_c_safe_uniformity_analysis.py``): ``P*`` gives
+    each safe cell probability ``1 / |S_t|`` and every other domain cell probability
+    ``epsilon``, then is divided by its sum; ``Q`` is the histogram of the samples inside the
+    domain ``D_t``. ``collides`` ``(K, T)`` marks the steps whose segment collides, under
+    whichever convention the caller chose (:func:`rollout_collides`); ``collision_free_per_level``
+    is the share of trajectories free up to each level.
+    """
     kls, ents = [], []
     for t in range(1, len(domain)):
         dom_flat, _ = disc.flat(domain[t])
@@ -62,6 +70,7 @@ def uniformity_metrics(poses: np.ndarray, collides: np.ndarray, safe: list[np.nd
         in_safe = np.isin(dom_flat, safe_flat)
         if not in_safe.any():
             continue
+        n_safe = int(in_safe.sum())
         flat, inside = disc.flat(disc.index(poses[:, t]))
         order = np.argsort(dom_flat)
         pos = np.searchsorted(dom_flat[order], flat)
@@ -70,25 +79,26 @@ def uniformity_metrics(poses: np.ndarray, collides: np.ndarray, safe: list[np.nd
         counts = np.bincount(order[pos[hit]], minlength=len(dom_flat)).astype(np.float64)
         if counts.sum() > 0:
             q = counts / counts.sum()
-            p = np.where(in_safe, 1.0, epsilon)
+            p = np.where(in_safe, 1.0 / n_safe, epsilon)
             p /= p.sum()
             nz = q > 0
             kls.append(float((q[nz] * np.log(q[nz] / p[nz])).sum()))
         else:
             kls.append(float(math.log(1.0 / epsilon)))  # no sample in the domain at all
         cs = counts[in_safe]
-        n_safe = int(in_safe.sum())
         if cs.sum() > 0 and n_safe > 1:
             qs = cs / cs.sum()
             qs = qs[qs > 0]
             ents.append(float(-(qs * np.log(qs)).sum() / math.log(n_safe)))
         else:
             ents.append(0.0)
-    free = ~collides.any(axis=1)
+    hit_by = np.cumsum(collides, axis=1) > 0  # (K, T): collided at or before step t
+    free_per_level = (1.0 - hit_by.mean(axis=0)).tolist()
     return {
         "kl": float(np.mean(kls)) if kls else math.nan,
         "kl_per_level": [round(v, 5) for v in kls],
-        "collision_free": float(free.mean()),
+        "collision_free": float(free_per_level[-1]) if free_per_level else math.nan,
+        "collision_free_per_level": [round(v, 5) for v in free_per_level],
         "entropy_ratio": float(np.mean(ents)) if ents else math.nan,
         "entropy_per_level": [round(v, 5) for v in ents],
     }
@@ -134,13 +144,17 @@ def evaluate_scene(
         rng = np.random.default_rng([seed, 23, si])
         t1 = time.perf_counter()
         poses = sample_poses(sampler, lm, sup_cfg, cfg.samples, rng)
-        coll = rollout_collides(lm, poses)
+        coll = rollout_collides(lm, poses, "paper")
+        strict = rollout_collides(lm, poses, "strict")
+        strict_free = 1.0 - (np.cumsum(strict, axis=1) > 0).mean(axis=0)
         row = {
             "key": f"{scene_key}|{config_name}|{name}",
             "scene": scene_key,
             "config": config_name,
             "sampler": name,
             **uniformity_metrics(poses, coll, sup.cells, domain, disc, cfg.epsilon),
+            "collision_free_strict": float(strict_free[-1]),
+            "collision_free_strict_per_level": [round(float(v), 5) for v in strict_free],
             "safe_counts": sup.counts,
             "sample_seconds": round(time.perf_counter() - t1, 3),
             "supervision_seconds": round(sup_s, 3),
@@ -150,7 +164,7 @@ def evaluate_scene(
             success = {b: 0 for b in cfg.budgets}
             for g in goals:
                 p = sample_poses(sampler, lm, sup_cfg, kmax, rng)
-                c = rollout_collides(lm, p)
+                c = rollout_collides(lm, p, "paper")
                 ok = _reaches(p, c, g, cfg.goal_tolerance_m)
                 for b in cfg.budgets:
                     success[b] += int(ok[:b].any())

@@ -34,7 +34,12 @@ class SupervisionConfig:
     segment_points: int = field(default=8, metadata={"range": (0, 1000)})
     check_segments: bool = True
     check_cell_centre: bool = True
+    # Graph arcs are collision-checked along the swept segment from each perturbed start point
+    # (stricter than the reference, which checks the level-set states only; docs/design.md).
     check_edges: bool = True
+    # Which maximum flow becomes the policy: "spread" (the maximally spread one, this project's
+    # default) or "max" (whichever the max-flow solver returns, the reference's); maxflow.py.
+    flow: str = field(default="spread", metadata={"choices": ("spread", "max")})
     perturbation_divisor: float = field(default=2.01, metadata={"range": (2.0, None)})
     reps_per_cell: int = field(default=16, metadata={"range": (1, 100_000)})
     rep_subdivisions: int = field(default=4, metadata={"range": (1, 64)})

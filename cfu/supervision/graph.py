@@ -41,6 +41,9 @@ class TransitionTable:
         offsets: ``(H, J, 3)`` successor offsets ``(dix, diy, ith)`` (``ith`` absolute), padded.
         n_offsets: ``(H,)`` valid offsets per heading.
         offset_bin: ``(H, J)`` action bin of the inverse dynamics between the two cell centres.
+        offset_miss: ``(H, J)`` how far the cell centre, stepped with that bin, lands from the
+            successor's centre, in cells (the largest of x, y and heading; <= 0.5 is inside):
+            how faithfully a state that follows the arc's action reaches its cell.
         first_pair: ``(H, J)`` flat ``(point, action)`` index of the step that lands closest to
             each successor's centre (tried first in collision checks).
         reach_m: farthest distance from the centre of any point a step passes through.
@@ -52,6 +55,7 @@ class TransitionTable:
     offsets: np.ndarray
     n_offsets: np.ndarray
     offset_bin: np.ndarray
+    offset_miss: np.ndarray
     first_pair: np.ndarray
     reach_m: float
 
@@ -86,39 +90,49 @@ def transition_table(config: SupervisionConfig) -> TransitionTable:
         centre_to = np.stack([uniq[:, 0] * config.cell_xy_m, uniq[:, 1] * config.cell_xy_m, uniq[:, 2] * config.cell_theta_rad], -1)
         _, steer = inverse_steering(centre_from, centre_to, config.dt_s, config.wheelbase_m)
         bin_idx = np.abs(steer.astype(np.float64)[:, None] - bins[None, :]).argmin(axis=1)
+        th_c = wrap_angle(theta_c + dth[bin_idx])
+        miss_c = np.maximum.reduce([
+            np.abs(vdt * np.cos(th_c) - centre_to[:, 0]) / config.cell_xy_m,
+            np.abs(vdt * np.sin(th_c) - centre_to[:, 1]) / config.cell_xy_m,
+            np.abs(wrap_angle(th_c - centre_to[:, 2])) / config.cell_theta_rad,
+        ])
         miss = np.hypot(x.reshape(-1) - centre_to[inverse, 0], y.reshape(-1) - centre_to[inverse, 1])
         first = np.zeros(len(uniq), dtype=np.int64)
         order = np.lexsort((miss, inverse))
         starts_of = np.r_[0, np.flatnonzero(np.diff(inverse[order])) + 1]
         first[inverse[order][starts_of]] = order[starts_of]
-        per_heading.append((uniq, bin_idx, first))
-    j_max = max(len(u) for u, _, _ in per_heading)
+        per_heading.append((uniq, bin_idx, first, miss_c))
+    j_max = max(len(u) for u, _, _, _ in per_heading)
     offsets = np.zeros((h, j_max, 3), dtype=np.int64)
     offset_bin = np.zeros((h, j_max), dtype=np.int16)
+    offset_miss = np.zeros((h, j_max), dtype=F32)
     first_pair = np.zeros((h, j_max), dtype=np.int32)
     n_offsets = np.zeros(h, dtype=np.int64)
-    for slot, (uniq, bin_idx, first) in enumerate(per_heading):
+    for slot, (uniq, bin_idx, first, miss_c) in enumerate(per_heading):
         offsets[slot, : len(uniq)] = uniq
         offset_bin[slot, : len(uniq)] = bin_idx
+        offset_miss[slot, : len(uniq)] = miss_c
         first_pair[slot, : len(uniq)] = first
         n_offsets[slot] = len(uniq)
     reach = float(max(np.hypot(*end_xy.reshape(-1, 2).T).max(), np.hypot(pert[:, 0], pert[:, 1]).max()))
-    return TransitionTable(pert.astype(F32), end_xy, offset_id, offsets, n_offsets, offset_bin, first_pair, reach)
+    return TransitionTable(pert.astype(F32), end_xy, offset_id, offsets, n_offsets, offset_bin, offset_miss, first_pair, reach)
 
 
 @dataclass
 class Arcs:
-    """Arcs of one transition ``t -> t+1``: rows into ``L[t]`` and ``L[t+1]`` and the action bin."""
+    """Arcs of one transition ``t -> t+1``: rows into ``L[t]`` and ``L[t+1]``, the action bin, and
+    how far the source's centre lands from the destination's centre under it (in cells)."""
 
     src: np.ndarray
     dst: np.ndarray
     action_bin: np.ndarray
+    miss: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.src)
 
     def select(self, keep: np.ndarray) -> "Arcs":
-        return Arcs(self.src[keep], self.dst[keep], self.action_bin[keep])
+        return Arcs(self.src[keep], self.dst[keep], self.action_bin[keep], None if self.miss is None else self.miss[keep])
 
 
 def build_arcs(
@@ -134,7 +148,7 @@ def build_arcs(
     for t in range(config.steps):
         src_cells, dst_cells = levels.cells[t], levels.cells[t + 1]
         if len(src_cells) == 0 or len(dst_cells) == 0:
-            arcs.append(Arcs(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.int16)))
+            arcs.append(Arcs(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.int16), np.zeros(0, F32)))
             continue
         dst_flat, _ = disc.flat(dst_cells)
         row_of[dst_flat] = np.arange(len(dst_cells), dtype=np.int32)
@@ -152,7 +166,7 @@ def build_arcs(
         flat, inside = disc.flat(tgt_cells)
         dst = np.where(inside & valid, row_of[flat], -1)
         u, j = np.nonzero(dst >= 0)
-        arcs.append(Arcs(u.astype(np.int32), dst[u, j].astype(np.int32), table.offset_bin[slot[u], j]))
+        arcs.append(Arcs(u.astype(np.int32), dst[u, j].astype(np.int32), table.offset_bin[slot[u], j], table.offset_miss[slot[u], j]))
         row_of[dst_flat] = -1
     return arcs
 

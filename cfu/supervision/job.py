@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..configuration import from_mapping, load_yaml
+from ..errors import DatasetError
 from ..maps import GridGeometry, signed_distance
 from ..parallel import default_workers, map_unordered
 from ..progress import progress
@@ -33,6 +34,8 @@ _FLAGS = {
     "inflation_m": "--inflation",
     "reps_per_cell": "--reps-per-cell",
     "rep_subdivisions": "--rep-subdivisions",
+    "flow": "--flow",
+    "check_edges": "--edge-checks",
 }
 
 
@@ -46,6 +49,9 @@ def add_supervision_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--inflation", type=float, help="collision when sdf <= this [m] (0)")
     g.add_argument("--reps-per-cell", type=int, help="continuous representatives kept per cell (16)")
     g.add_argument("--rep-subdivisions", type=int, help="sub-cell grid for representatives (4)")
+    g.add_argument("--flow", choices=("spread", "max"), help="policy from the maximally spread max flow (spread, default) or any max flow (max, the reference's)")
+    g.add_argument("--edge-checks", action=argparse.BooleanOptionalAction, default=None,
+                   help="collision-check graph arcs along the swept segment (default on; --no-edge-checks: states only, as the reference)")
 
 
 def supervision_config_from_args(args: argparse.Namespace) -> SupervisionConfig:
@@ -103,7 +109,7 @@ def _scenes(paths: list[Path], default_res: float):
     for path in paths:
         with np.load(path, allow_pickle=False) as z:
             if "occupancy" not in z.files:
-                raise SystemExit(f"{path}: no 'occupancy' array")
+                raise DatasetError(f"{path}: no 'occupancy' array")
             occ = z["occupancy"].astype(bool)
             res = float(z["resolution_m"]) if "resolution_m" in z.files else default_res
         if occ.ndim == 2:
@@ -120,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"dynamics_key": config.dynamics_key(), "rows": len(table), "seconds": round(time.perf_counter() - t0, 2)}))
         return 0
     if not args.scenes or args.out is None:
-        raise SystemExit("cfu supervise: give scene files and --out (or --open-space)")
+        raise DatasetError("cfu supervise: give scene files and --out (or --open-space)")
     done = completed_keys(args.out)
     items = [(k, o, r, config) for k, o, r in _scenes(args.scenes, args.resolution) if k not in done]
     rejected = []

@@ -16,7 +16,7 @@ from .collision import SdfChecker
 from .config import SupervisionConfig
 from .graph import Arcs, build_arcs, prune
 from .levelsets import compute_level_sets
-from .maxflow import transition_max_flow
+from .maxflow import solve_transition
 from .policy import PolicyTable
 
 __all__ = ["Supervision", "SupervisionRejected", "supervise", "open_space_table", "default_cache_dir"]
@@ -94,7 +94,7 @@ def supervise(
         remap[mask] = np.arange(int(mask.sum()))
         new_row.append(remap)
         cells.append(levels.cells[t][mask])
-    live_arcs = [Arcs(new_row[t][a.src], new_row[t + 1][a.dst], a.action_bin) for t, a in enumerate(live_arcs)]
+    live_arcs = [Arcs(new_row[t][a.src], new_row[t + 1][a.dst], a.action_bin, a.miss) for t, a in enumerate(live_arcs)]
     seconds["prune"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
@@ -102,7 +102,7 @@ def supervise(
     rows_cells, rows_level, rows_probs, ratios, flows_all = [], [], [], [], []
     for t, a in enumerate(live_arcs):
         n_t, n_t1 = len(cells[t]), len(cells[t + 1])
-        flows, _total, ratio = transition_max_flow(n_t, n_t1, a.src, a.dst)
+        flows, _total, ratio = solve_transition(config.flow, n_t, n_t1, a.src, a.dst, a.miss)
         ratios.append(ratio)
         flows_all.append(flows)
         out = np.bincount(a.src, weights=flows, minlength=n_t)

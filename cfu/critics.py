@@ -1,0 +1,337 @@
+"""Trajectory critics: each cost term a small part with ``enabled``, ``weight`` and ``power``.
+
+The Nav2 MPPI controller's idea (``nav2_mppi_controller/critics``), on this project's batches:
+a critic scores rollouts ``states (K, T + 1, >= 3)`` in the local (robot) frame and returns a
+:class:`CriticScore`: a per-state cost ``(K, T + 1)`` (the composer sums it over the counted
+states, see :class:`cfu.costs.TrajectoryCost`), a terminal cost ``(K, T + 1)`` (what it would be
+if the rollout ended at that state: the composer takes the last counted one), and optionally a
+*stop* mask ``(K, T + 1)`` (a collision) that ends the accumulation. A critic's configured cost
+is ``weight * raw ** power``.
+
+Critics are built from YAML by name (:data:`CRITICS`)::
+
+    control:
+      mpc:
+        cost:
+          critics:
+            - {name: goal_distance, weight: 1.0}
+            - {name: obstacle, weight: 100.0, params: {threshold: 0.35, penalty: 2000.0}}
+            - {name: terminal, weight: 5.0}
+            - {name: path_follow, weight: 2.0, params: {lookahead_m: 1.5}}
+
+The first three are the paper's cost (Sec. Experiments), the default list. The path critics
+(``path_follow``, ``path_align``, ``path_angle``) score against a route in
+:attr:`CriticContext.path_xy` and do nothing without one. A new critic is a class with a
+``Params`` dataclass and a ``score`` method, registered with :func:`register_critic`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, ClassVar, Protocol
+
+import numpy as np
+
+from .configuration import ConfigError, from_mapping
+
+__all__ = [
+    "CriticConfig",
+    "CriticContext",
+    "CriticScore",
+    "Critic",
+    "CRITICS",
+    "register_critic",
+    "build_critic",
+    "DEFAULT_CRITICS",
+    "GoalDistanceCritic",
+    "ObstacleCritic",
+    "TerminalCritic",
+    "PathFollowCritic",
+    "PathAlignCritic",
+    "PathAngleCritic",
+]
+
+F32 = np.float32
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """One entry of the ``critics`` list: which critic, whether it counts, and how much.
+
+    ``params`` are the critic's own settings (its ``Params`` dataclass, validated by name)."""
+
+    name: str
+    enabled: bool = True
+    weight: float = field(default=1.0, metadata={"range": (0.0, None)})
+    power: float = field(default=1.0, metadata={"range": (0.0, 16.0)})
+    params: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class CriticContext:
+    """What critics may look at in one control cycle (local frame: robot at the origin, +x ahead).
+
+    Attributes:
+        goal_xy: ``(2,)`` the goal [m] (the route's end, or the goal point).
+        goal_tolerance_m: distance at which the goal counts as reached.
+        occupancy: callable ``poses (..., 3) -> (...)`` footprint occupancy in [0, 1].
+        path_xy: ``(N, 2)`` route waypoints ahead of the robot [m], or None.
+        dt_s: the rollouts' time step.
+    """
+
+    goal_xy: np.ndarray
+    goal_tolerance_m: float
+    occupancy: Callable[[np.ndarray], np.ndarray]
+    path_xy: np.ndarray | None = None
+    dt_s: float = 0.1
+    _d2_of: np.ndarray | None = field(default=None, repr=False)
+    _d2: np.ndarray | None = field(default=None, repr=False)
+
+    def goal_d2(self, states: np.ndarray) -> np.ndarray:
+        """Squared distance ``(K, T + 1)`` of every state to the goal (computed once per batch)."""
+        if self._d2_of is not states:  # the batch itself is held, so its id cannot be reused
+            g = self.goal_xy
+            self._d2 = (states[..., 0] - g[0]) ** 2 + (states[..., 1] - g[1]) ** 2
+            self._d2_of = states
+        return self._d2
+
+
+@dataclass
+class CriticScore:
+    """A critic's raw scores (before ``weight`` and ``power``).
+
+    Attributes:
+        per_state: ``(K, T + 1)`` cost of each state, or None.
+        final: ``(K, T + 1)`` the terminal cost if the rollout ended at each state, or None.
+        stop: ``(K, T + 1)`` the rollout ends at this state (it is counted, nothing after it), or None.
+            Stops are collisions: the rollout stays where it hit, and critics that
+            ``hold_after_collision`` keep paying their value there for its remaining steps.
+    """
+
+    per_state: np.ndarray | None = None
+    final: np.ndarray | None = None
+    stop: np.ndarray | None = None
+
+
+class Critic(Protocol):
+    """A configured critic: ``name``, ``enabled``, ``weight``, ``power`` and ``score``."""
+
+    name: str
+    enabled: bool
+    weight: float
+    power: float
+    #: a critic whose value depends only on where the robot is (goal distance, terminal): a
+    #: rollout that collides stays at its collision state and keeps paying this critic's value
+    #: there for its remaining steps (crashing must not be cheaper than driving on)
+    hold_after_collision: bool
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore: ...
+
+
+class _Base:
+    """Shared plumbing: the configuration fields and the ``weight * raw ** power`` rule."""
+
+    name: ClassVar[str] = ""
+    hold_after_collision: ClassVar[bool] = False
+
+    @dataclass(frozen=True)
+    class Params:
+        pass
+
+    def __init__(self, config: CriticConfig, params):
+        self.config = config
+        self.enabled = config.enabled
+        self.weight = float(config.weight)
+        self.power = float(config.power)
+        self.params = params
+
+    def scaled(self, raw: np.ndarray) -> np.ndarray:
+        """``weight * raw ** power`` (float32; ``power`` 1 skips the power)."""
+        if self.power != 1.0:
+            raw = np.power(np.maximum(raw, F32(0.0)), F32(self.power))
+        return F32(self.weight) * raw
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(weight={self.weight}, power={self.power}, enabled={self.enabled}, {self.params})"
+
+
+CRITICS: dict[str, type] = {}
+
+
+def register_critic(cls: type) -> type:
+    """Class decorator: make a critic available by its ``name`` in the ``critics`` list."""
+    if not cls.name or cls.name in CRITICS:
+        raise ValueError(f"critic name {cls.name!r} is empty or taken")
+    CRITICS[cls.name] = cls
+    return cls
+
+
+def build_critic(config: CriticConfig, where: str = "critics") -> Critic:
+    """The critic an entry names, its ``params`` validated (unknown keys refused, key named)."""
+    cls = CRITICS.get(config.name)
+    if cls is None:
+        raise ConfigError(f"{where}.name", f"unknown critic {config.name!r}; choose from {sorted(CRITICS)}")
+    params = from_mapping(cls.Params, dict(config.params), f"{where}.params")
+    return cls(config, params)
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's cost
+# ----------------------------------------------------------------------------------------------
+
+
+@register_critic
+class GoalDistanceCritic(_Base):
+    """``|p_t - goal|^2`` for every counted state."""
+
+    name = "goal_distance"
+    hold_after_collision = True
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        return CriticScore(per_state=context.goal_d2(states))
+
+
+@register_critic
+class TerminalCritic(_Base):
+    """``|p_T - goal|^2`` of the last state (of the collision state for a rollout that collided;
+    none for one that reached the goal)."""
+
+    name = "terminal"
+    hold_after_collision = True
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        return CriticScore(final=context.goal_d2(states))
+
+
+@register_critic
+class ObstacleCritic(_Base):
+    """Footprint occupancy ``O(x_t)`` of the local costmap: above ``threshold`` a collision (flat
+    ``penalty``, the rollout stops there), below it ``O`` itself (keep clear of obstacles)."""
+
+    name = "obstacle"
+
+    @dataclass(frozen=True)
+    class Params:
+        threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
+        penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        occupancy = context.occupancy(states)
+        collide = occupancy > F32(self.params.threshold)
+        collide[:, 0] = False  # the start state is no decision
+        return CriticScore(per_state=occupancy, stop=collide)
+
+    def scaled(self, raw: np.ndarray) -> np.ndarray:
+        # The penalty is flat; weight and power shape only the occupancy below the threshold.
+        cost = super().scaled(raw)
+        return np.where(raw > F32(self.params.threshold), F32(self.params.penalty), cost)
+
+
+DEFAULT_CRITICS: tuple[CriticConfig, ...] = (
+    CriticConfig("goal_distance", weight=1.0),
+    CriticConfig("obstacle", weight=100.0, params={"threshold": 0.35, "penalty": 2000.0}),
+    CriticConfig("terminal", weight=5.0),
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# Following a route (Nav2's path critics, in this project's terms)
+# ----------------------------------------------------------------------------------------------
+
+
+def _nearest_on_path(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points ``(..., 2)``: distance to the polyline ``path (N, 2)``, the arc length of the
+    nearest point and the path's direction there (radians)."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    seg_len2 = np.maximum((ab**2).sum(-1), F32(1e-12))
+    rel = points[..., None, :] - a  # (..., S, 2)
+    t = np.clip((rel * ab).sum(-1) / seg_len2, 0.0, 1.0)
+    d2 = ((rel - t[..., None] * ab) ** 2).sum(-1)
+    seg = d2.argmin(axis=-1)
+    dist = np.sqrt(np.take_along_axis(d2, seg[..., None], -1)[..., 0])
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(seg_len2))]).astype(F32)
+    t_best = np.take_along_axis(t, seg[..., None], -1)[..., 0]
+    s = cum[seg] + t_best * np.sqrt(seg_len2)[seg]
+    heading = np.arctan2(ab[seg, 1], ab[seg, 0])
+    return dist.astype(F32), s.astype(F32), heading.astype(F32)
+
+
+def _point_at(path: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points ``(..., 2)`` at arc lengths ``s`` along the polyline (clamped to its ends)."""
+    seg_len = np.hypot(*np.diff(path, axis=0).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    return np.stack([np.interp(s, cum, path[:, 0]), np.interp(s, cum, path[:, 1])], axis=-1).astype(F32)
+
+
+@register_critic
+class PathFollowCritic(_Base):
+    """Progress along the route: the distance from the last counted state to the route point
+    ``lookahead_m`` ahead of the robot's own projection (Nav2's PathFollowCritic: pull towards a
+    point further down the path). Off within ``goal_radius_m`` of the goal, where the goal critics
+    take over."""
+
+    name = "path_follow"
+    hold_after_collision = True
+
+    @dataclass(frozen=True)
+    class Params:
+        lookahead_m: float = field(default=1.5, metadata={"range": (0.0, 100.0)})
+        goal_radius_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        path = context.path_xy
+        if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
+            return CriticScore()
+        _, s0, _ = _nearest_on_path(np.zeros((1, 2), F32), path)
+        carrot = _point_at(path, s0 + self.params.lookahead_m)[0]
+        d = np.sqrt((states[..., 0] - carrot[0]) ** 2 + (states[..., 1] - carrot[1]) ** 2)
+        return CriticScore(final=d.astype(F32))
+
+
+@register_critic
+class PathAlignCritic(_Base):
+    """Staying on the route: mean over the rollout of each state's distance to it (Nav2's
+    PathAlignCritic). Off within ``goal_radius_m`` of the goal and where the route is blocked
+    (a state whose footprint occupancy exceeds ``max_occupancy`` is not pulled to the path)."""
+
+    name = "path_align"
+
+    @dataclass(frozen=True)
+    class Params:
+        goal_radius_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
+        max_occupancy: float = field(default=0.07, metadata={"range": (0.0, 1.0)})
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        path = context.path_xy
+        if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
+            return CriticScore()
+        dist, _, _ = _nearest_on_path(states[:, 1:, :2], path)
+        n = dist.shape[1]
+        per = np.zeros(states.shape[:2], F32)
+        per[:, 1:] = dist / F32(n)
+        return CriticScore(per_state=per)
+
+
+@register_critic
+class PathAngleCritic(_Base):
+    """Facing along the route: the heading error of each state against the route's direction at
+    its nearest point, beyond ``tolerance_rad`` (Nav2's PathAngleCritic, per state)."""
+
+    name = "path_angle"
+
+    @dataclass(frozen=True)
+    class Params:
+        tolerance_rad: float = field(default=0.4, metadata={"range": (0.0, math.pi)})
+        goal_radius_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        path = context.path_xy
+        if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
+            return CriticScore()
+        _, _, heading = _nearest_on_path(states[:, 1:, :2], path)
+        err = np.abs((states[:, 1:, 2] - heading + np.pi) % (2 * np.pi) - np.pi)
+        per = np.zeros(states.shape[:2], F32)
+        per[:, 1:] = np.maximum(err - F32(self.params.tolerance_rad), 0.0) / F32(err.shape[1])
+        return CriticScore(per_state=per)

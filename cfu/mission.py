@@ -1,0 +1,110 @@
+"""Where the robot is going: a goal, or a route to it, turned into each cycle's local targets.
+
+A :class:`Mission` holds a goal point and optionally a route (waypoints in the same frame as the
+poses, ending at the goal). Each control cycle, :meth:`Mission.local_targets` gives the local
+planner, in the robot frame:
+
+* the *lookahead goal*: the route point ``lookahead_m`` past the robot's projection onto the route
+  (the goal itself once it is that close), for the goal-distance and terminal critics, so that a
+  far goal behind walls never pulls the robot into them;
+* the *path ahead*: the route from the robot's projection on, cropped to ``horizon_m`` of arc
+  length, for the path critics (:mod:`cfu.critics`).
+
+Progress along the route only moves forward (the projection is searched in a window ahead of the
+last one), so a route that passes the same place twice is followed in order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .perception import relative_pose
+
+__all__ = ["MissionConfig", "Mission", "LocalTargets"]
+
+F32 = np.float32
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """How a route is followed (SI units)."""
+
+    lookahead_m: float = field(default=2.0, metadata={"range": (0.1, 100.0)})
+    horizon_m: float = field(default=4.0, metadata={"range": (0.1, 100.0)})
+    search_window_m: float = field(default=3.0, metadata={"range": (0.1, 1000.0)})
+
+
+@dataclass
+class LocalTargets:
+    goal_xy: np.ndarray  # (2,) lookahead goal in the robot frame
+    path_xy: np.ndarray | None  # (N, 2) route ahead in the robot frame
+    final_goal_xy: np.ndarray  # (2,) the mission's goal in the robot frame
+    distance_to_goal_m: float  # straight line
+    remaining_m: float  # along the route (straight line without one)
+
+
+class Mission:
+    """A goal ``(x, y)`` and optionally a route ``(N, 2)`` ending at it (see the module docstring)."""
+
+    def __init__(self, goal_xy, route_xy=None, config: MissionConfig = MissionConfig()):
+        self.goal = np.asarray(goal_xy, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(self.goal)):
+            raise ValueError(f"goal {goal_xy} is not finite")
+        self.config = config
+        self.route: np.ndarray | None = None
+        if route_xy is not None:
+            route = np.asarray(route_xy, dtype=np.float64).reshape(-1, 2)
+            if len(route) == 0 or not np.all(np.isfinite(route)):
+                raise ValueError("a route needs finite waypoints")
+            if np.hypot(*(route[-1] - self.goal)) > 1e-6:
+                route = np.vstack([route, self.goal])
+            self.route = route
+            seg = np.hypot(*np.diff(route, axis=0).T) if len(route) > 1 else np.zeros(0)
+            self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self._s = 0.0  # progress along the route [m]
+
+    @property
+    def length_m(self) -> float:
+        return float(self._cum[-1]) if self.route is not None else 0.0
+
+    def _project(self, xy: np.ndarray) -> float:
+        """Arc length of the nearest route point within the search window ahead of the progress."""
+        r, cum = self.route, self._cum
+        if len(r) == 1:
+            return 0.0
+        lo = max(0, int(np.searchsorted(cum, self._s, side="right")) - 1)
+        hi = int(np.searchsorted(cum, self._s + self.config.search_window_m, side="right"))
+        hi = min(max(hi, lo + 1), len(r) - 1)
+        a, b = r[lo:hi], r[lo + 1 : hi + 1]
+        ab = b - a
+        l2 = np.maximum((ab**2).sum(-1), 1e-12)
+        t = np.clip(((xy - a) * ab).sum(-1) / l2, 0.0, 1.0)
+        d2 = ((a + t[:, None] * ab - xy) ** 2).sum(-1)
+        j = int(d2.argmin())
+        return float(cum[lo + j] + t[j] * math.sqrt(l2[j]))
+
+    def _point_at(self, s: np.ndarray) -> np.ndarray:
+        r, cum = self.route, self._cum
+        return np.stack([np.interp(s, cum, r[:, 0]), np.interp(s, cum, r[:, 1])], axis=-1)
+
+    def local_targets(self, pose) -> LocalTargets:
+        """This cycle's targets for the robot at ``pose = (x, y, yaw)`` (the mission's frame)."""
+        pose = np.asarray(pose, dtype=np.float64)
+        final = relative_pose(pose, np.array([self.goal[0], self.goal[1], 0.0]))[:2]
+        dist = float(np.hypot(*final))
+        if self.route is None or len(self.route) < 2:
+            return LocalTargets(final.astype(F32), None, final.astype(F32), dist, dist)
+        self._s = max(self._s, self._project(pose[:2]))
+        cfg = self.config
+        total = float(self._cum[-1])
+        carrot = self._point_at(np.array([min(self._s + cfg.lookahead_m, total)]))[0]
+        goal_local = relative_pose(pose, np.array([carrot[0], carrot[1], 0.0]))[:2]
+        s_end = min(self._s + cfg.horizon_m, total)
+        inner = self._cum[(self._cum > self._s) & (self._cum < s_end)]
+        s_pts = np.concatenate([[self._s], inner, [s_end]])
+        pts = self._point_at(s_pts)
+        path_local = relative_pose(pose, np.c_[pts, np.zeros(len(pts))])[:, :2]
+        return LocalTargets(goal_local.astype(F32), path_local.astype(F32), final.astype(F32), dist, total - self._s)

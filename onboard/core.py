@@ -1,0 +1,424 @@
+"""The steppable control core: the runtime's per-cycle logic, free of I/O and of the clock.
+
+Every input arrives with its time: :meth:`ControlCore.on_scan`, :meth:`ControlCore.on_pose`,
+:meth:`ControlCore.on_telemetry` (from the drivers) and a cycle is three calls with the time
+passed in:
+
+1. :meth:`ControlCore.begin` ``(now_s)``: the inputs' content and age are checked by the safety
+   layer (stale, implausible or missing data -> brake, hold the steering, latch a named fault);
+   if a plan can be made, a snapshot of its inputs is returned;
+2. :meth:`ControlCore.compute` ``(inputs)``: perception (motion-compensated scan -> local map) and
+   the controller at this cycle's budget K. Pure with respect to the core's state (it may run in
+   a worker thread while the drivers keep delivering data);
+3. :meth:`ControlCore.finish` ``(inputs, result, done_s)``: the overload policy sees how long the
+   compute took (``done_s - now_s``), the command is guarded (range, rate, NaN) and returned with
+   the cycle's record for the run log.
+
+:meth:`ControlCore.step` runs the three in one go for a caller that owns time: the lockstep
+simulation (``onboard.lockstep``) and the tests, which pass simulated times and a modelled
+compute duration. The asyncio runtime (``onboard.runtime``) passes the monotonic clock. Both
+drive the same core, so what the tests check in virtual time is what runs on the robot.
+
+**Overload policy** (:class:`BudgetGovernor`): the core measures its own compute time. Above
+``shrink_above`` of the period it shrinks the budget K towards ``min_budget`` (in proportion to
+the excess); after ``grow_after_cycles`` calm cycles below ``grow_below`` it grows K back to the
+configured budget. It logs each change and reports it in the STATUS line and the run summary. A
+plan that took longer than ``max_latency_periods`` is not executed (the cycle brakes). At the
+floor, ``overload_after_cycles`` overruns in a row latch the ``compute overload`` fault. Sensor
+staleness is judged when the plan starts, on the data the plan uses, against the sensors'
+``stale_after_s``: a slow computer is reported as a slow computer, never as a dead LiDAR.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cfu.mission import Mission
+
+from .config import RobotConfig
+from .estimation import PoseBuffer, SpeedEstimator, StampedPose
+from .planner import Planner, PlanResult
+from .safety import Command, SafetySupervisor
+
+__all__ = ["BudgetGovernor", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
+
+log = logging.getLogger(__name__)
+
+
+class BudgetGovernor:
+    """The anytime budget: K follows the compute time (see the module docstring)."""
+
+    def __init__(self, config, max_budget: int, quantum: int = 2):
+        self.config = config
+        self.max_budget = int(max_budget)
+        self.min_budget = int(min(config.min_budget, max_budget))
+        self.quantum = quantum
+        self.budget = self.max_budget
+        self._calm = 0
+        self.overruns_at_floor = 0
+        self.changes = 0
+        self.lowest = self.max_budget
+        self.cycles_degraded = 0
+
+    @property
+    def degraded(self) -> bool:
+        return self.budget < self.max_budget
+
+    def _set(self, k: float) -> str | None:
+        k = int(min(max(k, self.min_budget), self.max_budget))
+        k -= k % self.quantum
+        k = max(k, self.min_budget)
+        if k == self.budget:
+            return None
+        old, self.budget = self.budget, k
+        self.changes += 1
+        self.lowest = min(self.lowest, k)
+        return f"budget {old} -> {k}"
+
+    def calibrate(self, compute_s_at_max: float, period_s: float) -> str:
+        """The starting budget from a measured plan at the full budget (start-up warm-up): as
+        large as fits ``target_utilisation`` of the period, so the first real cycles are on time."""
+        u = compute_s_at_max / period_s
+        self.budget = self.max_budget
+        if u > self.config.shrink_above:
+            self._set(self.max_budget * self.config.target_utilisation / u)
+        self.lowest = self.budget
+        return f"warm-up plan at K = {self.max_budget} took {1000 * compute_s_at_max:.0f} ms: starting at K = {self.budget}"
+
+    def observe(self, compute_s: float, period_s: float) -> tuple[str | None, bool]:
+        """Account one cycle's compute time; returns (a message if K changed, whether the compute
+        has been overloaded at the floor for ``overload_after_cycles`` cycles in a row)."""
+        c = self.config
+        u = compute_s / period_s
+        if self.degraded:
+            self.cycles_degraded += 1
+        msg = None
+        if u > c.shrink_above:
+            self._calm = 0
+            msg = self._set(self.budget * max(0.25, c.target_utilisation / u))
+        elif u < c.grow_below:
+            self._calm += 1
+            if self._calm >= c.grow_after_cycles:
+                self._calm = 0
+                msg = self._set(self.budget * c.grow_factor)
+        else:
+            self._calm = 0
+        if self.budget <= self.min_budget and u > 1.0:
+            self.overruns_at_floor += 1
+        else:
+            self.overruns_at_floor = 0
+        return msg, self.overruns_at_floor >= c.overload_after_cycles
+
+    def summary(self) -> dict:
+        return {"budget": self.budget, "max_budget": self.max_budget, "min_budget": self.min_budget, "lowest": self.lowest,
+                "changes": self.changes, "cycles_degraded": self.cycles_degraded}
+
+
+class LidarPlausibility:
+    """Content checks of each scan: enough valid returns (a blind LiDAR), and not the same scan
+    again while the robot moved (a frozen stream with fresh stamps)."""
+
+    def __init__(self, min_valid_fraction: float, frozen_after_scans: int, frozen_motion_m: float, min_range_m: float, max_range_m: float):
+        self.min_valid_fraction = min_valid_fraction
+        self.frozen_after_scans = frozen_after_scans
+        self.frozen_motion_m = frozen_motion_m
+        self.min_range_m, self.max_range_m = min_range_m, max_range_m
+        self._last_ranges: np.ndarray | None = None
+        self._last_pose: StampedPose | None = None
+        self._same = 0
+        self.valid_fraction = math.nan
+
+    def check(self, ranges_m: np.ndarray, pose: StampedPose | None) -> str | None:
+        """The fault name (``lidar blind``, ``lidar frozen``) or None."""
+        r = np.asarray(ranges_m, dtype=np.float32)
+        valid = np.isfinite(r) & (r > self.min_range_m) & (r <= self.max_range_m)
+        self.valid_fraction = float(valid.mean()) if r.size else 0.0
+        fault = None
+        if self.valid_fraction < self.min_valid_fraction:
+            fault = "lidar blind"
+        last = self._last_ranges
+        if last is not None and last.shape == r.shape and pose is not None and self._last_pose is not None:
+            moved = math.hypot(pose.x_m - self._last_pose.x_m, pose.y_m - self._last_pose.y_m) > self.frozen_motion_m
+            same = np.array_equal(np.nan_to_num(last, posinf=0.0), np.nan_to_num(r, posinf=0.0))
+            if same and moved:
+                self._same += 1
+            elif not same:
+                self._same = 0
+            if self._same >= self.frozen_after_scans:
+                fault = fault or "lidar frozen"
+        if last is None or not np.array_equal(np.nan_to_num(last, posinf=0.0), np.nan_to_num(r, posinf=0.0)) or self._last_pose is None:
+            self._last_pose = pose
+        self._last_ranges = r
+        return fault
+
+
+class PosePlausibility:
+    """Pose jumps: a pose farther from the last accepted one than the robot can drive in the time
+    between them (``max_speed_mps * dt * (1 + margin) + jump_margin_m``) is rejected. The fault
+    latches; after ``relock_after_poses`` mutually consistent poses at the new place they become
+    the reference (the robot stays braked until someone re-arms)."""
+
+    def __init__(self, max_speed_mps: float, speed_margin: float, jump_margin_m: float, relock_after_poses: int):
+        self.max_speed_mps = max_speed_mps
+        self.speed_margin = speed_margin
+        self.jump_margin_m = jump_margin_m
+        self.relock_after_poses = relock_after_poses
+        self._ref: StampedPose | None = None
+        self._candidate: list[StampedPose] = []
+        self.rejected = 0
+
+    def _plausible(self, a: StampedPose, b: StampedPose) -> bool:
+        dt = max(b.stamp_s - a.stamp_s, 0.0)
+        limit = self.max_speed_mps * (1.0 + self.speed_margin) * dt + self.jump_margin_m
+        return math.hypot(b.x_m - a.x_m, b.y_m - a.y_m) <= limit
+
+    def check(self, pose: StampedPose) -> tuple[bool, str | None]:
+        """``(accept, fault)``: whether the pose may be used, and the fault to latch."""
+        if self._ref is None or self._plausible(self._ref, pose):
+            self._ref = pose
+            self._candidate = []
+            return True, None
+        self.rejected += 1
+        if self._candidate and self._plausible(self._candidate[-1], pose):
+            self._candidate.append(pose)
+        else:
+            self._candidate = [pose]
+        if len(self._candidate) >= self.relock_after_poses:
+            self._ref = pose
+            self._candidate = []
+            return True, "pose jump"
+        return False, "pose jump"
+
+
+@dataclass
+class CycleInputs:
+    """A snapshot of what one plan uses (taken by :meth:`ControlCore.begin`)."""
+
+    now_s: float
+    scan: object
+    pose: StampedPose
+    at_scan: StampedPose
+    speed_mps: float
+    goal_xy: np.ndarray
+    path_xy: np.ndarray | None
+    remaining_m: float
+    budget: int
+    record: dict
+
+
+@dataclass
+class CycleOutput:
+    command: Command
+    record: dict
+    result: PlanResult | None = None
+    arrived: bool = False
+    scan: object = None  # the scan the plan used (the run log keeps every one of them)
+
+
+@dataclass
+class _Counters:
+    cycles: int = 0
+    plans: int = 0
+    late_plans: int = 0
+    failed_cycles: int = 0
+    consecutive_failures: int = 0
+    faults: dict = field(default_factory=dict)
+
+
+class ControlCore:
+    """See the module docstring. ``controller`` is built by :func:`onboard.planner.build_controller`."""
+
+    def __init__(self, config: RobotConfig, controller, mission: Mission | None = None, arm_on_start: bool | None = None):
+        self.config = config
+        self.planner = Planner(config, controller)
+        self.mission = mission
+        ctl = config.control
+        mpc = ctl.mpc
+        self.safety = SafetySupervisor(
+            max_steer_rad=mpc.vehicle.max_steer_rad,
+            max_speed_mps=mpc.vehicle.max_speed_mps,
+            max_steer_rate_radps=config.safety.max_steer_rate_radps,
+            max_speed_step_mps=config.safety.max_speed_step_mps,
+            period_s=config.period_s,
+            stale_after_s={"lidar": config.lidar.stale_after_s, "pose": config.pose.stale_after_s},
+            auto_rearm=config.safety.auto_rearm,
+            arm_on_start=config.safety.arm_on_start if arm_on_start is None else arm_on_start,
+        )
+        self.governor = BudgetGovernor(ctl.overload, mpc.budget)
+        self.poses = PoseBuffer(config.pose.buffer_s)
+        self.speed = SpeedEstimator(config.pose.speed_filter_tau_s)
+        lid = config.lidar
+        self.lidar_check = LidarPlausibility(lid.min_valid_fraction, lid.frozen_after_scans, lid.frozen_motion_m, lid.min_range_m, lid.max_range_m)
+        ps = config.pose
+        self.pose_check = PosePlausibility(mpc.vehicle.max_speed_mps, ps.jump_speed_margin, ps.jump_margin_m, ps.relock_after_poses)
+        self.scan = None
+        self.counters = _Counters()
+        self.arrived = False
+        self.path_length_m = 0.0
+        self._last_xy: tuple[float, float] | None = None
+
+    # -- inputs --------------------------------------------------------------------------------------
+
+    def on_scan(self, scan) -> None:
+        """A complete revolution from the LiDAR driver (``stamp_s`` on the core's clock)."""
+        fault = self.lidar_check.check(scan.ranges_m, self.poses.latest)
+        if fault:
+            self.safety.latch(fault)
+            return  # an implausible scan is not used
+        self.scan = scan
+
+    def on_pose(self, stamp_s: float, x_m: float, y_m: float, yaw_rad: float) -> bool:
+        """A pose from the pose source; returns whether it was accepted."""
+        if not all(map(math.isfinite, (stamp_s, x_m, y_m, yaw_rad))):
+            self.safety.count("pose non-finite")
+            return False
+        pose = StampedPose(stamp_s, x_m, y_m, yaw_rad)
+        accept, fault = self.pose_check.check(pose)
+        if fault:
+            self.safety.latch(fault)
+        if not accept:
+            return False
+        if fault:  # re-locked at a new place: the speed filter and path length start again there
+            self.poses = PoseBuffer(self.config.pose.buffer_s)
+            self.speed = SpeedEstimator(self.config.pose.speed_filter_tau_s)
+            self._last_xy = None
+        self.poses.add(pose)
+        self.speed.update_pose(pose)
+        # Count displacement in steps of >= 2 cm so that pose noise does not add up.
+        if self._last_xy is None:
+            self._last_xy = (x_m, y_m)
+        else:
+            d = math.hypot(x_m - self._last_xy[0], y_m - self._last_xy[1])
+            if d >= 0.02:
+                self.path_length_m += d
+                self._last_xy = (x_m, y_m)
+        return True
+
+    def on_telemetry(self, speed_mps: float, stamp_s: float) -> None:
+        self.speed.update_telemetry(float(speed_mps), float(stamp_s))
+
+    def warm_up_inputs(self, now_s: float) -> CycleInputs:
+        """A plan's inputs on an empty scan at the full budget (for :meth:`calibrate`)."""
+        from drivers.rplidar.scan import LidarScan
+
+        n = 720
+        scan = LidarScan(np.full(n, np.inf, np.float32), np.linspace(0, 2 * np.pi, n, endpoint=False, dtype=np.float32), now_s, 0.1, -1)
+        pose = StampedPose(now_s, 0.0, 0.0, 0.0)
+        return CycleInputs(now_s, scan, pose, pose, 1.0, np.array([3.0, 0.0], np.float32), None, 3.0, self.governor.max_budget, {})
+
+    def calibrate(self, compute_s_at_max: float) -> str:
+        """Set the starting budget from a warm-up plan's compute time (see :class:`BudgetGovernor`)."""
+        msg = self.governor.calibrate(compute_s_at_max, self.config.period_s)
+        self.planner.controller.reset()
+        log.info(msg)
+        return msg
+
+    def set_mission(self, mission: Mission | None) -> None:
+        """A new goal or route (from the command socket); the controller forgets the old plan."""
+        self.mission = mission
+        self.arrived = False
+        self.planner.controller.reset()
+
+    def on_fault(self, name: str) -> None:
+        """A fault found outside the core (actuator health, deadman, ...)."""
+        self.safety.latch(name)
+
+    # -- one cycle -----------------------------------------------------------------------------------
+
+    def begin(self, now_s: float) -> CycleInputs | CycleOutput:
+        """Check the inputs at ``now_s``; a brake (:class:`CycleOutput`) or a plan's inputs."""
+        self.counters.cycles += 1
+        scan, pose = self.scan, self.poses.latest
+        stale = self.safety.update_sources(now_s, {"lidar": scan.stamp_s if scan else None, "pose": pose.stamp_s if pose else None})
+        record = {"t": now_s, "stale": stale}
+        if stale:
+            return self._brake(record, "stale: " + ", ".join(stale))
+        if self.mission is None:
+            return self._brake(record, "no goal")
+        targets = self.mission.local_targets((pose.x_m, pose.y_m, pose.yaw_rad))
+        if targets.distance_to_goal_m <= self.config.control.goal_tolerance_m:
+            self.arrived = True
+            return self._brake(record, "arrived", arrived=True)
+        if not self.safety.armed:
+            return self._brake(record, "not armed: " + ", ".join(sorted(self.safety.faults)) if self.safety.faults else "not armed")
+        at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
+        record.update(budget=self.governor.budget)
+        return CycleInputs(now_s, scan, pose, at_scan, self.speed.estimate(now_s), targets.goal_xy, targets.path_xy,
+                           targets.remaining_m, self.governor.budget, record)
+
+    def compute(self, inputs: CycleInputs) -> PlanResult:
+        """Perception and the controller for one snapshot (no core state is touched)."""
+        scan = inputs.scan
+        lm = self.planner.local_map(scan.ranges_m, scan.angles_rad, inputs.at_scan, inputs.pose)
+        return self.planner.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m)
+
+    def finish(self, inputs: CycleInputs, result: PlanResult | BaseException, done_s: float) -> CycleOutput:
+        """Judge the plan (overload policy, errors, guard) at ``done_s``; the command to send."""
+        record = inputs.record
+        period = self.config.period_s
+        compute_s = done_s - inputs.now_s
+        record["compute_ms"] = round(1000.0 * compute_s, 3)
+        if isinstance(result, BaseException):
+            c = self.counters
+            c.failed_cycles += 1
+            c.consecutive_failures += 1
+            if c.consecutive_failures >= self.config.safety.max_failed_cycles:
+                self.safety.latch("cycle errors")
+            return self._brake(record, f"cycle error: {type(result).__name__}")
+        self.counters.consecutive_failures = 0
+        msg, overloaded = self.governor.observe(compute_s, period)
+        if msg:
+            log.warning("compute took %.0f ms of a %.0f ms period: %s", 1000 * compute_s, 1000 * period, msg)
+        if overloaded:
+            self.safety.latch("compute overload")
+        self.counters.plans += 1
+        record.update(planned=[round(result.steer_rad, 6), round(result.speed_mps, 6)], speed=inputs.speed_mps,
+                      plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3), pose=[inputs.pose.x_m, inputs.pose.y_m, inputs.pose.yaw_rad],
+                      pose_stamp_s=inputs.pose.stamp_s, pose_at_scan=[inputs.at_scan.x_m, inputs.at_scan.y_m, inputs.at_scan.yaw_rad],
+                      scan_stamp_s=inputs.scan.stamp_s, scan_sequence=inputs.scan.sequence, goal_local=[float(v) for v in inputs.goal_xy],
+                      path_local=None if inputs.path_xy is None else np.round(inputs.path_xy, 5).tolist(), remaining_m=inputs.remaining_m,
+                      critics=result.critics)
+        if compute_s > self.config.control.overload.max_latency_periods * period:
+            self.counters.late_plans += 1
+            return self._brake(record, f"late plan ({1000 * compute_s:.0f} ms)", result=result)
+        cmd = self.safety.guard(result.steer_rad, result.speed_mps)
+        return CycleOutput(cmd, self._finish_record(record, cmd), result, scan=inputs.scan)
+
+    def step(self, now_s: float, compute_time_s: float | None = None) -> CycleOutput:
+        """One whole cycle for a caller that owns time: begin, compute, finish at ``now_s +
+        compute_time_s`` (None: the compute is instantaneous)."""
+        inputs = self.begin(now_s)
+        if isinstance(inputs, CycleOutput):
+            return inputs
+        try:
+            result: PlanResult | BaseException = self.compute(inputs)
+        except Exception as exc:  # noqa: BLE001 - a failing cycle brakes, it does not end the robot's safety
+            result = exc
+        return self.finish(inputs, result, now_s + (compute_time_s or 0.0))
+
+    def _brake(self, record: dict, reason: str, arrived: bool = False, result: PlanResult | None = None) -> CycleOutput:
+        cmd = self.safety.brake_command(reason)
+        return CycleOutput(cmd, self._finish_record(record, cmd), result, arrived)
+
+    def _finish_record(self, record: dict, cmd: Command) -> dict:
+        record.update(cmd=[cmd.steer_rad, cmd.speed_mps], brake=cmd.brake, reason=cmd.reason, armed=self.safety.armed)
+        return record
+
+    # -- reporting -----------------------------------------------------------------------------------
+
+    def status_text(self) -> str:
+        s = self.safety
+        state = "armed" if s.armed else ("fault: " + ",".join(sorted(s.faults)) if s.faults else "waiting for re-arm")
+        g = self.governor
+        budget = f"budget {g.budget}/{g.max_budget}" + (" (degraded: compute)" if g.degraded else "")
+        return f"{state}; {budget}; cycles {self.counters.cycles}"
+
+    def summary(self) -> dict:
+        c = self.counters
+        return {"plans": c.plans, "late_plans": c.late_plans, "failed_cycles": c.failed_cycles, "governor": self.governor.summary(),
+                "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
+                "poses_rejected": self.pose_check.rejected}

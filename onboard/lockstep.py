@@ -1,0 +1,396 @@
+"""The simulated robot in simulated time: plant, sensor fakes and the control core in lockstep.
+
+Nothing here reads a clock. One loop advances simulated time in plant steps (``sim.plant_rate_hz``)
+and, at each step, does what the real-time simulator's threads and sockets do, through the same
+code below the transports:
+
+* LiDAR: every revolution, the ranges ray-cast from the plant's pose become RPLIDAR S2 dense
+  capsules (:func:`drivers.rplidar.protocol.encode_dense_capsules`), streamed capsule by capsule
+  at the sample rate into the driver's decoder and revolution assembler; complete scans go to the
+  core. Faults act on the bytes or on the ranges (:class:`Faults`).
+* Pose: Vicon Object Stream packets (:func:`drivers.vicon.encode_object_stream`) at
+  ``sim.vicon_rate_hz`` into the receiver's packet logic (:meth:`drivers.vicon.ViconReceiver.handle_datagram`).
+* Actuation: the real actuator on python-can's virtual bus into :class:`drivers.can.FakeEcu`,
+  polled with the simulated time, driving the plant (:class:`cfu.plant.Plant`).
+* Control: :class:`onboard.core.ControlCore` every period through :class:`onboard.runtime.CycleIO`,
+  the wiring the real-time runtime uses. A plan's compute time is *modelled*
+  (``compute_time_s``: a constant or a function of the budget K), so a run is deterministic for a
+  seed and the overload policy can be tested at any CPU speed; its command reaches the actuator
+  that much later. The deadman is polled in simulated time.
+
+The result has the same fields as the real-time simulator's.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import uuid
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from cfu.maps import OccupancyGrid
+from cfu.mission import Mission
+from cfu.perception import LidarSpec, compose_pose, simulate_scan
+from cfu.plant import ActuatorInput, Plant, PlantConfig
+
+from .config import RobotConfig
+from .core import ControlCore, CycleInputs, CycleOutput
+from .runtime import CycleIO, LatencyStats, RunLog, RunSummary
+from .safety import Deadman
+
+__all__ = ["Faults", "LockstepSim", "LockstepResult", "plant_config"]
+
+log = logging.getLogger(__name__)
+
+
+def plant_config(config: RobotConfig) -> PlantConfig:
+    return config.sim.plant
+
+
+@dataclass
+class Faults:
+    """Faults a test can switch on at any simulated time (each a plain attribute).
+
+    Attributes:
+        lidar_blind: every beam reads "no return".
+        lidar_frozen: the last revolution's ranges are sent again and again (with fresh stamps).
+        lidar_stalled: no bytes at all.
+        lidar_bytes: ``f(bytes) -> bytes`` applied to each chunk of the LiDAR stream (corruption).
+        vicon_paused: no packets.
+        vicon_offset_m: added to every position sent (a jump that stays).
+        vicon_packet: ``f(frame, packet) -> list of packets`` (extra or replaced packets: spoofing).
+        can_send_error: the actuator's bus refuses every frame.
+        compute_time_s: overrides the modelled compute time of the next plans.
+        hang_s: the next plan hangs this long (the loop does not tick meanwhile).
+    """
+
+    lidar_blind: bool = False
+    lidar_frozen: bool = False
+    lidar_stalled: bool = False
+    lidar_bytes: Callable[[bytes], bytes] | None = None
+    vicon_paused: bool = False
+    vicon_offset_m: tuple[float, float] = (0.0, 0.0)
+    vicon_packet: Callable[[int, bytes], list[bytes]] | None = None
+    can_send_error: bool = False
+    compute_time_s: float | None = None
+    hang_s: float = 0.0
+
+
+@dataclass
+class LockstepResult:
+    success: bool
+    collided: bool
+    final_distance_m: float
+    time_s: float
+    path_length_m: float
+    summary: RunSummary
+    records: list[dict] = field(repr=False, default_factory=list)
+    trajectory: np.ndarray | None = field(repr=False, default=None)
+
+    def to_dict(self) -> dict:
+        return {"success": self.success, "collided": self.collided, "final_distance_m": round(self.final_distance_m, 3),
+                "time_s": round(self.time_s, 2), "path_length_m": round(self.path_length_m, 3),
+                **{f"runtime_{k}": v for k, v in self.summary.to_dict().items()}}
+
+
+class _ErrorBus:
+    """A python-can bus wrapper whose ``send`` fails while ``faults.can_send_error`` is set."""
+
+    def __init__(self, bus, faults: Faults):
+        self._bus, self._faults = bus, faults
+
+    def send(self, msg, timeout=None):
+        import can
+
+        if self._faults.can_send_error:
+            raise can.CanOperationError("simulated send failure (bus-off)")
+        return self._bus.send(msg, timeout=timeout)
+
+    def __getattr__(self, name):
+        return getattr(self._bus, name)
+
+
+class _LidarStream:
+    """Dense-capsule bytes of a simulated S2, as :class:`drivers.rplidar.FakeS2` sends them, into
+    the driver's decoder and revolution assembler."""
+
+    def __init__(self, config: RobotConfig, grid: OccupancyGrid, plant: Plant, faults: Faults, rng: np.random.Generator):
+        from drivers.rplidar.protocol import DENSE_POINTS_PER_CAPSULE, DenseCapsuleDecoder
+        from drivers.rplidar.scan import RevolutionAssembler
+
+        sim = config.sim
+        self.config, self.grid, self.plant, self.faults, self.rng = config, grid, plant, faults, rng
+        self.n = sim.lidar_points_per_rev
+        self.k = self.n // DENSE_POINTS_PER_CAPSULE
+        self.rate_hz = 10.0
+        self.capsule_period_s = 1.0 / (self.rate_hz * self.k)
+        self.spec = LidarSpec(n_beams=self.n, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
+        self.mount = np.array([config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad])
+        self.decoder = DenseCapsuleDecoder(1.0 / (self.n * self.rate_hz))
+        self.assembler = RevolutionAssembler(config.lidar.driver.max_gap_s)
+        self.sent = 0  # capsules
+        self._rev_index = -1
+        self._rev_mm: np.ndarray | None = None
+        self._starts = np.round(np.arange(self.k) * (360.0 * 64.0 * DENSE_POINTS_PER_CAPSULE / self.n)).astype(np.int64)
+        self.sequence = 0
+
+    def _ranges_mm(self) -> np.ndarray:
+        """One revolution's distances in device (clockwise) order, from the plant's pose now."""
+        if self.faults.lidar_frozen and self._rev_mm is not None:
+            return self._rev_mm
+        sensor = compose_pose(np.array(self.plant.pose()), self.mount)
+        ranges = simulate_scan(self.grid, sensor, self.spec, self.rng).ranges_m.astype(np.float64)
+        if self.faults.lidar_blind:
+            ranges[:] = np.inf
+        idx = (self.n - np.arange(self.n)) % self.n  # cw angle 360 j / N is ccw angle 360 (N - j) / N
+        r = ranges[idx]
+        good = np.isfinite(r) & (r > 0) & (r <= self.spec.max_range_m)
+        return np.clip(np.where(good, np.round(np.where(good, r, 0.0) * 1000.0), 0.0), 0, 0xFFFF).astype(np.int64)
+
+    def advance(self, t_s: float) -> list:
+        """Stream what the sensor sent up to ``t_s``; returns the complete scans."""
+        from drivers.rplidar.protocol import DENSE_POINTS_PER_CAPSULE, encode_dense_capsules
+        from drivers.rplidar.scan import scan_from_revolution
+
+        due = int(t_s / self.capsule_period_s)
+        if self.faults.lidar_stalled:
+            self.sent = due
+            return []
+        chunks = []
+        while self.sent < due:
+            rev, c = divmod(self.sent, self.k)
+            if rev != self._rev_index:
+                self._rev_mm = self._ranges_mm()
+                self._rev_index = rev
+            mm = self._rev_mm.reshape(self.k, DENSE_POINTS_PER_CAPSULE)[c : c + 1]
+            chunks.append(encode_dense_capsules(self._starts[c : c + 1], mm, np.array([self.sent == 0])))
+            self.sent += 1
+        if not chunks:
+            return []
+        data = b"".join(chunks)
+        if self.faults.lidar_bytes is not None:
+            data = self.faults.lidar_bytes(data)
+        scans = []
+        lid = self.config.lidar.driver
+        for rev in self.assembler.push(self.decoder.feed(data, t_s)):
+            scans.append(scan_from_revolution(rev, self.sequence, lid.max_range_m, lid.min_range_m))
+            self.sequence += 1
+        return scans
+
+
+class _ViconStream:
+    """Object Stream packets from the plant's pose into the receiver's packet logic."""
+
+    def __init__(self, config: RobotConfig, plant: Plant, faults: Faults, rng: np.random.Generator):
+        from drivers.vicon import ViconReceiver
+
+        self.config, self.plant, self.faults, self.rng = config, plant, faults, rng
+        self.receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0))
+        self.period_s = 1.0 / config.sim.vicon_rate_hz
+        self.next_s = 0.0
+        self.frame = 0
+
+    def advance(self, t_s: float) -> list:
+        from drivers.vicon import ViconObject, encode_object_stream
+
+        poses = []
+        while self.next_s <= t_s:
+            stamp = self.next_s
+            self.next_s += self.period_s
+            if self.faults.vicon_paused:
+                continue
+            self.frame += 1
+            x, y, th = self.plant.pose()
+            n = self.config.sim.vicon_noise_m
+            ox, oy = self.faults.vicon_offset_m
+            obj = ViconObject(self.config.pose.vicon.object_name, (1000.0 * (x + ox + self.rng.normal(0, n)), 1000.0 * (y + oy + self.rng.normal(0, n)), 0.0),
+                              (0.0, 0.0, th + self.rng.normal(0, n)))
+            packet = encode_object_stream(self.frame, [obj])
+            packets = self.faults.vicon_packet(self.frame, packet) if self.faults.vicon_packet else [packet]
+            for p in packets:
+                pose = self.receiver.handle_datagram(p, stamp)
+                if pose is not None:
+                    poses.append(pose)
+        return poses
+
+
+class LockstepSim:
+    """The runtime in simulated time (see the module docstring).
+
+    Args:
+        config: the robot configuration (``sim`` section: world, start, plant, sensors).
+        controller: from :func:`onboard.planner.build_controller`.
+        mission: where to go (default: ``sim.goal_xy_m`` / ``sim.route_xy_m``).
+        compute_time_s: modelled compute time of a plan: seconds, or ``f(budget) -> seconds``.
+        run_log: optional run log (replayable like a real run's).
+        hooks: ``f(sim, t_s)`` called every plant step (fault injection at given times).
+    """
+
+    def __init__(self, config: RobotConfig, controller, grid: OccupancyGrid, mission: Mission | None, compute_time_s: float | Callable[[int], float] = 0.02,
+                 run_log: RunLog | None = None, hooks: Callable[["LockstepSim", float], None] | None = None, record: bool = True):
+        import can
+
+        from drivers.can import FakeEcu, make_actuator
+
+        sim = config.sim
+        self.config = config
+        self.grid = grid
+        self.faults = Faults()
+        self.t = 0.0
+        self.rng = np.random.default_rng(config.control.seed)
+        mpc = config.control.mpc
+        self.plant = Plant(grid, sim.start_pose, mpc.vehicle, mpc.cost.footprint.points(), sim.plant)
+        channel = f"cfu-lockstep-{uuid.uuid4().hex[:8]}"
+        self._ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self._act_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        act_cfg = config.actuator.actuator
+        act_cfg = replace(act_cfg, vesc=replace(act_cfg.vesc, timeout_s=sim.ecu_timeout_s))
+        self.ecu = FakeEcu(self._ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s, clock=lambda: self.t)
+        self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults))
+        self.core = ControlCore(config, controller, mission)
+        self.io = CycleIO(config, self.core, self.actuator, run_log)
+        self.run_log = run_log
+        self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng)
+        self.vicon = _ViconStream(config, self.plant, self.faults, self.rng)
+        self.deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=lambda: self.t)
+        self._deadman_tripped = False
+        self.compute_time_s = compute_time_s
+        self.hooks = hooks
+        self.records: list[dict] | None = [] if record else None
+        self.stats = LatencyStats()
+        self.summary = RunSummary("time limit")
+        self._pending: tuple[float, CycleOutput] | None = None
+
+    def _deadman_brake(self) -> None:
+        self._deadman_tripped = True
+        self.actuator.brake()
+
+    def _compute_time(self, inputs: CycleInputs) -> float:
+        if self.faults.hang_s:
+            hang, self.faults.hang_s = self.faults.hang_s, 0.0
+            return hang
+        if self.faults.compute_time_s is not None:
+            return self.faults.compute_time_s
+        c = self.compute_time_s
+        return float(c(inputs.budget) if callable(c) else c)
+
+    def _tick(self, now: float) -> float:
+        """One control cycle at ``now``; returns when its command reaches the actuator."""
+        if self._deadman_tripped:
+            self._deadman_tripped = False
+            self.core.on_fault("deadman")
+        self.io.before(now)
+        inputs = self.core.begin(now)
+        if isinstance(inputs, CycleOutput):
+            self._pending = (now, inputs)
+            return now
+        try:
+            result = self.core.compute(inputs)
+        except Exception as exc:  # noqa: BLE001 - as the real runtime: a failing cycle brakes
+            result = exc
+        done = now + self._compute_time(inputs)
+        self._pending = (done, self.core.finish(inputs, result, done))
+        return done
+
+    def _deliver(self) -> None:
+        done, out = self._pending
+        self._pending = None
+        self.io.apply(out)
+        self.deadman.feed_at(done)
+        self.stats.add(done - out.record["t"], out.record.get("compute_ms", 0.0) / 1000.0 if "compute_ms" in out.record else None)
+        self.summary.cycles += 1
+        if done - out.record["t"] > self.config.period_s:
+            self.summary.deadline_misses += 1
+        if self.records is not None:
+            self.records.append(out.record)
+        if out.arrived and self.config.safety.brake_on_arrival:
+            self.summary.outcome = "arrived"
+
+    def run(self, time_limit_s: float | None = None, stop_on_arrival: bool = True) -> LockstepResult:
+        sim = self.config.sim
+        period = self.config.period_s
+        dt = 1.0 / sim.plant_rate_hz
+        limit = time_limit_s or sim.time_limit_s
+        status_every = max(1, int(round(0.02 / dt)))  # the VESC's STATUS at 50 Hz
+        next_tick = 0.0
+        busy_until = 0.0
+        step = 0
+        if self.run_log:
+            self.run_log.header(self.config, self.core.mission)
+        self.actuator.brake()
+        self.deadman.feed_at(0.0)
+        warm = self.core.warm_up_inputs(0.0)
+        self.core.compute(warm)
+        self.core.calibrate(self._compute_time(warm))
+        if self.run_log:
+            self.run_log.write("warmup", plans=1, budget=self.core.governor.budget)
+        while self.t < limit:
+            step += 1
+            self.t = step * dt
+            if self.hooks is not None:
+                self.hooks(self, self.t)
+            for scan in self.lidar.advance(self.t):
+                self.core.on_scan(scan)
+                if self.run_log:
+                    self.run_log.scan(scan)
+            for p in self.vicon.advance(self.t):
+                if self.core.on_pose(p.stamp_s, p.x_m, p.y_m, p.yaw_rad) and self.run_log:
+                    self.run_log.write("pose", stamp_s=p.stamp_s, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, frame=p.frame_number)
+            if self._pending is not None and self._pending[0] <= self.t:
+                self._deliver()
+                if self.summary.outcome == "arrived" and stop_on_arrival:
+                    break
+            if self._pending is None and self.t + 1e-9 >= next_tick and self.t >= busy_until:
+                if self.t - next_tick >= period:  # late ticks are skipped, never queued
+                    skipped = int((self.t - next_tick) // period)
+                    self.summary.skipped_ticks += skipped
+                    next_tick += skipped * period
+                busy_until = self._tick(self.t)
+                next_tick += period
+                if self._pending is not None and self._pending[0] <= self.t:
+                    self._deliver()
+                    if self.summary.outcome == "arrived" and stop_on_arrival:
+                        break
+            self.deadman.poll(self.t)
+            ecu = self.ecu.poll(self.t)
+            self.plant.step(dt, ActuatorInput(ecu.steer_rad, ecu.speed_mps, ecu.accel_mps2, ecu.braking, ecu.throttle_released))
+            if step % status_every == 0:
+                self.ecu.send_status(self.plant.v)
+            if self.plant.collided:
+                self.summary.outcome = "collision"
+                break
+        return self._result()
+
+    def _result(self) -> LockstepResult:
+        s = self.summary
+        self.stats.fill(s)
+        core = self.core.summary()
+        s.duration_s = self.t
+        s.path_length_m = self.core.path_length_m
+        s.faults, s.budget = core["faults"], core["governor"]
+        s.plans, s.late_plans, s.failed_cycles = core["plans"], core["late_plans"], core["failed_cycles"]
+        s.deadman_trips = self.deadman.trips
+        s.brakes = self.io.brakes
+        s.drivers = {"lidar": {"revolutions": self.assembler_revolutions(), "decoder_checksum_errors": getattr(self.lidar.decoder, "checksum_errors", 0)},
+                     "vicon": dict(vars(self.vicon.receiver.stats))}
+        if self.run_log:
+            self.run_log.write("summary", **s.to_dict())
+            self.run_log.close()
+        x, y, _ = self.plant.pose()
+        m = self.core.mission
+        dist = math.hypot(m.goal[0] - x, m.goal[1] - y) if m is not None else math.nan
+        success = not self.plant.collided and s.outcome == "arrived" and dist <= self.config.control.goal_tolerance_m + 0.05
+        traj = np.array(self.plant.trajectory) if self.plant.trajectory else None
+        return LockstepResult(success, self.plant.collided, dist, self.t, self.plant.distance_m, s, self.records or [], traj)
+
+    def assembler_revolutions(self) -> int:
+        return int(getattr(self.lidar.assembler, "revolutions", 0))
+
+    def close(self) -> None:
+        self.actuator.close()
+        for bus in (self._ecu_bus, self._act_bus):
+            bus.shutdown()

@@ -1,0 +1,189 @@
+"""The runtime in simulated time: the control core, the drivers' codecs and the fakes in lockstep.
+
+No test here reads a clock: time is the simulation's, and a plan's compute time is modelled, so
+each outcome is the same on a fast, a slow or a loaded machine.
+"""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.config import load_config
+from onboard.lockstep import LockstepSim
+from onboard.planner import build_controller
+from onboard.replay import read_log, replay
+from onboard.runtime import RunLog
+from onboard.sim import load_world, run_lockstep, sim_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(**sim):
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    return sim_config(replace(cfg, sim=replace(cfg.sim, world=str(ROOT / "config" / "worlds" / "s_turn.yaml"), **sim)))
+
+
+def _fault_config(**sim):
+    """Plain MPPI at 1 m/s towards an open goal: the fault tests exercise the runtime, not the sampler."""
+    cfg = _config(goal_xy_m=(3.0, 5.4), **sim)
+    mpc = cfg.control.mpc
+    mpc = replace(mpc, budget=1024, vehicle=replace(mpc.vehicle, max_speed_mps=1.0))
+    return replace(cfg, control=replace(cfg.control, controller="mppi", mpc=mpc))
+
+
+def _sim(cfg, hooks=None, compute_time_s=0.02, run_log=None) -> LockstepSim:
+    world = load_world(cfg)
+    controller, _ = build_controller(cfg)
+    return LockstepSim(cfg, controller, world.grid, world.mission, compute_time_s, run_log, hooks)
+
+
+def _run(cfg, time_limit_s, hooks=None, compute_time_s=0.02):
+    sim = _sim(cfg, hooks, compute_time_s)  # compute_time_s also calibrates the starting budget
+    try:
+        res = sim.run(time_limit_s, stop_on_arrival=False)
+    finally:
+        sim.close()
+    return sim, res
+
+
+@pytest.mark.slow
+def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
+    res = run_lockstep(_config(), tmp_path / "a")
+    assert res.success, res.to_dict()
+    s = res.summary
+    assert s.outcome == "arrived" and s.cycles > 20 and s.deadline_misses == 0
+    rows = read_log(tmp_path / "a" / "run.jsonl")
+    assert {"config", "scan", "pose", "cycle", "summary"} <= {r["type"] for r in rows}
+    assert (tmp_path / "a" / "trajectory.png").stat().st_size > 10_000
+    report = replay(tmp_path / "a" / "run.jsonl")
+    assert report["cycles_compared"] > 20 and report["agreement"] >= 0.99
+    # The same seed gives the same run, command for command.
+    again = run_lockstep(_config(), tmp_path / "b")
+    first = [r["cmd"] for r in rows if r["type"] == "cycle"]
+    second = [r["cmd"] for r in read_log(tmp_path / "b" / "run.jsonl") if r["type"] == "cycle"]
+    assert first == second and again.time_s == res.time_s
+
+
+@pytest.mark.parametrize("source", ["pose", "lidar"])
+def test_stale_source_brakes_within_one_control_period_and_rearms(source):
+    cfg = _fault_config()
+    t_fault = 2.5
+
+    def hooks(sim, t):
+        stale = t_fault <= t < 4.0
+        if source == "pose":
+            sim.faults.vicon_paused = stale
+        else:
+            sim.faults.lidar_stalled = stale
+
+    sim, res = _run(cfg, 6.0, hooks)
+    cycles = sim.records
+    limit = cfg.pose.stale_after_s if source == "pose" else cfg.lidar.stale_after_s
+    if source == "pose":
+        last = max(p for p in (c.get("pose_stamp_s") for c in cycles) if p is not None and p < t_fault)
+    else:
+        last = max(s for s in (c.get("scan_stamp_s") for c in cycles) if s is not None and s < t_fault)
+    t_stale = last + limit
+    first = next(c for c in cycles if c["t"] > t_stale)
+    assert first["brake"] and source in first["stale"]
+    assert first["t"] - t_stale <= cfg.period_s + 1e-9
+    assert any(not c["brake"] for c in cycles if c["t"] < t_fault)  # it drove before the fault
+    assert any(not c["brake"] for c in cycles if c["t"] > 4.5)  # and again after fresh data (auto re-arm in the sim)
+    assert res.summary.faults.get(f"fault:stale", 0) >= 1
+
+
+def test_a_hung_loop_is_stopped_by_the_ecu_timeout_without_the_deadman():
+    cfg = _fault_config()
+    seen = {}
+
+    def hooks(sim, t):
+        if abs(t - 2.0) < 1e-6:
+            sim.deadman.on_trip = lambda: None  # only the ECU's own timeout is left
+            sim.faults.hang_s = 4.0
+            seen["v0"] = sim.plant.v
+        if abs(t - 5.3) < 1e-6:
+            seen["ecu"] = sim.ecu.state
+            seen["v"] = sim.plant.v
+
+    _run(cfg, 6.5, hooks)
+    assert seen["v0"] > 0.5
+    assert seen["ecu"].throttle_released and seen["ecu"].releases >= 1
+    assert seen["v"] < 0.05
+
+
+def test_the_deadman_brakes_a_hung_loop_before_the_ecu_times_out():
+    cfg = _fault_config()
+    seen = {"released": False}
+
+    def hooks(sim, t):
+        if abs(t - 2.0) < 1e-6:
+            sim.faults.hang_s = 2.0
+        if 2.0 < t < 4.0:
+            seen["released"] |= sim.ecu.state.throttle_released
+        if abs(t - 2.0 - cfg.safety.deadman_timeout_s - 0.2) < 1e-6:
+            seen["ecu"] = sim.ecu.state
+            seen["trips"] = sim.deadman.trips
+
+    sim, res = _run(cfg, 5.0, hooks)
+    assert seen["trips"] == 1 and seen["ecu"].braking
+    assert not seen["released"]  # the brake came before the motor controller's timeout: it never coasted
+    assert res.summary.faults.get("fault:deadman") == 1
+
+
+def test_the_overload_policy_shrinks_the_budget_instead_of_braking_and_grows_it_back():
+    """A computer 2.5x too slow for K = 1024 at 10 Hz: the budget shrinks until a plan fits the period,
+    the robot keeps driving, and K grows back once the compute is fast again."""
+    cfg = _fault_config()
+    cfg = replace(cfg, control=replace(cfg.control, goal_xy_m=(9.0, 1.5)))  # far: it plans all the time
+    per_sample_s = 0.25 / 1024  # 250 ms for the configured budget
+
+    def slow(k):
+        return 0.004 + per_sample_s * k
+
+    def hooks(sim, t):
+        sim.compute_time_s = slow if t < 4.0 else 0.01
+
+    sim, res = _run(cfg, 10.0, hooks, compute_time_s=slow)
+    g = res.summary.budget
+    assert g["lowest"] <= 384  # ~ (0.8 x 100 ms) / 0.24 ms per sample
+    assert g["lowest"] >= cfg.control.overload.min_budget
+    slow = [c for c in sim.records if 1.0 < c["t"] < 4.0]
+    assert all(c["compute_ms"] <= 100.0 for c in slow if "compute_ms" in c)  # every plan fits the period ...
+    assert sum(not c["brake"] for c in slow) > 0.9 * len(slow)  # ... and the robot drives, degraded
+    fast = [c.get("budget") for c in sim.records if c["t"] > 4.0 and "budget" in c]
+    assert max(fast) == g["max_budget"]  # K grew back once the compute was fast again
+    assert not res.summary.faults.get("fault:compute overload") and not res.summary.faults.get("fault:deadman")
+    assert not any("stale" in c["reason"] for c in sim.records if c["t"] > 1.0)  # a slow computer is no dead LiDAR
+
+
+def test_past_the_floor_a_compute_overload_fault_latches_and_brakes():
+    cfg = _fault_config()
+
+    def hooks(sim, t):
+        if t >= 3.0:
+            sim.faults.compute_time_s = 0.15  # even the smallest budget overruns the period
+
+    sim, res = _run(cfg, 8.0, hooks)
+    # (The simulator re-arms on fresh data, so the fault latches again every few overrunning cycles.)
+    assert res.summary.faults.get("fault:compute overload", 0) >= 1
+    assert res.summary.budget["lowest"] == cfg.control.overload.min_budget
+    late = [c for c in sim.records if c["t"] > 6.0]
+    assert late and all(c["brake"] for c in late)
+    assert any("compute overload" in c["reason"] for c in late)
+    assert not any("stale" in c["reason"] for c in sim.records if c["t"] > 1.0)
+
+
+def test_the_run_log_keeps_the_previous_runs_and_rolls_over(tmp_path):
+    path = tmp_path / "run.jsonl"
+    for i in range(3):
+        log = RunLog(path, max_bytes=2000, backups=3)
+        log.write("marker", run=i)
+        for j in range(100):
+            log.write("filler", j=j, pad="x" * 10)
+        log.close()
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["run.jsonl", "run.jsonl.1", "run.jsonl.2", "run.jsonl.3"]
+    assert all(p.stat().st_size <= 2000 for p in tmp_path.iterdir())
+    assert sum(p.stat().st_size for p in tmp_path.iterdir()) <= 4 * 2000
