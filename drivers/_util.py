@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import heapq
+import itertools
 import logging
 import time
-from typing import AsyncIterator, Generic, Optional, TypeVar
+from typing import Any, AsyncIterator, Awaitable, Callable, Generic, Optional, TypeVar
 
-__all__ = ["RateLimitedLogger", "Fanout"]
+__all__ = ["RateLimitedLogger", "Fanout", "VirtualClock"]
 
 T = TypeVar("T")
 
@@ -73,3 +75,84 @@ class Fanout(Generic[T]):
                 yield item
         finally:
             self._queues.discard(q)
+
+
+class VirtualClock:
+    """Virtual monotonic time for running asyncio code deterministically, without real waiting.
+
+    Inject it as a driver's clock: ``clock()`` returns the virtual time (s) and ``await
+    clock.sleep(delay_s)`` suspends the caller until virtual time reaches now + ``delay_s``. Time moves
+    only inside :meth:`run`, :meth:`run_until` and :meth:`advance`, which jump from one sleeper's
+    wake-up to the next and let the event loop run the woken tasks in between. All the code under test
+    must wait through :meth:`sleep` (or on tasks that do), never on real time.
+    """
+
+    _SETTLE_YIELDS = 8  # event-loop turns given to woken tasks before the next jump
+
+    def __init__(self, start_s: float = 1000.0):
+        self._now = float(start_s)
+        self._sleepers: list[tuple[float, int, asyncio.Future]] = []
+        self._seq = itertools.count()
+
+    def __call__(self) -> float:
+        return self._now
+
+    async def sleep(self, delay_s: float) -> None:
+        fut = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._sleepers, (self._now + max(0.0, float(delay_s)), next(self._seq), fut))
+        await fut
+
+    async def _settle(self) -> None:
+        for _ in range(self._SETTLE_YIELDS):
+            await asyncio.sleep(0)
+
+    def _next_wake(self) -> Optional[float]:
+        while self._sleepers and self._sleepers[0][2].done():  # cancelled sleepers
+            heapq.heappop(self._sleepers)
+        return self._sleepers[0][0] if self._sleepers else None
+
+    def _wake_next(self) -> None:
+        wake, _, fut = heapq.heappop(self._sleepers)
+        self._now = max(self._now, wake)
+        fut.set_result(None)
+
+    async def run_until(self, predicate: Callable[[], bool], timeout_s: float) -> float:
+        """Advance until ``predicate()`` holds; returns the virtual seconds that took.
+
+        Raises ``TimeoutError`` after ``timeout_s`` of virtual time, ``RuntimeError`` if nothing waits
+        on the clock while the predicate is still false (the code under test is stuck elsewhere).
+        """
+        t0 = self._now
+        deadline = t0 + float(timeout_s)
+        while True:
+            await self._settle()
+            if predicate():
+                return self._now - t0
+            wake = self._next_wake()
+            if wake is None:
+                raise RuntimeError("nothing waits on the virtual clock and the condition is not met")
+            if wake > deadline:
+                self._now = deadline
+                raise TimeoutError(f"condition not met within {timeout_s} s of virtual time")
+            self._wake_next()
+
+    async def advance(self, duration_s: float) -> None:
+        """Let ``duration_s`` of virtual time pass, waking every sleeper due meanwhile."""
+        deadline = self._now + float(duration_s)
+        while True:
+            await self._settle()
+            wake = self._next_wake()
+            if wake is None or wake > deadline:
+                break
+            self._wake_next()
+        self._now = deadline
+
+    async def run(self, aw: Awaitable[T], timeout_s: float = 60.0) -> T:
+        """Await ``aw`` while advancing virtual time (at most ``timeout_s`` of it); returns its result."""
+        task: asyncio.Future[Any] = asyncio.ensure_future(aw)
+        try:
+            await self.run_until(task.done, timeout_s)
+        except BaseException:
+            task.cancel()
+            raise
+        return task.result()

@@ -16,15 +16,27 @@ Unverified, hence configurable (:class:`ViconConfig`):
   exactly all-zero does not update the pose; staleness is left to the consumer via
   :attr:`Pose2D.stamp_s` (arrival time) and ``frame_number`` progress.
 
-Frame numbers: a packet whose frame number does not exceed the last accepted one is a duplicate or
-out of order and is dropped; if nothing was accepted for ``frame_reset_after_s``, a smaller frame
-number is taken as a Tracker restart.
+Trust (UDP has no authentication): the socket binds ``host`` (the interface facing the Tracker) without
+``SO_REUSEADDR``/``SO_REUSEPORT``, so no other local process can bind the port while the receiver runs
+and take the packets; packets whose source address is not in ``allowed_sources`` (when set) are
+dropped and counted. :meth:`ViconConfig.check_exposure` refuses the wildcard host without an
+allow-list.
+
+Frame numbers (checked on every well-formed packet from an allowed source, with or without our
+object): the stream is *in sequence* when the frame number advances by at least 1 and at most
+``frame_jump_margin + max_frame_rate_hz * (time since the last in-sequence packet)`` (modulo 2**32).
+A duplicate or older number is dropped (``out_of_order``), a larger jump too (``frame_jumps``): one
+spoofed 0xFFFFFFFF cannot lock the genuine stream out. Rejected packets never refresh the sequence,
+so while the genuine stream flows no packet can re-synchronise it. Re-synchronisation (a Tracker
+restart, which starts again from a small number) happens only after ``frame_reset_after_s`` without
+an in-sequence packet: the next well-formed packet is then taken whatever its number (``restarts``).
 """
 
 from __future__ import annotations
 
 import abc
 import asyncio
+import ipaddress
 import logging
 import math
 import socket
@@ -47,6 +59,7 @@ __all__ = [
     "Pose2D",
     "PoseSource",
     "ViconConfig",
+    "ViconExposureError",
     "ViconStats",
     "ViconReceiver",
     "FakeViconSender",
@@ -62,10 +75,16 @@ OBJECT_ITEM_ID = 0
 OBJECT_ITEM_SIZE = _OBJECT.size  # 72
 
 EulerConvention = Literal["xyz_intrinsic", "xyz_extrinsic", "z"]
+_FRAME_MODULO = 1 << 32
+_WILDCARD_HOSTS = ("0.0.0.0", "")
 
 
 class ViconPacketError(ValueError):
     """A datagram that is not a well-formed UDP Object Stream packet."""
+
+
+class ViconExposureError(ValueError):
+    """The receiver would accept poses from any host on the network."""
 
 
 @dataclass(frozen=True)
@@ -221,34 +240,77 @@ class ViconConfig:
     """Vicon UDP Object Stream receiver.
 
     Attributes:
-        host / port: bind address (Tracker sends to a configured address; default port 51001;
-            port 0 = any free port, for tests).
+        host / port: bind address: the robot's IPv4 address on the interface facing the Tracker (the
+            Tracker sends to it; default port 51001; port 0 = any free port, for tests). ``0.0.0.0``
+            binds every interface; see :meth:`check_exposure`.
+        allowed_sources: source addresses accepted (IPv4 addresses or CIDR networks, e.g.
+            ``["192.168.10.5"]`` for the Tracker PC); empty = any source. Others are dropped and counted.
         object_name: the Tracker object to follow (exact, case-sensitive).
         euler_convention: see the module docstring [unverified].
         yaw_offset_rad: added to the heading (object model axis vs. robot x axis).
-        frame_reset_after_s: accept a smaller frame number after this long without an accepted frame.
+        frame_reset_after_s: re-synchronise on any frame number after this long without an
+            in-sequence packet (a Tracker restart).
+        max_frame_rate_hz: upper bound of the Tracker's frame rate (the camera rate, frames per
+            second; the UDP stream may skip frames); bounds the frame-number jump per second.
+        frame_jump_margin: frames a packet may jump beyond ``max_frame_rate_hz * elapsed``.
         zero_pose_is_occluded: an exactly all-zero pose does not update [unverified occlusion report].
         receive_buffer_bytes: SO_RCVBUF request (0 = system default).
     """
 
     host: str = "0.0.0.0"
     port: int = field(default=DEFAULT_PORT, metadata={"range": (0, 65535)})
+    allowed_sources: tuple[str, ...] = ()
     object_name: str = "robot"
     euler_convention: EulerConvention = "xyz_intrinsic"
     yaw_offset_rad: float = field(default=0.0, metadata={"range": (-math.pi, math.pi)})
     frame_reset_after_s: float = field(default=0.5, metadata={"range": (0.0, 60.0)})
+    max_frame_rate_hz: float = field(default=2000.0, metadata={"range": (1.0, 100000.0)})
+    frame_jump_margin: int = field(default=100, metadata={"range": (1, 1 << 30)})
     zero_pose_is_occluded: bool = True
     receive_buffer_bytes: int = field(default=0, metadata={"range": (0, 1 << 26)})
+
+    def __post_init__(self) -> None:
+        try:
+            ipaddress.IPv4Address(self.host or "0.0.0.0")
+        except ValueError:
+            raise ValueError(f"host: {self.host!r} is not an IPv4 address (bind an interface address)") from None
+        object.__setattr__(self, "allowed_sources", tuple(self.allowed_sources))
+        self.source_networks()  # validates every entry
+
+    def source_networks(self) -> tuple[ipaddress.IPv4Network, ...]:
+        """``allowed_sources`` parsed (a bare address is a /32 network)."""
+        nets = []
+        for i, entry in enumerate(self.allowed_sources):
+            try:
+                nets.append(ipaddress.IPv4Network(entry, strict=False))
+            except ValueError:
+                raise ValueError(f"allowed_sources[{i}]: {entry!r} is not an IPv4 address or network") from None
+        return tuple(nets)
+
+    def check_exposure(self) -> None:
+        """Refuse a receiver that takes poses from anyone: ``host`` is the wildcard (every interface)
+        and ``allowed_sources`` is empty. Raises :class:`ViconExposureError` with what to set."""
+        if self.host in _WILDCARD_HOSTS and not self.allowed_sources:
+            raise ViconExposureError(
+                f"Vicon receiver binds {self.host or '0.0.0.0'}:{self.port} on every interface and accepts any "
+                "source: any host that can reach this UDP port can send poses that the robot follows. Set "
+                "host to the robot's address on the interface facing the Tracker and allowed_sources to the "
+                "Tracker PC's address (e.g. allowed_sources: [192.168.10.5]).")
 
 
 @dataclass
 class ViconStats:
+    """Counters since the receiver was created; every packet lands in exactly one of ``accepted``,
+    ``foreign_source``, ``malformed``, ``out_of_order``, ``frame_jumps``, ``missing``, ``occluded``."""
+
     packets: int = 0
+    foreign_source: int = 0  # source address not in allowed_sources
     malformed: int = 0
     accepted: int = 0  # poses published
     out_of_order: int = 0  # duplicate or older frame numbers
-    restarts: int = 0  # frame numbers reset (Tracker restarted)
-    missing: int = 0  # well-formed packets without our object
+    frame_jumps: int = 0  # frame number too far ahead (spoofed, or a burst beyond the bound)
+    restarts: int = 0  # re-synchronised after frame_reset_after_s (Tracker restarted)
+    missing: int = 0  # in sequence, without our object
     occluded: int = 0  # our object, but a non-finite or all-zero pose
 
 
@@ -257,7 +319,7 @@ class _Protocol(asyncio.DatagramProtocol):
         self._owner = owner
 
     def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self._owner.handle_datagram(data, time.monotonic())
+        self._owner.handle_datagram(data, self._owner.clock(), addr)
 
     def error_received(self, exc: Exception) -> None:
         log.debug("Vicon socket error: %s", exc)
@@ -267,15 +329,18 @@ class ViconReceiver(PoseSource):
     """Asyncio receiver of the UDP Object Stream for one object.
 
     :meth:`handle_datagram` is the whole per-packet logic (also usable without a socket). It never
-    raises: malformed packets are counted in :attr:`stats` and logged at most every few seconds.
+    raises: rejected packets are counted in :attr:`stats` and logged at most every few seconds.
+    ``clock`` stamps arriving packets (seconds, default ``time.monotonic``).
     """
 
-    def __init__(self, config: Optional[ViconConfig] = None):
+    def __init__(self, config: Optional[ViconConfig] = None, clock: Callable[[], float] = time.monotonic):
         self.config = config or ViconConfig()
+        self.clock = clock
         self.stats = ViconStats()
+        self._sources = self.config.source_networks()
         self._latest: Optional[Pose2D] = None
         self._last_frame: Optional[int] = None
-        self._last_accept_s = -math.inf
+        self._last_in_sequence_s = -math.inf
         self._transport: Optional[asyncio.DatagramTransport] = None
         self._poses: Fanout[Pose2D] = Fanout(1)
         self._rlog = RateLimitedLogger(log)
@@ -286,7 +351,7 @@ class ViconReceiver(PoseSource):
         loop = asyncio.get_running_loop()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            # no SO_REUSEADDR / SO_REUSEPORT: while we hold the port, no other process can bind it
             if self.config.receive_buffer_bytes:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.config.receive_buffer_bytes)
             sock.bind((self.config.host, self.config.port))
@@ -317,25 +382,29 @@ class ViconReceiver(PoseSource):
         async for pose in self._poses.subscribe():
             yield pose
 
-    def handle_datagram(self, data: bytes, stamp_s: float) -> Optional[Pose2D]:
-        """Process one datagram received at ``stamp_s``; returns the new pose if one was accepted."""
+    def handle_datagram(self, data: bytes, stamp_s: float,
+                        source: Optional[tuple] = None) -> Optional[Pose2D]:
+        """Process one datagram received at ``stamp_s`` (s) from ``source`` (``(host, port)``; None =
+        unknown, refused when ``allowed_sources`` is set); returns the new pose if one was accepted."""
         self.stats.packets += 1
+        if not self._source_allowed(source):
+            self.stats.foreign_source += 1
+            self._rlog.log(logging.WARNING, "source", "Vicon packet from %s dropped: not in allowed_sources",
+                           source[0] if source else "an unknown source")
+            return None
         try:
             frame = parse_object_stream(data)
         except ViconPacketError as exc:
             self.stats.malformed += 1
             self._rlog.log(logging.WARNING, "malformed", "malformed Vicon packet dropped: %s", exc)
             return None
+        if not self._in_sequence(frame.frame_number, stamp_s):
+            return None
         obj = frame.find(self.config.object_name)
         if obj is None:
             self.stats.missing += 1
             return None
         cfg = self.config
-        if self._last_frame is not None and frame.frame_number <= self._last_frame:
-            if stamp_s - self._last_accept_s < cfg.frame_reset_after_s:
-                self.stats.out_of_order += 1
-                return None
-            self.stats.restarts += 1
         values = obj.translation_mm + obj.rotation_rad
         if not all(math.isfinite(v) for v in values) or (cfg.zero_pose_is_occluded and not any(values)):
             self.stats.occluded += 1
@@ -343,12 +412,47 @@ class ViconReceiver(PoseSource):
         tx, ty, _tz = obj.translation_mm
         yaw = yaw_from_euler_xyz(*obj.rotation_rad, convention=cfg.euler_convention)
         pose = Pose2D(tx / 1000.0, ty / 1000.0, _wrap_pi(yaw + cfg.yaw_offset_rad), stamp_s, frame.frame_number)
-        self._last_frame = frame.frame_number
-        self._last_accept_s = stamp_s
         self._latest = pose
         self.stats.accepted += 1
         self._poses.publish(pose)
         return pose
+
+    def _source_allowed(self, source: Optional[tuple]) -> bool:
+        if not self._sources:
+            return True
+        if not source:
+            return False
+        try:
+            addr = ipaddress.IPv4Address(source[0])
+        except ValueError:
+            return False
+        return any(addr in net for net in self._sources)
+
+    def max_frame_jump(self, elapsed_s: float) -> int:
+        """Largest frame-number step accepted ``elapsed_s`` after the last in-sequence packet."""
+        return self.config.frame_jump_margin + int(math.ceil(self.config.max_frame_rate_hz * max(0.0, elapsed_s)))
+
+    def _in_sequence(self, frame_number: int, stamp_s: float) -> bool:
+        """Frame-number check (module docstring); counts and logs a rejection, records an acceptance."""
+        if self._last_frame is not None:
+            elapsed = stamp_s - self._last_in_sequence_s
+            step = (frame_number - self._last_frame) % _FRAME_MODULO
+            plausible = 0 < step <= self.max_frame_jump(elapsed)
+            if not plausible and elapsed >= self.config.frame_reset_after_s:
+                self.stats.restarts += 1
+                self._rlog.log(logging.WARNING, "resync", "Vicon frame numbers re-synchronised at %d (was %d) "
+                               "after %.2f s without an in-sequence packet", frame_number, self._last_frame, elapsed)
+            elif step == 0 or step >= _FRAME_MODULO // 2:
+                self.stats.out_of_order += 1
+                return False
+            elif not plausible:
+                self.stats.frame_jumps += 1
+                self._rlog.log(logging.WARNING, "jump", "Vicon frame %d dropped: %d frames ahead of %d within "
+                               "%.3f s", frame_number, step, self._last_frame, elapsed)
+                return False
+        self._last_frame = frame_number
+        self._last_in_sequence_s = stamp_s
+        return True
 
 
 PoseProvider = Callable[[], Optional[tuple[float, float, float]]]
@@ -364,6 +468,8 @@ class FakeViconSender:
         object_name: name in the packets; ``extra_objects`` are other objects included in each packet.
         z_m: height sent.
         start_frame: first frame number.
+        source_host: bind the sending socket to this local address (e.g. ``127.0.0.2`` on loopback, to
+            play a second, untrusted sender); None = the system's choice.
 
     Faults: :meth:`send_malformed` (a truncated packet), :meth:`send_raw`, :meth:`pause` /
     :meth:`resume`, ``repeat_frame_number`` (send the same frame number again: a frozen Tracker).
@@ -380,6 +486,7 @@ class FakeViconSender:
         extra_objects: Sequence[ObjectLike] = (),
         z_m: float = 0.0,
         start_frame: int = 1,
+        source_host: Optional[str] = None,
     ):
         self.address = (host, int(port))
         self.pose_provider = pose_provider
@@ -391,6 +498,8 @@ class FakeViconSender:
         self.repeat_frame_number = False
         self.packets_sent = 0
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if source_host is not None:
+            self._sock.bind((source_host, 0))
         self._paused = threading.Event()
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None

@@ -11,6 +11,15 @@ Steering: ``steer_rad`` (REP-103: positive = left) is clipped to ``max_steer_rad
 ``invert_steering`` and offset by ``steer_trim_rad``, then converted to actuator units. Speed is
 clipped to ``[-max_reverse_speed_mps, max_speed_mps]``, acceleration to
 ``[-max_decel_mps2, max_accel_mps2]``. A non-finite command is refused with a brake (and counted).
+
+Faults: sending never raises into the caller (the safety path brakes from several threads). A failed
+send (python-can raises ``can.CanError``, the OS ``OSError``; a bus in bus-off keeps failing) is
+counted in :class:`ActuatorStats` with the consecutive-failure count and the times of the last success
+and failure, and :meth:`Actuator.health` turns that into an :class:`ActuatorHealth`: "send errors",
+"bus-off" (``bus_off_after_failures`` consecutive failures, or failing for ``bus_off_after_s``), or for
+a VESC "stale STATUS" (telemetry expected, older than ``vesc.status_max_age_s``). Building and sending
+a frame set happens under one lock, so the alive counter of the generic frame advances by exactly one
+per frame on the bus, whichever thread sends. Times come from the injectable ``clock`` (seconds).
 """
 
 from __future__ import annotations
@@ -18,9 +27,10 @@ from __future__ import annotations
 import abc
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Callable, Literal, Optional
 
 import can
 
@@ -42,6 +52,7 @@ __all__ = [
     "ActuatorConfig",
     "Actuator",
     "ActuatorStats",
+    "ActuatorHealth",
     "VescTelemetry",
     "VescActuator",
     "GenericFrameActuator",
@@ -72,6 +83,14 @@ class VescConfig:
             center + gain * steer_rad, clipped.
         timeout_s: the VESC's own command timeout (firmware default 1.0 s; set 0.2-0.3 s in the VESC
             configuration). The fake ECU emulates it.
+        timeout_brake_current_a: the VESC's "timeout brake current", applied when ``timeout_s`` passes
+            without a command (firmware default 0 A: the motor is released and the robot coasts). Mirror
+            the VESC setting here; the fake ECU emulates it.
+        min_erpm: the VESC's speed-controller "minimum ERPM" (``s_pid_min_erpm``, firmware default 900):
+            a SET_RPM below it is not driven but braked. Mirror the VESC setting here; see
+            :attr:`min_speed_mps`. The fake ECU emulates it.
+        status_max_age_s: STATUS frames are expected (the VESC's CAN status rate is set) and older than
+            this make :meth:`Actuator.health` report "stale STATUS"; 0 = not expected.
     """
 
     controller_id: int = field(default=1, metadata={"range": (0, 255)})
@@ -88,12 +107,22 @@ class VescConfig:
     servo_min: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
     servo_max: float = field(default=1.0, metadata={"range": (0.0, 1.0)})
     timeout_s: float = field(default=1.0, metadata={"range": (0.001, 60.0)})
+    timeout_brake_current_a: float = field(default=0.0, metadata={"range": (0.0, 500.0)})
+    min_erpm: float = field(default=900.0, metadata={"range": (0.0, None)})
+    status_max_age_s: float = field(default=0.0, metadata={"range": (0.0, 60.0)})
 
     def __post_init__(self) -> None:
         if self.servo_min > self.servo_max:
             raise ValueError("vesc.servo_min must be <= vesc.servo_max")
         if self.servo_gain_per_rad == 0:
             raise ValueError("vesc.servo_gain_per_rad must not be 0")
+
+    @property
+    def min_speed_mps(self) -> float:
+        """Slowest speed the VESC drives in rpm mode, ``min_erpm / erpm_per_mps`` (0.225 m/s with the
+        defaults): a commanded speed in ``(0, min_speed_mps)`` brakes on the VESC. A speed floor below
+        this should command a brake or zero instead."""
+        return self.min_erpm / self.erpm_per_mps
 
 
 @dataclass(frozen=True)
@@ -110,6 +139,8 @@ class ActuatorConfig:
         read_telemetry: ``command()`` drains the bus for status frames; set False when another reader
             (a ``can.Notifier``) owns the bus and register ``actuator.handle_message`` with it.
         send_timeout_s: ``bus.send`` timeout.
+        bus_off_after_failures / bus_off_after_s: :meth:`Actuator.health` reports "bus-off" after this
+            many consecutive failed frames, or when sends have failed for this long without a success.
     """
 
     protocol: Literal["vesc", "generic"] = "vesc"
@@ -122,19 +153,50 @@ class ActuatorConfig:
     max_decel_mps2: float = field(default=5.0, metadata={"range": (0.0, 50.0)})
     read_telemetry: bool = True
     send_timeout_s: float = field(default=0.01, metadata={"range": (0.0, 1.0)})
+    bus_off_after_failures: int = field(default=10, metadata={"range": (1, 1_000_000)})
+    bus_off_after_s: float = field(default=0.5, metadata={"range": (0.0, 60.0)})
     vesc: VescConfig = field(default_factory=VescConfig)
     generic: GenericFrameConfig = field(default_factory=GenericFrameConfig)
 
 
 @dataclass
 class ActuatorStats:
+    """Counters since the actuator was created; times are the actuator's clock (s)."""
+
     commands: int = 0
     brakes: int = 0
     frames_sent: int = 0
-    send_errors: int = 0
+    send_errors: int = 0  # frames that failed to send, in total
+    consecutive_send_failures: int = 0  # failed frames since the last frame set that went out whole
+    last_send_ok_s: Optional[float] = None
+    last_send_error_s: Optional[float] = None
+    last_send_error: str = ""
+    failing_since_s: Optional[float] = None  # first failure after the last success
+    bus_off_events: int = 0  # times the failures reached the bus-off threshold
     rejected_commands: int = 0  # non-finite input, answered with a brake
+    low_erpm_commands: int = 0  # VESC SET_RPM below vesc.min_erpm: the VESC brakes instead
     telemetry_frames: int = 0
     bad_telemetry_frames: int = 0
+
+
+@dataclass(frozen=True)
+class ActuatorHealth:
+    """What :meth:`Actuator.health` says at ``now_s``.
+
+    Attributes:
+        ok: frames go out (and, when expected, STATUS is fresh).
+        reason: "ok", "bus-off", "send errors" or "stale STATUS" (the first that applies, in that order).
+        consecutive_send_failures, last_send_ok_s, last_send_error_s, last_error: from the stats.
+        telemetry_age_s: age of the last STATUS (None: none yet, or the protocol has none).
+    """
+
+    ok: bool
+    reason: str
+    consecutive_send_failures: int = 0
+    last_send_ok_s: Optional[float] = None
+    last_send_error_s: Optional[float] = None
+    last_error: str = ""
+    telemetry_age_s: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -171,15 +233,22 @@ def _effective_steer(steer_rad: float, cfg: ActuatorConfig) -> float:
 
 
 class Actuator(abc.ABC):
-    """Steering + throttle over a python-can bus (the bus is owned by the caller)."""
+    """Steering + throttle over a python-can bus (the bus is owned by the caller).
 
-    def __init__(self, config: ActuatorConfig, bus: can.BusABC):
+    ``command``, ``brake`` and ``close`` may be called from several threads; ``clock`` (seconds,
+    default ``time.monotonic``) stamps sends and telemetry.
+    """
+
+    def __init__(self, config: ActuatorConfig, bus: can.BusABC, clock: Callable[[], float] = time.monotonic):
         self.config = config
         self.bus = bus
+        self.clock = clock
         self.stats = ActuatorStats()
         self.last_frames: tuple[can.Message, ...] = ()
         self._last_steer_rad = 0.0
         self._closed = False
+        self._created_s = clock()
+        self._lock = threading.Lock()  # frame building (alive counter) + sending + stats
         self._rlog = RateLimitedLogger(log)
 
     @property
@@ -207,33 +276,58 @@ class Actuator(abc.ABC):
         except (TypeError, ValueError):
             finite = False
         if not finite:
-            self.stats.rejected_commands += 1
             self._rlog.log(logging.ERROR, "nonfinite", "non-finite actuator command %r: braking",
                            (steer_rad, speed_mps, accel_mps2))
-            self._brake_frames()
+            with self._lock:
+                self.stats.rejected_commands += 1
+                self._brake_locked()
             return
         steer = min(max(steer, -self.config.max_steer_rad), self.config.max_steer_rad)
-        frames = self._command_frames(steer, speed, accel)
-        self._last_steer_rad = steer
-        self.stats.commands += 1
-        self._send(frames)
+        with self._lock:
+            frames = self._command_frames(steer, speed, accel)
+            self._last_steer_rad = steer
+            self.stats.commands += 1
+            self._send(frames)
 
     def brake(self) -> None:
-        """Zero throttle / brake, steering held at the last commanded value."""
+        """Zero throttle / brake, steering held at the last commanded value. Never raises."""
         if self._closed:
             return
         if self.config.read_telemetry:
             self.poll()
-        self._brake_frames()
+        with self._lock:
+            self._brake_locked()
 
     def close(self) -> None:
         """Brake once and stop using the bus (the bus itself is not shut down). Idempotent."""
-        if self._closed:
-            return
-        try:
-            self._brake_frames()
-        finally:
-            self._closed = True
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self._brake_locked()
+            finally:
+                self._closed = True
+
+    def health(self, now_s: Optional[float] = None) -> ActuatorHealth:
+        """Whether commands reach the bus (and telemetry is fresh) at ``now_s`` (default: the clock)."""
+        now = self.clock() if now_s is None else float(now_s)
+        st = self.stats
+        age = self._telemetry_age_s(now)
+        reason = "ok"
+        if st.consecutive_send_failures:
+            reason = "bus-off" if self._bus_off(now) else "send errors"
+        elif self._telemetry_stale(now, age):
+            reason = "stale STATUS"
+        return ActuatorHealth(reason == "ok", reason, st.consecutive_send_failures, st.last_send_ok_s,
+                              st.last_send_error_s, st.last_send_error, age)
+
+    def _telemetry_age_s(self, now_s: float) -> Optional[float]:
+        t = self.telemetry
+        return None if t is None else now_s - t.stamp_s
+
+    def _telemetry_stale(self, now_s: float, age_s: Optional[float]) -> bool:
+        """Whether expected telemetry is too old (none expected by default)."""
+        return False
 
     def poll(self) -> None:
         """Drain pending received frames into :attr:`telemetry` (non-blocking, bounded)."""
@@ -253,23 +347,63 @@ class Actuator(abc.ABC):
     def __call__(self, msg: can.Message) -> None:
         self.handle_message(msg)
 
-    # helpers
+    # helpers (called with self._lock held)
 
-    def _brake_frames(self) -> None:
+    def _brake_locked(self) -> None:
         self.stats.brakes += 1
         self._send(self._brake_frame_set(self._last_steer_rad))
 
     def _send(self, frames: list[can.Message]) -> None:
+        """Send a frame set; it counts as sent only if every frame went out."""
         sent = []
+        errors: list[Exception] = []
         for msg in frames:
             try:
                 self.bus.send(msg, timeout=self.config.send_timeout_s)
-                self.stats.frames_sent += 1
+            except Exception as exc:  # CanError, OSError, or a broken bus: never into the safety path
+                errors.append(exc)
+            else:
                 sent.append(msg)
-            except can.CanError as exc:
-                self.stats.send_errors += 1
-                self._rlog.log(logging.ERROR, "send", "CAN send failed: %s", exc)
+        self.stats.frames_sent += len(sent)
         self.last_frames = tuple(sent)
+        if errors:
+            self._send_failed(len(errors), errors[-1])
+        else:
+            self._send_ok()
+
+    def _send_ok(self) -> None:
+        st = self.stats
+        now = self.clock()
+        if st.consecutive_send_failures:
+            log.warning("CAN sends work again after %d failed frames in %.3f s", st.consecutive_send_failures,
+                        now - (st.failing_since_s if st.failing_since_s is not None else now))
+        st.consecutive_send_failures = 0
+        st.failing_since_s = None
+        st.last_send_ok_s = now
+
+    def _send_failed(self, frames: int, exc: Exception) -> None:
+        st = self.stats
+        now = self.clock()
+        was_bus_off = self._bus_off(now)
+        st.send_errors += frames
+        st.consecutive_send_failures += frames
+        if st.failing_since_s is None:
+            st.failing_since_s = now
+        st.last_send_error_s = now
+        st.last_send_error = f"{type(exc).__name__}: {exc}"
+        if self._bus_off(now) and not was_bus_off:
+            st.bus_off_events += 1
+            log.error("CAN bus-off: %d consecutive frames failed (last: %s)", st.consecutive_send_failures,
+                      st.last_send_error)
+        else:
+            self._rlog.log(logging.ERROR, "send", "CAN send failed: %s", st.last_send_error)
+
+    def _bus_off(self, now_s: float) -> bool:
+        st = self.stats
+        if not st.consecutive_send_failures or st.failing_since_s is None:
+            return False
+        return (st.consecutive_send_failures >= self.config.bus_off_after_failures
+                or now_s - st.failing_since_s >= self.config.bus_off_after_s)
 
     def _speed(self, speed_mps: float) -> float:
         return min(max(speed_mps, -self.config.max_reverse_speed_mps), self.config.max_speed_mps)
@@ -292,13 +426,19 @@ class VescActuator(Actuator):
     STATUS frames from ``controller_id`` update :attr:`telemetry`.
     """
 
-    def __init__(self, config: ActuatorConfig, bus: can.BusABC):
-        super().__init__(config, bus)
+    def __init__(self, config: ActuatorConfig, bus: can.BusABC, clock: Callable[[], float] = time.monotonic):
+        super().__init__(config, bus, clock)
         self._telemetry: Optional[VescTelemetry] = None
 
     @property
     def telemetry(self) -> Optional[VescTelemetry]:
         return self._telemetry
+
+    def _telemetry_stale(self, now_s: float, age_s: Optional[float]) -> bool:
+        max_age = self.config.vesc.status_max_age_s
+        if max_age <= 0:
+            return False
+        return (now_s - self._created_s if age_s is None else age_s) > max_age
 
     def _servo(self, steer_rad: float) -> can.Message:
         v = self.config.vesc
@@ -315,6 +455,11 @@ class VescActuator(Actuator):
                 throttle = encode_set_current_brake(v.controller_id, v.brake_current_a)
             else:
                 erpm = min(max(speed * v.erpm_per_mps, -v.max_erpm), v.max_erpm)
+                if abs(erpm) < v.min_erpm:
+                    self.stats.low_erpm_commands += 1
+                    self._rlog.log(logging.WARNING, "min_erpm", "speed %.3f m/s is %.0f ERPM, below the VESC's "
+                                   "min_erpm %.0f: the VESC brakes (speeds below %.3f m/s should be a brake)",
+                                   speed, erpm, v.min_erpm, v.min_speed_mps)
                 throttle = encode_set_rpm(v.controller_id, erpm)
         else:
             if accel_mps2 is None:
@@ -345,14 +490,15 @@ class VescActuator(Actuator):
             return
         self.stats.telemetry_frames += 1
         self._telemetry = VescTelemetry(st.controller_id, st.erpm, st.current_a, st.duty,
-                                        st.erpm / self.config.vesc.erpm_per_mps, time.monotonic())
+                                        st.erpm / self.config.vesc.erpm_per_mps, self.clock())
 
 
 class GenericFrameActuator(Actuator):
-    """One generic frame per command (see :mod:`drivers.can.generic`), alive counter +1 each frame."""
+    """One generic frame per command (see :mod:`drivers.can.generic`), alive counter +1 each frame
+    (built and sent under the actuator's lock: no repeat, no reordering across threads)."""
 
-    def __init__(self, config: ActuatorConfig, bus: can.BusABC):
-        super().__init__(config, bus)
+    def __init__(self, config: ActuatorConfig, bus: can.BusABC, clock: Callable[[], float] = time.monotonic):
+        super().__init__(config, bus, clock)
         self.codec: GenericFrameCodec = make_generic_codec(config.generic)
         self._counter = 0
 
@@ -378,11 +524,11 @@ class GenericFrameActuator(Actuator):
         return [self._frame(steer_rad, self.config.generic.brake_throttle)]
 
 
-def make_actuator(config: ActuatorConfig, bus: can.BusABC) -> Actuator:
+def make_actuator(config: ActuatorConfig, bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> Actuator:
     """The actuator for ``config.protocol`` on ``bus`` (``can.Bus(interface="socketcan", channel="can0")``
-    on the robot, ``interface="virtual"`` in tests and simulation)."""
+    on the robot, ``interface="virtual"`` in tests and simulation); ``clock`` in seconds."""
     if config.protocol == "vesc":
-        return VescActuator(config, bus)
+        return VescActuator(config, bus, clock)
     if config.protocol == "generic":
-        return GenericFrameActuator(config, bus)
+        return GenericFrameActuator(config, bus, clock)
     raise ValueError(f"unknown actuator protocol {config.protocol!r} (expected 'vesc' or 'generic')")

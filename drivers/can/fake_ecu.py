@@ -10,11 +10,18 @@ acceleration in SI units, and whether the throttle was released because no valid
 for ``timeout_s`` (the VESC's own timeout, firmware default 1.0 s; MCUs use 0.1-0.2 s). On release
 the motor is unpowered (coasting): ``speed_mps``/``accel_mps2`` become None; steering holds.
 
-VESC: SET_RPM -> ``speed_mps = erpm / erpm_per_mps``; SET_CURRENT -> ``current_a`` and
-``accel_mps2 = current / current_per_mps2``; SET_CURRENT_BRAKE -> ``braking``, ``speed_mps = 0`` and
-``accel_mps2 = -brake_current / current_per_mps2``; SET_DUTY -> ``duty``; servo position ->
-``steer_rad`` (inverse of the actuator's mapping). Frames for other controller ids are ignored.
-:meth:`FakeEcu.send_status` sends STATUS frames from a plant speed so the actuator sees telemetry.
+VESC: SET_RPM -> ``speed_mps = erpm / erpm_per_mps``, but below the firmware's minimum ERPM
+(``vesc.min_erpm``, default 900) the VESC brakes instead (``braking``, ``low_erpm_brake``,
+``speed_mps = 0``); SET_CURRENT -> ``current_a`` and ``accel_mps2 = current / current_per_mps2``;
+SET_CURRENT_BRAKE -> ``braking``, ``speed_mps = 0`` and ``accel_mps2 = -brake_current /
+current_per_mps2``; SET_DUTY -> ``duty``; servo position -> ``steer_rad`` (inverse of the actuator's
+mapping). On the timeout the VESC applies ``vesc.timeout_brake_current_a`` (firmware default 0 A:
+released, coasting); with a current above 0 the state is ``throttle_released`` *and* ``braking``.
+Frames for other controller ids are ignored. :meth:`FakeEcu.send_status` sends STATUS frames from a
+plant speed so the actuator sees telemetry. The VESC settings come from the ``config`` given to the
+ECU, which may differ from the actuator's (to play a VESC configured differently than the robot).
+
+:class:`FaultyBus` wraps the actuator's bus to make sends fail (send errors, bus-off).
 
 Generic: CRC8, length and (optionally) alive-counter progress are checked; a failing frame is
 counted in ``frames_bad`` (or ``frames_stale`` for a repeated counter) and does not refresh the timeout.
@@ -24,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass, replace
 from typing import Callable, Optional
@@ -34,7 +42,7 @@ from .actuator import ActuatorConfig, servo_to_steer
 from .generic import GenericFrameError, make_generic_codec
 from .vesc import BROADCAST_ID, VescCommand, VescFrameError, decode_command, encode_status
 
-__all__ = ["EcuState", "FakeEcu"]
+__all__ = ["EcuState", "FakeEcu", "FaultyBus"]
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +57,10 @@ class EcuState:
             or not speed-controlled.
         accel_mps2: commanded acceleration (VESC current mode / generic "accel"); None if released.
         current_a / erpm / duty: VESC raw commands (None when not commanded or released).
-        braking: the last throttle frame was SET_CURRENT_BRAKE.
-        brake_current_a: its current.
+        braking: the VESC brakes: the last throttle frame was SET_CURRENT_BRAKE, or a SET_RPM below
+            ``min_erpm`` (``low_erpm_brake``), or the timeout with a timeout brake current.
+        brake_current_a: the SET_CURRENT_BRAKE or timeout brake current (0 for the low-ERPM brake).
+        low_erpm_brake: the last SET_RPM was below the VESC's ``min_erpm``.
         throttle_released: no valid throttle frame within ``timeout_s`` (or none yet).
         last_frame_s: time of the last valid throttle frame (None before the first).
         last_steer_frame_s: time of the last valid steering frame.
@@ -65,6 +75,7 @@ class EcuState:
     duty: Optional[float] = None
     braking: bool = False
     brake_current_a: float = 0.0
+    low_erpm_brake: bool = False
     throttle_released: bool = True
     last_frame_s: Optional[float] = None
     last_steer_frame_s: Optional[float] = None
@@ -76,7 +87,7 @@ class EcuState:
 
 
 _RELEASED = dict(speed_mps=None, accel_mps2=None, current_a=None, erpm=None, duty=None, braking=False,
-                 brake_current_a=0.0)
+                 brake_current_a=0.0, low_erpm_brake=False)
 
 
 class FakeEcu:
@@ -126,8 +137,17 @@ class FakeEcu:
     def check_timeout(self, now_s: float) -> EcuState:
         st = self._state
         if not st.throttle_released and st.last_frame_s is not None and now_s - st.last_frame_s > self.timeout_s:
-            self._state = replace(st, throttle_released=True, releases=st.releases + 1, **_RELEASED)
+            self._state = replace(st, throttle_released=True, releases=st.releases + 1,
+                                  **{**_RELEASED, **self._timeout_brake()})
         return self._state
+
+    def _timeout_brake(self) -> dict:
+        """What the VESC does on its timeout: the timeout brake current, or nothing (coast) at 0 A."""
+        v = self.config.vesc
+        if self.config.protocol != "vesc" or v.timeout_brake_current_a <= 0:
+            return {}
+        return dict(braking=True, brake_current_a=v.timeout_brake_current_a, speed_mps=0.0,
+                    accel_mps2=-v.timeout_brake_current_a / v.current_per_mps2)
 
     def handle_message(self, msg: can.Message, now_s: float) -> None:
         """Decode one frame received at ``now_s``; never raises on bad frames."""
@@ -172,6 +192,9 @@ class FakeEcu:
             pos = min(max(frame.value, 0.0), 1.0)
             self._state = replace(st, steer_rad=servo_to_steer(pos, self.config), last_steer_frame_s=now,
                                   frames_ok=ok)
+        elif cmd == VescCommand.SET_RPM and abs(frame.value) < v.min_erpm:  # the firmware brakes
+            self._state = replace(st, **{**_RELEASED, **throttle, "erpm": frame.value, "speed_mps": 0.0,
+                                         "braking": True, "low_erpm_brake": True})
         elif cmd == VescCommand.SET_RPM:
             self._state = replace(st, **{**_RELEASED, **throttle, "erpm": frame.value,
                                          "speed_mps": frame.value / v.erpm_per_mps})
@@ -211,3 +234,48 @@ class FakeEcu:
         values = dict(speed_mps=cmd.throttle) if g.throttle_quantity == "speed" else dict(accel_mps2=cmd.throttle)
         self._state = replace(st, **{**_RELEASED, **values}, steer_rad=steer, throttle_released=False,
                               last_frame_s=now, last_steer_frame_s=now, frames_ok=st.frames_ok + 1)
+
+
+class FaultyBus(can.BusABC):
+    """A bus that wraps another (e.g. python-can's virtual bus) and fails sends on demand.
+
+    :meth:`fail_sends` makes every send raise ``error`` (default ``can.CanOperationError``, what
+    socketcan raises on a bus-off controller or a full queue) until :meth:`heal`, or for the next
+    ``count`` sends only. Receiving goes to the wrapped bus unchanged. :meth:`shutdown` does not shut the
+    wrapped bus down (its owner does).
+    """
+
+    def __init__(self, inner: can.BusABC):
+        super().__init__(channel=getattr(inner, "channel_info", "faulty"))
+        self.inner = inner
+        self._lock = threading.Lock()
+        self._error: Optional[BaseException] = None
+        self._left: Optional[int] = None
+        self.failed_sends = 0
+
+    def fail_sends(self, error: Optional[BaseException] = None, count: Optional[int] = None) -> None:
+        with self._lock:
+            self._error = error if error is not None else can.CanOperationError("Transmit failed: bus-off")
+            self._left = count
+
+    def heal(self) -> None:
+        with self._lock:
+            self._error = None
+            self._left = None
+
+    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
+        with self._lock:
+            error = self._error
+            if error is not None:
+                self.failed_sends += 1
+                if self._left is not None:
+                    self._left -= 1
+                    if self._left <= 0:
+                        self._error = None
+                        self._left = None
+        if error is not None:
+            raise error
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: Optional[float]):
+        return self.inner.recv(timeout), False

@@ -2,15 +2,19 @@
 
 * :mod:`.protocol` - pure codec (requests, descriptors, info/health/sample rate, scan modes,
   standard nodes, dense capsules with checksum, resync and one-capsule-late interpolation).
-* :mod:`.scan` - revolution assembly and :class:`LidarScan` (CCW, REP-103, sensor frame).
-* :mod:`.driver` - :class:`RPLidarS2`, the asyncio driver over pyserial.
-* :mod:`.fake` - :class:`FakeS2`, the fake device (a pty speaking the real bytes).
+* :mod:`.scan` - revolution assembly with plausibility limits, and :class:`LidarScan` (CCW, REP-103,
+  sensor frame).
+* :mod:`.transport` - the byte pipe under the session: pyserial, or an in-memory pipe to the fake.
+* :mod:`.driver` - :class:`RPLidarS2`, the asyncio driver.
+* :mod:`.fake` - :class:`FakeS2Device` (the fake device, time-driven, no I/O) and :class:`FakeS2`
+  (the same on a pty speaking the real bytes).
 """
 
 from .driver import RPLidarConfig, RPLidarError, RPLidarS2, RPLidarStats
-from .fake import FakeS2, FakeS2Stats
+from .fake import FakeS2, FakeS2Device, FakeS2Stats
 from .protocol import DeviceHealth, DeviceInfo, SampleRate, ScanMode
-from .scan import LidarScan
+from .scan import LidarScan, RevolutionLimits
+from .transport import MemoryTransport, SerialTransport
 
 __all__ = [
     "LidarScan",
@@ -19,7 +23,11 @@ __all__ = [
     "RPLidarError",
     "RPLidarStats",
     "FakeS2",
+    "FakeS2Device",
     "FakeS2Stats",
+    "RevolutionLimits",
+    "MemoryTransport",
+    "SerialTransport",
     "DeviceInfo",
     "DeviceHealth",
     "SampleRate",

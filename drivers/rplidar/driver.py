@@ -7,14 +7,26 @@ per mode, and the typical mode), HQ_MOTOR_SPEED_CTRL ``motor_rpm``, then the sca
 the mode id for dense modes (answer 0x85), plain SCAN for standard modes (0x81). Mode ids are never
 hard-coded; ``RPLidarConfig.scan_mode`` names a mode, ``None`` takes the device's typical mode.
 
-Streaming: a background task reads what the port has every ``read_interval_s`` (woken early by the
-event loop's reader callback when the stream was idle), decodes it (:mod:`drivers.rplidar.protocol`),
-cuts revolutions (:mod:`drivers.rplidar.scan`) and publishes :class:`LidarScan` objects: CCW (REP-103)
-angles in the sensor frame, ``angle_ccw = (2*pi - angle_cw) mod 2*pi``.
+Streaming: a background task reads what the port has every ``read_interval_s`` (woken early when the
+stream was idle), decodes it (:mod:`drivers.rplidar.protocol`), cuts revolutions
+(:mod:`drivers.rplidar.scan`) and publishes :class:`LidarScan` objects: CCW (REP-103) angles in the
+sensor frame, ``angle_ccw = (2*pi - angle_cw) mod 2*pi``. Only complete, plausible revolutions are
+published: a revolution starts where the angle wraps near 0 deg (a backward step elsewhere is a misread
+capsule, dropped and counted), and it must cover ``min_coverage_deg`` with a point count within
+``[min_points_fraction, max_points_fraction]`` of the expected ``sample rate / (motor_rpm / 60)``, with
+at most ``max_implausible_steps`` implausible angle steps. Rejections are counted per reason in
+:attr:`RPLidarStats.revolutions_rejected` and logged (rate-limited).
 
 Health: the S2 cannot answer GET_HEALTH while it scans, so health is read at every (re)start; while
-scanning, the stream itself is watched: no valid point for ``read_timeout_s`` (``start_timeout_s``
-right after a scan starts) counts a timeout and restarts the device.
+scanning, the stream itself is watched: no complete revolution published for ``read_timeout_s``
+(``start_timeout_s`` right after a scan starts) counts a timeout and restarts the device. Data that
+keeps flowing without forming a revolution (a stopped motor, a garbled link) therefore times out too.
+
+I/O and time go through two seams: a :class:`~drivers.rplidar.transport.LidarTransport` made by
+``transport_factory(config)`` at each (re)connection (default: pyserial on ``config.port``), and
+``clock()`` / ``await sleep(s)`` (default ``time.monotonic`` / ``asyncio.sleep``). With a
+:class:`~drivers.rplidar.transport.MemoryTransport` to a :class:`~drivers.rplidar.fake.FakeS2Device`
+and a :class:`drivers._util.VirtualClock`, the whole state machine runs in virtual time.
 
 Failures: a read error / EOF (device unplugged), a timeout or a failed start-up closes the port
 (sending STOP and motor idle, best effort) and reconnects to ``port`` every ``reconnect_delay_s``
@@ -33,12 +45,11 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Optional, Union
-
-import serial
+from typing import AsyncIterator, Awaitable, Callable, Optional, Union
 
 from .._util import Fanout, RateLimitedLogger
 from .protocol import (
+    DENSE_POINTS_PER_CAPSULE,
     AnswerType,
     Command,
     ConfType,
@@ -58,9 +69,10 @@ from .protocol import (
     encode_motor_speed_request,
     encode_request,
 )
-from .scan import LidarScan, Revolution, RevolutionAssembler, scan_from_revolution
+from .scan import LidarScan, Revolution, RevolutionAssembler, RevolutionLimits, scan_from_revolution
+from .transport import LidarTransport, SerialTransport
 
-__all__ = ["RPLidarConfig", "RPLidarS2", "RPLidarError", "RPLidarStats"]
+__all__ = ["RPLidarConfig", "RPLidarS2", "RPLidarError", "RPLidarStats", "make_decoder"]
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +89,8 @@ class RPLidarConfig:
         motor_rpm: HQ_MOTOR_SPEED_CTRL value; 600 rpm = 10 Hz revolutions.
         max_range_m / min_range_m: ranges outside become ``inf`` (no return) in a :class:`LidarScan`.
         reconnect_delay_s: wait between reconnection attempts.
-        read_timeout_s: no valid point for this long while scanning -> restart (stream health).
+        read_timeout_s: no complete revolution published for this long while scanning -> restart
+            (stream health).
         start_timeout_s: the same right after a scan starts (the motor spins up).
         command_timeout_s: wait for each start-up reply.
         stop_settle_s: after STOP, wait this long, then flush the input.
@@ -90,12 +103,23 @@ class RPLidarConfig:
         write_timeout_s: pyserial write timeout (a stuck port must not block the event loop).
         require_s2: refuse a device whose GET_INFO model is not an S2 (``model >> 4 == 7``); else warn.
         reset_on_health_error: send RESET once when GET_HEALTH reports ERROR.
+        min_coverage_deg: a revolution must cover this much of the circle (missing sectors never read
+            as free space).
+        min_points_fraction / max_points_fraction: bounds on a revolution's point count as fractions
+            of the expected count, ``1 / (sample period * motor_rpm / 60)`` (3200 at 32 kHz, 600 rpm).
+        max_implausible_steps: a revolution with more capsule pairs dropped for implausible angle
+            steps is rejected.
+        max_step_deviation: a dense capsule pair whose start-angle step differs from the nominal
+            ``360 * 40 * sample period * motor_rpm / 60`` deg (4.5 deg) by more than this fraction is
+            dropped [unverified on hardware: raise it if ``pairs_rejected_step`` grows on a healthy S2].
+        wrap_window_deg: a new revolution starts only where the angle wraps from at least
+            ``360 - wrap_window_deg`` to at most ``wrap_window_deg``.
     """
 
     port: str = "/dev/rplidar"
     baudrate: int = field(default=1_000_000, metadata={"range": (9600, 4_000_000)})
     scan_mode: Optional[str] = None
-    motor_rpm: int = field(default=600, metadata={"range": (0, 65535)})
+    motor_rpm: int = field(default=600, metadata={"range": (1, 65535)})
     max_range_m: float = field(default=30.0, metadata={"range": (0.01, None)})
     min_range_m: float = field(default=0.0, metadata={"range": (0.0, None)})
     reconnect_delay_s: float = field(default=1.0, metadata={"range": (0.0, 60.0)})
@@ -110,6 +134,28 @@ class RPLidarConfig:
     write_timeout_s: float = field(default=0.1, metadata={"range": (0.001, 10.0)})
     require_s2: bool = False
     reset_on_health_error: bool = True
+    min_coverage_deg: float = field(default=330.0, metadata={"range": (0.0, 360.0)})
+    min_points_fraction: float = field(default=0.8, metadata={"range": (0.0, 1.0)})
+    max_points_fraction: float = field(default=1.25, metadata={"range": (1.0, 10.0)})
+    max_implausible_steps: int = field(default=4, metadata={"range": (0, 100000)})
+    max_step_deviation: float = field(default=0.5, metadata={"range": (0.01, 10.0)})
+    wrap_window_deg: float = field(default=90.0, metadata={"range": (1.0, 179.0)})
+
+    @property
+    def rotation_hz(self) -> float:
+        """Nominal revolutions per second (``motor_rpm / 60``)."""
+        return self.motor_rpm / 60.0
+
+    def revolution_limits(self, mode: ScanMode) -> RevolutionLimits:
+        """The plausibility bounds of a revolution in ``mode`` at the configured motor speed."""
+        return RevolutionLimits.from_rates(
+            mode.sample_period_s, self.rotation_hz, min_coverage_deg=self.min_coverage_deg,
+            min_points_fraction=self.min_points_fraction, max_points_fraction=self.max_points_fraction,
+            max_implausible_steps=self.max_implausible_steps)
+
+    def expected_capsule_step_deg(self, mode: ScanMode) -> float:
+        """Start-angle step between consecutive dense capsules in ``mode`` at the nominal rotation rate."""
+        return 360.0 * DENSE_POINTS_PER_CAPSULE * mode.sample_period_s * self.rotation_hz
 
 
 class RPLidarError(RuntimeError):
@@ -126,7 +172,14 @@ class _Timeout(Exception):
 
 @dataclass
 class RPLidarStats:
-    """Counters since the driver was created (a snapshot; see :attr:`RPLidarS2.stats`)."""
+    """Counters since the driver was created (a snapshot; see :attr:`RPLidarS2.stats`).
+
+    For a run summary: ``revolutions_published``, ``revolutions_rejected`` (reason -> count, reasons
+    :data:`drivers.rplidar.scan.REJECT_REASONS`), ``revolutions_discarded`` (partial: start-up, stall),
+    the capsule-level rejections ``capsules_rejected_start_angle``, ``pairs_discarded`` (step beyond the
+    vendor limit), ``pairs_rejected_step`` (step off the nominal rotation), ``pairs_rejected_backward``
+    (backward step not at the wrap), and ``timeouts`` / ``reconnects``.
+    """
 
     bytes_read: int = 0
     capsules: int = 0  # dense capsules accepted
@@ -137,16 +190,30 @@ class RPLidarStats:
     invalid_nodes: int = 0
     resyncs: int = 0
     bytes_skipped: int = 0
+    capsules_rejected_start_angle: int = 0  # checksum right, start angle >= 360 deg
     pairs_discarded: int = 0
-    scans: int = 0
+    pairs_rejected_step: int = 0
+    pairs_rejected_backward: int = 0
+    revolutions_published: int = 0
+    revolutions_rejected: dict[str, int] = field(default_factory=dict)
+    revolutions_discarded: int = 0  # partial (start-up, stall gap)
     scans_dropped: int = 0  # a consumer's queue was full
-    revolutions_discarded: int = 0  # partial (start-up, gap, no wrap)
     junk_bytes: int = 0  # skipped before a response descriptor
     timeouts: int = 0
     disconnects: int = 0
     reconnects: int = 0
     start_failures: int = 0
     health_warnings: int = 0
+
+    @property
+    def scans(self) -> int:
+        """Scans published (= ``revolutions_published``)."""
+        return self.revolutions_published
+
+    def copy(self) -> "RPLidarStats":
+        snap = RPLidarStats(**vars(self))
+        snap.revolutions_rejected = dict(self.revolutions_rejected)
+        return snap
 
 
 _DECODER_COUNTERS = {
@@ -159,8 +226,30 @@ _DECODER_COUNTERS = {
     "invalid_nodes": "invalid_nodes",
     "resyncs": "resyncs",
     "bytes_skipped": "bytes_skipped",
+    "capsules_rejected_start_angle": "start_angle_errors",
     "pairs_discarded": "pairs_discarded",
+    "pairs_rejected_step": "pairs_off_step",
+    "pairs_rejected_backward": "pairs_backward",
 }
+
+# decoder counters of capsules that passed the checksum but carry an implausible angle
+_MISREAD_COUNTERS = ("start_angle_errors", "pairs_discarded", "pairs_off_step", "pairs_backward")
+
+TransportFactory = Callable[[RPLidarConfig], LidarTransport]
+StreamDecoder = Union[DenseCapsuleDecoder, StandardNodeDecoder]
+
+
+def make_decoder(config: RPLidarConfig, mode: ScanMode) -> StreamDecoder:
+    """The stream decoder the driver uses for ``mode``, with the configured plausibility checks
+    (its revolutions go through a :class:`RevolutionAssembler` with ``config.revolution_limits(mode)``)."""
+    if mode.answer_type == AnswerType.MEASUREMENT:
+        return StandardNodeDecoder(mode.sample_period_s)
+    return DenseCapsuleDecoder(mode.sample_period_s, config.expected_capsule_step_deg(mode),
+                               config.max_step_deviation, config.wrap_window_deg)
+
+
+def _serial_transport(config: RPLidarConfig) -> LidarTransport:
+    return SerialTransport.open(config.port, config.baudrate, config.write_timeout_s)
 
 
 class RPLidarS2:
@@ -170,10 +259,24 @@ class RPLidarS2:
     (:class:`DeviceInfo`), :attr:`health` (:class:`DeviceHealth`, read at each start),
     :attr:`sample_rate`, :attr:`modes` (enumerated :class:`ScanMode` tuple), :attr:`mode` (the
     running one), :attr:`stats` (:class:`RPLidarStats`), :attr:`state`.
+
+    Args:
+        config: the configuration.
+        transport_factory: opens the link at each (re)connection; default pyserial on ``config.port``.
+            Raising ``OSError`` or ``ValueError`` = the device is not there.
+        clock: monotonic time in seconds (stamps, deadlines).
+        sleep: ``await sleep(seconds)``; must advance ``clock`` (``asyncio.sleep`` with
+            ``time.monotonic``, or a :class:`drivers._util.VirtualClock` for both).
     """
 
-    def __init__(self, config: Optional[RPLidarConfig] = None):
+    def __init__(self, config: Optional[RPLidarConfig] = None, *,
+                 transport_factory: Optional[TransportFactory] = None,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep):
         self.config = config or RPLidarConfig()
+        self._transport_factory = transport_factory or _serial_transport
+        self._clock = clock
+        self._sleep = sleep
         self.latest: Optional[LidarScan] = None
         self.info: Optional[DeviceInfo] = None
         self.health: Optional[DeviceHealth] = None
@@ -183,33 +286,34 @@ class RPLidarS2:
         self.mode: Optional[ScanMode] = None
         self.state = "idle"  # idle | starting | scanning | reconnecting | stopped
         self._stats = RPLidarStats()
-        self._decoder: Optional[Union[DenseCapsuleDecoder, StandardNodeDecoder]] = None
-        self._assembler = RevolutionAssembler(self.config.max_gap_s)
-        self._ser: Optional[serial.Serial] = None
+        self._decoder: Optional[StreamDecoder] = None
+        self._assembler = RevolutionAssembler(self.config.max_gap_s, on_reject=self._log_rejection)
+        self._port: Optional[LidarTransport] = None
         self._rx = bytearray()
         self._task: Optional[asyncio.Task] = None
-        self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._scans: Fanout[LidarScan] = Fanout(self.config.scan_queue_size)
         self._stopping = False
         self._sequence = 0
         self._last_stamp = -math.inf
+        self._misread_seen: tuple[Optional[StreamDecoder], tuple[int, ...]] = (None, ())
         self._rlog = RateLimitedLogger(log)
 
     # ------------------------------------------------------------------ public API
 
     @property
     def stats(self) -> RPLidarStats:
-        """A snapshot of the counters (decoder counters included)."""
-        snap = RPLidarStats(**vars(self._stats))
+        """A snapshot of the counters (decoder and assembler counters included)."""
+        snap = self._stats.copy()
         if self._decoder is not None:
             for ours, theirs in _DECODER_COUNTERS.items():
                 setattr(snap, ours, getattr(snap, ours) + getattr(self._decoder, theirs, 0))
         snap.revolutions_discarded += self._assembler.discarded
+        snap.revolutions_rejected = dict(self._assembler.rejected)
         return snap
 
     @property
     def connected(self) -> bool:
-        return self._ser is not None
+        return self._port is not None
 
     async def start(self) -> None:
         """Open the port, run the start-up sequence and begin streaming in the background.
@@ -219,7 +323,6 @@ class RPLidarS2:
         """
         if self._task is not None and not self._task.done():
             return
-        self._loop = asyncio.get_running_loop()
         self._stopping = False
         self.state = "starting"
         try:
@@ -227,7 +330,7 @@ class RPLidarS2:
         except BaseException:
             self.state = "stopped"
             raise
-        self._task = self._loop.create_task(self._run(), name="RPLidarS2")
+        self._task = asyncio.get_running_loop().create_task(self._run(), name="RPLidarS2")
 
     async def stop(self) -> None:
         """STOP, motor idle, close; end every :meth:`scans` iterator. Idempotent, safe on every path."""
@@ -275,15 +378,9 @@ class RPLidarS2:
     async def _connect(self) -> None:
         cfg = self.config
         try:
-            self._ser = serial.Serial(
-                port=cfg.port,
-                baudrate=cfg.baudrate,
-                timeout=0,
-                write_timeout=cfg.write_timeout_s,
-                exclusive=True,
-            )
-        except (serial.SerialException, OSError, ValueError) as exc:
-            self._ser = None
+            self._port = self._transport_factory(cfg)
+        except (OSError, ValueError) as exc:
+            self._port = None
             self._stats.start_failures += 1
             raise RPLidarError(f"cannot open RPLIDAR port {cfg.port}: {exc}") from exc
         try:
@@ -311,7 +408,7 @@ class RPLidarS2:
         if health.status == HealthStatus.ERROR and cfg.reset_on_health_error:
             log.warning("RPLIDAR health ERROR (code 0x%04X): sending RESET", health.error_code)
             self._write(encode_request(Command.RESET))
-            await asyncio.sleep(cfg.reset_wait_s)
+            await self._sleep(cfg.reset_wait_s)
             await self._stop_and_flush()
             health = await self._get_health()
         if health.status == HealthStatus.ERROR:
@@ -328,22 +425,21 @@ class RPLidarS2:
         if mode.answer_type == AnswerType.MEASUREMENT:
             self._write(encode_request(Command.SCAN))
             want = ResponseDescriptor(5, SendMode.MULTIPLE, AnswerType.MEASUREMENT)
-            decoder: Union[DenseCapsuleDecoder, StandardNodeDecoder] = StandardNodeDecoder(mode.sample_period_s)
         else:
             self._write(encode_express_scan_request(mode.mode_id))
             want = ResponseDescriptor(84, SendMode.MULTIPLE, AnswerType.MEASUREMENT_DENSE_CAPSULED)
-            decoder = DenseCapsuleDecoder(mode.sample_period_s)
         desc = await self._read_descriptor(cfg.command_timeout_s)
         if desc != want:
             raise RPLidarError(f"scan start answered {desc}, expected {want}")
         self.mode = mode
-        self._swap_decoder(decoder)
+        self._swap_decoder(make_decoder(cfg, mode))
         self._assembler.reset()
+        self._assembler.limits = cfg.revolution_limits(mode)
         log.info("RPLIDAR %s (model 0x%02X, firmware %s, hardware %d, serial %s) scanning in %s (id %d, %.0f Hz)",
                  self.config.port, self.info.model, self.info.firmware, self.info.hardware,
                  self.info.serial_number, mode.name, mode.mode_id, mode.sample_rate_hz)
 
-    def _swap_decoder(self, decoder: Union[DenseCapsuleDecoder, StandardNodeDecoder]) -> None:
+    def _swap_decoder(self, decoder: StreamDecoder) -> None:
         old = self._decoder
         if old is not None:
             for ours, theirs in _DECODER_COUNTERS.items():
@@ -402,53 +498,40 @@ class RPLidarS2:
     # ------------------------------------------------------------------ I/O primitives
 
     def _write(self, data: bytes) -> None:
-        if self._ser is None:
+        if self._port is None:
             raise _Disconnected("port closed")
         try:
-            self._ser.write(data)
-        except serial.SerialTimeoutException as exc:
-            raise _Timeout(f"write timed out: {exc}") from exc
-        except (serial.SerialException, OSError) as exc:
+            self._port.write(data)
+        except TimeoutError as exc:
+            raise _Timeout(str(exc)) from exc
+        except OSError as exc:
             raise _Disconnected(f"write failed: {exc}") from exc
 
     def _read_now(self) -> bytes:
-        if self._ser is None:
+        if self._port is None:
             raise _Disconnected("port closed")
         try:
-            return self._ser.read(65536)
-        except (serial.SerialException, OSError) as exc:
+            return self._port.read()
+        except OSError as exc:
             raise _Disconnected(f"read failed: {exc}") from exc
 
-    async def _wait_readable(self, timeout_s: float) -> None:
-        """Wait until the port is readable (or timeout_s). Raises asyncio.TimeoutError."""
-        assert self._loop is not None and self._ser is not None
-        fut = self._loop.create_future()
+    async def _wait_readable(self, timeout_s: float) -> bool:
+        """Until the port is readable (True) or ``timeout_s`` passed (False)."""
+        if self._port is None:
+            raise _Disconnected("port closed")
         try:
-            fd = self._ser.fileno()
-        except (serial.SerialException, OSError, ValueError) as exc:
+            return await self._port.wait_readable(timeout_s)
+        except OSError as exc:
             raise _Disconnected(str(exc)) from exc
-
-        def ready() -> None:
-            if not fut.done():
-                fut.set_result(None)
-
-        self._loop.add_reader(fd, ready)
-        try:
-            await asyncio.wait_for(fut, max(0.0, timeout_s))
-        finally:
-            self._loop.remove_reader(fd)
 
     async def _read_some(self, deadline: float) -> bytes:
         data = self._read_now()
         if data:
             return data
-        remaining = deadline - time.monotonic()
+        remaining = deadline - self._clock()
         if remaining <= 0:
             return b""
-        try:
-            await self._wait_readable(remaining)
-        except asyncio.TimeoutError:
-            return b""
+        await self._wait_readable(remaining)
         return self._read_now()
 
     async def _fill(self, n: int, deadline: float, what: str) -> None:
@@ -456,11 +539,11 @@ class RPLidarS2:
             data = await self._read_some(deadline)
             if data:
                 self._rx += data
-            elif time.monotonic() >= deadline:
+            elif self._clock() >= deadline:
                 raise _Timeout(f"no answer to {what} within {self.config.command_timeout_s} s")
 
     async def _read_descriptor(self, timeout_s: float, what: str = "request") -> ResponseDescriptor:
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock() + timeout_s
         while True:
             idx = self._rx.find(b"\xa5\x5a")
             if idx >= 0:
@@ -486,35 +569,35 @@ class RPLidarS2:
                                 f"expected type 0x{data_type:02X} single")
         if (size is not None and desc.size != size) or desc.size > 1024:
             raise ProtocolError(f"{what} answered {desc.size} bytes, expected {size}")
-        await self._fill(desc.size, time.monotonic() + self.config.command_timeout_s, what)
+        await self._fill(desc.size, self._clock() + self.config.command_timeout_s, what)
         payload = bytes(self._rx[: desc.size])
         del self._rx[: desc.size]
         return payload
 
     async def _stop_and_flush(self) -> None:
         self._write(encode_request(Command.STOP))
-        await asyncio.sleep(self.config.stop_settle_s)
+        await self._sleep(self.config.stop_settle_s)
         self._rx.clear()
         try:
-            assert self._ser is not None
-            self._ser.reset_input_buffer()
-        except (serial.SerialException, OSError) as exc:
+            assert self._port is not None
+            self._port.reset_input_buffer()
+        except OSError as exc:
             raise _Disconnected(f"flush failed: {exc}") from exc
         data = self._read_now()  # anything still in flight
         self._stats.junk_bytes += len(data)
 
     def _close_port(self, graceful: bool) -> None:
-        ser, self._ser = self._ser, None
+        port, self._port = self._port, None
         self._rx.clear()
-        if ser is None:
+        if port is None:
             return
         if graceful:
             try:
-                ser.write(encode_request(Command.STOP) + encode_motor_speed_request(0))
+                port.write(encode_request(Command.STOP) + encode_motor_speed_request(0))
             except Exception:  # the device may be gone; closing matters more
                 pass
         try:
-            ser.close()
+            port.close()
         except Exception:
             pass
 
@@ -540,7 +623,7 @@ class RPLidarS2:
                 self._close_port(graceful=True)
                 self.state = "reconnecting"
                 while not self._stopping:
-                    await asyncio.sleep(cfg.reconnect_delay_s)
+                    await self._sleep(cfg.reconnect_delay_s)
                     try:
                         await self._connect()
                     except Exception as exc:  # RPLidarError, or anything odd: keep trying until stop()
@@ -556,31 +639,46 @@ class RPLidarS2:
         cfg = self.config
         decoder = self._decoder
         assert decoder is not None
-        last_valid = time.monotonic()
-        got_points = False
+        last_revolution = self._clock()
+        published = False
         pending = bytes(self._rx)  # bytes read together with the scan descriptor
         self._rx.clear()
         while True:
             data = pending + self._read_now()
             pending = b""
-            now = time.monotonic()
+            now = self._clock()
             if data:
-                batch = decoder.feed(data, now)
-                if len(batch):
-                    last_valid = now
-                    got_points = True
-                    for rev in self._assembler.push(batch):
-                        self._publish(rev)
-            limit = cfg.read_timeout_s if got_points else cfg.start_timeout_s
-            if now - last_valid > limit:
-                raise _Timeout(f"no valid scan data for {limit} s")
+                for rev in self._assembler.push(decoder.feed(data, now)):
+                    self._publish(rev)
+                    last_revolution = now
+                    published = True
+                self._log_capsule_rejections(decoder)
+            limit = cfg.read_timeout_s if published else cfg.start_timeout_s
+            if now - last_revolution > limit:
+                raise _Timeout(f"no complete revolution for {limit} s ({self._rejection_summary()})")
             if data and cfg.read_interval_s > 0:
-                await asyncio.sleep(cfg.read_interval_s)
+                await self._sleep(cfg.read_interval_s)
             else:
-                try:
-                    await self._wait_readable(limit - (now - last_valid) + 1e-3)
-                except asyncio.TimeoutError:
-                    pass
+                await self._wait_readable(limit - (now - last_revolution) + 1e-3)
+
+    def _rejection_summary(self) -> str:
+        st = self.stats
+        rejected = ", ".join(f"{k} {v}" for k, v in sorted(st.revolutions_rejected.items())) or "none"
+        return (f"revolutions rejected: {rejected}; capsule pairs dropped for angle steps: "
+                f"{st.pairs_discarded + st.pairs_rejected_step + st.pairs_rejected_backward}; "
+                f"checksum errors: {st.checksum_errors}")
+
+    def _log_capsule_rejections(self, decoder: StreamDecoder) -> None:
+        """Warn (rate-limited) when the decoder dropped misread capsules since the last call."""
+        counts = tuple(getattr(decoder, name, 0) for name in _MISREAD_COUNTERS)
+        seen_decoder, seen = self._misread_seen
+        self._misread_seen = (decoder, counts)
+        if counts != (seen if seen_decoder is decoder else (0,) * len(counts)):  # they only grow
+            self._rlog.log(logging.WARNING, "misread", "RPLIDAR dropped misread capsules (this scan so far: %s)",
+                           ", ".join(f"{name} {n}" for name, n in zip(_MISREAD_COUNTERS, counts)))
+
+    def _log_rejection(self, reason: str, detail: str) -> None:
+        self._rlog.log(logging.WARNING, f"rejected:{reason}", "RPLIDAR revolution rejected (%s): %s", reason, detail)
 
     def _publish(self, rev: Revolution) -> None:
         scan = scan_from_revolution(rev, self._sequence, self.config.max_range_m, self.config.min_range_m)
@@ -588,6 +686,6 @@ class RPLidarS2:
             scan = LidarScan(scan.ranges_m, scan.angles_rad, self._last_stamp, scan.duration_s, scan.sequence)
         self._last_stamp = scan.stamp_s
         self._sequence += 1
-        self._stats.scans += 1
+        self._stats.revolutions_published += 1
         self.latest = scan
         self._stats.scans_dropped += self._scans.publish(scan)

@@ -57,6 +57,7 @@ __all__ = [
     "encode_dense_capsules",
     "encode_standard_nodes",
     "PointBatch",
+    "SweepTracker",
     "DenseCapsuleDecoder",
     "StandardNodeDecoder",
     "max_capsule_pair_diff_deg",
@@ -458,15 +459,27 @@ class PointBatch:
         distance_mm: (M,) float32, 0 = no return.
         stamp_s: (M,) float64, estimated monotonic time each sample was measured.
         new_revolution: (M,) bool, True where a point starts a new revolution.
+        implausible_before: (M,) int32, units (dense capsule pairs) dropped for an implausible angle step
+            between the previous emitted point and this one; ``None`` = zeros.
     """
 
     angle_deg: np.ndarray
     distance_mm: np.ndarray
     stamp_s: np.ndarray
     new_revolution: np.ndarray
+    implausible_before: np.ndarray = None  # type: ignore[assignment]  # filled in __post_init__
+
+    def __post_init__(self) -> None:
+        if self.implausible_before is None:
+            object.__setattr__(self, "implausible_before", np.zeros(self.angle_deg.shape[0], np.int32))
 
     def __len__(self) -> int:
         return int(self.angle_deg.shape[0])
+
+    def slice(self, i0: int, i1: int) -> "PointBatch":
+        """Points ``i0:i1`` (views, not copies)."""
+        return PointBatch(self.angle_deg[i0:i1], self.distance_mm[i0:i1], self.stamp_s[i0:i1],
+                          self.new_revolution[i0:i1], self.implausible_before[i0:i1])
 
     @staticmethod
     def empty() -> "PointBatch":
@@ -486,12 +499,14 @@ class PointBatch:
             np.concatenate([b.distance_mm for b in batches]),
             np.concatenate([b.stamp_s for b in batches]),
             np.concatenate([b.new_revolution for b in batches]),
+            np.concatenate([b.implausible_before for b in batches]),
         )
 
 
 _EMPTY_U8 = np.empty(0, np.uint8)
 _FRAC40 = np.arange(DENSE_POINTS_PER_CAPSULE, dtype=np.float64) / DENSE_POINTS_PER_CAPSULE
 _LAG40 = np.arange(DENSE_POINTS_PER_CAPSULE - 1, -1, -1, dtype=np.float64)  # samples before the last one
+_LAST_FRAC = (DENSE_POINTS_PER_CAPSULE - 1) / DENSE_POINTS_PER_CAPSULE  # where a capsule's last sample lies
 
 
 def _header_candidates(buf: np.ndarray, start: int) -> np.ndarray:
@@ -555,6 +570,78 @@ def _capsule_checks(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return hdr_ok, hdr_ok & (cs == ((b0 & 0x0F) | ((b1 & 0x0F) << 4)))
 
 
+def _start_q6(rows: np.ndarray) -> np.ndarray:
+    """Start angle (1/64 deg, 15 bits) of each dense capsule row; may be >= 360 deg in a misread capsule."""
+    return (rows[:, 2].astype(np.int64) | (rows[:, 3].astype(np.int64) << 8)) & 0x7FFF
+
+
+class SweepTracker:
+    """Follows the sweep angle over consecutive units (dense capsule pairs), in arrival order.
+
+    A unit *continues* the sweep when it starts at or after the furthest angle reached since the last
+    revolution start; it *starts a new revolution* only when the angle wraps near 0 deg: from at least
+    ``360 - wrap_window_deg`` to at most ``wrap_window_deg`` (the vendor SDK starts a scan where the angle
+    wraps past 0). Any other backward step is an implausible unit (a misread capsule): it is rejected,
+    never taken as a revolution boundary, and the sweep position is left where it was.
+    """
+
+    def __init__(self, wrap_window_deg: float = 90.0):
+        if not 0.0 < wrap_window_deg < 180.0:
+            raise ValueError(f"wrap_window_deg must be in (0, 180), got {wrap_window_deg}")
+        self.wrap_window_deg = float(wrap_window_deg)
+        self._end_deg: Optional[float] = None  # furthest angle of the sweep so far; None = no history
+
+    def reset(self) -> None:
+        self._end_deg = None
+
+    def _wraps(self, start_deg: float) -> bool:
+        assert self._end_deg is not None
+        return self._end_deg >= 360.0 - self.wrap_window_deg and start_deg <= self.wrap_window_deg
+
+    def track(self, start_deg: np.ndarray, end_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Classify units given their first and last angles (deg in [0, 360); ``end < start`` when the
+        unit wraps past 0 inside).
+
+        Returns:
+            keep: (n,) bool, the unit is plausible.
+            wrap_at_start: (n,) bool, a kept unit whose first point starts a new revolution.
+        """
+        n = start_deg.shape[0]
+        keep = np.zeros(n, bool)
+        wrap_at_start = np.zeros(n, bool)
+        i = 0
+        while i < n:
+            if self._end_deg is None:  # no history: the first unit is taken as it is
+                keep[i] = True
+                self._end_deg = float(end_deg[i])
+                i += 1
+                continue
+            # fast path: a run of units that simply continue the sweep (the usual case)
+            s, e = start_deg[i:], end_deg[i:]
+            prev_end = np.empty_like(s)
+            prev_end[0] = self._end_deg
+            prev_end[1:] = e[:-1]
+            plain = (s >= prev_end) & (e >= s)
+            run = s.shape[0] if bool(plain.all()) else int(np.argmin(plain))
+            if run:
+                keep[i : i + run] = True
+                self._end_deg = float(e[run - 1])
+                i += run
+                if i == n:
+                    break
+            # unit i: wraps inside, wraps at its start, or steps backward
+            if start_deg[i] >= self._end_deg:
+                keep[i] = True
+            elif self._wraps(float(start_deg[i])):
+                keep[i] = wrap_at_start[i] = True
+            else:
+                i += 1
+                continue
+            self._end_deg = float(end_deg[i])
+            i += 1
+        return keep, wrap_at_start
+
+
 class DenseCapsuleDecoder(_StreamDecoder):
     """Incremental decoder of dense capsules (answer type 0x85).
 
@@ -563,11 +650,18 @@ class DenseCapsuleDecoder(_StreamDecoder):
     * A capsule is accepted only if its sync nibbles (0xA_, 0x5_) match and its checksum (XOR of
       b2..b83, split over the two low nibbles) is right. Otherwise the bytes are dropped one at a time
       until a capsule that passes both is found (resync), and the previous-capsule state is reset.
+    * A capsule that passes both checks but whose start angle is >= 360 deg (15 bits allow 512) is
+      dropped as a misread capsule (the framing is right, so no resync), and breaks the chain.
     * Points are emitted one capsule late: capsule k-1's 40 distances are spread linearly from its own
       start angle to capsule k's start angle (+360 deg if it wrapped). A pair more than
       :func:`max_capsule_pair_diff_deg` apart is discarded. The first capsule, the first after S = 1
       and the first after a checksum error or resync yield no points.
-    * ``new_revolution`` marks the points where the interpolated angle wraps past 0.
+    * Plausibility (beyond the vendor SDK): with ``expected_step_deg`` (the start-angle step of
+      consecutive capsules at the nominal rotation rate), a pair whose step differs from it by more
+      than ``max_step_deviation`` (a fraction) is discarded; and a :class:`SweepTracker` drops a pair
+      that steps backward anywhere but at the wrap near 0 deg.
+    * ``new_revolution`` marks the point where the angle wraps past 0 (inside a pair, or at the start of
+      a pair that follows the sweep's end near 360 deg). A backward step elsewhere is never a boundary.
 
     Timing: ``stamp_s`` is the arrival time of the chunk's last byte. The capsules of one chunk are
     assumed to have arrived one capsule period (40 samples) apart, the last at ``stamp_s``; arrival
@@ -575,25 +669,35 @@ class DenseCapsuleDecoder(_StreamDecoder):
 
     Counters: ``bytes_in``, ``capsules`` (accepted), ``checksum_errors`` (sync nibbles right,
     checksum wrong, at the expected position), ``sync_errors`` (sync nibbles wrong at the expected
-    position), ``resyncs`` (times the decoder re-locked), ``bytes_skipped``, ``pairs_discarded``
-    (angle step too large), ``points``.
+    position), ``resyncs`` (times the decoder re-locked), ``bytes_skipped``, ``start_angle_errors``
+    (capsules with a start angle >= 360 deg), ``pairs_discarded`` (angle step beyond the vendor limit),
+    ``pairs_off_step`` (step too far from ``expected_step_deg``), ``pairs_backward`` (backward step
+    not at the wrap), ``points``.
     """
 
-    def __init__(self, sample_period_s: float = 31.25e-6):
+    def __init__(self, sample_period_s: float = 31.25e-6, expected_step_deg: Optional[float] = None,
+                 max_step_deviation: float = 0.5, wrap_window_deg: float = 90.0):
         super().__init__(sample_period_s)
         self._max_diff_q6 = max_capsule_pair_diff_deg(self.sample_period_s) * 64.0
+        self._expected_q6 = None if expected_step_deg is None else float(expected_step_deg) * 64.0
+        self._max_dev_q6 = 0.0 if self._expected_q6 is None else float(max_step_deviation) * self._expected_q6
+        self._sweep = SweepTracker(wrap_window_deg)
         self._prev_row: Optional[np.ndarray] = None  # (84,) uint8, the capsule waiting for its successor
         self._prev_time = 0.0
-        self._last_angle_deg: Optional[float] = None
+        self._implausible_pending = 0  # implausible pairs since the last emitted point
         self.capsules = 0
         self.checksum_errors = 0
         self.sync_errors = 0
+        self.start_angle_errors = 0
         self.pairs_discarded = 0
+        self.pairs_off_step = 0
+        self.pairs_backward = 0
 
     def reset(self) -> None:
         super().reset()
         self._prev_row = None
-        self._last_angle_deg = None
+        self._sweep.reset()
+        self._implausible_pending = 0
 
     def feed(self, data: bytes, stamp_s: float) -> PointBatch:
         buf = self._append(data)
@@ -624,18 +728,23 @@ class DenseCapsuleDecoder(_StreamDecoder):
             k = (n - pos) // DENSE_CAPSULE_LEN
             block = buf[pos : pos + k * DENSE_CAPSULE_LEN].reshape(k, DENSE_CAPSULE_LEN)
             hdr_ok, ok = _capsule_checks(block)
-            good = k if bool(ok.all()) else int(np.argmin(ok))
+            usable = ok & (_start_q6(block) < _Q6_FULL_TURN)
+            good = k if bool(usable.all()) else int(np.argmin(usable))
             if good:
                 segments.append((block[:good], broken))
                 broken = False
                 pos += good * DENSE_CAPSULE_LEN
             if good < k:
+                broken = True
+                if ok[good]:  # well framed, but the start angle is impossible: drop it, stay locked
+                    self.start_angle_errors += 1
+                    pos += DENSE_CAPSULE_LEN
+                    continue
                 if hdr_ok[good]:
                     self.checksum_errors += 1
                 else:
                     self.sync_errors += 1
                 self._locked = False
-                broken = True
                 pos += 1
                 self.bytes_skipped += 1
         self._keep(buf, pos)
@@ -659,57 +768,65 @@ class DenseCapsuleDecoder(_StreamDecoder):
                 continue
             times = arrivals[i0 : i0 + g]
             i0 += g
-            word = rows[:, 2].astype(np.int64) | (rows[:, 3].astype(np.int64) << 8)
-            start_q6 = word & 0x7FFF
-            sflag = (word >> 15).astype(bool)
+            start_q6 = _start_q6(rows)
+            sflag = (rows[:, 3] >> 7).astype(bool)
             if self._prev_row is not None:
-                pw = int(self._prev_row[2]) | (int(self._prev_row[3]) << 8)
                 cur_rows = np.concatenate((self._prev_row[None, :], rows[:-1]))
-                cur_start = np.concatenate(([pw & 0x7FFF], start_q6[:-1]))
                 cur_time = np.concatenate(([self._prev_time], times[:-1]))
-                nxt_start = start_q6
-                nxt_s = sflag
+                nxt_start, nxt_s = start_q6, sflag
             else:
-                cur_rows = rows[:-1]
-                cur_start = start_q6[:-1]
-                cur_time = times[:-1]
-                nxt_start = start_q6[1:]
-                nxt_s = sflag[1:]
+                cur_rows, cur_time = rows[:-1], times[:-1]
+                nxt_start, nxt_s = start_q6[1:], sflag[1:]
             self._prev_row = rows[-1].copy()
             self._prev_time = float(times[-1])
-            if cur_rows.shape[0] == 0:
-                continue
-            diff = nxt_start - cur_start
-            diff = np.where(diff < 0, diff + _Q6_FULL_TURN, diff)
-            keep = (~nxt_s) & (diff <= self._max_diff_q6)
-            # pairs broken by S=1 are not "discarded for angle"; count only the angle rejections
-            self.pairs_discarded += int(np.count_nonzero((~nxt_s) & (diff > self._max_diff_q6)))
-            if not keep.all():
-                cur_rows = cur_rows[keep]
-                cur_start = cur_start[keep]
-                cur_time = cur_time[keep]
-                diff = diff[keep]
-            p = cur_rows.shape[0]
-            if p == 0:
-                continue
-            dist = np.ascontiguousarray(cur_rows[:, 4:]).view("<u2").astype(np.float32)  # (p, 40)
-            ang = (cur_start[:, None] + diff[:, None] * _FRAC40[None, :]) / 64.0
-            ang = np.mod(ang, 360.0).reshape(-1)
-            stamps = (cur_time[:, None] - _LAG40[None, :] * self.sample_period_s).reshape(-1)
-            out.append(self._with_revolutions(ang, dist.reshape(-1), stamps))
+            if cur_rows.shape[0]:
+                out.append(self._pairs(cur_rows, cur_time, nxt_start, nxt_s))
         batch = PointBatch.concat(out)
         self.points += len(batch)
         return batch
 
-    def _with_revolutions(self, ang: np.ndarray, dist: np.ndarray, stamps: np.ndarray) -> PointBatch:
-        prev = np.empty_like(ang)
-        prev[1:] = ang[:-1]
-        prev[0] = self._last_angle_deg if self._last_angle_deg is not None else np.inf
-        new_rev = ang < prev
-        if self._last_angle_deg is None:
-            new_rev[0] = False  # unknown history: the first point does not prove a wrap
-        self._last_angle_deg = float(ang[-1])
-        return PointBatch(ang, dist, stamps, new_rev)
+    def _pairs(self, cur_rows: np.ndarray, cur_time: np.ndarray, nxt_start: np.ndarray,
+               nxt_s: np.ndarray) -> PointBatch:
+        """The points of capsules ``cur_rows`` (p, 84), each interpolated towards its successor's start
+        angle ``nxt_start`` (p,), keeping only plausible pairs; ``nxt_s`` (p,) = the successor's S bit."""
+        cur_start = _start_q6(cur_rows)
+        diff = np.mod(nxt_start - cur_start, _Q6_FULL_TURN)
+        chained = ~nxt_s  # S = 1 breaks the chain: neither kept nor implausible
+        too_far = chained & (diff > self._max_diff_q6)
+        off_step = np.zeros_like(too_far)
+        if self._expected_q6 is not None:
+            off_step = chained & ~too_far & (np.abs(diff - self._expected_q6) > self._max_dev_q6)
+        cand = np.flatnonzero(chained & ~too_far & ~off_step)
+        start_deg = cur_start[cand] / 64.0
+        end_deg = np.mod((cur_start[cand] + diff[cand] * _LAST_FRAC) / 64.0, 360.0)
+        swept, wrap_at_start = self._sweep.track(start_deg, end_deg)
+        self.pairs_discarded += int(np.count_nonzero(too_far))
+        self.pairs_off_step += int(np.count_nonzero(off_step))
+        self.pairs_backward += int(np.count_nonzero(~swept))
+        implausible = too_far | off_step
+        implausible[cand[~swept]] = True
+        kept = cand[swept]
+        wrap_at_start = wrap_at_start[swept]
+        # implausible pairs between consecutive kept pairs, the first one also counting the carry
+        seen = np.cumsum(implausible)
+        p = kept.shape[0]
+        if p == 0:
+            self._implausible_pending += int(seen[-1])
+            return PointBatch.empty()
+        before = np.diff(seen[kept], prepend=0)
+        before[0] += self._implausible_pending
+        self._implausible_pending = int(seen[-1] - seen[kept[-1]])
+        dist = np.ascontiguousarray(cur_rows[kept, 4:]).view("<u2").astype(np.float32)  # (p, 40)
+        unwrapped = (cur_start[kept, None] + diff[kept, None] * _FRAC40[None, :]) / 64.0  # (p, 40)
+        crossed = unwrapped >= 360.0
+        new_rev = crossed.copy()
+        new_rev[:, 1:] &= ~crossed[:, :-1]  # the first sample past 360 deg
+        new_rev[:, 0] |= wrap_at_start
+        implausible_before = np.zeros((p, DENSE_POINTS_PER_CAPSULE), np.int32)
+        implausible_before[:, 0] = before
+        stamps = cur_time[kept, None] - _LAG40[None, :] * self.sample_period_s
+        return PointBatch(np.mod(unwrapped, 360.0).reshape(-1), dist.reshape(-1), stamps.reshape(-1),
+                          new_rev.reshape(-1), implausible_before.reshape(-1))
 
 
 class StandardNodeDecoder(_StreamDecoder):

@@ -10,13 +10,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
 from .protocol import PointBatch
 
-__all__ = ["LidarScan", "Revolution", "RevolutionAssembler", "scan_from_revolution", "cw_deg_to_ccw_rad"]
+__all__ = [
+    "LidarScan",
+    "Revolution",
+    "RevolutionLimits",
+    "RevolutionAssembler",
+    "REJECT_REASONS",
+    "angular_coverage_deg",
+    "check_revolution",
+    "scan_from_revolution",
+    "cw_deg_to_ccw_rad",
+]
 
 _TWO_PI_F32 = np.float32(2.0 * math.pi)
 
@@ -46,39 +56,138 @@ class LidarScan:
 
 @dataclass(frozen=True)
 class Revolution:
-    """Raw points of one revolution in the device's convention (clockwise degrees, mm), arrival order."""
+    """Raw points of one revolution in the device's convention (clockwise degrees, mm), arrival order.
+
+    ``stamp_s`` (N,) is each point's estimated measurement time; ``implausible_steps`` counts the units
+    the decoder dropped for implausible angle steps inside this revolution.
+    """
 
     angle_deg: np.ndarray  # (N,) float64, clockwise
     distance_mm: np.ndarray  # (N,) float32, 0 = no return
     first_stamp_s: float
     last_stamp_s: float
+    stamp_s: Optional[np.ndarray] = None
+    implausible_steps: int = 0
+
+
+#: Neighbouring points further apart than this many nominal sample spacings leave the sector between
+#: them uncovered (a lost capsule at DenseBoost leaves a 4.5 deg hole, 40 spacings).
+COVERAGE_GAP_SAMPLES = 4.0
+
+REJECT_REASONS = ("too_few_points", "too_many_points", "angle_steps", "coverage")
+
+
+@dataclass(frozen=True)
+class RevolutionLimits:
+    """What a complete, plausible revolution looks like.
+
+    Attributes:
+        expected_points: samples per revolution = sample rate / rotation rate (3200 at 32 kHz and 10 Hz).
+        min_coverage_deg: the points must cover at least this much of the circle; the sector between
+            angular neighbours more than :data:`COVERAGE_GAP_SAMPLES` nominal spacings apart is not
+            covered (a missing sector must never read as free space).
+        min_points_fraction / max_points_fraction: the point count must lie within these fractions of
+            ``expected_points``. A sweep that grows past the upper bound without a wrap (motor stopped,
+            data still flowing) is dropped as soon as it does.
+        max_implausible_steps: more units dropped for implausible angle steps than this rejects the
+            revolution.
+    """
+
+    expected_points: float
+    min_coverage_deg: float = 330.0
+    min_points_fraction: float = 0.8
+    max_points_fraction: float = 1.25
+    max_implausible_steps: int = 4
+
+    def __post_init__(self) -> None:
+        if not self.expected_points > 0:
+            raise ValueError(f"expected_points must be > 0, got {self.expected_points}")
+        if not 0.0 <= self.min_points_fraction <= 1.0 <= self.max_points_fraction:
+            raise ValueError("need 0 <= min_points_fraction <= 1 <= max_points_fraction, got "
+                             f"{self.min_points_fraction}, {self.max_points_fraction}")
+
+    @classmethod
+    def from_rates(cls, sample_period_s: float, rotation_hz: float, **bounds: Any) -> "RevolutionLimits":
+        """Limits for a scan mode's sample period (s) and the motor's rotation rate (Hz); ``bounds`` are
+        the other fields."""
+        return cls(expected_points=1.0 / (sample_period_s * rotation_hz), **bounds)
+
+    @property
+    def min_points(self) -> int:
+        return int(math.ceil(self.min_points_fraction * self.expected_points))
+
+    @property
+    def max_points(self) -> int:
+        return int(math.floor(self.max_points_fraction * self.expected_points))
+
+    @property
+    def coverage_gap_deg(self) -> float:
+        return COVERAGE_GAP_SAMPLES * 360.0 / self.expected_points
+
+
+def angular_coverage_deg(angle_deg: np.ndarray, gap_deg: float) -> float:
+    """Degrees of the circle covered by points at ``angle_deg`` (any order, [0, 360)): 360 minus every
+    gap between angular neighbours (the wrap-around gap included) that is wider than ``gap_deg``."""
+    if angle_deg.shape[0] == 0:
+        return 0.0
+    a = np.sort(np.asarray(angle_deg, np.float64))
+    gaps = np.diff(a, append=a[0] + 360.0)
+    return float(360.0 - gaps[gaps > gap_deg].sum())
+
+
+def check_revolution(rev: Revolution, limits: RevolutionLimits) -> Optional[tuple[str, str]]:
+    """``None`` if ``rev`` is plausible, else ``(reason, detail)``; reason is one of :data:`REJECT_REASONS`."""
+    n = rev.angle_deg.shape[0]
+    if n < limits.min_points:
+        return "too_few_points", f"{n} points < {limits.min_points} (expected {limits.expected_points:.0f})"
+    if n > limits.max_points:
+        return "too_many_points", f"{n} points > {limits.max_points} (expected {limits.expected_points:.0f})"
+    if rev.implausible_steps > limits.max_implausible_steps:
+        return "angle_steps", f"{rev.implausible_steps} implausible angle steps > {limits.max_implausible_steps}"
+    coverage = angular_coverage_deg(rev.angle_deg, limits.coverage_gap_deg)
+    if coverage < limits.min_coverage_deg:
+        return "coverage", f"covers {coverage:.1f} deg < {limits.min_coverage_deg:.1f} deg"
+    return None
+
+
+RejectCallback = Callable[[str, str], None]
 
 
 class RevolutionAssembler:
-    """Cut a stream of :class:`PointBatch` into full revolutions.
+    """Cut a stream of :class:`PointBatch` into full revolutions, and publish only plausible ones.
 
     A revolution runs from one ``new_revolution`` point to the point before the next one. The first,
-    partial, revolution after start-up (or after :meth:`reset`) is discarded. A revolution is also
-    discarded when consecutive points are more than ``max_gap_s`` apart (a stall: the angles no longer
-    describe one sweep) or when it grows past ``max_points`` without a wrap (the motor is not turning).
-    Counters: ``revolutions``, ``discarded``.
+    partial, revolution after start-up (or after :meth:`reset`) is discarded, and so is a revolution
+    whose consecutive points are more than ``max_gap_s`` apart (a stall: the angles no longer describe
+    one sweep); both count in ``discarded``. With ``limits``, every finished revolution must pass
+    :func:`check_revolution`, and a sweep growing past ``limits.max_points`` without a wrap is dropped
+    at once; each rejection counts in ``rejected[reason]`` and is reported to ``on_reject(reason,
+    detail)``. Without ``limits`` only ``max_points`` bounds a revolution. Counter: ``revolutions``.
     """
 
-    def __init__(self, max_gap_s: float = 0.05, max_points: int = 20000):
+    def __init__(self, max_gap_s: float = 0.05, max_points: int = 20000,
+                 limits: Optional[RevolutionLimits] = None, on_reject: Optional[RejectCallback] = None):
         self.max_gap_s = float(max_gap_s)
-        self.max_points = int(max_points)
+        self._max_points = int(max_points)
+        self.limits = limits
+        self.on_reject = on_reject
         self._chunks: list[PointBatch] = []
         self._count = 0
+        self._implausible = 0
         self._started = False
         self._last_stamp: Optional[float] = None
         self.revolutions = 0
         self.discarded = 0
+        self.rejected: dict[str, int] = {}
+
+    @property
+    def max_points(self) -> int:
+        return self.limits.max_points if self.limits is not None else self._max_points
 
     def reset(self) -> None:
         if self._started and self._count:
             self.discarded += 1
-        self._chunks = []
-        self._count = 0
+        self._clear()
         self._started = False
         self._last_stamp = None
 
@@ -86,7 +195,7 @@ class RevolutionAssembler:
         n = len(batch)
         if n == 0:
             return []
-        cuts = batch.new_revolution.copy()
+        cuts = batch.new_revolution
         # a gap also ends the current revolution, which is then dropped
         gaps = np.empty(n, bool)
         gaps[1:] = np.diff(batch.stamp_s) > self.max_gap_s
@@ -113,31 +222,47 @@ class RevolutionAssembler:
     def _append(self, batch: PointBatch, i0: int, i1: int) -> None:
         if not self._started or i1 <= i0:
             return
-        self._chunks.append(
-            PointBatch(batch.angle_deg[i0:i1], batch.distance_mm[i0:i1], batch.stamp_s[i0:i1],
-                       batch.new_revolution[i0:i1])
-        )
+        part = batch.slice(i0, i1)
+        self._chunks.append(part)
         self._count += i1 - i0
+        self._implausible += int(part.implausible_before.sum())
         if self._count > self.max_points:
-            self._drop()
+            if self.limits is not None:
+                self._reject("too_many_points", f"more than {self.max_points} points without a wrap near 0 deg")
+            else:
+                self.discarded += 1
+            self._clear()
             self._started = False
+
+    def _clear(self) -> None:
+        self._chunks = []
+        self._count = 0
+        self._implausible = 0
 
     def _drop(self) -> None:
         if self._count:
             self.discarded += 1
-        self._chunks = []
-        self._count = 0
+        self._clear()
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        if self.on_reject is not None:
+            self.on_reject(reason, detail)
 
     def _finish(self) -> Optional[Revolution]:
         if not self._started or self._count == 0:
-            self._chunks = []
-            self._count = 0
+            self._clear()
             return None
         pts = PointBatch.concat(self._chunks)
-        self._chunks = []
-        self._count = 0
+        rev = Revolution(pts.angle_deg, pts.distance_mm, float(pts.stamp_s[0]), float(pts.stamp_s[-1]),
+                         pts.stamp_s, self._implausible)
+        self._clear()
+        problem = None if self.limits is None else check_revolution(rev, self.limits)
+        if problem is not None:
+            self._reject(*problem)
+            return None
         self.revolutions += 1
-        return Revolution(pts.angle_deg, pts.distance_mm, float(pts.stamp_s[0]), float(pts.stamp_s[-1]))
+        return rev
 
 
 def cw_deg_to_ccw_rad(angle_cw_deg: np.ndarray) -> np.ndarray:

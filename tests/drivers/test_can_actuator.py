@@ -6,11 +6,13 @@ import dataclasses
 import itertools
 import math
 import struct
+import sys
+import threading
 
 import can
 import pytest
 
-from drivers.can import ActuatorConfig, FakeEcu, GenericFrameConfig, VescConfig, make_actuator
+from drivers.can import ActuatorConfig, FakeEcu, FaultyBus, GenericFrameConfig, VescConfig, make_actuator
 from drivers.can.actuator import GenericFrameActuator, VescActuator, servo_to_steer, steer_to_servo
 from drivers.can.generic import GenericFrameError, RawFrameCodec, crc8
 from drivers.can.vesc import (
@@ -185,6 +187,175 @@ def test_ecu_ignores_other_controllers_and_counts_bad_frames(buses):
     act_bus.send(encode_set_rpm(255, 4000))  # broadcast: accepted
     st = ecu.poll(now_s=0.0)
     assert (st.frames_ignored, st.frames_bad, st.frames_ok) == (1, 1, 1) and st.speed_mps == 1.0
+
+
+class FakeClock:
+    """A settable clock (s) for the actuator's stamps and health."""
+
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_vesc_speed_below_min_erpm_brakes_like_the_firmware(buses):
+    cfg = vesc_config()  # erpm_per_mps 4000, min_erpm 900 (the firmware default)
+    assert cfg.vesc.min_speed_mps == pytest.approx(0.225)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=0.1)  # 400 ERPM: SET_RPM goes out, the VESC brakes
+    st = ecu.poll(now_s=0.0)
+    assert st.erpm == 400 and st.braking and st.low_erpm_brake and st.speed_mps == 0.0
+    assert act.stats.low_erpm_commands == 1
+    act.command(0.0, speed_mps=0.3)  # 1200 ERPM: driven
+    st = ecu.poll(now_s=0.01)
+    assert st.speed_mps == pytest.approx(0.3) and not st.braking and not st.low_erpm_brake
+    assert act.stats.low_erpm_commands == 1
+    # a VESC whose minimum ERPM was lowered in VESC Tool drives the slow command
+    lowered = FakeEcu(ecu_bus, dataclasses.replace(cfg, vesc=dataclasses.replace(cfg.vesc, min_erpm=50.0)))
+    act.command(0.0, speed_mps=0.1)
+    assert lowered.poll(now_s=0.02).speed_mps == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("brake_a", [0.0, 6.0])
+def test_vesc_timeout_applies_the_timeout_brake_current(buses, brake_a):
+    cfg = vesc_config(timeout_brake_current_a=brake_a)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.2, speed_mps=1.0)
+    ecu.poll(now_s=1.0)
+    st = ecu.poll(now_s=1.26)  # timeout_s 0.25 passed
+    assert st.throttle_released and st.releases == 1 and st.steer_rad == pytest.approx(0.2)
+    if brake_a == 0.0:  # the firmware default: released, the robot coasts
+        assert not st.braking and st.speed_mps is None
+    else:
+        assert st.braking and st.brake_current_a == brake_a and st.speed_mps == 0.0
+        assert st.accel_mps2 == pytest.approx(-brake_a / cfg.vesc.current_per_mps2)
+
+
+def test_send_errors_then_bus_off_are_reported_and_never_raised(buses):
+    cfg = vesc_config()  # bus-off after 10 failed frames or 0.5 s of failures
+    act_bus, ecu_bus = buses
+    faulty = FaultyBus(act_bus)
+    clock = FakeClock()
+    act, ecu = make_actuator(cfg, faulty, clock), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=1.0)
+    assert act.health() == act.health(clock.t) and act.health().ok and act.health().reason == "ok"
+    faulty.fail_sends()  # the controller went bus-off: every send raises CanOperationError
+    clock.t += 0.1
+    act.command(0.0, speed_mps=1.0)  # must not raise
+    h = act.health()
+    assert (h.ok, h.reason, h.consecutive_send_failures) == (False, "send errors", 2)
+    assert h.last_send_error_s == 100.1 and h.last_send_ok_s == 100.0 and "bus-off" in h.last_error
+    for _ in range(3):
+        clock.t += 0.1
+        act.brake()  # the safety path: must not raise either
+    assert act.health().reason == "send errors" and act.stats.bus_off_events == 0  # 8 frames in 0.3 s
+    assert act.health(now_s=100.65).reason == "bus-off"  # failing for 0.55 s >= bus_off_after_s
+    clock.t = 100.45
+    act.brake()
+    assert act.health().reason == "bus-off" and act.stats.bus_off_events == 1  # 10 failed frames
+    faulty.heal()
+    clock.t = 101.6  # 1.5 s of send errors, then the bus is back
+    act.command(0.0, speed_mps=1.0)
+    h = act.health()
+    assert h.ok and h.consecutive_send_failures == 0 and h.last_send_ok_s == 101.6
+    st = act.stats
+    assert (st.send_errors, st.bus_off_events, st.last_send_error_s) == (10, 1, 100.45)
+    assert ecu.poll(now_s=101.6).speed_mps == 1.0  # frames reach the controller again
+
+
+@pytest.mark.parametrize("error", [OSError(105, "No buffer space available"), RuntimeError("driver bug"),
+                                   can.CanError("generic")])
+def test_a_failing_send_of_any_kind_never_raises_into_the_caller(buses, error):
+    cfg = generic_config()
+    faulty = FaultyBus(buses[0])
+    act = make_actuator(cfg, faulty, FakeClock())
+    faulty.fail_sends(error, count=1)  # one frame lost
+    act.brake()
+    assert act.health().reason == "send errors" and type(error).__name__ in act.health().last_error
+    act.command(0.0, speed_mps=1.0)
+    assert act.health().ok and act.stats.send_errors == 1 and faulty.failed_sends == 1
+
+
+def test_bus_off_by_consecutive_failures_counts_frames():
+    cfg = dataclasses.replace(generic_config(), bus_off_after_failures=3, bus_off_after_s=60.0)
+    faulty = FaultyBus(ListBusStub())
+    act = make_actuator(cfg, faulty, FakeClock())
+    faulty.fail_sends()
+    act.brake()
+    act.brake()
+    assert act.health().reason == "send errors"
+    act.brake()
+    assert act.health().reason == "bus-off" and act.stats.bus_off_events == 1
+
+
+def test_stale_status_is_reported_when_telemetry_is_expected(buses):
+    cfg = vesc_config(status_max_age_s=0.2)
+    act_bus, ecu_bus = buses
+    clock = FakeClock()
+    act, ecu = make_actuator(cfg, act_bus, clock), FakeEcu(ecu_bus, cfg)
+    assert act.health().ok  # just created
+    clock.t += 0.25
+    h = act.health()
+    assert (h.ok, h.reason, h.telemetry_age_s) == (False, "stale STATUS", None)  # none arrived at all
+    ecu.send_status(1.0)
+    act.command(0.0, speed_mps=1.0)  # drains the STATUS, stamped with the actuator's clock
+    assert act.health().ok and act.health().telemetry_age_s == 0.0 and act.telemetry.stamp_s == clock.t
+    clock.t += 0.21
+    assert act.health().reason == "stale STATUS" and act.health().telemetry_age_s == pytest.approx(0.21)
+    assert make_actuator(vesc_config(), act_bus, clock).health(now_s=clock.t + 10.0).ok  # 0 = not expected
+
+
+def test_command_and_brake_from_two_threads_keep_the_alive_counter_in_sequence(buses):
+    """The runtime's control loop commands while its deadman thread brakes: every frame on the bus
+    carries the previous counter + 1 (before the lock: repeats in ~1 of 6000 frames)."""
+    cfg = generic_config(counter_bits=8)
+    act_bus, ecu_bus = buses
+    act = make_actuator(cfg, act_bus)
+    n = 3000
+    start = threading.Barrier(2)
+
+    def control():
+        start.wait()
+        for i in range(n):
+            act.command(0.01 * (i % 10), speed_mps=1.0)
+
+    def deadman():
+        start.wait()
+        for _ in range(n):
+            act.brake()
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as possible: provoke the race
+    try:
+        threads = [threading.Thread(target=f) for f in (control, deadman)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+    counters = []
+    while (msg := ecu_bus.recv(timeout=0.0)) is not None:
+        counters.append(msg.data[4])
+    assert len(counters) == 2 * n
+    steps = [(b - a) % 256 for a, b in zip(counters, counters[1:])]
+    assert steps == [1] * (2 * n - 1)
+    assert act.stats.frames_sent == 2 * n and act.stats.commands == n and act.stats.brakes == n
+
+
+def test_faulty_bus_passes_frames_through_when_healthy(buses):
+    act_bus, ecu_bus = buses
+    faulty = FaultyBus(act_bus)
+    faulty.send(encode_set_rpm(5, 1000))
+    assert ecu_bus.recv(timeout=1.0).arbitration_id == 0x305
+    ecu_bus.send(encode_status(5, 10))
+    assert faulty.recv(timeout=1.0).arbitration_id == 0x905
+    faulty.shutdown()  # leaves the wrapped bus alone
+    act_bus.send(encode_set_rpm(5, 1))
+    assert ecu_bus.recv(timeout=1.0) is not None
 
 
 def test_servo_mapping_inverse():

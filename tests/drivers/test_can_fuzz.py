@@ -6,6 +6,8 @@ import itertools
 import math
 
 import can
+# Subnormal floats are left out: an onnxruntime session earlier in the same test process
+# (session.set_denormal_as_zero) sets flush-to-zero, under which hypothesis refuses to generate them.
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -94,8 +96,8 @@ def test_generic_decoder_accepts_exactly_the_frames_with_a_valid_crc(data, poly,
 
 @settings(max_examples=300, **FUZZ)
 @given(
-    steer=st.floats(-2.0, 2.0),
-    speed=st.floats(-5.0, 5.0),
+    steer=st.floats(-2.0, 2.0, allow_subnormal=False),
+    speed=st.floats(-5.0, 5.0, allow_subnormal=False),
     flips=st.lists(st.tuples(st.integers(0, 5), st.integers(1, 255)), min_size=1, max_size=2),
 )
 def test_generic_corrupted_frame_is_dropped_and_the_next_one_taken(steer, speed, flips):
@@ -119,8 +121,8 @@ def test_generic_corrupted_frame_is_dropped_and_the_next_one_taken(steer, speed,
 
 
 @settings(max_examples=300, **FUZZ)
-@given(steer=st.floats(-1.0, 1.0), speed=st.floats(-4.0, 4.0), mode=st.sampled_from(["rpm", "current"]),
-       accel=st.floats(-10.0, 10.0))
+@given(steer=st.floats(-1.0, 1.0, allow_subnormal=False), speed=st.floats(-4.0, 4.0, allow_subnormal=False), mode=st.sampled_from(["rpm", "current"]),
+       accel=st.floats(-10.0, 10.0, allow_subnormal=False))
 def test_vesc_round_trip_within_quantisation(steer, speed, mode, accel):
     cfg = ActuatorConfig(protocol="vesc", max_steer_rad=0.4, max_speed_mps=2.0, max_reverse_speed_mps=1.0,
                          max_accel_mps2=3.0, max_decel_mps2=4.0,
@@ -133,7 +135,10 @@ def test_vesc_round_trip_within_quantisation(steer, speed, mode, accel):
     if mode == "rpm":
         want = max(-1.0, min(2.0, speed))
         if abs(want) < cfg.vesc.stop_below_mps:
-            assert st_.braking and st_.speed_mps == 0.0
+            assert st_.braking and st_.speed_mps == 0.0 and not st_.low_erpm_brake
+        elif abs(st_.erpm) < cfg.vesc.min_erpm:  # the VESC firmware brakes below its minimum ERPM
+            assert st_.braking and st_.low_erpm_brake and st_.speed_mps == 0.0
+            assert abs(want) < cfg.vesc.min_speed_mps + 0.5 / 4000
         else:
             assert abs(st_.speed_mps - want) <= 0.5 / 4000 + 1e-12
     else:

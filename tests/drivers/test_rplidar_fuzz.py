@@ -2,7 +2,8 @@
 
 Properties: random and corrupted streams never raise; every emitted point comes from a capsule that
 passed its checksum (standard nodes: that passed the check bits); a clean stream after junk is decoded
-again within one capsule.
+again within one capsule; every revolution the driver's checks let through is complete. And one
+measurement: paired bit flips that the XOR checksum cannot see, and what still reaches a scan.
 """
 
 from __future__ import annotations
@@ -15,7 +16,10 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from drivers.rplidar import RPLidarConfig, ScanMode
+from drivers.rplidar.driver import make_decoder
 from drivers.rplidar.protocol import (
+    AnswerType,
     DenseCapsuleDecoder,
     DeviceHealth,
     DeviceInfo,
@@ -26,11 +30,13 @@ from drivers.rplidar.protocol import (
     ResponseDescriptor,
     SampleRate,
     StandardNodeDecoder,
+    encode_dense_capsules,
     encode_request,
 )
-from drivers.rplidar.scan import RevolutionAssembler, scan_from_revolution
+from drivers.rplidar.scan import RevolutionAssembler, angular_coverage_deg, scan_from_revolution
 
 FUZZ = dict(derandomize=True, database=None, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+DENSEBOOST = ScanMode(1, "DenseBoost", 31.25, 30.0, AnswerType.MEASUREMENT_DENSE_CAPSULED)  # 3200 points at 10 Hz
 
 
 def xor(bs) -> int:
@@ -235,12 +241,17 @@ def test_decode_assemble_convert_never_raises_and_scans_are_well_formed(revs, mu
     dists = {c: tuple(((40 * c + i) % 5000) + 100 for i in range(40)) for c in range(first, last)}
     clean = b"".join(capsule((288 * c) % (360 * 64), dists[c]) for c in range(first, last))
     data = mutate(clean, mutations)
-    dec = DenseCapsuleDecoder()
-    asm = RevolutionAssembler(max_gap_s=1.0)
+    cfg = RPLidarConfig()
+    dec = make_decoder(cfg, DENSEBOOST)  # what the driver runs, plausibility checks included
+    limits = cfg.revolution_limits(DENSEBOOST)
+    asm = RevolutionAssembler(max_gap_s=1.0, limits=limits)
     bounds = sorted({min(c, len(data)) for c in cuts} | {0, len(data)})
     seq = 0
     for a, b in zip(bounds[:-1], bounds[1:]):
         for rev in asm.push(dec.feed(data[a:b], 0.001 * b / 84)):
+            assert limits.min_points <= len(rev.angle_deg) <= limits.max_points
+            assert angular_coverage_deg(rev.angle_deg, limits.coverage_gap_deg) >= cfg.min_coverage_deg
+            assert np.all(np.diff(rev.angle_deg) > 0)  # one sweep: no backward step inside a revolution
             scan = scan_from_revolution(rev, seq, max_range_m=30.0)
             seq += 1
             assert scan.angles_rad.dtype == np.float32 and scan.ranges_m.dtype == np.float32
@@ -249,7 +260,117 @@ def test_decode_assemble_convert_never_raises_and_scans_are_well_formed(revs, mu
             r = scan.ranges_m
             assert np.all(np.isinf(r) | ((r > 0) & (r <= 30.0)))
     if not mutations:
-        assert seq == revs  # every full revolution, none of the partial first one
+        assert seq == revs and asm.rejected == {}  # every full revolution, none of the partial first one
+
+
+# ------------------------------------------------------------------ paired XOR bit flips (measured)
+
+PAIRED_FLIP_CAPSULES = 100_000
+_SLOT_DEG = 360.0 / 3200
+
+
+def _even_parity_byte(v: np.ndarray) -> np.ndarray:
+    """7 data bits + a parity bit making the byte's popcount even."""
+    v = np.asarray(v, np.int64)
+    bits = np.unpackbits(v.astype(np.uint8)[..., None], axis=-1).sum(axis=-1).astype(np.int64)
+    return v | ((bits & 1) << 7)
+
+
+def slot_distance_mm(slot: np.ndarray) -> np.ndarray:
+    """The clean distance of angular slot k (angle k * 0.1125 deg): k + 1 coded with even parity in each
+    byte, so that any bit flip landing in a distance is visible (a paired flip hits two bytes)."""
+    v = np.asarray(slot, np.int64) + 1
+    return _even_parity_byte(v & 0x7F) | (_even_parity_byte(v >> 7) << 8)
+
+
+def slot_of_distance(d: np.ndarray) -> np.ndarray:
+    """The slot a distance was sent for, or -1 where a byte's parity shows it was hit by a flip."""
+    d = np.asarray(d).astype(np.int64)
+    lo, hi = d & 0xFF, d >> 8
+    ok = (np.unpackbits(lo.astype(np.uint8)[:, None], axis=1).sum(axis=1) % 2 == 0) & (
+        np.unpackbits(hi.astype(np.uint8)[:, None], axis=1).sum(axis=1) % 2 == 0)
+    return np.where(ok, ((hi & 0x7F) << 7 | (lo & 0x7F)) - 1, -1)
+
+
+def paired_flip_stream(n: int, seed: int = 20240601) -> bytes:
+    """``n + 1`` DenseBoost capsules (80 per revolution, 4.5 deg apart), each with one *paired* bit flip:
+    the same bit flipped in two different payload bytes (b2..b83), so the XOR checksum still passes."""
+    idx = np.arange(n + 1)
+    slot = (idx[:, None] % 80) * 40 + np.arange(40)[None, :]
+    caps = np.frombuffer(encode_dense_capsules((idx * 288) % (360 * 64), slot_distance_mm(slot),
+                                               np.zeros(n + 1, bool)), np.uint8).reshape(n + 1, 84).copy()
+    rng = np.random.default_rng(seed)
+    p1 = rng.integers(2, 84, n + 1)
+    p2 = rng.integers(2, 83, n + 1)
+    p2 = np.where(p2 >= p1, p2 + 1, p2)
+    mask = (1 << rng.integers(0, 8, n + 1)).astype(np.uint8)
+    caps[idx, p1] ^= mask
+    caps[idx, p2] ^= mask
+    assert all(xor(c[2:]) == ((c[0] & 0xF) | ((c[1] & 0xF) << 4)) for c in caps[:100].tolist())
+    return caps.tobytes()
+
+
+def wrong_published_points(data: bytes, dec, asm: RevolutionAssembler) -> tuple[int, int, int, float]:
+    """Feed ``data`` in 8-capsule reads (10 ms at DenseBoost). Returns (points published, points with an
+    intact distance at a wrong angle, points with a flipped distance, the largest displacement in deg of
+    a point with an intact distance)."""
+    published = misplaced = wrong_distance = 0
+    worst_deg = 0.0
+    period_s = 40 * DENSEBOOST.sample_period_s
+    for c0 in range(0, len(data) // 84, 8):
+        chunk = data[84 * c0 : 84 * (c0 + 8)]
+        for rev in asm.push(dec.feed(chunk, (c0 + len(chunk) // 84 - 1) * period_s)):
+            slot = slot_of_distance(rev.distance_mm)
+            intact = slot >= 0
+            off = np.abs((rev.angle_deg - slot * _SLOT_DEG + 180.0) % 360.0 - 180.0)[intact]
+            published += slot.shape[0]
+            wrong_distance += int(np.count_nonzero(~intact))
+            misplaced += int(np.count_nonzero(off > 1e-9))
+            worst_deg = max(worst_deg, float(off.max(initial=0.0)))
+    return published, misplaced, wrong_distance, worst_deg
+
+
+def test_paired_xor_flips_that_reach_a_published_scan_are_bounded():
+    """Paired bit flips defeat the XOR checksum; how many wrong points still reach a published scan?
+
+    100,000 DenseBoost capsules, every one with a paired flip (same bit in two payload bytes), fed in
+    10 ms reads through what the driver runs (:func:`make_decoder` + the revolution limits). A point is
+    wrong when its angle or its distance differs from the clean stream's; each clean distance carries
+    a parity bit per byte, so a flipped distance is recognisable and an intact one tells exactly where
+    its point belongs. Measured (this seed; per 1e6 capsules):
+
+    ======================================  ===========  ==========  ==========  ==========  =========
+    path                                    revolutions  wrong       misplaced   flipped     worst
+                                            published    points      (angle)     distance    displ.
+    ======================================  ===========  ==========  ==========  ==========  =========
+    driver checks (defaults)                991 / 1250   2,924,950   1,423,630   1,501,320   2.00 deg
+    without the step tolerance              927          2,945,680   1,536,440   1,409,240   15.8 deg
+    without the revolution limits           1249         3,622,960   1,755,740   1,867,220   128 deg
+    with max_step_deviation = 0.1           763          1,854,540     700,820   1,153,720   0.25 deg
+    neither (sweep tracker only)            1250         3,971,940   2,113,470   1,858,470   128 deg
+    before these checks (reconstructed)     2128 (split) 4,223,060   2,333,050   1,890,010   128 deg
+    ======================================  ===========  ==========  ==========  ==========  =========
+
+    What is left with the checks cannot be caught by plausibility: flips into distances (no
+    redundancy on the wire; ~1.5 wrong points per capsule here) and start-angle flips below the step
+    tolerance (2.25 deg; a flip of byte 2 moves a capsule by at most 2 deg and spoils its 80
+    interpolated points; two misread capsules in a row can compound to one capsule step, 4.5 deg).
+    At 1 % of 200,000 capsules flipped: 34,890 wrong points per 1e6 capsules with the checks (3.6 per
+    flipped capsule, worst displacement 2 deg), 39,235 before them (worst 32 deg, 2510 "revolutions"
+    for 2500). Bounds: the measured values + 3 %, and the
+    displacement at most one capsule step; removing the step tolerance, the limits or both fails them.
+    """
+    cfg = RPLidarConfig()
+    data = paired_flip_stream(PAIRED_FLIP_CAPSULES)
+    asm = RevolutionAssembler(cfg.max_gap_s, limits=cfg.revolution_limits(DENSEBOOST))
+    published, misplaced, wrong_distance, worst_deg = wrong_published_points(data, make_decoder(cfg, DENSEBOOST), asm)
+    per_million = 1e6 / PAIRED_FLIP_CAPSULES
+    tolerance_deg = cfg.max_step_deviation * cfg.expected_capsule_step_deg(DENSEBOOST)  # 2.25 deg
+    assert published > 0.7 * PAIRED_FLIP_CAPSULES * 40  # the checks keep most of the stream
+    assert (misplaced + wrong_distance) * per_million <= 3.02e6
+    assert misplaced * per_million <= 1.47e6
+    assert worst_deg <= 2 * tolerance_deg + 1e-6  # one misread capsule moves points by < the tolerance
+    assert set(asm.rejected) <= {"angle_steps", "coverage", "too_few_points"}
 
 
 # ------------------------------------------------------------------ small parsers

@@ -30,7 +30,15 @@ from drivers.rplidar.protocol import (
     encode_standard_nodes,
     max_capsule_pair_diff_deg,
 )
-from drivers.rplidar.scan import RevolutionAssembler, Revolution, cw_deg_to_ccw_rad, scan_from_revolution
+from drivers.rplidar.scan import (
+    Revolution,
+    RevolutionAssembler,
+    RevolutionLimits,
+    angular_coverage_deg,
+    check_revolution,
+    cw_deg_to_ccw_rad,
+    scan_from_revolution,
+)
 
 
 def xor(bs) -> int:
@@ -243,6 +251,63 @@ def test_dense_chunking_does_not_change_the_output():
     np.testing.assert_array_equal(joined.new_revolution, whole.new_revolution)
 
 
+def _chain(starts_deg, dist0: int = 1) -> bytes:
+    """Hand capsules at the given start angles; capsule k's distances are 40k+dist0 .. 40k+dist0+39."""
+    return b"".join(hand_capsule(a, [40 * k + dist0 + i for i in range(40)]) for k, a in enumerate(starts_deg))
+
+
+def _capsule_of(batch: PointBatch) -> np.ndarray:
+    """Index of the capsule each point came from (see :func:`_chain`)."""
+    return ((batch.distance_mm - 1) // 40).astype(int)
+
+
+def test_dense_capsule_with_start_angle_beyond_360_is_dropped_and_breaks_the_chain():
+    starts = [100.0 + 4.5 * k for k in range(6)]
+    caps = [hand_capsule(a, [40 * k + 1 + i for i in range(40)]) for k, a in enumerate(starts)]
+    caps[2] = hand_capsule(361.0, [40 * 2 + 1 + i for i in range(40)])  # checksum right, angle impossible
+    dec = DenseCapsuleDecoder()
+    b = dec.feed(b"".join(caps), 0.0)
+    assert dec.start_angle_errors == 1 and dec.checksum_errors == dec.resyncs == 0
+    # capsule 1 lost its successor, 2 is dropped, 3 starts a new chain: only 0, 3, 4 are emitted
+    assert sorted(set(_capsule_of(b).tolist())) == [0, 3, 4]
+    assert np.all(b.angle_deg < 130.0)
+
+
+def test_dense_backward_step_is_dropped_and_never_a_revolution_boundary():
+    starts = [100.0 + 4.5 * k for k in range(8)]
+    starts[4] -= 9.0  # one misread capsule, 9 deg back
+    dec = DenseCapsuleDecoder()  # no nominal step: only the vendor rule and the sweep tracker
+    b = dec.feed(_chain(starts), 0.0)
+    assert not b.new_revolution.any()
+    assert dec.pairs_discarded == 1 and dec.pairs_backward == 1  # pair 3-4 (vendor), pair 4-5 (backward)
+    assert sorted(set(_capsule_of(b).tolist())) == [0, 1, 2, 5, 6]
+    assert np.all(np.diff(b.angle_deg) > 0)
+    assert b.implausible_before[b.distance_mm == 5 * 40 + 1].tolist() == [2]  # both, before capsule 5
+
+
+def test_dense_wrap_starts_a_revolution_only_near_zero():
+    bad = bytearray(hand_capsule(0.0, [0] * 40))
+    bad[40] ^= 0x01  # a checksum error breaks the chain
+    dec = DenseCapsuleDecoder()
+    near = dec.feed(_chain([340.0, 344.5, 349.0, 353.5]) + bytes(bad) + _chain([0.0, 4.5, 9.0], dist0=1001), 0.0)
+    assert np.flatnonzero(near.new_revolution).tolist() == [3 * 40]  # the first point after the gap across 0
+    dec = DenseCapsuleDecoder()
+    far = dec.feed(_chain([200.0, 204.5, 209.0, 213.5]) + bytes(bad) + _chain([5.0, 9.5, 14.0], dist0=1001), 0.0)
+    assert not far.new_revolution.any() and dec.pairs_backward == 2  # 213 -> 5 deg is no wrap
+    assert len(far) == 3 * 40
+
+
+@pytest.mark.parametrize("error_deg, dropped", [(3.0, 2), (-3.0, 2), (1.0, 0)])
+def test_dense_pairs_off_the_nominal_step_are_dropped(error_deg, dropped):
+    starts = [100.0 + 4.5 * k for k in range(8)]
+    starts[4] += error_deg
+    dec = DenseCapsuleDecoder(expected_step_deg=4.5, max_step_deviation=0.5)  # tolerance 2.25 deg
+    b = dec.feed(_chain(starts), 0.0)
+    assert dec.pairs_off_step == dropped
+    true_angle = 100.0 + (b.distance_mm - 1) * (4.5 / 40)  # where each distance belongs
+    assert np.max(np.abs(b.angle_deg - true_angle)) <= min(abs(error_deg), 2.25) + 1e-9
+
+
 # ---------------------------------------------------------------- standard nodes
 
 
@@ -308,6 +373,59 @@ def test_assembler_drops_a_revolution_with_a_gap():
     revs = asm.push(_batch(np.concatenate(([359.0], ang)), np.concatenate(([-1e-4], stamps))))
     assert len(revs) == 1 and len(revs[0].angle_deg) == 360
     assert asm.discarded == 1
+
+
+def test_angular_coverage_counts_only_gaps_wider_than_the_threshold():
+    full = np.arange(0, 360, 0.1125)
+    assert angular_coverage_deg(full, 0.45) == pytest.approx(360.0)
+    holes = full[(full < 100) | (full >= 104.5)]  # one lost capsule
+    assert angular_coverage_deg(holes, 0.45) == pytest.approx(360.0 - 4.5 - 0.1125)
+    part = full[full < 220]
+    assert angular_coverage_deg(part, 0.45) == pytest.approx(part[-1] - part[0])
+    assert angular_coverage_deg(np.array([5.0]), 0.45) == 0.0 and angular_coverage_deg(np.array([]), 1.0) == 0.0
+
+
+def _rev(angles, implausible: int = 0) -> Revolution:
+    angles = np.asarray(angles, float)
+    return Revolution(angles, np.full(angles.shape, 1000.0, np.float32), 0.0, 0.1, None, implausible)
+
+
+def test_revolution_checks_name_the_reason():
+    lim = RevolutionLimits(expected_points=3200)
+    full = np.arange(3200) * 0.1125
+    assert check_revolution(_rev(full), lim) is None
+    assert check_revolution(_rev(full[:2000]), lim)[0] == "too_few_points"
+    assert check_revolution(_rev(np.concatenate((full, full[:900]))), lim)[0] == "too_many_points"
+    assert check_revolution(_rev(full, implausible=5), lim)[0] == "angle_steps"
+    sparse = full[(full < 100) | (full >= 135)]  # 2889 points, but a 35 deg hole
+    assert check_revolution(_rev(sparse), lim)[0] == "coverage"
+    assert check_revolution(_rev(sparse), RevolutionLimits(3200, min_coverage_deg=320.0)) is None
+    with pytest.raises(ValueError):
+        RevolutionLimits(3200, min_points_fraction=1.2)
+
+
+def test_assembler_publishes_only_plausible_revolutions_and_counts_rejections():
+    rejected = []
+    lim = RevolutionLimits(expected_points=360)
+    asm = RevolutionAssembler(max_gap_s=1.0, limits=lim, on_reject=lambda r, d: rejected.append(r))
+    one = np.arange(0, 360, 1.0)
+    holed = one[(one < 50) | (one >= 100)]
+    ang = np.concatenate(([359.0], one, holed, one, [0.0]))
+    revs = asm.push(_batch(ang, stamps=np.arange(len(ang)) * 1e-4))
+    assert [len(r.angle_deg) for r in revs] == [360, 360] and asm.revolutions == 2
+    assert asm.rejected == {"coverage": 1} and rejected == ["coverage"]
+    assert revs[0].stamp_s.shape == (360,)
+
+
+def test_assembler_drops_a_sweep_that_never_wraps_at_its_point_limit():
+    lim = RevolutionLimits(expected_points=360, max_points_fraction=1.25)  # at most 450 points
+    asm = RevolutionAssembler(max_gap_s=1.0, limits=lim)
+    stuck = 100.0 + 10.0 * np.abs(np.sin(np.arange(2000) * 0.05))  # the motor stopped, data flows
+    ang = np.concatenate(([359.0, 0.0], stuck))
+    nr = np.zeros(len(ang), bool)
+    nr[1] = True
+    assert asm.push(_batch(ang, new_rev=nr)) == []
+    assert asm.rejected == {"too_many_points": 1} and asm.revolutions == 0
 
 
 def test_ccw_conversion_and_scan_from_revolution():

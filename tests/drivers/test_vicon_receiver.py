@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import errno
 import math
+import socket
 import struct
 import time
 
@@ -15,6 +17,7 @@ from drivers.vicon import (
     Pose2D,
     PoseSource,
     ViconConfig,
+    ViconExposureError,
     ViconObject,
     ViconPacketError,
     ViconReceiver,
@@ -146,8 +149,8 @@ def test_receiver_over_loopback_udp_with_the_fake_sender():
     assert (p1.x_m, p1.y_m, p1.yaw_rad, p1.frame_number) == (1.0, 2.0, pytest.approx(0.25), 1)
     assert (p2.x_m, p2.y_m, p2.yaw_rad, p2.frame_number) == (-3.0, 0.5, pytest.approx(-2.0), 2)
     assert stats.malformed == 2 and stats.packets == 8
-    assert stats.out_of_order == 1  # frame 3 sent twice: the repeat is dropped
-    assert stats.missing == 2  # two packets without the (occluded) object
+    assert stats.out_of_order == 2  # frame 3 sent three times (the last without the object): repeats dropped
+    assert stats.missing == 1  # frame 4, without the (occluded) object
     assert latest.frame_number == 3 and latest.stamp_s >= p2.stamp_s
 
 
@@ -170,3 +173,131 @@ def test_config_fields_carry_ranges():
     for f in dataclasses.fields(ViconConfig):
         if f.type in ("int", "float"):
             assert "range" in f.metadata, f.name
+
+
+# ---------------------------------------------------------------- trust: sources, port, frame numbers
+
+
+def robot_packet(frame: int, x_mm: float = 1000.0) -> bytes:
+    return encode_object_stream(frame, [("robot", (x_mm, 0.0, 0.0), (0.0, 0.0, 0.0))])
+
+
+def test_packets_from_sources_outside_the_allow_list_are_dropped_over_loopback():
+    """A second sender (another host: 127.0.0.2) with higher frame numbers is ignored entirely."""
+
+    async def main():
+        cfg = ViconConfig(host="127.0.0.1", port=0, allowed_sources=("127.0.0.1",))
+        async with ViconReceiver(cfg) as rx:
+            host, port = rx.local_address
+            genuine = FakeViconSender(host, port, lambda: (1.0, 1.0, 0.0), start_frame=10, source_host="127.0.0.1")
+            attacker = FakeViconSender(host, port, lambda: (9.0, 9.0, 3.0), start_frame=5000, source_host="127.0.0.2")
+            try:
+                for _ in range(20):
+                    attacker.send_once()
+                    genuine.send_once()
+                deadline = time.monotonic() + HANG_S
+                while rx.stats.packets < 40 and time.monotonic() < deadline:
+                    await asyncio.sleep(0.005)
+            finally:
+                genuine.close()
+                attacker.close()
+            return rx.stats, rx.latest()
+
+    stats, latest = asyncio.run(main())
+    assert (stats.packets, stats.foreign_source, stats.accepted) == (40, 20, 20)
+    assert (latest.x_m, latest.frame_number) == (1.0, 29)
+
+
+def test_allow_list_takes_networks_and_refuses_unknown_sources():
+    rx = ViconReceiver(ViconConfig(allowed_sources=("10.1.0.0/16", "192.168.10.5")))
+    assert rx.handle_datagram(robot_packet(1), 0.00, ("10.1.42.7", 51001)) is not None
+    assert rx.handle_datagram(robot_packet(2), 0.01, ("192.168.10.5", 40000)) is not None
+    assert rx.handle_datagram(robot_packet(3), 0.02, ("192.168.10.6", 40000)) is None
+    assert rx.handle_datagram(robot_packet(3), 0.03, None) is None  # no source known: not trusted
+    assert (rx.stats.accepted, rx.stats.foreign_source) == (2, 2)
+    assert ViconReceiver(ViconConfig()).handle_datagram(robot_packet(1), 0.0, None) is not None  # no list
+
+
+@pytest.mark.parametrize("option", ["SO_REUSEADDR", "SO_REUSEPORT"])
+@pytest.mark.parametrize("bind_host", ["127.0.0.1", "0.0.0.0"])
+def test_another_process_cannot_bind_the_port_while_the_receiver_runs(option, bind_host):
+    async def main():
+        async with ViconReceiver(ViconConfig(host="127.0.0.1", port=0)) as rx:
+            port = rx.local_address[1]
+            thief = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                thief.setsockopt(socket.SOL_SOCKET, getattr(socket, option), 1)
+                with pytest.raises(OSError) as err:
+                    thief.bind((bind_host, port))
+                assert err.value.errno == errno.EADDRINUSE
+            finally:
+                thief.close()
+        return port
+
+    port = asyncio.run(main())
+    after = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        after.bind(("127.0.0.1", port))  # free again once the receiver stopped (the bind above was real)
+    finally:
+        after.close()
+
+
+def test_spoofed_frame_numbers_never_lock_out_the_genuine_stream():
+    """100 Hz genuine stream for 7 s; every 0.45 s a spoofed packet with frame 0xFFFFFFFF or with a
+    frame far ahead. Every genuine pose is accepted (before: 8 stale-pose brakes in 7 s)."""
+    rx = ViconReceiver(ViconConfig(frame_reset_after_s=0.5))
+    spoofs = 0
+    next_spoof = 0.2
+    accepted_at = []
+    for i in range(700):
+        t = 100.0 + i * 0.01
+        if t >= next_spoof + 100.0:
+            frame = 0xFFFFFFFF if spoofs % 2 == 0 else 1000 + i + 50_000
+            assert rx.handle_datagram(robot_packet(frame, 9999.0), t - 0.005) is None
+            spoofs += 1
+            next_spoof += 0.45
+        pose = rx.handle_datagram(robot_packet(1000 + i), t)
+        assert pose is not None and pose.x_m == 1.0
+        accepted_at.append(t)
+    assert spoofs == 16 and rx.stats.out_of_order + rx.stats.frame_jumps == spoofs
+    assert rx.stats.frame_jumps == 8 and rx.stats.restarts == 0 and rx.stats.accepted == 700
+
+
+def test_frame_jump_bound_grows_with_the_time_since_the_last_packet():
+    rx = ViconReceiver(ViconConfig(max_frame_rate_hz=500.0, frame_jump_margin=10, frame_reset_after_s=1.0))
+    assert rx.max_frame_jump(0.0) == 10 and rx.max_frame_jump(0.1) == 60
+    assert rx.handle_datagram(robot_packet(100), 0.0) is not None
+    assert rx.handle_datagram(robot_packet(100 + 16), 0.01) is None  # 16 > 10 + 5
+    assert rx.handle_datagram(robot_packet(100 + 15), 0.01) is not None  # 15 <= 10 + 5
+    # a 0.8 s outage: the Tracker counted on; a jump of 300 frames is plausible after it
+    assert rx.handle_datagram(robot_packet(115 + 300), 0.81) is not None
+    assert (rx.stats.frame_jumps, rx.stats.restarts) == (1, 0)
+
+
+def test_tracker_restart_resynchronises_after_frame_reset_after_s_without_an_in_sequence_packet():
+    rx = ViconReceiver(ViconConfig(frame_reset_after_s=0.5))
+    for i in range(100):
+        assert rx.handle_datagram(robot_packet(5000 + i), 10.0 + i * 0.01) is not None
+    last_s = 10.0 + 99 * 0.01
+    # the Tracker restarts at once and counts from 1: refused until 0.5 s passed since frame 5099
+    first_accepted = None
+    for k in range(1, 100):
+        t = last_s + k * 0.01
+        if rx.handle_datagram(robot_packet(k), t) is not None and first_accepted is None:
+            first_accepted = (k, t)
+    assert first_accepted is not None and first_accepted[1] - last_s == pytest.approx(0.5)
+    assert rx.stats.restarts == 1 and rx.latest().frame_number == 99
+
+
+def test_check_exposure_refuses_the_wildcard_host_without_an_allow_list():
+    with pytest.raises(ViconExposureError, match="allowed_sources"):
+        ViconConfig().check_exposure()
+    with pytest.raises(ViconExposureError, match="0.0.0.0:51001"):
+        ViconConfig(host="0.0.0.0").check_exposure()
+    ViconConfig(host="192.168.10.2").check_exposure()  # bound to the interface facing the Tracker
+    ViconConfig(allowed_sources=("192.168.10.5",)).check_exposure()
+    with pytest.raises(ValueError, match=r"allowed_sources\[1\]"):
+        ViconConfig(allowed_sources=("192.168.10.5", "tracker.local"))
+    with pytest.raises(ValueError, match="host"):
+        ViconConfig(host="localhost")
+    assert ViconConfig(allowed_sources=["10.0.0.1"]).allowed_sources == ("10.0.0.1",)  # a YAML list
