@@ -104,6 +104,7 @@ class ControlResult:
     seconds: dict
     budget: int = 0
     critics: dict = field(default_factory=dict)
+    cost: TrajectoryCost | None = field(default=None, repr=False)  # this cycle's critics (footprint table included)
 
 
 def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
@@ -220,6 +221,7 @@ class Controller:
             seconds,
             budget,
             critics,
+            cost,
         )
 
 

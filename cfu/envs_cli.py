@@ -31,9 +31,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fill", type=float, default=None, help="BARN fill fraction (default: the BARN data set's schedule)")
     p.add_argument("--smooth", type=int, default=None, help="BARN smoothing passes (default: the schedule)")
     p.add_argument("--no-preview", action="store_true", help="skip the PNG previews")
+    p.add_argument("--format", choices=("npz", "ros"), default="npz", help="npz (grid, tasks, metadata) or ros (map_server yaml + pgm, and a .tasks file)")
+    p.add_argument("--tasks", type=int, default=None, help="indoor: tasks per map (default: the settings' 8)")
+    p.add_argument("--task-distance", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="indoor: route length of a task [m] (default 4 10; e.g. 15 40 for routed navigation)")
+    p.add_argument("--size", type=float, nargs=2, default=None, metavar=("MIN", "MAX"), help="indoor: floor side [m] (default 12 22)")
 
 
-def environment(kind: str, index: int, seed: int, fill: float | None = None, smooth: int | None = None) -> Environment:
+def environment(kind: str, index: int, seed: int, fill: float | None = None, smooth: int | None = None,
+                indoor: IndoorSettings | None = None) -> Environment:
     """The ``index``-th environment of a seeded family (same inputs, same map)."""
     rng = np.random.default_rng([seed, index])
     name = f"{kind}_{index:04d}"
@@ -45,7 +51,7 @@ def environment(kind: str, index: int, seed: int, fill: float | None = None, smo
     if kind == "polygon":
         return generate_polygon_env(rng, PolygonSettings(), name)
     if kind == "indoor":
-        return generate_indoor_env(rng, IndoorSettings(), name)
+        return generate_indoor_env(rng, indoor or IndoorSettings(), name)
     raise ValueError(f"unknown environment kind {kind!r}")
 
 
@@ -60,13 +66,28 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     manifest = []
     t0 = time.perf_counter()
+    from dataclasses import replace
+
+    indoor = IndoorSettings()
+    if args.tasks is not None:
+        indoor = replace(indoor, tasks=args.tasks)
+    if args.task_distance is not None:
+        indoor = replace(indoor, task_distance_m=tuple(args.task_distance))
+    if args.size is not None:
+        indoor = replace(indoor, min_size_m=args.size[0], max_size_m=args.size[1])
     for i in progress(range(args.count), desc=f"{args.kind} environments"):
-        path = out / f"{args.kind}_{i:04d}.npz"
+        path = out / f"{args.kind}_{i:04d}.{'yaml' if args.format == 'ros' else 'npz'}"
         if path.exists():  # resumable: same seed, same file
             manifest.append({"index": i, "file": path.name})
             continue
-        env = environment(args.kind, i, args.seed, args.fill, args.smooth)
-        save_environment(env, path)
+        env = environment(args.kind, i, args.seed, args.fill, args.smooth, indoor)
+        if args.format == "ros":
+            from .maps import save_ros_map, write_tasks
+
+            save_ros_map(path, env.grid)
+            write_tasks(path.with_suffix(".tasks"), env.tasks)
+        else:
+            save_environment(env, path)
         if not args.no_preview:
             save_preview(env, path.with_suffix(".png"))
         manifest.append({"index": i, "file": path.name, "tasks": [[*t.start, *t.goal] for t in env.tasks]})

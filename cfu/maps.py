@@ -36,6 +36,9 @@ __all__ = [
     "nearest",
     "segment_collides",
     "footprint_points",
+    "save_ros_map",
+    "write_tasks",
+    "read_tasks",
     "footprint_occupancy",
     "barn_grid_to_map",
     "load_barn_grid",
@@ -480,6 +483,47 @@ def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> Occ
     if unknown_is_occupied:
         occupied = occupied | unknown
     return OccupancyGrid(occupied, GridGeometry(occupied.shape, resolution, (origin[0], origin[1])))
+
+
+def save_ros_map(yaml_path: str | Path, grid: OccupancyGrid) -> Path:
+    """Write ``grid`` as a ROS map_server map: ``<name>.yaml`` and ``<name>.pgm`` (binary P5,
+    0 = occupied, 254 = free, trinary thresholds). Returns the YAML's path."""
+    yaml_path = Path(yaml_path)
+    pgm = yaml_path.with_suffix(".pgm")
+    h, w = grid.occupied.shape
+    pixels = np.where(grid.occupied, 0, 254).astype(np.uint8)
+    pgm.write_bytes(f"P5\n# cfu-onboard\n{w} {h}\n255\n".encode() + pixels.tobytes())
+    ox, oy = grid.geometry.origin_xy_m
+    yaml_path.write_text(
+        f"image: {pgm.name}\nmode: trinary\nresolution: {grid.resolution_m:.6g}\norigin: [{ox:.6g}, {oy:.6g}, 0.0]\n"
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
+    )
+    return yaml_path
+
+
+def write_tasks(path: str | Path, tasks: list[MapTask]) -> None:
+    """A task file: one line ``sx sy syaw gx gy`` per task [m, rad]."""
+    lines = ["# start x y yaw, goal x y [m, rad]"] + [f"{t.start[0]:.4f} {t.start[1]:.4f} {t.start[2]:.4f} {t.goal[0]:.4f} {t.goal[1]:.4f}" for t in tasks]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_tasks(path: str | Path) -> list[MapTask]:
+    """Tasks from a file of lines ``sx sy syaw gx gy`` (``#`` comments); errors name the line."""
+    path = Path(path)
+    tasks = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.replace(",", " ").split()
+        try:
+            vals = [float(v) for v in parts]
+        except ValueError:
+            vals = []
+        if len(vals) != 5 or not all(math.isfinite(v) for v in vals):
+            raise MapFormatError(f"{path}:{n}: expected 'sx sy syaw gx gy' (5 finite numbers), got {line!r}")
+        tasks.append(MapTask((vals[0], vals[1], vals[2]), (vals[3], vals[4]), f"{path.stem}:{n}"))
+    return tasks
 
 
 MOVINGAI_FREE = frozenset(".GS")

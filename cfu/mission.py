@@ -23,7 +23,7 @@ import numpy as np
 
 from .perception import relative_pose
 
-__all__ = ["MissionConfig", "Mission", "LocalTargets"]
+__all__ = ["MissionConfig", "Mission", "LocalTargets", "route_blocked"]
 
 F32 = np.float32
 
@@ -35,6 +35,12 @@ class MissionConfig:
     lookahead_m: float = field(default=2.0, metadata={"range": (0.1, 100.0)})
     horizon_m: float = field(default=4.0, metadata={"range": (0.1, 100.0)})
     search_window_m: float = field(default=3.0, metadata={"range": (0.1, 1000.0)})
+    # The route counts as blocked when the robot's footprint, placed on it within block_check_m
+    # ahead, overlaps the local costmap by more than block_occupancy; a new route is planned
+    # around what the local map shows, at most every replan_interval_s.
+    block_check_m: float = field(default=2.0, metadata={"range": (0.0, 100.0)})
+    block_occupancy: float = field(default=0.5, metadata={"range": (0.0, 1.0)})
+    replan_interval_s: float = field(default=2.0, metadata={"range": (0.1, 3600.0)})
 
 
 @dataclass
@@ -69,6 +75,11 @@ class Mission:
     @property
     def length_m(self) -> float:
         return float(self._cum[-1]) if self.route is not None else 0.0
+
+    def replace_route(self, route_xy) -> None:
+        """A new route to the same goal (a re-plan): progress starts again from its beginning."""
+        fresh = Mission(self.goal, route_xy, self.config)
+        self.route, self._cum, self._s = fresh.route, fresh._cum, 0.0
 
     def _project(self, xy: np.ndarray) -> float:
         """Arc length of the nearest route point within the search window ahead of the progress."""
@@ -108,3 +119,20 @@ class Mission:
         pts = self._point_at(s_pts)
         path_local = relative_pose(pose, np.c_[pts, np.zeros(len(pts))])[:, :2]
         return LocalTargets(goal_local.astype(F32), path_local.astype(F32), final.astype(F32), dist, total - self._s)
+
+
+def route_blocked(path_xy: np.ndarray | None, occupancy, config: MissionConfig) -> bool:
+    """Whether the route ahead ``path_xy (N, 2)`` (robot frame) is blocked within
+    ``config.block_check_m``: the footprint occupancy ``occupancy(poses (M, 3)) -> (M,)`` of the
+    robot placed on it, facing along it, exceeds ``config.block_occupancy`` somewhere."""
+    if path_xy is None or len(path_xy) < 2 or config.block_check_m <= 0:
+        return False
+    seg = np.hypot(*np.diff(path_xy, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.arange(0.2, min(s[-1], config.block_check_m), 0.05)  # ahead of the robot's own footprint
+    if len(t) == 0:
+        return False
+    x, y = np.interp(t, s, path_xy[:, 0]), np.interp(t, s, path_xy[:, 1])
+    heading = np.arctan2(np.gradient(y), np.gradient(x)) if len(t) > 1 else np.zeros(1)
+    poses = np.stack([x, y, heading], axis=-1).astype(F32)[None]
+    return bool((occupancy(poses)[0] > config.block_occupancy).any())

@@ -34,7 +34,7 @@ class PlanningError(ValueError):
 class PlannerConfig:
     """How routes are searched and smoothed (SI units)."""
 
-    inflation_m: float = field(default=0.25, metadata={"range": (0.0, 10.0)})  # robot radius + margin
+    inflation_m: float = field(default=0.3, metadata={"range": (0.0, 10.0)})  # the footprint's half diagonal (0.29 m) + margin
     clearance_m: float = field(default=0.6, metadata={"range": (0.0, 10.0)})  # beyond the inflation, cost falls to 1
     clearance_weight: float = field(default=3.0, metadata={"range": (0.0, 1000.0)})
     unknown_is_occupied: bool = True
@@ -118,22 +118,57 @@ class GlobalPlanner:
             )
         return r, c
 
-    def plan(self, start_xy: tuple[float, float], goal_xy: tuple[float, float]) -> Route:
+    def plan(self, start_xy: tuple[float, float], goal_xy: tuple[float, float], blocked_xy: np.ndarray | None = None) -> Route:
+        """A route from ``start_xy`` to ``goal_xy`` [m]; ``blocked_xy (N, 2)``: obstacle points
+        seen since the map was made (the local map's hits), inflated like the map's own."""
         from skimage.graph import MCP_Geometric
 
         t0 = time.perf_counter()
         s = self.check_free(start_xy, "start")
         g = self.check_free(goal_xy, "goal")
-        mcp = MCP_Geometric(self.cost, fully_connected=True)
+        cost = self.cost if blocked_xy is None or len(blocked_xy) == 0 else self._with_obstacles(np.asarray(blocked_xy, np.float64), s)
+        mcp = MCP_Geometric(cost, fully_connected=True)
         costs, _ = mcp.find_costs([s], [g])
         if not np.isfinite(costs[g]):
             raise PlanningError(f"no path from ({start_xy[0]:.2f}, {start_xy[1]:.2f}) to ({goal_xy[0]:.2f}, {goal_xy[1]:.2f}) "
                                 f"with {self.config.inflation_m:.2f} m of clearance")
-        pixels = np.array(mcp.traceback(g))
+        pixels = np.array(mcp.traceback(g))  # (a goal behind new obstacles: no path, as above)
         xy = self.grid.geometry.pixel_to_world(pixels[:, 0], pixels[:, 1]).astype(np.float64)
         xy[0], xy[-1] = start_xy, goal_xy
         waypoints = self.smooth(xy)
         return Route(waypoints, path_length(waypoints), time.perf_counter() - t0, int(np.isfinite(costs).sum()))
+
+    def unknown_obstacles(self, points: np.ndarray, margin_m: float = 0.15) -> np.ndarray:
+        """The points ``(N, 2)`` the map does not explain: farther than ``margin_m`` from its
+        obstacles (a LiDAR hit on a known wall is no reason to re-plan)."""
+        points = np.asarray(points, np.float32).reshape(-1, 2)
+        if len(points) == 0:
+            return points
+        return points[bilinear(self.grid.sdf, self.grid.geometry, points) > margin_m]
+
+    def replan(self, start_xy: tuple[float, float], goal_xy: tuple[float, float], seen_xy: np.ndarray) -> Route | None:
+        """A new route around the obstacles in ``seen_xy`` that the map does not know, or None
+        when there are none (the route is not blocked by anything new)."""
+        new = self.unknown_obstacles(seen_xy)
+        if len(new) == 0:
+            return None
+        return self.plan(start_xy, goal_xy, new)
+
+    def _with_obstacles(self, points: np.ndarray, start_rc: tuple[int, int]) -> np.ndarray:
+        """The cost array with new obstacle points inflated by the robot radius (never the start)."""
+        geom = self.grid.geometry
+        r, c, inside = geom.world_to_index(points)
+        r, c = r[inside], c[inside]
+        cost = self.cost.copy()
+        rad = int(math.ceil(self.config.inflation_m / geom.resolution_m))
+        dr, dc = np.mgrid[-rad : rad + 1, -rad : rad + 1]
+        disc = dr**2 + dc**2 <= rad**2
+        rr = (r[:, None] + dr[disc][None, :]).ravel()
+        cc = (c[:, None] + dc[disc][None, :]).ravel()
+        ok = (rr >= 0) & (rr < cost.shape[0]) & (cc >= 0) & (cc < cost.shape[1])
+        cost[rr[ok], cc[ok]] = np.inf
+        cost[start_rc] = self.cost[start_rc]
+        return cost
 
     def smooth(self, xy: np.ndarray) -> np.ndarray:
         """Resample a pixel path and smooth it without entering the inflated obstacles."""

@@ -107,10 +107,10 @@ class Plant:
 
     def _accel(self, cmd: ActuatorInput, dt: float) -> float:
         c = self.config
+        if cmd.braking:  # also a released throttle with a timeout brake current
+            return -min(c.brake_decel_mps2, self.v / dt) if self.v > 0 else 0.0
         if cmd.throttle_released:
             return -min(c.coast_decel_mps2, self.v / dt) if self.v > 0 else 0.0
-        if cmd.braking:
-            return -min(c.brake_decel_mps2, self.v / dt) if self.v > 0 else 0.0
         if cmd.speed_mps is not None:
             want = (cmd.speed_mps - self.v) / (c.speed_tau_s if c.speed_tau_s > 0 else dt)
         else:

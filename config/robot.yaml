@@ -15,8 +15,9 @@ lidar:
 pose:
   source: vicon
   vicon:
-    host: 0.0.0.0
+    host: 0.0.0.0               # the robot's interface on the Vicon network (or its address)
     port: 51001
+    allowed_sources: [192.168.10.1]   # the Vicon PC (Tracker) only: set its address
     object_name: robot
   stale_after_s: 0.3
 actuator:

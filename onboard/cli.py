@@ -89,6 +89,10 @@ def _load(path: Path | None, sim: bool):
         if s.auto_rearm or s.arm_on_start:
             key = "safety.auto_rearm" if s.auto_rearm else "safety.arm_on_start"
             raise StartupError(f"configuration error: {path}: {key}: true is for the simulator only (--sim): on the robot a person re-arms")
+        try:
+            config.pose.vicon.check_exposure()
+        except ValueError as exc:
+            raise StartupError(f"configuration error: {path}: pose.vicon: {exc}") from exc
     return config, path
 
 
@@ -137,12 +141,6 @@ def check_config(path: Path, sim: bool) -> list[str]:
             problems.append(f"sim.world: {exc}")
     else:
         v = config.pose.vicon
-        exposure = getattr(v, "check_exposure", None)
-        if exposure is not None:
-            try:
-                exposure()
-            except ValueError as exc:
-                problems.append(f"pose.vicon: {exc}")
         try:
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
                 s.bind((v.host, 0))
@@ -218,6 +216,7 @@ async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: floa
         runtime = Runtime(config, RPLidarS2(config.lidar.driver), ViconReceiver(config.pose.vicon), actuator, core, Notifier(), run_log)
         navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m)
         runtime.command_server = CommandServer(default_socket_path(), runtime, navigator, run_log)
+        runtime.replanner = navigator.replan
         if mission is None and goal is not None:
             runtime.background.append(_first_route(runtime, navigator, goal))
         summary = await runtime.run(time_limit_s=time_limit)

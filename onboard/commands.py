@@ -274,5 +274,10 @@ def make_navigator(config, grid=None) -> Callable:
             route = planner.plan((pose[0], pose[1]), goal).waypoints
         return Mission(goal, None if route is None else np.asarray(route), ctl.mission)
 
+    def replan(pose, obstacles, goal):
+        route = planner.replan((pose.x_m, pose.y_m), (float(goal[0]), float(goal[1])), obstacles)
+        return None if route is None else route.waypoints
+
     navigate.state = state
+    navigate.replan = replan if planner is not None else None
     return navigate

@@ -236,6 +236,9 @@ class RobotConfig:
         if dm < gap - 1e-9:
             raise ConfigError("safety.deadman_timeout_s", f"{dm} s is shorter than a healthy loop's longest gap between commands "
                               f"({gap:.3f} s: a period plus a plan of control.overload.shrink_above periods)")
+        if act.protocol == "vesc" and act.vesc.throttle_mode == "rpm" and mpc.vehicle.min_speed_mps < act.vesc.min_speed_mps - 1e-9:
+            raise ConfigError("control.mpc.vehicle.min_speed_mps", f"{mpc.vehicle.min_speed_mps} m/s is below the VESC's minimum speed "
+                              f"{act.vesc.min_speed_mps:.3f} m/s (vesc.min_erpm / erpm_per_mps): its firmware brakes slower speed commands")
         travel = _servo_travel_rad(act)
         if travel is not None and act.max_steer_rad > travel + 1e-6:
             raise ConfigError("actuator.actuator.max_steer_rad", f"{act.max_steer_rad} rad exceeds the servo's travel {travel:.4f} rad "

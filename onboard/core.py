@@ -229,6 +229,17 @@ class _Counters:
     faults: dict = field(default_factory=dict)
 
 
+def _obstacles_in_pose_frame(local_map, pose: StampedPose) -> np.ndarray:
+    """The local map's obstacle cells as points in the pose (map) frame."""
+    from cfu.perception import transform_points
+
+    if local_map is None:
+        return np.zeros((0, 2), np.float32)
+    r, c = np.nonzero(local_map.occupancy)
+    pts = local_map.geometry.pixel_to_world(r, c).astype(np.float32)
+    return transform_points(pts, np.array([pose.x_m, pose.y_m, pose.yaw_rad]))
+
+
 class ControlCore:
     """See the module docstring. ``controller`` is built by :func:`onboard.planner.build_controller`."""
 
@@ -260,6 +271,9 @@ class ControlCore:
         self.arrived = False
         self.path_length_m = 0.0
         self._last_xy: tuple[float, float] | None = None
+        self._replan: tuple | None = None  # (pose (x, y, yaw), obstacle points (N, 2)) in the pose frame
+        self._last_replan_s = -math.inf
+        self.replans = 0
 
     # -- inputs --------------------------------------------------------------------------------------
 
@@ -316,6 +330,20 @@ class ControlCore:
         self.planner.controller.reset()
         log.info(msg)
         return msg
+
+    def take_replan(self) -> tuple | None:
+        """A pending re-plan request ``(pose, obstacle points (N, 2))`` (the route ahead is
+        blocked), at most one per ``control.mission.replan_interval_s``; None if there is none."""
+        req, self._replan = self._replan, None
+        return req
+
+    def replace_route(self, route_xy) -> None:
+        """A re-planned route to the same goal (:meth:`take_replan`'s answer; None: nothing new
+        blocks the route, keep it)."""
+        if self.mission is not None and route_xy is not None:
+            self.mission.replace_route(route_xy)
+            self.replans += 1
+            log.info("route re-planned around new obstacles (%d so far)", self.replans)
 
     def set_mission(self, mission: Mission | None) -> None:
         """A new goal or route (from the command socket); the controller forgets the old plan."""
@@ -382,6 +410,11 @@ class ControlCore:
                       scan_stamp_s=inputs.scan.stamp_s, scan_sequence=inputs.scan.sequence, goal_local=[float(v) for v in inputs.goal_xy],
                       path_local=None if inputs.path_xy is None else np.round(inputs.path_xy, 5).tolist(), remaining_m=inputs.remaining_m,
                       critics=result.critics)
+        if result.route_blocked:
+            record["route_blocked"] = True
+            if self.mission is not None and self.mission.route is not None and done_s - self._last_replan_s >= self.config.control.mission.replan_interval_s:
+                self._last_replan_s = done_s
+                self._replan = (inputs.pose, _obstacles_in_pose_frame(result.local_map, inputs.pose))
         if compute_s > self.config.control.overload.max_latency_periods * period:
             self.counters.late_plans += 1
             return self._brake(record, f"late plan ({1000 * compute_s:.0f} ms)", result=result)
@@ -419,6 +452,6 @@ class ControlCore:
 
     def summary(self) -> dict:
         c = self.counters
-        return {"plans": c.plans, "late_plans": c.late_plans, "failed_cycles": c.failed_cycles, "governor": self.governor.summary(),
+        return {"plans": c.plans, "late_plans": c.late_plans, "failed_cycles": c.failed_cycles, "governor": self.governor.summary(), "replans": self.replans,
                 "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
                 "poses_rejected": self.pose_check.rejected}

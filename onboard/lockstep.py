@@ -58,7 +58,7 @@ class Faults:
     Attributes:
         lidar_blind: every beam reads "no return".
         lidar_frozen: the last revolution's ranges are sent again and again (with fresh stamps).
-        lidar_stalled: no bytes at all.
+        lidar_stalled: no bytes at all (``sim.lidar.device`` has more: freeze_motor, set_byte_error_rate, ...).
         lidar_bytes: ``f(bytes) -> bytes`` applied to each chunk of the LiDAR stream (corruption).
         vicon_paused: no packets.
         vicon_offset_m: added to every position sent (a jump that stays).
@@ -115,69 +115,56 @@ class _ErrorBus:
 
 
 class _LidarStream:
-    """Dense-capsule bytes of a simulated S2, as :class:`drivers.rplidar.FakeS2` sends them, into
-    the driver's decoder and revolution assembler."""
+    """The fake S2 (:class:`drivers.rplidar.FakeS2Device`, the device behind the pty fake) on the
+    simulated clock, streaming DenseBoost capsules of ranges ray-cast from the plant, into the
+    driver's own decoder and revolution checks (:func:`drivers.rplidar.driver.make_decoder`,
+    ``RPLidarConfig.revolution_limits``)."""
 
-    def __init__(self, config: RobotConfig, grid: OccupancyGrid, plant: Plant, faults: Faults, rng: np.random.Generator):
-        from drivers.rplidar.protocol import DENSE_POINTS_PER_CAPSULE, DenseCapsuleDecoder
+    def __init__(self, config: RobotConfig, grid: OccupancyGrid, plant: Plant, faults: Faults, rng: np.random.Generator, clock):
+        from drivers.rplidar.driver import make_decoder
+        from drivers.rplidar.fake import FakeS2Device
+        from drivers.rplidar.protocol import AnswerType, encode_express_scan_request
         from drivers.rplidar.scan import RevolutionAssembler
 
         sim = config.sim
         self.config, self.grid, self.plant, self.faults, self.rng = config, grid, plant, faults, rng
-        self.n = sim.lidar_points_per_rev
-        self.k = self.n // DENSE_POINTS_PER_CAPSULE
-        self.rate_hz = 10.0
-        self.capsule_period_s = 1.0 / (self.rate_hz * self.k)
-        self.spec = LidarSpec(n_beams=self.n, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
+        self.spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
         self.mount = np.array([config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad])
-        self.decoder = DenseCapsuleDecoder(1.0 / (self.n * self.rate_hz))
-        self.assembler = RevolutionAssembler(config.lidar.driver.max_gap_s)
-        self.sent = 0  # capsules
-        self._rev_index = -1
-        self._rev_mm: np.ndarray | None = None
-        self._starts = np.round(np.arange(self.k) * (360.0 * 64.0 * DENSE_POINTS_PER_CAPSULE / self.n)).astype(np.int64)
+        self._last: np.ndarray | None = None
+        self.device = FakeS2Device(self._ranges, sim.lidar_points_per_rev, config.lidar.driver.motor_rpm / 60.0,
+                                   max_distance_m=sim.lidar_max_range_m, clock=clock)
+        mode = next(m for m in self.device.modes if m.answer_type == AnswerType.MEASUREMENT_DENSE_CAPSULED)
+        self.device.receive(encode_express_scan_request(mode.mode_id))
+        self.device.transmit()  # the response descriptor
+        drv = config.lidar.driver
+        self.decoder = make_decoder(drv, mode)
+        self.assembler = RevolutionAssembler(drv.max_gap_s, limits=drv.revolution_limits(mode))
         self.sequence = 0
 
-    def _ranges_mm(self) -> np.ndarray:
-        """One revolution's distances in device (clockwise) order, from the plant's pose now."""
-        if self.faults.lidar_frozen and self._rev_mm is not None:
-            return self._rev_mm
+    def _ranges(self) -> np.ndarray:
+        """One revolution's ranges (CCW angles 2 pi i / N) from the plant's pose, called by the device."""
+        if self.faults.lidar_frozen and self._last is not None:
+            return self._last
         sensor = compose_pose(np.array(self.plant.pose()), self.mount)
-        ranges = simulate_scan(self.grid, sensor, self.spec, self.rng).ranges_m.astype(np.float64)
+        ranges = simulate_scan(self.grid, sensor, self.spec, self.rng).ranges_m
         if self.faults.lidar_blind:
-            ranges[:] = np.inf
-        idx = (self.n - np.arange(self.n)) % self.n  # cw angle 360 j / N is ccw angle 360 (N - j) / N
-        r = ranges[idx]
-        good = np.isfinite(r) & (r > 0) & (r <= self.spec.max_range_m)
-        return np.clip(np.where(good, np.round(np.where(good, r, 0.0) * 1000.0), 0.0), 0, 0xFFFF).astype(np.int64)
+            ranges = np.full_like(ranges, np.inf)
+        self._last = ranges
+        return ranges
 
     def advance(self, t_s: float) -> list:
-        """Stream what the sensor sent up to ``t_s``; returns the complete scans."""
-        from drivers.rplidar.protocol import DENSE_POINTS_PER_CAPSULE, encode_dense_capsules
+        """What the sensor sent up to ``t_s``, decoded; returns the complete, plausible scans."""
         from drivers.rplidar.scan import scan_from_revolution
 
-        due = int(t_s / self.capsule_period_s)
-        if self.faults.lidar_stalled:
-            self.sent = due
+        data = self.device.transmit()
+        if self.faults.lidar_stalled or not data:
             return []
-        chunks = []
-        while self.sent < due:
-            rev, c = divmod(self.sent, self.k)
-            if rev != self._rev_index:
-                self._rev_mm = self._ranges_mm()
-                self._rev_index = rev
-            mm = self._rev_mm.reshape(self.k, DENSE_POINTS_PER_CAPSULE)[c : c + 1]
-            chunks.append(encode_dense_capsules(self._starts[c : c + 1], mm, np.array([self.sent == 0])))
-            self.sent += 1
-        if not chunks:
-            return []
-        data = b"".join(chunks)
         if self.faults.lidar_bytes is not None:
             data = self.faults.lidar_bytes(data)
+        drv = self.config.lidar.driver
         scans = []
-        lid = self.config.lidar.driver
         for rev in self.assembler.push(self.decoder.feed(data, t_s)):
-            scans.append(scan_from_revolution(rev, self.sequence, lid.max_range_m, lid.min_range_m))
+            scans.append(scan_from_revolution(rev, self.sequence, drv.max_range_m, drv.min_range_m))
             self.sequence += 1
         return scans
 
@@ -185,11 +172,12 @@ class _LidarStream:
 class _ViconStream:
     """Object Stream packets from the plant's pose into the receiver's packet logic."""
 
-    def __init__(self, config: RobotConfig, plant: Plant, faults: Faults, rng: np.random.Generator):
+    def __init__(self, config: RobotConfig, plant: Plant, faults: Faults, rng: np.random.Generator, clock):
         from drivers.vicon import ViconReceiver
 
         self.config, self.plant, self.faults, self.rng = config, plant, faults, rng
-        self.receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0))
+        self.receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0), clock=clock)
+        self.source = ("127.0.0.1", 51001)  # where the simulated Tracker sends from
         self.period_s = 1.0 / config.sim.vicon_rate_hz
         self.next_s = 0.0
         self.frame = 0
@@ -212,7 +200,7 @@ class _ViconStream:
             packet = encode_object_stream(self.frame, [obj])
             packets = self.faults.vicon_packet(self.frame, packet) if self.faults.vicon_packet else [packet]
             for p in packets:
-                pose = self.receiver.handle_datagram(p, stamp)
+                pose = self.receiver.handle_datagram(p, stamp, self.source)
                 if pose is not None:
                     poses.append(pose)
         return poses
@@ -231,7 +219,8 @@ class LockstepSim:
     """
 
     def __init__(self, config: RobotConfig, controller, grid: OccupancyGrid, mission: Mission | None, compute_time_s: float | Callable[[int], float] = 0.02,
-                 run_log: RunLog | None = None, hooks: Callable[["LockstepSim", float], None] | None = None, record: bool = True):
+                 run_log: RunLog | None = None, hooks: Callable[["LockstepSim", float], None] | None = None, record: bool = True,
+                 replanner: Callable | None = None):
         import can
 
         from drivers.can import FakeEcu, make_actuator
@@ -250,12 +239,12 @@ class LockstepSim:
         act_cfg = config.actuator.actuator
         act_cfg = replace(act_cfg, vesc=replace(act_cfg.vesc, timeout_s=sim.ecu_timeout_s))
         self.ecu = FakeEcu(self._ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s, clock=lambda: self.t)
-        self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults))
+        self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults), clock=lambda: self.t)
         self.core = ControlCore(config, controller, mission)
         self.io = CycleIO(config, self.core, self.actuator, run_log)
         self.run_log = run_log
-        self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng)
-        self.vicon = _ViconStream(config, self.plant, self.faults, self.rng)
+        self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng, lambda: self.t)
+        self.vicon = _ViconStream(config, self.plant, self.faults, self.rng, lambda: self.t)
         self.deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=lambda: self.t)
         self._deadman_tripped = False
         self.compute_time_s = compute_time_s
@@ -264,6 +253,7 @@ class LockstepSim:
         self.stats = LatencyStats()
         self.summary = RunSummary("time limit")
         self._pending: tuple[float, CycleOutput] | None = None
+        self.replanner = replanner  # (pose, obstacle points, goal) -> route; re-plans take no simulated time
 
     def _deadman_brake(self) -> None:
         self._deadman_tripped = True
@@ -307,6 +297,12 @@ class LockstepSim:
             self.summary.deadline_misses += 1
         if self.records is not None:
             self.records.append(out.record)
+        req = self.core.take_replan()
+        if req is not None and self.replanner is not None and self.core.mission is not None:
+            try:
+                self.core.replace_route(self.replanner(req[0], req[1], self.core.mission.goal))
+            except ValueError as exc:
+                log.warning("re-plan failed: %s", exc)
         if out.arrived and self.config.safety.brake_on_arrival:
             self.summary.outcome = "arrived"
 
@@ -373,10 +369,12 @@ class LockstepSim:
         s.path_length_m = self.core.path_length_m
         s.faults, s.budget = core["faults"], core["governor"]
         s.plans, s.late_plans, s.failed_cycles = core["plans"], core["late_plans"], core["failed_cycles"]
+        s.replans = core["replans"]
         s.deadman_trips = self.deadman.trips
         s.brakes = self.io.brakes
-        s.drivers = {"lidar": {"revolutions": self.assembler_revolutions(), "decoder_checksum_errors": getattr(self.lidar.decoder, "checksum_errors", 0)},
-                     "vicon": dict(vars(self.vicon.receiver.stats))}
+        s.drivers = {"lidar": {"revolutions": self.lidar.assembler.revolutions, "rejected": dict(self.lidar.assembler.rejected),
+                               "checksum_errors": getattr(self.lidar.decoder, "checksum_errors", 0)},
+                     "vicon": {k: v for k, v in vars(self.vicon.receiver.stats).items() if isinstance(v, (int, float))}}
         if self.run_log:
             self.run_log.write("summary", **s.to_dict())
             self.run_log.close()
@@ -386,9 +384,6 @@ class LockstepSim:
         success = not self.plant.collided and s.outcome == "arrived" and dist <= self.config.control.goal_tolerance_m + 0.05
         traj = np.array(self.plant.trajectory) if self.plant.trajectory else None
         return LockstepResult(success, self.plant.collided, dist, self.t, self.plant.distance_m, s, self.records or [], traj)
-
-    def assembler_revolutions(self) -> int:
-        return int(getattr(self.lidar.assembler, "revolutions", 0))
 
     def close(self) -> None:
         self.actuator.close()

@@ -17,6 +17,7 @@ import numpy as np
 
 from cfu.controllers import CONTROLLERS, Controller, ControlResult, make_controller
 from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
+from cfu.mission import route_blocked
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
 from cfu.samplers import cuniform_sampler
 
@@ -74,6 +75,7 @@ class PlanResult:
     control: ControlResult | None
     seconds: dict
     critics: dict
+    route_blocked: bool = False
 
 
 class Planner:
@@ -109,7 +111,8 @@ class Planner:
         left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
         stop_dist = max(left - 0.5 * ctl.goal_tolerance_m, 0.0)
         target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))
+        blocked = route_blocked(path_xy, res.cost.footprint.occupancy, ctl.mission) if path_xy is not None else False
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)
-        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics)
+        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics, blocked)

@@ -70,6 +70,7 @@ class RunSummary:
     plans: int = 0
     late_plans: int = 0
     failed_cycles: int = 0
+    replans: int = 0
     drivers: dict = field(default_factory=dict)
     error: str = ""
 
@@ -213,10 +214,18 @@ class CycleIO:
             if not h.ok:
                 self.core.on_fault(f"actuator: {h.reason}")
 
+    def _speed_floor(self) -> float | None:
+        act = self.config.actuator.actuator
+        if act.protocol != "vesc" or act.vesc.throttle_mode != "rpm":
+            return None
+        return act.vesc.min_speed_mps
+
     def apply(self, out: CycleOutput) -> None:
         """Send the cycle's command and log the cycle."""
         cmd = out.command
-        if cmd.brake:
+        floor = self._speed_floor()
+        if cmd.brake or (floor is not None and cmd.speed_mps < floor):
+            # Below the VESC's minimum ERPM its firmware brakes anyway: say so, not a speed.
             self.actuator.brake()
             self.brakes += 1
         else:
@@ -311,6 +320,9 @@ class Runtime:
         self.on_cycle = None  # optional hook(runtime, cycle_record) for the simulator and tests
         self.command_server = None  # onboard.commands.CommandServer, set by the CLI
         self.background: list = []  # coroutines run beside the loop (e.g. the first route)
+        # (pose, obstacle points, goal) -> a new route or None; set when a map is configured
+        self.replanner: Callable | None = None
+        self._replanning: asyncio.Task | None = None
         self._worker = _Worker()
         self._deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=clock)
         self._deadman_tripped = False
@@ -379,6 +391,9 @@ class Runtime:
             if done - self._last_status >= 1.0:
                 self._last_status = done
                 self.notifier.status(self.status_text())
+            req = self.core.take_replan()
+            if req is not None and self.replanner is not None and (self._replanning is None or self._replanning.done()):
+                self._replanning = asyncio.create_task(self._replan(req), name="background")
             if self.on_cycle is not None:
                 self.on_cycle(self, out.record)
             if out.arrived and self.config.safety.brake_on_arrival:
@@ -414,6 +429,20 @@ class Runtime:
         self.core.calibrate(float(np.median(times)))
         if self.run_log:
             self.run_log.write("warmup", plans=plans, budget=self.core.governor.budget)
+
+    async def _replan(self, req) -> None:
+        """A new route around what the local map shows, planned off the loop's thread."""
+        pose, obstacles = req
+        mission = self.core.mission
+        if mission is None:
+            return
+        try:
+            route = await asyncio.get_running_loop().run_in_executor(None, self.replanner, pose, obstacles, mission.goal)
+        except ValueError as exc:  # no way around: keep the old route, the local planner still tries
+            log.warning("re-plan failed: %s", exc)
+            return
+        if self.core.mission is mission:
+            self.core.replace_route(route)
 
     def status_text(self) -> str:
         return f"{self.core.status_text()}; misses {self.summary.deadline_misses}; p50 {self.stats.recent_p50_ms():.1f} ms"
@@ -482,6 +511,7 @@ class Runtime:
         s.faults = core["faults"]
         s.budget = core["governor"]
         s.plans, s.late_plans, s.failed_cycles = core["plans"], core["late_plans"], core["failed_cycles"]
+        s.replans = core["replans"]
         s.deadman_trips = self._deadman.trips
         s.brakes = self.io.brakes
         s.drivers = _driver_stats(self.lidar, self.pose_source, self.actuator)

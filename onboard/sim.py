@@ -53,6 +53,19 @@ class SimWorld:
     grid: OccupancyGrid
     path: Path
     mission: Mission
+    planner: object | None = None  # the global planner on control.map, when one is configured
+
+    def replanner(self):
+        """``(pose, obstacle points, goal) -> route`` on the configured map, or None."""
+        if self.planner is None:
+            return None
+        planner = self.planner
+
+        def replan(pose, obstacles, goal):
+            route = planner.replan((pose.x_m, pose.y_m), (float(goal[0]), float(goal[1])), obstacles)
+            return None if route is None else route.waypoints
+
+        return replan
 
 
 def sim_config(config: RobotConfig) -> RobotConfig:
@@ -68,22 +81,30 @@ def load_world(config: RobotConfig, goal_xy: tuple[float, float] | None = None, 
     from cfu.planning import GlobalPlanner
 
     sim = config.sim
-    path = Path(sim.world)
-    if not path.is_absolute() and not path.exists():
-        path = REPO / path
-    if not path.exists():
-        raise FileNotFoundError(f"sim.world: {sim.world} not found")
+    path = _resolve(sim.world, "sim.world")
     grid, _ = load_map(path, sim.world_cell_size_m or None)
     ctl = config.control
     goal = tuple(goal_xy or ctl.goal_xy_m or sim.goal_xy_m)
     if footprint_collides(grid, sim.start_pose, ctl.mpc.cost.footprint.points()):
         raise ValueError(f"sim.start_pose {tuple(sim.start_pose)}: the robot's footprint is in an obstacle of {path.name}")
-    planner = GlobalPlanner(grid, ctl.planner)
-    planner.check_free(goal, "goal")
+    GlobalPlanner(grid, replace(ctl.planner, inflation_m=0.0)).check_free(goal, "goal")
+    planner = None
+    if ctl.map:  # the robot's map (may differ from the world: obstacles it does not know)
+        map_path = _resolve(ctl.map, "control.map")
+        planner = GlobalPlanner(grid if map_path == path else load_map(map_path, ctl.map_cell_size_m or None)[0], ctl.planner)
     route = route_xy if route_xy is not None else ctl.route_xy_m
-    if route is None and ctl.map:
+    if route is None and planner is not None:
         route = planner.plan(tuple(sim.start_pose[:2]), goal).waypoints
-    return SimWorld(grid, path, Mission(goal, route, ctl.mission))
+    return SimWorld(grid, path, Mission(goal, route, ctl.mission), planner)
+
+
+def _resolve(name: str, key: str) -> Path:
+    path = Path(name)
+    if not path.is_absolute() and not path.exists():
+        path = REPO / path
+    if not path.exists():
+        raise FileNotFoundError(f"{key}: {name} not found")
+    return path
 
 
 @dataclass
@@ -206,6 +227,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     run_log.write("sim", provider=session.provider if session else None, start_pose=list(sim.start_pose), world=str(world.path))
     core = ControlCore(cfg, controller, world.mission)
     runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, core, Notifier(), run_log)
+    runtime.replanner = world.replanner()
     sender = None
     summary = None
     t0 = time.monotonic()
@@ -255,7 +277,7 @@ def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_li
     controller, _ = build_controller(config)
     run_log = _run_log(config, run_dir)
     run_log.write("sim", provider="lockstep", start_pose=list(config.sim.start_pose), world=str(world.path))
-    sim = LockstepSim(config, controller, world.grid, world.mission, compute_time_s, run_log, hooks)
+    sim = LockstepSim(config, controller, world.grid, world.mission, compute_time_s, run_log, hooks, replanner=world.replanner())
     try:
         res = sim.run(time_limit_s)
     finally:

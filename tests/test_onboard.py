@@ -189,11 +189,11 @@ def test_model_mismatch_is_refused_before_any_motion(tmp_path, capsys):
         cfg = tmp_path / "c.yaml"
         # The 12-step sampler graph with a 2.0 s (20-step) horizon: the metadata does not match.
         cfg.write_text(f"model: {{path: {default_model_dir() / 'sampler_T12.onnx'}}}\ncontrol:\n  mpc: {{horizon_s: 2.0}}\n"
-                       "actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n")
+                       "actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\npose:\n  vicon: {host: 127.0.0.1}\n")
         assert main(["--config", str(cfg)]) == 2
         assert "sampler_steps" in capsys.readouterr().err
         # No shipped graph for a 1.5 s horizon.
-        cfg.write_text("control:\n  mpc: {horizon_s: 1.5}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n")
+        cfg.write_text("control:\n  mpc: {horizon_s: 1.5}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\npose:\n  vicon: {host: 127.0.0.1}\n")
         assert main(["--config", str(cfg)]) == 2
         assert "sampler_T15.onnx" in capsys.readouterr().err
         assert listener.recv(timeout=0.2) is None

@@ -1,31 +1,169 @@
-"""Shared pieces of the evaluation suite: sampler construction, scenes, resumable result files."""
+"""Shared pieces of the evaluation suite: evaluation maps and seeds, the LiDARs, the model's
+identity and training data, sampler construction, collision checks, resumable result files."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
 from ..dynamics import BicycleParams
-from ..perception import LocalMap, LocalMapSpec, build_local_map
-from ..samplers import CallablePolicy, FieldPolicy, GaussianSampler, NLNSampler, PolicySampler, SampleRequest, cuniform_sampler
+from ..envs import Environment
+from ..errors import EvaluationError
+from ..perception import LidarSpec, LocalMap, LocalMapSpec, build_local_map
+from ..samplers import CallablePolicy, FieldPolicy, GaussianSampler, NLNSampler, PolicySampler, SampleRequest, TablePolicy, cuniform_sampler
 from ..supervision.config import SupervisionConfig
 
 __all__ = [
+    "EVAL_SEED",
+    "FAMILIES",
+    "LIDARS",
     "SAMPLERS",
+    "SCENE_SAMPLERS",
+    "ModelInfo",
+    "model_info",
+    "family_label",
+    "family_environment",
+    "barn_grid_indices",
     "SamplerSet",
     "load_cfu_sampler",
     "scene_local_map",
+    "sample_poses",
     "ResultStore",
     "rollout_collides",
+    "digest",
 ]
 
-SAMPLERS = ("cfu", "c-uniform", "mppi", "log-mppi")
 F32 = np.float32
+
+#: Seed of every evaluation map and pose. Training data sets use seeds 0 and 1
+#: (``environment(kind, index, seed)`` draws from ``default_rng([seed, index])``), so evaluation
+#: environments are never training environments.
+EVAL_SEED = 1000
+
+#: Map families of the evaluation: the paper's polygons, BARN (generated, or the real grids with
+#: ``--barn-dir``) and indoor floors (rooms, corridors, doors, furniture).
+FAMILIES = ("polygon", "barn", "indoor")
+
+#: The LiDARs a scene can be perceived with: the reference's training set-up and the one of the
+#: reference's navigation experiments (and of this project's data sets and runtime).
+LIDARS: dict[str, LidarSpec] = {
+    "reference": LidarSpec(n_beams=180, max_range_m=3.0),
+    "navigation": LidarSpec(n_beams=720, max_range_m=4.0),
+}
+
+#: Samplers that do not depend on the scene, and those built from each scene's own supervision:
+#: ``targets`` is the CFU supervision table (what the network imitates) followed continuously
+#: with the exact dynamics; ``targets-max`` the same with the reference's arbitrary max flow.
+SAMPLERS = ("cfu", "c-uniform", "mppi", "log-mppi")
+SCENE_SAMPLERS = ("targets", "targets-max")
+
+
+def digest(*parts: object, n: int = 8) -> str:
+    """A short stable hex digest of ``parts`` (bytes, arrays, or anything with a stable ``repr``)."""
+    h = hashlib.sha1()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(np.ascontiguousarray(p).tobytes())
+            h.update(str((p.dtype, p.shape)).encode())
+        elif isinstance(p, bytes):
+            h.update(p)
+        else:
+            h.update(repr(p).encode())
+    return h.hexdigest()[:n]
+
+
+# -- the model under evaluation ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """A CFU model (checkpoint or exported folder), a digest of its weights, and the settings of
+    the data sets it was trained on (from its ``card.json``; empty when there is no card)."""
+
+    path: str
+    digest: str
+    data_settings: tuple[dict, ...] = field(default=(), hash=False, compare=False)
+
+    def check_eval_seed(self) -> None:
+        """An :class:`EvaluationError` if the model was trained on the evaluation environments."""
+        for s in self.data_settings:
+            if s.get("seed") == EVAL_SEED and not s.get("barn_dir"):
+                raise EvaluationError(f"{self.path} was trained on environments of seed {EVAL_SEED}, the evaluation seed")
+
+    def real_barn_training(self) -> list[tuple[int, int]]:
+        """``(n_envs, seed)`` of every training data set built from the real BARN grids; unknown
+        (no card) counts as the default build, 300 grids with seed 0."""
+        if not self.data_settings:
+            return [(300, 0)]
+        return [(int(s.get("n_envs", 300)), int(s.get("seed", 0))) for s in self.data_settings if s.get("barn_dir")]
+
+
+@lru_cache(maxsize=4)
+def model_info(model: str) -> ModelInfo:
+    """Identity and training data of a model given as a ``.pt`` checkpoint or an exported folder."""
+    path = Path(model)
+    weights = [path / n for n in ("field.onnx", "policy.onnx") if (path / n).exists()][:1] if path.is_dir() else [path]
+    if not weights or not weights[0].exists():
+        raise EvaluationError(f"{model}: no CFU model there (a .pt checkpoint or a folder with field.onnx / policy.onnx)")
+    card = (path if path.is_dir() else path.parent) / "card.json"
+    settings: tuple[dict, ...] = ()
+    if card.exists():
+        data = json.loads(card.read_text()).get("data", {}).get("settings", [])
+        settings = tuple(data if isinstance(data, list) else [data])
+    return ModelInfo(str(model), digest(weights[0].read_bytes(), n=10), settings)
+
+
+# -- evaluation environments -------------------------------------------------------------------
+
+
+def family_label(family: str, barn_dir: str | None) -> str:
+    """The family's name in result keys and tables (``barn-real`` for the real BARN grids)."""
+    if family not in FAMILIES:
+        raise EvaluationError(f"unknown map family {family!r}; choose from {', '.join(FAMILIES)}")
+    return "barn-real" if family == "barn" and barn_dir else family
+
+
+def barn_grid_indices(barn_dir: str, model: ModelInfo | None) -> list[int]:
+    """The real BARN grids (``grid_<i>.npy``) the model never saw in training: every grid of
+    ``barn_dir`` except the train and validation splits of each real-BARN data set it was
+    trained on (:func:`cfu.dataset.split_of`)."""
+    from ..dataset import split_of
+
+    folder = Path(barn_dir)
+    found = sorted(int(p.stem.split("_", 1)[1]) for p in folder.glob("grid_*.npy") if p.stem.split("_", 1)[1].isdigit())
+    if not found:
+        raise EvaluationError(f"--barn-dir {barn_dir}: no grid_<i>.npy files there")
+    trained = model.real_barn_training() if model is not None else []
+    held_out = [i for i in found if all(i >= n or split_of(i, n, seed) == "test" for n, seed in trained)]
+    if not held_out:
+        raise EvaluationError(f"--barn-dir {barn_dir}: every grid was used to train {model.path}")
+    return held_out
+
+
+@lru_cache(maxsize=32)
+def family_environment(family: str, index: int, barn_dir: str | None = None) -> Environment:
+    """Evaluation environment ``index`` of a family (seed :data:`EVAL_SEED`); with ``barn_dir``,
+    ``barn`` means the real grid ``grid_<index>.npy``."""
+    from ..envs import barn_env_from_grid
+    from ..envs_cli import environment
+
+    if family == "barn" and barn_dir:
+        path = Path(barn_dir) / f"grid_{index}.npy"
+        if not path.exists():
+            raise EvaluationError(f"{path}: no such BARN grid")
+        return barn_env_from_grid(np.load(path, allow_pickle=False), f"barn_real_{index:03d}")
+    return environment(family, index, EVAL_SEED)
+
+
+# -- samplers ----------------------------------------------------------------------------------
 
 
 def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1) -> PolicySampler:
@@ -72,17 +210,25 @@ def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1)
 
 @dataclass
 class SamplerSet:
-    """The four samplers of the paper's sampler experiments, at one dynamics configuration."""
+    """The samplers of the sampler experiments, at one dynamics configuration."""
 
     config: SupervisionConfig
     cfu_model: str | Path | None
     sigma_steer_rad: float = 0.1
     threads: int = 1
 
+    @property
+    def params(self) -> BicycleParams:
+        c = self.config
+        return BicycleParams(wheelbase_m=c.wheelbase_m, max_steer_rad=c.max_steer_rad, max_speed_mps=max(5.0, c.speed_mps))
+
     def build(self, names: Iterable[str]) -> dict[str, object]:
-        params = BicycleParams(wheelbase_m=self.config.wheelbase_m, max_steer_rad=self.config.max_steer_rad, max_speed_mps=max(5.0, self.config.speed_mps))
+        """The scene-independent samplers among ``names`` (``cfu`` only with a model)."""
+        params = self.params
         out: dict[str, object] = {}
         for name in names:
+            if name in SCENE_SAMPLERS:
+                continue  # built per scene (for_scene)
             if name == "cfu":
                 if self.cfu_model is None:
                     continue
@@ -95,7 +241,27 @@ class SamplerSet:
             elif name == "log-mppi":
                 out[name] = NLNSampler(params, (0.0, self.sigma_steer_rad))
             else:
-                raise ValueError(f"unknown sampler {name!r}")
+                raise EvaluationError(f"unknown sampler {name!r}; choose from {', '.join(SAMPLERS + SCENE_SAMPLERS)}")
+        return out
+
+    def for_scene(self, names: Iterable[str], table, local_map: LocalMap) -> dict[str, PolicySampler]:
+        """The scene's own supervision samplers among ``names``: ``targets`` follows ``table``
+        (this scene's CFU policy at :attr:`config`); ``targets-max`` the policy of the
+        reference's arbitrary max flow, supervised here."""
+        from dataclasses import replace
+
+        from ..supervision.pipeline import supervise
+
+        out: dict[str, PolicySampler] = {}
+        for name in names:
+            if name == "targets":
+                t = table
+            elif name == "targets-max":
+                cfg = replace(self.config, flow="max")
+                t = table if self.config.flow == "max" else supervise(cfg, local_map.sdf, local_map.geometry).table
+            else:
+                continue
+            out[name] = PolicySampler(TablePolicy(t), self.config.actions_rad, self.params, name=name, trained_for=self.config)
         return out
 
 
@@ -140,7 +306,8 @@ def rollout_collides(local_map: LocalMap, poses: np.ndarray, convention: str = "
 
 
 class ResultStore:
-    """Append-only JSON-lines results keyed by ``key``: a rerun skips what is done."""
+    """Append-only JSON-lines results keyed by ``key``: a rerun skips what is done (the last row
+    written for a key wins, so a row redone under other settings replaces the old one)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -158,6 +325,11 @@ class ResultStore:
     def __contains__(self, key: str) -> bool:
         return key in self.rows
 
+    def done(self, key: str, expect: dict | None = None) -> bool:
+        """Whether ``key`` has a row whose fields match ``expect`` (the settings it depends on)."""
+        row = self.rows.get(key)
+        return row is not None and all(row.get(k) == v for k, v in (expect or {}).items())
+
     def add(self, row: dict) -> None:
         self.rows[row["key"]] = row
         with open(self.path, "a") as f:
@@ -165,6 +337,22 @@ class ResultStore:
             f.flush()
             os.fsync(f.fileno())
 
+    def select(self, keys: Iterable[str] | None) -> list[dict]:
+        """The rows of ``keys`` that exist (all rows for ``None``)."""
+        if keys is None:
+            return list(self.rows.values())
+        return [self.rows[k] for k in keys if k in self.rows]
+
     def __iter__(self) -> Iterator[dict]:
         return iter(self.rows.values())
 
+
+def nan_to_none(value):
+    """``value`` with NaN floats (also nested in lists and dicts) replaced by None, for JSON."""
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, dict):
+        return {k: nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [nan_to_none(v) for v in value]
+    return value

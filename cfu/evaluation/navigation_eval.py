@@ -1,64 +1,302 @@
-"""End-to-end navigation (paper Tables IV and V): six controllers, budgets, LiDAR or oracle maps.
+"""End-to-end navigation (paper Tables IV and V), paired: every controller and budget drives the
+same tasks with the same seeds, so that two controllers are compared episode by episode
+(:mod:`cfu.evaluation.paired`).
 
-Polygon environments with the start/goal pair at the maximal link diameter, both directions,
-several trials, initial heading along the A* path, no global path guidance. Any map a user
-points at (ROS ``map.yaml`` with start and goal, BARN grids) runs the same way.
+Tasks come from the map families or a folder of your own maps (:mod:`cfu.evaluation.tasks`);
+a task that cannot be run fairly is rejected for every controller before any runs. Without a
+route ("goal only", as the paper: no global path guidance) the controller gets the goal; with
+``route="plan"`` it follows the route of :class:`cfu.planning.GlobalPlanner`. The time limit is
+:func:`cfu.navigation.time_limit_for` (from the route's or the straight line's length) unless a
+fixed one is given. Episodes are keyed by suite, route mode, perception, map, task, trial,
+controller and budget; a stored row counts as done only when its seed, time limit and model
+match, so a rerun resumes and a changed setting is redone.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+import time
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import Callable
 
 import numpy as np
 
-from ..controllers import CONTROLLER_NAMES, ControllerConfig, make_controller
+from ..controllers import CONTROLLER_NAMES, CONTROLLERS, ControllerConfig, make_controller
 from ..dynamics import BicycleParams
-from ..maps import MapTask, OccupancyGrid
-from ..navigation import EpisodeConfig, run_episode
-from ..samplers import cuniform_sampler
-from .common import load_cfu_sampler
+from ..errors import EvaluationError
+from ..navigation import EpisodeConfig, run_episode, time_limit_for
+from ..parallel import map_unordered
+from ..planning import GlobalPlanner, PlannerConfig, PlanningError
+from ..progress import progress
+from ..samplers import PolicySampler, cuniform_sampler
+from .common import FAMILIES, ModelInfo, ResultStore, family_label, load_cfu_sampler
+from .tasks import NavTask, UserMapSettings, family_maps, load_grid, task_rejection, user_maps
 
-__all__ = ["NavEvalConfig", "nav_item", "run_nav_item"]
+__all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "EpisodeItem", "plan_navigation", "episode_items", "run_episode_item", "run_navigation"]
+
+#: Paired episodes per (controller, budget) cell of the standard run.
+STANDARD_EPISODES = 300
+ROUTE_MODES = ("none", "plan")
 
 
 @dataclass(frozen=True)
 class NavEvalConfig:
+    """What one navigation run covers (SI units).
+
+    Tasks: ``envs`` maps of each of ``families`` (or, when ``tasks_per_family > 0``, as many maps
+    as it takes to accept that many tasks), or every map under ``maps_dir`` (``map_settings``
+    says how they are read). Each accepted task runs ``trials`` times with every controller,
+    budget and perception.
+    """
+
+    families: tuple[str, ...] = ("polygon",)
+    barn_dir: str | None = None  # real BARN grids for the barn family
+    maps_dir: str | None = None  # your own maps instead of the families
+    map_settings: UserMapSettings = UserMapSettings()
+    envs: int = field(default=8, metadata={"range": (1, 100_000)})
+    tasks_per_family: int = field(default=0, metadata={"range": (0, 1_000_000)})
+    trials: int = field(default=1, metadata={"range": (1, 1000)})
     controllers: tuple[str, ...] = CONTROLLER_NAMES
-    budgets: tuple[int, ...] = (128, 256, 512, 1024, 2048, 4096)
-    trials: int = field(default=3, metadata={"range": (1, 100)})
-    perceptions: tuple[str, ...] = ("lidar", "oracle")
-    max_time_s: float = 30.0
+    budgets: tuple[int, ...] = (256, 2048)
+    perceptions: tuple[str, ...] = ("lidar",)
+    route: str = field(default="none", metadata={"choices": ROUTE_MODES})
+    max_time_s: float = field(default=0.0, metadata={"range": (0.0, None)})  # 0: from the route length
+    robot_radius_m: float = field(default=0.25, metadata={"range": (0.0, 10.0)})  # goal clearance; the planner's inflation
+    keep_trajectories: bool = True  # of trial 0 at the largest budget
+    # No background noise thread per controller: the same values (ControllerConfig), no thread per episode.
+    controller: ControllerConfig = ControllerConfig(prefetch_noise=False)
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.controllers if c not in CONTROLLERS]
+        if unknown:
+            raise EvaluationError(f"unknown controller(s) {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
+        if self.route not in ROUTE_MODES:
+            raise EvaluationError(f"unknown route mode {self.route!r}; choose from {', '.join(ROUTE_MODES)}")
+        bad = [p for p in self.perceptions if p not in ("lidar", "oracle")]
+        if bad:
+            raise EvaluationError(f"unknown perception(s) {bad}; choose from lidar, oracle")
+        if not self.maps_dir:
+            for f in self.families:
+                family_label(f, self.barn_dir)
+        if not self.budgets or min(self.budgets) < 2:
+            raise EvaluationError(f"budgets must be >= 2 samples, got {self.budgets}")
+
+    @classmethod
+    def standard(cls, **overrides) -> "NavEvalConfig":
+        """The run that settles whether CFU earns its cost: >= :data:`STANDARD_EPISODES` paired
+        episodes per (controller, budget) cell over the three families, budgets 256 / 1024 /
+        4096, LiDAR perception, CFU-MPPI against CU-MPPI, MPPI and Log-MPPI."""
+        cfg = cls(families=FAMILIES, budgets=(256, 1024, 4096), perceptions=("lidar",), controllers=("cfu-mppi", "cu-mppi", "mppi", "log-mppi"))
+        cfg = replace(cfg, **overrides)
+        per_family = math.ceil(STANDARD_EPISODES / (len(cfg.families) * cfg.trials))
+        return replace(cfg, tasks_per_family=max(cfg.tasks_per_family, per_family))
+
+    def episode_config(self, perception: str) -> EpisodeConfig:
+        return EpisodeConfig(perception=perception, max_time_s=self.max_time_s, record=True)
+
+    @property
+    def suite_kind(self) -> str:
+        return "maps" if self.maps_dir else "families"
 
 
-@lru_cache(maxsize=2)
-def _samplers(model: str | None, vehicle: BicycleParams) -> dict:
-    out = {"c-uniform": cuniform_sampler(vehicle)}
-    if model:
-        out["cfu"] = load_cfu_sampler(model, vehicle)
-    return out
+@dataclass
+class NavPlan:
+    """The accepted tasks of a run, the rejected ones (as rows) and notes on what fell short."""
+
+    tasks: list[NavTask]
+    rejected: list[dict]
+    notes: list[str]
+    task_sources: dict[str, str]  # map id -> where its tasks came from (user maps)
 
 
-def nav_item(env_key: str, task_index: int, trial: int, controller: str, budget: int, perception: str) -> str:
-    return f"{env_key}|t{task_index}|r{trial}|{controller}|{budget}|{perception}"
+def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> NavPlan:
+    """The tasks of a run, each checked (:func:`cfu.evaluation.tasks.task_rejection`, and a route
+    when routes are on) before any controller runs."""
+    points = config.controller.cost.footprint.points()
+    tasks: list[NavTask] = []
+    rejected: list[dict] = []
+    notes: list[str] = []
+    sources: dict[str, str] = {}
+
+    def check(suite: str, ref, map_id: str, map_tasks) -> int:
+        grid = load_grid(ref)
+        planner = GlobalPlanner(grid, replace(PlannerConfig(), inflation_m=config.robot_radius_m)) if config.route == "plan" else None
+        accepted = 0
+        for i, t in enumerate(map_tasks):
+            nav = NavTask(suite, map_id, i, t, ref)
+            reason = task_rejection(grid, t, points, config.robot_radius_m)
+            route = None
+            if reason is None and planner is not None:
+                try:
+                    route = planner.plan(t.start[:2], t.goal).waypoints
+                except PlanningError as exc:
+                    reason = f"route: {exc}"
+            if reason is not None:
+                rejected.append({"key": f"{suite}|{config.route}|{map_id}|{nav.task_id}|rejected", "suite": suite, "route": config.route,
+                                 "map": map_id, "task": nav.task_id, "start": list(t.start), "goal": list(t.goal), "rejected": reason})
+                continue
+            tasks.append(replace(nav, route=route))
+            accepted += 1
+        return accepted
+
+    if config.maps_dir:
+        for ref, map_id, map_tasks, source in user_maps(config.maps_dir, config.map_settings, config.robot_radius_m):
+            sources[map_id] = source
+            if not map_tasks:
+                notes.append(f"{map_id}: no task could be sampled (routes of {config.map_settings.task_distance_m} m)")
+            check("maps", ref, map_id, map_tasks)
+        if not tasks:
+            raise EvaluationError(f"--maps {config.maps_dir}: no runnable task ({len(rejected)} rejected)")
+        return NavPlan(tasks, rejected, notes, sources)
+    for family in config.families:
+        suite = family_label(family, config.barn_dir)
+        accepted = n_maps = 0
+        target = config.tasks_per_family
+        for ref, name, map_tasks in family_maps(family, config.barn_dir, model):
+            if (target and accepted >= target) or (not target and n_maps >= config.envs):
+                break
+            if target and n_maps >= 50 * target:
+                break  # a family whose tasks are all rejected
+            n_maps += 1
+            accepted += check(suite, ref, name, map_tasks)
+        if target and accepted < target:
+            notes.append(f"{suite}: {accepted} tasks accepted on {n_maps} maps, fewer than the {target} asked for")
+    return NavPlan(tasks, rejected, notes, sources)
 
 
-def run_nav_item(grid: OccupancyGrid, task: MapTask, key: str, controller: str, budget: int, perception: str, seed: int, model: str | None, cfg: NavEvalConfig) -> dict:
-    ctrl_cfg = ControllerConfig(budget=budget)
-    ctrl = make_controller(controller, ctrl_cfg, _samplers(model, ctrl_cfg.vehicle), seed=seed)
-    ep = EpisodeConfig(perception=perception, max_time_s=cfg.max_time_s, record=True)
-    res = run_episode(grid, task, ctrl, ep, np.random.default_rng(seed))
+@dataclass(frozen=True)
+class EpisodeItem:
+    """One episode to run: a task, a trial, a controller at a budget, a perception (a work item)."""
+
+    task: NavTask
+    trial: int
+    controller: str
+    budget: int
+    perception: str
+    config: NavEvalConfig
+    model: str | None
+    model_digest: str | None
+    keep_trajectory: bool
+
+    @property
+    def key(self) -> str:
+        t = self.task
+        return f"{t.suite}|{self.config.route}|{self.perception}|{t.map_id}|{t.task_id}|r{self.trial}|{self.controller}|{self.budget}"
+
+    @property
+    def seed(self) -> int:
+        return self.task.seed(self.trial)
+
+    @property
+    def time_limit_s(self) -> float:
+        return time_limit_for(self.task.task, self.config.episode_config(self.perception), self.task.route)
+
+    @property
+    def uses_model(self) -> bool:
+        return CONTROLLERS[self.controller].initialiser == "cfu"
+
+    def expect(self) -> dict:
+        """The settings a stored row must match to count as done."""
+        return {"seed": self.seed, "time_limit_s": self.time_limit_s, "model": self.model_digest if self.uses_model else None}
+
+
+def episode_items(plan: NavPlan, config: NavEvalConfig, model: ModelInfo | None) -> list[EpisodeItem]:
+    """Every episode of a plan, task by task (so that an interrupted run leaves complete pairs),
+    the largest budget first within a task."""
+    needs_model = [c for c in config.controllers if CONTROLLERS[c].initialiser == "cfu"]
+    if needs_model and model is None:
+        raise EvaluationError(f"{', '.join(needs_model)} need a CFU model: pass --model (a .pt checkpoint or an exported folder)")
+    kmax = max(config.budgets)
+    items = []
+    for task in plan.tasks:
+        for trial in range(config.trials):
+            for perception in config.perceptions:
+                for budget in sorted(config.budgets, reverse=True):
+                    for c in config.controllers:
+                        keep = config.keep_trajectories and trial == 0 and budget == kmax
+                        m = model if CONTROLLERS[c].initialiser == "cfu" else None
+                        items.append(EpisodeItem(task, trial, c, budget, perception, config, m.path if m else None, m.digest if m else None, keep))
+    return items
+
+
+@lru_cache(maxsize=4)
+def _policy_sampler(name: str, model: str | None, vehicle: BicycleParams) -> PolicySampler:
+    """The initialiser ``name`` (``c-uniform`` or ``cfu``) for ``vehicle``, built once per process."""
+    if name == "c-uniform":
+        return cuniform_sampler(vehicle)
+    if name == "cfu" and model:
+        return load_cfu_sampler(model, vehicle)
+    raise EvaluationError(f"no {name!r} sampler (model {model!r})")
+
+
+def run_episode_item(item: EpisodeItem) -> dict:
+    """Run one episode; a JSON-ready row."""
+    t0 = time.perf_counter()
+    grid = load_grid(item.task.map_ref)
+    ctrl_cfg = replace(item.config.controller, budget=item.budget)
+    spec = CONTROLLERS[item.controller]
+    samplers = {spec.initialiser: _policy_sampler(spec.initialiser, item.model, ctrl_cfg.vehicle)} if spec.initialiser else {}
+    seed = item.seed
+    controller = make_controller(item.controller, ctrl_cfg, samplers, seed=seed)
+    res = run_episode(grid, item.task.task, controller, item.config.episode_config(item.perception), np.random.default_rng(seed), route=item.task.route)
     traj = res.trajectory
     return {
-        "key": key,
-        "controller": controller,
-        "budget": budget,
-        "perception": perception,
+        "key": item.key,
+        "suite": item.task.suite,
+        "route": item.config.route,
+        "perception": item.perception,
+        "map": item.task.map_id,
+        "task": item.task.task_id,
+        "trial": item.trial,
+        "controller": item.controller,
+        "budget": item.budget,
+        "seed": seed,
+        "model": item.model_digest,
         "outcome": res.outcome,
         "time_s": round(res.time_s, 2),
+        "time_limit_s": res.time_limit_s,
         "path_length_m": round(res.path_length_m, 3),
         "cycle_ms_median": round(res.cycle_ms_median, 2),
+        "steps": res.steps,
         "final_xy": [round(float(v), 3) for v in traj[-1][:2]] if traj is not None else None,
-        "trajectory": np.round(traj[:, :3], 3).tolist() if traj is not None else None,
+        "trajectory": np.round(traj[:, :3], 3).tolist() if traj is not None and item.keep_trajectory else None,
+        "wall_s": round(time.perf_counter() - t0, 2),
     }
 
+
+def _estimate_seconds(store: ResultStore, todo: list[EpisodeItem], workers: int) -> float | None:
+    """Seconds the remaining episodes should take, from the stored wall times per (controller, budget)."""
+    walls: dict[tuple[str, int], list[float]] = {}
+    for r in store:
+        if "wall_s" in r:
+            walls.setdefault((r["controller"], int(r["budget"])), []).append(r["wall_s"])
+    if not walls:
+        return None
+    overall = float(np.median([w for ws in walls.values() for w in ws]))
+    total = sum(float(np.median(walls[(i.controller, i.budget)])) if (i.controller, i.budget) in walls else overall for i in todo)
+    return total / max(1, workers)
+
+
+def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo | None, workers: int = 1, backend: str = "local",
+                   ray_address: str | None = None, log: Callable[[str], None] = print) -> tuple[NavPlan, list[str]]:
+    """Plan, record the rejected tasks, run what is not done yet (in parallel, with a progress bar);
+    returns the plan and the keys of this run's episodes (its tables use exactly these rows)."""
+    plan = plan_navigation(config, model)
+    for row in plan.rejected:
+        if not store.done(row["key"], {"rejected": row["rejected"]}):
+            store.add(row)
+    items = episode_items(plan, config, model)
+    todo = [i for i in items if not store.done(i.key, i.expect())]
+    n_cells = len(config.controllers) * len(config.budgets) * len(config.perceptions)
+    log(f"navigation ({config.suite_kind}, route {config.route}): {len(plan.tasks)} tasks ({len(plan.rejected)} rejected) x {config.trials} trials "
+        f"= {len(plan.tasks) * config.trials} paired episodes per (controller, budget, perception) cell x {n_cells} cells "
+        f"= {len(items)} episodes; {len(items) - len(todo)} done, {len(todo)} to run")
+    for note in plan.notes:
+        log(f"note: {note}")
+    eta = _estimate_seconds(store, todo, workers if backend == "local" else 1)
+    if eta is not None and todo:
+        log(f"estimated time from the stored episodes: {eta / 3600:.1f} h on {workers} worker(s)")
+    for _item, row in progress(map_unordered(run_episode_item, todo, workers, backend, ray_address), desc="navigation", total=len(todo), disable=False):
+        store.add(row)
+    return plan, [i.key for i in items]

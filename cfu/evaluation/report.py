@@ -1,4 +1,16 @@
-"""Tables from result rows (CSV, Markdown, JSON), and ``docs/RESULTS.md`` beside the paper's numbers."""
+"""Tables from result rows (JSON, CSV, Markdown) and ``docs/RESULTS.md`` beside the paper's numbers.
+
+Conventions of the columns (``method.md`` section 8):
+
+* KL, entropy and "collision-free %" of the sampler experiments follow the authors' evaluation
+  script: per level, the domain is the open-space level set, ``P*`` is ``1/|S_t|`` on the safe
+  cells and ``1e-9`` elsewhere in the domain (then normalised), a trajectory collides when a
+  point (10 per segment) is off the local map or its nearest cell's SDF is below -0.051 m.
+  "collision-free % (strict)" counts a collision at bilinear SDF <= 0 instead.
+* Navigation success: the goal reached (within 0.15 m) without any footprint point in an
+  occupied cell, within the time limit. Rates of two controllers are compared on the same
+  episodes; p is the exact two-sided sign test over the discordant pairs (:mod:`.paired`).
+"""
 
 from __future__ import annotations
 
@@ -10,16 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import ResultStore
+from .common import ResultStore, nan_to_none
+from .labels import CONTROLLER_LABEL, CONTROLLER_ORDER, LIDAR_LABEL, PAIRS_OF_INTEREST, ROUTE_LABEL, SAMPLER_LABEL, SAMPLER_ORDER
+from .paired import navigation_summary
 
-__all__ = ["PAPER", "write_tables", "write_report", "aggregate"]
+__all__ = ["PAPER", "ACCEPTANCE", "write_tables", "write_report", "aggregate", "model_vs_targets"]
 
-SAMPLER_ORDER = ("cfu", "c-uniform", "mppi", "log-mppi")
-SAMPLER_LABEL = {"cfu": "CFU", "c-uniform": "C-Uniform", "mppi": "MPPI", "log-mppi": "Log-MPPI"}
-CONTROLLER_ORDER = ("cfu-mppi", "cfu-logmppi", "cu-mppi", "cu-logmppi", "mppi", "log-mppi")
-CONTROLLER_LABEL = {"cfu-mppi": "CFU-MPPI", "cfu-logmppi": "CFU-LogMPPI", "cu-mppi": "CU-MPPI", "cu-logmppi": "CU-LogMPPI", "mppi": "MPPI", "log-mppi": "Log-MPPI"}
 SCALING_ORDER = ("scale_v", "scale_dt", "scale_v_dt", "scale_v_dt_T")
 SCALING_LABEL = {"scale_v": "Scale V (1.25 m/s)", "scale_dt": "Scale dt (0.1 s)", "scale_v_dt": "2-params (V, dt)", "scale_v_dt_T": "3-params (V, dt, T = 2.4 s)"}
+NAVIGATION_EXPERIMENTS = ("navigation", "navigation-maps")
 
 # The paper's numbers (its own data sets: compare orderings and margins, not values).
 PAPER = {
@@ -55,135 +66,320 @@ PAPER = {
 }
 PAPER_BUDGETS = (128, 256, 512, 1024, 2048, 4096)
 
+#: The learned sampler imitates its targets well enough when, at EVERY level, its KL is at most
+#: this much above the targets' and its collision-free share (paper convention) at most this many
+#: points below: one-sided, a model better than its targets passes.
+ACCEPTANCE = {"kl_nats": 0.3, "collision_free_pts": 8.0}
 
-def _fmt(v: float, digits: int = 2) -> str:
+#: The per-level metrics of a sampler row: (row field, table field, scale).
+LEVEL_METRICS = (
+    ("kl_per_level", "kl", 1.0),
+    ("collision_free_per_level", "collision_free_pct", 100.0),
+    ("collision_free_strict_per_level", "collision_free_strict_pct", 100.0),
+    ("entropy_per_level", "entropy_pct", 100.0),
+)
+
+
+def _fmt(v, digits: int = 2) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
-def aggregate(out: Path, name: str) -> dict:
-    rows = [r for r in ResultStore(out / name / "rows.jsonl") if "rejected" not in r]
-    if name == "uniformity" or name == "scaling":
-        agg: dict = defaultdict(lambda: defaultdict(list))
+def _p(v: float) -> str:
+    return "-" if v is None or math.isnan(v) else (f"{v:.3f}" if v >= 0.001 else f"{v:.1e}")
+
+
+def _level_mean(rows: list[dict], field: str, scale: float) -> list[float]:
+    """Mean over scenes per level (NaN-aware); rows whose level count differs are left out."""
+    lists = [r.get(field) for r in rows if r.get(field)]
+    if not lists:
+        return []
+    n = max(len(v) for v in lists)
+    arr = np.array([[math.nan if x is None else x for x in v] for v in lists if len(v) == n], dtype=np.float64)
+    with np.errstate(all="ignore"):
+        mean = np.nanmean(arr, axis=0) if np.isfinite(arr).any() else np.full(n, math.nan)
+    return [round(float(v) * scale, 4) for v in mean]
+
+
+def _sampler_stats(rows: list[dict]) -> dict:
+    def mean(field: str, scale: float = 1.0) -> float:
+        vals = [r[field] for r in rows if r.get(field) is not None and not (isinstance(r[field], float) and math.isnan(r[field]))]
+        return scale * float(np.mean(vals)) if vals else math.nan
+
+    return {
+        "kl": mean("kl"),
+        "collision_free_pct": mean("collision_free", 100.0),
+        "collision_free_strict_pct": mean("collision_free_strict", 100.0),
+        "entropy_pct": mean("entropy_ratio", 100.0),
+        "scenes": len(rows),
+        "per_level": {name: _level_mean(rows, field, scale) for field, name, scale in LEVEL_METRICS},
+    }
+
+
+def _group_of(row: dict) -> str:
+    return f"{row.get('family', 'polygon')}/{row.get('lidar', 'navigation')}"
+
+
+def model_vs_targets(per_sampler: dict, rows: list[dict] | None = None) -> dict | None:
+    """Per level, CFU minus its targets: KL [nats] and collision-free (paper convention) [points],
+    on the scenes both ran, against :data:`ACCEPTANCE`; None without both samplers."""
+    if "cfu" not in per_sampler or "targets" not in per_sampler:
+        return None
+    if rows is not None:  # restrict to the scenes both samplers ran
+        by = defaultdict(dict)
         for r in rows:
-            agg[r["config"]][r["sampler"]].append(r)
-        table = {}
-        for config, per in agg.items():
-            table[config] = {
-                s: {
-                    "kl": float(np.nanmean([r["kl"] for r in rs])),
-                    "collision_free_pct": 100 * float(np.mean([r["collision_free"] for r in rs])),
-                    "entropy_pct": 100 * float(np.nanmean([r["entropy_ratio"] for r in rs])),
-                    "kl_per_level": np.nanmean(np.array([r["kl_per_level"] for r in rs if len(r["kl_per_level"]) == len(rs[0]["kl_per_level"])]), axis=0).round(4).tolist(),
-                    "scenes": len(rs),
-                }
-                for s, rs in per.items()
-            }
+            by[r["scene"]][r["sampler"]] = r
+        both = [v for v in by.values() if "cfu" in v and "targets" in v]
+        model, targets = _sampler_stats([v["cfu"] for v in both]), _sampler_stats([v["targets"] for v in both])
+    else:
+        model, targets = per_sampler["cfu"], per_sampler["targets"]
+    levels = []
+    kl_m, kl_t = model["per_level"]["kl"], targets["per_level"]["kl"]
+    cf_m, cf_t = model["per_level"]["collision_free_pct"], targets["per_level"]["collision_free_pct"]
+    for t in range(min(len(kl_m), len(kl_t), len(cf_m), len(cf_t))):
+        dkl, dcf = kl_m[t] - kl_t[t], cf_m[t] - cf_t[t]
+        ok = bool((dkl <= ACCEPTANCE["kl_nats"] or math.isnan(dkl)) and (dcf >= -ACCEPTANCE["collision_free_pts"] or math.isnan(dcf)))
+        levels.append({"level": t + 1, "kl_model": kl_m[t], "kl_targets": kl_t[t], "kl_diff": round(dkl, 4),
+                       "cf_model_pct": cf_m[t], "cf_targets_pct": cf_t[t], "cf_diff_pts": round(dcf, 4), "within": ok})
+    return {"criteria": ACCEPTANCE, "scenes": model["scenes"], "levels": levels, "within_at_every_level": bool(levels) and all(lv["within"] for lv in levels)}
+
+
+def aggregate(out: Path, name: str, keys: list[str] | None = None, meta: dict | None = None) -> dict:
+    """The table of an experiment from ``out/<name>/rows.jsonl`` (only the rows of ``keys`` when
+    given: the run's own)."""
+    rows = [r for r in ResultStore(out / name / "rows.jsonl").select(keys) if "rejected" not in r]
+    if name in ("uniformity", "scaling"):
+        grouped: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+        for r in rows:
+            grouped[_group_of(r)][r["config"]][r["sampler"]].append(r)
+        table: dict = {}
+        for group, per_config in grouped.items():
+            table[group] = {}
+            for config, per in per_config.items():
+                stats = {s: _sampler_stats(rs) for s, rs in per.items()}
+                entry = {"samplers": stats}
+                cmp = model_vs_targets(stats, [r for rs in per.values() for r in rs])
+                if cmp is not None:
+                    entry["model_vs_targets"] = cmp
+                table[group][config] = entry
         return table
     if name == "single-frame":
-        per = defaultdict(list)
+        per = defaultdict(lambda: defaultdict(list))
         for r in rows:
-            per[r["sampler"]].append(r["single_frame"])
-        return {s: {b: 100 * float(np.mean([t[b] for t in trials])) for b in trials[0]} | {"scenes": len(trials)} for s, trials in per.items()}
-    if name == "navigation":
-        per = defaultdict(list)
-        for r in rows:
-            per[(r["perception"], r["controller"], r["budget"])].append(r)
-        out_t: dict = defaultdict(dict)
-        for (perc, ctrl, budget), rs in per.items():
-            outcomes = [r["outcome"] for r in rs]
-            succ = [r["path_length_m"] for r in rs if r["outcome"] == "success"]
-            out_t[perc].setdefault(ctrl, {})[str(budget)] = {
-                "success_pct": 100 * outcomes.count("success") / len(rs),
-                "collision_pct": 100 * outcomes.count("collision") / len(rs),
-                "timeout_pct": 100 * outcomes.count("timeout") / len(rs),
-                "path_length_m": float(np.mean(succ)) if succ else math.nan,
-                "episodes": len(rs),
-            }
-        return dict(out_t)
+            per[_group_of(r)][r["sampler"]].append(r["single_frame"])
+        return {g: {s: {b: 100 * float(np.mean([t[b] for t in trials])) for b in trials[0]} | {"scenes": len(trials)} for s, trials in ps.items()} for g, ps in per.items()}
+    if name in NAVIGATION_EXPERIMENTS:
+        return navigation_summary(rows)
     raise ValueError(name)
 
 
-def _markdown(name: str, table: dict) -> str:
+# -- Markdown ----------------------------------------------------------------------------------------
+
+
+def _group_title(group: str) -> str:
+    family, lidar = group.split("/", 1)
+    return f"{family} scenes, {LIDAR_LABEL.get(lidar, lidar)}"
+
+
+def _present(per: dict) -> list[str]:
+    return [s for s in SAMPLER_ORDER if s in per] + sorted(s for s in per if s not in SAMPLER_ORDER)
+
+
+def _uniformity_md(table: dict) -> list[str]:
+    lines = [
+        "Columns follow the authors' evaluation script (paper conventions): KL(Q || P*) in nats with the open-space",
+        "level set as the domain and P* = 1/|S_t| on safe cells, 1e-9 elsewhere; collision-free % = trajectories with",
+        "no point (10 per segment) off the map or at nearest-cell SDF < -0.051 m; **strict** collision-free % counts",
+        "SDF <= 0 (bilinear) as a collision. Entropy % = entropy over the safe cells / log |S_t|. Targets = this scene's",
+        "CFU supervision table followed with the exact dynamics (what the network imitates).",
+        "",
+    ]
+    for group in sorted(table):
+        entry = table[group].get("nominal")
+        if entry is None:
+            continue
+        per = entry["samplers"]
+        present = _present(per)
+        lines += [f"### {_group_title(group)}", ""]
+        lines += ["| Sampler | Avg. KL | Collision-free % | Collision-free % (strict) | Entropy % | paper KL / CF % / H % | scenes |",
+                  "|---|---|---|---|---|---|---|"]
+        for s in present:
+            v = per[s]
+            p = PAPER["uniformity"].get(s)
+            paper = f"{p[0]} / {p[1]} / {p[2]}" if p else "-"
+            lines.append(f"| {SAMPLER_LABEL.get(s, s)} | {_fmt(v['kl'])} | {_fmt(v['collision_free_pct'])} | {_fmt(v['collision_free_strict_pct'])} | {_fmt(v['entropy_pct'])} | {paper} | {v['scenes']} |")
+        n_levels = max((len(per[s]["per_level"]["kl"]) for s in present), default=0)
+        for metric, title, digits in (("kl", "KL(Q || P*) [nats] per level", 2), ("collision_free_pct", "Collision-free % per level (paper convention)", 1),
+                                      ("collision_free_strict_pct", "Collision-free % per level (**strict**: SDF <= 0)", 1), ("entropy_pct", "Entropy % per level", 1)):
+            lines += ["", f"{title}:", "", "| t | " + " | ".join(SAMPLER_LABEL.get(s, s) for s in present) + " |", "|---|" + "---|" * len(present)]
+            for t in range(n_levels):
+                cells = [_fmt(per[s]["per_level"][metric][t] if t < len(per[s]["per_level"][metric]) else None, digits) for s in present]
+                lines.append(f"| {t + 1} | " + " | ".join(cells) + " |")
+        cmp = entry.get("model_vs_targets")
+        if cmp:
+            a = cmp["criteria"]
+            lines += ["", f"CFU vs its targets (acceptance: at every level KL at most {a['kl_nats']} nats above the targets' and collision-free at most "
+                      f"{a['collision_free_pts']:g} points below, paper convention; {cmp['scenes']} scenes):", "",
+                      "| t | KL CFU | KL targets | diff | CF % CFU | CF % targets | diff (pts) | within |", "|---|---|---|---|---|---|---|---|"]
+            for lv in cmp["levels"]:
+                lines.append(f"| {lv['level']} | {_fmt(lv['kl_model'])} | {_fmt(lv['kl_targets'])} | {_fmt(lv['kl_diff'], 2)} | {_fmt(lv['cf_model_pct'], 1)} | "
+                             f"{_fmt(lv['cf_targets_pct'], 1)} | {_fmt(lv['cf_diff_pts'], 1)} | {'yes' if lv['within'] else '**no**'} |")
+            lines += ["", f"**CFU {'is' if cmp['within_at_every_level'] else 'is not'} within the acceptance of its targets at every level.**"]
+        lines.append("")
+    return lines
+
+
+def _scaling_md(table: dict) -> list[str]:
     lines = []
-    if name == "uniformity":
-        t = table.get("nominal", {})
-        lines += ["| Sampler | Avg. KL (ours) | Collision-free % (ours) | Entropy % (ours) | paper KL / CF % / H % | scenes |", "|---|---|---|---|---|---|"]
-        for s in SAMPLER_ORDER:
-            if s in t:
-                p = PAPER["uniformity"][s]
-                v = t[s]
-                lines.append(f"| {SAMPLER_LABEL[s]} | {_fmt(v['kl'])} | {_fmt(v['collision_free_pct'])} | {_fmt(v['entropy_pct'])} | {p[0]} / {p[1]} / {p[2]} | {v['scenes']} |")
-    elif name == "scaling":
-        cols = [c for c in SCALING_ORDER if c in table]
-        lines += ["| Sampler | " + " | ".join(SCALING_LABEL[c] for c in cols) + " |", "|---|" + "---|" * len(cols)]
-        for s in SAMPLER_ORDER:
+    for group in sorted(table):
+        cols = [c for c in SCALING_ORDER if c in table[group]]
+        samplers = _present({s for c in cols for s in table[group][c]["samplers"]} and {s: 1 for c in cols for s in table[group][c]["samplers"]})
+        lines += [f"### {_group_title(group)}", "", "| Sampler | " + " | ".join(SCALING_LABEL[c] for c in cols) + " |", "|---|" + "---|" * len(cols)]
+        for s in samplers:
             cells = []
             for c in cols:
-                if s in table[c]:
-                    cells.append(f"{_fmt(table[c][s]['kl'])} (paper {PAPER['scaling'][s][SCALING_ORDER.index(c)]})")
-                else:
-                    cells.append("-")
-            if any(c != "-" for c in cells):
-                lines.append(f"| {SAMPLER_LABEL[s]} | " + " | ".join(cells) + " |")
-    elif name == "single-frame":
-        budgets = sorted({int(b) for v in table.values() for b in v if b != "scenes"})
-        present = [s for s in SAMPLER_ORDER if s in table]
-        lines += ["| Budget | " + " | ".join(f"{SAMPLER_LABEL[s]} (ours / paper)" for s in present) + " |", "|---|" + "---|" * len(present)]
+                v = table[group][c]["samplers"].get(s)
+                paper = PAPER["scaling"].get(s)
+                cells.append("-" if v is None else _fmt(v["kl"]) + (f" (paper {paper[SCALING_ORDER.index(c)]})" if paper else ""))
+            lines.append(f"| {SAMPLER_LABEL.get(s, s)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _single_frame_md(table: dict) -> list[str]:
+    lines = []
+    for group in sorted(table):
+        per = table[group]
+        budgets = sorted({int(b) for v in per.values() for b in v if b != "scenes"})
+        present = _present(per)
+        lines += [f"### {_group_title(group)}", "", "| Budget | " + " | ".join(f"{SAMPLER_LABEL.get(s, s)} (ours / paper)" for s in present) + " |", "|---|" + "---|" * len(present)]
         for b in budgets:
             cells = []
             for s in present:
-                paper = PAPER["single-frame"][s][PAPER_BUDGETS.index(b)] if b in PAPER_BUDGETS else "-"
-                cells.append(f"{_fmt(table[s].get(str(b)), 1)} / {paper}")
+                paper = PAPER["single-frame"][s][PAPER_BUDGETS.index(b)] if s in PAPER["single-frame"] and b in PAPER_BUDGETS else "-"
+                cells.append(f"{_fmt(per[s].get(str(b)), 1)} / {paper}")
             lines.append(f"| {b} | " + " | ".join(cells) + " |")
-    elif name == "navigation":
-        for perc, per in sorted(table.items()):
-            present = [c for c in CONTROLLER_ORDER if c in per]
-            budgets = sorted({int(b) for v in per.values() for b in v})
-            lines += [f"**{perc} perception** - success % (ours / paper); collision % and timeout % of ours in brackets", ""]
-            lines += ["| Budget | " + " | ".join(CONTROLLER_LABEL[c] for c in present) + " |", "|---|" + "---|" * len(present)]
-            for b in budgets:
-                cells = []
-                for c in present:
-                    v = per[c].get(str(b))
-                    paper = PAPER[f"navigation_{perc}"][c][PAPER_BUDGETS.index(b)] if b in PAPER_BUDGETS else "-"
-                    cells.append("-" if v is None else f"{_fmt(v['success_pct'], 1)} / {paper} ({_fmt(v['collision_pct'], 0)}, {_fmt(v['timeout_pct'], 0)})")
-                lines.append(f"| {b} | " + " | ".join(cells) + " |")
-            n = {c: sum(v["episodes"] for v in per[c].values()) for c in present}
-            lines += ["", f"Episodes per controller: {n}. Mean path length of successful runs (m): "
-                      + ", ".join(f"{CONTROLLER_LABEL[c]} {_fmt(np.nanmean([v['path_length_m'] for v in per[c].values()]))}" for c in present), ""]
+        lines.append("")
+    return lines
+
+
+def _nav_groups(table: dict) -> list[str]:
+    def rank(g: str) -> tuple:
+        suite = g.split("|", 1)[0]
+        return (suite != "all", suite, g)
+
+    return sorted(table, key=rank)
+
+
+def _navigation_md(table: dict, paper_numbers: bool) -> list[str]:
+    lines = [
+        "Success % = goal reached (0.15 m) with no footprint point in an occupied cell within the time limit; in brackets the",
+        "median over episodes of each episode's median control-cycle time (perception + controller, this machine).",
+        "Pairs: the same tasks and seeds for both controllers; p = exact two-sided sign test over the discordant pairs.",
+        "",
+    ]
+    for group in _nav_groups(table):
+        g = table[group]
+        suite, route, perception = group.split("|")
+        controllers = [c for c in CONTROLLER_ORDER if c in g["controllers"]] + [c for c in g["controllers"] if c not in CONTROLLER_ORDER]
+        show_paper = paper_numbers and suite == "polygon" and route == "none" and f"navigation_{perception}" in PAPER
+        n = {c: max((v["episodes"] for v in g["cells"][c].values()), default=0) for c in controllers}
+        title = "all families pooled" if suite == "all" else suite
+        lines += [f"### {title} - {ROUTE_LABEL.get(route, route)} - {perception} perception", ""]
+        lines += [f"Success % (median cycle ms){'; the paper (polygon, ' + perception + ') beside' if show_paper else ''}; episodes per cell: {max(n.values(), default=0)}.", ""]
+        lines += ["| Budget | " + " | ".join(CONTROLLER_LABEL.get(c, c) for c in controllers) + " |", "|---|" + "---|" * len(controllers)]
+        for b in g["budgets"]:
+            cells = []
+            for c in controllers:
+                v = g["cells"][c].get(str(b))
+                if v is None:
+                    cells.append("-")
+                    continue
+                cell = f"{_fmt(v['success_pct'], 1)} ({_fmt(v['cycle_ms_median'], 0)} ms)"
+                if show_paper and b in PAPER_BUDGETS and c in PAPER[f"navigation_{perception}"]:
+                    cell += f" / paper {PAPER[f'navigation_{perception}'][c][PAPER_BUDGETS.index(b)]}"
+                cells.append(cell)
+            lines.append(f"| {b} | " + " | ".join(cells) + " |")
+        pairs = [p for p in g["pairs"] if (p["a"], p["b"]) in PAIRS_OF_INTEREST] or g["pairs"]
+        if pairs:
+            lines += ["", "| Budget | A vs B | pairs | A % | B % | A - B (pts) | both | only A | only B | neither | p (sign test) | A / B cycle ms |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            for p in sorted(pairs, key=lambda p: (p["budget"], controllers.index(p["b"]) if p["b"] in controllers else 99)):
+                lines.append(f"| {p['budget']} | {CONTROLLER_LABEL.get(p['a'], p['a'])} vs {CONTROLLER_LABEL.get(p['b'], p['b'])} | {p['n']} | "
+                             f"{_fmt(p['success_a_pct'], 1)} | {_fmt(p['success_b_pct'], 1)} | {_fmt(p['diff_pts'], 1)} | {p['both']} | {p['only_a']} | "
+                             f"{p['only_b']} | {p['neither']} | {_p(p['p_value'])} | {_fmt(p['cycle_a_ms'], 0)} / {_fmt(p['cycle_b_ms'], 0)} |")
+        lines.append("")
+    return lines
+
+
+def _markdown(name: str, table: dict, meta: dict | None = None) -> str:
+    meta = meta or {}
+    if name == "uniformity":
+        lines = _uniformity_md(table)
+    elif name == "scaling":
+        lines = _scaling_md(table)
+    elif name == "single-frame":
+        lines = _single_frame_md(table)
+    else:
+        lines = _navigation_md(table, paper_numbers=name == "navigation")
+        rejected = meta.get("rejected", [])
+        if rejected:
+            lines += [f"Rejected before any controller ran ({len(rejected)} tasks; not counted as failures):", ""]
+            lines += [f"- {r['suite']} {r['map']} {r['task']}: {r['rejected']}" for r in rejected[:20]]
+            lines += [f"- ... and {len(rejected) - 20} more (summary.json)"] if len(rejected) > 20 else []
+            lines.append("")
+        lines += [f"Note: {n}" for n in meta.get("notes", [])]
     return "\n".join(lines) + "\n"
 
 
-def _csv(path: Path, name: str, table: dict) -> None:
-    rows = []
+# -- CSV ---------------------------------------------------------------------------------------------
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _csv_rows(name: str, table: dict) -> dict[str, list[dict]]:
+    """File name -> rows."""
     if name in ("uniformity", "scaling"):
-        for config, per in table.items():
-            for s, v in per.items():
-                rows.append({"config": config, "sampler": s, **{k: v[k] for k in ("kl", "collision_free_pct", "entropy_pct", "scenes")}})
-    elif name == "single-frame":
-        for s, per in table.items():
-            for b, v in per.items():
-                if b != "scenes":
-                    rows.append({"sampler": s, "budget": b, "success_pct": v, "scenes": per["scenes"]})
-    else:
-        for perc, per in table.items():
-            for c, byb in per.items():
-                for b, v in byb.items():
-                    rows.append({"perception": perc, "controller": c, "budget": b, **v})
-    if rows:
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        summary, levels, cmp = [], [], []
+        for group, per_config in table.items():
+            for config, entry in per_config.items():
+                for s, v in entry["samplers"].items():
+                    summary.append({"group": group, "config": config, "sampler": s, **{k: v[k] for k in ("kl", "collision_free_pct", "collision_free_strict_pct", "entropy_pct", "scenes")}})
+                    pl = v["per_level"]
+                    for t in range(len(pl["kl"])):
+                        levels.append({"group": group, "config": config, "sampler": s, "level": t + 1, **{m: (pl[m][t] if t < len(pl[m]) else None) for m in pl}})
+                for lv in entry.get("model_vs_targets", {}).get("levels", []):
+                    cmp.append({"group": group, "config": config, **lv})
+        return {"table.csv": summary, "per_level.csv": levels, "model_vs_targets.csv": cmp}
+    if name == "single-frame":
+        return {"table.csv": [{"group": g, "sampler": s, "budget": b, "success_pct": v, "scenes": per["scenes"]}
+                              for g, ps in table.items() for s, per in ps.items() for b, v in per.items() if b != "scenes"]}
+    cells = [{"group": g, "controller": c, "budget": b, **v} for g, t in table.items() for c, byb in t["cells"].items() for b, v in byb.items()]
+    pairs = [{"group": g, **p} for g, t in table.items() for p in t["pairs"]]
+    return {"table.csv": cells, "pairs.csv": pairs}
 
 
-def write_tables(out: Path, name: str, meta: dict) -> dict:
-    table = aggregate(out, name)
+def write_tables(out: Path, name: str, meta: dict, keys: list[str] | None = None) -> dict:
+    """``summary.json``, ``table.md`` and the CSV files of an experiment under ``out/<name>``, from
+    the rows of ``keys`` (every stored row when None)."""
+    table = aggregate(out, name, keys)
     d = out / name
-    (d / "summary.json").write_text(json.dumps({"meta": meta, "table": table}, indent=1, default=str))
-    (d / "table.md").write_text(_markdown(name, table))
-    _csv(d / "table.csv", name, table)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "summary.json").write_text(json.dumps(nan_to_none({"meta": meta, "table": table}), indent=1, default=str))
+    (d / "table.md").write_text(_markdown(name, table, meta))
+    for file, rows in _csv_rows(name, table).items():
+        _write_csv(d / file, rows)
     return table
+
+
+# -- docs/RESULTS.md -----------------------------------------------------------------------------------
 
 
 def _machine() -> str:
@@ -193,13 +389,6 @@ def _machine() -> str:
     return f"{m['cpu']}, {m['cores']} cores, Python {m['python']}"
 
 
-def _command(name: str, meta: dict) -> str:
-    parts = ["cfu eval", name, "--full" if meta.get("mode") == "full" else "--quick"]
-    for key, value in meta.get("overrides", {}).items():
-        parts += [f"--{key}", value]
-    return " ".join(parts)
-
-
 def write_report(out: Path, docs: Path) -> None:
     """Regenerate ``docs/RESULTS.md`` from the result folders that exist; the figures it shows are
     copied next to it (``docs/figures``) so that the page works from a checkout."""
@@ -207,10 +396,11 @@ def write_report(out: Path, docs: Path) -> None:
     import time
 
     sections = {
-        "uniformity": "Table I - C-Free uniformity (nominal dynamics: 2.5 m/s, 0.2 s, 6 steps)",
+        "uniformity": "Table I - C-Free uniformity per level (nominal dynamics: 2.5 m/s, 0.2 s, 6 steps)",
         "scaling": "Table II - operational scaling: KL divergence (lower is better)",
         "single-frame": "Table III - single-frame planning success rate (%)",
-        "navigation": "Tables IV and V - end-to-end navigation in polygon environments",
+        "navigation": "Tables IV and V - end-to-end navigation, paired episodes",
+        "navigation-maps": "Navigation on your own maps (paired episodes; no paper numbers: other maps)",
     }
     fig_dir = docs.parent / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -225,10 +415,10 @@ def write_report(out: Path, docs: Path) -> None:
         "Regenerated by `cfu eval report` from the result files under `results/` (do not edit by hand).",
         f"Machine: {_machine()}; written {time.strftime('%Y-%m-%d')}.",
         "",
-        "Our environments are generated here (BARN-style training maps, VisDiff-like polygons for",
-        "evaluation), so the numbers are not the paper's data sets: compare orderings and margins.",
-        "The `--quick` runs are small (tens of scenes, tens of episodes per cell): differences of a",
-        "few points are within their noise.",
+        "Our environments are generated here (BARN-style training maps, VisDiff-like polygons and indoor floors for",
+        "evaluation, seed 1000, never a training seed), so the numbers are not the paper's data sets: compare",
+        "orderings and margins. Small runs (`--quick`) hold tens of scenes or episodes per cell: differences of a few",
+        "points are within their noise; the paired sign tests say which differences are not.",
         "",
     ]
     figures = out / "figures"
@@ -237,9 +427,11 @@ def write_report(out: Path, docs: Path) -> None:
         if not summary.exists():
             continue
         meta = json.loads(summary.read_text())["meta"]
-        parts += [f"## {title}", "", f"Command: `{_command(name, meta)}`; settings: `{json.dumps(meta)}`", ""]
+        parts += [f"## {title}", "", f"Command: `{meta.get('command', 'cfu eval ' + name)}`", ""]
         parts.append((out / name / "table.md").read_text())
-        for fig in sorted(figures.glob(f"{name.replace('-', '_')}*.png")) if figures.exists() else []:
+        own = sorted((out / name).glob("*.png"))
+        shared = sorted(figures.glob(f"{name.replace('-', '_')}*.png")) if figures.exists() else []
+        for fig in own + shared:
             parts += [figure(fig), ""]
     figs = sorted(figures.glob("fig1*.png")) if figures.exists() else []
     if figs:

@@ -1,0 +1,40 @@
+# The routed simulation (`cfu-onboard --sim --config config/sim_route.yaml`): an office floor
+# (scripts/make_office_world.py), a route from the global planner on its map, CFU-MPPI following it.
+lidar:
+  mount: {x_m: 0.20, y_m: 0.0, yaw_rad: 0.0}
+  stale_after_s: 0.25
+actuator:
+  actuator:
+    protocol: vesc
+    max_steer_rad: 0.5236
+    max_speed_mps: 2.5
+    vesc: {throttle_mode: rpm, erpm_per_mps: 4000.0, servo_gain_per_rad: 0.9, timeout_s: 0.25}
+control:
+  rate_hz: 10.0
+  controller: cfu-mppi
+  goal_tolerance_m: 0.3
+  map: config/worlds/office.yaml   # the robot's map: goals get a route from the global planner
+  mpc:
+    budget: 2048
+    horizon_s: 2.0
+    dt_s: 0.1
+    cost:
+      critics:                     # the paper's cost towards the route's lookahead point, plus the route
+        - {name: goal_distance, weight: 1.0}
+        - {name: obstacle, weight: 100.0, params: {threshold: 0.35, penalty: 2000.0}}
+        - {name: terminal, weight: 5.0}
+        - {name: path_align, weight: 5.0}
+        - {name: path_angle, weight: 2.0}
+model:
+  session:
+    providers: [CPUExecutionProvider]
+    intra_op_threads: 1
+sim:
+  world: config/worlds/office.yaml
+  start_pose: [1.675, 10.875, -1.8139]
+  goal_xy_m: [15.725, 10.975]
+  lidar_points_per_rev: 1600
+  lidar_max_range_m: 8.0
+  time_limit_s: 120.0
+log:
+  scan_decimation: 1
