@@ -142,6 +142,12 @@ class Controller:
     def reset(self) -> None:
         self.nominal = np.zeros((self.config.steps, 2), F32)
 
+    def close(self) -> None:
+        """Release the background noise thread (``prefetch_noise``)."""
+        close = getattr(self.normals, "close", None)
+        if close is not None:
+            close()
+
     def _shift(self, u: np.ndarray) -> np.ndarray:
         return np.concatenate([u[1:], u[-1:]], axis=0)
 

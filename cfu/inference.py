@@ -228,6 +228,40 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
     raise ModelMismatch(f"{path}: no execution provider could run the model (tried {tried})")
 
 
+#: The sampler graph's interface: input and output names with their shapes ("K" is the sample axis,
+#: "T" the unrolled steps, "M" the map size); everything float32.
+SAMPLER_INPUTS = {"sdf": (1, "M", "M"), "uniforms": ("K", "T"), "jitter": ("K", "T"), "speed": (1,), "dt": (1,)}
+SAMPLER_OUTPUTS = {"steer": ("K", "T"), "poses": ("K", "T+1", 3)}
+
+
+def check_sampler_interface(info: SessionInfo) -> None:
+    """Refuse a graph whose inputs or outputs are not what :class:`OnnxSampler` feeds and reads
+    (names, float32, ranks, the static sizes), even if its metadata was copied from a good one."""
+    meta = info.metadata
+    dims = {"M": meta.map_size, "T": meta.sampler_steps, "T+1": meta.sampler_steps + 1}
+    sess = info.session
+
+    def check(kind: str, have, want: dict) -> None:
+        got = {a.name: a for a in have}
+        if set(got) != set(want):
+            raise ModelMismatch(f"{info.path}: {kind} are {sorted(got)}, the sampler needs {sorted(want)}")
+        for name, shape in want.items():
+            arg = got[name]
+            if arg.type != "tensor(float)":
+                raise ModelMismatch(f"{info.path}: {kind[:-1]} '{name}' is {arg.type}, the sampler needs tensor(float)")
+            if len(arg.shape) != len(shape):
+                raise ModelMismatch(f"{info.path}: {kind[:-1]} '{name}' has shape {arg.shape}, the sampler needs {shape}")
+            for d, w in zip(arg.shape, shape):
+                w = dims.get(w, w) if isinstance(w, str) else w
+                if isinstance(w, int) and isinstance(d, int) and d != w:
+                    raise ModelMismatch(f"{info.path}: {kind[:-1]} '{name}' has shape {arg.shape}, the sampler needs {shape} with {dims}")
+                if isinstance(w, int) and not isinstance(d, int):
+                    raise ModelMismatch(f"{info.path}: {kind[:-1]} '{name}' has a dynamic size {d!r} where the sampler needs {w}")
+
+    check("inputs", sess.get_inputs(), SAMPLER_INPUTS)
+    check("outputs", sess.get_outputs(), SAMPLER_OUTPUTS)
+
+
 class OnnxSampler:
     """CFU sampling through the exported, unrolled sampler graph: one session call per cycle."""
 
@@ -241,6 +275,7 @@ class OnnxSampler:
         self.params = params
         self.jitter_std_rad = jitter_std_rad
         self.meta.check(str(info.path), max_steer_rad=params.max_steer_rad, wheelbase_m=params.wheelbase_m)
+        check_sampler_interface(info)
 
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
         if request.steps != self.meta.sampler_steps:

@@ -654,7 +654,7 @@ def load_map(path: str | Path, cell_size_m: float | None = None) -> tuple[Occupa
         return load_barn_grid(path)
     if suffix == ".map":
         if cell_size_m is None:
-            raise ValueError(f"{path}: a MovingAI map needs a cell size (cell_size_m)")
+            raise MapFormatError(f"{path}: a MovingAI map needs a cell size (cell_size_m, --cell-size on the command line)")
         return load_movingai_map(path, cell_size_m), None
     if suffix == ".npz":
         grid, extra = load_npz(path)

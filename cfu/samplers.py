@@ -105,14 +105,24 @@ class PrefetchedNormals:
         self._want: tuple | None = None
         self._ready: tuple[tuple, np.ndarray] | None = None
         self._busy = False
+        self._closed = False
         self._thread = threading.Thread(target=self._run, name="normals", daemon=True)
         self._thread.start()
+
+    def close(self) -> None:
+        """Stop the background thread (the controller is done)."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._thread.join(timeout=1.0)
 
     def _run(self) -> None:
         while True:
             with self._cv:
-                while self._want is None:
+                while self._want is None and not self._closed:
                     self._cv.wait()
+                if self._closed:
+                    return
                 shape, self._want = self._want, None
                 self._busy = True
             block = self._rng.standard_normal(shape, dtype=F32)
@@ -200,7 +210,7 @@ class NLNSampler(GaussianSampler):
 
 
 class TablePolicy:
-    """C-Uniform: the open-space policy table (level-restricted when the dynamics match)."""
+    """C-Uniform: the open-space policy table, looked up by cell (see :meth:`cdf`)."""
 
     def __init__(self, table: PolicyTable):
         self.table = table
@@ -209,8 +219,12 @@ class TablePolicy:
     def prepare(self, local_map: LocalMap | None) -> None:  # map-independent
         pass
 
-    def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
-        rows = self.table.lookup(poses, step if restrict_level else None)
+    def cdf(self, poses: np.ndarray, step: int) -> np.ndarray:
+        # Levels are disjoint, so a cell has one row: a state uses its cell's row whatever its step
+        # (one that drifted into a cell of another level - a continuous state is no cell centre -
+        # follows that level's policy, as the reference's nearest-state search over all levels
+        # does); a state in no level's cell steers uniformly.
+        rows = self.table.lookup(poses)
         return self.table._cdf[np.where(rows >= 0, rows, len(self.table))]
 
 
@@ -251,7 +265,7 @@ class FieldPolicy:
         w = (u - h0)[:, None]
         return (row * k["coef"][1] + (col * k["coef"][0] + h0)).astype(np.int64), w
 
-    def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
+    def cdf(self, poses: np.ndarray, step: int) -> np.ndarray:
         r0, w = self.rows(poses)
         l0 = self._flat[r0]
         logits = l0 + (self._flat[r0 + 1] - l0) * w
@@ -274,7 +288,7 @@ class CallablePolicy:
             raise ValueError("the CFU sampler needs a local map")
         self._ctx = self.encode_fn(local_map.sdf)
 
-    def cdf(self, poses: np.ndarray, step: int, restrict_level: bool) -> np.ndarray:
+    def cdf(self, poses: np.ndarray, step: int) -> np.ndarray:
         cdf = np.cumsum(self.probs_fn(self._ctx, poses), axis=-1, dtype=F32)
         return cdf / np.maximum(cdf[:, -1:], F32(1e-12))
 
@@ -289,7 +303,6 @@ def sample_steering(
     bins: np.ndarray,
     uniforms: np.ndarray,
     jitter: np.ndarray,
-    restrict_level: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Draw steering sequences ``(K, T)`` and poses ``(K, T + 1, 3)`` from a policy.
 
@@ -301,7 +314,7 @@ def sample_steering(
     steer = np.empty((k, steps), dtype=F32)
     a = len(bins) - 1
     for t in range(steps):
-        cdf = policy.cdf(poses[:, t], t, restrict_level)
+        cdf = policy.cdf(poses[:, t], t)
         idx = np.minimum((cdf < uniforms[:, t : t + 1]).sum(axis=1), a)
         steer[:, t] = np.clip(bins[idx] + jitter[:, t], -params.max_steer_rad, params.max_steer_rad)
         poses[:, t + 1] = step_fixed_speed(poses[:, t], steer[:, t], speed_mps, dt_s, params.wheelbase_m)
@@ -317,19 +330,13 @@ class PolicySampler:
     params: BicycleParams = BicycleParams()
     name: str = "cfu"
     jitter_std_rad: float = math.radians(0.25)
-    trained_for: SupervisionConfig | None = None  # restrict lookups to level t when the dynamics match
 
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
         self.policy.prepare(request.local_map)
         t = request.steps
         uniforms = rng.random((k, t), dtype=F32)
         jitter = rng.standard_normal((k, t), dtype=F32) * F32(self.jitter_std_rad)
-        restrict = (
-            self.trained_for is not None
-            and abs(self.trained_for.speed_mps - request.speed_mps) < 1e-6
-            and abs(self.trained_for.dt_s - request.dt_s) < 1e-9
-        )
-        steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter, restrict)
+        steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter)
         return Rollouts.from_steering(steer, poses, request.speed_mps)
 
 
@@ -343,4 +350,4 @@ def cuniform_sampler(vehicle: BicycleParams, supervision: SupervisionConfig | No
 
     sup = supervision or replace(SupervisionConfig(), wheelbase_m=vehicle.wheelbase_m, max_steer_rad=vehicle.max_steer_rad)
     table = open_space_table(sup, cache_dir)
-    return PolicySampler(TablePolicy(table), sup.actions_rad, vehicle, name="c-uniform", trained_for=sup)
+    return PolicySampler(TablePolicy(table), sup.actions_rad, vehicle, name="c-uniform")

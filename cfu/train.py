@@ -146,7 +146,12 @@ def load_checkpoint(path: str | Path):
 
     from .model import CFUSampler, ModelConfig
 
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)  # never runs code from a file
+    import pickle
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)  # never runs code from a file
+    except pickle.UnpicklingError as exc:
+        raise ValueError(f"{path}: not a plain weights checkpoint (it holds objects torch refuses to load safely: {str(exc).splitlines()[-1][:200]})") from exc
     for key in ("model_config", "state_dict", "supervision"):
         if key not in ckpt:
             raise ValueError(f"{path}: not a CFU checkpoint (missing '{key}')")

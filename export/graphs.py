@@ -96,7 +96,11 @@ class SamplerGraph(nn.Module):
         self.wheelbase_m = float(wheelbase_m)
         self.max_steer_rad = float(max_steer_rad)
         a = len(self.bins)
-        self.register_buffer("tri", torch.triu(torch.ones(a, a)))
+        # The CDF as a GEMM with a triangular matrix; its last column is 2, not 1, so the last
+        # "CDF" value exceeds any uniform in [0, 1) whatever the rounding: no clamp needed per step.
+        tri = torch.triu(torch.ones(a, a))
+        tri[:, -1] = 2.0
+        self.register_buffer("tri", tri)
 
     @classmethod
     def for_supervision(cls, model: CFUSampler, steps: int, supervision) -> SamplerGraph:
@@ -106,7 +110,6 @@ class SamplerGraph(nn.Module):
     def forward(self, sdf, uniforms, jitter, speed, dt):
         model = self.model
         ctx = model.encode(sdf)
-        a = self.bins.shape[0]
         x = torch.zeros_like(uniforms[:, 0])
         y = torch.zeros_like(x)
         th = torch.zeros_like(x)
@@ -117,7 +120,7 @@ class SamplerGraph(nn.Module):
         for t in range(self.steps):
             logits = model.field_logits_xyz(ctx, x, y, th) if field else model.logits(ctx, torch.stack([x, y, th], dim=-1))
             cdf = torch.softmax(logits, dim=-1) @ self.tri
-            idx = torch.clamp((cdf < uniforms[:, t : t + 1]).to(torch.float32).sum(dim=1), max=a - 1).long()
+            idx = (cdf < uniforms[:, t : t + 1]).to(torch.float32).sum(dim=1).long()
             steer = torch.clamp(self.bins[idx] + jitter[:, t], -self.max_steer_rad, self.max_steer_rad)
             th = th + turn * torch.tan(steer)  # wrapped once at the end: the lookups wrap by themselves
             x = x + step_len * torch.cos(th)

@@ -1,19 +1,26 @@
-"""``cfu-bench-latency``: the Jetson owner's latency table (no torch needed to run it).
+"""``cfu-bench-latency``: the robot's control-cycle latency, MPPI, CU-MPPI and CFU-MPPI side by side.
 
-For each model (the shipped default and the paper-size network) and each K in
-{128, 512, 1024, 2048, 4096}: p50/p90/p99/max over >= 1000 timed iterations after a warm-up of
-perception (scan -> local SDF/costmap), the U-Net, one policy step, the full T-step rollout, the
-MPPI refinement and the whole control cycle (perception + CFU-MPPI at budget K, split 50/50).
-A component whose single iteration is slow gets fewer iterations within ``--max-seconds`` (the
-table says how many). Versions, providers and thread counts are recorded; JSON and Markdown out.
+The cycle is the robot's (``--config``, default ``config/robot.yaml``): its budget K, its horizon
+and time step (the sampler graph unrolled for that many steps), its local map. A cycle is
+perception (one S2 revolution -> local SDF/costmap) plus the controller's command. For each
+intra-op thread count (``--threads 1,2``) one fresh process measures the three controllers
+interleaved, cycle by cycle, so they share the machine's state and their ratios are fair; a K
+sweep and the CFU sampler graph alone follow. Nothing here needs torch: the paper-size network
+is timed from a folder exported with ``export-model --random-init paper --steps T --out DIR``
+(``--paper-model DIR``).
 
-    cfu-bench-latency [--model DIR] [--paper-model DIR] [--ks 128,512,...] [--out results/latency]
+Every report starts with the machine: CPU model, load average, cores, thread settings and
+library versions. JSON and Markdown out (``--out``).
+
+    cfu-bench-latency [--config config/robot.yaml] [--threads 1,2] [--iters 500] [--ks 256,1024,2048,4096]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
+import os
 import platform
 import sys
 import time
@@ -21,200 +28,204 @@ from pathlib import Path
 
 import numpy as np
 
-from cfu.controllers import ControllerConfig, make_controller
-from cfu.envs import BarnSettings, generate_barn_env
-from cfu.inference import OnnxSampler, SessionConfig, default_model_dir, make_session
-from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan
-from cfu.samplers import FieldPolicy
+from cfu.controllers import make_controller
+from cfu.inference import OnnxSampler, SessionConfig, make_session
+from cfu.perception import LidarSpec, local_map_from_scan, simulate_scan
+from cfu.samplers import cuniform_sampler
 
-__all__ = ["main", "run_benchmark"]
+__all__ = ["main", "measure", "machine_header"]
 
 F32 = np.float32
-KS = (128, 512, 1024, 2048, 4096)
+CONTROLLERS = ("mppi", "cu-mppi", "cfu-mppi")
 
 
-def _sampler_name(model_dir: Path) -> str:
-    """The 12-step (1.2 s at 0.1 s) sampler graph of a model folder."""
-    return "sampler_T12.onnx" if (model_dir / "sampler_T12.onnx").exists() else "sampler.onnx"
+def machine_header(threads: int | None = None) -> dict:
+    """What a number was measured on (printed first by every benchmark)."""
+    import onnxruntime as ort
 
+    from cfu.machine import describe
 
-def _time(fn, iters: int, warmup: int, max_seconds: float) -> dict:
-    t_warm = time.perf_counter() + 0.1 * max_seconds
-    for i in range(warmup):
-        fn()
-        if i >= 2 and time.perf_counter() > t_warm:  # slow components: a shorter warm-up
-            break
-    times = []
-    t_end = time.perf_counter() + max_seconds
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000.0)
-        if time.perf_counter() > t_end and len(times) >= 20:
-            break
-    a = np.array(times)
-    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)), "max": float(a.max()), "n": len(a)}
+    d = describe()
+    d.update(onnxruntime=ort.__version__, providers=ort.get_available_providers(), platform=platform.platform(),
+             omp_num_threads=os.environ.get("OMP_NUM_THREADS"), intra_op_threads=threads)
+    return d
 
 
 def _scene():
-    rng = np.random.default_rng(0)
-    env = generate_barn_env(rng, BarnSettings(0.25, 3))
-    pose = np.array([2.5, 0.3, 0.2])
-    scan = simulate_scan(env.grid, pose, LidarSpec(n_beams=3200, max_range_m=12.0))  # one S2 revolution
-    return scan
+    """One S2 revolution (1600 beams, 12 m) in a cluttered BARN-style map, robot mid-field."""
+    from cfu.envs import BarnSettings, generate_barn_env
+
+    env = generate_barn_env(np.random.default_rng(0), BarnSettings(0.25, 3))
+    return simulate_scan(env.grid, np.array([2.5, 0.3, 0.2]), LidarSpec(n_beams=1600, max_range_m=12.0))
 
 
-def _encoder_path(model_dir: Path) -> Path | None:
-    """The U-Net-only graph: shipped, or exported once from the folder's checkpoint (needs torch)."""
-    if (model_dir / "encoder.onnx").exists():
-        return model_dir / "encoder.onnx"
-    import hashlib
-
-    key = hashlib.sha256((model_dir / "checkpoint.pt").read_bytes()).hexdigest()[:16] if (model_dir / "checkpoint.pt").exists() else "none"
-    cache = Path.home() / ".cache" / "cfu-onboard" / f"encoder-{key}"
-    if (cache / "encoder.onnx").exists():
-        return cache / "encoder.onnx"
-    if not (model_dir / "checkpoint.pt").exists():
-        return None
-    try:
-        from export.onnx_export import ExportConfig, export_checkpoint, load_for_export
-    except ImportError:
-        return None
-    model, sup, _ = load_for_export(model_dir / "checkpoint.pt")
-    export_checkpoint(model, sup, cache, ExportConfig(graphs=("encoder",)))
-    return cache / "encoder.onnx"
+def _stats(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)), "max": float(a.max()), "n": len(a)}
 
 
-def paper_model_dir(cache: Path) -> Path | None:
-    """An exported, untrained paper-size network (latency only), made once if torch is present."""
-    if (cache / _sampler_name(cache)).exists():
-        return cache
-    try:
-        from cfu.model import PRESETS, CFUSampler
-        from cfu.supervision.config import SupervisionConfig
-        from export.onnx_export import ExportConfig, export_checkpoint
-    except ImportError:
-        return None
-    export_checkpoint(CFUSampler(PRESETS["paper"]).eval(), SupervisionConfig(), cache, ExportConfig(graphs=("sampler", "encoder", "head")))
-    return cache
+def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ...], model: str | None, warmup: int = 30) -> dict:
+    """All measurements at one thread count, in this process (see the module docstring)."""
+    from dataclasses import replace
 
+    from .config import load_config
+    from .planner import model_path
 
-def run_benchmark(model_dir: Path, ks=KS, iters: int = 1000, warmup: int = 50, threads: int = 2, providers=None, max_seconds: float = 60.0, log=print) -> dict:
-    cfg_sess = SessionConfig(intra_op_threads=threads, **({"providers": tuple(providers)} if providers else {}))
-    sampler_info = make_session(model_dir / _sampler_name(model_dir), cfg_sess)
-    meta = sampler_info.metadata
-    steps = meta.sampler_steps
-    encoder = make_session(_encoder_path(model_dir), cfg_sess) if _encoder_path(model_dir) else None
-    field = make_session(model_dir / "field.onnx", cfg_sess) if (model_dir / "field.onnx").exists() else None
-    head = make_session(model_dir / "head.onnx", cfg_sess) if (model_dir / "head.onnx").exists() else None
+    cfg = load_config(config_path)
+    cfg = replace(cfg, model=replace(cfg.model, path=model or cfg.model.path, session=replace(cfg.model.session, intra_op_threads=threads, providers=("CPUExecutionProvider",))))
+    mpc = cfg.control.mpc
+    spec = cfg.control.local_map
     scan = _scene()
-    spec = LocalMapSpec()
-    lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=12.0)
-    sdf = np.ascontiguousarray(lm.sdf, F32)[None]
+    session = make_session(model_path(cfg), SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
+    samplers = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": OnnxSampler(session, mpc.vehicle)}
     goal = np.array([3.5, 0.8], F32)
-    out: dict = {"model": str(model_dir), "head": meta.head, "sampler_steps": steps, "provider": sampler_info.provider, "components": {}}
-    comp = out["components"]
-    log(f"[{model_dir.name}] perception")
-    comp["perception"] = {"all": _time(lambda: local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=12.0), iters, warmup, max_seconds)}
-    if encoder is not None:
-        log(f"[{model_dir.name}] U-Net")
-        comp["unet"] = {"all": _time(lambda: encoder.run({"sdf": sdf}), iters, warmup, max_seconds)}
-    if field is not None:
-        comp["unet_plus_field_head"] = {"all": _time(lambda: field.run({"sdf": sdf}), iters, warmup, max_seconds)}
-    rng = np.random.default_rng(0)
-    comp["policy_step"], comp["rollout"], comp["mppi_refinement"], comp["control_cycle"] = {}, {}, {}, {}
-    cfu = OnnxSampler(sampler_info, ControllerConfig().vehicle)
-    feats = encoder.run({"sdf": sdf})[0] if (encoder is not None and head is not None) else None
-    fpolicy = None
-    if field is not None:
-        fpolicy = FieldPolicy(lambda s: field.run({"sdf": np.ascontiguousarray(s, F32)[None]})[0], meta.cell_thresholds[0], len(meta.action_bins_rad))
-        fpolicy.prepare(lm)
+
+    def cycle(ctrl, k):
+        lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
+        return ctrl.command(1.0, goal, lm, budget=k)
+
+    out = {"machine": machine_header(threads), "config": str(config_path), "budget": mpc.budget, "steps": mpc.steps, "dt_s": mpc.dt_s,
+           "model": str(session.path), "threads": threads, "iters": iters}
+    # 1. The robot's budget: the three controllers interleaved, cycle by cycle.
+    ctrls = {name: make_controller(name, mpc, samplers, seed=0) for name in CONTROLLERS}
+    times = {name: [] for name in ctrls}
+    parts = {name: [] for name in ctrls}
+    for name, c in ctrls.items():
+        for _ in range(warmup):
+            cycle(c, mpc.budget)
+    for _ in range(iters):
+        for name, c in ctrls.items():
+            t0 = time.perf_counter()
+            res = cycle(c, mpc.budget)
+            times[name].append((time.perf_counter() - t0) * 1000.0)
+            parts[name].append(res.seconds)
+    out["cycle"] = {name: _stats(v) for name, v in times.items()}
+    out["parts_p50_ms"] = {name: {k: round(1000 * float(np.median([p[k] for p in ps])), 3) for k in ps[0]} for name, ps in parts.items()}
+    base = out["cycle"]["mppi"]
+    out["ratio_to_mppi"] = {name: {q: round(s[q] / base[q], 3) for q in ("p50", "p99")} for name, s in out["cycle"].items()}
+    # 2. Perception alone, and the CFU sampler graph alone at K/2.
+    per = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
+        per.append((time.perf_counter() - t0) * 1000.0)
+    out["perception"] = _stats(per)
+    # 3. A K sweep (MPPI and CFU-MPPI interleaved).
+    out["sweep"] = {}
+    sweep_iters = max(50, iters // 4)
     for k in ks:
-        log(f"[{model_dir.name}] K = {k}")
-        states = np.c_[rng.uniform(0, 2.5, k), rng.uniform(-1.5, 1.5, k), rng.uniform(-1.0, 1.0, k)].astype(F32)
-        if fpolicy is not None:
-            comp["policy_step"][str(k)] = _time(lambda: fpolicy.cdf(states, 0, False), iters, warmup, max_seconds)
-        elif head is not None:
-            comp["policy_step"][str(k)] = _time(lambda: head.run({"features": feats, "states": states}), iters, warmup, max_seconds)
-        u = rng.random((k, steps), dtype=F32)
-        j = np.zeros((k, steps), F32)
-        feeds = {"sdf": sdf, "uniforms": u, "jitter": j, "speed": np.array([1.5], F32), "dt": np.array([0.1], F32)}
-        comp["rollout"][str(k)] = _time(lambda: sampler_info.run(feeds), iters, warmup, max_seconds)
-        half = max(2, k // 2)
-        mppi = make_controller("mppi", ControllerConfig(budget=half), seed=0)
-        comp["mppi_refinement"][str(k)] = _time(lambda: mppi.command(1.5, goal, lm), iters, warmup, max_seconds)
-        ctrl = make_controller("cfu-mppi", ControllerConfig(budget=k), cfu_sampler=cfu, seed=0)
-
-        def cycle():
-            m = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=12.0)
-            return ctrl.command(1.5, goal, m)
-
-        comp["control_cycle"][str(k)] = _time(cycle, iters, warmup, max_seconds)
+        row = {}
+        pair = {"mppi": make_controller("mppi", mpc, samplers, seed=0), "cfu-mppi": make_controller("cfu-mppi", mpc, samplers, seed=0)}
+        tt = {n: [] for n in pair}
+        for n, c in pair.items():
+            for _ in range(10):
+                cycle(c, k)
+        for _ in range(sweep_iters):
+            for n, c in pair.items():
+                t0 = time.perf_counter()
+                cycle(c, k)
+                tt[n].append((time.perf_counter() - t0) * 1000.0)
+        for n, v in tt.items():
+            row[n] = _stats(v)
+        row["ratio_p50"] = round(row["cfu-mppi"]["p50"] / row["mppi"]["p50"], 3)
+        out["sweep"][str(k)] = row
     return out
 
 
+def _child(args: tuple, queue) -> None:
+    try:
+        queue.put(measure(*args))
+    except BaseException as exc:  # noqa: BLE001 - reported by the parent
+        queue.put({"error": f"{type(exc).__name__}: {exc}"})
+
+
+def _in_own_process(args: tuple) -> dict:
+    """One measurement in a fresh process: thread pools of one setting never spin against another's."""
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    p = ctx.Process(target=_child, args=(args, queue))
+    p.start()
+    res = queue.get()
+    p.join()
+    return res
+
+
+def _paper_row(paper_dir: Path, threads: int, iters: int, steps: int, k: int) -> dict:
+    """The paper-size network's sampler graph (exported separately, untrained: latency only)."""
+    info = make_session(paper_dir / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
+    t = info.metadata.sampler_steps
+    rng = np.random.default_rng(0)
+    feeds = {"sdf": np.zeros((1, 121, 121), F32) + 1.0, "uniforms": rng.random((k, t), dtype=F32), "jitter": np.zeros((k, t), F32),
+             "speed": np.array([1.0], F32), "dt": np.array([0.1], F32)}
+    ms = []
+    for _ in range(min(iters, 20)):
+        t0 = time.perf_counter()
+        info.run(feeds)
+        ms.append((time.perf_counter() - t0) * 1000.0)
+    return {"steps": t, "k": k, "sampler_graph": _stats(ms), "note": "" if t == steps else f"exported for {t} steps, the robot runs {steps}"}
+
+
 def _markdown(report: dict) -> str:
-    lines = [f"# Control-cycle latency ({report['machine']['platform']})", "", f"- {report['machine']['cpu']}; onnxruntime {report['versions']['onnxruntime']}, numpy {report['versions']['numpy']}, Python {report['versions']['python']}",
-             f"- intra-op threads {report['threads']}; iterations {report['iters']} (fewer where a component hit {report['max_seconds']} s; see n)", ""]
-    for m in report["models"]:
-        lines += [f"## {m['name']} ({m['head']} head, provider {m['provider']}, {m['sampler_steps']} steps)", "", "| component | " + " | ".join(f"K={k}" for k in report["ks"]) + " |", "|---|" + "---|" * len(report["ks"])]
-        for name, per in m["components"].items():
-            if "all" in per:
-                s = per["all"]
-                cell = f"{s['p50']:.2f} / {s['p90']:.2f} / {s['p99']:.2f} / {s['max']:.2f} (n={s['n']})"
-                lines.append(f"| {name} (any K) | " + " | ".join([cell] + [""] * (len(report["ks"]) - 1)) + " |")
-            else:
-                cells = []
-                for k in report["ks"]:
-                    s = per.get(str(k))
-                    cells.append("-" if s is None else f"{s['p50']:.2f} / {s['p99']:.2f} (n={s['n']})")
-                lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        lines += ["", "Cells: p50 / p99 ms (any-K rows: p50 / p90 / p99 / max). policy_step: one step for K states (field head: a table lookup; MLP head: the MLP); rollout: the whole unrolled T-step sampler graph (incl. the U-Net) for K samples; mppi_refinement: one MPPI iteration with K/2 samples incl. costs; control_cycle: perception + CFU-MPPI at budget K (K/2 CFU samples + K/2 MPPI samples).", ""]
+    m = report["runs"][0]["machine"]
+    lines = ["# Control-cycle latency", "",
+             f"- machine: {m['cpu']}, {m['cores']} cores, load average {m['load_avg']} at the start; {m['platform']}",
+             f"- onnxruntime {m['onnxruntime']} (CPU provider), numpy {m['numpy']}, Python {m['python']}; OMP_NUM_THREADS={m['omp_num_threads']}",
+             f"- configuration {report['config']}: budget K = {report['runs'][0]['budget']}, horizon {report['runs'][0]['steps']} steps of {report['runs'][0]['dt_s']} s; "
+             f"model {report['runs'][0]['model']}", ""]
+    for r in report["runs"]:
+        if "error" in r:
+            lines += [f"## {r.get('threads')} thread(s): failed ({r['error']})", ""]
+            continue
+        lines += [f"## {r['threads']} intra-op thread(s), {r['iters']} interleaved cycles each", "",
+                  "| controller | cycle p50 | p90 | p99 | max | ratio to MPPI (p50 / p99) |", "|---|---|---|---|---|---|"]
+        for name, s in r["cycle"].items():
+            ratio = r["ratio_to_mppi"][name]
+            lines.append(f"| {name} | {s['p50']:.2f} | {s['p90']:.2f} | {s['p99']:.2f} | {s['max']:.2f} | {ratio['p50']:.2f} / {ratio['p99']:.2f} |")
+        p = r["perception"]
+        lines += ["", f"Perception alone: {p['p50']:.2f} / {p['p99']:.2f} ms (p50 / p99). Parts of a cycle (p50 ms): "
+                  + "; ".join(f"{n}: " + ", ".join(f"{k} {v}" for k, v in parts.items()) for n, parts in r["parts_p50_ms"].items()), "",
+                  "| K | MPPI p50 / p99 | CFU-MPPI p50 / p99 | ratio p50 |", "|---|---|---|---|"]
+        for k, row in r["sweep"].items():
+            lines.append(f"| {k} | {row['mppi']['p50']:.2f} / {row['mppi']['p99']:.2f} | {row['cfu-mppi']['p50']:.2f} / {row['cfu-mppi']['p99']:.2f} | {row['ratio_p50']:.2f} |")
+        lines.append("")
+    if report.get("paper"):
+        pp = report["paper"]
+        lines += ["## Paper-size network (untrained; latency only)", "", f"Sampler graph, K = {pp['k']}, {pp['steps']} steps: p50 {pp['sampler_graph']['p50']:.1f} ms, "
+                  f"p99 {pp['sampler_graph']['p99']:.1f} ms (n = {pp['sampler_graph']['n']}). {pp['note']}", ""]
+    lines += ["All times in ms. Cycle = perception + the controller's command at the robot's budget; CFU-MPPI and CU-MPPI split it 50/50 "
+              "between their sampler and the MPPI refinement. Each thread setting ran in its own process."]
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cfu-bench-latency", description=__doc__.split("\n\n")[0])
-    p.add_argument("--model", type=Path, default=default_model_dir(), help="exported model folder (default: the shipped model)")
-    p.add_argument("--paper-model", type=Path, default=None, help="exported paper-size model folder (default: generated once if torch is installed)")
-    p.add_argument("--no-paper", action="store_true", help="skip the paper-size model")
-    p.add_argument("--ks", default=",".join(map(str, KS)))
-    p.add_argument("--iters", type=int, default=1000)
-    p.add_argument("--warmup", type=int, default=50)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--providers", default=None, help="comma-separated onnxruntime providers (default: TensorRT, CUDA, CPU as available)")
-    p.add_argument("--max-seconds", type=float, default=60.0, help="time cap per component and K")
+    p.add_argument("--config", default=None, help="robot configuration (default: config/robot.yaml)")
+    p.add_argument("--model", default=None, help="a sampler graph (default: the configuration's, i.e. the shipped one for its horizon)")
+    p.add_argument("--paper-model", type=Path, default=None, help="folder of an exported paper-size network (export-model --random-init paper)")
+    p.add_argument("--threads", default="1,2", help="intra-op thread counts, each in its own process (default 1,2)")
+    p.add_argument("--ks", default="256,1024,2048,4096", help="budgets of the K sweep")
+    p.add_argument("--iters", type=int, default=500)
     p.add_argument("--out", type=Path, default=Path("results/latency"))
     args = p.parse_args(argv)
-    import onnxruntime as ort
+    from .cli import _default_config
 
+    config = args.config or str(_default_config(False))
     ks = tuple(int(k) for k in args.ks.split(","))
-    providers = args.providers.split(",") if args.providers else None
-    from cfu.machine import cpu_name
-
-    cpu = cpu_name()
-    report = {
-        "machine": {"platform": platform.platform(), "cpu": cpu, "machine": platform.machine()},
-        "versions": {"onnxruntime": ort.__version__, "numpy": np.__version__, "python": platform.python_version(), "available_providers": ort.get_available_providers()},
-        "threads": args.threads, "iters": args.iters, "warmup": args.warmup, "max_seconds": args.max_seconds, "ks": list(ks), "models": [],
-    }
-    models = [("default", args.model)]
-    if not args.no_paper:
-        paper = args.paper_model or paper_model_dir(Path.home() / ".cache" / "cfu-onboard" / "paper-model")
-        if paper is None:
-            print("paper-size model skipped: pass --paper-model (export it with `export-model --random-init paper`)", file=sys.stderr)
-        else:
-            models.append(("paper-size (untrained, latency only)", paper))
-    for name, d in models:
-        r = run_benchmark(Path(d), ks, args.iters, args.warmup, args.threads, providers, args.max_seconds, log=lambda m: print(m, file=sys.stderr))
-        r["name"] = name
-        report["models"].append(r)
+    header = machine_header()
+    print(f"machine: {header['cpu']}, {header['cores']} cores, load {header['load_avg']}, onnxruntime {header['onnxruntime']}", file=sys.stderr)
+    runs = []
+    for threads in (int(t) for t in args.threads.split(",")):
+        print(f"measuring at {threads} intra-op thread(s) in a fresh process ...", file=sys.stderr)
+        runs.append(_in_own_process((config, threads, args.iters, ks, args.model)))
+    report = {"config": config, "runs": runs}
+    if args.paper_model is not None and runs and "steps" in runs[0]:
+        report["paper"] = _paper_row(args.paper_model, int(args.threads.split(",")[0]), args.iters, runs[0]["steps"], runs[0]["budget"] // 2)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "latency.json").write_text(json.dumps(report, indent=1))
     md = _markdown(report)
     (args.out / "latency.md").write_text(md)
     print(md)
-    return 0
+    return 0 if all("error" not in r for r in runs) else 1
 
 
 if __name__ == "__main__":  # pragma: no cover

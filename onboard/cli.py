@@ -158,9 +158,13 @@ def check_config(path: Path, sim: bool) -> list[str]:
                 problems.append(f"control.map: {exc}")
     if config.log.run_dir:
         d = Path(config.log.run_dir)
-        probe = d if d.exists() else d.parent
-        if not probe.exists() or not os.access(probe, os.W_OK):
-            problems.append(f"log.run_dir: {d} is not writable")
+        probe = d
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if not probe.is_dir():
+            problems.append(f"log.run_dir: {d} cannot be created ({probe} is not a folder)")
+        elif not os.access(probe, os.W_OK):
+            problems.append(f"log.run_dir: {d} is not writable ({probe})")
     return problems
 
 

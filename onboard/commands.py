@@ -156,7 +156,7 @@ class CommandServer:
             if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
                 raise CommandError('a request is a JSON object with a "cmd" string')
             reply = await self._dispatch(req)
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             reply = {"ok": False, "message": f"not JSON: {exc}"}
             req = {"cmd": "?"}
         except CommandError as exc:

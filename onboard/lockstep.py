@@ -35,20 +35,18 @@ import numpy as np
 from cfu.maps import OccupancyGrid
 from cfu.mission import Mission
 from cfu.perception import LidarSpec, compose_pose, simulate_scan
-from cfu.plant import ActuatorInput, Plant, PlantConfig
+from cfu.plant import ActuatorInput, Plant
 
 from .config import RobotConfig
 from .core import ControlCore, CycleInputs, CycleOutput
 from .runtime import CycleIO, LatencyStats, RunLog, RunSummary
 from .safety import Deadman
 
-__all__ = ["Faults", "LockstepSim", "LockstepResult", "plant_config"]
+__all__ = ["Faults", "LockstepSim", "LockstepResult", "TRACKER"]
+
+TRACKER = ("127.0.0.1", 51001)  # the simulated Vicon Tracker's address
 
 log = logging.getLogger(__name__)
-
-
-def plant_config(config: RobotConfig) -> PlantConfig:
-    return config.sim.plant
 
 
 @dataclass
@@ -62,7 +60,8 @@ class Faults:
         lidar_bytes: ``f(bytes) -> bytes`` applied to each chunk of the LiDAR stream (corruption).
         vicon_paused: no packets.
         vicon_offset_m: added to every position sent (a jump that stays).
-        vicon_packet: ``f(frame, packet) -> list of packets`` (extra or replaced packets: spoofing).
+        vicon_packet: ``f(frame, packet) -> list of (packet, source address)`` (extra or replaced
+            packets, from the Tracker's address or another: spoofing).
         can_send_error: the actuator's bus refuses every frame.
         compute_time_s: overrides the modelled compute time of the next plans.
         hang_s: the next plan hangs this long (the loop does not tick meanwhile).
@@ -74,7 +73,7 @@ class Faults:
     lidar_bytes: Callable[[bytes], bytes] | None = None
     vicon_paused: bool = False
     vicon_offset_m: tuple[float, float] = (0.0, 0.0)
-    vicon_packet: Callable[[int, bytes], list[bytes]] | None = None
+    vicon_packet: Callable[[int, bytes], list[tuple[bytes, tuple]]] | None = None
     can_send_error: bool = False
     compute_time_s: float | None = None
     hang_s: float = 0.0
@@ -177,7 +176,7 @@ class _ViconStream:
 
         self.config, self.plant, self.faults, self.rng = config, plant, faults, rng
         self.receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0), clock=clock)
-        self.source = ("127.0.0.1", 51001)  # where the simulated Tracker sends from
+        self.source = TRACKER  # where the simulated Tracker sends from
         self.period_s = 1.0 / config.sim.vicon_rate_hz
         self.next_s = 0.0
         self.frame = 0
@@ -198,9 +197,9 @@ class _ViconStream:
             obj = ViconObject(self.config.pose.vicon.object_name, (1000.0 * (x + ox + self.rng.normal(0, n)), 1000.0 * (y + oy + self.rng.normal(0, n)), 0.0),
                               (0.0, 0.0, th + self.rng.normal(0, n)))
             packet = encode_object_stream(self.frame, [obj])
-            packets = self.faults.vicon_packet(self.frame, packet) if self.faults.vicon_packet else [packet]
-            for p in packets:
-                pose = self.receiver.handle_datagram(p, stamp, self.source)
+            packets = self.faults.vicon_packet(self.frame, packet) if self.faults.vicon_packet else [(packet, self.source)]
+            for p, source in packets:
+                pose = self.receiver.handle_datagram(p, stamp, source)
                 if pose is not None:
                     poses.append(pose)
         return poses

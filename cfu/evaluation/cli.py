@@ -1,10 +1,18 @@
 """``cfu eval <experiment>``: the paper's experiments, resumable, in parallel, with tables and figures.
 
-Experiments: ``uniformity`` (Table I), ``scaling`` (Table II), ``single-frame`` (Table III),
-``navigation`` (Tables IV and V), ``figures`` and ``report`` (``docs/RESULTS.md``), or ``all``.
-``--quick`` (default) runs a reduced set in minutes; ``--full`` runs the paper's scale.
-Results go to ``--out`` (default ``results/``): ``<experiment>/rows.jsonl`` (one row per scene x
-sampler or episode; a rerun skips finished rows), ``table.csv``, ``table.md``, ``summary.json``.
+Experiments: ``uniformity`` (Table I, per level, with the scene's own CFU targets), ``scaling``
+(Table II), ``single-frame`` (Table III), ``navigation`` (Tables IV and V as paired episodes),
+``figures`` and ``report`` (``docs/RESULTS.md``), or ``all``. ``--quick`` (default) runs a
+reduced set in minutes; ``--full`` the paper's scale; ``--standard`` (navigation) the run that
+settles whether CFU earns its cost (:meth:`NavEvalConfig.standard`).
+
+Scenes and maps: the families ``polygon`` (the paper's), ``barn`` (generated; the real grids with
+``--barn-dir``) and ``indoor``, all of seed ``EVAL_SEED`` (never a training seed); or, for
+navigation, every map under ``--maps DIR``. Results go to ``--out`` (default ``results/``):
+``<experiment>/rows.jsonl`` (one row per scene x configuration x sampler, or per episode; a rerun
+skips finished rows), ``summary.json``, ``table.md``, CSV files (and per-level plots for
+uniformity), each from the rows of that run only. Navigation on your maps goes to
+``navigation-maps/``.
 """
 
 from __future__ import annotations
@@ -12,18 +20,17 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from functools import lru_cache
 from pathlib import Path
-
-import numpy as np
 
 from ..errors import EvaluationError
 from ..parallel import default_workers, map_unordered
 from ..progress import progress
-from .common import ResultStore
+from .common import FAMILIES, LIDARS, SAMPLERS, SCENE_SAMPLERS, EVAL_SEED, ModelInfo, ResultStore, barn_grid_indices, model_info
 
 EXPERIMENTS = ("uniformity", "scaling", "single-frame", "navigation", "figures", "report")
-EVAL_SEED = 1000  # evaluation environments never overlap the training seeds
+SAMPLER_EXPERIMENTS = ("uniformity", "scaling", "single-frame")
+DEFAULT_SAMPLERS = "cfu,targets,c-uniform,mppi,log-mppi"
+DEFAULT_LIDARS = {"uniformity": ("reference", "navigation"), "scaling": ("navigation",), "single-frame": ("navigation",)}
 
 SCALES = {
     # experiment -> (quick, full)
@@ -37,177 +44,241 @@ SCALES = {
 }
 
 
+def _csv(text: str | None) -> tuple[str, ...] | None:
+    return tuple(s.strip() for s in text.split(",") if s.strip()) if text else None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("experiment", choices=EXPERIMENTS + ("all",))
     size = p.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="a reduced set that runs in minutes (default)")
     size.add_argument("--full", action="store_true", help="the paper's scale")
+    size.add_argument("--standard", action="store_true",
+                      help="navigation: the run that settles the question (>= 300 paired episodes per controller and budget; "
+                           "families polygon,barn,indoor; budgets 256,1024,4096; LiDAR; cfu-mppi,cu-mppi,mppi,log-mppi)")
     p.add_argument("--model", default=None, help="CFU model: a checkpoint (.pt) or an exported folder (default: the shipped model)")
-    p.add_argument("--out", type=Path, default=Path("results"))
-    p.add_argument("--workers", type=int, default=default_workers())
-    p.add_argument("--backend", choices=("local", "ray"), default="local")
-    p.add_argument("--ray-address", default=None)
-    p.add_argument("--envs", type=int, default=None, help="override the number of environments")
-    p.add_argument("--budgets", default=None, help="navigation: comma-separated budgets (override)")
-    p.add_argument("--trials", type=int, default=None, help="navigation: trials per task (override)")
-    p.add_argument("--perceptions", default=None, help="navigation: lidar,oracle (override)")
-    p.add_argument("--samplers", default="cfu,c-uniform,mppi,log-mppi")
-    p.add_argument("--controllers", default=None, help="comma-separated subset of the six controllers")
-    p.add_argument("--map", type=Path, action="append", default=[], help="navigation on your own map(s): a ROS map.yaml or a BARN grid_*.npy")
-    p.add_argument("--start", type=float, nargs=3, default=None, metavar=("X", "Y", "YAW"), help="start pose for --map (ROS maps)")
-    p.add_argument("--goal", type=float, nargs=2, default=None, metavar=("X", "Y"), help="goal for --map (ROS maps)")
+    p.add_argument("--out", type=Path, default=Path("results"), help="results folder (default: results; reruns resume)")
+    p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes (default: the cores available)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local processes, or Ray tasks (--ray-address)")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address ('auto': the running cluster; default: start or join a local one)")
+    g = p.add_argument_group("scenes and maps")
+    g.add_argument("--families", default=None, help=f"comma-separated map families of {','.join(FAMILIES)} (default: polygon; --standard: all three)")
+    g.add_argument("--barn-dir", type=Path, default=None, help="the barn family from the real BARN grids in this folder (grid_*.npy; those held out of the model's training)")
+    g.add_argument("--envs", type=int, default=None, help="environments per family (override)")
+    g.add_argument("--poses", type=int, default=None, help="sampler experiments: scenes per environment (override)")
+    g.add_argument("--lidar", default=None, help=f"sampler experiments: LiDARs that perceive each scene, of {','.join(LIDARS)} "
+                                                 "(reference: 180 beams, 3 m; navigation: 720 beams, 4 m; default: both for uniformity, navigation otherwise)")
+    s = p.add_argument_group("sampler experiments")
+    s.add_argument("--samplers", default=DEFAULT_SAMPLERS, help=f"of {','.join(SAMPLERS + SCENE_SAMPLERS)} (default: {DEFAULT_SAMPLERS})")
+    s.add_argument("--samples", type=int, default=None, help="trajectories per sampler and scene (override)")
+    n = p.add_argument_group("navigation")
+    n.add_argument("--budgets", default=None, help="comma-separated budgets (override)")
+    n.add_argument("--trials", type=int, default=None, help="trials (seeds) per task (override)")
+    n.add_argument("--tasks", type=int, default=None, help="accepted tasks per family: maps are added until reached (instead of --envs maps)")
+    n.add_argument("--perceptions", default=None, help="lidar,oracle (override)")
+    n.add_argument("--controllers", default=None, help="comma-separated controllers (default: all six; --standard: cfu-mppi,cu-mppi,mppi,log-mppi)")
+    n.add_argument("--route", choices=("none", "plan"), default="none", help="none: goal only, as the paper; plan: follow a GlobalPlanner route")
+    n.add_argument("--max-time", type=float, default=None, help="fixed time limit [s] (default: from the route length, cfu.navigation.time_limit_for)")
+    n.add_argument("--maps", type=Path, default=None, help="navigate every map under this folder (ROS .yaml + .pgm, MovingAI .map, .npz), "
+                                                          "with tasks from <stem>.tasks next to each ('sx sy syaw gx gy' per line) or sampled")
+    n.add_argument("--cell-size", type=float, default=None, help="--maps: cell size [m] of MovingAI .map files")
+    n.add_argument("--tasks-per-map", type=int, default=8, help="--maps: tasks sampled on a map without a task file (default: 8)")
+    n.add_argument("--task-distance", type=float, nargs=2, default=(4.0, 10.0), metavar=("MIN", "MAX"), help="--maps: route length [m] of sampled tasks (default: 4 10)")
     p.add_argument("--docs", type=Path, default=Path("docs/RESULTS.md"), help="where `report` writes")
 
 
-def _model(args) -> str | None:
+def _model(args) -> ModelInfo | None:
+    """The model under evaluation: ``--model``, else the shipped one when it is there."""
     if args.model:
-        return str(args.model)
-    from ..inference import default_model_dir
+        info = model_info(str(args.model))
+    else:
+        from ..inference import default_model_dir
 
-    d = default_model_dir()
-    return str(d) if (d / "field.onnx").exists() or (d / "policy.onnx").exists() else None
+        d = default_model_dir()
+        info = model_info(str(d)) if (d / "field.onnx").exists() or (d / "policy.onnx").exists() else None
+    if info is not None:
+        info.check_eval_seed()
+    return info
 
 
-@lru_cache(maxsize=64)
-def _polygon_env(index: int):
-    from ..envs_cli import environment
+def _command_line(args: argparse.Namespace) -> str:
+    """The ``cfu eval`` command that reproduces a run (its options that differ from the defaults)."""
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    defaults = vars(p.parse_args([args.experiment]))
+    parts = ["cfu eval", args.experiment]
+    for k, v in vars(args).items():
+        if k not in defaults or k in ("experiment", "workers", "backend", "ray_address", "docs") or v == defaults[k]:
+            continue
+        flag = "--" + k.replace("_", "-")
+        if v is True:
+            parts.append(flag)
+        elif isinstance(v, (list, tuple)):
+            parts += [flag, *(str(x) for x in v)]
+        else:
+            parts += [flag, str(v)]
+    return " ".join(parts)
 
-    return environment("polygon", index, EVAL_SEED)
+
+def _families(args, default: tuple[str, ...]) -> tuple[str, ...]:
+    families = _csv(args.families) or default
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise EvaluationError(f"unknown map families {unknown}; choose from {', '.join(FAMILIES)}")
+    return families
 
 
 # -- sampler experiments ---------------------------------------------------------------------------
 
 
-def _sampler_item(item: tuple) -> list[dict]:
-    from .sampler_metrics import SamplerEvalConfig, eval_scene_for, evaluate_scene
+def run_sampler_experiment(name: str, args, model: ModelInfo | None) -> tuple[list[str], dict]:
+    """Evaluate the scenes of a sampler experiment that are not done; the run's row keys and meta."""
+    from .sampler_metrics import SamplerEvalConfig, SceneItem, scene_rows
 
-    env_index, pose_index, config_name, samplers, model, samples, goals, single = item
-    env = _polygon_env(env_index)
-    scene = eval_scene_for(env, env_index, pose_index, EVAL_SEED)
-    built = _built_samplers(config_name, model, samplers)
-    cfg = SamplerEvalConfig(samples=samples, goals_per_map=goals or 10)
-    return evaluate_scene(scene, f"{env.name}/p{pose_index}", config_name, built, cfg, seed=EVAL_SEED + 97 * env_index + pose_index, single_frame=single)
-
-
-@lru_cache(maxsize=8)
-def _built_samplers(config_name: str, model: str | None, names: tuple[str, ...]):
-    from .common import SamplerSet
-    from .sampler_metrics import SCALING_CONFIGS
-
-    return SamplerSet(SCALING_CONFIGS[config_name], model).build(names)
-
-
-def run_sampler_experiment(name: str, args, scale: dict) -> ResultStore:
-    store = ResultStore(args.out / name / "rows.jsonl")
-    samplers = tuple(s for s in args.samplers.split(",") if s)
-    model = _model(args)
+    scale = dict(SCALES[name][int(bool(args.full))])
+    for k in ("envs", "poses", "samples"):
+        if getattr(args, k, None):
+            scale[k] = getattr(args, k)
+    samplers = _csv(args.samplers) or ()
+    unknown = [s for s in samplers if s not in SAMPLERS + SCENE_SAMPLERS]
+    if unknown:
+        raise EvaluationError(f"unknown samplers {unknown}; choose from {', '.join(SAMPLERS + SCENE_SAMPLERS)}")
     if "cfu" in samplers and model is None:
-        raise EvaluationError("no CFU model: pass --model (a .pt checkpoint or an exported folder)")
-    configs = ["nominal"] if name != "scaling" else ["scale_v", "scale_dt", "scale_v_dt", "scale_v_dt_T"]
-    n_envs = args.envs or scale["envs"]
-    items = []
-    for e in range(n_envs):
-        for p in range(scale["poses"]):
-            for c in configs:
-                scene_key = f"polygon_{e:04d}/p{p}"
-                if any(f"{scene_key}|{c}|{s}" in store for s in samplers) or f"{scene_key}|{c}|rejected" in store:
-                    continue
-                items.append((e, p, c, samplers, model, scale["samples"], scale.get("goals"), name == "single-frame"))
-    for _item, rows in progress(map_unordered(_sampler_item, items, args.workers, args.backend, args.ray_address), desc=name, total=len(items), disable=False):
+        raise EvaluationError("no CFU model: pass --model (a .pt checkpoint or an exported folder), or leave cfu out of --samplers")
+    lidars = _csv(args.lidar) or DEFAULT_LIDARS[name]
+    bad = [lid for lid in lidars if lid not in LIDARS]
+    if bad:
+        raise EvaluationError(f"unknown LiDARs {bad}; choose from {', '.join(LIDARS)}")
+    families = _families(args, ("polygon",))
+    barn_dir = str(args.barn_dir) if args.barn_dir else None
+    configs = ("nominal",) if name != "scaling" else ("scale_v", "scale_dt", "scale_v_dt", "scale_v_dt_T")
+    eval_cfg = SamplerEvalConfig(samples=scale["samples"], goals_per_map=scale.get("goals") or 10)
+    store = ResultStore(args.out / name / "rows.jsonl")
+    keys, items, scenes = [], [], []
+    for family in families:
+        indices = barn_grid_indices(barn_dir, model)[: scale["envs"]] if family == "barn" and barn_dir else range(scale["envs"])
+        for e in indices:
+            for pose in range(scale["poses"]):
+                for lidar in lidars:
+                    item = SceneItem(family, e, pose, lidar, configs, samplers, model.path if model else None, model.digest if model else None,
+                                     eval_cfg, name == "single-frame", barn_dir if family == "barn" else None)
+                    scenes.append(item.scene_key)
+                    keys += item.row_keys()
+                    if f"{item.scene_key}|rejected" in store:
+                        continue
+                    # A configuration at which the scene was rejected has nothing left to do.
+                    pending = [k for k in item.row_keys() if f"{k.rsplit('|', 1)[0]}|rejected" not in store]
+                    if not all(store.done(k, item.expect(k.rsplit("|", 1)[1])) for k in pending):
+                        items.append(item)
+    total = len(scenes)
+    print(f"{name}: {total} scenes ({', '.join(families)} x {', '.join(lidars)} LiDAR) x {len(configs)} configuration(s) x "
+          f"{len(samplers)} samplers x {scale['samples']} samples; {total - len(items)} done, {len(items)} to run")
+    for _item, rows in progress(map_unordered(scene_rows, items, args.workers, args.backend, args.ray_address), desc=name, total=len(items), disable=False):
         for row in rows:
             store.add(row)
-    return store
+    rejected = [k for sk in scenes for k in (f"{sk}|rejected", *(f"{sk}|{c}|rejected" for c in configs)) if k in store]
+    meta = {"mode": "full" if args.full else "quick", "command": _command_line(args), "families": families, "lidars": lidars, "samplers": samplers,
+            "configs": configs, **scale, "eval_seed": EVAL_SEED, "model": model.digest if model else None, "rejected": [store.rows[k] for k in rejected]}
+    return keys, meta
 
 
 # -- navigation -------------------------------------------------------------------------------------
 
 
-def _nav_item(item: tuple) -> dict:
-    from .navigation_eval import NavEvalConfig, run_nav_item
+def navigation_config(args):
+    """The :class:`NavEvalConfig` of the command line: a scale (quick, full or standard) and overrides."""
+    from dataclasses import replace
 
-    env_ref, task_index, trial, controller, budget, perception, model, keep = item
-    grid, task, env_key = _nav_env(env_ref)
-    key = f"{env_key}|t{task_index}|r{trial}|{controller}|{budget}|{perception}"
-    row = run_nav_item(grid, task[task_index], key, controller, budget, perception, EVAL_SEED + 7919 * trial + 31 * task_index, model, NavEvalConfig())
-    row["env"] = env_key
-    row["task"] = task_index
-    row["trial"] = trial
-    if not keep:
-        row["trajectory"] = None
-    return row
+    from .navigation_eval import NavEvalConfig
+    from .tasks import UserMapSettings
 
-
-def _nav_env(ref):
-    """``ref``: an int (polygon index) or ``(path, start, goal)`` for a user map."""
-    from ..maps import MapTask, load_map
-
-    if isinstance(ref, int):
-        env = _polygon_env(ref)
-        return env.grid, env.tasks, env.name
-    path, start, goal = ref
-    grid, task = load_map(path)
-    if start is not None and goal is not None:
-        task = MapTask(tuple(start), tuple(goal), Path(path).stem)
-    if task is None:
-        raise EvaluationError(f"{path}: give --start and --goal for this map")
-    rev_start = (task.goal[0], task.goal[1], task.start[2] + np.pi)
-    return grid, [task, MapTask(rev_start, task.start[:2], task.name)], Path(path).stem
-
-
-def run_navigation(args, scale: dict) -> ResultStore:
-    store = ResultStore(args.out / "navigation" / "rows.jsonl")
-    scale = dict(scale)
-    if args.budgets:
-        scale["budgets"] = tuple(int(b) for b in args.budgets.split(","))
+    overrides: dict = {}
+    if args.envs:
+        overrides["envs"] = args.envs
+    if args.tasks:
+        overrides["tasks_per_family"] = args.tasks
     if args.trials:
-        scale["trials"] = args.trials
+        overrides["trials"] = args.trials
+    if args.budgets:
+        overrides["budgets"] = tuple(int(b) for b in _csv(args.budgets))
     if args.perceptions:
-        scale["perceptions"] = tuple(args.perceptions.split(","))
-    model = _model(args)
-    from ..controllers import CONTROLLER_NAMES
+        overrides["perceptions"] = _csv(args.perceptions)
+    if args.controllers:
+        overrides["controllers"] = _csv(args.controllers)
+    if args.families:
+        overrides["families"] = _families(args, FAMILIES)
+    if args.max_time:
+        overrides["max_time_s"] = args.max_time
+    overrides["route"] = args.route
+    overrides["barn_dir"] = str(args.barn_dir) if args.barn_dir else None
+    if args.maps:
+        overrides["maps_dir"] = str(args.maps)
+        lo, hi = args.task_distance
+        if not 0 < lo <= hi:
+            raise EvaluationError(f"--task-distance {lo} {hi}: need 0 < MIN <= MAX")
+        overrides["map_settings"] = UserMapSettings(cell_size_m=args.cell_size, tasks_per_map=args.tasks_per_map, task_distance_m=(lo, hi))
+    if args.standard:
+        return NavEvalConfig.standard(**overrides)
+    scale = dict(SCALES["navigation"][int(bool(args.full))])
+    return replace(NavEvalConfig(**{k: scale[k] for k in ("envs", "trials", "budgets", "perceptions")}), **overrides)
 
-    controllers = tuple(args.controllers.split(",")) if args.controllers else CONTROLLER_NAMES
-    if model is None:
-        controllers = tuple(c for c in controllers if not c.startswith("cfu-"))
-    refs: list = [(str(p), args.start, args.goal) for p in args.map] or list(range(args.envs or scale["envs"]))
-    items = []
-    kmax = max(scale["budgets"])
-    for ref in refs:
-        env_key = _nav_env(ref)[2] if not isinstance(ref, int) else f"polygon_{ref:04d}"
-        for task_index in (0, 1):
-            for trial in range(scale["trials"]):
-                for perception in scale["perceptions"]:
-                    for budget in scale["budgets"]:
-                        for c in controllers:
-                            key = f"{env_key}|t{task_index}|r{trial}|{c}|{budget}|{perception}"
-                            if key not in store:
-                                keep = trial == 0 and budget == kmax
-                                items.append((ref, task_index, trial, c, budget, perception, model, keep))
-    # Longest first keeps the workers busy to the end.
-    items.sort(key=lambda it: -it[4])
-    for _item, row in progress(map_unordered(_nav_item, items, args.workers, args.backend, args.ray_address), desc="navigation", total=len(items), disable=False):
-        store.add(row)
-    return store
+
+def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[str], dict]:
+    """Run (or resume) the navigation episodes; ``(experiment folder name, the run's keys, meta)``."""
+    from .navigation_eval import run_navigation
+    config = navigation_config(args)
+    name = "navigation-maps" if config.maps_dir else "navigation"
+    store = ResultStore(args.out / name / "rows.jsonl")
+    from .navigation_eval import STANDARD_EPISODES
+
+    plan, keys = run_navigation(config, store, model, args.workers, args.backend, args.ray_address,
+                                target_episodes=STANDARD_EPISODES if args.standard else 0)
+    fields = ("families", "barn_dir", "maps_dir", "envs", "tasks_per_family", "trials", "controllers", "budgets", "perceptions", "route", "max_time_s", "robot_radius_m")
+    meta = {
+        "mode": "standard" if args.standard else ("full" if args.full else "quick"),
+        "command": _command_line(args),
+        **{k: getattr(config, k) for k in fields},
+        "eval_seed": EVAL_SEED,
+        "model": model.digest if model else None,
+        "tasks": len(plan.tasks),
+        "rejected": plan.rejected,
+        "notes": plan.notes,
+        "task_sources": plan.task_sources,
+    }
+    if config.maps_dir:
+        meta.pop("families")
+    return name, keys, meta
 
 
 def run(args: argparse.Namespace) -> int:
-    from .report import write_tables, write_report
-    from .figures import make_figures
+    from .figures import make_figures, uniformity_level_plots
+    from .report import write_report, write_tables
 
-    full = bool(args.full)
     todo = EXPERIMENTS[:4] if args.experiment == "all" else (args.experiment,)
+    if args.standard and any(n != "navigation" for n in todo if n in SCALES):
+        raise EvaluationError("--standard is the navigation run: use `cfu eval navigation --standard`")
+    if args.maps and "navigation" not in todo:
+        raise EvaluationError("--maps is for `cfu eval navigation`")
+    if args.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError as exc:
+            raise EvaluationError("--backend ray needs Ray: pip install 'cfu-onboard[distributed]'") from exc
+    model = _model(args) if any(n in SCALES or n == "figures" for n in todo) else None
     t0 = time.perf_counter()
     for name in todo:
-        if name in ("uniformity", "scaling", "single-frame"):
-            run_sampler_experiment(name, args, SCALES[name][int(full)])
+        if name in SAMPLER_EXPERIMENTS:
+            keys, meta = run_sampler_experiment(name, args, model)
+            table = write_tables(args.out, name, meta, keys)
+            if name == "uniformity":
+                uniformity_level_plots(table, args.out / name)
+            print((args.out / name / "table.md").read_text())
         elif name == "navigation":
-            run_navigation(args, SCALES[name][int(full)])
-        if name in SCALES:
-            overrides = {k: str(getattr(args, k)) for k in ("envs", "budgets", "trials", "perceptions") if getattr(args, k, None)}
-            meta = {"mode": "full" if full else "quick", **SCALES[name][int(full)], **overrides, "overrides": overrides}
-            write_tables(args.out, name, meta)
+            folder, keys, meta = run_navigation_experiment(args, model)
+            write_tables(args.out, folder, meta, keys)
+            print((args.out / folder / "table.md").read_text())
     if args.experiment in ("figures", "all"):
-        make_figures(args.out, _model(args))
+        make_figures(args.out, model.path if model else None)
     if args.experiment in ("report", "all"):
         write_report(args.out, args.docs)
         print(f"wrote {args.docs}")

@@ -261,7 +261,7 @@ class SamplerSet:
                 t = table if self.config.flow == "max" else supervise(cfg, local_map.sdf, local_map.geometry).table
             else:
                 continue
-            out[name] = PolicySampler(TablePolicy(t), self.config.actions_rad, self.params, name=name, trained_for=self.config)
+            out[name] = PolicySampler(TablePolicy(t), self.config.actions_rad, self.params, name=name)
         return out
 
 

@@ -1,4 +1,4 @@
-"""Figures: the paper's Fig. 1 analogue, success rate vs budget, uniformity per level."""
+"""Figures: the paper's Fig. 1 analogue, uniformity per level, success rate vs budget."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from ..plotting import _plt, grid_extent
-from .report import CONTROLLER_LABEL, CONTROLLER_ORDER, SAMPLER_LABEL, SAMPLER_ORDER
+from .labels import CONTROLLER_LABEL, CONTROLLER_ORDER, SAMPLER_LABEL, SAMPLER_ORDER
 
-__all__ = ["make_figures", "figure_one"]
+__all__ = ["make_figures", "figure_one", "uniformity_level_plots"]
 
 
 def figure_one(path: Path, model: str | None, env_index: int = 3, samples: int = 512, seed: int = 0) -> None:
@@ -18,19 +18,16 @@ def figure_one(path: Path, model: str | None, env_index: int = 3, samples: int =
     trajectories, the goal (star) and the cheapest trajectory under the paper's cost (orange)."""
     from ..costs import CostConfig, FootprintTable, TrajectoryCost
     from ..supervision.config import Discretisation
-    from ..supervision.pipeline import supervise
-    from .cli import EVAL_SEED, _polygon_env
-    from .common import SamplerSet, rollout_collides, sample_poses, scene_local_map
+    from .common import EVAL_SEED, SamplerSet, family_environment, rollout_collides, sample_poses, scene_local_map
     from .sampler_metrics import NOMINAL, eval_scene_for
 
-    env = _polygon_env(env_index)
-    scene = eval_scene_for(env, env_index, 0, EVAL_SEED)
+    env = family_environment("polygon", env_index)
+    scene, sup = eval_scene_for(env, env_index, 0, EVAL_SEED)
     lm = scene_local_map(scene.occupancy)
-    sup = supervise(NOMINAL, lm.sdf, lm.geometry)
     disc = Discretisation.for_config(NOMINAL)
     last = disc.centre(sup.cells[-1])
     goal = last[np.argmax(np.abs(last[:, 1]) + 0.3 * last[:, 0])][:2]  # a far, off-axis safe cell
-    names = [s for s in SAMPLER_ORDER if s != "cfu" or model]
+    names = [s for s in ("cfu", "c-uniform", "mppi", "log-mppi") if s != "cfu" or model]
     samplers = SamplerSet(NOMINAL, model).build(names)
     cost = TrajectoryCost(CostConfig(), FootprintTable(lm.costmap, lm.geometry, CostConfig().footprint), goal)
     plt = _plt()
@@ -56,6 +53,35 @@ def figure_one(path: Path, model: str | None, env_index: int = 3, samples: int =
     plt.close(fig)
 
 
+def uniformity_level_plots(table: dict, folder: Path, config: str = "nominal") -> list[Path]:
+    """Per ``family/lidar`` group of a uniformity table, ``per_level_<family>_<lidar>.png``: KL,
+    collision-free % (paper convention) and collision-free % (strict) against the level, one
+    line per sampler."""
+    plt = _plt()
+    written = []
+    panels = (("kl", "KL(Q || P*) [nats]"), ("collision_free_pct", "collision-free % (paper)"), ("collision_free_strict_pct", "collision-free % (strict)"))
+    for group, per_config in sorted(table.items()):
+        per = per_config.get(config, {}).get("samplers", {})
+        if not per:
+            continue
+        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6))
+        for ax, (metric, label) in zip(axes, panels):
+            for s in [s for s in SAMPLER_ORDER if s in per]:
+                ys = [np.nan if v is None else v for v in per[s]["per_level"][metric]]
+                ax.plot(range(1, len(ys) + 1), ys, marker="o", label=SAMPLER_LABEL[s], ls="--" if s.startswith("targets") else "-")
+            ax.set_xlabel("level t")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"Uniformity per level: {group.replace('/', ' scenes, ')} LiDAR")
+        fig.tight_layout()
+        path = folder / f"per_level_{group.replace('/', '_')}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
 def _budget_plot(path: Path, series: dict[str, dict], title: str, labels: dict[str, str], order: tuple[str, ...]) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -76,6 +102,7 @@ def _budget_plot(path: Path, series: dict[str, dict], title: str, labels: dict[s
 
 
 def make_figures(out: Path, model: str | None) -> list[Path]:
+    """The Fig. 1 analogue and success-vs-budget plots of the finished experiments, in ``out/figures``."""
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
     written = []
@@ -84,36 +111,16 @@ def make_figures(out: Path, model: str | None) -> list[Path]:
     written.append(p)
     sf = out / "single-frame" / "summary.json"
     if sf.exists():
-        t = json.loads(sf.read_text())["table"]
-        series = {s: {b: v for b, v in per.items() if b != "scenes"} for s, per in t.items()}
-        p = figs / "single_frame_success.png"
-        _budget_plot(p, series, "Single-frame planning", SAMPLER_LABEL, SAMPLER_ORDER)
-        written.append(p)
+        for group, t in json.loads(sf.read_text())["table"].items():
+            series = {s: {b: v for b, v in per.items() if b != "scenes"} for s, per in t.items()}
+            p = figs / f"single_frame_success_{group.replace('/', '_')}.png"
+            _budget_plot(p, series, f"Single-frame planning ({group})", SAMPLER_LABEL, SAMPLER_ORDER)
+            written.append(p)
     nav = out / "navigation" / "summary.json"
     if nav.exists():
-        t = json.loads(nav.read_text())["table"]
-        for perc, per in t.items():
-            series = {c: {b: v["success_pct"] for b, v in byb.items()} for c, byb in per.items()}
-            p = figs / f"navigation_success_{perc}.png"
-            _budget_plot(p, series, f"End-to-end navigation ({perc})", CONTROLLER_LABEL, CONTROLLER_ORDER)
+        for group, g in json.loads(nav.read_text())["table"].items():
+            series = {c: {b: v["success_pct"] for b, v in byb.items()} for c, byb in g["cells"].items()}
+            p = figs / f"navigation_success_{group.replace('|', '_')}.png"
+            _budget_plot(p, series, f"End-to-end navigation ({group.replace('|', ', ')})", CONTROLLER_LABEL, CONTROLLER_ORDER)
             written.append(p)
-    uni = out / "uniformity" / "summary.json"
-    if uni.exists():
-        t = json.loads(uni.read_text())["table"].get("nominal", {})
-        plt = _plt()
-        fig, ax = plt.subplots(figsize=(5.5, 3.8))
-        for s in SAMPLER_ORDER:
-            if s in t:
-                kl = t[s]["kl_per_level"]
-                ax.plot(range(1, len(kl) + 1), kl, marker="o", label=SAMPLER_LABEL[s])
-        ax.set_xlabel("level t")
-        ax.set_ylabel("KL(Q || P*) [nats]")
-        ax.set_title("Uniformity per level")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        p = figs / "uniformity_per_level.png"
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        written.append(p)
     return written

@@ -86,11 +86,13 @@ class NavEvalConfig:
     def standard(cls, **overrides) -> "NavEvalConfig":
         """The run that settles whether CFU earns its cost: >= :data:`STANDARD_EPISODES` paired
         episodes per (controller, budget) cell over the three families, budgets 256 / 1024 /
-        4096, LiDAR perception, CFU-MPPI against CU-MPPI, MPPI and Log-MPPI."""
+        4096, LiDAR perception, CFU-MPPI against CU-MPPI, MPPI and Log-MPPI. ``overrides`` (any
+        field) win; without ``tasks_per_family``, each family contributes an equal share."""
         cfg = cls(families=FAMILIES, budgets=(256, 1024, 4096), perceptions=("lidar",), controllers=("cfu-mppi", "cu-mppi", "mppi", "log-mppi"))
         cfg = replace(cfg, **overrides)
-        per_family = math.ceil(STANDARD_EPISODES / (len(cfg.families) * cfg.trials))
-        return replace(cfg, tasks_per_family=max(cfg.tasks_per_family, per_family))
+        if "tasks_per_family" not in overrides:
+            cfg = replace(cfg, tasks_per_family=math.ceil(STANDARD_EPISODES / (len(cfg.families) * cfg.trials)))
+        return cfg
 
     def episode_config(self, perception: str) -> EpisodeConfig:
         return EpisodeConfig(perception=perception, max_time_s=self.max_time_s, record=True)
@@ -279,9 +281,10 @@ def _estimate_seconds(store: ResultStore, todo: list[EpisodeItem], workers: int)
 
 
 def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo | None, workers: int = 1, backend: str = "local",
-                   ray_address: str | None = None, log: Callable[[str], None] = print) -> tuple[NavPlan, list[str]]:
+                   ray_address: str | None = None, log: Callable[[str], None] = print, target_episodes: int = 0) -> tuple[NavPlan, list[str]]:
     """Plan, record the rejected tasks, run what is not done yet (in parallel, with a progress bar);
-    returns the plan and the keys of this run's episodes (its tables use exactly these rows)."""
+    returns the plan and the keys of this run's episodes (its tables use exactly these rows).
+    ``target_episodes``: paired episodes per cell the run is meant to reach (a note when short)."""
     plan = plan_navigation(config, model)
     for row in plan.rejected:
         if not store.done(row["key"], {"rejected": row["rejected"]}):
@@ -292,11 +295,13 @@ def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo |
     log(f"navigation ({config.suite_kind}, route {config.route}): {len(plan.tasks)} tasks ({len(plan.rejected)} rejected) x {config.trials} trials "
         f"= {len(plan.tasks) * config.trials} paired episodes per (controller, budget, perception) cell x {n_cells} cells "
         f"= {len(items)} episodes; {len(items) - len(todo)} done, {len(todo)} to run")
+    if len(plan.tasks) * config.trials < target_episodes:
+        plan.notes.append(f"{len(plan.tasks) * config.trials} paired episodes per cell, fewer than the {target_episodes} of the standard run")
     for note in plan.notes:
         log(f"note: {note}")
     eta = _estimate_seconds(store, todo, workers if backend == "local" else 1)
     if eta is not None and todo:
-        log(f"estimated time from the stored episodes: {eta / 3600:.1f} h on {workers} worker(s)")
+        log(f"estimated time from the stored episodes: {eta / 3600:.1f} h ({eta / 60:.0f} min) on {workers} worker(s)")
     for _item, row in progress(map_unordered(run_episode_item, todo, workers, backend, ray_address), desc="navigation", total=len(todo), disable=False):
         store.add(row)
     return plan, [i.key for i in items]

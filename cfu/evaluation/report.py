@@ -143,7 +143,7 @@ def model_vs_targets(per_sampler: dict, rows: list[dict] | None = None) -> dict 
     return {"criteria": ACCEPTANCE, "scenes": model["scenes"], "levels": levels, "within_at_every_level": bool(levels) and all(lv["within"] for lv in levels)}
 
 
-def aggregate(out: Path, name: str, keys: list[str] | None = None, meta: dict | None = None) -> dict:
+def aggregate(out: Path, name: str, keys: list[str] | None = None) -> dict:
     """The table of an experiment from ``out/<name>/rows.jsonl`` (only the rows of ``keys`` when
     given: the run's own)."""
     rows = [r for r in ResultStore(out / name / "rows.jsonl").select(keys) if "rejected" not in r]
@@ -175,6 +175,17 @@ def aggregate(out: Path, name: str, keys: list[str] | None = None, meta: dict | 
 # -- Markdown ----------------------------------------------------------------------------------------
 
 
+def _group_order(table: dict) -> list[str]:
+    """``family/lidar`` groups: the paper's family first (then BARN, indoor), the reference LiDAR first."""
+    families = ("polygon", "barn", "barn-real", "indoor")
+
+    def rank(group: str) -> tuple:
+        family, lidar = group.split("/", 1)
+        return (families.index(family) if family in families else len(families), family, lidar != "reference", lidar)
+
+    return sorted(table, key=rank)
+
+
 def _group_title(group: str) -> str:
     family, lidar = group.split("/", 1)
     return f"{family} scenes, {LIDAR_LABEL.get(lidar, lidar)}"
@@ -193,7 +204,7 @@ def _uniformity_md(table: dict) -> list[str]:
         "CFU supervision table followed with the exact dynamics (what the network imitates).",
         "",
     ]
-    for group in sorted(table):
+    for group in _group_order(table):
         entry = table[group].get("nominal")
         if entry is None:
             continue
@@ -217,9 +228,10 @@ def _uniformity_md(table: dict) -> list[str]:
         cmp = entry.get("model_vs_targets")
         if cmp:
             a = cmp["criteria"]
-            lines += ["", f"CFU vs its targets (acceptance: at every level KL at most {a['kl_nats']} nats above the targets' and collision-free at most "
-                      f"{a['collision_free_pts']:g} points below, paper convention; {cmp['scenes']} scenes):", "",
-                      "| t | KL CFU | KL targets | diff | CF % CFU | CF % targets | diff (pts) | within |", "|---|---|---|---|---|---|---|---|"]
+            intro = (f"CFU vs its targets (acceptance: at every level KL at most {a['kl_nats']} nats above the targets' and "
+                     f"collision-free at most {a['collision_free_pts']:g} points below, paper convention; {cmp['scenes']} scenes):")
+            lines += ["", intro, "", "| t | KL CFU | KL targets | diff | CF % CFU | CF % targets | diff (pts) | within |",
+                      "|---|---|---|---|---|---|---|---|"]
             for lv in cmp["levels"]:
                 lines.append(f"| {lv['level']} | {_fmt(lv['kl_model'])} | {_fmt(lv['kl_targets'])} | {_fmt(lv['kl_diff'], 2)} | {_fmt(lv['cf_model_pct'], 1)} | "
                              f"{_fmt(lv['cf_targets_pct'], 1)} | {_fmt(lv['cf_diff_pts'], 1)} | {'yes' if lv['within'] else '**no**'} |")
@@ -230,9 +242,9 @@ def _uniformity_md(table: dict) -> list[str]:
 
 def _scaling_md(table: dict) -> list[str]:
     lines = []
-    for group in sorted(table):
+    for group in _group_order(table):
         cols = [c for c in SCALING_ORDER if c in table[group]]
-        samplers = _present({s for c in cols for s in table[group][c]["samplers"]} and {s: 1 for c in cols for s in table[group][c]["samplers"]})
+        samplers = _present({s: 1 for c in cols for s in table[group][c]["samplers"]})
         lines += [f"### {_group_title(group)}", "", "| Sampler | " + " | ".join(SCALING_LABEL[c] for c in cols) + " |", "|---|" + "---|" * len(cols)]
         for s in samplers:
             cells = []
@@ -247,7 +259,7 @@ def _scaling_md(table: dict) -> list[str]:
 
 def _single_frame_md(table: dict) -> list[str]:
     lines = []
-    for group in sorted(table):
+    for group in _group_order(table):
         per = table[group]
         budgets = sorted({int(b) for v in per.values() for b in v if b != "scenes"})
         present = _present(per)
@@ -313,12 +325,10 @@ def _navigation_md(table: dict, paper_numbers: bool) -> list[str]:
 
 def _markdown(name: str, table: dict, meta: dict | None = None) -> str:
     meta = meta or {}
-    if name == "uniformity":
-        lines = _uniformity_md(table)
-    elif name == "scaling":
-        lines = _scaling_md(table)
-    elif name == "single-frame":
-        lines = _single_frame_md(table)
+    if name in ("uniformity", "scaling", "single-frame"):
+        lines = {"uniformity": _uniformity_md, "scaling": _scaling_md, "single-frame": _single_frame_md}[name](table)
+        if meta.get("rejected"):
+            lines += [f"Scenes left out (no supervisable pose in 50 draws, or rejected at a configuration): {len(meta['rejected'])}.", ""]
     else:
         lines = _navigation_md(table, paper_numbers=name == "navigation")
         rejected = meta.get("rejected", [])
@@ -327,6 +337,9 @@ def _markdown(name: str, table: dict, meta: dict | None = None) -> str:
             lines += [f"- {r['suite']} {r['map']} {r['task']}: {r['rejected']}" for r in rejected[:20]]
             lines += [f"- ... and {len(rejected) - 20} more (summary.json)"] if len(rejected) > 20 else []
             lines.append("")
+        sources = meta.get("task_sources") or {}
+        if sources:
+            lines += ["Maps and where their tasks came from:", ""] + [f"- `{m}`: {src}" for m, src in sources.items()] + [""]
         lines += [f"Note: {n}" for n in meta.get("notes", [])]
     return "\n".join(lines) + "\n"
 
