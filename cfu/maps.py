@@ -34,7 +34,6 @@ __all__ = [
     "signed_distance",
     "bilinear",
     "nearest",
-    "segment_collides",
     "footprint_points",
     "save_ros_map",
     "write_tasks",
@@ -50,7 +49,6 @@ __all__ = [
 ]
 
 F32 = np.float32
-SQRT2 = math.sqrt(2.0)
 
 
 class MapFormatError(ValueError):
@@ -165,39 +163,6 @@ def nearest(values: np.ndarray, geometry: GridGeometry, xy: np.ndarray, outside:
     out = np.full(r.shape, outside, dtype=values.dtype)
     out[inside] = values[r[inside], c[inside]]
     return out
-
-
-def segment_collides(
-    sdf: np.ndarray,
-    geometry: GridGeometry,
-    p0: np.ndarray,
-    p1: np.ndarray,
-    n_interior: int = 8,
-    inflation_m: float = 0.0,
-    sdf_p0: np.ndarray | None = None,
-) -> np.ndarray:
-    """Whether straight segments ``p0 -> p1`` (``(N, 2)`` each) touch ``sdf <= inflation_m``.
-
-    Checks the end point and ``n_interior`` evenly spaced interior points (the reference's
-    test), but first clears every segment whose end-point distances prove it safe: the bilinear
-    SDF of a 1-Lipschitz grid is sqrt(2)-Lipschitz, so a segment of length ``l`` with
-    ``sdf(p0) + sdf(p1) > sqrt(2) * l + 2 * inflation`` cannot reach the inflated obstacle.
-    The result is identical to checking all points; only the cost differs.
-    """
-    p0 = np.asarray(p0, dtype=F32)
-    p1 = np.asarray(p1, dtype=F32)
-    d0 = bilinear(sdf, geometry, p0) if sdf_p0 is None else sdf_p0
-    d1 = bilinear(sdf, geometry, p1)
-    hit = d1 <= inflation_m
-    length = np.hypot(p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1])
-    unsure = ~hit & (d0 + d1 <= SQRT2 * length + 2.0 * inflation_m)
-    if n_interior > 0 and unsure.any():
-        idx = np.flatnonzero(unsure)
-        frac = (np.arange(1, n_interior + 1, dtype=F32) / F32(n_interior + 1))[None, :, None]
-        a = p0[idx][:, None, :]
-        pts = a + (p1[idx][:, None, :] - a) * frac
-        hit[idx] = (bilinear(sdf, geometry, pts) <= inflation_m).any(axis=1)
-    return hit
 
 
 def footprint_points(length_m: float, width_m: float, rear_offset_m: float, spacing_m: float) -> np.ndarray:

@@ -213,8 +213,12 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
     train_records = [r for d in dirs for r in load_split(d, "train")]
     if cfg.max_train_scenes:
         train_records = train_records[: cfg.max_train_scenes]
+    val_records = [r for d in dirs for r in load_split(d, "val")]
+    if not train_records or not val_records:
+        raise TrainingError(f"{', '.join(map(str, dirs))}: {len(train_records)} training and {len(val_records)} validation scenes; "
+                            "build more environments (the split is 80/10/10 by environment)")
     train_data = SceneTensors(train_records, supervision, local_map.resolution_m)
-    val_data = SceneTensors([r for d in dirs for r in load_split(d, "val")], supervision, local_map.resolution_m)
+    val_data = SceneTensors(val_records, supervision, local_map.resolution_m)
     log(f"data: {len(train_data)} train / {len(val_data)} val scenes, {len(train_data.states)} train states ({time.perf_counter() - t_load:.1f} s)")
 
     model = CFUSampler(mcfg)

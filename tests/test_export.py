@@ -132,8 +132,17 @@ def test_checks_catch_forbidden_operators(tmp_path: Path):
     assert any("dynamic dimension 'N'" in p for p in report.problems)
 
 
-def test_export_cli_refuses_opset_20(tmp_path: Path):
+def test_export_cli_refuses_opset_20(tmp_path: Path, capsys):
+    """A good checkpoint, refused only for the opset (opset 20 renames GridSample's modes)."""
+    from dataclasses import asdict
+
     from export.cli import main
 
-    assert main([str(tmp_path / "x.pt"), "--out", str(tmp_path), "--opset", "20"]) == 2
+    model = _tiny("field")
+    ckpt = tmp_path / "tiny.pt"
+    torch.save({"model_config": model.config.to_dict(), "state_dict": model.state_dict(), "supervision": asdict(SUP)}, ckpt)
+    assert main([str(ckpt), "--out", str(tmp_path / "ok"), "--graphs", "sampler", "--steps", "3", "--no-verify"]) == 0
+    assert main([str(ckpt), "--out", str(tmp_path / "o20"), "--opset", "20"]) == 2
+    assert "opset" in capsys.readouterr().err
+    assert not (tmp_path / "o20").exists()
     assert main([str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2

@@ -18,7 +18,6 @@ from cfu.maps import (
     load_npz,
     load_ros_map,
     save_npz,
-    segment_collides,
     signed_distance,
 )
 
@@ -60,25 +59,6 @@ def test_bilinear_interpolates_linear_fields_exactly_and_clamps():
     np.testing.assert_allclose(bilinear(field, g, pts), 2 * pts[:, 0] - 3 * pts[:, 1], atol=1e-4)
     far = bilinear(field, g, np.array([[100.0, -100.0]]))
     assert far[0] == pytest.approx(field[-1, -1])
-
-
-def test_segment_collision_through_thin_wall_and_shortcut_matches_brute_force():
-    occ = np.zeros((121, 121), bool)
-    occ[:, 70] = True  # a wall at x = 0.5 m
-    g = GridGeometry.centred(121, 0.05)
-    sdf = signed_distance(occ, 0.05)
-    rng = np.random.default_rng(3)
-    p0 = rng.uniform(-2.5, 2.5, (4000, 2)).astype(np.float32)
-    ang = rng.uniform(-np.pi, np.pi, 4000)
-    p1 = (p0 + 0.5 * np.c_[np.cos(ang), np.sin(ang)]).astype(np.float32)
-    got = segment_collides(sdf, g, p0, p1)
-    frac = np.linspace(0, 1, 10)[1:, None, None]
-    pts = p0[None] + (p1 - p0)[None] * frac
-    expect = (bilinear(sdf, g, pts.transpose(1, 0, 2)) <= 0).any(axis=1)
-    np.testing.assert_array_equal(got, expect)
-    # A 0.4 m step samples every 4.4 cm and so cannot jump the one-pixel (5 cm) wall.
-    crossing = segment_collides(sdf, g, np.array([[0.3, 0.0]], np.float32), np.array([[0.7, 0.0]], np.float32))
-    assert crossing[0]
 
 
 def test_footprint_occupancy_fraction():

@@ -221,3 +221,48 @@ def test_policy_table_lookup_is_heading_aware_and_level_restricted(tmp_path):
     assert (table.lookup(np.array([[50.0, 0.0, 0.0]])) == -1).all()
     idx, found = table.sample(states[:5], np.full(5, 0.999))
     assert found.all() and (idx < SMALL.n_actions).all()
+
+
+def _adversarial_occupancy(kind: str, rng) -> np.ndarray:
+    occ = np.zeros((121, 121), bool)
+    if kind == "thin walls":
+        for c in rng.integers(10, 110, 6):
+            occ[:, c] = True
+        occ[rng.integers(10, 110, 4)] = True
+    elif kind == "single pixels":
+        occ[rng.integers(0, 121, 300), rng.integers(0, 121, 300)] = True
+    elif kind == "checkerboard":
+        rr, cc = np.mgrid[0:121, 0:121]
+        occ = ((rr // 3 + cc // 3) % 2 == 0) & (rng.random((121, 121)) < 0.3)
+    elif kind == "corners":
+        for _ in range(12):
+            r, c = rng.integers(5, 116, 2)
+            occ[r : r + 8, c] = True
+            occ[r, c : c + 8] = True
+    return occ
+
+
+@pytest.mark.parametrize("kind", ["thin walls", "single pixels", "checkerboard", "corners"])
+@pytest.mark.parametrize("inflation", [0.0, 0.07])
+def test_the_cheap_segment_test_gives_the_references_answer_on_adversarial_maps(kind, inflation):
+    """The one segment-collision test (cfu.supervision.collision.SdfChecker.steps_collide) skips
+    lookups its Lipschitz bounds certify; its answers must equal the reference's test (the end
+    point and 8 interior points, bilinear SDF <= inflation) on every segment."""
+    from cfu.maps import GridGeometry, bilinear, signed_distance
+    from cfu.supervision.collision import SdfChecker
+
+    rng = np.random.default_rng(hash(kind) % 2**32)
+    occ = _adversarial_occupancy(kind, rng)
+    g = GridGeometry.centred(121, 0.05)
+    sdf = signed_distance(occ, 0.05)
+    checker = SdfChecker(sdf, g, inflation, 8, True)
+    p0 = rng.uniform(-2.9, 2.9, (20000, 2)).astype(np.float32)
+    ang = rng.uniform(-np.pi, np.pi, 20000)
+    length = rng.uniform(0.05, 0.6, 20000)
+    p1 = (p0 + length[:, None] * np.c_[np.cos(ang), np.sin(ang)]).astype(np.float32)
+    hit, _ = checker.steps_collide(p0, checker.at(p0), p1)
+    frac = (np.arange(1, 10, dtype=np.float32) / 9.0)[None, :, None]  # 8 interior points and the end
+    dense = p0[:, None] + (p1 - p0)[:, None] * frac
+    expect = (bilinear(sdf, g, dense) <= inflation).any(axis=1)
+    assert expect.any() and (~expect).any()
+    np.testing.assert_array_equal(hit, expect)

@@ -83,3 +83,29 @@ def test_envs_command_writes_maps_and_previews(tmp_path):
 
     env = load_environment(tmp_path / "barn_0000.npz")
     assert env.grid.occupied.shape == (92, 172) and env.tasks[0].goal == (6.5, 0.0)
+
+
+def test_the_local_map_spec_travels_from_the_data_set_into_the_model_and_its_export(tmp_path):
+    """A data set built on a 0.1 m local map trains a model on 0.1 m SDFs and exports metadata that
+    says 0.1 m: the map geometry has one home, the data set's manifest."""
+    from cfu.inference import SessionConfig, make_session
+    from cfu.maps import signed_distance
+    from cfu.perception import LocalMapSpec
+    from cfu.train import SceneTensors, data_sources
+    from export.cli import main as export_main
+
+    spec = SceneSpec(local_map=LocalMapSpec(size_cells=61, resolution_m=0.1, inflation_radius_cells=1))
+    data = tmp_path / "ds"
+    build_dataset(data, "barn", n_envs=10, poses_per_env=1, seed=4, config=SUP, spec=spec, workers=1)
+    dirs, sup, local_map, _ = data_sources([data])
+    assert local_map.resolution_m == 0.1 and local_map.size_cells == 61
+    records = load_split(data, "train")
+    assert records[0].occupancy.shape == (61, 61)
+    tensors = SceneTensors(records, sup, local_map.resolution_m)
+    np.testing.assert_allclose(tensors.sdf[0], signed_distance(records[0].occupancy, 0.1), atol=1e-6)  # metres, at 0.1 m per pixel
+    summary = train(data, tmp_path / "run", TrainConfig(epochs=1, threads=1, scenes_per_batch=2), {"unet_base": 4, "feature_channels": 8, "field_rank": 4},
+                    log=lambda *_: None)
+    assert summary["model_config"]["map_resolution_m"] == 0.1 and summary["model_config"]["map_size"] == 61
+    assert export_main([str(tmp_path / "run" / "best.pt"), "--out", str(tmp_path / "onnx"), "--steps", "3", "--graphs", "sampler"]) == 0
+    meta = make_session(tmp_path / "onnx" / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=1)).metadata
+    assert meta.map_resolution_m == 0.1 and meta.map_size == 61

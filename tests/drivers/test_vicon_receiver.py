@@ -154,18 +154,34 @@ def test_receiver_over_loopback_udp_with_the_fake_sender():
     assert latest.frame_number == 3 and latest.stamp_s >= p2.stamp_s
 
 
-def test_fake_sender_thread_streams_at_its_rate_and_pauses():
+def test_fake_sender_thread_delivers_poses_and_pause_stops_them():
+    """Over loopback: the sender's thread delivers poses, pause() stops them (at most one packet
+    already in flight), resume() starts them again. (Its rate is the simulator's business and
+    is not timed here: no test asserts wall-clock durations.)"""
+
+    async def wait_for(rx, n):
+        deadline = time.monotonic() + HANG_S
+        while rx.stats.accepted < n and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+
     async def main():
         async with ViconReceiver(ViconConfig(host="127.0.0.1", port=0)) as rx:
             host, port = rx.local_address
-            with FakeViconSender(host, port, lambda: (0.5, 0.5, 0.0), rate_hz=200.0):
-                deadline = time.monotonic() + HANG_S
-                while rx.stats.accepted < 5 and time.monotonic() < deadline:
-                    await asyncio.sleep(0.01)
-            return rx.stats, rx.latest()
+            with FakeViconSender(host, port, lambda: (0.5, 0.5, 0.0), rate_hz=200.0) as sender:
+                await wait_for(rx, 5)
+                sender.pause()
+                await asyncio.sleep(0.05)
+                paused_at = rx.stats.accepted
+                await asyncio.sleep(0.2)
+                during_pause = rx.stats.accepted - paused_at
+                sender.resume()
+                await wait_for(rx, paused_at + 5)
+            return rx.stats, rx.latest(), paused_at, during_pause
 
-    stats, latest = asyncio.run(main())
-    assert stats.accepted >= 5 and stats.malformed == 0 and latest.x_m == 0.5
+    stats, latest, paused_at, during_pause = asyncio.run(main())
+    assert paused_at >= 5 and stats.malformed == 0 and latest.x_m == 0.5
+    assert during_pause <= 1
+    assert stats.accepted >= paused_at + 5  # resumed
     assert issubclass(ViconReceiver, PoseSource)
 
 
