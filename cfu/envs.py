@@ -398,6 +398,7 @@ class IndoorSettings:
     tasks: int = field(default=8, metadata={"range": (0, 1000)})
     task_distance_m: tuple[float, float] = (4.0, 10.0)  # geodesic length of a task
     task_max_detour: float = field(default=1.6, metadata={"range": (1.0, 100.0)})  # geodesic / straight line
+    task_min_separation_m: float = field(default=0.0, metadata={"range": (0.0, 1000.0)})  # straight-line start-goal distance
     task_clearance_m: float = field(default=0.4, metadata={"range": (0.0, 10.0)})
 
 
@@ -454,9 +455,10 @@ def _box(occ: np.ndarray, geometry: GridGeometry, x0: float, y0: float, x1: floa
 
 
 def indoor_tasks(grid: OccupancyGrid, rng: np.random.Generator, n: int, distance_m: tuple[float, float], max_detour: float,
-                 clearance_m: float, robot_radius_m: float, max_tries: int = 400) -> list[MapTask]:
+                 clearance_m: float, robot_radius_m: float, max_tries: int = 400, min_separation_m: float = 0.0) -> list[MapTask]:
     """Start/goal pairs whose route (geodesic, robot-inflated) is ``distance_m`` long and at most
-    ``max_detour`` times the straight line; the start heading follows the route."""
+    ``max_detour`` times the straight line, at least ``min_separation_m`` apart; the start heading
+    follows the route."""
     from .planning import GlobalPlanner, PlannerConfig, PlanningError
 
     clear = np.argwhere(grid.sdf >= clearance_m)
@@ -470,7 +472,7 @@ def indoor_tasks(grid: OccupancyGrid, rng: np.random.Generator, n: int, distance
         a, b = clear[rng.integers(len(clear), size=2)]
         pa, pb = grid.geometry.pixel_to_world(np.array([a[0], b[0]]), np.array([a[1], b[1]]))
         straight = float(np.hypot(*(pb - pa)))
-        if not distance_m[0] / max_detour <= straight <= distance_m[1]:
+        if not max(distance_m[0] / max_detour, min_separation_m) <= straight <= distance_m[1]:
             continue
         try:
             route = planner.plan(tuple(pa), tuple(pb))
@@ -542,7 +544,8 @@ def generate_indoor_env(rng: np.random.Generator, settings: IndoorSettings = Ind
                 if _connected(trial, res, s.robot_radius_m, door_xy, geometry):
                     occ = trial
         grid = OccupancyGrid(occ, geometry)
-        tasks = indoor_tasks(grid, rng, s.tasks, s.task_distance_m, s.task_max_detour, s.task_clearance_m, s.robot_radius_m)
+        tasks = indoor_tasks(grid, rng, s.tasks, s.task_distance_m, s.task_max_detour, s.task_clearance_m, s.robot_radius_m,
+                             max_tries=max(400, 40 * s.tasks), min_separation_m=s.task_min_separation_m)
         for i, t in enumerate(tasks):
             tasks[i] = MapTask(t.start, t.goal, name)
         meta = {"settings": asdict(s), "rooms": [list(r) for r in rooms], "doors": door_xy.tolist(), "size_m": [w_m, h_m]}

@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task-distance", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="indoor: route length of a task [m] (default 4 10; e.g. 15 40 for routed navigation)")
     p.add_argument("--size", type=float, nargs=2, default=None, metavar=("MIN", "MAX"), help="indoor: floor side [m] (default 12 22)")
+    p.add_argument("--max-detour", type=float, default=None, help="indoor: a task's route at most this times the straight line (default 1.6)")
+    p.add_argument("--min-separation", type=float, default=None, help="indoor: start and goal at least this far apart in a straight line [m]")
 
 
 def environment(kind: str, index: int, seed: int, fill: float | None = None, smooth: int | None = None,
@@ -75,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
         indoor = replace(indoor, task_distance_m=tuple(args.task_distance))
     if args.size is not None:
         indoor = replace(indoor, min_size_m=args.size[0], max_size_m=args.size[1])
+    if args.max_detour is not None:
+        indoor = replace(indoor, task_max_detour=args.max_detour)
+    if args.min_separation is not None:
+        indoor = replace(indoor, task_min_separation_m=args.min_separation)
     for i in progress(range(args.count), desc=f"{args.kind} environments"):
         path = out / f"{args.kind}_{i:04d}.{'yaml' if args.format == 'ros' else 'npz'}"
         if path.exists():  # resumable: same seed, same file

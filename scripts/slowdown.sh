@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Run a command on a slower computer: a CPU quota for it (cgroup v1 or v2 cpu controller), or
+# one core shared with a busy process. For the real-time issue's proof that the main job still
+# reaches its goal when the machine is 2x or 3x slower. Needs root for the cgroup.
+#
+#   scripts/slowdown.sh quota 3 make sim        # 1/3 of one core for the whole process tree
+#   scripts/slowdown.sh share 2 make sim        # pinned to one core beside a busy loop (~1/2 of it)
+set -euo pipefail
+mode=$1; factor=$2; shift 2
+case "$mode" in
+  quota)
+    period=100000
+    quota=$((period / factor))
+    if [ -d /sys/fs/cgroup/cpu ] && [ -w /sys/fs/cgroup/cpu ]; then   # cgroup v1
+      cg=/sys/fs/cgroup/cpu/cfu-slowdown-$$
+      mkdir -p "$cg"
+      echo "$period" > "$cg/cpu.cfs_period_us"
+      echo "$quota" > "$cg/cpu.cfs_quota_us"
+      trap 'rmdir "$cg" 2>/dev/null || true' EXIT
+      echo "cpu quota $quota/$period us (1/$factor of one core): $cg" >&2
+      bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
+    else                                                               # cgroup v2
+      cg=/sys/fs/cgroup/cfu-slowdown-$$
+      mkdir -p "$cg"
+      echo "$quota $period" > "$cg/cpu.max"
+      trap 'rmdir "$cg" 2>/dev/null || true' EXIT
+      echo "cpu.max $quota $period (1/$factor of one core): $cg" >&2
+      bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
+    fi
+    ;;
+  share)
+    busy=()
+    for _ in $(seq 2 "$factor"); do taskset -c 0 bash -c 'while :; do :; done' & busy+=($!); done
+    trap 'kill "${busy[@]}" 2>/dev/null || true' EXIT
+    echo "pinned to core 0 beside $((factor - 1)) busy loop(s)" >&2
+    taskset -c 0 "$@"
+    ;;
+  *) echo "usage: $0 quota|share FACTOR COMMAND..." >&2; exit 2 ;;
+esac
