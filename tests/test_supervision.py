@@ -1,6 +1,8 @@
 import itertools
 import math
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -99,11 +101,25 @@ def test_every_collision_free_trajectory_state_lies_in_a_level_no_later_than_its
     assert checked > 10_000
 
 
-def test_default_representative_bound_keeps_almost_every_cell():
-    exhaustive = compute_level_sets(SupervisionConfig(steps=4, reps_per_cell=10**6, rep_subdivisions=64))
-    default = compute_level_sets(SupervisionConfig(steps=4))
-    for a, b in zip(default.counts, exhaustive.counts):
-        assert a <= b and a >= 0.98 * b  # measured: >= 98.9 % at every level
+def test_default_representative_bound_against_the_exact_six_step_level_sets():
+    """tests/fixtures/open_space_exact.npz holds the exact open-space level sets of the training
+    settings: all 31^t sequences propagated (scripts/exact_level_sets.py; 887 M states at level
+    6). The default thinning (16 representatives per cell) keeps, per level, measured: 100 % up to
+    L3, 98.86 % of L4, 98.13 % of L5, 97.40 % of L6; the few extra cells are cells it reaches one
+    level late (their exact level lost a representative)."""
+    from cfu.supervision.config import Discretisation
+
+    exact = np.load(Path(__file__).parent / "fixtures" / "open_space_exact.npz")
+    config = SupervisionConfig()
+    default = compute_level_sets(config)
+    disc = Discretisation.for_config(config)
+    measured = [1.0, 1.0, 1.0, 1.0, 0.9886, 0.9813, 0.9740]
+    for t, want in enumerate(measured):
+        e, _ = disc.flat(exact[f"L{t}"].astype(np.int64))
+        d, _ = disc.flat(default.cells[t])
+        kept = np.isin(e, d).mean()
+        assert kept >= want - 0.0005, (t, kept)
+        assert (~np.isin(d, e)).sum() <= 0.01 * len(e), t
 
 
 def test_pruning_equals_reachability_both_ways(cluttered):
