@@ -34,8 +34,8 @@ def onnx_time(model, sup, steps: int, k: int, threads: int, iters: int) -> dict:
 
         feeds = {
             "sdf": signed_distance(occ, 0.05)[None].astype(np.float32),
-            "uniforms": rng.random((k, steps), dtype=np.float32),
-            "jitter": np.zeros((k, steps), np.float32),
+            "uniforms": rng.random((steps, k), dtype=np.float32),
+            "jitter": np.zeros((steps, k), np.float32),
             "speed": np.array([2.5], np.float32),
             "dt": np.array([0.2 if steps == 6 else 0.1], np.float32),
         }

@@ -24,7 +24,7 @@ from .costs import CostConfig, CostTerms, FootprintTable, TrajectoryCost
 from .critics import build_critic
 from .dynamics import BicycleParams, rollout
 from .perception import LocalMap
-from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedNormals, Rollouts, SampleRequest
+from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedDraws, PrefetchedNormals, Rollouts, SampleRequest
 
 __all__ = [
     "ControllerConfig",
@@ -132,21 +132,24 @@ class Controller:
         self.initialiser = initialiser
         self.perturb = noise
         self.critics = [build_critic(c, f"cost.critics[{i}]") for i, c in enumerate(config.cost.critics)]
-        self.rng = rng or np.random.default_rng()
-        # The perturbations come from their own stream (drawn a block ahead in the background
-        # when ``prefetch_noise``): the same values either way.
-        stream = np.random.default_rng(self.rng.integers(1 << 62))
+        rng = rng or np.random.default_rng()
+        # The perturbations come from their own stream, drawn a block ahead in the background when
+        # ``prefetch_noise`` (the same values either way); so are the initialiser's uniforms and
+        # jitter (then from child streams of ``rng``: reproducible, not the values without it).
+        stream = np.random.default_rng(rng.integers(1 << 62))
         self.normals = PrefetchedNormals(stream) if config.prefetch_noise else stream
+        self.rng = PrefetchedDraws(rng) if config.prefetch_noise and initialiser is not None else rng
         self.nominal = np.zeros((config.steps, 2), F32)
 
     def reset(self) -> None:
         self.nominal = np.zeros((self.config.steps, 2), F32)
 
     def close(self) -> None:
-        """Release the background noise thread (``prefetch_noise``)."""
-        close = getattr(self.normals, "close", None)
-        if close is not None:
-            close()
+        """Release the background threads (``prefetch_noise``)."""
+        for stream in (self.normals, self.rng):
+            close = getattr(stream, "close", None)
+            if close is not None:
+                close()
 
     def _shift(self, u: np.ndarray) -> np.ndarray:
         return np.concatenate([u[1:], u[-1:]], axis=0)
@@ -187,13 +190,17 @@ class Controller:
             init_rollouts = self.initialiser.sample(request, k_init, self.rng)
             seconds["init_sample"] = time.perf_counter() - t1
             t2 = time.perf_counter()
-            init_costs = cost(init_rollouts.states).total
+            if cfg.warm_start_candidate:
+                # The shifted previous nominal is scored in the same call as the samples.
+                prev = rollout(state0, self.nominal[None], cfg.dt_s, cfg.vehicle)
+                both = cost(_stack_states(init_rollouts.states, prev)).total
+                init_costs, prev_cost = both[:-1], both[-1]
+            else:
+                init_costs, prev_cost = cost(init_rollouts.states).total, np.inf
             best = int(np.argmin(init_costs))
             nominal = init_rollouts.controls[best].copy()
-            if cfg.warm_start_candidate:
-                prev = rollout(state0, self.nominal[None], cfg.dt_s, cfg.vehicle)
-                if cost(prev).total[0] < init_costs[best]:
-                    nominal = self.nominal.copy()
+            if prev_cost < init_costs[best]:
+                nominal = self.nominal.copy()
             seconds["init_cost"] = time.perf_counter() - t2
         t3 = time.perf_counter()
         n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
@@ -229,6 +236,12 @@ class Controller:
             critics,
             cost,
         )
+
+
+def _stack_states(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(Ka + Kb, T + 1, 4)`` states, stored component-major like :func:`cfu.dynamics.rollout`'s
+    (the costs read one contiguous row per component and step)."""
+    return np.concatenate([a.transpose(2, 1, 0), b.transpose(2, 1, 0)], axis=2).transpose(2, 1, 0)
 
 
 def make_controller(name: str, config: ControllerConfig, samplers: dict[str, PolicySampler] | None = None,

@@ -63,7 +63,7 @@ class ModelMismatch(ValueError):
 
 
 #: The layout of the graphs this runtime can run; ``export-model`` writes it, every load checks it.
-MODEL_VERSION = "cfu-onboard/2"
+MODEL_VERSION = "cfu-onboard/3"  # 3: nearest heading bin, no repeated bin row
 
 
 @dataclass(frozen=True)
@@ -230,8 +230,8 @@ def make_session(path: str | Path, config: SessionConfig = SessionConfig()) -> S
 
 #: The sampler graph's interface: input and output names with their shapes ("K" is the sample axis,
 #: "T" the unrolled steps, "M" the map size); everything float32.
-SAMPLER_INPUTS = {"sdf": (1, "M", "M"), "uniforms": ("K", "T"), "jitter": ("K", "T"), "speed": (1,), "dt": (1,)}
-SAMPLER_OUTPUTS = {"steer": ("K", "T"), "poses": ("K", "T+1", 3)}
+SAMPLER_INPUTS = {"sdf": (1, "M", "M"), "uniforms": ("T", "K"), "jitter": ("T", "K"), "speed": (1,), "dt": (1,)}
+SAMPLER_OUTPUTS = {"steer": ("T", "K"), "poses": (3, "T+1", "K")}
 
 
 def check_sampler_interface(info: SessionInfo) -> None:
@@ -285,13 +285,13 @@ class OnnxSampler:
         t = request.steps
         feeds = {
             "sdf": np.ascontiguousarray(request.local_map.sdf, dtype=F32)[None],
-            "uniforms": rng.random((k, t), dtype=F32),
-            "jitter": rng.standard_normal((k, t), dtype=F32) * F32(self.jitter_std_rad),
+            "uniforms": rng.random((t, k), dtype=F32),
+            "jitter": rng.standard_normal((t, k), dtype=F32) * F32(self.jitter_std_rad),
             "speed": np.array([request.speed_mps], F32),
             "dt": np.array([request.dt_s], F32),
         }
         steer, poses = self.info.run(feeds)
-        return Rollouts.from_steering(steer, poses, request.speed_mps)
+        return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
 def onnx_field_sampler(info: SessionInfo, params: BicycleParams) -> PolicySampler:

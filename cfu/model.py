@@ -8,17 +8,17 @@ Two heads (``method.md`` section 6):
   K x T.
 * ``field`` - beyond the paper: ONE forward pass per local map produces a policy field on the
   supervision's own cell grid (0.1 m in x and y). A stride-2 stem puts the U-Net on that grid
-  (61 x 61 cells, 4x fewer pixels than the map), and a 1x1 layer gives every cell an embedding
-  of rank ``field_rank`` for each of ``field_headings`` heading bins. A state's logits are its
-  cell's embeddings, interpolated linearly between the two heading bins around its heading,
-  through one shared linear decoder (``rank -> A``): a low-rank logit field, continuous in
-  heading. Sampling K trajectories then costs two row gathers and a ``(K, rank) x (rank, A)``
-  product per step, never a network and never the full ``cells x headings x A`` table.
+  (61 x 61 cells, 4x fewer pixels than the map), and a 1x1 layer gives every cell of the field's
+  crop an embedding of rank ``field_rank`` for each of ``field_headings`` heading bins. A state's
+  logits are the embedding of its nearest cell and nearest heading bin through one shared linear
+  decoder (``rank -> A``): a low-rank logit field. Sampling K trajectories then costs one row
+  gather and a ``(K, rank + 1) x (rank + 1, A)`` product per step, never a network and never the
+  full ``cells x headings x A`` table.
 
 Everything here exports to ONNX opset 17 without GridSample, Loop, If, Round or Mod: bilinear
 lookups are four gathers and a weighted sum, rounding is ``floor(x + 0.5)``, wrapping floor-based.
-The exported sampler graph (``export/graphs.py``) runs :func:`field_rows` and
-:meth:`CFUSampler.field_logits` themselves, so training and the robot look states up identically.
+The exported sampler graph (``export/graphs.py``) looks states up as :func:`field_rows` does and
+decodes with the model's own decoder, so training and the robot see the same distributions.
 """
 
 from __future__ import annotations
@@ -98,36 +98,33 @@ def bilinear_lookup(features: torch.Tensor, rows: torch.Tensor, cols: torch.Tens
     return top + (bottom - top) * fr
 
 
-def field_rows(x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, config: ModelConfig, batch: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Where the field head looks a state up (``x, y, theta``: ``(N,)`` each): the row of the
-    lower heading bin in its ``(B * rows * cols * (Hb + 1), rank)`` table (the upper bin is the
-    next row) and the weight ``(N, 1)`` of the upper one.
+def field_rows(x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, config: ModelConfig, batch: torch.Tensor | None = None) -> torch.Tensor:
+    """Where the field head looks a state up (``x, y, theta``: ``(N,)`` each): the row of its
+    nearest cell (clamped to the cropped field) and nearest heading bin (bin ``j`` at
+    ``-pi + 2 pi j / Hb``) in the ``(B * rows * cols * Hb, rank)`` table.
 
-    The state's cell is the nearest, clamped to the (cropped) field; bin ``j`` sits at
-    ``-pi + 2 pi j / Hb`` and the table repeats bin 0 as bin ``Hb``, so the upper neighbour never
-    wraps. Separate coordinates and floor-only arithmetic (few, small ONNX nodes per sampler step,
-    all on contiguous vectors; ONNX Round and Mod are not TensorRT-safe): the exported graphs run
-    this very function, ``cfu.samplers.FieldPolicy`` is its numpy twin.
+    Separate coordinates and floor-only arithmetic (ONNX Round and Mod are not TensorRT-safe).
+    ``cfu.samplers.FieldPolicy`` is its numpy twin; the exported sampler graph computes the same
+    rows incrementally (``export/graphs.py``).
     """
     k = field_constants(config)
     col = torch.clamp(torch.floor(x * k["scale"][0] + k["offset"][0]), 0, k["hi"][0])
     row = torch.clamp(torch.floor(y * k["scale"][1] + k["offset"][1]), 0, k["hi"][1])
     u = theta * k["scale"][2] + k["offset"][2]
     u = u - torch.floor(u * k["wrap"][2]) * k["period"][2]
-    h0 = torch.clamp(torch.floor(u), 0, k["hi"][2])
-    w = (u - h0).unsqueeze(1)
-    r0 = row * k["coef"][1] + (col * k["coef"][0] + h0)
+    h = torch.clamp(torch.floor(u), 0, k["hi"][2])
+    r = row * k["coef"][1] + (col * k["coef"][0] + h)
     if batch is not None:
         _, nr, _, nc = config.field_crop
-        r0 = r0 + batch.to(r0.dtype) * (nr * nc * (config.field_headings + 1))
-    return r0.long(), w
+        r = r + batch.to(r.dtype) * (nr * nc * config.field_headings)
+    return r.long()
 
 
 class CFUSampler(nn.Module):
     """``p(steering bin | state, local SDF)``.
 
     ``encode(sdf)`` runs once per map; ``probs(context, states)`` per set of states. For the
-    field head the context is the embedding table ``(B * n * n * (Hb + 1), rank)``
+    field head the context is the embedding table ``(B * rows * cols * Hb, rank)``
     (:func:`field_rows` indexes it); for the MLP head the U-Net features ``(B, C, H, W)``.
     """
 
@@ -167,9 +164,10 @@ class CFUSampler(nn.Module):
         lo, hi = self.config.sdf_clip_m
         return (sdf.clamp(lo, hi) - lo) / (hi - lo) * 2.0 - 1.0
 
-    def features(self, sdf: torch.Tensor) -> torch.Tensor:
+    def features(self, sdf: torch.Tensor, crop: bool = True) -> torch.Tensor:
         """``sdf (B, H, W)`` in metres -> U-Net features ``(B, C, n, n)`` on the cell grid (field
-        head) or ``(B, C, H, W)`` on the map's pixels (MLP head)."""
+        head) or ``(B, C, H, W)`` on the map's pixels (MLP head); ``crop=False``: the U-Net's
+        padded output, the grid at offset ``(padded_size - grid_size) // 2``."""
         cfg = self.config
         x = self.normalise(sdf).unsqueeze(1)
         size = cfg.grid_size
@@ -181,7 +179,8 @@ class CFUSampler(nn.Module):
         x = F.pad(x, (s * lo, s * (pad - lo), s * lo, s * (pad - lo)), value=1.0)
         if self.stem is not None:
             x = self.stem(x)
-        return self.unet(x)[:, :, lo : lo + size, lo : lo + size]
+        x = self.unet(x)
+        return x[:, :, lo : lo + size, lo : lo + size] if crop else x
 
     def encode(self, sdf: torch.Tensor) -> torch.Tensor:
         """``sdf (B, H, W)`` in metres -> context for :meth:`probs`."""
@@ -189,17 +188,17 @@ class CFUSampler(nn.Module):
         feats = self.features(sdf)
         if cfg.head == "mlp":
             return feats
-        hb, r = cfg.field_headings, cfg.field_rank
-        r0, nr, c0, nc = cfg.field_crop
-        cells = F.relu(feats[:, :, r0 : r0 + nr, c0 : c0 + nc]).flatten(2).transpose(1, 2)  # (B, rows * cols, C)
-        # Bin Hb repeats bin 0: the weights' columns are repeated (a constant fold in the graph),
-        # not the (much larger) table.
-        c = cfg.feature_channels
-        w = self.table_weight.reshape(c, hb, r)
-        w = torch.cat([w, w[:, :1]], dim=1).reshape(c, (hb + 1) * r)
-        b = self.table_bias.reshape(hb, r)
-        b = torch.cat([b, b[:1]], dim=0).reshape(-1)
-        return (cells @ w + b).reshape(-1, r)
+        return (self.field_cells(feats) @ self.table_weight + self.table_bias).reshape(-1, cfg.field_rank)
+
+    def field_cells(self, feats: torch.Tensor, uncropped: bool = False) -> torch.Tensor:
+        """The field crop's cell features ``(B, rows * cols, C)`` (after the ReLU) from
+        :meth:`features` (``uncropped``: from ``features(sdf, crop=False)``, one slice fewer);
+        the table is ``cells @ table_weight + table_bias``."""
+        r0, nr, c0, nc = self.config.field_crop
+        if uncropped:
+            lo = (self.config.padded_size - self.config.grid_size) // 2
+            r0, c0 = r0 + lo, c0 + lo
+        return F.relu(feats[:, :, r0 : r0 + nr, c0 : c0 + nc]).flatten(2).transpose(1, 2)
 
     def select(self, context: torch.Tensor, b: int) -> torch.Tensor:
         """The context of map ``b`` of a batch encoded together."""
@@ -211,7 +210,7 @@ class CFUSampler(nn.Module):
     def rows_per_map(self) -> int:
         cfg = self.config
         _, nr, _, nc = cfg.field_crop
-        return nr * nc * (cfg.field_headings + 1)
+        return nr * nc * cfg.field_headings
 
     # -- per-state distributions -------------------------------------------------------------------
 
@@ -242,17 +241,14 @@ class CFUSampler(nn.Module):
     def field_logits_xyz(self, table: torch.Tensor, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor,
                          batch: torch.Tensor | None = None) -> torch.Tensor:
         """Logits ``(N, A)`` of states given as separate coordinates (the sampler graph's form)."""
-        r0, w = field_rows(x, y, theta, self.config, batch)
-        e0 = table[r0]
-        return self.decoder(e0 + (table[r0 + 1] - e0) * w)
+        return self.decoder(table[field_rows(x, y, theta, self.config, batch)])
 
     def field_table(self, table: torch.Tensor) -> torch.Tensor:
         """Logits of every field cell and heading bin ``(B, rows, cols, Hb, A)`` (map-space
         evaluation only: the sampler never builds it)."""
         cfg = self.config
         _, nr, _, nc = cfg.field_crop
-        rows = table.reshape(-1, nr, nc, cfg.field_headings + 1, cfg.field_rank)[:, :, :, : cfg.field_headings]
-        return self.decoder(rows)
+        return self.decoder(table.reshape(-1, nr, nc, cfg.field_headings, cfg.field_rank))
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -94,25 +94,30 @@ PRESETS: dict[str, ModelConfig] = {
     "mlp-small": ModelConfig(head="mlp", unet_base=8, unet_depth=4, feature_channels=32, mlp_width=256),
     # Policy-field heads (U-Net on the 0.1 m cell grid, depth 3 there = depth 4 on the map).
     "field": ModelConfig(head="field", unet_base=16, unet_depth=3, feature_channels=64, field_headings=32, field_rank=24),
-    "field-small": ModelConfig(head="field", unet_base=8, unet_depth=3, feature_channels=32, field_headings=32, field_rank=16),
+    # Rank 8 (plus the decoder's bias): the rank-r log-linear fit of the supervision's own tables
+    # (free embeddings per state) leaves KL 0.084 nats at r = 8, 0.046 at 12, 0.025 at 16, and each
+    # step of rank costs the sampler graph ~0.06 ms at K = 1024 (docs/design.md).
+    "field-small": ModelConfig(head="field", unet_base=8, unet_depth=3, feature_channels=32, field_headings=32, field_rank=8),
 }
 
 
 def field_constants(config: ModelConfig) -> dict[str, list]:
     """The affine map from a state ``(x, y, theta)`` to its field row (see :func:`field_rows`):
     ``v = s * scale + offset``, the heading wrapped (``v - floor(v * wrap) * period``), floored,
-    clamped to ``[0, hi]``, then ``row = f . coef``. Shared with ``cfu.samplers.FieldPolicy``."""
+    clamped to ``[0, hi]``, then ``row = f . coef``: the state's nearest cell and nearest heading
+    bin (bin ``j`` at ``-pi + 2 pi j / Hb``; the heading offset carries the ``+ 0.5`` of rounding).
+    Shared with ``cfu.samplers.FieldPolicy`` and the exported sampler graph."""
     n, hb = config.field_size, config.field_headings
     half = (n - 1) // 2
     r0, nr, c0, nc = config.field_crop
     inv = 1.0 / config.cell_xy_m
     return {
         "scale": [inv, -inv, hb / (2 * math.pi)],
-        "offset": [half + 0.5 - c0, half + 0.5 - r0, hb / 2],
+        "offset": [half + 0.5 - c0, half + 0.5 - r0, hb / 2 + 0.5],
         "wrap": [0.0, 0.0, 1.0 / hb],
         "period": [0.0, 0.0, float(hb)],
         "hi": [nc - 1, nr - 1, hb - 1],
-        "coef": [hb + 1, nc * (hb + 1), 1],
+        "coef": [hb, nc * hb, 1],
     }
 
 

@@ -43,6 +43,7 @@ __all__ = [
     "FieldPolicy",
     "CallablePolicy",
     "sample_steering",
+    "PrefetchedDraws",
     "PrefetchedNormals",
     "cuniform_sampler",
 ]
@@ -71,6 +72,19 @@ class Rollouts:
         return len(self.controls)
 
     @classmethod
+    def from_graph(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> "Rollouts":
+        """Rollouts from the sampler graph's step-major outputs, ``steer (T, K)`` and ``poses
+        (3, T + 1, K)``: views of ``(2, T, K)`` controls and ``(4, T + 1, K)`` states, the layout
+        :func:`cfu.dynamics.rollout` returns and the costs read row by row."""
+        t, k = steer.shape
+        controls = np.zeros((2, t, k), F32)
+        controls[1] = steer
+        states = np.empty((4, t + 1, k), F32)
+        states[:3] = poses
+        states[3] = speed_mps
+        return cls(controls.transpose(2, 1, 0), states.transpose(2, 1, 0))
+
+    @classmethod
     def from_steering(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> "Rollouts":
         """Rollouts of steering sequences ``(K, T)`` driven at a constant speed (``accel = 0``)."""
         k, t = steer.shape
@@ -97,6 +111,8 @@ class PrefetchedNormals:
     nothing else, so results stay reproducible; numpy releases the GIL while it fills the array.
     """
 
+    _method = "standard_normal"
+
     def __init__(self, rng: np.random.Generator):
         import threading
 
@@ -106,7 +122,7 @@ class PrefetchedNormals:
         self._ready: tuple[tuple, np.ndarray] | None = None
         self._busy = False
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name="normals", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="prefetch", daemon=True)
         self._thread.start()
 
     def close(self) -> None:
@@ -115,6 +131,9 @@ class PrefetchedNormals:
             self._closed = True
             self._cv.notify_all()
         self._thread.join(timeout=1.0)
+
+    def _draw(self, shape: tuple) -> np.ndarray:
+        return getattr(self._rng, self._method)(shape, dtype=F32)
 
     def _run(self) -> None:
         while True:
@@ -125,12 +144,12 @@ class PrefetchedNormals:
                     return
                 shape, self._want = self._want, None
                 self._busy = True
-            block = self._rng.standard_normal(shape, dtype=F32)
+            block = self._draw(shape)
             with self._cv:
                 self._ready, self._busy = (shape, block), False
                 self._cv.notify_all()
 
-    def standard_normal(self, shape, dtype=F32) -> np.ndarray:
+    def _take(self, shape) -> np.ndarray:
         shape = tuple(shape)
         with self._cv:
             while self._busy or self._want is not None:
@@ -141,11 +160,45 @@ class PrefetchedNormals:
         else:
             # Nothing, or another shape, was prefetched: that block is dropped (the same one in every
             # run, so results stay reproducible) and this one is drawn now.
-            block = self._rng.standard_normal(shape, dtype=F32)
+            block = self._draw(shape)
         with self._cv:
             self._want = shape
             self._cv.notify_all()
-        return block.astype(dtype, copy=False)
+        return block
+
+    def standard_normal(self, shape, dtype=F32) -> np.ndarray:
+        return self._take(shape).astype(dtype, copy=False)
+
+
+class _PrefetchedUniforms(PrefetchedNormals):
+    _method = "random"
+
+    def random(self, shape, dtype=F32) -> np.ndarray:
+        return self._take(shape).astype(dtype, copy=False)
+
+
+class PrefetchedDraws:
+    """Uniforms and normals for a policy sampler, each drawn one block ahead in the background.
+
+    Two child streams of ``rng`` (``rng.spawn(2)``): ``random`` reads the first, ``standard_normal``
+    the second, each like :class:`PrefetchedNormals`. Reproducible for a seed; not the values of
+    drawing both from ``rng`` itself (one stream per kind is what lets each be drawn ahead).
+    """
+
+    def __init__(self, rng: np.random.Generator):
+        uniforms, normals = rng.spawn(2)
+        self._uniforms = _PrefetchedUniforms(uniforms)
+        self._normals = PrefetchedNormals(normals)
+
+    def random(self, shape, dtype=F32) -> np.ndarray:
+        return self._uniforms.random(shape, dtype)
+
+    def standard_normal(self, shape, dtype=F32) -> np.ndarray:
+        return self._normals.standard_normal(shape, dtype)
+
+    def close(self) -> None:
+        self._uniforms.close()
+        self._normals.close()
 
 
 def _clamp(controls: np.ndarray, params: BicycleParams) -> np.ndarray:
@@ -230,8 +283,8 @@ class TablePolicy:
 
 class FieldPolicy:
     """CFU with a policy-field head, in numpy: a per-map logit table ``(rows, cols, Hb, A)`` on the
-    (cropped) cell grid, interpolated linearly between the two heading bins around each state's
-    heading: the numpy twin of :func:`cfu.model.field_rows` and the exported sampler graph.
+    (cropped) cell grid, looked up at each state's nearest cell and heading bin: the numpy twin of
+    :func:`cfu.model.field_rows` and the exported sampler graph.
 
     Args:
         field_fn: ``sdf (H, W) -> logits (rows, cols, Hb, A)``.
@@ -251,25 +304,21 @@ class FieldPolicy:
             raise ValueError("the CFU sampler needs a local map")
         logits = np.asarray(self.field_fn(local_map.sdf), dtype=F32)
         nr, nc, hb, a = logits.shape
-        table = np.concatenate([logits, logits[:, :, :1]], axis=2)  # bin Hb repeats bin 0
-        self._flat = table.reshape(nr * nc * (hb + 1), a)
+        self._flat = logits.reshape(nr * nc * hb, a)
 
-    def rows(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Flat row of the lower heading bin of each pose's cell, and the weight of the upper."""
+    def rows(self, poses: np.ndarray) -> np.ndarray:
+        """Flat table row of each pose (its nearest cell and heading bin)."""
         k = self._k
         col = np.clip(np.floor(poses[:, 0] * k["scale"][0] + k["offset"][0]), 0, k["hi"][0])
         row = np.clip(np.floor(poses[:, 1] * k["scale"][1] + k["offset"][1]), 0, k["hi"][1])
         u = poses[:, 2].astype(F32) * k["scale"][2] + k["offset"][2]
         u = u - np.floor(u * k["wrap"][2]) * k["period"][2]
-        h0 = np.clip(np.floor(u), 0, k["hi"][2])
-        w = (u - h0)[:, None]
-        return (row * k["coef"][1] + (col * k["coef"][0] + h0)).astype(np.int64), w
+        h = np.clip(np.floor(u), 0, k["hi"][2])
+        return (row * k["coef"][1] + (col * k["coef"][0] + h)).astype(np.int64)
 
     def cdf(self, poses: np.ndarray, step: int) -> np.ndarray:
-        r0, w = self.rows(poses)
-        l0 = self._flat[r0]
-        logits = l0 + (self._flat[r0 + 1] - l0) * w
-        logits -= logits.max(axis=1, keepdims=True)
+        logits = self._flat[self.rows(poses)]
+        logits = logits - logits.max(axis=1, keepdims=True)
         p = np.exp(logits)
         cdf = np.cumsum(p, axis=1, dtype=F32)
         cdf /= cdf[:, -1:]

@@ -161,10 +161,10 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
                         {"states": {0: "K"}, "probs": {0: "K"}}, cfg, meta)
             elif graph == "sampler":
                 g = SamplerGraph.for_supervision(model, cfg.steps, supervision)
-                args = (sdf, torch.rand(k, cfg.steps), torch.zeros(k, cfg.steps), torch.tensor([supervision.speed_mps]), torch.tensor([0.1]))
+                args = (sdf, torch.rand(cfg.steps, k), torch.zeros(cfg.steps, k), torch.tensor([supervision.speed_mps]), torch.tensor([0.1]))
                 _export(g, args, path, ["sdf", "uniforms", "jitter", "speed", "dt"],
-                        {"steer": ("K", cfg.steps), "poses": ("K", cfg.steps + 1, 3)},
-                        {"uniforms": {0: "K"}, "jitter": {0: "K"}, "steer": {0: "K"}, "poses": {0: "K"}}, cfg, meta)
+                        {"steer": (cfg.steps, "K"), "poses": (3, cfg.steps + 1, "K")},
+                        {"uniforms": {1: "K"}, "jitter": {1: "K"}, "steer": {1: "K"}, "poses": {2: "K"}}, cfg, meta)
             elif graph == "encoder":
                 _export(EncoderGraph(model), (sdf,), path, ["sdf"],
                         {"features": (1, cfgm.feature_channels, cfgm.grid_size, cfgm.grid_size)}, {}, cfg, meta)

@@ -168,14 +168,14 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             info = make_session(paths["sampler"], SessionConfig(providers=("CPUExecutionProvider",)))
             steps = info.metadata.sampler_steps
             g = SamplerGraph.for_supervision(model, steps, supervision)
-            u = rng.random((k, steps), dtype=np.float32)
-            j = np.zeros((k, steps), np.float32)
+            u = rng.random((steps, k), dtype=np.float32)
+            j = np.zeros((steps, k), np.float32)
             speed, dt = np.array([2.0], np.float32), np.array([0.1], np.float32)
             ref_steer, ref_poses = (t.numpy() for t in g(torch.from_numpy(sdf), torch.from_numpy(u), torch.from_numpy(j), torch.from_numpy(speed), torch.from_numpy(dt)))
             steer, poses = info.run({"sdf": sdf, "uniforms": u, "jitter": j, "speed": speed, "dt": dt})
-            same = np.isclose(steer, ref_steer, atol=1e-6).all(axis=1)
-            first = np.isclose(steer[:, 0], ref_steer[:, 0], atol=1e-6)
-            pose_err = np.abs(poses - ref_poses).max(axis=(1, 2))
+            same = np.isclose(steer, ref_steer, atol=1e-6).all(axis=0)  # (T, K): per sample
+            first = np.isclose(steer[0], ref_steer[0], atol=1e-6)
+            pose_err = np.abs(poses - ref_poses).max(axis=(0, 1))  # (3, T + 1, K)
             out["sampler"] = {
                 "sequence_agreement": float(same.mean()),
                 "first_action_agreement": float(first.mean()),

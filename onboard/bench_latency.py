@@ -155,7 +155,7 @@ def _paper_row(paper_dir: Path, threads: int, iters: int, steps: int, k: int) ->
     info = make_session(paper_dir / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
     t = info.metadata.sampler_steps
     rng = np.random.default_rng(0)
-    feeds = {"sdf": np.zeros((1, 121, 121), F32) + 1.0, "uniforms": rng.random((k, t), dtype=F32), "jitter": np.zeros((k, t), F32),
+    feeds = {"sdf": np.zeros((1, 121, 121), F32) + 1.0, "uniforms": rng.random((t, k), dtype=F32), "jitter": np.zeros((t, k), F32),
              "speed": np.array([1.0], F32), "dt": np.array([0.1], F32)}
     ms = []
     for _ in range(min(iters, 20)):

@@ -63,7 +63,7 @@ def test_metadata_is_written(exported):
     assert info.metadata.sampler_steps == 12
     from cfu.inference import _profile
 
-    assert _profile(info.session.get_inputs(), 1024) == "uniforms:1024x12,jitter:1024x12"  # TensorRT profile
+    assert _profile(info.session.get_inputs(), 1024) == "uniforms:12x1024,jitter:12x1024"  # TensorRT profile
 
 
 def test_onnxruntime_matches_pytorch(exported):
@@ -88,7 +88,8 @@ def test_onnx_sampler_equals_the_numpy_field_sampler(exported):
     sdf = signed_distance(occ, 0.05)
     u = rng.random((1024, 12), dtype=np.float32)
     j = np.zeros((1024, 12), np.float32)
-    steer_onnx, poses_onnx = sampler.info.run({"sdf": sdf[None], "uniforms": u, "jitter": j, "speed": np.array([2.0], np.float32), "dt": np.array([0.1], np.float32)})
+    steer_onnx, poses_onnx = sampler.info.run({"sdf": sdf[None], "uniforms": u.T.copy(), "jitter": j.T.copy(), "speed": np.array([2.0], np.float32), "dt": np.array([0.1], np.float32)})
+    steer_onnx, poses_onnx = steer_onnx.T, poses_onnx.transpose(2, 1, 0)  # step-major -> per sample
     policy: FieldPolicy = field.policy
     policy.prepare(LocalMap(occ, sdf, sdf, None))
     steer_np, poses_np = sample_steering(policy, 1024, 12, 2.0, 0.1, BicycleParams(), SUP.actions_rad, u, j)

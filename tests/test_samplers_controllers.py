@@ -51,6 +51,29 @@ def test_prefetched_normals_are_the_same_stream():
     ref = np.random.default_rng(5)
     for _ in range(4):
         np.testing.assert_array_equal(pool.standard_normal((64, 3, 2)), ref.standard_normal((64, 3, 2), dtype=np.float32))
+    pool.close()
+
+
+def test_prefetched_draws_are_one_stream_per_kind_and_reproducible():
+    from cfu.samplers import PrefetchedDraws
+
+    def run():
+        pool = PrefetchedDraws(np.random.default_rng(7))
+        out = []
+        for k in (64, 64, 32, 32, 64):  # a budget that shrinks and grows back
+            out.append(pool.random((k, 2)))
+            out.append(pool.standard_normal((k, 2)))
+        pool.close()
+        return out
+
+    a, b = run(), run()
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    uniforms, normals = np.random.default_rng(7).spawn(2)
+    np.testing.assert_array_equal(a[0], uniforms.random((64, 2), dtype=np.float32))
+    np.testing.assert_array_equal(a[1], normals.standard_normal((64, 2), dtype=np.float32))
+    np.testing.assert_array_equal(a[2], uniforms.random((64, 2), dtype=np.float32))
+    assert 0.0 <= min(x.min() for x in a[0::2]) and max(x.max() for x in a[0::2]) < 1.0
 
 
 def test_nln_noise_has_the_documented_moments():
