@@ -1,15 +1,20 @@
 #!/usr/bin/env python3
-"""Controller cycle times: MPPI at K = 4096 (T = 12), one full CFU-MPPI cycle (2048 CFU + 2048
-MPPI, horizon 1.2 s at 0.1 s) with the shipped default model, and pytorch-mppi (from the package
-index) on the same bicycle dynamics, cost terms, K and T, in the same process.
+"""Controller cycle times against a peer: our MPPI and CFU-MPPI (the shipped model) and pytorch-mppi
+(from the package index) on the same bicycle dynamics, cost terms, K and T = 12 (the paper's 1.2 s).
 
-    python benchmarks/bench_controllers.py [--iters 300] [--json out.json]
+    python benchmarks/bench_controllers.py [--iters 200] [--threads 1,2] [--json out.json]
 
-pytorch-mppi's cost is per step, so it gets the same distance, footprint-occupancy, collision
-penalty and terminal terms but no early exit (its interface cannot see a rollout's history).
+Every measurement runs in its own fresh process, one thread setting at a time: on a busy 2-core
+machine torch's and onnxruntime's thread pools spin against each other when they share a process
+(pytorch-mppi then took 300-800 ms here, 19 ms alone). The ratio is against the peer's best thread
+setting. pytorch-mppi's cost is per step, so it gets the same distance, footprint-occupancy,
+collision penalty and terminal terms but no early exit (its interface cannot see a rollout's
+history); its "disc" row is the cheap two-disc obstacle cost, a machine calibration.
 """
 
 import argparse
+import multiprocessing as mp
+import os
 import sys
 from pathlib import Path
 
@@ -65,13 +70,18 @@ def pytorch_mppi_cycle(lm, goal, cfg: ControllerConfig, k: int, threads: int):
             total += torch.where(inside, flat[row.clamp(0, h - 1) * w + col.clamp(0, w - 1)], torch.zeros(()))
         return total / len(centres)
 
+    critics = {c.name: c for c in cost.critics if c.enabled}
+    w_dist, w_term = critics["goal_distance"].weight, critics["terminal"].weight
+    obstacle = critics["obstacle"]
+    threshold, penalty = obstacle.params["threshold"], obstacle.params["penalty"]
+
     def running(s, u):
         d2 = ((s[:, :2] - goal_t) ** 2).sum(1)
         o = occupancy(s)
-        return cost.distance.weight * d2 + torch.where(o > cost.obstacle.threshold, torch.full_like(o, cost.obstacle.penalty), cost.obstacle.weight * o)
+        return w_dist * d2 + torch.where(o > threshold, torch.full_like(o, penalty), obstacle.weight * o)
 
     def terminal(states, actions):
-        return cost.terminal.weight * ((states[..., -1, :2] - goal_t) ** 2).sum(-1).reshape(-1)
+        return w_term * ((states[..., -1, :2] - goal_t) ** 2).sum(-1).reshape(-1)
 
     sigma = torch.diag(torch.tensor([cfg.sigma[0] ** 2, cfg.sigma[1] ** 2]))
     ctrl = MPPI(dynamics, running, 4, sigma, num_samples=k, horizon=cfg.steps, lambda_=cfg.temperature, terminal_state_cost=terminal,
@@ -102,40 +112,79 @@ def pytorch_mppi_disc_cycle(k: int, threads: int):
     return lambda: m.command(state)
 
 
+def _measure(job: tuple) -> dict:
+    """One row, in this (fresh) process: ``(kind, k, threads, iters, model)``."""
+    kind, k, threads, iters, model = job
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    lm, goal = scene()
+    cfg = ControllerConfig(budget=k)
+    if kind == "ours-mppi":
+        c = make_controller("mppi", cfg, seed=0)
+        fn = lambda: c.command(1.5, goal, lm)  # noqa: E731
+    elif kind == "ours-cfu-mppi":
+        info = make_session(model, SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
+        c = make_controller("cfu-mppi", cfg, {"cfu": OnnxSampler(info, cfg.vehicle)}, seed=0)
+        fn = lambda: c.command(1.5, goal, lm)  # noqa: E731
+    elif kind == "pytorch-mppi":
+        fn = pytorch_mppi_cycle(lm, goal, cfg, k, threads)
+    elif kind == "pytorch-mppi-disc":
+        fn = pytorch_mppi_disc_cycle(k, threads)
+    else:
+        raise ValueError(kind)
+    row = stats(timeit(fn, iters, warmup=10))
+    row.update(kind=kind, k=k, threads=threads, load_avg=[round(v, 2) for v in os.getloadavg()])
+    return row
+
+
+def _child(job: tuple, queue) -> None:
+    try:
+        queue.put(_measure(job))
+    except ImportError as exc:
+        queue.put({"kind": job[0], "k": job[1], "threads": job[2], "error": f"{exc} (pip install 'cfu-onboard[bench]')"})
+
+
+def _in_own_process(job: tuple) -> dict:
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_child, args=(job, queue))
+    proc.start()
+    row = queue.get()
+    proc.join()
+    return row
+
+
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--iters", type=int, default=300)
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime / torch intra-op threads")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--iters", type=int, default=200)
+    p.add_argument("--threads", default="1,2", help="intra-op thread settings (onnxruntime, torch), each in its own process")
+    p.add_argument("--ks", default="128,1024,4096")
     p.add_argument("--model", default=str(default_model_dir() / "sampler_T12.onnx"))
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    lm, goal = scene()
-    results: dict = {"machine": machine(), "iters": args.iters}
-    cfg = ControllerConfig(budget=4096)
-    mppi = make_controller("mppi", cfg, seed=0)
-    results["ours_mppi_K4096_T12"] = stats(timeit(lambda: mppi.command(1.5, goal, lm), args.iters))
-    for k in (128, 1024):
-        c = make_controller("mppi", ControllerConfig(budget=k), seed=0)
-        results[f"ours_mppi_K{k}_T12"] = stats(timeit(lambda: c.command(1.5, goal, lm), args.iters))
-    info = make_session(args.model, SessionConfig(intra_op_threads=args.threads))
-    cfu = OnnxSampler(info, cfg.vehicle)
-    cfu_mppi = make_controller("cfu-mppi", cfg, cfu_sampler=cfu, seed=0)
-    results["ours_cfu_mppi_2048+2048"] = stats(timeit(lambda: cfu_mppi.command(1.5, goal, lm), args.iters))
-    results["ours_cfu_mppi_2048+2048"]["provider"] = info.provider
-    parts = [cfu_mppi.command(1.5, goal, lm).seconds for _ in range(50)]
-    results["ours_cfu_mppi_parts_p50_ms"] = {k: round(1000 * float(np.median([p[k] for p in parts])), 3) for k in parts[0]}
-    try:
-        peer = pytorch_mppi_cycle(lm, goal, cfg, 4096, args.threads)
-        results["pytorch_mppi_K4096_T12"] = stats(timeit(peer, max(50, args.iters // 3)))
-        peer128 = pytorch_mppi_cycle(lm, goal, cfg, 128, args.threads)
-        results["pytorch_mppi_K128_T12"] = stats(timeit(peer128, max(50, args.iters // 3)))
-        results["pytorch_mppi_disc_cost_K4096_T12"] = stats(timeit(pytorch_mppi_disc_cycle(4096, args.threads), max(50, args.iters // 3)))
-        results["speedup_vs_pytorch_mppi_K4096_p50"] = round(results["pytorch_mppi_K4096_T12"]["p50_ms"] / results["ours_mppi_K4096_T12"]["p50_ms"], 2)
-        results["speedup_vs_pytorch_mppi_K4096_p99"] = round(results["pytorch_mppi_K4096_T12"]["p99_ms"] / results["ours_mppi_K4096_T12"]["p99_ms"], 2)
-    except ImportError:
-        results["pytorch_mppi"] = "not installed: pip install 'cfu-onboard[bench]'"
-    results["targets"] = {"cfu_mppi_4096_p99_ms": 30.0, "mppi_4096_p99_ms": 5.0}
-    dump(results, args.json)
+    threads = [int(t) for t in args.threads.split(",")]
+    ks = [int(k) for k in args.ks.split(",")]
+    head = machine()
+    print(f"machine: {head['cpu']}, {head['cores']} cores, load {head['load_avg']}, threads {threads} (each in its own process)", flush=True)
+    rows = []
+    for k in ks:
+        for t in threads:
+            for kind in ("ours-mppi", "ours-cfu-mppi", "pytorch-mppi") + (("pytorch-mppi-disc",) if k == max(ks) else ()):
+                iters = args.iters if kind.startswith("ours") else max(30, args.iters // 4)
+                rows.append(_in_own_process((kind, k, t, iters, args.model)))
+                print(f"  {kind:18s} K={k:5d} threads={t}: " + (f"p50 {rows[-1]['p50_ms']:.2f} ms, p99 {rows[-1]['p99_ms']:.2f} ms" if "p50_ms" in rows[-1] else rows[-1]["error"]), flush=True)
+    best = {}
+    for r in rows:
+        if "p50_ms" in r:
+            key = (r["kind"], r["k"])
+            if key not in best or r["p50_ms"] < best[key]["p50_ms"]:
+                best[key] = r
+    ratios = {}
+    for k in ks:
+        ours, peer = best.get(("ours-mppi", k)), best.get(("pytorch-mppi", k))
+        if ours and peer:
+            ratios[f"K{k}"] = {"peer_best_p50_over_ours_best_p50": round(peer["p50_ms"] / ours["p50_ms"], 2),
+                               "peer_threads": peer["threads"], "ours_threads": ours["threads"]}
+    dump({"machine": head, "iters": args.iters, "horizon_steps": 12, "rows": rows, "ratio_to_peer_best": ratios}, args.json)
 
 
 if __name__ == "__main__":

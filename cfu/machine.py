@@ -11,24 +11,42 @@ __all__ = ["cpu_name", "describe", "git_commit"]
 
 
 def cpu_name() -> str:
+    """The CPU's model name, with its family/model/stepping and vector extensions where
+    ``/proc/cpuinfo`` has them (a VM often reports only "Intel(R) Xeon(R) Processor")."""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            if not line.strip():
+                break  # the first processor is enough
+            key, _, value = line.partition(":")
+            fields[key.strip()] = value.strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine() or "unknown CPU"
+    name = fields.get("model name") or platform.processor() or platform.machine() or "unknown CPU"
+    detail = []
+    if "cpu family" in fields:
+        detail.append(f"family {fields['cpu family']} model {fields.get('model', '?')} stepping {fields.get('stepping', '?')}")
+    flags = set(fields.get("flags", "").split())
+    ext = [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+    if ext:
+        detail.append("/".join(ext))
+    return f"{name} ({'; '.join(detail)})" if detail else name
+
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "ORT_NUM_THREADS")
 
 
 def describe() -> dict:
-    """CPU, core count, Python and numpy versions, current load."""
+    """CPU, core count, Python and numpy versions, current load and the thread variables set."""
     import numpy as np
 
     try:
         load = [round(v, 2) for v in os.getloadavg()]
     except OSError:  # pragma: no cover - not on Linux
         load = None
-    return {"cpu": cpu_name(), "cores": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(), "numpy": np.__version__, "load_avg": load}
+    threads = {k: os.environ[k] for k in THREAD_VARIABLES if k in os.environ}
+    return {"cpu": cpu_name(), "cores": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
+            "numpy": np.__version__, "load_avg": load, "thread_env": threads}
 
 
 def git_commit() -> dict:

@@ -82,6 +82,30 @@ def test_targets_sampler_is_more_uniform_than_mppi_on_a_small_scene():
     assert by["targets"]["entropy_ratio"] > by["mppi"]["entropy_ratio"]
 
 
+def test_scene_samplers_supervise_the_scene_again_with_their_changes(monkeypatch):
+    """targets-max / -states / -ref are the scene's supervision with the flow and the edge checks
+    changed as named; targets reuses the table it is given."""
+    import cfu.supervision.pipeline as pipeline
+
+    seen = []
+    real = pipeline.supervise
+
+    def spy(cfg, sdf, geometry):
+        seen.append((cfg.flow, cfg.check_edges))
+        return real(cfg, sdf, geometry)
+
+    monkeypatch.setattr(pipeline, "supervise", spy)
+    config = SupervisionConfig(steps=2)
+    occ = np.zeros((121, 121), bool)
+    occ[50:70, 70:76] = True
+    lm = build_local_map(occ, LocalMapSpec())
+    sup = real(config, lm.sdf, lm.geometry)
+    out = SamplerSet(config, None).for_scene(("targets", "targets-max", "targets-states", "targets-ref"), sup.table, lm)
+    assert list(out) == ["targets", "targets-max", "targets-states", "targets-ref"]
+    assert out["targets"].policy.table is sup.table
+    assert seen == [("max", True), ("spread", False), ("max", False)]
+
+
 def _uniformity_row(scene, sampler, kl_levels, cf_levels, group=("polygon", "reference")):
     return {"key": f"{group[0]}/{group[1]}/{scene}|nominal|{sampler}", "scene": scene, "config": "nominal", "sampler": sampler, "family": group[0], "lidar": group[1],
             "kl": float(np.mean(kl_levels)), "kl_per_level": kl_levels, "collision_free": cf_levels[-1], "collision_free_per_level": cf_levels,

@@ -27,6 +27,7 @@ __all__ = [
     "LIDARS",
     "SAMPLERS",
     "SCENE_SAMPLERS",
+    "SCENE_SUPERVISION",
     "ModelInfo",
     "model_info",
     "family_label",
@@ -61,9 +62,13 @@ LIDARS: dict[str, LidarSpec] = {
 
 #: Samplers that do not depend on the scene, and those built from each scene's own supervision:
 #: ``targets`` is the CFU supervision table (what the network imitates) followed continuously
-#: with the exact dynamics; ``targets-max`` the same with the reference's arbitrary max flow.
+#: with the exact dynamics; the others the same with the supervision changed as named:
+#: ``targets-max`` the reference's arbitrary max flow, ``targets-states`` graph arcs checked at
+#: their states only (no swept-segment edge checks), ``targets-ref`` both (the reference's own).
 SAMPLERS = ("cfu", "c-uniform", "mppi", "log-mppi")
-SCENE_SAMPLERS = ("targets", "targets-max")
+SCENE_SUPERVISION = {"targets": {}, "targets-max": {"flow": "max"}, "targets-states": {"check_edges": False},
+                     "targets-ref": {"flow": "max", "check_edges": False}}
+SCENE_SAMPLERS = tuple(SCENE_SUPERVISION)
 
 
 def digest(*parts: object, n: int = 8) -> str:
@@ -245,22 +250,21 @@ class SamplerSet:
         return out
 
     def for_scene(self, names: Iterable[str], table, local_map: LocalMap) -> dict[str, PolicySampler]:
-        """The scene's own supervision samplers among ``names``: ``targets`` follows ``table``
-        (this scene's CFU policy at :attr:`config`); ``targets-max`` the policy of the
-        reference's arbitrary max flow, supervised here."""
+        """The scene's own supervision samplers among ``names`` (:data:`SCENE_SUPERVISION`):
+        ``targets`` follows ``table`` (this scene's CFU policy at :attr:`config`); the others
+        supervise the scene again with the named changes (or reuse ``table`` when they change
+        nothing of :attr:`config`)."""
         from dataclasses import replace
 
         from ..supervision.pipeline import supervise
 
         out: dict[str, PolicySampler] = {}
         for name in names:
-            if name == "targets":
-                t = table
-            elif name == "targets-max":
-                cfg = replace(self.config, flow="max")
-                t = table if self.config.flow == "max" else supervise(cfg, local_map.sdf, local_map.geometry).table
-            else:
+            changes = SCENE_SUPERVISION.get(name)
+            if changes is None:
                 continue
+            cfg = replace(self.config, **changes)
+            t = table if cfg == self.config else supervise(cfg, local_map.sdf, local_map.geometry).table
             out[name] = PolicySampler(TablePolicy(t), self.config.actions_rad, self.params, name=name)
         return out
 

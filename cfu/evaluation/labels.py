@@ -4,11 +4,13 @@ from __future__ import annotations
 
 __all__ = ["SAMPLER_ORDER", "SAMPLER_LABEL", "CONTROLLER_ORDER", "CONTROLLER_LABEL", "PAIRS_OF_INTEREST", "LIDAR_LABEL", "ROUTE_LABEL"]
 
-SAMPLER_ORDER = ("cfu", "targets", "targets-max", "c-uniform", "mppi", "log-mppi")
+SAMPLER_ORDER = ("cfu", "targets", "targets-max", "targets-states", "targets-ref", "c-uniform", "mppi", "log-mppi")
 SAMPLER_LABEL = {
     "cfu": "CFU",
     "targets": "Targets",
     "targets-max": "Targets (max flow)",
+    "targets-states": "Targets (state checks only)",
+    "targets-ref": "Targets (reference: max flow, state checks)",
     "c-uniform": "C-Uniform",
     "mppi": "MPPI",
     "log-mppi": "Log-MPPI",
