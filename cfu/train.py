@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -50,6 +51,7 @@ class TrainConfig:
     threads: int = field(default=0, metadata={"range": (0, 1024)})  # 0 = all cores
     max_minutes: float = field(default=0.0, metadata={"range": (0.0, None)})  # 0 = no budget
     max_train_scenes: int = field(default=0, metadata={"range": (0, None)})  # 0 = all
+    init: str = ""  # fine-tune: start from this checkpoint's weights (same model), fresh optimiser
 
 
 class SceneTensors:
@@ -146,8 +148,6 @@ def load_checkpoint(path: str | Path):
 
     from .model import CFUSampler, ModelConfig
 
-    import pickle
-
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # never runs code from a file
     except pickle.UnpicklingError as exc:
@@ -241,6 +241,15 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
         rng = np.random.default_rng(cfg.seed + 1000 * state["epoch"])
         torch.manual_seed(cfg.seed + 1000 * state["epoch"])
         log(f"resumed from {last} at epoch {state['epoch']}")
+    elif cfg.init:
+        try:
+            init = torch.load(cfg.init, map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, pickle.UnpicklingError) as exc:
+            raise TrainingError(f"--init {cfg.init}: not a readable checkpoint ({exc})") from exc
+        if init.get("model_config") != mcfg.to_dict():
+            raise TrainingError(f"--init {cfg.init}: its model configuration differs from this run's ({cfg.preset} with the data's settings)")
+        model.load_state_dict(init["state_dict"])
+        log(f"initialised from {cfg.init} (weights only; a fresh optimiser and schedule)")
 
     def checkpoint(path: Path, metrics: dict) -> None:
         torch.save(
@@ -377,6 +386,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a model field, e.g. field_headings=8")
+    p.add_argument("--init", default="", metavar="CHECKPOINT", help="fine-tune: start from this checkpoint's weights (the same model), e.g. cfu/models/default/checkpoint.pt")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -397,6 +407,7 @@ def run(args: argparse.Namespace) -> int:
         max_train_scenes=args.max_train_scenes,
         seed=args.seed,
         threads=args.threads,
+        init=str(args.init),
     )
     summary = train(args.data, args.out, cfg, overrides)
     print(json.dumps({k: summary[k] for k in ("stop_reason", "epochs", "best_epoch", "best_val", "train_seconds")}, indent=1))

@@ -487,7 +487,10 @@ class Runtime:
                 if t is not stop and not t.cancelled() and t.exception() is not None:
                     raise t.exception()
                 if t is not stop and t.get_name() != "background":
-                    log.error("task %s ended", t.get_name())
+                    if t.get_name() == "control" and self.summary.outcome == "arrived":
+                        log.info("arrived: the control task stopped at the goal")
+                    else:
+                        log.error("task %s ended", t.get_name())
         except Exception as exc:
             self.summary.outcome = "error"
             self.summary.error = f"{type(exc).__name__}: {exc}"

@@ -72,6 +72,24 @@ def test_training_learns_checkpoints_resumes_and_exports(tiny_dataset, tmp_path,
 
     assert main([str(tmp_path / "best.pt"), "--out", str(tmp_path / "onnx"), "--steps", "3"]) == 0
     assert (tmp_path / "onnx" / "sampler.onnx").exists()
+    if preset != "field-small":
+        return
+    # Fine-tuning starts from the checkpoint's weights: its first validation is the checkpoint's.
+    tuned = tmp_path / "tuned"
+    logs = []
+    train(data, tuned, TrainConfig(preset=preset, epochs=1, lr=0.0, threads=1, scenes_per_batch=2, init=str(tmp_path / "best.pt")), overrides, log=logs.append)
+    assert any("initialised from" in m for m in logs)
+    first = json.loads((tuned / "metrics.json").read_text())["history"][0]
+    # lr 0: the checkpoint's weights (only BatchNorm's running statistics moved in the epoch).
+    assert first["kl"] == pytest.approx(ckpt["metrics"]["kl"], rel=0.01)
+    import torch
+
+    start = torch.load(tmp_path / "best.pt", weights_only=True)["state_dict"]
+    after = torch.load(tuned / "last.pt", weights_only=True)["state_dict"]
+    learned = [k for k in start if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert learned and all(torch.equal(start[k], after[k]) for k in learned)
+    with pytest.raises(TrainingError, match="model configuration differs"):
+        train(data, tmp_path / "other", TrainConfig(preset=preset, epochs=1, threads=1, init=str(tmp_path / "best.pt")), {**overrides, "field_rank": 2}, log=lambda *_: None)
 
 
 def test_envs_command_writes_maps_and_previews(tmp_path):
