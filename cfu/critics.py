@@ -207,7 +207,15 @@ class TerminalCritic(_Base):
 @register_critic
 class ObstacleCritic(_Base):
     """Footprint occupancy ``O(x_t)`` of the local costmap: above ``threshold`` a collision (flat
-    ``penalty``, the rollout stops there), below it ``O`` itself (keep clear of obstacles)."""
+    ``penalty``, the rollout stops there), below it ``O`` itself (keep clear of obstacles).
+
+    A robot that already stands in the inflated costmap (``O(x_0) > threshold``: started or
+    pushed close to a wall, or a new obstacle seen beside it) would see every rollout collide at
+    its first step, all at the same penalty, and the goal alone would choose the command (often a
+    turn into the wall). There a state collides only where the occupancy rises above the start's
+    by more than ``escape_margin``; the states in between pay ``O`` itself, so the rollouts that
+    leave the inflated zone soonest are the cheapest.
+    """
 
     name = "obstacle"
 
@@ -215,17 +223,20 @@ class ObstacleCritic(_Base):
     class Params:
         threshold: float = field(default=0.35, metadata={"range": (0.0, 1.0)})
         penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+        escape_margin: float = field(default=0.05, metadata={"range": (0.0, 1.0)})
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
         occupancy = context.occupancy(states)
-        collide = occupancy > F32(self.params.threshold)
+        limit = np.maximum(F32(self.params.threshold), occupancy[:, :1] + F32(self.params.escape_margin))
+        collide = occupancy > limit
         collide[:, 0] = False  # the start state is no decision
-        return CriticScore(per_state=occupancy, stop=collide)
+        # A collision state's raw score is inf: ``scaled`` turns it into the flat penalty.
+        return CriticScore(per_state=np.where(collide, F32(np.inf), occupancy), stop=collide)
 
     def scaled(self, raw: np.ndarray) -> np.ndarray:
-        # The penalty is flat; weight and power shape only the occupancy below the threshold.
-        cost = super().scaled(raw)
-        return np.where(raw > F32(self.params.threshold), F32(self.params.penalty), cost)
+        # The penalty is flat; weight and power shape only the occupancy of the other states.
+        collide = np.isinf(raw)
+        return np.where(collide, F32(self.params.penalty), super().scaled(np.where(collide, F32(0.0), raw)))
 
 
 DEFAULT_CRITICS: tuple[CriticConfig, ...] = (

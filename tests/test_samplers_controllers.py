@@ -192,10 +192,28 @@ def test_crashing_is_never_cheaper_than_driving_on_and_the_start_is_no_collision
     cost = TrajectoryCost(cfg, table, far_goal)
     xs = np.linspace(0, 3.0, 13, dtype=np.float32)
     straight = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs), np.ones_like(xs)], -1)
-    into_wall = straight.copy()  # sideways along the block: collides at step 1
-    into_wall[:, 0] = 0.0
-    into_wall[:, 1] = -np.linspace(0, 1.5, 13)
-    into_wall[:, 2] = -np.pi / 2
-    terms = cost(np.stack([straight, into_wall]))
-    assert not terms.collided[0] and terms.collided[1]
-    assert terms.total[0] < terms.total[1]
+    stay = np.repeat(straight[:1], 13, axis=0)  # standing on it: no deeper, but never out
+    into = straight.copy()  # backwards onto the block: deeper at once
+    into[:, 0] = -np.linspace(0, 1.5, 13)
+    terms = cost(np.stack([straight, stay, into]))
+    # Only going deeper is a collision (the escape rule): the rollouts that start in the
+    # inflated zone are not all one flat penalty, and leaving it is the cheapest.
+    assert terms.collided.tolist() == [False, False, True]
+    assert terms.total[0] < terms.total[1] < terms.total[2]
+
+
+def test_a_robot_in_the_inflated_zone_steers_out_instead_of_towards_the_goal():
+    """A wall 0.05 m from the robot's right side (inside the inflation) and the goal ahead-right,
+    through the wall. Every rollout used to collide at its first step (one flat penalty), so the
+    goal alone chose the command (a turn towards the wall); now the cycle leaves the zone."""
+    occ = np.zeros((121, 121), bool)
+    occ[64:, 40:100] = True  # rows 64+: y <= -0.2 m, 0.05 m from the right side (half width 0.15 m)
+    lm = build_local_map(occ, LocalMapSpec())
+    cfg = ControllerConfig(budget=512, horizon_s=2.0, prefetch_noise=False)
+    table = FootprintTable(lm.costmap, lm.geometry, cfg.cost.footprint)
+    assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > 0.35
+    ctrl = make_controller("mppi", cfg, seed=3)
+    r = ctrl.command(0.5, np.array([2.0, -1.5], np.float32), lm)
+    assert r.collision_free_fraction > 0.0
+    assert r.critics["chosen"]["obstacle"] < 2000.0  # the executed rollout is no collision
+    assert r.steer_rad > 0.0  # left, away from the wall; not right, towards the goal
