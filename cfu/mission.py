@@ -86,7 +86,8 @@ class Mission:
         r, cum = self.route, self._cum
         if len(r) == 1:
             return 0.0
-        lo = max(0, int(np.searchsorted(cum, self._s, side="right")) - 1)
+        # At the route's end (progress == its length) the search still holds the last segment.
+        lo = min(max(0, int(np.searchsorted(cum, self._s, side="right")) - 1), len(r) - 2)
         hi = int(np.searchsorted(cum, self._s + self.config.search_window_m, side="right"))
         hi = min(max(hi, lo + 1), len(r) - 1)
         a, b = r[lo:hi], r[lo + 1 : hi + 1]
