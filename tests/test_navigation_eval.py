@@ -138,6 +138,14 @@ def test_user_maps_pair_reject_and_key_by_relative_path(tmp_path, capsys):
     assert summary["table"]["maps|none|lidar"]["cells"]["mppi"]["16"]["episodes"] == 1
     assert summary["meta"]["rejected"] == []
     assert len(_rows(ResultStore(out / "navigation-maps" / "rows.jsonl"))) == 12  # the first run's rows are kept
+    # The same maps with a route: the table shows routed and goal only side by side, and only those.
+    assert main(args + ["--maps", str(other), "--route", "plan"]) == 0
+    summary = json.loads((out / "navigation-maps" / "summary.json").read_text())
+    assert set(summary["table"]) >= {"maps|none|lidar", "maps|plan|lidar"}
+    assert summary["table"]["maps|none|lidar"]["cells"]["mppi"]["16"]["episodes"] == 1
+    assert summary["table"]["maps|plan|lidar"]["cells"]["mppi"]["16"]["episodes"] == 1
+    md = (out / "navigation-maps" / "table.md").read_text()
+    assert "following a global route" in md and "goal only" in md
 
 
 def test_tiny_standard_run_completes_writes_tables_and_resumes(tmp_path, capsys):

@@ -247,6 +247,15 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
     }
     if config.maps_dir:
         meta.pop("families")
+        # The same episodes run with the other route mode (goal only / routed), when they are stored:
+        # the table then shows both, side by side (routed against goal only on the same tasks).
+        from .navigation_eval import ROUTE_MODES
+        mine = f"|{config.route}|"
+        other = [k.replace(mine, f"|{m}|", 1) for m in ROUTE_MODES if m != config.route for k in keys]
+        also = [k for k in other if k in store.rows]
+        if also:
+            keys = keys + also
+            meta["also_shown"] = f"the same {len(also)} episodes with route mode(s) other than {config.route!r}, from earlier runs"
     return name, keys, meta
 
 
