@@ -245,8 +245,6 @@ async def _first_route(runtime, navigator, goal) -> None:
 
 
 def _sim(args, config) -> int:
-    from .commands import CommandError, read_route_file
-
     sim = config.sim
     updates = {}
     if args.world is not None:
@@ -259,12 +257,7 @@ def _sim(args, config) -> int:
         config = replace(config, sim=replace(sim, **updates))
     if args.plan:
         config = replace(config, control=replace(config.control, map=config.sim.world))
-    route = None
-    if args.route is not None:
-        try:
-            route = read_route_file(args.route)
-        except CommandError as exc:
-            raise StartupError(str(exc)) from exc
+    route = _route_arg(args)
     goal = tuple(args.goal) if args.goal else None
     run_dir = args.run_dir or Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
     try:
@@ -291,6 +284,18 @@ def _sim(args, config) -> int:
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
     print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
+
+
+def _route_arg(args) -> list | None:
+    """The ``--route FILE`` waypoints, or None; a bad file is a start-up error (exit 2)."""
+    if args.route is None:
+        return None
+    from .commands import CommandError, read_route_file
+
+    try:
+        return read_route_file(args.route)
+    except CommandError as exc:
+        raise StartupError(str(exc)) from exc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -325,14 +330,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise StartupError(f"--controller: {exc}") from exc
         if args.sim:
             return _sim(args, config)
-        route = None
-        if args.route is not None:
-            from .commands import CommandError, read_route_file
-
-            try:
-                route = read_route_file(args.route)
-            except CommandError as exc:
-                raise StartupError(str(exc)) from exc
+        route = _route_arg(args)
         goal = tuple(args.goal) if args.goal else config.control.goal_xy_m
         route = route or (list(config.control.route_xy_m) if config.control.route_xy_m else None)
         run_dir = args.run_dir or (Path(config.log.run_dir) if config.log.run_dir else None)

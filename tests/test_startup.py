@@ -117,3 +117,13 @@ def test_export_model_never_runs_code_from_a_checkpoint(tmp_path):
         assert not marker.exists()
     finally:
         marker.unlink(missing_ok=True)
+
+
+@pytest.mark.parametrize("sim", [False, True])
+def test_a_bad_route_file_is_named_and_exits_2(tmp_path, capsys, bus, sim):
+    route = tmp_path / "route.txt"
+    route.write_text("0 0\n1 nan\n")
+    args = ["--sim", "--lockstep", "--route", str(route)] if sim else ["--config", str(_robot(tmp_path)), "--route", str(route)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "route.txt" in err and "Traceback" not in err
