@@ -80,6 +80,9 @@ def test_targets_sampler_is_more_uniform_than_mppi_on_a_small_scene():
     assert len(by["targets"]["kl_per_level"]) == 3
     assert by["targets"]["kl"] < by["mppi"]["kl"] - 0.5
     assert by["targets"]["entropy_ratio"] > by["mppi"]["entropy_ratio"]
+    # A sampler's numbers do not depend on the samplers run beside it, nor on their order.
+    alone = evaluate_scene(lm, sup, "toy", "toy", {"targets": samplers["targets"]}, SamplerEvalConfig(samples=5000), seed=0, single_frame=False)
+    assert alone[0]["kl"] == by["targets"]["kl"] and alone[0]["entropy_ratio"] == by["targets"]["entropy_ratio"]
 
 
 def test_scene_samplers_supervise_the_scene_again_with_their_changes(monkeypatch):

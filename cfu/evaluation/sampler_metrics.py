@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
@@ -171,8 +172,9 @@ def evaluate_scene(
     rng_goals = np.random.default_rng([seed, 11])
     last = supervision.cells[-1]
     goals = disc.centre(last[rng_goals.integers(0, len(last), cfg.goals_per_map)]) if single_frame else None
-    for si, (name, sampler) in enumerate(samplers.items()):
-        rng = np.random.default_rng([seed, 23, si])
+    for name, sampler in samplers.items():
+        # A sampler's stream depends on its name, not on which other samplers run beside it.
+        rng = np.random.default_rng([seed, 23, zlib.crc32(name.encode())])
         t1 = time.perf_counter()
         poses = sample_poses(sampler, local_map, sup_cfg, cfg.samples, rng)
         strict = _free_per_level(rollout_collides(local_map, poses, "strict"))
