@@ -24,7 +24,9 @@ drive the same core, so what the tests check in virtual time is what runs on the
 the excess); after ``grow_after_cycles`` calm cycles below ``grow_below`` it grows K back to the
 configured budget. It logs each change and reports it in the STATUS line and the run summary. A
 plan that took longer than ``max_latency_periods`` is not executed (the cycle brakes). At the
-floor, ``overload_after_cycles`` overruns in a row latch the ``compute overload`` fault. Sensor
+floor, ``overload_after_cycles`` overruns (plans longer than the period) among the last twice as
+many cycles latch the ``compute overload`` fault: a throttled computer alternates late and on-time
+plans, and a strict run of overruns would never come. Sensor
 staleness is judged when the plan starts, on the data the plan uses, against the sensors'
 ``stale_after_s``: a slow computer is reported as a slow computer, never as a dead LiDAR.
 """
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +62,8 @@ class BudgetGovernor:
         self.quantum = quantum
         self.budget = self.max_budget
         self._calm = 0
-        self.overruns_at_floor = 0
+        # The last 2 * overload_after_cycles cycles: overran the period at the floor, or not.
+        self._floor_overruns: deque[bool] = deque(maxlen=2 * config.overload_after_cycles)
         self.changes = 0
         self.lowest = self.max_budget
         self.cycles_degraded = 0
@@ -91,7 +95,7 @@ class BudgetGovernor:
 
     def observe(self, compute_s: float, period_s: float) -> tuple[str | None, bool]:
         """Account one cycle's compute time; returns (a message if K changed, whether the compute
-        has been overloaded at the floor for ``overload_after_cycles`` cycles in a row)."""
+        overran the period at the floor in ``overload_after_cycles`` of the last twice as many cycles)."""
         c = self.config
         u = compute_s / period_s
         if self.degraded:
@@ -107,11 +111,8 @@ class BudgetGovernor:
                 msg = self._set(self.budget * c.grow_factor)
         else:
             self._calm = 0
-        if self.budget <= self.min_budget and u > 1.0:
-            self.overruns_at_floor += 1
-        else:
-            self.overruns_at_floor = 0
-        return msg, self.overruns_at_floor >= c.overload_after_cycles
+        self._floor_overruns.append(self.budget <= self.min_budget and u > 1.0)
+        return msg, sum(self._floor_overruns) >= c.overload_after_cycles
 
     def summary(self) -> dict:
         return {"budget": self.budget, "max_budget": self.max_budget, "min_budget": self.min_budget, "lowest": self.lowest,

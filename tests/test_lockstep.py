@@ -175,6 +175,21 @@ def test_past_the_floor_a_compute_overload_fault_latches_and_brakes():
     assert not any("stale" in c["reason"] for c in sim.records if c["t"] > 1.0)
 
 
+def test_a_throttled_computer_that_alternates_late_and_on_time_plans_still_latches_the_overload():
+    """A CPU quota lets every other plan through on time: overruns never come in a strict row,
+    but five of the last ten cycles at the floor overran the period."""
+    cfg = _fault_config()
+
+    def hooks(sim, t):
+        if t >= 3.0:
+            sim.faults.compute_time_s = 0.15 if round(t * 10) % 2 else 0.01
+
+    sim, res = _run(cfg, 8.0, hooks)
+    assert res.summary.faults.get("fault:compute overload", 0) >= 1
+    assert res.summary.budget["lowest"] == cfg.control.overload.min_budget
+    assert any("compute overload" in c["reason"] for c in sim.records if c["t"] > 5.0)
+
+
 def test_the_run_log_keeps_the_previous_runs_and_rolls_over(tmp_path):
     path = tmp_path / "run.jsonl"
     for i in range(3):
