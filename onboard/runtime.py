@@ -75,7 +75,9 @@ class RunSummary:
     error: str = ""
 
     def to_dict(self) -> dict:
-        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+        """JSON-ready: floats rounded, and a figure that does not exist (NaN: no cycle, or the CPU
+        share of a lockstep run) written as null, so strict JSON readers can parse it."""
+        return {k: ((None if math.isnan(v) else round(v, 4)) if isinstance(v, float) else v) for k, v in asdict(self).items()}
 
 
 class LatencyStats:

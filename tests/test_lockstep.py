@@ -4,6 +4,7 @@ No test here reads a clock: time is the simulation's, and a plan's compute time 
 each outcome is the same on a fast, a slow or a loaded machine.
 """
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,6 +58,13 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
     rows = read_log(tmp_path / "a" / "run.jsonl")
     assert {"config", "scan", "pose", "cycle", "summary"} <= {r["type"] for r in rows}
     assert (tmp_path / "a" / "trajectory.png").stat().st_size > 10_000
+
+    def strict(text):  # JSON as the standard has it: no NaN or Infinity
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in a JSON file"))
+
+    assert strict((tmp_path / "a" / "summary.json").read_text())["success"] is True
+    for line in (tmp_path / "a" / "run.jsonl").read_text().splitlines():
+        strict(line)
     report = replay(tmp_path / "a" / "run.jsonl")
     assert report["cycles_compared"] > 20 and report["agreement"] >= 0.99
     # The same seed gives the same run, command for command.
