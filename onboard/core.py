@@ -111,8 +111,10 @@ class BudgetGovernor:
                 msg = self._set(self.budget * c.grow_factor)
         else:
             self._calm = 0
-        self._floor_overruns.append(self.budget <= self.min_budget and u > 1.0)
-        return msg, sum(self._floor_overruns) >= c.overload_after_cycles
+        overrun = self.budget <= self.min_budget and u > 1.0
+        self._floor_overruns.append(overrun)
+        # Only an overrunning cycle reports: once the compute keeps up, nothing re-latches.
+        return msg, overrun and sum(self._floor_overruns) >= c.overload_after_cycles
 
     def summary(self) -> dict:
         return {"budget": self.budget, "max_budget": self.max_budget, "min_budget": self.min_budget, "lowest": self.lowest,

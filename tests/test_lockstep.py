@@ -198,6 +198,17 @@ def test_a_throttled_computer_that_alternates_late_and_on_time_plans_still_latch
     assert any("compute overload" in c["reason"] for c in sim.records if c["t"] > 5.0)
 
 
+def test_the_overload_report_stops_with_the_first_plan_that_keeps_up():
+    from onboard.config import OverloadConfig
+    from onboard.core import BudgetGovernor
+
+    g = BudgetGovernor(OverloadConfig(), max_budget=2048)
+    seen = [g.observe(0.15, 0.1)[1] for _ in range(12)]  # overruns: down to the floor, then reported
+    assert g.budget == 256 and seen[-1] and not seen[0]
+    assert g.observe(0.02, 0.1)[1] is False  # the compute keeps up: no report, though the window is full
+    assert g.observe(0.15, 0.1)[1] is True  # and the next overrun at the floor reports again
+
+
 def test_the_run_log_keeps_the_previous_runs_and_rolls_over(tmp_path):
     path = tmp_path / "run.jsonl"
     for i in range(3):
