@@ -13,7 +13,6 @@ history); its "disc" row is the cheap two-disc obstacle cost, a machine calibrat
 """
 
 import argparse
-import multiprocessing as mp
 import os
 import sys
 from pathlib import Path
@@ -27,6 +26,7 @@ from cfu.controllers import ControllerConfig, make_controller  # noqa: E402
 from cfu.costs import FootprintTable  # noqa: E402
 from cfu.envs import BarnSettings, generate_barn_env  # noqa: E402
 from cfu.inference import OnnxSampler, SessionConfig, default_model_dir, make_session  # noqa: E402
+from cfu.machine import in_fresh_process  # noqa: E402
 from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan  # noqa: E402
 
 
@@ -136,21 +136,12 @@ def _measure(job: tuple) -> dict:
     return row
 
 
-def _child(job: tuple, queue) -> None:
+def _measure_job(job: tuple) -> dict:
+    """One row; a missing optional peer is a row that says how to install it."""
     try:
-        queue.put(_measure(job))
+        return _measure(job)
     except ImportError as exc:
-        queue.put({"kind": job[0], "k": job[1], "threads": job[2], "error": f"{exc} (pip install 'cfu-onboard[bench]')"})
-
-
-def _in_own_process(job: tuple) -> dict:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_child, args=(job, queue))
-    proc.start()
-    row = queue.get()
-    proc.join()
-    return row
+        return {"kind": job[0], "k": job[1], "threads": job[2], "error": f"{exc} (pip install 'cfu-onboard[bench]')"}
 
 
 def main() -> None:
@@ -170,7 +161,7 @@ def main() -> None:
         for t in threads:
             for kind in ("ours-mppi", "ours-cfu-mppi", "pytorch-mppi") + (("pytorch-mppi-disc",) if k == max(ks) else ()):
                 iters = args.iters if kind.startswith("ours") else max(30, args.iters // 4)
-                rows.append(_in_own_process((kind, k, t, iters, args.model)))
+                rows.append(in_fresh_process(_measure_job, (kind, k, t, iters, args.model)))
                 print(f"  {kind:18s} K={k:5d} threads={t}: " + (f"p50 {rows[-1]['p50_ms']:.2f} ms, p99 {rows[-1]['p99_ms']:.2f} ms" if "p50_ms" in rows[-1] else rows[-1]["error"]), flush=True)
     best = {}
     for r in rows:

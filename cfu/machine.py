@@ -7,7 +7,7 @@ import platform
 import subprocess
 from pathlib import Path
 
-__all__ = ["cpu_name", "describe", "git_commit"]
+__all__ = ["cpu_name", "describe", "git_commit", "in_fresh_process"]
 
 
 def cpu_name() -> str:
@@ -58,3 +58,24 @@ def git_commit() -> dict:
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": rev or None, "dirty": dirty}
+
+
+def _call_into(queue, fn, args: tuple) -> None:
+    try:
+        queue.put(fn(*args))
+    except BaseException as exc:  # noqa: BLE001 - reported by the parent
+        queue.put({"error": f"{type(exc).__name__}: {exc}"})
+
+
+def in_fresh_process(fn, *args):
+    """``fn(*args)`` in a newly spawned process, so that thread pools (onnxruntime, OpenMP) of one
+    measurement never spin against another's; its result, or ``{"error": ...}`` if it raised."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_call_into, args=(queue, fn, args))
+    proc.start()
+    result = queue.get()
+    proc.join()
+    return result

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import platform
 import sys
@@ -30,6 +29,7 @@ import numpy as np
 
 from cfu.controllers import make_controller
 from cfu.inference import OnnxSampler, SessionConfig, make_session
+from cfu.machine import in_fresh_process
 from cfu.perception import LidarSpec, local_map_from_scan, simulate_scan
 from cfu.samplers import cuniform_sampler
 
@@ -132,23 +132,6 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     return out
 
 
-def _child(args: tuple, queue) -> None:
-    try:
-        queue.put(measure(*args))
-    except BaseException as exc:  # noqa: BLE001 - reported by the parent
-        queue.put({"error": f"{type(exc).__name__}: {exc}"})
-
-
-def _in_own_process(args: tuple) -> dict:
-    """One measurement in a fresh process: thread pools of one setting never spin against another's."""
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    p = ctx.Process(target=_child, args=(args, queue))
-    p.start()
-    res = queue.get()
-    p.join()
-    return res
-
 
 def _paper_row(paper_dir: Path, threads: int, iters: int, steps: int, k: int) -> dict:
     """The paper-size network's sampler graph (exported separately, untrained: latency only)."""
@@ -216,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     for threads in (int(t) for t in args.threads.split(",")):
         print(f"measuring at {threads} intra-op thread(s) in a fresh process ...", file=sys.stderr)
-        runs.append(_in_own_process((config, threads, args.iters, ks, args.model)))
+        runs.append(in_fresh_process(measure, config, threads, args.iters, ks, args.model))
     report = {"config": config, "runs": runs}
     if args.paper_model is not None and runs and "steps" in runs[0]:
         report["paper"] = _paper_row(args.paper_model, int(args.threads.split(",")[0]), args.iters, runs[0]["steps"], runs[0]["budget"] // 2)
