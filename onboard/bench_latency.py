@@ -4,8 +4,8 @@ The cycle is the robot's (``--config``, default ``config/robot.yaml``): its budg
 and time step (the sampler graph unrolled for that many steps), its local map. A cycle is
 perception (one S2 revolution -> local SDF/costmap) plus the controller's command. For each
 intra-op thread count (``--threads 1,2``) one fresh process measures the three controllers
-interleaved, cycle by cycle, so they share the machine's state and their ratios are fair; a K
-sweep and the CFU sampler graph alone follow. Nothing here needs torch: the paper-size network
+interleaved, cycle by cycle, so they share the machine's state and their ratios are fair;
+perception alone and a K sweep follow. Nothing here needs torch: the paper-size network
 is timed from a folder exported with ``export-model --random-init paper --steps T --out DIR``
 (``--paper-model DIR``).
 
@@ -29,7 +29,7 @@ import numpy as np
 
 from cfu.controllers import make_controller
 from cfu.inference import OnnxSampler, SessionConfig, make_session
-from cfu.machine import in_fresh_process
+from cfu.machine import describe, in_fresh_process
 from cfu.perception import LidarSpec, local_map_from_scan, simulate_scan
 from cfu.samplers import cuniform_sampler
 
@@ -42,8 +42,6 @@ CONTROLLERS = ("mppi", "cu-mppi", "cfu-mppi")
 def machine_header(threads: int | None = None) -> dict:
     """What a number was measured on (printed first by every benchmark)."""
     import onnxruntime as ort
-
-    from cfu.machine import describe
 
     d = describe()
     d.update(onnxruntime=ort.__version__, providers=ort.get_available_providers(), platform=platform.platform(),
@@ -76,7 +74,7 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     mpc = cfg.control.mpc
     spec = cfg.control.local_map
     scan = _scene()
-    session = make_session(model_path(cfg), SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
+    session = make_session(model_path(cfg), cfg.model.session)
     samplers = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": OnnxSampler(session, mpc.vehicle)}
     goal = np.array([3.5, 0.8], F32)
 
@@ -103,7 +101,7 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     out["parts_p50_ms"] = {name: {k: round(1000 * float(np.median([p[k] for p in ps])), 3) for k in ps[0]} for name, ps in parts.items()}
     base = out["cycle"]["mppi"]
     out["ratio_to_mppi"] = {name: {q: round(s[q] / base[q], 3) for q in ("p50", "p99")} for name, s in out["cycle"].items()}
-    # 2. Perception alone, and the CFU sampler graph alone at K/2.
+    # 2. Perception alone.
     per = []
     for _ in range(iters):
         t0 = time.perf_counter()
