@@ -89,19 +89,24 @@ class SamplerGraph(nn.Module):
     (3, T + 1, K)`` (x, y, heading wrapped to [-pi, pi)). Step- and component-major, the layout
     ``cfu.dynamics.rollout`` and the costs work in: no transpose in the graph or after it.
 
-    The field head's loop is written for a CPU, where onnxruntime spends ~2-3 us per node on
-    (K,)-vectors whatever their length, and broadcasts of a ``(K, 1)`` column across a row are
-    slow: the position is integrated in the field's cell units (``floor`` gives the cell, no
-    rescale per step), the heading bin wraps through a small lookup table (no modulo), the
-    decoder's bias rides in the table as a constant column (one product per step), and the
-    inverse CDF runs on ``(A, K)``: ``exp(logits - max)`` (the softmax without its division),
-    a triangular product whose last row is the total, and a comparison with ``u * total``, all
-    row-broadcasts. The rows looked up are :func:`cfu.model.field_rows`' (the same floor
+    The field head's loop is written for a CPU, where onnxruntime pays per node and per pass
+    over an ``(A, K)`` array, and where a reduction over the leading axis or a broadcast of a
+    ``(K, 1)`` column across a row is slow: the position is integrated in the field's cell units
+    (``floor`` gives the cell, no rescale per step), the heading bin wraps through a small lookup
+    table (no modulo), and the inverse CDF runs on ``(A, K)`` in row-broadcasts only:
+    ``exp(centred logits)`` from one Gemm (the decoder centred over the actions, its bias a
+    broadcast column: the softmax's shift without a max), a triangular product whose last row is
+    the total, and a comparison with ``u * total``. Outputs are joined from 1-D pieces (no
+    Unsqueeze per piece). The rows looked up are :func:`cfu.model.field_rows`' (the same floor
     arithmetic, so a state sits in the same cell up to float rounding at cell borders).
+    Against layout 3's loop (max-shifted logits, a transpose per step) this is ~8 % less
+    sampler time at K = 1024, T = 20 on one thread (``docs/design.md``).
     """
 
     #: Headings the lookup table covers without clamping: +-TURNS turns from the start.
     TURNS = 4
+    #: Centred logits are clipped here before exp (A * exp(60) stays far below float32's max).
+    LOGIT_CLIP = 60.0
 
     def __init__(self, model: CFUSampler, steps: int, bins: torch.Tensor, wheelbase_m: float, max_steer_rad: float):
         super().__init__()
@@ -135,6 +140,14 @@ class SamplerGraph(nn.Module):
         # Evenly spaced bins (the supervision's) are an affine function of the index: no gather.
         self.uniform_bins = bool(torch.allclose(bins, bins[0] + step * torch.arange(a, dtype=torch.float64), atol=1e-6))
         self.bin0, self.bin_step = float(bins[0]), float(step)
+        # The decoder and its bias centred over the actions: the logits minus their mean come out
+        # of the one product (softmax does not see the shift), so no max over the actions is taken;
+        # the clip keeps exp finite whatever a network says (the shipped one's centred logits stay
+        # within ~15 nats; export.verify.parity reports the largest on its test map).
+        with torch.no_grad():
+            dec, bias = model.decoder.weight, model.decoder.bias[:, None]  # (A, rank), (A, 1)
+            self.register_buffer("centred_decoder", dec - dec.mean(dim=0, keepdim=True))
+            self.register_buffer("centred_bias", bias - bias.mean())
 
     @classmethod
     def for_supervision(cls, model: CFUSampler, steps: int, supervision) -> SamplerGraph:
@@ -147,21 +160,15 @@ class SamplerGraph(nn.Module):
         return self._mlp_forward(sdf, uniforms, jitter, speed, dt)
 
     def _table(self, sdf: torch.Tensor) -> torch.Tensor:
-        """``(rows * cols * Hb, rank + 1)``: the model's embedding table with a constant-1 column."""
+        """``(rows * cols * Hb, rank)``: the model's embedding table (:meth:`CFUSampler.encode`,
+        from the U-Net's uncropped output: one slice fewer)."""
         m = self.model
-        cfg = m.config
-        hb, r, c = cfg.field_headings, cfg.field_rank, cfg.feature_channels
-        w = m.table_weight.reshape(c, hb, r)
-        w = torch.cat([w, torch.zeros_like(w[:, :, :1])], dim=2).reshape(c, hb * (r + 1))
-        b = m.table_bias.reshape(hb, r)
-        b = torch.cat([b, torch.ones_like(b[:, :1])], dim=1).reshape(-1)
-        return (m.field_cells(m.features(sdf, crop=False), uncropped=True)[0] @ w + b).reshape(-1, r + 1)
+        cells = m.field_cells(m.features(sdf, crop=False), uncropped=True)[0]
+        return (cells @ m.table_weight + m.table_bias).reshape(-1, m.config.field_rank)
 
     def _field_forward(self, sdf, uniforms, jitter, speed, dt):
-        m = self.model
         table = self._table(sdf)
-        decoder = torch.cat([m.decoder.weight, m.decoder.bias[:, None]], dim=1).t()  # (rank + 1, A)
-        u_t = uniforms
+        decoder, bias = self.centred_decoder, self.centred_bias
         j_t = jitter + self.bin0 if self.uniform_bins else jitter
         zero = torch.zeros_like(uniforms[0])
         col_f = zero + self.x_offset  # position in (fractional) cell units
@@ -173,14 +180,15 @@ class SamplerGraph(nn.Module):
         col_step, row_step, h_turn = step_len * self.x_scale, step_len * self.y_scale, turn * self.h_scale
         cols, rows, ths, steers = [col_f], [row_f], [th], []
         for t in range(self.steps):
+            # Floor before every Cast: ONNX leaves float -> int rounding to the backend.
             col = torch.clamp(torch.floor(col_f), 0.0, self.x_hi)
             row = torch.clamp(torch.floor(row_f), 0.0, self.y_hi)
             h = self.wrap_table[torch.floor(torch.clamp(h_f, 0.0, self.h_top)).long()]
-            idx_row = (row * self.row_coef + (col * self.col_coef + h)).long()
-            logits = table[idx_row] @ decoder  # (K, A)
-            z = torch.exp(logits.t() - logits.max(dim=1).values)  # (A, K)
+            emb = table[(row * self.row_coef + (col * self.col_coef + h)).long()]  # (K, rank)
+            logits = torch.addmm(bias, decoder, emb.t())  # (A, K): one Gemm, the bias a broadcast column
+            z = torch.exp(torch.clamp(logits, max=self.LOGIT_CLIP))
             cdf = self.tril @ z
-            idx = (cdf < u_t[t] * cdf[-1]).to(torch.float32).sum(dim=0)
+            idx = (cdf < uniforms[t] * cdf[-1]).to(torch.float32).sum(dim=0)
             if self.uniform_bins:
                 steer = idx * self.bin_step + j_t[t]
             else:
@@ -188,16 +196,20 @@ class SamplerGraph(nn.Module):
             steer = torch.clamp(steer, -self.max_steer_rad, self.max_steer_rad)
             tan = torch.tan(steer)
             th = th + turn * tan  # wrapped once at the end: the lookup table wraps the bin
-            h_f = h_f + h_turn * tan
+            if t + 1 < self.steps:
+                h_f = h_f + h_turn * tan
             col_f = col_f + col_step * torch.cos(th)
             row_f = row_f + row_step * torch.sin(th)
             cols.append(col_f)
             rows.append(row_f)
             ths.append(th)
             steers.append(steer)
-        x = (torch.stack(cols) - self.x_offset) / self.x_scale
-        y = (torch.stack(rows) - self.y_offset) / self.y_scale
-        return torch.stack(steers), torch.stack([x, y, wrap_pi(torch.stack(ths))])
+        # 1-D pieces joined, then reshaped: no Unsqueeze per piece.
+        n = self.steps + 1
+        x = (torch.cat(cols).reshape(n, -1) - self.x_offset) / self.x_scale
+        y = (torch.cat(rows).reshape(n, -1) - self.y_offset) / self.y_scale
+        th_all = wrap_pi(torch.cat(ths).reshape(n, -1))
+        return torch.cat(steers).reshape(self.steps, -1), torch.cat([x, y, th_all]).reshape(3, n, -1)
 
     def _mlp_forward(self, sdf, uniforms, jitter, speed, dt):
         model = self.model

@@ -182,4 +182,10 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
                 "pose_max_abs_diff_m_agreeing": float(pose_err[same].max()) if same.any() else None,
                 "ok": bool(same.mean() >= 0.999 and (not same.any() or pose_err[same].max() <= 1e-4)),
             }
+            if cfg.head == "field":
+                # The graph clips centred logits before exp; on this map none may come near the clip.
+                table = model.encode(torch.from_numpy(sdf))
+                centred = float((table @ g.centred_decoder.t() + g.centred_bias.t()).max())
+                out["sampler"]["max_centred_logit"] = centred
+                out["sampler"]["ok"] = out["sampler"]["ok"] and centred < g.LOGIT_CLIP / 2
     return out

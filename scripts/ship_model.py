@@ -4,6 +4,7 @@ the ONNX graphs the runtime, the evaluation and the latency benchmark use, the t
 metrics and loss curve, and the export report. Run from the repository root.
 
     python scripts/ship_model.py runs/field_small_h16 [--notes notes.md]   # notes: why this head and size
+    python scripts/ship_model.py --reexport   # the shipped checkpoint's graphs again (after an export change)
 """
 
 import argparse
@@ -20,15 +21,19 @@ DEST = Path("cfu/models/default")
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("run", type=Path)
+    p.add_argument("run", type=Path, nargs="?", help="a training run folder (best.pt, card.md, ...)")
     p.add_argument("--notes", type=Path, default=None, help="Markdown appended to the card (why this head and size)")
+    p.add_argument("--reexport", action="store_true", help="keep the shipped checkpoint and card; export its graphs again")
     args = p.parse_args()
-    ckpt = torch.load(args.run / "best.pt", map_location="cpu", weights_only=True)
-    if DEST.exists():
-        shutil.rmtree(DEST)
-    DEST.mkdir(parents=True)
-    slim = {k: ckpt[k] for k in ("model_config", "state_dict", "train_config", "supervision", "data", "metrics")}
-    torch.save(slim, DEST / "checkpoint.pt")
+    if args.reexport == (args.run is not None):
+        p.error("give a run folder, or --reexport")
+    if not args.reexport:
+        ckpt = torch.load(args.run / "best.pt", map_location="cpu", weights_only=True)
+        if DEST.exists():
+            shutil.rmtree(DEST)
+        DEST.mkdir(parents=True)
+        slim = {k: ckpt[k] for k in ("model_config", "state_dict", "train_config", "supervision", "data", "metrics")}
+        torch.save(slim, DEST / "checkpoint.pt")
     # One unrolled sampler per horizon the configurations use: 12 steps (the paper's 1.2 s at
     # 0.1 s) and 20 steps (2.0 s, the default of config/robot.yaml and config/sim.yaml).
     reports = {}
@@ -44,7 +49,7 @@ def main() -> None:
         (DEST / "sampler.onnx").rename(DEST / f"sampler_T{steps}.onnx")
         reports[f"T{steps}"] = json.loads((DEST / "report.json").read_text())
     (DEST / "report.json").write_text(json.dumps(reports, indent=1))
-    for name in ("card.md", "card.json", "metrics.json", "loss.png"):
+    for name in ("card.md", "card.json", "metrics.json", "loss.png") if args.run else ():
         shutil.copy(args.run / name, DEST / name)
     if args.notes:
         with open(DEST / "card.md", "a") as f:

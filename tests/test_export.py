@@ -97,6 +97,32 @@ def test_onnx_sampler_equals_the_numpy_field_sampler(exported):
     np.testing.assert_allclose(poses_np[:, 1], poses_onnx[:, 1], atol=1e-5)
 
 
+@pytest.mark.parametrize("steps", [12, 20])
+def test_shipped_sampler_graphs_draw_what_the_shipped_field_gives(steps):
+    """The robot's graphs (the loop of export/graphs.py) against the numpy sampler on the shipped
+    field graph, on a real local map: the same sequences for the same uniforms, at both horizons."""
+    from cfu.envs import BarnSettings, generate_barn_env
+    from cfu.inference import default_model_dir
+    from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan
+
+    env = generate_barn_env(np.random.default_rng(3), BarnSettings(0.3, 3))
+    scan = simulate_scan(env.grid, np.array([2.5, 0.3, 0.2]), LidarSpec(n_beams=720, max_range_m=4.0))
+    lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, LocalMapSpec(), max_range_m=4.0)
+    sampler = OnnxSampler(make_session(default_model_dir() / f"sampler_T{steps}.onnx", CPU), BicycleParams())
+    field = onnx_field_sampler(make_session(default_model_dir() / "field.onnx", CPU), BicycleParams())
+    rng = np.random.default_rng(1)
+    u = rng.random((1024, steps), dtype=np.float32)
+    j = (rng.standard_normal((1024, steps)) * 0.004).astype(np.float32)
+    feeds = {"sdf": lm.sdf.astype(np.float32)[None], "uniforms": u.T.copy(), "jitter": j.T.copy(), "speed": np.array([1.5], np.float32), "dt": np.array([0.1], np.float32)}
+    steer_onnx, poses_onnx = sampler.info.run(feeds)
+    field.policy.prepare(lm)
+    steer_np, poses_np = sample_steering(field.policy, 1024, steps, 1.5, 0.1, BicycleParams(), SUP.actions_rad, u, j)
+    same = np.isclose(steer_np, steer_onnx.T, atol=1e-5).all(axis=1)
+    assert same.mean() >= 0.995
+    assert len(np.unique(steer_onnx[0].round(3))) > 5  # a real distribution, not one action
+    np.testing.assert_allclose(poses_np[same][:, :, :2], poses_onnx.transpose(2, 1, 0)[same][:, :, :2], atol=1e-4)
+
+
 def test_runtime_refuses_a_model_whose_metadata_does_not_match(exported):
     _, paths = exported
     info = make_session(paths["sampler"], CPU)
