@@ -105,6 +105,7 @@ class ControlResult:
     budget: int = 0
     critics: dict = field(default_factory=dict)
     cost: TrajectoryCost | None = field(default=None, repr=False)  # this cycle's critics (footprint table included)
+    collision_step: int | None = None  # the executed nominal's rollout collides at this step (None: it does not)
 
 
 def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
@@ -235,6 +236,7 @@ class Controller:
             budget,
             critics,
             cost,
+            int(chosen.first_collision[0]) if chosen.collided[0] else None,
         )
 
 

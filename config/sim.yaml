@@ -13,10 +13,21 @@ control:
   rate_hz: 10.0
   controller: cfu-mppi
   goal_tolerance_m: 0.3
+  # The robot's map: the goal gets a route from the global planner, as on a mapped floor. Towards
+  # the goal alone, the 2 s horizon steers into the S-turn's first wall in 2 of 16 lockstep seeds
+  # (the collision-ahead brake turns those into stops there); routed, 16 of 16 arrive.
+  map: config/worlds/s_turn.yaml
   mpc:
     budget: 2048
     horizon_s: 2.0               # 20 steps; the sampler was trained for 1.2 s (operational scaling)
     dt_s: 0.1
+    cost:
+      critics:                     # the paper's cost towards the route's lookahead point, plus the route
+        - {name: goal_distance, weight: 1.0}
+        - {name: obstacle, weight: 100.0, params: {threshold: 0.35, penalty: 2000.0}}
+        - {name: terminal, weight: 5.0}
+        - {name: path_align, weight: 5.0}
+        - {name: path_angle, weight: 2.0}
 model:
   session:
     providers: [CPUExecutionProvider]

@@ -140,6 +140,13 @@ class ControlSection:
     goal_tolerance_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
     # Near the goal the speed command is capped at sqrt(2 a d) so that the robot can stop there.
     goal_approach_decel_mps2: float = field(default=1.5, metadata={"range": (0.1, 20.0)})
+    # When even the executed plan's rollout collides, the speed command is capped so that the
+    # robot can stop short of that collision: a reaction time (a period, the actuator's lag) at
+    # the speed, then this deceleration, within the distance less a margin (0 = off). MPPI alone
+    # drives the best of its colliding plans at full speed.
+    collision_approach_decel_mps2: float = field(default=2.0, metadata={"range": (0.0, 20.0)})
+    collision_reaction_s: float = field(default=0.25, metadata={"range": (0.0, 2.0)})
+    collision_margin_m: float = field(default=0.05, metadata={"range": (0.0, 2.0)})
     mpc: ControllerConfig = ControllerConfig()
     local_map: LocalMapSpec = LocalMapSpec()
     overload: OverloadConfig = OverloadConfig()

@@ -51,6 +51,10 @@ __all__ = ["BudgetGovernor", "CycleInputs", "CycleOutput", "ControlCore", "Lidar
 
 log = logging.getLogger(__name__)
 
+#: A measured speed this much above the speed that can still stop short of the plan's collision brakes
+#: (below it the plan's capped speed command is enough; the margin keeps speed noise from braking).
+STOP_SPEED_TOLERANCE_MPS = 0.05
+
 
 class BudgetGovernor:
     """The anytime budget: K follows the compute time (see the module docstring)."""
@@ -227,6 +231,8 @@ class _Counters:
     cycles: int = 0
     plans: int = 0
     late_plans: int = 0
+    collision_caps: int = 0  # plans whose own rollout collided: speed capped to stop short of it
+    collision_brakes: int = 0  # ... and the robot was already too fast for that: braked
     failed_cycles: int = 0
     consecutive_failures: int = 0
     faults: dict = field(default_factory=dict)
@@ -413,6 +419,9 @@ class ControlCore:
                       scan_stamp_s=inputs.scan.stamp_s, scan_sequence=inputs.scan.sequence, goal_local=[float(v) for v in inputs.goal_xy],
                       path_local=None if inputs.path_xy is None else np.round(inputs.path_xy, 5).tolist(), remaining_m=inputs.remaining_m,
                       critics=result.critics)
+        if result.collision_ahead_m is not None:
+            record["collision_ahead_m"] = round(result.collision_ahead_m, 3)
+            self.counters.collision_caps += 1
         if result.route_blocked:
             record["route_blocked"] = True
             if self.mission is not None and self.mission.route is not None and done_s - self._last_replan_s >= self.config.control.mission.replan_interval_s:
@@ -421,6 +430,10 @@ class ControlCore:
         if compute_s > self.config.control.overload.max_latency_periods * period:
             self.counters.late_plans += 1
             return self._brake(record, f"late plan ({1000 * compute_s:.0f} ms)", result=result)
+        if result.stop_speed_mps is not None and inputs.speed_mps > result.stop_speed_mps + STOP_SPEED_TOLERANCE_MPS:
+            # Even the best plan hits something, and too close to slow down gently: brake now.
+            self.counters.collision_brakes += 1
+            return self._brake(record, f"collision ahead ({result.collision_ahead_m:.2f} m)", result=result)
         cmd = self.safety.guard(result.steer_rad, result.speed_mps)
         return CycleOutput(cmd, self._finish_record(record, cmd), result, scan=inputs.scan)
 
@@ -455,6 +468,6 @@ class ControlCore:
 
     def summary(self) -> dict:
         c = self.counters
-        return {"plans": c.plans, "late_plans": c.late_plans, "failed_cycles": c.failed_cycles, "governor": self.governor.summary(), "replans": self.replans,
+        return {"plans": c.plans, "late_plans": c.late_plans, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes, "governor": self.governor.summary(), "replans": self.replans,
                 "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
                 "poses_rejected": self.pose_check.rejected}

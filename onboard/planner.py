@@ -66,6 +66,12 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
     return make_controller(name, mpc, samplers, seed=config.control.seed), session
 
 
+def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> float:
+    """The highest speed ``v`` from which ``v * reaction_s + v^2 / (2 a)`` fits in ``distance_m``."""
+    d = max(distance_m, 0.0)
+    return decel_mps2 * (math.sqrt(reaction_s * reaction_s + 2.0 * d / decel_mps2) - reaction_s)
+
+
 @dataclass
 class PlanResult:
     steer_rad: float
@@ -76,6 +82,8 @@ class PlanResult:
     seconds: dict
     critics: dict
     route_blocked: bool = False
+    collision_ahead_m: float | None = None  # the executed plan collides this far ahead (None: it does not)
+    stop_speed_mps: float | None = None  # the highest speed that can still stop short of it
 
 
 class Planner:
@@ -102,6 +110,8 @@ class Planner:
 
         ``remaining_m``: the distance left to the mission's goal (along the route); near it the
         speed is capped at ``sqrt(2 a d)`` so the robot can stop there (the rollouts do not stop).
+        If the executed plan's own rollout collides, the speed is capped so that the robot can still
+        stop short of that collision (:func:`stopping_speed`; the core brakes if it is already faster).
         """
         t0 = time.perf_counter()
         res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget)
@@ -111,8 +121,15 @@ class Planner:
         left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
         stop_dist = max(left - 0.5 * ctl.goal_tolerance_m, 0.0)
         target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))
+        ahead = stop_speed = None
+        if res.collision_step is not None:
+            xy = res.best_states[: res.collision_step + 1, :2]
+            ahead = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+            if ctl.collision_approach_decel_mps2 > 0.0:
+                stop_speed = stopping_speed(ahead - ctl.collision_margin_m, ctl.collision_approach_decel_mps2, ctl.collision_reaction_s)
+                target = min(target, stop_speed)
         blocked = route_blocked(path_xy, res.cost.footprint.occupancy, ctl.mission) if path_xy is not None else False
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)
-        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics, blocked)
+        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics, blocked, ahead, stop_speed)

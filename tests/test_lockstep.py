@@ -74,6 +74,42 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
     assert first == second and again.time_s == res.time_s
 
 
+def _goal_only(seed: int, **control):
+    """Straight for the goal, no route: the paper's cost alone (the S-turn's first wall is a trap)."""
+    from cfu.controllers import ControllerConfig
+
+    cfg = _config()
+    mpc = replace(cfg.control.mpc, cost=ControllerConfig().cost)
+    return replace(cfg, control=replace(cfg.control, map="", seed=seed, mpc=mpc, **control))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("guard", [False, True])
+def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guard):
+    # Seed 1 heads for the goal straight into the S-turn's first wall at ~1.2 m/s: MPPI alone drives
+    # the best of its colliding plans into it; the collision-ahead cap and brake stop the robot first.
+    cfg = _goal_only(1, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    sim, res = _run(cfg, 6.0)
+    cycles = [r for r in res.records if r.get("collision_ahead_m") is not None]
+    assert cycles, "the scenario no longer produces a colliding best plan"
+    if not guard:
+        assert res.collided
+        return
+    assert not res.collided and res.summary.outcome != "collision"
+    assert any(r["reason"].startswith("collision ahead") for r in cycles)
+    assert sim.core.counters.collision_brakes >= 1
+
+
+def test_stopping_speed_stops_within_the_distance():
+    from onboard.planner import stopping_speed
+
+    for d, a, tr in [(0.6, 2.0, 0.25), (2.0, 3.0, 0.1), (0.05, 2.0, 0.0)]:
+        v = stopping_speed(d, a, tr)
+        assert v * tr + v * v / (2 * a) == pytest.approx(d)
+    assert stopping_speed(-0.3, 2.0, 0.25) == 0.0
+    assert stopping_speed(1.0, 2.0, 0.0) == pytest.approx(2.0)  # sqrt(2 a d)
+
+
 @pytest.mark.parametrize("source", ["pose", "lidar"])
 def test_stale_source_brakes_within_one_control_period_and_rearms(source):
     cfg = _fault_config()
