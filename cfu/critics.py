@@ -87,6 +87,8 @@ class CriticContext:
     dt_s: float = 0.1
     _d2_of: np.ndarray | None = field(default=None, repr=False)
     _d2: np.ndarray | None = field(default=None, repr=False)
+    _near_of: np.ndarray | None = field(default=None, repr=False)
+    _near: tuple | None = field(default=None, repr=False)
 
     def goal_d2(self, states: np.ndarray) -> np.ndarray:
         """Squared distance ``(K, T + 1)`` of every state to the goal (computed once per batch)."""
@@ -95,6 +97,14 @@ class CriticContext:
             self._d2 = (states[..., 0] - g[0]) ** 2 + (states[..., 1] - g[1]) ** 2
             self._d2_of = states
         return self._d2
+
+    def path_nearest(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the route and the route's direction at the nearest point, ``(K, T)`` each,
+        for the states after the start (computed once per batch: two critics read it)."""
+        if self._near_of is not states:
+            self._near = _nearest_segment_loop(states[:, 1:, 0], states[:, 1:, 1], self.path_xy)
+            self._near_of = states
+        return self._near
 
 
 @dataclass
@@ -269,6 +279,44 @@ def _nearest_on_path(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, 
     return dist.astype(F32), s.astype(F32), heading.astype(F32)
 
 
+def _nearest_segment_loop(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(distance, route direction)`` at points ``x, y`` (same shapes): :func:`_nearest_on_path`
+    one segment at a time, in place, so that memory stays at a few arrays of the points' size
+    (the broadcast form builds (points x segments x 2) temporaries: ~9 ms for 2048 x 20 states
+    and 19 segments, against ~1-2 ms here). Ties go to the first segment, as argmin's."""
+    if x.ndim == 2 and not x.flags.c_contiguous and x.T.flags.c_contiguous:  # a rollout's transposed view
+        d, h = _nearest_segment_loop(x.T, y.T, path)
+        return d.T, h.T
+    path = np.asarray(path, F32)
+    a, ab = path[:-1], np.diff(path, axis=0)
+    inv_len2 = 1.0 / np.maximum((ab**2).sum(-1), F32(1e-12))
+    heading = np.arctan2(ab[:, 1], ab[:, 0]).astype(F32)
+    best = np.full(x.shape, np.inf, F32)
+    seg = np.zeros(x.shape, np.int32)
+    rx, ry, t, d2 = (np.empty(x.shape, F32) for _ in range(4))
+    closer = np.empty(x.shape, bool)
+    for j in range(len(a)):
+        bx, by = F32(ab[j, 0]), F32(ab[j, 1])
+        np.subtract(x, F32(a[j, 0]), out=rx)
+        np.subtract(y, F32(a[j, 1]), out=ry)
+        np.multiply(rx, bx, out=t)
+        np.multiply(ry, by, out=d2)
+        t += d2
+        t *= F32(inv_len2[j])
+        np.clip(t, 0.0, 1.0, out=t)
+        np.multiply(t, bx, out=d2)
+        rx -= d2
+        np.multiply(t, by, out=d2)
+        ry -= d2
+        np.multiply(rx, rx, out=d2)
+        ry *= ry
+        d2 += ry
+        np.less(d2, best, out=closer)
+        np.copyto(best, d2, where=closer)
+        np.copyto(seg, j, where=closer)
+    return np.sqrt(best, out=best), heading[seg]
+
+
 def _point_at(path: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Points ``(..., 2)`` at arc lengths ``s`` along the polyline (clamped to its ends)."""
     seg_len = np.hypot(*np.diff(path, axis=0).T)
@@ -318,7 +366,7 @@ class PathAlignCritic(_Base):
         path = context.path_xy
         if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
             return CriticScore()
-        dist, _, _ = _nearest_on_path(states[:, 1:, :2], path)
+        dist, _ = context.path_nearest(states)
         n = dist.shape[1]
         per = np.zeros(states.shape[:2], F32)
         per[:, 1:] = dist / F32(n)
@@ -341,7 +389,7 @@ class PathAngleCritic(_Base):
         path = context.path_xy
         if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
             return CriticScore()
-        _, _, heading = _nearest_on_path(states[:, 1:, :2], path)
+        _, heading = context.path_nearest(states)
         err = np.abs((states[:, 1:, 2] - heading + np.pi) % (2 * np.pi) - np.pi)
         per = np.zeros(states.shape[:2], F32)
         per[:, 1:] = np.maximum(err - F32(self.params.tolerance_rad), 0.0) / F32(err.shape[1])

@@ -149,3 +149,20 @@ def test_path_critics_prefer_the_route():
     assert TrajectoryCost(cost, table, np.array([3.0, 1.5], F32))(np.stack([along, straight])).total.max() == 0.0
     with pytest.raises(ConfigError):
         build_critic(CriticConfig("path_follow", params={"lookahead_m": -1.0}))
+
+
+def test_the_path_critics_nearest_points_are_the_broadcast_forms_in_the_rollout_layout():
+    # The segment loop the path critics use (one batch, shared by path_align and path_angle) against
+    # the all-segments broadcast: the same distances and route directions on curved routes, for
+    # states in the component-major layout the rollouts come in.
+    from cfu.critics import _nearest_on_path, _nearest_segment_loop
+
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        ang = np.cumsum(rng.normal(0.0, 0.3, 20))
+        path = np.cumsum(np.stack([np.cos(ang), np.sin(ang)], 1) * 0.25, 0).astype(np.float32)
+        states = np.ascontiguousarray(rng.uniform(-3, 6, (3, 13, 256)).astype(np.float32)).transpose(2, 1, 0)
+        d, h = _nearest_segment_loop(states[:, 1:, 0], states[:, 1:, 1], path)
+        d0, _, h0 = _nearest_on_path(states[:, 1:, :2], path)
+        np.testing.assert_allclose(d, d0, atol=1e-5)
+        assert np.mean(h == h0) > 0.999  # ties between two segments at float rounding may differ
