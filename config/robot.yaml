@@ -38,7 +38,7 @@ actuator:
 model:
   path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
   session:
-    intra_op_threads: 1          # the sampler graph is ~900 small nodes: a 2nd thread only syncs (cfu-bench-latency: 2.09x MPPI at 1, 2.36x at 2)
+    intra_op_threads: 1          # the sampler graph is ~875 small nodes: a 2nd thread only syncs (cfu-bench-latency: 1.93-2.03x MPPI at 1, 2.23-2.29x at 2)
     trt_fp16: true
     trt_engine_cache_dir: /var/cache/cfu-onboard/trt
 control:
