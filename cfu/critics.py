@@ -282,8 +282,9 @@ def _nearest_on_path(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, 
 def _nearest_segment_loop(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(distance, route direction)`` at points ``x, y`` (same shapes): :func:`_nearest_on_path`
     one segment at a time, in place, so that memory stays at a few arrays of the points' size
-    (the broadcast form builds (points x segments x 2) temporaries: ~9 ms for 2048 x 20 states
-    and 19 segments, against ~1-2 ms here). Ties go to the first segment, as argmin's."""
+    (the broadcast form builds (points x segments x 2) temporaries: 26 ms for 2048 x 20 states
+    in the rollout layout and 19 segments, against 6 ms here). Ties go to the first segment, as
+    argmin's."""
     if x.ndim == 2 and not x.flags.c_contiguous and x.T.flags.c_contiguous:  # a rollout's transposed view
         d, h = _nearest_segment_loop(x.T, y.T, path)
         return d.T, h.T
