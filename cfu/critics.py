@@ -102,7 +102,8 @@ class CriticContext:
         """Distance to the route and the route's direction at the nearest point, ``(K, T)`` each,
         for the states after the start (computed once per batch: two critics read it)."""
         if self._near_of is not states:
-            self._near = _nearest_segment_loop(states[:, 1:, 0], states[:, 1:, 1], self.path_xy)
+            dist, _, heading = _nearest_on_path(states[:, 1:, 0], states[:, 1:, 1], self.path_xy)
+            self._near = dist, heading
             self._near_of = states
         return self._near
 
@@ -261,39 +262,24 @@ DEFAULT_CRITICS: tuple[CriticConfig, ...] = (
 # ----------------------------------------------------------------------------------------------
 
 
-def _nearest_on_path(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For points ``(..., 2)``: distance to the polyline ``path (N, 2)``, the arc length of the
-    nearest point and the path's direction there (radians)."""
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    seg_len2 = np.maximum((ab**2).sum(-1), F32(1e-12))
-    rel = points[..., None, :] - a  # (..., S, 2)
-    t = np.clip((rel * ab).sum(-1) / seg_len2, 0.0, 1.0)
-    d2 = ((rel - t[..., None] * ab) ** 2).sum(-1)
-    seg = d2.argmin(axis=-1)
-    dist = np.sqrt(np.take_along_axis(d2, seg[..., None], -1)[..., 0])
-    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(seg_len2))]).astype(F32)
-    t_best = np.take_along_axis(t, seg[..., None], -1)[..., 0]
-    s = cum[seg] + t_best * np.sqrt(seg_len2)[seg]
-    heading = np.arctan2(ab[seg, 1], ab[seg, 0])
-    return dist.astype(F32), s.astype(F32), heading.astype(F32)
+def _nearest_on_path(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points ``x, y`` (same shapes): distance to the polyline ``path (N, 2)``, the arc length
+    of the nearest point and the path's direction there (radians).
 
-
-def _nearest_segment_loop(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(distance, route direction)`` at points ``x, y`` (same shapes): :func:`_nearest_on_path`
-    one segment at a time, in place, so that memory stays at a few arrays of the points' size
-    (the broadcast form builds (points x segments x 2) temporaries: 26 ms for 2048 x 20 states
-    in the rollout layout and 19 segments, against 6 ms here). Ties go to the first segment, as
-    argmin's."""
+    One segment at a time, in place, so memory stays at a few arrays of the points' size (the
+    broadcast form builds (points x segments x 2) temporaries: 26 ms for 2048 x 20 states in the
+    rollout layout and 19 segments, against 6 ms here). Ties go to the first segment."""
     if x.ndim == 2 and not x.flags.c_contiguous and x.T.flags.c_contiguous:  # a rollout's transposed view
-        d, h = _nearest_segment_loop(x.T, y.T, path)
-        return d.T, h.T
+        return tuple(v.T for v in _nearest_on_path(x.T, y.T, path))
     path = np.asarray(path, F32)
     a, ab = path[:-1], np.diff(path, axis=0)
-    inv_len2 = 1.0 / np.maximum((ab**2).sum(-1), F32(1e-12))
+    seg_len = np.sqrt(np.maximum((ab**2).sum(-1), F32(1e-12))).astype(F32)
+    inv_len2 = (1.0 / seg_len**2).astype(F32)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]).astype(F32)
     heading = np.arctan2(ab[:, 1], ab[:, 0]).astype(F32)
     best = np.full(x.shape, np.inf, F32)
     seg = np.zeros(x.shape, np.int32)
+    t_best = np.zeros(x.shape, F32)
     rx, ry, t, d2 = (np.empty(x.shape, F32) for _ in range(4))
     closer = np.empty(x.shape, bool)
     for j in range(len(a)):
@@ -303,7 +289,7 @@ def _nearest_segment_loop(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tup
         np.multiply(rx, bx, out=t)
         np.multiply(ry, by, out=d2)
         t += d2
-        t *= F32(inv_len2[j])
+        t *= inv_len2[j]
         np.clip(t, 0.0, 1.0, out=t)
         np.multiply(t, bx, out=d2)
         rx -= d2
@@ -315,7 +301,9 @@ def _nearest_segment_loop(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tup
         np.less(d2, best, out=closer)
         np.copyto(best, d2, where=closer)
         np.copyto(seg, j, where=closer)
-    return np.sqrt(best, out=best), heading[seg]
+        np.copyto(t_best, t, where=closer)
+    s = cum[seg] + t_best * seg_len[seg]
+    return np.sqrt(best, out=best), s.astype(F32), heading[seg]
 
 
 def _point_at(path: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -344,7 +332,7 @@ class PathFollowCritic(_Base):
         path = context.path_xy
         if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
             return CriticScore()
-        _, s0, _ = _nearest_on_path(np.zeros((1, 2), F32), path)
+        _, s0, _ = _nearest_on_path(np.zeros(1, F32), np.zeros(1, F32), path)
         carrot = _point_at(path, s0 + self.params.lookahead_m)[0]
         d = np.sqrt((states[..., 0] - carrot[0]) ** 2 + (states[..., 1] - carrot[1]) ** 2)
         return CriticScore(final=d.astype(F32))

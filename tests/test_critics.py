@@ -151,18 +151,28 @@ def test_path_critics_prefer_the_route():
         build_critic(CriticConfig("path_follow", params={"lookahead_m": -1.0}))
 
 
-def test_the_path_critics_nearest_points_are_the_broadcast_forms_in_the_rollout_layout():
-    # The segment loop the path critics use (one batch, shared by path_align and path_angle) against
-    # the all-segments broadcast: the same distances and route directions on curved routes, for
-    # states in the component-major layout the rollouts come in.
-    from cfu.critics import _nearest_on_path, _nearest_segment_loop
+def test_the_path_critics_nearest_points_are_exact_in_the_rollout_layout():
+    # The segment loop the path critics use (once per batch, shared by path_align and path_angle)
+    # against a brute-force reference over all segments at once: the same distances, arc lengths
+    # and route directions on curved routes, for states in the component-major rollout layout.
+    from cfu.critics import _nearest_on_path
 
     rng = np.random.default_rng(4)
     for _ in range(10):
         ang = np.cumsum(rng.normal(0.0, 0.3, 20))
         path = np.cumsum(np.stack([np.cos(ang), np.sin(ang)], 1) * 0.25, 0).astype(np.float32)
         states = np.ascontiguousarray(rng.uniform(-3, 6, (3, 13, 256)).astype(np.float32)).transpose(2, 1, 0)
-        d, h = _nearest_segment_loop(states[:, 1:, 0], states[:, 1:, 1], path)
-        d0, _, h0 = _nearest_on_path(states[:, 1:, :2], path)
-        np.testing.assert_allclose(d, d0, atol=1e-5)
-        assert np.mean(h == h0) > 0.999  # ties between two segments at float rounding may differ
+        d, s, h = _nearest_on_path(states[:, 1:, 0], states[:, 1:, 1], path)
+        a, ab = path[:-1].astype(np.float64), np.diff(path, axis=0).astype(np.float64)
+        rel = states[:, 1:, None, :2].astype(np.float64) - a
+        t = np.clip((rel * ab).sum(-1) / (ab**2).sum(-1), 0.0, 1.0)
+        dist = np.sqrt(((rel - t[..., None] * ab) ** 2).sum(-1))
+        j = dist.argmin(-1)
+        seg_len = np.hypot(*ab.T)
+        s_ref = np.concatenate([[0.0], np.cumsum(seg_len)])[j] + np.take_along_axis(t, j[..., None], -1)[..., 0] * seg_len[j]
+        np.testing.assert_allclose(d, dist.min(-1), atol=1e-5)
+        two = np.sort(dist, -1)[..., :2]
+        clear = two[..., 1] - two[..., 0] > 1e-4  # not a tie (a point nearest to a shared vertex)
+        assert clear.mean() > 0.5
+        np.testing.assert_allclose(h[clear], np.arctan2(ab[j, 1], ab[j, 0])[clear], atol=1e-5)
+        np.testing.assert_allclose(s[clear], s_ref[clear], atol=1e-4)
