@@ -130,7 +130,6 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     return out
 
 
-
 def _paper_row(paper_dir: Path, threads: int, iters: int, steps: int, k: int) -> dict:
     """The paper-size network's sampler graph (exported separately, untrained: latency only)."""
     info = make_session(paper_dir / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))

@@ -421,7 +421,7 @@ class ControlCore:
                       critics=result.critics)
         if result.collision_ahead_m is not None:
             record["collision_ahead_m"] = round(result.collision_ahead_m, 3)
-            self.counters.collision_caps += 1
+            self.counters.collision_caps += result.stop_speed_mps is not None
         if result.route_blocked:
             record["route_blocked"] = True
             if self.mission is not None and self.mission.route is not None and done_s - self._last_replan_s >= self.config.control.mission.replan_interval_s:
