@@ -164,23 +164,25 @@ class CFUSampler(nn.Module):
         lo, hi = self.config.sdf_clip_m
         return (sdf.clamp(lo, hi) - lo) / (hi - lo) * 2.0 - 1.0
 
-    def features(self, sdf: torch.Tensor, crop: bool = True) -> torch.Tensor:
+    def features(self, sdf: torch.Tensor) -> torch.Tensor:
         """``sdf (B, H, W)`` in metres -> U-Net features ``(B, C, n, n)`` on the cell grid (field
-        head) or ``(B, C, H, W)`` on the map's pixels (MLP head); ``crop=False``: the U-Net's
-        padded output, the grid at offset ``(padded_size - grid_size) // 2``."""
+        head) or ``(B, C, H, W)`` on the map's pixels (MLP head)."""
+        size = self.config.grid_size
+        lo = (self.config.padded_size - size) // 2
+        return self.unet(self.unet_input(sdf))[:, :, lo : lo + size, lo : lo + size]
+
+    def unet_input(self, sdf: torch.Tensor) -> torch.Tensor:
+        """``sdf (B, H, W)`` -> the U-Net's input ``(B, C, P, P)``: normalised, padded to the
+        U-Net's multiple (the grid at offset ``(P - grid_size) // 2``), through the stem if any."""
         cfg = self.config
         x = self.normalise(sdf).unsqueeze(1)
-        size = cfg.grid_size
-        pad = cfg.padded_size - size
+        pad = cfg.padded_size - cfg.grid_size
         lo = pad // 2
         s = cfg.stem_stride
         # Pad with "free space" (the SDF's clip maximum), as lookups outside the map clamp to it;
         # with a stem, pad its input so that output cell j is centred on map pixel s * (j - lo).
         x = F.pad(x, (s * lo, s * (pad - lo), s * lo, s * (pad - lo)), value=1.0)
-        if self.stem is not None:
-            x = self.stem(x)
-        x = self.unet(x)
-        return x[:, :, lo : lo + size, lo : lo + size] if crop else x
+        return self.stem(x) if self.stem is not None else x
 
     def encode(self, sdf: torch.Tensor) -> torch.Tensor:
         """``sdf (B, H, W)`` in metres -> context for :meth:`probs`."""
@@ -190,14 +192,10 @@ class CFUSampler(nn.Module):
             return feats
         return (self.field_cells(feats) @ self.table_weight + self.table_bias).reshape(-1, cfg.field_rank)
 
-    def field_cells(self, feats: torch.Tensor, uncropped: bool = False) -> torch.Tensor:
+    def field_cells(self, feats: torch.Tensor) -> torch.Tensor:
         """The field crop's cell features ``(B, rows * cols, C)`` (after the ReLU) from
-        :meth:`features` (``uncropped``: from ``features(sdf, crop=False)``, one slice fewer);
-        the table is ``cells @ table_weight + table_bias``."""
+        :meth:`features`; the table is ``cells @ table_weight + table_bias``."""
         r0, nr, c0, nc = self.config.field_crop
-        if uncropped:
-            lo = (self.config.padded_size - self.config.grid_size) // 2
-            r0, c0 = r0 + lo, c0 + lo
         return F.relu(feats[:, :, r0 : r0 + nr, c0 : c0 + nc]).flatten(2).transpose(1, 2)
 
     def select(self, context: torch.Tensor, b: int) -> torch.Tensor:

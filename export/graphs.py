@@ -19,14 +19,46 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from cfu.model import CFUSampler
+from cfu.model import CFUSampler, UNet
 from cfu.modelconfig import field_constants
 
-__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
+__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "cropped_unet", "wrap_pi"]
 
 TWO_PI = 2.0 * math.pi
+
+
+def cropped_unet(unet: UNet, x: torch.Tensor, rows: tuple[int, int], cols: tuple[int, int]) -> torch.Tensor:
+    """``unet(x)[:, :, r0:r1, c0:c1]`` with the last stage (a double 3x3 conv and the 1x1 out conv,
+    at full resolution, ~30 % of the U-Net's time) run on the crop and its two-cell halo only.
+
+    The halo's convolutions are unpadded; where it would leave the grid, the convolutions pad
+    that side as the full-size ones do (zeros at the grid's border), so the result is the full
+    U-Net's up to float summation order."""
+    skips = [unet.inc(x)]
+    for down in unet.downs:
+        skips.append(down(F.max_pool2d(skips[-1], 2)))
+    y = skips.pop()
+    stages = list(zip(unet.ups, unet.up_convs))
+    for up, conv in stages[:-1]:
+        y = conv(torch.cat([up(y), skips.pop()], dim=1))
+    up, conv = stages[-1]
+    y = torch.cat([up(y), skips.pop()], dim=1)
+    h, w = y.shape[-2:]
+    (r0, r1), (c0, c1) = rows, cols
+    # Halo kept per side (0, 1 or 2 cells), and the zero padding each conv then needs there.
+    keep = (min(2, c0), min(2, w - c1), min(2, r0), min(2, h - r1))
+    y = y[:, :, r0 - keep[2] : r1 + keep[3], c0 - keep[0] : c1 + keep[1]]
+    for i, layer in enumerate(conv):
+        if isinstance(layer, nn.Conv2d):
+            first = i == 0
+            pads = tuple(int(k < 2) if first else int(k == 0) for k in keep)
+            y = F.conv2d(F.pad(y, pads) if any(pads) else y, layer.weight, layer.bias)
+        else:
+            y = layer(y)
+    return unet.out(y)
 
 
 def wrap_pi(theta: torch.Tensor) -> torch.Tensor:
@@ -91,16 +123,18 @@ class SamplerGraph(nn.Module):
 
     The field head's loop is written for a CPU, where onnxruntime pays per node and per pass
     over an ``(A, K)`` array, and where a reduction over the leading axis or a broadcast of a
-    ``(K, 1)`` column across a row is slow: the position is integrated in the field's cell units
-    (``floor`` gives the cell, no rescale per step), the heading bin wraps through a small lookup
-    table (no modulo), and the inverse CDF runs on ``(A, K)`` in row-broadcasts only:
-    ``exp(centred logits)`` from one Gemm (the decoder centred over the actions, its bias a
-    broadcast column: the softmax's shift without a max), a triangular product whose last row is
-    the total, and a comparison with ``u * total``. Outputs are joined from 1-D pieces (no
-    Unsqueeze per piece). The rows looked up are :func:`cfu.model.field_rows`' (the same floor
-    arithmetic, so a state sits in the same cell up to float rounding at cell borders).
-    Against layout 3's loop (max-shifted logits, a transpose per step) this is ~8 % less
-    sampler time at K = 1024, T = 20 on one thread (``docs/design.md``).
+    ``(K, 1)`` column across a row is slow. The table comes from the U-Net with its last,
+    full-resolution stage run on the field's crop only (:func:`cropped_unet`). The position is one
+    ``(2, K)`` array in the field's cell units: one floor, one clamp and one product give the
+    cell's row, one ``sin`` of ``theta + (pi/2, pi)`` gives both increments (``cos``, ``-sin``: the
+    row axis is ``-y``). The heading bin wraps through a small lookup table (no modulo). The
+    inverse CDF runs on ``(A, K)`` in row-broadcasts only: ``exp(centred logits)`` from one Gemm
+    (the decoder centred over the actions, its bias a broadcast column: the softmax's shift
+    without a max; a clip keeps ``exp`` finite), a triangular product whose last row is the
+    total, a comparison with ``u * total``, and one product with a row of bin steps for the
+    steering. The rows looked up
+    are :func:`cfu.model.field_rows`' (the same floor arithmetic, so a state sits in the same cell
+    up to float rounding at cell borders). ``docs/design.md`` has the measured A/B of each layout.
     """
 
     #: Headings the lookup table covers without clamping: +-TURNS turns from the start.
@@ -132,10 +166,17 @@ class SamplerGraph(nn.Module):
         self.register_buffer("tril", torch.tril(torch.ones(a, a)))
         self.register_buffer("wrap_table", (torch.arange(hb * (2 * self.TURNS + 1)) % hb).float())
         self.h_top = float(hb * (2 * self.TURNS + 1)) - 0.5
-        self.x_scale, self.x_offset, self.x_hi = k["scale"][0], k["offset"][0], float(k["hi"][0])
-        self.y_scale, self.y_offset, self.y_hi = k["scale"][1], k["offset"][1], float(k["hi"][1])
+        # (col, row) as one (2, K) array: one floor, one clamp, one product for the cell's row; the
+        # row axis is the column axis mirrored (scale -1 / cell), so one step length moves both.
+        self.x_scale = k["scale"][0]
+        if k["scale"][1] != -self.x_scale:
+            raise ValueError("the sampler graph needs square field cells")
+        self.register_buffer("pos_offset", torch.tensor([[k["offset"][0]], [k["offset"][1]]]))
+        self.register_buffer("pos_scale", torch.tensor([[[k["scale"][0]]], [[k["scale"][1]]]]))
+        self.register_buffer("pos_hi", torch.tensor([[float(k["hi"][0])], [float(k["hi"][1])]]))
+        self.register_buffer("pos_coef", torch.tensor([float(k["coef"][0]), float(k["coef"][1])]))
+        self.register_buffer("phase", torch.tensor([[math.pi / 2], [math.pi]]))
         self.h_scale, self.h_offset = k["scale"][2], k["offset"][2] + hb * self.TURNS
-        self.col_coef, self.row_coef = float(k["coef"][0]), float(k["coef"][1])
         step = (bins[-1] - bins[0]) / (a - 1)
         # Evenly spaced bins (the supervision's) are an affine function of the index: no gather.
         self.uniform_bins = bool(torch.allclose(bins, bins[0] + step * torch.arange(a, dtype=torch.float64), atol=1e-6))
@@ -148,6 +189,7 @@ class SamplerGraph(nn.Module):
             dec, bias = model.decoder.weight, model.decoder.bias[:, None]  # (A, rank), (A, 1)
             self.register_buffer("centred_decoder", dec - dec.mean(dim=0, keepdim=True))
             self.register_buffer("centred_bias", bias - bias.mean())
+        self.register_buffer("step_row", torch.full((a,), self.bin_step))
 
     @classmethod
     def for_supervision(cls, model: CFUSampler, steps: int, supervision) -> SamplerGraph:
@@ -160,56 +202,55 @@ class SamplerGraph(nn.Module):
         return self._mlp_forward(sdf, uniforms, jitter, speed, dt)
 
     def _table(self, sdf: torch.Tensor) -> torch.Tensor:
-        """``(rows * cols * Hb, rank)``: the model's embedding table (:meth:`CFUSampler.encode`,
-        from the U-Net's uncropped output: one slice fewer)."""
+        """``(rows * cols * Hb, rank)``: the model's embedding table (:meth:`CFUSampler.encode`),
+        with the U-Net's last stage run on the field's crop only (:func:`cropped_unet`)."""
         m = self.model
-        cells = m.field_cells(m.features(sdf, crop=False), uncropped=True)[0]
-        return (cells @ m.table_weight + m.table_bias).reshape(-1, m.config.field_rank)
+        cfg = m.config
+        r0, nr, c0, nc = cfg.field_crop
+        lo = (cfg.padded_size - cfg.grid_size) // 2
+        feats = cropped_unet(m.unet, m.unet_input(sdf), (r0 + lo, r0 + lo + nr), (c0 + lo, c0 + lo + nc))
+        cells = F.relu(feats).flatten(2).transpose(1, 2)[0]
+        return (cells @ m.table_weight + m.table_bias).reshape(-1, cfg.field_rank)
 
     def _field_forward(self, sdf, uniforms, jitter, speed, dt):
         table = self._table(sdf)
         decoder, bias = self.centred_decoder, self.centred_bias
         j_t = jitter + self.bin0 if self.uniform_bins else jitter
         zero = torch.zeros_like(uniforms[0])
-        col_f = zero + self.x_offset  # position in (fractional) cell units
-        row_f = zero + self.y_offset
+        pos = zero + self.pos_offset  # (2, K): (col, row) in fractional cell units
         th = zero
         h_f = zero + self.h_offset  # heading in bin units, offset by TURNS turns, +0.5 (nearest)
         step_len = speed * dt
         turn = step_len / self.wheelbase_m
-        col_step, row_step, h_turn = step_len * self.x_scale, step_len * self.y_scale, turn * self.h_scale
-        cols, rows, ths, steers = [col_f], [row_f], [th], []
+        cell_step, h_turn = step_len * self.x_scale, turn * self.h_scale
+        poses, ths, steers = [pos], [th], []
         for t in range(self.steps):
             # Floor before every Cast: ONNX leaves float -> int rounding to the backend.
-            col = torch.clamp(torch.floor(col_f), 0.0, self.x_hi)
-            row = torch.clamp(torch.floor(row_f), 0.0, self.y_hi)
+            cell = torch.minimum(torch.relu(torch.floor(pos)), self.pos_hi)
             h = self.wrap_table[torch.floor(torch.clamp(h_f, 0.0, self.h_top)).long()]
-            emb = table[(row * self.row_coef + (col * self.col_coef + h)).long()]  # (K, rank)
+            emb = table[(self.pos_coef @ cell + h).long()]  # (K, rank)
             logits = torch.addmm(bias, decoder, emb.t())  # (A, K): one Gemm, the bias a broadcast column
-            z = torch.exp(torch.clamp(logits, max=self.LOGIT_CLIP))
-            cdf = self.tril @ z
-            idx = (cdf < uniforms[t] * cdf[-1]).to(torch.float32).sum(dim=0)
+            cdf = self.tril @ torch.exp(torch.clamp(logits, max=self.LOGIT_CLIP))
+            below = (cdf < uniforms[t] * cdf[-1]).to(torch.float32)
             if self.uniform_bins:
-                steer = idx * self.bin_step + j_t[t]
+                steer = self.step_row @ below + j_t[t]  # bin_step * (bins below u)
             else:
-                steer = self.bins[idx.long()] + j_t[t]
+                steer = self.bins[below.sum(dim=0).long()] + j_t[t]
             steer = torch.clamp(steer, -self.max_steer_rad, self.max_steer_rad)
             tan = torch.tan(steer)
             th = th + turn * tan  # wrapped once at the end: the lookup table wraps the bin
             if t + 1 < self.steps:
                 h_f = h_f + h_turn * tan
-            col_f = col_f + col_step * torch.cos(th)
-            row_f = row_f + row_step * torch.sin(th)
-            cols.append(col_f)
-            rows.append(row_f)
+            # (cos th, -sin th): the row axis points to -y.
+            pos = pos + cell_step * torch.sin(th + self.phase)
+            poses.append(pos)
             ths.append(th)
             steers.append(steer)
-        # 1-D pieces joined, then reshaped: no Unsqueeze per piece.
+        # Pieces joined, then reshaped: no Unsqueeze per piece.
         n = self.steps + 1
-        x = (torch.cat(cols).reshape(n, -1) - self.x_offset) / self.x_scale
-        y = (torch.cat(rows).reshape(n, -1) - self.y_offset) / self.y_scale
-        th_all = wrap_pi(torch.cat(ths).reshape(n, -1))
-        return torch.cat(steers).reshape(self.steps, -1), torch.cat([x, y, th_all]).reshape(3, n, -1)
+        xy = (torch.cat(poses).reshape(n, 2, -1).transpose(0, 1) - self.pos_offset[:, :, None]) / self.pos_scale
+        th_all = wrap_pi(torch.cat(ths).reshape(1, n, -1))
+        return torch.cat(steers).reshape(self.steps, -1), torch.cat([xy, th_all])
 
     def _mlp_forward(self, sdf, uniforms, jitter, speed, dt):
         model = self.model

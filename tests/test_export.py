@@ -173,3 +173,36 @@ def test_export_cli_refuses_opset_20(tmp_path: Path, capsys):
     assert "opset" in capsys.readouterr().err
     assert not (tmp_path / "o20").exists()
     assert main([str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
+
+
+@pytest.mark.parametrize("y_half, x_range", [(2.6, (-1.4, 3.0)), (3.05, (-3.05, 3.05)), (1.0, (-3.05, 0.5)), (0.3, (1.0, 1.5))])
+def test_the_cropped_unet_is_the_full_unet_on_the_crop(y_half, x_range):
+    """The sampler graph runs the U-Net's last stage on the field's crop and a halo: the same
+    table as the model's own encoder, also where the crop touches the grid's border."""
+    from export.graphs import SamplerGraph
+
+    model = CFUSampler(replace(_tiny("field").config, field_y_half_m=y_half, field_x_range_m=x_range))
+    model.load_state_dict(_tiny("field").state_dict())
+    model.eval()
+    graph = SamplerGraph.for_supervision(model, 3, SUP)
+    sdf = torch.from_numpy(np.random.default_rng(0).uniform(-0.3, 2.0, (1, 121, 121)).astype(np.float32))
+    with torch.no_grad():
+        np.testing.assert_allclose(graph._table(sdf).numpy(), model.encode(sdf).numpy(), atol=2e-6)
+
+
+def test_the_sampler_graph_stays_finite_whatever_the_network_says():
+    """Logits far beyond float32's exp range (a diverged model): the logit clip keeps every
+    draw a valid steering angle and every pose finite."""
+    from export.graphs import SamplerGraph
+
+    model = _tiny("field")
+    with torch.no_grad():
+        model.decoder.weight.mul_(1e4)
+    graph = SamplerGraph.for_supervision(model, 6, SUP)
+    rng = np.random.default_rng(0)
+    u = torch.from_numpy(rng.random((6, 256), dtype=np.float32))
+    with torch.no_grad():
+        steer, poses = graph(torch.ones(1, 121, 121), u, torch.zeros(6, 256), torch.tensor([2.0]), torch.tensor([0.1]))
+    assert torch.isfinite(poses).all()
+    assert (steer.abs() <= SUP.max_steer_rad + 1e-6).all()
+    assert len(torch.unique(steer)) > 1
