@@ -36,6 +36,47 @@ def test_scan_ranges_to_walls():
     assert np.isinf(short.ranges_m).all()
 
 
+def _dense_scan(grid: OccupancyGrid, pose: np.ndarray, spec: LidarSpec) -> np.ndarray:
+    """The reference ray caster: every ray visits every sample (half a pixel apart) and stops at
+    the first in an occupied pixel; outside the map is wall; returns below the minimum range
+    are none."""
+    f32 = np.float32
+    h, w = grid.geometry.shape
+    res = grid.geometry.resolution_m
+    step = 0.5 * res
+    t = (np.arange(1, int(math.ceil(spec.max_range_m / step)) + 1) * step).astype(f32)
+    phi = spec.angles_rad + f32(pose[2])
+    col0 = f32((pose[0] - grid.geometry.origin_xy_m[0]) / res + 1.0)
+    row0 = f32(h - (pose[1] - grid.geometry.origin_xy_m[1]) / res + 1.0)
+    k = t * f32(1.0 / res)
+    col = np.clip((np.cos(phi) * 1.0)[:, None] * k[None, :] + col0, 0.0, w + 1.0)
+    row = np.clip((-np.sin(phi))[:, None] * k[None, :] + row0, 0.0, h + 1.0)
+    padded = np.pad(grid.occupied, 1, constant_values=True)
+    hit = padded[row.astype(np.int32), col.astype(np.int32)]
+    first = hit.argmax(axis=1)
+    ranges = np.where(hit[np.arange(len(first)), first], t[first] - f32(0.5 * step), f32(np.inf)).astype(f32)
+    return np.where(ranges < spec.min_range_m, f32(np.inf), ranges)
+
+
+@pytest.mark.parametrize("dense_max", [0, 10**9], ids=["traced", "dense"])
+def test_the_ray_caster_skips_only_free_samples(dense_max, monkeypatch):
+    """Both ray casters (sphere tracing over the clearance, for large scans; every sample, for
+    small ones) give the reference's ranges exactly: cluttered and sparse maps, poses inside and
+    outside the map, short and long ranges."""
+    import cfu.perception
+
+    monkeypatch.setattr(cfu.perception, "DENSE_MAX_SAMPLES", dense_max)
+    rng = np.random.default_rng(0)
+    for trial in range(24):
+        occ = rng.random((60 + trial * 3, 90)) < [0.002, 0.02, 0.2][trial % 3]
+        occ[20:24, 10 + trial : 40] = True  # a wall for grazing rays
+        grid = OccupancyGrid(occ, GridGeometry(occ.shape, 0.05, (-1.0, 0.5)))
+        for _ in range(4):
+            pose = np.array([rng.uniform(-1.5, 4.0), rng.uniform(0.0, 4.5), rng.uniform(-4.0, 4.0)])
+            spec = LidarSpec(n_beams=int(rng.choice([180, 720, 1600])), max_range_m=float(rng.choice([1.0, 3.0, 8.0])))
+            np.testing.assert_array_equal(simulate_scan(grid, pose, spec).ranges_m, _dense_scan(grid, pose, spec))
+
+
 def test_scan_is_rotation_consistent():
     grid = _room()
     a = simulate_scan(grid, np.array([5.0, 5.0, 0.0]), LidarSpec(n_beams=8, max_range_m=10.0))
