@@ -21,6 +21,7 @@ from .config import RobotConfig
 from .estimation import StampedPose
 from .core import ControlCore
 from .planner import build_controller
+from .runtime import scan_arrays
 
 __all__ = ["replay", "read_log"]
 
@@ -64,8 +65,7 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
                 # past a missing input no later cycle can be compared.
                 gap = r["t"]
                 break
-            ranges = np.array([np.inf if v is None else v for v in scan["ranges_m"]], np.float32)
-            angles = np.array(scan["angles_rad"], np.float32)
+            ranges, angles = scan_arrays(scan)
             now = StampedPose(r["pose_stamp_s"], *r["pose"])
             at_scan = StampedPose(scan["stamp_s"], *r["pose_at_scan"])
             lm = planner.local_map(ranges, angles, at_scan, now)

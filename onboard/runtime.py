@@ -24,6 +24,7 @@ when the compute thread hangs (it is a daemon thread; nobody waits for it).
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
 import logging
 import math
@@ -44,7 +45,7 @@ from .core import ControlCore, CycleOutput
 from .safety import Deadman
 from .sdnotify import Notifier
 
-__all__ = ["Runtime", "RunSummary", "RunLog", "CycleIO", "LatencyStats", "Watchdog"]
+__all__ = ["Runtime", "RunSummary", "RunLog", "CycleIO", "LatencyStats", "Watchdog", "scan_arrays"]
 
 log = logging.getLogger(__name__)
 
@@ -174,13 +175,16 @@ class RunLog:
             self._scan_count += 1
             if not self.log_scans or (self._scan_count - 1) % self.scan_decimation:
                 return False
+        # The ranges and angles as base64 of little-endian float32: exact (the replay sees the
+        # scan the controller saw), 3x smaller than JSON numbers and ~50x cheaper to write (a
+        # 1600-beam scan as numbers took ~2 ms of the control loop's interpreter per revolution).
         self.write(
             "scan",
             stamp_s=scan.stamp_s,
             duration_s=scan.duration_s,
             sequence=scan.sequence,
-            ranges_m=[None if not math.isfinite(r) else float(r) for r in np.asarray(scan.ranges_m).tolist()],
-            angles_rad=np.asarray(scan.angles_rad, dtype=np.float32).tolist(),
+            ranges_f32le=_b64_f32(scan.ranges_m),
+            angles_f32le=_b64_f32(scan.angles_rad),
         )
         self._logged_scans.append(scan.sequence)
         return True
@@ -190,6 +194,20 @@ class RunLog:
             self._f.close()
         except OSError:
             pass
+
+
+def _b64_f32(values) -> str:
+    return base64.b64encode(np.ascontiguousarray(values, dtype="<f4").tobytes()).decode("ascii")
+
+
+def scan_arrays(record: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(ranges_m, angles_rad)`` (float32) of a run log's scan record (base64 float32, or the
+    JSON lists of older logs, ``None`` for no return)."""
+    if "ranges_f32le" in record:
+        return (np.frombuffer(base64.b64decode(record["ranges_f32le"]), "<f4").astype(np.float32),
+                np.frombuffer(base64.b64decode(record["angles_f32le"]), "<f4").astype(np.float32))
+    ranges = np.array([np.inf if v is None else v for v in record["ranges_m"]], np.float32)
+    return ranges, np.array(record["angles_rad"], np.float32)
 
 
 class CycleIO:

@@ -257,3 +257,26 @@ def test_the_run_log_keeps_the_previous_runs_and_rolls_over(tmp_path):
     assert names == ["run.jsonl", "run.jsonl.1", "run.jsonl.2", "run.jsonl.3"]
     assert all(p.stat().st_size <= 2000 for p in tmp_path.iterdir())
     assert sum(p.stat().st_size for p in tmp_path.iterdir()) <= 4 * 2000
+
+
+def test_a_logged_scan_reads_back_exactly_and_old_logs_still_read(tmp_path):
+    """The run log keeps a scan bit for bit (no returns included), so a replay sees what the
+    controller saw; a log written with JSON number lists still reads."""
+    from types import SimpleNamespace
+
+    from onboard.replay import read_log
+    from onboard.runtime import scan_arrays
+
+    rng = np.random.default_rng(0)
+    ranges = rng.uniform(0.05, 12.0, 1600).astype(np.float32)
+    ranges[::9] = np.inf
+    angles = np.sort(rng.uniform(0.0, 2 * np.pi, 1600)).astype(np.float32)
+    log = RunLog(tmp_path / "run.jsonl")
+    assert log.scan(SimpleNamespace(stamp_s=1.0, duration_s=0.1, sequence=7, ranges_m=ranges, angles_rad=angles))
+    log.close()
+    (record,) = [r for r in read_log(tmp_path / "run.jsonl") if r["type"] == "scan"]
+    got_ranges, got_angles = scan_arrays(record)
+    np.testing.assert_array_equal(got_ranges, ranges)
+    np.testing.assert_array_equal(got_angles, angles)
+    old = {"ranges_m": [1.5, None, 2.25], "angles_rad": [0.0, 0.1, 0.2]}
+    np.testing.assert_array_equal(scan_arrays(old)[0], np.array([1.5, np.inf, 2.25], np.float32))
