@@ -130,7 +130,8 @@ class SamplerGraph(nn.Module):
     row axis is ``-y``). The heading bin wraps through a small lookup table (no modulo). The
     inverse CDF runs on ``(A, K)`` in row-broadcasts only: ``exp(centred logits)`` from one Gemm
     (the decoder centred over the actions, its bias a broadcast column: the softmax's shift
-    without a max; a clip keeps ``exp`` finite), a triangular product whose last row is the
+    without a max; a constant shift and a clip keep ``exp`` and the sums within float16's range,
+    so a TensorRT fp16 engine samples as fp32 does), a triangular product whose last row is the
     total, a comparison with ``u * total``, and one product with a row of bin steps for the
     steering. The rows looked up
     are :func:`cfu.model.field_rows`' (the same floor arithmetic, so a state sits in the same cell
@@ -139,8 +140,15 @@ class SamplerGraph(nn.Module):
 
     #: Headings the lookup table covers without clamping: +-TURNS turns from the start.
     TURNS = 4
-    #: Centred logits are clipped here before exp (A * exp(60) stays far below float32's max).
-    LOGIT_CLIP = 60.0
+    #: exp sees the centred logits minus this (folded into the bias, free): the largest, >= 0 as
+    #: the mean is 0, gives exp >= e^-9 = 1.2e-4, above float16's smallest normal (6.1e-5), so a
+    #: TensorRT fp16 engine never sees an all-zero row (a uniform policy field is common).
+    EXP_SHIFT = 9.0
+    #: fp16's largest value, with a margin: centred logits are clipped at
+    #: ``EXP_SHIFT + ln(FP16_SUM_MAX / A)`` (16.6 for 31 actions), so no exp and no CDF sum
+    #: overflows, in fp32 or fp16. A logit that high already holds > 99.9 % of its row unless
+    #: another is near it; export reports the largest it sees (8.8 on its test map).
+    FP16_SUM_MAX = 60000.0
 
     def __init__(self, model: CFUSampler, steps: int, bins: torch.Tensor, wheelbase_m: float, max_steer_rad: float):
         super().__init__()
@@ -183,12 +191,15 @@ class SamplerGraph(nn.Module):
         self.bin0, self.bin_step = float(bins[0]), float(step)
         # The decoder and its bias centred over the actions: the logits minus their mean come out
         # of the one product (softmax does not see the shift), so no max over the actions is taken;
-        # the clip keeps exp finite whatever a network says (the shipped one's centred logits stay
-        # within ~15 nats; export.verify.parity reports the largest on its test map).
+        # a constant shift and a clip keep exp and the CDF finite in fp32 and fp16 whatever a
+        # network says (EXP_SHIFT, FP16_SUM_MAX; export.verify.parity reports the largest
+        # centred logit on its test map).
         with torch.no_grad():
             dec, bias = model.decoder.weight, model.decoder.bias[:, None]  # (A, rank), (A, 1)
             self.register_buffer("centred_decoder", dec - dec.mean(dim=0, keepdim=True))
             self.register_buffer("centred_bias", bias - bias.mean())
+            self.register_buffer("shifted_bias", self.centred_bias - self.EXP_SHIFT)
+        self.logit_clip = self.EXP_SHIFT + math.log(self.FP16_SUM_MAX / a)
         self.register_buffer("step_row", torch.full((a,), self.bin_step))
 
     @classmethod
@@ -214,7 +225,7 @@ class SamplerGraph(nn.Module):
 
     def _field_forward(self, sdf, uniforms, jitter, speed, dt):
         table = self._table(sdf)
-        decoder, bias = self.centred_decoder, self.centred_bias
+        decoder, bias = self.centred_decoder, self.shifted_bias
         j_t = jitter + self.bin0 if self.uniform_bins else jitter
         zero = torch.zeros_like(uniforms[0])
         pos = zero + self.pos_offset  # (2, K): (col, row) in fractional cell units
@@ -230,8 +241,7 @@ class SamplerGraph(nn.Module):
             h = self.wrap_table[torch.floor(torch.clamp(h_f, 0.0, self.h_top)).long()]
             emb = table[(self.pos_coef @ cell + h).long()]  # (K, rank)
             logits = torch.addmm(bias, decoder, emb.t())  # (A, K): one Gemm, the bias a broadcast column
-            cdf = self.tril @ torch.exp(torch.clamp(logits, max=self.LOGIT_CLIP))
-            below = (cdf < uniforms[t] * cdf[-1]).to(torch.float32)
+            below = self._below(logits, uniforms[t])
             if self.uniform_bins:
                 steer = self.step_row @ below + j_t[t]  # bin_step * (bins below u)
             else:
@@ -251,6 +261,13 @@ class SamplerGraph(nn.Module):
         xy = (torch.cat(poses).reshape(n, 2, -1).transpose(0, 1) - self.pos_offset[:, :, None]) / self.pos_scale
         th_all = wrap_pi(torch.cat(ths).reshape(1, n, -1))
         return torch.cat(steers).reshape(self.steps, -1), torch.cat([xy, th_all])
+
+    def _below(self, logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The inverse CDF's comparison: ``(A, K)``, 1 where the CDF of ``softmax(logits)`` lies
+        below ``u * total`` (their count is the drawn bin). ``logits``: centred, minus EXP_SHIFT;
+        in the dtype the engine runs (fp32, or fp16 as a TensorRT fp16 engine would)."""
+        cdf = self.tril.to(logits.dtype) @ torch.exp(torch.clamp(logits, max=self.logit_clip - self.EXP_SHIFT))
+        return (cdf < u * cdf[-1]).to(logits.dtype)
 
     def _mlp_forward(self, sdf, uniforms, jitter, speed, dt):
         model = self.model

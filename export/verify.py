@@ -186,6 +186,6 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
                 # The graph clips centred logits before exp; on this map none may come near the clip.
                 table = model.encode(torch.from_numpy(sdf))
                 centred = float((table @ g.centred_decoder.t() + g.centred_bias.t()).max())
-                out["sampler"]["max_centred_logit"] = centred
-                out["sampler"]["ok"] = out["sampler"]["ok"] and centred < g.LOGIT_CLIP / 2
+                out["sampler"].update(max_centred_logit=centred, logit_clip=g.logit_clip)
+                out["sampler"]["ok"] = out["sampler"]["ok"] and centred < g.logit_clip
     return out

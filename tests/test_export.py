@@ -206,3 +206,40 @@ def test_the_sampler_graph_stays_finite_whatever_the_network_says():
     assert torch.isfinite(poses).all()
     assert (steer.abs() <= SUP.max_steer_rad + 1e-6).all()
     assert len(torch.unique(steer)) > 1
+
+
+def test_the_sampler_graph_draws_in_float16_as_in_float32():
+    """A TensorRT fp16 engine runs the graph's exp and CDF in float16 (largest value 65504, so
+    exp(11.1) overflows). On the shipped model's logits over real local maps, the rows whose
+    largest centred logit passes 11 included, the fp16 draws are the fp32 draws, and a uniform
+    row (open space) still draws every bin."""
+    from cfu.envs import BarnSettings, generate_barn_env
+    from cfu.inference import default_model_dir
+    from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan
+    from cfu.train import load_checkpoint
+    from export.graphs import SamplerGraph
+
+    model, _ = load_checkpoint(default_model_dir() / "checkpoint.pt")
+    graph = SamplerGraph.for_supervision(model, 3, SUP)
+    rng = np.random.default_rng(1)
+    rows = []
+    for seed in range(40):
+        env = generate_barn_env(np.random.default_rng(seed), BarnSettings(rng.uniform(0.1, 0.35), 3))
+        pose = np.array([rng.uniform(1, 4), rng.uniform(-1, 1), rng.uniform(-3, 3)])
+        scan = simulate_scan(env.grid, pose, LidarSpec(n_beams=720, max_range_m=4.0))
+        sdf = local_map_from_scan(scan.ranges_m, scan.angles_rad, LocalMapSpec(), max_range_m=4.0).sdf
+        with torch.no_grad():
+            table = model.encode(torch.from_numpy(sdf.astype(np.float32))[None])
+            rows.append((graph.centred_decoder @ table.t() + graph.centred_bias))  # (A, rows): centred
+    centred = torch.cat(rows, dim=1)
+    peaked = centred[:, centred.max(dim=0).values > 11.0]
+    assert peaked.shape[1] >= 100  # the rows an unshifted fp16 exp would overflow
+    for logits in (centred[:, rng.choice(centred.shape[1], 20000, replace=False)], peaked):
+        u = torch.from_numpy(rng.random(logits.shape[1], dtype=np.float32))
+        with torch.no_grad():
+            b32 = graph._below(logits - graph.EXP_SHIFT, u).sum(dim=0)
+            b16 = graph._below((logits - graph.EXP_SHIFT).half(), u.half()).sum(dim=0).float()
+        assert (b32 == b16).float().mean() >= 0.98
+    flat = torch.zeros(SUP.n_actions, 4096) - graph.EXP_SHIFT
+    u = torch.from_numpy(rng.random(4096, dtype=np.float32)).half()
+    assert len(torch.unique(graph._below(flat.half(), u).sum(dim=0))) == SUP.n_actions
