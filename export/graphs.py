@@ -119,7 +119,8 @@ class SamplerGraph(nn.Module):
     Inputs: ``sdf (1, H, W)`` [m], ``uniforms (T, K)`` in [0, 1), ``jitter (T, K)`` [rad],
     ``speed (1,)`` [m/s], ``dt (1,)`` [s]. Outputs: ``steer (T, K)`` [rad] and ``poses
     (3, T + 1, K)`` (x, y, heading wrapped to [-pi, pi)). Step- and component-major, the layout
-    ``cfu.dynamics.rollout`` and the costs work in: no transpose in the graph or after it.
+    ``cfu.dynamics.rollout`` and the costs work in: no transpose per step or after the graph (one
+    of the positions at its end).
 
     The field head's loop is written for a CPU, where onnxruntime pays per node and per pass
     over an ``(A, K)`` array, and where a reduction over the leading axis or a broadcast of a
