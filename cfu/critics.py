@@ -65,7 +65,7 @@ class CriticConfig:
     enabled: bool = True
     weight: float = field(default=1.0, metadata={"range": (0.0, None)})
     power: float = field(default=1.0, metadata={"range": (0.0, 16.0)})
-    params: dict[str, float] = field(default_factory=dict)
+    params: dict[str, int | float] = field(default_factory=dict)  # ints stay ints (a step, a count)
 
 
 @dataclass
@@ -87,7 +87,7 @@ class CriticContext:
     dt_s: float = 0.1
     _d2_of: np.ndarray | None = field(default=None, repr=False)
     _d2: np.ndarray | None = field(default=None, repr=False)
-    _near_of: np.ndarray | None = field(default=None, repr=False)
+    _near_of: tuple | None = field(default=None, repr=False)
     _near: tuple | None = field(default=None, repr=False)
 
     def goal_d2(self, states: np.ndarray) -> np.ndarray:
@@ -98,13 +98,14 @@ class CriticContext:
             self._d2_of = states
         return self._d2
 
-    def path_nearest(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distance to the route and the route's direction at the nearest point, ``(K, T)`` each,
-        for the states after the start (computed once per batch: two critics read it)."""
-        if self._near_of is not states:
-            dist, _, heading = _nearest_on_path(states[:, 1:, 0], states[:, 1:, 1], self.path_xy)
+    def path_nearest(self, states: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the route and the route's direction at the nearest point, ``(K, T')``
+        each, for every ``step``-th state after the start (states 1, 1 + step, ...; computed once
+        per batch and step: two critics read it)."""
+        if self._near_of is None or self._near_of[0] is not states or self._near_of[1] != step:
+            dist, _, heading = _nearest_on_path(states[:, 1::step, 0], states[:, 1::step, 1], self.path_xy)
             self._near = dist, heading
-            self._near_of = states
+            self._near_of = (states, step)
         return self._near
 
 
@@ -341,31 +342,35 @@ class PathFollowCritic(_Base):
 @register_critic
 class PathAlignCritic(_Base):
     """Staying on the route: mean over the rollout of each state's distance to it (Nav2's
-    PathAlignCritic). Off within ``goal_radius_m`` of the goal and where the route is blocked
-    (a state whose footprint occupancy exceeds ``max_occupancy`` is not pulled to the path)."""
+    PathAlignCritic). Off within ``goal_radius_m`` of the goal (a blocked route is the mission's
+    to replan: :func:`cfu.mission.route_blocked`). ``point_step``: every how many states are
+    measured (Nav2's ``trajectory_point_step``, default 4 there; 1 here: all of them); the
+    nearest route point is most of a routed cycle's cost (11 of 24 ms at K = 2048, T = 20)."""
 
     name = "path_align"
 
     @dataclass(frozen=True)
     class Params:
         goal_radius_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
-        max_occupancy: float = field(default=0.07, metadata={"range": (0.0, 1.0)})
+        point_step: int = field(default=1, metadata={"range": (1, 20)})
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
         path = context.path_xy
         if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
             return CriticScore()
-        dist, _ = context.path_nearest(states)
-        n = dist.shape[1]
+        step = int(self.params.point_step)
+        dist, _ = context.path_nearest(states, step)
         per = np.zeros(states.shape[:2], F32)
-        per[:, 1:] = dist / F32(n)
+        per[:, 1::step] = dist / F32(dist.shape[1])
         return CriticScore(per_state=per)
 
 
 @register_critic
 class PathAngleCritic(_Base):
     """Facing along the route: the heading error of each state against the route's direction at
-    its nearest point, beyond ``tolerance_rad`` (Nav2's PathAngleCritic, per state)."""
+    its nearest point, beyond ``tolerance_rad`` (Nav2's PathAngleCritic, per state; every
+    ``point_step``-th state, as :class:`PathAlignCritic`: give both the same step and they share
+    one nearest-point search)."""
 
     name = "path_angle"
 
@@ -373,13 +378,15 @@ class PathAngleCritic(_Base):
     class Params:
         tolerance_rad: float = field(default=0.4, metadata={"range": (0.0, math.pi)})
         goal_radius_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
+        point_step: int = field(default=1, metadata={"range": (1, 20)})
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
         path = context.path_xy
         if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
             return CriticScore()
-        _, heading = context.path_nearest(states)
-        err = np.abs((states[:, 1:, 2] - heading + np.pi) % (2 * np.pi) - np.pi)
+        step = int(self.params.point_step)
+        _, heading = context.path_nearest(states, step)
+        err = np.abs((states[:, 1::step, 2] - heading + np.pi) % (2 * np.pi) - np.pi)
         per = np.zeros(states.shape[:2], F32)
-        per[:, 1:] = np.maximum(err - F32(self.params.tolerance_rad), 0.0) / F32(err.shape[1])
+        per[:, 1::step] = np.maximum(err - F32(self.params.tolerance_rad), 0.0) / F32(err.shape[1])
         return CriticScore(per_state=per)

@@ -176,3 +176,45 @@ def test_the_path_critics_nearest_points_are_exact_in_the_rollout_layout():
         assert clear.mean() > 0.5
         np.testing.assert_allclose(h[clear], np.arctan2(ab[j, 1], ab[j, 0])[clear], atol=1e-5)
         np.testing.assert_allclose(s[clear], s_ref[clear], atol=1e-4)
+
+
+def test_the_path_critics_measure_every_point_step_th_state_with_one_search():
+    """``point_step`` (Nav2's trajectory_point_step): the route critics score states 1, 1 + step,
+    ... with the mean over those, the same as scoring a rollout made of them; two critics with
+    the same step share one nearest-point search per batch."""
+    import cfu.critics as critics_module
+
+    lm = build_local_map(np.zeros((121, 121), bool), LocalMapSpec())
+    path = np.stack([np.linspace(0, 3, 31), np.linspace(0, 3, 31) * 0.5], -1).astype(F32)
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2.0, 21, dtype=F32)
+    states = np.stack([t * 0.9 + rng.normal(0, 0.1, (64, 21)), t * 0.3 + rng.normal(0, 0.2, (64, 21)),
+                       rng.normal(0.3, 0.3, (64, 21)), np.ones((64, 21))], -1).astype(F32)
+
+    def parts(step, rollouts):
+        cost = replace(CostConfig(), critics=(CriticConfig("path_align", params={"point_step": step}),
+                                              CriticConfig("path_angle", params={"point_step": step})))
+        tc = TrajectoryCost(cost, FootprintTable(lm.costmap, lm.geometry, cost.footprint), np.array([3.0, 1.5], F32), path)
+        return tc(rollouts).parts
+
+    strided = parts(4, states)
+    sub = parts(1, states[:, ::4])  # states 0, 4, ..., 20: the start, then 4, 8, ... (not 1, 5, ...)
+    every = parts(1, np.concatenate([states[:, :1], states[:, 1::4]], axis=1))  # 0, 1, 5, 9, 13, 17
+    for name in ("path_align", "path_angle"):
+        np.testing.assert_allclose(strided[name], every[name], rtol=1e-5, atol=1e-6)
+        assert not np.allclose(strided[name], sub[name])
+    # A rollout 0.5 m beside a straight route: the mean distance is 0.5 whatever the step.
+    line = np.stack([np.linspace(0, 3, 31), np.zeros(31)], -1).astype(F32)
+    beside = np.stack([t, np.full_like(t, 0.5), np.zeros_like(t), np.ones_like(t)], -1)[None]
+    for step in (1, 4, 7):
+        cost = replace(CostConfig(), critics=(CriticConfig("path_align", params={"point_step": step}),))
+        tc = TrajectoryCost(cost, FootprintTable(lm.costmap, lm.geometry, cost.footprint), np.array([3.0, 0.0], F32), line)
+        assert tc(beside).parts["path_align"][0] == pytest.approx(0.5, abs=1e-4)
+    calls = []
+    original = critics_module._nearest_on_path
+    try:
+        critics_module._nearest_on_path = lambda *a: calls.append(1) or original(*a)
+        parts(4, states)
+    finally:
+        critics_module._nearest_on_path = original
+    assert len(calls) == 1
