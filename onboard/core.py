@@ -417,7 +417,7 @@ class ControlCore:
                       plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3), pose=[inputs.pose.x_m, inputs.pose.y_m, inputs.pose.yaw_rad],
                       pose_stamp_s=inputs.pose.stamp_s, pose_at_scan=[inputs.at_scan.x_m, inputs.at_scan.y_m, inputs.at_scan.yaw_rad],
                       scan_stamp_s=inputs.scan.stamp_s, scan_sequence=inputs.scan.sequence, goal_local=[float(v) for v in inputs.goal_xy],
-                      path_local=None if inputs.path_xy is None else np.round(inputs.path_xy, 5).tolist(), remaining_m=inputs.remaining_m,
+                      path_local=None if inputs.path_xy is None else np.asarray(inputs.path_xy, np.float32).tolist(), remaining_m=inputs.remaining_m,
                       critics=result.critics)
         if result.collision_ahead_m is not None:
             record["collision_ahead_m"] = round(result.collision_ahead_m, 3)
