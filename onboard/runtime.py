@@ -176,8 +176,8 @@ class RunLog:
             if not self.log_scans or (self._scan_count - 1) % self.scan_decimation:
                 return False
         # The ranges and angles as base64 of little-endian float32: exact (the replay sees the
-        # scan the controller saw), 3x smaller than JSON numbers and ~50x cheaper to write (a
-        # 1600-beam scan as numbers took ~2 ms of the control loop's interpreter per revolution).
+        # scan the controller saw), 3.3x smaller than JSON numbers and ~28x cheaper to write (a
+        # 1600-beam scan: 0.12 ms against 3.3 ms of the control loop's interpreter per revolution).
         self.write(
             "scan",
             stamp_s=scan.stamp_s,
