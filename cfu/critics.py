@@ -345,7 +345,7 @@ class PathAlignCritic(_Base):
     PathAlignCritic). Off within ``goal_radius_m`` of the goal (a blocked route is the mission's
     to replan: :func:`cfu.mission.route_blocked`). ``point_step``: every how many states are
     measured (Nav2's ``trajectory_point_step``, default 4 there; 1 here: all of them); the
-    nearest route point is most of a routed cycle's cost (11 of 24 ms at K = 2048, T = 20)."""
+    nearest route point is about half of a routed cycle's cost (11 of 24 ms at K = 2048, T = 20)."""
 
     name = "path_align"
 
