@@ -150,7 +150,7 @@ def _ray_skips(grid: OccupancyGrid, step_px: float) -> np.ndarray:
 
         h, w = grid.occupied.shape
         e = distance_transform_edt(~padded.reshape(h + 2, w + 2)).reshape(-1)
-        cache[step_px] = np.maximum(np.floor((e - math.sqrt(2.0)) / step_px - 1e-6), 1.0).astype(np.int64)
+        cache[step_px] = np.maximum(np.floor((e - math.sqrt(2.0)) / step_px - 1e-6), 1.0).astype(np.int32)
     return cache[step_px]
 
 
