@@ -59,13 +59,41 @@ class UNet(nn.Module):
         self.out = nn.Conv2d(chans[0], out_channels, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.up_convs[-1](self._last_stage_input(x)))
+
+    def cropped(self, x: torch.Tensor, rows: tuple[int, int], cols: tuple[int, int]) -> torch.Tensor:
+        """``self(x)[:, :, r0:r1, c0:c1]`` with the last stage (a double 3x3 conv and the 1x1 out
+        conv, at full resolution: ~30 % of the U-Net's time) run on the crop and its two-cell halo
+        only. The halo's convolutions are unpadded; where it would leave the grid, they pad that
+        side with zeros as the full-size ones do, so the result is the full U-Net's up to float
+        summation order."""
+        y = self._last_stage_input(x)
+        h, w = y.shape[-2:]
+        (r0, r1), (c0, c1) = rows, cols
+        # Halo kept per side (0, 1 or 2 cells), and the zero padding each conv then needs there.
+        keep = (min(2, c0), min(2, w - c1), min(2, r0), min(2, h - r1))
+        y = y[:, :, r0 - keep[2] : r1 + keep[3], c0 - keep[0] : c1 + keep[1]]
+        first = True
+        for layer in self.up_convs[-1]:
+            if isinstance(layer, nn.Conv2d):
+                pads = tuple(int(k < 2) if first else int(k == 0) for k in keep)
+                y = F.conv2d(F.pad(y, pads) if any(pads) else y, layer.weight, layer.bias)
+                first = False
+            else:
+                y = layer(y)
+        return self.out(y)
+
+    def _last_stage_input(self, x: torch.Tensor) -> torch.Tensor:
+        """The full-resolution concatenation (upsampled features and the first skip) that the
+        last double conv reads."""
         skips = [self.inc(x)]
         for down in self.downs:
             skips.append(down(F.max_pool2d(skips[-1], 2)))
         y = skips.pop()
-        for up, conv in zip(self.ups, self.up_convs):
+        stages = list(zip(self.ups, self.up_convs))
+        for up, conv in stages[:-1]:
             y = conv(torch.cat([up(y), skips.pop()], dim=1))
-        return self.out(y)
+        return torch.cat([stages[-1][0](y), skips.pop()], dim=1)
 
 
 def bilinear_lookup(features: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, batch: torch.Tensor | None = None) -> torch.Tensor:
@@ -187,16 +215,22 @@ class CFUSampler(nn.Module):
     def encode(self, sdf: torch.Tensor) -> torch.Tensor:
         """``sdf (B, H, W)`` in metres -> context for :meth:`probs`."""
         cfg = self.config
-        feats = self.features(sdf)
         if cfg.head == "mlp":
-            return feats
-        return (self.field_cells(feats) @ self.table_weight + self.table_bias).reshape(-1, cfg.field_rank)
+            return self.features(sdf)
+        return (self.field_cells(self.field_features(sdf)) @ self.table_weight + self.table_bias).reshape(-1, cfg.field_rank)
+
+    def field_features(self, sdf: torch.Tensor) -> torch.Tensor:
+        """U-Net features on the field's crop only, ``(B, C, rows, cols)``: ``features(sdf)``
+        cropped, with the full-resolution last stage computed on the crop (:meth:`UNet.cropped`)."""
+        cfg = self.config
+        r0, nr, c0, nc = cfg.field_crop
+        lo = (cfg.padded_size - cfg.grid_size) // 2
+        return self.unet.cropped(self.unet_input(sdf), (r0 + lo, r0 + lo + nr), (c0 + lo, c0 + lo + nc))
 
     def field_cells(self, feats: torch.Tensor) -> torch.Tensor:
         """The field crop's cell features ``(B, rows * cols, C)`` (after the ReLU) from
-        :meth:`features`; the table is ``cells @ table_weight + table_bias``."""
-        r0, nr, c0, nc = self.config.field_crop
-        return F.relu(feats[:, :, r0 : r0 + nr, c0 : c0 + nc]).flatten(2).transpose(1, 2)
+        :meth:`field_features`; the table is ``cells @ table_weight + table_bias``."""
+        return F.relu(feats).flatten(2).transpose(1, 2)
 
     def select(self, context: torch.Tensor, b: int) -> torch.Tensor:
         """The context of map ``b`` of a batch encoded together."""

@@ -19,46 +19,14 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from cfu.model import CFUSampler, UNet
+from cfu.model import CFUSampler
 from cfu.modelconfig import field_constants
 
-__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "cropped_unet", "wrap_pi"]
+__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
 
 TWO_PI = 2.0 * math.pi
-
-
-def cropped_unet(unet: UNet, x: torch.Tensor, rows: tuple[int, int], cols: tuple[int, int]) -> torch.Tensor:
-    """``unet(x)[:, :, r0:r1, c0:c1]`` with the last stage (a double 3x3 conv and the 1x1 out conv,
-    at full resolution, ~30 % of the U-Net's time) run on the crop and its two-cell halo only.
-
-    The halo's convolutions are unpadded; where it would leave the grid, the convolutions pad
-    that side as the full-size ones do (zeros at the grid's border), so the result is the full
-    U-Net's up to float summation order."""
-    skips = [unet.inc(x)]
-    for down in unet.downs:
-        skips.append(down(F.max_pool2d(skips[-1], 2)))
-    y = skips.pop()
-    stages = list(zip(unet.ups, unet.up_convs))
-    for up, conv in stages[:-1]:
-        y = conv(torch.cat([up(y), skips.pop()], dim=1))
-    up, conv = stages[-1]
-    y = torch.cat([up(y), skips.pop()], dim=1)
-    h, w = y.shape[-2:]
-    (r0, r1), (c0, c1) = rows, cols
-    # Halo kept per side (0, 1 or 2 cells), and the zero padding each conv then needs there.
-    keep = (min(2, c0), min(2, w - c1), min(2, r0), min(2, h - r1))
-    y = y[:, :, r0 - keep[2] : r1 + keep[3], c0 - keep[0] : c1 + keep[1]]
-    for i, layer in enumerate(conv):
-        if isinstance(layer, nn.Conv2d):
-            first = i == 0
-            pads = tuple(int(k < 2) if first else int(k == 0) for k in keep)
-            y = F.conv2d(F.pad(y, pads) if any(pads) else y, layer.weight, layer.bias)
-        else:
-            y = layer(y)
-    return unet.out(y)
 
 
 def wrap_pi(theta: torch.Tensor) -> torch.Tensor:
@@ -124,8 +92,8 @@ class SamplerGraph(nn.Module):
 
     The field head's loop is written for a CPU, where onnxruntime pays per node and per pass
     over an ``(A, K)`` array, and where a reduction over the leading axis or a broadcast of a
-    ``(K, 1)`` column across a row is slow. The table comes from the U-Net with its last,
-    full-resolution stage run on the field's crop only (:func:`cropped_unet`). The position is one
+    ``(K, 1)`` column across a row is slow. The table is the model's own (:meth:`CFUSampler.encode`,
+    the U-Net's last full-resolution stage on the field's crop only). The position is one
     ``(2, K)`` array in the field's cell units: one floor, one clamp and one product give the
     cell's row, one ``sin`` of ``theta + (pi/2, pi)`` gives both increments (``cos``, ``-sin``: the
     row axis is ``-y``). The heading bin wraps through a small lookup table (no modulo). The
@@ -213,19 +181,8 @@ class SamplerGraph(nn.Module):
             return self._field_forward(sdf, uniforms, jitter, speed, dt)
         return self._mlp_forward(sdf, uniforms, jitter, speed, dt)
 
-    def _table(self, sdf: torch.Tensor) -> torch.Tensor:
-        """``(rows * cols * Hb, rank)``: the model's embedding table (:meth:`CFUSampler.encode`),
-        with the U-Net's last stage run on the field's crop only (:func:`cropped_unet`)."""
-        m = self.model
-        cfg = m.config
-        r0, nr, c0, nc = cfg.field_crop
-        lo = (cfg.padded_size - cfg.grid_size) // 2
-        feats = cropped_unet(m.unet, m.unet_input(sdf), (r0 + lo, r0 + lo + nr), (c0 + lo, c0 + lo + nc))
-        cells = F.relu(feats).flatten(2).transpose(1, 2)[0]
-        return (cells @ m.table_weight + m.table_bias).reshape(-1, cfg.field_rank)
-
     def _field_forward(self, sdf, uniforms, jitter, speed, dt):
-        table = self._table(sdf)
+        table = self.model.encode(sdf)  # (rows * cols * Hb, rank)
         decoder, bias = self.centred_decoder, self.shifted_bias
         j_t = jitter + self.bin0 if self.uniform_bins else jitter
         zero = torch.zeros_like(uniforms[0])

@@ -177,17 +177,20 @@ def test_export_cli_refuses_opset_20(tmp_path: Path, capsys):
 
 @pytest.mark.parametrize("y_half, x_range", [(2.6, (-1.4, 3.0)), (3.05, (-3.05, 3.05)), (1.0, (-3.05, 0.5)), (0.3, (1.0, 1.5))])
 def test_the_cropped_unet_is_the_full_unet_on_the_crop(y_half, x_range):
-    """The sampler graph runs the U-Net's last stage on the field's crop and a halo: the same
-    table as the model's own encoder, also where the crop touches the grid's border."""
-    from export.graphs import SamplerGraph
+    """The field head's encoder (training, evaluation and every exported graph) runs the U-Net's
+    last stage on the field's crop and a halo: the same table as the whole U-Net cropped, also
+    where the crop touches the grid's border."""
+    import torch.nn.functional as F
 
     model = CFUSampler(replace(_tiny("field").config, field_y_half_m=y_half, field_x_range_m=x_range))
     model.load_state_dict(_tiny("field").state_dict())
     model.eval()
-    graph = SamplerGraph.for_supervision(model, 3, SUP)
-    sdf = torch.from_numpy(np.random.default_rng(0).uniform(-0.3, 2.0, (1, 121, 121)).astype(np.float32))
+    r0, nr, c0, nc = model.config.field_crop
+    sdf = torch.from_numpy(np.random.default_rng(0).uniform(-0.3, 2.0, (2, 121, 121)).astype(np.float32))
     with torch.no_grad():
-        np.testing.assert_allclose(graph._table(sdf).numpy(), model.encode(sdf).numpy(), atol=2e-6)
+        whole = F.relu(model.features(sdf)[:, :, r0 : r0 + nr, c0 : c0 + nc]).flatten(2).transpose(1, 2)
+        ref = (whole @ model.table_weight + model.table_bias).reshape(-1, model.config.field_rank)
+        np.testing.assert_allclose(model.encode(sdf).numpy(), ref.numpy(), atol=2e-6)
 
 
 def test_the_sampler_graph_stays_finite_whatever_the_network_says():
