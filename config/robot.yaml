@@ -44,6 +44,7 @@ model:
 control:
   rate_hz: 10.0
   controller: cfu-mppi
+  plan_process: true             # the plan in its own process (onboard/planproc.py): no wait for the drivers' interpreter lock
   goal_xy_m: [6.0, 4.0]
   goal_tolerance_m: 0.3
   mpc:

@@ -170,6 +170,23 @@ def check_config(path: Path, sim: bool) -> list[str]:
 
 
 async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: float | None) -> int:
+    from .planner import start_planner
+    from .planproc import PlanProcessError
+
+    try:
+        planner, provider = start_planner(config)
+    except (ValueError, FileNotFoundError) as exc:
+        raise StartupError(f"model error: {exc}") from exc
+    except PlanProcessError as exc:
+        raise StartupError(f"control.plan_process: {exc}") from exc
+    log.info("sampler on %s%s", provider or "-", " (planner process)" if config.control.plan_process else "")
+    try:
+        return await _run_robot_with(config, planner, goal, route, run_dir, time_limit)
+    finally:
+        planner.close()
+
+
+async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> int:
     import can
 
     from cfu.mission import Mission
@@ -179,15 +196,9 @@ async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: floa
 
     from .commands import CommandServer, default_socket_path, make_navigator
     from .core import ControlCore
-    from .planner import build_controller
     from .runtime import RunLog, Runtime
     from .sdnotify import Notifier
 
-    try:
-        controller, session = build_controller(config)
-    except (ValueError, FileNotFoundError) as exc:
-        raise StartupError(f"model error: {exc}") from exc
-    log.info("sampler on %s", session.provider if session else "-")
     grid = None
     if config.control.map:
         from cfu.maps import load_map
@@ -217,7 +228,7 @@ async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: floa
                 run_log = RunLog(run_dir / "run.jsonl", lg.log_scans, lg.scan_decimation, lg.max_bytes, lg.backups)
             except OSError as exc:
                 raise StartupError(f"log.run_dir: {run_dir}: {exc.strerror or exc}") from exc
-        core = ControlCore(config, controller, mission)
+        core = ControlCore(config, None, mission, planner=planner)
         runtime = Runtime(config, RPLidarS2(config.lidar.driver), ViconReceiver(config.pose.vicon), actuator, core, Notifier(), run_log)
         navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m)
         runtime.command_server = CommandServer(default_socket_path(), runtime, navigator, run_log)

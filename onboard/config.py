@@ -150,6 +150,9 @@ class ControlSection:
     mpc: ControllerConfig = ControllerConfig()
     local_map: LocalMapSpec = LocalMapSpec()
     overload: OverloadConfig = OverloadConfig()
+    # The plan in a process of its own (onboard.planproc), so it never waits for the interpreter
+    # lock that the drivers, the run log and (simulated) the fakes hold; real time only.
+    plan_process: bool = False
     seed: int = 0
 
 

@@ -9,7 +9,8 @@ passed in:
    if a plan can be made, a snapshot of its inputs is returned;
 2. :meth:`ControlCore.compute` ``(inputs)``: perception (motion-compensated scan -> local map) and
    the controller at this cycle's budget K. Pure with respect to the core's state (it may run in
-   a worker thread while the drivers keep delivering data);
+   a worker thread while the drivers keep delivering data, and in a planner process of its own:
+   :mod:`onboard.planproc`);
 3. :meth:`ControlCore.finish` ``(inputs, result, done_s)``: the overload policy sees how long the
    compute took (``done_s - now_s``), the command is guarded (range, rate, NaN) and returned with
    the cycle's record for the run log.
@@ -252,9 +253,12 @@ def _obstacles_in_pose_frame(local_map, pose: StampedPose) -> np.ndarray:
 class ControlCore:
     """See the module docstring. ``controller`` is built by :func:`onboard.planner.build_controller`."""
 
-    def __init__(self, config: RobotConfig, controller, mission: Mission | None = None, arm_on_start: bool | None = None):
+    def __init__(self, config: RobotConfig, controller, mission: Mission | None = None, arm_on_start: bool | None = None,
+                 planner=None):
         self.config = config
-        self.planner = Planner(config, controller)
+        # The computation (perception + controller): in-process, or a :class:`onboard.planproc.PlanProcess`
+        # (``control.plan_process``; then ``controller`` is not used and may be None).
+        self.planner = planner if planner is not None else Planner(config, controller)
         self.mission = mission
         ctl = config.control
         mpc = ctl.mpc
@@ -336,7 +340,7 @@ class ControlCore:
     def calibrate(self, compute_s_at_max: float) -> str:
         """Set the starting budget from a warm-up plan's compute time (see :class:`BudgetGovernor`)."""
         msg = self.governor.calibrate(compute_s_at_max, self.config.period_s)
-        self.planner.controller.reset()
+        self.planner.reset()
         log.info(msg)
         return msg
 
@@ -358,7 +362,7 @@ class ControlCore:
         """A new goal or route (from the command socket); the controller forgets the old plan."""
         self.mission = mission
         self.arrived = False
-        self.planner.controller.reset()
+        self.planner.reset()
 
     def on_fault(self, name: str) -> None:
         """A fault found outside the core (actuator health, deadman, ...)."""
@@ -389,9 +393,7 @@ class ControlCore:
 
     def compute(self, inputs: CycleInputs) -> PlanResult:
         """Perception and the controller for one snapshot (no core state is touched)."""
-        scan = inputs.scan
-        lm = self.planner.local_map(scan.ranges_m, scan.angles_rad, inputs.at_scan, inputs.pose)
-        return self.planner.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m)
+        return self.planner.compute(inputs)
 
     def finish(self, inputs: CycleInputs, result: PlanResult | BaseException, done_s: float) -> CycleOutput:
         """Judge the plan (overload policy, errors, guard) at ``done_s``; the command to send."""

@@ -24,7 +24,7 @@ from cfu.samplers import cuniform_sampler
 from .config import RobotConfig
 from .estimation import StampedPose
 
-__all__ = ["Planner", "PlanResult", "model_path", "build_controller"]
+__all__ = ["Planner", "PlanResult", "model_path", "build_controller", "start_planner"]
 
 log = logging.getLogger(__name__)
 F32 = np.float32
@@ -66,6 +66,20 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
     return make_controller(name, mpc, samplers, seed=config.control.seed), session
 
 
+def start_planner(config: RobotConfig):
+    """The configured planner and the sampler's execution provider (None: no model): a
+    :class:`Planner` in this process, or with ``control.plan_process`` an
+    :class:`onboard.planproc.PlanProcess` (same interface; close it when done). Raises what
+    :func:`build_controller` raises, also from the child."""
+    if config.control.plan_process:
+        from .planproc import PlanProcess
+
+        proc = PlanProcess(config)
+        return proc, proc.provider
+    controller, session = build_controller(config)
+    return Planner(config, controller), (session.provider if session else None)
+
+
 def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> float:
     """The highest speed ``v`` from which ``v * reaction_s + v^2 / (2 a)`` fits in ``distance_m``."""
     d = max(distance_m, 0.0)
@@ -103,6 +117,23 @@ class Planner:
         pts = transform_points(pts, rel)  # robot at scan time -> robot now
         spec = self.config.control.local_map
         return build_local_map(rasterise_points(pts, spec), spec)
+
+    def compute(self, inputs) -> PlanResult:
+        """Perception and the controller for one cycle's snapshot (:class:`onboard.core.CycleInputs`)."""
+        scan = inputs.scan
+        lm = self.local_map(scan.ranges_m, scan.angles_rad, inputs.at_scan, inputs.pose)
+        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m)
+
+    def reset(self) -> None:
+        """Forget the previous plan (a new goal or route, a new budget)."""
+        self.controller.reset()
+
+    def close(self) -> None:
+        """Nothing to release in-process (:class:`onboard.planproc.PlanProcess` stops its process)."""
+
+    def cpu_time_s(self) -> float:
+        """CPU time used outside this process: none (a :class:`onboard.planproc.PlanProcess` has its own)."""
+        return 0.0
 
     def plan(self, local_map: LocalMap, speed_mps: float, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
              budget: int | None = None, remaining_m: float | None = None) -> PlanResult:

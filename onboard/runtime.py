@@ -9,7 +9,9 @@ Each control tick (monotonic clock; a late tick is skipped, never queued, and co
 1. actuator telemetry and health go to the core; the core checks the latest scan and pose (age
    and content) and returns a brake or the inputs of a plan;
 2. the plan (perception + CFU-MPPI through onnxruntime) runs in a worker thread so the event loop
-   keeps serving the sensors;
+   keeps serving the sensors; with ``control.plan_process`` that thread hands it to a planner
+   process of its own (:mod:`onboard.planproc`), where it never waits for this process's
+   interpreter lock;
 3. the core judges the plan (its compute time feeds the overload policy) and guards the command,
    which goes out over CAN; a healthy tick pings the systemd watchdog.
 
@@ -482,7 +484,7 @@ class Runtime:
                 loop.add_signal_handler(sig, self.request_stop)
             loop.add_signal_handler(signal.SIGUSR1, self.request_rearm)
         t0 = self.clock()
-        cpu0 = time.process_time()
+        cpu0 = self._cpu_time_s()
         tasks: list[asyncio.Task] = []
         if self.run_log:
             self.run_log.header(self.config, self.core.mission)
@@ -524,10 +526,14 @@ class Runtime:
             self._fill_summary(self.clock() - t0, cpu0)
         return self.summary
 
+    def _cpu_time_s(self) -> float:
+        """This process's CPU time and a planner process's (``control.plan_process``)."""
+        return time.process_time() + self.core.planner.cpu_time_s()
+
     def _fill_summary(self, wall: float, cpu0: float) -> None:
         s = self.summary
         s.duration_s = wall
-        s.cpu_percent = 100.0 * (time.process_time() - cpu0) / max(wall, 1e-9)
+        s.cpu_percent = 100.0 * (self._cpu_time_s() - cpu0) / max(wall, 1e-9)
         self.stats.fill(s)
         core = self.core.summary()
         s.path_length_m = self.core.path_length_m

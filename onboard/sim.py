@@ -38,7 +38,7 @@ from cfu.plant import ActuatorInput, Plant
 
 from .config import RobotConfig
 from .core import ControlCore
-from .planner import build_controller
+from .planner import build_controller, start_planner
 from .runtime import RunLog, Runtime, RunSummary
 from .sdnotify import Notifier
 
@@ -196,7 +196,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     tmp = Path(tempfile.mkdtemp(prefix="cfu-sim-"))
     link = str(tmp / "rplidar")
     cfg = replace(config, lidar=replace(config.lidar, driver=replace(config.lidar.driver, port=link)))
-    controller, session = build_controller(cfg)  # refuses a mismatched model before anything starts
+    planner, provider = start_planner(cfg)  # refuses a mismatched model before anything starts
 
     mpc = config.control.mpc
     channel = _free_can_channel()
@@ -224,8 +224,8 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
 
     actuator = make_actuator(act_cfg, act_bus)
     run_log = _run_log(cfg, run_dir)
-    run_log.write("sim", provider=session.provider if session else None, start_pose=list(sim.start_pose), world=str(world.path))
-    core = ControlCore(cfg, controller, world.mission)
+    run_log.write("sim", provider=provider, plan_process=cfg.control.plan_process, start_pose=list(sim.start_pose), world=str(world.path))
+    core = ControlCore(cfg, None, world.mission, planner=planner)
     runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, core, Notifier(), run_log)
     runtime.replanner = world.replanner()
     sender = None
@@ -258,6 +258,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         await asyncio.sleep(0.2)
         plant_thread.stop()
         fake_lidar.close()
+        planner.close()
         actuator.close()
         for bus in (ecu_bus, act_bus):
             bus.shutdown()
