@@ -44,7 +44,7 @@ model:
 control:
   rate_hz: 10.0
   controller: cfu-mppi
-  plan_process: true             # the plan in its own process (onboard/planproc.py): no wait for the drivers' interpreter lock
+  plan_process: false            # true: the plan in its own process (docs/design.md: better with spare cores, worse on a saturated CPU)
   goal_xy_m: [6.0, 4.0]
   goal_tolerance_m: 0.3
   mpc:

@@ -12,7 +12,6 @@ actuator:
 control:
   rate_hz: 10.0
   controller: cfu-mppi
-  plan_process: true             # the plan in its own process: it never waits for the fakes' interpreter lock
   goal_tolerance_m: 0.3
   # The robot's map: the goal gets a route from the global planner, as on a mapped floor. Towards
   # the goal alone, the 2 s horizon steers into the S-turn's first wall in 2 of 16 lockstep seeds

@@ -151,7 +151,8 @@ class ControlSection:
     local_map: LocalMapSpec = LocalMapSpec()
     overload: OverloadConfig = OverloadConfig()
     # The plan in a process of its own (onboard.planproc), so it never waits for the interpreter
-    # lock that the drivers, the run log and (simulated) the fakes hold; real time only.
+    # lock that the drivers, the run log and (simulated) the fakes hold; real time only. Faster
+    # with spare cores, slower on a saturated CPU (docs/design.md).
     plan_process: bool = False
     seed: int = 0
 

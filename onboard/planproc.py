@@ -1,12 +1,14 @@
-"""The planner in a process of its own (``control.plan_process``).
+"""The planner in a process of its own (``control.plan_process``, off by default).
 
 In one Python process the plan shares the interpreter lock with everything else the runtime
 does: the LiDAR driver parsing capsules, the Vicon receiver, the run log, and in the simulated
-robot the fakes and the plant. On a 2-core machine that took a plan at the smallest budget from
-19 ms of CPU to 30 ms of wall time (``docs/design.md``). Here the plan runs in a child process
-with its own interpreter, so it waits for nobody; the event loop hands it each cycle's snapshot
-(:class:`onboard.core.CycleInputs`: a scan, three poses, the goal and the route: ~15 kB) and gets
-the :class:`onboard.planner.PlanResult` back, without the rollouts.
+robot the fakes and the plant. On 2 free cores that made a plan at K 2048 take 38-50 ms against
+27 ms in lockstep; in a child process with its own interpreter it took 29-32 ms. On a saturated
+core it is the other way round: the lock had kept the other threads off the CPU while the plan
+ran, and the simulated robot beside two busy loops fails with the child where it succeeds
+without (``docs/design.md`` has the measurements). The event loop's worker thread hands the
+child each cycle's snapshot (:class:`onboard.core.CycleInputs`: a scan, three poses, the goal and
+the route: ~15 kB) and gets the :class:`onboard.planner.PlanResult` back, without the rollouts.
 
 :class:`PlanProcess` has the in-process :class:`onboard.planner.Planner`'s interface
 (``compute``, ``reset``, ``close``), so :class:`onboard.core.ControlCore` does not know which it

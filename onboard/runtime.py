@@ -10,8 +10,7 @@ Each control tick (monotonic clock; a late tick is skipped, never queued, and co
    and content) and returns a brake or the inputs of a plan;
 2. the plan (perception + CFU-MPPI through onnxruntime) runs in a worker thread so the event loop
    keeps serving the sensors; with ``control.plan_process`` that thread hands it to a planner
-   process of its own (:mod:`onboard.planproc`), where it never waits for this process's
-   interpreter lock;
+   process of its own (:mod:`onboard.planproc`);
 3. the core judges the plan (its compute time feeds the overload policy) and guards the command,
    which goes out over CAN; a healthy tick pings the systemd watchdog.
 

@@ -60,7 +60,7 @@ def test_watchdog_pings_only_from_healthy_ticks_at_half_the_timeout(tmp_path):
     assert col.drain() == ["WATCHDOG=1"] * 7
 
 
-@pytest.mark.parametrize("how", ["sigterm", "sigint", "exception", "hung-sigint"])
+@pytest.mark.parametrize("how", ["sigterm", "sigint", "exception", "hung-sigint", "sigint-plan-process"])
 def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, monkeypatch, how):
     import signal
 
@@ -71,6 +71,7 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
     def hooks(runtime, world):
         loop = asyncio.get_running_loop()
         seen["world"] = world
+        seen["planner"] = runtime.core.planner
         if how == "exception":
             poses = runtime.pose_source.poses
 
@@ -87,6 +88,10 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
         sig = signal.SIGTERM if how == "sigterm" else signal.SIGINT
 
         def later():
+            if how == "sigint-plan-process":  # systemd's stop and re-arm signals reach every process of the unit
+                pid = runtime.core.planner.pid
+                os.kill(pid, signal.SIGUSR1)
+                loop.call_later(0.5, os.kill, pid, signal.SIGINT)
             if how == "hung-sigint":  # the compute thread hangs for good, then the operator stops the service
                 compute = runtime.core.compute
                 runtime.core.compute = lambda inputs: (time.sleep(3600), compute(inputs))[1]
@@ -99,7 +104,10 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
 
         runtime.on_cycle = when_planning
 
-    result = asyncio.run(run_sim(_fault_config(time_limit_s=120.0), tmp_path, hooks=hooks))
+    cfg = _fault_config(time_limit_s=120.0)
+    if how == "sigint-plan-process":
+        cfg = replace(cfg, control=replace(cfg.control, plan_process=True))
+    result = asyncio.run(run_sim(cfg, tmp_path, hooks=hooks))
     msgs = col.drain()
     s = result.summary
     assert s.outcome == ("error" if how == "exception" else "stopped")
@@ -110,3 +118,5 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
     assert any(m.startswith("READY=1") for m in msgs) and "STOPPING=1" in msgs
     rows = read_log(tmp_path / "run.jsonl")
     assert rows[-1]["type"] == "summary" and rows[-1]["outcome"] == s.outcome
+    if how == "sigint-plan-process":
+        assert s.failed_cycles == 0 and not seen["planner"].alive  # no plan lost to the signal; closed at the end
