@@ -14,8 +14,8 @@ control:
   controller: cfu-mppi
   goal_tolerance_m: 0.3
   # The robot's map: the goal gets a route from the global planner, as on a mapped floor. Towards
-  # the goal alone, the 2 s horizon steers into the S-turn's first wall in 2 of 16 lockstep seeds
-  # (the collision-ahead brake turns those into stops there); routed, 16 of 16 arrive.
+  # the goal alone, the 2 s horizon steers into the S-turn's first wall in 1 of 16 lockstep seeds
+  # (the collision-ahead brake turns it into a stop there); routed, 16 of 16 arrive.
   map: config/worlds/s_turn.yaml
   mpc:
     budget: 2048

@@ -89,7 +89,7 @@ def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> f
 @dataclass
 class PlanResult:
     steer_rad: float
-    speed_mps: float  # target speed for the actuator: v + a * dt, capped for the goal approach
+    speed_mps: float  # target speed for the actuator: v + a * dt in the rollouts' speed range, capped for the goal and a collision ahead
     accel_mps2: float
     local_map: LocalMap | None
     control: ControlResult | None
@@ -148,7 +148,11 @@ class Planner:
         res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget)
         dt = self.config.period_s
         ctl = self.config.control
-        target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, ctl.mpc.vehicle.max_speed_mps))
+        # The rollouts' own speed range (cfu.dynamics: at least min_speed_mps, as the evaluation's
+        # plant): from a standstill, v + a dt alone is a few cm/s, which the VESC brakes (min_erpm)
+        # and the robot never starts. Only the goal and collision caps below command slower.
+        veh = ctl.mpc.vehicle
+        target = float(np.clip(speed_mps + res.accel_mps2 * dt, veh.min_speed_mps, veh.max_speed_mps))
         left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
         stop_dist = max(left - 0.5 * ctl.goal_tolerance_m, 0.0)
         target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))

@@ -86,9 +86,9 @@ def _goal_only(seed: int, **control):
 @pytest.mark.slow
 @pytest.mark.parametrize("guard", [False, True])
 def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guard):
-    # Seed 1 heads for the goal straight into the S-turn's first wall at ~1.2 m/s: MPPI alone drives
-    # the best of its colliding plans into it; the collision-ahead cap and brake stop the robot first.
-    cfg = _goal_only(1, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    # Seed 5 heads for the goal straight into the S-turn's first wall: MPPI alone drives the best of
+    # its colliding plans into it; the collision-ahead cap and brake stop the robot first.
+    cfg = _goal_only(5, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
     sim, res = _run(cfg, 6.0)
     cycles = [r for r in res.records if r.get("collision_ahead_m") is not None]
     assert cycles, "the scenario no longer produces a colliding best plan"
@@ -98,6 +98,20 @@ def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guar
     assert not res.collided and res.summary.outcome != "collision"
     assert any(r["reason"].startswith("collision ahead") for r in cycles)
     assert sim.core.counters.collision_brakes >= 1
+
+
+@pytest.mark.slow
+def test_a_robot_stopped_by_a_wall_drives_off_again_at_the_smallest_budget(tmp_path):
+    # Where a compute-overload brake left the real-time simulated robot on a slow machine, facing the
+    # S-turn's first wall at a standstill. The plan's v + a dt was a few cm/s there, which the VESC
+    # brakes (min_erpm): the robot never moved again (60 s). The command starts from the rollouts'
+    # own slowest speed (vehicle.min_speed_mps), as the evaluation's plant does.
+    cfg = _config(start_pose=(2.79, 2.75, 0.72))
+    cfg = replace(cfg, control=replace(cfg.control, mpc=replace(cfg.control.mpc, budget=256)))
+    res = run_lockstep(cfg, tmp_path, time_limit_s=20.0)
+    assert res.success and not res.collided, res.to_dict()
+    rows = [r for r in read_log(tmp_path / "run.jsonl") if r["type"] == "cycle" and "planned" in r]
+    assert rows[0]["planned"][1] >= cfg.control.mpc.vehicle.min_speed_mps
 
 
 def test_stopping_speed_stops_within_the_distance():
