@@ -13,9 +13,9 @@ control:
   rate_hz: 10.0
   controller: cfu-mppi
   goal_tolerance_m: 0.3
-  # The robot's map: the goal gets a route from the global planner, as on a mapped floor. Towards
-  # the goal alone, the 2 s horizon steers into the S-turn's first wall in 1 of 16 lockstep seeds
-  # (the collision-ahead brake turns it into a stop there); routed, 16 of 16 arrive.
+  # The robot's map: the goal gets a route from the global planner, as on a mapped floor. Routed,
+  # 16 of 16 lockstep seeds arrive (6.8-7.3 s); towards the goal alone too (6.3-7.6 s), where the
+  # 2 s horizon once steered 2 of 16 into the S-turn's first wall (docs/design.md).
   map: config/worlds/s_turn.yaml
   mpc:
     budget: 2048

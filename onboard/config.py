@@ -220,6 +220,15 @@ class RobotConfig:
     def period_s(self) -> float:
         return 1.0 / self.control.rate_hz
 
+    @property
+    def drive_floor_mps(self) -> float | None:
+        """The slowest speed command the actuator drives rather than brakes (None: any): the VESC's
+        minimum ERPM in rpm mode (``vesc.min_speed_mps``)."""
+        act = self.actuator.actuator
+        if act.protocol != "vesc" or act.vesc.throttle_mode != "rpm":
+            return None
+        return act.vesc.min_speed_mps
+
     def __post_init__(self) -> None:
         mpc = self.control.mpc
         if abs(mpc.dt_s - self.period_s) > 1e-9:
@@ -250,6 +259,10 @@ class RobotConfig:
         if act.protocol == "vesc" and act.vesc.throttle_mode == "rpm" and mpc.vehicle.min_speed_mps < act.vesc.min_speed_mps - 1e-9:
             raise ConfigError("control.mpc.vehicle.min_speed_mps", f"{mpc.vehicle.min_speed_mps} m/s is below the VESC's minimum speed "
                               f"{act.vesc.min_speed_mps:.3f} m/s (vesc.min_erpm / erpm_per_mps): its firmware brakes slower speed commands")
+        floor = self.drive_floor_mps
+        if floor is not None and self.safety.max_speed_step_mps < floor:
+            raise ConfigError("safety.max_speed_step_mps", f"{self.safety.max_speed_step_mps} m/s a period cannot reach the VESC's slowest "
+                              f"speed {floor:.3f} m/s from a stop (vesc.min_erpm / erpm_per_mps): the robot could never start")
         travel = _servo_travel_rad(act)
         if travel is not None and act.max_steer_rad > travel + 1e-6:
             raise ConfigError("actuator.actuator.max_steer_rad", f"{act.max_steer_rad} rad exceeds the servo's travel {travel:.4f} rad "

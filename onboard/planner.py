@@ -66,6 +66,11 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
     return make_controller(name, mpc, samplers, seed=config.control.seed), session
 
 
+#: The speed floor's margin above the actuator's slowest drivable speed (so that rounding in the
+#: ERPM conversion never lands just below the VESC's minimum ERPM).
+DRIVE_FLOOR_MARGIN = 1.02
+
+
 def start_planner(config: RobotConfig):
     """The configured planner and the sampler's execution provider (None: no model): a
     :class:`Planner` in this process, or with ``control.plan_process`` an
@@ -89,7 +94,7 @@ def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> f
 @dataclass
 class PlanResult:
     steer_rad: float
-    speed_mps: float  # target speed for the actuator: v + a * dt in the rollouts' speed range, capped for the goal and a collision ahead
+    speed_mps: float  # target speed for the actuator: v + a * dt, at least what it drives, capped for the goal and a collision ahead
     accel_mps2: float
     local_map: LocalMap | None
     control: ControlResult | None
@@ -148,11 +153,15 @@ class Planner:
         res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget)
         dt = self.config.period_s
         ctl = self.config.control
-        # The rollouts' own speed range (cfu.dynamics: at least min_speed_mps, as the evaluation's
-        # plant): from a standstill, v + a dt alone is a few cm/s, which the VESC brakes (min_erpm)
-        # and the robot never starts. Only the goal and collision caps below command slower.
-        veh = ctl.mpc.vehicle
-        target = float(np.clip(speed_mps + res.accel_mps2 * dt, veh.min_speed_mps, veh.max_speed_mps))
+        target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, ctl.mpc.vehicle.max_speed_mps))
+        # Starting off: from a standstill v + a dt is a few cm/s, which the VESC brakes (below its
+        # minimum ERPM), and a robot that had stopped facing a wall never moved again. A plan that
+        # speeds up gets at least the slowest speed the actuator drives; one that slows down keeps
+        # v + a dt, braked below that speed (MPPI's way to say "stop"), and the goal and collision
+        # caps below may still command slower.
+        floor = self.config.drive_floor_mps
+        if floor is not None and res.accel_mps2 > 0.0:
+            target = max(target, DRIVE_FLOOR_MARGIN * floor)
         left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
         stop_dist = max(left - 0.5 * ctl.goal_tolerance_m, 0.0)
         target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))

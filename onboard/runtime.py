@@ -235,16 +235,10 @@ class CycleIO:
             if not h.ok:
                 self.core.on_fault(f"actuator: {h.reason}")
 
-    def _speed_floor(self) -> float | None:
-        act = self.config.actuator.actuator
-        if act.protocol != "vesc" or act.vesc.throttle_mode != "rpm":
-            return None
-        return act.vesc.min_speed_mps
-
     def apply(self, out: CycleOutput) -> None:
         """Send the cycle's command and log the cycle."""
         cmd = out.command
-        floor = self._speed_floor()
+        floor = self.config.drive_floor_mps
         if cmd.brake or (floor is not None and cmd.speed_mps < floor):
             # Below the VESC's minimum ERPM its firmware brakes anyway: say so, not a speed.
             self.actuator.brake()

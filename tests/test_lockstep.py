@@ -86,9 +86,12 @@ def _goal_only(seed: int, **control):
 @pytest.mark.slow
 @pytest.mark.parametrize("guard", [False, True])
 def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guard):
-    # Seed 5 heads for the goal straight into the S-turn's first wall: MPPI alone drives the best of
-    # its colliding plans into it; the collision-ahead cap and brake stop the robot first.
-    cfg = _goal_only(5, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    # From (1.5, 1.5) facing the S-turn's first wall, seed 0 heads for the goal straight into it:
+    # MPPI alone drives the best of its colliding plans into it; the collision-ahead cap and brake
+    # stop the robot first. (From the world's start pose no goal-only seed 0-15 reaches that wall
+    # any more since plans that speed up drive off at the VESC's slowest speed.)
+    cfg = _goal_only(0, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    cfg = replace(cfg, sim=replace(cfg.sim, start_pose=(1.5, 1.5, 0.8)))
     sim, res = _run(cfg, 6.0)
     cycles = [r for r in res.records if r.get("collision_ahead_m") is not None]
     assert cycles, "the scenario no longer produces a colliding best plan"
@@ -104,14 +107,25 @@ def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guar
 def test_a_robot_stopped_by_a_wall_drives_off_again_at_the_smallest_budget(tmp_path):
     # Where a compute-overload brake left the real-time simulated robot on a slow machine, facing the
     # S-turn's first wall at a standstill. The plan's v + a dt was a few cm/s there, which the VESC
-    # brakes (min_erpm): the robot never moved again (60 s). The command starts from the rollouts'
-    # own slowest speed (vehicle.min_speed_mps), as the evaluation's plant does.
+    # brakes (min_erpm): the robot never moved again (60 s). A plan that speeds up now commands at
+    # least the slowest speed the VESC drives.
     cfg = _config(start_pose=(2.79, 2.75, 0.72))
     cfg = replace(cfg, control=replace(cfg.control, mpc=replace(cfg.control.mpc, budget=256)))
     res = run_lockstep(cfg, tmp_path, time_limit_s=20.0)
     assert res.success and not res.collided, res.to_dict()
     rows = [r for r in read_log(tmp_path / "run.jsonl") if r["type"] == "cycle" and "planned" in r]
-    assert rows[0]["planned"][1] >= cfg.control.mpc.vehicle.min_speed_mps
+    assert rows[0]["planned"][1] >= cfg.drive_floor_mps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 4])
+def test_the_office_floor_route_arrives(tmp_path, seed):
+    # config/sim_route.yaml at its office speed; seed 4 collided at 2.5 m/s (docs/design.md).
+    cfg = load_config(ROOT / "config" / "sim_route.yaml")
+    cfg = sim_config(replace(cfg, sim=replace(cfg.sim, world=str(ROOT / "config" / "worlds" / "office.yaml")),
+                             control=replace(cfg.control, seed=seed, map=str(ROOT / "config" / "worlds" / "office.yaml"))))
+    res = run_lockstep(cfg, tmp_path)
+    assert res.success and not res.collided, res.to_dict()
 
 
 def test_stopping_speed_stops_within_the_distance():

@@ -151,6 +151,7 @@ def test_config_files_load_and_errors_name_the_key(tmp_path):
         ({"control": {"mpc": {"dt_s": 0.2}}}, "control.mpc.dt_s"),
         ({"actuator": {"actuator": {"max_steer_rad": 0.3}}}, "control.mpc.vehicle.max_steer_rad"),
         ({"pose": {"vicon": {"port": 70000}}}, "pose.vicon.port"),
+        ({"safety": {"max_speed_step_mps": 0.2}}, "safety.max_speed_step_mps: 0.2 m/s a period cannot reach the VESC's slowest speed 0.225"),
     ]
     for data, key in cases:
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
