@@ -5,8 +5,8 @@ does: the LiDAR driver parsing capsules, the Vicon receiver, the run log, and in
 robot the fakes and the plant. On 2 free cores that made a plan at K 2048 take 38-50 ms against
 27 ms in lockstep; in a child process with its own interpreter it took 29-32 ms. On a saturated
 core it is the other way round: the lock had kept the other threads off the CPU while the plan
-ran, and the simulated robot beside two busy loops fails with the child where it succeeds
-without (``docs/design.md`` has the measurements). The event loop's worker thread hands the
+ran, and beside two busy loops on one core the child's plans took 67-75 ms (p50) against 61 ms
+in-process (``docs/design.md`` has the measurements). The event loop's worker thread hands the
 child each cycle's snapshot (:class:`onboard.core.CycleInputs`: a scan, three poses, the goal and
 the route: ~15 kB) and gets the :class:`onboard.planner.PlanResult` back, without the rollouts.
 
