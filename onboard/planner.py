@@ -94,7 +94,7 @@ def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> f
 @dataclass
 class PlanResult:
     steer_rad: float
-    speed_mps: float  # target speed for the actuator: v + a * dt, at least what it drives, capped for the goal and a collision ahead
+    speed_mps: float  # target speed for the actuator: v + a * dt (speeding up: at least what it drives), capped for the goal and a collision ahead
     accel_mps2: float
     local_map: LocalMap | None
     control: ControlResult | None
