@@ -169,6 +169,8 @@ class PlanProcess:
             conn, proc = self._conn, self._proc
             if conn is None or not proc.is_alive():
                 code = None if proc is None else proc.exitcode
+                if conn is not None:
+                    conn.close()
                 self._conn = self._proc = None
                 self._restart_in_background()
                 raise PlanProcessError(f"the planner process is not running (exit code {code}); restarting")
@@ -179,6 +181,7 @@ class PlanProcess:
                 self._cpu_s[proc.pid] = cpu_s
             except (EOFError, OSError) as exc:
                 proc.join(1.0)
+                conn.close()
                 self._conn = self._proc = None
                 self._restart_in_background()
                 raise PlanProcessError(f"the planner process died during a plan (exit code {proc.exitcode}); restarting") from exc
