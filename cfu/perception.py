@@ -164,18 +164,24 @@ def _march_steps(max_range_m: float, step_m: float) -> np.ndarray:
 DENSE_MAX_SAMPLES = 50_000
 
 
-def _first_hits_dense(occupied, phi, k, col0, row0, h, w) -> np.ndarray:
-    """Index of each ray's first sample in an occupied pixel (-1: none), visiting every sample."""
-    col = (np.cos(phi) * 1.0)[:, None] * k[None, :]
+def _sample_pixels(cos, msin, kk, col0, row0, h, w) -> np.ndarray:
+    """Flat indices into the padded grid of the samples ``kk`` steps along rays of direction
+    ``(cos, -sin)`` from ``(col0, row0)`` (broadcast shapes), clamped to the border ring."""
+    col = cos * kk
     col += col0
-    row = (-np.sin(phi))[:, None] * k[None, :]
+    row = msin * kk
     row += row0
     np.clip(col, 0.0, w + 1.0, out=col)
     np.clip(row, 0.0, h + 1.0, out=row)
-    idx = row.astype(np.int32)
+    idx = row.astype(np.intp)
     idx *= w + 2
-    idx += col.astype(np.int32)
-    hit = occupied.take(idx)
+    idx += col.astype(np.intp)
+    return idx
+
+
+def _first_hits_dense(occupied, phi, k, col0, row0, h, w) -> np.ndarray:
+    """Index of each ray's first sample in an occupied pixel (-1: none), visiting every sample."""
+    hit = occupied.take(_sample_pixels(np.cos(phi)[:, None], -np.sin(phi)[:, None], k[None, :], col0, row0, h, w))
     first = hit.argmax(axis=1)
     return np.where(hit[np.arange(len(first)), first], first, -1)
 
@@ -184,21 +190,12 @@ def _first_hits_traced(occupied, skips, phi, k, col0, row0, h, w) -> np.ndarray:
     """:func:`_first_hits_dense` by sphere tracing on the same samples: each ray jumps over the
     samples its pixel's clearance proves free (:func:`_ray_skips`), a few dozen visits instead
     of hundreds; the first occupied sample is the dense march's exactly."""
-    cos, msin = np.cos(phi) * 1.0, -np.sin(phi)
+    cos, msin = np.cos(phi), -np.sin(phi)
     first = np.full(len(phi), -1, np.int64)
     rays = np.arange(len(phi))
     at = np.zeros(len(phi), np.int64)  # each active ray's sample index
     while rays.size:
-        kk = k[at]
-        col = cos[rays] * kk
-        col += col0
-        row = msin[rays] * kk
-        row += row0
-        np.clip(col, 0.0, w + 1.0, out=col)
-        np.clip(row, 0.0, h + 1.0, out=row)
-        pix = row.astype(np.int32).astype(np.int64)
-        pix *= w + 2
-        pix += col.astype(np.int32)
+        pix = _sample_pixels(cos[rays], msin[rays], k[at], col0, row0, h, w)
         hit = occupied[pix]
         first[rays[hit]] = at[hit]
         at = at + skips[pix]

@@ -256,10 +256,10 @@ class RobotConfig:
         if dm < gap - 1e-9:
             raise ConfigError("safety.deadman_timeout_s", f"{dm} s is shorter than a healthy loop's longest gap between commands "
                               f"({gap:.3f} s: a period plus a plan of control.overload.shrink_above periods)")
-        if act.protocol == "vesc" and act.vesc.throttle_mode == "rpm" and mpc.vehicle.min_speed_mps < act.vesc.min_speed_mps - 1e-9:
-            raise ConfigError("control.mpc.vehicle.min_speed_mps", f"{mpc.vehicle.min_speed_mps} m/s is below the VESC's minimum speed "
-                              f"{act.vesc.min_speed_mps:.3f} m/s (vesc.min_erpm / erpm_per_mps): its firmware brakes slower speed commands")
         floor = self.drive_floor_mps
+        if floor is not None and mpc.vehicle.min_speed_mps < floor - 1e-9:
+            raise ConfigError("control.mpc.vehicle.min_speed_mps", f"{mpc.vehicle.min_speed_mps} m/s is below the VESC's minimum speed "
+                              f"{floor:.3f} m/s (vesc.min_erpm / erpm_per_mps): its firmware brakes slower speed commands")
         if floor is not None and self.safety.max_speed_step_mps < floor:
             raise ConfigError("safety.max_speed_step_mps", f"{self.safety.max_speed_step_mps} m/s a period cannot reach the VESC's slowest "
                               f"speed {floor:.3f} m/s from a stop (vesc.min_erpm / erpm_per_mps): the robot could never start")
