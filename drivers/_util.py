@@ -3,15 +3,38 @@
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import ctypes.util
 import heapq
 import itertools
 import logging
+import sys
+import threading
 import time
 from typing import Any, AsyncIterator, Awaitable, Callable, Generic, Optional, TypeVar
 
-__all__ = ["RateLimitedLogger", "Fanout", "VirtualClock"]
+__all__ = ["RateLimitedLogger", "Fanout", "VirtualClock", "name_os_thread"]
 
 T = TypeVar("T")
+
+_PR_SET_NAME = 15
+_libc = None
+
+
+def name_os_thread() -> None:
+    """Give the calling thread's Python name (first 15 bytes) to the OS thread (Linux ``prctl``), so
+    that ``top -H``, ``ps -L`` and ``/proc/PID/task/*/comm`` show which thread uses the CPU (and
+    ``scripts/slowdown.sh robot-quota`` can tell the simulated world's threads from the robot's).
+    Elsewhere, or if it fails, nothing happens."""
+    global _libc
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        if _libc is None:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        _libc.prctl(_PR_SET_NAME, threading.current_thread().name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 class RateLimitedLogger:

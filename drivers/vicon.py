@@ -46,7 +46,7 @@ import time
 from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Literal, Optional, Sequence, Union
 
-from ._util import Fanout, RateLimitedLogger
+from ._util import Fanout, RateLimitedLogger, name_os_thread
 
 __all__ = [
     "DEFAULT_PORT",
@@ -548,7 +548,7 @@ class FakeViconSender:
     def start(self) -> "FakeViconSender":
         if self._thread is None:
             self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="FakeViconSender", daemon=True)
+            self._thread = threading.Thread(target=self._run, name="fake-vicon", daemon=True)
             self._thread.start()
         return self
 
@@ -569,6 +569,7 @@ class FakeViconSender:
         self.close()
 
     def _run(self) -> None:
+        name_os_thread()
         period = 1.0 / self.rate_hz
         next_t = time.monotonic()
         while not self._stop.is_set():

@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from drivers._util import name_os_thread
+
 __all__ = ["Command", "SafetySupervisor", "Deadman"]
 
 log = logging.getLogger(__name__)
@@ -179,6 +181,7 @@ class Deadman:
         return True
 
     def _run(self) -> None:
+        name_os_thread()
         period = min(self.timeout_s / 4.0, self.repeat_s, 0.05)
         while not self._stop.wait(period):
             self.poll(self.clock())

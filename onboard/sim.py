@@ -35,6 +35,7 @@ from cfu.maps import OccupancyGrid, load_map
 from cfu.mission import Mission
 from cfu.perception import LidarSpec, compose_pose, simulate_scan
 from cfu.plant import ActuatorInput, Plant
+from drivers._util import name_os_thread
 
 from .config import RobotConfig
 from .core import ControlCore
@@ -135,7 +136,7 @@ class _PlantThread:
     def __init__(self, plant: Plant, ecu, rate_hz: float):
         self.plant, self.ecu, self.dt = plant, ecu, 1.0 / rate_hz
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="plant", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="sim-plant", daemon=True)
 
     def start(self) -> "_PlantThread":
         self._thread.start()
@@ -146,6 +147,7 @@ class _PlantThread:
         self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
+        name_os_thread()
         next_t = time.monotonic()
         n = 0
         status_every = max(1, int(round(0.02 / self.dt)))

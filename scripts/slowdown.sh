@@ -5,6 +5,16 @@
 #
 #   scripts/slowdown.sh quota 3 make sim        # 1/3 of one core for the whole process tree
 #   scripts/slowdown.sh share 2 make sim        # pinned to one core beside a busy loop (~1/2 of it)
+#   scripts/slowdown.sh robot-quota 3 make sim  # 1/3 of one core for the robot's computer only
+#
+# `quota` throttles the simulated world too: in `make sim` the fake LiDAR, the fake Vicon and the
+# plant are threads of the runtime's process, and under 1/3 of a core they fall behind (partial
+# LiDAR revolutions, Vicon below its rate), which a slower computer on the robot would not do.
+# `robot-quota` (cgroup v1, where threads can be placed one by one) moves the threads named
+# fake-* and sim-* (see drivers._util.name_os_thread) back out of the quota as they appear; what
+# stays throttled is what runs on the robot: the event loop with the drivers, the plan and the
+# deadman. They share the interpreter lock with the world's threads, so a throttled thread that
+# holds it still stalls the world for the rest of the quota period.
 set -euo pipefail
 mode=$1; factor=$2; shift 2
 case "$mode" in
@@ -28,6 +38,33 @@ case "$mode" in
       bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
     fi
     ;;
+  robot-quota)
+    period=100000
+    quota=$((period / factor))
+    root=/sys/fs/cgroup/cpu
+    if [ ! -w "$root/tasks" ]; then
+      echo "robot-quota needs a writable cgroup v1 cpu controller at $root (threads are moved one by one)" >&2
+      exit 2
+    fi
+    cg=$root/cfu-slowdown-$$
+    mkdir -p "$cg"
+    echo "$period" > "$cg/cpu.cfs_period_us"
+    echo "$quota" > "$cg/cpu.cfs_quota_us"
+    (
+      while [ -d "$cg" ]; do
+        for tid in $(cat "$cg/tasks" 2>/dev/null); do
+          case "$(cat "/proc/$tid/comm" 2>/dev/null)" in
+            fake-*|sim-*) echo "$tid" > "$root/tasks" 2>/dev/null || true ;;
+          esac
+        done
+        sleep 0.1
+      done
+    ) &
+    watcher=$!
+    trap 'kill "$watcher" 2>/dev/null || true; sleep 0.2; rmdir "$cg" 2>/dev/null || true' EXIT
+    echo "cpu quota $quota/$period us (1/$factor of one core) for all but the fake-*/sim-* threads: $cg" >&2
+    bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
+    ;;
   share)
     busy=()
     for _ in $(seq 2 "$factor"); do taskset -c 0 bash -c 'while :; do :; done' & busy+=($!); done
@@ -35,5 +72,5 @@ case "$mode" in
     echo "pinned to core 0 beside $((factor - 1)) busy loop(s)" >&2
     taskset -c 0 "$@"
     ;;
-  *) echo "usage: $0 quota|share FACTOR COMMAND..." >&2; exit 2 ;;
+  *) echo "usage: $0 quota|robot-quota|share FACTOR COMMAND..." >&2; exit 2 ;;
 esac

@@ -46,6 +46,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from .._util import name_os_thread
 from ..serial_pty import atomic_symlink, open_raw_pty, remove_symlink
 from .protocol import (
     DENSE_CAPSULE_LEN,
@@ -558,7 +559,7 @@ class FakeS2(FakeS2Device):
             return self
         self._open_pty()
         self._running = True
-        self._thread = threading.Thread(target=self._run, name="FakeS2", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="fake-s2", daemon=True)
         self._thread.start()
         return self
 
@@ -676,6 +677,7 @@ class FakeS2(FakeS2Device):
         self._slave_path = None
 
     def _run(self) -> None:
+        name_os_thread()
         try:
             while self._running:
                 self._loop_once()
