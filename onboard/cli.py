@@ -290,7 +290,7 @@ def _sim(args, config) -> int:
           f"final distance {result.final_distance_m:.2f} m")
     print(f"control loop: {s.cycles} cycles, latency p50 {s.latency_ms_p50:.1f} ms / p99 {s.latency_ms_p99:.1f} ms, "
           f"compute p50 {s.compute_ms_p50:.1f} / p99 {s.compute_ms_p99:.1f} ms, deadline misses {s.deadline_misses}, "
-          f"skipped ticks {s.skipped_ticks}, CPU {'n/a (simulated time)' if math.isnan(s.cpu_percent) else f'{s.cpu_percent:.0f}%'}")
+          f"skipped ticks {s.skipped_ticks}, held ticks {s.held_ticks}, CPU {'n/a (simulated time)' if math.isnan(s.cpu_percent) else f'{s.cpu_percent:.0f}%'}")
     if b:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")

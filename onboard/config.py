@@ -117,6 +117,9 @@ class OverloadConfig:
     grow_after_cycles: int = field(default=5, metadata={"range": (1, 10000)})
     grow_factor: float = field(default=1.5, metadata={"range": (1.0, 4.0)})
     max_latency_periods: float = field(default=2.0, metadata={"range": (1.0, 10.0)})  # later plans brake
+    # A tick that comes while the plan still computes sends a held command (ControlCore.hold)
+    # instead of nothing: the actuator's timeout and the deadman hear from the loop every period.
+    hold_late_plans: bool = True
     overload_after_cycles: int = field(default=5, metadata={"range": (1, 1000)})
 
     def __post_init__(self) -> None:

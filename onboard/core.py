@@ -30,6 +30,12 @@ many cycles latch the ``compute overload`` fault: a throttled computer alternate
 plans, and a strict run of overruns would never come. Sensor
 staleness is judged when the plan starts, on the data the plan uses, against the sensors'
 ``stale_after_s``: a slow computer is reported as a slow computer, never as a dead LiDAR.
+
+**Held ticks** (``hold_late_plans``): a tick that comes while the plan is still computing gets
+:meth:`ControlCore.hold`, the last executed plan's steering where that plan has it at that time,
+at no more than the speed last commanded (or a brake), so the actuator hears from the loop every
+period while a plan runs late. Without it one plan of 1.5 periods after an on-time one left the
+actuator silent for 0.23 s, past the deadman's limit.
 """
 
 from __future__ import annotations
@@ -232,6 +238,7 @@ class _Counters:
     cycles: int = 0
     plans: int = 0
     late_plans: int = 0
+    held_ticks: int = 0  # ticks that came while a plan was still computing (ControlCore.hold)
     collision_caps: int = 0  # plans whose own rollout collided: speed capped to stop short of it
     collision_brakes: int = 0  # ... and the robot was already too fast for that: braked
     failed_cycles: int = 0
@@ -287,6 +294,7 @@ class ControlCore:
         self._replan: tuple | None = None  # (pose (x, y, yaw), obstacle points (N, 2)) in the pose frame
         self._last_replan_s = -math.inf
         self.replans = 0
+        self._executed: tuple[float, PlanResult, Command] | None = None  # the last plan sent: (its time, result, command)
 
     # -- inputs --------------------------------------------------------------------------------------
 
@@ -437,7 +445,37 @@ class ControlCore:
             self.counters.collision_brakes += 1
             return self._brake(record, f"collision ahead ({result.collision_ahead_m:.2f} m)", result=result)
         cmd = self.safety.guard(result.steer_rad, result.speed_mps)
+        self._executed = (inputs.now_s, result, cmd) if not cmd.brake else None
         return CycleOutput(cmd, self._finish_record(record, cmd), result, scan=inputs.scan)
+
+    def hold(self, now_s: float, inputs: CycleInputs) -> CycleOutput:
+        """The command for a tick at ``now_s`` that comes while the plan of ``inputs`` is still
+        computing: the last executed plan's nominal steering at its step for ``now_s`` (one step
+        per ``mpc.dt_s`` since that plan's inputs), at no more than the speed last commanded (the actuator would otherwise
+        keep executing the last command until its own timeout, and then brake). A brake instead
+        if the last cycle braked, a source is stale, the safety layer is not armed, or the running
+        plan is already ``max_latency_periods`` late (it will be dropped when it comes)."""
+        self.counters.held_ticks += 1
+        scan, pose = self.scan, self.poses.latest
+        stale = self.safety.update_sources(now_s, {"lidar": scan.stamp_s if scan else None, "pose": pose.stamp_s if pose else None})
+        record = {"t": now_s, "held": True, "plan_t": inputs.now_s, "stale": stale}
+        if stale:
+            return self._brake(record, "stale: " + ", ".join(stale))
+        if not self.safety.armed:
+            return self._brake(record, "not armed: " + ", ".join(sorted(self.safety.faults)) if self.safety.faults else "not armed")
+        period = self.config.period_s
+        if now_s - inputs.now_s >= self.config.control.overload.max_latency_periods * period - 1e-9:
+            return self._brake(record, f"late plan ({1000 * (now_s - inputs.now_s):.0f} ms so far)")
+        if self._executed is None or self._executed[1].control is None:
+            return self._brake(record, "held: no plan to hold")
+        planned_s, result, last = self._executed
+        nominal = result.control.nominal
+        k = int(round((now_s - planned_s) / self.config.control.mpc.dt_s))
+        if k >= nominal.shape[0]:
+            return self._brake(record, "held: the last plan is used up")
+        cmd = self.safety.guard(float(nominal[k, 1]), last.speed_mps)
+        record.update(held_step=k)
+        return CycleOutput(cmd, self._finish_record(record, cmd), None)
 
     def step(self, now_s: float, compute_time_s: float | None = None) -> CycleOutput:
         """One whole cycle for a caller that owns time: begin, compute, finish at ``now_s +
@@ -452,6 +490,7 @@ class ControlCore:
         return self.finish(inputs, result, now_s + (compute_time_s or 0.0))
 
     def _brake(self, record: dict, reason: str, arrived: bool = False, result: PlanResult | None = None) -> CycleOutput:
+        self._executed = None
         cmd = self.safety.brake_command(reason)
         return CycleOutput(cmd, self._finish_record(record, cmd), result, arrived)
 
@@ -470,6 +509,6 @@ class ControlCore:
 
     def summary(self) -> dict:
         c = self.counters
-        return {"plans": c.plans, "late_plans": c.late_plans, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes, "governor": self.governor.summary(), "replans": self.replans,
+        return {"plans": c.plans, "late_plans": c.late_plans, "held_ticks": c.held_ticks, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes, "governor": self.governor.summary(), "replans": self.replans,
                 "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
                 "poses_rejected": self.pose_check.rejected}

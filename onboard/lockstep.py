@@ -64,7 +64,9 @@ class Faults:
             packets, from the Tracker's address or another: spoofing).
         can_send_error: the actuator's bus refuses every frame.
         compute_time_s: overrides the modelled compute time of the next plans.
-        hang_s: the next plan hangs this long (the loop does not tick meanwhile).
+        hang_s: the loop hangs this long in the next plan (it does not tick meanwhile, and sends no
+            held command either: the deadman's and the ECU timeout's case). A plan that is only
+            slow, with the loop alive, is ``compute_time_s``.
     """
 
     lidar_blind: bool = False
@@ -246,12 +248,15 @@ class LockstepSim:
         self.vicon = _ViconStream(config, self.plant, self.faults, self.rng, lambda: self.t)
         self.deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=lambda: self.t)
         self._deadman_tripped = False
+        self._loop_hung = False  # the plan in flight hangs the whole loop (Faults.hang_s)
         self.compute_time_s = compute_time_s
         self.hooks = hooks
         self.records: list[dict] | None = [] if record else None
         self.stats = LatencyStats()
         self.summary = RunSummary("time limit")
-        self._pending: tuple[float, CycleOutput] | None = None
+        # The cycle in flight: (when its command goes out, its output; or None and the plan's inputs
+        # and result, judged by ControlCore.finish when the plan is done, as the runtime does).
+        self._pending: tuple[float, CycleOutput | None, CycleInputs | None, object] | None = None
         self.replanner = replanner  # (pose, obstacle points, goal) -> route; re-plans take no simulated time
 
     def _deadman_brake(self) -> None:
@@ -261,6 +266,7 @@ class LockstepSim:
     def _compute_time(self, inputs: CycleInputs) -> float:
         if self.faults.hang_s:
             hang, self.faults.hang_s = self.faults.hang_s, 0.0
+            self._loop_hung = True
             return hang
         if self.faults.compute_time_s is not None:
             return self.faults.compute_time_s
@@ -275,19 +281,30 @@ class LockstepSim:
         self.io.before(now)
         inputs = self.core.begin(now)
         if isinstance(inputs, CycleOutput):
-            self._pending = (now, inputs)
+            self._pending = (now, inputs, None, None)
             return now
         try:
             result = self.core.compute(inputs)
         except Exception as exc:  # noqa: BLE001 - as the real runtime: a failing cycle brakes
             result = exc
         done = now + self._compute_time(inputs)
-        self._pending = (done, self.core.finish(inputs, result, done))
+        self._pending = (done, None, inputs, result)
         return done
 
+    def _hold(self, now: float) -> None:
+        """A tick while the plan in flight still computes (``control.overload.hold_late_plans``)."""
+        out = self.core.hold(now, self._pending[2])
+        self.io.apply(out, kind="held")
+        self.deadman.feed_at(now)
+        if self.records is not None:
+            self.records.append(out.record)
+
     def _deliver(self) -> None:
-        done, out = self._pending
+        done, out, inputs, result = self._pending
         self._pending = None
+        self._loop_hung = False
+        if out is None:
+            out = self.core.finish(inputs, result, done)
         self.io.apply(out)
         self.deadman.feed_at(done)
         self.stats.add(done - out.record["t"], out.record.get("compute_ms", 0.0) / 1000.0 if "compute_ms" in out.record else None)
@@ -313,6 +330,8 @@ class LockstepSim:
         status_every = max(1, int(round(0.02 / dt)))  # the VESC's STATUS at 50 Hz
         next_tick = 0.0
         busy_until = 0.0
+        hold = self.config.control.overload.hold_late_plans
+        hold_due = math.inf
         step = 0
         if self.run_log:
             self.run_log.header(self.config, self.core.mission)
@@ -339,12 +358,18 @@ class LockstepSim:
                 self._deliver()
                 if self.summary.outcome == "arrived" and stop_on_arrival:
                     break
+            if self._pending is not None and self._pending[1] is None and hold and not self._loop_hung and self.t + 1e-9 >= hold_due:
+                # As the runtime: a held command each period after the plan's tick; the ticks'
+                # own schedule does not move (the next plan starts when this one is done).
+                self._hold(self.t)
+                hold_due += period
             if self._pending is None and self.t + 1e-9 >= next_tick and self.t >= busy_until:
                 if self.t - next_tick >= period:  # late ticks are skipped, never queued
                     skipped = int((self.t - next_tick) // period)
                     self.summary.skipped_ticks += skipped
                     next_tick += skipped * period
                 busy_until = self._tick(self.t)
+                hold_due = self.t + period
                 next_tick += period
                 if self._pending is not None and self._pending[0] <= self.t:
                     self._deliver()
@@ -367,7 +392,7 @@ class LockstepSim:
         s.duration_s = self.t
         s.path_length_m = self.core.path_length_m
         s.faults, s.budget = core["faults"], core["governor"]
-        s.plans, s.late_plans, s.failed_cycles = core["plans"], core["late_plans"], core["failed_cycles"]
+        s.plans, s.late_plans, s.failed_cycles, s.held_ticks = core["plans"], core["late_plans"], core["failed_cycles"], core["held_ticks"]
         s.replans = core["replans"]
         s.deadman_trips = self.deadman.trips
         s.brakes = self.io.brakes

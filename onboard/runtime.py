@@ -10,7 +10,8 @@ Each control tick (monotonic clock; a late tick is skipped, never queued, and co
    and content) and returns a brake or the inputs of a plan;
 2. the plan (perception + CFU-MPPI through onnxruntime) runs in a worker thread so the event loop
    keeps serving the sensors; with ``control.plan_process`` that thread hands it to a planner
-   process of its own (:mod:`onboard.planproc`);
+   process of its own (:mod:`onboard.planproc`). Each tick that passes while it still computes
+   sends a held command (:meth:`ControlCore.hold`), so the actuator hears from the loop every period;
 3. the core judges the plan (its compute time feeds the overload policy) and guards the command,
    which goes out over CAN; a healthy tick pings the systemd watchdog.
 
@@ -40,6 +41,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from drivers._util import name_os_thread
 
 from .config import RobotConfig
 from .core import ControlCore, CycleOutput
@@ -71,6 +74,7 @@ class RunSummary:
     budget: dict = field(default_factory=dict)
     plans: int = 0
     late_plans: int = 0
+    held_ticks: int = 0
     failed_cycles: int = 0
     replans: int = 0
     drivers: dict = field(default_factory=dict)
@@ -235,8 +239,9 @@ class CycleIO:
             if not h.ok:
                 self.core.on_fault(f"actuator: {h.reason}")
 
-    def apply(self, out: CycleOutput) -> None:
-        """Send the cycle's command and log the cycle."""
+    def apply(self, out: CycleOutput, kind: str = "cycle") -> None:
+        """Send the cycle's command and log it (``kind``: "cycle", or "held" for
+        :meth:`ControlCore.hold`, which the replay skips)."""
         cmd = out.command
         floor = self.config.drive_floor_mps
         if cmd.brake or (floor is not None and cmd.speed_mps < floor):
@@ -251,7 +256,7 @@ class CycleIO:
         if self.run_log:
             if out.scan is not None and self.run_log.log_scans:
                 self.run_log.scan(out.scan, force=True)  # replay needs every scan a plan used
-            self.run_log.write("cycle", **out.record)
+            self.run_log.write(kind, **out.record)
 
 
 class Watchdog:
@@ -283,6 +288,7 @@ class _Worker:
         self._thread.start()
 
     def _run(self) -> None:
+        name_os_thread()
         while True:
             job = self._jobs.get()
             if job is None:
@@ -376,6 +382,25 @@ class Runtime:
                 log.exception("control cycle failed")
             return exc
 
+    async def _await_plan(self, inputs, tick: float):
+        """The plan for ``inputs``; each tick that passes meanwhile sends a held command
+        (``control.overload.hold_late_plans``)."""
+        if not self.config.control.overload.hold_late_plans:
+            return await self._plan(inputs)
+        plan = asyncio.ensure_future(self._plan(inputs))
+        period = self.config.period_s
+        due = tick + period
+        try:
+            while True:
+                done, _ = await asyncio.wait((plan,), timeout=max(0.0, due - self.clock()))
+                if done:
+                    return plan.result()
+                self.io.apply(self.core.hold(self.clock(), inputs), kind="held")
+                self._deadman.feed()
+                due += period
+        finally:
+            plan.cancel()  # only if the loop itself is cancelled; the worker thread is not interrupted
+
     async def _control_task(self) -> None:
         period = self.config.period_s
         next_t = self.clock()
@@ -424,7 +449,7 @@ class Runtime:
         if isinstance(inputs, CycleOutput):
             out = inputs
         else:
-            result = await self._plan(inputs)
+            result = await self._await_plan(inputs, tick)
             out = self.core.finish(inputs, result, self.clock())
         self.io.apply(out)
         return out
@@ -532,7 +557,7 @@ class Runtime:
         s.path_length_m = self.core.path_length_m
         s.faults = core["faults"]
         s.budget = core["governor"]
-        s.plans, s.late_plans, s.failed_cycles = core["plans"], core["late_plans"], core["failed_cycles"]
+        s.plans, s.late_plans, s.failed_cycles, s.held_ticks = core["plans"], core["late_plans"], core["failed_cycles"], core["held_ticks"]
         s.replans = core["replans"]
         s.deadman_trips = self._deadman.trips
         s.brakes = self.io.brakes

@@ -204,6 +204,49 @@ def test_the_deadman_brakes_a_hung_loop_before_the_ecu_times_out():
     assert res.summary.faults.get("fault:deadman") == 1
 
 
+def _one_slow_plan(seconds: float, at_s: float = 2.0):
+    """Hooks: the plan that starts at the first tick at or after ``at_s`` computes ``seconds``."""
+    def hooks(sim, t):
+        if at_s - 0.05 <= t < at_s + 0.05:
+            sim.faults.compute_time_s = seconds
+        elif at_s + 0.05 <= t < at_s + 0.06:
+            sim.faults.compute_time_s = None
+    return hooks
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_a_tick_that_comes_during_a_slow_plan_sends_the_held_command(hold):
+    """A plan of 1.5 periods while driving: the next tick's command holds the last plan's
+    steering where that plan has it then (two steps after its own tick), and the deadman stays quiet. Without it the actuator heard nothing
+    for 0.23 s, past the deadman's 0.2 s: a latched fault that stopped the robot."""
+    cfg = _fault_config()
+    cfg = replace(cfg, control=replace(cfg.control, overload=replace(cfg.control.overload, hold_late_plans=hold)))
+    sim, res = _run(cfg, 4.0, _one_slow_plan(0.15))
+    held = [c for c in sim.records if c.get("held")]
+    if hold:
+        assert len(held) == 1 and not held[0]["brake"] and held[0]["held_step"] == 2
+        assert res.summary.held_ticks == 1
+        assert res.summary.deadman_trips == 0 and "fault:deadman" not in res.summary.faults
+        assert not any(c["brake"] for c in sim.records if 2.0 <= c["t"] <= 3.0)  # it drove on
+    else:
+        assert not held and res.summary.deadman_trips == 1 and res.summary.faults.get("fault:deadman") == 1
+
+
+def test_a_plan_that_hangs_while_the_loop_lives_is_braked_by_the_loop_itself():
+    """The plan's worker hangs (4 s), the event loop does not: the loop holds one tick, then
+    brakes every tick until the plan is late enough to be dropped, and drives on after it. The
+    deadman (the hung-loop layer) never trips."""
+    cfg = _fault_config()
+    sim, res = _run(cfg, 7.0, _one_slow_plan(4.0))
+    held = [c for c in sim.records if c.get("held")]
+    assert not held[0]["brake"] and all(c["brake"] for c in held[1:])
+    assert "late plan" in held[1]["reason"] and held[1]["t"] - held[0]["t"] == pytest.approx(cfg.period_s)
+    assert len(held) >= 35  # one a period for the 4 s
+    assert res.summary.deadman_trips == 0
+    assert res.summary.late_plans == 1
+    assert any(not c["brake"] for c in sim.records if c["t"] > 6.5)  # driving again
+
+
 def test_the_overload_policy_shrinks_the_budget_instead_of_braking_and_grows_it_back():
     """A computer 2.5x too slow for K = 1024 at 10 Hz: the budget shrinks until a plan fits the period,
     the robot keeps driving, and K grows back once the compute is fast again."""

@@ -200,3 +200,51 @@ def test_model_mismatch_is_refused_before_any_motion(tmp_path, capsys):
         assert listener.recv(timeout=0.2) is None
     finally:
         listener.shutdown()
+
+
+def test_the_runtime_sends_a_held_command_each_period_while_the_plan_still_computes():
+    """The real-time shell's side of ``hold_late_plans`` (the lockstep tests cover the core's): a
+    plan blocked in its worker thread gets held commands to the actuator until it returns, and
+    its result is then the cycle's. The plan is released by the holds themselves (after the
+    second), not by a timer, so the test waits on events, never on a duration."""
+    import asyncio
+    import threading
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from onboard.core import CycleOutput
+    from onboard.runtime import Runtime
+    from onboard.safety import Command
+
+    config = load_config(Path(__file__).resolve().parents[1] / "config" / "sim.yaml")
+    release = threading.Event()
+    sent = []
+
+    class Core:
+        speed = SimpleNamespace(speed_mps=0.0)
+        holds = []
+
+        def compute(self, inputs):
+            assert release.wait(30.0), "the plan was never released: no held command came"
+            return "the plan"
+
+        def hold(self, now_s, inputs):
+            self.holds.append(now_s)
+            if len(self.holds) == 2:
+                release.set()
+            return CycleOutput(Command(0.0, 0.0, brake=True, reason="held"), {"t": now_s, "held": True})
+
+    class Actuator:
+        def brake(self):
+            sent.append("brake")
+
+    core = Core()
+    rt = Runtime(config, None, None, Actuator(), core)
+    try:
+        result = asyncio.run(rt._await_plan(SimpleNamespace(now_s=rt.clock()), rt.clock()))
+    finally:
+        release.set()
+        rt._worker.close()
+    assert result == "the plan"
+    assert len(core.holds) >= 2 and len(sent) == len(core.holds)
+    assert all(b > a for a, b in zip(core.holds, core.holds[1:]))
