@@ -97,6 +97,16 @@ def _load(path: Path | None, sim: bool):
     return config, path
 
 
+def _has_sim_section(path: Path) -> bool:
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(data, dict) and "sim" in data
+
+
 def _ctl(args) -> int:
     from .commands import CommandError, default_socket_path, read_route_file, send_command
 
@@ -318,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
             problems = check_config(args.file, args.sim)
             for p in problems:
                 print(f"cfu-onboard: {args.file}: {p}", file=sys.stderr)
+            if problems and not args.sim and _has_sim_section(args.file):
+                print(f"cfu-onboard: {args.file} has a sim section: checked as the robot's; "
+                      f"`cfu-onboard check-config --sim {args.file}` checks it as the simulator's", file=sys.stderr)
             if not problems:
                 print(f"{args.file}: ok")
             return 2 if problems else 0

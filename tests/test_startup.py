@@ -127,3 +127,10 @@ def test_a_bad_route_file_is_named_and_exits_2(tmp_path, capsys, bus, sim):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "route.txt" in err and "Traceback" not in err
+
+
+def test_check_config_of_a_simulator_file_without_sim_says_how_to_check_it(capsys):
+    sim = ROOT / "config" / "sim.yaml"
+    assert main(["check-config", str(sim)]) == 2  # the robot's rules: Vicon on every interface
+    assert f"check-config --sim {sim}" in capsys.readouterr().err
+    assert main(["check-config", "--sim", str(sim)]) == 0
