@@ -51,9 +51,12 @@ case "$mode" in
     echo "$period" > "$cg/cpu.cfs_period_us"
     echo "$quota" > "$cg/cpu.cfs_quota_us"
     (
-      while [ -d "$cg" ]; do
-        for tid in $(cat "$cg/tasks" 2>/dev/null); do
-          case "$(cat "/proc/$tid/comm" 2>/dev/null)" in
+      while [ -d "$cg" ]; do   # bash builtins only: no process per thread and round
+        mapfile -t tids < "$cg/tasks" 2>/dev/null || tids=()
+        for tid in "${tids[@]}"; do
+          comm=
+          read -r comm < "/proc/$tid/comm" 2>/dev/null || continue
+          case "$comm" in
             fake-*|sim-*) echo "$tid" > "$root/tasks" 2>/dev/null || true ;;
           esac
         done
