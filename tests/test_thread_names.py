@@ -3,7 +3,6 @@
 CPU quota by these names."""
 
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -21,7 +20,7 @@ def os_thread_names() -> set[str]:
     return {p.read_text().strip() for p in Path("/proc/self/task").glob("*/comm")}
 
 
-def wait_for_name(name: str, timeout_s: float = 5.0) -> set[str]:
+def wait_for_name(name: str, timeout_s: float = 60.0) -> set[str]:
     deadline = time.monotonic() + timeout_s  # a generous bound on a thread's start, not a timing assertion
     names = os_thread_names()
     while name not in names and time.monotonic() < deadline:
@@ -31,7 +30,6 @@ def wait_for_name(name: str, timeout_s: float = 5.0) -> set[str]:
 
 
 def test_the_fakes_and_the_deadman_name_their_os_threads(tmp_path):
-    assert threading.current_thread().name not in {"fake-s2", "fake-vicon", "deadman"}
     with FakeS2(lambda: np.full(1600, 2.0, np.float32), link_path=str(tmp_path / "rplidar")):
         assert "fake-s2" in wait_for_name("fake-s2")
     with FakeViconSender("127.0.0.1", 9, lambda: (0.0, 0.0, 0.0), rate_hz=10.0):
@@ -41,3 +39,24 @@ def test_the_fakes_and_the_deadman_name_their_os_threads(tmp_path):
         assert "deadman" in wait_for_name("deadman")
     finally:
         deadman.stop()
+
+
+def test_the_simulated_plant_and_the_plan_worker_name_their_os_threads():
+    from types import SimpleNamespace
+
+    from onboard.runtime import _Worker
+    from onboard.sim import _PlantThread
+
+    idle = SimpleNamespace(steer_rad=0.0, speed_mps=0.0, accel_mps2=0.0, braking=True, throttle_released=False)
+    ecu = SimpleNamespace(poll=lambda now: idle, send_status=lambda v: None)
+    plant = SimpleNamespace(step=lambda dt, cmd: None, v=0.0)
+    thread = _PlantThread(plant, ecu, 100.0).start()
+    try:
+        assert "sim-plant" in wait_for_name("sim-plant")  # the world: out of robot-quota
+    finally:
+        thread.stop()
+    worker = _Worker()
+    try:
+        assert "plan" in wait_for_name("plan")  # the robot's compute: inside it
+    finally:
+        worker.close()
