@@ -217,8 +217,9 @@ def _one_slow_plan(seconds: float, at_s: float = 2.0):
 @pytest.mark.parametrize("hold", [True, False])
 def test_a_tick_that_comes_during_a_slow_plan_sends_the_held_command(hold):
     """A plan of 1.5 periods while driving: the next tick's command holds the last plan's
-    steering where that plan has it then (two steps after its own tick), and the deadman stays quiet. Without it the actuator heard nothing
-    for 0.23 s, past the deadman's 0.2 s: a latched fault that stopped the robot."""
+    steering where that plan has it then (two steps after its own tick), and the deadman stays
+    quiet. Without it the actuator heard nothing for 0.23 s, past the deadman's 0.2 s: a latched
+    fault that stopped the robot."""
     cfg = _fault_config()
     cfg = replace(cfg, control=replace(cfg.control, overload=replace(cfg.control.overload, hold_late_plans=hold)))
     sim, res = _run(cfg, 4.0, _one_slow_plan(0.15))
