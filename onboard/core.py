@@ -382,7 +382,7 @@ class ControlCore:
         """Check the inputs at ``now_s``; a brake (:class:`CycleOutput`) or a plan's inputs."""
         self.counters.cycles += 1
         scan, pose = self.scan, self.poses.latest
-        stale = self.safety.update_sources(now_s, {"lidar": scan.stamp_s if scan else None, "pose": pose.stamp_s if pose else None})
+        stale = self._stale_sources(now_s)
         record = {"t": now_s, "stale": stale}
         if stale:
             return self._brake(record, "stale: " + ", ".join(stale))
@@ -393,11 +393,16 @@ class ControlCore:
             self.arrived = True
             return self._brake(record, "arrived", arrived=True)
         if not self.safety.armed:
-            return self._brake(record, "not armed: " + ", ".join(sorted(self.safety.faults)) if self.safety.faults else "not armed")
+            return self._brake(record, self.safety.not_armed_reason())
         at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
         record.update(budget=self.governor.budget)
         return CycleInputs(now_s, scan, pose, at_scan, self.speed.estimate(now_s), targets.goal_xy, targets.path_xy,
                            targets.remaining_m, self.governor.budget, record)
+
+    def _stale_sources(self, now_s: float) -> list[str]:
+        """The safety layer's age check of the latest scan and pose at ``now_s`` (latches the stale ones)."""
+        scan, pose = self.scan, self.poses.latest
+        return self.safety.update_sources(now_s, {"lidar": scan.stamp_s if scan else None, "pose": pose.stamp_s if pose else None})
 
     def compute(self, inputs: CycleInputs) -> PlanResult:
         """Perception and the controller for one snapshot (no core state is touched)."""
@@ -456,13 +461,12 @@ class ControlCore:
         if the last cycle braked, a source is stale, the safety layer is not armed, or the running
         plan is already ``max_latency_periods`` late (it will be dropped when it comes)."""
         self.counters.held_ticks += 1
-        scan, pose = self.scan, self.poses.latest
-        stale = self.safety.update_sources(now_s, {"lidar": scan.stamp_s if scan else None, "pose": pose.stamp_s if pose else None})
+        stale = self._stale_sources(now_s)
         record = {"t": now_s, "held": True, "plan_t": inputs.now_s, "stale": stale}
         if stale:
             return self._brake(record, "stale: " + ", ".join(stale))
         if not self.safety.armed:
-            return self._brake(record, "not armed: " + ", ".join(sorted(self.safety.faults)) if self.safety.faults else "not armed")
+            return self._brake(record, self.safety.not_armed_reason())
         period = self.config.period_s
         if now_s - inputs.now_s >= self.config.control.overload.max_latency_periods * period - 1e-9:
             return self._brake(record, f"late plan ({1000 * (now_s - inputs.now_s):.0f} ms so far)")

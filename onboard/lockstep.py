@@ -293,8 +293,7 @@ class LockstepSim:
 
     def _hold(self, now: float) -> None:
         """A tick while the plan in flight still computes (``control.overload.hold_late_plans``)."""
-        out = self.core.hold(now, self._pending[2])
-        self.io.apply(out, kind="held")
+        out = self.io.held(now, self._pending[2])
         self.deadman.feed_at(now)
         if self.records is not None:
             self.records.append(out.record)

@@ -239,6 +239,13 @@ class CycleIO:
             if not h.ok:
                 self.core.on_fault(f"actuator: {h.reason}")
 
+    def held(self, now_s: float, inputs) -> CycleOutput:
+        """A tick at ``now_s`` while the plan of ``inputs`` still computes: the core's held command
+        (:meth:`ControlCore.hold`), sent and logged as kind "held"."""
+        out = self.core.hold(now_s, inputs)
+        self.apply(out, kind="held")
+        return out
+
     def apply(self, out: CycleOutput, kind: str = "cycle") -> None:
         """Send the cycle's command and log it (``kind``: "cycle", or "held" for
         :meth:`ControlCore.hold`, which the replay skips)."""
@@ -395,7 +402,7 @@ class Runtime:
                 done, _ = await asyncio.wait((plan,), timeout=max(0.0, due - self.clock()))
                 if done:
                     return plan.result()
-                self.io.apply(self.core.hold(self.clock(), inputs), kind="held")
+                self.io.held(self.clock(), inputs)
                 self._deadman.feed()
                 due += period
         finally:

@@ -103,7 +103,7 @@ class SafetySupervisor:
         if not (math.isfinite(steer_rad) and math.isfinite(speed_mps)):
             self.latch("non-finite command")
         if not self.armed:
-            return self.brake_command("not armed: " + ", ".join(sorted(self.faults)) if self.faults else "not armed")
+            return self.brake_command(self.not_armed_reason())
         max_ds = self.max_steer_rate_radps * self.period_s
         steer = min(max(steer_rad, -self.max_steer_rad), self.max_steer_rad)
         steer = min(max(steer, self._last_steer - max_ds), self._last_steer + max_ds)
@@ -113,6 +113,10 @@ class SafetySupervisor:
             self.count("limited")
         self._last_steer, self._last_speed = steer, speed
         return Command(steer, speed)
+
+    def not_armed_reason(self) -> str:
+        """Why a command is a brake while the layer is not armed: the latched faults, if any."""
+        return "not armed: " + ", ".join(sorted(self.faults)) if self.faults else "not armed"
 
     def brake_command(self, reason: str) -> Command:
         """Brake with the steering held where it is."""
