@@ -28,7 +28,7 @@ import math
 import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -207,6 +207,21 @@ class _ViconStream:
         return poses
 
 
+class _InFlight(NamedTuple):
+    """The cycle in flight: its command goes out at ``done_s``. Either its output is known (a
+    brake from :meth:`ControlCore.begin`), or a plan is computing and is judged by
+    :meth:`ControlCore.finish` at ``done_s``, as the runtime does."""
+
+    done_s: float
+    out: CycleOutput | None = None
+    inputs: CycleInputs | None = None
+    result: object = None
+
+    @property
+    def planning(self) -> bool:
+        return self.out is None
+
+
 class LockstepSim:
     """The runtime in simulated time (see the module docstring).
 
@@ -254,9 +269,7 @@ class LockstepSim:
         self.records: list[dict] | None = [] if record else None
         self.stats = LatencyStats()
         self.summary = RunSummary("time limit")
-        # The cycle in flight: (when its command goes out, its output; or None and the plan's inputs
-        # and result, judged by ControlCore.finish when the plan is done, as the runtime does).
-        self._pending: tuple[float, CycleOutput | None, CycleInputs | None, object] | None = None
+        self._pending: _InFlight | None = None
         self.replanner = replanner  # (pose, obstacle points, goal) -> route; re-plans take no simulated time
 
     def _deadman_brake(self) -> None:
@@ -281,19 +294,19 @@ class LockstepSim:
         self.io.before(now)
         inputs = self.core.begin(now)
         if isinstance(inputs, CycleOutput):
-            self._pending = (now, inputs, None, None)
+            self._pending = _InFlight(now, out=inputs)
             return now
         try:
             result = self.core.compute(inputs)
         except Exception as exc:  # noqa: BLE001 - as the real runtime: a failing cycle brakes
             result = exc
         done = now + self._compute_time(inputs)
-        self._pending = (done, None, inputs, result)
+        self._pending = _InFlight(done, inputs=inputs, result=result)
         return done
 
     def _hold(self, now: float) -> None:
         """A tick while the plan in flight still computes (``control.overload.hold_late_plans``)."""
-        out = self.io.held(now, self._pending[2])
+        out = self.io.held(now, self._pending.inputs)
         self.deadman.feed_at(now)
         if self.records is not None:
             self.records.append(out.record)
@@ -353,11 +366,11 @@ class LockstepSim:
             for p in self.vicon.advance(self.t):
                 if self.core.on_pose(p.stamp_s, p.x_m, p.y_m, p.yaw_rad) and self.run_log:
                     self.run_log.write("pose", stamp_s=p.stamp_s, x_m=p.x_m, y_m=p.y_m, yaw_rad=p.yaw_rad, frame=p.frame_number)
-            if self._pending is not None and self._pending[0] <= self.t:
+            if self._pending is not None and self._pending.done_s <= self.t:
                 self._deliver()
                 if self.summary.outcome == "arrived" and stop_on_arrival:
                     break
-            if self._pending is not None and self._pending[1] is None and hold and not self._loop_hung and self.t + 1e-9 >= hold_due:
+            if self._pending is not None and self._pending.planning and hold and not self._loop_hung and self.t + 1e-9 >= hold_due:
                 # As the runtime: a held command each period after the plan's tick; the ticks'
                 # own schedule does not move (the next plan starts when this one is done).
                 self._hold(self.t)
@@ -370,7 +383,7 @@ class LockstepSim:
                 busy_until = self._tick(self.t)
                 hold_due = self.t + period
                 next_tick += period
-                if self._pending is not None and self._pending[0] <= self.t:
+                if self._pending is not None and self._pending.done_s <= self.t:
                     self._deliver()
                     if self.summary.outcome == "arrived" and stop_on_arrival:
                         break

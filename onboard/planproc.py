@@ -149,6 +149,13 @@ class PlanProcess:
         self._restarting = threading.Thread(target=run, name="plan-restart", daemon=True)
         self._restarting.start()
 
+    def _drop_child(self, conn) -> None:
+        """Forget a child that is gone (closing our end of its pipe) and start a new one."""
+        if conn is not None:
+            conn.close()
+        self._conn = self._proc = None
+        self._restart_in_background()
+
     def cpu_time_s(self) -> float:
         """CPU seconds the planner processes have used, as of their last answers."""
         return float(sum(self._cpu_s.values()))
@@ -169,10 +176,7 @@ class PlanProcess:
             conn, proc = self._conn, self._proc
             if conn is None or not proc.is_alive():
                 code = None if proc is None else proc.exitcode
-                if conn is not None:
-                    conn.close()
-                self._conn = self._proc = None
-                self._restart_in_background()
+                self._drop_child(conn)
                 raise PlanProcessError(f"the planner process is not running (exit code {code}); restarting")
             try:
                 with self._send_lock:
@@ -181,9 +185,7 @@ class PlanProcess:
                 self._cpu_s[proc.pid] = cpu_s
             except (EOFError, OSError) as exc:
                 proc.join(1.0)
-                conn.close()
-                self._conn = self._proc = None
-                self._restart_in_background()
+                self._drop_child(conn)
                 raise PlanProcessError(f"the planner process died during a plan (exit code {proc.exitcode}); restarting") from exc
         if kind == "error":
             raise payload

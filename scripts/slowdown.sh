@@ -17,39 +17,44 @@
 # holds it still stalls the world for the rest of the quota period.
 set -euo pipefail
 mode=$1; factor=$2; shift 2
+period=100000
+quota=$((period / factor))
+v1=/sys/fs/cgroup/cpu
+
+v1_group() {  # a cgroup v1 cpu group at the quota: its path
+  local cg=$v1/cfu-slowdown-$$
+  mkdir -p "$cg"
+  echo "$period" > "$cg/cpu.cfs_period_us"
+  echo "$quota" > "$cg/cpu.cfs_quota_us"
+  echo "$cg"
+}
+
+run_in() {  # run_in CGROUP COMMAND...: the command (and all it starts) in the group
+  local cg=$1; shift
+  bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
+}
+
 case "$mode" in
   quota)
-    period=100000
-    quota=$((period / factor))
-    if [ -d /sys/fs/cgroup/cpu ] && [ -w /sys/fs/cgroup/cpu ]; then   # cgroup v1
-      cg=/sys/fs/cgroup/cpu/cfu-slowdown-$$
-      mkdir -p "$cg"
-      echo "$period" > "$cg/cpu.cfs_period_us"
-      echo "$quota" > "$cg/cpu.cfs_quota_us"
+    if [ -d "$v1" ] && [ -w "$v1" ]; then   # cgroup v1
+      cg=$(v1_group)
       trap 'rmdir "$cg" 2>/dev/null || true' EXIT
       echo "cpu quota $quota/$period us (1/$factor of one core): $cg" >&2
-      bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
-    else                                                               # cgroup v2
+    else                                     # cgroup v2
       cg=/sys/fs/cgroup/cfu-slowdown-$$
       mkdir -p "$cg"
       echo "$quota $period" > "$cg/cpu.max"
       trap 'rmdir "$cg" 2>/dev/null || true' EXIT
       echo "cpu.max $quota $period (1/$factor of one core): $cg" >&2
-      bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
     fi
+    run_in "$cg" "$@"
     ;;
   robot-quota)
-    period=100000
-    quota=$((period / factor))
-    root=/sys/fs/cgroup/cpu
-    if [ ! -w "$root/tasks" ]; then
-      echo "robot-quota needs a writable cgroup v1 cpu controller at $root (threads are moved one by one)" >&2
+    if [ ! -w "$v1/tasks" ]; then
+      echo "robot-quota needs a writable cgroup v1 cpu controller at $v1 (threads are moved one by one)" >&2
       exit 2
     fi
-    cg=$root/cfu-slowdown-$$
-    mkdir -p "$cg"
-    echo "$period" > "$cg/cpu.cfs_period_us"
-    echo "$quota" > "$cg/cpu.cfs_quota_us"
+    cg=$(v1_group)
     (
       while [ -d "$cg" ]; do   # bash builtins only: no process per thread and round
         mapfile -t tids < "$cg/tasks" 2>/dev/null || tids=()
@@ -57,7 +62,7 @@ case "$mode" in
           comm=
           read -r comm < "/proc/$tid/comm" 2>/dev/null || continue
           case "$comm" in
-            fake-*|sim-*) echo "$tid" > "$root/tasks" 2>/dev/null || true ;;
+            fake-*|sim-*) echo "$tid" > "$v1/tasks" 2>/dev/null || true ;;
           esac
         done
         sleep 0.1
@@ -66,7 +71,7 @@ case "$mode" in
     watcher=$!
     trap 'kill "$watcher" 2>/dev/null || true; sleep 0.2; rmdir "$cg" 2>/dev/null || true' EXIT
     echo "cpu quota $quota/$period us (1/$factor of one core) for all but the fake-*/sim-* threads: $cg" >&2
-    bash -c "echo \$\$ > $cg/cgroup.procs; exec \"\$@\"" _ "$@"
+    run_in "$cg" "$@"
     ;;
   share)
     busy=()
