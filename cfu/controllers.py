@@ -22,7 +22,7 @@ import numpy as np
 
 from .costs import CostConfig, CostTerms, FootprintTable, TrajectoryCost
 from .critics import build_critic
-from .dynamics import BicycleParams, rollout
+from .dynamics import BicycleParams, limit_steer_rate, rollout
 from .perception import LocalMap
 from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedDraws, PrefetchedNormals, Rollouts, SampleRequest
 
@@ -76,6 +76,10 @@ class ControllerConfig:
     ln_mean: float = field(default=1.0, metadata={"range": (1e-6, None)})
     ln_std: float = field(default=2.0, metadata={"range": (0.0, None)})
     warm_start_candidate: bool = True  # hybrids also consider the shifted previous nominal
+    #: The actuator's steering slew limit [rad/s]: the refinement's samples (and so the executed
+    #: plan) turn at most this fast from the steering held now (``command(steer_rad=...)``), so a
+    #: rollout is what the rate-limited actuator will drive. None: steering jumps (the paper's model).
+    max_steer_rate_radps: float | None = field(default=None, metadata={"range": (1e-3, None)})
     prefetch_noise: bool = True  # draw the next perturbations in a background thread (same values)
     vehicle: BicycleParams = BicycleParams(min_speed_mps=0.5, max_speed_mps=2.5)
     cost: CostConfig = CostConfig()
@@ -162,7 +166,7 @@ class Controller:
         return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s)
 
     def command(self, speed_mps: float, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
-                budget: int | None = None) -> ControlResult:
+                budget: int | None = None, steer_rad: float | None = None) -> ControlResult:
         """One control cycle for the robot at the local origin moving at ``speed_mps``.
 
         Args:
@@ -171,6 +175,8 @@ class Controller:
             path_xy: ``(N, 2)`` route ahead [m] in the robot frame, for the path critics (or None).
             budget: samples ``K`` this cycle (default ``config.budget``; the runtime's overload
                 policy lowers it).
+            steer_rad: the steering the actuator holds now, where ``config.max_steer_rate_radps``
+                starts its slew limit (None: 0, straight ahead).
         """
         cfg = self.config
         budget = int(budget or cfg.budget)
@@ -207,14 +213,19 @@ class Controller:
         n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
         collision_free = np.nan
         terms: CostTerms | None = None
+        slew = None if cfg.max_steer_rate_radps is None else cfg.max_steer_rate_radps * cfg.dt_s
+        steer0 = float(steer_rad or 0.0)
         for _ in range(n_iter):
-            samples = self.perturb.sample(SampleRequest(speed_mps, cfg.dt_s, steps, local_map, nominal), k_mppi, self.normals)
+            request = SampleRequest(speed_mps, cfg.dt_s, steps, local_map, nominal, steer0, slew)
+            samples = self.perturb.sample(request, k_mppi, self.normals)
             terms = cost(samples.states)
             w = mppi_weights(terms.total, cfg.temperature)
             nominal = nominal + np.tensordot(w, samples.noise, axes=1)
             nominal[:, 0] = np.clip(nominal[:, 0], -cfg.vehicle.max_accel_mps2, cfg.vehicle.max_accel_mps2)
             nominal[:, 1] = np.clip(nominal[:, 1], -cfg.vehicle.max_steer_rad, cfg.vehicle.max_steer_rad)
             collision_free = float(1.0 - terms.collided.mean())
+        if slew is not None:  # a weighted mean of slew-limited samples already is; an unrefined nominal may not be
+            limit_steer_rate(nominal[None, :, 1], steer0, slew)
         seconds["mppi"] = time.perf_counter() - t3
         best_states = rollout(state0, nominal[None], cfg.dt_s, cfg.vehicle)[0]
         chosen = cost(best_states[None])

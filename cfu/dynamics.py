@@ -149,6 +149,21 @@ def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: Bicyc
     return out.transpose(2, 1, 0)
 
 
+def limit_steer_rate(steer_rad: np.ndarray, steer0_rad: float, max_step_rad: float) -> np.ndarray:
+    """Steering sequences ``(K, T)`` held to a slew limit: each step within ``max_step_rad`` of the one
+    before, the first within it of ``steer0_rad`` (the steering the actuator holds now). In place,
+    and returned. The sequences that satisfy it form a convex set, so a weighted mean of them (the
+    MPPI update) does too."""
+    rows = np.ascontiguousarray(steer_rad.T)  # (T, K): one contiguous row per step
+    prev = np.full(rows.shape[1], steer0_rad, dtype=rows.dtype)
+    step = rows.dtype.type(max_step_rad)
+    for i in range(rows.shape[0]):
+        np.clip(rows[i], prev - step, prev + step, out=rows[i])
+        prev = rows[i]
+    steer_rad[...] = rows.T
+    return steer_rad
+
+
 def rollout_fixed_speed(
     pose0: np.ndarray, steer_rad: np.ndarray, speed_mps: float, dt_s: float, wheelbase_m: float
 ) -> np.ndarray:

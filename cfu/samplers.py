@@ -27,7 +27,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .dynamics import BicycleParams, rollout, step_fixed_speed
+from .dynamics import BicycleParams, limit_steer_rate, rollout, step_fixed_speed
 from .perception import LocalMap
 from .supervision.config import SupervisionConfig
 from .supervision.policy import PolicyTable
@@ -60,6 +60,11 @@ class SampleRequest:
     steps: int
     local_map: LocalMap | None = None
     nominal: np.ndarray | None = None  # (T, 2) for the perturbation samplers
+    #: The steering the actuator holds now [rad] and the most it can turn per step [rad]: the
+    #: perturbation samplers keep their sequences within that slew (None: steering jumps freely,
+    #: the paper's model).
+    steer0_rad: float | None = None
+    max_steer_step_rad: float | None = None
 
 
 @dataclass
@@ -230,6 +235,8 @@ class GaussianSampler:
         controls = self.noise(k, t, rng)
         controls += nominal[None]
         controls = _clamp(controls, self.params)
+        if request.max_steer_step_rad is not None:
+            limit_steer_rate(controls[..., 1], request.steer0_rad or 0.0, request.max_steer_step_rad)
         states = rollout(np.array([0.0, 0.0, 0.0, request.speed_mps], F32), controls, request.dt_s, self.params, clamped=True)
         return Rollouts(controls, states, controls - nominal[None])
 

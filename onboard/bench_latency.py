@@ -67,11 +67,11 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     from dataclasses import replace
 
     from .config import load_config
-    from .planner import model_path
+    from .planner import model_path, planning_mpc
 
     cfg = load_config(config_path)
     cfg = replace(cfg, model=replace(cfg.model, path=model or cfg.model.path, session=replace(cfg.model.session, intra_op_threads=threads, providers=("CPUExecutionProvider",))))
-    mpc = cfg.control.mpc
+    mpc = planning_mpc(cfg)  # as the robot plans (its steering rate limit included)
     spec = cfg.control.local_map
     scan = _scene()
     session = make_session(model_path(cfg), cfg.model.session)
@@ -80,7 +80,7 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
 
     def cycle(ctrl, k):
         lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
-        return ctrl.command(1.0, goal, lm, budget=k)
+        return ctrl.command(1.0, goal, lm, budget=k, steer_rad=0.0)
 
     out = {"machine": machine_header(threads), "config": str(config_path), "budget": mpc.budget, "steps": mpc.steps, "dt_s": mpc.dt_s,
            "model": str(session.path), "threads": threads, "iters": iters}

@@ -151,6 +151,10 @@ class ControlSection:
     collision_reaction_s: float = field(default=0.25, metadata={"range": (0.0, 2.0)})
     collision_margin_m: float = field(default=0.05, metadata={"range": (0.0, 2.0)})
     mpc: ControllerConfig = ControllerConfig()
+    # The controller plans within the safety layer's steering rate (safety.max_steer_rate_radps,
+    # or mpc.max_steer_rate_radps where lower), from the steering last sent: what it rolls out is
+    # what the rate-limited actuator drives. False: plans jump, and the safety layer cuts them.
+    plan_steer_rate: bool = True
     local_map: LocalMapSpec = LocalMapSpec()
     overload: OverloadConfig = OverloadConfig()
     # The plan in a process of its own (onboard.planproc), so it never waits for the interpreter

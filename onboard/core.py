@@ -222,6 +222,7 @@ class CycleInputs:
     remaining_m: float
     budget: int
     record: dict
+    steer_rad: float = 0.0  # the steering last sent, where the plan's steering rate limit starts
 
 
 @dataclass
@@ -397,7 +398,7 @@ class ControlCore:
         at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
         record.update(budget=self.governor.budget)
         return CycleInputs(now_s, scan, pose, at_scan, self.speed.estimate(now_s), targets.goal_xy, targets.path_xy,
-                           targets.remaining_m, self.governor.budget, record)
+                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad)
 
     def _stale_sources(self, now_s: float) -> list[str]:
         """The safety layer's age check of the latest scan and pose at ``now_s`` (latches the stale ones)."""
@@ -433,7 +434,7 @@ class ControlCore:
                       pose_stamp_s=inputs.pose.stamp_s, pose_at_scan=[inputs.at_scan.x_m, inputs.at_scan.y_m, inputs.at_scan.yaw_rad],
                       scan_stamp_s=inputs.scan.stamp_s, scan_sequence=inputs.scan.sequence, goal_local=[float(v) for v in inputs.goal_xy],
                       path_local=None if inputs.path_xy is None else np.asarray(inputs.path_xy, np.float32).tolist(), remaining_m=inputs.remaining_m,
-                      critics=result.critics)
+                      steer_last=inputs.steer_rad, critics=result.critics)
         if result.collision_ahead_m is not None:
             record["collision_ahead_m"] = round(result.collision_ahead_m, 3)
             self.counters.collision_caps += result.stop_speed_mps is not None

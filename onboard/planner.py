@@ -7,6 +7,7 @@ robot frame, so the robot's motion during the revolution and since does not smea
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cfu.controllers import CONTROLLERS, Controller, ControlResult, make_controller
+from cfu.controllers import CONTROLLERS, Controller, ControllerConfig, ControlResult, make_controller
 from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
 from cfu.mission import route_blocked
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
@@ -24,7 +25,7 @@ from cfu.samplers import cuniform_sampler
 from .config import RobotConfig
 from .estimation import StampedPose
 
-__all__ = ["Planner", "PlanResult", "model_path", "build_controller", "start_planner"]
+__all__ = ["Planner", "PlanResult", "model_path", "planning_mpc", "build_controller", "start_planner"]
 
 log = logging.getLogger(__name__)
 F32 = np.float32
@@ -37,12 +38,24 @@ def model_path(config: RobotConfig) -> Path:
     return default_model_dir() / f"sampler_T{config.control.mpc.steps}.onnx"
 
 
+def planning_mpc(config: RobotConfig) -> ControllerConfig:
+    """The controller's settings as the robot plans with them: within the safety layer's steering
+    rate when ``control.plan_steer_rate`` (the lower of it and ``mpc.max_steer_rate_radps``)."""
+    mpc = config.control.mpc
+    if not config.control.plan_steer_rate:
+        return mpc
+    rate = config.safety.max_steer_rate_radps
+    if mpc.max_steer_rate_radps is not None:
+        rate = min(rate, mpc.max_steer_rate_radps)
+    return dataclasses.replace(mpc, max_steer_rate_radps=rate)
+
+
 def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | None]:
     """The configured controller with the sampler it needs. The CFU sampler's model is checked
     against the configuration (metadata, inputs and outputs): a mismatch raises
     :class:`cfu.inference.ModelMismatch` naming what differs; a missing file FileNotFoundError."""
     name = config.control.controller
-    mpc = config.control.mpc
+    mpc = planning_mpc(config)
     spec = CONTROLLERS[name]
     session = None
     samplers = {}
@@ -127,7 +140,7 @@ class Planner:
         """Perception and the controller for one cycle's snapshot (:class:`onboard.core.CycleInputs`)."""
         scan = inputs.scan
         lm = self.local_map(scan.ranges_m, scan.angles_rad, inputs.at_scan, inputs.pose)
-        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m)
+        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad)
 
     def reset(self) -> None:
         """Forget the previous plan (a new goal or route, a new budget)."""
@@ -141,16 +154,17 @@ class Planner:
         return 0.0
 
     def plan(self, local_map: LocalMap, speed_mps: float, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
-             budget: int | None = None, remaining_m: float | None = None) -> PlanResult:
+             budget: int | None = None, remaining_m: float | None = None, steer_rad: float | None = None) -> PlanResult:
         """The controller's command for a goal (and route) in the robot frame.
 
         ``remaining_m``: the distance left to the mission's goal (along the route); near it the
         speed is capped at ``sqrt(2 a d)`` so the robot can stop there (the rollouts do not stop).
         If the executed plan's own rollout collides, the speed is capped so that the robot can still
         stop short of that collision (:func:`stopping_speed`; the core brakes if it is already faster).
+        ``steer_rad``: the steering last sent, where a planned steering rate limit starts.
         """
         t0 = time.perf_counter()
-        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget)
+        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget, steer_rad)
         dt = self.config.period_s
         ctl = self.config.control
         target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, ctl.mpc.vehicle.max_speed_mps))

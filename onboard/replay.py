@@ -2,7 +2,7 @@
 
 The log holds the configuration, every scan, every pose and, per control cycle, the inputs the
 controller saw (pose now and at the scan's mid time, speed, scan sequence, the local goal and
-route, the budget K) and the command it planned. Replaying rebuilds the same controller with
+route, the budget K, the steering last sent) and the command it planned. Replaying rebuilds the same controller with
 the same seed and plans again from the logged inputs; with identical inputs and random draws the
 commands agree exactly, so any difference points at nondeterminism or at a changed controller.
 The per-critic breakdown of each logged cycle is reported next to the replayed one.
@@ -70,7 +70,8 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             at_scan = StampedPose(scan["stamp_s"], *r["pose_at_scan"])
             lm = planner.local_map(ranges, angles, at_scan, now)
             path_local = None if r.get("path_local") is None else np.asarray(r["path_local"], np.float32)
-            res = planner.plan(lm, r["speed"], np.asarray(r["goal_local"], np.float32), path_local, r.get("budget"), r.get("remaining_m"))
+            res = planner.plan(lm, r["speed"], np.asarray(r["goal_local"], np.float32), path_local, r.get("budget"), r.get("remaining_m"),
+                               r.get("steer_last"))
             diff = max(abs(res.steer_rad - r["planned"][0]), abs(res.speed_mps - r["planned"][1]))
             max_diff = max(max_diff, diff)
             compared += 1

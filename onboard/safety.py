@@ -114,6 +114,11 @@ class SafetySupervisor:
         self._last_steer, self._last_speed = steer, speed
         return Command(steer, speed)
 
+    @property
+    def last_steer_rad(self) -> float:
+        """The steering last sent (held through a brake): where the next command's rate limit starts."""
+        return self._last_steer
+
     def not_armed_reason(self) -> str:
         """Why a command is a brake while the layer is not armed: the latched faults, if any."""
         return "not armed: " + ", ".join(sorted(self.faults)) if self.faults else "not armed"

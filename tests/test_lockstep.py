@@ -86,11 +86,12 @@ def _goal_only(seed: int, **control):
 @pytest.mark.slow
 @pytest.mark.parametrize("guard", [False, True])
 def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guard):
-    # From (1.5, 1.5) facing the S-turn's first wall, seed 0 heads for the goal straight into it:
+    # From (1.5, 1.5) facing the S-turn's first wall, seed 6 heads for the goal straight into it:
     # MPPI alone drives the best of its colliding plans into it; the collision-ahead cap and brake
     # stop the robot first. (From the world's start pose no goal-only seed 0-15 reaches that wall
-    # any more since plans that speed up drive off at the VESC's slowest speed.)
-    cfg = _goal_only(0, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    # any more since plans that speed up drive off at the VESC's slowest speed. From here seed 0 did
+    # until plans kept to the steering rate; of seeds 0-7, 2 and 6 still do.)
+    cfg = _goal_only(6, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
     cfg = replace(cfg, sim=replace(cfg.sim, start_pose=(1.5, 1.5, 0.8)))
     sim, res = _run(cfg, 6.0)
     cycles = [r for r in res.records if r.get("collision_ahead_m") is not None]
@@ -104,6 +105,26 @@ def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guar
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("within", [True, False])
+def test_the_plan_keeps_to_the_safety_layers_steering_rate(within):
+    # The S-turn at the shipped settings: with control.plan_steer_rate every planned steering is within
+    # safety.max_steer_rate_radps * period of the steering last sent, so the safety layer sends the
+    # plan as planned (the rollout is what the robot drives). Without it the plans swing further and
+    # the safety layer cuts them.
+    cfg = _config()
+    cfg = replace(cfg, control=replace(cfg.control, plan_steer_rate=within))
+    sim, res = _run(cfg, 12.0)
+    assert res.success, res.to_dict()
+    step = cfg.safety.max_steer_rate_radps * cfg.period_s
+    rows = [r for r in res.records if "planned" in r and not r["brake"]]
+    over = [r for r in rows if abs(r["planned"][0] - r["steer_last"]) > step + 1e-5]
+    if within:
+        assert not over and all(abs(r["cmd"][0] - r["planned"][0]) < 1e-5 for r in rows)
+    else:
+        assert over and any(abs(r["cmd"][0] - r["planned"][0]) > 1e-3 for r in over)
+
+
+@pytest.mark.slow
 def test_a_robot_stopped_by_a_wall_drives_off_again_at_the_smallest_budget(tmp_path):
     # Where a compute-overload brake left the real-time simulated robot on a slow machine, facing the
     # S-turn's first wall at a standstill. The plan's v + a dt was a few cm/s there, which the VESC
@@ -114,7 +135,10 @@ def test_a_robot_stopped_by_a_wall_drives_off_again_at_the_smallest_budget(tmp_p
     res = run_lockstep(cfg, tmp_path, time_limit_s=20.0)
     assert res.success and not res.collided, res.to_dict()
     rows = [r for r in read_log(tmp_path / "run.jsonl") if r["type"] == "cycle" and "planned" in r]
-    assert rows[0]["planned"][1] >= cfg.drive_floor_mps
+    # Planning within the steering rate, the first plans turn the wheels in place; the first that
+    # speeds up drives off at the floor, not at v + a dt.
+    first = next(r for r in rows if r["planned"][1] > max(r["speed"], 0.0))
+    assert first["planned"][1] >= cfg.drive_floor_mps
 
 
 @pytest.mark.slow

@@ -1,11 +1,12 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from cfu.controllers import CONTROLLER_NAMES, ControllerConfig, make_controller, mppi_weights
 from cfu.costs import CostConfig, FootprintTable, TrajectoryCost
-from cfu.dynamics import BicycleParams
+from cfu.dynamics import BicycleParams, limit_steer_rate
 from cfu.maps import GridGeometry, MapTask, OccupancyGrid, footprint_occupancy
 from cfu.navigation import EpisodeConfig, run_episode
 from cfu.perception import LocalMapSpec, build_local_map
@@ -172,6 +173,47 @@ def test_commands_respect_the_limits(cu_sampler):
             assert abs(r.steer_rad) <= cfg.vehicle.max_steer_rad + 1e-6
             assert abs(r.accel_mps2) <= cfg.vehicle.max_accel_mps2 + 1e-6
             assert np.all(np.abs(r.nominal[:, 1]) <= cfg.vehicle.max_steer_rad + 1e-6)
+
+
+def test_limit_steer_rate_keeps_every_step_within_the_slew_of_the_one_before():
+    rng = np.random.default_rng(0)
+    steer = rng.uniform(-0.5, 0.5, (64, 12)).astype(np.float32)
+    inside = np.cumsum(np.full((1, 12), 0.05, np.float32), axis=1) - 0.3  # already within 0.1 per step of -0.3
+    out = limit_steer_rate(np.concatenate([steer, inside]), -0.3, 0.1)
+    steps = np.diff(np.concatenate([np.full((65, 1), -0.3, np.float32), out], axis=1), axis=1)
+    assert np.all(np.abs(steps) <= 0.1 + 1e-6)
+    np.testing.assert_array_equal(out[-1], inside[0])  # a sequence within the limit is left alone
+    assert np.abs(steps[:-1]).max() > 0.099  # and the others were cut to it, not below
+
+
+@pytest.mark.parametrize("sampler", [GaussianSampler(), NLNSampler()], ids=["gaussian", "nln"])
+def test_perturbation_samples_keep_to_the_requested_steering_slew(sampler):
+    nominal = np.zeros((10, 2), np.float32)
+    nominal[:, 1] = 0.5  # the nominal itself jumps from the held -0.3
+    req = SampleRequest(1.0, 0.1, 10, _empty_local_map(), nominal, steer0_rad=-0.3, max_steer_step_rad=0.15)
+    r = sampler.sample(req, 512, np.random.default_rng(2))
+    steps = np.diff(np.concatenate([np.full((512, 1), -0.3, np.float32), r.controls[:, :, 1]], axis=1), axis=1)
+    assert np.all(np.abs(steps) <= 0.15 + 1e-6)
+    np.testing.assert_allclose(r.noise, r.controls - nominal[None], atol=1e-6)  # the update sees what was rolled out
+    assert np.allclose(r.states[:, 1, 2], np.tan(r.controls[:, 0, 1]) * 0.1 / sampler.params.wheelbase_m, atol=1e-5)
+
+
+@pytest.mark.parametrize("name, n_opt", [("mppi", 1), ("cu-mppi", 1), ("cu-mppi", 0)])
+def test_a_controller_with_a_steering_rate_plans_within_it_from_the_steering_held_now(name, n_opt, cu_sampler):
+    # A goal hard left while the wheels point right: unlimited, the plan jumps; limited, every step of
+    # the executed plan turns at most rate * dt from the one before, starting at the steering held now.
+    cfg = ControllerConfig(budget=256, max_steer_rate_radps=2.0, n_opt=n_opt)  # n_opt 0: the C-Uniform sample unrefined
+    goal, lm = np.array([0.5, 3.0], np.float32), _empty_local_map()
+    free = make_controller(name, replace(cfg, max_steer_rate_radps=None), {"c-uniform": cu_sampler}, seed=1)
+    assert free.command(1.0, goal, lm, steer_rad=-0.4).steer_rad > -0.4 + 0.2 + 0.05
+    ctrl = make_controller(name, cfg, {"c-uniform": cu_sampler}, seed=1)
+    held = -0.4
+    for _ in range(4):
+        r = ctrl.command(1.0, goal, lm, steer_rad=held)
+        steps = np.diff(np.concatenate([[held], r.nominal[:, 1]]))
+        assert np.all(np.abs(steps) <= 0.2 + 1e-5), steps
+        held = r.steer_rad
+    assert held > 0.2  # it does turn left, as fast as it may
 
 
 def test_hybrid_needs_its_initialiser():
