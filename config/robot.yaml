@@ -45,6 +45,7 @@ control:
   rate_hz: 10.0
   controller: cfu-mppi
   plan_process: false            # true: the plan in its own process (docs/design.md: better with spare cores, worse on a saturated CPU)
+  plan_steer_rate: true          # plans turn no faster than safety.max_steer_rate_radps, from the steering last sent
   goal_xy_m: [6.0, 4.0]
   goal_tolerance_m: 0.3
   mpc:
