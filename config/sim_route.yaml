@@ -18,9 +18,10 @@ control:
     budget: 2048
     horizon_s: 2.0
     dt_s: 0.1
-    # Office speed. At 2.5 m/s, 4 of the lockstep seeds 0-9 collided at ~2.2 m/s: the steering command
-    # swings +-0.5 rad from cycle to cycle, the safety layer passes 0.4 rad a cycle, and the rollouts
-    # do not model that rate limit. At 1.5 m/s 10 of 10 arrive (16.3-17.3 s).
+    # Office speed. At 2.5 m/s, 4 of the lockstep seeds 0-9 collided at ~2.2 m/s while plans let the
+    # steering jump (+-0.5 rad a cycle, of which the safety layer passed 0.4); planning within the
+    # steering rate (control.plan_steer_rate), seeds 0-19 arrive 19 of 20 at 2.5 m/s. At 1.5 m/s
+    # 10 of 10 arrive (docs/design.md).
     vehicle: {max_speed_mps: 1.5}
     cost:
       critics:                     # the paper's cost towards the route's lookahead point, plus the route
