@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "supervise": ("cfu.supervision.job", "compute CFU / C-Uniform supervision for local scenes"),
     "dataset": ("cfu.dataset", "build the local-perception data set (scenes + supervision)"),
     "train": ("cfu.train", "train the CFU sampler"),
+    "calibrate": ("cfu.calibrate", "choose and fold in the sampling temperature of a trained sampler"),
     "eval": ("cfu.evaluation.cli", "run the paper's experiments and write tables and figures"),
 }
 

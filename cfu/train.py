@@ -9,6 +9,13 @@ states). The start state carries ``start_copies`` extra copies (the reference ad
 copies, sigma = threshold / 6): jittered inputs for the MLP head, an equivalent row weight for the
 field head, whose lookup maps every such copy to the start cell.
 
+``leak_weight`` (lambda, default 0 = the paper's loss) adds ``lambda * sum_{a: target(a) = 0} q(a)``
+per state: the mass the prediction leaks onto steering bins its target gives none. Forward KL does
+not charge that mass at all, yet the paper's uniformity KL charges every sampled cell outside the
+safe level set at ``ln(1 / 1e-9)`` ~ 20.7 nats per unit mass, and such bins lead into dead ends.
+With ``lambda > 0`` early stopping and the best checkpoint follow the validation objective
+``KL + lambda * leak``.
+
 Outputs in ``--out``: ``last.pt`` (resume point), ``best.pt``, ``metrics.json``, ``loss.png`` and
 ``card.md`` / ``card.json`` (data, seeds, configuration, metrics, commit).
 """
@@ -51,6 +58,7 @@ class TrainConfig:
     threads: int = field(default=0, metadata={"range": (0, 1024)})  # 0 = all cores
     max_minutes: float = field(default=0.0, metadata={"range": (0.0, None)})  # 0 = no budget
     max_train_scenes: int = field(default=0, metadata={"range": (0, None)})  # 0 = all
+    leak_weight: float = field(default=0.0, metadata={"range": (0.0, 1000.0)})  # lambda of the leak term (module doc)
     init: str = ""  # fine-tune: start from this checkpoint's weights (same model), fresh optimiser
 
 
@@ -87,6 +95,13 @@ def _kl_rows(log_q, target):
     return (torch.where(p > 0, p * (torch.log(p.clamp_min(1e-12)) - log_q), torch.zeros_like(p))).sum(dim=1)
 
 
+def _leak_rows(log_q, target):
+    """Per-row mass of q on the bins the target gives none."""
+    import torch
+
+    return torch.where(target > 0, torch.zeros_like(log_q), log_q.exp()).sum(dim=1)
+
+
 def _batch(data: SceneTensors, scenes: np.ndarray, cfg: TrainConfig, head: str, thresholds, rng: np.random.Generator):
     """States, targets, weights and the scene index of each state for one step."""
     states, targets, weights, batch = [], [], [], []
@@ -114,12 +129,14 @@ def _batch(data: SceneTensors, scenes: np.ndarray, cfg: TrainConfig, head: str, 
     return (np.concatenate(states), np.concatenate(targets).astype(np.float32), np.concatenate(weights), np.concatenate(batch))
 
 
-def evaluate_kl(model, data: SceneTensors, scenes_per_pass: int = 8) -> dict:
-    """Validation KL: mean over all rows, and per level."""
+def evaluate_kl(model, data: SceneTensors, scenes_per_pass: int = 8, leak_weight: float = 0.0) -> dict:
+    """Validation KL and leak (:func:`_leak_rows`): means over all rows, and per level; with
+    ``leak_weight``, ``objective = kl + leak_weight * leak``."""
     import torch
 
     model.eval()
     total = np.zeros(data.n_levels)
+    leak = np.zeros(data.n_levels)
     count = np.zeros(data.n_levels)
     with torch.no_grad():
         for s0 in range(0, len(data), scenes_per_pass):
@@ -128,12 +145,16 @@ def evaluate_kl(model, data: SceneTensors, scenes_per_pass: int = 8) -> dict:
             for b, s in enumerate(scenes):
                 sl = data.rows(int(s))
                 st = torch.from_numpy(data.states[sl])
-                kl = _kl_rows(model.log_probs(model.select(ctx, b), st), torch.from_numpy(data.targets[sl].astype(np.float32)))
+                logq = model.log_probs(model.select(ctx, b), st)
+                target = torch.from_numpy(data.targets[sl].astype(np.float32))
                 lv = data.level[sl]
-                np.add.at(total, lv, kl.numpy())
+                np.add.at(total, lv, _kl_rows(logq, target).numpy())
+                np.add.at(leak, lv, _leak_rows(logq, target).numpy())
                 np.add.at(count, lv, 1)
-    per_level = (total / np.maximum(count, 1)).tolist()
-    return {"kl": float(total.sum() / max(count.sum(), 1)), "kl_per_level": [round(v, 5) for v in per_level], "rows": int(count.sum())}
+    n = np.maximum(count, 1)
+    kl, mean_leak = float(total.sum() / n.sum()), float(leak.sum() / n.sum())
+    return {"kl": kl, "kl_per_level": [round(v, 5) for v in (total / n).tolist()], "leak": round(mean_leak, 5),
+            "leak_per_level": [round(v, 5) for v in (leak / n).tolist()], "objective": kl + leak_weight * mean_leak, "rows": int(count.sum())}
 
 
 def machine() -> dict:
@@ -229,9 +250,8 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
     if last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
         budget = ("epochs", "max_minutes", "threads")  # may change between runs
-        same = {k: v for k, v in asdict(cfg).items() if k not in budget} == {
-            k: v for k, v in ckpt["train_config"].items() if k not in budget
-        }
+        stored = {**asdict(TrainConfig()), **ckpt["train_config"]}  # fields added since take their defaults
+        same = {k: v for k, v in asdict(cfg).items() if k not in budget} == {k: v for k, v in stored.items() if k not in budget}
         if ckpt["model_config"] != mcfg.to_dict() or not same:
             raise TrainingError(f"{last} was trained with another configuration; use another --out")
         model.load_state_dict(ckpt["state_dict"])
@@ -281,20 +301,24 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
             ctx = model.encode(torch.from_numpy(train_data.sdf[scenes]))
             logq = model.log_probs(ctx, torch.from_numpy(st), torch.from_numpy(b))
             wt = torch.from_numpy(w)
-            loss = (_kl_rows(logq, torch.from_numpy(tg)) * wt).sum() / wt.sum()
+            target = torch.from_numpy(tg)
+            per_row = _kl_rows(logq, target)
+            if cfg.leak_weight:
+                per_row = per_row + cfg.leak_weight * _leak_rows(logq, target)
+            loss = (per_row * wt).sum() / wt.sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             losses.append(float(loss.detach()))
-        val = evaluate_kl(model, val_data)
-        sched.step(val["kl"])
+        val = evaluate_kl(model, val_data, leak_weight=cfg.leak_weight)
+        sched.step(val["objective"])
         state["seconds"] = time.perf_counter() - t_start
         record = {"epoch": epoch, "train_loss": float(np.mean(losses)), **val, "lr": opt.param_groups[0]["lr"], "seconds": round(state["seconds"], 1)}
         state["history"].append(record)
-        log(f"epoch {epoch}: train {record['train_loss']:.4f}  val KL {val['kl']:.4f}  lr {record['lr']:.2e}  {record['seconds']:.0f} s")
+        log(f"epoch {epoch}: train {record['train_loss']:.4f}  val KL {val['kl']:.4f}  leak {val['leak']:.4f}  lr {record['lr']:.2e}  {record['seconds']:.0f} s")
         state["epoch"] = epoch + 1
-        if val["kl"] < state["best_kl"] - 1e-5:
-            state["best_kl"], state["best_epoch"], state["bad_epochs"] = val["kl"], epoch, 0
+        if val["objective"] < state["best_kl"] - 1e-5:
+            state["best_kl"], state["best_epoch"], state["bad_epochs"] = val["objective"], epoch, 0
             checkpoint(out / "best.pt", record)
         else:
             state["bad_epochs"] += 1
@@ -386,6 +410,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a model field, e.g. field_headings=8")
+    p.add_argument("--leak-weight", type=float, default=0.0, metavar="LAMBDA",
+                   help="add LAMBDA x the predicted mass on bins the target gives none (0 = the paper's KL only; see the module doc)")
     p.add_argument("--init", default="", metavar="CHECKPOINT", help="fine-tune: start from this checkpoint's weights (the same model), e.g. cfu/models/default/checkpoint.pt")
 
 
@@ -408,6 +434,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         threads=args.threads,
         init=str(args.init),
+        leak_weight=args.leak_weight,
     )
     summary = train(args.data, args.out, cfg, overrides)
     print(json.dumps({k: summary[k] for k in ("stop_reason", "epochs", "best_epoch", "best_val", "train_seconds")}, indent=1))

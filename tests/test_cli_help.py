@@ -9,6 +9,7 @@ COMMANDS = [
     ["cfu", "supervise", "--help"],
     ["cfu", "dataset", "--help"],
     ["cfu", "train", "--help"],
+    ["cfu", "calibrate", "--help"],
     ["cfu", "eval", "--help"],
     ["cfu-onboard", "--help"],
     ["cfu-onboard", "replay", "--help"],

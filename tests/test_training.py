@@ -88,8 +88,30 @@ def test_training_learns_checkpoints_resumes_and_exports(tiny_dataset, tmp_path,
     after = torch.load(tuned / "last.pt", weights_only=True)["state_dict"]
     learned = [k for k in start if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
     assert learned and all(torch.equal(start[k], after[k]) for k in learned)
+    # The leak term moves the mass the prediction puts on bins its targets give none.
+    leaks = {}
+    for weight in (0.0, 20.0):
+        run = tmp_path / f"leak{weight:g}"
+        train(data, run, TrainConfig(preset=preset, epochs=6, lr=3e-3, threads=1, scenes_per_batch=2, seed=0, init=str(tmp_path / "best.pt"), leak_weight=weight),
+              overrides, log=lambda *_: None)
+        last = json.loads((run / "metrics.json").read_text())["history"][-1]
+        assert last["objective"] == pytest.approx(last["kl"] + weight * last["leak"], rel=1e-4)
+        leaks[weight] = last["leak"]
+    # (Seeded: the runs differ only by the leak term. BatchNorm's running statistics, which the
+    # validation uses, follow the training mode slowly on this tiny set, hence the small margin.)
+    assert leaks[20.0] < leaks[0.0] - 0.005
     with pytest.raises(TrainingError, match="model configuration differs"):
         train(data, tmp_path / "other", TrainConfig(preset=preset, epochs=1, threads=1, init=str(tmp_path / "best.pt")), {**overrides, "field_rank": 2}, log=lambda *_: None)
+
+
+def test_the_leak_is_the_predicted_mass_on_bins_the_target_gives_none():
+    import torch
+
+    from cfu.train import _leak_rows
+
+    q = torch.tensor([[0.5, 0.3, 0.2], [0.1, 0.1, 0.8]])
+    target = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.5, 0.5]])
+    assert _leak_rows(q.log(), target).tolist() == pytest.approx([0.5, 0.1])
 
 
 def test_envs_command_writes_maps_and_previews(tmp_path):
@@ -127,3 +149,37 @@ def test_the_local_map_spec_travels_from_the_data_set_into_the_model_and_its_exp
     assert export_main([str(tmp_path / "run" / "best.pt"), "--out", str(tmp_path / "onnx"), "--steps", "3", "--graphs", "sampler"]) == 0
     meta = make_session(tmp_path / "onnx" / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=1)).metadata
     assert meta.map_resolution_m == 0.1 and meta.map_size == 61
+
+
+def test_calibration_folds_the_temperature_of_the_lowest_rollout_kl_into_the_model(tiny_dataset, tmp_path):
+    import torch
+
+    from cfu.calibrate import fold_temperature
+    from cfu.cli import main
+
+    data, _ = tiny_dataset
+    overrides = {"unet_base": 4, "feature_channels": 8, "field_rank": 4}
+    train(data, tmp_path / "run", TrainConfig(preset="field-small", epochs=1, lr=3e-3, threads=1, scenes_per_batch=2, seed=0), overrides, log=lambda *_: None)
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--model", str(tmp_path / "run" / "best.pt"), "--data", str(data), "--out", str(out),
+                 "--temperatures", "1,0.5,0.25", "--scenes", "2", "--samples", "500"]) == 0
+    result = json.loads((out / "calibration.json").read_text())
+    grid = {r["temperature"]: r for r in result["grid"]}
+    assert set(grid) == {1.0, 0.5, 0.25} and len(result["scenes"]) == 1  # the tiny set has one validation scene
+    assert result["temperature"] == min(grid, key=lambda t: grid[t]["kl"])
+    assert 0.0 <= result["targets"]["kl"] < min(r["kl"] for r in result["grid"])  # the tables it imitates, followed
+    for f in ("best.pt", "calibration.csv", "calibration.png", "card.md", "card.json"):
+        assert (out / f).exists(), f
+    assert json.loads((out / "card.json").read_text())["calibration"]["temperature"] == result["temperature"]
+    # The calibrated network is the trained one with its logits divided by tau.
+    base, _ = load_checkpoint(tmp_path / "run" / "best.pt")
+    tuned, ckpt = load_checkpoint(out / "best.pt")
+    assert ckpt["calibration"]["temperature"] == result["temperature"]
+    sdf = torch.from_numpy(np.full((1, 121, 121), 1.5, np.float32))
+    states = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.2, 0.3]])
+    with torch.no_grad():
+        expect = base.logits(base.encode(sdf), states) / result["temperature"]
+        torch.testing.assert_close(tuned.logits(tuned.encode(sdf), states), expect, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        fold_temperature(ckpt["state_dict"], "field", 0.0)
+    assert main(["calibrate", "--model", str(out / "best.pt"), "--data", str(data), "--out", str(tmp_path / "x"), "--temperatures", "1,a"]) == 2
