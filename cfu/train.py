@@ -410,6 +410,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a model field, e.g. field_headings=8")
+    p.add_argument("--start-copies", type=int, default=100, help="extra weight of each scene's start state, in copies (default: %(default)s, the reference's)")
     p.add_argument("--leak-weight", type=float, default=0.0, metavar="LAMBDA",
                    help="add LAMBDA x the predicted mass on bins the target gives none (0 = the paper's KL only; see the module doc)")
     p.add_argument("--init", default="", metavar="CHECKPOINT", help="fine-tune: start from this checkpoint's weights (the same model), e.g. cfu/models/default/checkpoint.pt")
@@ -435,6 +436,7 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         init=str(args.init),
         leak_weight=args.leak_weight,
+        start_copies=args.start_copies,
     )
     summary = train(args.data, args.out, cfg, overrides)
     print(json.dumps({k: summary[k] for k in ("stop_reason", "epochs", "best_epoch", "best_val", "train_seconds")}, indent=1))
