@@ -287,6 +287,9 @@ def _navigation_md(table: dict, paper_numbers: bool) -> list[str]:
         "Success % = goal reached (0.15 m) with no footprint point in an occupied cell within the time limit; in brackets the",
         "median over episodes of each episode's median control-cycle time (perception + controller, this machine).",
         "Pairs: the same tasks and seeds for both controllers; p = exact two-sided sign test over the discordant pairs.",
+        "Cycle times are measured during the sweep, whose workers share the machine's cores (with each other, and with",
+        "whatever else runs): they are noisy, and a controller's can be inflated where another job ran beside it. The",
+        "robot's cycle, controllers interleaved in one process, is `cfu-bench-latency`'s. Success rates do not depend on them.",
         "",
     ]
     for group in _nav_groups(table):
