@@ -47,8 +47,9 @@ def fold_temperature(state_dict: dict, head: str, tau: float) -> dict:
     """``state_dict`` with the output layer's weight and bias divided by ``tau``: logits / tau."""
     if not tau > 0:
         raise ValueError(f"temperature must be > 0, got {tau}")
-    names = ("decoder.weight", "decoder.bias") if head == "field" else None
-    if names is None:
+    if head == "field":
+        names = ("decoder.weight", "decoder.bias")
+    else:  # the MLP's last Linear
         last = max(int(k.split(".")[1]) for k in state_dict if k.startswith("mlp.") and k.endswith(".weight"))
         names = (f"mlp.{last}.weight", f"mlp.{last}.bias")
     out = dict(state_dict)
@@ -79,9 +80,9 @@ def calibrate(model_path: Path, data_dirs: list[Path], temperatures=DEFAULT_TEMP
     from .evaluation.sampler_metrics import uniformity_metrics
     from .perception import build_local_map
     from .samplers import CallablePolicy, FieldPolicy, PolicySampler, TablePolicy
-    from .supervision.policy import PolicyTable
     from .supervision.config import Discretisation, SupervisionConfig
     from .supervision.levelsets import open_space_level_sets
+    from .supervision.policy import PolicyTable
     from .train import data_sources, load_checkpoint
 
     if not temperatures or any(not t > 0 for t in temperatures):
@@ -128,6 +129,7 @@ def calibrate(model_path: Path, data_dirs: list[Path], temperatures=DEFAULT_TEMP
             poses = sample_poses(sampler, lm, sup, samples, rng)
             m = uniformity_metrics(poses, rollout_collides(lm, poses, "paper"), safe, domain, disc)
             results[tau].append(m)
+
     def summary(ms: list[dict]) -> dict:
         kl_levels = np.nanmean([m["kl_per_level"] for m in ms], axis=0)
         cf_levels = np.mean([m["collision_free_per_level"] for m in ms], axis=0)
