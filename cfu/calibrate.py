@@ -75,11 +75,10 @@ def calibrate(model_path: Path, data_dirs: list[Path], temperatures=DEFAULT_TEMP
     """Uniformity of the model's rollouts on validation scenes at each temperature; the best one."""
     import torch
 
-    from .dynamics import BicycleParams
-    from .evaluation.common import rollout_collides, sample_poses
+    from .evaluation.common import SamplerSet, rollout_collides, sample_poses, torch_cfu_policy
     from .evaluation.sampler_metrics import uniformity_metrics
     from .perception import build_local_map
-    from .samplers import CallablePolicy, FieldPolicy, PolicySampler, TablePolicy
+    from .samplers import PolicySampler, TablePolicy
     from .supervision.config import Discretisation, SupervisionConfig
     from .supervision.levelsets import open_space_level_sets
     from .supervision.policy import PolicyTable
@@ -96,7 +95,7 @@ def calibrate(model_path: Path, data_dirs: list[Path], temperatures=DEFAULT_TEMP
     records = _scenes(dirs, n_scenes)
     if not records:
         raise TrainingError(f"{', '.join(map(str, dirs))}: no validation scenes")
-    params = BicycleParams(wheelbase_m=sup.wheelbase_m, max_steer_rad=sup.max_steer_rad, max_speed_mps=max(5.0, sup.speed_mps))
+    params = SamplerSet(sup, None).params
     disc = Discretisation.for_config(sup)
     domain = open_space_level_sets(sup).cells
     results = {t: [] for t in temperatures}
@@ -105,26 +104,11 @@ def calibrate(model_path: Path, data_dirs: list[Path], temperatures=DEFAULT_TEMP
     for si, rec in enumerate(progress(records, desc="calibration scenes", disable=None)):
         lm = build_local_map(rec.occupancy, spec)
         safe = [rec.safe_cells[rec.safe_level == t].astype(np.int64) for t in range(sup.steps + 1)]
-        sdf = torch.from_numpy(np.ascontiguousarray(lm.sdf, F32))[None]
-        with torch.no_grad():
-            if net.config.head == "field":
-                logits = net.field_table(net.encode(sdf))[0].numpy()
-            else:
-                ctx = net.encode(sdf)
         table = PolicyTable(sup, rec.policy_cells.astype(np.int64), rec.policy_level, rec.policy_probs.astype(F32))
         poses = sample_poses(PolicySampler(TablePolicy(table), sup.actions_rad, params, name="targets"), lm, sup, samples, np.random.default_rng([seed, si]))
         targets.append(uniformity_metrics(poses, rollout_collides(lm, poses, "paper"), safe, domain, disc))
         for tau in temperatures:
-            if net.config.head == "field":
-                policy = FieldPolicy(lambda _sdf, tau=tau: logits / F32(tau), net.config)
-            else:
-
-                def probs(_ctx, poses, tau=tau):
-                    with torch.no_grad():
-                        return torch.softmax(net.logits(ctx, torch.from_numpy(np.ascontiguousarray(poses, F32))) / tau, -1).numpy()
-
-                policy = CallablePolicy(lambda _sdf: None, probs, sup.n_actions)
-            sampler = PolicySampler(policy, sup.actions_rad, params, name="cfu")
+            sampler = PolicySampler(torch_cfu_policy(net, tau), sup.actions_rad, params, name="cfu")
             rng = np.random.default_rng([seed, si])  # the same stream at every temperature
             poses = sample_poses(sampler, lm, sup, samples, rng)
             m = uniformity_metrics(poses, rollout_collides(lm, poses, "paper"), safe, domain, disc)

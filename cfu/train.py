@@ -1,7 +1,8 @@
 """``cfu train``: fit the CFU sampler to the max-flow supervision.
 
 Loss: ``KL(target || prediction)`` per supervised state. Adam (lr 3e-4, weight decay 1e-4),
-ReduceLROnPlateau (factor 0.3, patience 2), early stopping (patience 5) on the validation KL,
+ReduceLROnPlateau (factor 0.3, patience 2), early stopping (patience 5) on the validation KL
+(on ``KL + lambda * leak`` with the leak term below),
 up to 100 epochs or a wall-clock budget. A step draws ``scenes_per_batch`` scenes (one U-Net pass
 each) and their supervised states: all of them for the field head, whose per-state cost is a
 lookup, ``batch_states / scenes_per_batch`` of them for the MLP head (the paper's batch of 450
@@ -317,6 +318,7 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
         state["history"].append(record)
         log(f"epoch {epoch}: train {record['train_loss']:.4f}  val KL {val['kl']:.4f}  leak {val['leak']:.4f}  lr {record['lr']:.2e}  {record['seconds']:.0f} s")
         state["epoch"] = epoch + 1
+        # (``best_kl`` holds the best objective: the KL itself when the leak weight is 0; the key is kept so runs resume.)
         if val["objective"] < state["best_kl"] - 1e-5:
             state["best_kl"], state["best_epoch"], state["bad_epochs"] = val["objective"], epoch, 0
             checkpoint(out / "best.pt", record)

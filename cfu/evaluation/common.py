@@ -35,6 +35,7 @@ __all__ = [
     "barn_grid_indices",
     "SamplerSet",
     "load_cfu_sampler",
+    "torch_cfu_policy",
     "scene_local_map",
     "sample_poses",
     "ResultStore",
@@ -191,26 +192,34 @@ def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1)
 
     torch.set_num_threads(threads)
     net, ckpt = load_checkpoint(model)
-    sup = SupervisionConfig(**ckpt["supervision"])
+    return PolicySampler(torch_cfu_policy(net), SupervisionConfig(**ckpt["supervision"]).actions_rad, params, name="cfu")
+
+
+def torch_cfu_policy(net, temperature: float = 1.0):
+    """The policy of a torch :class:`cfu.model.CFUSampler` (either head), sampling
+    ``softmax(logits / temperature)``."""
+    import torch
+
+    def tensor(a: np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(a, F32))
+
     if net.config.head == "field":
 
         def field_fn(sdf: np.ndarray) -> np.ndarray:
             with torch.no_grad():
-                return net.field_table(net.encode(torch.from_numpy(np.ascontiguousarray(sdf, F32))[None]))[0].numpy()  # logits
+                return (net.field_table(net.encode(tensor(sdf)[None]))[0] / temperature).numpy()  # logits
 
-        policy = FieldPolicy(field_fn, net.config)
-    else:
+        return FieldPolicy(field_fn, net.config)
 
-        def encode(sdf: np.ndarray):
-            with torch.no_grad():
-                return net.encode(torch.from_numpy(np.ascontiguousarray(sdf, F32))[None])
+    def encode(sdf: np.ndarray):
+        with torch.no_grad():
+            return net.encode(tensor(sdf)[None])
 
-        def probs(ctx, poses: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                return net.probs(ctx, torch.from_numpy(np.ascontiguousarray(poses, F32))).numpy()
+    def probs(ctx, poses: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return torch.softmax(net.logits(ctx, tensor(poses)) / temperature, dim=-1).numpy()
 
-        policy = CallablePolicy(encode, probs, sup.n_actions)
-    return PolicySampler(policy, sup.actions_rad, params, name="cfu")
+    return CallablePolicy(encode, probs, net.config.n_actions)
 
 
 @dataclass
