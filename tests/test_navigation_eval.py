@@ -66,6 +66,29 @@ def test_sign_test_numbers_on_a_constructed_store(tmp_path):
     assert navigation_summary(rows)["polygon|none|lidar"]["pairs"][0]["n"] == 20
 
 
+def _bar_store(tmp_path, mppi_failures: int) -> dict:
+    """40 paired tasks in two suites: CFU-MPPI succeeds on all, CU-MPPI fails 12, MPPI ``mppi_failures``."""
+    store = ResultStore(tmp_path / "navigation" / "rows.jsonl")
+    for i in range(40):
+        suite = "polygon" if i < 20 else "indoor"
+        for c, fails in (("cfu-mppi", 0), ("cu-mppi", 12), ("mppi", mppi_failures)):
+            store.add({"key": f"{suite}|none|lidar|m{i}|t0|r0|{c}|256", "suite": suite, "route": "none", "perception": "lidar", "map": f"m{i}", "task": "t0",
+                       "trial": 0, "controller": c, "budget": 256, "outcome": "collision" if i < fails else "success", "cycle_ms_median": 5.0,
+                       "path_length_m": 3.0})
+    return write_tables(tmp_path, "navigation", {"rejected": [], "notes": []})
+
+
+def test_the_acceptance_bar_is_checked_per_budget_and_baseline(tmp_path):
+    bar = _bar_store(tmp_path, mppi_failures=5)["all|none|lidar"]["bar"]
+    checks = {c["baseline"]: c for c in bar["checks"]}
+    assert checks["cu-mppi"]["diff_pts"] == pytest.approx(30.0) and checks["cu-mppi"]["p_value"] == pytest.approx(2 / 4096) and checks["cu-mppi"]["met"]
+    assert checks["mppi"]["diff_pts"] == pytest.approx(12.5) and not checks["mppi"]["met"] and not bar["met"]
+    md = (tmp_path / "navigation" / "table.md").read_text()
+    assert "**not met**; short against MPPI at 256 (12.5 pts" in md
+    assert _bar_store(tmp_path / "b", mppi_failures=6)["all|none|lidar"]["bar"]["met"]  # 15 points: at the bar
+    assert "**met**." in (tmp_path / "b" / "navigation" / "table.md").read_text()
+
+
 def test_task_rejection_checks_start_footprint_and_goal_clearance():
     grid = OccupancyGrid(_room(), GridGeometry((80, 120), 0.05))  # block: x in [2.5, 3.0], y in [1.5, 2.5]
     assert task_rejection(grid, MapTask((1.0, 2.0, 0.0), (5.0, 2.0)), FOOTPRINT, 0.25) is None
@@ -165,6 +188,17 @@ def test_tiny_standard_run_completes_writes_tables_and_resumes(tmp_path, capsys)
     assert "CFU-MPPI vs MPPI" in (d / "table.md").read_text()
     assert main(args) == 0
     assert "2 done, 0 to run" in capsys.readouterr().out
+    # Other controller settings are other episodes: run afresh, their rows carry the settings' digest.
+    (tmp_path / "paper_hybrid.yaml").write_text("warm_start_candidate: false\n")
+    assert main(args + ["--controller-config", str(tmp_path / "paper_hybrid.yaml")]) == 0
+    assert "0 done, 2 to run" in capsys.readouterr().out
+    digest = json.loads((d / "summary.json").read_text())["meta"]["controller_config"]
+    assert digest
+    rows = [json.loads(line) for line in (d / "rows.jsonl").read_text().splitlines()]
+    assert [r["controller_config"] for r in rows] == [None, None, digest, digest]
+    (tmp_path / "bad.yaml").write_text("warm_start: false\n")
+    assert main(args + ["--controller-config", str(tmp_path / "bad.yaml")]) == 2
+    assert "--controller-config" in capsys.readouterr().err
 
 
 def test_standard_config_reaches_300_paired_episodes():

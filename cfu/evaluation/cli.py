@@ -79,6 +79,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     n.add_argument("--controllers", default=None, help="comma-separated controllers (default: all six; --standard: cfu-mppi,cu-mppi,mppi,log-mppi)")
     n.add_argument("--route", choices=("none", "plan"), default="none", help="none: goal only, as the paper; plan: follow a GlobalPlanner route")
     n.add_argument("--max-time", type=float, default=None, help="fixed time limit [s] (default: from the route length, cfu.navigation.time_limit_for)")
+    n.add_argument("--controller-config", type=Path, default=None,
+                   help="YAML of controller settings (fields of cfu.controllers.ControllerConfig, e.g. 'warm_start_candidate: false') "
+                        "over the evaluation's defaults, for every controller; rows record its digest, so another setting is run afresh")
     n.add_argument("--maps", type=Path, default=None, help="navigate every map under this folder (ROS .yaml + .pgm, MovingAI .map, .npz), "
                                                           "with tasks from <stem>.tasks next to each ('sx sy syaw gx gy' per line) or sampled")
     n.add_argument("--cell-size", type=float, default=None, help="--maps: cell size [m] of MovingAI .map files")
@@ -209,6 +212,8 @@ def navigation_config(args):
         overrides["families"] = _families(args, FAMILIES)
     if args.max_time:
         overrides["max_time_s"] = args.max_time
+    if args.controller_config:
+        overrides["controller"] = _controller_config(args.controller_config)
     overrides["route"] = args.route
     overrides["barn_dir"] = str(args.barn_dir) if args.barn_dir else None
     if args.maps:
@@ -221,6 +226,18 @@ def navigation_config(args):
         return NavEvalConfig.standard(**overrides)
     scale = dict(SCALES["navigation"][int(bool(args.full))])
     return replace(NavEvalConfig(**{k: scale[k] for k in ("envs", "trials", "budgets", "perceptions")}), **overrides)
+
+
+def _controller_config(path: Path):
+    """The evaluation's controller settings with the fields of the YAML file ``path`` over them."""
+    from ..configuration import ConfigError, from_mapping, read_yaml
+    from ..controllers import ControllerConfig
+    from .navigation_eval import NavEvalConfig
+
+    try:
+        return from_mapping(ControllerConfig, read_yaml(path), "", base=NavEvalConfig.controller)
+    except (ConfigError, OSError) as exc:
+        raise EvaluationError(f"--controller-config {path}: {exc}") from exc
 
 
 def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[str], dict]:
@@ -240,6 +257,7 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
         **{k: getattr(config, k) for k in fields},
         "eval_seed": EVAL_SEED,
         "model": model.digest if model else None,
+        "controller_config": config.controller_digest(),
         "tasks": len(plan.tasks),
         "rejected": plan.rejected,
         "notes": plan.notes,

@@ -8,12 +8,15 @@ route ("goal only", as the paper: no global path guidance) the controller gets t
 ``route="plan"`` it follows the route of :class:`cfu.planning.GlobalPlanner`. The time limit is
 :func:`cfu.navigation.time_limit_for` (from the route's or the straight line's length) unless a
 fixed one is given. Episodes are keyed by suite, route mode, perception, map, task, trial,
-controller and budget; a stored row counts as done only when its seed, time limit and model
-match, so a rerun resumes and a changed setting is redone.
+controller and budget; a stored row counts as done only when its seed, time limit, model and
+controller settings match (:meth:`NavEvalConfig.controller_digest`; None for the defaults), so a
+rerun resumes and a changed setting is redone.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -22,6 +25,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..configuration import to_mapping
 from ..controllers import CONTROLLER_NAMES, CONTROLLERS, ControllerConfig, make_controller
 from ..dynamics import BicycleParams
 from ..errors import EvaluationError
@@ -93,6 +97,14 @@ class NavEvalConfig:
         if "tasks_per_family" not in overrides:
             cfg = replace(cfg, tasks_per_family=math.ceil(STANDARD_EPISODES / (len(cfg.families) * cfg.trials)))
         return cfg
+
+    def controller_digest(self) -> str | None:
+        """A short digest of the controller settings where they differ from the defaults (None
+        where they do not: rows stored before the option existed stay valid)."""
+        if self.controller == NavEvalConfig.controller:
+            return None
+        text = json.dumps(to_mapping(self.controller), sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:10]
 
     def episode_config(self, perception: str) -> EpisodeConfig:
         return EpisodeConfig(perception=perception, max_time_s=self.max_time_s, record=True)
@@ -200,7 +212,8 @@ class EpisodeItem:
 
     def expect(self) -> dict:
         """The settings a stored row must match to count as done."""
-        return {"seed": self.seed, "time_limit_s": self.time_limit_s, "model": self.model_digest if self.uses_model else None}
+        return {"seed": self.seed, "time_limit_s": self.time_limit_s, "model": self.model_digest if self.uses_model else None,
+                "controller_config": self.config.controller_digest()}
 
 
 def episode_items(plan: NavPlan, config: NavEvalConfig, model: ModelInfo | None) -> list[EpisodeItem]:
@@ -255,6 +268,7 @@ def run_episode_item(item: EpisodeItem) -> dict:
         "budget": item.budget,
         "seed": seed,
         "model": item.model_digest,
+        "controller_config": item.config.controller_digest(),
         "outcome": res.outcome,
         "time_s": round(res.time_s, 2),
         "time_limit_s": res.time_limit_s,

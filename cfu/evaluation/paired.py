@@ -18,7 +18,11 @@ import numpy as np
 
 from .labels import CONTROLLER_ORDER
 
-__all__ = ["sign_test_p", "paired_counts", "navigation_summary"]
+__all__ = ["sign_test_p", "paired_counts", "navigation_summary", "NAVIGATION_BAR", "navigation_bar"]
+
+#: The margins CFU-MPPI must hold over each baseline at every budget to settle the question
+#: (issue 13's acceptance): (baseline, at least this many points ahead, with p below this or None).
+NAVIGATION_BAR = (("cu-mppi", 5.0, 0.05), ("mppi", 15.0, None))
 
 
 def sign_test_p(only_a: int, only_b: int) -> float:
@@ -114,4 +118,24 @@ def _group_summary(rows: list[dict]) -> dict:
                 "cycle_a_ms": _median([cycle[a][k] for k in common]),
                 "cycle_b_ms": _median([cycle[o][k] for k in common]),
             })
-    return {"controllers": controllers, "budgets": budgets, "cells": cells, "pairs": pairs}
+    return {"controllers": controllers, "budgets": budgets, "cells": cells, "pairs": pairs, "bar": navigation_bar(pairs)}
+
+
+def navigation_bar(pairs: list[dict], subject: str = "cfu-mppi") -> dict | None:
+    """:data:`NAVIGATION_BAR` checked on a group's pairs: per budget and baseline the paired
+    difference, its p-value and whether both margins hold; ``met`` when they hold at every budget
+    for every baseline (None when the group lacks ``subject`` or a baseline)."""
+    by = {(p["a"], p["b"], p["budget"]): p for p in pairs}
+    budgets = sorted({p["budget"] for p in pairs})
+    checks = []
+    for b in budgets:
+        for base, min_pts, max_p in NAVIGATION_BAR:
+            p = by.get((subject, base, b))
+            if p is None:
+                return None
+            ok = p["diff_pts"] >= min_pts and (max_p is None or p["p_value"] < max_p)
+            checks.append({"budget": b, "baseline": base, "min_pts": min_pts, "max_p": max_p,
+                           "diff_pts": p["diff_pts"], "p_value": p["p_value"], "met": bool(ok)})
+    if not checks:
+        return None
+    return {"subject": subject, "checks": checks, "met": all(c["met"] for c in checks)}

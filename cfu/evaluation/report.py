@@ -322,8 +322,24 @@ def _navigation_md(table: dict, paper_numbers: bool) -> list[str]:
                 lines.append(f"| {p['budget']} | {CONTROLLER_LABEL.get(p['a'], p['a'])} vs {CONTROLLER_LABEL.get(p['b'], p['b'])} | {p['n']} | "
                              f"{_fmt(p['success_a_pct'], 1)} | {_fmt(p['success_b_pct'], 1)} | {_fmt(p['diff_pts'], 1)} | {p['both']} | {p['only_a']} | "
                              f"{p['only_b']} | {p['neither']} | {_p(p['p_value'])} | {_fmt(p['cycle_a_ms'], 0)} / {_fmt(p['cycle_b_ms'], 0)} |")
+        bar = g.get("bar")
+        if bar and suite == "all":
+            lines += ["", _bar_md(bar)]
         lines.append("")
     return lines
+
+
+def _bar_md(bar: dict) -> str:
+    """One sentence: the acceptance bar (:data:`cfu.evaluation.paired.NAVIGATION_BAR`) and where it holds."""
+    def margin(c: dict) -> str:
+        return f">= {c['min_pts']:g} points" + (f" with p < {c['max_p']:g}" if c["max_p"] is not None else "")
+
+    bases = list(dict.fromkeys((c["baseline"], margin(c)) for c in bar["checks"]))
+    rule = " and ".join(f"of {CONTROLLER_LABEL.get(b, b)} by {m}" for b, m in bases)
+    missed = [f"{CONTROLLER_LABEL.get(c['baseline'], c['baseline'])} at {c['budget']} ({_fmt(c['diff_pts'], 1)} pts, p {_p(c['p_value'])})"
+              for c in bar["checks"] if not c["met"]]
+    head = f"Acceptance bar: {CONTROLLER_LABEL.get(bar['subject'], bar['subject'])} ahead {rule}, at every budget: "
+    return head + ("**met**." if bar["met"] else "**not met**; short against " + "; ".join(missed) + ".")
 
 
 def _markdown(name: str, table: dict, meta: dict | None = None) -> str:
