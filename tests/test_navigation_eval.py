@@ -214,3 +214,27 @@ def test_family_plan_rejects_before_running(tmp_path):
     assert len(plan.tasks) + len(plan.rejected) == 2
     assert all(t.route is not None and len(t.route) > 2 for t in plan.tasks)
     assert len({t.uid for t in plan.tasks}) == len(plan.tasks)
+
+
+def test_replaying_a_stored_episode_reproduces_it_with_its_cycles(tmp_path):
+    """scripts/replay_collisions.py runs an episode again from the run's settings and seed."""
+    import argparse
+    import importlib.util
+
+    from cfu.evaluation.cli import _model
+    from cfu.evaluation.navigation_eval import episode_items
+
+    out = tmp_path / "out"
+    assert main(["eval", "navigation", "--standard", "--families", "barn", "--tasks", "1", "--controllers", "cfu-mppi", "--budgets", "64",
+                 "--max-time", "2", "--workers", "1", "--out", str(out)]) == 0
+    spec = importlib.util.spec_from_file_location("replay_collisions", Path(__file__).parents[1] / "scripts" / "replay_collisions.py")
+    replay = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(replay)
+    meta = json.loads((out / "navigation" / "summary.json").read_text())["meta"]
+    config = replay.nav_config(meta, None)
+    (item,) = episode_items(plan_navigation(config), config, _model(argparse.Namespace(model=None)))
+    stored = ResultStore(out / "navigation" / "rows.jsonl").rows[item.key]
+    again = replay.replay(item)
+    assert (again["key"], again["outcome"], again["path_length_m"]) == (stored["key"], stored["outcome"], stored["path_length_m"])
+    assert again["last_cycles"] and all(0.0 <= c["batch_free"] <= 1.0 and 0.0 <= c["init_free"] <= 1.0 for c in again["last_cycles"])
+    assert again["trapped_s"] >= 0.0

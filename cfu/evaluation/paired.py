@@ -21,7 +21,7 @@ from .labels import CONTROLLER_ORDER
 __all__ = ["sign_test_p", "paired_counts", "navigation_summary", "NAVIGATION_BAR", "navigation_bar"]
 
 #: The margins CFU-MPPI must hold over each baseline at every budget to settle the question
-#: (issue 13's acceptance): (baseline, at least this many points ahead, with p below this or None).
+#: (the acceptance the learned sampler is held to): (baseline, at least this many points ahead, with p below this or None).
 NAVIGATION_BAR = (("cu-mppi", 5.0, 0.05), ("mppi", 15.0, None))
 
 
