@@ -290,6 +290,8 @@ def _navigation_md(table: dict, paper_numbers: bool) -> list[str]:
         "Cycle times are measured during the sweep, whose workers share the machine's cores (with each other, and with",
         "whatever else runs): they are noisy, and a controller's can be inflated where another job ran beside it. The",
         "robot's cycle, controllers interleaved in one process, is `cfu-bench-latency`'s. Success rates do not depend on them.",
+        "Perception: lidar = the local map built from the simulated LiDAR scan (720 beams, 4 m: what the robot has);",
+        "oracle = the true map in the same local window (nothing occluded or out of range): the ceiling perception leaves.",
         "",
     ]
     for group in _nav_groups(table):
