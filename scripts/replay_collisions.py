@@ -108,7 +108,7 @@ def main() -> int:
         crashed = [r for r in rs if r["outcome"] == "collision"]
         trapped = [r["trapped_s"] for r in crashed if r["trapped_s"] > 0]
         summary[c] = {"replayed": len(rs), "reproduced": len(crashed), "no_free_sample_at_crash": len(trapped),
-                      "trapped_s_p10_median_p90": [float(np.percentile(trapped, q)) for q in (10, 50, 90)] if trapped else None}
+                      "trapped_s_p10_median_p90": [round(float(np.percentile(trapped, q)), 2) for q in (10, 50, 90)] if trapped else None}
         print(f"{c}: {len(crashed)} of {len(rs)} collisions reproduced; {len(trapped)} with no collision-free sample in the last cycles, "
               f"trapped for {summary[c]['trapped_s_p10_median_p90']} s (p10 / median / p90) before the crash")
     if args.out:
