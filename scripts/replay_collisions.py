@@ -27,12 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cfu.controllers import CONTROLLERS, make_controller
 from cfu.evaluation.cli import _controller_config, _model
 from cfu.evaluation.common import ResultStore
-from cfu.evaluation.navigation_eval import NavEvalConfig, _policy_sampler, episode_items, plan_navigation
-from cfu.evaluation.tasks import load_grid
-from cfu.navigation import run_episode
+from cfu.evaluation.navigation_eval import NavEvalConfig, episode_controller, episode_items, plan_navigation, run_item_episode
 from cfu.progress import progress
 
 
@@ -51,11 +48,7 @@ def nav_config(meta: dict, controller_yaml: Path | None) -> NavEvalConfig:
 
 def replay(item) -> dict:
     """Run one episode again; the per-cycle collision-free fractions and the outcome."""
-    grid = load_grid(item.task.map_ref)
-    ctrl_cfg = replace(item.config.controller, budget=item.budget)
-    spec = CONTROLLERS[item.controller]
-    samplers = {spec.initialiser: _policy_sampler(spec.initialiser, item.model, ctrl_cfg.vehicle)} if spec.initialiser else {}
-    controller = make_controller(item.controller, ctrl_cfg, samplers, seed=item.seed)
+    controller = episode_controller(item)
     cycles = []
     command = controller.command
 
@@ -67,7 +60,7 @@ def replay(item) -> dict:
         return res
 
     controller.command = recording
-    res = run_episode(grid, item.task.task, controller, item.config.episode_config(item.perception), np.random.default_rng(item.seed), route=item.task.route)
+    res = run_item_episode(item, controller)
     free = [c["batch_free"] > 0 or (c["init_free"] or 0) > 0 for c in cycles]
     k = len(free)
     while k > 0 and not free[k - 1]:

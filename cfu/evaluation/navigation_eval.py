@@ -37,7 +37,7 @@ from ..samplers import PolicySampler, cuniform_sampler
 from .common import FAMILIES, ModelInfo, ResultStore, family_label, load_cfu_sampler
 from .tasks import NavTask, UserMapSettings, family_maps, load_grid, task_rejection, user_maps
 
-__all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "EpisodeItem", "plan_navigation", "episode_items", "run_episode_item", "run_navigation"]
+__all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "EpisodeItem", "plan_navigation", "episode_items", "episode_controller", "run_item_episode", "run_episode_item", "run_navigation"]
 
 #: Paired episodes per (controller, budget) cell of the standard run.
 STANDARD_EPISODES = 300
@@ -245,16 +245,26 @@ def _policy_sampler(name: str, model: str | None, vehicle: BicycleParams) -> Pol
     raise EvaluationError(f"no {name!r} sampler (model {model!r})")
 
 
-def run_episode_item(item: EpisodeItem) -> dict:
-    """Run one episode; a JSON-ready row."""
-    t0 = time.perf_counter()
-    grid = load_grid(item.task.map_ref)
+def episode_controller(item: EpisodeItem):
+    """The controller of one episode: its kind, budget and the run's settings, seeded by the episode."""
     ctrl_cfg = replace(item.config.controller, budget=item.budget)
     spec = CONTROLLERS[item.controller]
     samplers = {spec.initialiser: _policy_sampler(spec.initialiser, item.model, ctrl_cfg.vehicle)} if spec.initialiser else {}
+    return make_controller(item.controller, ctrl_cfg, samplers, seed=item.seed)
+
+
+def run_item_episode(item: EpisodeItem, controller=None):
+    """Run one episode with ``controller`` (default :func:`episode_controller`); its result."""
+    grid = load_grid(item.task.map_ref)
+    controller = controller or episode_controller(item)
+    return run_episode(grid, item.task.task, controller, item.config.episode_config(item.perception), np.random.default_rng(item.seed), route=item.task.route)
+
+
+def run_episode_item(item: EpisodeItem) -> dict:
+    """Run one episode; a JSON-ready row."""
+    t0 = time.perf_counter()
     seed = item.seed
-    controller = make_controller(item.controller, ctrl_cfg, samplers, seed=seed)
-    res = run_episode(grid, item.task.task, controller, item.config.episode_config(item.perception), np.random.default_rng(seed), route=item.task.route)
+    res = run_item_episode(item)
     traj = res.trajectory
     return {
         "key": item.key,
