@@ -412,8 +412,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a model field, e.g. field_headings=8")
-    p.add_argument("--start-copies", type=int, default=100, help="extra weight of each scene's start state, in copies (default: %(default)s, the reference's)")
-    p.add_argument("--leak-weight", type=float, default=0.0, metavar="LAMBDA",
+    p.add_argument("--start-copies", type=int, default=TrainConfig.start_copies, help="extra weight of each scene's start state, in copies (default: %(default)s, the reference's)")
+    p.add_argument("--leak-weight", type=float, default=TrainConfig.leak_weight, metavar="LAMBDA",
                    help="add LAMBDA x the predicted mass on bins the target gives none (0 = the paper's KL only; see the module doc)")
     p.add_argument("--init", default="", metavar="CHECKPOINT", help="fine-tune: start from this checkpoint's weights (the same model), e.g. cfu/models/default/checkpoint.pt")
 

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cfu.evaluation.cli import _controller_config, _model
-from cfu.evaluation.common import ResultStore
-from cfu.evaluation.navigation_eval import NavEvalConfig, episode_controller, episode_items, plan_navigation, run_item_episode
+from cfu.evaluation.common import ResultStore, resolve_model
+from cfu.evaluation.navigation_eval import (NavEvalConfig, controller_config_from_yaml, episode_controller, episode_items,
+                                           plan_navigation, run_item_episode)
 from cfu.progress import progress
 
 
@@ -39,7 +39,7 @@ def nav_config(meta: dict, controller_yaml: Path | None) -> NavEvalConfig:
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in meta.items() if k in names}
     config = NavEvalConfig(**kw)
     if controller_yaml is not None:
-        config = replace(config, controller=_controller_config(controller_yaml))
+        config = replace(config, controller=controller_config_from_yaml(controller_yaml))
     if config.controller_digest() != meta.get("controller_config"):
         sys.exit(f"the run's controller settings (digest {meta.get('controller_config')}) are not these "
                  f"({config.controller_digest()}): pass the run's --controller-config")
@@ -84,7 +84,7 @@ def main() -> int:
     folder = args.results / "navigation"
     meta = json.loads((folder / "summary.json").read_text())["meta"]
     config = nav_config(meta, args.controller_config)
-    model = _model(argparse.Namespace(model=args.model))
+    model = resolve_model(args.model)
     wanted = set(args.controllers.split(","))
     rows = {r["key"]: r for r in ResultStore(folder / "rows.jsonl").select(None) if "rejected" not in r}
     digest = model.digest if model else None

@@ -218,10 +218,9 @@ def test_family_plan_rejects_before_running(tmp_path):
 
 def test_replaying_a_stored_episode_reproduces_it_with_its_cycles(tmp_path):
     """scripts/replay_collisions.py runs an episode again from the run's settings and seed."""
-    import argparse
     import importlib.util
 
-    from cfu.evaluation.cli import _model
+    from cfu.evaluation.common import resolve_model
     from cfu.evaluation.navigation_eval import episode_items
 
     out = tmp_path / "out"
@@ -232,7 +231,7 @@ def test_replaying_a_stored_episode_reproduces_it_with_its_cycles(tmp_path):
     spec.loader.exec_module(replay)
     meta = json.loads((out / "navigation" / "summary.json").read_text())["meta"]
     config = replay.nav_config(meta, None)
-    (item,) = episode_items(plan_navigation(config), config, _model(argparse.Namespace(model=None)))
+    (item,) = episode_items(plan_navigation(config), config, resolve_model(None))
     stored = ResultStore(out / "navigation" / "rows.jsonl").rows[item.key]
     again = replay.replay(item)
     assert (again["key"], again["outcome"], again["path_length_m"]) == (stored["key"], stored["outcome"], stored["path_length_m"])

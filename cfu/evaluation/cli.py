@@ -25,7 +25,7 @@ from pathlib import Path
 from ..errors import EvaluationError
 from ..parallel import default_workers, map_unordered
 from ..progress import progress
-from .common import FAMILIES, LIDARS, SAMPLERS, SCENE_SAMPLERS, EVAL_SEED, ModelInfo, ResultStore, barn_grid_indices, model_info
+from .common import FAMILIES, LIDARS, SAMPLERS, SCENE_SAMPLERS, EVAL_SEED, ModelInfo, ResultStore, barn_grid_indices, resolve_model
 
 EXPERIMENTS = ("uniformity", "scaling", "single-frame", "navigation", "figures", "report")
 SAMPLER_EXPERIMENTS = ("uniformity", "scaling", "single-frame")
@@ -92,16 +92,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _model(args) -> ModelInfo | None:
     """The model under evaluation: ``--model``, else the shipped one when it is there."""
-    if args.model:
-        info = model_info(str(args.model))
-    else:
-        from ..inference import default_model_dir
-
-        d = default_model_dir()
-        info = model_info(str(d)) if (d / "field.onnx").exists() or (d / "policy.onnx").exists() else None
-    if info is not None:
-        info.check_eval_seed()
-    return info
+    return resolve_model(args.model)
 
 
 def _command_line(args: argparse.Namespace) -> str:
@@ -213,7 +204,9 @@ def navigation_config(args):
     if args.max_time:
         overrides["max_time_s"] = args.max_time
     if args.controller_config:
-        overrides["controller"] = _controller_config(args.controller_config)
+        from .navigation_eval import controller_config_from_yaml
+
+        overrides["controller"] = controller_config_from_yaml(args.controller_config)
     overrides["route"] = args.route
     overrides["barn_dir"] = str(args.barn_dir) if args.barn_dir else None
     if args.maps:
@@ -226,18 +219,6 @@ def navigation_config(args):
         return NavEvalConfig.standard(**overrides)
     scale = dict(SCALES["navigation"][int(bool(args.full))])
     return replace(NavEvalConfig(**{k: scale[k] for k in ("envs", "trials", "budgets", "perceptions")}), **overrides)
-
-
-def _controller_config(path: Path):
-    """The evaluation's controller settings with the fields of the YAML file ``path`` over them."""
-    from ..configuration import ConfigError, from_mapping, read_yaml
-    from ..controllers import ControllerConfig
-    from .navigation_eval import NavEvalConfig
-
-    try:
-        return from_mapping(ControllerConfig, read_yaml(path), "", base=NavEvalConfig.controller)
-    except (ConfigError, OSError) as exc:
-        raise EvaluationError(f"--controller-config {path}: {exc}") from exc
 
 
 def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[str], dict]:

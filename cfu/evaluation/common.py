@@ -35,6 +35,7 @@ __all__ = [
     "barn_grid_indices",
     "SamplerSet",
     "load_cfu_sampler",
+    "resolve_model",
     "torch_cfu_policy",
     "scene_local_map",
     "sample_poses",
@@ -125,6 +126,21 @@ def model_info(model: str) -> ModelInfo:
         data = json.loads(card.read_text()).get("data", {}).get("settings", [])
         settings = tuple(data if isinstance(data, list) else [data])
     return ModelInfo(str(model), digest(weights[0].read_bytes(), n=10), settings)
+
+
+def resolve_model(model: str | Path | None) -> ModelInfo | None:
+    """The model under evaluation: ``model`` (a checkpoint or an exported folder), else the
+    shipped one when it is there (None when it is not); its evaluation seed is checked."""
+    if model:
+        info = model_info(str(model))
+    else:
+        from ..inference import default_model_dir
+
+        d = default_model_dir()
+        info = model_info(str(d)) if (d / "field.onnx").exists() or (d / "policy.onnx").exists() else None
+    if info is not None:
+        info.check_eval_seed()
+    return info
 
 
 # -- evaluation environments -------------------------------------------------------------------

@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..configuration import to_mapping
+from ..configuration import ConfigError, from_mapping, read_yaml, to_mapping
 from ..controllers import CONTROLLER_NAMES, CONTROLLERS, ControllerConfig, make_controller
 from ..dynamics import BicycleParams
 from ..errors import EvaluationError
@@ -37,7 +37,7 @@ from ..samplers import PolicySampler, cuniform_sampler
 from .common import FAMILIES, ModelInfo, ResultStore, family_label, load_cfu_sampler
 from .tasks import NavTask, UserMapSettings, family_maps, load_grid, task_rejection, user_maps
 
-__all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "EpisodeItem", "plan_navigation", "episode_items", "episode_controller", "run_item_episode", "run_episode_item", "run_navigation"]
+__all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "EpisodeItem", "plan_navigation", "controller_config_from_yaml", "episode_items", "episode_controller", "run_item_episode", "run_episode_item", "run_navigation"]
 
 #: Paired episodes per (controller, budget) cell of the standard run.
 STANDARD_EPISODES = 300
@@ -214,6 +214,15 @@ class EpisodeItem:
         """The settings a stored row must match to count as done."""
         return {"seed": self.seed, "time_limit_s": self.time_limit_s, "model": self.model_digest if self.uses_model else None,
                 "controller_config": self.config.controller_digest()}
+
+
+def controller_config_from_yaml(path) -> ControllerConfig:
+    """The evaluation's controller settings with the fields of the YAML file ``path`` over them
+    (``cfu eval navigation --controller-config``)."""
+    try:
+        return from_mapping(ControllerConfig, read_yaml(path), "", base=NavEvalConfig.controller)
+    except (ConfigError, OSError) as exc:
+        raise EvaluationError(f"--controller-config {path}: {exc}") from exc
 
 
 def episode_items(plan: NavPlan, config: NavEvalConfig, model: ModelInfo | None) -> list[EpisodeItem]:
