@@ -227,11 +227,13 @@ class OccupancyGrid:
 
 @dataclass(frozen=True)
 class MapTask:
-    """A navigation task on a map: start pose ``(x, y, theta)`` and goal ``(x, y)`` in metres."""
+    """A navigation task on a map: start pose ``(x, y, theta)`` and goal ``(x, y)`` in metres, with
+    an optional goal heading ``goal_yaw`` [rad] (None: any heading is an arrival)."""
 
     start: tuple[float, float, float]
     goal: tuple[float, float]
     name: str = ""
+    goal_yaw: float | None = None
 
 
 # ----------------------------------------------------------------------------------------------
