@@ -81,6 +81,11 @@ class ControllerConfig:
     #: rollout is what the rate-limited actuator will drive. None: steering jumps (the paper's model).
     max_steer_rate_radps: float | None = field(default=None, metadata={"range": (1e-3, None)})
     prefetch_noise: bool = True  # draw the next perturbations in a background thread (same values)
+    #: The C-Uniform and CFU initialisers sample forward steering sequences at the current speed,
+    #: but at no less than this (at ~0 m/s every sequence would be the same point). With the
+    #: paper's speed range [0.5, 2.5] m/s this is its minimum, so nothing changes there; a robot
+    #: whose vehicle may stop or reverse (``vehicle.min_speed_mps <= 0``) keeps its initialiser forward.
+    initialiser_min_speed_mps: float = field(default=0.5, metadata={"range": (0.01, None)})
     vehicle: BicycleParams = BicycleParams(min_speed_mps=0.5, max_speed_mps=2.5)
     cost: CostConfig = CostConfig()
 
@@ -193,7 +198,7 @@ class Controller:
         if self.initialiser is not None:
             t1 = time.perf_counter()
             # Steering sequences drawn at (nearly) zero speed would all be the same point.
-            request = SampleRequest(max(speed_mps, cfg.vehicle.min_speed_mps), cfg.dt_s, steps, local_map)
+            request = SampleRequest(max(speed_mps, cfg.vehicle.min_speed_mps, cfg.initialiser_min_speed_mps), cfg.dt_s, steps, local_map)
             init_rollouts = self.initialiser.sample(request, k_init, self.rng)
             seconds["init_sample"] = time.perf_counter() - t1
             t2 = time.perf_counter()

@@ -50,15 +50,22 @@ class LocalTargets:
     final_goal_xy: np.ndarray  # (2,) the mission's goal in the robot frame
     distance_to_goal_m: float  # straight line
     remaining_m: float  # along the route (straight line without one)
+    route_distance_m: float = 0.0  # how far the robot is from its route (0 without one)
+    goal_yaw_error_rad: float | None = None  # wrap(goal yaw - robot yaw); None: the goal has no heading
 
 
 class Mission:
-    """A goal ``(x, y)`` and optionally a route ``(N, 2)`` ending at it (see the module docstring)."""
+    """A goal ``(x, y)`` and optionally a route ``(N, 2)`` ending at it (see the module docstring).
 
-    def __init__(self, goal_xy, route_xy=None, config: MissionConfig = MissionConfig()):
+    ``goal_yaw``: the heading [rad, mission frame] the robot should arrive with, or None (any)."""
+
+    def __init__(self, goal_xy, route_xy=None, config: MissionConfig = MissionConfig(), goal_yaw: float | None = None):
         self.goal = np.asarray(goal_xy, dtype=np.float64).reshape(2)
         if not np.all(np.isfinite(self.goal)):
             raise ValueError(f"goal {goal_xy} is not finite")
+        if goal_yaw is not None and not math.isfinite(goal_yaw):
+            raise ValueError(f"goal yaw {goal_yaw} is not finite")
+        self.goal_yaw = None if goal_yaw is None else float(goal_yaw)
         self.config = config
         self.route: np.ndarray | None = None
         if route_xy is not None:
@@ -78,7 +85,7 @@ class Mission:
 
     def replace_route(self, route_xy) -> None:
         """A new route to the same goal (a re-plan): progress starts again from its beginning."""
-        fresh = Mission(self.goal, route_xy, self.config)
+        fresh = Mission(self.goal, route_xy, self.config, self.goal_yaw)
         self.route, self._cum, self._s = fresh.route, fresh._cum, 0.0
 
     def _project(self, xy: np.ndarray) -> float:
@@ -107,9 +114,12 @@ class Mission:
         pose = np.asarray(pose, dtype=np.float64)
         final = relative_pose(pose, np.array([self.goal[0], self.goal[1], 0.0]))[:2]
         dist = float(np.hypot(*final))
+        yaw_err = None if self.goal_yaw is None else float((self.goal_yaw - pose[2] + math.pi) % (2 * math.pi) - math.pi)
         if self.route is None or len(self.route) < 2:
-            return LocalTargets(final.astype(F32), None, final.astype(F32), dist, dist)
-        self._s = max(self._s, self._project(pose[:2]))
+            return LocalTargets(final.astype(F32), None, final.astype(F32), dist, dist, 0.0, yaw_err)
+        s_near = self._project(pose[:2])
+        off = float(np.hypot(*(self._point_at(np.array([s_near]))[0] - pose[:2])))
+        self._s = max(self._s, s_near)
         cfg = self.config
         total = float(self._cum[-1])
         carrot = self._point_at(np.array([min(self._s + cfg.lookahead_m, total)]))[0]
@@ -119,7 +129,7 @@ class Mission:
         s_pts = np.concatenate([[self._s], inner, [s_end]])
         pts = self._point_at(s_pts)
         path_local = relative_pose(pose, np.c_[pts, np.zeros(len(pts))])[:, :2]
-        return LocalTargets(goal_local.astype(F32), path_local.astype(F32), final.astype(F32), dist, total - self._s)
+        return LocalTargets(goal_local.astype(F32), path_local.astype(F32), final.astype(F32), dist, total - self._s, off, yaw_err)
 
 
 def route_blocked(path_xy: np.ndarray | None, occupancy, config: MissionConfig) -> bool:

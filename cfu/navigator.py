@@ -1,0 +1,307 @@
+"""Arriving like a robot: a goal pose with tolerances, a stop at the goal, and recovery when stuck.
+
+The local planner (CFU-MPPI and its peers) only chooses the next few metres. Around it a robot
+needs what Nav2's behaviour tree gives a mobile base: a *goal checker* (the goal pose within an xy
+and a yaw tolerance, and the robot stopped), a *progress checker* (the route's remaining length
+must fall by ``min_progress_m`` within ``progress_window_s``), and *recoveries*: back up along
+the recent path (or, with none, on a three-point-turn arc), re-plan the route from where the car
+is, a bounded number of times, then give up with a named ``stuck`` outcome. It also asks for a
+re-plan when the car has left its route's corridor (a missed door: the route's progress would
+otherwise keep advancing past a parallel corridor).
+
+:class:`Navigator` is clock-free and I/O-free, like :class:`onboard.core.ControlCore`: each cycle
+:meth:`Navigator.begin` says what to do (``drive`` with the local planner, ``backup``, ``arrived``,
+``stuck``) and whether the route should be re-planned; :func:`backup_command` turns a backup into a
+command against the local map (every reverse step is checked against the footprint); and
+:meth:`Navigator.finish` hears what the cycle found (was any sample collision-free, was the
+backup blocked). The evaluation (:func:`cfu.navigation.run_episode`) and the robot runtime
+(``onboard.core``) drive the same object.
+
+The paper's setting (forward speed range, success when the path passes the goal point) does not
+use any of this: ``EpisodeConfig.navigator = None``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .dynamics import BicycleParams
+from .mission import LocalTargets, Mission
+
+__all__ = ["NavigatorConfig", "NavStep", "Navigator", "BackupPlan", "backup_command", "approach_speed", "goal_reached"]
+
+F32 = np.float32
+
+
+@dataclass(frozen=True)
+class NavigatorConfig:
+    """Goal checking, progress checking and recovery (SI units; Nav2's defaults where it has them)."""
+
+    goal_xy_tolerance_m: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
+    goal_yaw_tolerance_rad: float = field(default=0.25, metadata={"range": (0.01, math.pi)})  # used when the goal has a yaw
+    stopped_speed_mps: float = field(default=0.1, metadata={"range": (0.0, 10.0)})  # |v| below this is "stopped"
+    # The final approach: the speed is capped at sqrt(2 a d) on the remaining distance d, so the car
+    # can stop at the goal (the rollouts do not stop by themselves).
+    approach_decel_mps2: float = field(default=0.8, metadata={"range": (0.01, 20.0)})
+    # Progress: the remaining route length must fall by min_progress_m within progress_window_s.
+    progress_window_s: float = field(default=5.0, metadata={"range": (0.5, 600.0)})
+    min_progress_m: float = field(default=0.3, metadata={"range": (0.0, 100.0)})
+    # Blocked: this many cycles in a row in which no sample of the planner was collision-free.
+    blocked_cycles: int = field(default=6, metadata={"range": (1, 1000)})
+    # Backing up.
+    backup_distance_m: float = field(default=0.8, metadata={"range": (0.05, 20.0)})
+    backup_speed_mps: float = field(default=0.3, metadata={"range": (0.01, 5.0)})
+    backup_timeout_s: float = field(default=6.0, metadata={"range": (0.1, 600.0)})
+    backup_check_m: float = field(default=0.3, metadata={"range": (0.0, 5.0)})  # reverse path checked this far behind
+    backup_max_occupancy: float = field(default=0.35, metadata={"range": (0.0, 1.0)})  # footprint occupancy = blocked
+    # Recoveries in a row before the named `stuck` outcome; the count starts again after
+    # recovery_reset_m of progress.
+    max_recoveries: int = field(default=5, metadata={"range": (0, 100)})
+    recovery_reset_m: float = field(default=1.5, metadata={"range": (0.0, 1000.0)})
+    # Re-plan when the robot is farther than this from its route (0: never for that reason).
+    off_route_m: float = field(default=0.7, metadata={"range": (0.0, 100.0)})
+    replan_interval_s: float = field(default=2.0, metadata={"range": (0.0, 3600.0)})
+    # The recent path kept for backing up along it.
+    trail_m: float = field(default=3.0, metadata={"range": (0.1, 100.0)})
+
+
+def goal_reached(targets: LocalTargets, speed_mps: float, config: NavigatorConfig) -> tuple[bool, bool]:
+    """``(at the goal pose within tolerance, and stopped)`` for this cycle's targets."""
+    at = targets.distance_to_goal_m <= config.goal_xy_tolerance_m and (
+        targets.goal_yaw_error_rad is None or abs(targets.goal_yaw_error_rad) <= config.goal_yaw_tolerance_rad)
+    return at, at and abs(speed_mps) <= config.stopped_speed_mps
+
+
+def approach_speed(remaining_m: float, config: NavigatorConfig) -> float:
+    """The highest speed from which the car still stops at the goal: ``sqrt(2 a d)``, aiming at
+    the middle of the xy tolerance."""
+    d = max(remaining_m - 0.5 * config.goal_xy_tolerance_m, 0.0)
+    return math.sqrt(2.0 * config.approach_decel_mps2 * d)
+
+
+@dataclass
+class BackupPlan:
+    """A reverse manoeuvre: retrace ``trail_xy (N, 2)`` [m, mission frame, nearest first], or with
+    no trail drive back on a full-lock arc whose nose swings toward ``turn_sign`` (+1 left)."""
+
+    trail_xy: np.ndarray | None
+    turn_sign: float
+    start_xy: tuple[float, float]
+    start_s: float
+    distance_m: float
+
+
+@dataclass
+class NavStep:
+    """What one cycle should do (from :meth:`Navigator.begin`).
+
+    ``mode``: ``drive`` (run the local planner on ``targets``, speed at most ``speed_cap_mps``),
+    ``backup`` (:func:`backup_command` with ``backup``), ``arrived`` (brake: at the goal pose and
+    stopped), ``stopping`` (brake: at the goal pose, still moving) or ``stuck`` (brake, give up).
+    ``replan``: the route should be planned again from the current pose (the caller does it and
+    hands the route to :meth:`Navigator.replace_route`)."""
+
+    mode: str
+    targets: LocalTargets
+    speed_cap_mps: float = math.inf
+    backup: BackupPlan | None = None
+    replan: str | None = None  # why: "recovery", "off route"
+    reason: str = ""
+
+
+class Navigator:
+    """Goal checker, progress checker and recoveries around a :class:`cfu.mission.Mission`.
+
+    Args:
+        mission: the goal (pose) and route being followed.
+        config: tolerances and recovery settings.
+        vehicle: speed and steering limits (a backup never exceeds them).
+    """
+
+    def __init__(self, mission: Mission, config: NavigatorConfig = NavigatorConfig(), vehicle: BicycleParams = BicycleParams()):
+        self.mission = mission
+        self.config = config
+        self.vehicle = vehicle
+        self.recoveries = 0  # in a row (reset by progress)
+        self.recoveries_total = 0
+        self.replans = 0
+        self._progress: deque[tuple[float, float]] = deque()  # (t, remaining) within the window
+        self._best_remaining = math.inf
+        self._recovered_at_remaining = math.inf
+        self._blocked = 0
+        self._trail: deque[tuple[float, float]] = deque()
+        self._trail_len = 0.0
+        self._backup: BackupPlan | None = None
+        self._last_replan_s = -math.inf
+        self._pending: str | None = None
+        self._asked: str | None = None
+        self.stuck = False
+        self.events: list[tuple[float, str]] = []
+
+    def ask_recovery(self, why: str) -> None:
+        """Start a recovery at the next cycle (e.g. no route could be planned from the start pose)."""
+        self._asked = why
+
+    # -- route -------------------------------------------------------------------------------------
+
+    def replace_route(self, route_xy, now_s: float) -> None:
+        """A re-planned route (None: planning failed; the route stays and the next recovery tries again)."""
+        if route_xy is not None:
+            self.mission.replace_route(route_xy)
+            self.replans += 1
+        self._reset_progress(now_s)
+
+    def _reset_progress(self, now_s: float) -> None:
+        self._progress.clear()
+        self._best_remaining = math.inf
+        self._blocked = 0
+
+    # -- one cycle ---------------------------------------------------------------------------------
+
+    def begin(self, now_s: float, pose, speed_mps: float) -> NavStep:
+        """This cycle's decision for the robot at ``pose = (x, y, yaw)`` moving at ``speed_mps``."""
+        cfg = self.config
+        pose = np.asarray(pose, dtype=np.float64)
+        targets = self.mission.local_targets(pose)
+        if self.stuck:
+            return NavStep("stuck", targets, 0.0, reason="stuck")
+        at, stopped = goal_reached(targets, speed_mps, cfg)
+        if stopped:
+            return NavStep("arrived", targets, 0.0, reason="arrived")
+        if at:
+            return NavStep("stopping", targets, 0.0, reason="at the goal: stopping")
+        self._remember_trail(pose, speed_mps)
+        if self._backup is not None:
+            b = self._backup
+            moved = math.hypot(pose[0] - b.start_xy[0], pose[1] - b.start_xy[1])
+            if moved < b.distance_m and now_s - b.start_s < cfg.backup_timeout_s:
+                return NavStep("backup", targets, cfg.backup_speed_mps, backup=b, reason="recovery: backing up")
+            self._end_backup(now_s, "backed up")
+        if self._asked is not None:
+            why, self._asked = self._asked, None
+            return self._start_backup(now_s, pose, targets, why)
+        replan, self._pending = self._pending, None
+        if replan is None and cfg.off_route_m > 0 and targets.route_distance_m > cfg.off_route_m \
+                and now_s - self._last_replan_s >= cfg.replan_interval_s:
+            replan = "off route"
+        if replan is not None:
+            self._last_replan_s = now_s
+        # Progress along the route (or towards the goal).
+        remaining = targets.remaining_m
+        if remaining < self._recovered_at_remaining - cfg.recovery_reset_m:
+            self.recoveries = 0
+            self._recovered_at_remaining = remaining
+        self._progress.append((now_s, remaining))
+        while self._progress and now_s - self._progress[0][0] > cfg.progress_window_s:
+            self._progress.popleft()
+        self._best_remaining = min(self._best_remaining, remaining)
+        window_full = now_s - self._progress[0][0] >= cfg.progress_window_s - 1e-9
+        no_progress = window_full and self._progress[0][1] - min(r for _, r in self._progress) < cfg.min_progress_m
+        if no_progress or self._blocked >= cfg.blocked_cycles:
+            why = "no progress" if no_progress else "no collision-free sample"
+            return self._start_backup(now_s, pose, targets, why)
+        cap = approach_speed(max(targets.remaining_m, targets.distance_to_goal_m), cfg)
+        return NavStep("drive", targets, cap, replan=replan, reason="")
+
+    def finish(self, step: NavStep, collision_free_fraction: float | None = None, backup_blocked: bool = False,
+               now_s: float = 0.0) -> None:
+        """What the cycle found: the planner's collision-free share of samples (``drive``), or that
+        the backup could not go on (``backup``)."""
+        if step.mode == "drive" and collision_free_fraction is not None:
+            free = collision_free_fraction if math.isfinite(collision_free_fraction) else 1.0
+            self._blocked = self._blocked + 1 if free <= 0.0 else 0
+        if step.mode == "backup" and backup_blocked:
+            self._end_backup(now_s, "backup blocked")
+
+    # -- recoveries --------------------------------------------------------------------------------
+
+    def _start_backup(self, now_s: float, pose: np.ndarray, targets: LocalTargets, why: str) -> NavStep:
+        cfg = self.config
+        if self.recoveries >= cfg.max_recoveries:
+            self.stuck = True
+            self.events.append((now_s, f"stuck: {why} after {self.recoveries} recoveries"))
+            return NavStep("stuck", targets, 0.0, reason=f"stuck: {why}")
+        self.recoveries += 1
+        self.recoveries_total += 1
+        if self.recoveries == 1:
+            self._recovered_at_remaining = targets.remaining_m
+        trail = self._trail_behind(pose)
+        goal_dir = math.atan2(float(targets.goal_xy[1]), float(targets.goal_xy[0]))
+        turn = 1.0 if goal_dir >= 0 else -1.0
+        if self.recoveries % 2 == 0:  # a second try in a row: the other way (a trail that led here is no way out either)
+            trail = None
+        self._backup = BackupPlan(trail, turn, (float(pose[0]), float(pose[1])), now_s, cfg.backup_distance_m)
+        self.events.append((now_s, f"recovery {self.recoveries}: {why}, backing up" + (" along the trail" if trail is not None else " on an arc")))
+        return NavStep("backup", targets, cfg.backup_speed_mps, backup=self._backup, reason=f"recovery: {why}")
+
+    def _end_backup(self, now_s: float, why: str) -> None:
+        self._backup = None
+        self._pending = "recovery"
+        self._trail.clear()
+        self._trail_len = 0.0
+        self._reset_progress(now_s)
+        self.events.append((now_s, why))
+
+    def _remember_trail(self, pose: np.ndarray, speed_mps: float) -> None:
+        """Keep where the car drove forward (points >= 5 cm apart, the last ``trail_m``)."""
+        if speed_mps <= 0.0 or self._backup is not None:
+            return
+        xy = (float(pose[0]), float(pose[1]))
+        if self._trail:
+            d = math.hypot(xy[0] - self._trail[-1][0], xy[1] - self._trail[-1][1])
+            if d < 0.05:
+                return
+            self._trail_len += d
+        self._trail.append(xy)
+        while len(self._trail) > 2 and self._trail_len > self.config.trail_m:
+            a, b = self._trail[0], self._trail[1]
+            self._trail_len -= math.hypot(b[0] - a[0], b[1] - a[1])
+            self._trail.popleft()
+
+    def _trail_behind(self, pose: np.ndarray) -> np.ndarray | None:
+        """The trail from the car backwards (nearest first), or None if it is too short to follow."""
+        if self._trail_len < 0.3 or len(self._trail) < 3:
+            return None
+        return np.array(self._trail, dtype=np.float64)[::-1].copy()
+
+
+def backup_command(plan: BackupPlan, pose, local_occupancy, vehicle: BicycleParams, config: NavigatorConfig,
+                   dt_s: float = 0.1) -> tuple[float, float, bool]:
+    """``(speed_mps < 0, steer_rad, blocked)`` for one cycle of a backup.
+
+    Along a trail: pure pursuit in reverse on it (lookahead 0.4 m); on an arc: full lock away from
+    the turn so the nose swings toward ``plan.turn_sign``. The reverse motion is simulated over
+    ``config.backup_check_m`` and its footprint occupancy checked with ``local_occupancy(poses (1, M, 3))
+    -> (1, M)`` (robot frame); above ``config.backup_max_occupancy`` the backup is blocked (speed 0).
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    steer = -plan.turn_sign * vehicle.max_steer_rad
+    if plan.trail_xy is not None:
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        d = plan.trail_xy - pose[:2]
+        local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
+        dist = np.hypot(local[:, 0], local[:, 1])
+        far = np.flatnonzero((dist >= 0.4) & (local[:, 0] < 0.0))
+        if far.size:
+            x, y = local[far[0]]
+            kappa = 2.0 * y / (x * x + y * y)
+            steer = float(np.clip(math.atan(kappa * vehicle.wheelbase_m), -vehicle.max_steer_rad, vehicle.max_steer_rad))
+    speed = -min(config.backup_speed_mps, abs(vehicle.min_speed_mps) if vehicle.min_speed_mps < 0 else config.backup_speed_mps)
+    # Check the reverse arc behind the car against the local map (robot frame: the car at the origin).
+    n = max(2, int(math.ceil(config.backup_check_m / 0.05)) + 1)
+    s_arc = -np.linspace(0.0, config.backup_check_m, n)
+    kappa = math.tan(steer) / vehicle.wheelbase_m
+    th = kappa * s_arc
+    if abs(kappa) > 1e-6:
+        xs, ys = np.sin(th) / kappa, (1.0 - np.cos(th)) / kappa
+    else:
+        xs, ys = s_arc, np.zeros_like(s_arc)
+    poses = np.stack([xs, ys, th], axis=-1).astype(F32)[None]
+    occ = np.asarray(local_occupancy(poses))[0]
+    if occ[1:].max(initial=0.0) > config.backup_max_occupancy:
+        return 0.0, steer, True
+    return speed, steer, False
