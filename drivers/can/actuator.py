@@ -71,11 +71,14 @@ class VescConfig:
     Attributes:
         controller_id: the VESC's CAN id (255 = broadcast).
         sender_id: our id, sent in PROCESS_SHORT_BUFFER.
-        throttle_mode: "rpm" (SET_RPM from ``speed_mps``) or "current" (SET_CURRENT from
-            ``accel_mps2``; no reverse in this mode).
+        throttle_mode: "rpm" (SET_RPM from ``speed_mps``; a negative speed is a negative ERPM,
+            reverse) or "current" (SET_CURRENT from ``accel_mps2``, along the direction of
+            ``speed_mps`` when given: negative current drives backwards, see
+            :class:`VescActuator`).
         erpm_per_mps: electrical rpm per m/s (pole pairs x gear ratio x 60 / wheel circumference).
-        max_erpm: absolute ERPM cap.
-        stop_below_mps: in rpm mode, |speed| below this sends SET_CURRENT_BRAKE instead of SET_RPM.
+        max_erpm: absolute ERPM cap (both directions).
+        stop_below_mps: |speed| below this (either sign) sends SET_CURRENT_BRAKE instead of SET_RPM
+            (in current mode: a target speed this slow is a stop, braked).
         current_per_mps2: motor current per m/s^2 (current mode; also the fake ECU's inverse).
         max_current_a: SET_CURRENT cap.
         brake_current_a: SET_CURRENT_BRAKE used by ``brake()`` and the cap of deceleration braking.
@@ -87,7 +90,8 @@ class VescConfig:
             without a command (firmware default 0 A: the motor is released and the robot coasts). Mirror
             the VESC setting here; the fake ECU emulates it.
         min_erpm: the VESC's speed-controller "minimum ERPM" (``s_pid_min_erpm``, firmware default 900):
-            a SET_RPM below it is not driven but braked. Mirror the VESC setting here; see
+            a SET_RPM with |ERPM| below it (either direction) is not driven but braked. Mirror the
+            VESC setting here; see
             :attr:`min_speed_mps`. The fake ECU emulates it.
         status_max_age_s: STATUS frames are expected (the VESC's CAN status rate is set) and older than
             this make :meth:`Actuator.health` report "stale STATUS"; 0 = not expected.
@@ -120,8 +124,8 @@ class VescConfig:
     @property
     def min_speed_mps(self) -> float:
         """Slowest speed the VESC drives in rpm mode, ``min_erpm / erpm_per_mps`` (0.225 m/s with the
-        defaults): a commanded speed in ``(0, min_speed_mps)`` brakes on the VESC. A speed floor below
-        this should command a brake or zero instead."""
+        defaults), in either direction: a commanded |speed| in ``(0, min_speed_mps)`` brakes on the
+        VESC. A speed floor below this should command a brake or zero instead."""
         return self.min_erpm / self.erpm_per_mps
 
 
@@ -134,7 +138,9 @@ class ActuatorConfig:
         max_steer_rad: |steering| limit (rad, at the wheels).
         steer_trim_rad: added after the limit (mechanical centre offset).
         invert_steering: mirror the steering sign (linkage).
-        max_speed_mps / max_reverse_speed_mps: speed limits (reverse 0 = never reverse).
+        max_speed_mps / max_reverse_speed_mps: speed limits, forward and backward (both >= 0; a
+            command is clipped to ``[-max_reverse_speed_mps, max_speed_mps]``; reverse 0 = never
+            reverse: a negative speed becomes 0, a brake).
         max_accel_mps2 / max_decel_mps2: acceleration limits.
         read_telemetry: ``command()`` drains the bus for status frames; set False when another reader
             (a ``can.Notifier``) owns the bus and register ``actuator.handle_message`` with it.
@@ -423,7 +429,18 @@ class VescActuator(Actuator):
     """VESC: SET_RPM (rpm mode) or SET_CURRENT / SET_CURRENT_BRAKE (current mode) + servo frame.
 
     Each command sends two frames: throttle, then PROCESS_SHORT_BUFFER + COMM_SET_SERVO_POS.
-    STATUS frames from ``controller_id`` update :attr:`telemetry`.
+    STATUS frames from ``controller_id`` update :attr:`telemetry` (ERPM is signed: the speed is
+    negative when the motor turns backwards).
+
+    Reverse. rpm mode: the clipped speed becomes a signed ERPM (``-0.5 m/s`` -> ``-2000`` ERPM at
+    4000 ERPM per m/s); |speed| below ``stop_below_mps`` is a brake and |ERPM| below ``min_erpm``
+    is braked by the firmware, whichever the sign. current mode: the acceleration acts along the
+    direction of travel that the target ``speed_mps`` gives (forward when it is None or positive):
+    an acceleration along it (at most ``max_accel_mps2``) is a drive current in that direction
+    (SET_CURRENT, negative when backwards), one against it (at most ``max_decel_mps2``) a brake
+    current (SET_CURRENT_BRAKE, which the VESC applies against the rotation, whichever its sign),
+    and a target slower than ``stop_below_mps`` a brake. With
+    ``max_reverse_speed_mps`` 0 a negative target is clipped to 0 first: no reverse current ever.
     """
 
     def __init__(self, config: ActuatorConfig, bus: can.BusABC, clock: Callable[[], float] = time.monotonic):
@@ -464,12 +481,18 @@ class VescActuator(Actuator):
         else:
             if accel_mps2 is None:
                 raise ValueError("VESC throttle_mode 'current' needs accel_mps2")
-            accel = self._accel(accel_mps2)
-            if accel >= 0:
-                throttle = encode_set_current(v.controller_id, min(accel * v.current_per_mps2, v.max_current_a))
+            target = None if speed_mps is None else self._speed(speed_mps)
+            direction = -1.0 if target is not None and target < 0 else 1.0
+            # along the direction of travel: > 0 speeds up (max_accel), < 0 slows down (max_decel)
+            along = self._accel(accel_mps2 * direction)
+            if target is not None and abs(target) < v.stop_below_mps:
+                # a stop: brake whatever the direction (a drive current could push through zero)
+                throttle = encode_set_current_brake(v.controller_id, min(abs(along) * v.current_per_mps2,
+                                                                         v.brake_current_a))
+            elif along >= 0:
+                throttle = encode_set_current(v.controller_id, direction * min(along * v.current_per_mps2, v.max_current_a))
             else:
-                throttle = encode_set_current_brake(v.controller_id,
-                                                    min(-accel * v.current_per_mps2, v.brake_current_a))
+                throttle = encode_set_current_brake(v.controller_id, min(-along * v.current_per_mps2, v.brake_current_a))
         return [throttle, self._servo(steer_rad)]
 
     def _brake_frame_set(self, steer_rad: float) -> list[can.Message]:

@@ -10,13 +10,17 @@ acceleration in SI units, and whether the throttle was released because no valid
 for ``timeout_s`` (the VESC's own timeout, firmware default 1.0 s; MCUs use 0.1-0.2 s). On release
 the motor is unpowered (coasting): ``speed_mps``/``accel_mps2`` become None; steering holds.
 
-VESC: SET_RPM -> ``speed_mps = erpm / erpm_per_mps``, but below the firmware's minimum ERPM
-(``vesc.min_erpm``, default 900) the VESC brakes instead (``braking``, ``low_erpm_brake``,
-``speed_mps = 0``); SET_CURRENT -> ``current_a`` and ``accel_mps2 = current / current_per_mps2``;
-SET_CURRENT_BRAKE -> ``braking``, ``speed_mps = 0`` and ``accel_mps2 = -brake_current /
-current_per_mps2``; SET_DUTY -> ``duty``; servo position -> ``steer_rad`` (inverse of the actuator's
-mapping). On the timeout the VESC applies ``vesc.timeout_brake_current_a`` (firmware default 0 A:
-released, coasting); with a current above 0 the state is ``throttle_released`` *and* ``braking``.
+VESC: SET_RPM -> ``speed_mps = erpm / erpm_per_mps`` (signed: a negative ERPM drives backwards),
+but with |ERPM| below the firmware's minimum ERPM (``vesc.min_erpm``, default 900) the VESC brakes
+instead, in either direction (``braking``, ``low_erpm_brake``, ``speed_mps = 0``); SET_CURRENT ->
+``current_a`` and ``accel_mps2 = current / current_per_mps2`` (negative current: torque backwards);
+SET_CURRENT_BRAKE -> ``braking``, ``speed_mps = 0`` and ``accel_mps2`` = the brake deceleration
+``brake_current / current_per_mps2`` against the motor's rotation (the speed last given to
+:meth:`FakeEcu.send_status`; forward until then): negative when it turns forwards, positive when
+backwards, so braking always decelerates toward 0; SET_DUTY -> ``duty``; servo position ->
+``steer_rad`` (inverse of the actuator's mapping). On the timeout the VESC applies
+``vesc.timeout_brake_current_a`` (firmware default 0 A: released, coasting, in either direction);
+with a current above 0 the state is ``throttle_released`` *and* ``braking``, against the rotation too.
 Frames for other controller ids are ignored. :meth:`FakeEcu.send_status` sends STATUS frames from a
 plant speed so the actuator sees telemetry. The VESC settings come from the ``config`` given to the
 ECU, which may differ from the actuator's (to play a VESC configured differently than the robot).
@@ -53,9 +57,10 @@ class EcuState:
 
     Attributes:
         steer_rad: steering angle (REP-103, left positive), held at the last valid value.
-        speed_mps: commanded speed (VESC rpm mode / generic "speed"); 0 while braking; None if released
-            or not speed-controlled.
-        accel_mps2: commanded acceleration (VESC current mode / generic "accel"); None if released.
+        speed_mps: commanded speed (VESC rpm mode / generic "speed"), signed (negative = reverse);
+            0 while braking; None if released or not speed-controlled.
+        accel_mps2: commanded acceleration (VESC current mode / generic "accel"); while a VESC
+            brakes, the brake deceleration against the rotation (toward 0); None if released.
         current_a / erpm / duty: VESC raw commands (None when not commanded or released).
         braking: the VESC brakes: the last throttle frame was SET_CURRENT_BRAKE, or a SET_RPM below
             ``min_erpm`` (``low_erpm_brake``), or the timeout with a timeout brake current.
@@ -111,6 +116,7 @@ class FakeEcu:
         self._state = EcuState()
         self._codec = make_generic_codec(config.generic) if config.protocol == "generic" else None
         self._last_counter: Optional[int] = None
+        self._motor_speed_mps = 0.0  # the rotation the brake current acts against (send_status)
 
     @property
     def state(self) -> EcuState:
@@ -147,7 +153,12 @@ class FakeEcu:
         if self.config.protocol != "vesc" or v.timeout_brake_current_a <= 0:
             return {}
         return dict(braking=True, brake_current_a=v.timeout_brake_current_a, speed_mps=0.0,
-                    accel_mps2=-v.timeout_brake_current_a / v.current_per_mps2)
+                    accel_mps2=self._brake_accel(v.timeout_brake_current_a))
+
+    def _brake_accel(self, brake_current_a: float) -> float:
+        """The deceleration of a brake current: against the rotation, whichever its sign."""
+        decel = abs(brake_current_a) / self.config.vesc.current_per_mps2
+        return decel if self._motor_speed_mps < 0 else -decel
 
     def handle_message(self, msg: can.Message, now_s: float) -> None:
         """Decode one frame received at ``now_s``; never raises on bad frames."""
@@ -157,9 +168,12 @@ class FakeEcu:
             self._handle_generic(msg, now_s)
 
     def send_status(self, speed_mps: float, current_a: float = 0.0, duty: float = 0.0) -> None:
-        """Send a VESC STATUS frame for a plant speed (ERPM = speed * erpm_per_mps)."""
+        """Send a VESC STATUS frame for a plant speed (ERPM = speed * erpm_per_mps, signed: negative
+        when reversing). The speed is also the rotation a brake current then acts against."""
         v = self.config.vesc
-        erpm = speed_mps * v.erpm_per_mps if math.isfinite(speed_mps) else 0.0
+        finite = math.isfinite(speed_mps)
+        self._motor_speed_mps = float(speed_mps) if finite else 0.0
+        erpm = speed_mps * v.erpm_per_mps if finite else 0.0
         self.bus.send(encode_status(v.controller_id, erpm, current_a, duty))
 
     # ------------------------------------------------------------------ protocols
@@ -192,7 +206,7 @@ class FakeEcu:
             pos = min(max(frame.value, 0.0), 1.0)
             self._state = replace(st, steer_rad=servo_to_steer(pos, self.config), last_steer_frame_s=now,
                                   frames_ok=ok)
-        elif cmd == VescCommand.SET_RPM and abs(frame.value) < v.min_erpm:  # the firmware brakes
+        elif cmd == VescCommand.SET_RPM and abs(frame.value) < v.min_erpm:  # the firmware brakes, either sign
             self._state = replace(st, **{**_RELEASED, **throttle, "erpm": frame.value, "speed_mps": 0.0,
                                          "braking": True, "low_erpm_brake": True})
         elif cmd == VescCommand.SET_RPM:
@@ -203,7 +217,7 @@ class FakeEcu:
                                          "accel_mps2": frame.value / v.current_per_mps2})
         elif cmd == VescCommand.SET_CURRENT_BRAKE:
             self._state = replace(st, **{**_RELEASED, **throttle, "braking": True, "brake_current_a": frame.value,
-                                         "speed_mps": 0.0, "accel_mps2": -frame.value / v.current_per_mps2})
+                                         "speed_mps": 0.0, "accel_mps2": self._brake_accel(frame.value)})
         elif cmd == VescCommand.SET_DUTY:
             self._state = replace(st, **{**_RELEASED, **throttle, "duty": frame.value})
         else:

@@ -218,6 +218,104 @@ def test_vesc_speed_below_min_erpm_brakes_like_the_firmware(buses):
     assert lowered.poll(now_s=0.02).speed_mps == pytest.approx(0.1)
 
 
+def test_vesc_reverse_speed_is_a_negative_erpm_frame(buses):
+    cfg = vesc_config()  # controller 5, 4000 ERPM per m/s, reverse up to 1 m/s
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=-0.5)
+    rpm = act.last_frames[0]
+    assert (rpm.arbitration_id, rpm.is_extended_id, bytes(rpm.data)) == (0x305, True, bytes.fromhex("FFFFF830"))  # -2000
+    st = ecu.poll(now_s=0.0)
+    assert st.erpm == -2000 and st.speed_mps == pytest.approx(-0.5) and not st.braking
+    act.command(0.0, speed_mps=-3.0)  # beyond max_reverse_speed_mps: -1 m/s = -4000 ERPM
+    assert bytes(act.last_frames[0].data) == bytes.fromhex("FFFFF060")
+    assert ecu.poll(now_s=0.01).speed_mps == pytest.approx(-1.0)
+    assert act.stats.low_erpm_commands == 0
+
+
+def test_vesc_reverse_below_the_erpm_floor_brakes(buses):
+    cfg = vesc_config()  # min_erpm 900: 0.225 m/s, either way
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=-0.1)  # -400 ERPM: SET_RPM goes out, counted; the firmware brakes
+    assert bytes(act.last_frames[0].data) == bytes.fromhex("FFFFFE70") and act.stats.low_erpm_commands == 1
+    st = ecu.poll(now_s=0.0)
+    assert st.erpm == -400 and st.braking and st.low_erpm_brake and st.speed_mps == 0.0
+    act.command(0.0, speed_mps=-0.01)  # below stop_below_mps: SET_CURRENT_BRAKE 10 A, not SET_RPM
+    brake = act.last_frames[0]
+    assert (brake.arbitration_id, bytes(brake.data)) == (0x205, struct.pack(">i", 10000))
+    st = ecu.poll(now_s=0.01)
+    assert st.braking and not st.low_erpm_brake and st.brake_current_a == 10.0 and st.erpm is None
+    act.command(0.0, speed_mps=-0.3)  # -1200 ERPM: driven backwards
+    assert ecu.poll(now_s=0.02).speed_mps == pytest.approx(-0.3) and act.stats.low_erpm_commands == 1
+
+
+def test_vesc_without_reverse_brakes_a_negative_speed_command(buses):
+    cfg = dataclasses.replace(vesc_config(), max_reverse_speed_mps=0.0)  # the default: never backwards
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=-1.0)
+    brake = act.last_frames[0]
+    assert (brake.arbitration_id, bytes(brake.data)) == (0x205, struct.pack(">i", 10000))
+    st = ecu.poll(now_s=0.0)
+    assert st.braking and st.speed_mps == 0.0 and st.erpm is None
+
+
+def test_reverse_telemetry_is_a_negative_speed(buses):
+    cfg = vesc_config()
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    ecu.send_status(-0.75, current_a=-2.5, duty=-0.1)
+    act.poll()
+    t = act.telemetry
+    assert (t.erpm, t.current_a, t.duty, t.speed_mps) == (-3000, -2.5, -0.1, -0.75)
+    raw = encode_status(5, -3000, -2.5, -0.1)
+    assert bytes(raw.data) == bytes.fromhex("FFFFF448" "FFE7" "FF9C")  # int32 -3000, int16 -25, int16 -100
+
+
+def test_vesc_current_mode_drives_and_brakes_backwards(buses):
+    cfg = dataclasses.replace(vesc_config(throttle_mode="current", current_per_mps2=4.0, max_current_a=10.0),
+                              max_accel_mps2=5.0, max_decel_mps2=2.0)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=-0.5, accel_mps2=-1.0)  # speeding up backwards: -4 A
+    assert (act.last_frames[0].arbitration_id, bytes(act.last_frames[0].data)) == (0x105, struct.pack(">i", -4000))
+    st = ecu.poll(now_s=0.0)
+    assert st.current_a == pytest.approx(-4.0) and st.accel_mps2 == pytest.approx(-1.0) and not st.braking
+    act.command(0.0, speed_mps=-0.5, accel_mps2=-4.0)  # capped at max_current_a, backwards
+    assert ecu.poll(now_s=0.01).current_a == pytest.approx(-10.0)
+    act.command(0.0, speed_mps=-0.5, accel_mps2=1.0)  # slowing the reverse motion: a brake current
+    assert (act.last_frames[0].arbitration_id, bytes(act.last_frames[0].data)) == (0x205, struct.pack(">i", 4000))
+    act.command(0.0, speed_mps=0.0, accel_mps2=3.0)  # a stop target: a brake, never a drive current through 0
+    assert act.last_frames[0].arbitration_id == 0x205
+    act.command(0.0, speed_mps=1.0, accel_mps2=1.0)  # forward as before
+    assert bytes(act.last_frames[0].data) == struct.pack(">i", 4000) and act.last_frames[0].arbitration_id == 0x105
+    fwd_only = make_actuator(dataclasses.replace(cfg, max_reverse_speed_mps=0.0), act_bus)
+    fwd_only.command(0.0, speed_mps=-0.5, accel_mps2=-1.0)  # no reverse: the target is 0, a brake
+    assert fwd_only.last_frames[0].arbitration_id == 0x205
+
+
+@pytest.mark.parametrize("brake_a", [0.0, 6.0])
+def test_vesc_brake_current_acts_against_a_backwards_rotation(buses, brake_a):
+    cfg = vesc_config(timeout_brake_current_a=brake_a)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=-0.5)
+    ecu.poll(now_s=1.0)
+    ecu.send_status(-0.5)  # the motor turns backwards
+    act.brake()
+    st = ecu.poll(now_s=1.01)
+    assert st.braking and st.accel_mps2 == pytest.approx(cfg.vesc.brake_current_a / cfg.vesc.current_per_mps2)
+    act.command(0.0, speed_mps=-0.5)
+    ecu.poll(now_s=1.02)
+    st = ecu.poll(now_s=1.3)  # the VESC's timeout, still turning backwards
+    assert st.throttle_released and st.steer_rad == pytest.approx(0.0)
+    if brake_a == 0.0:
+        assert not st.braking and st.speed_mps is None and st.accel_mps2 is None  # released: coasting
+    else:
+        assert st.braking and st.accel_mps2 == pytest.approx(brake_a / cfg.vesc.current_per_mps2)  # toward 0
+
+
 @pytest.mark.parametrize("brake_a", [0.0, 6.0])
 def test_vesc_timeout_applies_the_timeout_brake_current(buses, brake_a):
     cfg = vesc_config(timeout_brake_current_a=brake_a)
@@ -405,6 +503,22 @@ def test_generic_actuator_and_ecu(buses):
     assert st.speed_mps == 0.0 and st.steer_rad == pytest.approx(0.5)
     st = ecu.poll(now_s=5.31)
     assert st.throttle_released and st.speed_mps is None
+
+
+def test_generic_frame_carries_a_signed_reverse_speed(buses):
+    cfg = dataclasses.replace(generic_config(), max_reverse_speed_mps=0.5)
+    act_bus, ecu_bus = buses
+    act, ecu = make_actuator(cfg, act_bus), FakeEcu(ecu_bus, cfg)
+    act.command(0.0, speed_mps=-0.4)
+    (msg,) = act.last_frames
+    body = struct.pack("<hhB", 0, -400, 0)
+    assert bytes(msg.data) == body + bytes((crc8(body),))
+    assert ecu.poll(now_s=0.0).speed_mps == pytest.approx(-0.4)
+    act.command(0.0, speed_mps=-2.0)  # clipped to max_reverse_speed_mps
+    assert struct.unpack_from("<h", bytes(act.last_frames[0].data), 2) == (-500,)
+    fwd_only = make_actuator(generic_config(), act_bus)  # max_reverse_speed_mps 0
+    fwd_only.command(0.0, speed_mps=-0.4)
+    assert struct.unpack_from("<h", bytes(fwd_only.last_frames[0].data), 2) == (0,)
 
 
 def test_generic_ecu_rejects_bad_crc_and_repeated_counter(buses):

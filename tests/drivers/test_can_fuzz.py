@@ -141,12 +141,16 @@ def test_vesc_round_trip_within_quantisation(steer, speed, mode, accel):
             assert abs(want) < cfg.vesc.min_speed_mps + 0.5 / 4000
         else:
             assert abs(st_.speed_mps - want) <= 0.5 / 4000 + 1e-12
-    else:
-        want = max(-4.0, min(3.0, accel))
-        if want >= 0:
-            assert abs(st_.current_a - min(want * 5.0, 20.0)) <= 5e-4
+    else:  # the acceleration acts along the target speed's direction (reverse: negative current)
+        target = max(-1.0, min(2.0, speed))
+        direction = -1.0 if target < 0 else 1.0
+        along = max(-4.0, min(3.0, accel * direction))
+        if abs(target) < cfg.vesc.stop_below_mps:  # a stop: a brake whatever the sign
+            assert st_.braking and abs(st_.brake_current_a - min(abs(along) * 5.0, 10.0)) <= 5e-4
+        elif along >= 0:
+            assert abs(st_.current_a - direction * min(along * 5.0, 20.0)) <= 5e-4
         else:
-            assert st_.braking and abs(st_.brake_current_a - min(-want * 5.0, 10.0)) <= 5e-4
+            assert st_.braking and abs(st_.brake_current_a - min(-along * 5.0, 10.0)) <= 5e-4
 
 
 def test_actuator_handle_message_never_raises_on_fuzzed_status():
