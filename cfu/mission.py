@@ -57,15 +57,22 @@ class LocalTargets:
 class Mission:
     """A goal ``(x, y)`` and optionally a route ``(N, 2)`` ending at it (see the module docstring).
 
-    ``goal_yaw``: the heading [rad, mission frame] the robot should arrive with, or None (any)."""
+    ``goal_yaw``: the heading [rad, mission frame] the robot should arrive with, or None (any);
+    ``xy_tolerance_m`` / ``yaw_tolerance_rad``: this goal's own tolerances (None: the configured
+    ones, :class:`cfu.navigator.NavigatorConfig`)."""
 
-    def __init__(self, goal_xy, route_xy=None, config: MissionConfig = MissionConfig(), goal_yaw: float | None = None):
+    def __init__(self, goal_xy, route_xy=None, config: MissionConfig = MissionConfig(), goal_yaw: float | None = None,
+                 xy_tolerance_m: float | None = None, yaw_tolerance_rad: float | None = None):
         self.goal = np.asarray(goal_xy, dtype=np.float64).reshape(2)
         if not np.all(np.isfinite(self.goal)):
             raise ValueError(f"goal {goal_xy} is not finite")
         if goal_yaw is not None and not math.isfinite(goal_yaw):
             raise ValueError(f"goal yaw {goal_yaw} is not finite")
         self.goal_yaw = None if goal_yaw is None else float(goal_yaw)
+        for name, tol in (("xy tolerance", xy_tolerance_m), ("yaw tolerance", yaw_tolerance_rad)):
+            if tol is not None and not (math.isfinite(tol) and tol > 0):
+                raise ValueError(f"goal {name} {tol} must be a positive number")
+        self.xy_tolerance_m, self.yaw_tolerance_rad = xy_tolerance_m, yaw_tolerance_rad
         self.config = config
         self.route: np.ndarray | None = None
         if route_xy is not None:
@@ -85,7 +92,7 @@ class Mission:
 
     def replace_route(self, route_xy) -> None:
         """A new route to the same goal (a re-plan): progress starts again from its beginning."""
-        fresh = Mission(self.goal, route_xy, self.config, self.goal_yaw)
+        fresh = Mission(self.goal, route_xy, self.config, self.goal_yaw, self.xy_tolerance_m, self.yaw_tolerance_rad)
         self.route, self._cum, self._s = fresh.route, fresh._cum, 0.0
 
     def _project(self, xy: np.ndarray) -> float:

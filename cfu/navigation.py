@@ -73,11 +73,13 @@ class EpisodeResult:
         return self.outcome == "success"
 
 
-def time_limit_for(task: MapTask, config: EpisodeConfig, route: np.ndarray | None = None) -> float:
-    """The episode's time limit: fixed, or long enough for the route at a slow pace."""
+def time_limit_for(task: MapTask, config: EpisodeConfig, route: np.ndarray | None = None, length_m: float | None = None) -> float:
+    """The episode's time limit: fixed, or long enough for the route (or ``length_m``) at a slow pace."""
     if config.max_time_s > 0:
         return config.max_time_s
-    if route is not None and len(route) > 1:
+    if length_m is not None:
+        length = length_m
+    elif route is not None and len(route) > 1:
         length = float(np.hypot(*np.diff(np.asarray(route), axis=0).T).sum())
     else:
         length = math.hypot(task.goal[0] - task.start[0], task.goal[1] - task.start[1])

@@ -47,9 +47,13 @@ class NavigatorConfig:
     # The final approach: the speed is capped at sqrt(2 a d) on the remaining distance d, so the car
     # can stop at the goal (the rollouts do not stop by themselves).
     approach_decel_mps2: float = field(default=0.8, metadata={"range": (0.01, 20.0)})
-    # Progress: the remaining route length must fall by min_progress_m within progress_window_s.
+    # False: no progress checks, backups or re-plans (the goal checker and the approach stay).
+    recovery: bool = True
+    # Progress: the remaining route length must fall by min_progress_m within progress_window_s,
+    # and the car must not stand still for stall_s (a car held by its collision checks).
     progress_window_s: float = field(default=5.0, metadata={"range": (0.5, 600.0)})
     min_progress_m: float = field(default=0.3, metadata={"range": (0.0, 100.0)})
+    stall_s: float = field(default=2.0, metadata={"range": (0.1, 600.0)})
     # Blocked: this many cycles in a row in which no sample of the planner was collision-free.
     blocked_cycles: int = field(default=6, metadata={"range": (1, 1000)})
     # Backing up.
@@ -69,18 +73,20 @@ class NavigatorConfig:
     trail_m: float = field(default=3.0, metadata={"range": (0.1, 100.0)})
 
 
-def goal_reached(targets: LocalTargets, speed_mps: float, config: NavigatorConfig) -> tuple[bool, bool]:
-    """``(at the goal pose within tolerance, and stopped)`` for this cycle's targets."""
-    at = targets.distance_to_goal_m <= config.goal_xy_tolerance_m and (
-        targets.goal_yaw_error_rad is None or abs(targets.goal_yaw_error_rad) <= config.goal_yaw_tolerance_rad)
+def goal_reached(targets: LocalTargets, speed_mps: float, config: NavigatorConfig, mission: Mission | None = None) -> tuple[bool, bool]:
+    """``(at the goal pose within tolerance, and stopped)`` for this cycle's targets; a mission's
+    own tolerances (a goal command's) win over the configured ones."""
+    xy_tol = config.goal_xy_tolerance_m if mission is None or mission.xy_tolerance_m is None else mission.xy_tolerance_m
+    yaw_tol = config.goal_yaw_tolerance_rad if mission is None or mission.yaw_tolerance_rad is None else mission.yaw_tolerance_rad
+    at = targets.distance_to_goal_m <= xy_tol and (targets.goal_yaw_error_rad is None or abs(targets.goal_yaw_error_rad) <= yaw_tol)
     return at, at and abs(speed_mps) <= config.stopped_speed_mps
 
 
-def approach_speed(remaining_m: float, config: NavigatorConfig) -> float:
-    """The highest speed from which the car still stops at the goal: ``sqrt(2 a d)``, aiming at
-    the middle of the xy tolerance."""
-    d = max(remaining_m - 0.5 * config.goal_xy_tolerance_m, 0.0)
-    return math.sqrt(2.0 * config.approach_decel_mps2 * d)
+def approach_speed(remaining_m: float, tolerance_m: float, decel_mps2: float) -> float:
+    """The highest speed from which the car still stops at the goal ``remaining_m`` ahead:
+    ``sqrt(2 a d)``, aiming at the middle of the xy tolerance."""
+    d = max(remaining_m - 0.5 * tolerance_m, 0.0)
+    return math.sqrt(2.0 * decel_mps2 * d)
 
 
 @dataclass
@@ -139,6 +145,7 @@ class Navigator:
         self._last_replan_s = -math.inf
         self._pending: str | None = None
         self._asked: str | None = None
+        self._still_since: float | None = None
         self.stuck = False
         self.events: list[tuple[float, str]] = []
 
@@ -159,6 +166,7 @@ class Navigator:
         self._progress.clear()
         self._best_remaining = math.inf
         self._blocked = 0
+        self._still_since = None
 
     # -- one cycle ---------------------------------------------------------------------------------
 
@@ -169,11 +177,14 @@ class Navigator:
         targets = self.mission.local_targets(pose)
         if self.stuck:
             return NavStep("stuck", targets, 0.0, reason="stuck")
-        at, stopped = goal_reached(targets, speed_mps, cfg)
+        at, stopped = goal_reached(targets, speed_mps, cfg, self.mission)
         if stopped:
             return NavStep("arrived", targets, 0.0, reason="arrived")
         if at:
             return NavStep("stopping", targets, 0.0, reason="at the goal: stopping")
+        cap = approach_speed(max(targets.remaining_m, targets.distance_to_goal_m), cfg.goal_xy_tolerance_m, cfg.approach_decel_mps2)
+        if not cfg.recovery:
+            return NavStep("drive", targets, cap)
         self._remember_trail(pose, speed_mps)
         if self._backup is not None:
             b = self._backup
@@ -201,10 +212,12 @@ class Navigator:
         self._best_remaining = min(self._best_remaining, remaining)
         window_full = now_s - self._progress[0][0] >= cfg.progress_window_s - 1e-9
         no_progress = window_full and self._progress[0][1] - min(r for _, r in self._progress) < cfg.min_progress_m
-        if no_progress or self._blocked >= cfg.blocked_cycles:
-            why = "no progress" if no_progress else "no collision-free sample"
+        if abs(speed_mps) > cfg.stopped_speed_mps or self._still_since is None:
+            self._still_since = now_s if abs(speed_mps) <= cfg.stopped_speed_mps else None
+        stalled = self._still_since is not None and now_s - self._still_since >= cfg.stall_s - 1e-9
+        if no_progress or stalled or self._blocked >= cfg.blocked_cycles:
+            why = "no progress" if no_progress else ("standing still" if stalled else "no collision-free sample")
             return self._start_backup(now_s, pose, targets, why)
-        cap = approach_speed(max(targets.remaining_m, targets.distance_to_goal_m), cfg)
         return NavStep("drive", targets, cap, replan=replan, reason="")
 
     def finish(self, step: NavStep, collision_free_fraction: float | None = None, backup_blocked: bool = False,

@@ -78,6 +78,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     n.add_argument("--perceptions", default=None, help="lidar,oracle (override)")
     n.add_argument("--controllers", default=None, help="comma-separated controllers (default: all six; --standard: cfu-mppi,cu-mppi,mppi,log-mppi)")
     n.add_argument("--route", choices=("none", "plan"), default="none", help="none: goal only, as the paper; plan: follow a GlobalPlanner route")
+    n.add_argument("--arrival", choices=("paper", "robot"), default="paper",
+                   help="paper: forward speeds, success when the path passes the goal point (the paper's tables); robot: the goal "
+                        "pose within tolerance and stopped, with stop, reverse, recovery and the car's own re-planned route (default: paper)")
     n.add_argument("--max-time", type=float, default=None, help="fixed time limit [s] (default: from the route length, cfu.navigation.time_limit_for)")
     n.add_argument("--controller-config", type=Path, default=None,
                    help="YAML of controller settings (fields of cfu.controllers.ControllerConfig, e.g. 'warm_start_candidate: false') "
@@ -208,6 +211,7 @@ def navigation_config(args):
 
         overrides["controller"] = controller_config_from_yaml(args.controller_config)
     overrides["route"] = args.route
+    overrides["arrival"] = args.arrival
     overrides["barn_dir"] = str(args.barn_dir) if args.barn_dir else None
     if args.maps:
         overrides["maps_dir"] = str(args.maps)
@@ -231,7 +235,7 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
 
     plan, keys = run_navigation(config, store, model, args.workers, args.backend, args.ray_address,
                                 target_episodes=STANDARD_EPISODES if args.standard else 0)
-    fields = ("families", "barn_dir", "maps_dir", "envs", "tasks_per_family", "trials", "controllers", "budgets", "perceptions", "route", "max_time_s", "robot_radius_m")
+    fields = ("families", "barn_dir", "maps_dir", "envs", "tasks_per_family", "trials", "controllers", "budgets", "perceptions", "route", "arrival", "max_time_s", "robot_radius_m")
     meta = {
         "mode": "standard" if args.standard else ("full" if args.full else "quick"),
         "command": _command_line(args),

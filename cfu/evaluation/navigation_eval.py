@@ -30,6 +30,7 @@ from ..controllers import CONTROLLER_NAMES, CONTROLLERS, ControllerConfig, make_
 from ..dynamics import BicycleParams
 from ..errors import EvaluationError
 from ..navigation import EpisodeConfig, run_episode, time_limit_for
+from ..navigator import NavigatorConfig
 from ..parallel import map_unordered
 from ..planning import GlobalPlanner, PlannerConfig, PlanningError
 from ..progress import progress
@@ -42,6 +43,13 @@ __all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "Epis
 #: Paired episodes per (controller, budget) cell of the standard run.
 STANDARD_EPISODES = 300
 ROUTE_MODES = ("none", "plan")
+#: What an arrival is. ``paper``: the paper's setting (forward speeds in [0.5, 2.5] m/s, success
+#: when the path passes within 0.15 m of the goal point), what the paper's tables use. ``robot``:
+#: the robot's (goal pose within tolerance and stopped; stop, reverse and recovery; routes from
+#: the car's own planner, re-planned as it drives; :mod:`cfu.navigator`).
+ARRIVALS = ("paper", "robot")
+#: The robot setting's controller: the car may stop (speeds from 0), the initialisers stay forward.
+ROBOT_VEHICLE = BicycleParams(min_speed_mps=0.0, max_speed_mps=2.5)
 
 
 @dataclass(frozen=True)
@@ -65,6 +73,8 @@ class NavEvalConfig:
     budgets: tuple[int, ...] = (256, 2048)
     perceptions: tuple[str, ...] = ("lidar",)
     route: str = field(default="none", metadata={"choices": ROUTE_MODES})
+    arrival: str = field(default="paper", metadata={"choices": ARRIVALS})
+    navigator: NavigatorConfig = NavigatorConfig()  # the robot setting's tolerances and recoveries
     max_time_s: float = field(default=0.0, metadata={"range": (0.0, None)})  # 0: from the route length
     robot_radius_m: float = field(default=0.25, metadata={"range": (0.0, 10.0)})  # goal clearance; the planner's inflation
     keep_trajectories: bool = True  # of trial 0 at the largest budget
@@ -77,6 +87,8 @@ class NavEvalConfig:
             raise EvaluationError(f"unknown controller(s) {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
         if self.route not in ROUTE_MODES:
             raise EvaluationError(f"unknown route mode {self.route!r}; choose from {', '.join(ROUTE_MODES)}")
+        if self.arrival not in ARRIVALS:
+            raise EvaluationError(f"unknown arrival {self.arrival!r}; choose from {', '.join(ARRIVALS)}")
         bad = [p for p in self.perceptions if p not in ("lidar", "oracle")]
         if bad:
             raise EvaluationError(f"unknown perception(s) {bad}; choose from lidar, oracle")
@@ -107,7 +119,21 @@ class NavEvalConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:10]
 
     def episode_config(self, perception: str) -> EpisodeConfig:
+        if self.arrival == "robot":
+            return EpisodeConfig(perception=perception, max_time_s=self.max_time_s, record=True, start_speed_mps=0.0,
+                                 goal_tolerance_m=self.navigator.goal_xy_tolerance_m, navigator=self.navigator)
         return EpisodeConfig(perception=perception, max_time_s=self.max_time_s, record=True)
+
+    @property
+    def episode_controller_config(self) -> ControllerConfig:
+        """The controllers' settings as episodes run them (the robot setting may stop: speeds from 0)."""
+        if self.arrival == "robot" and self.controller.vehicle == NavEvalConfig.controller.vehicle:
+            return replace(self.controller, vehicle=ROBOT_VEHICLE)
+        return self.controller
+
+    def robot_planner_config(self) -> PlannerConfig:
+        """The car's route planner of the robot setting (Hybrid A* from the start pose)."""
+        return replace(PlannerConfig(), inflation_m=self.robot_radius_m)
 
     @property
     def suite_kind(self) -> str:
@@ -146,6 +172,10 @@ def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> Na
                     route = planner.plan(t.start[:2], t.goal).waypoints
                 except PlanningError as exc:
                     reason = f"route: {exc}"
+            if config.arrival == "robot" and reason is None:
+                # The time limit's length (the same rule for both route modes); the car plans its own route in the episode.
+                nav = replace(nav, route_length_m=_grid_route_length(grid, t, config) if route is None else None)
+                route = None
             if reason is not None:
                 rejected.append({"key": f"{suite}|{config.route}|{map_id}|{nav.task_id}|rejected", "suite": suite, "route": config.route,
                                  "map": map_id, "task": nav.task_id, "start": list(t.start), "goal": list(t.goal), "rejected": reason})
@@ -204,7 +234,10 @@ class EpisodeItem:
 
     @property
     def time_limit_s(self) -> float:
-        return time_limit_for(self.task.task, self.config.episode_config(self.perception), self.task.route)
+        cfg = self.config.episode_config(self.perception)
+        if self.task.route_length_m is not None:
+            return time_limit_for(self.task.task, cfg, length_m=self.task.route_length_m)
+        return time_limit_for(self.task.task, cfg, self.task.route)
 
     @property
     def uses_model(self) -> bool:
@@ -213,7 +246,7 @@ class EpisodeItem:
     def expect(self) -> dict:
         """The settings a stored row must match to count as done."""
         return {"seed": self.seed, "time_limit_s": self.time_limit_s, "model": self.model_digest if self.uses_model else None,
-                "controller_config": self.config.controller_digest()}
+                "controller_config": self.config.controller_digest(), "arrival": self.config.arrival if self.config.arrival != "paper" else None}
 
 
 def controller_config_from_yaml(path) -> ControllerConfig:
@@ -256,7 +289,7 @@ def _policy_sampler(name: str, model: str | None, vehicle: BicycleParams) -> Pol
 
 def episode_controller(item: EpisodeItem):
     """The controller of one episode: its kind, budget and the run's settings, seeded by the episode."""
-    ctrl_cfg = replace(item.config.controller, budget=item.budget)
+    ctrl_cfg = replace(item.config.episode_controller_config, budget=item.budget)
     spec = CONTROLLERS[item.controller]
     samplers = {spec.initialiser: _policy_sampler(spec.initialiser, item.model, ctrl_cfg.vehicle)} if spec.initialiser else {}
     return make_controller(item.controller, ctrl_cfg, samplers, seed=item.seed)
@@ -266,7 +299,27 @@ def run_item_episode(item: EpisodeItem, controller=None):
     """Run one episode with ``controller`` (default :func:`episode_controller`); its result."""
     grid = load_grid(item.task.map_ref)
     controller = controller or episode_controller(item)
-    return run_episode(grid, item.task.task, controller, item.config.episode_config(item.perception), np.random.default_rng(item.seed), route=item.task.route)
+    config = item.config.episode_config(item.perception)
+    planner = None
+    if item.config.arrival == "robot":
+        config = replace(config, max_time_s=item.time_limit_s)  # the same rule for both route modes
+        if item.config.route == "plan":
+            planner = _robot_planner(item.task.map_ref, item.config.robot_planner_config())
+    return run_episode(grid, item.task.task, controller, config, np.random.default_rng(item.seed), route=item.task.route, planner=planner)
+
+
+@lru_cache(maxsize=2)
+def _robot_planner(ref, config: PlannerConfig) -> GlobalPlanner:
+    """The car's route planner on a map, built once per process and map (its costs are per map)."""
+    return GlobalPlanner(load_grid(ref), config)
+
+
+def _grid_route_length(grid, task, config: NavEvalConfig) -> float | None:
+    """The grid route's length [m] between a task's start and goal (None: no route)."""
+    try:
+        return GlobalPlanner(grid, replace(PlannerConfig(), inflation_m=config.robot_radius_m)).plan(task.start[:2], task.goal).length_m  # no start yaw: the grid search
+    except PlanningError:
+        return None
 
 
 def run_episode_item(item: EpisodeItem) -> dict:
@@ -288,7 +341,11 @@ def run_episode_item(item: EpisodeItem) -> dict:
         "seed": seed,
         "model": item.model_digest,
         "controller_config": item.config.controller_digest(),
+        "arrival": item.config.arrival if item.config.arrival != "paper" else None,
         "outcome": res.outcome,
+        "recoveries": res.recoveries,
+        "replans": res.replans,
+        "events": res.events or None,
         "time_s": round(res.time_s, 2),
         "time_limit_s": res.time_limit_s,
         "path_length_m": round(res.path_length_m, 3),

@@ -86,6 +86,7 @@ class NavTask:
     task: MapTask
     map_ref: MapRef
     route: np.ndarray | None = field(default=None, compare=False)
+    route_length_m: float | None = field(default=None, compare=False)  # the time limit's length when the car plans its own route
 
     @property
     def task_id(self) -> str:
