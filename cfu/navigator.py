@@ -149,6 +149,10 @@ class Navigator:
         self.stuck = False
         self.events: list[tuple[float, str]] = []
 
+    def pause(self, now_s: float) -> None:
+        """The robot is held (not armed, braked by the safety layer): its progress is not judged meanwhile."""
+        self._reset_progress(now_s)
+
     def ask_recovery(self, why: str) -> None:
         """Start a recovery at the next cycle (e.g. no route could be planned from the start pose)."""
         self._asked = why

@@ -178,7 +178,7 @@ class CommandServer:
         if cmd == "rearm":
             return {"ok": True, "message": rt.request_rearm()}
         if cmd == "cancel":
-            rt.core.mission = None
+            rt.core.cancel()
             return {"ok": True, "message": "mission cancelled: braking, waiting for a goal"}
         if cmd == "goal":
             xy = _finite_xy((req.get("x"), req.get("y")), "goal")

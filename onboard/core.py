@@ -40,6 +40,7 @@ actuator silent for 0.23 s, past the deadman's limit.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -48,6 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfu.mission import Mission
+from cfu.navigator import Navigator, NavStep, goal_reached
 
 from .config import RobotConfig
 from .estimation import PoseBuffer, SpeedEstimator, StampedPose
@@ -223,6 +225,7 @@ class CycleInputs:
     budget: int
     record: dict
     steer_rad: float = 0.0  # the steering last sent, where the plan's steering rate limit starts
+    nav: NavStep | None = None  # the navigator's decision: drive (with a speed cap) or back up
 
 
 @dataclass
@@ -267,9 +270,12 @@ class ControlCore:
         # The computation (perception + controller): in-process, or a :class:`onboard.planproc.PlanProcess`
         # (``control.plan_process``; then ``controller`` is not used and may be None).
         self.planner = planner if planner is not None else Planner(config, controller)
-        self.mission = mission
         ctl = config.control
         mpc = ctl.mpc
+        self.mission = None
+        self.navigator: Navigator | None = None
+        self._nav_config = dataclasses.replace(ctl.navigator, goal_xy_tolerance_m=ctl.goal_tolerance_m)
+        self._set_navigator(mission)
         self.safety = SafetySupervisor(
             max_steer_rad=mpc.vehicle.max_steer_rad,
             max_speed_mps=mpc.vehicle.max_speed_mps,
@@ -296,6 +302,7 @@ class ControlCore:
         self._last_replan_s = -math.inf
         self.replans = 0
         self._executed: tuple[float, PlanResult, Command] | None = None  # the last plan sent: (its time, result, command)
+        self._last_local_map = None  # the last plan's, for the obstacles of a navigator's re-plan
 
     # -- inputs --------------------------------------------------------------------------------------
 
@@ -369,9 +376,17 @@ class ControlCore:
 
     def set_mission(self, mission: Mission | None) -> None:
         """A new goal or route (from the command socket); the controller forgets the old plan."""
-        self.mission = mission
+        self._set_navigator(mission)
         self.arrived = False
         self.planner.reset()
+
+    def _set_navigator(self, mission: Mission | None) -> None:
+        self.mission = mission
+        self.navigator = None if mission is None else Navigator(mission, self._nav_config, self.config.control.mpc.vehicle)
+
+    def cancel(self) -> None:
+        """No goal: brake and wait for one."""
+        self._set_navigator(None)
 
     def on_fault(self, name: str) -> None:
         """A fault found outside the core (actuator health, deadman, ...)."""
@@ -387,18 +402,37 @@ class ControlCore:
         record = {"t": now_s, "stale": stale}
         if stale:
             return self._brake(record, "stale: " + ", ".join(stale))
-        if self.mission is None:
+        if self.mission is None or self.navigator is None:
             return self._brake(record, "no goal")
-        targets = self.mission.local_targets((pose.x_m, pose.y_m, pose.yaw_rad))
-        if targets.distance_to_goal_m <= self.config.control.goal_tolerance_m:
+        xyyaw = (pose.x_m, pose.y_m, pose.yaw_rad)
+        speed = self.speed.estimate(now_s)
+        nav = self.navigator
+        targets = self.mission.local_targets(xyyaw)
+        if goal_reached(targets, speed, nav.config, self.mission)[1]:
             self.arrived = True
             return self._brake(record, "arrived", arrived=True)
         if not self.safety.armed:
+            nav.pause(now_s)  # a braked robot waiting for a person is not a robot making no progress
             return self._brake(record, self.safety.not_armed_reason())
+        step = nav.begin(now_s, xyyaw, speed)
+        record.update(nav=step.mode)
+        if step.mode == "stuck":
+            self.safety.latch("stuck")
+            return self._brake(record, step.reason)
+        if step.mode in ("arrived", "stopping"):
+            return self._brake(record, step.reason)
+        if step.replan is not None:
+            record.update(replan=step.replan)
+            if step.replan == "recovery":
+                record.update(reset=True)  # after a backup the controller starts afresh (replay does the same)
+                self.planner.reset()
+            if self.mission.route is not None or self.config.control.map:
+                self._replan = (pose, _obstacles_in_pose_frame(self._last_local_map, pose))
         at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
-        record.update(budget=self.governor.budget)
-        return CycleInputs(now_s, scan, pose, at_scan, self.speed.estimate(now_s), targets.goal_xy, targets.path_xy,
-                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad)
+        record.update(budget=self.governor.budget, speed_cap=None if math.isinf(step.speed_cap_mps) else round(step.speed_cap_mps, 6))
+        targets = step.targets
+        return CycleInputs(now_s, scan, pose, at_scan, speed, targets.goal_xy, targets.path_xy,
+                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad, step)
 
     def _stale_sources(self, now_s: float) -> list[str]:
         """The safety layer's age check of the latest scan and pose at ``now_s`` (latches the stale ones)."""
@@ -423,6 +457,9 @@ class ControlCore:
                 self.safety.latch("cycle errors")
             return self._brake(record, f"cycle error: {type(result).__name__}")
         self.counters.consecutive_failures = 0
+        self._last_local_map = result.local_map
+        if inputs.nav is not None and self.navigator is not None:
+            self.navigator.finish(inputs.nav, result.collision_free_fraction, result.backup_blocked, done_s)
         msg, overloaded = self.governor.observe(compute_s, period)
         if msg:
             log.warning("compute took %.0f ms of a %.0f ms period: %s", 1000 * compute_s, 1000 * period, msg)

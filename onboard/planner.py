@@ -18,7 +18,9 @@ import numpy as np
 
 from cfu.controllers import CONTROLLERS, Controller, ControllerConfig, ControlResult, make_controller
 from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
+from cfu.costs import FootprintTable
 from cfu.mission import route_blocked
+from cfu.navigator import approach_speed, backup_command
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
 from cfu.samplers import cuniform_sampler
 
@@ -116,6 +118,8 @@ class PlanResult:
     route_blocked: bool = False
     collision_ahead_m: float | None = None  # the executed plan collides this far ahead (None: it does not)
     stop_speed_mps: float | None = None  # the highest speed that can still stop short of it
+    collision_free_fraction: float | None = None  # of the refinement's samples (None: a backup, no samples)
+    backup_blocked: bool = False  # a backup cycle found the reverse path occupied (speed 0)
 
 
 class Planner:
@@ -140,7 +144,26 @@ class Planner:
         """Perception and the controller for one cycle's snapshot (:class:`onboard.core.CycleInputs`)."""
         scan = inputs.scan
         lm = self.local_map(scan.ranges_m, scan.angles_rad, inputs.at_scan, inputs.pose)
-        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad)
+        nav = inputs.nav
+        if nav is not None and nav.mode == "backup":
+            return self.backup(lm, inputs)
+        cap = None if nav is None else nav.speed_cap_mps
+        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad, cap)
+
+    def backup(self, local_map: LocalMap, inputs) -> PlanResult:
+        """One cycle of a recovery's backup (:func:`cfu.navigator.backup_command`): reverse along
+        the trail or on an arc, checked against the local map's footprint occupancy."""
+        t0 = time.perf_counter()
+        ctl = self.config.control
+        table = FootprintTable(local_map.costmap, local_map.geometry, ctl.mpc.cost.footprint)
+        p = inputs.pose
+        nav_cfg = ctl.navigator
+        speed, steer, blocked = backup_command(inputs.nav.backup, (p.x_m, p.y_m, p.yaw_rad), table.occupancy, ctl.mpc.vehicle, nav_cfg,
+                                               ctl.mpc.dt_s)
+        floor = self.config.drive_floor_mps
+        if floor is not None and speed < 0.0:
+            speed = min(speed, -DRIVE_FLOOR_MARGIN * floor)
+        return PlanResult(steer, speed, 0.0, local_map, None, {"plan": time.perf_counter() - t0}, {}, backup_blocked=blocked)
 
     def reset(self) -> None:
         """Forget the previous plan (a new goal or route, a new budget)."""
@@ -154,7 +177,8 @@ class Planner:
         return 0.0
 
     def plan(self, local_map: LocalMap, speed_mps: float, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
-             budget: int | None = None, remaining_m: float | None = None, steer_rad: float | None = None) -> PlanResult:
+             budget: int | None = None, remaining_m: float | None = None, steer_rad: float | None = None,
+             speed_cap_mps: float | None = None) -> PlanResult:
         """The controller's command for a goal (and route) in the robot frame.
 
         ``remaining_m``: the distance left to the mission's goal (along the route); near it the
@@ -162,23 +186,30 @@ class Planner:
         If the executed plan's own rollout collides, the speed is capped so that the robot can still
         stop short of that collision (:func:`stopping_speed`; the core brakes if it is already faster).
         ``steer_rad``: the steering last sent, where a planned steering rate limit starts.
+        ``speed_cap_mps``: the navigator's limit on |speed| this cycle (None: none).
         """
         t0 = time.perf_counter()
         res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget, steer_rad)
         dt = self.config.period_s
         ctl = self.config.control
-        target = float(np.clip(speed_mps + res.accel_mps2 * dt, 0.0, ctl.mpc.vehicle.max_speed_mps))
+        vehicle = ctl.mpc.vehicle
+        # Below 0 only where the controller's vehicle may reverse (the safety layer limits it again).
+        target = float(np.clip(speed_mps + res.accel_mps2 * dt, min(vehicle.min_speed_mps, 0.0), vehicle.max_speed_mps))
         # Starting off: from a standstill v + a dt is a few cm/s, which the VESC brakes (below its
         # minimum ERPM), and a robot that had stopped facing a wall never moved again. A plan that
         # speeds up gets at least the slowest speed the actuator drives; one that slows down keeps
         # v + a dt, braked below that speed (MPPI's way to say "stop"), and the goal and collision
         # caps below may still command slower.
         floor = self.config.drive_floor_mps
-        if floor is not None and res.accel_mps2 > 0.0:
+        if floor is not None and res.accel_mps2 > 0.0 and target >= 0.0:
             target = max(target, DRIVE_FLOOR_MARGIN * floor)
+        elif floor is not None and res.accel_mps2 < 0.0 and target < 0.0:  # the same for reverse
+            target = min(target, -DRIVE_FLOOR_MARGIN * floor)
         left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
-        stop_dist = max(left - 0.5 * ctl.goal_tolerance_m, 0.0)
-        target = min(target, math.sqrt(2.0 * ctl.goal_approach_decel_mps2 * stop_dist))
+        cap = approach_speed(left, ctl.goal_tolerance_m, ctl.goal_approach_decel_mps2)
+        if speed_cap_mps is not None:
+            cap = min(cap, speed_cap_mps)
+        target = min(max(target, -cap), cap)
         ahead = stop_speed = None
         if res.collision_step is not None:
             xy = res.best_states[: res.collision_step + 1, :2]
@@ -190,4 +221,5 @@ class Planner:
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)
-        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics, blocked, ahead, stop_speed)
+        return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics, blocked, ahead, stop_speed,
+                          res.collision_free_fraction)

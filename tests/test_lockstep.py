@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cfu.navigator import NavigatorConfig
+
 from onboard.config import load_config
 from onboard.lockstep import LockstepSim
 from onboard.planner import build_controller
@@ -91,7 +93,9 @@ def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guar
     # stop the robot first. (From the world's start pose no goal-only seed 0-15 reaches that wall
     # any more since plans that speed up drive off at the VESC's slowest speed. From here seed 0 did
     # until plans kept to the steering rate; of seeds 0-7, 2 and 6 still do.)
-    cfg = _goal_only(6, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    # The navigator's recoveries off: this is the collision guard alone (a blocked car would back up).
+    no_recovery = NavigatorConfig(recovery=False)
+    cfg = _goal_only(6, navigator=no_recovery, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
     cfg = replace(cfg, sim=replace(cfg.sim, start_pose=(1.5, 1.5, 0.8)))
     sim, res = _run(cfg, 6.0)
     cycles = [r for r in res.records if r.get("collision_ahead_m") is not None]
