@@ -8,7 +8,11 @@ the wall clock). Simulated time and real time are two drivers of the same :meth:
 The plant integrates the same heading-first bicycle model as :mod:`cfu.dynamics` and adds what a
 motor controller does between commands: the speed tracks the commanded speed with a first-order
 lag (``speed_tau_s``) within acceleration limits, or follows a commanded acceleration; a released
-throttle coasts; a brake decelerates; the steering servo is rate limited. :meth:`PlantConfig.ideal`
+throttle coasts; a brake decelerates; the steering servo is rate limited. Speeds are signed
+(negative = reversing): braking and coasting decelerate toward 0 from either sign and never
+through it, and the speed stays within ``[min(vehicle.min_speed_mps, 0), vehicle.max_speed_mps]``
+(a positive ``min_speed_mps`` is the controller's planning floor, not the car's: the car still
+stops; a negative one lets it back up that fast). :meth:`PlantConfig.ideal`
 turns all of that off (speed and steering follow the command at once), which with a command
 ``v + a dt`` reproduces :func:`cfu.dynamics.step` exactly: the evaluation's setting.
 
@@ -105,18 +109,27 @@ class Plant:
         with self._lock:
             return self.x, self.y, self.theta, self.v
 
-    def _accel(self, cmd: ActuatorInput, dt: float) -> float:
+    def _next_speed(self, cmd: ActuatorInput, dt: float) -> float:
+        """The speed after ``dt`` under ``cmd``, before the vehicle's limits."""
         c = self.config
-        if cmd.braking:  # also a released throttle with a timeout brake current
-            return -min(c.brake_decel_mps2, self.v / dt) if self.v > 0 else 0.0
-        if cmd.throttle_released:
-            return -min(c.coast_decel_mps2, self.v / dt) if self.v > 0 else 0.0
+        if cmd.braking or cmd.throttle_released:  # braking: also a released throttle with a timeout brake current
+            decel = c.brake_decel_mps2 if cmd.braking else c.coast_decel_mps2
+            # toward 0 from either sign, and exactly 0 there, never through it
+            return math.copysign(max(abs(self.v) - decel * dt, 0.0), self.v) or 0.0
+        return self.v + self._accel(cmd, dt) * dt
+
+    def _accel(self, cmd: ActuatorInput, dt: float) -> float:
+        """The acceleration the motor controller drives (not braking, not released)."""
+        c = self.config
         if cmd.speed_mps is not None:
             want = (cmd.speed_mps - self.v) / (c.speed_tau_s if c.speed_tau_s > 0 else dt)
         else:
             want = float(cmd.accel_mps2 or 0.0)
         if c.max_accel_mps2 > 0:
-            want = min(max(want, -max(c.brake_decel_mps2, c.max_accel_mps2)), c.max_accel_mps2)
+            # speeding up (either direction) within max_accel; slowing down within the brakes too
+            slowing = want * self.v < 0
+            limit = max(c.brake_decel_mps2, c.max_accel_mps2) if slowing else c.max_accel_mps2
+            want = min(max(want, -limit), limit)
         return want
 
     def step(self, dt_s: float, cmd: ActuatorInput) -> None:
@@ -138,7 +151,7 @@ class Plant:
             th = (th + math.pi) % (2.0 * math.pi) - math.pi
             x = self.x + v * math.cos(th) * dt_s
             y = self.y + v * math.sin(th) * dt_s
-            v_next = min(max(v + self._accel(cmd, dt_s) * dt_s, 0.0), veh.max_speed_mps)
+            v_next = min(max(self._next_speed(cmd, dt_s), min(veh.min_speed_mps, 0.0)), veh.max_speed_mps)
             if footprint_collides(self.grid, (x, y, th), self.points):
                 self.collided = True
                 self.v = 0.0

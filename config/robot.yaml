@@ -29,6 +29,7 @@ actuator:
     protocol: vesc
     max_steer_rad: 0.5236
     max_speed_mps: 2.5
+    max_reverse_speed_mps: 0.5  # backing up (recovery); the safety layer's limit is safety.max_reverse_speed_mps
     vesc:
       controller_id: 1
       throttle_mode: rpm
@@ -55,6 +56,8 @@ control:
 safety:
   max_steer_rate_radps: 4.0
   max_speed_step_mps: 0.35
+  max_reverse_speed_mps: 0.5    # backwards at most (0 = never); <= the actuator's, >= the VESC's 0.225 m/s floor
+  direction_change_below_mps: 0.1  # a reversal waits at 0 until the measured |speed| is below this
   deadman_timeout_s: 0.2        # fires before the VESC's 0.25 s timeout (checked at load)
   auto_rearm: false             # after a fault: fresh data AND `systemctl kill -s USR1 cfu-onboard`
 log:

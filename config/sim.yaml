@@ -8,6 +8,7 @@ actuator:
     protocol: vesc
     max_steer_rad: 0.5236
     max_speed_mps: 2.5
+    max_reverse_speed_mps: 0.5  # backing up (recovery); the safety layer's limit below
     vesc: {throttle_mode: rpm, erpm_per_mps: 4000.0, servo_gain_per_rad: 0.9, timeout_s: 0.25}
 control:
   rate_hz: 10.0
@@ -39,5 +40,7 @@ sim:
   lidar_points_per_rev: 1600
   lidar_max_range_m: 8.0
   time_limit_s: 60.0
+safety:
+  max_reverse_speed_mps: 0.5    # <= actuator.actuator.max_reverse_speed_mps, >= the VESC's 0.225 m/s floor
 log:
   scan_decimation: 1

@@ -170,6 +170,11 @@ class SafetySection:
 
     max_steer_rate_radps: float = field(default=4.0, metadata={"range": (0.01, 100.0)})
     max_speed_step_mps: float = field(default=0.35, metadata={"range": (0.0, 10.0)})  # per control period
+    # Backwards at most this fast (0 = never: a negative speed command is 0, a brake). Must not exceed
+    # actuator.actuator.max_reverse_speed_mps, and must reach the VESC's slowest speed (checked at load).
+    max_reverse_speed_mps: float = field(default=0.0, metadata={"range": (0.0, 5.0)})
+    # A command against the motion waits at 0 until the measured |speed| is below this (reverse only).
+    direction_change_below_mps: float = field(default=0.1, metadata={"range": (0.0, 1.0)})
     # Fires before the actuator's own timeout and after the longest gap between two commands of a
     # healthy loop (a period plus a plan that the overload policy still accepts): checked at load.
     deadman_timeout_s: float = field(default=0.2, metadata={"range": (0.05, 1.0)})
@@ -264,7 +269,10 @@ class RobotConfig:
             raise ConfigError("safety.deadman_timeout_s", f"{dm} s is shorter than a healthy loop's longest gap between commands "
                               f"({gap:.3f} s: a period plus a plan of control.overload.shrink_above periods)")
         floor = self.drive_floor_mps
-        if floor is not None and mpc.vehicle.min_speed_mps < floor - 1e-9:
+        self._check_reverse(floor)
+        # A positive controller speed floor is a crawl the VESC must drive; 0 or below, the controller
+        # plans stops (and reverse), and |speed| below the VESC's floor is a brake (CycleIO.apply).
+        if floor is not None and 0.0 < mpc.vehicle.min_speed_mps < floor - 1e-9:
             raise ConfigError("control.mpc.vehicle.min_speed_mps", f"{mpc.vehicle.min_speed_mps} m/s is below the VESC's minimum speed "
                               f"{floor:.3f} m/s (vesc.min_erpm / erpm_per_mps): its firmware brakes slower speed commands")
         if floor is not None and self.safety.max_speed_step_mps < floor:
@@ -284,6 +292,22 @@ class RobotConfig:
                 "control.mpc.vehicle.max_speed_mps",
                 f"{mpc.vehicle.max_speed_mps} exceeds actuator.actuator.max_speed_mps {act.max_speed_mps}",
             )
+
+    def _check_reverse(self, floor: float | None) -> None:
+        """The safety layer's reverse limit against the actuator's and the controller's."""
+        rev = self.safety.max_reverse_speed_mps
+        act = self.actuator.actuator
+        if rev > act.max_reverse_speed_mps + 1e-9:
+            raise ConfigError("safety.max_reverse_speed_mps", f"{rev} m/s exceeds actuator.actuator.max_reverse_speed_mps "
+                              f"{act.max_reverse_speed_mps} m/s: the actuator would clip reverse silently (set both)")
+        if rev > 0.0 and floor is not None and rev < floor - 1e-9:
+            raise ConfigError("safety.max_reverse_speed_mps", f"{rev} m/s is below the VESC's minimum speed {floor:.3f} m/s "
+                              "(vesc.min_erpm / erpm_per_mps): its firmware brakes every reverse command that slow")
+        v_min = self.control.mpc.vehicle.min_speed_mps
+        if v_min < 0.0 and -v_min > rev + 1e-9:
+            raise ConfigError("control.mpc.vehicle.min_speed_mps", f"{v_min} m/s plans reverse faster than safety.max_reverse_speed_mps "
+                              f"{rev} m/s (0 = no reverse): the safety layer would cut the plans (set safety.max_reverse_speed_mps "
+                              "and actuator.actuator.max_reverse_speed_mps to at least its magnitude)")
 
 
 DEADMAN_MARGIN_S = 0.04  # the deadman's brake reaches the motor controller this long before its own timeout

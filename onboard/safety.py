@@ -8,8 +8,13 @@
   every start, too (a restart must not clear the fault that caused it); the simulator may arm
   on start (``arm_on_start``).
 * Commands are guarded: NaN/inf -> fault; steering limited in range and in rate
-  (``max_steer_rate_radps``); speed limited in range and per-period change
+  (``max_steer_rate_radps``); speed limited to ``[-max_reverse_speed_mps, max_speed_mps]``
+  (reverse 0, the default: never backwards, a negative command is 0) and in per-period change
   (``max_speed_step_mps``).
+* Reverse: a change of direction passes through zero, never in one period (a command of the other
+  sign than the last is 0 for that period), and only once the robot is (nearly) stopped: while the
+  measured speed still has the other sign and is faster than ``direction_change_below_mps``, the
+  command stays 0. Every brake (a fault, the deadman, arrival) is a stop whatever the sign.
 
 The deadman (:class:`Deadman`) runs in its own thread so that it still brakes when the event
 loop itself is stuck; the actuator's own timeout and the systemd watchdog are the layers below.
@@ -41,6 +46,22 @@ class Command:
 
 @dataclass
 class SafetySupervisor:
+    """The limits and fault latch (see the module docstring).
+
+    Args:
+        max_steer_rad: |steering| limit (rad).
+        max_speed_mps: forward speed limit (m/s).
+        max_steer_rate_radps: steering change limit (rad/s): ``max_steer_rate_radps * period_s`` a command.
+        max_speed_step_mps: speed change limit per command (m/s).
+        period_s: control period (s).
+        stale_after_s: ``{source: max age (s)}``.
+        auto_rearm / arm_on_start: see the module docstring.
+        max_reverse_speed_mps: backward speed limit (m/s, >= 0; 0 = no reverse: today's behaviour).
+        direction_change_below_mps: the measured |speed| (m/s) below which a command may be of the
+            other sign than the motion (only checked when :meth:`guard` gets a measured speed and
+            reverse is allowed).
+    """
+
     max_steer_rad: float
     max_speed_mps: float
     max_steer_rate_radps: float
@@ -49,6 +70,8 @@ class SafetySupervisor:
     stale_after_s: dict[str, float]
     auto_rearm: bool = False
     arm_on_start: bool = False
+    max_reverse_speed_mps: float = 0.0
+    direction_change_below_mps: float = 0.1
     faults: set[str] = field(default_factory=set)
     armed: bool = False
     counters: dict[str, int] = field(default_factory=dict)
@@ -98,8 +121,12 @@ class SafetySupervisor:
                 log.info("safety armed")
         return stale
 
-    def guard(self, steer_rad: float, speed_mps: float) -> Command:
-        """The command to send for the controller's ``(steer, speed)``: limited, or a brake."""
+    def guard(self, steer_rad: float, speed_mps: float, measured_speed_mps: float | None = None) -> Command:
+        """The command to send for the controller's ``(steer, speed)``: limited, or a brake.
+
+        ``speed_mps`` is signed (negative = backwards). ``measured_speed_mps`` (signed, m/s; None:
+        unknown) is the robot's speed now: with reverse allowed, a command against a motion faster
+        than ``direction_change_below_mps`` is held at 0 until the robot has (nearly) stopped."""
         if not (math.isfinite(steer_rad) and math.isfinite(speed_mps)):
             self.latch("non-finite command")
         if not self.armed:
@@ -107,12 +134,21 @@ class SafetySupervisor:
         max_ds = self.max_steer_rate_radps * self.period_s
         steer = min(max(steer_rad, -self.max_steer_rad), self.max_steer_rad)
         steer = min(max(steer, self._last_steer - max_ds), self._last_steer + max_ds)
-        speed = min(max(speed_mps, 0.0), self.max_speed_mps)
+        speed = min(max(speed_mps, -self.max_reverse_speed_mps), self.max_speed_mps)
         speed = min(max(speed, self._last_speed - self.max_speed_step_mps), self._last_speed + self.max_speed_step_mps)
+        if speed * self._last_speed < 0 or self._against_motion(speed, measured_speed_mps):
+            speed = 0.0  # a direction change: through zero, and from (nearly) standing
+            self.count("direction change")
         if steer != steer_rad or speed != speed_mps:
             self.count("limited")
         self._last_steer, self._last_speed = steer, speed
         return Command(steer, speed)
+
+    def _against_motion(self, speed_mps: float, measured_speed_mps: float | None) -> bool:
+        """Whether ``speed_mps`` reverses a motion still faster than ``direction_change_below_mps``."""
+        if measured_speed_mps is None or self.max_reverse_speed_mps <= 0 or not math.isfinite(measured_speed_mps):
+            return False
+        return speed_mps * measured_speed_mps < 0 and abs(measured_speed_mps) > self.direction_change_below_mps
 
     @property
     def last_steer_rad(self) -> float:
@@ -124,7 +160,8 @@ class SafetySupervisor:
         return "not armed: " + ", ".join(sorted(self.faults)) if self.faults else "not armed"
 
     def brake_command(self, reason: str) -> Command:
-        """Brake with the steering held where it is."""
+        """Brake with the steering held where it is: a stop, forwards or backwards (the next
+        command starts from 0, either way)."""
         self._last_speed = 0.0
         self.count("brake")
         return Command(self._last_steer, 0.0, brake=True, reason=reason)
