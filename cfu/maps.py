@@ -8,22 +8,30 @@ Conventions (REP-103, and the local map of ``method.md`` section 2):
   ``row = (H - 1) - ((y - oy)/res - 0.5)``. For a robot-centred 121 x 121 map at 0.05 m this
   gives ``col = 60 + x/res`` and ``row = 60 - y/res`` with the robot at pixel (60, 60).
 * SDF in metres, > 0 in free space: ``(edt(free) - edt(occupied)) * res``. Its zero crossing
-  lies on the boundary between a free and an occupied pixel.
+  lies on the boundary between a free and an occupied pixel. It measures between pixel CENTRES;
+  :func:`edge_clearance` measures to the nearest obstacle pixel's EDGE (about half a pixel less),
+  the clearance a robot really has (task checks, the planner's inflation).
+* A map file may leave cells unknown (ROS map images): :class:`MapLayers` keeps them apart, and
+  the reader of the map decides what they are (:meth:`MapLayers.grid`; :class:`MapSettings`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import re
 import zipfile
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-from .configuration import ConfigError, read_yaml
+from .configuration import ConfigError, load_yaml, read_yaml
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "MapFormatError",
@@ -31,7 +39,14 @@ __all__ = [
     "GridGeometry",
     "OccupancyGrid",
     "MapTask",
+    "MapLayers",
+    "MapSettings",
+    "UNKNOWN_RULES",
+    "SETTINGS_SUFFIX",
+    "map_settings_path",
+    "read_map_settings",
     "signed_distance",
+    "edge_clearance",
     "bilinear",
     "nearest",
     "footprint_points",
@@ -41,8 +56,11 @@ __all__ = [
     "footprint_occupancy",
     "barn_grid_to_map",
     "load_barn_grid",
+    "read_ros_map",
     "load_ros_map",
     "load_movingai_map",
+    "read_movingai_scenario",
+    "read_map",
     "load_map",
     "save_npz",
     "load_npz",
@@ -117,6 +135,48 @@ def signed_distance(occupied: np.ndarray, resolution_m: float) -> np.ndarray:
     outside = ndimage.distance_transform_edt(~occupied)
     inside = ndimage.distance_transform_edt(occupied)
     return ((outside - inside) * resolution_m).astype(F32)
+
+
+def _distance_to_cells(target: np.ndarray) -> np.ndarray:
+    """Distance [cells] from each pixel centre to the nearest ``target`` pixel's square (0 on them).
+
+    Candidates are the nearest target by centre (the EDT's feature transform) at the pixel and at
+    its 8 neighbours; the distance to a square is ``|max(|d| - 1/2, 0)|`` per axis. Never below
+    the exact distance, and within 0.05 cell of it (measured against a brute force over all
+    targets), where the nearest centre alone errs by up to 0.2 cell.
+    """
+    h, w = target.shape
+    _, (near_r, near_c) = ndimage.distance_transform_edt(~target, return_indices=True)
+    rows = np.arange(h, dtype=np.int32)[:, None]
+    cols = np.arange(w, dtype=np.int32)[None, :]
+    pad_r = np.pad(near_r.astype(np.int32), 1, mode="edge")
+    pad_c = np.pad(near_c.astype(np.int32), 1, mode="edge")
+    best = np.full((h, w), np.inf, dtype=np.float32)
+    for dr in (0, 1, 2):
+        for dc in (0, 1, 2):
+            dy = np.maximum(np.abs(pad_r[dr : dr + h, dc : dc + w] - rows) - F32(0.5), F32(0.0))
+            dx = np.maximum(np.abs(pad_c[dr : dr + h, dc : dc + w] - cols) - F32(0.5), F32(0.0))
+            np.minimum(best, np.hypot(dx, dy, dtype=np.float32), out=best)
+    best[target] = 0.0
+    return best
+
+
+def edge_clearance(occupied: np.ndarray, resolution_m: float) -> np.ndarray:
+    """Signed clearance in metres (float32) from each pixel CENTRE to the nearest obstacle pixel's
+    EDGE: positive in free space, minus the distance to the nearest free pixel's edge inside
+    obstacles, so that it crosses zero on the pixel boundary as :func:`signed_distance` does.
+
+    A free pixel next to a wall has ``resolution_m / 2`` (its centre is half a pixel from the wall),
+    where :func:`signed_distance` says one pixel: centre to centre overstates a gap by up to half a
+    pixel (a 0.5 m door would pass a 0.25 m inflation). The robot fits at a pixel when this is at
+    least its radius. No obstacle (or no free pixel): a large constant, as :func:`signed_distance`.
+    """
+    occupied = np.asarray(occupied, dtype=bool)
+    if not occupied.any() or occupied.all():
+        return signed_distance(occupied, resolution_m)
+    outside = _distance_to_cells(occupied)
+    inside = _distance_to_cells(~occupied)
+    return ((outside - inside) * F32(resolution_m)).astype(F32)
 
 
 def bilinear(values: np.ndarray, geometry: GridGeometry, xy: np.ndarray) -> np.ndarray:
@@ -221,6 +281,17 @@ class OccupancyGrid:
     def sdf_at(self, xy: np.ndarray) -> np.ndarray:
         return bilinear(self.sdf, self.geometry, xy)
 
+    @cached_property
+    def clearance_m(self) -> np.ndarray:
+        """:func:`edge_clearance` per pixel ``(H, W)`` [m]: distance to the nearest obstacle's edge."""
+        return edge_clearance(self.occupied, self.geometry.resolution_m)
+
+    def clearance_at(self, xy: np.ndarray) -> np.ndarray:
+        """Clearance [m] at world points ``(..., 2)``: bilinear in :attr:`clearance_m`, exact beside a
+        straight wall (the field is linear there, zero on the pixel boundary), below the truth on
+        the ridge between two walls (a point between two pixel centres gets their value)."""
+        return bilinear(self.clearance_m, self.geometry, xy)
+
     def occupied_at(self, xy: np.ndarray, outside: bool = True) -> np.ndarray:
         return nearest(self.occupied, self.geometry, xy, outside=outside)
 
@@ -234,6 +305,29 @@ class MapTask:
     goal: tuple[float, float]
     name: str = ""
     goal_yaw: float | None = None
+
+
+@dataclass(frozen=True)
+class MapLayers:
+    """A map as its file says it: ``occupied`` and ``unknown`` cells ``(H, W)`` bool (disjoint;
+    the rest is free) and the geometry. Only ROS map images have unknown cells."""
+
+    occupied: np.ndarray
+    unknown: np.ndarray
+    geometry: GridGeometry
+
+    @staticmethod
+    def known(grid: OccupancyGrid) -> "MapLayers":
+        """A grid without unknown cells (MovingAI, BARN and ``.npz`` maps)."""
+        return MapLayers(grid.occupied, np.zeros(grid.occupied.shape, dtype=bool), grid.geometry)
+
+    @property
+    def has_unknown(self) -> bool:
+        return bool(self.unknown.any())
+
+    def grid(self, unknown_is_occupied: bool) -> OccupancyGrid:
+        """The occupancy grid with the unknown cells taken as obstacles, or as free space."""
+        return OccupancyGrid(self.occupied | self.unknown if unknown_is_occupied else self.occupied, self.geometry)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -333,11 +427,16 @@ def _resolution(value: object, path: Path, name: str) -> float:
     return resolution
 
 
-def _read_pgm(path: Path) -> np.ndarray:
-    """Read a binary (P5) or ASCII (P2) PGM into an ``(H, W)`` array scaled to 0..255 floats.
+_PGM_COMMENT = re.compile(rb"#[^\r\n]*")
 
-    The pixel data must match the header exactly (``W x H`` values, none above ``maxval``): a
-    mismatch means a wrong header, and a shifted image would put walls in the wrong place.
+
+def _read_pgm(path: Path) -> np.ndarray:
+    """Read a binary (P5) or ASCII (P2) PGM, 8 or 16 bit, into an ``(H, W)`` array of 0..255 floats.
+
+    ``#`` comments may stand anywhere in the header (and, in a P2 file, among the values, as
+    netpbm allows). The pixel block must be complete and no value above ``maxval``: a short block
+    or a wrong maxval means a broken file. What follows a complete block is ignored: whitespace
+    (the trailing newline many map tools write) silently, anything else with a logged warning.
     """
     try:
         data = path.read_bytes()
@@ -369,6 +468,9 @@ def _read_pgm(path: Path) -> np.ndarray:
     if width <= 0 or height <= 0 or not 0 < maxval < 65536:
         raise MapFormatError(f"{path}: bad PGM size {width}x{height} or maxval {maxval}")
     count = width * height
+    if data[pos : pos + 1] == b"#":  # a comment right after maxval ends at the delimiting newline
+        while pos < len(data) and data[pos : pos + 1] not in (b"\n", b"\r"):
+            pos += 1
     if magic == b"P5":
         pos += 1
         dtype = np.dtype(">u2") if maxval > 255 else np.dtype("u1")
@@ -376,21 +478,53 @@ def _read_pgm(path: Path) -> np.ndarray:
         have = len(data) - pos
         if have < need:
             raise MapFormatError(f"{path}: PGM pixel data truncated ({have} of {need} bytes for {width}x{height})")
-        if have > need:
-            raise MapFormatError(f"{path}: PGM has {have - need} bytes after the {width}x{height} pixels (wrong size in the header?)")
+        if data[pos + need :].strip():
+            log.warning("%s: %d bytes after the %dx%d pixels ignored (wrong size in the header?)", path, have - need, width, height)
         pixels = np.frombuffer(data, dtype=dtype, count=count, offset=pos)
     else:
+        values = _PGM_COMMENT.sub(b" ", data[pos:]).split()
+        if len(values) < count:
+            raise MapFormatError(f"{path}: PGM pixel data truncated ({len(values)} of {count} values for {width}x{height})")
         try:
-            pixels = np.array(data[pos:].split(), dtype=np.int64)
+            pixels = np.array(values[:count], dtype=np.int64)
         except (ValueError, OverflowError) as exc:
             raise MapFormatError(f"{path}: bad ASCII PGM pixel value") from exc
-        if pixels.size < count:
-            raise MapFormatError(f"{path}: PGM pixel data truncated ({pixels.size} of {count} values for {width}x{height})")
-        if pixels.size > count:
-            raise MapFormatError(f"{path}: PGM has {pixels.size - count} values after the {width}x{height} pixels (wrong size in the header?)")
+        if len(values) > count:
+            log.warning("%s: %d values after the %dx%d pixels ignored (wrong size in the header?)", path, len(values) - count, width, height)
     if pixels.min() < 0 or pixels.max() > maxval:
         raise MapFormatError(f"{path}: PGM pixel values must lie in 0..{maxval} (maxval), found {pixels.min()}..{pixels.max()}")
     return pixels.reshape(height, width).astype(np.float64) * (255.0 / maxval)
+
+
+def _read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """A map image as ``(shade, alpha)``: the mean of its colour channels and its opacity, both
+    ``(H, W)`` in [0, 1] (alpha None without an alpha channel). PGM by :func:`_read_pgm`; PNG,
+    BMP, TIFF and the rest by Pillow (8 or 16 bit, grey, palette or colour)."""
+    if path.suffix.lower() == ".pgm":
+        return _read_pgm(path) / 255.0, None
+    try:
+        from PIL import Image
+    except ImportError as exc:  # a base dependency; only a broken install lacks it
+        raise MapFormatError(f"{path}: reading a {path.suffix} map image needs Pillow (pip install pillow)") from exc
+    try:
+        with Image.open(path) as img:
+            img.load()
+            mode = img.mode
+            if mode in ("1", "P", "PA", "La", "RGBa", "CMYK", "YCbCr", "LAB", "HSV"):
+                has_alpha = mode in ("PA", "La", "RGBa") or "transparency" in img.info
+                img = img.convert("RGBA" if has_alpha else ("L" if mode == "1" else "RGB"))
+                mode = img.mode
+            if mode.startswith("I"):  # 16-bit grey ("I;16", "I;16B") or its 32-bit container "I"
+                return np.clip(np.asarray(img, dtype=np.float64) / 65535.0, 0.0, 1.0), None
+            if mode not in ("L", "LA", "RGB", "RGBA"):
+                raise MapFormatError(f"{path}: unsupported image mode {mode!r} (use a grey or colour image)")
+            pixels = np.asarray(img, dtype=np.float64) / 255.0
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
+        raise MapFormatError(f"{path}: cannot read image ({exc})") from exc
+    if pixels.ndim == 2:
+        return pixels, None
+    colour, alpha = (pixels[..., :-1], pixels[..., -1]) if mode in ("LA", "RGBA") else (pixels, None)
+    return colour.mean(axis=-1), alpha
 
 
 def _threshold(meta: Mapping[str, object], key: str, default: float, path: Path) -> float:
@@ -400,13 +534,41 @@ def _threshold(meta: Mapping[str, object], key: str, default: float, path: Path)
     return value
 
 
-def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> OccupancyGrid:
-    """Load a ROS map_server ``map.yaml`` and its PGM, honouring ``negate``, the thresholds and ``origin``.
+def _ros_cells(shade: np.ndarray, alpha: np.ndarray | None, mode: str, negate: bool, occ_th: float, free_th: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(occupied, unknown)`` of a map image as ROS 2 map_server (``map_io``) reads it, then as
+    Nav2's static layer takes it (a cell is an obstacle at cost 100, unknown at -1):
 
-    ``p = (255 - value) / 255`` (``value / 255`` when negated); ``p > occupied_thresh`` is an
-    obstacle, ``p < free_thresh`` free, anything between unknown (an obstacle by default:
-    the planner must not drive into space it has not seen). The YAML is read as strictly as a
-    configuration (:func:`cfu.configuration.read_yaml`: no duplicated keys, no aliases).
+    * ``trinary``: ``p = 1 - shade`` (``shade`` when negated; the alpha channel, if any, averaged
+      in as a fourth channel, as map_server does); ``p > occupied_thresh`` occupied, ``p <
+      free_thresh`` free, unknown between.
+    * ``scale``: a pixel that is not opaque is unknown; ``p > occupied_thresh`` (or a scaled cost
+      that rounds to 100) occupied; everything else free (a cost below lethal).
+    * ``raw``: the value ``round(255 shade)`` itself; above 100 unknown (255 is -1 in ROS), at
+      least ``100 occupied_thresh`` occupied, free below; ``negate`` does not apply.
+    """
+    if mode == "raw":
+        value = np.rint(shade * 255.0)
+        unknown = value > 100.0
+        return (value >= occ_th * 100.0) & ~unknown, unknown
+    if mode == "trinary" and alpha is not None:
+        shade = (3.0 * shade + alpha) / 4.0
+    p = shade if negate else 1.0 - shade
+    occupied = p > occ_th
+    if mode == "trinary":
+        return occupied, (p >= free_th) & ~occupied
+    unknown = alpha < 1.0 if alpha is not None else np.zeros(p.shape, dtype=bool)
+    span = occ_th - free_th
+    scaled = np.rint((p - free_th) / span * 100.0) if span > 0 else np.zeros_like(p)
+    occupied = (occupied | ((p >= free_th) & (scaled >= 100.0))) & ~unknown
+    return occupied, unknown
+
+
+def read_ros_map(yaml_path: str | Path) -> MapLayers:
+    """Read a ROS map_server ``map.yaml`` and its image (PGM, or PNG and the other formats Pillow
+    reads), honouring ``mode``, ``negate``, the thresholds and ``origin`` (:func:`_ros_cells`).
+
+    The YAML is read as strictly as a configuration (:func:`cfu.configuration.read_yaml`: no
+    duplicated keys, no aliases).
     """
     yaml_path = Path(yaml_path)
     try:
@@ -437,19 +599,15 @@ def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> Occ
     image = Path(meta["image"])
     if not image.is_absolute():
         image = yaml_path.parent / image
-    if image.suffix.lower() != ".pgm":
-        raise MapFormatError(f"{yaml_path}: image '{image.name}' is not a PGM (only .pgm is supported)")
-    value = _read_pgm(image)
-    if mode == "raw":
-        occupied = value >= occ_th * 100.0
-        unknown = np.zeros_like(occupied)
-    else:
-        p = value / 255.0 if negate else (255.0 - value) / 255.0
-        occupied = p > occ_th
-        unknown = (p >= free_th) & ~occupied
-    if unknown_is_occupied:
-        occupied = occupied | unknown
-    return OccupancyGrid(occupied, GridGeometry(occupied.shape, resolution, (origin[0], origin[1])))
+    shade, alpha = _read_image(image)
+    occupied, unknown = _ros_cells(shade, alpha, mode, bool(negate), occ_th, free_th)
+    return MapLayers(occupied, unknown, GridGeometry(occupied.shape, resolution, (origin[0], origin[1])))
+
+
+def load_ros_map(yaml_path: str | Path, unknown_is_occupied: bool = True) -> OccupancyGrid:
+    """A ROS map (:func:`read_ros_map`) as an occupancy grid; unknown cells are obstacles by
+    default (the robot must not drive into space nobody has seen)."""
+    return read_ros_map(yaml_path).grid(unknown_is_occupied)
 
 
 def save_ros_map(yaml_path: str | Path, grid: OccupancyGrid) -> Path:
@@ -468,28 +626,78 @@ def save_ros_map(yaml_path: str | Path, grid: OccupancyGrid) -> Path:
     return yaml_path
 
 
-def write_tasks(path: str | Path, tasks: list[MapTask]) -> None:
-    """A task file: one line ``sx sy syaw gx gy`` per task [m, rad]."""
-    lines = ["# start x y yaw, goal x y [m, rad]"] + [f"{t.start[0]:.4f} {t.start[1]:.4f} {t.start[2]:.4f} {t.goal[0]:.4f} {t.goal[1]:.4f}" for t in tasks]
+def write_tasks(path: str | Path, tasks: list[MapTask], comment: str = "") -> None:
+    """A task file (``docs/tasks.md``): one line ``sx sy syaw gx gy [gyaw]`` per task [m, rad, map
+    frame], in full float precision; ``comment`` (lines) goes on top."""
+    lines = [f"# {c}" for c in comment.splitlines()] + ["# sx sy syaw gx gy [gyaw]  (m, m, rad, m, m, rad; map frame)"]
+    for t in tasks:
+        values = (*t.start, *t.goal) + (() if t.goal_yaw is None else (t.goal_yaw,))
+        lines.append(" ".join(repr(float(v)) for v in values))
     Path(path).write_text("\n".join(lines) + "\n")
 
 
 def read_tasks(path: str | Path) -> list[MapTask]:
-    """Tasks from a file of lines ``sx sy syaw gx gy`` (``#`` comments); errors name the line."""
+    """Tasks from a task file (``docs/tasks.md``): ``sx sy syaw gx gy [gyaw]`` per line, spaces or
+    commas between; ``#`` starts a comment; blank lines are skipped. Errors name the file and line."""
     path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFormatError(f"{path}: cannot read the task file ({exc})") from exc
     tasks = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
-        parts = line.replace(",", " ").split()
         try:
-            vals = [float(v) for v in parts]
+            vals = [float(v) for v in line.replace(",", " ").split()]
         except ValueError:
             vals = []
-        if len(vals) != 5 or not all(math.isfinite(v) for v in vals):
-            raise MapFormatError(f"{path}:{n}: expected 'sx sy syaw gx gy' (5 finite numbers), got {line!r}")
-        tasks.append(MapTask((vals[0], vals[1], vals[2]), (vals[3], vals[4]), f"{path.stem}:{n}"))
+        if len(vals) not in (5, 6) or not all(math.isfinite(v) for v in vals):
+            raise MapFormatError(f"{path}:{n}: expected 'sx sy syaw gx gy [gyaw]' (5 or 6 finite numbers), got {line!r}")
+        goal_yaw = vals[5] if len(vals) == 6 else None
+        tasks.append(MapTask((vals[0], vals[1], vals[2]), (vals[3], vals[4]), f"{path.name}:{n}", goal_yaw))
+    if not tasks:
+        raise MapFormatError(f"{path}: no task in the file")
+    return tasks
+
+
+def read_movingai_scenario(path: str | Path, grid: OccupancyGrid) -> list[MapTask]:
+    """Tasks of a MovingAI scenario (``.scen``, version 1) on its map ``grid`` (as
+    :func:`load_movingai_map` loaded it): per line ``bucket map width height sx sy gx gy optimal``,
+    cells counted from the top-left corner, converted to the centres of those cells in metres (y
+    up). A scenario has no headings: the start faces the goal, any goal heading is an arrival.
+    The map's size must match the scenario's ``width`` and ``height``."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFormatError(f"{path}: cannot read ({exc})") from exc
+    h, w = grid.geometry.shape
+    tasks = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        if line.split()[0].lower() == "version":
+            if line.split()[1:] not in (["1"], ["1.0"]):
+                raise MapFormatError(f"{path}:{n}: scenario {line.strip()!r} is not supported (only version 1)")
+            continue
+        parts = line.split("\t") if "\t" in line else line.split()
+        try:
+            width, height, sx, sy, gx, gy = (int(v) for v in parts[2:8])
+        except ValueError:
+            parts = []
+        if len(parts) != 9:
+            raise MapFormatError(f"{path}:{n}: expected 'bucket map width height start_x start_y goal_x goal_y optimal_length', got {line.strip()!r}")
+        if (width, height) != (w, h):
+            raise MapFormatError(f"{path}:{n}: the scenario's map is {width}x{height} cells, the map is {w}x{h} (another map's scenario?)")
+        if not (0 <= sx < w and 0 <= gx < w and 0 <= sy < h and 0 <= gy < h):
+            raise MapFormatError(f"{path}:{n}: start ({sx}, {sy}) or goal ({gx}, {gy}) lies off the {w}x{h} map")
+        start, goal = grid.geometry.pixel_to_world(np.array([sy, gy]), np.array([sx, gx]))
+        heading = math.atan2(goal[1] - start[1], goal[0] - start[0]) if (sx, sy) != (gx, gy) else 0.0
+        tasks.append(MapTask((float(start[0]), float(start[1]), heading), (float(goal[0]), float(goal[1])), f"{path.name}:{n}"))
+    if not tasks:
+        raise MapFormatError(f"{path}: no task in the scenario")
     return tasks
 
 
@@ -611,18 +819,73 @@ def load_npz(path: str | Path) -> tuple[OccupancyGrid, dict[str, np.ndarray]]:
     return OccupancyGrid(occupied, GridGeometry(shape, resolution, (origin[0], origin[1]))), data
 
 
-def load_map(path: str | Path, cell_size_m: float | None = None) -> tuple[OccupancyGrid, MapTask | None]:
-    """Load any supported map by its extension: ``.yaml`` (ROS), ``.npy`` (BARN), ``.map`` (MovingAI), ``.npz``."""
+UNKNOWN_RULES = ("occupied", "free")
+#: A map's settings file: ``<stem>.settings.yaml`` beside ``<stem>.yaml`` / ``.map`` / ``.npz``.
+SETTINGS_SUFFIX = ".settings.yaml"
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """How a map file becomes the simulated world and the robot's prior map: the keys of its
+    settings file (:data:`SETTINGS_SUFFIX`, ``docs/tasks.md``), all optional.
+
+    The world is what the car collides with and its LiDAR sees; the prior is the map its global
+    planner routes on (``prior``: another map file in the same map frame, relative to the settings
+    file; default: the map itself). Unknown cells (ROS map images) are obstacles in the world and
+    free for the planner by default, as Nav2 plans through unknown space (``allow_unknown``).
+    """
+
+    cell_size_m: float | None = field(default=None, metadata={"range": (MIN_RESOLUTION_M, None)})  # MovingAI .map files
+    unknown: str = field(default="occupied", metadata={"choices": UNKNOWN_RULES})  # the world's unknown cells
+    planner_unknown: str = field(default="free", metadata={"choices": UNKNOWN_RULES})  # the prior's unknown cells
+    prior: str | None = None  # the planner's map file (resolved to a path when read)
+
+
+def map_settings_path(map_path: str | Path) -> Path:
+    """Where a map's settings file is: ``<folder>/<stem>.settings.yaml``."""
+    map_path = Path(map_path)
+    return map_path.with_name(map_path.stem + SETTINGS_SUFFIX)
+
+
+def read_map_settings(map_path: str | Path, default_cell_size_m: float | None = None) -> MapSettings:
+    """The settings of the map at ``map_path`` (defaults without a settings file), with ``prior``
+    resolved to a path; ``default_cell_size_m`` (``--cell-size``) for a MovingAI map (or prior)
+    whose settings give none. Errors name the settings file and the key."""
+    map_path = Path(map_path)
+    path = map_settings_path(map_path)
+    settings = MapSettings()
+    if path.exists():
+        try:
+            settings = load_yaml(path, MapSettings)
+        except ConfigError as exc:
+            raise MapFormatError(str(exc)) from exc
+        if settings.prior is not None:
+            prior = Path(settings.prior)
+            settings = replace(settings, prior=str(prior if prior.is_absolute() else path.parent / prior))
+    movingai = map_path.suffix.lower() == ".map" or (settings.prior is not None and Path(settings.prior).suffix.lower() == ".map")
+    if settings.cell_size_m is not None and not movingai:
+        raise MapFormatError(f"{path}: cell_size_m: only MovingAI .map maps need a cell size ({map_path.name} carries its resolution)")
+    if settings.cell_size_m is None and movingai:
+        settings = replace(settings, cell_size_m=default_cell_size_m)
+    return settings
+
+
+def read_map(path: str | Path, cell_size_m: float | None = None) -> tuple[MapLayers, MapTask | None]:
+    """Read any supported map by its extension: ``.yaml`` (ROS), ``.npy`` (BARN), ``.map``
+    (MovingAI, with ``cell_size_m``), ``.npz``; its cells and the task it carries (if any)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
-        return load_ros_map(path), None
+        return read_ros_map(path), None
     if suffix == ".npy":
-        return load_barn_grid(path)
+        grid, task = load_barn_grid(path)
+        return MapLayers.known(grid), task
     if suffix == ".map":
         if cell_size_m is None:
-            raise MapFormatError(f"{path}: a MovingAI map needs a cell size (cell_size_m, --cell-size on the command line)")
-        return load_movingai_map(path, cell_size_m), None
+            raise MapFormatError(
+                f"{path}: a MovingAI map needs a cell size: 'cell_size_m' in {map_settings_path(path).name}, or --cell-size on the command line"
+            )
+        return MapLayers.known(load_movingai_map(path, cell_size_m)), None
     if suffix == ".npz":
         grid, extra = load_npz(path)
         task = None
@@ -630,5 +893,11 @@ def load_map(path: str | Path, cell_size_m: float | None = None) -> tuple[Occupa
             start = _reals(extra["start"], path, "start", 3)
             goal = _reals(extra["goal"], path, "goal", 2)
             task = MapTask((start[0], start[1], start[2]), (goal[0], goal[1]), path.stem)
-        return grid, task
+        return MapLayers.known(grid), task
     raise MapFormatError(f"{path}: unknown map format '{suffix}' (use .yaml, .npy, .map or .npz)")
+
+
+def load_map(path: str | Path, cell_size_m: float | None = None, unknown_is_occupied: bool = True) -> tuple[OccupancyGrid, MapTask | None]:
+    """:func:`read_map` as an occupancy grid, unknown cells taken as obstacles (by default) or free."""
+    layers, task = read_map(path, cell_size_m)
+    return layers.grid(unknown_is_occupied), task

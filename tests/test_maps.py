@@ -125,7 +125,7 @@ def test_ros_map_thresholds_negate_and_origin(tmp_path: Path):
         ("image: m.pgm\nresolution: 0.5\n", "origin"),
         ("image: m.pgm\nresolution: -1\norigin: [0,0,0]\n", "resolution"),
         ("image: m.pgm\nresolution: 0.5\norigin: [0,0,0.3]\n", "yaw"),
-        ("image: m.png\nresolution: 0.5\norigin: [0,0,0]\n", "PGM"),
+        ("image: m.png\nresolution: 0.5\norigin: [0,0,0]\n", r"m.png: cannot read image \(\[Errno 2\]"),
         ("image: m.pgm\nresolution: 0.5\norigin: [0,0,0]\nnegate: 3\n", "negate"),
         ("[1, 2", "cannot parse"),
     ],
@@ -217,7 +217,7 @@ def test_ros_map_yaml_values_are_refused(tmp_path: Path, fields: dict, match: st
 
 def test_ros_map_accepts_the_edges_of_the_valid_ranges(tmp_path: Path):
     _write_pgm(tmp_path / "m.pgm", np.array([[0, 255]], np.uint8))
-    path = _ros_yaml(tmp_path / "map.yaml", negate="false", free_thresh="0.0", occupied_thresh="1.0", mode="scale")
+    path = _ros_yaml(tmp_path / "map.yaml", negate="false", free_thresh="0.0", occupied_thresh="1.0", mode="trinary")
     grid = load_ros_map(path, unknown_is_occupied=False)
     np.testing.assert_array_equal(grid.occupied, [[False, False]])  # p = 1 is not > 1; p = 0 is not < 0 ...
     np.testing.assert_array_equal(load_ros_map(path).occupied, [[True, True]])  # ... so both are unknown
@@ -226,11 +226,9 @@ def test_ros_map_accepts_the_edges_of_the_valid_ranges(tmp_path: Path):
 @pytest.mark.parametrize(
     "data, match",
     [
-        (b"P5\n2 2\n255\n\x00\x00\x00\x00\x00", "1 bytes after the 2x2 pixels"),
         (b"P5\n3 2\n255\n\x00\x00\x00\x00", r"truncated \(4 of 6 bytes"),
         (b"P5\n2 2\n65535\n\x00\x00\x00\x00\x00\x00", r"truncated \(6 of 8 bytes"),
         (b"P5\n2 2\n100\n\x00\xc8\x00\x00", r"values must lie in 0..100 \(maxval\), found 0..200"),
-        (b"P2\n2 2\n255\n0 0 0 0 0\n", "1 values after the 2x2 pixels"),
         (b"P2\n2 2\n255\n0 0 0\n", r"truncated \(3 of 4 values"),
         (b"P2\n2 2\n255\n0 -1 0 0\n", "values must lie in 0..255"),
         (b"P2\n2 2\n255\n0 99999999999999999999999 0 0\n", "bad ASCII PGM pixel value"),
