@@ -455,13 +455,15 @@ def _box(occ: np.ndarray, geometry: GridGeometry, x0: float, y0: float, x1: floa
 
 
 def indoor_tasks(grid: OccupancyGrid, rng: np.random.Generator, n: int, distance_m: tuple[float, float], max_detour: float,
-                 clearance_m: float, robot_radius_m: float, max_tries: int = 400, min_separation_m: float = 0.0) -> list[MapTask]:
+                 clearance_m: float, robot_radius_m: float, max_tries: int = 400, min_separation_m: float = 0.0,
+                 goal_heading: bool = False) -> list[MapTask]:
     """Start/goal pairs whose route (geodesic, robot-inflated) is ``distance_m`` long and at most
-    ``max_detour`` times the straight line, at least ``min_separation_m`` apart; the start heading
-    follows the route."""
+    ``max_detour`` times the straight line, at least ``min_separation_m`` apart, both at least
+    ``clearance_m`` from the nearest obstacle's edge (:attr:`OccupancyGrid.clearance_m`); the start
+    heading follows the route, and so does the goal heading (its last 0.5 m) when ``goal_heading``."""
     from .planning import GlobalPlanner, PlannerConfig, PlanningError
 
-    clear = np.argwhere(grid.sdf >= clearance_m)
+    clear = np.argwhere(grid.clearance_m >= clearance_m)
     if len(clear) < 2 or n == 0:
         return []
     planner = GlobalPlanner(grid, PlannerConfig(inflation_m=robot_radius_m))
@@ -481,7 +483,8 @@ def indoor_tasks(grid: OccupancyGrid, rng: np.random.Generator, n: int, distance
         if not distance_m[0] <= route.length_m <= distance_m[1] or route.length_m > max_detour * straight:
             continue
         heading = _path_heading(route.waypoints, 0.5)
-        tasks.append(MapTask((float(pa[0]), float(pa[1]), heading), (float(pb[0]), float(pb[1])), ""))
+        goal_yaw = math.remainder(_path_heading(route.waypoints[::-1], 0.5) + math.pi, 2 * math.pi) if goal_heading else None
+        tasks.append(MapTask((float(pa[0]), float(pa[1]), heading), (float(pb[0]), float(pb[1])), "", goal_yaw))
     return tasks
 
 
