@@ -14,7 +14,7 @@ from cfu.evaluation.navigation_eval import NavEvalConfig, plan_navigation
 from cfu.evaluation.paired import navigation_summary, sign_test_p
 from cfu.evaluation.report import write_tables
 from cfu.evaluation.tasks import find_maps, read_task_file, task_rejection, write_task_file
-from cfu.maps import GridGeometry, MapTask, OccupancyGrid
+from cfu.maps import GridGeometry, MapFormatError, MapTask, OccupancyGrid
 
 FOOTPRINT = NavEvalConfig().controller.cost.footprint.points()
 
@@ -105,7 +105,7 @@ def test_task_file_round_trip_and_errors(tmp_path):
     back = read_task_file(path)
     assert [(t.start, t.goal) for t in back] == [(t.start, t.goal) for t in tasks]
     path.write_text("# comment\n1 2 0 3 4  # trailing comment\n\n1 2 3\n")
-    with pytest.raises(EvaluationError, match=r"a.tasks:4: expected five numbers"):
+    with pytest.raises(MapFormatError, match=r"a.tasks:4: expected 'sx sy syaw gx gy \[gyaw\]'"):
         read_task_file(path)
 
 
@@ -113,12 +113,11 @@ def test_movingai_map_without_cell_size_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "maps").mkdir()
     (tmp_path / "maps" / "map").mkdir()
     (tmp_path / "maps" / "map" / "arena.map").write_text("type octile\nheight 3\nwidth 3\nmap\n...\n.@.\n...\n")
-    with pytest.raises(EvaluationError, match="--cell-size"):
-        find_maps(tmp_path / "maps", None)
+    assert find_maps(tmp_path / "maps") == [tmp_path / "maps" / "map" / "arena.map"]
     code = main(["eval", "navigation", "--maps", str(tmp_path / "maps"), "--controllers", "mppi", "--budgets", "16", "--workers", "1", "--out", str(tmp_path / "out")])
-    assert code == 2
+    assert code == 2  # the one map is skipped: nothing to run
     err = capsys.readouterr().err
-    assert "arena.map" in err and "--cell-size" in err and "Traceback" not in err
+    assert "skipped map/arena.map" in err and "'cell_size_m' in arena.settings.yaml, or --cell-size" in err and "Traceback" not in err
 
 
 def test_user_maps_pair_reject_and_key_by_relative_path(tmp_path, capsys):

@@ -85,11 +85,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     n.add_argument("--controller-config", type=Path, default=None,
                    help="YAML of controller settings (fields of cfu.controllers.ControllerConfig, e.g. 'warm_start_candidate: false') "
                         "over the evaluation's defaults, for every controller; rows record its digest, so another setting is run afresh")
-    n.add_argument("--maps", type=Path, default=None, help="navigate every map under this folder (ROS .yaml + .pgm, MovingAI .map, .npz), "
-                                                          "with tasks from <stem>.tasks next to each ('sx sy syaw gx gy' per line) or sampled")
-    n.add_argument("--cell-size", type=float, default=None, help="--maps: cell size [m] of MovingAI .map files")
-    n.add_argument("--tasks-per-map", type=int, default=8, help="--maps: tasks sampled on a map without a task file (default: 8)")
+    n.add_argument("--maps", type=Path, default=None, help="navigate every map under this folder (ROS .yaml + image, MovingAI .map, .npz), "
+                                                          "with tasks from <stem>.tasks next to each ('sx sy syaw gx gy [gyaw]' per line), "
+                                                          "a MovingAI .scen, or sampled; <stem>.settings.yaml beside a map: its cell size, "
+                                                          "unknown cells, prior map (docs/tasks.md). A map that cannot be read is skipped")
+    n.add_argument("--cell-size", type=float, default=None, help="--maps: cell size [m] of MovingAI .map files whose settings file gives none")
+    n.add_argument("--tasks-per-map", type=int, default=8, help="--maps: tasks sampled on a map without a task file, or taken (spread) from a .scen (default: 8)")
     n.add_argument("--task-distance", type=float, nargs=2, default=(4.0, 10.0), metavar=("MIN", "MAX"), help="--maps: route length [m] of sampled tasks (default: 4 10)")
+    n.add_argument("--task-detour", type=float, default=3.0, metavar="MAX", help="--maps: sampled tasks' most route length / straight line (default: 3; 1: straight routes only)")
+    n.add_argument("--task-clearance", type=float, default=0.4, metavar="M", help="--maps: sampled starts and goals this far [m] from any obstacle's edge (default: 0.4)")
+    n.add_argument("--goal-yaw", choices=("none", "route"), default="none", help="--maps: sampled tasks' goal heading: none (any heading arrives) or the route's final heading")
     p.add_argument("--docs", type=Path, default=Path("docs/RESULTS.md"), help="where `report` writes")
 
 
@@ -218,7 +223,16 @@ def navigation_config(args):
         lo, hi = args.task_distance
         if not 0 < lo <= hi:
             raise EvaluationError(f"--task-distance {lo} {hi}: need 0 < MIN <= MAX")
-        overrides["map_settings"] = UserMapSettings(cell_size_m=args.cell_size, tasks_per_map=args.tasks_per_map, task_distance_m=(lo, hi))
+        if not args.task_detour >= 1.0:
+            raise EvaluationError(f"--task-detour {args.task_detour}: need MAX >= 1 (route length / straight line)")
+        if not args.task_clearance >= 0.0:
+            raise EvaluationError(f"--task-clearance {args.task_clearance}: need M >= 0")
+        if args.tasks_per_map < 1:
+            raise EvaluationError(f"--tasks-per-map {args.tasks_per_map}: need at least 1")
+        if args.cell_size is not None and not args.cell_size > 0:
+            raise EvaluationError(f"--cell-size {args.cell_size}: need a cell size > 0 m")
+        overrides["map_settings"] = UserMapSettings(cell_size_m=args.cell_size, tasks_per_map=args.tasks_per_map, task_distance_m=(lo, hi),
+                                                    task_max_detour=args.task_detour, task_clearance_m=args.task_clearance, goal_yaw=args.goal_yaw)
     if args.standard:
         return NavEvalConfig.standard(**overrides)
     scale = dict(SCALES["navigation"][int(bool(args.full))])
@@ -226,7 +240,9 @@ def navigation_config(args):
 
 
 def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[str], dict]:
-    """Run (or resume) the navigation episodes; ``(experiment folder name, the run's keys, meta)``."""
+    """Run (or resume) the navigation episodes; ``(experiment folder name, the run's keys, meta)``.
+    Every episode of the run that did not succeed is drawn over its map (``failures/``)."""
+    from .figures import failure_plots
     from .navigation_eval import run_navigation
     config = navigation_config(args)
     name = "navigation-maps" if config.maps_dir else "navigation"
@@ -245,9 +261,15 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
         "controller_config": config.controller_digest(),
         "tasks": len(plan.tasks),
         "rejected": plan.rejected,
-        "notes": plan.notes,
+        # Skipped maps are notes too, so that table.md lists them.
+        "notes": plan.notes + [f"skipped {s['map']}: {s['reason']}" for s in plan.skipped_maps],
         "task_sources": plan.task_sources,
+        "skipped_maps": plan.skipped_maps,
+        "task_shortfalls": plan.task_shortfalls,
     }
+    plotted, why_not = failure_plots(args.out / name / "failures", store.select(keys), plan.tasks)
+    meta["failure_plots"] = len(plotted) if why_not is None else why_not
+    print(f"failures: {len(plotted)} plots in {args.out / name / 'failures'}" if why_not is None else f"failures: no plots ({why_not})")
     if config.maps_dir:
         meta.pop("families")
         # The same episodes run with the other route mode (goal only / routed), when they are stored:

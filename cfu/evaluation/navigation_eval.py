@@ -36,7 +36,7 @@ from ..planning import GlobalPlanner, PlannerConfig, PlanningError
 from ..progress import progress
 from ..samplers import PolicySampler, cuniform_sampler
 from .common import FAMILIES, ModelInfo, ResultStore, family_label, load_cfu_sampler
-from .tasks import NavTask, UserMapSettings, family_maps, load_grid, task_rejection, user_maps
+from .tasks import NavTask, UserMapSettings, family_maps, load_grid, planner_grid, task_rejection, user_maps
 
 __all__ = ["STANDARD_EPISODES", "ROUTE_MODES", "NavEvalConfig", "NavPlan", "EpisodeItem", "plan_navigation", "controller_config_from_yaml", "episode_items", "episode_controller", "run_item_episode", "run_episode_item", "run_navigation"]
 
@@ -148,6 +148,14 @@ class NavPlan:
     rejected: list[dict]
     notes: list[str]
     task_sources: dict[str, str]  # map id -> where its tasks came from (user maps)
+    skipped_maps: list[dict] = field(default_factory=list)  # {"map": relpath, "reason"}: maps that could not be read
+    task_shortfalls: list[dict] = field(default_factory=list)  # {"map", "asked", "sampled"}: fewer sampled tasks than asked
+
+
+def _pose_lists(task) -> dict:
+    """A task's ``start`` [x, y, yaw] and ``goal`` [x, y(, yaw)] for a row (to find and replay it)."""
+    goal = [*task.goal] if task.goal_yaw is None else [*task.goal, task.goal_yaw]
+    return {"start": [round(float(v), 4) for v in task.start], "goal": [round(float(v), 4) for v in goal]}
 
 
 def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> NavPlan:
@@ -161,7 +169,7 @@ def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> Na
 
     def check(suite: str, ref, map_id: str, map_tasks) -> int:
         grid = load_grid(ref)
-        planner = GlobalPlanner(grid, replace(PlannerConfig(), inflation_m=config.robot_radius_m)) if config.route == "plan" else None
+        planner = GlobalPlanner(planner_grid(ref), replace(PlannerConfig(), inflation_m=config.robot_radius_m)) if config.route == "plan" else None
         accepted = 0
         for i, t in enumerate(map_tasks):
             nav = NavTask(suite, map_id, i, t, ref)
@@ -178,21 +186,28 @@ def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> Na
                 route = None
             if reason is not None:
                 rejected.append({"key": f"{suite}|{config.route}|{map_id}|{nav.task_id}|rejected", "suite": suite, "route": config.route,
-                                 "map": map_id, "task": nav.task_id, "start": list(t.start), "goal": list(t.goal), "rejected": reason})
+                                 "map": map_id, "task": nav.task_id, **_pose_lists(t), "rejected": reason})
                 continue
             tasks.append(replace(nav, route=route))
             accepted += 1
         return accepted
 
     if config.maps_dir:
-        for ref, map_id, map_tasks, source in user_maps(config.maps_dir, config.map_settings, config.robot_radius_m):
-            sources[map_id] = source
-            if not map_tasks:
-                notes.append(f"{map_id}: no task could be sampled (routes of {config.map_settings.task_distance_m} m)")
-            check("maps", ref, map_id, map_tasks)
+        skipped: list[dict] = []
+        short: list[dict] = []
+        for m in user_maps(config.maps_dir, config.map_settings, config.robot_radius_m):
+            if m.skipped is not None:
+                skipped.append({"map": m.relpath, "reason": m.skipped})
+                continue
+            sources[m.map_id] = m.source
+            if len(m.tasks) < m.asked:
+                short.append({"map": m.map_id, "asked": m.asked, "sampled": len(m.tasks)})
+                notes.append(f"{m.map_id}: {len(m.tasks)} of the {m.asked} tasks asked for could be sampled ({m.source})")
+            check("maps", m.ref, m.map_id, m.tasks)
         if not tasks:
-            raise EvaluationError(f"--maps {config.maps_dir}: no runnable task ({len(rejected)} rejected)")
-        return NavPlan(tasks, rejected, notes, sources)
+            why = "".join(f"; skipped {s['map']}: {s['reason']}" for s in skipped)
+            raise EvaluationError(f"--maps {config.maps_dir}: no runnable task ({len(rejected)} rejected, {len(skipped)} maps skipped{why})")
+        return NavPlan(tasks, rejected, notes, sources, skipped, short)
     for family in config.families:
         suite = family_label(family, config.barn_dir)
         accepted = n_maps = 0
@@ -310,8 +325,9 @@ def run_item_episode(item: EpisodeItem, controller=None):
 
 @lru_cache(maxsize=2)
 def _robot_planner(ref, config: PlannerConfig) -> GlobalPlanner:
-    """The car's route planner on a map, built once per process and map (its costs are per map)."""
-    return GlobalPlanner(load_grid(ref), config)
+    """The car's route planner on a map's prior (:func:`cfu.evaluation.tasks.planner_grid`; the map
+    itself unless its settings name one), built once per process and map (its costs are per map)."""
+    return GlobalPlanner(planner_grid(ref), config)
 
 
 def _grid_route_length(grid, task, config: NavEvalConfig) -> float | None:
@@ -335,6 +351,7 @@ def run_episode_item(item: EpisodeItem) -> dict:
         "perception": item.perception,
         "map": item.task.map_id,
         "task": item.task.task_id,
+        **_pose_lists(item.task.task),
         "trial": item.trial,
         "controller": item.controller,
         "budget": item.budget,
@@ -352,7 +369,8 @@ def run_episode_item(item: EpisodeItem) -> dict:
         "cycle_ms_median": round(res.cycle_ms_median, 2),
         "steps": res.steps,
         "final_xy": [round(float(v), 3) for v in traj[-1][:2]] if traj is not None else None,
-        "trajectory": np.round(traj[:, :3], 3).tolist() if traj is not None and item.keep_trajectory else None,
+        # Kept for failures too: cfu eval plots every failed episode over its map (figures.failure_plots).
+        "trajectory": np.round(traj[:, :3], 3).tolist() if traj is not None and (item.keep_trajectory or not res.success) else None,
         "wall_s": round(time.perf_counter() - t0, 2),
     }
 
@@ -376,6 +394,8 @@ def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo |
     returns the plan and the keys of this run's episodes (its tables use exactly these rows).
     ``target_episodes``: paired episodes per cell the run is meant to reach (a note when short)."""
     plan = plan_navigation(config, model)
+    for s in plan.skipped_maps:
+        log(f"skipping {s['map']}: {s['reason']}")
     for row in plan.rejected:
         if not store.done(row["key"], {"rejected": row["rejected"]}):
             store.add(row)

@@ -5,21 +5,24 @@ A task is a start pose and a goal on a map. Tasks come from
 * the map families (:data:`cfu.evaluation.common.FAMILIES`): each evaluation environment's own
   tasks (polygon: the max-link-diameter pair, both directions; BARN: the data set's start and
   goal; indoor: 4-10 m routes from :func:`cfu.envs.indoor_tasks`);
-* a folder of maps (``--maps DIR``): every ROS map_server ``.yaml`` (+ its ``.pgm``), MovingAI
-  ``.map`` (with a cell size) and ``.npz`` under it, each with a task file next to it (same stem,
-  ``.tasks``: one ``sx sy syaw gx gy`` per line [m, rad, map frame], ``#`` comments), or, without
-  one, the tasks the map carries (``.npz`` saved by ``cfu envs``), or else tasks sampled on it by
-  :func:`cfu.envs.indoor_tasks`. A map is known by its path relative to the folder (MovingAI
-  benchmark folders hold many files called ``map``) and a digest of its grid.
+* a folder of maps (``--maps DIR``): every ROS map_server ``.yaml`` (+ its image), MovingAI
+  ``.map`` and ``.npz`` under it, each with, in this order of preference, a task file next to it
+  (``<stem>.tasks``), a MovingAI scenario (``<name>.map.scen`` or ``<stem>.scen``), the tasks the
+  map carries (``.npz`` saved by ``cfu envs``), or else tasks sampled on it by
+  :func:`cfu.envs.indoor_tasks`. A settings file beside a map (``<stem>.settings.yaml``,
+  :class:`cfu.maps.MapSettings`) gives its cell size, what unknown cells are, and the prior map the
+  robot's planner routes on; ``docs/tasks.md`` describes the files. A map is known by its path
+  relative to the folder (MovingAI benchmark folders hold many files called ``map``) and a digest
+  of its grids. A map that cannot be read is skipped, with the reason, and the run goes on.
 
 Before any controller runs, a task whose start footprint collides, whose goal is occupied or
-closer than the robot radius to an obstacle, or (when routes are followed) that has no route, is
-rejected for every controller: it is recorded as rejected, not as a failure.
+closer than the robot radius to an obstacle's edge, or (when routes are followed) that has no
+route on the planner's map, is rejected for every controller: it is recorded as rejected, not as
+a failure.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import count
@@ -29,19 +32,35 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import EvaluationError
-from ..maps import MapTask, OccupancyGrid, load_map
+from ..maps import (
+    SETTINGS_SUFFIX,
+    MapFormatError,
+    MapLayers,
+    MapSettings,
+    MapTask,
+    OccupancyGrid,
+    map_settings_path,
+    read_map,
+    read_map_settings,
+    read_movingai_scenario,
+    read_tasks,
+    write_tasks,
+)
 from ..plant import footprint_collides
 from .common import EVAL_SEED, ModelInfo, barn_grid_indices, digest, family_environment
 
 __all__ = [
     "MAP_SUFFIXES",
+    "GOAL_YAW_MODES",
     "MapRef",
     "NavTask",
+    "UserMap",
     "UserMapSettings",
     "read_task_file",
     "write_task_file",
     "find_maps",
     "load_grid",
+    "planner_grid",
     "task_rejection",
     "family_maps",
     "user_maps",
@@ -49,26 +68,52 @@ __all__ = [
 
 #: Map formats ``--maps`` picks up (``.npy`` BARN grids come through ``--barn-dir``).
 MAP_SUFFIXES = (".yaml", ".yml", ".map", ".npz")
+#: Goal headings of sampled tasks: none (any heading arrives), or the route's final heading.
+GOAL_YAW_MODES = ("none", "route")
+
+# The task file format lives with the map formats (cfu.maps; docs/tasks.md).
+read_task_file = read_tasks
+write_task_file = write_tasks
 
 
 @dataclass(frozen=True)
 class MapRef:
     """Where a worker finds a map: a family environment (``family``, ``index``, ``barn_dir``) or a
-    file (``path``, with ``cell_size_m`` for MovingAI maps)."""
+    file (``path``, read as its ``settings`` say: cell size, unknown cells, prior map)."""
 
     family: str | None = None
     index: int = -1
     barn_dir: str | None = None
     path: str | None = None
-    cell_size_m: float | None = None
+    settings: MapSettings = MapSettings()
+
+
+@lru_cache(maxsize=8)
+def _map_file(path: str, cell_size_m: float | None) -> tuple[MapLayers, MapTask | None]:
+    return read_map(path, cell_size_m)
 
 
 @lru_cache(maxsize=8)
 def load_grid(ref: MapRef) -> OccupancyGrid:
-    """The occupancy grid of a map reference (cached per process)."""
+    """The world of a map reference: what the car collides with and its LiDAR sees (cached per
+    process). A map file's unknown cells are obstacles unless its settings say ``unknown: free``."""
     if ref.path is not None:
-        return load_map(ref.path, ref.cell_size_m)[0]
+        return _map_file(ref.path, ref.settings.cell_size_m)[0].grid(ref.settings.unknown == "occupied")
     return family_environment(ref.family, ref.index, ref.barn_dir).grid
+
+
+@lru_cache(maxsize=8)
+def planner_grid(ref: MapRef) -> OccupancyGrid:
+    """The map the robot's global planner routes on: the settings' ``prior`` (default: the map
+    itself), its unknown cells as ``planner_unknown`` says (default: free). The world's own grid
+    (the same object) where the two do not differ, as for every family map."""
+    s = ref.settings
+    if ref.path is None:
+        return load_grid(ref)
+    layers = _map_file(s.prior or ref.path, s.cell_size_m)[0]
+    if s.prior is None and (s.planner_unknown == s.unknown or not layers.has_unknown):
+        return load_grid(ref)
+    return layers.grid(s.planner_unknown == "occupied")
 
 
 @dataclass(frozen=True)
@@ -91,7 +136,10 @@ class NavTask:
     @property
     def task_id(self) -> str:
         """``t<index>@<digest of start and goal>``: a changed task file never reuses old rows."""
-        return f"t{self.index}@{digest(np.round(self.task.start, 4).tolist(), np.round(self.task.goal, 4).tolist(), n=6)}"
+        parts = [np.round(self.task.start, 4).tolist(), np.round(self.task.goal, 4).tolist()]
+        if self.task.goal_yaw is not None:  # tasks without a goal heading keep the ids they had
+            parts.append(round(float(self.task.goal_yaw), 4))
+        return f"t{self.index}@{digest(*parts, n=6)}"
 
     @property
     def uid(self) -> str:
@@ -102,68 +150,43 @@ class NavTask:
         return int(digest(self.uid, trial), 16)
 
 
-# -- task files ------------------------------------------------------------------------------------
-
-
-def read_task_file(path: str | Path) -> list[MapTask]:
-    """Tasks of a ``.tasks`` file: ``sx sy syaw gx gy`` per line (metres, radians); ``#`` starts a
-    comment; blank lines are skipped. Errors name the file and line."""
-    path = Path(path)
-    tasks = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
-        text = line.split("#", 1)[0].strip()
-        if not text:
-            continue
-        parts = text.split()
-        try:
-            values = [float(v) for v in parts]
-        except ValueError:
-            values = []
-        if len(values) != 5 or not all(math.isfinite(v) for v in values):
-            raise EvaluationError(f"{path}:{n}: expected five numbers 'sx sy syaw gx gy', got {text!r}")
-        sx, sy, syaw, gx, gy = values
-        tasks.append(MapTask((sx, sy, syaw), (gx, gy), f"{path.stem}#{len(tasks)}"))
-    if not tasks:
-        raise EvaluationError(f"{path}: no task in the file")
-    return tasks
-
-
-def write_task_file(path: str | Path, tasks: list[MapTask], comment: str = "") -> None:
-    """Write tasks in the format :func:`read_task_file` reads (full float precision)."""
-    lines = [f"# {c}" for c in comment.splitlines()] + ["# sx sy syaw gx gy  [m, m, rad, m, m; map frame]"]
-    lines += [" ".join(repr(float(v)) for v in (*t.start, *t.goal)) for t in tasks]
-    Path(path).write_text("\n".join(lines) + "\n")
-
-
 # -- maps ------------------------------------------------------------------------------------------
 
 
-def find_maps(folder: str | Path, cell_size_m: float | None) -> list[Path]:
-    """The map files under ``folder`` (recursively, sorted); an :class:`EvaluationError` for none,
-    or for a MovingAI map without a cell size."""
+def find_maps(folder: str | Path) -> list[Path]:
+    """The map files under ``folder`` (recursively, sorted), less settings files and the maps that
+    a settings file names as a ``prior`` (the planner's map is not a world to drive in); an
+    :class:`EvaluationError` for no map at all."""
     folder = Path(folder)
     if not folder.is_dir():
         raise EvaluationError(f"--maps {folder}: not a folder")
-    maps = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MAP_SUFFIXES)
+    maps = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MAP_SUFFIXES and not p.name.endswith(SETTINGS_SUFFIX))
+    priors = set()
+    for p in maps:
+        if map_settings_path(p).exists():
+            try:
+                prior = read_map_settings(p).prior
+            except MapFormatError:
+                continue  # the map itself is skipped, with this error, when it is read
+            if prior is not None:
+                priors.add(Path(prior).resolve())
+    maps = [p for p in maps if p.resolve() not in priors]
     if not maps:
         raise EvaluationError(f"--maps {folder}: no map there ({', '.join(MAP_SUFFIXES)})")
-    movingai = [p for p in maps if p.suffix.lower() == ".map"]
-    if movingai and cell_size_m is None:
-        raise EvaluationError(f"{movingai[0]}: a MovingAI map has no cell size; give it with --cell-size METRES")
     return maps
 
 
 def task_rejection(grid: OccupancyGrid, task: MapTask, footprint_points: np.ndarray, robot_radius_m: float) -> str | None:
     """Why a task cannot be run fairly (None if it can): the start footprint ``(P, 2)`` (body frame)
     collides or leaves the map, or the goal is occupied, off the map or within ``robot_radius_m``
-    of an obstacle."""
+    of an obstacle's edge (:attr:`cfu.maps.OccupancyGrid.clearance_m`)."""
     sx, sy, syaw = task.start
     if footprint_collides(grid, (sx, sy, syaw), footprint_points):
         return f"start ({sx:.2f}, {sy:.2f}, {syaw:.2f}): the footprint collides"
     goal = np.array([task.goal], dtype=np.float32)
     if bool(grid.occupied_at(goal, outside=True)[0]):
         return f"goal ({task.goal[0]:.2f}, {task.goal[1]:.2f}) is occupied or off the map"
-    clearance = float(grid.sdf_at(goal)[0])
+    clearance = float(grid.clearance_at(goal)[0])
     if clearance < robot_radius_m:
         return f"goal ({task.goal[0]:.2f}, {task.goal[1]:.2f}): clearance {clearance:.2f} m < robot radius {robot_radius_m:.2f} m"
     return None
@@ -182,35 +205,105 @@ def family_maps(family: str, barn_dir: str | None, model: ModelInfo | None) -> I
 class UserMapSettings:
     """How ``--maps`` maps are read and, without a task file, given tasks (SI units)."""
 
-    cell_size_m: float | None = None  # MovingAI maps only
-    tasks_per_map: int = field(default=8, metadata={"range": (1, 10_000)})
+    cell_size_m: float | None = None  # MovingAI maps without a settings file that gives one
+    tasks_per_map: int = field(default=8, metadata={"range": (1, 10_000)})  # sampled, or at most from a scenario
     task_distance_m: tuple[float, float] = (4.0, 10.0)  # route length of a sampled task
-    task_max_detour: float = field(default=1.6, metadata={"range": (1.0, 100.0)})  # route / straight line
-    task_clearance_m: float = field(default=0.4, metadata={"range": (0.0, 10.0)})
+    task_max_detour: float = field(default=3.0, metadata={"range": (1.0, 100.0)})  # route / straight line
+    task_clearance_m: float = field(default=0.4, metadata={"range": (0.0, 10.0)})  # to the nearest obstacle edge
+    goal_yaw: str = field(default="none", metadata={"choices": GOAL_YAW_MODES})  # of sampled tasks
 
 
-def user_maps(folder: str | Path, settings: UserMapSettings, robot_radius_m: float) -> Iterator[tuple[MapRef, str, list[MapTask], str]]:
-    """Every map under ``folder``: ``(reference, map id, tasks, where the tasks came from)``."""
+@dataclass(frozen=True)
+class UserMap:
+    """One map of a ``--maps`` folder: its reference, id and tasks, or why it was skipped.
+
+    ``relpath``: the file relative to the folder; ``source``: where the tasks came from;
+    ``asked``: the tasks sampling was asked for (0 when they came from a file), so that a map
+    with fewer (``len(tasks) < asked``) is reported; ``skipped``: the reason, for a map that
+    could not be read (no reference, no tasks).
+    """
+
+    relpath: str
+    ref: MapRef | None = None
+    map_id: str = ""
+    tasks: tuple[MapTask, ...] = ()
+    source: str = ""
+    asked: int = 0
+    skipped: str | None = None
+
+    @property
+    def world(self) -> OccupancyGrid:
+        """What the car collides with and its LiDAR sees (:func:`load_grid`)."""
+        return load_grid(self.ref)
+
+    @property
+    def planner(self) -> OccupancyGrid:
+        """What the robot's global planner routes on (:func:`planner_grid`)."""
+        return planner_grid(self.ref)
+
+
+def _scenario_file(path: Path) -> Path | None:
+    """A MovingAI scenario beside the map: ``<name>.scen`` (their naming: ``arena.map.scen``) or ``<stem>.scen``."""
+    for scen in (path.with_name(path.name + ".scen"), path.with_suffix(".scen")):
+        if scen.exists():
+            return scen
+    return None
+
+
+def _spread(tasks: list[MapTask], n: int) -> list[MapTask]:
+    """At most ``n`` of ``tasks``, evenly over the list (a scenario's lines go from short to long)."""
+    if len(tasks) <= n:
+        return tasks
+    return [tasks[i] for i in np.unique(np.linspace(0, len(tasks) - 1, n).round().astype(int))]
+
+
+def _map_tasks(path: Path, ref: MapRef, map_id: str, settings: UserMapSettings, robot_radius_m: float) -> tuple[list[MapTask], str, int]:
+    """``(tasks, where they came from, how many were asked of sampling)`` of a map file."""
     from ..envs import indoor_tasks, load_environment
 
-    folder = Path(folder)
-    for path in find_maps(folder, settings.cell_size_m):
-        grid, own = load_map(path, settings.cell_size_m)
-        g = grid.geometry
-        map_id = f"{path.relative_to(folder).as_posix()}@{digest(grid.occupied, g.shape, g.resolution_m, g.origin_xy_m)}"
-        task_file = path.with_suffix(".tasks")
-        if task_file.exists():
-            tasks, source = read_task_file(task_file), task_file.name
-        else:
-            tasks = [own] if own is not None else []
-            if not tasks and path.suffix.lower() == ".npz":
-                tasks = load_environment(path).tasks
-            source = "the map file"
-            if not tasks:
-                rng = np.random.default_rng([EVAL_SEED, int(map_id.rsplit("@", 1)[1], 16)])
-                lo, hi = settings.task_distance_m
-                tasks = indoor_tasks(grid, rng, settings.tasks_per_map, (lo, hi), settings.task_max_detour, settings.task_clearance_m, robot_radius_m)
-                source = f"sampled ({lo:g}-{hi:g} m routes)"
-        ref = MapRef(path=str(path), cell_size_m=settings.cell_size_m if path.suffix.lower() == ".map" else None)
-        yield ref, map_id, tasks, source
+    task_file = path.with_suffix(".tasks")
+    if task_file.exists():
+        return read_tasks(task_file), task_file.name, 0
+    scen = _scenario_file(path)
+    if scen is not None:
+        every = read_movingai_scenario(scen, load_grid(ref))
+        tasks = _spread(every, settings.tasks_per_map)
+        return tasks, f"{scen.name} ({len(tasks)} of its {len(every)} tasks, spread over the file)", 0
+    own = _map_file(ref.path, ref.settings.cell_size_m)[1]
+    tasks = [own] if own is not None else (load_environment(path).tasks if path.suffix.lower() == ".npz" else [])
+    if tasks:
+        return tasks, "the map file", 0
+    rng = np.random.default_rng([EVAL_SEED, int(map_id.rsplit("@", 1)[1], 16)])
+    lo, hi = settings.task_distance_m
+    n = settings.tasks_per_map
+    tasks = indoor_tasks(load_grid(ref), rng, n, (lo, hi), settings.task_max_detour, settings.task_clearance_m, robot_radius_m,
+                         max_tries=max(400, 40 * n), goal_heading=settings.goal_yaw == "route")
+    source = f"sampled ({lo:g}-{hi:g} m routes, detour <= {settings.task_max_detour:g}, clearance {settings.task_clearance_m:g} m)"
+    return tasks, source, n
 
+
+def _reason(exc: Exception, folder: Path) -> str:
+    """An error's message with the folder left out of the paths it names."""
+    return str(exc).replace(f"{folder}/", "")
+
+
+def user_maps(folder: str | Path, settings: UserMapSettings, robot_radius_m: float) -> Iterator[UserMap]:
+    """Every map under ``folder`` (:func:`find_maps`), read as its settings file says, with its
+    tasks; a map that cannot be read (or whose settings, task or scenario file is wrong) comes
+    as a :class:`UserMap` with ``skipped`` set, and the others still come."""
+    folder = Path(folder)
+    for path in find_maps(folder):
+        relpath = path.relative_to(folder).as_posix()
+        try:
+            ref = MapRef(path=str(path), settings=read_map_settings(path, settings.cell_size_m))
+            world, planner = load_grid(ref), planner_grid(ref)
+            g = world.geometry
+            parts = [world.occupied, g.shape, g.resolution_m, g.origin_xy_m]
+            if planner is not world:  # a prior, or unknown cells the planner sees otherwise
+                parts += [planner.occupied, planner.geometry]
+            map_id = f"{relpath}@{digest(*parts)}"
+            tasks, source, asked = _map_tasks(path, ref, map_id, settings, robot_radius_m)
+        except (MapFormatError, OSError) as exc:
+            yield UserMap(relpath, skipped=_reason(exc, folder).removeprefix(f"{relpath}: "))
+            continue
+        yield UserMap(relpath, ref, map_id, tuple(tasks), source, asked)
