@@ -60,8 +60,10 @@ class NavigatorConfig:
     backup_distance_m: float = field(default=0.8, metadata={"range": (0.05, 20.0)})
     backup_speed_mps: float = field(default=0.3, metadata={"range": (0.01, 5.0)})
     backup_timeout_s: float = field(default=6.0, metadata={"range": (0.1, 600.0)})
-    backup_check_m: float = field(default=0.3, metadata={"range": (0.0, 5.0)})  # reverse path checked this far behind
+    backup_check_m: float = field(default=0.6, metadata={"range": (0.05, 5.0)})  # reverse path checked this far behind
     backup_max_occupancy: float = field(default=0.35, metadata={"range": (0.0, 1.0)})  # footprint occupancy = blocked
+    # A backup after which no route can be planned (a dead end) goes on backing up, up to this in all.
+    max_backup_m: float = field(default=4.0, metadata={"range": (0.0, 100.0)})
     # Recoveries in a row before the named `stuck` outcome; the count starts again after
     # recovery_reset_m of progress.
     max_recoveries: int = field(default=5, metadata={"range": (0, 100)})
@@ -145,6 +147,10 @@ class Navigator:
         self._last_replan_s = -math.inf
         self._pending: str | None = None
         self._asked: str | None = None
+        self._extend = False
+        self._backed_m = 0.0  # backed up in the current recovery
+        self._after_backup: BackupPlan | None = None
+        self._last_backup_free = False
         self._still_since: float | None = None
         self.stuck = False
         self.events: list[tuple[float, str]] = []
@@ -160,10 +166,21 @@ class Navigator:
     # -- route -------------------------------------------------------------------------------------
 
     def replace_route(self, route_xy, now_s: float) -> None:
-        """A re-planned route (None: planning failed; the route stays and the next recovery tries again)."""
-        if route_xy is not None:
-            self.mission.replace_route(route_xy)
-            self.replans += 1
+        """A re-planned route (None: planning failed, :meth:`replan_failed`)."""
+        if route_xy is None:
+            self.replan_failed(now_s)
+            return
+        self.mission.replace_route(route_xy)
+        self.replans += 1
+        self._backed_m = 0.0
+        self._reset_progress(now_s)
+
+    def replan_failed(self, now_s: float) -> None:
+        """No route from here: right after a backup that was not blocked (a dead end), back up
+        further (up to ``max_backup_m`` in all, the same recovery); otherwise keep the route."""
+        if self._last_backup_free and self._backed_m + 1e-9 < self.config.max_backup_m and self._after_backup is not None:
+            self._asked = "no route after backing up: backing up further"
+            self._extend = True
         self._reset_progress(now_s)
 
     def _reset_progress(self, now_s: float) -> None:
@@ -195,7 +212,7 @@ class Navigator:
             moved = math.hypot(pose[0] - b.start_xy[0], pose[1] - b.start_xy[1])
             if moved < b.distance_m and now_s - b.start_s < cfg.backup_timeout_s:
                 return NavStep("backup", targets, cfg.backup_speed_mps, backup=b, reason="recovery: backing up")
-            self._end_backup(now_s, "backed up")
+            self._end_backup(now_s, "backed up", pose)
         if self._asked is not None:
             why, self._asked = self._asked, None
             return self._start_backup(now_s, pose, targets, why)
@@ -238,6 +255,14 @@ class Navigator:
 
     def _start_backup(self, now_s: float, pose: np.ndarray, targets: LocalTargets, why: str) -> NavStep:
         cfg = self.config
+        extend, self._extend = self._extend, False
+        if extend:  # the same recovery, further back
+            left = cfg.max_backup_m - self._backed_m
+            self._backup = BackupPlan(None, self._after_backup.turn_sign, (float(pose[0]), float(pose[1])), now_s,
+                                      min(cfg.backup_distance_m, left))
+            self.events.append((now_s, f"recovery {self.recoveries}: {why}"))
+            return NavStep("backup", targets, cfg.backup_speed_mps, backup=self._backup, reason=f"recovery: {why}")
+        self._backed_m = 0.0
         if self.recoveries >= cfg.max_recoveries:
             self.stuck = True
             self.events.append((now_s, f"stuck: {why} after {self.recoveries} recoveries"))
@@ -255,7 +280,12 @@ class Navigator:
         self.events.append((now_s, f"recovery {self.recoveries}: {why}, backing up" + (" along the trail" if trail is not None else " on an arc")))
         return NavStep("backup", targets, cfg.backup_speed_mps, backup=self._backup, reason=f"recovery: {why}")
 
-    def _end_backup(self, now_s: float, why: str) -> None:
+    def _end_backup(self, now_s: float, why: str, pose=None) -> None:
+        b = self._backup
+        if b is not None and pose is not None:
+            self._backed_m += math.hypot(pose[0] - b.start_xy[0], pose[1] - b.start_xy[1])
+        self._after_backup = b
+        self._last_backup_free = why == "backed up"
         self._backup = None
         self._pending = "recovery"
         self._trail.clear()
@@ -296,7 +326,9 @@ def backup_command(plan: BackupPlan, pose, local_occupancy, vehicle: BicyclePara
     -> (1, M)`` (robot frame); above ``config.backup_max_occupancy`` the backup is blocked (speed 0).
     """
     pose = np.asarray(pose, dtype=np.float64)
-    steer = -plan.turn_sign * vehicle.max_steer_rad
+    lock = vehicle.max_steer_rad
+    # Preferred first: full lock that swings the nose the right way, then gentler, straight, the other way.
+    candidates = [-plan.turn_sign * f * lock for f in (1.0, 0.5)] + [0.0] + [plan.turn_sign * f * lock for f in (0.5, 1.0)]
     if plan.trail_xy is not None:
         c, s = math.cos(pose[2]), math.sin(pose[2])
         d = plan.trail_xy - pose[:2]
@@ -306,19 +338,25 @@ def backup_command(plan: BackupPlan, pose, local_occupancy, vehicle: BicyclePara
         if far.size:
             x, y = local[far[0]]
             kappa = 2.0 * y / (x * x + y * y)
-            steer = float(np.clip(math.atan(kappa * vehicle.wheelbase_m), -vehicle.max_steer_rad, vehicle.max_steer_rad))
-    speed = -min(config.backup_speed_mps, abs(vehicle.min_speed_mps) if vehicle.min_speed_mps < 0 else config.backup_speed_mps)
-    # Check the reverse arc behind the car against the local map (robot frame: the car at the origin).
+            candidates.insert(0, float(np.clip(math.atan(kappa * vehicle.wheelbase_m), -lock, lock)))
+    speed = -config.backup_speed_mps
+    # Check each reverse arc behind the car against the local map (robot frame: the car at the
+    # origin), all in one call; the first free one is driven.
     n = max(2, int(math.ceil(config.backup_check_m / 0.05)) + 1)
     s_arc = -np.linspace(0.0, config.backup_check_m, n)
-    kappa = math.tan(steer) / vehicle.wheelbase_m
-    th = kappa * s_arc
-    if abs(kappa) > 1e-6:
-        xs, ys = np.sin(th) / kappa, (1.0 - np.cos(th)) / kappa
-    else:
-        xs, ys = s_arc, np.zeros_like(s_arc)
-    poses = np.stack([xs, ys, th], axis=-1).astype(F32)[None]
-    occ = np.asarray(local_occupancy(poses))[0]
-    if occ[1:].max(initial=0.0) > config.backup_max_occupancy:
-        return 0.0, steer, True
-    return speed, steer, False
+    kappa = np.tan(np.array(candidates))[:, None] / vehicle.wheelbase_m
+    th = kappa * s_arc[None]
+    safe_k = np.where(np.abs(kappa) > 1e-6, kappa, 1.0)
+    xs = np.where(np.abs(kappa) > 1e-6, np.sin(th) / safe_k, s_arc[None])
+    ys = np.where(np.abs(kappa) > 1e-6, (1.0 - np.cos(th)) / safe_k, 0.0)
+    poses = np.stack([xs, ys, th], axis=-1).astype(F32)
+    occ = np.asarray(local_occupancy(poses))[:, 1:]
+    hit = occ > config.backup_max_occupancy
+    free_steps = np.where(hit.any(axis=1), hit.argmax(axis=1), hit.shape[1])  # free samples before the first hit
+    whole = free_steps == hit.shape[1]
+    if whole.any():  # the most preferred arc that is free all the way
+        return speed, float(candidates[int(np.argmax(whole))]), False
+    best = int(np.argmax(free_steps))  # else the one free the longest, if at least 10 cm
+    if free_steps[best] * config.backup_check_m / (n - 1) < 0.1 - 1e-9:
+        return 0.0, float(candidates[0]), True
+    return speed, float(candidates[best]), False

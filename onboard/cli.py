@@ -240,7 +240,9 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
                 raise StartupError(f"log.run_dir: {run_dir}: {exc.strerror or exc}") from exc
         core = ControlCore(config, None, mission, planner=planner)
         runtime = Runtime(config, RPLidarS2(config.lidar.driver), ViconReceiver(config.pose.vicon), actuator, core, Notifier(), run_log)
-        navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m)
+        navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m, core.poses.latest.yaw_rad)
+        navigator.state["mission_goal"] = lambda: None if core.mission is None else (
+            tuple(core.mission.goal) if core.mission.goal_yaw is None else (*core.mission.goal, core.mission.goal_yaw))
         runtime.command_server = CommandServer(default_socket_path(), runtime, navigator, run_log)
         runtime.replanner = navigator.replan
         if mission is None and goal is not None:

@@ -6,6 +6,8 @@ socket's mode ``0660`` limit it to the service's user and group). One request pe
 reply per line, both JSON::
 
     {"cmd": "goal", "x": 6.0, "y": 4.0}            -> {"ok": true, "message": "goal (6.00, 4.00): route 12.4 m"}
+    {"cmd": "goal", "x": 6.0, "y": 4.0, "yaw": 1.57, "xy_tolerance": 0.2, "yaw_tolerance": 0.3}
+                                                    -> a goal pose: arrive facing yaw [rad], within the tolerances [m, rad]
     {"cmd": "route", "waypoints": [[x, y], ...]}    -> {"ok": true, ...}
     {"cmd": "rearm"}                                -> {"ok": true, "message": "re-arm requested; ..."}
     {"cmd": "cancel"}                               -> the robot brakes and waits for a goal
@@ -24,6 +26,7 @@ import logging
 import math
 import os
 import socket
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -45,6 +48,29 @@ def default_socket_path() -> Path:
     """``$RUNTIME_DIRECTORY/control.sock`` (systemd), else ``/run/cfu-onboard/control.sock``."""
     base = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0] or "/run/cfu-onboard"
     return Path(base) / "control.sock"
+
+
+@dataclass(frozen=True)
+class GoalSpec:
+    """A goal as an operator gives it: ``xy`` [m], an optional heading ``yaw`` [rad] and tolerances
+    (None: the configured ones, ``control.goal_tolerance_m`` and ``control.navigator``)."""
+
+    xy: tuple[float, float]
+    yaw: float | None = None
+    xy_tolerance_m: float | None = None
+    yaw_tolerance_rad: float | None = None
+
+
+def _optional_number(req: dict, key: str, open_range: tuple[float, float] | None) -> float | None:
+    """``req[key]`` as a finite float (None when absent), inside ``(lo, hi]`` when a range is given."""
+    if req.get(key) is None:
+        return None
+    value = req[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise CommandError(f"goal: {key!r} must be a finite number, got {value!r}")
+    if open_range is not None and not open_range[0] < value <= open_range[1]:
+        raise CommandError(f"goal: {key!r} {value} is outside ({open_range[0]}, {open_range[1]}]")
+    return float(value)
 
 
 def _finite_xy(value, what: str) -> tuple[float, float]:
@@ -182,7 +208,9 @@ class CommandServer:
             return {"ok": True, "message": "mission cancelled: braking, waiting for a goal"}
         if cmd == "goal":
             xy = _finite_xy((req.get("x"), req.get("y")), "goal")
-            mission = await asyncio.get_running_loop().run_in_executor(None, self._mission_for, xy, None)
+            pose_goal = GoalSpec(xy, _optional_number(req, "yaw", None), _optional_number(req, "xy_tolerance", (0.0, 100.0)),
+                                 _optional_number(req, "yaw_tolerance", (0.0, math.pi)))
+            mission = await asyncio.get_running_loop().run_in_executor(None, self._mission_for, pose_goal, None)
         elif cmd == "route":
             pts = req.get("waypoints")
             if not isinstance(pts, list) or not pts:
@@ -196,7 +224,7 @@ class CommandServer:
         rt.core.set_mission(mission)
         return {"ok": True, "message": self._describe(mission)}
 
-    def _mission_for(self, goal: tuple[float, float], route):
+    def _mission_for(self, goal: "GoalSpec | tuple[float, float]", route):
         try:
             return self.navigator(goal, route)
         except ValueError as exc:  # PlanningError and friends: name the problem, change nothing
@@ -205,7 +233,7 @@ class CommandServer:
     @staticmethod
     def _describe(mission) -> str:
         g = mission.goal
-        text = f"goal ({g[0]:.2f}, {g[1]:.2f})"
+        text = f"goal ({g[0]:.2f}, {g[1]:.2f})" + (f" facing {mission.goal_yaw:.2f} rad" if mission.goal_yaw is not None else "")
         return text + (f": route {mission.length_m:.1f} m, {len(mission.route)} waypoints" if mission.route is not None else ": no route")
 
     def status(self) -> dict:
@@ -218,6 +246,7 @@ class CommandServer:
             "budget": core.governor.budget,
             "pose": None if pose is None else [pose.x_m, pose.y_m, pose.yaw_rad],
             "goal": None if m is None else [float(v) for v in m.goal],
+            "goal_yaw": None if m is None else m.goal_yaw,
             "route_m": None if m is None or m.route is None else round(m.length_m, 2),
             "arrived": core.arrived,
             "cycles": core.counters.cycles,
@@ -251,6 +280,17 @@ def send_command(path: str | Path, request: dict, timeout_s: float = 30.0) -> di
         raise CommandError(f"{path}: unreadable reply {buf[:200]!r}") from exc
 
 
+def replan_route(planner, pose, goal, obstacles) -> np.ndarray:
+    """A new route ``(N, 2)`` from ``pose`` (a :class:`onboard.estimation.StampedPose`, heading
+    included) to ``goal`` ``(x, y[, yaw])`` around the ``obstacles (N, 2)`` the map does not know;
+    with nothing new in the way (a recovery, or the car left its route) a fresh route from where
+    it is. Raises :class:`cfu.planning.PlanningError` when there is none."""
+    start = (pose.x_m, pose.y_m, pose.yaw_rad)
+    target = tuple(float(v) for v in goal)
+    route = planner.replan(start, target, obstacles) or planner.plan(start, target)
+    return route.waypoints
+
+
 def make_navigator(config, grid=None) -> Callable:
     """``(goal, route) -> Mission``: a given route is checked and used; a goal alone gets a route
     from the global planner on ``grid`` (the configured map) or none without a map."""
@@ -262,8 +302,11 @@ def make_navigator(config, grid=None) -> Callable:
     state = {"pose": None}
 
     def navigate(goal, route):
+        spec = goal if isinstance(goal, GoalSpec) else GoalSpec(tuple(goal))
+        goal_xy = spec.xy
+        target = goal_xy if spec.yaw is None else (*goal_xy, spec.yaw)
         if planner is not None:
-            planner.check_free(goal, "goal")
+            planner.check_free(goal_xy, "goal")
             if route is not None:
                 for i, p in enumerate(route):
                     planner.check_inside(p, f"route[{i}]")
@@ -271,12 +314,14 @@ def make_navigator(config, grid=None) -> Callable:
             pose = state["pose"]() if callable(state["pose"]) else None
             if pose is None:
                 raise CommandError("no pose yet: cannot plan a route to the goal")
-            route = planner.plan((pose[0], pose[1]), goal).waypoints
-        return Mission(goal, None if route is None else np.asarray(route), ctl.mission)
+            # From the pose, heading included: the car's planner keeps to its turning radius.
+            route = planner.plan((pose[0], pose[1], pose[2]), target).waypoints
+        return Mission(goal_xy, None if route is None else np.asarray(route), ctl.mission, spec.yaw, spec.xy_tolerance_m, spec.yaw_tolerance_rad)
 
     def replan(pose, obstacles, goal):
-        route = planner.replan((pose.x_m, pose.y_m), (float(goal[0]), float(goal[1])), obstacles)
-        return None if route is None else route.waypoints
+        mission_goal = state.get("mission_goal")
+        target = mission_goal() if callable(mission_goal) and mission_goal() is not None else goal
+        return replan_route(planner, pose, target, obstacles)
 
     navigate.state = state
     navigate.replan = replan if planner is not None else None

@@ -7,6 +7,7 @@ actuator. Units are SI and in every name.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +16,7 @@ from cfu.configuration import ConfigError, from_mapping, load_yaml
 from cfu.controllers import CONTROLLER_NAMES, ControllerConfig
 from cfu.inference import SessionConfig
 from cfu.mission import MissionConfig
+from cfu.navigator import NavigatorConfig
 from cfu.perception import LocalMapSpec
 from cfu.planning import PlannerConfig
 from cfu.plant import PlantConfig
@@ -140,6 +142,9 @@ class ControlSection:
     map_cell_size_m: float = field(default=0.0, metadata={"range": (0.0, 10.0)})
     planner: PlannerConfig = PlannerConfig()
     mission: MissionConfig = MissionConfig()
+    # Goal checking (yaw, stopped), progress checks and recoveries (cfu.navigator); its xy
+    # tolerance is goal_tolerance_m.
+    navigator: NavigatorConfig = NavigatorConfig()
     goal_tolerance_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
     # Near the goal the speed command is capped at sqrt(2 a d) so that the robot can stop there.
     goal_approach_decel_mps2: float = field(default=1.5, metadata={"range": (0.1, 20.0)})
@@ -292,6 +297,13 @@ class RobotConfig:
                 "control.mpc.vehicle.max_speed_mps",
                 f"{mpc.vehicle.max_speed_mps} exceeds actuator.actuator.max_speed_mps {act.max_speed_mps}",
             )
+
+    @property
+    def plant_vehicle(self):
+        """The simulated car's speed range: what the actuator can drive, reverse included (the
+        controller's ``mpc.vehicle.min_speed_mps`` is a planning floor, not the car's)."""
+        v = self.control.mpc.vehicle
+        return dataclasses.replace(v, min_speed_mps=min(v.min_speed_mps, -self.actuator.actuator.max_reverse_speed_mps, 0.0))
 
     def _check_reverse(self, floor: float | None) -> None:
         """The safety layer's reverse limit against the actuator's and the controller's."""

@@ -285,6 +285,8 @@ class ControlCore:
             stale_after_s={"lidar": config.lidar.stale_after_s, "pose": config.pose.stale_after_s},
             auto_rearm=config.safety.auto_rearm,
             arm_on_start=config.safety.arm_on_start if arm_on_start is None else arm_on_start,
+            max_reverse_speed_mps=config.safety.max_reverse_speed_mps,
+            direction_change_below_mps=config.safety.direction_change_below_mps,
         )
         self.governor = BudgetGovernor(ctl.overload, mpc.budget)
         self.poses = PoseBuffer(config.pose.buffer_s)
@@ -303,6 +305,7 @@ class ControlCore:
         self.replans = 0
         self._executed: tuple[float, PlanResult, Command] | None = None  # the last plan sent: (its time, result, command)
         self._last_local_map = None  # the last plan's, for the obstacles of a navigator's re-plan
+        self._now_s = 0.0  # the last cycle's time (re-plans arrive between cycles)
 
     # -- inputs --------------------------------------------------------------------------------------
 
@@ -370,9 +373,18 @@ class ControlCore:
         """A re-planned route to the same goal (:meth:`take_replan`'s answer; None: nothing new
         blocks the route, keep it)."""
         if self.mission is not None and route_xy is not None:
-            self.mission.replace_route(route_xy)
+            if self.navigator is not None:
+                self.navigator.replace_route(route_xy, self._now_s)
+            else:
+                self.mission.replace_route(route_xy)
             self.replans += 1
-            log.info("route re-planned around new obstacles (%d so far)", self.replans)
+            log.info("route re-planned (%d so far)", self.replans)
+
+    def replan_failed(self, reason: str) -> None:
+        """The re-plan found no route (the navigator backs up further after a backup into a dead end)."""
+        log.warning("re-plan failed: %s", reason)
+        if self.navigator is not None:
+            self.navigator.replan_failed(self._now_s)
 
     def set_mission(self, mission: Mission | None) -> None:
         """A new goal or route (from the command socket); the controller forgets the old plan."""
@@ -397,6 +409,7 @@ class ControlCore:
     def begin(self, now_s: float) -> CycleInputs | CycleOutput:
         """Check the inputs at ``now_s``; a brake (:class:`CycleOutput`) or a plan's inputs."""
         self.counters.cycles += 1
+        self._now_s = now_s
         scan, pose = self.scan, self.poses.latest
         stale = self._stale_sources(now_s)
         record = {"t": now_s, "stale": stale}
@@ -487,7 +500,7 @@ class ControlCore:
             # Even the best plan hits something, and too close to slow down gently: brake now.
             self.counters.collision_brakes += 1
             return self._brake(record, f"collision ahead ({result.collision_ahead_m:.2f} m)", result=result)
-        cmd = self.safety.guard(result.steer_rad, result.speed_mps)
+        cmd = self.safety.guard(result.steer_rad, result.speed_mps, inputs.speed_mps)
         self._executed = (inputs.now_s, result, cmd) if not cmd.brake else None
         return CycleOutput(cmd, self._finish_record(record, cmd), result, scan=inputs.scan)
 
@@ -515,7 +528,7 @@ class ControlCore:
         k = int(round((now_s - planned_s) / self.config.control.mpc.dt_s))
         if k >= nominal.shape[0]:
             return self._brake(record, "held: the last plan is used up")
-        cmd = self.safety.guard(float(nominal[k, 1]), last.speed_mps)
+        cmd = self.safety.guard(float(nominal[k, 1]), last.speed_mps, self.speed.estimate(now_s))
         record.update(held_step=k)
         return CycleOutput(cmd, self._finish_record(record, cmd), None)
 

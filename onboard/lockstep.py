@@ -248,7 +248,7 @@ class LockstepSim:
         self.t = 0.0
         self.rng = np.random.default_rng(config.control.seed)
         mpc = config.control.mpc
-        self.plant = Plant(grid, sim.start_pose, mpc.vehicle, mpc.cost.footprint.points(), sim.plant)
+        self.plant = Plant(grid, sim.start_pose, config.plant_vehicle, mpc.cost.footprint.points(), sim.plant)
         channel = f"cfu-lockstep-{uuid.uuid4().hex[:8]}"
         self._ecu_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self._act_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -330,7 +330,7 @@ class LockstepSim:
             try:
                 self.core.replace_route(self.replanner(req[0], req[1], self.core.mission.goal))
             except ValueError as exc:
-                log.warning("re-plan failed: %s", exc)
+                self.core.replan_failed(str(exc))
         if out.arrived and self.config.safety.brake_on_arrival:
             self.summary.outcome = "arrived"
 

@@ -251,7 +251,7 @@ class CycleIO:
         :meth:`ControlCore.hold`, which the replay skips)."""
         cmd = out.command
         floor = self.config.drive_floor_mps
-        if cmd.brake or (floor is not None and cmd.speed_mps < floor):
+        if cmd.brake or (floor is not None and abs(cmd.speed_mps) < floor):
             # Below the VESC's minimum ERPM its firmware brakes anyway: say so, not a speed.
             self.actuator.brake()
             self.brakes += 1
@@ -486,7 +486,8 @@ class Runtime:
         try:
             route = await asyncio.get_running_loop().run_in_executor(None, self.replanner, pose, obstacles, mission.goal)
         except ValueError as exc:  # no way around: keep the old route, the local planner still tries
-            log.warning("re-plan failed: %s", exc)
+            if self.core.mission is mission:
+                self.core.replan_failed(str(exc))
             return
         if self.core.mission is mission:
             self.core.replace_route(route)

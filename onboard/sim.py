@@ -60,11 +60,13 @@ class SimWorld:
         """``(pose, obstacle points, goal) -> route`` on the configured map, or None."""
         if self.planner is None:
             return None
-        planner = self.planner
+        from .commands import replan_route
+
+        planner, mission = self.planner, self.mission
 
         def replan(pose, obstacles, goal):
-            route = planner.replan((pose.x_m, pose.y_m), (float(goal[0]), float(goal[1])), obstacles)
-            return None if route is None else route.waypoints
+            target = tuple(goal) if mission.goal_yaw is None else (*goal, mission.goal_yaw)
+            return replan_route(planner, pose, target, obstacles)
 
         return replan
 
@@ -95,7 +97,10 @@ def load_world(config: RobotConfig, goal_xy: tuple[float, float] | None = None, 
         planner = GlobalPlanner(grid if map_path == path else load_map(map_path, ctl.map_cell_size_m or None)[0], ctl.planner)
     route = route_xy if route_xy is not None else ctl.route_xy_m
     if route is None and planner is not None:
-        route = planner.plan(tuple(sim.start_pose[:2]), goal).waypoints
+        try:  # from the start pose, heading included
+            route = planner.plan(tuple(sim.start_pose), goal).waypoints
+        except ValueError as exc:  # e.g. facing a wall too close to turn: the navigator backs up, then re-plans
+            log.warning("no route from the start pose (%s): starting towards the goal", exc)
     return SimWorld(grid, path, Mission(goal, route, ctl.mission), planner)
 
 
@@ -207,7 +212,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     act_cfg = config.actuator.actuator
     act_cfg = replace(act_cfg, vesc=replace(act_cfg.vesc, timeout_s=sim.ecu_timeout_s))
     ecu = FakeEcu(ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s)
-    plant = Plant(grid, sim.start_pose, mpc.vehicle, mpc.cost.footprint.points(), sim.plant)
+    plant = Plant(grid, sim.start_pose, config.plant_vehicle, mpc.cost.footprint.points(), sim.plant)
     plant_thread = _PlantThread(plant, ecu, sim.plant_rate_hz)
     lidar_spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
     rng = np.random.default_rng(config.control.seed)

@@ -1,0 +1,91 @@
+"""Arriving like a robot, in lockstep: the runtime with the fakes backs out of a wall and a dead end,
+and re-plans after missing a door (cfu.navigator through onboard.core)."""
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cfu.maps import GridGeometry, OccupancyGrid, save_ros_map
+from onboard.config import load_config
+from onboard.lockstep import LockstepSim
+from onboard.planner import build_controller
+from onboard.sim import load_world, sim_config
+
+ROOT = Path(__file__).resolve().parents[1]
+RES = 0.05
+
+
+def _world(tmp_path: Path, size_m: tuple[float, float], walls: list[tuple[float, float, float, float]], name: str = "w") -> Path:
+    """A ROS map of ``size_m`` with an outer wall and boxes ``(x0, y0, x1, y1)`` [m] occupied."""
+    w, h = size_m
+    geom = GridGeometry((int(round(h / RES)), int(round(w / RES))), RES, (0.0, 0.0))
+    occ = np.zeros(geom.shape, bool)
+    occ[:3, :] = occ[-3:, :] = True
+    occ[:, :3] = occ[:, -3:] = True
+    ys, xs = np.mgrid[0 : geom.shape[0], 0 : geom.shape[1]]
+    cx, cy = (xs + 0.5) * RES, (geom.shape[0] - 1 - ys + 0.5) * RES
+    for x0, y0, x1, y1 in walls:
+        occ |= (cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)
+    return save_ros_map(tmp_path / f"{name}.yaml", OccupancyGrid(occ, geom))
+
+
+def _run(world: Path, start, goal, time_limit_s: float = 40.0, seed: int = 0, **control):
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    cfg = replace(cfg, sim=replace(cfg.sim, world=str(world), start_pose=tuple(start), goal_xy_m=tuple(goal)),
+                  control=replace(cfg.control, controller="mppi", seed=seed,
+                                  mpc=replace(cfg.control.mpc, budget=512, vehicle=replace(cfg.control.mpc.vehicle, max_speed_mps=1.0)),
+                                  **{"map": str(world), **control}))
+    cfg = sim_config(cfg)
+    w = load_world(cfg)
+    controller, _ = build_controller(cfg)
+    sim = LockstepSim(cfg, controller, w.grid, w.mission, 0.02, None, None, replanner=w.replanner())
+    try:
+        res = sim.run(time_limit_s, stop_on_arrival=True)
+    finally:
+        sim.close()
+    return sim, res
+
+
+def _events(sim) -> list[str]:
+    return [e for _, e in sim.core.navigator.events] if sim.core.navigator is not None else []
+
+
+@pytest.mark.slow
+def test_a_car_facing_a_wall_40_cm_away_backs_out_and_arrives(tmp_path):
+    # A 6 x 3 m room; the car's nose (0.4 m ahead of the rear axle) 0.4 m from the left wall, the goal behind it.
+    world = _world(tmp_path, (6.0, 3.0), [])
+    x0 = 0.15 + 0.4 + 0.4
+    sim, res = _run(world, (x0, 1.5, math.pi), (5.0, 1.5))
+    assert res.success and not res.collided, (res.summary.outcome, _events(sim))
+    assert sim.core.navigator.recoveries_total >= 1
+    backups = [r for r in res.records if r.get("nav") == "backup"]
+    assert backups and min(r["cmd"][1] for r in backups) < 0.0  # it really drove backwards
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="open (issue 27): after backing out the forward-only car planner finds no route "
+                   "from the corridor's mouth, and the backups stop at the corridor's walls")
+def test_a_car_in_a_dead_end_backs_out_and_arrives(tmp_path):
+    # A 1.0 m wide, 3 m deep dead-end corridor off a 4 m room; the car inside facing its closed end.
+    walls = [(2.0, 0.0, 5.0, 1.5), (2.0, 2.5, 5.0, 4.0)]  # the corridor y in [1.5, 2.5], x from 2 to the end wall
+    world = _world(tmp_path, (5.0, 4.0), walls)
+    sim, res = _run(world, (4.1, 2.0, 0.0), (0.8, 3.2), time_limit_s=60.0)
+    assert res.success and not res.collided, (res.summary.outcome, _events(sim))
+    assert sim.core.navigator.recoveries_total >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="open (issue 27): the re-plan around the closed door fails, the car backs up and stalls")
+def test_a_missed_door_makes_the_car_replan_and_arrive(tmp_path):
+    # Two parallel corridors joined at both ends; the route turns through a door the robot's map
+    # knows, but in the world that door is closed: the car takes the other way after re-planning.
+    walls = [(0.0, 1.8, 8.0, 2.2)]  # the wall between the corridors, open at x > 8
+    door_closed = walls + [(2.5, 0.0, 2.7, 1.8)]  # in the world only: the lower corridor is blocked at x = 2.5..2.7
+    prior = _world(tmp_path, (10.0, 4.0), walls, "prior")
+    world = _world(tmp_path, (10.0, 4.0), door_closed, "world")
+    sim, res = _run(world, (0.8, 0.9, 0.0), (5.0, 0.9), time_limit_s=90.0, map=str(prior))
+    assert res.success and not res.collided, (res.summary.outcome, _events(sim))
+    assert sim.core.replans >= 1
