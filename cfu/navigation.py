@@ -187,16 +187,27 @@ def _first_route(planner, task: MapTask, goal_pose: tuple, route: np.ndarray | N
     from .planning import PlanningError
 
     try:
-        return planner.plan(tuple(task.start), goal_pose).waypoints, None
+        return _car_route(planner, tuple(task.start), goal_pose), None
     except PlanningError as exc:
         return None, str(exc)
+
+
+def _car_route(planner, start: tuple, goal: tuple) -> np.ndarray:
+    """The car's route from a pose; where its search finds none in time, the grid route between
+    the points (the local planner still keeps to the turning radius; better than no guidance)."""
+    from .planning import PlanningError
+
+    try:
+        return planner.plan(start, goal).waypoints
+    except PlanningError:
+        return planner.plan(tuple(start[:2]), tuple(goal[:2])).waypoints
 
 
 def _replan(planner, pose, goal_pose) -> np.ndarray | None:
     from .planning import PlanningError
 
     try:
-        return planner.plan(tuple(float(v) for v in pose), goal_pose).waypoints
+        return _car_route(planner, tuple(float(v) for v in pose), goal_pose)
     except PlanningError:
         return None
 

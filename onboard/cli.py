@@ -67,8 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--socket", type=Path, default=None, help="the command socket (default: $RUNTIME_DIRECTORY/control.sock or /run/cfu-onboard/control.sock)")
     ts = t.add_subparsers(dest="ctl_command", required=True)
     g = ts.add_parser("goal", help="drive to a goal (a route from the global planner when a map is configured)")
-    g.add_argument("x", type=float)
-    g.add_argument("y", type=float)
+    g.add_argument("x", type=float, help="goal x [m, pose frame]")
+    g.add_argument("y", type=float, help="goal y [m, pose frame]")
+    g.add_argument("--yaw", type=float, default=None, help="arrive facing this heading [rad] (default: any heading)")
+    g.add_argument("--xy-tolerance", type=float, default=None, help="[m] (default: control.goal_tolerance_m)")
+    g.add_argument("--yaw-tolerance", type=float, default=None, help="[rad] (default: control.navigator.goal_yaw_tolerance_rad)")
     rt = ts.add_parser("route", help="follow the route in FILE ('x y' lines or a JSON list of pairs)")
     rt.add_argument("file", type=Path)
     ts.add_parser("rearm", help="clear latched faults once every source is fresh (a person decides)")
@@ -114,6 +117,9 @@ def _ctl(args) -> int:
     try:
         if args.ctl_command == "goal":
             req = {"cmd": "goal", "x": args.x, "y": args.y}
+            for key, value in (("yaw", args.yaw), ("xy_tolerance", args.xy_tolerance), ("yaw_tolerance", args.yaw_tolerance)):
+                if value is not None:
+                    req[key] = value
         elif args.ctl_command == "route":
             req = {"cmd": "route", "waypoints": read_route_file(args.file)}
         else:

@@ -11,8 +11,9 @@ Scenes and maps: the families ``polygon`` (the paper's), ``barn`` (generated; th
 navigation, every map under ``--maps DIR``. Results go to ``--out`` (default ``results/``):
 ``<experiment>/rows.jsonl`` (one row per scene x configuration x sampler, or per episode; a rerun
 skips finished rows), ``summary.json``, ``table.md``, CSV files (and per-level plots for
-uniformity), each from the rows of that run only. Navigation on your maps goes to
-``navigation-maps/``.
+uniformity), each from the rows of that run only, and for navigation ``failures/``: every episode
+of the run that did not succeed, drawn over its map. Navigation on your maps goes to
+``navigation-maps/`` (``docs/tasks.md``: maps, settings and task files).
 """
 
 from __future__ import annotations
@@ -81,6 +82,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     n.add_argument("--arrival", choices=("paper", "robot"), default="paper",
                    help="paper: forward speeds, success when the path passes the goal point (the paper's tables); robot: the goal "
                         "pose within tolerance and stopped, with stop, reverse, recovery and the car's own re-planned route (default: paper)")
+    n.add_argument("--no-recovery", action="store_true",
+                   help="--arrival robot without backups, progress checks and re-plans (the comparison run; default: with them)")
     n.add_argument("--max-time", type=float, default=None, help="fixed time limit [s] (default: from the route length, cfu.navigation.time_limit_for)")
     n.add_argument("--controller-config", type=Path, default=None,
                    help="YAML of controller settings (fields of cfu.controllers.ControllerConfig, e.g. 'warm_start_candidate: false') "
@@ -217,6 +220,10 @@ def navigation_config(args):
         overrides["controller"] = controller_config_from_yaml(args.controller_config)
     overrides["route"] = args.route
     overrides["arrival"] = args.arrival
+    if args.no_recovery:
+        from ..navigator import NavigatorConfig
+
+        overrides["navigator"] = NavigatorConfig(recovery=False)
     overrides["barn_dir"] = str(args.barn_dir) if args.barn_dir else None
     if args.maps:
         overrides["maps_dir"] = str(args.maps)
@@ -269,7 +276,10 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
     }
     plotted, why_not = failure_plots(args.out / name / "failures", store.select(keys), plan.tasks)
     meta["failure_plots"] = len(plotted) if why_not is None else why_not
-    print(f"failures: {len(plotted)} plots in {args.out / name / 'failures'}" if why_not is None else f"failures: no plots ({why_not})")
+    if why_not is not None:
+        print(f"failures: no plots ({why_not})")
+    elif plotted:
+        print(f"failures: {len(plotted)} plots in {args.out / name / 'failures'}")
     if config.maps_dir:
         meta.pop("families")
         # The same episodes run with the other route mode (goal only / routed), when they are stored:
