@@ -157,8 +157,8 @@ def _failure_figure(path: Path, row: dict, nav_task) -> None:
     cells, extent = _crop(world.occupied, world.geometry, view)
     ax.imshow(cells, cmap="Greys", vmin=0, vmax=1.6, extent=extent, origin="upper", interpolation="nearest")
     if planner is not world and planner.geometry == world.geometry:
-        for differ, colour, label in ((world.occupied & ~planner.occupied, (0.85, 0.1, 0.1, 0.45), "obstacle the prior map lacks"),
-                                      (~world.occupied & planner.occupied, (0.1, 0.3, 0.9, 0.35), "prior obstacle not in the world")):
+        for differ, colour, label in ((world.occupied & ~planner.occupied, (0.85, 0.1, 0.1, 0.45), "obstacle the planner's map lacks"),
+                                      (~world.occupied & planner.occupied, (0.1, 0.3, 0.9, 0.35), "planner's obstacle not in the world")):
             if differ.any():
                 part, _ = _crop(differ, world.geometry, view)
                 overlay = np.zeros(part.shape + (4,))
@@ -184,7 +184,7 @@ def _failure_figure(path: Path, row: dict, nav_task) -> None:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"{row['controller']} @ {row['budget']}, {row.get('perception', '')}, route {row.get('route', 'none')}: "
-                 f"{row['outcome']} at {row.get('time_s', 0):.1f} of {row.get('time_limit_s', 0):.0f} s\n{row['map']} {row['task']} trial {row.get('trial', 0)}",
+                 f"{row['outcome']} at {row.get('time_s', 0):.1f} of {row.get('time_limit_s', 0):.1f} s\n{row['map']} {row['task']} trial {row.get('trial', 0)}",
                  fontsize=8)
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
@@ -194,8 +194,8 @@ def _failure_figure(path: Path, row: dict, nav_task) -> None:
 
 def failure_plots(folder: Path, rows: list[dict], tasks: list) -> tuple[list[Path], str | None]:
     """Draw every episode row that did not succeed over its map, in ``folder``
-    (:func:`failure_plot_name`): the map near the episode (obstacles the prior map lacks in red,
-    the prior's own in blue), the route, the path driven (rows keep the trajectory of a failed
+    (:func:`failure_plot_name`): the map near the episode (obstacles the planner's map lacks in red,
+    its own in blue), the route, the path driven (rows keep the trajectory of a failed
     episode), the start pose, the goal (and its heading) and where and how the episode ended.
     ``tasks``: the run's :class:`cfu.evaluation.tasks.NavTask` (maps and routes). Plots of
     earlier runs that this run has not are removed, so that the folder shows this run. Returns the
