@@ -146,7 +146,7 @@ def _distance_to_cells(target: np.ndarray) -> np.ndarray:
     targets), where the nearest centre alone errs by up to 0.2 cell.
     """
     h, w = target.shape
-    _, (near_r, near_c) = ndimage.distance_transform_edt(~target, return_indices=True)
+    near_r, near_c = ndimage.distance_transform_edt(~target, return_distances=False, return_indices=True)
     rows = np.arange(h, dtype=np.int32)[:, None]
     cols = np.arange(w, dtype=np.int32)[None, :]
     pad_r = np.pad(near_r.astype(np.int32), 1, mode="edge")
