@@ -1,11 +1,18 @@
 """Global path planning on a static map: the route a local planner (CFU-MPPI) then follows.
 
-:class:`GlobalPlanner` searches the map inflated by the robot's radius with a clearance cost
-(cells near walls cost more, so routes keep to the middle of corridors and doorways), using
-scikit-image's minimum-cost-path search (Dijkstra over the 8-connected grid, compiled), then
-smooths the pixel path: waypoints every ``waypoint_spacing_m``, a few passes of elastic
-smoothing that never move a waypoint into the inflated obstacles. Errors name what is wrong: a
-start or goal inside an obstacle (or off the map), or no path between them.
+:class:`GlobalPlanner` has two methods (``PlannerConfig.method``):
+
+* ``"hybrid"`` (used when the start has a heading): Hybrid A* (:mod:`cfu.hybrid_astar`), a forward
+  route of arcs no tighter than ``turn_radius_m``, with headings, that the car can drive.
+* ``"grid"`` (and any start without a heading): searches the map inflated by the robot's radius
+  with a clearance cost (cells near walls cost more, so routes keep to the middle of corridors and
+  doorways), using scikit-image's minimum-cost-path search (Dijkstra over the 8-connected grid,
+  compiled), then smooths the pixel path: waypoints every ``waypoint_spacing_m``, a few passes of
+  elastic smoothing that never move a waypoint into the inflated obstacles. Its turns are as sharp
+  as the map's corners; the environment generators use it to pick tasks.
+
+Both use the same clearance cost. Errors name what is wrong: a start or goal inside an obstacle
+(or off the map), no path between them, or none for the turning radius.
 
 :func:`geodesic_distance` gives the same search's distances from a set of points, which the
 environment generators use to pick tasks.
@@ -19,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .hybrid_astar import HybridAStar, HybridAStarError, HybridAStarSettings, clearance_cost
 from .maps import OccupancyGrid, bilinear
 
 __all__ = ["PlannerConfig", "PlanningError", "GlobalPlanner", "Route", "geodesic_distance", "path_length"]
@@ -41,16 +49,57 @@ class PlannerConfig:
     waypoint_spacing_m: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
     smoothing_passes: int = field(default=30, metadata={"range": (0, 10_000)})
     smoothing_gain: float = field(default=0.3, metadata={"range": (0.0, 0.5)})
+    # "hybrid": Hybrid A* when the start has a heading; "grid": always the grid search.
+    method: str = field(default="hybrid", metadata={"choices": ("hybrid", "grid")})
+    # The tightest arc of a hybrid route: the car's 0.561 m (0.324 m wheelbase, 30 deg) + a tracking margin.
+    turn_radius_m: float = field(default=0.65, metadata={"range": (0.05, 100.0)})
+    hybrid_cell_m: float = field(default=0.15, metadata={"range": (0.01, 10.0)})  # closed-set cell side
+    hybrid_step_m: float = field(default=0.3, metadata={"range": (0.01, 20.0)})  # arc length of one expansion
+    heading_bins: int = field(default=72, metadata={"range": (8, 1440)})  # closed-set headings (5 deg)
+    steering_samples: int = field(default=7, metadata={"range": (3, 61)})  # arcs per expansion, -1/R..+1/R
+    steer_weight: float = field(default=0.1, metadata={"range": (0.0, 100.0)})  # extra cost per m at full lock
+    steer_change_weight: float = field(default=0.3, metadata={"range": (0.0, 100.0)})  # cost [m] of a lock-to-centre change
+    heuristic_cell_m: float = field(default=0.2, metadata={"range": (0.01, 10.0)})  # the cost-to-go field's cell
+    # Weighted A*: the cost-to-go underestimates a drivable route's cost by ~10 %, and plain A* (1.0)
+    # searches every pose in that band (seconds on a 50 m floor); 1.5 is ~10x faster, routes ~1 % longer.
+    heuristic_weight: float = field(default=1.5, metadata={"range": (1.0, 10.0)})
+    expansion_batch: int = field(default=8, metadata={"range": (1, 256)})  # best open nodes expanded per numpy pass
+    goal_tolerance_m: float = field(default=0.1, metadata={"range": (0.001, 10.0)})  # a goal without heading
+    max_expansions: int = field(default=40_000, metadata={"range": (1, 100_000_000)})
+    max_plan_s: float = field(default=2.0, metadata={"range": (0.01, 3600.0)})  # a hybrid search's time bound
+
+    def __post_init__(self) -> None:
+        if self.hybrid_step_m <= math.sqrt(2.0) * self.hybrid_cell_m:
+            raise ValueError(f"hybrid_step_m ({self.hybrid_step_m}) must exceed the diagonal of hybrid_cell_m "
+                             f"({self.hybrid_cell_m}), or an expansion can stay in its own cell")
+        if self.hybrid_settings().max_turn_bins() < 1:
+            raise ValueError(f"hybrid_step_m ({self.hybrid_step_m}) at turn_radius_m ({self.turn_radius_m}) turns "
+                             f"less than one of the {self.heading_bins} heading_bins: lengthen the step or add bins")
+
+    def hybrid_settings(self) -> HybridAStarSettings:
+        """The Hybrid A* parameters of this configuration."""
+        return HybridAStarSettings(
+            turn_radius_m=self.turn_radius_m, inflation_m=self.inflation_m, cell_m=self.hybrid_cell_m,
+            step_m=self.hybrid_step_m, heading_bins=self.heading_bins, steering_samples=self.steering_samples,
+            steer_weight=self.steer_weight, steer_change_weight=self.steer_change_weight,
+            clearance_m=self.clearance_m, clearance_weight=self.clearance_weight,
+            heuristic_cell_m=self.heuristic_cell_m, heuristic_weight=self.heuristic_weight,
+            goal_tolerance_m=self.goal_tolerance_m, max_expansions=self.max_expansions,
+            max_seconds=self.max_plan_s, waypoint_spacing_m=self.waypoint_spacing_m, batch=self.expansion_batch)
 
 
 @dataclass
 class Route:
-    """A smoothed route ``(N, 2)`` [m, map frame] from start to goal, and how it was found."""
+    """A route ``waypoints (N, 2)`` [m, map frame] from start to goal, and how it was found.
+
+    ``headings (N,)`` [rad, map frame]: the car's heading at each waypoint (hybrid routes; None for
+    grid routes). ``cells_searched``: grid pixels reached, or Hybrid A* expansions."""
 
     waypoints: np.ndarray
     length_m: float
     seconds: float
     cells_searched: int
+    headings: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.waypoints)
@@ -64,14 +113,7 @@ def path_length(xy: np.ndarray) -> float:
 def _costs(grid: OccupancyGrid, config: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel step cost (inf inside the inflated obstacles) and the clearance beyond inflation."""
     free_beyond = grid.sdf - config.inflation_m
-    cost = np.full(free_beyond.shape, np.inf)
-    ok = free_beyond > 0
-    if config.clearance_m > 0:
-        near = np.clip(1.0 - free_beyond / config.clearance_m, 0.0, 1.0)
-        cost[ok] = 1.0 + config.clearance_weight * near[ok] ** 2
-    else:
-        cost[ok] = 1.0
-    return cost, free_beyond
+    return clearance_cost(free_beyond, config.clearance_m, config.clearance_weight), free_beyond
 
 
 def geodesic_distance(grid: OccupancyGrid, sources_xy: np.ndarray, inflation_m: float = 0.25) -> np.ndarray:
@@ -89,13 +131,22 @@ def geodesic_distance(grid: OccupancyGrid, sources_xy: np.ndarray, inflation_m: 
 
 
 class GlobalPlanner:
-    """Routes on one static map (the costs are computed once, routes are then ~a second at
-    4 M cells)."""
+    """Routes on one static map (the costs are computed once, grid routes are then ~a second at
+    4 M cells). The Hybrid A* search is built on first use and keeps the cost-to-go field of the
+    last goals (see :class:`cfu.hybrid_astar.HybridAStar`), so re-plans to a goal are cheaper."""
 
     def __init__(self, grid: OccupancyGrid, config: PlannerConfig = PlannerConfig()):
         self.grid = grid
         self.config = config
         self.cost, self._clear = _costs(grid, config)
+        self._hybrid: HybridAStar | None = None
+
+    @property
+    def hybrid(self) -> HybridAStar:
+        """The Hybrid A* search on this map (built on first use)."""
+        if self._hybrid is None:
+            self._hybrid = HybridAStar(self.grid.geometry, self._clear, self.config.hybrid_settings())
+        return self._hybrid
 
     def check_inside(self, xy: tuple[float, float], what: str) -> None:
         """A :class:`PlanningError` if ``xy`` is off the map."""
@@ -118,9 +169,31 @@ class GlobalPlanner:
             )
         return r, c
 
-    def plan(self, start_xy: tuple[float, float], goal_xy: tuple[float, float], blocked_xy: np.ndarray | None = None) -> Route:
-        """A route from ``start_xy`` to ``goal_xy`` [m]; ``blocked_xy (N, 2)``: obstacle points
-        seen since the map was made (the local map's hits), inflated like the map's own."""
+    def plan(self, start: tuple[float, ...], goal: tuple[float, ...], blocked_xy: np.ndarray | None = None) -> Route:
+        """A route from ``start`` to ``goal``: each ``(x_m, y_m)`` or ``(x_m, y_m, yaw_rad)``, map frame.
+
+        With method ``"hybrid"`` and a start heading: a Hybrid A* route the car can drive forward
+        (arcs no tighter than ``turn_radius_m``, with ``headings``), ending at the goal's heading if
+        it has one. Otherwise the grid route (headings ignored). ``blocked_xy (N, 2)`` [m]: obstacle
+        points seen since the map was made (the local map's hits), inflated like the map's own.
+        """
+        start_xy, start_yaw = _split_pose(start, "start")
+        goal_xy, goal_yaw = _split_pose(goal, "goal")
+        if self.config.method == "hybrid" and start_yaw is not None:
+            return self._plan_hybrid(start_xy, start_yaw, goal_xy, goal_yaw, blocked_xy)
+        return self._plan_grid(start_xy, goal_xy, blocked_xy)
+
+    def _plan_hybrid(self, start_xy: tuple[float, float], start_yaw: float, goal_xy: tuple[float, float],
+                     goal_yaw: float | None, blocked_xy: np.ndarray | None) -> Route:
+        self.check_free(start_xy, "start")
+        self.check_free(goal_xy, "goal")
+        try:
+            path = self.hybrid.plan((start_xy[0], start_xy[1], start_yaw), goal_xy, goal_yaw, blocked_xy)
+        except HybridAStarError as exc:
+            raise PlanningError(str(exc)) from exc
+        return Route(path.poses[:, :2].copy(), path.length_m, path.seconds, path.expansions, path.poses[:, 2].copy())
+
+    def _plan_grid(self, start_xy: tuple[float, float], goal_xy: tuple[float, float], blocked_xy: np.ndarray | None) -> Route:
         from skimage.graph import MCP_Geometric
 
         t0 = time.perf_counter()
@@ -146,13 +219,13 @@ class GlobalPlanner:
             return points
         return points[bilinear(self.grid.sdf, self.grid.geometry, points) > margin_m]
 
-    def replan(self, start_xy: tuple[float, float], goal_xy: tuple[float, float], seen_xy: np.ndarray) -> Route | None:
-        """A new route around the obstacles in ``seen_xy`` that the map does not know, or None
-        when there are none (the route is not blocked by anything new)."""
+    def replan(self, start: tuple[float, ...], goal: tuple[float, ...], seen_xy: np.ndarray) -> Route | None:
+        """A new route (as :meth:`plan`: poses or points) around the obstacles in ``seen_xy`` that
+        the map does not know, or None when there are none (the route is not blocked by anything new)."""
         new = self.unknown_obstacles(seen_xy)
         if len(new) == 0:
             return None
-        return self.plan(start_xy, goal_xy, new)
+        return self.plan(start, goal, new)
 
     def _with_obstacles(self, points: np.ndarray, start_rc: tuple[int, int]) -> np.ndarray:
         """The cost array with new obstacle points inflated by the robot radius (never the start)."""
@@ -183,6 +256,14 @@ class GlobalPlanner:
             ok = bilinear(self._clear, geom, cand.astype(F32)) > 0.0
             pts[1:-1][ok] = cand[ok]
         return pts
+
+
+def _split_pose(pose: tuple[float, ...], what: str) -> tuple[tuple[float, float], float | None]:
+    """``((x, y), yaw or None)`` of a point ``(x, y)`` or pose ``(x, y, yaw)``."""
+    values = np.asarray(pose, dtype=np.float64).ravel()
+    if len(values) not in (2, 3) or not np.all(np.isfinite(values)):
+        raise PlanningError(f"{what} must be finite (x, y) or (x, y, yaw), got {tuple(pose)!r}")
+    return (float(values[0]), float(values[1])), (float(values[2]) if len(values) == 3 else None)
 
 
 def _resample(xy: np.ndarray, spacing_m: float) -> np.ndarray:
