@@ -27,7 +27,7 @@ from .controllers import Controller
 from .costs import FootprintTable
 from .maps import MapTask, OccupancyGrid
 from .mission import Mission, MissionConfig
-from .navigator import Navigator, NavigatorConfig, backup_command
+from .navigator import Navigator, NavigatorConfig, backup_command, plan_car_route
 from .perception import LidarSpec, LocalMapSpec, local_map_from_scan, oracle_local_map, simulate_scan
 from .plant import ActuatorInput, Plant, PlantConfig, footprint_collides
 
@@ -187,27 +187,16 @@ def _first_route(planner, task: MapTask, goal_pose: tuple, route: np.ndarray | N
     from .planning import PlanningError
 
     try:
-        return _car_route(planner, tuple(task.start), goal_pose), None
+        return plan_car_route(planner, tuple(task.start), goal_pose), None
     except PlanningError as exc:
         return None, str(exc)
-
-
-def _car_route(planner, start: tuple, goal: tuple) -> np.ndarray:
-    """The car's route from a pose; where its search finds none in time, the grid route between
-    the points (the local planner still keeps to the turning radius; better than no guidance)."""
-    from .planning import PlanningError
-
-    try:
-        return planner.plan(start, goal).waypoints
-    except PlanningError:
-        return planner.plan(tuple(start[:2]), tuple(goal[:2])).waypoints
 
 
 def _replan(planner, pose, goal_pose) -> np.ndarray | None:
     from .planning import PlanningError
 
     try:
-        return _car_route(planner, tuple(float(v) for v in pose), goal_pose)
+        return plan_car_route(planner, tuple(float(v) for v in pose), goal_pose)
     except PlanningError:
         return None
 

@@ -32,7 +32,7 @@ import numpy as np
 from .dynamics import BicycleParams
 from .mission import LocalTargets, Mission
 
-__all__ = ["NavigatorConfig", "NavStep", "Navigator", "BackupPlan", "backup_command", "approach_speed", "goal_reached"]
+__all__ = ["plan_car_route", "NavigatorConfig", "NavStep", "Navigator", "BackupPlan", "backup_command", "approach_speed", "goal_reached"]
 
 F32 = np.float32
 
@@ -73,6 +73,22 @@ class NavigatorConfig:
     replan_interval_s: float = field(default=2.0, metadata={"range": (0.0, 3600.0)})
     # The recent path kept for backing up along it.
     trail_m: float = field(default=3.0, metadata={"range": (0.1, 100.0)})
+
+
+def plan_car_route(planner, start: tuple, goal: tuple, blocked_xy: np.ndarray | None = None) -> np.ndarray:
+    """The route ``(N, 2)`` for the car from ``start`` ``(x, y[, yaw])`` to ``goal`` ``(x, y[, yaw])``
+    with a :class:`cfu.planning.GlobalPlanner`: from the pose, heading included (the car's own
+    search); where that search finds none in time, the grid route between the points (the local
+    planner still keeps to the turning radius, and a route guides better than none). Raises
+    :class:`cfu.planning.PlanningError` when there is neither."""
+    from .planning import PlanningError
+
+    try:
+        return planner.plan(tuple(start), tuple(goal), blocked_xy).waypoints
+    except PlanningError:
+        if len(start) < 3:
+            raise
+        return planner.plan(tuple(start[:2]), tuple(goal[:2]), blocked_xy).waypoints
 
 
 def goal_reached(targets: LocalTargets, speed_mps: float, config: NavigatorConfig, mission: Mission | None = None) -> tuple[bool, bool]:

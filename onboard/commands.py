@@ -285,16 +285,19 @@ def replan_route(planner, pose, goal, obstacles) -> np.ndarray:
     included) to ``goal`` ``(x, y[, yaw])`` around the ``obstacles (N, 2)`` the map does not know;
     with nothing new in the way (a recovery, or the car left its route) a fresh route from where
     it is. Raises :class:`cfu.planning.PlanningError` when there is none."""
+    from cfu.navigator import plan_car_route
+
     start = (pose.x_m, pose.y_m, pose.yaw_rad)
     target = tuple(float(v) for v in goal)
-    route = planner.replan(start, target, obstacles) or planner.plan(start, target)
-    return route.waypoints
+    new = planner.unknown_obstacles(obstacles) if obstacles is not None else None
+    return plan_car_route(planner, start, target, new if new is not None and len(new) else None)
 
 
 def make_navigator(config, grid=None) -> Callable:
     """``(goal, route) -> Mission``: a given route is checked and used; a goal alone gets a route
     from the global planner on ``grid`` (the configured map) or none without a map."""
     from cfu.mission import Mission
+    from cfu.navigator import plan_car_route
     from cfu.planning import GlobalPlanner
 
     ctl = config.control
@@ -314,8 +317,8 @@ def make_navigator(config, grid=None) -> Callable:
             pose = state["pose"]() if callable(state["pose"]) else None
             if pose is None:
                 raise CommandError("no pose yet: cannot plan a route to the goal")
-            # From the pose, heading included: the car's planner keeps to its turning radius.
-            route = planner.plan((pose[0], pose[1], pose[2]), target).waypoints
+            # From the pose, heading included (where the pose source gives one): the car's planner.
+            route = plan_car_route(planner, tuple(pose[:3]), target)
         return Mission(goal_xy, None if route is None else np.asarray(route), ctl.mission, spec.yaw, spec.xy_tolerance_m, spec.yaw_tolerance_rad)
 
     def replan(pose, obstacles, goal):
