@@ -111,7 +111,7 @@ def test_barn_environment_round_trip(tmp_path):
 # Office floors (small floors so the generator runs in about a second)
 # ----------------------------------------------------------------------------------------------
 
-SMALL_OFFICE = OfficeSettings(min_size_m=12.0, max_size_m=13.0, tasks=4, task_distance_m=(6.0, 20.0))
+SMALL_OFFICE = OfficeSettings(min_size_m=12.0, max_size_m=13.0, tasks=4, task_distance_m=(6.0, 20.0), furniture_per_m2=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -205,8 +205,16 @@ def test_office_doors_are_crossable_by_the_car(office):
     for corridor_m, door_m, expected in ((1.0, 0.8, True), (1.0, 1.0, True), (0.7, 0.8, False), (1.0, 0.3, False)):
         grid, centre = corridor_and_room(corridor_m, door_m)
         assert door_crossable(grid, centre, door_m, "x") is expected, (corridor_m, door_m)
+    g, res = office.grid, office.grid.resolution_m
     for d in office.meta["doors"]:  # every door of a furnished floor
-        assert door_crossable(office.grid, d["xy_m"], d["width_m"], d["wall"], SMALL_OFFICE), d
+        assert door_crossable(g, d["xy_m"], d["width_m"], d["wall"], SMALL_OFFICE), d
+        # Nothing (furniture) within 0.9 m in front of the opening, on either side.
+        along = np.array([1.0, 0.0] if d["wall"] == "x" else [0.0, 1.0])
+        normal = along[::-1]
+        t = np.arange(-d["width_m"] / 2 + res / 2, d["width_m"] / 2, res)
+        n = np.arange(-0.9 - SMALL_OFFICE.wall_m / 2, 0.9 + SMALL_OFFICE.wall_m / 2, res / 2)
+        front = np.array(d["xy_m"]) + t[:, None, None] * along + n[None, :, None] * normal
+        assert not g.occupied_at(front.reshape(-1, 2)).any(), d
 
 
 def test_office_tasks_are_routed_and_reachable(office):
@@ -244,6 +252,8 @@ def test_envs_cli_office_writes_loadable_seeded_maps(tmp_path):
     env = load_environment(tmp_path / "npz" / "office_0000.npz")
     np.testing.assert_array_equal(ros.occupied, npz.occupied)
     assert ros.resolution_m == pytest.approx(0.05) and ros.geometry.origin_xy_m == pytest.approx(npz.geometry.origin_xy_m)
+    x0, x1, y0, y1 = ros.geometry.extent_m
+    assert 12.0 <= min(x1 - x0, y1 - y0) and max(x1 - x0, y1 - y0) <= 13.0 + 0.2  # --size, and the outer wall
     assert env.kind == "office" and env.meta["dead_ends"] and len(tasks) == len(env.tasks) == 2
     for a, b in zip(tasks, env.tasks):
         assert a.start == pytest.approx(b.start, abs=1e-4) and a.goal == pytest.approx(b.goal, abs=1e-4)
