@@ -370,8 +370,11 @@ def backup_command(plan: BackupPlan, pose, local_occupancy, vehicle: BicyclePara
     hit = occ > config.backup_max_occupancy
     free_steps = np.where(hit.any(axis=1), hit.argmax(axis=1), hit.shape[1])  # free samples before the first hit
     whole = free_steps == hit.shape[1]
-    if whole.any():  # the most preferred arc that is free all the way
-        return speed, float(candidates[int(np.argmax(whole))]), False
+    if whole.any():
+        # Of the arcs free all the way, the one that keeps farthest from obstacles (least occupancy
+        # along it: straight back down a corridor), the preferred turn where all are clear.
+        score = np.where(whole, occ.sum(axis=1) + 1e-3 * np.arange(len(candidates)), np.inf)
+        return speed, float(candidates[int(np.argmin(score))]), False
     best = int(np.argmax(free_steps))  # else the one free the longest, if at least 10 cm
     if free_steps[best] * config.backup_check_m / (n - 1) < 0.1 - 1e-9:
         return 0.0, float(candidates[0]), True

@@ -1,5 +1,5 @@
 """Arriving like a robot, in lockstep: the runtime with the fakes backs out of a wall and a dead end,
-and re-plans after missing a door (cfu.navigator through onboard.core)."""
+and re-plans around a door that is closed in the world (cfu.navigator through onboard.core)."""
 
 import math
 from dataclasses import replace
@@ -66,8 +66,6 @@ def test_a_car_facing_a_wall_40_cm_away_backs_out_and_arrives(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="open (issue 27): after backing out the forward-only car planner finds no route "
-                   "from the corridor's mouth, and the backups stop at the corridor's walls")
 def test_a_car_in_a_dead_end_backs_out_and_arrives(tmp_path):
     # A 1.0 m wide, 3 m deep dead-end corridor off a 4 m room; the car inside facing its closed end.
     walls = [(2.0, 0.0, 5.0, 1.5), (2.0, 2.5, 5.0, 4.0)]  # the corridor y in [1.5, 2.5], x from 2 to the end wall
@@ -78,14 +76,13 @@ def test_a_car_in_a_dead_end_backs_out_and_arrives(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="open (issue 27): the re-plan around the closed door fails, the car backs up and stalls")
-def test_a_missed_door_makes_the_car_replan_and_arrive(tmp_path):
-    # Two parallel corridors joined at both ends; the route turns through a door the robot's map
-    # knows, but in the world that door is closed: the car takes the other way after re-planning.
-    walls = [(0.0, 1.8, 8.0, 2.2)]  # the wall between the corridors, open at x > 8
-    door_closed = walls + [(2.5, 0.0, 2.7, 1.8)]  # in the world only: the lower corridor is blocked at x = 2.5..2.7
-    prior = _world(tmp_path, (10.0, 4.0), walls, "prior")
-    world = _world(tmp_path, (10.0, 4.0), door_closed, "world")
-    sim, res = _run(world, (0.8, 0.9, 0.0), (5.0, 0.9), time_limit_s=90.0, map=str(prior))
+def test_a_door_closed_in_the_world_makes_the_car_replan_through_the_other_and_arrive(tmp_path):
+    # Two rooms side by side along y, joined by two doors; the robot's map has both open, so the
+    # route goes through the near one (x 2-3), which is closed in the world: the car re-plans and
+    # takes the far door (x 8-9).
+    wall = [(0.0, 1.8, 2.0, 2.2), (3.0, 1.8, 8.0, 2.2), (9.0, 1.8, 10.0, 2.2)]
+    prior = _world(tmp_path, (10.0, 4.0), wall, "prior")
+    world = _world(tmp_path, (10.0, 4.0), wall + [(2.0, 1.8, 3.0, 2.2)], "world")
+    sim, res = _run(world, (0.8, 0.9, 0.0), (2.5, 3.1), time_limit_s=90.0, map=str(prior))
     assert res.success and not res.collided, (res.summary.outcome, _events(sim))
     assert sim.core.replans >= 1
