@@ -11,6 +11,12 @@ is exactly ``start_yaw + b * 2 pi / heading_bins``. The arcs' sample points are 
 precomputed per heading bin once per plan (``(heading_bins, P, S, 2)`` offsets) and a node is
 expanded with one table lookup, one add and one bilinear clearance lookup for all of its arcs.
 
+Defaults and why: 0.15 m cells (3 pixels of a 0.05 m map; a 0.9 m door leaves 0.3 m for the
+centre of a 0.3 m disc, two cells, so a door is not one cell that the first arrival closes) and
+72 headings (5 deg); 0.3 m arcs (longer than a cell's 0.21 m diagonal, so every expansion leaves
+its cell; at R = 0.65 m a full-lock arc turns 5 bins, 25 deg) at 7 curvatures (0, +-2, +-3, +-5
+bins: small ones to line up with a corridor, whatever the start heading's offset to the lattice).
+
 Cost of an arc: its length times the clearance cost of the grid planner (``1 + w * near^2``,
 :func:`clearance_cost`, averaged over the arc's samples), plus a steering penalty (fraction of
 full lock times the length) and a steering-change penalty (fraction of full lock changed).
@@ -20,12 +26,16 @@ Collision check: every sample point of an arc (at most one grid cell apart) must
 so the disc of radius ``inflation_m`` stays off the obstacles between samples too (the SDF is
 1-Lipschitz).
 
-Heuristic: the larger of (a) the cost-to-go of the grid planner's 8-connected minimum-cost search
-from the goal (:class:`skimage.graph.MCP_Geometric` on the clearance cost coarsened to
-``heuristic_cell_m`` by taking each block's cheapest cell, so narrow doors stay open), and (b) near
-a goal that has a heading, the obstacle-free Dubins distance. The cost-to-go field is what costs
-time on a big map; it is CACHED per goal (its coarse cell) and per set of new obstacle cells, so
-re-plans to the same goal as the car drives only run the search.
+Heuristic: ``heuristic_weight`` times the cost-to-go of the grid planner's 8-connected
+minimum-cost search from the goal (:class:`skimage.graph.MCP_Geometric` on the clearance cost
+coarsened to ``heuristic_cell_m`` by taking each block's cheapest cell, so narrow doors stay open),
+and, for a goal with a heading and nodes within ``dubins_heuristic_m`` of it, at least the
+obstacle-free Dubins distance (Dolgov's max of the two). The Dubins term is off by default: on a
+50 m office floor it made plans to a goal with a heading 10-30 times slower (3-10 s instead of
+0.2-0.5 s): it ranks poses by a shortcut the walls forbid, and the search floods every pose near
+the goal before it takes the door; the Dubins shots already finish the approach in open space.
+The cost-to-go field is what costs time on a big map; it is CACHED per goal (its coarse cell) and
+per set of new obstacle cells, so re-plans to the same goal as the car drives only run the search.
 
 Analytic expansion: every few expansions (every one when close) a Dubins curve from the node to the
 goal is tried and accepted when collision-free. A goal without a heading accepts any final heading
@@ -214,6 +224,7 @@ class HybridAStarSettings:
     clearance_weight: float = 3.0
     heuristic_cell_m: float = 0.2
     heuristic_weight: float = 1.5
+    dubins_heuristic_m: float = 0.0
     goal_tolerance_m: float = 0.1
     max_expansions: int = 40_000
     max_seconds: float = 2.0
@@ -288,6 +299,10 @@ class HybridAStar:
         out[0, :] = out[-1, :] = ring
         out[:, 0] = out[:, -1] = ring
         return out
+
+    def clear_cache(self) -> None:
+        """Forget the cached cost-to-go fields (the next plan to any goal builds its own)."""
+        self._heuristics.clear()
 
     # -- obstacles and heuristic ---------------------------------------------------------------
 
@@ -443,7 +458,7 @@ class HybridAStar:
         w_clear = s.clearance_weight * s.step_m
         w_h = s.heuristic_weight
         R = s.turn_radius_m
-        dubins_near_m = 10.0 * R  # beyond, the Dubins term rarely exceeds the geodesic one
+        dubins_near_m = s.dubins_heuristic_m
         margin = self.margin_m
         goal_pose = None if goal_yaw is None else np.array([gx, gy, goal_yaw])
 

@@ -64,6 +64,9 @@ class PlannerConfig:
     # searches every pose in that band (seconds on a 50 m floor); 1.5 is ~10x faster, routes ~1 % longer.
     heuristic_weight: float = field(default=1.5, metadata={"range": (1.0, 10.0)})
     expansion_batch: int = field(default=8, metadata={"range": (1, 256)})  # best open nodes expanded per numpy pass
+    # Within this distance of a goal with a heading, the heuristic is at least the obstacle-free Dubins
+    # length (Dolgov); 0: off, as it made such plans 10-30x slower on office floors (cfu.hybrid_astar).
+    dubins_heuristic_m: float = field(default=0.0, metadata={"range": (0.0, 1e6)})
     goal_tolerance_m: float = field(default=0.1, metadata={"range": (0.001, 10.0)})  # a goal without heading
     max_expansions: int = field(default=40_000, metadata={"range": (1, 100_000_000)})
     max_plan_s: float = field(default=2.0, metadata={"range": (0.01, 3600.0)})  # a hybrid search's time bound
@@ -84,6 +87,7 @@ class PlannerConfig:
             steer_weight=self.steer_weight, steer_change_weight=self.steer_change_weight,
             clearance_m=self.clearance_m, clearance_weight=self.clearance_weight,
             heuristic_cell_m=self.heuristic_cell_m, heuristic_weight=self.heuristic_weight,
+            dubins_heuristic_m=self.dubins_heuristic_m,
             goal_tolerance_m=self.goal_tolerance_m, max_expansions=self.max_expansions,
             max_seconds=self.max_plan_s, waypoint_spacing_m=self.waypoint_spacing_m, batch=self.expansion_batch)
 

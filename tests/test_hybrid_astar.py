@@ -173,7 +173,9 @@ def test_route_turns_through_a_door_within_the_turning_radius(planner, floor, go
     assert route.length_m == pytest.approx(np.hypot(*np.diff(route.waypoints, axis=0).T).sum(), rel=0.01)
 
 
-def test_a_goal_heading_is_met(planner, floor):
+@pytest.mark.parametrize("dubins_heuristic_m", [0.0, 10.0])  # without and with Dolgov's Dubins term
+def test_a_goal_heading_is_met(floor, dubins_heuristic_m):
+    planner = GlobalPlanner(floor, PlannerConfig(turn_radius_m=R, dubins_heuristic_m=dubins_heuristic_m))
     goal = (3.0, 2.0, math.pi)  # in the room, facing back towards the start's end
     route = planner.plan((1.2, 5.5, 0.0), goal)
     np.testing.assert_allclose(route.waypoints[-1], goal[:2], atol=1e-6)
