@@ -72,7 +72,7 @@ def bench_hybrid(size_m: float, tasks: int, seed: int) -> dict:
         try:
             route = planner.plan(pose, goal)
         except PlanningError as exc:
-            failures.append(str(exc))
+            failures.append("first plan: " + str(exc))
             continue
         first.append((time.perf_counter() - t0) * 1000.0)
         grid_ms.append(coarse.seconds * 1000.0)
@@ -84,18 +84,20 @@ def bench_hybrid(size_m: float, tasks: int, seed: int) -> dict:
             try:
                 planner.plan(pose_along(route, d), goal)
             except PlanningError as exc:
-                failures.append(str(exc))
+                failures.append("re-plan: " + str(exc))
                 continue
             replans.append((time.perf_counter() - t0) * 1000.0)
-        # A box of new obstacle points on the route 6 m ahead (what replan() passes on).
-        cx, cy, _ = pose_along(route, 6.0)
+        # A box of new obstacle points (what replan() passes on) on the route's most open point 4-12 m
+        # ahead, so that a detour usually exists (in a corridor or a door it blocks the way).
+        ahead = [pose_along(route, d) for d in np.arange(4.0, 12.0, 0.5)]
+        cx, cy, _ = max(ahead, key=lambda q: float(grid.sdf_at(np.array([q[:2]]))[0]))
         box = np.stack(np.meshgrid(np.linspace(cx - 0.2, cx + 0.2, 5), np.linspace(cy - 0.2, cy + 0.2, 5)), axis=-1).reshape(-1, 2)
         t0 = time.perf_counter()
         try:
             planner.plan(pose_along(route, 1.0), goal, blocked_xy=box)
             blocked.append((time.perf_counter() - t0) * 1000.0)
         except PlanningError as exc:
-            failures.append(str(exc))
+            failures.append("new obstacle: " + str(exc))
         planner.hybrid.clear_cache()
         heuristic.append(planner.hybrid.heuristic(goal)[1] * 1000.0)
     summary = lambda v: stats(np.array(v)) if v else None  # noqa: E731

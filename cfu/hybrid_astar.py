@@ -446,7 +446,8 @@ class HybridAStar:
         h_start = float(h_flat[h_index(np.array([sx]), np.array([sy]))[0]])
         if not np.isfinite(h_start):
             raise HybridAStarError(f"no path from ({sx:.2f}, {sy:.2f}) to ({gx:.2f}, {gy:.2f}) with "
-                                   f"{s.inflation_m:.2f} m of clearance (even for a robot turning on the spot)")
+                                   f"{s.inflation_m:.2f} m of clearance{' around the new obstacles' if key else ''} "
+                                   f"(even for a robot turning on the spot)")
 
         nb = s.heading_bins
         table = self._table(syaw)  # (nb, P, S, 2)
