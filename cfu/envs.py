@@ -669,15 +669,15 @@ class _Door:
     b: int
 
 
-def _split_cells(rng: np.random.Generator, total: int, lo: int, hi: int, n: int | None = None) -> list[int] | None:
-    """``total`` cells as random consecutive pieces in ``[lo, hi]`` (``n`` of them, or a random
-    feasible count); None when impossible."""
+def _split_cells(rng: np.random.Generator, total: int, lo: int, hi: int, n: int | None = None, fewest: bool = False) -> list[int] | None:
+    """``total`` cells as random consecutive pieces in ``[lo, hi]`` (``n`` of them, the fewest
+    possible, or a random feasible count); None when impossible."""
     counts = [k for k in range(max(1, -(-total // hi)), total // lo + 1) if k * lo <= total <= k * hi]
     if n is not None:
         counts = [k for k in counts if k == n]
     if not counts:
         return None
-    k = int(rng.choice(counts))
+    k = counts[0] if fewest else int(rng.choice(counts))
     pieces, rest = [], total
     for left in range(k, 0, -1):
         a, b = max(lo, rest - hi * (left - 1)), min(hi, rest - lo * (left - 1))
@@ -700,9 +700,10 @@ def _office_layout(rng: np.random.Generator, s: OfficeSettings) -> tuple[int, in
     room_lo, room_hi = cells(s.room_m[0]) + W, cells(s.room_m[1]) + W
     sides = sorted(float(v) for v in rng.uniform(s.min_size_m, s.max_size_m, size=2))
     long_c, short_c = cells(sides[1]), cells(sides[0])
-    n_spines = int(np.clip(round((sides[0] - 6.5) / 8.15), 1, 3))
+    # Bands of at most two rows of rooms between the spines: about 7.5 m or less on average.
+    n_spines = int(np.clip(math.ceil((sides[0] - 7.5) / (7.5 + np.mean(s.corridor_m))), 1, 4))
     widths = [cells(rng.uniform(*s.corridor_m)) for _ in range(n_spines)]
-    bands = _split_cells(rng, short_c - sum(w + W for w in widths), room_lo, int(2.3 * room_hi), n_spines + 1)
+    bands = _split_cells(rng, short_c - sum(w + W for w in widths), room_lo, 2 * room_hi, n_spines + 1)
     if bands is None or not all(_splittable(b, room_lo, room_hi) for b in bands):
         return None
     corridors: list[_Corridor] = []
@@ -765,7 +766,7 @@ def _office_layout(rng: np.random.Generator, s: OfficeSettings) -> tuple[int, in
                 lo, hi, joins, tip = ((W if b0 == 0 else b0 + W) if full else b1 - near + W), b1 + W, (above,), -1
             corridors.append(_Corridor(kind, 1, (i0, i0 + w + W, lo, hi), (i0 + W, i0 + W + w, lo, hi), w, tip, joins))
         for i0, i1, y0, y1 in blocks:
-            rows = _split_cells(rng, y1 - y0, room_lo, room_hi)
+            rows = _split_cells(rng, y1 - y0, room_lo, room_hi, fewest=True)  # deep rooms: few behind others
             y = y0
             for h in rows:
                 x = i0
@@ -1138,11 +1139,12 @@ def _office_environment(rng: np.random.Generator, s: OfficeSettings, name: str, 
                               max_tries=max(400, 40 * n_candidates), min_separation_m=s.task_min_separation_m)
     ends = [(describe(t.start), describe(t.goal)) for t in candidates]
     into_dead_end = [a in dead_end_regions or b in dead_end_regions for a, b in ends]
+    room_to_room = [0 <= a < n_rooms and 0 <= b < n_rooms for a, b in ends]
+    # Of the candidates: a quota into or out of dead ends, then room to room, then the rest.
     quota = int(math.ceil(s.dead_end_task_fraction * s.tasks))
     picked = [i for i, de in enumerate(into_dead_end) if de][:quota]
-    picked += [i for i, de in enumerate(into_dead_end) if not de][: s.tasks - len(picked)]
-    picked += [i for i, de in enumerate(into_dead_end) if de and i not in picked][: s.tasks - len(picked)]
-    picked.sort()
+    rest = sorted((i for i in range(len(candidates)) if i not in picked), key=lambda i: (not room_to_room[i], into_dead_end[i]))
+    picked = sorted(picked + rest[: s.tasks - len(picked)])
     tasks = [MapTask(candidates[i].start, candidates[i].goal, name) for i in picked]
     corridor_doors = {d.a for d in doors if d.b >= n_rooms} | {d.b for d in doors if d.a >= n_rooms}
     meta = {
