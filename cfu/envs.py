@@ -28,7 +28,17 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from .maps import BarnConversion, GridGeometry, MapTask, OccupancyGrid, barn_grid_to_map, bilinear, load_npz, save_npz, signed_distance
+from .maps import (
+    BarnConversion,
+    GridGeometry,
+    MapTask,
+    OccupancyGrid,
+    barn_grid_to_map,
+    bilinear,
+    load_npz,
+    save_npz,
+    signed_distance,
+)
 
 __all__ = [
     "BarnSettings",
@@ -606,14 +616,17 @@ class OfficeSettings:
     door_m: tuple[float, float] = (0.8, 1.0)
     room_m: tuple[float, float] = (2.0, 4.0)
     branches_per_m: float = field(default=0.09, metadata={"range": (0.0, 1.0)})  # per metre of band, Poisson mean
-    stub_probability: float = field(default=0.4, metadata={"range": (0.0, 1.0)})  # an inner branch is a stub, not a connector
+    # An inner branch is a dead-end stub rather than a connector with this probability.
+    stub_probability: float = field(default=0.4, metadata={"range": (0.0, 1.0)})
     min_dead_ends: int = field(default=1, metadata={"range": (0, 100)})
     dead_end_blind_m: float = field(default=1.0, metadata={"range": (0.0, 10.0)})  # a stub's last stretch has no door
-    inner_room_probability: float = field(default=0.15, metadata={"range": (0.0, 1.0)})  # a room on a corridor opens into a neighbour instead
+    # A room beside a corridor opens into a neighbouring room instead with this probability.
+    inner_room_probability: float = field(default=0.15, metadata={"range": (0.0, 1.0)})
     loop_door_probability: float = field(default=0.15, metadata={"range": (0.0, 1.0)})  # extra room-to-room doors
     door_margin_m: float = field(default=0.15, metadata={"range": (0.0, 2.0)})  # door edge to the wall's corner
-    door_through_m: float = field(default=0.6, metadata={"range": (0.0, 5.0)})  # the car's rear axle this far past the wall
-    door_apron_m: float = field(default=1.1, metadata={"range": (0.0, 5.0)})  # room depth before a door kept free of furniture
+    # Crossing a door ends with the car's rear axle this far past the wall.
+    door_through_m: float = field(default=0.6, metadata={"range": (0.0, 5.0)})
+    door_apron_m: float = field(default=1.1, metadata={"range": (0.0, 5.0)})  # in front of a door: no furniture
     furniture_per_m2: float = field(default=0.1, metadata={"range": (0.0, 10.0)})
     furniture_m: tuple[float, float] = (0.4, 1.2)
     robot_radius_m: float = field(default=0.25, metadata={"range": (0.0, 5.0)})
@@ -625,7 +638,8 @@ class OfficeSettings:
     task_max_detour: float = field(default=3.0, metadata={"range": (1.0, 100.0)})  # geodesic / straight line
     task_min_separation_m: float = field(default=0.0, metadata={"range": (0.0, 1000.0)})
     task_clearance_m: float = field(default=0.4, metadata={"range": (0.0, 10.0)})
-    dead_end_task_fraction: float = field(default=0.25, metadata={"range": (0.0, 1.0)})  # tasks into or out of a dead end, when drawn
+    # Tasks into or out of a dead end, when the candidates hold enough.
+    dead_end_task_fraction: float = field(default=0.25, metadata={"range": (0.0, 1.0)})
     max_tries: int = field(default=30, metadata={"range": (1, 10_000)})
 
     def __post_init__(self) -> None:
@@ -636,7 +650,8 @@ class OfficeSettings:
         if self.min_size_m > self.max_size_m:
             raise ValueError(f"OfficeSettings.min_size_m ({self.min_size_m}) exceeds max_size_m ({self.max_size_m})")
         if self.door_m[1] + 2 * self.door_margin_m > self.room_m[0]:
-            raise ValueError(f"OfficeSettings.door_m: a {self.door_m[1]} m door with {self.door_margin_m} m margins does not fit a {self.room_m[0]} m room")
+            raise ValueError(f"OfficeSettings.door_m: a {self.door_m[1]} m door with {self.door_margin_m} m margins "
+                             f"does not fit a {self.room_m[0]} m room")
 
 
 @dataclass
@@ -669,7 +684,8 @@ class _Door:
     b: int
 
 
-def _split_cells(rng: np.random.Generator, total: int, lo: int, hi: int, n: int | None = None, fewest: bool = False) -> list[int] | None:
+def _split_cells(rng: np.random.Generator, total: int, lo: int, hi: int, n: int | None = None,
+                 fewest: bool = False) -> list[int] | None:
     """``total`` cells as random consecutive pieces in ``[lo, hi]`` (``n`` of them, the fewest
     possible, or a random feasible count); None when impossible."""
     counts = [k for k in range(max(1, -(-total // hi)), total // lo + 1) if k * lo <= total <= k * hi]
@@ -691,7 +707,8 @@ def _splittable(total: int, lo: int, hi: int) -> bool:
     return any(k * lo <= total <= k * hi for k in range(1, total // lo + 1))
 
 
-def _office_layout(rng: np.random.Generator, s: OfficeSettings) -> tuple[int, int, list[_Corridor], list[tuple[int, int, int, int]]] | None:
+def _office_layout(rng: np.random.Generator, s: OfficeSettings
+                   ) -> tuple[int, int, list[_Corridor], list[tuple[int, int, int, int]]] | None:
     """Floor pitch ``(long_cells, short_cells)``, corridors and room pitches ``(i0, i1, j0, j1)``
     on the canonical grid (walls on each pitch's low sides, the outer wall on the high sides)."""
     res = s.resolution_m
@@ -713,7 +730,8 @@ def _office_layout(rng: np.random.Generator, s: OfficeSettings) -> tuple[int, in
         band_ranges.append((j, j + bands[k]))
         j += bands[k]
         if k < n_spines:
-            corridors.append(_Corridor("spine", 0, (0, long_c, j, j + widths[k] + W), (W, long_c, j + W, j + W + widths[k]), widths[k]))
+            pitch, interior = (0, long_c, j, j + widths[k] + W), (W, long_c, j + W, j + W + widths[k])
+            corridors.append(_Corridor("spine", 0, pitch, interior, widths[k]))
             j += widths[k] + W
     rooms: list[tuple[int, int, int, int]] = []
     blind = cells(s.dead_end_blind_m)
@@ -725,7 +743,7 @@ def _office_layout(rng: np.random.Generator, s: OfficeSettings) -> tuple[int, in
         near = None  # depth of the slab that short stubs cross, from their spine
         for _ in range(20):
             d = int(rng.integers(room_lo, height - room_lo + 1)) if height >= 2 * room_lo else 0
-            if d and d > blind + room_lo and _splittable(d, room_lo, room_hi) and _splittable(height - d, room_lo, room_hi):
+            if d > blind + room_lo and _splittable(d, room_lo, room_hi) and _splittable(height - d, room_lo, room_hi):
                 near = d
                 break
         for _ in range(20):
@@ -746,14 +764,16 @@ def _office_layout(rng: np.random.Generator, s: OfficeSettings) -> tuple[int, in
             if any(not full for _, _, _, full in branches):
                 t = b0 + near if stub_from_below else b1 - near
                 crossing = [br for br in branches if br[3]]
-                slabs = [(b0, t, branches if stub_from_below else crossing), (t, b1, crossing if stub_from_below else branches)]
+                low, high = (branches, crossing) if stub_from_below else (crossing, branches)
+                slabs = [(b0, t, low), (t, b1, high)]
             blocks = []
             for y0, y1, crossing in slabs:
                 edge = 0
                 for i0, w, _, _ in sorted(crossing) + [(long_c, 0, "", True)]:
                     blocks.append((edge, i0, y0, y1))
                     edge = i0 + w + W
-            if all(_splittable(i1 - i0, room_lo, room_hi) and _splittable(y1 - y0, room_lo, room_hi) for i0, i1, y0, y1 in blocks):
+            if all(_splittable(i1 - i0, room_lo, room_hi) and _splittable(y1 - y0, room_lo, room_hi)
+                   for i0, i1, y0, y1 in blocks):
                 break
         else:
             return None
@@ -784,7 +804,8 @@ def _room_interior(room: tuple[int, int, int, int], W: int) -> tuple[int, int, i
 
 
 def _adjacent_walls(a: tuple[int, int, int, int], b: tuple[int, int, int, int], a_in: tuple[int, int, int, int],
-                    b_in: tuple[int, int, int, int], normals: tuple[int, ...] = (0, 1)) -> list[tuple[int, int, int, int, bool]]:
+                    b_in: tuple[int, int, int, int], normals: tuple[int, ...] = (0, 1)
+                    ) -> list[tuple[int, int, int, int, bool]]:
     """Walls between two pitch rectangles: ``(normal, p, o0, o1, a_low)``, the wall cells
     ``[p, p + W)`` along ``normal`` and the interiors' overlap ``[o0, o1)`` along it."""
     out = []
@@ -825,7 +846,8 @@ def _door_turns(s: OfficeSettings) -> np.ndarray:
             for e in (-0.05, 0.05, 0.15, 0.25, 0.35, 0.5):
                 for u in (-0.1, 0.0, 0.1):
                     a_t = u - sigma * R + sigma * approach
-                    app = np.stack([a_t, np.full_like(a_t, -e - R), np.full_like(a_t, 0.0 if sigma > 0 else math.pi)], -1)
+                    a_h = np.full_like(a_t, 0.0 if sigma > 0 else math.pi)
+                    app = np.stack([a_t, np.full_like(a_t, -e - R), a_h], -1)
                     arc_t = u - sigma * R + sigma * R * np.sin(alpha)
                     arc_n = -e - R * np.cos(alpha)
                     arc_h = np.arctan2(np.sin(alpha), sigma * np.cos(alpha))
@@ -881,14 +903,16 @@ def door_crossable(grid: OccupancyGrid, centre_xy_m: tuple[float, float], width_
     return _door_crossable(occ, door, s, _door_sweeps(s))
 
 
-def _door_crossable(occ: np.ndarray, door: _Door, s: OfficeSettings, sweeps: dict[tuple[int, float, bool], np.ndarray]) -> bool:
+def _door_crossable(occ: np.ndarray, door: _Door, s: OfficeSettings,
+                    sweeps: dict[tuple[int, float, bool], np.ndarray]) -> bool:
     """Whether the car crosses ``door`` both ways (low side to high and back), each way along a
     turn of :func:`_door_sweeps` on either side with its outline ``car_margin_m`` clear of the
     walls of ``occ[i, j]`` (canonical grid, True = wall)."""
     res = s.resolution_m
     W = int(round(s.wall_m / res))
     half = int(math.ceil(2.8 / res))
-    centre = np.array([door.p + W / 2.0, door.s + door.d / 2.0] if door.normal == 0 else [door.s + door.d / 2.0, door.p + W / 2.0])
+    n_c, t_c = door.p + W / 2.0, door.s + door.d / 2.0  # the door's centre [cells] along the normal and the wall
+    centre = np.array([n_c, t_c] if door.normal == 0 else [t_c, n_c])
     i0, j0 = (max(0, int(v) - half) for v in centre)
     window = occ[i0 : int(centre[0]) + half, j0 : int(centre[1]) + half]
     clear = signed_distance(window, res) > s.car_margin_m + res  # a cell's distance is from its centre
@@ -898,7 +922,7 @@ def _door_crossable(occ: np.ndarray, door: _Door, s: OfficeSettings, sweeps: dic
         if normal != door.normal or ok[crossing_up]:
             continue
         idx = np.floor(centre + offsets / res).astype(np.int64) - (i0, j0)
-        inside = (idx[..., 0] >= 0) & (idx[..., 0] < clear.shape[0]) & (idx[..., 1] >= 0) & (idx[..., 1] < clear.shape[1])
+        inside = ((idx >= 0) & (idx < clear.shape)).all(axis=-1)
         hit = inside & clear[np.clip(idx[..., 0], 0, clear.shape[0] - 1), np.clip(idx[..., 1], 0, clear.shape[1] - 1)]
         ok[crossing_up] = bool(hit.all(axis=1).any())
     return ok[True] and ok[False]
@@ -922,7 +946,8 @@ def _apron(door: _Door, room_low_side: bool, W: int, depth: int, side: int) -> t
     return (n0, n1, t0, t1) if door.normal == 0 else (t0, t1, n0, n1)
 
 
-def _room_connected(occ: np.ndarray, interior: tuple[int, int, int, int], doors: list[_Door], s: OfficeSettings) -> bool:
+def _room_connected(occ: np.ndarray, interior: tuple[int, int, int, int], doors: list[_Door],
+                    s: OfficeSettings) -> bool:
     """Whether a room's free space, shrunk by the robot radius, is one region holding its doors."""
     res = s.resolution_m
     W = int(round(s.wall_m / res))
@@ -939,7 +964,8 @@ def _room_connected(occ: np.ndarray, interior: tuple[int, int, int, int], doors:
     return len(at_doors) == 1 and 0 not in at_doors and present <= at_doors
 
 
-def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = OfficeSettings(), name: str = "office") -> Environment:
+def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = OfficeSettings(),
+                        name: str = "office") -> Environment:
     """An office floor and routed tasks through it.
 
     ``meta`` holds, in world metres: ``corridors`` (``kind`` spine/connector/stub, ``rect_m``
@@ -968,11 +994,13 @@ def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = Off
             _carve(occ, _room_interior(room, W))
         for c in corridors:
             _carve(occ, c.interior)
-        # Candidate walls for doors: rooms beside corridors (not a stub's closed end or blind stretch), rooms beside rooms.
+        # Candidate walls for doors: rooms beside corridors (not a stub's closed end or blind
+        # stretch), rooms beside rooms.
         corridor_walls: dict[int, list[tuple]] = {r: [] for r in range(n_rooms)}
         for k, c in enumerate(corridors):
             for r, room in enumerate(rooms):
-                for n, p, o0, o1, room_low in _adjacent_walls(room, c.pitch, _room_interior(room, W), c.interior, (1 - c.axis,)):
+                sides = _adjacent_walls(room, c.pitch, _room_interior(room, W), c.interior, (1 - c.axis,))
+                for n, p, o0, o1, room_low in sides:
                     if c.tip > 0:
                         o1 = min(o1, c.interior[3] - blind)
                     elif c.tip < 0:
@@ -981,7 +1009,8 @@ def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = Off
         room_walls = []
         for a in range(n_rooms):
             for b in range(a + 1, n_rooms):
-                for n, p, o0, o1, a_low in _adjacent_walls(rooms[a], rooms[b], _room_interior(rooms[a], W), _room_interior(rooms[b], W)):
+                sides = _adjacent_walls(rooms[a], rooms[b], _room_interior(rooms[a], W), _room_interior(rooms[b], W))
+                for n, p, o0, o1, a_low in sides:
                     room_walls.append((n, p, o0, o1, (a, b) if a_low else (b, a)))
         doors: list[_Door] = []
 
@@ -1054,7 +1083,8 @@ def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = Off
                 if any(box[0] < a[1] and a[0] < box[1] and box[2] < a[3] and a[2] < box[3] for a in aprons):
                     continue
                 _carve(occ, box, True)
-                if not (_room_connected(occ, ri, room_doors[r], s) and all(_door_crossable(occ, d, s, sweeps) for d in room_doors[r])):
+                crossable = all(_door_crossable(occ, d, s, sweeps) for d in room_doors[r])
+                if not (_room_connected(occ, ri, room_doors[r], s) and crossable):
                     _carve(occ, box, False)
         cspace = ndimage.distance_transform_edt(~occ) * res > s.robot_radius_m
         if ndimage.label(cspace)[1] != 1:
@@ -1063,8 +1093,9 @@ def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = Off
     raise RuntimeError(f"no acceptable office layout in {s.max_tries} tries with {s}")
 
 
-def _office_environment(rng: np.random.Generator, s: OfficeSettings, name: str, occ: np.ndarray, long_c: int, short_c: int,
-                        corridors: list[_Corridor], rooms: list[tuple[int, int, int, int]], doors: list[_Door]) -> Environment:
+def _office_environment(rng: np.random.Generator, s: OfficeSettings, name: str, occ: np.ndarray, long_c: int,
+                        short_c: int, corridors: list[_Corridor], rooms: list[tuple[int, int, int, int]],
+                        doors: list[_Door]) -> Environment:
     """The environment of a finished canonical layout: its world grid (the long side along x or
     y at random), metadata in world metres and routed tasks."""
     res = s.resolution_m
@@ -1096,7 +1127,8 @@ def _office_environment(rng: np.random.Generator, s: OfficeSettings, name: str, 
         mid = (b[2 * (1 - c.axis)] + b[2 * (1 - c.axis) + 1]) / 2.0
         ends = [(b[2 * c.axis] + 0.5, mid), (b[2 * c.axis + 1] - 0.5, mid)]
         centre = [xy(*e) if c.axis == 0 else xy(e[1], e[0]) for e in ends]
-        corridor_meta.append({"kind": c.kind, "rect_m": rect(b), "width_m": c.width * res, "along": axis_name(c.axis), "centre_m": centre})
+        corridor_meta.append({"kind": c.kind, "rect_m": rect(b), "width_m": c.width * res, "along": axis_name(c.axis),
+                              "centre_m": centre})
         if c.kind == "stub":
             tip_j = b[3] if c.tip > 0 else b[2]
             step = xy(0, c.tip) if c.axis == 1 else xy(c.tip, 0)
@@ -1132,18 +1164,22 @@ def _office_environment(rng: np.random.Generator, s: OfficeSettings, name: str, 
         return int(region_world[r[0], c[0]])
 
     def label(reg: int) -> str:
-        return "door" if reg < 0 else f"room {reg}" if reg < n_rooms else f"{corridors[reg - n_rooms].kind} {reg - n_rooms}"
+        if reg < 0:
+            return "door"
+        return f"room {reg}" if reg < n_rooms else f"{corridors[reg - n_rooms].kind} {reg - n_rooms}"
 
     n_candidates = int(math.ceil(1.5 * s.tasks))
-    candidates = indoor_tasks(grid, rng, n_candidates, s.task_distance_m, s.task_max_detour, s.task_clearance_m, s.robot_radius_m,
-                              max_tries=max(400, 40 * n_candidates), min_separation_m=s.task_min_separation_m)
+    candidates = indoor_tasks(grid, rng, n_candidates, s.task_distance_m, s.task_max_detour, s.task_clearance_m,
+                              s.robot_radius_m, max_tries=max(400, 40 * n_candidates),
+                              min_separation_m=s.task_min_separation_m)
     ends = [(describe(t.start), describe(t.goal)) for t in candidates]
     into_dead_end = [a in dead_end_regions or b in dead_end_regions for a, b in ends]
     room_to_room = [0 <= a < n_rooms and 0 <= b < n_rooms for a, b in ends]
     # Of the candidates: a quota into or out of dead ends, then room to room, then the rest.
     quota = int(math.ceil(s.dead_end_task_fraction * s.tasks))
     picked = [i for i, de in enumerate(into_dead_end) if de][:quota]
-    rest = sorted((i for i in range(len(candidates)) if i not in picked), key=lambda i: (not room_to_room[i], into_dead_end[i]))
+    rest = sorted((i for i in range(len(candidates)) if i not in picked),
+                  key=lambda i: (not room_to_room[i], into_dead_end[i]))
     picked = sorted(picked + rest[: s.tasks - len(picked)])
     tasks = [MapTask(candidates[i].start, candidates[i].goal, name) for i in picked]
     corridor_doors = {d.a for d in doors if d.b >= n_rooms} | {d.b for d in doors if d.a >= n_rooms}
@@ -1155,7 +1191,8 @@ def _office_environment(rng: np.random.Generator, s: OfficeSettings, name: str, 
         "rooms": [rect(_room_interior(room, W)) for room in rooms],
         "inner_rooms": sorted(r for r in range(n_rooms) if r not in corridor_doors),
         "dead_ends": dead_ends,
-        "task_regions": [{"start": label(ends[i][0]), "goal": label(ends[i][1]), "dead_end": into_dead_end[i]} for i in picked],
+        "task_regions": [{"start": label(ends[i][0]), "goal": label(ends[i][1]), "dead_end": into_dead_end[i]}
+                         for i in picked],
     }
     return Environment(name, "office", grid, tasks, meta)
 

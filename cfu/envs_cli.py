@@ -27,7 +27,8 @@ from .progress import progress
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kind", choices=("barn", "polygon", "indoor", "office"), default="barn",
-                   help="generator (default: barn); office: corridors 1-2 m with dead ends, doors 0.8-1.0 m, rooms 2-4 m, 16 routed tasks of 8-40 m")
+                   help="generator (default: barn); office: corridors 1-2 m with dead ends, doors 0.8-1.0 m, "
+                        "rooms 2-4 m, 16 routed tasks of 8-40 m")
     p.add_argument("-n", "--count", type=int, default=10, help="number of environments (default: 10)")
     p.add_argument("--seed", type=int, default=0, help="base seed; environment i uses seed + i (default: 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -35,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", type=int, default=None, help="BARN smoothing passes (default: the schedule)")
     p.add_argument("--no-preview", action="store_true", help="skip the PNG previews")
     p.add_argument("--format", choices=("npz", "ros"), default="npz", help="npz (grid, tasks, metadata) or ros (map_server yaml + pgm, and a .tasks file)")
-    p.add_argument("--tasks", type=int, default=None, help="indoor/office: tasks per map (default: indoor 8, office 16)")
+    p.add_argument("--tasks", type=int, default=None,
+                   help="indoor/office: tasks per map (default: indoor 8, office 16)")
     p.add_argument("--task-distance", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="indoor/office: route length of a task [m] (default: indoor 4 10, office 8 40)")
     p.add_argument("--size", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),

@@ -111,7 +111,8 @@ def test_barn_environment_round_trip(tmp_path):
 # Office floors (small floors so the generator runs in about a second)
 # ----------------------------------------------------------------------------------------------
 
-SMALL_OFFICE = OfficeSettings(min_size_m=12.0, max_size_m=13.0, tasks=4, task_distance_m=(6.0, 20.0), furniture_per_m2=0.3)
+SMALL_OFFICE = OfficeSettings(min_size_m=12.0, max_size_m=13.0, tasks=4, task_distance_m=(6.0, 20.0),
+                              furniture_per_m2=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -240,7 +241,8 @@ def test_envs_cli_office_writes_loadable_seeded_maps(tmp_path):
     def run(*argv: str) -> None:
         p = argparse.ArgumentParser()
         envs_cli.add_arguments(p)
-        common = ["--kind", "office", "-n", "1", "--seed", "3", "--size", "12", "13", "--tasks", "2", "--task-distance", "6", "20"]
+        common = ["--kind", "office", "-n", "1", "--seed", "3", "--size", "12", "13", "--tasks", "2",
+                  "--task-distance", "6", "20"]
         assert envs_cli.run(p.parse_args(common + list(argv))) == 0
 
     run("--format", "ros", "--out", str(tmp_path / "ros"))
@@ -251,7 +253,8 @@ def test_envs_cli_office_writes_loadable_seeded_maps(tmp_path):
     npz, _ = load_map(tmp_path / "npz" / "office_0000.npz")
     env = load_environment(tmp_path / "npz" / "office_0000.npz")
     np.testing.assert_array_equal(ros.occupied, npz.occupied)
-    assert ros.resolution_m == pytest.approx(0.05) and ros.geometry.origin_xy_m == pytest.approx(npz.geometry.origin_xy_m)
+    assert ros.resolution_m == pytest.approx(0.05)
+    assert ros.geometry.origin_xy_m == pytest.approx(npz.geometry.origin_xy_m)
     x0, x1, y0, y1 = ros.geometry.extent_m
     assert 12.0 <= min(x1 - x0, y1 - y0) and max(x1 - x0, y1 - y0) <= 13.0 + 0.2  # --size, and the outer wall
     assert env.kind == "office" and env.meta["dead_ends"] and len(tasks) == len(env.tasks) == 2
