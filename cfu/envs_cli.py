@@ -43,7 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="indoor/office: floor side [m] (default: indoor 12 22, office 15 30)")
     p.add_argument("--max-detour", type=float, default=None,
-                   help="indoor/office: a task's route at most this times the straight line (default: indoor 1.6, office 3)")
+                   help="indoor/office: a task's route at most this times the straight line "
+                        "(default: indoor 1.6, office 3)")
     p.add_argument("--min-separation", type=float, default=None,
                    help="indoor/office: start and goal at least this far apart in a straight line [m]")
 
