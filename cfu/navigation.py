@@ -27,7 +27,7 @@ from .controllers import Controller
 from .costs import FootprintTable
 from .maps import MapTask, OccupancyGrid
 from .mission import Mission, MissionConfig
-from .navigator import Navigator, NavigatorConfig, backup_command, plan_car_route
+from .navigator import Navigator, NavigatorConfig, backup_command, plan_car_route, stopping_speed
 from .perception import LidarSpec, LocalMapSpec, local_map_from_scan, oracle_local_map, simulate_scan
 from .plant import ActuatorInput, Plant, PlantConfig, footprint_collides
 
@@ -219,5 +219,12 @@ def _robot_command(step, navigator: Navigator, controller: Controller, lm, pose,
     navigator.finish(step, result.collision_free_fraction, now_s=t_s)
     accel = min(max(result.accel_mps2, -vehicle.max_accel_mps2), vehicle.max_accel_mps2)
     speed = min(max(v + accel * dt, vehicle.min_speed_mps), vehicle.max_speed_mps)
-    speed = min(max(speed, -step.speed_cap_mps), step.speed_cap_mps)
+    cap = step.speed_cap_mps
+    cfg = navigator.config
+    if result.collision_step is not None and cfg.collision_decel_mps2 > 0:
+        # As the robot does: even the best plan collides, so slow to what can stop short of it.
+        xy = result.best_states[: result.collision_step + 1, :2]
+        ahead = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+        cap = min(cap, stopping_speed(ahead - cfg.collision_margin_m, cfg.collision_decel_mps2, cfg.collision_reaction_s))
+    speed = min(max(speed, -cap), cap)
     return speed, result.steer_rad

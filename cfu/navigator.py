@@ -32,7 +32,7 @@ import numpy as np
 from .dynamics import BicycleParams
 from .mission import LocalTargets, Mission
 
-__all__ = ["plan_car_route", "NavigatorConfig", "NavStep", "Navigator", "BackupPlan", "backup_command", "approach_speed", "goal_reached"]
+__all__ = ["stopping_speed", "plan_car_route", "NavigatorConfig", "NavStep", "Navigator", "BackupPlan", "backup_command", "approach_speed", "goal_reached"]
 
 F32 = np.float32
 
@@ -71,8 +71,19 @@ class NavigatorConfig:
     # Re-plan when the robot is farther than this from its route (0: never for that reason).
     off_route_m: float = field(default=0.7, metadata={"range": (0.0, 100.0)})
     replan_interval_s: float = field(default=2.0, metadata={"range": (0.0, 3600.0)})
+    # When even the executed plan's rollout collides, the evaluation's robot setting caps the speed
+    # so the car can stop short of it, as the robot does (control.collision_* there; 0: off).
+    collision_decel_mps2: float = field(default=2.0, metadata={"range": (0.0, 20.0)})
+    collision_reaction_s: float = field(default=0.25, metadata={"range": (0.0, 2.0)})
+    collision_margin_m: float = field(default=0.05, metadata={"range": (0.0, 2.0)})
     # The recent path kept for backing up along it.
     trail_m: float = field(default=3.0, metadata={"range": (0.1, 100.0)})
+
+
+def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> float:
+    """The highest speed ``v`` from which ``v * reaction_s + v^2 / (2 a)`` fits in ``distance_m``."""
+    d = max(distance_m, 0.0)
+    return decel_mps2 * (math.sqrt(reaction_s * reaction_s + 2.0 * d / decel_mps2) - reaction_s)
 
 
 def plan_car_route(planner, start: tuple, goal: tuple, blocked_xy: np.ndarray | None = None) -> np.ndarray:

@@ -20,7 +20,7 @@ from cfu.controllers import CONTROLLERS, Controller, ControllerConfig, ControlRe
 from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
 from cfu.costs import FootprintTable
 from cfu.mission import route_blocked
-from cfu.navigator import approach_speed, backup_command
+from cfu.navigator import approach_speed, backup_command, stopping_speed
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
 from cfu.samplers import cuniform_sampler
 
@@ -98,12 +98,6 @@ def start_planner(config: RobotConfig):
         return proc, proc.provider
     controller, session = build_controller(config)
     return Planner(config, controller), (session.provider if session else None)
-
-
-def stopping_speed(distance_m: float, decel_mps2: float, reaction_s: float) -> float:
-    """The highest speed ``v`` from which ``v * reaction_s + v^2 / (2 a)`` fits in ``distance_m``."""
-    d = max(distance_m, 0.0)
-    return decel_mps2 * (math.sqrt(reaction_s * reaction_s + 2.0 * d / decel_mps2) - reaction_s)
 
 
 @dataclass

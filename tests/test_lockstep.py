@@ -157,7 +157,7 @@ def test_the_office_floor_route_arrives(tmp_path, seed):
 
 
 def test_stopping_speed_stops_within_the_distance():
-    from onboard.planner import stopping_speed
+    from cfu.navigator import stopping_speed
 
     for d, a, tr in [(0.6, 2.0, 0.25), (2.0, 3.0, 0.1), (0.05, 2.0, 0.0)]:
         v = stopping_speed(d, a, tr)
