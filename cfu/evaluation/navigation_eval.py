@@ -32,7 +32,7 @@ from ..errors import EvaluationError
 from ..navigation import EpisodeConfig, run_episode, time_limit_for
 from ..navigator import NavigatorConfig
 from ..parallel import map_unordered
-from ..planning import GlobalPlanner, PlannerConfig, PlanningError
+from ..planning import GlobalPlanner, PlannerConfig, PlanningError, path_length
 from ..progress import progress
 from ..samplers import PolicySampler, cuniform_sampler
 from .common import FAMILIES, ModelInfo, ResultStore, family_label, load_cfu_sampler
@@ -182,7 +182,8 @@ def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> Na
                     reason = f"route: {exc}"
             if config.arrival == "robot" and reason is None:
                 # The time limit's length (the same rule for both route modes); the car plans its own route in the episode.
-                nav = replace(nav, route_length_m=_grid_route_length(grid, t, config) if route is None else None)
+                length = path_length(route) if route is not None else _grid_route_length(planner_grid(ref), t, config)
+                nav = replace(nav, route_length_m=length)
                 route = None
             if reason is not None:
                 rejected.append({"key": f"{suite}|{config.route}|{map_id}|{nav.task_id}|rejected", "suite": suite, "route": config.route,
