@@ -181,3 +181,41 @@ def test_goal_clearance_is_measured_to_the_obstacle_edge():
     assert float(grid.clearance_at(np.array([near.goal]))[0]) == pytest.approx(0.225, abs=1e-5)
     assert "< robot radius 0.25 m" in task_rejection(grid, near, FOOTPRINT, 0.25)
     assert task_rejection(grid, MapTask((3.0, 2.0, 0.0), (0.375, 2.0)), FOOTPRINT, 0.25) is None  # 0.275 m from the edge
+
+
+def test_the_robot_setting_gives_both_route_modes_one_time_limit_and_runs_maps_as_users_have_them(tmp_path):
+    from dataclasses import replace as _replace
+
+    from PIL import Image
+
+    from cfu.evaluation.navigation_eval import episode_items
+
+    maps = tmp_path / "maps"
+    task = MapTask((1.0, 1.0, 0.0), (5.0, 3.0))
+    _write_ros_map(maps / "pgm", _room(), [task])  # the PGM ends with a newline after its pixels
+    png = maps / "png"
+    png.mkdir(parents=True)
+    Image.fromarray(np.where(_room(), 0, 254).astype(np.uint8)).save(png / "map.png")
+    (png / "map.yaml").write_text("image: map.png\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    write_tasks(png / "map.tasks", [task])
+    unknown = np.zeros((80, 120), bool)
+    unknown[2:20, 10:30] = True  # an unmapped corner (x 0.5-1.5 m, y 3.0-3.9 m), off the route
+    _write_ros_map(maps / "unknown", _room(), [task], unknown=unknown)
+    _write_ros_map(maps / "unknown", _room(None), None, name="prior")
+    (maps / "unknown" / "map.settings.yaml").write_text("prior: prior.yaml\n")
+    limits = {}
+    for route in ("none", "plan"):
+        cfg = _replace(_config(maps, route=route), arrival="robot")
+        items = episode_items(plan_navigation(cfg), cfg, None)
+        limits[route] = sorted(round(i.time_limit_s, 6) for i in items)
+    assert limits["none"] == limits["plan"] and len(limits["plan"]) == 3
+    assert all(v > 15.0 + math.hypot(4.0, 2.0) / 0.5 for v in limits["plan"])  # the route's length, longer than the straight line
+    out = tmp_path / "out"
+    code = main(["eval", "navigation", "--maps", str(maps), "--arrival", "robot", "--route", "plan", "--controllers", "mppi",
+                 "--budgets", "128", "--workers", "1", "--out", str(out)])
+    assert code == 0
+    rows = [json.loads(line) for line in (out / "navigation-maps" / "rows.jsonl").read_text().splitlines()]
+    runs = [r for r in rows if "outcome" in r]
+    assert len(runs) == 3 and all(r["arrival"] == "robot" for r in runs)
+    assert {r["map"].split("/")[0] for r in runs} == {"pgm", "png", "unknown"}
+    assert [r["outcome"] for r in runs] == ["success"] * 3, [(r["map"], r["outcome"], r["events"]) for r in runs]
