@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import ResultStore, nan_to_none
+from ..navigator import NavigatorConfig
 from .labels import CONTROLLER_LABEL, CONTROLLER_ORDER, LIDAR_LABEL, PAIRS_OF_INTEREST, ROUTE_LABEL, SAMPLER_LABEL, SAMPLER_ORDER
 from .paired import navigation_summary
 
@@ -282,9 +283,20 @@ def _nav_groups(table: dict) -> list[str]:
     return sorted(table, key=rank)
 
 
-def _navigation_md(table: dict, paper_numbers: bool) -> list[str]:
+_NAV = NavigatorConfig()
+#: What a success is, by the run's arrival setting (``cfu eval navigation --arrival``).
+SUCCESS_RULE = {
+    "paper": "Success % = goal reached (0.15 m) with no footprint point in an occupied cell within the time limit; in brackets the",
+    "robot": f"Success % = arrived as a robot (the goal pose within {_NAV.goal_xy_tolerance_m} m / {_NAV.goal_yaw_tolerance_rad} rad, "
+             f"and stopped: |v| <= {_NAV.stopped_speed_mps} m/s) with no "
+             "footprint point in an occupied cell within the time limit, after stops, backups and re-plans (cfu/navigator.py; "
+             "the other outcomes: collision, timeout, stuck = out of recoveries); in brackets the",
+}
+
+
+def _navigation_md(table: dict, paper_numbers: bool, arrival: str = "paper") -> list[str]:
     lines = [
-        "Success % = goal reached (0.15 m) with no footprint point in an occupied cell within the time limit; in brackets the",
+        SUCCESS_RULE.get(arrival, SUCCESS_RULE["paper"]),
         "median over episodes of each episode's median control-cycle time (perception + controller, this machine).",
         "Pairs: the same tasks and seeds for both controllers; p = exact two-sided sign test over the discordant pairs.",
         "Cycle times are measured during the sweep, whose workers share the machine's cores (with each other, and with",
@@ -351,7 +363,8 @@ def _markdown(name: str, table: dict, meta: dict | None = None) -> str:
         if meta.get("rejected"):
             lines += [f"Scenes left out (no supervisable pose in 50 draws, or rejected at a configuration): {len(meta['rejected'])}.", ""]
     else:
-        lines = _navigation_md(table, paper_numbers=name == "navigation")
+        arrival = meta.get("arrival") or "paper"
+        lines = _navigation_md(table, paper_numbers=name == "navigation" and arrival == "paper", arrival=arrival)
         rejected = meta.get("rejected", [])
         if rejected:
             lines += [f"Rejected before any controller ran ({len(rejected)} tasks; not counted as failures):", ""]
