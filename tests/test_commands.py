@@ -89,6 +89,20 @@ def test_goal_gets_a_route_from_the_global_planner(served):
     assert status["goal"] == pytest.approx([15.725, 10.975]) and status["route_m"] > 15.0
 
 
+def test_a_goal_pose_with_its_own_tolerances_and_bad_ones_refused(served):
+    call, core, _, _ = served
+    reply = call({"cmd": "goal", "x": 15.725, "y": 10.975, "yaw": 1.2, "xy_tolerance": 0.2, "yaw_tolerance": 0.3})
+    assert reply["ok"] and "facing 1.20 rad" in reply["message"], reply
+    m = core.mission
+    assert m.goal_yaw == pytest.approx(1.2) and m.xy_tolerance_m == 0.2 and m.yaw_tolerance_rad == 0.3
+    assert call({"cmd": "status"})["status"]["goal_yaw"] == pytest.approx(1.2)
+    for bad, words in (({"yaw": "north"}, "'yaw' must be a finite number"), ({"yaw_tolerance": 4.0}, "'yaw_tolerance' 4.0 is outside"),
+                       ({"xy_tolerance": 0.0}, "'xy_tolerance' 0.0 is outside")):
+        reply = call({"cmd": "goal", "x": 15.725, "y": 10.975, **bad})
+        assert not reply["ok"] and words in reply["message"], reply
+    assert core.mission is m  # a refused goal changes nothing
+
+
 def test_route_file_rearm_cancel_status(served, tmp_path):
     call, core, rt, _ = served
     f = tmp_path / "route.txt"
