@@ -164,14 +164,15 @@ class Controller:
     def _shift(self, u: np.ndarray) -> np.ndarray:
         return np.concatenate([u[1:], u[-1:]], axis=0)
 
-    def cost_function(self, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None) -> TrajectoryCost:
-        """This cycle's critics: goal (and route) in the local frame, the local map's footprint table."""
+    def cost_function(self, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
+                      goal_yaw_rad: float | None = None) -> TrajectoryCost:
+        """This cycle's critics: goal (its heading, and the route) in the local frame, the local map's footprint table."""
         cfg = self.config
         table = FootprintTable(local_map.costmap, local_map.geometry, cfg.cost.footprint)
-        return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s)
+        return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s, goal_yaw_rad)
 
     def command(self, speed_mps: float, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
-                budget: int | None = None, steer_rad: float | None = None) -> ControlResult:
+                budget: int | None = None, steer_rad: float | None = None, goal_yaw_rad: float | None = None) -> ControlResult:
         """One control cycle for the robot at the local origin moving at ``speed_mps``.
 
         Args:
@@ -182,12 +183,13 @@ class Controller:
                 policy lowers it).
             steer_rad: the steering the actuator holds now, where ``config.max_steer_rate_radps``
                 starts its slew limit (None: 0, straight ahead).
+            goal_yaw_rad: the goal's heading in the robot frame, for the ``goal_angle`` critic (None: any).
         """
         cfg = self.config
         budget = int(budget or cfg.budget)
         t0 = time.perf_counter()
         seconds: dict[str, float] = {}
-        cost = self.cost_function(goal_xy, local_map, path_xy)
+        cost = self.cost_function(goal_xy, local_map, path_xy, goal_yaw_rad)
         seconds["cost_table"] = time.perf_counter() - t0
         state0 = np.array([0.0, 0.0, 0.0, speed_mps], F32)
         steps = cfg.steps

@@ -47,6 +47,7 @@ __all__ = [
     "GoalDistanceCritic",
     "ObstacleCritic",
     "TerminalCritic",
+    "GoalAngleCritic",
     "PathFollowCritic",
     "PathAlignCritic",
     "PathAngleCritic",
@@ -78,6 +79,7 @@ class CriticContext:
         occupancy: callable ``poses (..., 3) -> (...)`` footprint occupancy in [0, 1].
         path_xy: ``(N, 2)`` route waypoints ahead of the robot [m], or None.
         dt_s: the rollouts' time step.
+        goal_yaw: the heading [rad, robot frame] the goal asks for, or None (any heading).
     """
 
     goal_xy: np.ndarray
@@ -85,6 +87,7 @@ class CriticContext:
     occupancy: Callable[[np.ndarray], np.ndarray]
     path_xy: np.ndarray | None = None
     dt_s: float = 0.1
+    goal_yaw: float | None = None
     _d2_of: np.ndarray | None = field(default=None, repr=False)
     _d2: np.ndarray | None = field(default=None, repr=False)
     _near_of: tuple | None = field(default=None, repr=False)
@@ -214,6 +217,27 @@ class TerminalCritic(_Base):
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
         return CriticScore(final=context.goal_d2(states))
+
+
+@register_critic
+class GoalAngleCritic(_Base):
+    """Nav2's goal angle critic: ``|wrap(theta_t - goal_yaw)|`` [rad] for the states within
+    ``threshold_m`` of a goal that has a heading (nothing for one without), so the car arrives
+    facing the goal's heading; a car cannot turn on the spot, so it pays for it on the approach."""
+
+    name = "goal_angle"
+    hold_after_collision = True
+
+    @dataclass(frozen=True)
+    class Params:
+        threshold_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        if context.goal_yaw is None:
+            return CriticScore()
+        near = context.goal_d2(states) <= F32(self.params.threshold_m) ** 2
+        err = np.abs((states[..., 2] - F32(context.goal_yaw) + F32(math.pi)) % F32(2 * math.pi) - F32(math.pi))
+        return CriticScore(per_state=np.where(near, err, F32(0.0)).astype(F32))
 
 
 @register_critic

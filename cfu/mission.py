@@ -41,6 +41,8 @@ class MissionConfig:
     block_check_m: float = field(default=2.0, metadata={"range": (0.0, 100.0)})
     block_occupancy: float = field(default=0.5, metadata={"range": (0.0, 1.0)})
     replan_interval_s: float = field(default=2.0, metadata={"range": (0.1, 3600.0)})
+    # A goal with a heading: the lookahead point runs on this far past the goal along it (0: off).
+    lead_out_m: float = field(default=0.0, metadata={"range": (0.0, 100.0)})
 
 
 @dataclass
@@ -82,22 +84,29 @@ class Mission:
             if np.hypot(*(route[-1] - self.goal)) > 1e-6:
                 route = np.vstack([route, self.goal])
             self.route = route
-            seg = np.hypot(*np.diff(route, axis=0).T) if len(route) > 1 else np.zeros(0)
-            self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+            self._goal_s = _arc_lengths(route)[-1]
+            if self.goal_yaw is not None and len(route) > 1 and config.lead_out_m > 0:
+                # A lead-out along the goal's heading: the lookahead point runs on through the goal,
+                # so the car arrives along that heading instead of turning to the goal point.
+                heading = np.array([math.cos(self.goal_yaw), math.sin(self.goal_yaw)])
+                steps = np.arange(1, int(math.ceil(config.lead_out_m / 0.25)) + 1) * (config.lead_out_m / math.ceil(config.lead_out_m / 0.25))
+                route = np.vstack([route, self.goal + steps[:, None] * heading])
+            self._follow = route  # the route, and its lead-out
+            self._cum = _arc_lengths(route)
         self._s = 0.0  # progress along the route [m]
 
     @property
     def length_m(self) -> float:
-        return float(self._cum[-1]) if self.route is not None else 0.0
+        return float(self._goal_s) if self.route is not None else 0.0
 
     def replace_route(self, route_xy) -> None:
         """A new route to the same goal (a re-plan): progress starts again from its beginning."""
         fresh = Mission(self.goal, route_xy, self.config, self.goal_yaw, self.xy_tolerance_m, self.yaw_tolerance_rad)
-        self.route, self._cum, self._s = fresh.route, fresh._cum, 0.0
+        self.route, self._follow, self._cum, self._goal_s, self._s = fresh.route, fresh._follow, fresh._cum, fresh._goal_s, 0.0
 
     def _project(self, xy: np.ndarray) -> float:
         """Arc length of the nearest route point within the search window ahead of the progress."""
-        r, cum = self.route, self._cum
+        r, cum = self._follow, self._cum
         if len(r) == 1:
             return 0.0
         # At the route's end (progress == its length) the search still holds the last segment.
@@ -113,7 +122,7 @@ class Mission:
         return float(cum[lo + j] + t[j] * math.sqrt(l2[j]))
 
     def _point_at(self, s: np.ndarray) -> np.ndarray:
-        r, cum = self.route, self._cum
+        r, cum = self._follow, self._cum
         return np.stack([np.interp(s, cum, r[:, 0]), np.interp(s, cum, r[:, 1])], axis=-1)
 
     def local_targets(self, pose) -> LocalTargets:
@@ -128,15 +137,21 @@ class Mission:
         off = float(np.hypot(*(self._point_at(np.array([s_near]))[0] - pose[:2])))
         self._s = max(self._s, s_near)
         cfg = self.config
-        total = float(self._cum[-1])
+        total = float(self._cum[-1])  # with the lead-out
         carrot = self._point_at(np.array([min(self._s + cfg.lookahead_m, total)]))[0]
         goal_local = relative_pose(pose, np.array([carrot[0], carrot[1], 0.0]))[:2]
-        s_end = min(self._s + cfg.horizon_m, total)
+        goal_s = self._goal_s
+        s_end = min(max(self._s, goal_s), self._s + cfg.horizon_m)  # the path ahead ends at the goal
         inner = self._cum[(self._cum > self._s) & (self._cum < s_end)]
         s_pts = np.concatenate([[self._s], inner, [s_end]])
         pts = self._point_at(s_pts)
         path_local = relative_pose(pose, np.c_[pts, np.zeros(len(pts))])[:, :2]
-        return LocalTargets(goal_local.astype(F32), path_local.astype(F32), final.astype(F32), dist, total - self._s, off, yaw_err)
+        return LocalTargets(goal_local.astype(F32), path_local.astype(F32), final.astype(F32), dist, max(goal_s - self._s, 0.0), off, yaw_err)
+
+
+def _arc_lengths(xy: np.ndarray) -> np.ndarray:
+    seg = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
+    return np.concatenate([[0.0], np.cumsum(seg)])
 
 
 def route_blocked(path_xy: np.ndarray | None, occupancy, config: MissionConfig) -> bool:

@@ -215,7 +215,7 @@ def _robot_command(step, navigator: Navigator, controller: Controller, lm, pose,
             controller.reset()
         return speed, steer
     targets = step.targets
-    result = controller.command(v, targets.goal_xy, lm, targets.path_xy)
+    result = controller.command(v, targets.goal_xy, lm, targets.path_xy, goal_yaw_rad=targets.goal_yaw_error_rad)
     navigator.finish(step, result.collision_free_fraction, now_s=t_s)
     accel = min(max(result.accel_mps2, -vehicle.max_accel_mps2), vehicle.max_accel_mps2)
     speed = min(max(v + accel * dt, vehicle.min_speed_mps), vehicle.max_speed_mps)

@@ -92,3 +92,29 @@ def test_a_goal_command_checks_its_heading_and_tolerances():
             _optional_number(bad, "yaw", None)
     with pytest.raises(CommandError, match="outside"):
         _optional_number({"xy_tolerance": -0.1}, "xy_tolerance", (0.0, 100.0))
+
+
+def test_the_goal_angle_critic_scores_the_heading_near_a_goal_that_has_one():
+    from cfu.critics import CriticConfig, CriticContext, build_critic
+
+    critic = build_critic(CriticConfig("goal_angle", params={"threshold_m": 1.0}))
+    states = np.zeros((3, 2, 4), np.float32)
+    states[:, 1, 0] = (1.9, 1.9, 0.5)  # two states near the goal at (2, 0), one far from it
+    states[:, 1, 2] = (0.0, 1.0, 1.0)
+    ctx = CriticContext(np.array([2.0, 0.0], np.float32), 0.15, lambda p: np.zeros(p.shape[:-1], np.float32), goal_yaw=0.0)
+    per_state = critic.score(states, ctx).per_state
+    assert per_state[0, 1] == 0.0 and per_state[1, 1] == pytest.approx(1.0) and per_state[2, 1] == 0.0
+    ctx.goal_yaw = None
+    assert critic.score(states, ctx).per_state is None  # a goal without a heading: nothing to say
+
+
+def test_a_lead_out_runs_the_lookahead_on_through_a_goal_with_a_heading():
+    from cfu.mission import MissionConfig
+
+    route = np.array([[0.0, 0.0], [5.0, 0.0]])
+    plain = Mission((5.0, 0.0), route, MissionConfig(lookahead_m=2.0), goal_yaw=0.0)
+    lead = Mission((5.0, 0.0), route, MissionConfig(lookahead_m=2.0, lead_out_m=2.0), goal_yaw=0.0)
+    assert plain.local_targets((4.0, 0.0, 0.0)).goal_xy[0] == pytest.approx(1.0)  # the goal itself
+    t = lead.local_targets((4.0, 0.0, 0.0))
+    assert t.goal_xy[0] == pytest.approx(2.0) and t.remaining_m == pytest.approx(1.0) and lead.length_m == pytest.approx(5.0)
+    assert float(np.abs(t.path_xy[:, 0]).max()) <= 1.0 + 1e-6  # the path ahead (critics, blocked checks) ends at the goal

@@ -126,10 +126,12 @@ class NavEvalConfig:
 
     @property
     def episode_controller_config(self) -> ControllerConfig:
-        """The controllers' settings as episodes run them (the robot setting may stop: speeds from 0)."""
-        if self.arrival == "robot" and self.controller.vehicle == NavEvalConfig.controller.vehicle:
-            return replace(self.controller, vehicle=ROBOT_VEHICLE)
-        return self.controller
+        """The controllers' settings as episodes run them (the robot setting may stop: speeds from 0),
+        where the run does not set them itself (``--controller-config``)."""
+        cfg = self.controller
+        if self.arrival == "robot" and cfg.vehicle == NavEvalConfig.controller.vehicle:
+            cfg = replace(cfg, vehicle=ROBOT_VEHICLE)
+        return cfg
 
     def robot_planner_config(self) -> PlannerConfig:
         """The car's route planner of the robot setting (Hybrid A* from the start pose)."""
