@@ -226,6 +226,7 @@ class CycleInputs:
     record: dict
     steer_rad: float = 0.0  # the steering last sent, where the plan's steering rate limit starts
     nav: NavStep | None = None  # the navigator's decision: drive (with a speed cap) or back up
+    goal_yaw_rad: float | None = None  # the goal's heading in the robot frame (None: any heading)
 
 
 @dataclass
@@ -444,8 +445,10 @@ class ControlCore:
         at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
         record.update(budget=self.governor.budget, speed_cap=None if math.isinf(step.speed_cap_mps) else round(step.speed_cap_mps, 6))
         targets = step.targets
+        if targets.goal_yaw_error_rad is not None:
+            record.update(goal_yaw_local=round(targets.goal_yaw_error_rad, 6))
         return CycleInputs(now_s, scan, pose, at_scan, speed, targets.goal_xy, targets.path_xy,
-                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad, step)
+                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad, step, targets.goal_yaw_error_rad)
 
     def _stale_sources(self, now_s: float) -> list[str]:
         """The safety layer's age check of the latest scan and pose at ``now_s`` (latches the stale ones)."""

@@ -142,7 +142,8 @@ class Planner:
         if nav is not None and nav.mode == "backup":
             return self.backup(lm, inputs)
         cap = None if nav is None else nav.speed_cap_mps
-        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad, cap)
+        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad, cap,
+                         inputs.goal_yaw_rad)
 
     def backup(self, local_map: LocalMap, inputs) -> PlanResult:
         """One cycle of a recovery's backup (:func:`cfu.navigator.backup_command`): reverse along
@@ -172,7 +173,7 @@ class Planner:
 
     def plan(self, local_map: LocalMap, speed_mps: float, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
              budget: int | None = None, remaining_m: float | None = None, steer_rad: float | None = None,
-             speed_cap_mps: float | None = None) -> PlanResult:
+             speed_cap_mps: float | None = None, goal_yaw_rad: float | None = None) -> PlanResult:
         """The controller's command for a goal (and route) in the robot frame.
 
         ``remaining_m``: the distance left to the mission's goal (along the route); near it the
@@ -181,9 +182,10 @@ class Planner:
         stop short of that collision (:func:`stopping_speed`; the core brakes if it is already faster).
         ``steer_rad``: the steering last sent, where a planned steering rate limit starts.
         ``speed_cap_mps``: the navigator's limit on |speed| this cycle (None: none).
+        ``goal_yaw_rad``: the goal's heading in the robot frame (the ``goal_angle`` critic; None: any).
         """
         t0 = time.perf_counter()
-        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget, steer_rad)
+        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget, steer_rad, goal_yaw_rad)
         dt = self.config.period_s
         ctl = self.config.control
         vehicle = ctl.mpc.vehicle

@@ -73,7 +73,7 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             lm = planner.local_map(ranges, angles, at_scan, now)
             path_local = None if r.get("path_local") is None else np.asarray(r["path_local"], np.float32)
             res = planner.plan(lm, r["speed"], np.asarray(r["goal_local"], np.float32), path_local, r.get("budget"), r.get("remaining_m"),
-                               r.get("steer_last"), r.get("speed_cap"))
+                               r.get("steer_last"), r.get("speed_cap"), r.get("goal_yaw_local"))
             diff = max(abs(res.steer_rad - r["planned"][0]), abs(res.speed_mps - r["planned"][1]))
             max_diff = max(max_diff, diff)
             compared += 1
