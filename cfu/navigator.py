@@ -165,7 +165,6 @@ class Navigator:
         self.recoveries_total = 0
         self.replans = 0
         self._progress: deque[tuple[float, float]] = deque()  # (t, remaining) within the window
-        self._best_remaining = math.inf
         self._recovered_at_remaining = math.inf
         self._blocked = 0
         self._trail: deque[tuple[float, float]] = deque()
@@ -212,7 +211,6 @@ class Navigator:
 
     def _reset_progress(self, now_s: float) -> None:
         self._progress.clear()
-        self._best_remaining = math.inf
         self._blocked = 0
         self._still_since = None
 
@@ -257,7 +255,6 @@ class Navigator:
         self._progress.append((now_s, remaining))
         while self._progress and now_s - self._progress[0][0] > cfg.progress_window_s:
             self._progress.popleft()
-        self._best_remaining = min(self._best_remaining, remaining)
         window_full = now_s - self._progress[0][0] >= cfg.progress_window_s - 1e-9
         no_progress = window_full and self._progress[0][1] - min(r for _, r in self._progress) < cfg.min_progress_m
         if abs(speed_mps) > cfg.stopped_speed_mps or self._still_since is None:
