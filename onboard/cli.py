@@ -186,8 +186,7 @@ def check_config(path: Path, sim: bool) -> list[str]:
 
 
 async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: float | None) -> int:
-    from .planner import start_planner
-    from .planproc import PlanProcessError
+    from .planproc import PlanProcessError, start_planner
 
     try:
         planner, provider = start_planner(config)

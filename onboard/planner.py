@@ -27,7 +27,7 @@ from cfu.samplers import cuniform_sampler
 from .config import RobotConfig
 from .estimation import StampedPose
 
-__all__ = ["Planner", "PlanResult", "model_path", "planning_mpc", "build_controller", "start_planner"]
+__all__ = ["Planner", "PlanResult", "model_path", "planning_mpc", "build_controller"]
 
 log = logging.getLogger(__name__)
 F32 = np.float32
@@ -84,20 +84,6 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
 #: The speed floor's margin above the actuator's slowest drivable speed (so that rounding in the
 #: ERPM conversion never lands just below the VESC's minimum ERPM).
 DRIVE_FLOOR_MARGIN = 1.02
-
-
-def start_planner(config: RobotConfig):
-    """The configured planner and the sampler's execution provider (None: no model): a
-    :class:`Planner` in this process, or with ``control.plan_process`` an
-    :class:`onboard.planproc.PlanProcess` (same interface; close it when done). Raises what
-    :func:`build_controller` raises, also from the child."""
-    if config.control.plan_process:
-        from .planproc import PlanProcess
-
-        proc = PlanProcess(config)
-        return proc, proc.provider
-    controller, session = build_controller(config)
-    return Planner(config, controller), (session.provider if session else None)
 
 
 @dataclass

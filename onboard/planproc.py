@@ -30,7 +30,7 @@ from dataclasses import replace
 
 from .config import RobotConfig
 
-__all__ = ["PlanProcess", "PlanProcessError"]
+__all__ = ["PlanProcess", "PlanProcessError", "start_planner"]
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,21 @@ def _serve(conn, config: RobotConfig, log_level: int) -> None:
             conn.send(("error", _picklable(exc), time.process_time()))
         else:
             conn.send(("ok", replace(res, control=None), time.process_time()))  # the rollouts stay here
+
+
+def start_planner(config: RobotConfig):
+    """The configured planner and the sampler's execution provider (None: no model): an
+    :class:`onboard.planner.Planner` in this process, or with ``control.plan_process`` a
+    :class:`PlanProcess` (same interface; close it when done). Raises what
+    :func:`onboard.planner.build_controller` raises, also from the child. It lives here, not in
+    :mod:`onboard.planner`, so that the planner never imports the process that runs it."""
+    if config.control.plan_process:
+        proc = PlanProcess(config)
+        return proc, proc.provider
+    from .planner import Planner, build_controller
+
+    controller, session = build_controller(config)
+    return Planner(config, controller), (session.provider if session else None)
 
 
 class PlanProcess:

@@ -39,7 +39,8 @@ from drivers._util import name_os_thread
 
 from .config import RobotConfig
 from .core import ControlCore
-from .planner import build_controller, start_planner
+from .planner import build_controller
+from .planproc import start_planner
 from .runtime import RunLog, Runtime, RunSummary
 from .sdnotify import Notifier
 

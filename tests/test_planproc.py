@@ -17,8 +17,8 @@ from drivers.rplidar.scan import LidarScan
 from onboard.config import load_config
 from onboard.core import CycleInputs
 from onboard.estimation import StampedPose
-from onboard.planner import Planner, build_controller, start_planner
-from onboard.planproc import PlanProcess, PlanProcessError
+from onboard.planner import Planner, build_controller
+from onboard.planproc import PlanProcess, PlanProcessError, start_planner
 
 ROOT = Path(__file__).resolve().parents[1]
 
