@@ -116,6 +116,19 @@ class ControlResult:
     cost: TrajectoryCost | None = field(default=None, repr=False)  # this cycle's critics (footprint table included)
     collision_step: int | None = None  # the executed nominal's rollout collides at this step (None: it does not)
 
+    @property
+    def collision_ahead_m(self) -> float | None:
+        """How far [m] the executed nominal's rollout drives before it collides (None: it does not)."""
+        if self.collision_step is None:
+            return None
+        xy = self.best_states[: self.collision_step + 1, :2]
+        return float(np.hypot(*np.diff(xy, axis=0).T).sum())
+
+    def speed_command(self, speed_mps: float, vehicle: BicycleParams, dt_s: float) -> float:
+        """The speed to command [m/s]: ``v + a dt`` with the acceleration and speed in the vehicle's limits."""
+        accel = min(max(self.accel_mps2, -vehicle.max_accel_mps2), vehicle.max_accel_mps2)
+        return min(max(speed_mps + accel * dt_s, vehicle.min_speed_mps), vehicle.max_speed_mps)
+
 
 def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
     """``softmax(-S / lambda)``, shifted by the minimum for numerical safety."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from .maps import MapTask, OccupancyGrid
 from .mission import Mission, MissionConfig
 from .navigator import Navigator, NavigatorConfig, backup_command, plan_car_route, stopping_speed
 from .perception import LidarSpec, LocalMapSpec, local_map_from_scan, oracle_local_map, simulate_scan
-from .plant import ActuatorInput, Plant, PlantConfig, footprint_collides
+from .plant import ActuatorInput, Plant, PlantConfig, drivable_vehicle, footprint_collides
 
 __all__ = ["EpisodeConfig", "EpisodeResult", "run_episode", "footprint_collides", "time_limit_for"]
 
@@ -120,7 +120,7 @@ def run_episode(
     if nav_cfg is not None:
         route, plan_error = _first_route(planner, task, goal_pose, route)
         # The plant drives what the robot commands: reverse for a backup even if the planner's range stops at 0.
-        plant_vehicle = replace(vehicle, min_speed_mps=min(vehicle.min_speed_mps, -nav_cfg.backup_speed_mps))
+        plant_vehicle = drivable_vehicle(vehicle, nav_cfg.backup_speed_mps)
     limit = time_limit_for(task, config, route)
     plant = Plant(grid, task.start, plant_vehicle, points, config.plant, config.start_speed_mps, record=config.record)
     if plant.collided:
@@ -149,9 +149,7 @@ def run_episode(
         if navigator is None:
             targets = mission.local_targets((x, y, th))
             result = controller.command(float(v), targets.goal_xy, lm, targets.path_xy)
-            accel = min(max(result.accel_mps2, -vehicle.max_accel_mps2), vehicle.max_accel_mps2)
-            speed = min(max(v + accel * dt, vehicle.min_speed_mps), vehicle.max_speed_mps)
-            steer = result.steer_rad
+            speed, steer = result.speed_command(float(v), vehicle, dt), result.steer_rad
         else:
             step = navigator.begin(t_s, (x, y, th), float(v))
             if step.mode in ("arrived", "stuck"):
@@ -217,14 +215,11 @@ def _robot_command(step, navigator: Navigator, controller: Controller, lm, pose,
     targets = step.targets
     result = controller.command(v, targets.goal_xy, lm, targets.path_xy, goal_yaw_rad=targets.goal_yaw_error_rad)
     navigator.finish(step, result.collision_free_fraction, now_s=t_s)
-    accel = min(max(result.accel_mps2, -vehicle.max_accel_mps2), vehicle.max_accel_mps2)
-    speed = min(max(v + accel * dt, vehicle.min_speed_mps), vehicle.max_speed_mps)
+    speed = result.speed_command(v, vehicle, dt)
     cap = step.speed_cap_mps
     cfg = navigator.config
     if result.collision_step is not None and cfg.collision_decel_mps2 > 0:
         # As the robot does: even the best plan collides, so slow to what can stop short of it.
-        xy = result.best_states[: result.collision_step + 1, :2]
-        ahead = float(np.hypot(*np.diff(xy, axis=0).T).sum())
-        cap = min(cap, stopping_speed(ahead - cfg.collision_margin_m, cfg.collision_decel_mps2, cfg.collision_reaction_s))
+        cap = min(cap, stopping_speed(result.collision_ahead_m - cfg.collision_margin_m, cfg.collision_decel_mps2, cfg.collision_reaction_s))
     speed = min(max(speed, -cap), cap)
     return speed, result.steer_rad

@@ -136,7 +136,8 @@ class NavStep:
 
     ``mode``: ``drive`` (run the local planner on ``targets``, speed at most ``speed_cap_mps``),
     ``backup`` (:func:`backup_command` with ``backup``), ``arrived`` (brake: at the goal pose and
-    stopped), ``stopping`` (brake: at the goal pose, still moving) or ``stuck`` (brake, give up).
+    stopped), ``stopping`` (brake: at the goal pose, still moving), ``stuck`` (brake, give up) or
+    ``held`` (the caller brakes anyway).
     ``replan``: the route should be planned again from the current pose (the caller does it and
     hands the route to :meth:`Navigator.replace_route`)."""
 
@@ -172,8 +173,7 @@ class Navigator:
         self._backup: BackupPlan | None = None
         self._last_replan_s = -math.inf
         self._pending: str | None = None
-        self._asked: str | None = None
-        self._extend = False
+        self._asked: tuple[str, bool] | None = None  # a recovery to start next cycle: (why, backing up further)
         self._backed_m = 0.0  # backed up in the current recovery
         self._after_backup: BackupPlan | None = None
         self._last_backup_free = False
@@ -181,13 +181,9 @@ class Navigator:
         self.stuck = False
         self.events: list[tuple[float, str]] = []
 
-    def pause(self, now_s: float) -> None:
-        """The robot is held (not armed, braked by the safety layer): its progress is not judged meanwhile."""
-        self._reset_progress(now_s)
-
     def ask_recovery(self, why: str) -> None:
         """Start a recovery at the next cycle (e.g. no route could be planned from the start pose)."""
-        self._asked = why
+        self._asked = (why, False)
 
     # -- route -------------------------------------------------------------------------------------
 
@@ -205,8 +201,7 @@ class Navigator:
         """No route from here: right after a backup that was not blocked (a dead end), back up
         further (up to ``max_backup_m`` in all, the same recovery); otherwise keep the route."""
         if self._last_backup_free and self._backed_m + 1e-9 < self.config.max_backup_m and self._after_backup is not None:
-            self._asked = "no route after backing up: backing up further"
-            self._extend = True
+            self._asked = ("no route after backing up: backing up further", True)
         self._reset_progress(now_s)
 
     def _reset_progress(self, now_s: float) -> None:
@@ -216,8 +211,11 @@ class Navigator:
 
     # -- one cycle ---------------------------------------------------------------------------------
 
-    def begin(self, now_s: float, pose, speed_mps: float) -> NavStep:
-        """This cycle's decision for the robot at ``pose = (x, y, yaw)`` moving at ``speed_mps``."""
+    def begin(self, now_s: float, pose, speed_mps: float, held: bool = False) -> NavStep:
+        """This cycle's decision for the robot at ``pose = (x, y, yaw)`` moving at ``speed_mps``.
+
+        ``held``: the safety layer brakes this cycle whatever is decided (not armed): only the goal
+        checker runs (mode ``held``), and the car's progress is not judged meanwhile."""
         cfg = self.config
         pose = np.asarray(pose, dtype=np.float64)
         targets = self.mission.local_targets(pose)
@@ -226,6 +224,9 @@ class Navigator:
         at, stopped = goal_reached(targets, speed_mps, cfg, self.mission)
         if stopped:
             return NavStep("arrived", targets, 0.0, reason="arrived")
+        if held:
+            self._reset_progress(now_s)
+            return NavStep("held", targets, 0.0, reason="held")
         if at:
             return NavStep("stopping", targets, 0.0, reason="at the goal: stopping")
         cap = approach_speed(max(targets.remaining_m, targets.distance_to_goal_m), cfg.goal_xy_tolerance_m, cfg.approach_decel_mps2)
@@ -239,8 +240,8 @@ class Navigator:
                 return NavStep("backup", targets, cfg.backup_speed_mps, backup=b, reason="recovery: backing up")
             self._end_backup(now_s, "backed up", pose)
         if self._asked is not None:
-            why, self._asked = self._asked, None
-            return self._start_backup(now_s, pose, targets, why)
+            (why, further), self._asked = self._asked, None
+            return self._start_backup(now_s, pose, targets, why, further)
         replan, self._pending = self._pending, None
         if replan is None and cfg.off_route_m > 0 and targets.route_distance_m > cfg.off_route_m \
                 and now_s - self._last_replan_s >= cfg.replan_interval_s:
@@ -257,8 +258,10 @@ class Navigator:
             self._progress.popleft()
         window_full = now_s - self._progress[0][0] >= cfg.progress_window_s - 1e-9
         no_progress = window_full and self._progress[0][1] - min(r for _, r in self._progress) < cfg.min_progress_m
-        if abs(speed_mps) > cfg.stopped_speed_mps or self._still_since is None:
-            self._still_since = now_s if abs(speed_mps) <= cfg.stopped_speed_mps else None
+        if abs(speed_mps) > cfg.stopped_speed_mps:
+            self._still_since = None
+        elif self._still_since is None:
+            self._still_since = now_s
         stalled = self._still_since is not None and now_s - self._still_since >= cfg.stall_s - 1e-9
         if no_progress or stalled or self._blocked >= cfg.blocked_cycles:
             why = "no progress" if no_progress else ("standing still" if stalled else "no collision-free sample")
@@ -277,10 +280,9 @@ class Navigator:
 
     # -- recoveries --------------------------------------------------------------------------------
 
-    def _start_backup(self, now_s: float, pose: np.ndarray, targets: LocalTargets, why: str) -> NavStep:
+    def _start_backup(self, now_s: float, pose: np.ndarray, targets: LocalTargets, why: str, further: bool = False) -> NavStep:
         cfg = self.config
-        extend, self._extend = self._extend, False
-        if extend:  # the same recovery, further back
+        if further:  # the same recovery, further back
             left = cfg.max_backup_m - self._backed_m
             self._backup = BackupPlan(None, self._after_backup.turn_sign, (float(pose[0]), float(pose[1])), now_s,
                                       min(cfg.backup_distance_m, left))

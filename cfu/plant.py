@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from .dynamics import BicycleParams
 from .maps import OccupancyGrid
 from .perception import transform_points
 
-__all__ = ["PlantConfig", "ActuatorInput", "Plant", "footprint_collides"]
+__all__ = ["PlantConfig", "ActuatorInput", "Plant", "footprint_collides", "drivable_vehicle"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +64,12 @@ class ActuatorInput:
     accel_mps2: float | None = None
     braking: bool = False
     throttle_released: bool = True
+
+
+def drivable_vehicle(vehicle: BicycleParams, max_reverse_speed_mps: float) -> BicycleParams:
+    """The car's own speed range for a plant: down to ``-max_reverse_speed_mps`` (and at least to a
+    stop). A controller's ``min_speed_mps`` is a planning floor, not what the car can drive."""
+    return replace(vehicle, min_speed_mps=min(vehicle.min_speed_mps, -max_reverse_speed_mps, 0.0))
 
 
 def footprint_collides(grid: OccupancyGrid, pose, points: np.ndarray) -> bool:

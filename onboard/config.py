@@ -7,7 +7,6 @@ actuator. Units are SI and in every name.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +18,7 @@ from cfu.mission import MissionConfig
 from cfu.navigator import NavigatorConfig
 from cfu.perception import LocalMapSpec
 from cfu.planning import PlannerConfig
-from cfu.plant import PlantConfig
+from cfu.plant import PlantConfig, drivable_vehicle
 from drivers.can import ActuatorConfig, VescConfig
 from drivers.rplidar import RPLidarConfig
 from drivers.vicon import ViconConfig
@@ -302,8 +301,7 @@ class RobotConfig:
     def plant_vehicle(self):
         """The simulated car's speed range: what the actuator can drive, reverse included (the
         controller's ``mpc.vehicle.min_speed_mps`` is a planning floor, not the car's)."""
-        v = self.control.mpc.vehicle
-        return dataclasses.replace(v, min_speed_mps=min(v.min_speed_mps, -self.actuator.actuator.max_reverse_speed_mps, 0.0))
+        return drivable_vehicle(self.control.mpc.vehicle, self.actuator.actuator.max_reverse_speed_mps)
 
     def _check_reverse(self, floor: float | None) -> None:
         """The safety layer's reverse limit against the actuator's and the controller's."""

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cfu.mission import Mission
-from cfu.navigator import Navigator, NavStep, goal_reached
+from cfu.navigator import Navigator, NavStep
 
 from .config import RobotConfig
 from .estimation import PoseBuffer, SpeedEstimator, StampedPose
@@ -418,22 +418,19 @@ class ControlCore:
             return self._brake(record, "stale: " + ", ".join(stale))
         if self.mission is None or self.navigator is None:
             return self._brake(record, "no goal")
-        xyyaw = (pose.x_m, pose.y_m, pose.yaw_rad)
         speed = self.speed.estimate(now_s)
-        nav = self.navigator
-        targets = self.mission.local_targets(xyyaw)
-        if goal_reached(targets, speed, nav.config, self.mission)[1]:
+        # Not armed: the goal checker still runs, but a braked robot waiting for a person is not one making no progress.
+        step = self.navigator.begin(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), speed, held=not self.safety.armed)
+        if step.mode == "arrived":
             self.arrived = True
             return self._brake(record, "arrived", arrived=True)
-        if not self.safety.armed:
-            nav.pause(now_s)  # a braked robot waiting for a person is not a robot making no progress
+        if step.mode == "held":
             return self._brake(record, self.safety.not_armed_reason())
-        step = nav.begin(now_s, xyyaw, speed)
         record.update(nav=step.mode)
         if step.mode == "stuck":
             self.safety.latch("stuck")
             return self._brake(record, step.reason)
-        if step.mode in ("arrived", "stopping"):
+        if step.mode == "stopping":
             return self._brake(record, step.reason)
         if step.replan is not None:
             record.update(replan=step.replan)

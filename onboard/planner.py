@@ -194,8 +194,7 @@ class Planner:
         target = min(max(target, -cap), cap)
         ahead = stop_speed = None
         if res.collision_step is not None:
-            xy = res.best_states[: res.collision_step + 1, :2]
-            ahead = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+            ahead = res.collision_ahead_m
             if ctl.collision_approach_decel_mps2 > 0.0:
                 stop_speed = stopping_speed(ahead - ctl.collision_margin_m, ctl.collision_approach_decel_mps2, ctl.collision_reaction_s)
                 target = min(target, stop_speed)

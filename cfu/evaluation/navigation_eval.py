@@ -171,7 +171,9 @@ def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> Na
 
     def check(suite: str, ref, map_id: str, map_tasks) -> int:
         grid = load_grid(ref)
-        planner = GlobalPlanner(planner_grid(ref), replace(PlannerConfig(), inflation_m=config.robot_radius_m)) if config.route == "plan" else None
+        # Routes are checked when they are followed; the robot setting also takes its time limit from the route's length.
+        needs_route = config.route == "plan" or config.arrival == "robot"
+        planner = GlobalPlanner(planner_grid(ref), replace(PlannerConfig(), inflation_m=config.robot_radius_m)) if needs_route else None
         accepted = 0
         for i, t in enumerate(map_tasks):
             nav = NavTask(suite, map_id, i, t, ref)
@@ -181,11 +183,11 @@ def plan_navigation(config: NavEvalConfig, model: ModelInfo | None = None) -> Na
                 try:
                     route = planner.plan(t.start[:2], t.goal).waypoints
                 except PlanningError as exc:
-                    reason = f"route: {exc}"
+                    if config.route == "plan":
+                        reason = f"route: {exc}"
             if config.arrival == "robot" and reason is None:
                 # The time limit's length (the same rule for both route modes); the car plans its own route in the episode.
-                length = path_length(route) if route is not None else _grid_route_length(planner_grid(ref), t, config)
-                nav = replace(nav, route_length_m=length)
+                nav = replace(nav, route_length_m=path_length(route) if route is not None else None)
                 route = None
             if reason is not None:
                 rejected.append({"key": f"{suite}|{config.route}|{map_id}|{nav.task_id}|rejected", "suite": suite, "route": config.route,
@@ -331,14 +333,6 @@ def _robot_planner(ref, config: PlannerConfig) -> GlobalPlanner:
     """The car's route planner on a map's prior (:func:`cfu.evaluation.tasks.planner_grid`; the map
     itself unless its settings name one), built once per process and map (its costs are per map)."""
     return GlobalPlanner(planner_grid(ref), config)
-
-
-def _grid_route_length(grid, task, config: NavEvalConfig) -> float | None:
-    """The grid route's length [m] between a task's start and goal (None: no route)."""
-    try:
-        return GlobalPlanner(grid, replace(PlannerConfig(), inflation_m=config.robot_radius_m)).plan(task.start[:2], task.goal).length_m  # no start yaw: the grid search
-    except PlanningError:
-        return None
 
 
 def run_episode_item(item: EpisodeItem) -> dict:
