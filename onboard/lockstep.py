@@ -27,7 +27,6 @@ import logging
 import math
 import uuid
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Callable, NamedTuple
 
 import numpy as np

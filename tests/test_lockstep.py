@@ -191,7 +191,7 @@ def test_stale_source_brakes_within_one_control_period_and_rearms(source):
     assert first["t"] - t_stale <= cfg.period_s + 1e-9
     assert any(not c["brake"] for c in cycles if c["t"] < t_fault)  # it drove before the fault
     assert any(not c["brake"] for c in cycles if c["t"] > 4.5)  # and again after fresh data (auto re-arm in the sim)
-    assert res.summary.faults.get(f"fault:stale", 0) >= 1
+    assert res.summary.faults.get("fault:stale", 0) >= 1
 
 
 def test_a_hung_loop_is_stopped_by_the_ecu_timeout_without_the_deadman():

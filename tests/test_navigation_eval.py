@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from cfu.cli import main
-from cfu.errors import EvaluationError
 from cfu.evaluation.common import ResultStore
 from cfu.evaluation.navigation_eval import NavEvalConfig, plan_navigation
 from cfu.evaluation.paired import navigation_summary, sign_test_p

@@ -134,7 +134,7 @@ def test_movingai_maps_with_their_own_cell_size_and_scenarios(tmp_path):
     rows = ["." * 40] * 20
     rows[10] = "." * 18 + "@@@@" + "." * 18
     for name, cell in (("fine", 0.25), ("coarse", 0.5)):
-        (maps / f"{name}.map").write_text(f"type octile\nheight 20\nwidth 40\nmap\n" + "\n".join(rows) + "\n")
+        (maps / f"{name}.map").write_text("type octile\nheight 20\nwidth 40\nmap\n" + "\n".join(rows) + "\n")
         (maps / f"{name}.settings.yaml").write_text(f"cell_size_m: {cell}\n")
     lines = [f"{i % 3}\tcoarse.map\t40\t20\t{2 + i}\t2\t{30 - i}\t17\t30.0" for i in range(12)]
     (maps / "coarse.map.scen").write_text("version 1\n" + "\n".join(lines) + "\n")
