@@ -54,6 +54,7 @@ from cfu.navigator import Navigator, NavStep
 from .config import RobotConfig
 from .estimation import PoseBuffer, SpeedEstimator, StampedPose
 from .planner import Planner, PlanResult
+from .plausibility import LidarPlausibility, PosePlausibility
 from .safety import Command, SafetySupervisor
 
 __all__ = ["BudgetGovernor", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
@@ -132,82 +133,6 @@ class BudgetGovernor:
     def summary(self) -> dict:
         return {"budget": self.budget, "max_budget": self.max_budget, "min_budget": self.min_budget, "lowest": self.lowest,
                 "changes": self.changes, "cycles_degraded": self.cycles_degraded}
-
-
-class LidarPlausibility:
-    """Content checks of each scan: enough valid returns (a blind LiDAR), and not the same scan
-    again while the robot moved (a frozen stream with fresh stamps)."""
-
-    def __init__(self, min_valid_fraction: float, frozen_after_scans: int, frozen_motion_m: float, min_range_m: float, max_range_m: float):
-        self.min_valid_fraction = min_valid_fraction
-        self.frozen_after_scans = frozen_after_scans
-        self.frozen_motion_m = frozen_motion_m
-        self.min_range_m, self.max_range_m = min_range_m, max_range_m
-        self._last_ranges: np.ndarray | None = None
-        self._last_pose: StampedPose | None = None
-        self._same = 0
-        self.valid_fraction = math.nan
-
-    def check(self, ranges_m: np.ndarray, pose: StampedPose | None) -> str | None:
-        """The fault name (``lidar blind``, ``lidar frozen``) or None."""
-        r = np.asarray(ranges_m, dtype=np.float32)
-        valid = np.isfinite(r) & (r > self.min_range_m) & (r <= self.max_range_m)
-        self.valid_fraction = float(valid.mean()) if r.size else 0.0
-        fault = None
-        if self.valid_fraction < self.min_valid_fraction:
-            fault = "lidar blind"
-        last = self._last_ranges
-        if last is not None and last.shape == r.shape and pose is not None and self._last_pose is not None:
-            moved = math.hypot(pose.x_m - self._last_pose.x_m, pose.y_m - self._last_pose.y_m) > self.frozen_motion_m
-            same = np.array_equal(np.nan_to_num(last, posinf=0.0), np.nan_to_num(r, posinf=0.0))
-            if same and moved:
-                self._same += 1
-            elif not same:
-                self._same = 0
-            if self._same >= self.frozen_after_scans:
-                fault = fault or "lidar frozen"
-        if last is None or not np.array_equal(np.nan_to_num(last, posinf=0.0), np.nan_to_num(r, posinf=0.0)) or self._last_pose is None:
-            self._last_pose = pose
-        self._last_ranges = r
-        return fault
-
-
-class PosePlausibility:
-    """Pose jumps: a pose farther from the last accepted one than the robot can drive in the time
-    between them (``max_speed_mps * dt * (1 + margin) + jump_margin_m``) is rejected. The fault
-    latches; after ``relock_after_poses`` mutually consistent poses at the new place they become
-    the reference (the robot stays braked until someone re-arms)."""
-
-    def __init__(self, max_speed_mps: float, speed_margin: float, jump_margin_m: float, relock_after_poses: int):
-        self.max_speed_mps = max_speed_mps
-        self.speed_margin = speed_margin
-        self.jump_margin_m = jump_margin_m
-        self.relock_after_poses = relock_after_poses
-        self._ref: StampedPose | None = None
-        self._candidate: list[StampedPose] = []
-        self.rejected = 0
-
-    def _plausible(self, a: StampedPose, b: StampedPose) -> bool:
-        dt = max(b.stamp_s - a.stamp_s, 0.0)
-        limit = self.max_speed_mps * (1.0 + self.speed_margin) * dt + self.jump_margin_m
-        return math.hypot(b.x_m - a.x_m, b.y_m - a.y_m) <= limit
-
-    def check(self, pose: StampedPose) -> tuple[bool, str | None]:
-        """``(accept, fault)``: whether the pose may be used, and the fault to latch."""
-        if self._ref is None or self._plausible(self._ref, pose):
-            self._ref = pose
-            self._candidate = []
-            return True, None
-        self.rejected += 1
-        if self._candidate and self._plausible(self._candidate[-1], pose):
-            self._candidate.append(pose)
-        else:
-            self._candidate = [pose]
-        if len(self._candidate) >= self.relock_after_poses:
-            self._ref = pose
-            self._candidate = []
-            return True, "pose jump"
-        return False, "pose jump"
 
 
 @dataclass
