@@ -97,10 +97,12 @@ class CrowdConfig:
     person_strength_mps2: float = field(default=2.1, metadata={"range": (0.0, 1000.0)})  # A
     person_range_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})  # B
     anisotropy: float = field(default=0.5, metadata={"range": (0.0, 1.0)})  # weight of a push from behind
-    person_anticipation_s: float = field(default=1.0, metadata={"range": (0.0, 10.0)})  # 0: Helbing & Molnar's static push
+    # look-ahead cap of the push between people (0: Helbing & Molnar's push from where they are)
+    person_anticipation_s: float = field(default=1.0, metadata={"range": (0.0, 10.0)})
     wall_strength_mps2: float = field(default=10.0, metadata={"range": (0.0, 1000.0)})
     wall_range_m: float = field(default=0.2, metadata={"range": (0.01, 10.0)})
-    body_stiffness_ps2: float = field(default=1500.0, metadata={"range": (0.0, 1.0e5)})  # 1.2e5 kg/s^2 / 80 kg, per m overlap
+    # per metre of overlap: 1.2e5 kg/s^2 / 80 kg (Helbing, Farkas & Vicsek 2000)
+    body_stiffness_ps2: float = field(default=1500.0, metadata={"range": (0.0, 1.0e5)})
     robot_strength_mps2: float = field(default=10.0, metadata={"range": (0.0, 1000.0)})
     robot_range_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})
     robot_anticipation_s: float = field(default=1.5, metadata={"range": (0.0, 10.0)})  # look-ahead cap
@@ -115,7 +117,8 @@ class CrowdConfig:
                 raise ValueError(f"CrowdConfig.{name}: expected (min, max) with min <= max, got ({lo}, {hi})")
         x0, y0, x1, y1 = self.area_m
         if not (x0 < x1 and y0 < y1):
-            raise ValueError(f"CrowdConfig.area_m: expected (x_min, y_min, x_max, y_max) with min < max, got {self.area_m}")
+            raise ValueError(f"CrowdConfig.area_m: expected (x_min, y_min, x_max, y_max) with min < max, "
+                             f"got {self.area_m}")
         for i, (_, _, r) in enumerate(self.spawn_exclusions):
             if r < 0:
                 raise ValueError(f"CrowdConfig.spawn_exclusions[{i}]: radius must be >= 0, got {r}")
@@ -299,10 +302,12 @@ def read_tracks(path: str | Path) -> Tracks:
         if header is None:
             header = tuple(cells)
             if header not in (_TRACK_COLUMNS, _TRACK_COLUMNS + ("radius_m",)):
-                raise TrackFormatError(f"{where}: header must be 't_s,id,x_m,y_m' or 't_s,id,x_m,y_m,radius_m', got {line!r}")
+                raise TrackFormatError(f"{where}: header must be 't_s,id,x_m,y_m' or 't_s,id,x_m,y_m,radius_m', "
+                                       f"got {line!r}")
             continue
         if len(cells) != len(header):
-            raise TrackFormatError(f"{where}: expected {len(header)} values ({','.join(header)}), got {len(cells)}: {line!r}")
+            raise TrackFormatError(f"{where}: expected {len(header)} values ({','.join(header)}), "
+                                   f"got {len(cells)}: {line!r}")
         try:
             pid = int(cells[1])
         except ValueError:
@@ -328,7 +333,8 @@ def read_tracks(path: str | Path) -> Tracks:
                 raise TrackFormatError(f"{where}: time {t} of id {pid} is not after its previous sample "
                                        f"(line {line_prev}, t_s {t_prev}); each person's times must increase")
             if not (radius == r_prev or (math.isnan(radius) and math.isnan(r_prev))):
-                raise TrackFormatError(f"{where}: radius_m {radius} of id {pid} differs from its earlier {r_prev} (line {line_prev})")
+                raise TrackFormatError(f"{where}: radius_m {radius} of id {pid} differs from its earlier {r_prev} "
+                                       f"(line {line_prev})")
         last[pid] = (t, lineno, radius)
         rows.append((t, pid, x, y, radius))
     if header is None:
@@ -371,7 +377,7 @@ class ReplayCrowd(Crowd):
         self._evaluate(start_s)
 
     @classmethod
-    def from_file(cls, path: str | Path, **kwargs) -> "ReplayCrowd":
+    def from_file(cls, path: str | Path, **kwargs) -> ReplayCrowd:
         return cls(read_tracks(path), **kwargs)
 
     @property
@@ -436,8 +442,8 @@ class SocialForceCrowd(Crowd):
         self._v0 = self._rng.uniform(*config.speed_mps, size=n)
         self._stream = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)  # crossing: +axis or -axis
         self._pos = self._spawn(n)
-        self._ids = self._ids[: len(self._pos)]
-        self._rad, self._v0, self._stream = self._rad[: len(self._pos)], self._v0[: len(self._pos)], self._stream[: len(self._pos)]
+        m = len(self._pos)
+        self._ids, self._rad, self._v0, self._stream = self._ids[:m], self._rad[:m], self._v0[:m], self._stream[:m]
         self._goal = self._random_points(len(self._pos), self._rad) if config.flow == "random" else None
         self._vel = self._desired_direction() * self._v0[:, None]
 
@@ -468,7 +474,8 @@ class SocialForceCrowd(Crowd):
             r = rad[len(placed)]
             ok = self._wall_gap(batch, np.full(len(batch), r)) > 0.1
             if len(excl):
-                ok &= (np.hypot(batch[:, None, 0] - excl[:, 0], batch[:, None, 1] - excl[:, 1]) > excl[:, 2] + r).all(axis=1)
+                d = np.hypot(batch[:, None, 0] - excl[:, 0], batch[:, None, 1] - excl[:, 1])
+                ok &= (d > excl[:, 2] + r).all(axis=1)
             if placed:
                 p = np.array(placed)
                 d = np.hypot(batch[:, None, 0] - p[:, 0], batch[:, None, 1] - p[:, 1]) - rad[: len(p)] - r
@@ -507,28 +514,34 @@ class SocialForceCrowd(Crowd):
         k = cfg.body_stiffness_ps2
         n = len(pos)
         if n > 1:
+            # Components as (P, P) arrays, [i, j] = from j to i.
             rsum = rad[:, None] + rad[None, :]
-            d = pos[:, None, :] - pos[None, :, :]  # from j to i
-            dist = np.hypot(d[..., 0], d[..., 1])
+            dx = pos[:, 0, None] - pos[None, :, 0]
+            dy = pos[:, 1, None] - pos[None, :, 1]
+            dist = np.hypot(dx, dy)
             np.fill_diagonal(dist, np.inf)
-            unit = d / np.maximum(dist, 1e-9)[..., None]
-            lam = cfg.anisotropy
+            safe = np.maximum(dist, 1e-9)
+            ux, uy = dx / safe, dy / safe
             body = k * np.maximum(rsum - dist, 0.0)
             if cfg.person_anticipation_s > 0:
                 # The social push from where the two will be at their closest approach (collision
                 # prediction), the body force from where they are.
-                dv = vel[:, None, :] - vel[None, :, :]
-                dv2 = (dv * dv).sum(axis=-1)
-                tau = np.clip(-(d * dv).sum(axis=-1) / np.maximum(dv2, 1e-9), 0.0, cfg.person_anticipation_s)
-                d = d + dv * tau[..., None]
-                dist_p = np.hypot(d[..., 0], d[..., 1])
+                dvx = vel[:, 0, None] - vel[None, :, 0]
+                dvy = vel[:, 1, None] - vel[None, :, 1]
+                tau = -(dx * dvx + dy * dvy) / np.maximum(dvx * dvx + dvy * dvy, 1e-9)
+                np.clip(tau, 0.0, cfg.person_anticipation_s, out=tau)
+                px, py = dx + dvx * tau, dy + dvy * tau
+                dist_p = np.hypot(px, py)
                 np.fill_diagonal(dist_p, np.inf)
-                unit_p = d / np.maximum(dist_p, 1e-9)[..., None]
+                upx, upy = px / np.maximum(dist_p, 1e-9), py / np.maximum(dist_p, 1e-9)
             else:
-                dist_p, unit_p = dist, unit
-            cos_phi = -(e[:, None, :] * unit).sum(axis=-1)  # > 0: j is ahead of i
-            mag = cfg.person_strength_mps2 * np.exp((rsum - dist_p) / cfg.person_range_m) * (lam + (1.0 - lam) * 0.5 * (1.0 + cos_phi))
-            acc += (mag[..., None] * unit_p + body[..., None] * unit).sum(axis=1)
+                dist_p, upx, upy = dist, ux, uy
+            cos_phi = -(e[:, 0, None] * ux + e[:, 1, None] * uy)  # > 0: j is ahead of i
+            lam = cfg.anisotropy
+            mag = np.exp((rsum - dist_p) * (1.0 / cfg.person_range_m))
+            mag *= cfg.person_strength_mps2 * (lam + (1.0 - lam) * 0.5 * (1.0 + cos_phi))
+            acc[:, 0] += (mag * upx + body * ux).sum(axis=1)
+            acc[:, 1] += (mag * upy + body * uy).sum(axis=1)
         if n:
             gx = bilinear(self._wall_grad[0], self.grid.geometry, pos).astype(np.float64)
             gy = bilinear(self._wall_grad[1], self.grid.geometry, pos).astype(np.float64)
@@ -554,9 +567,10 @@ class SocialForceCrowd(Crowd):
         # Where both will be at the closest approach: the social push; where they are: the body force.
         px = self._pos[:, 0] + self._vel[:, 0] * tau
         py = self._pos[:, 1] + self._vel[:, 1] * tau
-        sd, nx, ny = _box_distance(x + v_r[0] * tau, y + v_r[1] * tau, yaw, fp.length_m, fp.width_m, fp.rear_offset_m, px, py)
+        box = (fp.length_m, fp.width_m, fp.rear_offset_m)
+        sd, nx, ny = _box_distance(x + v_r[0] * tau, y + v_r[1] * tau, yaw, *box, px, py)
         g_pred = sd - self._rad
-        sd_now, nx_now, ny_now = _box_distance(x, y, yaw, fp.length_m, fp.width_m, fp.rear_offset_m, self._pos[:, 0], self._pos[:, 1])
+        sd_now, nx_now, ny_now = _box_distance(x, y, yaw, *box, self._pos[:, 0], self._pos[:, 1])
         g_now = sd_now - self._rad
         social = cfg.robot_strength_mps2 * np.exp(-g_pred / cfg.robot_range_m)
         # Sidestep: the tangent on the side the person heads to (right when straight at it), only when
@@ -615,7 +629,8 @@ class SocialForceCrowd(Crowd):
             room = np.minimum(room, (d - self._rad[others] - r).min(axis=1))
         if self.config.reactive and robot is not None:
             fp = robot.footprint
-            room = np.minimum(room, footprint_gap(robot.pose, fp.length_m, fp.width_m, fp.rear_offset_m, cand, np.full(len(cand), r)))
+            gap = footprint_gap(robot.pose, fp.length_m, fp.width_m, fp.rear_offset_m, cand, np.full(len(cand), r))
+            room = np.minimum(room, gap)
         best = int(np.argmax(room))
         if room[best] <= 0.05:
             self._vel[i] = 0.0
@@ -709,8 +724,8 @@ class ContactMonitor:
             return []
         fp = self.footprint
         pos, vel, rad = crowd.positions, crowd.velocities, crowd.radii
-        sd, nx, ny = _box_distance(float(pose[0]), float(pose[1]), float(pose[2]), fp.length_m, fp.width_m, fp.rear_offset_m,
-                                   pos[:, 0].astype(np.float64), pos[:, 1].astype(np.float64))
+        sd, nx, ny = _box_distance(float(pose[0]), float(pose[1]), float(pose[2]), fp.length_m, fp.width_m,
+                                   fp.rear_offset_m, pos[:, 0].astype(np.float64), pos[:, 1].astype(np.float64))
         gap = sd - rad
         self.min_gap_m = min(self.min_gap_m, float(gap.min()))
         for pid, g in zip(ids.tolist(), gap.tolist()):
@@ -811,7 +826,8 @@ def crossing_task(seed: int, density_per_m2: float | None = None, reactive: bool
     crowd = CrowdConfig(
         density_per_m2=density, speed_mps=tuple(speed_mps), reactive=reactive, area_m=(-inner, -inner, inner, inner),
         flow="crossing", flow_axis_deg=(axis_deg + 180.0) % 360.0 - 180.0, seed=int(rng.integers(0, 2**31 - 1)),
-        spawn_exclusions=((float(start[0]), float(start[1]), keep_clear_m), (float(goal[0]), float(goal[1]), keep_clear_m)),
+        spawn_exclusions=((float(start[0]), float(start[1]), keep_clear_m),
+                          (float(goal[0]), float(goal[1]), keep_clear_m)),
     )
     return CrossingTask(grid, (float(start[0]), float(start[1]), heading), (float(goal[0]), float(goal[1])), crowd,
                         name=f"crossing-{seed}")

@@ -165,8 +165,8 @@ def test_cast_discs_hand_cases():
     got = cast_discs((0.0, 0.0), angles, np.array([[2.0, 0.0], [0.0, 0.0 + 3.0]]), np.array([0.5, 0.25]), ranges)
     assert got.tolist() == pytest.approx([1.5, 2.75, np.inf, np.inf])
     # an existing nearer return stays; 0 = no return takes the disc; beyond max range is not seen
-    got = cast_discs((0.0, 0.0), angles[:2], np.array([[2.0, 0.0], [0.0, 3.0]]), np.array([0.5, 0.25]), np.array([1.0, 0.0]),
-                     max_range_m=2.0)
+    got = cast_discs((0.0, 0.0), angles[:2], np.array([[2.0, 0.0], [0.0, 3.0]]), np.array([0.5, 0.25]),
+                     np.array([1.0, 0.0]), max_range_m=2.0)
     assert got.tolist() == [1.0, 0.0]
     # tangent beam: the disc at y = 1 with r = 1 grazes the +x beam at x = 3
     assert cast_discs((0.0, 0.0), [0.0], np.array([[3.0, 1.0]]), [1.0], [np.inf])[0] == pytest.approx(3.0, abs=1e-3)
@@ -318,7 +318,8 @@ def test_people_avoid_walls_in_the_way():
     occ[:, 150:154] = True  # a wall at x = 1.5..1.7 from the bottom wall nearly to the top
     occ[:20, 150:154] = False
     grid = OccupancyGrid(occ, grid.geometry)
-    crowd = SocialForceCrowd(CrowdConfig(density_per_m2=0.2, area_m=(-5.0, -5.0, 5.0, 5.0), flow_axis_deg=0.0, seed=1), grid)
+    cfg = CrowdConfig(density_per_m2=0.2, area_m=(-5.0, -5.0, 5.0, 5.0), flow_axis_deg=0.0, seed=1)
+    crowd = SocialForceCrowd(cfg, grid)
     worst = np.inf
     for k in range(1000):
         crowd.step(k * 0.01, 0.01)
