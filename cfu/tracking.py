@@ -5,22 +5,26 @@ world (map) frame, in beam order, and reads :meth:`Tracker.moving`: the confirme
 predicted to the planning time, for the dynamic-obstacle critic and the speed-and-separation
 limit. One update is:
 
-1. **Static returns out.** A return within ``prior_clearance_m`` of an occupied cell of the prior
+1. **Static returns.** A return within ``prior_clearance_m`` of an occupied cell of the prior
    map (its edge clearance, :attr:`cfu.maps.OccupancyGrid.clearance_m`, a distance transform) is
-   explained by the map. A return in a cell of the *recent-scans memory* that was hit in at least
-   ``static_threshold`` of the recent scans is static too: the memory is a world-frame grid of
-   exponentially decayed hit rates (time constant ``static_tau_s``) in a square window of
-   ``static_window_m`` around the sensor, shifted by whole cells when the sensor drives away from
-   its centre. A thing seen in every scan becomes static after ``static_tau_s * ln(1 / (1 -
-   static_threshold))`` (1.4 s at the defaults). The returns of a track that has moved do not
-   feed the memory, so a person who stops stays a track; a person standing still since before
-   the robot saw them is structure until they move (then the cells ahead of them are fresh).
-2. **Segments.** What is left, still in beam order, is cut where two consecutive returns are more
+   explained by the map. A return in a cell (or one of its 8 neighbours) of the *recent-scans
+   memory* that was hit in at least ``static_threshold`` of the recent scans is static too: the
+   memory is a world-frame grid of exponentially decayed hit rates (time constant
+   ``static_tau_s``) in a square window of ``static_window_m`` around the sensor, shifted by whole
+   cells when the sensor drives away from its centre. A thing seen in every scan becomes static
+   after ``static_tau_s * ln(1 / (1 - static_threshold))`` (1.4 s at the defaults). The returns of
+   a track that has moved do not feed the memory, so a person who stops stays a track; a person
+   standing still since before the robot saw them is structure until they move (then the cells
+   ahead of them are fresh, and they are a moving track about 0.5 s after they start).
+2. **Segments.** All finite returns, in beam order, are cut where two consecutive ones are more
    than ``segment_gap_m`` apart (the first and last beams are neighbours: the scan is a ring).
-   Static returns are taken out *before* cutting, so a person beside a wall is not one segment
-   with the wall, and a person's two legs with a (static) wall between them are one segment.
-   Segments with fewer than ``min_points`` returns or an extent (bounding-box diagonal) above
-   ``max_object_size_m`` are dropped.
+   Static returns are judged per segment, not taken out before cutting: a wall the memory has
+   half absorbed would otherwise leave fragments that slide along it as the robot drives. A
+   segment is dropped when at least half of its returns are static, when it has fewer than
+   ``min_points`` returns, when its extent (bounding-box diagonal) is above
+   ``max_object_size_m``, or when it does not bulge towards the sensor by ``min_bulge_ratio`` of
+   its chord (a straight piece of wall, e.g. one seen between two people, does not). A person
+   within ``segment_gap_m`` of a wall is one segment with it, and not seen.
 3. **Detections.** A segment is the near side of a disc. Its radius comes from the chord between
    its end returns (corrected for the beams' spacing and the disc's nearness), clipped to
    ``[radius_m / 2, max_object_size_m / 2]``. Its centroid lies in front of the disc's centre:
@@ -58,7 +62,7 @@ from scipy.optimize import linear_sum_assignment
 
 from .maps import OccupancyGrid, bilinear
 
-__all__ = ["TRACK_FIELDS", "TrackerConfig", "Track", "Tracker", "disc_centre_offset"]
+__all__ = ["TRACK_FIELDS", "Track", "Tracker", "TrackerConfig", "disc_centre_offset"]
 
 F32 = np.float32
 
@@ -158,7 +162,7 @@ class _StaticMemory:
 
     def __init__(self, cell_m: float, window_m: float, tau_s: float, threshold: float):
         self.cell_m = float(cell_m)
-        self.size = int(math.ceil(window_m / cell_m))
+        self.size = math.ceil(window_m / cell_m)
         self.tau_s = float(tau_s)
         self.threshold = float(threshold)
         self.rate = np.zeros((self.size, self.size), F32)
@@ -168,7 +172,7 @@ class _StaticMemory:
     def follow(self, sensor_xy: tuple[float, float]) -> None:
         """Re-centre on the sensor when it is more than an eighth of the window from the centre."""
         n, cell = self.size, self.cell_m
-        want = (int(math.floor(sensor_xy[0] / cell)) - n // 2, int(math.floor(sensor_xy[1] / cell)) - n // 2)
+        want = (math.floor(sensor_xy[0] / cell) - n // 2, math.floor(sensor_xy[1] / cell) - n // 2)
         if self.origin is None:
             self.origin = want
             return
@@ -469,8 +473,8 @@ class Tracker:
         stamp|`` either way. ``pos_std_m`` and ``vel_std_mps`` are per-axis standard deviations."""
         sel = np.flatnonzero(self._moving)
         out = np.zeros((len(sel), len(TRACK_FIELDS)), F32)
-        if not len(sel) or self._stamp_s is None:
-            return out[:0] if self._stamp_s is None else out
+        if not len(sel):
+            return out
         dt = float(now_s) - self._stamp_s
         if not math.isfinite(dt):
             dt = 0.0

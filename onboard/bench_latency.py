@@ -5,7 +5,8 @@ and time step (the sampler graph unrolled for that many steps), its local map. A
 perception (one S2 revolution -> local SDF/costmap) plus the controller's command. For each
 intra-op thread count (``--threads 1,2``) one fresh process measures the three controllers
 interleaved, cycle by cycle, so they share the machine's state and their ratios are fair;
-perception alone and a K sweep follow. Nothing here needs torch: the paper-size network
+perception alone and a K sweep follow. The people tracker (``cfu.tracking``) is timed on its own:
+one ``Tracker.update`` of a 1600-beam scan with 20 people walking in a room. Nothing here needs torch: the paper-size network
 is timed from a folder exported with ``export-model --random-init paper --steps T --out DIR``
 (``--paper-model DIR``).
 
@@ -33,7 +34,7 @@ from cfu.machine import describe, in_fresh_process
 from cfu.perception import LidarSpec, local_map_from_scan, simulate_scan
 from cfu.samplers import cuniform_sampler
 
-__all__ = ["main", "measure", "machine_header"]
+__all__ = ["main", "measure", "measure_tracker", "machine_header"]
 
 F32 = np.float32
 CONTROLLERS = ("mppi", "cu-mppi", "cfu-mppi")
@@ -130,6 +131,45 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     return out
 
 
+def _people_scans(n_scans: int, n_people: int = 20, n_beams: int = 1600) -> tuple[list[np.ndarray], tuple[float, float]]:
+    """World-frame returns of a LiDAR at rest in a 16 x 12 m room (12 m range) with ``n_people``
+    discs walking to and fro at 1 m/s on parallel lanes, one scan per 0.1 s."""
+    from cfu.crowd import cast_discs
+    from cfu.maps import GridGeometry, OccupancyGrid
+
+    geometry = GridGeometry((240, 320), 0.05, (-8.0, -6.0))
+    occupied = np.zeros(geometry.shape, bool)
+    occupied[[0, -1], :] = occupied[:, [0, -1]] = True
+    sensor = (0.5, 0.0)
+    background = simulate_scan(OccupancyGrid(occupied, geometry), np.array([*sensor, 0.0]), LidarSpec(n_beams=n_beams, max_range_m=12.0))
+    lanes = np.arange(n_people)
+    cos, sin = np.cos(background.angles_rad), np.sin(background.angles_rad)
+    scans = []
+    for k in range(n_scans):
+        phase = (0.01 * k + 0.37 * lanes) % 2.0
+        centres = np.column_stack([-7.0 + 0.7 * lanes, -5.0 + 10.0 * np.where(phase < 1.0, phase, 2.0 - phase)])
+        r = cast_discs(sensor, background.angles_rad, centres, np.full(n_people, 0.25), background.ranges_m, 12.0)
+        hit = np.isfinite(r) & (r > 0)
+        scans.append(np.column_stack([sensor[0] + r[hit] * cos[hit], sensor[1] + r[hit] * sin[hit]]))
+    return scans, sensor
+
+
+def measure_tracker(iters: int = 200, warmup: int = 20) -> dict:
+    """The cost of one :meth:`cfu.tracking.Tracker.update` (1600 beams, 20 people), in this process."""
+    from cfu.tracking import Tracker
+
+    scans, sensor = _people_scans(warmup + iters)
+    tracker = Tracker()
+    ms = []
+    for k, points in enumerate(scans):
+        t0 = time.perf_counter()
+        tracker.update(points, 0.1 * k, sensor)
+        if k >= warmup:
+            ms.append((time.perf_counter() - t0) * 1000.0)
+    return {"machine": describe(), "beams": 1600, "people": 20, "returns_p50": int(np.median([len(s) for s in scans])),
+            "tracks": len(tracker.tracks), "moving": len(tracker.moving(0.1 * (len(scans) - 1))), "update": _stats(ms)}
+
+
 def _paper_row(paper_dir: Path, threads: int, iters: int, steps: int, k: int) -> dict:
     """The paper-size network's sampler graph (exported separately, untrained: latency only)."""
     info = make_session(paper_dir / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
@@ -172,9 +212,20 @@ def _markdown(report: dict) -> str:
         pp = report["paper"]
         lines += ["## Paper-size network (untrained; latency only)", "", f"Sampler graph, K = {pp['k']}, {pp['steps']} steps: p50 {pp['sampler_graph']['p50']:.1f} ms, "
                   f"p99 {pp['sampler_graph']['p99']:.1f} ms (n = {pp['sampler_graph']['n']}). {pp['note']}", ""]
+    if report.get("tracker"):
+        lines += [_tracker_line(report["tracker"]), ""]
     lines += ["All times in ms. Cycle = perception + the controller's command at the robot's budget; CFU-MPPI and CU-MPPI split it 50/50 "
               "between their sampler and the MPPI refinement. Each thread setting ran in its own process."]
     return "\n".join(lines) + "\n"
+
+
+def _tracker_line(tr: dict) -> str:
+    if "error" in tr:
+        return f"People tracker: failed ({tr['error']})"
+    u = tr["update"]
+    return (f"People tracker (cfu.tracking): one update of {tr['beams']} beams ({tr['returns_p50']} returns), {tr['people']} people: "
+            f"p50 {u['p50']:.2f} ms, p90 {u['p90']:.2f} ms, p99 {u['p99']:.2f} ms, max {u['max']:.2f} ms (n = {u['n']}; "
+            f"{tr['moving']} moving tracks at the end).")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -198,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"measuring at {threads} intra-op thread(s) in a fresh process ...", file=sys.stderr)
         runs.append(in_fresh_process(measure, config, threads, args.iters, ks, args.model))
     report = {"config": config, "runs": runs}
+    print("measuring the people tracker in a fresh process ...", file=sys.stderr)
+    report["tracker"] = in_fresh_process(measure_tracker, args.iters)
     if args.paper_model is not None and runs and "steps" in runs[0]:
         report["paper"] = _paper_row(args.paper_model, int(args.threads.split(",")[0]), args.iters, runs[0]["steps"], runs[0]["budget"] // 2)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     md = _markdown(report)
     (args.out / "latency.md").write_text(md)
     print(md)
-    return 0 if all("error" not in r for r in runs) else 1
+    return 0 if all("error" not in r for r in runs) and "error" not in report["tracker"] else 1
 
 
 if __name__ == "__main__":  # pragma: no cover

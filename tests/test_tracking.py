@@ -57,7 +57,7 @@ def cast(sensor_xy, discs=(), walls=None, n_beams=N_BEAMS, noise_std_m=0.0, rng=
 
 def run(tracker, scene, t0_s, t1_s, period_s=PERIOD_S):
     """Feed the scans of ``scene(t) -> (sensor_xy, discs, walls)`` from t0 to t1; yields each stamp."""
-    for k in range(int(round((t1_s - t0_s) / period_s))):
+    for k in range(round((t1_s - t0_s) / period_s)):
         t = t0_s + k * period_s
         sensor, discs, walls = scene(t)
         tracker.update(cast(sensor, discs, walls), t, sensor)
@@ -97,6 +97,10 @@ def test_segments_larger_than_a_person_or_too_small_are_no_detections():
     tr = Tracker()
     tr.update(cast(sensor, [(0.0, 3.0, 0.25)], wall), 0.0, sensor)
     assert tr.detections.shape == (1, 3) and np.hypot(*(tr.detections[0, :2] - (0.0, 3.0))) < 0.03
+    # A straight piece of wall 0.5 m long does not bulge towards the sensor: no person.
+    tr = Tracker()
+    tr.update(cast(sensor, [(0.0, 3.0, 0.25)], np.array([[[3.0, -0.25], [3.0, 0.25]]])), 0.0, sensor)
+    assert len(tr.detections) == 1 and tr.detections[0, 1] > 2.5
     # A thin pole at 11 m is two beams wide: fewer than min_points.
     tr = Tracker()
     tr.update(cast(sensor, [(0.0, 11.0, 0.01)]), 0.0, sensor)
@@ -223,9 +227,11 @@ def test_occluded_for_0_4_s_keeps_its_track_gone_longer_is_deleted():
     assert tr.counters["deletions"] == 1
 
 
-def test_a_standing_person_is_not_moving_and_is_as_soon_as_it_walks():
+@pytest.mark.parametrize("start_s", [1.0, 3.0])
+def test_a_standing_person_is_not_moving_and_is_as_soon_as_it_walks(start_s):
+    """Standing 1 s, it is a standing track that starts moving; standing 3 s (past the memory's
+    1.4 s) it became structure, and the fresh cells ahead of it make it a moving track as fast."""
     walls = room_walls()
-    start_s = 1.0
 
     def person(t):
         return (3.0, -1.0 + 1.2 * max(0.0, t - start_s), 0.25)
@@ -233,18 +239,20 @@ def test_a_standing_person_is_not_moving_and_is_as_soon_as_it_walks():
     rng = np.random.default_rng(1)
     tr = Tracker()
     became_moving = None
-    for k in range(30):
+    for k in range(round((start_s + 2.0) / PERIOD_S)):
         t = k * PERIOD_S
         tr.update(cast((0.0, 0.0), [person(t)], walls, noise_std_m=0.01, rng=rng), t, (0.0, 0.0))
         if t < start_s:
             assert len(tr.moving(t)) == 0
-            if t >= 0.3:
+            if 0.3 <= t < 1.3:
                 assert [x.confirmed for x in tr.tracks] == [True]  # tracked, standing
         elif became_moving is None and len(tr.moving(t)):
             became_moving = t
-    assert became_moving is not None and became_moving - start_s <= 0.5
+    assert became_moving is not None and became_moving - start_s <= 0.5 + 1e-6
     (track,) = tr.tracks
-    assert track.moving and track.age_s > 2.5  # the same track, walking now
+    assert track.moving and abs(track.state[3] - 1.2) < 0.15
+    if start_s < 1.4:
+        assert track.age_s > start_s + 1.5  # the same track, walking now
 
 
 def test_a_person_who_stops_stays_tracked():
@@ -271,11 +279,11 @@ def test_a_person_who_stops_stays_tracked():
 
 
 def _crowd(t, n=20):
-    """``n`` people walking in a room of 16 x 12 m on parallel lanes, alternating directions."""
+    """``n`` people walking to and fro at 1 m/s on parallel lanes in a room of 16 x 12 m."""
     lanes = np.arange(n)
-    x = -7.0 + 0.7 * lanes
-    y = np.where(lanes % 2 == 0, -5.0 + 1.0 * t, 5.0 - 1.0 * t) + 0.3 * (lanes % 3)
-    return np.column_stack([x, y, np.full(n, 0.25)])
+    phase = (t / 10.0 + 0.37 * lanes) % 2.0
+    y = -5.0 + 10.0 * np.where(phase < 1.0, phase, 2.0 - phase)
+    return np.column_stack([-7.0 + 0.7 * lanes, y, np.full(n, 0.25)])
 
 
 def test_twenty_people_and_1600_beams_update_in_bounded_time():
