@@ -56,6 +56,7 @@ def test_replay_interpolates_and_people_exist_between_first_and_last_sample():
     assert crowd.time_s == 0.5
     pos = dict(zip(crowd.ids.tolist(), crowd.positions.tolist()))
     vel = dict(zip(crowd.ids.tolist(), crowd.velocities.tolist()))
+    assert sorted(pos) == [1, 2]
     assert pos[1] == pytest.approx([0.5, 0.0])
     assert vel[1] == pytest.approx([1.0, 0.0])
     assert pos[2] == pytest.approx([5.0, 0.5])
@@ -325,6 +326,26 @@ def test_people_avoid_walls_in_the_way():
         crowd.step(k * 0.01, 0.01)
         worst = min(worst, float((grid.clearance_at(crowd.positions) - crowd.radii).min()))
     assert worst > 0.0
+
+
+def test_body_forces_keep_a_crowd_pressed_against_a_dead_end_from_overlapping():
+    """A wall across the whole hall at x = 1.5: one stream presses into it (and the other re-enters
+    beside it); the body force (Helbing, Farkas & Vicsek 2000) keeps the overlaps small (without
+    it they reach 0.15 m)."""
+    grid = _hall(12.0)
+    occ = grid.occupied.copy()
+    occ[:, 150:154] = True
+    grid = OccupancyGrid(occ, grid.geometry)
+    cfg = CrowdConfig(density_per_m2=0.5, area_m=(-5.0, -5.0, 1.3, 5.0), flow_axis_deg=0.0, seed=2)
+    crowd = SocialForceCrowd(cfg, grid)
+    assert len(crowd.ids) == 32
+    worst, worst_wall = np.inf, np.inf
+    for k in range(1000):
+        crowd.step(k * 0.01, 0.01)
+        worst = min(worst, _pairwise_min_gap(crowd))
+        worst_wall = min(worst_wall, float((grid.clearance_at(crowd.positions) - crowd.radii).min()))
+    assert worst > -0.04
+    assert worst_wall > 0.0
 
 
 def _stationary_robot_run(reactive: bool, seed: int) -> ContactMonitor:
