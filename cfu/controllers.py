@@ -23,7 +23,8 @@ import numpy as np
 from .costs import CostConfig, CostTerms, FootprintTable, TrajectoryCost
 from .critics import build_critic
 from .dynamics import BicycleParams, limit_steer_rate, rollout
-from .perception import LocalMap
+from .moving import MovingObstacles, PredictionConfig, swept_occupancy
+from .perception import LocalMap, LocalMapSpec
 from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedDraws, PrefetchedNormals, Rollouts, SampleRequest
 
 __all__ = [
@@ -88,6 +89,12 @@ class ControllerConfig:
     initialiser_min_speed_mps: float = field(default=0.5, metadata={"range": (0.01, None)})
     vehicle: BicycleParams = BicycleParams(min_speed_mps=0.5, max_speed_mps=2.5)
     cost: CostConfig = CostConfig()
+    #: Moving obstacles (:mod:`cfu.moving`): always scored by the ``dynamic_obstacle`` critic, when
+    #: it is in the list. ``"sampler"``: the near future they sweep is also stamped into the local
+    #: map the C-Uniform / CFU initialiser samples on (it is conditioned on a static map); ``"all"``:
+    #: into the costmap the critics use too; ``"none"``: neither.
+    moving_in_map: str = field(default="none", metadata={"choices": ("none", "sampler", "all")})
+    prediction: PredictionConfig = PredictionConfig()
 
     @property
     def steps(self) -> int:
@@ -178,14 +185,16 @@ class Controller:
         return np.concatenate([u[1:], u[-1:]], axis=0)
 
     def cost_function(self, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
-                      goal_yaw_rad: float | None = None) -> TrajectoryCost:
-        """This cycle's critics: goal (its heading, and the route) in the local frame, the local map's footprint table."""
+                      goal_yaw_rad: float | None = None, moving: MovingObstacles | None = None) -> TrajectoryCost:
+        """This cycle's critics: goal (its heading, and the route) in the local frame, the local
+        map's footprint table, the moving obstacles' predictions."""
         cfg = self.config
         table = FootprintTable(local_map.costmap, local_map.geometry, cfg.cost.footprint)
-        return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s, goal_yaw_rad)
+        return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s, goal_yaw_rad, moving)
 
     def command(self, speed_mps: float, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
-                budget: int | None = None, steer_rad: float | None = None, goal_yaw_rad: float | None = None) -> ControlResult:
+                budget: int | None = None, steer_rad: float | None = None, goal_yaw_rad: float | None = None,
+                moving: MovingObstacles | None = None, map_spec: LocalMapSpec | None = None) -> ControlResult:
         """One control cycle for the robot at the local origin moving at ``speed_mps``.
 
         Args:
@@ -197,12 +206,19 @@ class Controller:
             steer_rad: the steering the actuator holds now, where ``config.max_steer_rate_radps``
                 starts its slew limit (None: 0, straight ahead).
             goal_yaw_rad: the goal's heading in the robot frame, for the ``goal_angle`` critic (None: any).
+            moving: predicted moving obstacles in the robot frame (:func:`cfu.moving.predict_local`), or None.
+            map_spec: the local map's spec, where ``moving_in_map`` rebuilds a map with their swept space.
         """
         cfg = self.config
         budget = int(budget or cfg.budget)
         t0 = time.perf_counter()
         seconds: dict[str, float] = {}
-        cost = self.cost_function(goal_xy, local_map, path_xy, goal_yaw_rad)
+        sampler_map = local_map
+        if moving is not None and cfg.moving_in_map != "none" and map_spec is not None:
+            sampler_map = swept_occupancy(local_map, moving, map_spec, cfg.prediction.swept_horizon_s)
+            if cfg.moving_in_map == "all":
+                local_map = sampler_map
+        cost = self.cost_function(goal_xy, local_map, path_xy, goal_yaw_rad, moving)
         seconds["cost_table"] = time.perf_counter() - t0
         state0 = np.array([0.0, 0.0, 0.0, speed_mps], F32)
         steps = cfg.steps
@@ -213,7 +229,7 @@ class Controller:
         if self.initialiser is not None:
             t1 = time.perf_counter()
             # Steering sequences drawn at (nearly) zero speed would all be the same point.
-            request = SampleRequest(max(speed_mps, cfg.vehicle.min_speed_mps, cfg.initialiser_min_speed_mps), cfg.dt_s, steps, local_map)
+            request = SampleRequest(max(speed_mps, cfg.vehicle.min_speed_mps, cfg.initialiser_min_speed_mps), cfg.dt_s, steps, sampler_map)
             init_rollouts = self.initialiser.sample(request, k_init, self.rng)
             seconds["init_sample"] = time.perf_counter() - t1
             t2 = time.perf_counter()

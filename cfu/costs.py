@@ -87,6 +87,7 @@ class FootprintTable:
         self.table = np.pad(filtered, 1)
         self._flat = self.table.reshape(-1)
         self.centres = spec.disc_centres()
+        self.disc_radius_m = diameter / 2.0
 
     def occupancy(self, poses: np.ndarray) -> np.ndarray:
         """``O(x)`` for poses ``(..., >= 3)``, the mean over the footprint discs."""
@@ -146,13 +147,14 @@ class TrajectoryCost:
     one cycle's footprint table (see the module docstring)."""
 
     def __init__(self, config: CostConfig, footprint: FootprintTable, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
-                 critics: list[Critic] | None = None, dt_s: float = 0.1, goal_yaw: float | None = None):
+                 critics: list[Critic] | None = None, dt_s: float = 0.1, goal_yaw: float | None = None, moving=None):
         self.config = config
         self.footprint = footprint
         self.goal = np.asarray(goal_xy, dtype=F32)
         self.critics = critics if critics is not None else [build_critic(c) for c in config.critics]
         self.context = CriticContext(self.goal, config.goal_tolerance_m, footprint.occupancy,
-                                     None if path_xy is None else np.asarray(path_xy, F32), dt_s, goal_yaw)
+                                     None if path_xy is None else np.asarray(path_xy, F32), dt_s, goal_yaw, moving,
+                                     footprint.centres, footprint.disc_radius_m)
 
     def __call__(self, states: np.ndarray) -> CostTerms:
         """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum).

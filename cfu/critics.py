@@ -51,6 +51,7 @@ __all__ = [
     "PathFollowCritic",
     "PathAlignCritic",
     "PathAngleCritic",
+    "DynamicObstacleCritic",
 ]
 
 F32 = np.float32
@@ -80,6 +81,9 @@ class CriticContext:
         path_xy: ``(N, 2)`` route waypoints ahead of the robot [m], or None.
         dt_s: the rollouts' time step.
         goal_yaw: the heading [rad, robot frame] the goal asks for, or None (any heading).
+        moving: predicted discs of the moving obstacles (:class:`cfu.moving.MovingObstacles`), or None.
+        footprint_discs: ``(n, 2)`` body-frame centres of the footprint's discs and ``footprint_radius_m``
+            their radius (the multi-disc footprint of :class:`cfu.costs.FootprintSpec`).
     """
 
     goal_xy: np.ndarray
@@ -88,6 +92,9 @@ class CriticContext:
     path_xy: np.ndarray | None = None
     dt_s: float = 0.1
     goal_yaw: float | None = None
+    moving: object | None = None
+    footprint_discs: np.ndarray | None = None
+    footprint_radius_m: float = 0.15
     _d2_of: np.ndarray | None = field(default=None, repr=False)
     _d2: np.ndarray | None = field(default=None, repr=False)
     _near_of: tuple | None = field(default=None, repr=False)
@@ -271,6 +278,80 @@ class ObstacleCritic(_Base):
 
     def scaled(self, raw: np.ndarray) -> np.ndarray:
         # The penalty is flat; weight and power shape only the occupancy of the other states.
+        collide = np.isinf(raw)
+        return np.where(collide, F32(self.params.penalty), super().scaled(np.where(collide, F32(0.0), raw)))
+
+
+@register_critic
+class DynamicObstacleCritic(_Base):
+    """Moving obstacles (tracked people): rollout state ``t`` against each track's predicted disc at
+    ``t`` (:mod:`cfu.moving`: the person's radius inflated by the prediction's uncertainty), with
+    the footprint's discs. Overlap is a collision (flat ``penalty``, the rollout stops there, so
+    the plan's collision-ahead check sees predicted positions too); within ``margin_m`` (personal
+    space) a state pays ``1 - gap / margin_m``. Nothing without predictions.
+
+    A rollout that starts inside a prediction (a person close beside the robot) would collide at
+    its first step whatever it does: states whose gap is no smaller than the start's (moving away,
+    or keeping the distance) are no collision there; they pay the margin cost."""
+
+    name = "dynamic_obstacle"
+
+    @dataclass(frozen=True)
+    class Params:
+        margin_m: float = field(default=0.5, metadata={"range": (0.0, 10.0)})
+        penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+
+    def gaps(self, states: np.ndarray, context: CriticContext) -> np.ndarray | None:
+        """``(K, T + 1)`` the smallest gap [m] between the footprint and any predicted disc at each
+        state, down to ``-inf``; ``inf`` where every disc is farther than ``margin_m`` (those are
+        not computed: a step whose disc lies beyond the margin from the batch's bounding box is skipped)."""
+        moving = context.moving
+        if moving is None or len(moving) == 0:
+            return None
+        x, y, th = states[..., 0], states[..., 1], states[..., 2]
+        flip = x.ndim == 2 and not x.flags.c_contiguous and x.T.flags.c_contiguous
+        if not flip:  # work on (T + 1, K) rows: a step is one contiguous row
+            x, y, th = np.ascontiguousarray(x.T), np.ascontiguousarray(y.T), np.ascontiguousarray(th.T)
+        else:
+            x, y, th = x.T, y.T, th.T
+        t1 = x.shape[0]
+        discs = context.footprint_discs if context.footprint_discs is not None else np.zeros((1, 2), F32)
+        c, s = np.cos(th), np.sin(th)
+        points = [(x + F32(bx) * c - F32(by) * s, y + F32(bx) * s + F32(by) * c) for bx, by in discs]
+        lo_x = np.min([p[0].min(axis=1) for p in points], axis=0)
+        hi_x = np.max([p[0].max(axis=1) for p in points], axis=0)
+        lo_y = np.min([p[1].min(axis=1) for p in points], axis=0)
+        hi_y = np.max([p[1].max(axis=1) for p in points], axis=0)
+        reach = F32(context.footprint_radius_m + self.params.margin_m)
+        best = np.full(x.shape, np.inf, F32)
+        for m in range(len(moving)):
+            cx, cy = moving.centres[m, :t1, 0], moving.centres[m, :t1, 1]
+            r = moving.radii[m, :t1]
+            # Distance from each step's disc to the batch's bounding box at that step.
+            bx = np.maximum(np.maximum(lo_x - cx, cx - hi_x), F32(0.0))
+            by = np.maximum(np.maximum(lo_y - cy, cy - hi_y), F32(0.0))
+            rows = np.flatnonzero(np.hypot(bx, by) - r <= reach)
+            if rows.size == 0:
+                continue
+            for px, py in points:
+                d = np.hypot(px[rows] - cx[rows, None], py[rows] - cy[rows, None])
+                d -= r[rows, None]
+                best[rows] = np.minimum(best[rows], d)
+        best -= F32(context.footprint_radius_m)
+        return best.T
+
+    def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
+        gap = self.gaps(states, context)
+        if gap is None:
+            return CriticScore()
+        collide = gap < F32(0.0)
+        collide &= gap < gap[:, :1] - F32(1e-3)  # already inside at the start: only closing in is a collision
+        collide[:, 0] = False
+        margin = F32(max(self.params.margin_m, 1e-6))
+        near = np.clip(F32(1.0) - gap / margin, F32(0.0), F32(1.0))
+        return CriticScore(per_state=np.where(collide, F32(np.inf), near).astype(F32), stop=collide)
+
+    def scaled(self, raw: np.ndarray) -> np.ndarray:
         collide = np.isinf(raw)
         return np.where(collide, F32(self.params.penalty), super().scaled(np.where(collide, F32(0.0), raw)))
 

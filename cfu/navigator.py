@@ -211,11 +211,13 @@ class Navigator:
 
     # -- one cycle ---------------------------------------------------------------------------------
 
-    def begin(self, now_s: float, pose, speed_mps: float, held: bool = False) -> NavStep:
+    def begin(self, now_s: float, pose, speed_mps: float, held: bool = False, waiting: bool = False) -> NavStep:
         """This cycle's decision for the robot at ``pose = (x, y, yaw)`` moving at ``speed_mps``.
 
         ``held``: the safety layer brakes this cycle whatever is decided (not armed): only the goal
-        checker runs (mode ``held``), and the car's progress is not judged meanwhile."""
+        checker runs (mode ``held``), and the car's progress is not judged meanwhile.
+        ``waiting``: people are close (the safety layer slows or stops the car for them): it drives,
+        but standing still or slow progress is waiting for them, no reason to back up."""
         cfg = self.config
         pose = np.asarray(pose, dtype=np.float64)
         targets = self.mission.local_targets(pose)
@@ -248,6 +250,9 @@ class Navigator:
             replan = "off route"
         if replan is not None:
             self._last_replan_s = now_s
+        if waiting:
+            self._reset_progress(now_s)
+            return NavStep("drive", targets, cap, replan=replan, reason="waiting for people")
         # Progress along the route (or towards the goal).
         remaining = targets.remaining_m
         if remaining < self._recovered_at_remaining - cfg.recovery_reset_m:

@@ -87,7 +87,12 @@ class TrackerConfig:
     # How far a segment bulges towards the sensor from its chord, as a share of the chord: about
     # 0.5 for the near side of a disc (0.2 for a quarter of it), 0 for a straight piece of wall.
     min_bulge_ratio: float = field(default=0.1, metadata={"range": (0.0, 1.0)})
-    prior_clearance_m: float = field(default=0.15, metadata={"range": (0.0, 5.0)})
+    prior_clearance_m: float = field(default=0.25, metadata={"range": (0.0, 5.0)})
+    # Returns farther than this from the sensor are never detections (they still teach the memory):
+    # far returns carry the scan's motion-compensation error (a turn of 1 rad/s mis-stamped by
+    # 50 ms moves a return 6 m away by 0.3 m), which walls then show as motion; at 6 m a person
+    # closing at 2.6 m/s is still 2.3 s away.
+    max_range_m: float = field(default=6.0, metadata={"range": (0.1, 100.0)})
     static_cell_m: float = field(default=0.1, metadata={"range": (0.01, 2.0)})
     # Side of the memory's square window, centred near the sensor: at least twice the LiDAR's range
     # (12 m) plus the re-centring slack (a quarter of the window).
@@ -290,6 +295,8 @@ class Tracker:
             geometry = self.prior.geometry
             _, _, on_map = geometry.world_to_index(pts)
             static |= on_map & (bilinear(self._prior_clearance, geometry, pts) <= c.prior_clearance_m)
+        if len(pts):
+            static |= np.hypot(pts[:, 0] - sx, pts[:, 1] - sy) > c.max_range_m
 
         # 2.-3. Segments, and the detections among them.
         det_xy, det_r, labels, order = self._detect(pts, static, (sx, sy))

@@ -10,8 +10,8 @@ lidar:
     y_m: 0.0
     yaw_rad: 0.0
   stale_after_s: 0.25
-  min_range_m: 0.15
-  max_range_m: 12.0
+  min_range_m: 0.15             # nearer: the body, the window or a cover (not mapped, not a return for the blind check)
+  max_range_m: 12.0             # the local map's range; farther returns (to the driver's 30 m) still count as seen
 pose:
   source: vicon
   vicon:
@@ -53,6 +53,13 @@ control:
     budget: 2048
     horizon_s: 2.0               # 20 steps; the sampler was trained for 1.2 s (operational scaling)
     dt_s: 0.1
+    cost:
+      critics:                   # the paper's cost, and people's predicted positions (control.tracker)
+        - {name: goal_distance, weight: 1.0}
+        - {name: obstacle, weight: 100.0, params: {threshold: 0.35, penalty: 2000.0}}
+        - {name: terminal, weight: 5.0}
+        - {name: dynamic_obstacle, weight: 100.0, params: {margin_m: 0.5, penalty: 2000.0}}
+  tracker: {enabled: true}       # people from the scans (cfu.tracking); their tracks feed the critic and safety.separation
 safety:
   max_steer_rate_radps: 4.0
   max_speed_step_mps: 0.35
@@ -60,6 +67,9 @@ safety:
   direction_change_below_mps: 0.1  # a reversal waits at 0 until the measured |speed| is below this
   deadman_timeout_s: 0.2        # fires before the VESC's 0.25 s timeout (checked at load)
   auto_rearm: false             # after a fault: fresh data AND `systemctl kill -s USR1 cfu-onboard`
+  separation:                   # speed and separation near people (onboard.separation, docs/safety.md)
+    reaction_s: 0.3             # a revolution, a cycle, the actuator
+    brake_decel_mps2: 2.0
 log:
   run_dir: /var/lib/cfu-onboard/last-run
   scan_decimation: 1

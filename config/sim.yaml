@@ -26,6 +26,7 @@ control:
       critics:                     # the paper's cost towards the route's lookahead point, plus the route
         - {name: goal_distance, weight: 1.0}
         - {name: obstacle, weight: 100.0, params: {threshold: 0.35, penalty: 2000.0}}
+        - {name: dynamic_obstacle, weight: 100.0, params: {margin_m: 0.5, penalty: 2000.0}}  # people's predicted positions
         - {name: terminal, weight: 5.0}
         - {name: path_align, weight: 5.0, params: {point_step: 4}}   # every 4th state (Nav2's trajectory_point_step)
         - {name: path_angle, weight: 2.0, params: {point_step: 4}}

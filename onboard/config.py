@@ -13,15 +13,19 @@ from pathlib import Path
 
 from cfu.configuration import ConfigError, from_mapping, load_yaml
 from cfu.controllers import CONTROLLER_NAMES, ControllerConfig
+from cfu.crowd import CrowdConfig
 from cfu.inference import SessionConfig
 from cfu.mission import MissionConfig
 from cfu.navigator import NavigatorConfig
 from cfu.perception import LocalMapSpec
 from cfu.planning import PlannerConfig
 from cfu.plant import PlantConfig, drivable_vehicle
+from cfu.tracking import TrackerConfig
 from drivers.can import ActuatorConfig, VescConfig
 from drivers.rplidar import RPLidarConfig
 from drivers.vicon import ViconConfig
+
+from .separation import SeparationConfig
 
 __all__ = [
     "MountConfig",
@@ -160,6 +164,9 @@ class ControlSection:
     # what the rate-limited actuator drives. False: plans jump, and the safety layer cuts them.
     plan_steer_rate: bool = True
     local_map: LocalMapSpec = LocalMapSpec()
+    # What moves in the scans (people): cfu.tracking; its moving tracks go to the dynamic_obstacle
+    # critic (mpc.prediction) and the safety layer's speed and separation monitor.
+    tracker: TrackerConfig = TrackerConfig()
     overload: OverloadConfig = OverloadConfig()
     # The plan in a process of its own (onboard.planproc), so it never waits for the interpreter
     # lock that the drivers, the run log and (simulated) the fakes hold; real time only. Faster
@@ -186,6 +193,8 @@ class SafetySection:
     arm_on_start: bool = False  # True: the first arming after start is automatic (refused outside --sim)
     max_failed_cycles: int = field(default=5, metadata={"range": (1, 1000)})  # in a row: "cycle errors"
     brake_on_arrival: bool = True
+    # Speed and separation near people (onboard.separation): needs control.tracker.
+    separation: SeparationConfig = SeparationConfig()
 
 
 @dataclass(frozen=True)
@@ -215,6 +224,9 @@ class SimSection:
     vicon_noise_m: float = field(default=0.002, metadata={"range": (0.0, 1.0)})
     ecu_timeout_s: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
     time_limit_s: float = field(default=60.0, metadata={"range": (1.0, 3600.0)})
+    # People (cfu.crowd, docs/crowds.md): a track file to replay, or a social force crowd
+    # (density_per_m2 > 0); seen by the fake S2, checked against the footprint at the plant rate.
+    crowd: CrowdConfig = CrowdConfig()
 
     def __post_init__(self) -> None:
         if self.lidar_points_per_rev % 40:

@@ -56,6 +56,7 @@ from .estimation import PoseBuffer, SpeedEstimator, StampedPose
 from .planner import Planner, PlanResult
 from .plausibility import LidarPlausibility, PosePlausibility
 from .safety import Command, SafetySupervisor
+from .separation import SeparationLimit, SeparationMonitor
 
 __all__ = ["BudgetGovernor", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
 
@@ -152,6 +153,7 @@ class CycleInputs:
     steer_rad: float = 0.0  # the steering last sent, where the plan's steering rate limit starts
     nav: NavStep | None = None  # the navigator's decision: drive (with a speed cap) or back up
     goal_yaw_rad: float | None = None  # the goal's heading in the robot frame (None: any heading)
+    tracks: np.ndarray | None = None  # the moving tracks (M, 7) at now_s, map frame (cfu.moving.TRACK_COLUMNS)
 
 
 @dataclass
@@ -171,6 +173,8 @@ class _Counters:
     held_ticks: int = 0  # ticks that came while a plan was still computing (ControlCore.hold)
     collision_caps: int = 0  # plans whose own rollout collided: speed capped to stop short of it
     collision_brakes: int = 0  # ... and the robot was already too fast for that: braked
+    separation_stops: int = 0  # cycles braked by the speed and separation monitor (a person too close)
+    separation_caps: int = 0  # commands it slowed down
     failed_cycles: int = 0
     consecutive_failures: int = 0
     faults: dict = field(default_factory=dict)
@@ -185,6 +189,24 @@ def _obstacles_in_pose_frame(local_map, pose: StampedPose) -> np.ndarray:
     r, c = np.nonzero(local_map.occupancy)
     pts = local_map.geometry.pixel_to_world(r, c).astype(np.float32)
     return transform_points(pts, np.array([pose.x_m, pose.y_m, pose.yaw_rad]))
+
+
+def _prior_map(name: str, cell_size_m: float):
+    """The robot's map (``control.map``) for the tracker: returns on it are structure, never people."""
+    if not name:
+        return None
+    from pathlib import Path
+
+    from cfu.maps import load_map
+
+    path = Path(name)
+    if not path.is_absolute() and not path.exists():
+        path = Path(__file__).resolve().parents[1] / name
+    try:
+        return load_map(path, cell_size_m or None)[0]
+    except (OSError, ValueError) as exc:
+        log.warning("control.map %s: %s; people are tracked without it", name, exc)
+        return None
 
 
 class ControlCore:
@@ -232,6 +254,17 @@ class ControlCore:
         self._executed: tuple[float, PlanResult, Command] | None = None  # the last plan sent: (its time, result, command)
         self._last_local_map = None  # the last plan's, for the obstacles of a navigator's re-plan
         self._now_s = 0.0  # the last cycle's time (re-plans arrive between cycles)
+        # People: the tracker sees what moves in the scans; the separation monitor limits the
+        # speed near them, whatever the planner does (onboard.separation).
+        self.tracker = None
+        if ctl.tracker.enabled:
+            from cfu.tracking import Tracker
+
+            self.tracker = Tracker(ctl.tracker, prior=_prior_map(ctl.map, ctl.map_cell_size_m))
+        sep = config.safety.separation
+        self.separation = SeparationMonitor(sep, mpc.cost.footprint) if sep.enabled and self.tracker is not None else None
+        m = config.lidar.mount
+        self._mount = np.array([m.x_m, m.y_m, m.yaw_rad])
 
     # -- inputs --------------------------------------------------------------------------------------
 
@@ -242,6 +275,24 @@ class ControlCore:
             self.safety.latch(fault)
             return  # an implausible scan is not used
         self.scan = scan
+        if self.tracker is not None:
+            self._track(scan)
+
+    def _track(self, scan) -> None:
+        """The scan's returns in the map frame (at the pose of its mid time) into the tracker."""
+        from cfu.perception import compose_pose, scan_points, transform_points
+
+        at = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or self.poses.latest
+        if at is None:
+            return
+        lid = self.config.lidar
+        sensor = compose_pose(np.array([at.x_m, at.y_m, at.yaw_rad]), self._mount)
+        pts = transform_points(scan_points(scan.ranges_m, scan.angles_rad, lid.min_range_m, lid.max_range_m), sensor)
+        self.tracker.update(pts, scan.stamp_s, (float(sensor[0]), float(sensor[1])))
+
+    def moving_tracks(self, now_s: float) -> np.ndarray | None:
+        """The tracker's moving tracks predicted to ``now_s`` (None without a tracker)."""
+        return None if self.tracker is None else self.tracker.moving(now_s)
 
     def on_pose(self, stamp_s: float, x_m: float, y_m: float, yaw_rad: float) -> bool:
         """A pose from the pose source; returns whether it was accepted."""
@@ -345,7 +396,8 @@ class ControlCore:
             return self._brake(record, "no goal")
         speed = self.speed.estimate(now_s)
         # Not armed: the goal checker still runs, but a braked robot waiting for a person is not one making no progress.
-        step = self.navigator.begin(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), speed, held=not self.safety.armed)
+        step = self.navigator.begin(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), speed, held=not self.safety.armed,
+                                    waiting=self.separation is not None and self.separation.waiting)
         if step.mode == "arrived":
             self.arrived = True
             return self._brake(record, "arrived", arrived=True)
@@ -365,12 +417,22 @@ class ControlCore:
             if self.mission.route is not None or self.config.control.map:
                 self._replan = (pose, _obstacles_in_pose_frame(self._last_local_map, pose))
         at_scan = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or pose
+        tracks = self.moving_tracks(now_s)
+        if tracks is not None and len(tracks):
+            record.update(tracks=tracks.tolist())  # exact (float32 values): the replay predicts from them
+            if self.separation is not None and step.mode == "drive":
+                # The plan's rollouts drive no faster than the safety layer will let the command go
+                # (the cap is checked again, with fresher tracks, when the command goes out).
+                lim = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), tracks, self.config.period_s)
+                if lim.forward_mps < step.speed_cap_mps:
+                    step = dataclasses.replace(step, speed_cap_mps=lim.forward_mps)
         record.update(budget=self.governor.budget, speed_cap=None if math.isinf(step.speed_cap_mps) else round(step.speed_cap_mps, 6))
         targets = step.targets
         if targets.goal_yaw_error_rad is not None:
             record.update(goal_yaw_local=round(targets.goal_yaw_error_rad, 6))
         return CycleInputs(now_s, scan, pose, at_scan, speed, targets.goal_xy, targets.path_xy,
-                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad, step, targets.goal_yaw_error_rad)
+                           targets.remaining_m, self.governor.budget, record, self.safety.last_steer_rad, step, targets.goal_yaw_error_rad,
+                           tracks)
 
     def _stale_sources(self, now_s: float) -> list[str]:
         """The safety layer's age check of the latest scan and pose at ``now_s`` (latches the stale ones)."""
@@ -425,9 +487,37 @@ class ControlCore:
             # Even the best plan hits something, and too close to slow down gently: brake now.
             self.counters.collision_brakes += 1
             return self._brake(record, f"collision ahead ({result.collision_ahead_m:.2f} m)", result=result)
-        cmd = self.safety.guard(result.steer_rad, result.speed_mps, inputs.speed_mps)
+        speed, stop = self._separate(done_s, result.speed_mps, inputs.speed_mps, record)
+        if stop:
+            return self._brake(record, stop, result=result)
+        cmd = self.safety.guard(result.steer_rad, speed, inputs.speed_mps)
         self._executed = (inputs.now_s, result, cmd) if not cmd.brake else None
         return CycleOutput(cmd, self._finish_record(record, cmd), result, scan=inputs.scan)
+
+    def _separate(self, now_s: float, speed_mps: float, measured_mps: float, record: dict) -> tuple[float, str]:
+        """The speed and separation monitor on a command about to go out at ``now_s``: the speed
+        capped to its limit, and a brake reason ("" for none) when a person is inside the
+        protective separation distance, or the robot is already faster than the limit allows."""
+        if self.separation is None:
+            return speed_mps, ""
+        pose = self.poses.latest
+        lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.moving_tracks(now_s), self.config.period_s)
+        if math.isinf(lim.gap_m):
+            return speed_mps, ""
+        record.update(separation={"gap_m": round(lim.gap_m, 3), "forward_mps": round(min(lim.forward_mps, 99.0), 3),
+                                  "reverse_mps": round(min(lim.reverse_mps, 99.0), 3), "stop": lim.stop})
+        c = self.counters
+        if lim.stop:
+            c.separation_stops += 1
+            return 0.0, lim.reason
+        if abs(measured_mps) > lim.for_speed(measured_mps) + STOP_SPEED_TOLERANCE_MPS:
+            c.separation_stops += 1
+            return 0.0, f"person {lim.gap_m:.2f} m away: {abs(measured_mps):.2f} m/s is too fast to stop short (protective separation)"
+        cap = lim.for_speed(speed_mps)
+        if abs(speed_mps) > cap:
+            c.separation_caps += 1
+            speed_mps = math.copysign(cap, speed_mps)
+        return speed_mps, ""
 
     def hold(self, now_s: float, inputs: CycleInputs) -> CycleOutput:
         """The command for a tick at ``now_s`` that comes while the plan of ``inputs`` is still
@@ -453,7 +543,11 @@ class ControlCore:
         k = int(round((now_s - planned_s) / self.config.control.mpc.dt_s))
         if k >= nominal.shape[0]:
             return self._brake(record, "held: the last plan is used up")
-        cmd = self.safety.guard(float(nominal[k, 1]), last.speed_mps, self.speed.estimate(now_s))
+        measured = self.speed.estimate(now_s)
+        speed, stop = self._separate(now_s, last.speed_mps, measured, record)
+        if stop:
+            return self._brake(record, stop)
+        cmd = self.safety.guard(float(nominal[k, 1]), speed, measured)
         record.update(held_step=k)
         return CycleOutput(cmd, self._finish_record(record, cmd), None)
 
@@ -489,6 +583,7 @@ class ControlCore:
 
     def summary(self) -> dict:
         c = self.counters
-        return {"plans": c.plans, "late_plans": c.late_plans, "held_ticks": c.held_ticks, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes, "governor": self.governor.summary(), "replans": self.replans,
+        return {"plans": c.plans, "late_plans": c.late_plans, "held_ticks": c.held_ticks, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes,
+                "separation_stops": c.separation_stops, "separation_caps": c.separation_caps, "governor": self.governor.summary(), "replans": self.replans,
                 "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
                 "poses_rejected": self.pose_check.rejected}

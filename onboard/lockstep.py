@@ -12,6 +12,11 @@ code below the transports:
   ``sim.vicon_rate_hz`` into the receiver's packet logic (:meth:`drivers.vicon.ViconReceiver.handle_datagram`).
 * Actuation: the real actuator on python-can's virtual bus into :class:`drivers.can.FakeEcu`,
   polled with the simulated time, driving the plant (:class:`cfu.plant.Plant`).
+* People (``sim.crowd``, or a :class:`cfu.crowd.Crowd` given): stepped at the plant rate, seen by
+  the fake S2 (:func:`cfu.crowd.cast_discs` on the ray-cast ranges), avoiding the robot if they are
+  reactive; every plant step checks them against the footprint (:class:`cfu.crowd.ContactMonitor`):
+  a contact while the robot moves (> 0.1 m/s) ends the run (``outcome`` "contact"), one with the
+  robot at rest is counted and the run goes on.
 * Control: :class:`onboard.core.ControlCore` every period through :class:`onboard.runtime.CycleIO`,
   the wiring the real-time runtime uses. A plan's compute time is *modelled*
   (``compute_time_s``: a constant or a function of the budget K), so a run is deterministic for a
@@ -31,6 +36,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
+from cfu.crowd import ContactMonitor, Crowd, RobotState, cast_discs, make_crowd
 from cfu.maps import OccupancyGrid
 from cfu.mission import Mission
 from cfu.perception import LidarSpec, compose_pose, simulate_scan
@@ -90,10 +96,13 @@ class LockstepResult:
     summary: RunSummary
     records: list[dict] = field(repr=False, default_factory=list)
     trajectory: np.ndarray | None = field(repr=False, default=None)
+    people: dict | None = None  # ContactMonitor.to_dict() and the time stopped, when there was a crowd
+    crowd_frames: list = field(repr=False, default_factory=list)  # (t, ids, positions, radii) every 0.1 s, when recorded
 
     def to_dict(self) -> dict:
         return {"success": self.success, "collided": self.collided, "final_distance_m": round(self.final_distance_m, 3),
                 "time_s": round(self.time_s, 2), "path_length_m": round(self.path_length_m, 3),
+                **({"people": self.people} if self.people is not None else {}),
                 **{f"runtime_{k}": v for k, v in self.summary.to_dict().items()}}
 
 
@@ -120,7 +129,8 @@ class _LidarStream:
     driver's own decoder and revolution checks (:func:`drivers.rplidar.driver.make_decoder`,
     ``RPLidarConfig.revolution_limits``)."""
 
-    def __init__(self, config: RobotConfig, grid: OccupancyGrid, plant: Plant, faults: Faults, rng: np.random.Generator, clock):
+    def __init__(self, config: RobotConfig, grid: OccupancyGrid, plant: Plant, faults: Faults, rng: np.random.Generator, clock,
+                 crowd: Crowd | None = None):
         from drivers.rplidar.driver import make_decoder
         from drivers.rplidar.fake import FakeS2Device
         from drivers.rplidar.protocol import AnswerType, encode_express_scan_request
@@ -128,6 +138,7 @@ class _LidarStream:
 
         sim = config.sim
         self.config, self.grid, self.plant, self.faults, self.rng = config, grid, plant, faults, rng
+        self.crowd = crowd
         self.spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
         self.mount = np.array([config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad])
         self._last: np.ndarray | None = None
@@ -147,6 +158,9 @@ class _LidarStream:
             return self._last
         sensor = compose_pose(np.array(self.plant.pose()), self.mount)
         ranges = simulate_scan(self.grid, sensor, self.spec, self.rng).ranges_m
+        if self.crowd is not None and len(self.crowd.ids):
+            angles = sensor[2] + self.spec.angles_rad
+            ranges = cast_discs(sensor[:2], angles, self.crowd.positions, self.crowd.radii, ranges, self.spec.max_range_m)
         if self.faults.lidar_blind:
             ranges = np.full_like(ranges, np.inf)
         self._last = ranges
@@ -235,7 +249,7 @@ class LockstepSim:
 
     def __init__(self, config: RobotConfig, controller, grid: OccupancyGrid, mission: Mission | None, compute_time_s: float | Callable[[int], float] = 0.02,
                  run_log: RunLog | None = None, hooks: Callable[["LockstepSim", float], None] | None = None, record: bool = True,
-                 replanner: Callable | None = None):
+                 replanner: Callable | None = None, crowd: Crowd | None = None):
         import can
 
         from drivers.can import FakeEcu, make_actuator
@@ -258,7 +272,12 @@ class LockstepSim:
         self.core = ControlCore(config, controller, mission)
         self.io = CycleIO(config, self.core, self.actuator, run_log)
         self.run_log = run_log
-        self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng, lambda: self.t)
+        people = sim.crowd.tracks or sim.crowd.density_per_m2 > 0
+        self.crowd = crowd if crowd is not None else (make_crowd(sim.crowd, grid) if people else None)
+        self.contacts = ContactMonitor(mpc.cost.footprint) if self.crowd is not None else None
+        self.stopped_s = 0.0  # simulated time at |v| <= 0.1 m/s
+        self.crowd_frames: list = []
+        self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng, lambda: self.t, self.crowd)
         self.vicon = _ViconStream(config, self.plant, self.faults, self.rng, lambda: self.t)
         self.deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=lambda: self.t)
         self._deadman_tripped = False
@@ -358,6 +377,8 @@ class LockstepSim:
             self.t = step * dt
             if self.hooks is not None:
                 self.hooks(self, self.t)
+            if self.crowd is not None:
+                self.crowd.step(self.t, dt, RobotState(self.plant.pose(), self.plant.v, self.config.control.mpc.cost.footprint))
             for scan in self.lidar.advance(self.t):
                 self.core.on_scan(scan)
                 if self.run_log:
@@ -394,7 +415,25 @@ class LockstepSim:
             if self.plant.collided:
                 self.summary.outcome = "collision"
                 break
+            if abs(self.plant.v) <= 0.1:
+                self.stopped_s += dt
+            if self.contacts is not None and self._people(step):
+                self.summary.outcome = "contact"
+                break
         return self._result()
+
+    def _people(self, step: int) -> bool:
+        """Contacts at this plant step; True when one happened with the robot moving (the run ends)."""
+        pose = self.plant.pose()
+        v = self.plant.v
+        onsets = self.contacts.update(self.t, pose, (v * math.cos(pose[2]), v * math.sin(pose[2])), self.crowd)
+        if self.records is not None and step % max(1, int(round(0.1 * self.config.sim.plant_rate_hz))) == 0:
+            c = self.crowd
+            self.crowd_frames.append((self.t, c.ids.copy(), c.positions.copy(), c.radii.copy()))
+        for contact in onsets:
+            log.info("contact at %.2f s with person %d: robot %.2f m/s (%s closed the gap)", contact.t_s, contact.person_id,
+                     contact.robot_speed_mps, contact.closer)
+        return any(c.robot_moving for c in onsets)
 
     def _result(self) -> LockstepResult:
         s = self.summary
@@ -418,7 +457,12 @@ class LockstepSim:
         dist = math.hypot(m.goal[0] - x, m.goal[1] - y) if m is not None else math.nan
         success = not self.plant.collided and s.outcome == "arrived" and dist <= self.config.control.goal_tolerance_m + 0.05
         traj = np.array(self.plant.trajectory) if self.plant.trajectory else None
-        return LockstepResult(success, self.plant.collided, dist, self.t, self.plant.distance_m, s, self.records or [], traj)
+        people = None
+        if self.contacts is not None:
+            people = {**self.contacts.to_dict(), "stopped_s": round(self.stopped_s, 3)}
+            success = success and s.outcome != "contact"
+        return LockstepResult(success, self.plant.collided, dist, self.t, self.plant.distance_m, s, self.records or [], traj, people,
+                              self.crowd_frames)
 
     def close(self) -> None:
         self.actuator.close()

@@ -20,6 +20,7 @@ from cfu.controllers import CONTROLLERS, Controller, ControllerConfig, ControlRe
 from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
 from cfu.costs import FootprintTable
 from cfu.mission import route_blocked
+from cfu.moving import MovingObstacles, predict_local
 from cfu.navigator import approach_speed, backup_command, stopping_speed
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
 from cfu.samplers import cuniform_sampler
@@ -128,8 +129,11 @@ class Planner:
         if nav is not None and nav.mode == "backup":
             return self.backup(lm, inputs)
         cap = None if nav is None else nav.speed_cap_mps
+        mpc = self.config.control.mpc
+        p = inputs.pose
+        moving = predict_local(getattr(inputs, "tracks", None), (p.x_m, p.y_m, p.yaw_rad), mpc.steps, mpc.dt_s, mpc.prediction)
         return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad, cap,
-                         inputs.goal_yaw_rad)
+                         inputs.goal_yaw_rad, moving)
 
     def backup(self, local_map: LocalMap, inputs) -> PlanResult:
         """One cycle of a recovery's backup (:func:`cfu.navigator.backup_command`): reverse along
@@ -159,7 +163,7 @@ class Planner:
 
     def plan(self, local_map: LocalMap, speed_mps: float, goal_xy: np.ndarray, path_xy: np.ndarray | None = None,
              budget: int | None = None, remaining_m: float | None = None, steer_rad: float | None = None,
-             speed_cap_mps: float | None = None, goal_yaw_rad: float | None = None) -> PlanResult:
+             speed_cap_mps: float | None = None, goal_yaw_rad: float | None = None, moving: MovingObstacles | None = None) -> PlanResult:
         """The controller's command for a goal (and route) in the robot frame.
 
         ``remaining_m``: the distance left to the mission's goal (along the route); near it the
@@ -169,9 +173,11 @@ class Planner:
         ``steer_rad``: the steering last sent, where a planned steering rate limit starts.
         ``speed_cap_mps``: the navigator's limit on |speed| this cycle (None: none).
         ``goal_yaw_rad``: the goal's heading in the robot frame (the ``goal_angle`` critic; None: any).
+        ``moving``: the moving obstacles' predictions in the robot frame (the ``dynamic_obstacle`` critic).
         """
         t0 = time.perf_counter()
-        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget, steer_rad, goal_yaw_rad)
+        res = self.controller.command(float(speed_mps), np.asarray(goal_xy, F32), local_map, path_xy, budget, steer_rad, goal_yaw_rad,
+                                      moving, self.config.control.local_map)
         dt = self.config.period_s
         ctl = self.config.control
         vehicle = ctl.mpc.vehicle

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from cfu.configuration import from_mapping
+from cfu.moving import predict_local
 
 from .config import RobotConfig
 from .estimation import StampedPose
@@ -72,8 +73,11 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             at_scan = StampedPose(scan["stamp_s"], *r["pose_at_scan"])
             lm = planner.local_map(ranges, angles, at_scan, now)
             path_local = None if r.get("path_local") is None else np.asarray(r["path_local"], np.float32)
+            mpc = config.control.mpc
+            tracks = np.asarray(r["tracks"], np.float32) if r.get("tracks") else None
+            moving = predict_local(tracks, r["pose"], mpc.steps, mpc.dt_s, mpc.prediction)
             res = planner.plan(lm, r["speed"], np.asarray(r["goal_local"], np.float32), path_local, r.get("budget"), r.get("remaining_m"),
-                               r.get("steer_last"), r.get("speed_cap"), r.get("goal_yaw_local"))
+                               r.get("steer_last"), r.get("speed_cap"), r.get("goal_yaw_local"), moving)
             diff = max(abs(res.steer_rad - r["planned"][0]), abs(res.speed_mps - r["planned"][1]))
             max_diff = max(max_diff, diff)
             compared += 1

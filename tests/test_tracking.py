@@ -81,7 +81,7 @@ def test_a_disc_centre_comes_out_within_3_cm(distance_m):
         sensor = (0.3, -0.2)
         centre = np.array(sensor) + distance_m * np.array([math.cos(bearing), math.sin(bearing)])
         pts = cast(sensor, [(*centre, 0.25)])
-        tr = Tracker()
+        tr = Tracker(TrackerConfig(max_range_m=12.0))
         tr.update(pts, 0.0, sensor)
         assert tr.detections.shape == (1, 3)
         errors.append(np.hypot(*(tr.detections[0, :2] - centre)))
@@ -167,7 +167,7 @@ def test_with_a_prior_map_its_returns_are_never_detections():
     occupied |= np.hypot(x - bin_[0], y - bin_[1]) <= bin_[2] + 0.5 * res
     prior = OccupancyGrid(occupied, geometry)
     walls = room_walls()
-    config = TrackerConfig(static_threshold=1.0)  # the memory never calls a return static: only the prior can
+    config = TrackerConfig(static_threshold=1.0, max_range_m=12.0)  # the memory never calls a return static: only the prior can
     tr = Tracker(config, prior)
     for t in run(tr, lambda t: ((-1.0 + t, -1.0), [pillar, bin_, (1.0 + 1.2 * t, -3.0, 0.25)], walls), 0.0, 3.0):
         d = tr.detections
@@ -188,7 +188,7 @@ def test_two_people_passing_each_other_keep_their_ids():
         b = (7.5 - 1.2 * t, 0.5, 0.25)  # walking towards the sensor
         return (0.0, 0.0), [a, b], walls
 
-    tr = Tracker()
+    tr = Tracker(TrackerConfig(max_range_m=12.0))
     ids = None
     for t in run(tr, scene, 0.0, 5.0):
         if t >= 0.8:
@@ -345,3 +345,15 @@ def test_configuration_is_validated_with_the_key_named():
         from_mapping(TrackerConfig, {"stop_speed_mps": 0.5}, "tracking")
     with pytest.raises(ConfigError, match="tracking.gate"):
         from_mapping(TrackerConfig, {"gate": 1.0}, "tracking")
+
+
+def test_returns_beyond_the_tracking_range_are_never_detections():
+    """Far returns carry the largest motion-compensation error: beyond ``max_range_m`` nobody is detected."""
+    person = lambda d: cast((0.0, 0.0), [(d, 0.0, 0.25)])
+    near, far = Tracker(), Tracker()
+    near.update(person(5.0), 0.0, (0.0, 0.0))
+    far.update(person(7.0), 0.0, (0.0, 0.0))
+    assert len(near.detections) == 1 and len(far.detections) == 0
+    wide = Tracker(TrackerConfig(max_range_m=8.0))
+    wide.update(person(7.0), 0.0, (0.0, 0.0))
+    assert len(wide.detections) == 1

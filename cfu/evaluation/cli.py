@@ -2,7 +2,8 @@
 
 Experiments: ``uniformity`` (Table I, per level, with the scene's own CFU targets), ``scaling``
 (Table II), ``single-frame`` (Table III), ``navigation`` (Tables IV and V as paired episodes),
-``figures`` and ``report`` (``docs/RESULTS.md``), or ``all``. ``--quick`` (default) runs a
+``figures`` and ``report`` (``docs/RESULTS.md``), or ``all``; and ``crowd``, the robot runtime
+crossing crowds (:mod:`onboard.crowd_eval`, not part of ``all``). ``--quick`` (default) runs a
 reduced set in minutes; ``--full`` the paper's scale; ``--standard`` (navigation) the run that
 settles whether CFU earns its cost (:meth:`NavEvalConfig.standard`).
 
@@ -28,7 +29,7 @@ from ..parallel import default_workers, map_unordered
 from ..progress import progress
 from .common import FAMILIES, LIDARS, SAMPLERS, SCENE_SAMPLERS, EVAL_SEED, ModelInfo, ResultStore, barn_grid_indices, resolve_model
 
-EXPERIMENTS = ("uniformity", "scaling", "single-frame", "navigation", "figures", "report")
+EXPERIMENTS = ("uniformity", "scaling", "single-frame", "navigation", "figures", "report", "crowd")
 SAMPLER_EXPERIMENTS = ("uniformity", "scaling", "single-frame")
 DEFAULT_SAMPLERS = "cfu,targets,c-uniform,mppi,log-mppi"
 DEFAULT_LIDARS = {"uniformity": ("reference", "navigation"), "scaling": ("navigation",), "single-frame": ("navigation",)}
@@ -77,6 +78,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     n.add_argument("--trials", type=int, default=None, help="trials (seeds) per task (override)")
     n.add_argument("--tasks", type=int, default=None, help="accepted tasks per family: maps are added until reached (instead of --envs maps)")
     n.add_argument("--perceptions", default=None, help="lidar,oracle (override)")
+    c = p.add_argument_group("crowd")
+    c.add_argument("--crossings", type=int, default=100, help="crowd: generated crossings (default 100)")
+    c.add_argument("--reactive", default="no,yes", help="crowd: people who do not (no) and who do (yes) avoid the robot (default: no,yes)")
+    c.add_argument("--variants", default="people,static",
+                   help="crowd: people (tracker, dynamic critic, speed and separation: as shipped), static (none of them), "
+                        "sampler (people, and their swept space in the sampler's map) (default: people,static)")
+    c.add_argument("--time-limit", type=float, default=90.0, help="crowd: seconds per crossing (default 90)")
+    c.add_argument("--density", type=float, default=None, help="crowd: people per m^2 (default: drawn per crossing in 0.05-0.3)")
+    c.add_argument("--max-speed", type=float, default=1.0, help="crowd: the robot's top speed [m/s] (default 1.0)")
+    c.add_argument("--budget", type=int, default=2048, help="crowd: samples K per plan (default 2048)")
+    c.add_argument("--no-blind", action="store_true", help="crowd: without the blind straight-line reference")
+    c.add_argument("--no-plots", action="store_true", help="crowd: no plot per contact")
     n.add_argument("--controllers", default=None, help="comma-separated controllers (default: all six; --standard: cfu-mppi,cu-mppi,mppi,log-mppi)")
     n.add_argument("--route", choices=("none", "plan"), default="none", help="none: goal only, as the paper; plan: follow a GlobalPlanner route")
     n.add_argument("--arrival", choices=("paper", "robot"), default="paper",
@@ -294,6 +307,22 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
     return name, keys, meta
 
 
+def run_crowd_experiment(args) -> None:
+    """``cfu eval crowd``: :mod:`onboard.crowd_eval` (the robot runtime in lockstep among people)."""
+    from onboard.crowd_eval import VARIANTS, CrowdEvalConfig, run_crowd
+
+    reactive = tuple({"no": False, "yes": True}[v] for v in _csv(args.reactive) or ("no", "yes"))
+    variants = _csv(args.variants) or ("people", "static")
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise EvaluationError(f"--variants: unknown {bad}; choose from {VARIANTS}")
+    cfg = CrowdEvalConfig(crossings=args.crossings, reactive=reactive, controllers=_csv(args.controllers) or ("cfu-mppi",), variants=variants,
+                          blind=not args.no_blind, time_limit_s=args.time_limit, max_speed_mps=args.max_speed, budget=args.budget,
+                          density_per_m2=args.density, plots=not args.no_plots)
+    run_crowd(cfg, args.out, args.workers, args.backend, args.ray_address)
+    print((args.out / "crowd" / "table.md").read_text())
+
+
 def run(args: argparse.Namespace) -> int:
     from .figures import make_figures, uniformity_level_plots
     from .report import write_report, write_tables
@@ -321,6 +350,8 @@ def run(args: argparse.Namespace) -> int:
             folder, keys, meta = run_navigation_experiment(args, model)
             write_tables(args.out, folder, meta, keys)
             print((args.out / folder / "table.md").read_text())
+        elif name == "crowd":
+            run_crowd_experiment(args)
     if args.experiment in ("figures", "all"):
         make_figures(args.out, model.path if model else None)
     if args.experiment in ("report", "all"):
