@@ -8,6 +8,13 @@ Real time (:func:`run_sim`, the README's main job):
 * Actuation: the real actuator on python-can's virtual bus into :class:`drivers.can.FakeEcu`,
   whose decoded commands drive the plant (:class:`cfu.plant.Plant`) stepped by a thread at
   ``sim.plant_rate_hz`` on the wall clock.
+* People (``sim.crowd``: a track file replayed, or the social force generator): stepped in the
+  plant thread at the plant rate (reactive people see the plant's pose and speed), ray-cast into
+  the fake S2's ranges (:func:`cfu.crowd.cast_discs`) and checked against the footprint after every
+  plant step (:class:`cfu.crowd.ContactMonitor`). Their clock starts with the first control cycle
+  (after the warm-up, lockstep's t = 0), so a track file meets the robot as it does in lockstep. A
+  contact with the robot moving (> 0.1 m/s) ends the run like a collision (``outcome`` "contact"),
+  one with the robot at rest is counted and the run goes on.
 
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
 channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
@@ -31,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cfu.costs import FootprintSpec
+from cfu.crowd import Contact, ContactMonitor, Crowd, RobotState, cast_discs, make_crowd
 from cfu.maps import OccupancyGrid, load_map
 from cfu.mission import Mission
 from cfu.perception import LidarSpec, compose_pose, simulate_scan
@@ -123,6 +132,7 @@ class SimResult:
     path_length_m: float
     summary: RunSummary
     run_dir: Path
+    people: dict | None = None  # ContactMonitor.to_dict() and the time stopped, when there were people
 
     def to_dict(self) -> dict:
         return {
@@ -131,16 +141,88 @@ class SimResult:
             "final_distance_m": round(self.final_distance_m, 3),
             "time_s": round(self.time_s, 2),
             "path_length_m": round(self.path_length_m, 3),
+            **({"people": self.people} if self.people is not None else {}),
             **{f"runtime_{k}": v for k, v in self.summary.to_dict().items()},
             "run_dir": str(self.run_dir),
         }
 
 
-class _PlantThread:
-    """Steps the plant on the wall clock with what the fake ECU decoded (the VESC's STATUS at 50 Hz)."""
+class _People:
+    """The real-time sim's people: stepped and checked in the plant thread, seen by the LiDAR's.
 
-    def __init__(self, plant: Plant, ecu, rate_hz: float):
-        self.plant, self.ecu, self.dt = plant, ecu, 1.0 / rate_hz
+    The crowd's own arrays must not be read while it steps (a replay swaps its ids, positions and
+    radii one after the other; the generator re-enters people in place), so only the plant thread
+    touches the crowd, and after each step it publishes copies of the positions and radii as one
+    tuple, swapped in whole: :meth:`seen` is what the fake LiDAR's thread reads.
+
+    Args:
+        crowd: the people, in the map frame.
+        footprint: the robot's rectangle (contacts, and what reactive people avoid).
+        frame_every_s: how often [s] the positions are kept for the plot.
+    """
+
+    def __init__(self, crowd: Crowd, footprint: FootprintSpec, frame_every_s: float = 0.1):
+        self.crowd, self.footprint, self.frame_every_s = crowd, footprint, frame_every_s
+        self.contacts = ContactMonitor(footprint)
+        self.started = threading.Event()  # the people's clock runs from the first control cycle
+        self.t_s = 0.0  # the people's time [s] (a track file's world time; contacts are stamped with it)
+        self._steps = 0  # plant steps since started: t_s = steps * dt, no float drift over a long run
+        self.stopped_s = 0.0  # plant time at |v| <= 0.1 m/s
+        self.ended: Contact | None = None  # the contact with the robot moving that ended the run
+        self.frames: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []  # (t, ids, positions, radii)
+        self._next_frame_s = 0.0
+        self._seen = (np.array(crowd.positions), np.array(crowd.radii))
+
+    def seen(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(positions (P, 2) [m], radii (P,) [m])`` after the last step; never changed after."""
+        return self._seen
+
+    def step(self, dt_s: float, plant: Plant) -> None:
+        """Before the plant's step: the people move ``dt_s`` (once started), seeing the plant as it is."""
+        if not self.started.is_set():
+            return
+        x, y, th, v = plant.state()
+        self.crowd.step(self.t_s, dt_s, RobotState((x, y, th), v, self.footprint))
+        self._steps += 1
+        self.t_s = self._steps * dt_s
+        c = self.crowd
+        self._seen = (np.array(c.positions), np.array(c.radii))
+        if self.t_s + 1e-9 >= self._next_frame_s:
+            self._next_frame_s += self.frame_every_s
+            self.frames.append((self.t_s, np.array(c.ids), self._seen[0], self._seen[1]))
+
+    def check(self, dt_s: float, plant: Plant) -> bool:
+        """After the plant's step: contacts with it; True when one happened with the robot moving."""
+        x, y, th, v = plant.state()
+        if abs(v) <= self.contacts.moving_speed_mps:
+            self.stopped_s += dt_s
+        onsets = self.contacts.update(self.t_s, (x, y, th), (v * math.cos(th), v * math.sin(th)), self.crowd)
+        for contact in onsets:
+            log.info("contact at %.2f s with person %d: robot %.2f m/s (%s closed the gap)", contact.t_s, contact.person_id,
+                     contact.robot_speed_mps, contact.closer)
+            if contact.robot_moving and self.ended is None:
+                self.ended = contact
+        return self.ended is not None
+
+    def to_dict(self) -> dict:
+        return {**self.contacts.to_dict(), "stopped_s": round(self.stopped_s, 3)}
+
+
+def _people(config: RobotConfig, grid: OccupancyGrid) -> _People | None:
+    """``sim.crowd``'s people, or None when it names nobody (no track file, density 0)."""
+    crowd = config.sim.crowd
+    if not (crowd.tracks or crowd.density_per_m2 > 0):
+        return None
+    return _People(make_crowd(crowd, grid), config.control.mpc.cost.footprint)
+
+
+class _PlantThread:
+    """Steps the plant on the wall clock with what the fake ECU decoded (the VESC's STATUS at 50 Hz),
+    and the people with it; after a contact with the robot moving, the world stands still (the run
+    ends there, as lockstep's does)."""
+
+    def __init__(self, plant: Plant, ecu, rate_hz: float, people: _People | None = None):
+        self.plant, self.ecu, self.dt, self.people = plant, ecu, 1.0 / rate_hz, people
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-plant", daemon=True)
 
@@ -160,7 +242,13 @@ class _PlantThread:
         while not self._stop.is_set():
             next_t += self.dt
             e = self.ecu.poll(time.monotonic())
-            self.plant.step(self.dt, ActuatorInput(e.steer_rad, e.speed_mps, e.accel_mps2, e.braking, e.throttle_released))
+            people = self.people
+            if people is None or people.ended is None:
+                if people is not None:
+                    people.step(self.dt, self.plant)
+                self.plant.step(self.dt, ActuatorInput(e.steer_rad, e.speed_mps, e.accel_mps2, e.braking, e.throttle_released))
+                if people is not None:
+                    people.check(self.dt, self.plant)
             n += 1
             if n % status_every == 0:
                 try:
@@ -214,13 +302,19 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     act_cfg = replace(act_cfg, vesc=replace(act_cfg.vesc, timeout_s=sim.ecu_timeout_s))
     ecu = FakeEcu(ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s)
     plant = Plant(grid, sim.start_pose, config.plant_vehicle, mpc.cost.footprint.points(), sim.plant)
-    plant_thread = _PlantThread(plant, ecu, sim.plant_rate_hz)
+    people = _people(config, grid)
+    plant_thread = _PlantThread(plant, ecu, sim.plant_rate_hz, people)
     lidar_spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
     rng = np.random.default_rng(config.control.seed)
 
     def ranges() -> np.ndarray:
         sensor = compose_pose(np.array(plant.pose()), mount)
-        return simulate_scan(grid, sensor, lidar_spec, rng).ranges_m
+        r = simulate_scan(grid, sensor, lidar_spec, rng).ranges_m
+        if people is not None:
+            centres, radii = people.seen()
+            if len(radii):
+                r = cast_discs(sensor[:2], sensor[2] + lidar_spec.angles_rad, centres, radii, r, lidar_spec.max_range_m)
+        return r
 
     fake_lidar = FakeS2(ranges, points_per_rev=sim.lidar_points_per_rev, rate_hz=10.0, link_path=link, max_distance_m=sim.lidar_max_range_m)
     receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0))
@@ -248,12 +342,20 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         plant_thread.start()
 
         def watch(rt, record):
+            if people is not None:
+                people.started.set()
+                if people.ended is not None:
+                    rt.summary.outcome = "contact"
+                    rt.request_stop()
             if plant.collided:
                 rt.request_stop()
 
         runtime.on_cycle = watch
         if hooks is not None:
-            hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender})
+            hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender, "people": people})
+            hooked = runtime.on_cycle
+            if hooked is not watch:  # a test's own hook: the world's watch still runs first
+                runtime.on_cycle = lambda rt, record: (watch(rt, record), hooked and hooked(rt, record))
         summary = await runtime.run(time_limit_s=time_limit_s or sim.time_limit_s, install_signals=threading.current_thread() is threading.main_thread())
     finally:
         elapsed = time.monotonic() - t0
@@ -271,7 +373,10 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         for bus in (ecu_bus, act_bus):
             bus.shutdown()
         shutil.rmtree(tmp, ignore_errors=True)
-    return _finish(cfg, world, plant, summary, elapsed, run_dir)
+    if people is not None and people.ended is not None:
+        summary.outcome = "contact"  # also when the run ended otherwise in the same cycle
+    return _finish(cfg, world, plant, summary, elapsed, run_dir,
+                   None if people is None else people.to_dict(), [] if people is None else people.frames)
 
 
 def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_limit_s: float | None = None, route_xy=None,
@@ -291,25 +396,45 @@ def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_li
         res = sim.run(time_limit_s)
     finally:
         sim.close()
-    return _finish(config, world, sim.plant, res.summary, res.time_s, run_dir)
+    return _finish(config, world, sim.plant, res.summary, res.time_s, run_dir, res.people, res.crowd_frames)
 
 
-def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSummary, elapsed: float, run_dir: Path) -> SimResult:
+def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSummary, elapsed: float, run_dir: Path,
+            people: dict | None = None, crowd_frames=()) -> SimResult:
+    """summary.json and trajectory.png; ``people`` and ``crowd_frames`` ((t, ids, positions, radii)
+    every 0.1 s) when there were people."""
     goal = world.mission.goal
     x, y, _ = plant.pose()
     dist = math.hypot(goal[0] - x, goal[1] - y)
     traj = np.array(plant.trajectory) if plant.trajectory else np.zeros((0, 5))
     success = (not plant.collided) and dist <= config.control.goal_tolerance_m + 0.05 and summary.outcome == "arrived"
-    result = SimResult(success, plant.collided, dist, elapsed, plant.distance_m, summary, run_dir)
+    result = SimResult(success, plant.collided, dist, elapsed, plant.distance_m, summary, run_dir, people)
     (run_dir / "summary.json").write_text(json.dumps(result.to_dict(), indent=1))
     try:
-        _plot(world.grid, traj, config.sim.start_pose, tuple(goal), run_dir / "trajectory.png", result, world.mission.route)
+        _plot(world.grid, traj, config.sim.start_pose, tuple(goal), run_dir / "trajectory.png", result, world.mission.route,
+              crowd_frames)
     except ImportError:
         log.info("matplotlib not installed: no trajectory plot")
     return result
 
 
-def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: SimResult, route=None) -> None:
+def _person_paths(crowd_frames, jump_m: float = 1.0) -> list[np.ndarray]:
+    """The people's paths ``(n, 2)`` [m] over the frames ``(t, ids, positions, radii)``: one per
+    person, cut where it jumps more than ``jump_m`` between frames (a generated person re-entering
+    at its stream's start)."""
+    by_person: dict[int, list] = {}
+    for _, ids, positions, _ in crowd_frames:
+        for pid, xy in zip(np.asarray(ids).tolist(), np.asarray(positions)):
+            by_person.setdefault(pid, []).append(xy)
+    paths = []
+    for xy in by_person.values():
+        xy = np.array(xy)
+        cuts = np.flatnonzero(np.hypot(*np.diff(xy, axis=0).T) > jump_m) + 1
+        paths += [p for p in np.split(xy, cuts) if len(p)]
+    return paths
+
+
+def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: SimResult, route=None, crowd_frames=()) -> None:
     from cfu.plotting import _plt, grid_extent
 
     plt = _plt()
@@ -321,10 +446,22 @@ def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result
         fig.colorbar(sc, ax=ax, fraction=0.03, label="speed [m/s]")
     if route is not None:
         ax.plot(route[:, 0], route[:, 1], "--", color="tab:orange", lw=1, label="route")
+    for i, xy in enumerate(_person_paths(crowd_frames)):
+        ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:red", lw=0.8, alpha=0.6, label="people" if i == 0 else None)
+        ax.plot(xy[-1, 0], xy[-1, 1], "o", color="tab:red", markersize=3, alpha=0.6)
+    if result.people:
+        for c in result.people["contacts"]:
+            ax.plot(*c["person_xy_m"], "x", color="red" if c["robot_moving"] else "tab:purple", markersize=10, mew=2)
     ax.plot(start[0], start[1], "o", color="tab:blue", label="start")
     ax.plot(*goal, "*", color="gold", markeredgecolor="k", markersize=16, label="goal")
     s = result.summary
-    ax.set_title(f"{'success' if result.success else 'failure'}: {result.time_s:.1f} s, {result.path_length_m:.1f} m, loop p50 {s.latency_ms_p50:.1f} / p99 {s.latency_ms_p99:.1f} ms, misses {s.deadline_misses}")
+    title = (f"{'success' if result.success else 'failure'}: {result.time_s:.1f} s, {result.path_length_m:.1f} m, "
+             f"loop p50 {s.latency_ms_p50:.1f} / p99 {s.latency_ms_p99:.1f} ms, misses {s.deadline_misses}")
+    if result.people:
+        p = result.people
+        gap = "-" if p["min_gap_m"] is None else f"{p['min_gap_m']:.2f} m"
+        title += f"\npeople: {p['contact_count']} contacts ({p['contacts_robot_moving']} moving), min gap {gap}, stopped {p['stopped_s']:.1f} s"
+    ax.set_title(title)
     ax.legend(loc="lower right")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
