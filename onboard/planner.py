@@ -85,6 +85,35 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
 #: The speed floor's margin above the actuator's slowest drivable speed (so that rounding in the
 #: ERPM conversion never lands just below the VESC's minimum ERPM).
 DRIVE_FLOOR_MARGIN = 1.02
+#: Where ``v + a dt`` falls below the actuator's slowest speed, the plan over this lookahead [s]
+#: tells "keep moving slowly" (drive at the floor) from "stop" (brake): its rollout's speeds where
+#: they may fall below the floor, else its accelerations.
+FLOOR_LOOKAHEAD_S = 1.0
+#: The hysteresis of that decision, as fractions of the floor: a stopped robot drives off when the
+#: rollout's mean speed over the lookahead reaches ``FLOOR_START``; a moving one (|v| at least
+#: half the floor) keeps going at the floor until that mean falls below ``FLOOR_KEEP``.
+FLOOR_START = 1.0
+FLOOR_KEEP = 0.5
+
+
+def floor_command(target_mps: float, speed_mps: float, planned_mps: np.ndarray, floor_mps: float,
+                  drive_mps: float) -> float:
+    """The speed to command to an actuator that brakes any |speed| below ``floor_mps`` (the VESC's
+    minimum ERPM): ``target_mps`` (the plan's ``v + a dt``) where |target| reaches ``drive_mps``
+    (the floor with its margin); otherwise ``drive_mps``, in the rollout's direction, where the
+    plan's rollout keeps moving (``planned_mps``: its speeds over :data:`FLOOR_LOOKAHEAD_S`), and 0
+    (a brake) where it stops. ``speed_mps``, the measured speed, picks the threshold
+    (:data:`FLOOR_START` stopped, :data:`FLOOR_KEEP` moving), so neither a slow plan nor MPPI's
+    noise in ``a`` alternates a brake and the floor."""
+    if abs(target_mps) >= drive_mps:
+        return target_mps
+    need = (FLOOR_KEEP if abs(speed_mps) >= 0.5 * floor_mps else FLOOR_START) * floor_mps
+    mean = float(np.mean(planned_mps)) if len(planned_mps) else 0.0
+    if mean >= need:
+        return drive_mps
+    if mean <= -need:
+        return -drive_mps
+    return 0.0
 
 
 @dataclass
@@ -183,16 +212,28 @@ class Planner:
         vehicle = ctl.mpc.vehicle
         # Below 0 only where the controller's vehicle may reverse (the safety layer limits it again).
         target = float(np.clip(speed_mps + res.accel_mps2 * dt, min(vehicle.min_speed_mps, 0.0), vehicle.max_speed_mps))
-        # Starting off: from a standstill v + a dt is a few cm/s, which the VESC brakes (below its
-        # minimum ERPM), and a robot that had stopped facing a wall never moved again. A plan that
-        # speeds up gets at least the slowest speed the actuator drives; one that slows down keeps
-        # v + a dt, braked below that speed (MPPI's way to say "stop"), and the goal and collision
-        # caps below may still command slower.
+        # The actuator brakes below its slowest speed: from a standstill v + a dt is a few cm/s (a
+        # robot stopped facing a wall never moved again), and near the floor v + a dt dithers with
+        # MPPI's noise in a (at a 0.5 m/s cap it alternated 0 and 0.23 m/s). Which plans want to go
+        # on slowly and which to stop depends on what the rollouts can show:
         floor = self.config.drive_floor_mps
-        if floor is not None and res.accel_mps2 > 0.0 and target >= 0.0:
-            target = max(target, DRIVE_FLOOR_MARGIN * floor)
-        elif floor is not None and res.accel_mps2 < 0.0 and target < 0.0:  # the same for reverse
-            target = min(target, -DRIVE_FLOOR_MARGIN * floor)
+        drive = None if floor is None else DRIVE_FLOOR_MARGIN * floor
+        n = max(1, int(round(FLOOR_LOOKAHEAD_S / dt)))
+        if vehicle.min_speed_mps >= vehicle.max_speed_mps and target >= 0.0:
+            # Planning floor = cap (the default 0.5 m/s floor under a 0.5 m/s cap): every rollout
+            # drives the cap, a is noise, and the speed planned is the cap.
+            target = vehicle.max_speed_mps
+        elif drive is not None and vehicle.min_speed_mps < drive:
+            # Rollouts that may slow below the floor (min_speed_mps <= 0): the rollout over the next
+            # second tells going on (at the floor) from stopping (0), with hysteresis.
+            target = floor_command(target, speed_mps, res.best_states[1 : n + 1, 3], floor, drive)
+        elif drive is not None and float(np.mean(res.nominal[:n, 0])) > 0.0:
+            # A planning floor above the actuator's: the rollouts never slow below it, so only the
+            # accelerations say "slower". A plan that speeds up over the next second gets at least
+            # the floor (its first a alone flipped sign at drive-off: 0.23 m/s, brake, 0.23); one
+            # that slows down keeps v + a dt, braked below the floor (MPPI's way to say "stop").
+            target = max(target, drive)
+        # The goal and collision caps below may still command slower (braked).
         left = float(np.hypot(*goal_xy)) if remaining_m is None else remaining_m
         cap = approach_speed(left, ctl.goal_tolerance_m, ctl.goal_approach_decel_mps2)
         if speed_cap_mps is not None:
