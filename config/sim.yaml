@@ -39,7 +39,7 @@ sim:
   start_pose: [1.0, 1.0, 0.6]
   goal_xy_m: [9.0, 1.5]
   lidar_points_per_rev: 1600
-  lidar_max_range_m: 8.0
+  lidar_max_range_m: 30.0      # the S2's DenseBoost range; no return beyond (docs/safety.md)
   time_limit_s: 60.0
 safety:
   max_reverse_speed_mps: 0.5    # <= actuator.actuator.max_reverse_speed_mps, >= the VESC's 0.225 m/s floor

@@ -62,9 +62,13 @@ class LidarSection:
     mount: MountConfig = MountConfig()
     # A scan is stamped at its last point; at 10 Hz the next arrives 0.1 s later.
     stale_after_s: float = field(default=0.25, metadata={"range": (0.12, 0.5)})
-    min_range_m: float = field(default=0.15, metadata={"range": (0.0, 10.0)})  # the robot's own body
-    max_range_m: float = field(default=12.0, metadata={"range": (0.1, 40.0)})
-    # Content: fewer valid returns than this share is a blind LiDAR ("lidar blind").
+    # Nearer returns are the robot's own body, the window or a cover over it (an S2 measures from
+    # 0.05 m): they are neither mapped nor count as seen.
+    min_range_m: float = field(default=0.15, metadata={"range": (0.05, 10.0)})
+    max_range_m: float = field(default=12.0, metadata={"range": (0.1, 40.0)})  # the local map's range
+    # Content: fewer beams than this share returning from min_range_m or farther (up to the driver's
+    # max_range_m, the S2's 30 m: walls beyond max_range_m count) is a blind or covered LiDAR
+    # ("lidar blind"). An open hall within the S2's reach is not.
     min_valid_fraction: float = field(default=0.05, metadata={"range": (0.0, 1.0)})
     # The same ranges this many scans in a row while the robot moved frozen_motion_m: "lidar frozen".
     frozen_after_scans: int = field(default=3, metadata={"range": (1, 100)})
@@ -218,7 +222,9 @@ class SimSection:
     plant_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 2000.0)})
     plant: PlantConfig = PlantConfig()
     lidar_points_per_rev: int = field(default=1600, metadata={"range": (80, 4000)})
-    lidar_max_range_m: float = field(default=8.0, metadata={"range": (0.5, 40.0)})
+    # The fake S2's reach: ray-cast this far, farther is sent as no return (distance 0), as the S2
+    # does in DenseBoost beyond its 30 m. Shorter ranges make an open hall look blind.
+    lidar_max_range_m: float = field(default=30.0, metadata={"range": (0.5, 40.0)})
     lidar_noise_m: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
     vicon_rate_hz: float = field(default=100.0, metadata={"range": (1.0, 1000.0)})
     vicon_noise_m: float = field(default=0.002, metadata={"range": (0.0, 1.0)})

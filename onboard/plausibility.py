@@ -13,8 +13,14 @@ __all__ = ["LidarPlausibility", "PosePlausibility"]
 
 
 class LidarPlausibility:
-    """Content checks of each scan: enough valid returns (a blind LiDAR), and not the same scan
-    again while the robot moved (a frozen stream with fresh stamps)."""
+    """Content checks of each scan: enough returns (a blind or covered LiDAR), and not the same scan
+    again while the robot moved (a frozen stream with fresh stamps).
+
+    A return counts as seen at any range from ``min_range_m`` (the robot's body, the window) to
+    whatever the driver passes on (its ``max_range_m``, the S2's 30 m): a working S2 in an open hall
+    reports walls 10-30 m away, beyond ``max_range_m`` (the local map's range, which it does not
+    map), and no return where nothing is within its reach. A covered one reports none at all, or
+    its cover a few centimetres away, below ``min_range_m``: both read as no return here."""
 
     def __init__(self, min_valid_fraction: float, frozen_after_scans: int, frozen_motion_m: float, min_range_m: float, max_range_m: float):
         self.min_valid_fraction = min_valid_fraction
@@ -24,13 +30,18 @@ class LidarPlausibility:
         self._last_ranges: np.ndarray | None = None
         self._last_pose: StampedPose | None = None
         self._same = 0
-        self.valid_fraction = math.nan
+        self.valid_fraction = math.nan  # beams with a return at min_range_m or farther
+        self.in_range_fraction = math.nan  # of those, within max_range_m (what the local map uses)
+        self.near_fraction = math.nan  # beams with a return nearer than min_range_m (the body, a cover)
 
     def check(self, ranges_m: np.ndarray, pose: StampedPose | None) -> str | None:
         """The fault name (``lidar blind``, ``lidar frozen``) or None."""
         r = np.asarray(ranges_m, dtype=np.float32)
-        valid = np.isfinite(r) & (r > self.min_range_m) & (r <= self.max_range_m)
+        finite = np.isfinite(r)
+        valid = finite & (r >= self.min_range_m)
         self.valid_fraction = float(valid.mean()) if r.size else 0.0
+        self.in_range_fraction = float((valid & (r <= self.max_range_m)).mean()) if r.size else 0.0
+        self.near_fraction = float((finite & (r > 0.0) & (r < self.min_range_m)).mean()) if r.size else 0.0
         fault = None
         if self.valid_fraction < self.min_valid_fraction:
             fault = "lidar blind"

@@ -22,7 +22,8 @@ Faults: :meth:`~FakeS2Device.corrupt_next` (XOR the next n sent bytes with non-z
 :meth:`~FakeS2Device.set_byte_error_rate` (corrupt each byte with a probability),
 :meth:`~FakeS2Device.drop_next` (the next n bytes are not sent), :meth:`~FakeS2Device.stall` (no stream
 bytes for a while; commands are still answered), :meth:`~FakeS2Device.inject` (raw bytes),
-:meth:`~FakeS2Device.set_health`, :meth:`~FakeS2Device.freeze_motor` (dense: the start angles stay in
+:meth:`~FakeS2Device.set_health`, :meth:`~FakeS2Device.cover` (a covered window: every beam returns
+from a few centimetres, or none returns), :meth:`~FakeS2Device.freeze_motor` (dense: the start angles stay in
 a small sector while data keeps flowing), :meth:`~FakeS2Device.step_back_next` (dense: the next
 capsule reports a start angle a few degrees back, a misread), :meth:`~FakeS2Device.disconnect`
 (unplugged: for :class:`FakeS2` the pty is closed, the driver reads EIO/EOF, and the slave path and the
@@ -193,6 +194,7 @@ class FakeS2Device:
         self._step_back_q6 = 0
         self._last_start_q6 = 0
         self._pending_banner_at: Optional[float] = None
+        self._cover_mm: Optional[int] = None  # covered window: every beam this far (0: no return)
 
     # ------------------------------------------------------------------ the wire
 
@@ -293,6 +295,18 @@ class FakeS2Device:
         with self._lock:
             self._frozen_sector_q6 = int(round(sector_deg * 64)) if frozen else None
             self._frozen_at_q6 = None
+
+    def cover(self, distance_m: Optional[float] = 0.03) -> None:
+        """Cover the window (a hand, a bag, tape) from the next revolution on: every beam returns
+        from the cover ``distance_m`` away (a few centimetres, below any usable range), or, with
+        ``None``, no beam returns at all (distance 0). The motor and the stream go on as before."""
+        with self._lock:
+            self._cover_mm = 0 if distance_m is None else int(np.clip(round(distance_m * 1000.0), 0, 0xFFFF))
+
+    def uncover(self) -> None:
+        """The window is clear again (from the next revolution on)."""
+        with self._lock:
+            self._cover_mm = None
 
     def step_back_next(self, step_deg: float) -> None:
         """Dense stream: the next capsule reports a start angle ``step_deg`` lower (one misread capsule)."""
@@ -409,6 +423,8 @@ class FakeS2Device:
     def _device_distances_mm(self) -> np.ndarray:
         """(points_per_rev,) mm in device (clockwise) order: index j <-> cw angle 360*j/N."""
         n = self.points_per_rev
+        if self._cover_mm is not None:
+            return np.full(n, self._cover_mm, np.int64)
         try:
             ranges = np.asarray(self.ranges_provider(), dtype=np.float64).reshape(-1)
         except Exception:
