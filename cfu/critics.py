@@ -300,6 +300,9 @@ class DynamicObstacleCritic(_Base):
     class Params:
         margin_m: float = field(default=0.5, metadata={"range": (0.0, 10.0)})
         penalty: float = field(default=2000.0, metadata={"range": (0.0, None)})
+        # Overlaps later than this [s] are no collision (they pay the full margin cost): a
+        # constant-velocity guess of where a person walks 2 s from now is not a wall.
+        collision_horizon_s: float = field(default=10.0, metadata={"range": (0.0, 100.0)})
 
     def gaps(self, states: np.ndarray, context: CriticContext) -> np.ndarray | None:
         """``(K, T + 1)`` the smallest gap [m] between the footprint and any predicted disc at each
@@ -347,6 +350,9 @@ class DynamicObstacleCritic(_Base):
         collide = gap < F32(0.0)
         collide &= gap < gap[:, :1] - F32(1e-3)  # already inside at the start: only closing in is a collision
         collide[:, 0] = False
+        late = int(math.floor(self.params.collision_horizon_s / context.dt_s + 1e-9)) + 1
+        if late < collide.shape[1]:
+            collide[:, late:] = False
         margin = F32(max(self.params.margin_m, 1e-6))
         near = np.clip(F32(1.0) - gap / margin, F32(0.0), F32(1.0))
         return CriticScore(per_state=np.where(collide, F32(np.inf), near).astype(F32), stop=collide)

@@ -478,7 +478,15 @@ class Tracker:
 
         Positions are extrapolated at constant velocity; the uncertainty grows with ``|now_s -
         stamp|`` either way. ``pos_std_m`` and ``vel_std_mps`` are per-axis standard deviations."""
-        sel = np.flatnonzero(self._moving)
+        return self._rows(np.flatnonzero(self._moving), now_s)
+
+    def every(self, now_s: float) -> np.ndarray:
+        """Every track, tentative and standing ones included, as :meth:`moving` gives them: the
+        safety layer's view (a person who just stepped out of an occlusion is a tentative track
+        with an uncertain velocity before it is a confirmed moving one)."""
+        return self._rows(np.arange(len(self._radius)), now_s)
+
+    def _rows(self, sel: np.ndarray, now_s: float) -> np.ndarray:
         out = np.zeros((len(sel), len(TRACK_FIELDS)), F32)
         if not len(sel):
             return out

@@ -420,12 +420,12 @@ class ControlCore:
         tracks = self.moving_tracks(now_s)
         if tracks is not None and len(tracks):
             record.update(tracks=tracks.tolist())  # exact (float32 values): the replay predicts from them
-            if self.separation is not None and step.mode == "drive":
-                # The plan's rollouts drive no faster than the safety layer will let the command go
-                # (the cap is checked again, with fresher tracks, when the command goes out).
-                lim = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), tracks, self.config.period_s)
-                if lim.forward_mps < step.speed_cap_mps:
-                    step = dataclasses.replace(step, speed_cap_mps=lim.forward_mps)
+        if self.separation is not None and step.mode == "drive":
+            # The plan's rollouts drive no faster than the safety layer will let the command go
+            # (the cap is checked again, with fresher tracks, when the command goes out).
+            lim = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s)
+            if lim.forward_mps < step.speed_cap_mps:
+                step = dataclasses.replace(step, speed_cap_mps=lim.forward_mps)
         record.update(budget=self.governor.budget, speed_cap=None if math.isinf(step.speed_cap_mps) else round(step.speed_cap_mps, 6))
         targets = step.targets
         if targets.goal_yaw_error_rad is not None:
@@ -501,7 +501,7 @@ class ControlCore:
         if self.separation is None:
             return speed_mps, ""
         pose = self.poses.latest
-        lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.moving_tracks(now_s), self.config.period_s)
+        lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s)
         if math.isinf(lim.gap_m):
             return speed_mps, ""
         record.update(separation={"gap_m": round(lim.gap_m, 3), "forward_mps": round(min(lim.forward_mps, 99.0), 3),

@@ -7,7 +7,8 @@ For each moving track (:mod:`cfu.tracking`), at the time the command takes effec
 * ``d``: the gap between the robot's footprint rectangle and the person's disc, less
   ``position_sigma`` standard deviations of the track's position;
 * ``v_h``: the person's speed towards the robot (the component along the line between them) plus
-  ``speed_sigma`` standard deviations of its velocity, at least 0;
+  ``speed_sigma`` standard deviations of its velocity, at least 0; a track whose velocity is not
+  known yet (a person just seen) approaches at ``new_track_speed_mps``;
 * ``c``: the cosine between the robot's direction of travel (forward or backward) and that line.
 
 The robot at speed ``s`` may go on while the protective separation distance fits in the gap:
@@ -44,6 +45,10 @@ class SeparationConfig:
     margin_m: float = field(default=0.1, metadata={"range": (0.0, 5.0)})
     position_sigma: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
     speed_sigma: float = field(default=0.5, metadata={"range": (0.0, 5.0)})
+    #: A track whose velocity is this uncertain (a person just seen, e.g. out of an occlusion) is
+    #: taken to approach at ``new_track_speed_mps`` (ISO/TS 15066's 1.6 m/s walking speed).
+    unsettled_vel_std_mps: float = field(default=0.6, metadata={"range": (0.0, 10.0)})
+    new_track_speed_mps: float = field(default=1.6, metadata={"range": (0.0, 10.0)})
     resume_margin_m: float = field(default=0.1, metadata={"range": (0.0, 5.0)})
     resume_after_s: float = field(default=0.3, metadata={"range": (0.0, 30.0)})
     #: A person within this gap (or a stop) makes the robot "waiting": the navigator does not take
@@ -140,6 +145,7 @@ class SeparationMonitor:
         dist, n = footprint_gaps(pose, fp.length_m, fp.width_m, fp.rear_offset_m, centres)
         d = dist - tr[:, 6] - cfg.position_sigma * tr[:, 4]
         v_h = np.maximum(-(tr[:, 2] * n[:, 0] + tr[:, 3] * n[:, 1]) + cfg.speed_sigma * tr[:, 5], 0.0)
+        v_h = np.where(tr[:, 5] > cfg.unsettled_vel_std_mps, np.maximum(v_h, cfg.new_track_speed_mps), v_h)
         yaw = float(pose[2])
         c = math.cos(yaw) * n[:, 0] + math.sin(yaw) * n[:, 1]  # forward travel towards each person
         fwd, rev = _max_speed(c, v_h, d, cfg), _max_speed(-c, v_h, d, cfg)

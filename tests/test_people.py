@@ -198,3 +198,23 @@ def test_passive_safety_the_robot_is_at_rest_when_a_walking_person_reaches_it(pe
         assert x < 4.0  # head-on: met on the way (stopped early), not at the goal
         blind_speed, _ = _walk_into(person_speed, angle_deg, obey=False)
         assert blind_speed == pytest.approx(1.5)  # without the monitor: at full speed
+
+
+def test_a_person_just_seen_is_taken_to_walk_at_the_robot():
+    """A track whose velocity is still unknown (just out of an occlusion) counts as approaching at
+    1.6 m/s: 0.5 m away it stops the robot; the same track with a settled velocity does not."""
+    cfg = SeparationConfig(position_sigma=0.0)
+    new = _track(0.4 + 0.5 + 0.25, 0.0, 0.0, 0.0, vel_std=1.5)
+    settled = _track(0.4 + 0.5 + 0.25, 0.0, 0.0, 0.0, vel_std=0.3)
+    assert SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), new).stop
+    assert not SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), settled).stop
+
+
+def test_late_overlaps_are_no_collision_when_the_critic_says_so():
+    mv = predict_local(_track(2.0, 2.0, 0.0, -1.5), (0, 0, 0), 20, 0.1)  # crosses the line after ~1.3 s
+    states = _straight([1.5])
+    hard = _cost(mv)(states)
+    soft_cfg = CriticConfig("dynamic_obstacle", weight=200.0, params={"margin_m": 0.5, "penalty": 2000.0, "collision_horizon_s": 1.0})
+    soft = _cost(mv, DEFAULT_CRITICS + (soft_cfg,))(states)
+    assert hard.collided[0] and not soft.collided[0]
+    assert soft.parts["dynamic_obstacle"][0] > 0.0  # still costly

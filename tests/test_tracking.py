@@ -357,3 +357,12 @@ def test_returns_beyond_the_tracking_range_are_never_detections():
     wide = Tracker(TrackerConfig(max_range_m=8.0))
     wide.update(person(7.0), 0.0, (0.0, 0.0))
     assert len(wide.detections) == 1
+
+
+def test_every_track_includes_the_tentative_ones_the_safety_layer_needs():
+    tr = Tracker()
+    tr.update(cast((0.0, 0.0), [(2.0, 0.0, 0.25)]), 0.0, (0.0, 0.0))  # one sighting: a tentative track
+    assert len(tr.moving(0.0)) == 0
+    rows = tr.every(0.0)
+    assert rows.shape == (1, 7) and abs(rows[0, 0] - 2.0) < 0.05
+    assert rows[0, 5] > 0.6  # its velocity is not known yet
