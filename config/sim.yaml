@@ -41,6 +41,18 @@ sim:
   lidar_points_per_rev: 1600
   lidar_max_range_m: 30.0      # the S2's DenseBoost range; no return beyond (docs/safety.md)
   time_limit_s: 60.0
+  # People (cfu.crowd, docs/crowds.md) in --sim and --sim --lockstep: a track file replayed, or the
+  # social force generator (density_per_m2 > 0); nobody by default. Their clock starts with the first
+  # control cycle; a contact with the robot moving (> 0.1 m/s) ends the run (outcome "contact");
+  # summary.json has the contacts, min gap and time stopped, trajectory.png their paths.
+  # crowd:
+  #   tracks: ""                 # t_s,id,x_m,y_m[,radius_m]; placed by tracks_time_offset_s, tracks_offset_xy_m, tracks_rotation_deg
+  #   density_per_m2: 0.1
+  #   reactive: true
+  #   area_m: [x_min, y_min, x_max, y_max]   # map frame, where people walk
+  #   flow: crossing             # or random
+  #   flow_axis_deg: 90.0
+  #   seed: 0
 safety:
   max_reverse_speed_mps: 0.5    # <= actuator.actuator.max_reverse_speed_mps, >= the VESC's 0.225 m/s floor
 log:
