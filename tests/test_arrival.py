@@ -5,31 +5,13 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
+from lockstep_helpers import box_world, run_lockstep
 
-from cfu.maps import GridGeometry, OccupancyGrid, save_ros_map
 from onboard.config import load_config
-from onboard.lockstep import LockstepSim
-from onboard.planner import build_controller
-from onboard.sim import load_world, sim_config
+from onboard.sim import sim_config
 
 ROOT = Path(__file__).resolve().parents[1]
-RES = 0.05
-
-
-def _world(tmp_path: Path, size_m: tuple[float, float], walls: list[tuple[float, float, float, float]], name: str = "w") -> Path:
-    """A ROS map of ``size_m`` with an outer wall and boxes ``(x0, y0, x1, y1)`` [m] occupied."""
-    w, h = size_m
-    geom = GridGeometry((int(round(h / RES)), int(round(w / RES))), RES, (0.0, 0.0))
-    occ = np.zeros(geom.shape, bool)
-    occ[:3, :] = occ[-3:, :] = True
-    occ[:, :3] = occ[:, -3:] = True
-    ys, xs = np.mgrid[0 : geom.shape[0], 0 : geom.shape[1]]
-    cx, cy = (xs + 0.5) * RES, (geom.shape[0] - 1 - ys + 0.5) * RES
-    for x0, y0, x1, y1 in walls:
-        occ |= (cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)
-    return save_ros_map(tmp_path / f"{name}.yaml", OccupancyGrid(occ, geom))
 
 
 def _run(world: Path, start, goal, time_limit_s: float = 40.0, seed: int = 0, **control):
@@ -38,15 +20,7 @@ def _run(world: Path, start, goal, time_limit_s: float = 40.0, seed: int = 0, **
                   control=replace(cfg.control, controller="mppi", seed=seed,
                                   mpc=replace(cfg.control.mpc, budget=512, vehicle=replace(cfg.control.mpc.vehicle, max_speed_mps=1.0)),
                                   **{"map": str(world), **control}))
-    cfg = sim_config(cfg)
-    w = load_world(cfg)
-    controller, _ = build_controller(cfg)
-    sim = LockstepSim(cfg, controller, w.grid, w.mission, 0.02, None, None, replanner=w.replanner())
-    try:
-        res = sim.run(time_limit_s, stop_on_arrival=True)
-    finally:
-        sim.close()
-    return sim, res
+    return run_lockstep(sim_config(cfg), time_limit_s, replan=True)
 
 
 def _events(sim) -> list[str]:
@@ -56,7 +30,7 @@ def _events(sim) -> list[str]:
 @pytest.mark.slow
 def test_a_car_facing_a_wall_40_cm_away_backs_out_and_arrives(tmp_path):
     # A 6 x 3 m room; the car's nose (0.4 m ahead of the rear axle) 0.4 m from the left wall, the goal behind it.
-    world = _world(tmp_path, (6.0, 3.0), [])
+    world = box_world(tmp_path, (6.0, 3.0), [])
     x0 = 0.15 + 0.4 + 0.4
     sim, res = _run(world, (x0, 1.5, math.pi), (5.0, 1.5))
     assert res.success and not res.collided, (res.summary.outcome, _events(sim))
@@ -69,7 +43,7 @@ def test_a_car_facing_a_wall_40_cm_away_backs_out_and_arrives(tmp_path):
 def test_a_car_in_a_dead_end_backs_out_and_arrives(tmp_path):
     # A 1.0 m wide, 3 m deep dead-end corridor off a 4 m room; the car inside facing its closed end.
     walls = [(2.0, 0.0, 5.0, 1.5), (2.0, 2.5, 5.0, 4.0)]  # the corridor y in [1.5, 2.5], x from 2 to the end wall
-    world = _world(tmp_path, (5.0, 4.0), walls)
+    world = box_world(tmp_path, (5.0, 4.0), walls)
     sim, res = _run(world, (4.1, 2.0, 0.0), (0.8, 3.2), time_limit_s=60.0)
     assert res.success and not res.collided, (res.summary.outcome, _events(sim))
     assert sim.core.navigator.recoveries_total >= 1
@@ -81,8 +55,8 @@ def test_a_door_closed_in_the_world_makes_the_car_replan_through_the_other_and_a
     # route goes through the near one (x 2-3), which is closed in the world: the car re-plans and
     # takes the far door (x 8-9).
     wall = [(0.0, 1.8, 2.0, 2.2), (3.0, 1.8, 8.0, 2.2), (9.0, 1.8, 10.0, 2.2)]
-    prior = _world(tmp_path, (10.0, 4.0), wall, "prior")
-    world = _world(tmp_path, (10.0, 4.0), wall + [(2.0, 1.8, 3.0, 2.2)], "world")
+    prior = box_world(tmp_path, (10.0, 4.0), wall, "prior")
+    world = box_world(tmp_path, (10.0, 4.0), wall + [(2.0, 1.8, 3.0, 2.2)], "world")
     sim, res = _run(world, (0.8, 0.9, 0.0), (2.5, 3.1), time_limit_s=90.0, map=str(prior))
     assert res.success and not res.collided, (res.summary.outcome, _events(sim))
     assert sim.core.replans >= 1

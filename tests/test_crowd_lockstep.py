@@ -14,35 +14,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lockstep_helpers import box_world, run_lockstep
 
 from cfu.crowd import CrowdConfig, cast_discs
-from cfu.maps import GridGeometry, OccupancyGrid, save_ros_map
 from cfu.perception import LidarSpec, compose_pose, simulate_scan
 from onboard.config import load_config
-from onboard.lockstep import LockstepSim
-from onboard.planner import build_controller
 from onboard.sim import load_world, sim_config
 
 ROOT = Path(__file__).resolve().parents[1]
-RES = 0.05
 RADIUS_M = 0.25
 CRUISE_MPS = 1.0
 
 pytestmark = pytest.mark.slow
-
-
-def _world(tmp_path: Path, size_m: tuple[float, float], walls=()) -> Path:
-    """A ROS map of ``size_m`` with an outer wall (0.15 m) and boxes ``(x0, y0, x1, y1)`` [m] occupied."""
-    w, h = size_m
-    geom = GridGeometry((round(h / RES), round(w / RES)), RES, (0.0, 0.0))
-    occ = np.zeros(geom.shape, bool)
-    occ[:3, :] = occ[-3:, :] = True
-    occ[:, :3] = occ[:, -3:] = True
-    ys, xs = np.mgrid[0 : geom.shape[0], 0 : geom.shape[1]]
-    cx, cy = (xs + 0.5) * RES, (geom.shape[0] - 1 - ys + 0.5) * RES
-    for x0, y0, x1, y1 in walls:
-        occ |= (cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)
-    return save_ros_map(tmp_path / "world.yaml", OccupancyGrid(occ, geom))
 
 
 def _track_file(tmp_path: Path, samples: list[tuple[float, float, float]]) -> Path:
@@ -66,14 +49,7 @@ def _config(world: Path, start, goal, tracks: Path, people_parts: bool = True):
 
 
 def _run(cfg, time_limit_s: float = 40.0):
-    w = load_world(cfg)
-    controller, _ = build_controller(cfg)
-    sim = LockstepSim(cfg, controller, w.grid, w.mission, 0.02, None, None)
-    try:
-        res = sim.run(time_limit_s, stop_on_arrival=True)
-    finally:
-        sim.close()
-    return res
+    return run_lockstep(cfg, time_limit_s)[1]
 
 
 def _speeds(res, t0_s: float, t1_s: float) -> np.ndarray:
@@ -95,7 +71,7 @@ def test_a_person_crossing_at_1_5_mps_2_m_ahead_makes_the_robot_yield_untouched_
     # min speed 0 (it stops, 2.8 s at rest), arrives at 14.2 s (8.9 s without the person).
     meet_s = 5.13
     enter_s = meet_s - 3.5 / 1.5
-    world = _world(tmp_path, (12.0, 8.0))
+    world = box_world(tmp_path, (12.0, 8.0))
     tracks = _track_file(tmp_path, [(enter_s, 6.0, 0.5), (enter_s + 7.0 / 1.5, 6.0, 7.5)])
     res = _run(_config(world, (1.5, 4.0, 0.0), (9.5, 4.0), tracks))
     assert res.people["contact_count"] == 0, res.people["contacts"]
@@ -112,7 +88,7 @@ def test_head_on_in_a_2_m_corridor_the_robot_is_at_rest_at_any_contact_or_passes
     # back off and wait; the person walks through it at rest.
     # People parts off: contact at t = 4.83 s, robot at 0.98 m/s. On: it backs up (-0.28 m/s) and
     # stops; one contact at t = 5.47 s with the robot at 0.00 m/s; arrives at 12.2 s.
-    world = _world(tmp_path, (12.0, 2.3))
+    world = box_world(tmp_path, (12.0, 2.3))
     tracks = _track_file(tmp_path, [(0.0, 11.5, 1.15), (11.0 / 1.2, 0.5, 1.15)])
     res = _run(_config(world, (1.0, 1.15, 0.0), (9.0, 1.15), tracks))
     assert not _moving_contacts(res), res.people["contacts"]
@@ -132,7 +108,7 @@ def test_a_person_stepping_out_from_behind_a_corner_1_m_ahead_is_not_touched_by_
     # People parts off: contact at t = 4.51 s, robot at 1.00 m/s (the robot closed the gap). On: no
     # contact, min gap 0.05 m (it brakes, then backs off at -0.3 m/s), arrives at 16.1 s.
     step_out_s = 3.5
-    world = _world(tmp_path, (12.0, 6.0), [(0.0, 2.6, 5.0, 6.0)])
+    world = box_world(tmp_path, (12.0, 6.0), [(0.0, 2.6, 5.0, 6.0)])
     person = (5.4, 3.2)
     tracks = _track_file(tmp_path, [(0.0, *person), (step_out_s, *person), (step_out_s + 1.0, 5.4, 2.0),
                                     (step_out_s + 2.5, 5.4, 2.0), (step_out_s + 2.5 + 1.4 / 1.2, 5.4, 0.6)])

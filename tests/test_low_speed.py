@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lockstep_helpers import run_lockstep
 
 from cfu.controllers import ControllerConfig, ControlResult
 from cfu.maps import GridGeometry, OccupancyGrid, save_ros_map
 from onboard.config import load_config
-from onboard.lockstep import LockstepSim
-from onboard.planner import DRIVE_FLOOR_MARGIN, Planner, build_controller, floor_command
-from onboard.sim import load_world, sim_config
+from onboard.planner import DRIVE_FLOOR_MARGIN, Planner, floor_command
+from onboard.sim import sim_config
 
 ROOT = Path(__file__).resolve().parents[1]
 RES = 0.05
@@ -98,14 +98,7 @@ def _run(world: Path, max_speed_mps: float, min_speed_mps: float, start, goal, t
     cfg = sim_config(replace(cfg, sim=replace(cfg.sim, world=str(world), start_pose=start, goal_xy_m=goal),
                              actuator=replace(cfg.actuator, actuator=replace(act, max_speed_mps=max_speed_mps)),
                              control=replace(cfg.control, map="", seed=0, mpc=mpc)))
-    w = load_world(cfg)
-    controller, _ = build_controller(cfg)
-    sim = LockstepSim(cfg, controller, w.grid, w.mission, 0.02, None, None)
-    try:
-        res = sim.run(time_limit_s, stop_on_arrival=True)
-    finally:
-        sim.close()
-    return cfg, res
+    return cfg, run_lockstep(cfg, time_limit_s)[1]
 
 
 # 10-12 m across an empty room, in each direction. As shipped, at a 0.5 m/s cap (under the
