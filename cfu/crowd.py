@@ -60,6 +60,8 @@ __all__ = [
 
 F32 = np.float32
 MOVING_SPEED_MPS = 0.1
+#: Nobody re-enters the area this close to the robot [m] (reactive or not).
+REENTRY_CLEAR_M = 1.5
 
 
 class TrackFormatError(ValueError):
@@ -611,8 +613,9 @@ class SocialForceCrowd(Crowd):
 
     def _reenter(self, i: int, robot: RobotState | None) -> None:
         """Put person ``i`` at the start of its stream: the best of a few candidates on the area's
-        entry edge (most room to the others and the walls); a reactive crowd also keeps clear of
-        the robot. With no room, the person waits outside and tries again next step."""
+        entry edge (most room to the others and the walls), never within :data:`REENTRY_CLEAR_M`
+        of the robot (a re-entry is bookkeeping, not walking: even a person who ignores the robot
+        must not appear on it). With no room, the person waits outside and tries again next step."""
         u = self._axis * self._stream[i]
         pts = self._rng.uniform(self._area[:2], self._area[2:], size=(8, 2))
         # Slide each candidate back along -u to the area's boundary (its chord's entry point).
@@ -627,10 +630,10 @@ class SocialForceCrowd(Crowd):
         if len(others):
             d = np.hypot(cand[:, None, 0] - self._pos[others, 0], cand[:, None, 1] - self._pos[others, 1])
             room = np.minimum(room, (d - self._rad[others] - r).min(axis=1))
-        if self.config.reactive and robot is not None:
+        if robot is not None:
             fp = robot.footprint
             gap = footprint_gap(robot.pose, fp.length_m, fp.width_m, fp.rear_offset_m, cand, np.full(len(cand), r))
-            room = np.minimum(room, gap)
+            room = np.where(gap < REENTRY_CLEAR_M, -1.0, room)
         best = int(np.argmax(room))
         if room[best] <= 0.05:
             self._vel[i] = 0.0

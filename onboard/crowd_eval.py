@@ -285,6 +285,20 @@ def _median(values) -> float | None:
     return float(np.median(v)) if v else None
 
 
+DENSITY_BINS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
+
+
+def _by_density(rows: list[dict]) -> list[dict]:
+    """Arrivals and contacts with the robot moving per density bin [people per m^2]."""
+    out = []
+    for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:]):
+        rs = [r for r in rows if lo <= r["density_per_m2"] < hi or (hi == DENSITY_BINS[-1] and r["density_per_m2"] == hi)]
+        if rs:
+            out.append({"density": f"{lo:.2f}-{hi:.2f}", "n": len(rs), "arrived": sum(r["arrived"] for r in rs),
+                        "contacts_moving": sum(r["contacts_moving"] for r in rs)})
+    return out
+
+
 def crowd_summary(rows: list[dict]) -> dict:
     """Per (people reactive?, controller, variant): arrivals, contacts by class, separations, times;
     and paired sign tests of arrival (and of "no contact while moving") between the groups."""
@@ -303,7 +317,9 @@ def crowd_summary(rows: list[dict]) -> dict:
             "closer_robot": int(sum(r["closer_robot"] for r in rs)), "closer_person": int(sum(r["closer_person"] for r in rs)),
             "min_gap_m_median": _median(r["min_gap_m"] for r in rs), "min_gap_m_min": min((r["min_gap_m"] for r in rs if r["min_gap_m"] is not None), default=None),
             "stopped_s_median": _median(r["stopped_s"] for r in rs), "time_to_goal_s_median": _median(r["time_to_goal_s"] for r in rs),
+            "arrived_within_60s": sum(r["arrived"] and r["time_s"] <= 60.0 for r in rs),
             "outcomes": {o: sum(r["outcome"] == o for r in rs) for o in sorted({r["outcome"] for r in rs})},
+            "by_density": _by_density(rs),
         })
     pairs = []
     by = {g: {r["seed"]: r for r in rs} for g, rs in groups.items()}
@@ -335,6 +351,13 @@ def crowd_table(summary: dict) -> str:
                      f"{g['arrived']} ({g['arrived_pct']:.0f} %) | {g['contacts_moving']} ({g['episodes_with_moving_contact']}) | {g['contacts_at_rest']} | "
                      f"{g['closer_robot']} / {g['closer_person']} | {_fmt(g['min_gap_m_median'])} ({_fmt(g['min_gap_m_min'])}) | "
                      f"{_fmt(g['stopped_s_median'], 1)} | {_fmt(g['time_to_goal_s_median'], 1)} |")
+    lines += ["", "By density [people per m^2]: arrived / crossings (contacts with the robot moving):", "",
+              "| people | controller | variant | " + " | ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:])) + " |",
+              "|---|---|---|" + "---|" * (len(DENSITY_BINS) - 1)]
+    for g in summary["groups"]:
+        cells = {b["density"]: f"{b['arrived']}/{b['n']} ({b['contacts_moving']})" for b in g.get("by_density", [])}
+        lines.append(f"| {'reactive' if g['reactive'] else 'non-reactive'} | {g['controller']} | {g['variant']} | "
+                     + " | ".join(cells.get(f"{lo:.2f}-{hi:.2f}", "-") for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:])) + " |")
     lines += ["", "Paired on the same crossings (sign test, two-sided):", "",
               "| people | a | b | n | arrived a / b | only a / only b | p | no moving contact a / b | p |", "|---|---|---|---|---|---|---|---|---|"]
     for p in summary["pairs"]:

@@ -12,6 +12,7 @@ import pytest
 from cfu.configuration import ConfigError, from_mapping
 from cfu.costs import FootprintSpec
 from cfu.crowd import (
+    REENTRY_CLEAR_M,
     ContactMonitor,
     CrowdConfig,
     ReplayCrowd,
@@ -378,6 +379,26 @@ def test_non_reactive_crowds_ignore_the_robot_entirely():
         a.step(k * 0.01, 0.01, robot)
         b.step(k * 0.01, 0.01, None)
     np.testing.assert_array_equal(a.positions, b.positions)
+
+
+@pytest.mark.parametrize("reactive", [False, True])
+def test_nobody_re_enters_on_the_robot(reactive):
+    """A robot parked on a stream's entry edge: re-entries keep 1.5 m away from it (a non-reactive
+    person still walks into it, but never appears on it)."""
+    cfg = CrowdConfig(density_per_m2=0.3, reactive=reactive, area_m=(-5.0, -5.0, 5.0, 5.0), flow_axis_deg=0.0, seed=3)
+    crowd = SocialForceCrowd(cfg, _hall())
+    robot = RobotState((-5.2, 0.0, 0.0), 0.0, FP)  # just outside the area, where the +x stream enters
+    seen: set[int] = set(crowd.ids.tolist())
+    near_entries = 0
+    for k in range(3000):
+        before = crowd.positions.copy()
+        crowd.step(k * 0.01, 0.01, robot)
+        jumped = np.hypot(*(crowd.positions - before).T) > 1.0  # re-entered this step
+        if jumped.any():
+            gaps = footprint_gap(robot.pose, FP.length_m, FP.width_m, FP.rear_offset_m, crowd.positions[jumped], crowd.radii[jumped])
+            near_entries += int((gaps < REENTRY_CLEAR_M - 1e-6).sum())
+        seen |= set(crowd.ids.tolist())
+    assert near_entries == 0
 
 
 def test_random_flow_walks_to_goals_and_is_deterministic():
