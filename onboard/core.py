@@ -502,14 +502,15 @@ class ControlCore:
             return speed_mps, ""
         pose = self.poses.latest
         lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s)
+        c = self.counters
+        if lim.stop:  # (also while the stop holds after the person's track is gone: clear for resume_after_s first)
+            c.separation_stops += 1
+            record.update(separation={"gap_m": round(min(lim.gap_m, 99.0), 3), "stop": True})
+            return 0.0, lim.reason
         if math.isinf(lim.gap_m):
             return speed_mps, ""
         record.update(separation={"gap_m": round(lim.gap_m, 3), "forward_mps": round(min(lim.forward_mps, 99.0), 3),
-                                  "reverse_mps": round(min(lim.reverse_mps, 99.0), 3), "stop": lim.stop})
-        c = self.counters
-        if lim.stop:
-            c.separation_stops += 1
-            return 0.0, lim.reason
+                                  "reverse_mps": round(min(lim.reverse_mps, 99.0), 3), "stop": False})
         if abs(measured_mps) > lim.for_speed(measured_mps) + STOP_SPEED_TOLERANCE_MPS:
             c.separation_stops += 1
             return 0.0, f"person {lim.gap_m:.2f} m away: {abs(measured_mps):.2f} m/s is too fast to stop short (protective separation)"

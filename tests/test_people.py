@@ -218,3 +218,30 @@ def test_late_overlaps_are_no_collision_when_the_critic_says_so():
     soft = _cost(mv, DEFAULT_CRITICS + (soft_cfg,))(states)
     assert hard.collided[0] and not soft.collided[0]
     assert soft.parts["dynamic_obstacle"][0] > 0.0  # still costly
+
+
+def test_the_core_keeps_a_separation_stop_for_its_resume_time_when_the_person_is_no_longer_tracked():
+    """The person walked through the robot and its track is gone: the robot stays braked until
+    the monitor's resume time has passed, as when the track is still there."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from onboard.config import load_config
+    from onboard.core import ControlCore
+    from onboard.planner import build_controller
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "sim.yaml")
+    cfg = replace(cfg, control=replace(cfg.control, controller="mppi", map=""))
+    controller, _ = build_controller(cfg)
+    core = ControlCore(cfg, controller)
+    core.on_pose(0.0, 0.0, 0.0, 0.0)
+    tracks = {"now": _track(0.4 + 0.2 + 0.25, 0.0, -1.0, 0.0)}
+    core.tracker.every = lambda now_s: tracks["now"]
+    resume = cfg.safety.separation.resume_after_s
+    assert core._separate(0.0, 1.0, 0.0, {})[1]  # inside the protective separation: braked
+    tracks["now"] = np.zeros((0, 7), F32)  # gone
+    assert core._separate(0.1, 1.0, 0.0, {})[1]
+    assert core._separate(0.1 + 0.5 * resume, 1.0, 0.0, {})[1]
+    speed, stop = core._separate(0.1 + resume + 0.01, 1.0, 0.0, {})
+    assert not stop and speed == 1.0
+    controller.close()
