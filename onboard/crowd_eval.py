@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfu.costs import FootprintSpec
 from cfu.crowd import ContactMonitor, RobotState, crossing_task, make_crowd
 from cfu.evaluation.common import EVAL_SEED, ResultStore
 from cfu.evaluation.paired import paired_counts
@@ -149,8 +150,6 @@ def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
     t0 = time.perf_counter()
     frames: list = []
     if item["controller"] == BLIND:
-        from cfu.costs import FootprintSpec
-
         outcome, t_end, path, monitor, stopped, traj = _blind(cfg, task, crowd, FootprintSpec())
         people = {**monitor.to_dict(), "stopped_s": round(stopped, 3)}
         extra = {}
@@ -219,8 +218,12 @@ def _plot_contacts(folder: Path, row: dict) -> int:
             if past:
                 p = np.array([q for _, q in past])
                 ax.plot(p[:, 0], p[:, 1], "-", color="tab:red", lw=1)
-        rx, ry, _ = c["robot_pose"]
-        ax.plot(rx, ry, "s", color="tab:blue", markersize=6)
+        rx, ry, ryaw = c["robot_pose"]
+        fp = FootprintSpec()
+        body = np.array([[-fp.rear_offset_m, -fp.width_m / 2], [fp.length_m - fp.rear_offset_m, -fp.width_m / 2],
+                         [fp.length_m - fp.rear_offset_m, fp.width_m / 2], [-fp.rear_offset_m, fp.width_m / 2]])
+        rot = np.array([[math.cos(ryaw), -math.sin(ryaw)], [math.sin(ryaw), math.cos(ryaw)]])
+        ax.add_patch(plt.Polygon(body @ rot.T + [rx, ry], closed=True, color="tab:blue", alpha=0.8))
         ax.plot(*data["goal"], "*", color="gold", markeredgecolor="k", markersize=14)
         ax.set_xlim(rx - 4, rx + 4)
         ax.set_ylim(ry - 4, ry + 4)
