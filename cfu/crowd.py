@@ -112,6 +112,11 @@ class CrowdConfig:
     max_substep_s: float = field(default=0.02, metadata={"range": (1e-4, 1.0)})  # explicit integration stays stable
     spawn_exclusions: tuple[tuple[float, float, float], ...] = ()  # (x, y, radius) [m] nobody spawns in at t = 0
 
+    @property
+    def active(self) -> bool:
+        """Somebody is there: a track file, or a generator density above 0."""
+        return bool(self.tracks) or self.density_per_m2 > 0
+
     def __post_init__(self) -> None:
         for name in ("speed_mps", "radius_m"):
             lo, hi = getattr(self, name)

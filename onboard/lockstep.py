@@ -272,8 +272,7 @@ class LockstepSim:
         self.core = ControlCore(config, controller, mission)
         self.io = CycleIO(config, self.core, self.actuator, run_log)
         self.run_log = run_log
-        people = sim.crowd.tracks or sim.crowd.density_per_m2 > 0
-        self.crowd = crowd if crowd is not None else (make_crowd(sim.crowd, grid) if people else None)
+        self.crowd = crowd if crowd is not None else (make_crowd(sim.crowd, grid) if sim.crowd.active else None)
         self.contacts = ContactMonitor(mpc.cost.footprint) if self.crowd is not None else None
         self.stopped_s = 0.0  # simulated time at |v| <= 0.1 m/s
         self.crowd_frames: list = []

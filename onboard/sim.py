@@ -211,7 +211,7 @@ class _People:
 def _people(config: RobotConfig, grid: OccupancyGrid) -> _People | None:
     """``sim.crowd``'s people, or None when it names nobody (no track file, density 0)."""
     crowd = config.sim.crowd
-    if not (crowd.tracks or crowd.density_per_m2 > 0):
+    if not crowd.active:
         return None
     return _People(make_crowd(crowd, grid), config.control.mpc.cost.footprint)
 
