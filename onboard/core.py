@@ -65,6 +65,9 @@ log = logging.getLogger(__name__)
 #: A measured speed this much above the speed that can still stop short of the plan's collision brakes
 #: (below it the plan's capped speed command is enough; the margin keeps speed noise from braking).
 STOP_SPEED_TOLERANCE_MPS = 0.05
+#: Below this measured |speed| the robot counts as at rest (the separation monitor's start rule;
+#: the crowd evaluation's "robot moving" is above it too).
+AT_REST_MPS = 0.1
 
 
 class BudgetGovernor:
@@ -423,7 +426,8 @@ class ControlCore:
         if self.separation is not None and step.mode == "drive":
             # The plan's rollouts drive no faster than the safety layer will let the command go
             # (the cap is checked again, with fresher tracks, when the command goes out).
-            lim = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s)
+            lim = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s,
+                                        at_rest=abs(speed) <= AT_REST_MPS)
             if lim.forward_mps < step.speed_cap_mps:
                 step = dataclasses.replace(step, speed_cap_mps=lim.forward_mps)
         record.update(budget=self.governor.budget, speed_cap=None if math.isinf(step.speed_cap_mps) else round(step.speed_cap_mps, 6))
@@ -501,7 +505,8 @@ class ControlCore:
         if self.separation is None:
             return speed_mps, ""
         pose = self.poses.latest
-        lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s)
+        lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s,
+                                                     at_rest=abs(measured_mps) <= AT_REST_MPS)
         c = self.counters
         if lim.stop:  # (also while the stop holds after the person's track is gone: clear for resume_after_s first)
             c.separation_stops += 1

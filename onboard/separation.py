@@ -51,6 +51,10 @@ class SeparationConfig:
     new_track_speed_mps: float = field(default=1.6, metadata={"range": (0.0, 10.0)})
     resume_margin_m: float = field(default=0.1, metadata={"range": (0.0, 5.0)})
     resume_after_s: float = field(default=0.3, metadata={"range": (0.0, 30.0)})
+    #: A robot at rest starts only where a stop would still fit this much later (accelerating to
+    #: the actuator's slowest speed and braking again): a person walking at a standing robot finds it
+    #: standing, not just setting off.
+    start_s: float = field(default=0.3, metadata={"range": (0.0, 5.0)})
     #: A person within this gap (or a stop) makes the robot "waiting": the navigator does not take
     #: the slow progress near people for being stuck (no backups into a crowd).
     waiting_within_m: float = field(default=1.5, metadata={"range": (0.0, 20.0)})
@@ -130,9 +134,11 @@ class SeparationMonitor:
     def reset(self) -> None:
         self._stopped, self._clear_since = False, None
 
-    def limit(self, now_s: float, pose, tracks: np.ndarray | None, lead_s: float = 0.0) -> SeparationLimit:
+    def limit(self, now_s: float, pose, tracks: np.ndarray | None, lead_s: float = 0.0, at_rest: bool = False) -> SeparationLimit:
         """The limit at ``now_s`` for the robot at ``pose`` among ``tracks (M, 7)`` (map frame, see
-        :data:`cfu.moving.TRACK_COLUMNS`) predicted ``lead_s`` ahead (when the command acts)."""
+        :data:`cfu.moving.TRACK_COLUMNS`) predicted ``lead_s`` ahead (when the command acts).
+        ``at_rest``: the robot stands; it may only start where a stop still fits after
+        ``start_s`` more (it needs that long to get going, and would be moving when reached)."""
         cfg = self.config
         if not cfg.enabled or tracks is None or len(tracks) == 0:
             return self._verdict(now_s, None)
@@ -149,7 +155,7 @@ class SeparationMonitor:
         yaw = float(pose[2])
         c = math.cos(yaw) * n[:, 0] + math.sin(yaw) * n[:, 1]  # forward travel towards each person
         fwd, rev = _max_speed(c, v_h, d, cfg), _max_speed(-c, v_h, d, cfg)
-        slack = d - (v_h * cfg.reaction_s + cfg.margin_m)  # > 0: a stop fits
+        slack = d - (v_h * (cfg.reaction_s + (cfg.start_s if at_rest else 0.0)) + cfg.margin_m)  # > 0: a stop fits
         return self._verdict(now_s, (fwd, rev, d, slack))
 
     def _verdict(self, now_s: float, per_track) -> SeparationLimit:

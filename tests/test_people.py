@@ -245,3 +245,14 @@ def test_the_core_keeps_a_separation_stop_for_its_resume_time_when_the_person_is
     speed, stop = core._separate(0.1 + resume + 0.01, 1.0, 0.0, {})
     assert not stop and speed == 1.0
     controller.close()
+
+
+def test_a_standing_robot_starts_only_where_a_stop_would_still_fit_once_it_is_going():
+    """A person walking at the robot at 1 m/s, 0.55 m away: a moving robot may still brake in time
+    (v_h T_r + margin = 0.4 m), a standing one must not set off (it would be moving when reached)."""
+    cfg = SeparationConfig(reaction_s=0.3, margin_m=0.1, start_s=0.3, position_sigma=0.0, speed_sigma=0.0)
+    person = _track(-0.1 - 0.55 - 0.25, 0.0, 1.0, 0.0)  # behind the robot, walking at it
+    assert not SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), person).stop
+    assert SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), person, at_rest=True).stop
+    far = _track(-0.1 - 0.8 - 0.25, 0.0, 1.0, 0.0)  # 0.8 m > 1.0 (0.3 + 0.3) + 0.1
+    assert not SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), far, at_rest=True).stop
