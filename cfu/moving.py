@@ -87,22 +87,17 @@ def swept_occupancy(local_map: LocalMap, moving: MovingObstacles | None, spec: L
         return local_map
     geom = local_map.geometry
     n = min(moving.centres.shape[1], int(math.floor(horizon_s / moving.dt_s)) + 1)
-    occ = local_map.occupancy.copy()
+    centres = moving.centres[:, :n].reshape(-1, 2)
+    radii = moving.radii[:, :n].reshape(-1)
     h, w = geom.shape
-    res = geom.resolution_m
-    for centres, radii in zip(moving.centres[:, :n], moving.radii[:, :n]):
-        for (cx, cy), r in zip(centres, radii):
-            r_c, c_c, _ = geom.world_to_index(np.array([[cx, cy]], np.float32))
-            reach = int(math.ceil(r / res))
-            r0, c0 = int(r_c[0]), int(c_c[0])
-            if r0 + reach < 0 or r0 - reach >= h or c0 + reach < 0 or c0 - reach >= w:
-                continue
-            rows = np.arange(max(r0 - reach, 0), min(r0 + reach + 1, h))
-            cols = np.arange(max(c0 - reach, 0), min(c0 + reach + 1, w))
-            if rows.size == 0 or cols.size == 0:
-                continue
-            rr, cc = np.meshgrid(rows, cols, indexing="ij")
-            xy = geom.pixel_to_world(rr, cc)
-            disc = (xy[..., 0] - cx) ** 2 + (xy[..., 1] - cy) ** 2 <= r * r
-            occ[rr[disc], cc[disc]] = True
-    return build_local_map(occ, spec)
+    # Cell centres along each axis (a row's y, a column's x), then every disc against every cell at
+    # once: (discs, rows, 1) + (discs, 1, cols) squared distances, separable.
+    xs = (geom.origin_xy_m[0] + (np.arange(w) + 0.5) * geom.resolution_m).astype(F32)
+    ys = (geom.origin_xy_m[1] + ((h - 1 - np.arange(h)) + 0.5) * geom.resolution_m).astype(F32)
+    dx2 = (xs[None, :] - centres[:, :1]) ** 2
+    dy2 = (ys[None, :] - centres[:, 1:]) ** 2
+    near = (dx2.min(axis=1) <= radii**2) & (dy2.min(axis=1) <= radii**2)  # discs that touch the map at all
+    if not near.any():
+        return local_map
+    inside = (dy2[near, :, None] + dx2[near, None, :] <= (radii[near] ** 2)[:, None, None]).any(axis=0)
+    return build_local_map(local_map.occupancy | inside, spec)
