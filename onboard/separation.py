@@ -55,9 +55,10 @@ class SeparationConfig:
     #: the actuator's slowest speed and braking again): a person walking at a standing robot finds it
     #: standing, not just setting off.
     start_s: float = field(default=0.3, metadata={"range": (0.0, 5.0)})
-    #: A person within this gap (or a stop) makes the robot "waiting": the navigator does not take
-    #: the slow progress near people for being stuck (no backups into a crowd).
-    waiting_within_m: float = field(default=1.5, metadata={"range": (0.0, 20.0)})
+    #: For this long after the monitor stopped the robot it is "waiting" for people: the navigator
+    #: does not take standing still or slow progress for being stuck (no backups into a crowd). A
+    #: robot that drives among people but gets nowhere (orbiting its goal) is still stuck.
+    waiting_hold_s: float = field(default=2.0, metadata={"range": (0.0, 60.0)})
 
 
 @dataclass(frozen=True)
@@ -125,11 +126,11 @@ class SeparationMonitor:
         self.stops = 0
         self.limited = 0
         self.last = SeparationLimit()
+        self._last_stop_s = -math.inf
 
-    @property
-    def waiting(self) -> bool:
-        """The last verdict stopped the robot, or someone is within ``waiting_within_m``."""
-        return self.last.stop or self.last.gap_m <= self.config.waiting_within_m
+    def waiting(self, now_s: float) -> bool:
+        """The monitor stopped the robot within the last ``waiting_hold_s``."""
+        return now_s - self._last_stop_s <= self.config.waiting_hold_s
 
     def reset(self) -> None:
         self._stopped, self._clear_since = False, None
@@ -182,6 +183,7 @@ class SeparationMonitor:
             else:
                 self._clear_since = None
         if self._stopped:
+            self._last_stop_s = now_s
             self.last = SeparationLimit(0.0, 0.0, True, gap, f"person {gap:.2f} m away: stopped (protective separation)")
         else:
             if math.isfinite(min(fwd, rev)):

@@ -256,3 +256,15 @@ def test_a_standing_robot_starts_only_where_a_stop_would_still_fit_once_it_is_go
     assert SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), person, at_rest=True).stop
     far = _track(-0.1 - 0.8 - 0.25, 0.0, 1.0, 0.0)  # 0.8 m > 1.0 (0.3 + 0.3) + 0.1
     assert not SeparationMonitor(cfg, FOOT).limit(0.0, (0, 0, 0), far, at_rest=True).stop
+
+
+def test_the_robot_waits_for_people_only_for_a_while_after_a_stop():
+    """Waiting (no recovery for standing still) lasts waiting_hold_s after a separation stop; a robot
+    that only drives among people is judged by its progress as anywhere else."""
+    cfg = SeparationConfig(position_sigma=0.0, waiting_hold_s=2.0)
+    mon = SeparationMonitor(cfg, FOOT)
+    beside = _track(0.15, 0.15 + 1.0 + 0.25, 1.0, 0.0)  # 1 m to the side, walking past: no stop
+    mon.limit(0.0, (0, 0, 0), beside)
+    assert not mon.waiting(0.0)
+    mon.limit(1.0, (0, 0, 0), _track(0.4 + 0.2 + 0.25, 0.0, -1.0, 0.0))  # walking at the robot, 0.2 m away
+    assert mon.waiting(1.0) and mon.waiting(2.9) and not mon.waiting(3.1)
