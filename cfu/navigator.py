@@ -163,6 +163,7 @@ class Navigator:
         self.config = config
         self.vehicle = vehicle
         self.recoveries = 0  # in a row (reset by progress)
+        self._people_near = False
         self.recoveries_total = 0
         self.replans = 0
         self._progress: deque[tuple[float, float]] = deque()  # (t, remaining) within the window
@@ -211,13 +212,16 @@ class Navigator:
 
     # -- one cycle ---------------------------------------------------------------------------------
 
-    def begin(self, now_s: float, pose, speed_mps: float, held: bool = False, waiting: bool = False) -> NavStep:
+    def begin(self, now_s: float, pose, speed_mps: float, held: bool = False, waiting: bool = False, people_near: bool = False) -> NavStep:
         """This cycle's decision for the robot at ``pose = (x, y, yaw)`` moving at ``speed_mps``.
 
         ``held``: the safety layer brakes this cycle whatever is decided (not armed): only the goal
         checker runs (mode ``held``), and the car's progress is not judged meanwhile.
         ``waiting``: people are close (the safety layer slows or stops the car for them): it drives,
-        but standing still or slow progress is waiting for them, no reason to back up."""
+        but standing still or slow progress is waiting for them, no reason to back up.
+        ``people_near``: people are around: recoveries go on past ``max_recoveries`` instead of
+        latching ``stuck`` (among people, no progress is rarely for good)."""
+        self._people_near = people_near
         cfg = self.config
         pose = np.asarray(pose, dtype=np.float64)
         targets = self.mission.local_targets(pose)
@@ -294,7 +298,7 @@ class Navigator:
             self.events.append((now_s, f"recovery {self.recoveries}: {why}"))
             return NavStep("backup", targets, cfg.backup_speed_mps, backup=self._backup, reason=f"recovery: {why}")
         self._backed_m = 0.0
-        if self.recoveries >= cfg.max_recoveries:
+        if self.recoveries >= cfg.max_recoveries and not self._people_near:
             self.stuck = True
             self.events.append((now_s, f"stuck: {why} after {self.recoveries} recoveries"))
             return NavStep("stuck", targets, 0.0, reason=f"stuck: {why}")

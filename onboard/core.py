@@ -400,7 +400,8 @@ class ControlCore:
         speed = self.speed.estimate(now_s)
         # Not armed: the goal checker still runs, but a braked robot waiting for a person is not one making no progress.
         step = self.navigator.begin(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), speed, held=not self.safety.armed,
-                                    waiting=self.separation is not None and self.separation.waiting(now_s))
+                                    waiting=self.separation is not None and self.separation.waiting(now_s),
+                                    people_near=self.separation is not None and self.separation.last.gap_m <= self.config.safety.separation.people_near_m)
         if step.mode == "arrived":
             self.arrived = True
             return self._brake(record, "arrived", arrived=True)

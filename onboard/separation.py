@@ -59,6 +59,9 @@ class SeparationConfig:
     #: does not take standing still or slow progress for being stuck (no backups into a crowd). A
     #: robot that drives among people but gets nowhere (orbiting its goal) is still stuck.
     waiting_hold_s: float = field(default=2.0, metadata={"range": (0.0, 60.0)})
+    #: Someone within this gap: the navigator's recoveries do not end in ``stuck`` (among people,
+    #: no progress is rarely for good; a latched stuck waits for a person to re-arm).
+    people_near_m: float = field(default=1.5, metadata={"range": (0.0, 20.0)})
 
 
 @dataclass(frozen=True)

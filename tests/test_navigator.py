@@ -118,3 +118,21 @@ def test_a_lead_out_runs_the_lookahead_on_through_a_goal_with_a_heading():
     t = lead.local_targets((4.0, 0.0, 0.0))
     assert t.goal_xy[0] == pytest.approx(2.0) and t.remaining_m == pytest.approx(1.0) and lead.length_m == pytest.approx(5.0)
     assert float(np.abs(t.path_xy[:, 0]).max()) <= 1.0 + 1e-6  # the path ahead (critics, blocked checks) ends at the goal
+
+
+def test_among_people_recoveries_go_on_instead_of_latching_stuck():
+    from cfu.mission import Mission
+    from cfu.navigator import Navigator, NavigatorConfig
+    from cfu.dynamics import BicycleParams
+
+    cfg = NavigatorConfig(max_recoveries=1, stall_s=0.5)
+    for near, expect in ((False, "stuck"), (True, "backup")):
+        nav = Navigator(Mission((5.0, 0.0)), cfg, BicycleParams(min_speed_mps=0.0, max_speed_mps=1.0))
+        t, modes = 0.0, []
+        while t < 30.0 and "stuck" not in modes:
+            step = nav.begin(t, (0.0, 0.0, 0.0), 0.0, people_near=near)  # standing still, never any closer
+            modes.append(step.mode)
+            nav.finish(step, 1.0, step.mode == "backup", t)  # a backup finds no room: it ends at once
+            t += 0.1
+        assert ("stuck" in modes) == (expect == "stuck")
+        assert "backup" in modes
