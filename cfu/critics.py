@@ -247,6 +247,13 @@ class GoalAngleCritic(_Base):
         return CriticScore(per_state=np.where(near, err, F32(0.0)).astype(F32))
 
 
+def _flat_penalty(critic: "_Base", raw: np.ndarray) -> np.ndarray:
+    """A collision critic's cost: a collision state (raw ``inf``) pays the flat ``params.penalty``;
+    weight and power shape only the other states' raw scores."""
+    collide = np.isinf(raw)
+    return np.where(collide, F32(critic.params.penalty), _Base.scaled(critic, np.where(collide, F32(0.0), raw)))
+
+
 @register_critic
 class ObstacleCritic(_Base):
     """Footprint occupancy ``O(x_t)`` of the local costmap: above ``threshold`` a collision (flat
@@ -277,9 +284,7 @@ class ObstacleCritic(_Base):
         return CriticScore(per_state=np.where(collide, F32(np.inf), occupancy), stop=collide)
 
     def scaled(self, raw: np.ndarray) -> np.ndarray:
-        # The penalty is flat; weight and power shape only the occupancy of the other states.
-        collide = np.isinf(raw)
-        return np.where(collide, F32(self.params.penalty), super().scaled(np.where(collide, F32(0.0), raw)))
+        return _flat_penalty(self, raw)
 
 
 @register_critic
@@ -358,8 +363,7 @@ class DynamicObstacleCritic(_Base):
         return CriticScore(per_state=np.where(collide, F32(np.inf), near).astype(F32), stop=collide)
 
     def scaled(self, raw: np.ndarray) -> np.ndarray:
-        collide = np.isinf(raw)
-        return np.where(collide, F32(self.params.penalty), super().scaled(np.where(collide, F32(0.0), raw)))
+        return _flat_penalty(self, raw)
 
 
 DEFAULT_CRITICS: tuple[CriticConfig, ...] = (
