@@ -50,6 +50,7 @@ import numpy as np
 
 from cfu.mission import Mission
 from cfu.navigator import Navigator, NavStep
+from cfu.perception import compose_pose, scan_points, transform_points
 
 from .config import RobotConfig
 from .estimation import PoseBuffer, SpeedEstimator, StampedPose
@@ -185,7 +186,6 @@ class _Counters:
 
 def _obstacles_in_pose_frame(local_map, pose: StampedPose) -> np.ndarray:
     """The local map's obstacle cells as points in the pose (map) frame."""
-    from cfu.perception import transform_points
 
     if local_map is None:
         return np.zeros((0, 2), np.float32)
@@ -283,8 +283,6 @@ class ControlCore:
 
     def _track(self, scan) -> None:
         """The scan's returns in the map frame (at the pose of its mid time) into the tracker."""
-        from cfu.perception import compose_pose, scan_points, transform_points
-
         at = self.poses.at(scan.stamp_s - 0.5 * scan.duration_s) or self.poses.latest
         if at is None:
             return
