@@ -130,6 +130,14 @@ class OverloadConfig:
     # instead of nothing: the actuator's timeout and the deadman hear from the loop every period.
     hold_late_plans: bool = True
     overload_after_cycles: int = field(default=5, metadata={"range": (1, 1000)})
+    # An overload (the line above) brakes while it lasts: it is over after recover_after_cycles plans
+    # in a row that fit the period, and the robot drives on by itself. It latches the fault for a
+    # person when one episode lasts latch_after_s, or when latch_after_episodes begin within
+    # episode_window_s (a computer that cannot keep up, not a burst of another process).
+    recover_after_cycles: int = field(default=10, metadata={"range": (1, 10000)})
+    latch_after_s: float = field(default=5.0, metadata={"range": (0.0, 3600.0)})
+    latch_after_episodes: int = field(default=3, metadata={"range": (1, 1000)})
+    episode_window_s: float = field(default=60.0, metadata={"range": (1.0, 86400.0)})
 
     def __post_init__(self) -> None:
         if self.grow_below >= self.shrink_above:

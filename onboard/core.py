@@ -26,8 +26,12 @@ the excess); after ``grow_after_cycles`` calm cycles below ``grow_below`` it gro
 configured budget. It logs each change and reports it in the STATUS line and the run summary. A
 plan that took longer than ``max_latency_periods`` is not executed (the cycle brakes). At the
 floor, ``overload_after_cycles`` overruns (plans longer than the period) among the last twice as
-many cycles latch the ``compute overload`` fault: a throttled computer alternates late and on-time
-plans, and a strict run of overruns would never come. Sensor
+many cycles are a compute overload (a throttled computer alternates late and on-time plans, and a
+strict run of overruns would never come). An overload brakes while it lasts (:class:`OverloadEpisodes`):
+the plans go on at the floor, and once ``recover_after_cycles`` of them in a row fit the period the
+robot drives on by itself. It latches the ``compute overload`` fault, for a person to re-arm, when
+one episode lasts ``latch_after_s`` or ``latch_after_episodes`` begin within ``episode_window_s``:
+a burst of another process costs a stop, a computer that cannot keep up costs the mission. Sensor
 staleness is judged when the plan starts, on the data the plan uses, against the sensors'
 ``stale_after_s``: a slow computer is reported as a slow computer, never as a dead LiDAR.
 
@@ -59,7 +63,7 @@ from .plausibility import LidarPlausibility, PosePlausibility
 from .safety import Command, SafetySupervisor
 from .separation import SeparationLimit, SeparationMonitor
 
-__all__ = ["BudgetGovernor", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
+__all__ = ["BudgetGovernor", "OverloadEpisodes", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +144,48 @@ class BudgetGovernor:
                 "changes": self.changes, "cycles_degraded": self.cycles_degraded}
 
 
+class OverloadEpisodes:
+    """When a compute overload only brakes while it lasts, and when it latches for a person (see
+    the module docstring). :meth:`observe` takes each plan's verdict from :class:`BudgetGovernor`."""
+
+    def __init__(self, config):
+        self.config = config
+        self.since_s: float | None = None  # the current episode's start (None: no overload now)
+        self._calm = 0
+        self._starts: deque[float] = deque()
+        self.episodes = 0
+        self.braked_s = 0.0  # total time in episodes that ended
+
+    @property
+    def active(self) -> bool:
+        return self.since_s is not None
+
+    def observe(self, now_s: float, overloaded: bool, fits_period: bool) -> bool:
+        """Account one plan at ``now_s``; returns whether the overload must latch for a person."""
+        c = self.config
+        if overloaded:
+            self._calm = 0
+            if self.since_s is None:
+                self.since_s = now_s
+                self.episodes += 1
+                self._starts.append(now_s)
+                log.warning("compute overload: braking while it lasts (episode %d)", self.episodes)
+        elif self.since_s is not None:
+            self._calm = self._calm + 1 if fits_period else 0
+            if self._calm >= c.recover_after_cycles:
+                log.warning("compute overload over after %.1f s: %d plans in a row fit the period", now_s - self.since_s, self._calm)
+                self.braked_s += now_s - self.since_s
+                self.since_s, self._calm = None, 0
+        while self._starts and now_s - self._starts[0] > c.episode_window_s:
+            self._starts.popleft()
+        if self.since_s is None:
+            return False
+        return now_s - self.since_s >= c.latch_after_s or len(self._starts) >= c.latch_after_episodes
+
+    def summary(self) -> dict:
+        return {"episodes": self.episodes, "braked_s": round(self.braked_s, 3), "active": self.active}
+
+
 @dataclass
 class CycleInputs:
     """A snapshot of what one plan uses (taken by :meth:`ControlCore.begin`)."""
@@ -179,6 +225,7 @@ class _Counters:
     collision_brakes: int = 0  # ... and the robot was already too fast for that: braked
     separation_stops: int = 0  # cycles braked by the speed and separation monitor (a person too close)
     separation_caps: int = 0  # commands it slowed down
+    overload_brakes: int = 0  # cycles braked by a compute overload while it lasted (OverloadEpisodes)
     failed_cycles: int = 0
     consecutive_failures: int = 0
     faults: dict = field(default_factory=dict)
@@ -240,6 +287,7 @@ class ControlCore:
             direction_change_below_mps=config.safety.direction_change_below_mps,
         )
         self.governor = BudgetGovernor(ctl.overload, mpc.budget)
+        self.overload = OverloadEpisodes(ctl.overload)
         self.poses = PoseBuffer(config.pose.buffer_s)
         self.speed = SpeedEstimator(config.pose.speed_filter_tau_s)
         lid = config.lidar
@@ -398,7 +446,7 @@ class ControlCore:
         speed = self.speed.estimate(now_s)
         # Not armed: the goal checker still runs, but a braked robot waiting for a person is not one making no progress.
         step = self.navigator.begin(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), speed, held=not self.safety.armed,
-                                    waiting=self.separation is not None and self.separation.waiting(now_s),
+                                    waiting=self.overload.active or (self.separation is not None and self.separation.waiting(now_s)),
                                     people_near=self.separation is not None and self.separation.last.gap_m <= self.config.safety.separation.people_near_m)
         if step.mode == "arrived":
             self.arrived = True
@@ -466,8 +514,11 @@ class ControlCore:
         msg, overloaded = self.governor.observe(compute_s, period)
         if msg:
             log.warning("compute took %.0f ms of a %.0f ms period: %s", 1000 * compute_s, 1000 * period, msg)
-        if overloaded:
-            self.safety.latch("compute overload")
+        overload_brake = ""
+        if self.overload.observe(done_s, overloaded, compute_s <= period):
+            self.safety.latch("compute overload")  # (again each cycle while it lasts: its cause is still there)
+        elif self.overload.active:
+            overload_brake = f"compute overload: braking while it lasts ({done_s - self.overload.since_s:.1f} s)"
         self.counters.plans += 1
         record.update(planned=[round(result.steer_rad, 6), round(result.speed_mps, 6)], speed=inputs.speed_mps,
                       plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3), pose=[inputs.pose.x_m, inputs.pose.y_m, inputs.pose.yaw_rad],
@@ -486,6 +537,9 @@ class ControlCore:
         if compute_s > self.config.control.overload.max_latency_periods * period:
             self.counters.late_plans += 1
             return self._brake(record, f"late plan ({1000 * compute_s:.0f} ms)", result=result)
+        if overload_brake:
+            self.counters.overload_brakes += 1
+            return self._brake(record, overload_brake, result=result)
         if result.stop_speed_mps is not None and inputs.speed_mps > result.stop_speed_mps + STOP_SPEED_TOLERANCE_MPS:
             # Even the best plan hits something, and too close to slow down gently: brake now.
             self.counters.collision_brakes += 1
@@ -538,6 +592,8 @@ class ControlCore:
             return self._brake(record, "stale: " + ", ".join(stale))
         if not self.safety.armed:
             return self._brake(record, self.safety.not_armed_reason())
+        if self.overload.active:
+            return self._brake(record, "compute overload: braking while it lasts")
         period = self.config.period_s
         if now_s - inputs.now_s >= self.config.control.overload.max_latency_periods * period - 1e-9:
             return self._brake(record, f"late plan ({1000 * (now_s - inputs.now_s):.0f} ms so far)")
@@ -589,6 +645,7 @@ class ControlCore:
     def summary(self) -> dict:
         c = self.counters
         return {"plans": c.plans, "late_plans": c.late_plans, "held_ticks": c.held_ticks, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes,
-                "separation_stops": c.separation_stops, "separation_caps": c.separation_caps, "governor": self.governor.summary(), "replans": self.replans,
+                "separation_stops": c.separation_stops, "separation_caps": c.separation_caps, "overload_brakes": c.overload_brakes,
+                "overload": self.overload.summary(), "governor": self.governor.summary(), "replans": self.replans,
                 "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
                 "poses_rejected": self.pose_check.rejected}

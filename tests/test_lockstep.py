@@ -302,36 +302,82 @@ def test_the_overload_policy_shrinks_the_budget_instead_of_braking_and_grows_it_
     assert not any("stale" in c["reason"] for c in sim.records if c["t"] > 1.0)  # a slow computer is no dead LiDAR
 
 
-def test_past_the_floor_a_compute_overload_fault_latches_and_brakes():
-    cfg = _fault_config()
+def _latching(cfg):
+    """The robot's latching: no automatic re-arm (the run starts armed)."""
+    return replace(cfg, safety=replace(cfg.safety, auto_rearm=False, arm_on_start=True))
+
+
+def test_past_the_floor_a_lasting_compute_overload_brakes_then_latches_for_a_person():
+    """Even the smallest budget overruns the period from 3 s on: the overload brakes while it
+    lasts, and after overload.latch_after_s (5 s) of it the fault latches: a person decides."""
+    cfg = _latching(_fault_config())
+    ov = cfg.control.overload
 
     def hooks(sim, t):
         if t >= 3.0:
-            sim.faults.compute_time_s = 0.15  # even the smallest budget overruns the period
+            sim.faults.compute_time_s = 0.15
 
-    sim, res = _run(cfg, 8.0, hooks)
-    # (The simulator re-arms on fresh data, so the fault latches again every few overrunning cycles.)
-    assert res.summary.faults.get("fault:compute overload", 0) >= 1
-    assert res.summary.budget["lowest"] == cfg.control.overload.min_budget
-    late = [c for c in sim.records if c["t"] > 6.0]
-    assert late and all(c["brake"] for c in late)
-    assert any("compute overload" in c["reason"] for c in late)
+    sim, res = _run(cfg, 10.0, hooks)
+    assert res.summary.budget["lowest"] == ov.min_budget
+    braking = [c for c in sim.records if "compute overload: braking while it lasts" in c["reason"]]
+    assert braking, "the overload brakes while it lasts"
+    t0 = braking[0]["t"]
+    assert t0 < 4.5  # within the overload_after_cycles of overruns at the floor
+    assert all(c["brake"] for c in sim.records if c["t"] > t0 + 0.2)
+    assert res.summary.faults.get("fault:compute overload", 0) == 1
+    latched = [c for c in sim.records if c["t"] > t0 and "not armed: compute overload" in c["reason"]]
+    assert latched and latched[0]["t"] - t0 >= ov.latch_after_s - 0.3
     assert not any("stale" in c["reason"] for c in sim.records if c["t"] > 1.0)
 
 
-def test_a_throttled_computer_that_alternates_late_and_on_time_plans_still_latches_the_overload():
+def test_a_compute_overload_that_clears_is_a_stop_not_a_stop_for_good():
+    """Another process takes the CPU for 1.5 s: the robot brakes while plans overrun, and drives on
+    by itself once recover_after_cycles plans in a row fit the period. No fault latches."""
+    cfg = _latching(_fault_config())
+    cfg = replace(cfg, control=replace(cfg.control, goal_xy_m=(9.0, 1.5)))
+
+    def hooks(sim, t):
+        sim.faults.compute_time_s = 0.15 if 2.0 <= t < 3.5 else None
+
+    sim, res = _run(cfg, 9.0, hooks)
+    braking = [c for c in sim.records if "compute overload: braking while it lasts" in c["reason"]]
+    assert braking and 2.0 < braking[0]["t"] < 3.5
+    assert not res.summary.faults.get("fault:compute overload")
+    assert sim.core.overload.episodes == 1 and not sim.core.overload.active
+    resumed = [c for c in sim.records if c["t"] > 3.5 and not c["brake"]]
+    assert resumed and resumed[0]["t"] < 3.5 + 0.1 * (cfg.control.overload.recover_after_cycles + 6)
+    assert sim.core.safety.armed
+
+
+def test_a_throttled_computer_that_alternates_late_and_on_time_plans_is_an_overload_too():
     """A CPU quota lets every other plan through on time: overruns never come in a strict row,
-    but five of the last ten cycles at the floor overran the period."""
-    cfg = _fault_config()
+    but five of the last ten cycles at the floor overran the period: it brakes, and latches when
+    it lasts."""
+    cfg = _latching(_fault_config())
 
     def hooks(sim, t):
         if t >= 3.0:
             sim.faults.compute_time_s = 0.15 if round(t * 10) % 2 else 0.01
 
-    sim, res = _run(cfg, 8.0, hooks)
-    assert res.summary.faults.get("fault:compute overload", 0) >= 1
+    sim, res = _run(cfg, 10.0, hooks)
     assert res.summary.budget["lowest"] == cfg.control.overload.min_budget
-    assert any("compute overload" in c["reason"] for c in sim.records if c["t"] > 5.0)
+    assert any("compute overload" in c["reason"] for c in sim.records if 3.0 < c["t"] < 5.0)
+    assert res.summary.faults.get("fault:compute overload", 0) == 1
+
+
+def test_recurring_compute_overloads_latch_for_a_person():
+    """Bursts of 1 s every 3 s: each brakes while it lasts and clears; the third within
+    overload.episode_window_s latches."""
+    cfg = _latching(_fault_config())
+    cfg = replace(cfg, control=replace(cfg.control, goal_xy_m=(9.0, 1.5)))
+
+    def hooks(sim, t):
+        sim.faults.compute_time_s = 0.15 if t >= 1.5 and (t - 1.5) % 3.0 < 1.0 else None
+
+    sim, res = _run(cfg, 10.5, hooks)
+    assert sim.core.overload.episodes == cfg.control.overload.latch_after_episodes
+    assert res.summary.faults.get("fault:compute overload", 0) == 1
+    assert not sim.core.safety.armed
 
 
 def test_the_overload_report_stops_with_the_first_plan_that_keeps_up():
