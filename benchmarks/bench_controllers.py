@@ -25,7 +25,7 @@ from common import dump, machine, stats, timeit  # noqa: E402
 from cfu.controllers import ControllerConfig, make_controller  # noqa: E402
 from cfu.costs import FootprintTable  # noqa: E402
 from cfu.envs import BarnSettings, generate_barn_env  # noqa: E402
-from cfu.inference import OnnxSampler, SessionConfig, default_model_dir, make_session  # noqa: E402
+from cfu.inference import SessionConfig, load_sampler  # noqa: E402
 from cfu.machine import in_fresh_process  # noqa: E402
 from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan  # noqa: E402
 
@@ -122,8 +122,8 @@ def _measure(job: tuple) -> dict:
         c = make_controller("mppi", cfg, seed=0)
         fn = lambda: c.command(1.5, goal, lm)  # noqa: E731
     elif kind == "ours-cfu-mppi":
-        info = make_session(model, SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
-        c = make_controller("cfu-mppi", cfg, {"cfu": OnnxSampler(info, cfg.vehicle)}, seed=0)
+        sampler = load_sampler(cfg.steps, cfg.vehicle, SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads), path=model or None)
+        c = make_controller("cfu-mppi", cfg, {"cfu": sampler}, seed=0)
         fn = lambda: c.command(1.5, goal, lm)  # noqa: E731
     elif kind == "pytorch-mppi":
         fn = pytorch_mppi_cycle(lm, goal, cfg, k, threads)
@@ -149,7 +149,7 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=200)
     p.add_argument("--threads", default="1,2", help="intra-op thread settings (onnxruntime, torch), each in its own process")
     p.add_argument("--ks", default="128,1024,4096")
-    p.add_argument("--model", default=str(default_model_dir() / "sampler_T12.onnx"))
+    p.add_argument("--model", default="", help="a sampler graph (default: the shipped one for the 12-step horizon)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     threads = [int(t) for t in args.threads.split(",")]

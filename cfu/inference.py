@@ -294,6 +294,54 @@ class OnnxSampler:
         return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
+def sampler_file_name(steps: int) -> str:
+    """The one naming rule of the unrolled sampler graphs: ``sampler_T<steps>.onnx`` (one graph per
+    horizon in steps; :func:`load_sampler` finds the shipped ones by it, ``scripts/ship_model.py``
+    writes them by it)."""
+    return f"sampler_T{int(steps)}.onnx"
+
+
+def shipped_sampler_steps(model_dir: str | Path | None = None) -> list[int]:
+    """The horizons (in steps) with a sampler graph in ``model_dir`` (default: the shipped model)."""
+    folder = Path(model_dir) if model_dir is not None else default_model_dir()
+    found = []
+    for f in folder.glob("sampler_T*.onnx"):
+        digits = f.stem.removeprefix("sampler_T")
+        if digits.isdigit() and f.name == sampler_file_name(int(digits)):
+            found.append(int(digits))
+    return sorted(found)
+
+
+def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = SessionConfig(), path: str | Path | None = None,
+                 model_dir: str | Path | None = None, map_size: int | None = None, map_resolution_m: float | None = None) -> OnnxSampler:
+    """The CFU sampler for a horizon of ``steps``: the graph at ``path``, else the one of
+    ``model_dir`` (default: the shipped model) named by :func:`sampler_file_name`; an onnxruntime
+    session (:func:`make_session`), its metadata checked against the horizon, the vehicle and, when
+    given, the local map; wrapped in :class:`OnnxSampler` (which checks the graph's interface).
+
+    Raises FileNotFoundError (naming the horizons that are there) and :class:`ModelMismatch`."""
+    if path is None:
+        folder = Path(model_dir) if model_dir is not None else default_model_dir()
+        path = folder / sampler_file_name(steps)
+        if not path.is_file():
+            have = shipped_sampler_steps(folder)
+            listed = ", ".join(f"{sampler_file_name(t)} ({t} steps)" for t in have) or "none"
+            raise FileNotFoundError(f"model not found: {path}: no sampler graph for a {steps}-step horizon; {folder} has {listed}. "
+                                    f"Set the horizon to one of those, point model.path at a graph, or export one with "
+                                    f"`export-model CHECKPOINT --graphs sampler --steps {steps}`")
+    info = make_session(path, config)
+    meta = info.metadata
+    if meta is None:
+        raise ModelMismatch(f"{info.path}: no metadata (export it with export-model)")
+    expected = {"graph": "sampler", "sampler_steps": int(steps), "wheelbase_m": params.wheelbase_m, "max_steer_rad": params.max_steer_rad}
+    if map_size is not None:
+        expected["map_size"] = int(map_size)
+    if map_resolution_m is not None:
+        expected["map_resolution_m"] = float(map_resolution_m)
+    meta.check(str(info.path), **expected)
+    return OnnxSampler(info, params)
+
+
 def onnx_field_sampler(info: SessionInfo, params: BicycleParams) -> PolicySampler:
     """CFU sampling from the exported policy field (any horizon): ORT computes the field, numpy samples."""
     meta = info.metadata

@@ -68,15 +68,16 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     from dataclasses import replace
 
     from .config import load_config
-    from .planner import model_path, planning_mpc
+    from .planner import load_robot_sampler, planning_mpc
 
     cfg = load_config(config_path)
     cfg = replace(cfg, model=replace(cfg.model, path=model or cfg.model.path, session=replace(cfg.model.session, intra_op_threads=threads, providers=("CPUExecutionProvider",))))
     mpc = planning_mpc(cfg)  # as the robot plans (its steering rate limit included)
     spec = cfg.control.local_map
     scan = _scene()
-    session = make_session(model_path(cfg), cfg.model.session)
-    samplers = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": OnnxSampler(session, mpc.vehicle)}
+    cfu = load_robot_sampler(cfg, mpc)
+    session = cfu.info
+    samplers = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": cfu}
     goal = np.array([3.5, 0.8], F32)
 
     def cycle(ctrl, k):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cfu.controllers import CONTROLLERS, Controller, ControllerConfig, ControlResult, make_controller
-from cfu.inference import ModelMismatch, OnnxSampler, SessionInfo, default_model_dir, make_session
+from cfu.inference import OnnxSampler, SessionInfo, load_sampler
 from cfu.costs import FootprintTable
 from cfu.mission import route_blocked
 from cfu.moving import MovingObstacles, predict_local
@@ -28,17 +28,19 @@ from cfu.samplers import cuniform_sampler
 from .config import RobotConfig
 from .estimation import StampedPose
 
-__all__ = ["Planner", "PlanResult", "model_path", "planning_mpc", "build_controller"]
+__all__ = ["Planner", "PlanResult", "load_robot_sampler", "planning_mpc", "build_controller"]
 
 log = logging.getLogger(__name__)
 F32 = np.float32
 
 
-def model_path(config: RobotConfig) -> Path:
-    """The configured sampler graph, or the shipped one unrolled for the configured horizon."""
-    if config.model.path:
-        return Path(config.model.path)
-    return default_model_dir() / f"sampler_T{config.control.mpc.steps}.onnx"
+def load_robot_sampler(config: RobotConfig, mpc: ControllerConfig | None = None) -> OnnxSampler:
+    """The CFU sampler the configuration names (``model.path``, else the shipped graph for the
+    horizon), checked against its horizon, vehicle and local map (:func:`cfu.inference.load_sampler`)."""
+    mpc = mpc or config.control.mpc
+    spec = config.control.local_map
+    return load_sampler(mpc.steps, mpc.vehicle, config.model.session, path=config.model.path or None,
+                        map_size=spec.size_cells, map_resolution_m=spec.resolution_m)
 
 
 def planning_mpc(config: RobotConfig) -> ControllerConfig:
@@ -56,27 +58,16 @@ def planning_mpc(config: RobotConfig) -> ControllerConfig:
 def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | None]:
     """The configured controller with the sampler it needs. The CFU sampler's model is checked
     against the configuration (metadata, inputs and outputs): a mismatch raises
-    :class:`cfu.inference.ModelMismatch` naming what differs; a missing file FileNotFoundError."""
+    :class:`cfu.inference.ModelMismatch` naming what differs; a missing file FileNotFoundError
+    (listing the graphs that are shipped)."""
     name = config.control.controller
     mpc = planning_mpc(config)
     spec = CONTROLLERS[name]
     session = None
     samplers = {}
     if spec.initialiser == "cfu":
-        session = make_session(model_path(config), config.model.session)
-        meta = session.metadata
-        if meta is None:
-            raise ModelMismatch(f"{session.path}: no metadata (export it with export-model)")
-        meta.check(
-            str(session.path),
-            graph="sampler",
-            sampler_steps=mpc.steps,
-            map_size=config.control.local_map.size_cells,
-            map_resolution_m=config.control.local_map.resolution_m,
-            wheelbase_m=mpc.vehicle.wheelbase_m,
-            max_steer_rad=mpc.vehicle.max_steer_rad,
-        )
-        samplers["cfu"] = OnnxSampler(session, mpc.vehicle)
+        samplers["cfu"] = load_robot_sampler(config, mpc)
+        session = samplers["cfu"].info
     elif spec.initialiser == "c-uniform":
         samplers["c-uniform"] = cuniform_sampler(mpc.vehicle)
     return make_controller(name, mpc, samplers, seed=config.control.seed), session

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import torch
 
+from cfu.inference import sampler_file_name
+
 DEST = Path("cfu/models/default")
 
 
@@ -46,7 +48,7 @@ def main() -> None:
         )
         if out.returncode != 0:
             sys.exit(f"export failed:\n{out.stdout}\n{out.stderr}")
-        (DEST / "sampler.onnx").rename(DEST / f"sampler_T{steps}.onnx")
+        (DEST / "sampler.onnx").rename(DEST / sampler_file_name(steps))
         reports[f"T{steps}"] = json.loads((DEST / "report.json").read_text())
     (DEST / "report.json").write_text(json.dumps(reports, indent=1))
     for name in ("card.md", "card.json", "metrics.json", "loss.png") if args.run else ():

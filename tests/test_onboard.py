@@ -196,7 +196,8 @@ def test_model_mismatch_is_refused_before_any_motion(tmp_path, capsys):
         # No shipped graph for a 1.5 s horizon.
         cfg.write_text("control:\n  mpc: {horizon_s: 1.5}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\npose:\n  vicon: {host: 127.0.0.1}\n")
         assert main(["--config", str(cfg)]) == 2
-        assert "sampler_T15.onnx" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "sampler_T15.onnx" in err and "sampler_T12.onnx (12 steps)" in err and "sampler_T20.onnx (20 steps)" in err  # what is shipped
         assert listener.recv(timeout=0.2) is None
     finally:
         listener.shutdown()
