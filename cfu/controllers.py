@@ -32,6 +32,9 @@ __all__ = [
     "ControllerSpec",
     "CONTROLLERS",
     "CONTROLLER_NAMES",
+    "controller_spec",
+    "register_controller",
+    "controller_specs",
     "NOISE_SAMPLERS",
     "Controller",
     "ControlResult",
@@ -60,6 +63,45 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "cfu-logmppi": ControllerSpec("cfu", "nln"),
 }
 CONTROLLER_NAMES = tuple(CONTROLLERS)
+
+
+def register_controller(name: str, spec: ControllerSpec) -> ControllerSpec:
+    """Make controller ``name`` available in this process (an installed package declares a
+    ``cfu.controllers`` entry point instead: :mod:`cfu.plugins`)."""
+    if not name or name in CONTROLLERS:
+        raise ValueError(f"controller name {name!r} is empty or taken")
+    if spec.noise not in NOISE_SAMPLERS:
+        raise ValueError(f"controller {name!r}: unknown noise {spec.noise!r}; choose from {sorted(NOISE_SAMPLERS)}")
+    CONTROLLERS[name] = spec
+    return spec
+
+
+def controller_specs() -> dict[str, object]:
+    """Every controller by name: the paper's six (:data:`CONTROLLERS`) and the ``cfu.controllers``
+    entry points of installed packages (:mod:`cfu.plugins`; one that cannot be used maps to its
+    :class:`cfu.plugins.PluginError`)."""
+    from .plugins import PluginError, merged
+
+    out = merged("cfu.controllers", CONTROLLERS)
+    for name, spec in out.items():
+        if not isinstance(spec, (ControllerSpec, PluginError)):
+            out[name] = PluginError(f"cfu.controllers plugin {name!r} is {spec!r}, not a ControllerSpec")
+        elif isinstance(spec, ControllerSpec) and spec.noise not in NOISE_SAMPLERS:
+            out[name] = PluginError(f"controller {name!r}: unknown noise {spec.noise!r}; choose from {sorted(NOISE_SAMPLERS)}")
+    return out
+
+
+def controller_spec(name: str) -> ControllerSpec:
+    """The spec of controller ``name`` (built-in or plugin); ValueError naming the choices."""
+    from .plugins import PluginError
+
+    specs = controller_specs()
+    spec = specs.get(name)
+    if spec is None:
+        raise ValueError(f"unknown controller {name!r}; choose from {', '.join(specs)}")
+    if isinstance(spec, PluginError):
+        raise ValueError(str(spec))
+    return spec
 NOISE_SAMPLERS = {"gaussian": GaussianSampler, "nln": NLNSampler}
 
 
@@ -295,11 +337,10 @@ def _stack_states(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def make_controller(name: str, config: ControllerConfig, samplers: dict[str, PolicySampler] | None = None,
                     seed: int | None = None) -> Controller:
-    """The controller ``name`` (a row of :data:`CONTROLLERS`) from the policy samplers given by
-    name (``{"c-uniform": ..., "cfu": ...}``; only the one it needs must be there)."""
-    spec = CONTROLLERS.get(name)
-    if spec is None:
-        raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
+    """The controller ``name`` (a row of :data:`CONTROLLERS`, or a ``cfu.controllers`` plugin) from
+    the policy samplers given by name (``{"c-uniform": ..., "cfu": ...}``; only the one it needs
+    must be there)."""
+    spec = controller_spec(name)
     init = None
     if spec.initialiser is not None:
         init = (samplers or {}).get(spec.initialiser)

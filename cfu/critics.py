@@ -22,7 +22,9 @@ Critics are built from YAML by name (:data:`CRITICS`)::
 The first three are the paper's cost (Sec. Experiments), the default list. The path critics
 (``path_follow``, ``path_align``, ``path_angle``) score against a route in
 :attr:`CriticContext.path_xy` and do nothing without one. A new critic is a class with a
-``Params`` dataclass and a ``score`` method, registered with :func:`register_critic`.
+``Params`` dataclass and a ``score`` method deriving from :class:`CriticBase`: registered with
+:func:`register_critic` in this process, or declared by an installed package as a ``cfu.critics``
+entry point (:mod:`cfu.plugins`); :func:`critic_classes` lists both.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ __all__ = [
     "CriticScore",
     "Critic",
     "CRITICS",
+    "CriticBase",
+    "critic_classes",
     "register_critic",
     "build_critic",
     "DEFAULT_CRITICS",
@@ -151,8 +155,14 @@ class Critic(Protocol):
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore: ...
 
 
-class _Base:
-    """Shared plumbing: the configuration fields and the ``weight * raw ** power`` rule."""
+class CriticBase:
+    """The base of every critic (the public extension point; docs/api.md).
+
+    A subclass sets ``name`` (its name in the YAML), a frozen ``Params`` dataclass (its ``params``,
+    validated by name and range like the rest of the configuration), optionally
+    ``hold_after_collision``, and implements ``score(states, context) -> CriticScore``. The base
+    holds the configuration fields (``enabled``, ``weight``, ``power``, ``params``) and the
+    ``weight * raw ** power`` rule (:meth:`scaled`)."""
 
     name: ClassVar[str] = ""
     hold_after_collision: ClassVar[bool] = False
@@ -189,11 +199,28 @@ def register_critic(cls: type) -> type:
     return cls
 
 
+def critic_classes() -> dict[str, object]:
+    """Every critic by name: the built-ins (:data:`CRITICS`) and the ``cfu.critics`` entry points of
+    installed packages (a plugin that cannot be used maps to its :class:`cfu.plugins.PluginError`)."""
+    from .plugins import PluginError, merged
+
+    out = merged("cfu.critics", CRITICS)
+    for name, cls in out.items():
+        if not isinstance(cls, PluginError) and not (isinstance(cls, type) and issubclass(cls, CriticBase)):
+            out[name] = PluginError(f"cfu.critics plugin {name!r} is {cls!r}, not a CriticBase subclass")
+    return out
+
+
 def build_critic(config: CriticConfig, where: str = "critics") -> Critic:
     """The critic an entry names, its ``params`` validated (unknown keys refused, key named)."""
-    cls = CRITICS.get(config.name)
+    from .plugins import PluginError
+
+    classes = critic_classes()
+    cls = classes.get(config.name)
     if cls is None:
-        raise ConfigError(f"{where}.name", f"unknown critic {config.name!r}; choose from {sorted(CRITICS)}")
+        raise ConfigError(f"{where}.name", f"unknown critic {config.name!r}; choose from {sorted(classes)}")
+    if isinstance(cls, PluginError):
+        raise ConfigError(f"{where}.name", str(cls))
     params = from_mapping(cls.Params, dict(config.params), f"{where}.params")
     return cls(config, params)
 
@@ -204,7 +231,7 @@ def build_critic(config: CriticConfig, where: str = "critics") -> Critic:
 
 
 @register_critic
-class GoalDistanceCritic(_Base):
+class GoalDistanceCritic(CriticBase):
     """``|p_t - goal|^2`` for every counted state."""
 
     name = "goal_distance"
@@ -215,7 +242,7 @@ class GoalDistanceCritic(_Base):
 
 
 @register_critic
-class TerminalCritic(_Base):
+class TerminalCritic(CriticBase):
     """``|p_T - goal|^2`` of the last state (of the collision state for a rollout that collided;
     none for one that reached the goal)."""
 
@@ -227,7 +254,7 @@ class TerminalCritic(_Base):
 
 
 @register_critic
-class GoalAngleCritic(_Base):
+class GoalAngleCritic(CriticBase):
     """Nav2's goal angle critic: ``|wrap(theta_t - goal_yaw)|`` [rad] for the states within
     ``threshold_m`` of a goal that has a heading (nothing for one without), so the car arrives
     facing the goal's heading; a car cannot turn on the spot, so it pays for it on the approach."""
@@ -247,15 +274,15 @@ class GoalAngleCritic(_Base):
         return CriticScore(per_state=np.where(near, err, F32(0.0)).astype(F32))
 
 
-def _flat_penalty(critic: "_Base", raw: np.ndarray) -> np.ndarray:
+def _flat_penalty(critic: "CriticBase", raw: np.ndarray) -> np.ndarray:
     """A collision critic's cost: a collision state (raw ``inf``) pays the flat ``params.penalty``;
     weight and power shape only the other states' raw scores."""
     collide = np.isinf(raw)
-    return np.where(collide, F32(critic.params.penalty), _Base.scaled(critic, np.where(collide, F32(0.0), raw)))
+    return np.where(collide, F32(critic.params.penalty), CriticBase.scaled(critic, np.where(collide, F32(0.0), raw)))
 
 
 @register_critic
-class ObstacleCritic(_Base):
+class ObstacleCritic(CriticBase):
     """Footprint occupancy ``O(x_t)`` of the local costmap: above ``threshold`` a collision (flat
     ``penalty``, the rollout stops there), below it ``O`` itself (keep clear of obstacles).
 
@@ -288,7 +315,7 @@ class ObstacleCritic(_Base):
 
 
 @register_critic
-class DynamicObstacleCritic(_Base):
+class DynamicObstacleCritic(CriticBase):
     """Moving obstacles (tracked people): rollout state ``t`` against each track's predicted disc at
     ``t`` (:mod:`cfu.moving`: the person's radius inflated by the prediction's uncertainty), with
     the footprint's discs. Overlap is a collision (flat ``penalty``, the rollout stops there, so
@@ -430,7 +457,7 @@ def _point_at(path: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 @register_critic
-class PathFollowCritic(_Base):
+class PathFollowCritic(CriticBase):
     """Progress along the route: the distance from the last counted state to the route point
     ``lookahead_m`` ahead of the robot's own projection (Nav2's PathFollowCritic: pull towards a
     point further down the path). Off within ``goal_radius_m`` of the goal, where the goal critics
@@ -455,7 +482,7 @@ class PathFollowCritic(_Base):
 
 
 @register_critic
-class PathAlignCritic(_Base):
+class PathAlignCritic(CriticBase):
     """Staying on the route: mean over the rollout of each state's distance to it (Nav2's
     PathAlignCritic). Off within ``goal_radius_m`` of the goal (a blocked route is the mission's
     to replan: :func:`cfu.mission.route_blocked`). ``point_step``: every how many states are
@@ -481,7 +508,7 @@ class PathAlignCritic(_Base):
 
 
 @register_critic
-class PathAngleCritic(_Base):
+class PathAngleCritic(CriticBase):
     """Facing along the route: the heading error of each state against the route's direction at
     its nearest point, beyond ``tolerance_rad`` (Nav2's PathAngleCritic, per state; every
     ``point_step``-th state, as :class:`PathAlignCritic`: give both the same step and they share

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cfu.configuration import ConfigError, from_mapping, load_yaml
-from cfu.controllers import CONTROLLER_NAMES, ControllerConfig
+from cfu.controllers import ControllerConfig, controller_spec
 from cfu.crowd import CrowdConfig
 from cfu.inference import SessionConfig
 from cfu.mission import MissionConfig
@@ -147,7 +147,7 @@ class OverloadConfig:
 @dataclass(frozen=True)
 class ControlSection:
     rate_hz: float = field(default=10.0, metadata={"range": (1.0, 200.0)})
-    controller: str = field(default="cfu-mppi", metadata={"choices": CONTROLLER_NAMES})
+    controller: str = "cfu-mppi"  # a built-in (cfu.controllers.CONTROLLER_NAMES) or a cfu.controllers plugin
     goal_xy_m: tuple[float, float] | None = None  # pose frame; the command line or `cfu-onboard ctl goal` may set it
     # A route to the goal: waypoints in the pose frame (the goal is its last point unless goal_xy_m is set).
     route_xy_m: tuple[tuple[float, float], ...] | None = None
@@ -185,6 +185,12 @@ class ControlSection:
     # with spare cores, slower on a saturated CPU (docs/design.md).
     plan_process: bool = False
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        try:
+            controller_spec(self.controller)
+        except ValueError as exc:
+            raise ConfigError("control.controller", str(exc)) from None
 
 
 @dataclass(frozen=True)

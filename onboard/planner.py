@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cfu.controllers import CONTROLLERS, Controller, ControllerConfig, ControlResult, make_controller
+from cfu.controllers import Controller, ControllerConfig, ControlResult, controller_spec, make_controller
 from cfu.inference import OnnxSampler, SessionInfo, load_sampler
 from cfu.costs import FootprintTable
 from cfu.mission import route_blocked
@@ -43,6 +43,18 @@ def load_robot_sampler(config: RobotConfig, mpc: ControllerConfig | None = None)
                         map_size=spec.size_cells, map_resolution_m=spec.resolution_m)
 
 
+def plugin_sampler(name: str, vehicle):
+    """The initialiser sampler ``name`` from a ``cfu.samplers`` entry point (``f(vehicle) -> sampler``)."""
+    from cfu.plugins import PluginError, plugins
+
+    factory = plugins("cfu.samplers").get(name)
+    if factory is None:
+        raise ValueError(f"no sampler {name!r}: built-in are 'cfu' and 'c-uniform'; others come from cfu.samplers entry points")
+    if isinstance(factory, PluginError):
+        raise ValueError(str(factory))
+    return factory(vehicle)
+
+
 def planning_mpc(config: RobotConfig) -> ControllerConfig:
     """The controller's settings as the robot plans with them: within the safety layer's steering
     rate when ``control.plan_steer_rate`` (the lower of it and ``mpc.max_steer_rate_radps``)."""
@@ -62,7 +74,7 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
     (listing the graphs that are shipped)."""
     name = config.control.controller
     mpc = planning_mpc(config)
-    spec = CONTROLLERS[name]
+    spec = controller_spec(name)
     session = None
     samplers = {}
     if spec.initialiser == "cfu":
@@ -70,6 +82,8 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
         session = samplers["cfu"].info
     elif spec.initialiser == "c-uniform":
         samplers["c-uniform"] = cuniform_sampler(mpc.vehicle)
+    elif spec.initialiser is not None:
+        samplers[spec.initialiser] = plugin_sampler(spec.initialiser, mpc.vehicle)
     return make_controller(name, mpc, samplers, seed=config.control.seed), session
 
 

@@ -11,7 +11,7 @@ from cfu.configuration import ConfigError, from_mapping
 from cfu.controllers import ControllerConfig, make_controller
 from cfu.costs import CostConfig, FootprintTable, TrajectoryCost
 from cfu.critics import CRITICS, CriticConfig, CriticScore, build_critic, register_critic
-from cfu.critics import _Base as CriticBase
+from cfu.critics import CriticBase
 from cfu.envs import BarnSettings, generate_barn_env
 from cfu.perception import LidarSpec, LocalMapSpec, build_local_map, local_map_from_scan, simulate_scan
 from cfu.samplers import SampleRequest, cuniform_sampler
