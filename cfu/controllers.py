@@ -109,15 +109,15 @@ NOISE_SAMPLERS = {"gaussian": GaussianSampler, "nln": NLNSampler}
 class ControllerConfig:
     """Settings of every controller (reference values of the paper)."""
 
-    budget: int = field(default=4096, metadata={"range": (2, 10**6)})
+    budget: int = field(default=4096, metadata={"range": (2, 10**6)})  # samples K per cycle (the overload policy may use fewer)
     split: float = field(default=0.5, metadata={"range": (0.0, 1.0)})  # share of the budget for the initialiser
-    horizon_s: float = field(default=1.2, metadata={"range": (0.01, 60.0)})
-    dt_s: float = field(default=0.1, metadata={"range": (1e-3, 10.0)})
-    temperature: float = field(default=0.5, metadata={"range": (1e-9, None)})
+    horizon_s: float = field(default=1.2, metadata={"range": (0.01, 60.0)})  # the rollouts' length
+    dt_s: float = field(default=0.1, metadata={"range": (1e-3, 10.0)})  # the rollouts' time step
+    temperature: float = field(default=0.5, metadata={"range": (1e-9, None)})  # MPPI's lambda: lower weights the best samples more
     sigma: tuple[float, float] = (0.5, 0.1)  # accel [m/s^2], steer [rad]
-    n_opt: int = field(default=1, metadata={"range": (0, 100)})
-    ln_mean: float = field(default=1.0, metadata={"range": (1e-6, None)})
-    ln_std: float = field(default=2.0, metadata={"range": (0.0, None)})
+    n_opt: int = field(default=1, metadata={"range": (0, 100)})  # MPPI refinement iterations per cycle
+    ln_mean: float = field(default=1.0, metadata={"range": (1e-6, None)})  # Log-MPPI: the log-normal factor's mean
+    ln_std: float = field(default=2.0, metadata={"range": (0.0, None)})  # Log-MPPI: the log-normal factor's std
     warm_start_candidate: bool = True  # hybrids also consider the shifted previous nominal
     #: The actuator's steering slew limit [rad/s]: the refinement's samples (and so the executed
     #: plan) turn at most this fast from the steering held now (``command(steer_rad=...)``), so a

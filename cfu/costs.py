@@ -42,9 +42,9 @@ F32 = np.float32
 class FootprintSpec:
     """A rectangle in the body frame (origin at the rear axle, x forward)."""
 
-    length_m: float = field(default=0.50, metadata={"range": (0.01, 10.0)})
-    width_m: float = field(default=0.30, metadata={"range": (0.01, 10.0)})
-    rear_offset_m: float = field(default=0.10, metadata={"range": (0.0, 10.0)})
+    length_m: float = field(default=0.50, metadata={"range": (0.01, 10.0)})  # the footprint's length
+    width_m: float = field(default=0.30, metadata={"range": (0.01, 10.0)})  # the footprint's width
+    rear_offset_m: float = field(default=0.10, metadata={"range": (0.0, 10.0)})  # from the rear axle back to the footprint's rear edge
     discs: int = field(default=0, metadata={"range": (0, 64)})  # 0: ceil(length / width) + 1
 
     def points(self, spacing_m: float = 0.05) -> np.ndarray:
@@ -63,9 +63,9 @@ class FootprintSpec:
 class CostConfig:
     """The critics and how their sum is accumulated; each critic entry is configured in YAML."""
 
-    critics: tuple[CriticConfig, ...] = DEFAULT_CRITICS
-    goal_tolerance_m: float = field(default=0.15, metadata={"range": (0.0, None)})
-    early_exit: bool = True
+    critics: tuple[CriticConfig, ...] = DEFAULT_CRITICS  # the cost terms (cfu.critics; plugins too): name, weight, power, params
+    goal_tolerance_m: float = field(default=0.15, metadata={"range": (0.0, None)})  # the goal critic's tolerance
+    early_exit: bool = True  # a rollout's cost stops accumulating at its collision
     footprint: FootprintSpec = FootprintSpec()
 
     def __post_init__(self) -> None:

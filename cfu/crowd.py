@@ -85,16 +85,16 @@ class CrowdConfig:
     tracks: str = ""  # a track file (docs/crowds.md); when set, the generator's keys are unused
     tracks_time_offset_s: float = 0.0  # world time = file time + this
     tracks_offset_xy_m: tuple[float, float] = (0.0, 0.0)  # world xy = R(rotation) file xy + this
-    tracks_rotation_deg: float = 0.0
+    tracks_rotation_deg: float = 0.0  # rotation of the replayed tracks about the map origin (after the offset)
     density_per_m2: float = field(default=0.0, metadata={"range": (0.0, 3.0)})  # 0: nobody
     speed_mps: tuple[float, float] = field(default=(0.8, 1.6), metadata={"range": (0.0, 5.0)})  # desired, uniform
     radius_m: tuple[float, float] = field(default=(0.2, 0.3), metadata={"range": (0.05, 1.0)})  # uniform
     reactive: bool = False  # whether people see and avoid the robot
     area_m: tuple[float, float, float, float] = (-5.0, -5.0, 5.0, 5.0)  # (x_min, y_min, x_max, y_max) where people walk
-    flow: str = field(default="crossing", metadata={"choices": ("crossing", "random")})
+    flow: str = field(default="crossing", metadata={"choices": ("crossing", "random")})  # crossing: people walk across flow_axis_deg; random: between random goals
     flow_axis_deg: float = 90.0  # crossing: the streams run along this axis, one each way
-    seed: int = field(default=0, metadata={"range": (0, None)})
-    relaxation_time_s: float = field(default=0.5, metadata={"range": (0.05, 10.0)})
+    seed: int = field(default=0, metadata={"range": (0, None)})  # the generated crowd's random seed
+    relaxation_time_s: float = field(default=0.5, metadata={"range": (0.05, 10.0)})  # social force: how fast a person returns to its desired velocity
     max_speed_factor: float = field(default=1.3, metadata={"range": (1.0, 5.0)})  # |v| <= this x desired speed
     person_strength_mps2: float = field(default=2.1, metadata={"range": (0.0, 1000.0)})  # A
     person_range_m: float = field(default=0.3, metadata={"range": (0.01, 10.0)})  # B

@@ -42,11 +42,11 @@ F32 = np.float32
 class BicycleParams:
     """Vehicle parameters in SI units (defaults: the F1TENTH-size car of the reference)."""
 
-    wheelbase_m: float = field(default=0.324, metadata={"range": (1e-3, None)})
-    max_steer_rad: float = field(default=math.radians(30.0), metadata={"range": (1e-3, 1.5)})
-    max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, None)})
-    min_speed_mps: float = field(default=0.0, metadata={"range": (None, None)})
-    max_speed_mps: float = field(default=2.5, metadata={"range": (0.0, None)})
+    wheelbase_m: float = field(default=0.324, metadata={"range": (1e-3, None)})  # front to rear axle
+    max_steer_rad: float = field(default=math.radians(30.0), metadata={"range": (1e-3, 1.5)})  # steering limit at the wheels
+    max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, None)})  # acceleration limit (both signs)
+    min_speed_mps: float = field(default=0.0, metadata={"range": (None, None)})  # slowest speed the controller plans (negative: reverse)
+    max_speed_mps: float = field(default=2.5, metadata={"range": (0.0, None)})  # fastest speed the controller plans
 
     def __post_init__(self) -> None:
         if self.min_speed_mps > self.max_speed_mps:

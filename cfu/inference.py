@@ -44,13 +44,13 @@ def default_model_dir() -> Path:
 
 @dataclass(frozen=True)
 class SessionConfig:
-    providers: tuple[str, ...] = PREFERRED_PROVIDERS
-    intra_op_threads: int = field(default=2, metadata={"range": (0, 256)})
-    inter_op_threads: int = field(default=1, metadata={"range": (0, 256)})
+    providers: tuple[str, ...] = PREFERRED_PROVIDERS  # onnxruntime execution providers, in order of preference (the first that runs is used)
+    intra_op_threads: int = field(default=2, metadata={"range": (0, 256)})  # onnxruntime threads inside an operator (0: onnxruntime decides)
+    inter_op_threads: int = field(default=1, metadata={"range": (0, 256)})  # threads across operators
     allow_spinning: bool = False  # the control loop shares its cores with the drivers
-    trt_fp16: bool = True
+    trt_fp16: bool = True  # TensorRT builds the engine in FP16
     trt_engine_cache_dir: str = ""  # "" = next to the model, in <model>.trt_cache
-    trt_max_workspace_bytes: int = field(default=1 << 30, metadata={"range": (1 << 20, None)})
+    trt_max_workspace_bytes: int = field(default=1 << 30, metadata={"range": (1 << 20, None)})  # TensorRT's build workspace
     # TensorRT builds an engine for the shapes it has seen: declare the sample axis' range and warm
     # up at the size the controller uses, so no engine is rebuilt inside a control cycle.
     min_k: int = field(default=64, metadata={"range": (1, 1 << 20)})

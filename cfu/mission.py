@@ -32,9 +32,9 @@ F32 = np.float32
 class MissionConfig:
     """How a route is followed (SI units)."""
 
-    lookahead_m: float = field(default=2.0, metadata={"range": (0.1, 100.0)})
-    horizon_m: float = field(default=4.0, metadata={"range": (0.1, 100.0)})
-    search_window_m: float = field(default=3.0, metadata={"range": (0.1, 1000.0)})
+    lookahead_m: float = field(default=2.0, metadata={"range": (0.1, 100.0)})  # the goal the controller gets: this far along the route ahead
+    horizon_m: float = field(default=4.0, metadata={"range": (0.1, 100.0)})  # the route ahead given to the path critics
+    search_window_m: float = field(default=3.0, metadata={"range": (0.1, 1000.0)})  # the robot's place on the route is searched at most this far ahead of the last one
     # The route counts as blocked when the robot's footprint, placed on it within block_check_m
     # ahead, overlaps the local costmap by more than block_occupancy; a new route is planned
     # around what the local map shows, at most every replan_interval_s.

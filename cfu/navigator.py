@@ -41,7 +41,7 @@ F32 = np.float32
 class NavigatorConfig:
     """Goal checking, progress checking and recovery (SI units; Nav2's defaults where it has them)."""
 
-    goal_xy_tolerance_m: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
+    goal_xy_tolerance_m: float = field(default=0.25, metadata={"range": (0.01, 10.0)})  # arrived within this distance of the goal (control.goal_tolerance_m sets it on the robot)
     goal_yaw_tolerance_rad: float = field(default=0.25, metadata={"range": (0.01, math.pi)})  # used when the goal has a yaw
     stopped_speed_mps: float = field(default=0.1, metadata={"range": (0.0, 10.0)})  # |v| below this is "stopped"
     # The final approach: the speed is capped at sqrt(2 a d) on the remaining distance d, so the car

@@ -44,11 +44,11 @@ class PlannerConfig:
 
     inflation_m: float = field(default=0.3, metadata={"range": (0.0, 10.0)})  # the footprint's half diagonal (0.29 m) + margin
     clearance_m: float = field(default=0.6, metadata={"range": (0.0, 10.0)})  # beyond the inflation, cost falls to 1
-    clearance_weight: float = field(default=3.0, metadata={"range": (0.0, 1000.0)})
-    unknown_is_occupied: bool = True
-    waypoint_spacing_m: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
-    smoothing_passes: int = field(default=30, metadata={"range": (0, 10_000)})
-    smoothing_gain: float = field(default=0.3, metadata={"range": (0.0, 0.5)})
+    clearance_weight: float = field(default=3.0, metadata={"range": (0.0, 1000.0)})  # cost per metre 1 + w (1 - c / clearance_m)^2 at clearance c (higher: routes keep farther from walls)
+    unknown_is_occupied: bool = True  # map cells of unknown occupancy count as obstacles
+    waypoint_spacing_m: float = field(default=0.25, metadata={"range": (0.01, 10.0)})  # the route's waypoints this far apart
+    smoothing_passes: int = field(default=30, metadata={"range": (0, 10_000)})  # passes of the route smoother
+    smoothing_gain: float = field(default=0.3, metadata={"range": (0.0, 0.5)})  # each pass moves a waypoint this fraction of its Laplacian (where it stays clear)
     # "hybrid": Hybrid A* when the start has a heading; "grid": always the grid search.
     method: str = field(default="hybrid", metadata={"choices": ("hybrid", "grid")})
     # The tightest arc of a hybrid route: the car's 0.561 m (0.324 m wheelbase, 30 deg) + a tracking margin.

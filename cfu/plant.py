@@ -39,11 +39,11 @@ __all__ = ["PlantConfig", "ActuatorInput", "Plant", "footprint_collides", "driva
 class PlantConfig:
     """The actuator model of the plant (SI units; 0 for a rate or lag means "instant")."""
 
-    speed_tau_s: float = field(default=0.15, metadata={"range": (0.0, 10.0)})
-    max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, 100.0)})
-    coast_decel_mps2: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
-    brake_decel_mps2: float = field(default=4.0, metadata={"range": (0.0, 100.0)})
-    steer_rate_radps: float = field(default=6.0, metadata={"range": (0.0, 1000.0)})
+    speed_tau_s: float = field(default=0.15, metadata={"range": (0.0, 10.0)})  # the speed loop's time constant (the VESC in rpm mode)
+    max_accel_mps2: float = field(default=3.0, metadata={"range": (0.0, 100.0)})  # the drive's acceleration limit
+    coast_decel_mps2: float = field(default=1.0, metadata={"range": (0.0, 100.0)})  # deceleration with the motor released (rolling friction)
+    brake_decel_mps2: float = field(default=4.0, metadata={"range": (0.0, 100.0)})  # deceleration when the ECU brakes
+    steer_rate_radps: float = field(default=6.0, metadata={"range": (0.0, 1000.0)})  # the servo's slew rate
 
     @classmethod
     def ideal(cls) -> "PlantConfig":

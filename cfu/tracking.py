@@ -80,10 +80,10 @@ _INFEASIBLE = 1e9
 class TrackerConfig:
     """People tracking from the LiDAR (see the module docstring for how each key is used)."""
 
-    enabled: bool = True
-    segment_gap_m: float = field(default=0.3, metadata={"range": (0.01, 5.0)})
-    min_points: int = field(default=3, metadata={"range": (1, 10_000)})
-    max_object_size_m: float = field(default=1.2, metadata={"range": (0.05, 20.0)})
+    enabled: bool = True  # track what moves in the scans (people)
+    segment_gap_m: float = field(default=0.3, metadata={"range": (0.01, 5.0)})  # neighbouring returns farther apart start a new segment
+    min_points: int = field(default=3, metadata={"range": (1, 10_000)})  # segments with fewer returns are noise
+    max_object_size_m: float = field(default=1.2, metadata={"range": (0.05, 20.0)})  # segments larger than this are structure, not people
     # How far a segment bulges towards the sensor from its chord, as a share of the chord: about
     # 0.5 for the near side of a disc (0.2 for a quarter of it), 0 for a straight piece of wall.
     min_bulge_ratio: float = field(default=0.1, metadata={"range": (0.0, 1.0)})

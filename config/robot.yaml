@@ -1,5 +1,7 @@
 # CFU-Onboard on the robot: RPLIDAR S2 (serial), Vicon (UDP), VESC (CAN), Jetson AGX Orin.
 # Units are SI. Every key is validated on load; `cfu-onboard check-config config/robot.yaml`.
+# yaml-language-server: $schema=robot.schema.json
+# (the keys: docs/config.md; every default: `cfu-onboard check-config --defaults`)
 lidar:
   driver:
     port: /dev/rplidar          # udev rule for the CP2102 bridge (docs/jetson.md)

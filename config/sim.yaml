@@ -1,5 +1,6 @@
 # The simulated robot (`cfu-onboard --sim`): the real runtime against the protocol fakes.
 # The LiDAR port, Vicon address and CAN channel are replaced by the fakes' at run time.
+# yaml-language-server: $schema=robot.schema.json
 lidar:
   mount: {x_m: 0.20, y_m: 0.0, yaw_rad: 0.0}
   stale_after_s: 0.25

@@ -61,8 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
     r.add_argument("log", type=Path)
     c = sub.add_parser("check-config", help="validate a configuration file and what it names (model, world, run folder, Vicon, CAN)")
-    c.add_argument("file", type=Path)
+    c.add_argument("file", type=Path, nargs="?", help="the configuration (YAML) to check")
     c.add_argument("--sim", action="store_true", help="check it as a simulator configuration")
+    c.add_argument("--defaults", action="store_true", help="print every key at its default (YAML) and exit (reference: docs/config.md)")
     t = sub.add_parser("ctl", help="send a command to the running service (its command socket)")
     t.add_argument("--socket", type=Path, default=None, help="the command socket (default: $RUNTIME_DIRECTORY/control.sock or /run/cfu-onboard/control.sock)")
     ts = t.add_subparsers(dest="ctl_command", required=True)
@@ -331,6 +332,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        if args.command == "check-config" and args.defaults:
+            from .config_docs import defaults_yaml
+
+            print(defaults_yaml(), end="")
+            return 0
+        if args.command == "check-config" and args.file is None:
+            print("cfu-onboard check-config: give a configuration FILE (or --defaults)", file=sys.stderr)
+            return 2
         if args.command == "check-config":
             problems = check_config(args.file, args.sim)
             for p in problems:
