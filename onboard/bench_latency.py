@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from cfu.controllers import make_controller
-from cfu.inference import OnnxSampler, SessionConfig, make_session
+from cfu.inference import SessionConfig, make_session
 from cfu.machine import describe, in_fresh_process
 from cfu.perception import LidarSpec, local_map_from_scan, simulate_scan
 from cfu.samplers import cuniform_sampler
