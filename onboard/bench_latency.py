@@ -36,6 +36,9 @@ from cfu.samplers import cuniform_sampler
 
 __all__ = ["main", "measure", "measure_tracker", "machine_header"]
 
+#: The robot service's configuration (systemd/cfu-onboard.service): the default where it exists.
+SERVICE_CONFIG = Path("/etc/cfu-onboard/robot.yaml")
+
 F32 = np.float32
 CONTROLLERS = ("mppi", "cu-mppi", "cfu-mppi")
 
@@ -231,7 +234,7 @@ def _tracker_line(tr: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="cfu-bench-latency", description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default=None, help="robot configuration (default: config/robot.yaml)")
+    p.add_argument("--config", default=None, help=f"robot configuration (default: {SERVICE_CONFIG} where it exists, else config/robot.yaml)")
     p.add_argument("--model", default=None, help="a sampler graph (default: the configuration's, i.e. the shipped one for its horizon)")
     p.add_argument("--paper-model", type=Path, default=None, help="folder of an exported paper-size network (export-model --random-init paper)")
     p.add_argument("--threads", default="1,2", help="intra-op thread counts, each in its own process (default 1,2)")
@@ -241,7 +244,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from .cli import _default_config
 
-    config = args.config or str(_default_config(False))
+    found = next((c for c in (SERVICE_CONFIG, _default_config(False)) if c is not None and Path(c).exists()), None)
+    config = args.config or (str(found) if found else None)
+    if config is None:
+        print(f"cfu-bench-latency: no configuration: give --config (the service's is {SERVICE_CONFIG})", file=sys.stderr)
+        return 2
     ks = tuple(int(k) for k in args.ks.split(","))
     header = machine_header()
     print(f"machine: {header['cpu']}, {header['cores']} cores, load {header['load_avg']}, onnxruntime {header['onnxruntime']}", file=sys.stderr)
@@ -250,6 +257,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"measuring at {threads} intra-op thread(s) in a fresh process ...", file=sys.stderr)
         runs.append(in_fresh_process(measure, config, threads, args.iters, ks, args.model))
     report = {"config": config, "runs": runs}
+    failed = [r["error"] for r in runs if "error" in r]
+    if failed:
+        print(f"cfu-bench-latency: the measurement failed: {failed[0]}", file=sys.stderr)
+        return 1
     print("measuring the people tracker in a fresh process ...", file=sys.stderr)
     report["tracker"] = in_fresh_process(measure_tracker, args.iters)
     if args.paper_model is not None and runs and "steps" in runs[0]:
