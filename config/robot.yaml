@@ -36,6 +36,7 @@ actuator:
       erpm_per_mps: 4000.0      # calibrate: pole pairs x gear ratio x 60 / wheel circumference
       servo_gain_per_rad: 0.9   # calibrate: servo position per rad at the wheels (0.5 = centre)
       timeout_s: 0.25           # set the same in the VESC configuration
+      timeout_brake_current_a: 10.0  # PLACEHOLDER (issue 28): brake on the VESC's own timeout; set the same in the VESC configuration
 model:
   path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
   session:

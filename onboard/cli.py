@@ -80,8 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(path: Path | None, sim: bool):
+def _load(path: Path | None, sim: bool, announce: bool = True):
+    """The configuration at ``path``, checked as the robot's unless ``sim``: the safety limits
+    (onboard.limits) included, each ``unsafe_overrides`` entry logged as a warning (``announce``)."""
     from .config import ConfigError, load_config
+    from .limits import check_limits
 
     path = path or _default_config(sim)
     try:
@@ -97,7 +100,19 @@ def _load(path: Path | None, sim: bool):
             config.pose.vicon.check_exposure()
         except ValueError as exc:
             raise StartupError(f"configuration error: {path}: pose.vicon: {exc}") from exc
+        try:
+            overridden = check_limits(config)
+        except ConfigError as exc:
+            raise StartupError(f"configuration error: {exc.in_file(path)}") from exc
+        if announce:
+            for line in override_lines(overridden):
+                log.warning("%s: %s", path, line)
     return config, path
+
+
+def override_lines(overridden) -> list[str]:
+    """What a start and check-config print for each overridden safety limit."""
+    return [f"UNSAFE OVERRIDE {b.describe()}; reason: {b.reason}" for b in overridden]
 
 
 def _has_sim_section(path: Path) -> bool:
@@ -140,9 +155,14 @@ def check_config(path: Path, sim: bool) -> list[str]:
 
     problems = []
     try:
-        config, _ = _load(path, sim)
+        config, _ = _load(path, sim, announce=False)
     except StartupError as exc:
         return [str(exc)]
+    if not sim:
+        from .limits import breaches
+
+        for line in override_lines(b for b in breaches(config) if b.reason is not None):
+            print(f"cfu-onboard: {path}: {line}", file=sys.stderr)
     from .planner import build_controller
 
     try:
@@ -240,7 +260,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
         if run_dir:
             lg = config.log
             try:
-                run_log = RunLog(run_dir / "run.jsonl", lg.log_scans, lg.scan_decimation, lg.max_bytes, lg.backups)
+                run_log = RunLog.for_config(run_dir, lg)
             except OSError as exc:
                 raise StartupError(f"log.run_dir: {run_dir}: {exc.strerror or exc}") from exc
         core = ControlCore(config, None, mission, planner=planner)
@@ -344,11 +364,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "ctl":
             return _ctl(args)
         if args.command == "replay":
-            from .replay import replay
+            from .replay import replay, replay_ok
 
             report = replay(args.log)
             print(json.dumps(report, indent=1))
-            return 0 if report["agreement"] >= 0.99 else 1
+            return 0 if replay_ok(report) else 1
         config, path = _load(args.config, args.sim)
         if args.controller:
             from .config import ConfigError, config_from_dict

@@ -206,9 +206,17 @@ class LogSection:
     run_dir: str = ""  # "" = no run log
     log_scans: bool = True
     scan_decimation: int = field(default=1, metadata={"range": (1, 100)})
-    # run.jsonl rolls over to run.jsonl.1 .. .N at this size; a start keeps the previous run's as .1
-    max_bytes: int = field(default=64 * 1024 * 1024, metadata={"range": (1024, 1 << 40)})
-    backups: int = field(default=5, metadata={"range": (1, 100)})
+    # Each run writes run-<start>-<stamp>-<part>.jsonl (run.jsonl links to the current one), a new
+    # part at max_bytes, each beginning with the config record. The folder keeps max_total_bytes:
+    # the oldest ordinary runs go first; a crash loop's first run and runs that latched a fault
+    # stay longest (onboard.runlog).
+    max_bytes: int = field(default=64 * 1024 * 1024, metadata={"range": (1 << 16, 1 << 40)})  # the config record alone is ~8 KB
+    max_total_bytes: int = field(default=384 * 1024 * 1024, metadata={"range": (3 << 16, 1 << 42)})
+
+    def __post_init__(self) -> None:
+        if self.max_total_bytes < 3 * self.max_bytes:
+            raise ValueError(f"max_total_bytes ({self.max_total_bytes}) must hold at least 3 parts of max_bytes ({self.max_bytes}): "
+                             "the current one, a crash loop's first run and one more")
 
 
 @dataclass(frozen=True)
@@ -249,6 +257,9 @@ class RobotConfig:
     safety: SafetySection = SafetySection()
     log: LogSection = LogSection()
     sim: SimSection = SimSection()
+    # Keys allowed to break their safety limit (onboard.limits), each with a reason: refused
+    # outside this list on the robot, printed at every start and by check-config.
+    unsafe_overrides: dict[str, str] = field(default_factory=dict)
 
     @property
     def period_s(self) -> float:

@@ -6,6 +6,12 @@ route, the budget K, the steering last sent) and the command it planned. Replayi
 the same seed and plans again from the logged inputs; with identical inputs and random draws the
 commands agree exactly, so any difference points at nondeterminism or at a changed controller.
 The per-critic breakdown of each logged cycle is reported next to the replayed one.
+
+Every file of a run replays on its own (onboard.runlog): a later part begins with the config
+record (``part`` > 0, ``continues``: the file before) and the scans its first cycles plan from.
+The controller's random draws and warm start carry over from the part before, which this file
+does not hold: a later part's commands are planned again and compared, but agreement is exact
+only for a run's first part (``exact`` in the report).
 """
 
 from __future__ import annotations
@@ -22,9 +28,9 @@ from .config import RobotConfig
 from .estimation import StampedPose
 from .core import ControlCore
 from .planner import build_controller
-from .runtime import scan_arrays
+from .runlog import scan_arrays
 
-__all__ = ["replay", "read_log"]
+__all__ = ["read_log", "replay", "replay_ok"]
 
 
 def read_log(path: str | Path) -> list[dict]:
@@ -44,6 +50,7 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
     if header is None:
         raise ValueError(f"{path}: no config record (not a cfu-onboard run log)")
     config = from_mapping(RobotConfig, header["config"])
+    part = int(header.get("part") or 0)
     controller, _ = build_controller(config)
     core = ControlCore(config, controller)
     planner = core.planner
@@ -87,4 +94,11 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
                 top = max(chosen, key=chosen.get)
                 decided[top] = decided.get(top, 0) + 1
     return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff,
-            "stopped_at_missing_scan_t": gap, "largest_critic_of_chosen": decided, "log": str(path)}
+            "stopped_at_missing_scan_t": gap, "largest_critic_of_chosen": decided, "log": str(path),
+            "part": part, "continues": header.get("continues"), "exact": part == 0,
+            "unsafe_overrides": header.get("unsafe_overrides") or []}
+
+
+def replay_ok(report: dict) -> bool:
+    """A run's first part agrees (>= 99 % of the cycles); a later part replays every cycle it holds."""
+    return report["agreement"] >= 0.99 if report["exact"] else report["stopped_at_missing_scan_t"] is None

@@ -26,18 +26,14 @@ when the compute thread hangs (it is a daemon thread; nobody waits for it).
 from __future__ import annotations
 
 import asyncio
-import base64
-import json
 import logging
 import math
-import os
 import queue
 import signal
 import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -46,6 +42,7 @@ from drivers._util import name_os_thread
 
 from .config import RobotConfig
 from .core import ControlCore, CycleOutput
+from .runlog import RunLog, scan_arrays  # re-exported: the run log lived here
 from .safety import Deadman
 from .sdnotify import Notifier
 
@@ -115,104 +112,6 @@ class LatencyStats:
     def recent_p50_ms(self, n: int = 100) -> float:
         recent = list(self.latency_s)[-n:]
         return float(np.median(recent) * 1000.0) if recent else math.nan
-
-
-class RunLog:
-    """JSON-lines record of a run (scans, poses, commands) that ``cfu-onboard replay`` reads back.
-
-    A start keeps the previous run's log (``run.jsonl`` -> ``run.jsonl.1`` -> ...), and a log that
-    grows past ``max_bytes`` rolls over the same way, so a restart never erases the log of the
-    crash that caused it and the disk cannot fill. Write errors are logged once and the run goes on
-    without a log (the robot's safety never depends on the disk).
-    """
-
-    def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1, max_bytes: int = 64 << 20, backups: int = 5):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.max_bytes = max_bytes
-        self.backups = backups
-        self._rotate()
-        self._f = open(self.path, "w", buffering=1 << 16)
-        self._bytes = 0
-        self.log_scans = log_scans
-        self.scan_decimation = scan_decimation
-        self._scan_count = 0
-        self._logged_scans: deque[int] = deque(maxlen=64)
-        self.failed = False
-
-    def _rotate(self) -> None:
-        if not self.path.exists():
-            return
-        for i in range(self.backups - 1, 0, -1):
-            older = self.path.with_name(f"{self.path.name}.{i}")
-            if older.exists():
-                os.replace(older, self.path.with_name(f"{self.path.name}.{i + 1}"))
-        os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
-
-    def header(self, config, mission) -> None:
-        """The record ``cfu-onboard replay`` starts from: the configuration and the mission."""
-        from cfu.configuration import to_mapping
-
-        self.write("config", config=to_mapping(config), goal_xy_m=list(map(float, mission.goal)) if mission else None,
-                   route_xy_m=mission.route.tolist() if mission is not None and mission.route is not None else None)
-
-    def write(self, kind: str, **fields) -> None:
-        if self.failed:
-            return
-        line = json.dumps({"type": kind, **fields}, separators=(",", ":")) + "\n"
-        try:
-            if self._bytes + len(line) > self.max_bytes:
-                self._f.close()
-                self._rotate()
-                self._f = open(self.path, "w", buffering=1 << 16)
-                self._bytes = 0
-            self._f.write(line)
-            self._bytes += len(line)
-        except OSError as exc:
-            self.failed = True
-            log.error("run log %s: write failed (%s); the run continues without a log", self.path, exc)
-
-    def scan(self, scan, force: bool = False) -> bool:
-        """Log a scan (decimated unless ``force``, never twice); returns whether it was written."""
-        if scan.sequence in self._logged_scans:
-            return False
-        if not force:
-            self._scan_count += 1
-            if not self.log_scans or (self._scan_count - 1) % self.scan_decimation:
-                return False
-        # The ranges and angles as base64 of little-endian float32: exact (the replay sees the
-        # scan the controller saw), 3.3x smaller than JSON numbers and ~28x cheaper to write (a
-        # 1600-beam scan: 0.12 ms against 3.3 ms of the control loop's interpreter per revolution).
-        self.write(
-            "scan",
-            stamp_s=scan.stamp_s,
-            duration_s=scan.duration_s,
-            sequence=scan.sequence,
-            ranges_f32le=_b64_f32(scan.ranges_m),
-            angles_f32le=_b64_f32(scan.angles_rad),
-        )
-        self._logged_scans.append(scan.sequence)
-        return True
-
-    def close(self) -> None:
-        try:
-            self._f.close()
-        except OSError:
-            pass
-
-
-def _b64_f32(values) -> str:
-    return base64.b64encode(np.ascontiguousarray(values, dtype="<f4").tobytes()).decode("ascii")
-
-
-def scan_arrays(record: dict) -> tuple[np.ndarray, np.ndarray]:
-    """``(ranges_m, angles_rad)`` (float32) of a run log's scan record (base64 float32, or the
-    JSON lists of older logs, ``None`` for no return)."""
-    if "ranges_f32le" in record:
-        return (np.frombuffer(base64.b64decode(record["ranges_f32le"]), "<f4").astype(np.float32),
-                np.frombuffer(base64.b64decode(record["angles_f32le"]), "<f4").astype(np.float32))
-    ranges = np.array([np.inf if v is None else v for v in record["ranges_m"]], np.float32)
-    return ranges, np.array(record["angles_rad"], np.float32)
 
 
 class CycleIO:

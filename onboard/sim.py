@@ -268,7 +268,7 @@ def _free_can_channel() -> str:
 
 def _run_log(config: RobotConfig, run_dir: Path) -> RunLog:
     lg = config.log
-    return RunLog(run_dir / "run.jsonl", lg.log_scans, lg.scan_decimation, lg.max_bytes, lg.backups)
+    return RunLog.for_config(run_dir, lg)
 
 
 async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float, float] | None = None, time_limit_s: float | None = None,

@@ -346,17 +346,28 @@ def test_the_overload_report_stops_with_the_first_plan_that_keeps_up():
 
 
 def test_the_run_log_keeps_the_previous_runs_and_rolls_over(tmp_path):
+    """Each start writes its own files (run.jsonl links to the current one), a part rolls over at
+    max_bytes and begins with the config record again, and the folder keeps max_total_bytes."""
+    from onboard.config import RobotConfig
+    from onboard.runlog import run_files
+
     path = tmp_path / "run.jsonl"
+    max_bytes = 1 << 16
     for i in range(3):
-        log = RunLog(path, max_bytes=2000, backups=3)
+        log = RunLog(path, max_bytes=max_bytes, max_total_bytes=4 * max_bytes)
+        log.header(RobotConfig(), None)
         log.write("marker", run=i)
         for j in range(100):
-            log.write("filler", j=j, pad="x" * 10)
+            log.write("filler", j=j, pad="x" * 1000)
+        log.write("summary", outcome="stopped", faults={})
         log.close()
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["run.jsonl", "run.jsonl.1", "run.jsonl.2", "run.jsonl.3"]
-    assert all(p.stat().st_size <= 2000 for p in tmp_path.iterdir())
-    assert sum(p.stat().st_size for p in tmp_path.iterdir()) <= 4 * 2000
+    files = run_files(tmp_path)
+    assert path.is_symlink() and path.resolve() == files[-1].path
+    assert sorted({f.run for f in files})[-1] == 3 and [f.part for f in files if f.run == 3] == [0, 1]
+    assert all(f.size <= max_bytes for f in files)
+    assert sum(f.size for f in files) <= 4 * max_bytes
+    assert all(read_log(f.path)[0]["type"] == "config" for f in files)
+    assert read_log(path)[-1]["type"] == "summary"
 
 
 def test_a_logged_scan_reads_back_exactly_and_old_logs_still_read(tmp_path):
