@@ -26,9 +26,11 @@ import operator
 from dataclasses import dataclass
 from typing import Any
 
+import yaml
+
 from cfu.configuration import ConfigError
 
-__all__ = ["LIMITS", "Breach", "Limit", "breaches", "check_limits", "limits_table_markdown", "value_at"]
+__all__ = ["LIMITS", "Breach", "Limit", "as_yaml", "breaches", "check_limits", "limits_table_markdown", "value_at"]
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,14 @@ LIMITS: tuple[Limit, ...] = (
 # fmt: on
 
 
+def as_yaml(value: Any) -> str:
+    """A value as the YAML file writes it (``false``, ``[]``, ``0.25``)."""
+    if isinstance(value, tuple):
+        value = list(value)
+    text = yaml.safe_dump(value, default_flow_style=True).strip()
+    return text.removesuffix("...").strip()
+
+
 def value_at(config: Any, key: str) -> Any:
     """The value at a dotted key (``actuator.actuator.vesc.timeout_s``) of a configuration."""
     value = config
@@ -102,7 +112,7 @@ class Breach:
     reason: str | None  # the unsafe_overrides reason, None: not overridden
 
     def describe(self) -> str:
-        return f"{self.limit.key}: {self.value!r} breaks the limit {self.limit.rule} ({self.limit.why})"
+        return f"{self.limit.key}: {as_yaml(self.value)} breaks the limit {self.limit.rule} ({self.limit.why})"
 
 
 def breaches(config: Any) -> list[Breach]:
@@ -133,13 +143,13 @@ def check_limits(config: Any) -> list[Breach]:
     if refused:
         b = refused[0]
         more = f" (also: {', '.join(r.limit.key for r in refused[1:])})" if refused[1:] else ""
-        raise ConfigError(b.limit.key, f"{b.value!r} breaks the safety limit {b.limit.rule}: {b.limit.why}. Keep to the limit, or list "
+        raise ConfigError(b.limit.key, f"{as_yaml(b.value)} breaks the safety limit {b.limit.rule}: {b.limit.why}. Keep to the limit, or list "
                           f"`{b.limit.key}: \"<reason>\"` under unsafe_overrides: (printed at every start){more}")
     broken = {b.limit.key for b in found}
     for key in overrides:
         if key not in broken:
             value = value_at(config, key) if _applies(config, key) else "(not used by this actuator protocol)"
-            raise ConfigError(f"unsafe_overrides.{key}", f"the value {value!r} keeps to its limits: remove the stale override")
+            raise ConfigError(f"unsafe_overrides.{key}", f"the value {as_yaml(value)} keeps to its limits: remove the stale override")
     return found
 
 

@@ -98,14 +98,18 @@ def _records_from_tail(path: Path) -> list[dict]:
     return [r for r in rows if isinstance(r, dict)]
 
 
-def _first_record(path: Path) -> dict | None:
+def _config_record(path: Path, lines: int = 3) -> dict | None:
+    """A part's config record: its first line, or one of the first few (the simulator writes its
+    own record before it)."""
     try:
         with open(path, "rb") as f:
-            line = f.readline(1 << 24)
-        row = json.loads(line)
+            for _ in range(lines):
+                row = json.loads(f.readline(1 << 24))
+                if isinstance(row, dict) and row.get("type") == "config":
+                    return row
     except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        return None
-    return row if isinstance(row, dict) else None
+        pass
+    return None
 
 
 def classify_run(last_part: Path) -> str:
@@ -205,8 +209,8 @@ class RunLog:
                 outcome, first_crash = "running", False
             else:
                 outcome = classify_run(parts[-1].path)
-                header = _first_record(parts[-1].path) or {}
-                before = header.get("previous_outcome", previous) if header.get("type") == "config" else previous
+                header = _config_record(parts[-1].path)
+                before = header.get("previous_outcome", previous) if header is not None else previous
                 first_crash = outcome == "crash" and before != "crash"
                 previous = outcome
             for f in parts:

@@ -42,6 +42,7 @@ def bus():
     ("    max_steer_rad: 0.5236", "    max_steer_rad: 1.2", "actuator.actuator.max_steer_rad"),  # beyond the servo's travel
     ("    allowed_sources: [192.168.10.1]   # the Vicon PC (Tracker) only: set its address", "", "pose.vicon"),  # 0.0.0.0, anyone
     ("  deadman_timeout_s: 0.2 ", "  deadman_timeout_s: 0.2\n  deadman_timeout_s: 0.1 ", "duplicate key"),
+    ("  stale_after_s: 0.3\n", "  stale_after_s: 0.3\n  jump_margin_m: 10.0\n", "pose.jump_margin_m: 10.0 breaks the safety limit"),  # onboard.limits
 ])
 def test_a_bad_robot_configuration_is_named_and_exits_2(tmp_path, capsys, bus, old, new, key):
     path = _robot(tmp_path, {old: new})
