@@ -26,14 +26,17 @@ when the compute thread hangs (it is a daemon thread; nobody waits for it).
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
+import os
 import queue
 import signal
 import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
