@@ -134,8 +134,10 @@ class RunLog:
     tests have always opened).
     """
 
-    def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1, max_bytes: int = 64 << 20,
+    def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1, max_bytes: int = 64 << 20, *,
                  max_total_bytes: int = 384 << 20, clock=time.time):
+        if max_total_bytes < 3 * max_bytes:  # as LogSection checks: the current part, a first crash, one more
+            raise ValueError(f"max_total_bytes {max_total_bytes} must hold 3 parts of max_bytes {max_bytes}")
         self.path = Path(path)
         self.folder = self.path.parent
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -159,7 +161,7 @@ class RunLog:
     @classmethod
     def for_config(cls, run_dir: str | Path, section) -> RunLog:
         """The run log of a ``log:`` section (:class:`onboard.config.LogSection`) in ``run_dir``."""
-        return cls(Path(run_dir) / LINK_NAME, section.log_scans, section.scan_decimation, section.max_bytes, section.max_total_bytes)
+        return cls(Path(run_dir) / LINK_NAME, section.log_scans, section.scan_decimation, section.max_bytes, max_total_bytes=section.max_total_bytes)
 
     @property
     def current(self) -> Path:
