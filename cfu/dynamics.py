@@ -4,7 +4,7 @@ States are ``(x_m, y_m, theta_rad, v_mps)`` and controls ``(accel_mps2, steer_ra
 REP-103 convention (x forward, y left, angles counter-clockwise). The supervision uses the
 fixed-velocity form with pose ``(x, y, theta)`` and the steering angle as the only action.
 
-Integration follows the reference implementation (``method.md`` section 1): the heading is
+Integration follows the reference implementation (``docs/method.md`` section 1): the heading is
 updated FIRST and the position then moves along the new heading,
 
     theta' = wrap(theta + v / L * tan(delta) * dt)

@@ -1,6 +1,6 @@
 """Occupancy grids, signed distance fields, lookups, collision checks and map loaders.
 
-Conventions (REP-103, and the local map of ``method.md`` section 2):
+Conventions (REP-103, and the local map of ``docs/method.md`` section 2):
 
 * ``data[row, col]`` with row 0 at the TOP (largest y), as images and ROS map images are stored.
 * ``origin_xy_m`` is the world position of the lower-left CORNER of the grid (ROS map_server).

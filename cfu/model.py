@@ -1,6 +1,6 @@
 """The learned CFU sampler (torch): U-Net over the local SDF, then a policy head.
 
-Two heads (``method.md`` section 6):
+Two heads (``docs/method.md`` section 6):
 
 * ``mlp`` - the paper's: the U-Net at the map's resolution, a bilinear feature lookup at the
   state's (x, y), a state embedding of ``(x, y, sin theta, cos theta)``, an MLP with BatchNorm,

@@ -54,7 +54,7 @@ class LidarSpec:
 
 @dataclass(frozen=True)
 class LocalMapSpec:
-    """The robot-centred local map (``method.md`` section 2 and 7)."""
+    """The robot-centred local map (``docs/method.md`` sections 2 and 7)."""
 
     size_cells: int = field(default=121, metadata={"range": (3, 4001)})
     resolution_m: float = field(default=0.05, metadata={"range": (1e-3, 1.0)})

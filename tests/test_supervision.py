@@ -43,7 +43,7 @@ def _cell_sets(cells):
 
 def test_open_space_counts_match_the_reference_order_of_magnitude():
     sup = supervise(SupervisionConfig())
-    ref = [1, 25, 233, 1292, 5153, 12439, 23993]  # method.md section 3
+    ref = [1, 25, 233, 1292, 5153, 12439, 23993]  # docs/method.md section 3
     assert sup.counts[:3] == ref[:3]
     for got, want in zip(sup.counts[3:], ref[3:]):
         assert abs(got - want) / want < 0.03

@@ -1,6 +1,6 @@
 """Tables from result rows (JSON, CSV, Markdown) and ``docs/RESULTS.md`` beside the paper's numbers.
 
-Conventions of the columns (``method.md`` section 8):
+Conventions of the columns (``docs/method.md`` section 8):
 
 * KL, entropy and "collision-free %" of the sampler experiments follow the authors' evaluation
   script: per level, the domain is the open-space level set, ``P*`` is ``1/|S_t|`` on the safe

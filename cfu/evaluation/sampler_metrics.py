@@ -1,6 +1,6 @@
 """Sampler experiments: uniformity (Table I), operational scaling (Table II), single-frame (Table III).
 
-Metric (``method.md`` section 8, the conventions of the authors' evaluation script): per level
+Metric (``docs/method.md`` section 8, the conventions of the authors' evaluation script): per level
 ``t >= 1`` the sampled states are binned on the supervision grid. The domain is the OPEN-SPACE
 level set ``L_open[t]``; the target ``P*`` gives each safe cell inside it probability
 ``1 / |S_t|`` and every other domain cell ``epsilon = 1e-9``, then is divided by its sum; ``Q``
@@ -63,7 +63,7 @@ SCALING_CONFIGS: dict[str, SupervisionConfig] = {
 
 @dataclass(frozen=True)
 class SamplerEvalConfig:
-    """Sizes of the sampler experiments (``method.md`` section 8)."""
+    """Sizes of the sampler experiments (``docs/method.md`` section 8)."""
 
     samples: int = field(default=50_000, metadata={"range": (1, 10**7)})  # trajectories per sampler and scene
     epsilon: float = 1e-9  # P* on domain cells outside the safe level set

@@ -18,7 +18,7 @@ __all__ = ["SupervisionConfig", "Discretisation", "POLYGON_GROUND_TRUTH"]
 class SupervisionConfig:
     """Dynamics, discretisation and checks of C-Uniform / CFU supervision.
 
-    Defaults are the CFU training settings of ``method.md`` sections 2-5: 2.5 m/s, 0.2 s,
+    Defaults are the CFU training settings of ``docs/method.md`` sections 2-5: 2.5 m/s, 0.2 s,
     6 steps, 31 steering bins in +-30 deg, cells of 0.1 m x 0.1 m x 6 deg.
     """
 

@@ -1,6 +1,6 @@
 """Reachability graph between consecutive level sets, and pruning of inevitable-collision states.
 
-Arcs (``method.md`` section 4): from each cell centre of ``L[t]`` take 27 points at
+Arcs (``docs/method.md`` section 4): from each cell centre of ``L[t]`` take 27 points at
 ``+-threshold/2.01`` per axis, propagate each with every action, and add one arc per distinct
 cell of ``L[t+1]`` reached by a collision-free step.
 

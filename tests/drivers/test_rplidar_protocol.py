@@ -46,7 +46,7 @@ def xor(bs) -> int:
 
 
 def hand_capsule(start_deg: float, dists, s_flag: bool = False) -> bytes:
-    """A dense capsule built field by field from hardware.md (independent of the encoder)."""
+    """A dense capsule built field by field from docs/wire-formats.md section 1.6, not by the encoder."""
     word = int(round(start_deg * 64)) | (0x8000 if s_flag else 0)
     body = struct.pack("<H", word) + struct.pack("<40H", *dists)
     cs = xor(body)
