@@ -436,6 +436,22 @@ def _machine() -> str:
     return f"{m['cpu']}, {m['cores']} cores, Python {m['python']}"
 
 
+#: Options whose value is a place on the machine that ran the command, and the placeholder the
+#: docs show instead (defined in ``docs/method.md`` section 9), so the page names no machine path.
+PATH_PLACEHOLDERS = {"--barn-dir": "BARN_DIR"}
+BARN_DIR_NOTE = "`BARN_DIR` in a command: a folder of the 300 real BARN grids (`grid_<i>.npy`; docs/method.md section 9)."
+
+
+def portable_command(command: str) -> str:
+    """``command`` with the value of each option of :data:`PATH_PLACEHOLDERS` replaced by its
+    placeholder (``--barn-dir`` and any folder -> ``--barn-dir BARN_DIR``)."""
+    words = command.split(" ")
+    for i in range(len(words) - 1):
+        if words[i] in PATH_PLACEHOLDERS:
+            words[i + 1] = PATH_PLACEHOLDERS[words[i]]
+    return " ".join(words)
+
+
 def write_report(out: Path, docs: Path) -> None:
     """Regenerate ``docs/RESULTS.md`` from the result folders that exist; the figures it shows are
     copied next to it (``docs/figures``) so that the page works from a checkout."""
@@ -474,7 +490,7 @@ def write_report(out: Path, docs: Path) -> None:
         if not summary.exists():
             continue
         meta = json.loads(summary.read_text())["meta"]
-        parts += [f"## {title}", "", f"Command: `{meta.get('command', 'cfu eval ' + name)}`", ""]
+        parts += [f"## {title}", "", f"Command: `{portable_command(meta.get('command', 'cfu eval ' + name))}`", ""]
         parts.append((out / name / "table.md").read_text())
         own = sorted((out / name).glob("*.png"))
         shared = sorted(figures.glob(f"{name.replace('-', '_')}*.png")) if figures.exists() else []
@@ -485,5 +501,7 @@ def write_report(out: Path, docs: Path) -> None:
         parts += ["## Figure 1 analogue", "", "512 samples per sampler on one cluttered local map: collision-free (blue) and colliding (grey)",
                   "trajectories, the goal (star) and the cheapest trajectory under the paper's cost (dashed orange).", ""]
         parts += [figure(f) for f in figs] + [""]
+    if any(line.startswith("Command: ") and "BARN_DIR" in line for line in parts):
+        parts.insert(4, BARN_DIR_NOTE)
     docs.parent.mkdir(parents=True, exist_ok=True)
     docs.write_text("\n".join(parts) + "\n")

@@ -1,4 +1,4 @@
-"""``python -m drivers.rplidar --link /tmp/rplidar``: run a fake RPLIDAR S2 on a pty (see ``fake.main``)."""
+"""``python -m drivers.rplidar --link fake-rplidar``: run a fake RPLIDAR S2 on a pty (see ``fake.main``)."""
 
 from .fake import main
 

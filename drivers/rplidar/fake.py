@@ -745,7 +745,7 @@ class FakeS2(FakeS2Device):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """``python -m drivers.rplidar --link /tmp/rplidar``: run a fake S2 until killed (or --seconds).
+    """``python -m drivers.rplidar --link fake-rplidar``: run a fake S2 until killed (or --seconds).
 
     Prints the port to open on the first line, and the fake's counters on exit.
     """
@@ -753,7 +753,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     import signal
 
     ap = argparse.ArgumentParser(description="Fake RPLIDAR S2 on a pseudo-terminal")
-    ap.add_argument("--link", default=None, help="symlink to create to the pty slave (e.g. /tmp/rplidar)")
+    ap.add_argument("--link", default=None, help="symlink to create to the pty slave (e.g. fake-rplidar, in the current folder)")
     ap.add_argument("--points-per-rev", type=int, default=3200)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--range-m", type=float, default=4.0, help="radius of the circular world")
