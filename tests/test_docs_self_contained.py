@@ -22,8 +22,6 @@ import tokenize
 from functools import cache
 from pathlib import Path
 
-import pytest
-
 from cfu.evaluation.report import portable_command
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,7 +47,7 @@ PENDING = {
 #: operating system interfaces the code uses. Everything else absolute is one machine's.
 ALLOWED_ABSOLUTE = (
     "/opt/cfu-onboard",  # the install location (docs/jetson.md, systemd/cfu-onboard.service)
-    "/etc/cfu-onboard/",  # the robot's configuration
+    "/etc/cfu-onboard",  # the robot's configuration
     "/etc/default/cfu-can",  # the CAN set-up's settings
     "/etc/systemd/system/",
     "/etc/udev/rules.d/",
@@ -64,6 +62,7 @@ ALLOWED_ABSOLUTE = (
     "/dev/ttyUSB",  # the LiDAR's USB serial device before udev names it
     "/dev/zero",
     "/proc/",
+    "/path/to/",  # the usual placeholder, not a path
 )
 
 #: Names of files outside the repository, with what to cite instead.
@@ -216,10 +215,10 @@ def test_cited_docs_and_sections_exist():
     assert not found, "\n".join(found)
 
 
-@pytest.mark.parametrize("rel", sorted(PENDING))
-def test_pending_files_still_need_their_fix(rel):
+def test_pending_files_still_need_their_fix():
     """PENDING is a to-do list, not an allow-list: a fixed file must leave it."""
-    assert violations(ROOT / rel), f"{rel} is clean now: remove it from PENDING"
+    fixed = [rel for rel in sorted(PENDING) if not violations(ROOT / rel)]
+    assert not fixed, f"clean now, remove from PENDING: {fixed}"
 
 
 def test_the_checks_catch_what_they_forbid(tmp_path, monkeypatch):
