@@ -44,7 +44,7 @@ from cfu.plant import ActuatorInput, Plant
 
 from .config import RobotConfig
 from .core import ControlCore, CycleInputs, CycleOutput
-from .runtime import CycleIO, LatencyStats, RunLog, RunSummary
+from .runtime import CycleIO, LatencyStats, RunLog, RunResult, RunSummary
 from .safety import Deadman
 
 __all__ = ["Faults", "LockstepSim", "LockstepResult", "TRACKER"]
@@ -86,24 +86,8 @@ class Faults:
     hang_s: float = 0.0
 
 
-@dataclass
-class LockstepResult:
-    success: bool
-    collided: bool
-    final_distance_m: float
-    time_s: float
-    path_length_m: float
-    summary: RunSummary
-    records: list[dict] = field(repr=False, default_factory=list)
-    trajectory: np.ndarray | None = field(repr=False, default=None)
-    people: dict | None = None  # ContactMonitor.to_dict() and the time stopped, when there was a crowd
-    crowd_frames: list = field(repr=False, default_factory=list)  # (t, ids, positions, radii) every 0.1 s, when recorded
-
-    def to_dict(self) -> dict:
-        return {"success": self.success, "collided": self.collided, "final_distance_m": round(self.final_distance_m, 3),
-                "time_s": round(self.time_s, 2), "path_length_m": round(self.path_length_m, 3),
-                **({"people": self.people} if self.people is not None else {}),
-                **{f"runtime_{k}": v for k, v in self.summary.to_dict().items()}}
+#: A lockstep run's result (the one result type of both simulators).
+LockstepResult = RunResult
 
 
 class _ErrorBus:
@@ -351,7 +335,7 @@ class LockstepSim:
         if out.arrived and self.config.safety.brake_on_arrival:
             self.summary.outcome = "arrived"
 
-    def run(self, time_limit_s: float | None = None, stop_on_arrival: bool = True) -> LockstepResult:
+    def run(self, time_limit_s: float | None = None, stop_on_arrival: bool = True) -> RunResult:
         sim = self.config.sim
         period = self.config.period_s
         dt = 1.0 / sim.plant_rate_hz
@@ -460,8 +444,8 @@ class LockstepSim:
         if self.contacts is not None:
             people = {**self.contacts.to_dict(), "stopped_s": round(self.stopped_s, 3)}
             success = success and s.outcome != "contact"
-        return LockstepResult(success, self.plant.collided, dist, self.t, self.plant.distance_m, s, self.records or [], traj, people,
-                              self.crowd_frames)
+        return RunResult(success, self.plant.collided, dist, self.t, self.plant.distance_m, s, people=people, records=self.records or [],
+                         trajectory=traj, crowd_frames=self.crowd_frames)
 
     def close(self) -> None:
         self.actuator.close()

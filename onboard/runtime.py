@@ -49,7 +49,7 @@ from .runlog import RunLog, scan_arrays  # re-exported: the run log lived here
 from .safety import Deadman
 from .sdnotify import Notifier
 
-__all__ = ["Runtime", "RunSummary", "RunLog", "CycleIO", "LatencyStats", "Watchdog", "scan_arrays"]
+__all__ = ["Runtime", "RunSummary", "RunResult", "RunLog", "CycleIO", "LatencyStats", "Watchdog", "scan_arrays"]
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +84,41 @@ class RunSummary:
         """JSON-ready: floats rounded, and a figure that does not exist (NaN: no cycle, or the CPU
         share of a lockstep run) written as null, so strict JSON readers can parse it."""
         return {k: ((None if math.isnan(v) else round(v, 4)) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+
+
+@dataclass
+class RunResult:
+    """One run of the robot in simulation, real time (``onboard.sim.run_sim``) or lockstep
+    (``onboard.lockstep.LockstepSim``): the outcome, where it ended, and the runtime's summary.
+
+    Attributes:
+        success: arrived within the goal tolerance (+ 5 cm), no collision, no contact with a person.
+        final_distance_m: from the goal at the end; time_s: simulated (lockstep) or wall time.
+        path_length_m: the plant's distance driven.
+        people: ContactMonitor.to_dict() and the time stopped, when there were people.
+        run_dir: where the run log, summary.json and trajectory.png went (real time; lockstep: None).
+        records: every cycle's record; trajectory: the plant's ``(t, x, y, theta, v)`` rows;
+        crowd_frames: ``(t, ids, positions, radii)`` every 0.1 s (lockstep, when recorded).
+    """
+
+    success: bool
+    collided: bool
+    final_distance_m: float
+    time_s: float
+    path_length_m: float
+    summary: RunSummary
+    people: dict | None = None
+    run_dir: Path | None = None
+    records: list[dict] = field(repr=False, default_factory=list)
+    trajectory: np.ndarray | None = field(repr=False, default=None)
+    crowd_frames: list = field(repr=False, default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"success": self.success, "collided": self.collided, "final_distance_m": round(self.final_distance_m, 3),
+                "time_s": round(self.time_s, 2), "path_length_m": round(self.path_length_m, 3),
+                **({"people": self.people} if self.people is not None else {}),
+                **{f"runtime_{k}": v for k, v in self.summary.to_dict().items()},
+                **({"run_dir": str(self.run_dir)} if self.run_dir is not None else {})}
 
 
 class LatencyStats:

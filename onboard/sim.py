@@ -50,7 +50,7 @@ from .config import RobotConfig
 from .core import ControlCore
 from .planner import build_controller
 from .planproc import start_planner
-from .runtime import RunLog, Runtime, RunSummary
+from .runtime import RunLog, RunResult, Runtime, RunSummary
 from .sdnotify import Notifier
 
 __all__ = ["SimResult", "SimWorld", "load_world", "run_sim", "run_lockstep", "sim_config"]
@@ -123,28 +123,8 @@ def _resolve(name: str, key: str) -> Path:
     return path
 
 
-@dataclass
-class SimResult:
-    success: bool
-    collided: bool
-    final_distance_m: float
-    time_s: float
-    path_length_m: float
-    summary: RunSummary
-    run_dir: Path
-    people: dict | None = None  # ContactMonitor.to_dict() and the time stopped, when there were people
-
-    def to_dict(self) -> dict:
-        return {
-            "success": self.success,
-            "collided": self.collided,
-            "final_distance_m": round(self.final_distance_m, 3),
-            "time_s": round(self.time_s, 2),
-            "path_length_m": round(self.path_length_m, 3),
-            **({"people": self.people} if self.people is not None else {}),
-            **{f"runtime_{k}": v for k, v in self.summary.to_dict().items()},
-            "run_dir": str(self.run_dir),
-        }
+#: A real-time run's result (the one result type of both simulators).
+SimResult = RunResult
 
 
 class _People:
@@ -272,7 +252,7 @@ def _run_log(config: RobotConfig, run_dir: Path) -> RunLog:
 
 
 async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float, float] | None = None, time_limit_s: float | None = None,
-                  hooks=None, route_xy=None) -> SimResult:
+                  hooks=None, route_xy=None) -> RunResult:
     """Run the simulated robot in real time to the goal (or the time limit); ``hooks(runtime, world)``
     lets tests inject faults."""
     import can
@@ -380,7 +360,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
 
 
 def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_limit_s: float | None = None, route_xy=None,
-                 compute_time_s=0.02, hooks=None) -> SimResult:
+                 compute_time_s=0.02, hooks=None) -> RunResult:
     """The simulated robot in simulated time (deterministic for a seed): ``onboard.lockstep``."""
     from .lockstep import LockstepSim
 
@@ -400,7 +380,7 @@ def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_li
 
 
 def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSummary, elapsed: float, run_dir: Path,
-            people: dict | None = None, crowd_frames=()) -> SimResult:
+            people: dict | None = None, crowd_frames=()) -> RunResult:
     """summary.json and trajectory.png; ``people`` and ``crowd_frames`` ((t, ids, positions, radii)
     every 0.1 s) when there were people."""
     goal = world.mission.goal
@@ -408,7 +388,7 @@ def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSumm
     dist = math.hypot(goal[0] - x, goal[1] - y)
     traj = np.array(plant.trajectory) if plant.trajectory else np.zeros((0, 5))
     success = (not plant.collided) and dist <= config.control.goal_tolerance_m + 0.05 and summary.outcome == "arrived"
-    result = SimResult(success, plant.collided, dist, elapsed, plant.distance_m, summary, run_dir, people)
+    result = RunResult(success, plant.collided, dist, elapsed, plant.distance_m, summary, people=people, run_dir=run_dir)
     (run_dir / "summary.json").write_text(json.dumps(result.to_dict(), indent=1))
     try:
         _plot(world.grid, traj, config.sim.start_pose, tuple(goal), run_dir / "trajectory.png", result, world.mission.route,
@@ -434,7 +414,7 @@ def _person_paths(crowd_frames, jump_m: float = 1.0) -> list[np.ndarray]:
     return paths
 
 
-def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: SimResult, route=None, crowd_frames=()) -> None:
+def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: RunResult, route=None, crowd_frames=()) -> None:
     from cfu.plotting import _plt, grid_extent
 
     plt = _plt()

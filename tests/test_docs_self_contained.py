@@ -89,7 +89,7 @@ def _scanned_files() -> list[Path]:
     out = []
     for folder, dirs, files in os.walk(ROOT):
         here = Path(folder)
-        dirs[:] = sorted(d for d in dirs if d not in SKIP_DIRS and not d.endswith(".egg-info")
+        dirs[:] = sorted(d for d in dirs if d not in SKIP_DIRS and not d.endswith(".egg-info") and not d.startswith(".venv")
                          and not (here == ROOT and d == "data"))  # /data/: a local output folder (.gitignore)
         top = here.relative_to(ROOT).parts[:1]
         for name in sorted(files):
