@@ -40,7 +40,6 @@ PENDING = {
     "drivers/vicon.py",  # cites shared/spec/hardware.md section 2
     "drivers/can/vesc.py",  # cites shared/spec/hardware.md section 3
     "tests/drivers/test_vicon_receiver.py",  # cites hardware.md's struct layout
-    "docs/jetson.md",  # --out /tmp/lat, /tmp/latency (its install steps are being rewritten)
 }
 
 #: The only absolute paths docs may name: places of the installed robot product and of the
