@@ -248,7 +248,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
         navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m, core.poses.latest.yaw_rad)
         navigator.state["mission_goal"] = lambda: None if core.mission is None else (
             tuple(core.mission.goal) if core.mission.goal_yaw is None else (*core.mission.goal, core.mission.goal_yaw))
-        runtime.command_server = CommandServer(default_socket_path(), runtime, navigator, run_log)
+        runtime.command_server = CommandServer(default_socket_path(), runtime, navigator, run_log, limits=config.operator)
         runtime.replanner = navigator.replan
         if mission is None and goal is not None:
             runtime.background.append(_first_route(runtime, navigator, goal))

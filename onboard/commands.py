@@ -14,8 +14,22 @@ reply per line, both JSON::
     {"cmd": "status"}                               -> {"ok": true, "status": {...}}
 
 Every request is validated before anything changes (finite numbers, inside the map and free when
-a map is configured, a route of at most :data:`MAX_WAYPOINTS` points); a refused one changes
-nothing and says why. Every request and its outcome is logged and written to the run log.
+a map is configured, within ``operator.max_goal_distance_m`` of the robot without one, a route of
+at most ``operator.max_route_points``); a refused one changes nothing and says why. Every request,
+malformed ones included, gets a reply, and it and its outcome are logged (with the client's uid,
+from ``SO_PEERCRED``) and written to the run log.
+
+The socket cannot stall the control loop (``operator`` in the configuration, :class:`OperatorSection`):
+
+* the event loop only parses, and only bounded input: a line of at most ``max_request_bytes``
+  (a longer one is read to its end and discarded), JSON at most ``max_json_depth`` deep, numbers of
+  at most 18 digits and finite, an object with a ``"cmd"`` string;
+* a goal's or a route's checks and its planning run in a worker thread, one at a time, within
+  ``plan_timeout_s``: a goal or route while one is planning gets "busy" (the first one wins; a
+  timed-out plan's result is dropped, and the socket stays busy until its thread returns);
+* at most ``max_connections`` clients (one more gets a reply and is closed), each closed after
+  ``idle_timeout_s`` without a request, each limited to ``requests_per_s`` (bursts of
+  ``request_burst``; a refused request gets a reply, and a client that keeps going is closed).
 """
 
 from __future__ import annotations
@@ -26,18 +40,25 @@ import logging
 import math
 import os
 import socket
+import struct
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-__all__ = ["CommandServer", "CommandError", "default_socket_path", "send_command", "read_route_file", "MAX_WAYPOINTS"]
+from .config import OperatorSection
+
+__all__ = ["CommandServer", "CommandError", "default_socket_path", "send_command", "read_route_file", "parse_request", "route_points", "MAX_WAYPOINTS"]
 
 log = logging.getLogger(__name__)
 
-MAX_REQUEST_BYTES = 4 << 20
-MAX_WAYPOINTS = 100_000
+MAX_REQUEST_BYTES = 4 << 20  # the most any configuration allows (operator.max_request_bytes)
+MAX_WAYPOINTS = 100_000  # the most any configuration allows in a route (operator.max_route_points)
+MAX_INT_DIGITS = 18
+_KNOWN_KEYS = ("cmd", "x", "y", "yaw", "xy_tolerance", "yaw_tolerance")
 
 
 class CommandError(ValueError):
@@ -114,21 +135,173 @@ def read_route_file(path: str | Path) -> list[tuple[float, float]]:
     return pts
 
 
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise ValueError(f"an integer of {len(text.lstrip('-'))} digits (at most {MAX_INT_DIGITS})")
+    return int(text)
+
+
+def _finite_float(text: str) -> float:
+    if len(text) > 64:
+        raise ValueError(f"a number of {len(text)} characters (at most 64)")
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text} is not finite")
+    return value
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not finite")
+
+
+def _depth_over(obj, limit: int) -> bool:
+    """Whether ``obj`` (parsed JSON) nests deeper than ``limit`` (iterative: no recursion limit)."""
+    stack = [(obj, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (list, dict)):
+            if depth > limit:
+                return True
+            children = item.values() if isinstance(item, dict) else item
+            stack.extend((c, depth + 1) for c in children if isinstance(c, (list, dict)))
+    return False
+
+
+def parse_request(line: bytes, limits: OperatorSection = OperatorSection()) -> dict:
+    """One request line -> its JSON object, within ``limits`` (bytes, depth, digits); raises
+    :class:`CommandError` naming what is wrong. Cheap enough for the event loop: its cost is
+    bounded by ``limits.max_request_bytes``."""
+    if len(line) > limits.max_request_bytes:
+        raise CommandError(f"request of {len(line)} bytes: at most {limits.max_request_bytes} (operator.max_request_bytes)")
+    try:
+        text = line.decode("utf-8")
+        req = json.loads(text, parse_int=_bounded_int, parse_float=_finite_float, parse_constant=_no_constant)
+    except RecursionError:
+        raise CommandError(f"not JSON we accept: nested deeper than {limits.max_json_depth} (operator.max_json_depth)") from None
+    except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError, the number guards, Python's int-string limit
+        raise CommandError(f"not JSON: {exc}") from None
+    if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
+        raise CommandError('a request is a JSON object with a "cmd" string')
+    if _depth_over(req, limits.max_json_depth):
+        raise CommandError(f"not JSON we accept: nested deeper than {limits.max_json_depth} (operator.max_json_depth)")
+    return req
+
+
+def route_points(pts, what: str = "route") -> np.ndarray:
+    """Waypoints ``[[x, y], ...]`` -> ``(N, 2)`` float array, every value finite (vectorised; the
+    first bad point is named)."""
+    try:
+        arr = np.asarray(pts, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.ndim != 2 or arr.shape[1] != 2:
+        for i, p in enumerate(pts):
+            _finite_xy(p, f"{what}[{i}]")
+        raise CommandError(f"{what}: expected a list of [x, y]")
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    if len(bad):
+        i = int(bad[0])
+        raise CommandError(f"{what}[{i}]: ({arr[i, 0]}, {arr[i, 1]}) is not finite")
+    return arr
+
+
+def _loggable(req: dict) -> dict:
+    """What of a request goes to the logs: the known keys, short (never a whole route)."""
+    out = {k: (v if not isinstance(v, str) else v[:40]) for k, v in req.items() if k in _KNOWN_KEYS and not isinstance(v, (list, dict))}
+    if isinstance(req.get("waypoints"), list):
+        out["waypoints"] = len(req["waypoints"])
+    return out
+
+
+def peer_credentials(writer) -> str:
+    """``"uid U pid P"`` of the process at the other end of a UNIX socket (``SO_PEERCRED``)."""
+    sock = writer.get_extra_info("socket")
+    try:
+        pid, uid, _gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i")))
+    except (OSError, AttributeError, struct.error):
+        return "uid ?"
+    return f"uid {uid} pid {pid}"
+
+
+class _TokenBucket:
+    """``rate_per_s`` requests a second in bursts of ``burst``."""
+
+    def __init__(self, rate_per_s: float, burst: int, now_s: float):
+        self.rate, self.burst = rate_per_s, float(burst)
+        self.tokens, self.t = float(burst), now_s
+
+    def take(self, now_s: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now_s - self.t) * self.rate)
+        self.t = now_s
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class _LineReader:
+    """Lines of at most ``max_bytes`` from a stream; a longer one is read to its newline (at most
+    ``discard_bytes``) and dropped, so that its sender still gets its reply."""
+
+    def __init__(self, reader: asyncio.StreamReader, max_bytes: int, discard_bytes: int):
+        self.reader, self.max_bytes, self.discard_bytes = reader, max_bytes, discard_bytes
+        self.buf = bytearray()
+        self.eof = False
+
+    async def next(self, timeout_s: float) -> tuple[bytes | None, int]:
+        """``(line, 0)``; ``(None, n)`` for a line of over ``max_bytes`` (``n`` bytes seen);
+        ``(None, 0)`` at the end of the stream. Raises ``asyncio.TimeoutError`` when idle."""
+        dropped = 0
+        while True:
+            i = self.buf.find(b"\n")
+            if i >= 0:
+                line = bytes(self.buf[:i])
+                del self.buf[:i + 1]
+                if dropped or len(line) > self.max_bytes:
+                    return None, dropped + len(line) + 1
+                return line, 0
+            if len(self.buf) > self.max_bytes:
+                dropped += len(self.buf)
+                self.buf.clear()
+                if dropped > self.discard_bytes:
+                    self.eof = True  # no newline in sight: reply and close
+                    return None, dropped
+            if self.eof:
+                if dropped:
+                    return None, dropped
+                line, self.buf = bytes(self.buf), bytearray()
+                return (line if line.strip() else None), 0
+            chunk = await asyncio.wait_for(self.reader.read(1 << 16), timeout_s)
+            if not chunk:
+                self.eof = True
+            self.buf += chunk
+
+
 class CommandServer:
     """Serves the commands of the module docstring for a running :class:`onboard.runtime.Runtime`.
 
     ``navigator`` turns a goal into a mission (a route from the global planner when a map is
-    configured); it runs in a worker thread so the control loop never waits for it.
+    configured); it runs in a worker thread, one at a time and within ``limits.plan_timeout_s``,
+    so the control loop never waits for it. ``limits``: the configuration's ``operator`` section.
     """
 
-    def __init__(self, path: str | Path, runtime, navigator, run_log=None, mode: int = 0o660):
+    def __init__(self, path: str | Path, runtime, navigator, run_log=None, mode: int = 0o660,
+                 limits: OperatorSection = OperatorSection(), clock: Callable[[], float] = time.monotonic):
         self.path = Path(path)
         self.runtime = runtime
         self.navigator = navigator
         self.run_log = run_log
         self.mode = mode
+        self.limits = limits
+        self.clock = clock
         self._server: asyncio.AbstractServer | None = None
+        self._job: asyncio.Future | None = None  # the planning job in flight (one at a time)
+        self._job_started_s = 0.0
+        self.connections = 0
         self.handled = 0
+        self.refused_connections = 0
+        self.rate_limited = 0
+        self.busy = 0
 
     async def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -136,7 +309,7 @@ class CommandServer:
             self.path.unlink()  # a stale socket of a previous run
         old = os.umask(0o777 & ~self.mode)  # never world-accessible, not even for an instant
         try:
-            self._server = await asyncio.start_unix_server(self._serve, path=str(self.path), limit=MAX_REQUEST_BYTES)
+            self._server = await asyncio.start_unix_server(self._serve, path=str(self.path), limit=1 << 16)
         finally:
             os.umask(old)
         os.chmod(self.path, self.mode)
@@ -153,56 +326,100 @@ class CommandServer:
             pass
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        lim = self.limits
+        who = peer_credentials(writer)
+        if self.connections >= lim.max_connections:
+            self.refused_connections += 1
+            if self.refused_connections == 1 or self.refused_connections % 100 == 0:
+                log.warning("command socket: connection from %s refused: %d open (operator.max_connections); %d refused so far",
+                            who, self.connections, self.refused_connections)
+            await self._reply(writer, {"ok": False, "message": f"too many connections (at most {lim.max_connections}): try again later"})
+            writer.close()
+            return
+        self.connections += 1
+        lines = _LineReader(reader, lim.max_request_bytes, 4 * lim.max_request_bytes)
+        bucket = _TokenBucket(lim.requests_per_s, lim.request_burst, self.clock())
+        refused_in_a_row = 0
         try:
             while True:
                 try:
-                    line = await reader.readline()
-                except (asyncio.LimitOverrunError, ValueError):
-                    await self._reply(writer, {"ok": False, "message": f"request over {MAX_REQUEST_BYTES} bytes"})
+                    line, dropped = await lines.next(lim.idle_timeout_s)
+                except asyncio.TimeoutError:
+                    log.info("command socket: %s idle for %g s, closed", who, lim.idle_timeout_s)
+                    await self._reply(writer, {"ok": False, "message": f"idle for {lim.idle_timeout_s:g} s (operator.idle_timeout_s): closed"})
                     return
-                if not line:
+                if line is None and not dropped:
                     return
-                reply = await self.handle_line(line)
+                if not bucket.take(self.clock()):
+                    self.rate_limited += 1
+                    refused_in_a_row += 1
+                    if refused_in_a_row == 1:
+                        log.warning("command socket: %s over %g requests/s (operator.requests_per_s): refused", who, lim.requests_per_s)
+                    await self._reply(writer, {"ok": False, "message": f"rate limited: at most {lim.requests_per_s:g} requests/s, "
+                                                                       f"bursts of {lim.request_burst} (operator.requests_per_s)"})
+                    if refused_in_a_row >= lim.request_burst:
+                        log.warning("command socket: %s refused %d times in a row: closed", who, refused_in_a_row)
+                        return
+                    continue
+                refused_in_a_row = 0
+                if line is None:
+                    reply = self._refused(f"request of over {dropped} bytes: at most {lim.max_request_bytes} (operator.max_request_bytes)", who)
+                else:
+                    reply = await self.handle_line(line, who)
                 await self._reply(writer, reply)
+                if lines.eof and not lines.buf:
+                    return
         except (ConnectionError, asyncio.IncompleteReadError):
             return
         finally:
-            writer.close()
+            self.connections -= 1
+            try:
+                writer.close()
+            except RuntimeError:  # the loop is already closed (a handler still waiting at exit)
+                pass
 
     @staticmethod
     async def _reply(writer: asyncio.StreamWriter, reply: dict) -> None:
-        writer.write((json.dumps(reply) + "\n").encode())
-        await writer.drain()
-
-    async def handle_line(self, line: bytes) -> dict:
-        """One request -> its reply (also usable without a socket)."""
-        self.handled += 1
         try:
-            req = json.loads(line)
-            if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
-                raise CommandError('a request is a JSON object with a "cmd" string')
-            reply = await self._dispatch(req)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            reply = {"ok": False, "message": f"not JSON: {exc}"}
-            req = {"cmd": "?"}
+            writer.write((json.dumps(reply) + "\n").encode())
+            await asyncio.wait_for(writer.drain(), 5.0)  # a client that does not read is not waited for
+        except (ConnectionError, asyncio.TimeoutError):
+            pass
+
+    def _refused(self, message: str, who: str, req: dict | None = None) -> dict:
+        self.handled += 1
+        self._log(req or {"cmd": "?"}, {"ok": False, "message": message}, who)
+        return {"ok": False, "message": message}
+
+    def _log(self, req: dict, reply: dict, who: str) -> None:
+        level = logging.INFO if reply.get("ok") else logging.WARNING
+        cmd = req.get("cmd")
+        log.log(level, "command %s from %s: %s", cmd[:40] if isinstance(cmd, str) else cmd, who or "?", reply.get("message", "ok"))
+        if self.run_log is not None:
+            self.run_log.write("command", request=_loggable(req), client=who, ok=reply.get("ok"), message=reply.get("message"))
+
+    async def handle_line(self, line: bytes, who: str = "") -> dict:
+        """One request -> its reply (also usable without a socket). Never raises."""
+        self.handled += 1
+        req = {"cmd": "?"}
+        try:
+            req = parse_request(line, self.limits)
+            reply = await self._dispatch(req, who)
         except CommandError as exc:
             reply = {"ok": False, "message": str(exc)}
         except Exception as exc:  # noqa: BLE001 - a command never takes the runtime down
             log.exception("command failed")
             reply = {"ok": False, "message": f"internal error: {type(exc).__name__}: {exc}"}
-        level = logging.INFO if reply.get("ok") else logging.WARNING
-        log.log(level, "command %s: %s", req.get("cmd"), reply.get("message", "ok"))
-        if self.run_log is not None:
-            self.run_log.write("command", request={k: v for k, v in req.items() if k != "waypoints"}, ok=reply.get("ok"), message=reply.get("message"))
+        self._log(req, reply, who)
         return reply
 
-    async def _dispatch(self, req: dict) -> dict:
+    async def _dispatch(self, req: dict, who: str = "") -> dict:
         cmd = req["cmd"]
         rt = self.runtime
         if cmd == "status":
             return {"ok": True, "message": rt.status_text(), "status": self.status()}
         if cmd == "rearm":
-            return {"ok": True, "message": rt.request_rearm()}
+            return {"ok": True, "message": rt.request_rearm(who=who or "socket")}
         if cmd == "cancel":
             rt.core.cancel()
             return {"ok": True, "message": "mission cancelled: braking, waiting for a goal"}
@@ -210,21 +427,51 @@ class CommandServer:
             xy = _finite_xy((req.get("x"), req.get("y")), "goal")
             pose_goal = GoalSpec(xy, _optional_number(req, "yaw", None), _optional_number(req, "xy_tolerance", (0.0, 100.0)),
                                  _optional_number(req, "yaw_tolerance", (0.0, math.pi)))
-            mission = await asyncio.get_running_loop().run_in_executor(None, self._mission_for, pose_goal, None)
+            mission = await self._plan(pose_goal, None)
         elif cmd == "route":
             pts = req.get("waypoints")
             if not isinstance(pts, list) or not pts:
                 raise CommandError("route: 'waypoints' must be a non-empty list of [x, y]")
-            if len(pts) > MAX_WAYPOINTS:
-                raise CommandError(f"route: {len(pts)} waypoints, at most {MAX_WAYPOINTS}")
-            route = [_finite_xy(p, f"route[{i}]") for i, p in enumerate(pts)]
-            mission = await asyncio.get_running_loop().run_in_executor(None, self._mission_for, route[-1], route)
+            if len(pts) > self.limits.max_route_points:
+                raise CommandError(f"route: {len(pts)} waypoints, at most {self.limits.max_route_points} (operator.max_route_points)")
+            mission = await self._plan(None, pts)
         else:
-            raise CommandError(f"unknown command {cmd!r} (goal, route, rearm, cancel, status)")
+            raise CommandError(f"unknown command {cmd[:40]!r} (goal, route, rearm, cancel, status)")
         rt.core.set_mission(mission)
         return {"ok": True, "message": self._describe(mission)}
 
-    def _mission_for(self, goal: "GoalSpec | tuple[float, float]", route):
+    async def _plan(self, goal, raw_route):
+        """The mission for a goal or a route, checked and planned in a worker thread (one at a
+        time: "busy" while one is in flight) within ``plan_timeout_s``."""
+        timeout = self.limits.plan_timeout_s
+        if self._job is not None and not self._job.done():
+            self.busy += 1
+            raise CommandError(f"busy: a goal or route is being planned ({self.clock() - self._job_started_s:.1f} s so far, "
+                               f"at most {timeout:g} s): nothing changed, try again")
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._job, self._job_started_s = fut, self.clock()
+
+        def work():
+            try:
+                res, exc = self._mission_for(goal, raw_route), None
+            except BaseException as e:  # noqa: BLE001 - handed to the awaiting coroutine
+                res, exc = None, e
+            loop.call_soon_threadsafe(_settle, fut, res, exc)
+
+        # A daemon thread: an exit never waits for a hung plan (the runtime's plan worker does the same).
+        threading.Thread(target=work, name="command-plan", daemon=True).start()
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), timeout)
+        except asyncio.TimeoutError:
+            fut.add_done_callback(lambda f: f.cancelled() or f.exception())  # its late result is dropped
+            raise CommandError(f"planning took over {timeout:g} s (operator.plan_timeout_s): refused, nothing changed") from None
+
+    def _mission_for(self, goal: "GoalSpec | tuple[float, float] | None", raw_route):
+        route = None
+        if raw_route is not None:
+            route = route_points(raw_route)
+            goal = (float(route[-1, 0]), float(route[-1, 1]))
         try:
             return self.navigator(goal, route)
         except ValueError as exc:  # PlanningError and friends: name the problem, change nothing
@@ -267,10 +514,16 @@ def send_command(path: str | Path, request: dict, timeout_s: float = 30.0) -> di
             raise CommandError(f"{path}: no running cfu-onboard there ({exc.strerror or exc})") from exc
         except PermissionError as exc:
             raise CommandError(f"{path}: permission denied (run as the service's user or group)") from exc
-        s.sendall(data)
+        try:
+            s.sendall(data)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the service refused the request and closed: its reply may be waiting all the same
         buf = b""
         while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
+            try:
+                chunk = s.recv(65536)
+            except ConnectionResetError:
+                break
             if not chunk:
                 break
             buf += chunk
@@ -278,6 +531,15 @@ def send_command(path: str | Path, request: dict, timeout_s: float = 30.0) -> di
         return json.loads(buf)
     except json.JSONDecodeError as exc:
         raise CommandError(f"{path}: unreadable reply {buf[:200]!r}") from exc
+
+
+def _settle(fut: asyncio.Future, result, exc) -> None:
+    if fut.done():
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
 
 
 def replan_route(planner, pose, goal, obstacles) -> np.ndarray:
@@ -293,15 +555,34 @@ def replan_route(planner, pose, goal, obstacles) -> np.ndarray:
     return plan_car_route(planner, start, target, new if new is not None and len(new) else None)
 
 
+def _check_within_reach(state: dict, goal_xy, route, max_m: float) -> None:
+    """Without a map: the goal and every waypoint within ``max_m`` of the robot's pose."""
+    pose = state["pose"]() if callable(state.get("pose")) else None
+    if pose is None:
+        raise CommandError(f"no pose yet: without a map a goal must be within {max_m:g} m of the robot (operator.max_goal_distance_m)")
+    here = np.array(pose[:2], float)
+    pts = np.asarray(goal_xy, float)[None, :] if route is None else np.vstack([np.asarray(route, float), np.asarray(goal_xy, float)[None, :]])
+    d = np.hypot(*(pts - here).T)
+    far = int(np.argmax(d))
+    if d[far] > max_m:
+        what = "goal" if route is None or far == len(pts) - 1 else f"route[{far}]"
+        raise CommandError(f"{what} ({pts[far, 0]:.2f}, {pts[far, 1]:.2f}) is {d[far]:.1f} m from the robot: without a map at most "
+                           f"{max_m:g} m (operator.max_goal_distance_m)")
+
+
 def make_navigator(config, grid=None) -> Callable:
     """``(goal, route) -> Mission``: a given route is checked and used; a goal alone gets a route
-    from the global planner on ``grid`` (the configured map) or none without a map."""
+    from the global planner on ``grid`` (the configured map) or none without a map. With a map
+    the goal must be free and every waypoint inside it; without one the goal and every waypoint
+    must lie within ``operator.max_goal_distance_m`` of the robot's pose (``state["pose"]``, a
+    callable returning ``(x, y[, yaw])`` or None: no pose yet, no goal)."""
     from cfu.mission import Mission
     from cfu.navigator import plan_car_route
     from cfu.planning import GlobalPlanner
 
     ctl = config.control
     planner = GlobalPlanner(grid, ctl.planner) if grid is not None else None
+    max_goal_m = config.operator.max_goal_distance_m
     state = {"pose": None}
 
     def navigate(goal, route):
@@ -313,6 +594,8 @@ def make_navigator(config, grid=None) -> Callable:
             if route is not None:
                 for i, p in enumerate(route):
                     planner.check_inside(p, f"route[{i}]")
+        else:
+            _check_within_reach(state, goal_xy, route, max_goal_m)
         if route is None and planner is not None:
             pose = state["pose"]() if callable(state["pose"]) else None
             if pose is None:

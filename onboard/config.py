@@ -36,6 +36,7 @@ __all__ = [
     "ModelSection",
     "ControlSection",
     "SafetySection",
+    "OperatorSection",
     "LogSection",
     "SimSection",
     "OverloadConfig",
@@ -196,9 +197,34 @@ class SafetySection:
     auto_rearm: bool = False  # True: fresh data alone clears a latched fault (refused outside --sim)
     arm_on_start: bool = False  # True: the first arming after start is automatic (refused outside --sim)
     max_failed_cycles: int = field(default=5, metadata={"range": (1, 1000)})  # in a row: "cycle errors"
+    # A re-arm request clears the latched faults only once each one's cause has been gone this long,
+    # and at most once per this time (SafetySupervisor.request_rearm).
+    rearm_hold_s: float = field(default=1.0, metadata={"range": (0.2, 60.0)})
     brake_on_arrival: bool = True
     # Speed and separation near people (onboard.separation): needs control.tracker.
     separation: SeparationConfig = SeparationConfig()
+
+
+@dataclass(frozen=True)
+class OperatorSection:
+    """The command socket (``onboard.commands``): what one client may ask, how often, and how far.
+
+    A request line is at most ``max_request_bytes`` and ``max_json_depth`` deep (the event loop
+    parses it; 512 KiB parses in ~35 ms on a loaded core, a fraction of the deadman); a route has
+    at most ``max_route_points``. Goals and routes are checked and planned off the event loop, one
+    at a time, within ``plan_timeout_s`` (a second one meanwhile gets "busy"). Without a map a goal
+    or waypoint farther than ``max_goal_distance_m`` from the robot's pose is refused."""
+
+    max_request_bytes: int = field(default=512 * 1024, metadata={"range": (1024, 4 << 20)})
+    max_json_depth: int = field(default=6, metadata={"range": (3, 64)})
+    max_route_points: int = field(default=20_000, metadata={"range": (2, 100_000)})
+    max_connections: int = field(default=8, metadata={"range": (1, 256)})
+    idle_timeout_s: float = field(default=30.0, metadata={"range": (0.1, 3600.0)})
+    # A token bucket per connection: this many requests a second, bursts of request_burst.
+    requests_per_s: float = field(default=4.0, metadata={"range": (0.1, 1000.0)})
+    request_burst: int = field(default=8, metadata={"range": (1, 1000)})
+    plan_timeout_s: float = field(default=5.0, metadata={"range": (0.1, 600.0)})
+    max_goal_distance_m: float = field(default=15.0, metadata={"range": (0.1, 10_000.0)})
 
 
 @dataclass(frozen=True)
@@ -247,6 +273,7 @@ class RobotConfig:
     model: ModelSection = ModelSection()
     control: ControlSection = ControlSection()
     safety: SafetySection = SafetySection()
+    operator: OperatorSection = OperatorSection()
     log: LogSection = LogSection()
     sim: SimSection = SimSection()
 

@@ -238,6 +238,7 @@ class ControlCore:
             arm_on_start=config.safety.arm_on_start if arm_on_start is None else arm_on_start,
             max_reverse_speed_mps=config.safety.max_reverse_speed_mps,
             direction_change_below_mps=config.safety.direction_change_below_mps,
+            rearm_hold_s=config.safety.rearm_hold_s,
         )
         self.governor = BudgetGovernor(ctl.overload, mpc.budget)
         self.poses = PoseBuffer(config.pose.buffer_s)

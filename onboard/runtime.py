@@ -238,6 +238,9 @@ class CycleIO:
             h = health(now_s)
             if not h.ok:
                 self.core.on_fault(f"actuator: {h.reason}")
+            # Before the core's source check (ControlCore.begin), which decides the arming: a
+            # re-arm is only granted on a cycle whose health is known (SafetySupervisor.note_health).
+            self.core.safety.note_health(now_s)
 
     def held(self, now_s: float, inputs) -> CycleOutput:
         """A tick at ``now_s`` while the plan of ``inputs`` still computes: the core's held command
@@ -500,8 +503,9 @@ class Runtime:
     def request_stop(self) -> None:
         self.stop_event.set()
 
-    def request_rearm(self) -> str:
-        return self.core.safety.request_rearm(self.clock())
+    def request_rearm(self, who: str = "SIGUSR1") -> str:
+        """A person's re-arm request (``who``: logged with the grant, e.g. the socket client's uid)."""
+        return self.core.safety.request_rearm(self.clock(), who)
 
     async def run(self, time_limit_s: float | None = None, install_signals: bool = True) -> RunSummary:
         loop = asyncio.get_running_loop()

@@ -6,7 +6,10 @@
   explicitly (``cfu-onboard ctl rearm``, SIGUSR1 to the service: :meth:`SafetySupervisor.request_rearm`)
   - or, in simulation, automatically (``safety.auto_rearm``). On the robot a person arms it after
   every start, too (a restart must not clear the fault that caused it); the simulator may arm
-  on start (``arm_on_start``).
+  on start (``arm_on_start``). A request is granted only once every fault's cause has been gone
+  for ``safety.rearm_hold_s`` (each check re-latches its fault while the cause persists), at most
+  once per hold, and never on a cycle whose actuator health is unknown: a client that floods
+  ``rearm`` cannot clear a fault whose cause persists. Every grant is logged with who asked.
 * Commands are guarded: NaN/inf -> fault; steering limited in range and in rate
   (``max_steer_rate_radps``); speed limited to ``[-max_reverse_speed_mps, max_speed_mps]``
   (reverse 0, the default: never backwards, a negative command is 0) and in per-period change
@@ -76,49 +79,119 @@ class SafetySupervisor:
     armed: bool = False
     counters: dict[str, int] = field(default_factory=dict)
     rearm_window_s: float = 1.0
+    rearm_hold_s: float = 1.0
     _rearm_requested_at: float | None = None
+    _rearm_by: str = ""
     _ever_armed: bool = False
     _last_steer: float = 0.0
     _last_speed: float = 0.0
+    # Re-arm policy (see :meth:`request_rearm`): per latched fault, when its cause was first and
+    # last seen (on the check's clock); faults latched since the last check are stamped by it.
+    _cause_first_s: dict[str, float] = field(default_factory=dict)
+    _cause_last_s: dict[str, float] = field(default_factory=dict)
+    _seen_since_check: set[str] = field(default_factory=set)
+    _last_grant_s: float = -math.inf
+    _health_at_s: float | None = None
+    requires_health: bool = False
 
     def count(self, key: str) -> None:
         self.counters[key] = self.counters.get(key, 0) + 1
 
-    def latch(self, reason: str) -> None:
-        """Latch a named fault: brake until the sources are fresh and someone re-arms."""
+    def latch(self, reason: str, now_s: float | None = None) -> None:
+        """Latch a named fault: brake until the sources are fresh and someone re-arms.
+
+        Every check calls this again for as long as its cause persists (each stale cycle, each
+        implausible scan or pose, each unhealthy actuator cycle): the last call is when the cause
+        was last seen, and a re-arm waits ``rearm_hold_s`` after it. Without ``now_s`` the next
+        :meth:`update_sources` stamps it with its own time (the latest the cause can have been)."""
         if reason not in self.faults:
             log.warning("safety fault latched: %s", reason)
             self.count(f"fault:{reason.split(':')[0]}")
         self.faults.add(reason)
         self.armed = False
+        if now_s is None:
+            self._seen_since_check.add(reason)
+        else:
+            self._cause_first_s.setdefault(reason, now_s)
+            self._cause_last_s[reason] = max(now_s, self._cause_last_s.get(reason, -math.inf))
 
-    def request_rearm(self, now_s: float) -> str:
-        """Ask to clear latched faults; returns what happens. Honoured only while disarmed, and
-        only if every source is fresh within ``rearm_window_s`` of the request: a request never
-        lingers to clear a later fault by itself."""
+    def note_health(self, now_s: float) -> None:
+        """The actuator's health was checked at ``now_s`` (an unhealthy one has latched a fault by
+        then): from the first call on, no arming happens on a cycle whose health is unknown."""
+        self.requires_health = True
+        self._health_at_s = now_s
+
+    def request_rearm(self, now_s: float, who: str = "") -> str:
+        """Ask to clear latched faults; returns what happens (``who``: the requester, logged).
+
+        The next check (:meth:`update_sources`) grants it only if every source is fresh, every
+        latched fault's cause has been gone for more than ``rearm_hold_s`` (a check that still
+        sees it calls :meth:`latch` again), the last grant is ``rearm_hold_s`` ago or more, the
+        actuator's health was checked at or after the request, and no fault latched after the
+        request (a request never clears a later fault by itself). It waits at most
+        ``rearm_hold_s + rearm_window_s`` for that; a flood of requests changes none of it."""
         if self.armed:
-            log.info("re-arm request ignored: already armed")
+            log.info("re-arm request ignored: already armed%s", f" ({who})" if who else "")
             return "already armed"
         self._rearm_requested_at = now_s
-        log.info("re-arm requested (faults: %s)", ", ".join(sorted(self.faults)) or "none")
-        return f"re-arm requested; arms within {self.rearm_window_s:g} s once every source is fresh"
+        self._rearm_by = who
+        blockers = self.rearm_blockers(now_s, self.rearm_hold_s, health=False)
+        log.info("re-arm requested%s (faults: %s)%s", f" by {who}" if who else "", ", ".join(sorted(self.faults)) or "none",
+                 f"; not yet: {'; '.join(blockers)}" if blockers else "")
+        wait = self.rearm_hold_s + self.rearm_window_s
+        text = f"re-arm requested; arms at the next check once every source is fresh and every fault's cause has been gone {self.rearm_hold_s:g} s (waits up to {wait:g} s)"
+        return text + (f"; not yet: {'; '.join(blockers)}" if blockers else "")
+
+    def rearm_blockers(self, now_s: float, hold_s: float, health: bool = True) -> list[str]:
+        """Why an arming at ``now_s`` would be refused (empty: it would not)."""
+        out = []
+        for reason in sorted(self.faults):
+            seen = now_s if reason in self._seen_since_check else self._cause_last_s.get(reason, -math.inf)
+            if not now_s - seen > hold_s:
+                out.append(f"{reason}: cause seen {max(now_s - seen, 0.0):.2f} s ago (hold {hold_s:g} s)")
+        if hold_s > 0 and now_s - self._last_grant_s < hold_s:
+            out.append(f"last re-arm {now_s - self._last_grant_s:.2f} s ago (at most one per {hold_s:g} s)")
+        if health and self.requires_health and (self._health_at_s is None or self._health_at_s < now_s - 1e-9):
+            out.append("actuator health not checked on this cycle")  # e.g. a held tick: never armed blind
+        return out
 
     def update_sources(self, now_s: float, stamps: dict[str, float | None]) -> list[str]:
-        """Check each source's age; latch the stale ones; arm when allowed. Returns the stale ones."""
+        """Check each source's age; latch the stale ones; arm when allowed. Returns the stale ones.
+
+        Call it after the cycle's actuator health check (:meth:`note_health`): the arming
+        decision then knows this cycle's health."""
         stale = [src for src, limit in self.stale_after_s.items() if stamps.get(src) is None or now_s - stamps[src] > limit]
         for src in stale:
             self.latch(f"stale:{src}")
+        for reason in self._seen_since_check:
+            self._cause_first_s.setdefault(reason, now_s)
+            self._cause_last_s[reason] = now_s
+        self._seen_since_check.clear()
         req = self._rearm_requested_at
-        if req is not None and now_s - req > self.rearm_window_s:
-            log.warning("re-arm request expired: sources were not fresh within %.1f s", self.rearm_window_s)
+        if req is not None and now_s - req > self.rearm_hold_s + self.rearm_window_s:
+            log.warning("re-arm request expired: not granted within %.1f s (%s)", self.rearm_hold_s + self.rearm_window_s,
+                        "; ".join(self.rearm_blockers(now_s, self.rearm_hold_s)) or "sources not fresh")
             self._rearm_requested_at = req = None
+        if req is not None:
+            later = [r for r in self.faults if self._cause_first_s.get(r, -math.inf) > req]
+            if later:
+                log.warning("re-arm request dropped: %s latched after it", ", ".join(sorted(later)))
+                self._rearm_requested_at = req = None
         if not stale and not self.armed:
             first = self.arm_on_start and not self._ever_armed
-            if self.auto_rearm or req is not None or first:
+            # A person's request waits for the hold; the simulator's automatic arming (and the
+            # first one there) only for a cycle on which no cause is seen.
+            hold = self.rearm_hold_s if req is not None and not (self.auto_rearm or first) else 0.0
+            if (self.auto_rearm or req is not None or first) and not self.rearm_blockers(now_s, hold):
+                cleared = sorted(self.faults)
                 self.faults.clear()
+                self._cause_first_s.clear()
+                self._cause_last_s.clear()
                 self.armed = self._ever_armed = True
-                self._rearm_requested_at = None
-                log.info("safety armed")
+                self._last_grant_s = now_s
+                by = self._rearm_by if req is not None else ("auto" if self.auto_rearm else "start")
+                self._rearm_requested_at, self._rearm_by = None, ""
+                log.info("safety armed at %.3f s (%s%s)", now_s, by or "re-arm", f"; cleared: {', '.join(cleared)}" if cleared else "")
         return stale
 
     def guard(self, steer_rad: float, speed_mps: float, measured_speed_mps: float | None = None) -> Command:

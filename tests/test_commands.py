@@ -30,9 +30,10 @@ class _Runtime:
     def status_text(self) -> str:
         return self.core.status_text()
 
-    def request_rearm(self) -> str:
+    def request_rearm(self, who: str = "") -> str:
         self.rearms += 1
-        return self.core.safety.request_rearm(0.0)
+        self.rearmed_by = who
+        return self.core.safety.request_rearm(0.0, who)
 
 
 @pytest.fixture()

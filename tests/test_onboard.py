@@ -67,9 +67,11 @@ def test_staleness_brakes_and_latches_until_rearm():
     # Fresh data alone does not clear the fault ...
     s.update_sources(now + 0.2, {"lidar": now + 0.19, "pose": now + 0.19})
     assert not s.armed and s.guard(0.0, 1.0).brake
-    # ... an explicit re-arm does.
+    # ... an explicit re-arm does, once the cause has been gone for safety.rearm_hold_s (1 s).
     s.request_rearm(now + 0.25)
     s.update_sources(now + 0.3, {"lidar": now + 0.29, "pose": now + 0.29})
+    assert not s.armed  # stale 0.2 s ago
+    s.update_sources(now + 1.2, {"lidar": now + 1.19, "pose": now + 1.19})
     assert s.armed and not s.guard(0.0, 0.2).brake
     assert s.update_sources(now, {"lidar": None, "pose": now}) == ["lidar"]
 
