@@ -28,8 +28,9 @@ The socket cannot stall the control loop (``operator`` in the configuration, :cl
   ``plan_timeout_s``: a goal or route while one is planning gets "busy" (the first one wins; a
   timed-out plan's result is dropped, and the socket stays busy until its thread returns);
 * at most ``max_connections`` clients (one more gets a reply and is closed), each closed after
-  ``idle_timeout_s`` without a request, each limited to ``requests_per_s`` (bursts of
-  ``request_burst``; a refused request gets a reply, and a client that keeps going is closed).
+  ``idle_timeout_s`` without a request; the requests of each user (uid) limited to
+  ``requests_per_s`` in bursts of ``request_burst`` (a refused request gets a reply, and its
+  connection is not read again for one token's time: a flood costs the loop a reply per token).
 """
 
 from __future__ import annotations
@@ -182,7 +183,9 @@ def parse_request(line: bytes, limits: OperatorSection = OperatorSection()) -> d
         raise CommandError(f"not JSON: {exc}") from None
     if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
         raise CommandError('a request is a JSON object with a "cmd" string')
-    if _depth_over(req, limits.max_json_depth):
+    # A route's waypoints are checked to be exactly [[x, y], ...] (depth 2) in the planning thread
+    # (route_points); the rest, small, here.
+    if _depth_over({k: v for k, v in req.items() if k != "waypoints"}, limits.max_json_depth):
         raise CommandError(f"not JSON we accept: nested deeper than {limits.max_json_depth} (operator.max_json_depth)")
     return req
 
@@ -297,6 +300,9 @@ class CommandServer:
         self._server: asyncio.AbstractServer | None = None
         self._job: asyncio.Future | None = None  # the planning job in flight (one at a time)
         self._job_started_s = 0.0
+        self._buckets: dict[str, _TokenBucket] = {}  # per "uid U" (a handful of users)
+        self._too_many = (json.dumps({"ok": False, "message": f"too many connections (at most {limits.max_connections}, "
+                                                               "operator.max_connections): try again later"}) + "\n").encode()
         self.connections = 0
         self.handled = 0
         self.refused_connections = 0
@@ -309,7 +315,10 @@ class CommandServer:
             self.path.unlink()  # a stale socket of a previous run
         old = os.umask(0o777 & ~self.mode)  # never world-accessible, not even for an instant
         try:
-            self._server = await asyncio.start_unix_server(self._serve, path=str(self.path), limit=1 << 16)
+            # A short listen backlog: the loop accepts at most this many connections per iteration
+            # (asyncio's accept loop), and a flood beyond it waits in the clients' connect().
+            self._server = await asyncio.start_unix_server(self._serve, path=str(self.path), limit=1 << 16,
+                                                           backlog=2 * self.limits.max_connections)
         finally:
             os.umask(old)
         os.chmod(self.path, self.mode)
@@ -327,18 +336,20 @@ class CommandServer:
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         lim = self.limits
-        who = peer_credentials(writer)
         if self.connections >= lim.max_connections:
+            # As cheap as it can be (a connection flood must not cost the loop): one write, close.
             self.refused_connections += 1
             if self.refused_connections == 1 or self.refused_connections % 100 == 0:
                 log.warning("command socket: connection from %s refused: %d open (operator.max_connections); %d refused so far",
-                            who, self.connections, self.refused_connections)
-            await self._reply(writer, {"ok": False, "message": f"too many connections (at most {lim.max_connections}): try again later"})
+                            peer_credentials(writer), self.connections, self.refused_connections)
+            writer.write(self._too_many)
             writer.close()
             return
+        who = peer_credentials(writer)
         self.connections += 1
         lines = _LineReader(reader, lim.max_request_bytes, 4 * lim.max_request_bytes)
-        bucket = _TokenBucket(lim.requests_per_s, lim.request_burst, self.clock())
+        # One bucket per client uid, not per connection: reconnecting does not refill it.
+        bucket = self._buckets.setdefault(who.split(" pid")[0], _TokenBucket(lim.requests_per_s, lim.request_burst, self.clock()))
         refused_in_a_row = 0
         try:
             while True:
@@ -357,10 +368,12 @@ class CommandServer:
                         log.warning("command socket: %s over %g requests/s (operator.requests_per_s): refused", who, lim.requests_per_s)
                     await self._reply(writer, {"ok": False, "message": f"rate limited: at most {lim.requests_per_s:g} requests/s, "
                                                                        f"bursts of {lim.request_burst} (operator.requests_per_s)"})
-                    if refused_in_a_row >= lim.request_burst:
-                        log.warning("command socket: %s refused %d times in a row: closed", who, refused_in_a_row)
-                        return
+                    # Read this connection's next line no sooner than a token could be there: a
+                    # flood costs the loop at most a reply per token, and the sender's writes block.
+                    await asyncio.sleep(1.0 / lim.requests_per_s)
                     continue
+                if refused_in_a_row:
+                    log.info("command socket: %s: %d requests refused by the rate limit", who, refused_in_a_row)
                 refused_in_a_row = 0
                 if line is None:
                     reply = self._refused(f"request of over {dropped} bytes: at most {lim.max_request_bytes} (operator.max_request_bytes)", who)
@@ -457,7 +470,10 @@ class CommandServer:
                 res, exc = self._mission_for(goal, raw_route), None
             except BaseException as e:  # noqa: BLE001 - handed to the awaiting coroutine
                 res, exc = None, e
-            loop.call_soon_threadsafe(_settle, fut, res, exc)
+            try:
+                loop.call_soon_threadsafe(_settle, fut, res, exc)
+            except RuntimeError:  # the loop is gone (the service stopped meanwhile)
+                pass
 
         # A daemon thread: an exit never waits for a hung plan (the runtime's plan worker does the same).
         threading.Thread(target=work, name="command-plan", daemon=True).start()

@@ -210,14 +210,15 @@ class OperatorSection:
     """The command socket (``onboard.commands``): what one client may ask, how often, and how far.
 
     A request line is at most ``max_request_bytes`` and ``max_json_depth`` deep (the event loop
-    parses it; 512 KiB parses in ~35 ms on a loaded core, a fraction of the deadman); a route has
-    at most ``max_route_points``. Goals and routes are checked and planned off the event loop, one
+    parses it: json.loads holds the interpreter for the whole line, in any thread, so the line
+    limit is what bounds the loop's pause; a 256 KiB line parses in 20-50 ms on a loaded core,
+    well inside the deadman); a route has at most ``max_route_points`` (10,000: ~200 KiB). Goals and routes are checked and planned off the event loop, one
     at a time, within ``plan_timeout_s`` (a second one meanwhile gets "busy"). Without a map a goal
     or waypoint farther than ``max_goal_distance_m`` from the robot's pose is refused."""
 
-    max_request_bytes: int = field(default=512 * 1024, metadata={"range": (1024, 4 << 20)})
+    max_request_bytes: int = field(default=256 * 1024, metadata={"range": (1024, 4 << 20)})
     max_json_depth: int = field(default=6, metadata={"range": (3, 64)})
-    max_route_points: int = field(default=20_000, metadata={"range": (2, 100_000)})
+    max_route_points: int = field(default=10_000, metadata={"range": (2, 100_000)})
     max_connections: int = field(default=8, metadata={"range": (1, 256)})
     idle_timeout_s: float = field(default=30.0, metadata={"range": (0.1, 3600.0)})
     # A token bucket per connection: this many requests a second, bursts of request_burst.
