@@ -22,6 +22,7 @@ import tempfile
 import threading
 import time
 from dataclasses import replace
+from itertools import pairwise
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -49,7 +50,7 @@ def _exchange(path, data: bytes, n_replies: int = 1, timeout_s: float = 20.0) ->
         while buf.count(b"\n") < n_replies:
             try:
                 chunk = s.recv(1 << 16)
-            except (ConnectionResetError, socket.timeout):
+            except (ConnectionResetError, TimeoutError):
                 break
             if not chunk:
                 break
@@ -197,7 +198,7 @@ def main() -> None:
            "controller": cfg.control.controller, "deadman_trips": res.summary.deadman_trips, "latency_ms_max": res.summary.latency_ms_max,
            "requests_replies": counts, "phases": {}}
     for name, a, b in PHASES:
-        gaps = [y - x for x, y in zip(rel, rel[1:]) if a <= y < b]
+        gaps = [y - x for x, y in pairwise(rel) if a <= y < b]
         out["phases"][name] = {"max_gap_ms": round(1000 * max(gaps), 1) if gaps else None, "feeds": len(gaps)}
     print(json.dumps(out, indent=1))
     if args.json:

@@ -60,6 +60,7 @@ MAX_REQUEST_BYTES = 4 << 20  # the most any configuration allows (operator.max_r
 MAX_WAYPOINTS = 100_000  # the most any configuration allows in a route (operator.max_route_points)
 MAX_INT_DIGITS = 18
 _KNOWN_KEYS = ("cmd", "x", "y", "yaw", "xy_tolerance", "yaw_tolerance")
+DEFAULT_LIMITS = OperatorSection()
 
 
 class CommandError(ValueError):
@@ -168,7 +169,7 @@ def _depth_over(obj, limit: int) -> bool:
     return False
 
 
-def parse_request(line: bytes, limits: OperatorSection = OperatorSection()) -> dict:
+def parse_request(line: bytes, limits: OperatorSection = DEFAULT_LIMITS) -> dict:
     """One request line -> its JSON object, within ``limits`` (bytes, depth, digits); raises
     :class:`CommandError` naming what is wrong. Cheap enough for the event loop: its cost is
     bounded by ``limits.max_request_bytes``."""
@@ -289,7 +290,7 @@ class CommandServer:
     """
 
     def __init__(self, path: str | Path, runtime, navigator, run_log=None, mode: int = 0o660,
-                 limits: OperatorSection = OperatorSection(), clock: Callable[[], float] = time.monotonic):
+                 limits: OperatorSection = DEFAULT_LIMITS, clock: Callable[[], float] = time.monotonic):
         self.path = Path(path)
         self.runtime = runtime
         self.navigator = navigator
@@ -304,6 +305,7 @@ class CommandServer:
         self._too_many = (json.dumps({"ok": False, "message": f"too many connections (at most {limits.max_connections}, "
                                                                "operator.max_connections): try again later"}) + "\n").encode()
         self.connections = 0
+        self.peak_connections = 0
         self.handled = 0
         self.refused_connections = 0
         self.rate_limited = 0
@@ -347,6 +349,7 @@ class CommandServer:
             return
         who = peer_credentials(writer)
         self.connections += 1
+        self.peak_connections = max(self.peak_connections, self.connections)
         lines = _LineReader(reader, lim.max_request_bytes, 4 * lim.max_request_bytes)
         # One bucket per client uid, not per connection: reconnecting does not refill it.
         bucket = self._buckets.setdefault(who.split(" pid")[0], _TokenBucket(lim.requests_per_s, lim.request_burst, self.clock()))

@@ -172,7 +172,8 @@ class _Socket:
     """A command server on its own event loop with a stand-in control loop (a coroutine that ticks
     every ``TICK_S`` and records the gaps between its ticks), and clients in threads."""
 
-    def __init__(self, tmp_path, navigator=None, limits=OperatorSection(), pose=(1.0, 2.5, 0.0)):
+    def __init__(self, tmp_path, navigator=None, limits=None, pose=(1.0, 2.5, 0.0)):
+        limits = limits or OperatorSection()
         cfg = load_config(ROOT / "config" / "sim.yaml")
         cfg = replace(cfg, control=replace(cfg.control, controller="mppi", map=""), operator=limits)
         controller, _ = build_controller(cfg)
@@ -336,7 +337,7 @@ def test_routes_of_the_most_points_are_checked_off_the_loop_and_bigger_ones_refu
     """The configured maximum (10,000 points, ~0.2 MB) is parsed within the line limit and checked
     in the planning thread; the issue's 100,000 points (2.2 MB) is over ``max_request_bytes``: read
     to its end, refused without parsing, answered. The loop's longest gap stays under the deadman."""
-    import onboard.commands as commands
+    from onboard import commands
 
     srv = sock()
     big = [[1.0 + 10.0 * i / 10_000, 2.5] for i in range(10_000)]
@@ -397,14 +398,16 @@ def test_connections_are_capped_and_idle_ones_closed(sock):
         return refused, idle
 
     ((refused, idle),) = srv.run(client)
-    assert refused == 3000 - 8 and len(idle) == 8
-    assert srv.server.refused_connections == 3000 - 8 and srv.server.connections == 0
+    # Never more than 8 open; a slot an idle connection freed may serve a later one (how many
+    # depends on how fast the 3000 connect), but every attempt got its reply.
+    assert srv.server.peak_connections == 8 and len(idle) >= 8 and refused + len(idle) == 3000 and refused >= 2900
+    assert srv.server.refused_connections == refused and srv.server.connections == 0
     assert max(srv.gaps) < DEADMAN_S, max(srv.gaps)
 
 
 def test_without_a_map_a_goal_is_bounded_by_its_distance_from_the_robot(sock):
     srv = sock()
-    call = lambda req: srv.run(lambda: send_command(srv.path, req))[0]  # noqa: E731
+    call = lambda req: srv.run(lambda: send_command(srv.path, req))[0]
     reply = call({"cmd": "goal", "x": 1e6, "y": 1e6})
     assert not reply["ok"] and "operator.max_goal_distance_m" in reply["message"] and srv.core.mission is None
     reply = call({"cmd": "route", "waypoints": [[2.0, 2.5], [40.0, 2.5], [3.0, 2.5]]})

@@ -9,10 +9,11 @@ set-up (``tests/attack_helpers.py``) with a hook that floods ``request_rearm`` e
 """
 
 import logging
+from itertools import pairwise
 
 import pytest
-
 from attack_helpers import T_FAULT_S, attack_config, run_attack
+
 from onboard.safety import SafetySupervisor
 
 HOLD_S = 1.0
@@ -30,7 +31,7 @@ def _cycles(s, until_s, lidar_stale=lambda t: False, bus_off=lambda t: False, fl
     """10 Hz cycles from ``from_s`` to ``until_s``; a re-arm request every 0.2 s while ``flood(t)``.
     Returns ``[(t, armed, moved)]`` per cycle (moved: the guard let a speed command through)."""
     out = []
-    for k in range(int(round(from_s / PERIOD_S)), int(round(until_s / PERIOD_S)) + 1):
+    for k in range(round(from_s / PERIOD_S), round(until_s / PERIOD_S) + 1):
         t = round(k * PERIOD_S, 6)
         if k % 2 == 0 and flood(t) and not s.armed:
             s.request_rearm(t - 0.05, "uid 1000 pid 42")  # between two cycles, as a client's request arrives
@@ -56,7 +57,7 @@ def test_a_flood_never_clears_a_fault_whose_cause_persists_and_arms_once_after_t
     armed_at = _first(cycles, 1.0, lambda c: c[1])
     last_stale = 2.9  # the last cycle that saw the stale scan
     assert last_stale + HOLD_S < armed_at <= last_stale + HOLD_S + PERIOD_S + 1e-9
-    grants = sum(1 for a, b in zip(cycles, cycles[1:]) if b[1] and not a[1])
+    grants = sum(1 for a, b in pairwise(cycles) if b[1] and not a[1])
     assert grants == 1 and all(armed for t, armed, _ in cycles if t >= armed_at)
 
 
@@ -64,7 +65,7 @@ def test_an_intermittent_cause_is_a_persisting_one():
     """A fault that comes back every 0.3 s (a flaky bus) is never cleared by a flood: its cause is
     never gone for the hold; the re-arm comes a hold after the last time it was seen."""
     s = _supervisor()
-    flaky = lambda t: 1.0 <= t < 5.0 and round(t * 10) % 3 == 0  # noqa: E731
+    flaky = lambda t: 1.0 <= t < 5.0 and round(t * 10) % 3 == 0
     cycles = _cycles(s, 8.0, bus_off=flaky)
     first, last = min(t for t, _, _ in cycles if flaky(t)), max(t for t, _, _ in cycles if flaky(t))
     assert not any(moved for t, _, moved in cycles if first <= t <= last + HOLD_S)
@@ -132,7 +133,7 @@ def test_the_grant_is_logged_with_who_asked_and_the_reply_says_why_not_yet(caplo
 def _flood(fault_hook):
     def hooks(sim, t):
         fault_hook(sim, t)
-        if int(round(t * 100)) % 20 == 0:
+        if round(t * 100) % 20 == 0:
             sim.core.safety.request_rearm(t, "flood")
     return hooks
 
