@@ -35,7 +35,15 @@ actuator:
       throttle_mode: rpm
       erpm_per_mps: 4000.0      # calibrate: pole pairs x gear ratio x 60 / wheel circumference
       servo_gain_per_rad: 0.9   # calibrate: servo position per rad at the wheels (0.5 = centre)
-      timeout_s: 0.25           # set the same in the VESC configuration
+      # The VESC's own timeout (App Settings > General, docs/jetson.md: set the same there). The deadman
+      # thread re-sends the last frames every safety.deadman_refresh_s, so the VESC hears a frame every
+      # 20 ms while the loop lives; when the process dies, freezes or the bus fails, it brakes 0.1 s later.
+      timeout_s: 0.1
+      # Timeout Brake Current (firmware default 0 A: it releases the motor and the car coasts 0.5-0.7 m
+      # from 1 m/s). 20 A at current_per_mps2 5 A per m/s^2 is 4 m/s^2 (0.4 g: under the tyres' grip,
+      # the plant's brake_decel_mps2), twice the controlled brake_current_a; keep it under the motor's
+      # Motor Current Max Brake. Refused at 0 on the robot.
+      timeout_brake_current_a: 20.0
 model:
   path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
   session:
@@ -65,7 +73,8 @@ safety:
   max_speed_step_mps: 0.35
   max_reverse_speed_mps: 0.5    # backwards at most (0 = never); <= the actuator's, >= the VESC's 0.225 m/s floor
   direction_change_below_mps: 0.1  # a reversal waits at 0 until the measured |speed| is below this
-  deadman_timeout_s: 0.2        # fires before the VESC's 0.25 s timeout (checked at load)
+  deadman_timeout_s: 0.2        # after a healthy loop's longest gap (checked at load); the last command lives this long at most
+  deadman_refresh_s: 0.02       # the deadman re-sends the loop's frames (and repeats its brake) this often: 0.05 s before the VESC's 0.1 s timeout (checked at load)
   auto_rearm: false             # after a fault: fresh data AND `systemctl kill -s USR1 cfu-onboard`
   separation:                   # speed and separation near people (onboard.separation, docs/safety.md)
     reaction_s: 0.3             # a revolution, a cycle, the actuator

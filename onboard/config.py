@@ -193,6 +193,11 @@ class SafetySection:
     # Fires before the actuator's own timeout and after the longest gap between two commands of a
     # healthy loop (a period plus a plan that the overload policy still accepts): checked at load.
     deadman_timeout_s: float = field(default=0.2, metadata={"range": (0.05, 1.0)})
+    # > 0: the deadman thread re-sends the loop's last frame set this often while the loop is alive
+    # (fed within deadman_timeout_s), and repeats its brake as often, so the actuator's own timeout
+    # may be shorter than the deadman's: the car brakes soon after the process dies or the bus fails.
+    # 0: only the loop's commands; then the deadman fires DEADMAN_MARGIN_S before that timeout.
+    deadman_refresh_s: float = field(default=0.0, metadata={"range": (0.0, 0.5)})
     auto_rearm: bool = False  # True: fresh data alone clears a latched fault (refused outside --sim)
     arm_on_start: bool = False  # True: the first arming after start is automatic (refused outside --sim)
     max_failed_cycles: int = field(default=5, metadata={"range": (1, 1000)})  # in a row: "cycle errors"
@@ -280,12 +285,8 @@ class RobotConfig:
             if lo < sess.min_k or hi > sess.max_k:
                 raise ConfigError("model.session", f"the CFU sampler runs K in [{lo}, {hi}] (split x [overload.min_budget, mpc.budget]) "
                                   f"but the TensorRT profile is [{sess.min_k}, {sess.max_k}]")
-        timeout = act.vesc.timeout_s if act.protocol == "vesc" else act.generic.timeout_s
+        self._check_deadman()
         dm = self.safety.deadman_timeout_s
-        for key, t in (("actuator.actuator", timeout), ("sim.ecu_timeout_s", self.sim.ecu_timeout_s)):
-            if dm > t - DEADMAN_MARGIN_S + 1e-9:
-                raise ConfigError("safety.deadman_timeout_s", f"{dm} s must fire {DEADMAN_MARGIN_S} s before the actuator's own timeout "
-                                  f"({key}: {t} s): the deadman brakes before the motor controller coasts")
         gap = self.period_s * (1.0 + ov.shrink_above)
         if dm < gap - 1e-9:
             raise ConfigError("safety.deadman_timeout_s", f"{dm} s is shorter than a healthy loop's longest gap between commands "
@@ -321,6 +322,22 @@ class RobotConfig:
         controller's ``mpc.vehicle.min_speed_mps`` is a planning floor, not the car's)."""
         return drivable_vehicle(self.control.mpc.vehicle, self.actuator.actuator.max_reverse_speed_mps)
 
+    def _check_deadman(self) -> None:
+        """The deadman's frames reach the actuator DEADMAN_MARGIN_S before its own timeout: the
+        deadman itself (no refresh), or its longest gap between frames (refresh and brake repeats)."""
+        act = self.actuator.actuator
+        timeout = act.vesc.timeout_s if act.protocol == "vesc" else act.generic.timeout_s
+        dm, refresh = self.safety.deadman_timeout_s, self.safety.deadman_refresh_s
+        key_t = "actuator.actuator.vesc.timeout_s" if act.protocol == "vesc" else "actuator.actuator.generic.timeout_s"
+        for key, t in ((key_t, timeout), ("sim.ecu_timeout_s", self.sim.ecu_timeout_s)):
+            if refresh > 0:
+                if refresh > t - DEADMAN_MARGIN_S + 1e-9:
+                    raise ConfigError("safety.deadman_refresh_s", f"{refresh} s between the deadman's frames must leave {DEADMAN_MARGIN_S} s "
+                                      f"before the actuator's own timeout ({key}: {t} s): at most {t - DEADMAN_MARGIN_S:.3f} s")
+            elif dm > t - DEADMAN_MARGIN_S + 1e-9:
+                raise ConfigError("safety.deadman_timeout_s", f"{dm} s must fire {DEADMAN_MARGIN_S} s before the actuator's own timeout "
+                                  f"({key}: {t} s): the deadman brakes before the motor controller coasts (or set safety.deadman_refresh_s)")
+
     def _check_reverse(self, floor: float | None) -> None:
         """The safety layer's reverse limit against the actuator's and the controller's."""
         rev = self.safety.max_reverse_speed_mps
@@ -338,7 +355,10 @@ class RobotConfig:
                               "and actuator.actuator.max_reverse_speed_mps to at least its magnitude)")
 
 
-DEADMAN_MARGIN_S = 0.04  # the deadman's brake reaches the motor controller this long before its own timeout
+# The deadman's brake (or, with safety.deadman_refresh_s, its next frame) reaches the motor controller
+# at least this long before the controller's own timeout: the thread's wake-up latency at load (a
+# few ms on 2 busy cores, benchmarks/bench_deadman.py) and a lost frame fit in it.
+DEADMAN_MARGIN_S = 0.05
 
 
 def _servo_travel_rad(act) -> float | None:

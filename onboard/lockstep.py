@@ -72,6 +72,11 @@ class Faults:
         hang_s: the loop hangs this long in the next plan (it does not tick meanwhile, and sends no
             held command either: the deadman's and the ECU timeout's case). A plan that is only
             slow, with the loop alive, is ``compute_time_s``.
+        process_frozen_s: from now the whole process stops this long (the loop, the plan, the
+            deadman thread: no frame at all; SIGSTOP, swapping, a frozen VM), then goes on where it
+            was; ``math.inf``: killed for good (SIGKILL, a crash). The sensors, the ECU and the plant
+            go on meanwhile (what the sensors sent is lost). Set it back to 0 after use or not: it is
+            taken once.
     """
 
     lidar_blind: bool = False
@@ -84,6 +89,7 @@ class Faults:
     can_send_error: bool = False
     compute_time_s: float | None = None
     hang_s: float = 0.0
+    process_frozen_s: float = 0.0
 
 
 @dataclass
@@ -278,9 +284,10 @@ class LockstepSim:
         self.crowd_frames: list = []
         self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng, lambda: self.t, self.crowd)
         self.vicon = _ViconStream(config, self.plant, self.faults, self.rng, lambda: self.t)
-        self.deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=lambda: self.t)
+        self.deadman = Deadman.for_config(config.safety, self._deadman_brake, self.actuator.resend, clock=lambda: self.t)
         self._deadman_tripped = False
         self._loop_hung = False  # the plan in flight hangs the whole loop (Faults.hang_s)
+        self._frozen_until = -math.inf  # the whole process is frozen (or killed) until then (Faults.process_frozen_s)
         self.compute_time_s = compute_time_s
         self.hooks = hooks
         self.records: list[dict] | None = [] if record else None
@@ -376,6 +383,16 @@ class LockstepSim:
             self.t = step * dt
             if self.hooks is not None:
                 self.hooks(self, self.t)
+            if self.faults.process_frozen_s:
+                self._frozen_until, self.faults.process_frozen_s = self.t + self.faults.process_frozen_s, 0.0
+            if self.t < self._frozen_until:
+                self._world_step(step, dt, status_every, frozen=True)
+                if self.plant.collided:
+                    self.summary.outcome = "collision"
+                    break
+                continue
+            if self._pending is not None and self._pending.done_s < self._frozen_until:
+                self._pending = self._pending._replace(done_s=self.t)  # the plan's thread resumes with the process
             if self.crowd is not None:
                 self.crowd.step(self.t, dt, RobotState(self.plant.pose(), self.plant.v, self.config.control.mpc.cost.footprint))
             for scan in self.lidar.advance(self.t):
@@ -407,10 +424,7 @@ class LockstepSim:
                     if self.summary.outcome == "arrived" and stop_on_arrival:
                         break
             self.deadman.poll(self.t)
-            ecu = self.ecu.poll(self.t)
-            self.plant.step(dt, ActuatorInput(ecu.steer_rad, ecu.speed_mps, ecu.accel_mps2, ecu.braking, ecu.throttle_released))
-            if step % status_every == 0:
-                self.ecu.send_status(self.plant.v)
+            self._world_step(step, dt, status_every)
             if self.plant.collided:
                 self.summary.outcome = "collision"
                 break
@@ -420,6 +434,19 @@ class LockstepSim:
                 self.summary.outcome = "contact"
                 break
         return self._result()
+
+    def _world_step(self, step: int, dt: float, status_every: int, frozen: bool = False) -> None:
+        """The ECU and the plant for one step (and, while the process is frozen, the sensors, whose
+        output nobody reads)."""
+        if frozen:
+            if self.crowd is not None:
+                self.crowd.step(self.t, dt, RobotState(self.plant.pose(), self.plant.v, self.config.control.mpc.cost.footprint))
+            self.lidar.advance(self.t)
+            self.vicon.advance(self.t)
+        ecu = self.ecu.poll(self.t)
+        self.plant.step(dt, ActuatorInput(ecu.steer_rad, ecu.speed_mps, ecu.accel_mps2, ecu.braking, ecu.throttle_released))
+        if step % status_every == 0:
+            self.ecu.send_status(self.plant.v)
 
     def _people(self, step: int) -> bool:
         """Contacts at this plant step; True when one happened with the robot moving (the run ends)."""

@@ -352,7 +352,7 @@ class Runtime:
         self.replanner: Callable | None = None
         self._replanning: asyncio.Task | None = None
         self._worker = _Worker()
-        self._deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=clock)
+        self._deadman = Deadman.for_config(config.safety, self._deadman_brake, getattr(actuator, "resend", None), clock=clock)
         self._deadman_tripped = False
         self._last_status = -math.inf
         self._traceback_at = -math.inf

@@ -172,22 +172,49 @@ class Deadman:
     ``repeat_s`` while the stall lasts (a motor controller releases a brake it is not told again
     within its own timeout). :attr:`trips` counts stalls.
 
+    With ``on_refresh`` (and ``refresh_s`` > 0) it also calls ``on_refresh`` every ``refresh_s``
+    while the loop is alive (fed within ``timeout_s``): the runtime re-sends the loop's last frame
+    set, so that the motor controller hears a frame every ``refresh_s`` and its own timeout can be
+    short (the car stops soon after the whole process dies, the bus fails or everything freezes).
+    The refresh stops with the trip: a silent loop's last command lives ``timeout_s`` at most, then
+    ``on_trip`` brakes. :attr:`refreshes` counts them.
+
     On the robot :meth:`start` runs it in its own thread, independent of the asyncio loop, on the
-    ``clock``; in simulated time the driver calls :meth:`poll` with its own times instead.
+    ``clock``: the thread sleeps until the next deadline (the trip, a refresh or a repeat), not a
+    fixed poll, so it fires on time (the scheduler's wake-up latency is all it adds). In simulated
+    time the driver calls :meth:`poll` with its own times instead.
     """
 
-    def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic, repeat_s: float = 0.05):
+    #: the thread wakes this much after a deadline: the check is strict (silence > timeout_s)
+    WAKE_AFTER_S = 1e-4
+
+    def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic, repeat_s: float = 0.05,
+                 on_refresh: Callable[[], None] | None = None, refresh_s: float = 0.0):
         self.timeout_s = timeout_s
         self.on_trip = on_trip
         self.clock = clock
         self.repeat_s = repeat_s
+        self.on_refresh = on_refresh if refresh_s > 0 else None
+        self.refresh_s = refresh_s
         self._last = clock()
         self._tripped = False
         self._last_call = -float("inf")
+        self._last_refresh = -float("inf")
         self.trips = 0
         self.calls = 0
+        self.refreshes = 0
+        self.trip_silence_s: list[float] = []  # the loop's silence at each trip (real time: the firing time)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="deadman", daemon=True)
+
+    @classmethod
+    def for_config(cls, safety, on_trip: Callable[[], None], on_refresh: Callable[[], None] | None,
+                   clock: Callable[[], float] = time.monotonic) -> "Deadman":
+        """The deadman of a ``SafetySection``: ``deadman_timeout_s``; with ``deadman_refresh_s`` > 0 it
+        refreshes (``on_refresh``, e.g. ``actuator.resend``) and repeats its brake that often."""
+        refresh = safety.deadman_refresh_s
+        return cls(safety.deadman_timeout_s, on_trip, clock=clock, repeat_s=refresh if refresh > 0 else 0.05,
+                   on_refresh=on_refresh, refresh_s=refresh)
 
     def start(self) -> "Deadman":
         self._last = self.clock()
@@ -209,12 +236,21 @@ class Deadman:
         self._tripped = False
 
     def poll(self, now_s: float) -> bool:
-        """Check at ``now_s``; brake (``on_trip``) if the loop is silent; returns whether it did."""
+        """Check at ``now_s``; brake (``on_trip``) if the loop is silent; returns whether it did.
+        While the loop is alive, refresh (``on_refresh``) when one is due."""
         if now_s - self._last <= self.timeout_s:
+            if self.on_refresh is not None and now_s - self._last_refresh >= self.refresh_s - 1e-9:
+                self._last_refresh = now_s
+                self.refreshes += 1
+                try:
+                    self.on_refresh()
+                except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
+                    log.exception("deadman refresh failed")
             return False
         if not self._tripped:
             self._tripped = True
             self.trips += 1
+            self.trip_silence_s.append(now_s - self._last)
             log.error("deadman: control loop silent for %.0f ms, braking", (now_s - self._last) * 1000)
         elif now_s - self._last_call < self.repeat_s:
             return False
@@ -226,8 +262,20 @@ class Deadman:
             log.exception("deadman brake failed")
         return True
 
+    def next_due(self, now_s: float) -> float:
+        """When :meth:`poll` has something to do next (the trip, a refresh or a brake repeat)."""
+        last = self._last
+        if self._tripped and now_s - last > self.timeout_s:
+            return self._last_call + self.repeat_s
+        due = last + self.timeout_s + self.WAKE_AFTER_S
+        if self.on_refresh is not None:
+            due = min(due, self._last_refresh + self.refresh_s)
+        return due
+
     def _run(self) -> None:
         name_os_thread()
-        period = min(self.timeout_s / 4.0, self.repeat_s, 0.05)
-        while not self._stop.wait(period):
+        while True:
+            wait = self.next_due(self.clock()) - self.clock()
+            if self._stop.wait(min(max(wait, 0.0), 1.0)):  # a feed moves the deadline: woken early, it looks again
+                return
             self.poll(self.clock())

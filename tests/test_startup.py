@@ -38,7 +38,8 @@ def bus():
     ("  auto_rearm: false", "  auto_rearm: true", "safety.auto_rearm"),
     ("  stale_after_s: 0.25", "  stale_after_s: 10", "lidar.stale_after_s"),
     ("  deadman_timeout_s: 0.2 ", "  deadman_timeout_s: 10 ", "safety.deadman_timeout_s"),
-    ("  deadman_timeout_s: 0.2 ", "  deadman_timeout_s: 0.24 ", "safety.deadman_timeout_s"),  # not before the VESC's 0.25 s timeout
+    ("  deadman_refresh_s: 0.02 ", "  deadman_refresh_s: 0.0 ", "safety.deadman_timeout_s"),  # no refresh: 0.2 s is not 50 ms before the VESC's 0.1 s
+    ("  deadman_refresh_s: 0.02 ", "  deadman_refresh_s: 0.06 ", "safety.deadman_refresh_s"),  # frames not 50 ms before the VESC's 0.1 s timeout
     ("    max_steer_rad: 0.5236", "    max_steer_rad: 1.2", "actuator.actuator.max_steer_rad"),  # beyond the servo's travel
     ("    allowed_sources: [192.168.10.1]   # the Vicon PC (Tracker) only: set its address", "", "pose.vicon"),  # 0.0.0.0, anyone
     ("  deadman_timeout_s: 0.2 ", "  deadman_timeout_s: 0.2\n  deadman_timeout_s: 0.1 ", "duplicate key"),

@@ -180,6 +180,7 @@ class ActuatorStats:
     failing_since_s: Optional[float] = None  # first failure after the last success
     bus_off_events: int = 0  # times the failures reached the bus-off threshold
     rejected_commands: int = 0  # non-finite input, answered with a brake
+    resends: int = 0  # frame sets sent again by :meth:`Actuator.resend` (the deadman thread's refresh)
     low_erpm_commands: int = 0  # VESC SET_RPM below vesc.min_erpm: the VESC brakes instead
     telemetry_frames: int = 0
     bad_telemetry_frames: int = 0
@@ -252,6 +253,7 @@ class Actuator(abc.ABC):
         self.stats = ActuatorStats()
         self.last_frames: tuple[can.Message, ...] = ()
         self._last_steer_rad = 0.0
+        self._last_set: Optional[list[can.Message]] = None  # what resend() sends again (None: nothing sent yet)
         self._closed = False
         self._created_s = clock()
         self._lock = threading.Lock()  # frame building (alive counter) + sending + stats
@@ -293,6 +295,7 @@ class Actuator(abc.ABC):
             frames = self._command_frames(steer, speed, accel)
             self._last_steer_rad = steer
             self.stats.commands += 1
+            self._last_set = frames
             self._send(frames)
 
     def brake(self) -> None:
@@ -303,6 +306,24 @@ class Actuator(abc.ABC):
             self.poll()
         with self._lock:
             self._brake_locked()
+
+    def resend(self) -> None:
+        """Send the last frame set (a command or a brake) again, now; nothing before the first and
+        after :meth:`close`. Never raises.
+
+        The deadman thread calls this every ``safety.deadman_refresh_s`` while the control loop is
+        alive, so the motor controller hears a frame that often and its own timeout can be short;
+        it stops when the loop falls silent (the deadman brakes instead). A generic frame is built
+        again, so its alive counter advances by one, as for every frame on the bus."""
+        if self._closed:
+            return
+        with self._lock:
+            if self._closed or self._last_set is None:
+                return
+            frames = self._repeat_frames(self._last_set)
+            self._last_set = frames
+            self.stats.resends += 1
+            self._send(frames)
 
     def close(self) -> None:
         """Brake once and stop using the bus (the bus itself is not shut down). Idempotent."""
@@ -357,7 +378,13 @@ class Actuator(abc.ABC):
 
     def _brake_locked(self) -> None:
         self.stats.brakes += 1
-        self._send(self._brake_frame_set(self._last_steer_rad))
+        frames = self._brake_frame_set(self._last_steer_rad)
+        self._last_set = frames
+        self._send(frames)
+
+    def _repeat_frames(self, frames: list[can.Message]) -> list[can.Message]:
+        """The frame set to send again for ``frames`` (the same frames: a VESC command is a state)."""
+        return frames
 
     def _send(self, frames: list[can.Message]) -> None:
         """Send a frame set; it counts as sent only if every frame went out."""
@@ -524,9 +551,15 @@ class GenericFrameActuator(Actuator):
         super().__init__(config, bus, clock)
         self.codec: GenericFrameCodec = make_generic_codec(config.generic)
         self._counter = 0
+        self._last_values = (0.0, 0.0)  # (steering as sent, throttle) of the last frame: resend()
 
     def _frame(self, steer_rad: float, throttle: float) -> can.Message:
-        msg = self.codec.encode(_effective_steer(steer_rad, self.config), throttle, self._counter)
+        return self._encode(_effective_steer(steer_rad, self.config), throttle)
+
+    def _encode(self, steer_sent_rad: float, throttle: float) -> can.Message:
+        """One frame of the steering as sent (mirrored, trimmed), with the next alive counter."""
+        self._last_values = (steer_sent_rad, throttle)
+        msg = self.codec.encode(steer_sent_rad, throttle, self._counter)
         self._counter = (self._counter + 1) % self.codec.counter_modulo
         return msg
 
@@ -545,6 +578,10 @@ class GenericFrameActuator(Actuator):
 
     def _brake_frame_set(self, steer_rad: float) -> list[can.Message]:
         return [self._frame(steer_rad, self.config.generic.brake_throttle)]
+
+    def _repeat_frames(self, frames: list[can.Message]) -> list[can.Message]:
+        # the same values with the next alive counter: a repeated counter is a stale frame to the MCU
+        return [self._encode(*self._last_values)]
 
 
 def make_actuator(config: ActuatorConfig, bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> Actuator:

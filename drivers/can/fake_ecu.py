@@ -20,7 +20,10 @@ SET_CURRENT_BRAKE -> ``braking``, ``speed_mps = 0`` and ``accel_mps2`` = the bra
 backwards, so braking always decelerates toward 0; SET_DUTY -> ``duty``; servo position ->
 ``steer_rad`` (inverse of the actuator's mapping). On the timeout the VESC applies
 ``vesc.timeout_brake_current_a`` (firmware default 0 A: released, coasting, in either direction);
-with a current above 0 the state is ``throttle_released`` *and* ``braking``, against the rotation too.
+with a current above 0 the state is ``throttle_released`` *and* ``braking``, against the rotation too,
+applied again at every check while the silence lasts (the firmware's timeout thread sets it every
+10 ms) and ended by the next valid throttle frame (any of SET_RPM / SET_CURRENT /
+SET_CURRENT_BRAKE / SET_DUTY: they reset the firmware's timeout; the servo frame does not).
 Frames for other controller ids are ignored. :meth:`FakeEcu.send_status` sends STATUS frames from a
 plant speed so the actuator sees telemetry. The VESC settings come from the ``config`` given to the
 ECU, which may differ from the actuator's (to play a VESC configured differently than the robot).
@@ -141,14 +144,24 @@ class FakeEcu:
         return self.check_timeout(now)
 
     def check_timeout(self, now_s: float) -> EcuState:
+        """Apply the VESC's timeout at ``now_s``, as its firmware's timeout thread does
+        (``timeout.c``, every 10 ms: the caller's poll rate here): once no valid throttle frame
+        came for ``timeout_s``, the timeout brake current is applied again at every check while the
+        silence lasts (so its deceleration follows the rotation, from the last :meth:`send_status`),
+        and the next valid throttle frame takes over. A servo frame does not reset the timeout.
+        Before the first throttle frame the VESC is timed out too (its firmware counts from boot)."""
         st = self._state
-        if not st.throttle_released and st.last_frame_s is not None and now_s - st.last_frame_s > self.timeout_s:
-            self._state = replace(st, throttle_released=True, releases=st.releases + 1,
-                                  **{**_RELEASED, **self._timeout_brake()})
+        if st.last_frame_s is not None and now_s - st.last_frame_s <= self.timeout_s:
+            return st
+        if not st.throttle_released:
+            st = replace(st, throttle_released=True, releases=st.releases + 1, **_RELEASED)
+        self._state = replace(st, **self._timeout_brake())
         return self._state
 
     def _timeout_brake(self) -> dict:
-        """What the VESC does on its timeout: the timeout brake current, or nothing (coast) at 0 A."""
+        """What the VESC does on its timeout: ``mc_interface_set_brake_current(timeout_brake_current)``,
+        whose sign does not matter (it brakes against the rotation); at 0 A (the firmware default)
+        the motor is released and the car coasts."""
         v = self.config.vesc
         if self.config.protocol != "vesc" or v.timeout_brake_current_a <= 0:
             return {}
