@@ -217,21 +217,31 @@ class PlanProcess:
         except OSError:
             pass  # the next plan finds the child gone
 
+    #: how long close() waits for the child to exit on its own before it kills it
+    CLOSE_WAIT_S = 0.5
+
     def close(self) -> None:
-        """Stop the child (it also exits on its own when this process's end of the pipe closes)."""
+        """Stop the child (it also exits on its own when this process's end of the pipe closes).
+        A child in the middle of a plan is killed at once: a hung plan never answers, and the
+        parent's exit after SIGINT/SIGTERM must not wait for it (the brake is already out); an idle
+        one gets :attr:`CLOSE_WAIT_S` to exit, then is killed. Bounded: about 2 x CLOSE_WAIT_S."""
         self._closed = True
         conn, proc = self._conn, self._proc
         self._conn = self._proc = None
-        if conn is not None:
+        planning = self._recv_lock.locked()  # a plan thread waits for the child's answer
+        if conn is not None and not planning:
             try:
                 with self._send_lock:
                     conn.send(None)
             except OSError:
                 pass
         if proc is not None:
-            proc.join(2.0)
+            if not planning:
+                proc.join(self.CLOSE_WAIT_S)
             if proc.is_alive():
+                if planning:
+                    log.warning("planner process %d is in the middle of a plan: killed", proc.pid)
                 proc.kill()
-                proc.join(2.0)
+                proc.join(self.CLOSE_WAIT_S)
         if conn is not None:
             conn.close()

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import concurrent.futures
 import json
 import logging
 import math
@@ -318,6 +319,70 @@ class _Worker:
         self._jobs.put(None)
 
 
+class _DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
+    """The event loop's default executor while the runtime runs (route plans, the operator's goals:
+    ``run_in_executor(None, ...)``): up to ``max_workers`` daemon threads that nobody waits for.
+    asyncio's own would be joined by ``asyncio.run`` at its end and by the interpreter at exit, so
+    one hung route plan would hold the exit after SIGINT/SIGTERM for as long as it hangs (past
+    systemd's stop timeout, which then kills a process that has already braked). A ThreadPoolExecutor
+    only by type (``loop.set_default_executor`` wants one); none of its threads are made."""
+
+    def __init__(self, max_workers: int = 4):
+        super().__init__(max_workers=1)
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._workers: list[threading.Thread] = []
+        self._busy = 0
+        self._max = max_workers
+        self._down = False
+
+    def submit(self, fn, /, *args, **kwargs) -> concurrent.futures.Future:
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        with self._lock:
+            if self._down:
+                raise RuntimeError("cannot schedule new futures after shutdown")
+            self._jobs.put((fut, fn, args, kwargs))
+            if self._busy + self._jobs.qsize() > len(self._workers) and len(self._workers) < self._max:
+                t = threading.Thread(target=self._run, name="executor", daemon=True)
+                self._workers.append(t)
+                t.start()
+        return fut
+
+    def _run(self) -> None:
+        name_os_thread()
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            fut, fn, args, kwargs = job
+            if not fut.set_running_or_notify_cancel():
+                continue
+            with self._lock:
+                self._busy += 1
+            try:
+                fut.set_result(fn(*args, **kwargs))
+            except BaseException as exc:  # noqa: BLE001 - handed to whoever awaits it
+                fut.set_exception(exc)
+            finally:
+                with self._lock:
+                    self._busy -= 1
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Queued jobs are cancelled; running ones are left to finish (or hang) on their own."""
+        with self._lock:
+            self._down = True
+            workers = len(self._workers)
+        while True:
+            try:
+                job = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if job is not None:
+                job[0].cancel()
+        for _ in range(workers):
+            self._jobs.put(None)
+
+
 def _settle(fut: asyncio.Future, result, exc) -> None:
     if fut.done():
         return
@@ -505,6 +570,7 @@ class Runtime:
 
     async def run(self, time_limit_s: float | None = None, install_signals: bool = True) -> RunSummary:
         loop = asyncio.get_running_loop()
+        loop.set_default_executor(_DaemonExecutor())  # a hung route plan never holds the exit (_DaemonExecutor)
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.request_stop)
@@ -574,7 +640,13 @@ class Runtime:
             self.run_log.write("summary", **s.to_dict())
             self.run_log.close()
 
+    #: the drivers' and the command server's stops share this bound: the exit after SIGINT/SIGTERM
+    #: stays under 2 s whatever hangs (systemd kills at its stop timeout; the brake is already out)
+    SHUTDOWN_STOP_S = 1.0
+
     async def _shutdown(self, tasks: list[asyncio.Task]) -> None:
+        """Brake first, then stop everything else within :attr:`SHUTDOWN_STOP_S`: nothing waits for
+        a hung plan (daemon threads) or a driver that does not stop (logged, left behind)."""
         self.notifier.stopping()
         self.notifier.close()
         try:
@@ -582,18 +654,26 @@ class Runtime:
                 self.actuator.brake()
         except Exception:  # noqa: BLE001 - keep shutting down
             log.exception("brake on shutdown failed")
-        if self.command_server is not None:
-            await self.command_server.stop()
         for t in tasks:
             t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for stop in (self.lidar.stop, self.pose_source.stop):
-            try:
-                await asyncio.wait_for(stop(), timeout=2.0)
-            except Exception:  # noqa: BLE001
-                log.exception("stopping %s failed", stop)
+        stops = [("lidar", self.lidar.stop), ("pose source", self.pose_source.stop)]
+        if self.command_server is not None:
+            stops.append(("command server", self.command_server.stop))
+        jobs = {asyncio.ensure_future(self._stop_one(name, stop)): name for name, stop in stops}
+        done, pending = await asyncio.wait([*jobs, *tasks], timeout=self.SHUTDOWN_STOP_S) if jobs or tasks else (set(), set())
+        for fut in pending:
+            log.error("shutdown: %s did not stop within %.1f s; left behind", jobs.get(fut, fut.get_name() if hasattr(fut, "get_name") else fut),
+                      self.SHUTDOWN_STOP_S)
+            fut.cancel()
         self._deadman.stop()  # after the last brake: it keeps braking while the loop is gone
         self._worker.close()
+
+    @staticmethod
+    async def _stop_one(name: str, stop) -> None:
+        try:
+            await stop()
+        except Exception:  # noqa: BLE001 - keep shutting down
+            log.exception("stopping the %s failed", name)
 
 
 def _driver_stats(*drivers) -> dict:

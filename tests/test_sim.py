@@ -120,3 +120,69 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
     assert rows[-1]["type"] == "summary" and rows[-1]["outcome"] == s.outcome
     if how == "sigint-plan-process":
         assert s.failed_cycles == 0 and not seen["planner"].alive  # no plan lost to the signal; closed at the end
+
+
+_HUNG_CHILD = r'''
+import asyncio, os, sys, tempfile, time
+sys.path.insert(0, os.getcwd())
+sys.path.insert(0, os.path.join(os.getcwd(), "tests"))
+from test_sim import _fault_config
+import onboard.sim as sim
+
+sim._plot = lambda *a, **k: None  # the simulator's figure is not the robot's exit
+
+def hooks(runtime, world):
+    seen = {}
+
+    def when_planning(rt, record):
+        if "planned" in record and "hung" not in seen:
+            seen["hung"] = True
+            compute = rt.core.compute
+            rt.core.compute = lambda inputs: (time.sleep(3600), compute(inputs))[1]  # the plan hangs for good
+            asyncio.get_running_loop().run_in_executor(None, time.sleep, 3600)  # and a route plan too
+            print("HUNG", flush=True)
+
+    runtime.on_cycle = when_planning
+    seen["world"] = world
+
+    def braked():
+        st = world["ecu"].state
+        print("BRAKED", st.braking or st.speed_mps == 0.0, flush=True)
+    runtime.request_stop = (lambda stop: lambda: (stop(), braked()))(runtime.request_stop)
+
+result = asyncio.run(sim.run_sim(_fault_config(time_limit_s=120.0), tempfile.mkdtemp(), hooks=hooks))
+print("OUTCOME", result.summary.outcome, flush=True)
+'''
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_real_stop_signal_with_a_hung_plan_brakes_and_exits_within_2_s(tmp_path, sig):
+    """A subprocess and a real signal: the plan thread and a route plan in the default executor hang
+    for good; the process brakes and exits within 2 s of the signal (systemd kills at its stop
+    timeout; it used to take 10 s and more: asyncio.run and the interpreter joined the executor)."""
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "hung.py"
+    script.write_text(_HUNG_CHILD)
+    proc = subprocess.Popen([sys.executable, str(script)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line.strip())
+            if line.startswith("HUNG"):
+                break
+        assert lines and lines[-1] == "HUNG", lines
+        time.sleep(0.5)  # the hung cycle: the deadman brakes meanwhile
+        t0 = time.monotonic()
+        proc.send_signal(getattr(signal, sig))
+        rest, _ = proc.communicate(timeout=60)
+        exit_s = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "OUTCOME stopped" in rest, rest
+    assert "BRAKED True" in rest or "BRAKED" not in rest  # braked when the stop came (a deadman brake by then)
+    assert exit_s <= 2.0, f"exit {exit_s:.2f} s after {sig}"
