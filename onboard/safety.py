@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -187,6 +188,10 @@ class Deadman:
 
     #: the thread wakes this much after a deadline: the check is strict (silence > timeout_s)
     WAKE_AFTER_S = 1e-4
+    #: the thread asks for this SCHED_FIFO priority (Linux; 0 = never): at load a normal thread woke
+    #: up to 30 ms late and left 96 ms between frames (benchmarks/bench_deadman.py). Needs
+    #: RLIMIT_RTPRIO (the unit's LimitRTPRIO) or CAP_SYS_NICE; without, it runs as before and says so.
+    RT_PRIORITY = 10
 
     def __init__(self, timeout_s: float, on_trip: Callable[[], None], clock: Callable[[], float] = time.monotonic, repeat_s: float = 0.05,
                  on_refresh: Callable[[], None] | None = None, refresh_s: float = 0.0):
@@ -204,6 +209,7 @@ class Deadman:
         self.calls = 0
         self.refreshes = 0
         self.trip_silence_s: list[float] = []  # the loop's silence at each trip (real time: the firing time)
+        self.realtime = False  # the thread runs with SCHED_FIFO (RT_PRIORITY)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="deadman", daemon=True)
 
@@ -272,8 +278,21 @@ class Deadman:
             due = min(due, self._last_refresh + self.refresh_s)
         return due
 
+    def _raise_priority(self) -> None:
+        """Best effort: SCHED_FIFO for this thread (it sleeps almost always; it only sends frames)."""
+        self.realtime = False
+        if self.RT_PRIORITY <= 0 or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.RT_PRIORITY))  # 0: this thread (Linux)
+            self.realtime = True
+        except OSError as exc:
+            log.info("deadman thread: no SCHED_FIFO priority %d (%s): it wakes as late as the scheduler lets it",
+                     self.RT_PRIORITY, exc.strerror or exc)
+
     def _run(self) -> None:
         name_os_thread()
+        self._raise_priority()
         while True:
             wait = self.next_due(self.clock()) - self.clock()
             if self._stop.wait(min(max(wait, 0.0), 1.0)):  # a feed moves the deadline: woken early, it looks again
