@@ -52,13 +52,16 @@ VANISH = {
 
 
 def coast(cfg, how: str) -> dict:
-    """Run the attack set-up, make the computer vanish at ``T_FAULT_S`` (``how``, a key of VANISH);
-    returns the speed then, the distance to the stop from then and from the ECU's release, the
-    release's delay, and the ECU's state at the end."""
+    """Run the attack set-up, make the computer vanish at ``T_FAULT_S`` or just after (``how``, a key
+    of VANISH), in the worst phase: the step right after a throttle frame reached the ECU, so the
+    ECU's whole timeout passes at speed; returns the speed then, the distance to the stop from then
+    and from the ECU's release, the release's delay, and the ECU's state at the end."""
     seen: dict = {}
+    dt = 1.0 / cfg.sim.plant_rate_hz
 
     def hooks(sim, t):
-        if "v0" not in seen and t >= T_FAULT_S - 1e-9:
+        last = sim.ecu.state.last_frame_s
+        if "v0" not in seen and t >= T_FAULT_S - 1e-9 and last is not None and last >= t - dt - 1e-9:
             seen.update(v0=sim.plant.v, d0=sim.plant.distance_m, t0=t)
             VANISH[how](sim)
         elif "v0" in seen and "d_release" not in seen and sim.ecu.state.throttle_released:
@@ -81,6 +84,25 @@ def test_the_car_stops_within_a_quarter_metre_when_its_computer_vanishes(tmp_pat
     assert r["release_after_s"] <= vesc.timeout_s + 0.03  # the last frame was at most a refresh (20 ms) old, plus a plant step
     assert r["ecu"].braking and r["ecu"].brake_current_a == vesc.timeout_brake_current_a or how == "frozen 1.5 s"
     assert not r["collided"] and r["moved_after_stop_m"] < 1e-6  # and it stays stopped (after a freeze: latched)
+
+
+def test_a_healthy_loop_keeps_the_short_vesc_timeout_fed_also_through_slow_plans(tmp_path):
+    """The refresh is what lets the VESC's timeout be 0.1 s: the loop alone sends every 0.1-0.18 s
+    (a period, plus a plan up to the overload policy's threshold), more than the timeout."""
+    cfg = _robot_ecu(attack_config(tmp_path))
+    frames, releases = [], []
+
+    def hooks(sim, t):
+        last = sim.ecu.state.last_frame_s
+        if last is not None and (not frames or last != frames[-1]):
+            frames.append(last)
+        if t > 0.5:
+            releases.append(sim.ecu.state.throttle_released)
+
+    run_attack(cfg, hooks, fault="-", time_limit_s=4.0, compute_time_s=0.075)  # 0.75 of a period: no shrinking
+    gaps = [b - a for a, b in zip(frames, frames[1:])]
+    assert max(gaps) <= ROBOT.safety.deadman_refresh_s + 1e-6  # at the plant's 10 ms steps
+    assert not any(releases)
 
 
 def test_before_issue_28_the_same_car_coasted_past_half_a_metre(tmp_path):

@@ -616,3 +616,75 @@ class ListBusStub(can.BusABC):
 
     def send(self, msg, timeout=None):
         pass
+
+
+# ---------------------------------------------------------------- resend (the deadman thread's refresh)
+
+
+def _drain(bus) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(timeout=0.0)) is not None:
+        out.append(m)
+    return out
+
+
+def test_vesc_resend_sends_the_last_frame_set_again_command_or_brake(buses):
+    act_bus, ecu_bus = buses
+    act = make_actuator(vesc_config(), act_bus)
+    act.resend()  # nothing sent yet: nothing to repeat
+    assert _drain(ecu_bus) == [] and act.stats.resends == 0
+    act.command(0.1, speed_mps=1.0)
+    first = [(m.arbitration_id, bytes(m.data)) for m in _drain(ecu_bus)]
+    act.resend()
+    assert [(m.arbitration_id, bytes(m.data)) for m in _drain(ecu_bus)] == first and act.stats.resends == 1
+    act.brake()
+    brake = [(m.arbitration_id, bytes(m.data)) for m in _drain(ecu_bus)]
+    act.resend()
+    again = [(m.arbitration_id, bytes(m.data)) for m in _drain(ecu_bus)]
+    assert again == brake and decode_command(ecu_bus_msg(again[0])).command == VescCommand.SET_CURRENT_BRAKE
+    assert act.stats.commands == 1 and act.stats.brakes == 1  # a resend is neither
+    act.close()
+    _drain(ecu_bus)
+    act.resend()  # closed: silent
+    assert _drain(ecu_bus) == []
+
+
+def ecu_bus_msg(frame) -> can.Message:
+    return can.Message(arbitration_id=frame[0], is_extended_id=True, data=frame[1])
+
+
+def test_generic_resend_repeats_the_values_with_the_next_alive_counter(buses):
+    cfg = generic_config(require_counter_change=True)
+    act_bus, ecu_bus = buses
+    act = make_actuator(cfg, act_bus)
+    codec = RawFrameCodec(cfg.generic)
+    act.command(0.2, speed_mps=1.5)
+    act.resend()
+    act.resend()
+    sent = [codec.decode(m) for m in _drain(ecu_bus)]
+    assert [c.counter for c in sent] == [0, 1, 2]
+    assert all(c.steer_rad == pytest.approx(0.2) and c.throttle == pytest.approx(1.5) for c in sent)
+
+
+def test_resends_every_20_ms_keep_a_short_vesc_timeout_fed_and_it_brakes_once_they_stop(buses):
+    """The robot's VESC settings: a 0.1 s timeout, 20 A timeout brake current; frames from the loop
+    every 0.1 s and resends between them; then nothing (the process died)."""
+    act_bus, ecu_bus = buses
+    cfg = vesc_config(timeout_brake_current_a=20.0)
+    t = [0.0]
+    act = make_actuator(cfg, act_bus, clock=lambda: t[0])
+    ecu = FakeEcu(ecu_bus, dataclasses.replace(cfg, vesc=dataclasses.replace(cfg.vesc, timeout_s=0.1)), clock=lambda: t[0])
+    released = []
+    for i in range(100):  # 10 ms steps for 1 s
+        t[0] = i * 0.01
+        if i % 10 == 0:
+            act.command(0.0, speed_mps=1.0)
+        elif i % 2 == 0:
+            act.resend()
+        released.append(ecu.poll(t[0]).throttle_released)
+    assert not any(released) and ecu.state.speed_mps == pytest.approx(1.0)
+    last = ecu.state.last_frame_s
+    while not ecu.poll(t[0]).throttle_released:
+        t[0] += 0.01
+    assert 0.1 < t[0] - last <= 0.11 + 1e-9  # the first check strictly after the timeout from the last frame
+    assert ecu.state.braking and ecu.state.brake_current_a == 20.0
