@@ -17,10 +17,12 @@ Each control tick (monotonic clock; a late tick is skipped, never queued, and co
 
 The control loop starts first and brakes until a plan is possible, so the actuator hears a
 brake from the first moment (the motor controller never sees CAN silence during start-up). A
-thread-based deadman brakes if ticks stop (even if the event loop hangs) and fires before the
-actuator's own timeout (checked in the configuration); the systemd watchdog is the layer below.
-Every exit path - SIGINT, SIGTERM, an exception - brakes, stops the LiDAR and tells systemd, also
-when the compute thread hangs (it is a daemon thread; nobody waits for it).
+thread-based deadman brakes if ticks stop (even if the event loop hangs); while the loop lives it
+re-sends the loop's last frames every ``safety.deadman_refresh_s``, so the actuator's own timeout
+can be short and brakes soon after the whole process dies, freezes or loses the bus (the margins
+are checked in the configuration); the systemd watchdog is the layer below. Every exit path -
+SIGINT, SIGTERM, an exception - brakes, stops the LiDAR and tells systemd within 2 s, also when the
+compute thread or a route plan hangs (daemon threads, :class:`_DaemonExecutor`: nobody waits for them).
 """
 
 from __future__ import annotations

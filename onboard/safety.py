@@ -17,7 +17,9 @@
   command stays 0. Every brake (a fault, the deadman, arrival) is a stop whatever the sign.
 
 The deadman (:class:`Deadman`) runs in its own thread so that it still brakes when the event
-loop itself is stuck; the actuator's own timeout and the systemd watchdog are the layers below.
+loop itself is stuck, and (``safety.deadman_refresh_s``) re-sends the loop's frames while the loop
+lives; the actuator's own timeout (which brakes with the VESC's timeout brake current) and the
+systemd watchdog are the layers below.
 """
 
 from __future__ import annotations
