@@ -73,16 +73,19 @@ def main() -> None:
                     help="a thread beside the deadman in this process: the real plan (config/sim.yaml's controller, "
                          "back to back), the same plan in a planner process (control.plan_process: the thread only waits), "
                          "a pure-Python busy loop (the interpreter lock's worst case), or none")
+    ap.add_argument("--switch-interval-ms", type=float, default=None, help="sys.setswitchinterval (default: Python's 5 ms)")
     ap.add_argument("--no-realtime", action="store_true", help="the deadman thread without SCHED_FIFO (Deadman.RT_PRIORITY 0)")
     args = ap.parse_args()
 
     cfg = load_config(args.config)
     if args.no_realtime:
         Deadman.RT_PRIORITY = 0
+    if args.switch_interval_ms is not None:
+        sys.setswitchinterval(args.switch_interval_ms / 1000.0)
     act_cfg = cfg.actuator.actuator
     vesc_timeout = act_cfg.vesc.timeout_s
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"Python {platform.python_version()}; deadman {cfg.safety.deadman_timeout_s} s, refresh {cfg.safety.deadman_refresh_s} s; "
+    print(f"Python {platform.python_version()} (switch interval {1000 * sys.getswitchinterval():g} ms); deadman {cfg.safety.deadman_timeout_s} s, refresh {cfg.safety.deadman_refresh_s} s; "
           f"VESC timeout {vesc_timeout} s; margin required {DEADMAN_MARGIN_S} s")
     ctx = mp.get_context("spawn")
     busy = [ctx.Process(target=_busy, args=(args.load_nice,), daemon=True) for _ in range(args.busy)]

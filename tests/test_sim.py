@@ -1,7 +1,8 @@
 """The real runtime over real transports: a pseudo-terminal LiDAR, loopback UDP, the virtual CAN bus.
 
 These tests exercise what only the real shell has (signals, sockets, threads, the systemd
-protocol) and assert no durations: a slow or loaded machine passes them as a fast one does. The
+protocol) and assert no durations but one, the exit within 2 s of a stop signal (the requirement
+itself; ~1 s measured on a loaded machine): a slow or loaded machine passes them as a fast one does. The
 control logic's timing behaviour is tested in simulated time (tests/test_lockstep.py).
 """
 
