@@ -31,10 +31,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_deadman import _busy, cpu_model  # noqa: E402
-from drivers.can import FaultyBus  # noqa: E402
-from onboard.config import load_config  # noqa: E402
-from onboard.sim import run_sim  # noqa: E402
+from bench_deadman import _busy, cpu_model
+
+from drivers.can import FaultyBus
+from onboard.config import load_config
+from onboard.sim import run_sim
 
 
 def config(before: bool):

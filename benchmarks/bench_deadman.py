@@ -21,6 +21,7 @@ Prints numbers; asserts nothing. Keep it short: the cores are shared.
 from __future__ import annotations
 
 import argparse
+import itertools
 import multiprocessing as mp
 import os
 import platform
@@ -34,11 +35,13 @@ import can
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers.can import make_actuator  # noqa: E402
-from drivers.can.vesc import VescCommand  # noqa: E402
-from drivers.can.vesc import split_arbitration_id  # noqa: E402
-from onboard.config import DEADMAN_MARGIN_S, load_config  # noqa: E402
-from onboard.safety import Deadman  # noqa: E402
+from drivers.can import make_actuator
+from drivers.can.vesc import (
+    VescCommand,
+    split_arbitration_id,
+)
+from onboard.config import DEADMAN_MARGIN_S, load_config
+from onboard.safety import Deadman
 
 THROTTLE = {VescCommand.SET_RPM, VescCommand.SET_CURRENT, VescCommand.SET_CURRENT_BRAKE, VescCommand.SET_DUTY}
 
@@ -151,7 +154,7 @@ def main() -> None:
             time.sleep(args.silence_s)
             silence = deadman.trip_silence_s[trips:]
             ts = frames[n0:]
-            g = max((b - a for a, b in zip(ts, ts[1:])), default=float("nan"))
+            g = max((b - a for a, b in itertools.pairwise(ts)), default=float("nan"))
             fired += silence
             gaps.append(g)
             print(f"trial {trial + 1}: deadman fired at {1000 * silence[0]:.1f} ms of silence" if silence else f"trial {trial + 1}: no trip",

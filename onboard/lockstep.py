@@ -75,8 +75,7 @@ class Faults:
         process_frozen_s: from now the whole process stops this long (the loop, the plan, the
             deadman thread: no frame at all; SIGSTOP, swapping, a frozen VM), then goes on where it
             was; ``math.inf``: killed for good (SIGKILL, a crash). The sensors, the ECU and the plant
-            go on meanwhile (what the sensors sent is lost). Set it back to 0 after use or not: it is
-            taken once.
+            go on meanwhile (what the sensors sent is lost). Read once (set back to 0 when taken).
     """
 
     lidar_blind: bool = False

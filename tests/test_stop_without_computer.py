@@ -10,14 +10,15 @@ vanished (the bar: <= 0.25 m) and from the ECU's release (its timeout firing).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 from pathlib import Path
 
 import can
 import pytest
-
 from attack_helpers import T_FAULT_S, attack_config, run_attack
+
 from drivers.can import ActuatorConfig, FakeEcu, VescConfig, make_actuator
 from onboard.config import ConfigError, load_config
 from onboard.safety import Deadman
@@ -100,7 +101,7 @@ def test_a_healthy_loop_keeps_the_short_vesc_timeout_fed_also_through_slow_plans
             releases.append(sim.ecu.state.throttle_released)
 
     run_attack(cfg, hooks, fault="-", time_limit_s=4.0, compute_time_s=0.075)  # 0.75 of a period: no shrinking
-    gaps = [b - a for a, b in zip(frames, frames[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(frames)]
     assert max(gaps) <= ROBOT.safety.deadman_refresh_s + 1e-6  # at the plant's 10 ms steps
     assert not any(releases)
 
@@ -140,7 +141,7 @@ def _ecu_pair(**vesc):
 
 
 def test_the_timeout_brake_is_applied_while_silent_against_the_rotation_and_released_by_the_next_frame():
-    ecu, act, t, buses = _ecu_pair(timeout_brake_current_a=20.0)
+    ecu, act, _t, buses = _ecu_pair(timeout_brake_current_a=20.0)
     try:
         assert ecu.poll(0.0).braking  # timed out from boot, as the firmware counts
         act.command(0.0, speed_mps=1.0)
@@ -163,7 +164,7 @@ def test_the_timeout_brake_is_applied_while_silent_against_the_rotation_and_rele
 
 
 def test_at_zero_timeout_brake_current_the_vesc_releases_the_motor():
-    ecu, act, t, buses = _ecu_pair()
+    ecu, act, _t, buses = _ecu_pair()
     try:
         act.command(0.0, speed_mps=1.0)
         ecu.poll(0.0)
@@ -175,7 +176,7 @@ def test_at_zero_timeout_brake_current_the_vesc_releases_the_motor():
 
 
 def test_a_servo_frame_alone_does_not_reset_the_timeout():
-    ecu, act, t, buses = _ecu_pair(timeout_brake_current_a=20.0)
+    ecu, act, _t, buses = _ecu_pair(timeout_brake_current_a=20.0)
     try:
         act.command(0.0, speed_mps=1.0)
         ecu.poll(0.0)
@@ -216,7 +217,7 @@ def test_the_deadman_refreshes_while_the_loop_lives_and_brakes_when_it_falls_sil
     assert all(t <= 0.1 + ROBOT.safety.deadman_timeout_s + 1e-9 for t in refreshes)  # never for a silent loop
     assert brakes[0] == pytest.approx(0.1 + ROBOT.safety.deadman_timeout_s + 0.01)  # the first check after the timeout
     times = [t for _, t in calls]
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in itertools.pairwise(times)]
     assert max(gaps) <= ROBOT.safety.deadman_refresh_s + 0.01 + 1e-9  # a frame at least every refresh (at this poll step)
 
 
