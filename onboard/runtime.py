@@ -334,7 +334,7 @@ class _DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._workers: list[threading.Thread] = []
-        self._busy = 0
+        self._idle = 0  # workers waiting for a job
         self._max = max_workers
         self._down = False
 
@@ -344,7 +344,7 @@ class _DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
             if self._down:
                 raise RuntimeError("cannot schedule new futures after shutdown")
             self._jobs.put((fut, fn, args, kwargs))
-            if self._busy + self._jobs.qsize() > len(self._workers) and len(self._workers) < self._max:
+            if self._idle < self._jobs.qsize() and len(self._workers) < self._max:  # a hung job never holds a new one
                 t = threading.Thread(target=self._run, name="executor", daemon=True)
                 self._workers.append(t)
                 t.start()
@@ -353,21 +353,20 @@ class _DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
     def _run(self) -> None:
         name_os_thread()
         while True:
+            with self._lock:
+                self._idle += 1
             job = self._jobs.get()
+            with self._lock:
+                self._idle -= 1
             if job is None:
                 return
             fut, fn, args, kwargs = job
             if not fut.set_running_or_notify_cancel():
                 continue
-            with self._lock:
-                self._busy += 1
             try:
                 fut.set_result(fn(*args, **kwargs))
             except BaseException as exc:  # noqa: BLE001 - handed to whoever awaits it
                 fut.set_exception(exc)
-            finally:
-                with self._lock:
-                    self._busy -= 1
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         """Queued jobs are cancelled; running ones are left to finish (or hang) on their own."""
@@ -663,9 +662,11 @@ class Runtime:
             stops.append(("command server", self.command_server.stop))
         jobs = {asyncio.ensure_future(self._stop_one(name, stop)): name for name, stop in stops}
         done, pending = await asyncio.wait([*jobs, *tasks], timeout=self.SHUTDOWN_STOP_S) if jobs or tasks else (set(), set())
+        for fut in done:
+            if not fut.cancelled():
+                fut.exception()  # retrieved: a task's error was reported by run() already
         for fut in pending:
-            log.error("shutdown: %s did not stop within %.1f s; left behind", jobs.get(fut, fut.get_name() if hasattr(fut, "get_name") else fut),
-                      self.SHUTDOWN_STOP_S)
+            log.error("shutdown: %s did not stop within %.1f s; left behind", jobs.get(fut) or fut.get_name(), self.SHUTDOWN_STOP_S)
             fut.cancel()
         self._deadman.stop()  # after the last brake: it keeps braking while the loop is gone
         self._worker.close()

@@ -230,3 +230,36 @@ def test_the_deadman_margin_is_checked_at_load():
         replace(ROBOT, safety=replace(ROBOT.safety, deadman_refresh_s=act.vesc.timeout_s - 0.049))
     assert err.value.key == "safety.deadman_refresh_s"
     replace(ROBOT, safety=replace(ROBOT.safety, deadman_refresh_s=act.vesc.timeout_s - 0.05))  # exactly the margin: accepted
+
+
+# -- the exit after a stop signal does not wait for a hung route plan ---------------------------------------
+
+
+def test_the_runtimes_default_executor_never_holds_the_exit():
+    """asyncio's own executor is joined at the end of asyncio.run (and at interpreter exit): one hung
+    route plan held the exit after SIGINT as long as it hung. The runtime's runs jobs beside a hung
+    one and returns at once from the shutdown (tests/test_sim.py has the real signal)."""
+    import asyncio
+    import threading
+
+    from onboard.runtime import _DaemonExecutor
+
+    ex = _DaemonExecutor(max_workers=2)
+    hung = threading.Event()
+    ex.submit(hung.wait)
+    assert ex.submit(lambda: 42).result(timeout=10) == 42  # a second worker, the first one hangs
+    with pytest.raises(ZeroDivisionError):
+        ex.submit(lambda: 1 / 0).result(timeout=10)
+    done = threading.Event()
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        loop.set_default_executor(ex)
+        assert await loop.run_in_executor(None, sum, [1, 2]) == 3
+        loop.run_in_executor(None, hung.wait)
+
+    runner = threading.Thread(target=lambda: (asyncio.run(main()), done.set()), daemon=True)
+    runner.start()
+    assert done.wait(timeout=10)  # asyncio.run's shutdown_default_executor did not wait for the hung jobs
+    hung.set()
+    assert all(t.daemon for t in threading.enumerate() if t.name == "executor")
