@@ -17,15 +17,18 @@ Each control tick (monotonic clock; a late tick is skipped, never queued, and co
 
 The control loop starts first and brakes until a plan is possible, so the actuator hears a
 brake from the first moment (the motor controller never sees CAN silence during start-up). A
-thread-based deadman brakes if ticks stop (even if the event loop hangs) and fires before the
-actuator's own timeout (checked in the configuration); the systemd watchdog is the layer below.
-Every exit path - SIGINT, SIGTERM, an exception - brakes, stops the LiDAR and tells systemd, also
-when the compute thread hangs (it is a daemon thread; nobody waits for it).
+thread-based deadman brakes if ticks stop (even if the event loop hangs); while the loop lives it
+re-sends the loop's last frames every ``safety.deadman_refresh_s``, so the actuator's own timeout
+can be short and brakes soon after the whole process dies, freezes or loses the bus (the margins
+are checked in the configuration); the systemd watchdog is the layer below. Every exit path -
+SIGINT, SIGTERM, an exception - brakes, stops the LiDAR and tells systemd within 2 s, also when the
+compute thread or a route plan hangs (daemon threads, :class:`_DaemonExecutor`: nobody waits for them).
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 import logging
 import math
@@ -258,6 +261,69 @@ class _Worker:
         self._jobs.put(None)
 
 
+class _DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
+    """The event loop's default executor while the runtime runs (route plans, the operator's goals:
+    ``run_in_executor(None, ...)``): up to ``max_workers`` daemon threads that nobody waits for.
+    asyncio's own would be joined by ``asyncio.run`` at its end and by the interpreter at exit, so
+    one hung route plan would hold the exit after SIGINT/SIGTERM for as long as it hangs (past
+    systemd's stop timeout, which then kills a process that has already braked). A ThreadPoolExecutor
+    only by type (``loop.set_default_executor`` wants one); none of its threads are made."""
+
+    def __init__(self, max_workers: int = 4):
+        super().__init__(max_workers=1)
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._workers: list[threading.Thread] = []
+        self._idle = 0  # workers waiting for a job
+        self._max = max_workers
+        self._down = False
+
+    def submit(self, fn, /, *args, **kwargs) -> concurrent.futures.Future:
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        with self._lock:
+            if self._down:
+                raise RuntimeError("cannot schedule new futures after shutdown")
+            self._jobs.put((fut, fn, args, kwargs))
+            if self._idle < self._jobs.qsize() and len(self._workers) < self._max:  # a hung job never holds a new one
+                t = threading.Thread(target=self._run, name="executor", daemon=True)
+                self._workers.append(t)
+                t.start()
+        return fut
+
+    def _run(self) -> None:
+        name_os_thread()
+        while True:
+            with self._lock:
+                self._idle += 1
+            job = self._jobs.get()
+            with self._lock:
+                self._idle -= 1
+            if job is None:
+                return
+            fut, fn, args, kwargs = job
+            if not fut.set_running_or_notify_cancel():
+                continue
+            try:
+                fut.set_result(fn(*args, **kwargs))
+            except BaseException as exc:  # noqa: BLE001 - handed to whoever awaits it
+                fut.set_exception(exc)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Queued jobs are cancelled; running ones are left to finish (or hang) on their own."""
+        with self._lock:
+            self._down = True
+            workers = len(self._workers)
+        while True:
+            try:
+                job = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            if job is not None:
+                job[0].cancel()
+        for _ in range(workers):
+            self._jobs.put(None)
+
+
 def _settle(fut: asyncio.Future, result, exc) -> None:
     if fut.done():
         return
@@ -292,7 +358,7 @@ class Runtime:
         self.replanner: Callable | None = None
         self._replanning: asyncio.Task | None = None
         self._worker = _Worker()
-        self._deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=clock)
+        self._deadman = Deadman.for_config(config.safety, self._deadman_brake, getattr(actuator, "resend", None), clock=clock)
         self._deadman_tripped = False
         self._last_status = -math.inf
         self._traceback_at = -math.inf
@@ -446,6 +512,7 @@ class Runtime:
 
     async def run(self, time_limit_s: float | None = None, install_signals: bool = True) -> RunSummary:
         loop = asyncio.get_running_loop()
+        loop.set_default_executor(_DaemonExecutor())  # a hung route plan never holds the exit (_DaemonExecutor)
         if install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self.request_stop)
@@ -515,7 +582,13 @@ class Runtime:
             self.run_log.write("summary", **s.to_dict())
             self.run_log.close()
 
+    #: the drivers' and the command server's stops share this bound: the exit after SIGINT/SIGTERM
+    #: stays under 2 s whatever hangs (systemd kills at its stop timeout; the brake is already out)
+    SHUTDOWN_STOP_S = 1.0
+
     async def _shutdown(self, tasks: list[asyncio.Task]) -> None:
+        """Brake first, then stop everything else within :attr:`SHUTDOWN_STOP_S`: nothing waits for
+        a hung plan (daemon threads) or a driver that does not stop (logged, left behind)."""
         self.notifier.stopping()
         self.notifier.close()
         try:
@@ -523,18 +596,28 @@ class Runtime:
                 self.actuator.brake()
         except Exception:  # noqa: BLE001 - keep shutting down
             log.exception("brake on shutdown failed")
-        if self.command_server is not None:
-            await self.command_server.stop()
         for t in tasks:
             t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for stop in (self.lidar.stop, self.pose_source.stop):
-            try:
-                await asyncio.wait_for(stop(), timeout=2.0)
-            except Exception:  # noqa: BLE001
-                log.exception("stopping %s failed", stop)
+        stops = [("lidar", self.lidar.stop), ("pose source", self.pose_source.stop)]
+        if self.command_server is not None:
+            stops.append(("command server", self.command_server.stop))
+        jobs = {asyncio.ensure_future(self._stop_one(name, stop)): name for name, stop in stops}
+        done, pending = await asyncio.wait([*jobs, *tasks], timeout=self.SHUTDOWN_STOP_S) if jobs or tasks else (set(), set())
+        for fut in done:
+            if not fut.cancelled():
+                fut.exception()  # retrieved: a task's error was reported by run() already
+        for fut in pending:
+            log.error("shutdown: %s did not stop within %.1f s; left behind", jobs.get(fut) or fut.get_name(), self.SHUTDOWN_STOP_S)
+            fut.cancel()
         self._deadman.stop()  # after the last brake: it keeps braking while the loop is gone
         self._worker.close()
+
+    @staticmethod
+    async def _stop_one(name: str, stop) -> None:
+        try:
+            await stop()
+        except Exception:  # noqa: BLE001 - keep shutting down
+            log.exception("stopping the %s failed", name)
 
 
 def _driver_stats(*drivers) -> dict:
