@@ -55,7 +55,10 @@ model:
 control:
   rate_hz: 10.0
   controller: cfu-mppi
-  plan_process: false            # true: the plan in its own process (docs/design.md: better with spare cores, worse on a saturated CPU)
+  # The plan in its own process: the Orin has cores to spare, and the deadman thread then never waits
+  # for the interpreter lock a plan holds (at load 4 on 2 cores: its frames 67-80 ms before the VESC's
+  # timeout, against 4-38 ms with the plan in-process; docs/safety.md, benchmarks/bench_deadman.py).
+  plan_process: true
   plan_steer_rate: true          # plans turn no faster than safety.max_steer_rate_radps, from the steering last sent
   goal_xy_m: [6.0, 4.0]
   goal_tolerance_m: 0.3
