@@ -30,6 +30,20 @@ spoofed 0xFFFFFFFF cannot lock the genuine stream out. Rejected packets never re
 so while the genuine stream flows no packet can re-synchronise it. Re-synchronisation (a Tracker
 restart, which starts again from a small number) happens only after ``frame_reset_after_s`` without
 an in-sequence packet: the next well-formed packet is then taken whatever its number (``restarts``).
+
+Conflicts (never a silent takeover; :attr:`ViconReceiver.conflict`, counted in ``conflicts``): a
+second stream for the object is told from a restart, a duplicate or a lone spoofed packet by its
+shape. While one stream is accepted, ``conflict_after_packets`` rejected packets (older, equal or
+too far ahead, not byte-identical to the last accepted one) whose own frame numbers advance like a
+stream, interleaved with accepted ones, are ``"two streams"`` (a forged Tracker address 50 frames
+ahead takes the sequence and drops the genuine packets as out of order: here that is a conflict);
+accepted packets that change their source address twice (back and forth between allowed
+addresses) within ``frame_reset_after_s`` are ``"two sources"`` (one change is a Tracker that
+moved); frame numbers that advance faster than
+``max_frame_rate_hz`` allows over ``frame_rate_window_s`` (each step within the margin) are
+``"frame counter ahead of the clock"`` and are dropped (``frame_jumps``). While a conflict stands
+no pose is published (``conflicted``: which stream is genuine cannot be told); it stands until
+``frame_reset_after_s`` passes without new evidence. The consumer latches it (``pose conflict``).
 """
 
 from __future__ import annotations
@@ -253,6 +267,10 @@ class ViconConfig:
         max_frame_rate_hz: upper bound of the Tracker's frame rate (the camera rate, frames per
             second; the UDP stream may skip frames); bounds the frame-number jump per second.
         frame_jump_margin: frames a packet may jump beyond ``max_frame_rate_hz * elapsed``.
+        conflict_after_packets: rejected packets of a second, interleaved stream that make a
+            conflict (module docstring).
+        frame_rate_window_s: the frame numbers' advance over this long is bounded by
+            ``frame_jump_margin + max_frame_rate_hz * elapsed`` too (a counter that runs ahead).
         zero_pose_is_occluded: an exactly all-zero pose does not update [unverified occlusion report].
         receive_buffer_bytes: SO_RCVBUF request (0 = system default).
     """
@@ -266,6 +284,8 @@ class ViconConfig:
     frame_reset_after_s: float = field(default=0.5, metadata={"range": (0.0, 60.0)})
     max_frame_rate_hz: float = field(default=2000.0, metadata={"range": (1.0, 100000.0)})
     frame_jump_margin: int = field(default=100, metadata={"range": (1, 1 << 30)})
+    conflict_after_packets: int = field(default=3, metadata={"range": (2, 1000)})
+    frame_rate_window_s: float = field(default=0.5, metadata={"range": (0.05, 10.0)})
     zero_pose_is_occluded: bool = True
     receive_buffer_bytes: int = field(default=0, metadata={"range": (0, 1 << 26)})
 
@@ -301,7 +321,8 @@ class ViconConfig:
 @dataclass
 class ViconStats:
     """Counters since the receiver was created; every packet lands in exactly one of ``accepted``,
-    ``foreign_source``, ``malformed``, ``out_of_order``, ``frame_jumps``, ``missing``, ``occluded``."""
+    ``foreign_source``, ``malformed``, ``out_of_order``, ``frame_jumps``, ``missing``, ``occluded``,
+    ``conflicted``."""
 
     packets: int = 0
     foreign_source: int = 0  # source address not in allowed_sources
@@ -312,6 +333,8 @@ class ViconStats:
     restarts: int = 0  # re-synchronised after frame_reset_after_s (Tracker restarted)
     missing: int = 0  # in sequence, without our object
     occluded: int = 0  # our object, but a non-finite or all-zero pose
+    conflicts: int = 0  # conflicts found (module docstring), each counted once when it starts
+    conflicted: int = 0  # in sequence, but not published while a conflict stands
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -341,6 +364,16 @@ class ViconReceiver(PoseSource):
         self._latest: Optional[Pose2D] = None
         self._last_frame: Optional[int] = None
         self._last_in_sequence_s = -math.inf
+        self._last_data = b""  # the last in-sequence packet (a byte-identical copy is a duplicate, not a stream)
+        self._last_source: Optional[str] = None
+        self._source_changes: list[float] = []  # when the accepted packets' source address changed
+        self._shadow: Optional[tuple[int, float]] = None  # the rejected stream's last (frame, stamp)
+        self._shadow_run = 0  # its packets so far
+        self._interleaved = 0  # in-sequence packets since it began
+        self._rate_ref: list[tuple[float, int]] = []  # (stamp, unwrapped frame) of in-sequence packets in the rate window
+        self._unwrapped = 0
+        self.conflict: Optional[str] = None  # the standing conflict (module docstring), None when there is none
+        self._conflict_s = -math.inf
         self._transport: Optional[asyncio.DatagramTransport] = None
         self._poses: Fanout[Pose2D] = Fanout(1)
         self._rlog = RateLimitedLogger(log)
@@ -399,6 +432,15 @@ class ViconReceiver(PoseSource):
             self._rlog.log(logging.WARNING, "malformed", "malformed Vicon packet dropped: %s", exc)
             return None
         if not self._in_sequence(frame.frame_number, stamp_s):
+            self._rejected(frame.frame_number, stamp_s, data)
+            return None
+        self._accepted_packet(stamp_s, data, source)
+        if self.conflict is not None and stamp_s - self._conflict_s >= self.config.frame_reset_after_s:
+            self._rlog.log(logging.WARNING, "conflict-end", "Vicon conflict (%s) over after %.2f s without evidence",
+                           self.conflict, stamp_s - self._conflict_s)
+            self.conflict = None
+        if self.conflict is not None:
+            self.stats.conflicted += 1
             return None
         obj = frame.find(self.config.object_name)
         if obj is None:
@@ -432,6 +474,44 @@ class ViconReceiver(PoseSource):
         """Largest frame-number step accepted ``elapsed_s`` after the last in-sequence packet."""
         return self.config.frame_jump_margin + int(math.ceil(self.config.max_frame_rate_hz * max(0.0, elapsed_s)))
 
+    def _found_conflict(self, reason: str, stamp_s: float) -> None:
+        if self.conflict is None:
+            self.stats.conflicts += 1
+            log.warning("Vicon conflict: %s (object %r): no pose is published while it stands", reason, self.config.object_name)
+        self.conflict = self.conflict or reason
+        self._conflict_s = stamp_s
+
+    def _rejected(self, frame_number: int, stamp_s: float, data: bytes) -> None:
+        """A well-formed packet that the sequence refused: evidence of a second stream when such
+        packets advance like a stream, interleaved with accepted ones."""
+        if data == self._last_data:
+            return  # the network delivered the last packet twice
+        sh = self._shadow
+        if sh is not None:
+            step = (frame_number - sh[0]) % _FRAME_MODULO
+            elapsed = stamp_s - sh[1]
+            advancing = 0 < step <= self.max_frame_jump(elapsed) and elapsed < self.config.frame_reset_after_s
+        else:
+            advancing = False
+        if advancing:
+            self._shadow_run += 1
+        else:
+            self._shadow_run, self._interleaved = 1, 0
+        self._shadow = (frame_number, stamp_s)
+        if self._shadow_run >= self.config.conflict_after_packets and self._interleaved >= self.config.conflict_after_packets - 1:
+            self._found_conflict("two streams", stamp_s)
+
+    def _accepted_packet(self, stamp_s: float, data: bytes, source: Optional[tuple]) -> None:
+        """An in-sequence packet: sources that alternate are a conflict."""
+        host = source[0] if source else None
+        if self._last_source is not None and host != self._last_source:
+            self._source_changes = [t for t in self._source_changes if stamp_s - t < self.config.frame_reset_after_s] + [stamp_s]
+            if len(self._source_changes) >= 2:
+                self._found_conflict("two sources", stamp_s)
+        self._last_source = host
+        self._last_data = data
+        self._interleaved += 1
+
     def _in_sequence(self, frame_number: int, stamp_s: float) -> bool:
         """Frame-number check (module docstring); counts and logs a rejection, records an acceptance."""
         if self._last_frame is not None:
@@ -450,6 +530,24 @@ class ViconReceiver(PoseSource):
                 self._rlog.log(logging.WARNING, "jump", "Vicon frame %d dropped: %d frames ahead of %d within "
                                "%.3f s", frame_number, step, self._last_frame, elapsed)
                 return False
+        step = 0 if self._last_frame is None else (frame_number - self._last_frame) % _FRAME_MODULO
+        window = self.config.frame_rate_window_s
+        resync = stamp_s - self._last_in_sequence_s >= self.config.frame_reset_after_s
+        if self._last_frame is not None and self._rate_ref and step < _FRAME_MODULO // 2 and not resync:
+            t0, f0 = self._rate_ref[0]
+            if self._unwrapped + step - f0 > self.max_frame_jump(stamp_s - t0):
+                # each step within the bound, the sum not: a counter running ahead of the clock
+                self.stats.frame_jumps += 1
+                self._found_conflict("frame counter ahead of the clock", stamp_s)
+                return False
+        if self._last_frame is None or step >= _FRAME_MODULO // 2 or resync:
+            self._rate_ref = []  # the first packet, or a re-synchronisation: the rate starts again here
+            self._unwrapped = 0
+        else:
+            self._unwrapped += step
+        self._rate_ref.append((stamp_s, self._unwrapped))
+        while len(self._rate_ref) > 1 and self._rate_ref[1][0] <= stamp_s - window:
+            self._rate_ref.pop(0)
         self._last_frame = frame_number
         self._last_in_sequence_s = stamp_s
         return True

@@ -88,6 +88,17 @@ class PoseSection:
     jump_speed_margin: float = field(default=0.5, metadata={"range": (0.0, 10.0)})
     jump_margin_m: float = field(default=0.15, metadata={"range": (0.0, 10.0)})
     relock_after_poses: int = field(default=10, metadata={"range": (1, 10000)})
+    # ... or farther than that from the last accepted pose >= jump_window_s old (steps under the
+    # per-frame limit do not add up); 0 = per frame only.
+    jump_window_s: float = field(default=0.2, metadata={"range": (0.0, 1.0)})
+    # The pose's displacement over wheels_window_s against the wheels' (onboard.odometry): more
+    # than wheels_abs_m + wheels_fraction x the wheels' path apart is "pose vs wheels" (docs/safety.md).
+    wheels_check: bool = True
+    wheels_window_s: float = field(default=0.5, metadata={"range": (0.1, 2.0)})
+    wheels_abs_m: float = field(default=0.06, metadata={"range": (0.01, 0.5)})
+    wheels_fraction: float = field(default=0.15, metadata={"range": (0.0, 0.5)})
+    # Odometry integrates across gaps between STATUS samples up to this long (longer: it starts again).
+    wheels_max_gap_s: float = field(default=0.25, metadata={"range": (0.02, 1.0)})
 
 
 @dataclass(frozen=True)

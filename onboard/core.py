@@ -54,6 +54,7 @@ from cfu.perception import compose_pose, scan_points, transform_points
 
 from .config import RobotConfig
 from .estimation import PoseBuffer, SpeedEstimator, StampedPose
+from .odometry import PoseWheelCheck, WheelOdometry
 from .planner import Planner, PlanResult
 from .plausibility import LidarPlausibility, PosePlausibility
 from .safety import Command, SafetySupervisor
@@ -245,7 +246,11 @@ class ControlCore:
         lid = config.lidar
         self.lidar_check = LidarPlausibility(lid.min_valid_fraction, lid.frozen_after_scans, lid.frozen_motion_m, lid.min_range_m, lid.max_range_m)
         ps = config.pose
-        self.pose_check = PosePlausibility(mpc.vehicle.max_speed_mps, ps.jump_speed_margin, ps.jump_margin_m, ps.relock_after_poses)
+        self.pose_check = PosePlausibility(mpc.vehicle.max_speed_mps, ps.jump_speed_margin, ps.jump_margin_m, ps.relock_after_poses,
+                                           ps.jump_window_s)
+        # The wheels (VESC STATUS) and the steering sent against the pose source (onboard.odometry).
+        self.odometry = WheelOdometry(mpc.vehicle.wheelbase_m, 2.0 * ps.wheels_window_s + 0.5, ps.wheels_max_gap_s)
+        self.wheel_check = PoseWheelCheck(ps.wheels_window_s, ps.wheels_abs_m, ps.wheels_fraction) if ps.wheels_check else None
         self.scan = None
         self.counters = _Counters()
         self.arrived = False
@@ -306,6 +311,11 @@ class ControlCore:
             self.safety.latch(fault)
         if not accept:
             return False
+        if self.wheel_check is not None:
+            agrees, mismatch = self.wheel_check.check(pose, self.odometry)
+            if not agrees:
+                self.safety.latch(mismatch)
+                return False  # refused like a jump: the speed filter and the plans never see it
         if fault:  # re-locked at a new place: the speed filter and path length start again there
             self.poses = PoseBuffer(self.config.pose.buffer_s)
             self.speed = SpeedEstimator(self.config.pose.speed_filter_tau_s)
@@ -324,6 +334,7 @@ class ControlCore:
 
     def on_telemetry(self, speed_mps: float, stamp_s: float) -> None:
         self.speed.update_telemetry(float(speed_mps), float(stamp_s))
+        self.odometry.add(float(stamp_s), float(speed_mps), self.safety.last_steer_rad)  # the steering sent with it
 
     def warm_up_inputs(self, now_s: float) -> CycleInputs:
         """A plan's inputs on an empty scan at the full budget (for :meth:`calibrate`)."""
@@ -591,4 +602,6 @@ class ControlCore:
         return {"plans": c.plans, "late_plans": c.late_plans, "held_ticks": c.held_ticks, "failed_cycles": c.failed_cycles, "collision_caps": c.collision_caps, "collision_brakes": c.collision_brakes,
                 "separation_stops": c.separation_stops, "separation_caps": c.separation_caps, "governor": self.governor.summary(), "replans": self.replans,
                 "faults": dict(self.safety.counters), "lidar_valid_fraction": self.lidar_check.valid_fraction,
-                "poses_rejected": self.pose_check.rejected}
+                "poses_rejected": self.pose_check.rejected,
+                **({} if self.wheel_check is None else {"poses_rejected_wheels": self.wheel_check.rejected,
+                                                        "pose_wheels_worst_ratio": round(self.wheel_check.worst_ratio, 3)})}

@@ -67,6 +67,13 @@ class Faults:
         vicon_offset_m: added to every position sent (a jump that stays).
         vicon_packet: ``f(frame, packet) -> list of (packet, source address)`` (extra or replaced
             packets, from the Tracker's address or another: spoofing).
+        vicon_drift_mps: ``(vx, vy)`` m/s: the positions sent drift away at this velocity (the
+            offset stays where it got to when it is set back to zero).
+        vicon_walk_step_m: ``(dx, dy)`` m: each packet's position is this much farther than the
+            last one's (a walk in steps under the per-frame jump limit; the offset stays).
+        vicon_frozen: the position of the moment it was set is sent again and again (fresh frame
+            numbers and stamps, fresh noise) while the robot moves.
+        telemetry_paused: the fake VESC sends no STATUS frames.
         can_send_error: the actuator's bus refuses every frame.
         compute_time_s: overrides the modelled compute time of the next plans.
         hang_s: the loop hangs this long in the next plan (it does not tick meanwhile, and sends no
@@ -81,6 +88,10 @@ class Faults:
     vicon_paused: bool = False
     vicon_offset_m: tuple[float, float] = (0.0, 0.0)
     vicon_packet: Callable[[int, bytes], list[tuple[bytes, tuple]]] | None = None
+    vicon_drift_mps: tuple[float, float] = (0.0, 0.0)
+    vicon_walk_step_m: tuple[float, float] = (0.0, 0.0)
+    vicon_frozen: bool = False
+    telemetry_paused: bool = False
     can_send_error: bool = False
     compute_time_s: float | None = None
     hang_s: float = 0.0
@@ -195,6 +206,8 @@ class _ViconStream:
         self.period_s = 1.0 / config.sim.vicon_rate_hz
         self.next_s = 0.0
         self.frame = 0
+        self.moved_m = [0.0, 0.0]  # the drift's and the walk's offset so far (Faults.vicon_drift_mps, vicon_walk_step_m)
+        self.frozen_at: tuple[float, float, float] | None = None  # Faults.vicon_frozen
 
     def advance(self, t_s: float) -> list:
         from drivers.vicon import ViconObject, encode_object_stream
@@ -207,8 +220,16 @@ class _ViconStream:
                 continue
             self.frame += 1
             x, y, th = self.plant.pose()
+            f = self.faults
+            if f.vicon_frozen:
+                self.frozen_at = self.frozen_at or (x, y, th)
+                x, y, th = self.frozen_at
+            else:
+                self.frozen_at = None
+            self.moved_m[0] += f.vicon_drift_mps[0] * self.period_s + f.vicon_walk_step_m[0]
+            self.moved_m[1] += f.vicon_drift_mps[1] * self.period_s + f.vicon_walk_step_m[1]
             n = self.config.sim.vicon_noise_m
-            ox, oy = self.faults.vicon_offset_m
+            ox, oy = f.vicon_offset_m[0] + self.moved_m[0], f.vicon_offset_m[1] + self.moved_m[1]
             obj = ViconObject(self.config.pose.vicon.object_name, (1000.0 * (x + ox + self.rng.normal(0, n)), 1000.0 * (y + oy + self.rng.normal(0, n)), 0.0),
                               (0.0, 0.0, th + self.rng.normal(0, n)))
             packet = encode_object_stream(self.frame, [obj])
@@ -270,7 +291,6 @@ class LockstepSim:
         self.ecu = FakeEcu(self._ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s, clock=lambda: self.t)
         self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults), clock=lambda: self.t)
         self.core = ControlCore(config, controller, mission)
-        self.io = CycleIO(config, self.core, self.actuator, run_log)
         self.run_log = run_log
         self.crowd = crowd if crowd is not None else (make_crowd(sim.crowd, grid) if sim.crowd.active else None)
         self.contacts = ContactMonitor(mpc.cost.footprint) if self.crowd is not None else None
@@ -278,6 +298,7 @@ class LockstepSim:
         self.crowd_frames: list = []
         self.lidar = _LidarStream(config, grid, self.plant, self.faults, self.rng, lambda: self.t, self.crowd)
         self.vicon = _ViconStream(config, self.plant, self.faults, self.rng, lambda: self.t)
+        self.io = CycleIO(config, self.core, self.actuator, run_log, pose_source=self.vicon.receiver)
         self.deadman = Deadman(config.safety.deadman_timeout_s, self._deadman_brake, clock=lambda: self.t)
         self._deadman_tripped = False
         self._loop_hung = False  # the plan in flight hangs the whole loop (Faults.hang_s)
@@ -409,7 +430,7 @@ class LockstepSim:
             self.deadman.poll(self.t)
             ecu = self.ecu.poll(self.t)
             self.plant.step(dt, ActuatorInput(ecu.steer_rad, ecu.speed_mps, ecu.accel_mps2, ecu.braking, ecu.throttle_released))
-            if step % status_every == 0:
+            if step % status_every == 0 and not self.faults.telemetry_paused:
                 self.ecu.send_status(self.plant.v)
             if self.plant.collided:
                 self.summary.outcome = "collision"

@@ -4,6 +4,7 @@ that jumps farther than the robot can drive."""
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -63,16 +64,22 @@ class LidarPlausibility:
 
 class PosePlausibility:
     """Pose jumps: a pose farther from the last accepted one than the robot can drive in the time
-    between them (``max_speed_mps * dt * (1 + margin) + jump_margin_m``) is rejected. The fault
-    latches; after ``relock_after_poses`` mutually consistent poses at the new place they become
-    the reference (the robot stays braked until someone re-arms)."""
+    between them (``max_speed_mps * dt * (1 + margin) + jump_margin_m``) is rejected, and so is one
+    farther than that from the last accepted pose at least ``window_s`` old: the additive
+    ``jump_margin_m`` is allowed once per window, not once per frame, so steps just under the
+    per-frame limit cannot add up (0.14 m steps at 100 Hz walked 5 m in 0.36 s with the per-frame
+    check alone). The fault latches; after ``relock_after_poses`` mutually consistent poses at the
+    new place they become the reference (the robot stays braked until someone re-arms)."""
 
-    def __init__(self, max_speed_mps: float, speed_margin: float, jump_margin_m: float, relock_after_poses: int):
+    def __init__(self, max_speed_mps: float, speed_margin: float, jump_margin_m: float, relock_after_poses: int,
+                 window_s: float = 0.0):
         self.max_speed_mps = max_speed_mps
         self.speed_margin = speed_margin
         self.jump_margin_m = jump_margin_m
         self.relock_after_poses = relock_after_poses
+        self.window_s = window_s
         self._ref: StampedPose | None = None
+        self._accepted: deque[StampedPose] = deque()  # accepted poses of the last window (and the one before it)
         self._candidate: list[StampedPose] = []
         self.rejected = 0
 
@@ -81,11 +88,32 @@ class PosePlausibility:
         limit = self.max_speed_mps * (1.0 + self.speed_margin) * dt + self.jump_margin_m
         return math.hypot(b.x_m - a.x_m, b.y_m - a.y_m) <= limit
 
+    def _window_ref(self, stamp_s: float) -> StampedPose | None:
+        """The last accepted pose at least ``window_s`` before ``stamp_s`` (None: none, or off)."""
+        if self.window_s <= 0:
+            return None
+        ref = None
+        for p in self._accepted:
+            if p.stamp_s <= stamp_s - self.window_s:
+                ref = p
+            else:
+                break
+        return ref
+
+    def _accept(self, pose: StampedPose, relock: bool = False) -> None:
+        self._ref = pose
+        self._candidate = []
+        if relock:
+            self._accepted.clear()
+        self._accepted.append(pose)
+        while len(self._accepted) > 1 and self._accepted[1].stamp_s <= pose.stamp_s - self.window_s:
+            self._accepted.popleft()
+
     def check(self, pose: StampedPose) -> tuple[bool, str | None]:
         """``(accept, fault)``: whether the pose may be used, and the fault to latch."""
-        if self._ref is None or self._plausible(self._ref, pose):
-            self._ref = pose
-            self._candidate = []
+        far = self._window_ref(pose.stamp_s)
+        if self._ref is None or (self._plausible(self._ref, pose) and (far is None or self._plausible(far, pose))):
+            self._accept(pose)
             return True, None
         self.rejected += 1
         if self._candidate and self._plausible(self._candidate[-1], pose):
@@ -93,7 +121,6 @@ class PosePlausibility:
         else:
             self._candidate = [pose]
         if len(self._candidate) >= self.relock_after_poses:
-            self._ref = pose
-            self._candidate = []
+            self._accept(pose, relock=True)
             return True, "pose jump"
         return False, "pose jump"

@@ -220,11 +220,12 @@ class CycleIO:
     telemetry and actuator health into the core, each cycle's command out to the actuator, the
     run log."""
 
-    def __init__(self, config: RobotConfig, core: ControlCore, actuator, run_log: RunLog | None):
+    def __init__(self, config: RobotConfig, core: ControlCore, actuator, run_log: RunLog | None, pose_source=None):
         self.config = config
         self.core = core
         self.actuator = actuator
         self.run_log = run_log
+        self.pose_source = pose_source  # its ``conflict`` (drivers.vicon.ViconReceiver) latches "pose conflict"
         self.brakes = 0
         self.last_command = None
 
@@ -238,6 +239,8 @@ class CycleIO:
             h = health(now_s)
             if not h.ok:
                 self.core.on_fault(f"actuator: {h.reason}")
+        if getattr(self.pose_source, "conflict", None):  # two streams for one object: no source wins silently
+            self.core.on_fault("pose conflict")
 
     def held(self, now_s: float, inputs) -> CycleOutput:
         """A tick at ``now_s`` while the plan of ``inputs`` still computes: the core's held command
@@ -340,7 +343,7 @@ class Runtime:
         self.notifier = notifier or Notifier()
         self.run_log = run_log
         self.clock = clock
-        self.io = CycleIO(config, core, actuator, run_log)
+        self.io = CycleIO(config, core, actuator, run_log, pose_source)
         self.stop_event = asyncio.Event()
         self.summary = RunSummary("stopped")
         self.stats = LatencyStats()
