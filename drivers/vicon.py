@@ -39,8 +39,9 @@ stream, interleaved with accepted ones, are ``"two streams"`` (a forged Tracker 
 ahead takes the sequence and drops the genuine packets as out of order: here that is a conflict);
 accepted packets that change their source address twice (back and forth between allowed
 addresses) within ``frame_reset_after_s`` are ``"two sources"`` (one change is a Tracker that
-moved); frame numbers that advance faster than
-``max_frame_rate_hz`` allows over ``frame_rate_window_s`` (each step within the margin) are
+moved); frame numbers that advance by more than
+``frame_jump_margin + max_frame_rate_hz * elapsed`` between any two in-sequence packets since the
+last re-synchronisation (each step within the per-packet bound) are
 ``"frame counter ahead of the clock"`` and are dropped (``frame_jumps``). While a conflict stands
 no pose is published (``conflicted``: which stream is genuine cannot be told); it stands until
 ``frame_reset_after_s`` passes without new evidence. The consumer latches it (``pose conflict``).
@@ -269,8 +270,6 @@ class ViconConfig:
         frame_jump_margin: frames a packet may jump beyond ``max_frame_rate_hz * elapsed``.
         conflict_after_packets: rejected packets of a second, interleaved stream that make a
             conflict (module docstring).
-        frame_rate_window_s: the frame numbers' advance over this long is bounded by
-            ``frame_jump_margin + max_frame_rate_hz * elapsed`` too (a counter that runs ahead).
         zero_pose_is_occluded: an exactly all-zero pose does not update [unverified occlusion report].
         receive_buffer_bytes: SO_RCVBUF request (0 = system default).
     """
@@ -285,7 +284,6 @@ class ViconConfig:
     max_frame_rate_hz: float = field(default=2000.0, metadata={"range": (1.0, 100000.0)})
     frame_jump_margin: int = field(default=100, metadata={"range": (1, 1 << 30)})
     conflict_after_packets: int = field(default=3, metadata={"range": (2, 1000)})
-    frame_rate_window_s: float = field(default=0.5, metadata={"range": (0.05, 10.0)})
     zero_pose_is_occluded: bool = True
     receive_buffer_bytes: int = field(default=0, metadata={"range": (0, 1 << 26)})
 
@@ -370,8 +368,8 @@ class ViconReceiver(PoseSource):
         self._shadow: Optional[tuple[int, float]] = None  # the rejected stream's last (frame, stamp)
         self._shadow_run = 0  # its packets so far
         self._interleaved = 0  # in-sequence packets since it began
-        self._rate_ref: list[tuple[float, int]] = []  # (stamp, unwrapped frame) of in-sequence packets in the rate window
-        self._unwrapped = 0
+        self._unwrapped = 0  # frames advanced since the last re-synchronisation
+        self._rate_floor = math.inf  # the least (unwrapped frame - max_frame_rate_hz x stamp) since then
         self.conflict: Optional[str] = None  # the standing conflict (module docstring), None when there is none
         self._conflict_s = -math.inf
         self._transport: Optional[asyncio.DatagramTransport] = None
@@ -531,23 +529,18 @@ class ViconReceiver(PoseSource):
                                "%.3f s", frame_number, step, self._last_frame, elapsed)
                 return False
         step = 0 if self._last_frame is None else (frame_number - self._last_frame) % _FRAME_MODULO
-        window = self.config.frame_rate_window_s
-        resync = stamp_s - self._last_in_sequence_s >= self.config.frame_reset_after_s
-        if self._last_frame is not None and self._rate_ref and step < _FRAME_MODULO // 2 and not resync:
-            t0, f0 = self._rate_ref[0]
-            if self._unwrapped + step - f0 > self.max_frame_jump(stamp_s - t0):
-                # each step within the bound, the sum not: a counter running ahead of the clock
-                self.stats.frame_jumps += 1
-                self._found_conflict("frame counter ahead of the clock", stamp_s)
-                return False
-        if self._last_frame is None or step >= _FRAME_MODULO // 2 or resync:
-            self._rate_ref = []  # the first packet, or a re-synchronisation: the rate starts again here
-            self._unwrapped = 0
-        else:
-            self._unwrapped += step
-        self._rate_ref.append((stamp_s, self._unwrapped))
-        while len(self._rate_ref) > 1 and self._rate_ref[1][0] <= stamp_s - window:
-            self._rate_ref.pop(0)
+        resync = self._last_frame is None or step >= _FRAME_MODULO // 2 or stamp_s - self._last_in_sequence_s >= self.config.frame_reset_after_s
+        # Since the last re-synchronisation the frames may advance at most frame_jump_margin +
+        # max_frame_rate_hz x elapsed between ANY two packets, not only successive ones: with
+        # g = frame - rate x stamp that is g_now - min(g) <= margin.
+        unwrapped = 0 if resync else self._unwrapped + step
+        g = unwrapped - self.config.max_frame_rate_hz * stamp_s
+        if not resync and g - self._rate_floor > self.config.frame_jump_margin:
+            self.stats.frame_jumps += 1  # each step within the bound, the sum not: a counter running ahead of the clock
+            self._found_conflict("frame counter ahead of the clock", stamp_s)
+            return False
+        self._unwrapped = unwrapped
+        self._rate_floor = g if resync else min(self._rate_floor, g)
         self._last_frame = frame_number
         self._last_in_sequence_s = stamp_s
         return True

@@ -95,8 +95,8 @@ class PoseSection:
     # than wheels_abs_m + wheels_fraction x the wheels' path apart is "pose vs wheels" (docs/safety.md).
     wheels_check: bool = True
     wheels_window_s: float = field(default=0.5, metadata={"range": (0.1, 2.0)})
-    wheels_abs_m: float = field(default=0.06, metadata={"range": (0.01, 0.5)})
-    wheels_fraction: float = field(default=0.15, metadata={"range": (0.0, 0.5)})
+    wheels_abs_m: float = field(default=0.05, metadata={"range": (0.01, 0.5)})
+    wheels_fraction: float = field(default=0.1, metadata={"range": (0.0, 0.5)})
     # Odometry integrates across gaps between STATUS samples up to this long (longer: it starts again).
     wheels_max_gap_s: float = field(default=0.25, metadata={"range": (0.02, 1.0)})
 
