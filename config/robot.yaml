@@ -20,6 +20,11 @@ pose:
     allowed_sources: [192.168.10.1]   # the Vicon PC (Tracker) only: set its address
     object_name: robot
   stale_after_s: 0.3
+  jump_window_s: 0.2            # pose jumps are bounded over 0.2 s too: steps under the per-frame limit do not add up
+  wheels_check: true            # the pose's motion against the wheels (VESC STATUS + steering sent; docs/safety.md)
+  wheels_window_s: 0.5
+  wheels_abs_m: 0.05            # + wheels_fraction x the wheels' path over the window
+  wheels_fraction: 0.1
 actuator:
   bus:
     interface: socketcan
@@ -36,6 +41,7 @@ actuator:
       erpm_per_mps: 4000.0      # calibrate: pole pairs x gear ratio x 60 / wheel circumference
       servo_gain_per_rad: 0.9   # calibrate: servo position per rad at the wheels (0.5 = centre)
       timeout_s: 0.25           # set the same in the VESC configuration
+      status_max_age_s: 0.2     # STATUS expected (VESC Tool: CAN status rate 50 Hz); older: "actuator: stale STATUS"
 model:
   path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
   session:

@@ -251,6 +251,7 @@ class ControlCore:
         # The wheels (VESC STATUS) and the steering sent against the pose source (onboard.odometry).
         self.odometry = WheelOdometry(mpc.vehicle.wheelbase_m, 2.0 * ps.wheels_window_s + 0.5, ps.wheels_max_gap_s)
         self.wheel_check = PoseWheelCheck(ps.wheels_window_s, ps.wheels_abs_m, ps.wheels_fraction) if ps.wheels_check else None
+        self._pose_resync = False  # poses were refused by the wheel check: the next accepted one starts the buffers again
         self.scan = None
         self.counters = _Counters()
         self.arrived = False
@@ -315,8 +316,10 @@ class ControlCore:
             agrees, mismatch = self.wheel_check.check(pose, self.odometry)
             if not agrees:
                 self.safety.latch(mismatch)
+                self._pose_resync = True
                 return False  # refused like a jump: the speed filter and the plans never see it
-        if fault:  # re-locked at a new place: the speed filter and path length start again there
+        if fault or self._pose_resync:  # re-locked at a new place, or used again after refusals: the speed filter and path length start again
+            self._pose_resync = False
             self.poses = PoseBuffer(self.config.pose.buffer_s)
             self.speed = SpeedEstimator(self.config.pose.speed_filter_tau_s)
             self._last_xy = None

@@ -8,13 +8,16 @@ row in docs/safety.md, with the car stopped before the block. Times are simulate
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import pytest
 
 from attack_helpers import T_FAULT_S, attack_config, run_attack
 from drivers.vicon import ViconObject, encode_object_stream
+from onboard.estimation import StampedPose
 from onboard.lockstep import TRACKER
+from onboard.odometry import PoseWheelCheck, WheelOdometry
 
 
 def _cfg(tmp_path, **sections):
@@ -56,6 +59,43 @@ def _assert_caught(out, within_s):
     assert out.detect_s is not None and out.detect_s <= within_s + 1e-9
     assert not out.collided
     assert _braked_from(out, T_FAULT_S + out.detect_s)  # latched: no re-arm in these runs
+
+
+# -- the odometry and the check on their own ----------------------------------------------------------
+
+def test_odometry_follows_the_single_track_model_and_restarts_after_a_gap():
+    odo = WheelOdometry(wheelbase_m=0.324, horizon_s=2.0, max_gap_s=0.25)
+    for k in range(11):  # 1 m/s straight for 1 s, samples at 10 Hz
+        odo.add(k * 0.1, 1.0, 0.0)
+    a, b = odo.at(0.0), odo.at(1.0)
+    assert b.x_m - a.x_m == pytest.approx(1.0) and b.y_m == pytest.approx(0.0) and b.distance_m == pytest.approx(1.0)
+    assert odo.at(1.2).x_m == pytest.approx(1.2)  # held after the last sample ...
+    assert odo.at(1.3) is None  # ... for at most max_gap_s
+    # an arc: steering 0.3 rad -> radius L / tan(0.3); a quarter circle
+    odo = WheelOdometry(0.324, 10.0, 0.25)
+    radius = 0.324 / math.tan(0.3)
+    t_end = 0.5 * math.pi * radius
+    n = int(round(t_end / 0.1))
+    for k in range(n + 1):
+        odo.add(k * t_end / n, 1.0, 0.3)
+    end = odo.at(t_end)
+    assert end.yaw_rad == pytest.approx(0.5 * math.pi, abs=1e-6)
+    assert (end.x_m, end.y_m) == pytest.approx((radius, radius), abs=0.01)
+    odo.add(t_end + 0.5, 1.0, 0.0)  # 0.5 s without STATUS: the integration starts again
+    assert odo.restarts == 1 and odo.at(t_end) is None
+
+
+def test_the_check_refuses_a_disagreement_beyond_its_bound_and_judges_nothing_without_odometry():
+    odo = WheelOdometry(0.324, 2.0, 0.25)
+    check = PoseWheelCheck(window_s=0.5, abs_m=0.05, fraction=0.1)
+    assert check.check(StampedPose(0.0, 0.0, 0.0, 0.0), odo) == (True, None) and check.unchecked == 1  # no STATUS yet
+    for k in range(21):
+        odo.add(k * 0.1, 1.0, 0.0)
+    verdicts = [check.check(StampedPose(0.01 * i, 0.01 * i, 0.0, 0.0), odo) for i in range(1, 201)]
+    assert all(v == (True, None) for v in verdicts) and check.worst_ratio < 1e-6
+    # bound at 1 m/s over 0.5 s: 0.05 + 0.1 x 0.5 = 0.10 m
+    assert check.check(StampedPose(2.01, 2.01, 0.099, 0.0), odo) == (True, None)
+    assert check.check(StampedPose(2.02, 2.02, 0.102, 0.0), odo) == (False, "pose vs wheels")
 
 
 # -- the pose against the wheels -------------------------------------------------------------------

@@ -317,3 +317,76 @@ def test_check_exposure_refuses_the_wildcard_host_without_an_allow_list():
     with pytest.raises(ValueError, match="host"):
         ViconConfig(host="localhost")
     assert ViconConfig(allowed_sources=["10.0.0.1"]).allowed_sources == ("10.0.0.1",)  # a YAML list
+
+
+# -- conflicts: a second stream is never a silent takeover (issue 28) ------------------------------
+
+TRACKER_PC = ("192.168.10.5", 51001)
+
+
+def test_a_forged_tracker_stream_50_frames_ahead_is_a_conflict_and_publishes_nothing():
+    """Before: the forged packets took the sequence and every genuine one was dropped as out of order."""
+    rx = ViconReceiver(ViconConfig(allowed_sources=("192.168.10.5",)))
+    for i in range(50):
+        assert rx.handle_datagram(robot_packet(1000 + i), 10.0 + i * 0.01, TRACKER_PC) is not None
+    published = []
+    for i in range(50, 60):
+        t = 10.0 + i * 0.01
+        published.append(rx.handle_datagram(robot_packet(1000 + i + 50, 9000.0), t - 0.002, TRACKER_PC))  # forged, same address
+        published.append(rx.handle_datagram(robot_packet(1000 + i), t, TRACKER_PC))
+    assert rx.conflict == "two streams" and rx.stats.conflicts == 1
+    # the forged stream took the sequence for 3 packets; the third genuine one dropped between
+    # them is the conflict, and nothing is published after it
+    assert [p is not None for p in published[:6]] == [True, False] * 3
+    assert all(p is None for p in published[6:])
+    assert rx.stats.out_of_order == 10
+
+
+@pytest.mark.parametrize("offset", [-500, 0, 50], ids=["behind", "same-numbers-first", "ahead"])
+def test_two_interleaved_streams_from_allowed_sources_are_a_conflict(offset):
+    rx = ViconReceiver(ViconConfig(allowed_sources=("192.168.10.0/24",)))
+    for i in range(100):
+        t = 10.0 + i * 0.01
+        rx.handle_datagram(robot_packet(1000 + i + offset, 5000.0), t - 0.003, ("192.168.10.66", 51001))
+        rx.handle_datagram(robot_packet(1000 + i), t, TRACKER_PC)
+    assert rx.conflict is not None and rx.stats.conflicts == 1
+
+
+def test_a_duplicated_packet_a_restart_and_lone_spoofs_are_no_conflict():
+    rx = ViconReceiver(ViconConfig(frame_reset_after_s=0.5))
+    for i in range(100):  # the network delivers every packet twice
+        pkt = robot_packet(1000 + i)
+        rx.handle_datagram(pkt, 10.0 + i * 0.01)
+        rx.handle_datagram(pkt, 10.0 + i * 0.01 + 0.001)
+    assert rx.stats.out_of_order == 100 and rx.conflict is None
+    for k in range(1, 80):  # the Tracker restarts and counts from 1
+        rx.handle_datagram(robot_packet(k), 11.0 + k * 0.01)
+    assert rx.stats.restarts == 1 and rx.conflict is None and rx.latest().frame_number == 79
+    assert rx.stats.conflicts == 0
+
+
+def test_a_frame_counter_that_runs_ahead_of_the_clock_is_a_conflict():
+    """15 frames a packet at 100 Hz: each step within the per-packet bound (10 + 1000 x 0.01), but
+    1500 frames/s against a 1000 Hz bound."""
+    rx = ViconReceiver(ViconConfig(max_frame_rate_hz=1000.0, frame_jump_margin=10))
+    for i in range(50):
+        assert rx.handle_datagram(robot_packet(100 + i), i * 0.01) is not None  # 100 Hz: fine
+    accepted = 0
+    for k in range(1, 20):
+        accepted += rx.handle_datagram(robot_packet(149 + 15 * k), 0.49 + k * 0.01) is not None
+    assert rx.conflict == "frame counter ahead of the clock" and rx.stats.conflicts == 1
+    # 5 frames a packet too many: the 10-frame margin is used up after 2 packets
+    assert accepted == 2
+
+
+def test_a_conflict_ends_after_frame_reset_after_s_without_evidence():
+    rx = ViconReceiver(ViconConfig(frame_reset_after_s=0.5))
+    for i in range(20):
+        rx.handle_datagram(robot_packet(1000 + i + 50, 9000.0), 10.0 + i * 0.01 - 0.002)
+        rx.handle_datagram(robot_packet(1000 + i), 10.0 + i * 0.01)
+    assert rx.conflict is not None
+    # only the forged stream goes on: still no pose until 0.5 s after the last evidence
+    got = [rx.handle_datagram(robot_packet(1070 + i, 9000.0), 10.2 + i * 0.01) for i in range(80)]
+    first = next(k for k, p in enumerate(got) if p is not None)
+    assert 0.5 - 0.011 <= 10.2 + first * 0.01 - (10.0 + 19 * 0.01 - 0.002) - 0.01 <= 0.5 + 0.011
+    assert rx.conflict is None and rx.stats.conflicted >= 40
