@@ -335,15 +335,18 @@ class ViconStats:
     conflicted: int = 0  # in sequence, but not published while a conflict stands
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "ViconReceiver"):
-        self._owner = owner
+#: Linux's SO_TIMESTAMPNS (the kernel's receive time of each datagram, CLOCK_REALTIME, as a timespec).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")
 
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self._owner.handle_datagram(data, self._owner.clock(), addr)
 
-    def error_received(self, exc: Exception) -> None:
-        log.debug("Vicon socket error: %s", exc)
+def _kernel_age_s(ancillary: list) -> Optional[float]:
+    """How long ago the kernel received the datagram (from its SO_TIMESTAMPNS), or None."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return time.time() - (sec + nsec * 1e-9)
+    return None
 
 
 class ViconReceiver(PoseSource):
@@ -351,7 +354,11 @@ class ViconReceiver(PoseSource):
 
     :meth:`handle_datagram` is the whole per-packet logic (also usable without a socket). It never
     raises: rejected packets are counted in :attr:`stats` and logged at most every few seconds.
-    ``clock`` stamps arriving packets (seconds, default ``time.monotonic``).
+    ``clock`` stamps arriving packets (seconds, default ``time.monotonic``): the clock's time when
+    the socket is read, less how long ago the kernel received the datagram (``SO_TIMESTAMPNS``), so
+    that a busy event loop does not shift the poses in time (in the real-time simulator at load 8
+    the loop read packets up to 70 ms after they arrived, p99 45 ms: at 1 m/s that is 4.5 cm of
+    disagreement with the wheels at each end of the check's window).
     """
 
     def __init__(self, config: Optional[ViconConfig] = None, clock: Callable[[], float] = time.monotonic):
@@ -372,12 +379,12 @@ class ViconReceiver(PoseSource):
         self._rate_floor = math.inf  # the least (unwrapped frame - max_frame_rate_hz x stamp) since then
         self.conflict: Optional[str] = None  # the standing conflict (module docstring), None when there is none
         self._conflict_s = -math.inf
-        self._transport: Optional[asyncio.DatagramTransport] = None
+        self._sock: Optional[socket.socket] = None
         self._poses: Fanout[Pose2D] = Fanout(1)
         self._rlog = RateLimitedLogger(log)
 
     async def start(self) -> None:
-        if self._transport is not None:
+        if self._sock is not None:
             return
         loop = asyncio.get_running_loop()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -390,20 +397,46 @@ class ViconReceiver(PoseSource):
         except OSError:
             sock.close()
             raise
-        self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:  # not Linux: stamped when read
+            pass
+        self._sock = sock
+        loop.add_reader(sock.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        """Every datagram waiting on the socket (called by the event loop)."""
+        sock = self._sock
+        for _ in range(256):  # bounded: the loop's other tasks go on under a flood
+            if sock is None:
+                return
+            try:
+                data, ancillary, _flags, addr = sock.recvmsg(65535, socket.CMSG_SPACE(_TIMESPEC.size))
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                log.debug("Vicon socket error: %s", exc)
+                return
+            now = self.clock()
+            age = _kernel_age_s(ancillary)
+            self.handle_datagram(data, now if age is None else now - min(max(age, 0.0), 1.0), addr)
 
     async def stop(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            except RuntimeError:
+                pass
+            self._sock.close()
+            self._sock = None
         self._poses.close()
 
     @property
     def local_address(self) -> Optional[tuple[str, int]]:
         """The bound (host, port), e.g. to learn the port when ``port`` is 0."""
-        if self._transport is None:
+        if self._sock is None:
             return None
-        return self._transport.get_extra_info("sockname")[:2]
+        return self._sock.getsockname()[:2]
 
     def latest(self) -> Optional[Pose2D]:
         return self._latest

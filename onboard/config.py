@@ -97,6 +97,9 @@ class PoseSection:
     wheels_window_s: float = field(default=0.5, metadata={"range": (0.1, 2.0)})
     wheels_abs_m: float = field(default=0.05, metadata={"range": (0.01, 0.5)})
     wheels_fraction: float = field(default=0.1, metadata={"range": (0.0, 0.5)})
+    # ... + wheels_accel_mps2 x h^2 / 2 for a pose h seconds after the last STATUS (its speed is held):
+    # the car's largest |acceleration| (the plant's brake_decel_mps2).
+    wheels_accel_mps2: float = field(default=4.0, metadata={"range": (0.0, 20.0)})
     # Odometry integrates across gaps between STATUS samples up to this long (longer: it starts again).
     wheels_max_gap_s: float = field(default=0.25, metadata={"range": (0.02, 1.0)})
 

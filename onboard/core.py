@@ -250,7 +250,7 @@ class ControlCore:
                                            ps.jump_window_s)
         # The wheels (VESC STATUS) and the steering sent against the pose source (onboard.odometry).
         self.odometry = WheelOdometry(mpc.vehicle.wheelbase_m, 2.0 * ps.wheels_window_s + 0.5, ps.wheels_max_gap_s)
-        self.wheel_check = PoseWheelCheck(ps.wheels_window_s, ps.wheels_abs_m, ps.wheels_fraction) if ps.wheels_check else None
+        self.wheel_check = PoseWheelCheck(ps.wheels_window_s, ps.wheels_abs_m, ps.wheels_fraction, ps.wheels_accel_mps2) if ps.wheels_check else None
         self._pose_resync = False  # poses were refused by the wheel check: the next accepted one starts the buffers again
         self.scan = None
         self.counters = _Counters()

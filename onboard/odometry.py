@@ -130,17 +130,19 @@ class PoseWheelCheck:
     For each pose at ``t`` the reference is the last pose given at or before ``t - window_s``; both
     displacements are taken in the robot frame at the reference (the pose's own heading there, the
     odometry's heading there), and the pose is refused when they differ by more than
-    ``abs_m + fraction * d``, ``d`` the wheels' path length over the window (docs/safety.md states
-    and justifies the bound). Every pose given is kept as a reference, refused or not, so a stream
+    ``abs_m + fraction * d + accel_mps2 * h**2 / 2``: ``d`` the wheels' path length over the
+    window, ``h`` how long the odometry held the last STATUS speed to reach the pose's time (the
+    speed may change by up to ``accel_mps2`` meanwhile; docs/safety.md states and justifies the bound). Every pose given is kept as a reference, refused or not, so a stream
     that agrees with the wheels again for a whole window is accepted again (the fault stays
     latched until someone re-arms). Without odometry over the whole window (no telemetry yet, a
     gap, STATUS lost: the actuator's ``stale STATUS`` fault) the pose is not judged (``unchecked``).
     """
 
-    def __init__(self, window_s: float, abs_m: float, fraction: float):
+    def __init__(self, window_s: float, abs_m: float, fraction: float, accel_mps2: float = 0.0):
         self.window_s = float(window_s)
         self.abs_m = float(abs_m)
         self.fraction = float(fraction)
+        self.accel_mps2 = float(accel_mps2)
         self._poses: deque[StampedPose] = deque()
         self.rejected = 0
         self.checked = 0
@@ -174,7 +176,8 @@ class PoseWheelCheck:
         dx, dy = o1.x_m - o0.x_m, o1.y_m - o0.y_m
         ox, oy = c * dx + s * dy, -s * dx + c * dy
         error = math.hypot(px - ox, py - oy)
-        bound = self.abs_m + self.fraction * (o1.distance_m - o0.distance_m)
+        held = max(0.0, pose.stamp_s - odometry.latest.stamp_s)
+        bound = self.abs_m + self.fraction * (o1.distance_m - o0.distance_m) + 0.5 * self.accel_mps2 * held * held
         self.checked += 1
         self.last_error_m, self.last_bound_m = error, bound
         self.worst_ratio = max(self.worst_ratio, error / bound if bound > 0 else math.inf)

@@ -231,9 +231,7 @@ class CycleIO:
 
     def before(self, now_s: float) -> None:
         """Telemetry and actuator health into the core."""
-        telem = getattr(self.actuator, "telemetry", None)
-        if telem is not None and getattr(telem, "speed_mps", None) is not None:
-            self.core.on_telemetry(float(telem.speed_mps), float(telem.stamp_s))
+        self._telemetry()
         health = getattr(self.actuator, "health", None)
         if health is not None:
             h = health(now_s)
@@ -241,6 +239,11 @@ class CycleIO:
                 self.core.on_fault(f"actuator: {h.reason}")
         if getattr(self.pose_source, "conflict", None):  # two streams for one object: no source wins silently
             self.core.on_fault("pose conflict")
+
+    def _telemetry(self) -> None:
+        telem = getattr(self.actuator, "telemetry", None)
+        if telem is not None and getattr(telem, "speed_mps", None) is not None:
+            self.core.on_telemetry(float(telem.speed_mps), float(telem.stamp_s))
 
     def held(self, now_s: float, inputs) -> CycleOutput:
         """A tick at ``now_s`` while the plan of ``inputs`` still computes: the core's held command
@@ -263,6 +266,7 @@ class CycleIO:
             accel = (cmd.speed_mps - speed) / self.config.period_s
             self.actuator.command(cmd.steer_rad, speed_mps=cmd.speed_mps, accel_mps2=accel)
         self.last_command = cmd
+        self._telemetry()  # the STATUS read with this command, at once: the wheel odometry holds its speed no longer than needed
         if self.run_log:
             if out.scan is not None and self.run_log.log_scans:
                 self.run_log.scan(out.scan, force=True)  # replay needs every scan a plan used

@@ -258,8 +258,10 @@ class _PlantThread:
             delay = next_t - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
-            else:
+            elif delay < -0.1:  # a stall: that time is lost (no burst of steps)
                 next_t = time.monotonic()
+            # else a late wake-up: the next steps follow at once, so the car keeps the wall clock
+            # (dropping every late step ran the plant up to 9 % slow at load 8: poses that lag the wheels)
 
 
 def _free_can_channel() -> str:

@@ -13,18 +13,34 @@ from dataclasses import replace
 
 import pytest
 
-from attack_helpers import T_FAULT_S, attack_config, run_attack
+from attack_helpers import ROOT, T_FAULT_S, attack_config, run_attack
 from drivers.vicon import ViconObject, encode_object_stream
+from onboard.config import load_config
 from onboard.estimation import StampedPose
 from onboard.lockstep import TRACKER
 from onboard.odometry import PoseWheelCheck, WheelOdometry
 
 
+ROBOT = load_config(ROOT / "config" / "robot.yaml")
+
+
 def _cfg(tmp_path, **sections):
-    """The attack set-up with the robot's STATUS expectation (config/robot.yaml: 0.2 s)."""
+    """The attack set-up with the robot's pose checks and STATUS expectation (config/robot.yaml)."""
     cfg = attack_config(tmp_path, **sections)
     act = cfg.actuator.actuator
-    return replace(cfg, actuator=replace(cfg.actuator, actuator=replace(act, vesc=replace(act.vesc, status_max_age_s=0.2))))
+    return replace(cfg, pose=replace(cfg.pose, **{k: getattr(ROBOT.pose, k) for k in _POSE_CHECK_KEYS}),
+                   actuator=replace(cfg.actuator, actuator=replace(act, vesc=replace(act.vesc, status_max_age_s=ROBOT.actuator.actuator.vesc.status_max_age_s))))
+
+
+_POSE_CHECK_KEYS = ("jump_speed_margin", "jump_margin_m", "relock_after_poses", "jump_window_s", "wheels_check", "wheels_window_s",
+                    "wheels_abs_m", "wheels_fraction", "wheels_accel_mps2", "wheels_max_gap_s")
+
+
+def test_the_robot_configuration_expects_status_and_checks_the_pose_against_the_wheels():
+    assert ROBOT.actuator.actuator.protocol == "vesc" and 0 < ROBOT.actuator.actuator.vesc.status_max_age_s <= 0.25
+    assert ROBOT.pose.wheels_check and ROBOT.pose.jump_window_s > 0
+    sim = load_config(ROOT / "config" / "sim.yaml")
+    assert sim.pose.wheels_check and sim.pose.jump_window_s > 0  # on in the simulator too
 
 
 def _latched_at(name):
@@ -118,7 +134,7 @@ def test_a_pose_walked_5_m_in_steps_under_the_per_frame_limit_is_refused(tmp_pat
     out = run_attack(_cfg(tmp_path), walk, "pose")
     _report("walk", out)
     _assert_caught(out, 0.1)
-    assert "pose vs wheels" in out.brake["reason"]
+    assert {"fault:pose vs wheels", "fault:pose jump"} <= set(out.result.summary.faults)  # both checks refuse it
     assert out.sim.vicon.moved_m[0] >= 5.0  # the whole walk was sent
     assert all(abs(c["pose"][0] - out.sim.plant.trajectory[-1][1]) < 6.0 for c in out.sim.records if "pose" in c)
     assert out.travelled_after_fault_m < 0.5

@@ -8,6 +8,7 @@ import errno
 import math
 import socket
 import struct
+import sys
 import time
 
 import pytest
@@ -390,3 +391,29 @@ def test_a_conflict_ends_after_frame_reset_after_s_without_evidence():
     first = next(k for k, p in enumerate(got) if p is not None)
     assert 0.5 - 0.011 <= 10.2 + first * 0.01 - (10.0 + 19 * 0.01 - 0.002) - 0.01 <= 0.5 + 0.011
     assert rx.conflict is None and rx.stats.conflicted >= 40
+
+
+@pytest.mark.skipif(not hasattr(socket, "CMSG_SPACE"), reason="recvmsg ancillary data")
+def test_a_busy_event_loop_does_not_shift_the_poses_stamps():
+    """The kernel's receive time, not the time the loop came round to read the socket."""
+    async def main():
+        rx = ViconReceiver(ViconConfig(host="127.0.0.1", port=0))
+        await rx.start()
+        try:
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sent_s = time.monotonic()
+            tx.sendto(robot_packet(1), rx.local_address)
+            tx.close()
+            time.sleep(0.2)  # the loop is busy elsewhere
+            for _ in range(100):
+                await asyncio.sleep(0.01)
+                if rx.latest() is not None:
+                    break
+            return sent_s, rx.latest()
+        finally:
+            await rx.stop()
+
+    sent_s, pose = asyncio.run(main())
+    assert pose is not None
+    if sys.platform.startswith("linux"):
+        assert pose.stamp_s - sent_s < 0.05  # read >= 0.2 s later
