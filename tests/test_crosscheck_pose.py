@@ -267,3 +267,21 @@ def test_a_frame_counter_that_runs_ahead_of_the_clock_is_a_pose_conflict(tmp_pat
     _report("frame counter ahead", out)
     _assert_caught(out, 0.1)
     assert out.sim.vicon.receiver.stats.conflicts >= 1 and out.sim.vicon.receiver.conflict is not None
+
+
+def test_the_runtime_wiring_latches_a_receivers_conflict_every_cycle(tmp_path):
+    """``CycleIO.before`` (real time and lockstep alike) polls the pose source's ``conflict``."""
+    from types import SimpleNamespace
+
+    from onboard.core import ControlCore
+    from onboard.runtime import CycleIO
+
+    cfg = _cfg(tmp_path)
+    core = ControlCore(cfg, controller=None, planner=SimpleNamespace(reset=lambda: None))
+    source = SimpleNamespace(conflict=None)
+    io = CycleIO(cfg, core, actuator=SimpleNamespace(), run_log=None, pose_source=source)
+    io.before(1.0)
+    assert "pose conflict" not in core.safety.faults
+    source.conflict = "two streams"
+    io.before(1.1)
+    assert "pose conflict" in core.safety.faults and not core.safety.armed
