@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from .estimation import StampedPose
 
-__all__ = ["OdometryState", "WheelOdometry", "PoseWheelCheck"]
+__all__ = ["OdometryState", "PoseWheelCheck", "WheelOdometry"]
 
 
 def _wrap(a: float) -> float:
@@ -90,7 +90,7 @@ class WheelOdometry:
     def _integrate(self, a: OdometryState, t_s: float, speed_at_t_mps: float) -> OdometryState:
         """From ``a`` to ``t_s`` with the speed going linearly to ``speed_at_t_mps``, ``a``'s steering."""
         span = t_s - a.stamp_s
-        n = max(1, int(math.ceil(span / self.step_s - 1e-9)))
+        n = max(1, math.ceil(span / self.step_s - 1e-9))
         dt = span / n
         x, y, th, d = a.x_m, a.y_m, a.yaw_rad, a.distance_m
         turn = math.tan(a.steer_rad) / self.wheelbase_m

@@ -12,14 +12,13 @@ import math
 from dataclasses import replace
 
 import pytest
-
 from attack_helpers import ROOT, T_FAULT_S, attack_config, run_attack
+
 from drivers.vicon import ViconObject, encode_object_stream
 from onboard.config import load_config
 from onboard.estimation import StampedPose
 from onboard.lockstep import TRACKER
 from onboard.odometry import PoseWheelCheck, WheelOdometry
-
 
 ROBOT = load_config(ROOT / "config" / "robot.yaml")
 
@@ -91,7 +90,7 @@ def test_odometry_follows_the_single_track_model_and_restarts_after_a_gap():
     odo = WheelOdometry(0.324, 10.0, 0.25)
     radius = 0.324 / math.tan(0.3)
     t_end = 0.5 * math.pi * radius
-    n = int(round(t_end / 0.1))
+    n = round(t_end / 0.1)
     for k in range(n + 1):
         odo.add(k * t_end / n, 1.0, 0.3)
     end = odo.at(t_end)
@@ -261,7 +260,7 @@ def test_a_frame_counter_that_runs_ahead_of_the_clock_is_a_pose_conflict(tmp_pat
     100 Hz; each step within the per-packet bound of 100 + 2000 x 0.01)."""
     def inject(sim, t):
         sim.faults.vicon_packet = None if t < T_FAULT_S else (
-            lambda f, p: [(encode_object_stream(f + 50 * int(round((sim.t - T_FAULT_S) * 100)), _object(*sim.plant.pose()[:2])), TRACKER)])
+            lambda f, p: [(encode_object_stream(f + 50 * round((sim.t - T_FAULT_S) * 100), _object(*sim.plant.pose()[:2])), TRACKER)])
 
     out = run_attack(_cfg(tmp_path), inject, "pose conflict")
     _report("frame counter ahead", out)

@@ -404,7 +404,7 @@ def test_a_busy_event_loop_does_not_shift_the_poses_stamps():
             sent_s = time.monotonic()
             tx.sendto(robot_packet(1), rx.local_address)
             tx.close()
-            time.sleep(0.2)  # the loop is busy elsewhere
+            time.sleep(0.2)  # noqa: ASYNC251 - the loop is busy elsewhere, on purpose
             for _ in range(100):
                 await asyncio.sleep(0.01)
                 if rx.latest() is not None:
