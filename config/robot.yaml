@@ -22,6 +22,11 @@ pose:
     allowed_sources: [192.168.10.1]   # the Vicon PC (Tracker) only: set its address
     object_name: robot
   stale_after_s: 0.3
+  jump_window_s: 0.2            # pose jumps are bounded over 0.2 s too: steps under the per-frame limit do not add up
+  wheels_check: true            # the pose's motion against the wheels (VESC STATUS + steering sent; docs/safety.md)
+  wheels_window_s: 0.5
+  wheels_abs_m: 0.05            # + wheels_fraction x the wheels' path over the window
+  wheels_fraction: 0.1
 actuator:
   bus:
     interface: socketcan
@@ -46,6 +51,7 @@ actuator:
       # the plant's brake_decel_mps2), twice the controlled brake_current_a; keep it under the motor's
       # Motor Current Max Brake. Refused at 0 on the robot.
       timeout_brake_current_a: 20.0
+      status_max_age_s: 0.2     # STATUS expected (VESC Tool: CAN status rate 50 Hz); older: "actuator: stale STATUS"
 model:
   path: ""                      # "" = the shipped model, unrolled for the horizon (cfu/models/default/sampler_T20.onnx)
   session:

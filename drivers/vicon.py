@@ -30,6 +30,21 @@ spoofed 0xFFFFFFFF cannot lock the genuine stream out. Rejected packets never re
 so while the genuine stream flows no packet can re-synchronise it. Re-synchronisation (a Tracker
 restart, which starts again from a small number) happens only after ``frame_reset_after_s`` without
 an in-sequence packet: the next well-formed packet is then taken whatever its number (``restarts``).
+
+Conflicts (never a silent takeover; :attr:`ViconReceiver.conflict`, counted in ``conflicts``): a
+second stream for the object is told from a restart, a duplicate or a lone spoofed packet by its
+shape. While one stream is accepted, ``conflict_after_packets`` rejected packets (older, equal or
+too far ahead, not byte-identical to the last accepted one) whose own frame numbers advance like a
+stream, interleaved with accepted ones, are ``"two streams"`` (a forged Tracker address 50 frames
+ahead takes the sequence and drops the genuine packets as out of order: here that is a conflict);
+accepted packets that change their source address twice (back and forth between allowed
+addresses) within ``frame_reset_after_s`` are ``"two sources"`` (one change is a Tracker that
+moved); frame numbers that advance by more than
+``frame_jump_margin + max_frame_rate_hz * elapsed`` between any two in-sequence packets since the
+last re-synchronisation (each step within the per-packet bound) are
+``"frame counter ahead of the clock"`` and are dropped (``frame_jumps``). While a conflict stands
+no pose is published (``conflicted``: which stream is genuine cannot be told); it stands until
+``frame_reset_after_s`` passes without new evidence. The consumer latches it (``pose conflict``).
 """
 
 from __future__ import annotations
@@ -253,6 +268,8 @@ class ViconConfig:
         max_frame_rate_hz: upper bound of the Tracker's frame rate (the camera rate, frames per
             second; the UDP stream may skip frames); bounds the frame-number jump per second.
         frame_jump_margin: frames a packet may jump beyond ``max_frame_rate_hz * elapsed``.
+        conflict_after_packets: rejected packets of a second, interleaved stream that make a
+            conflict (module docstring).
         zero_pose_is_occluded: an exactly all-zero pose does not update [unverified occlusion report].
         receive_buffer_bytes: SO_RCVBUF request (0 = system default).
     """
@@ -266,6 +283,7 @@ class ViconConfig:
     frame_reset_after_s: float = field(default=0.5, metadata={"range": (0.0, 60.0)})
     max_frame_rate_hz: float = field(default=2000.0, metadata={"range": (1.0, 100000.0)})
     frame_jump_margin: int = field(default=100, metadata={"range": (1, 1 << 30)})
+    conflict_after_packets: int = field(default=3, metadata={"range": (2, 1000)})
     zero_pose_is_occluded: bool = True
     receive_buffer_bytes: int = field(default=0, metadata={"range": (0, 1 << 26)})
 
@@ -301,7 +319,8 @@ class ViconConfig:
 @dataclass
 class ViconStats:
     """Counters since the receiver was created; every packet lands in exactly one of ``accepted``,
-    ``foreign_source``, ``malformed``, ``out_of_order``, ``frame_jumps``, ``missing``, ``occluded``."""
+    ``foreign_source``, ``malformed``, ``out_of_order``, ``frame_jumps``, ``missing``, ``occluded``,
+    ``conflicted``."""
 
     packets: int = 0
     foreign_source: int = 0  # source address not in allowed_sources
@@ -312,17 +331,22 @@ class ViconStats:
     restarts: int = 0  # re-synchronised after frame_reset_after_s (Tracker restarted)
     missing: int = 0  # in sequence, without our object
     occluded: int = 0  # our object, but a non-finite or all-zero pose
+    conflicts: int = 0  # conflicts found (module docstring), each counted once when it starts
+    conflicted: int = 0  # in sequence, but not published while a conflict stands
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "ViconReceiver"):
-        self._owner = owner
+#: Linux's SO_TIMESTAMPNS (the kernel's receive time of each datagram, CLOCK_REALTIME, as a timespec).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")
 
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        self._owner.handle_datagram(data, self._owner.clock(), addr)
 
-    def error_received(self, exc: Exception) -> None:
-        log.debug("Vicon socket error: %s", exc)
+def _kernel_age_s(ancillary: list) -> Optional[float]:
+    """How long ago the kernel received the datagram (from its SO_TIMESTAMPNS), or None."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return time.time() - (sec + nsec * 1e-9)
+    return None
 
 
 class ViconReceiver(PoseSource):
@@ -330,7 +354,11 @@ class ViconReceiver(PoseSource):
 
     :meth:`handle_datagram` is the whole per-packet logic (also usable without a socket). It never
     raises: rejected packets are counted in :attr:`stats` and logged at most every few seconds.
-    ``clock`` stamps arriving packets (seconds, default ``time.monotonic``).
+    ``clock`` stamps arriving packets (seconds, default ``time.monotonic``): the clock's time when
+    the socket is read, less how long ago the kernel received the datagram (``SO_TIMESTAMPNS``), so
+    that a busy event loop does not shift the poses in time (in the real-time simulator at load 8
+    the loop read packets up to 70 ms after they arrived, p99 45 ms: at 1 m/s that is 4.5 cm of
+    disagreement with the wheels at each end of the check's window).
     """
 
     def __init__(self, config: Optional[ViconConfig] = None, clock: Callable[[], float] = time.monotonic):
@@ -341,12 +369,22 @@ class ViconReceiver(PoseSource):
         self._latest: Optional[Pose2D] = None
         self._last_frame: Optional[int] = None
         self._last_in_sequence_s = -math.inf
-        self._transport: Optional[asyncio.DatagramTransport] = None
+        self._last_data = b""  # the last in-sequence packet (a byte-identical copy is a duplicate, not a stream)
+        self._last_source: Optional[str] = None
+        self._source_changes: list[float] = []  # when the accepted packets' source address changed
+        self._shadow: Optional[tuple[int, float]] = None  # the rejected stream's last (frame, stamp)
+        self._shadow_run = 0  # its packets so far
+        self._interleaved = 0  # in-sequence packets since it began
+        self._unwrapped = 0  # frames advanced since the last re-synchronisation
+        self._rate_floor = math.inf  # the least (unwrapped frame - max_frame_rate_hz x stamp) since then
+        self.conflict: Optional[str] = None  # the standing conflict (module docstring), None when there is none
+        self._conflict_s = -math.inf
+        self._sock: Optional[socket.socket] = None
         self._poses: Fanout[Pose2D] = Fanout(1)
         self._rlog = RateLimitedLogger(log)
 
     async def start(self) -> None:
-        if self._transport is not None:
+        if self._sock is not None:
             return
         loop = asyncio.get_running_loop()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -359,20 +397,46 @@ class ViconReceiver(PoseSource):
         except OSError:
             sock.close()
             raise
-        self._transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:  # not Linux: stamped when read
+            pass
+        self._sock = sock
+        loop.add_reader(sock.fileno(), self._readable)
+
+    def _readable(self) -> None:
+        """Every datagram waiting on the socket (called by the event loop)."""
+        sock = self._sock
+        for _ in range(256):  # bounded: the loop's other tasks go on under a flood
+            if sock is None:
+                return
+            try:
+                data, ancillary, _flags, addr = sock.recvmsg(65535, socket.CMSG_SPACE(_TIMESPEC.size))
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                log.debug("Vicon socket error: %s", exc)
+                return
+            now = self.clock()
+            age = _kernel_age_s(ancillary)
+            self.handle_datagram(data, now if age is None else now - min(max(age, 0.0), 1.0), addr)
 
     async def stop(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            except RuntimeError:
+                pass
+            self._sock.close()
+            self._sock = None
         self._poses.close()
 
     @property
     def local_address(self) -> Optional[tuple[str, int]]:
         """The bound (host, port), e.g. to learn the port when ``port`` is 0."""
-        if self._transport is None:
+        if self._sock is None:
             return None
-        return self._transport.get_extra_info("sockname")[:2]
+        return self._sock.getsockname()[:2]
 
     def latest(self) -> Optional[Pose2D]:
         return self._latest
@@ -399,6 +463,15 @@ class ViconReceiver(PoseSource):
             self._rlog.log(logging.WARNING, "malformed", "malformed Vicon packet dropped: %s", exc)
             return None
         if not self._in_sequence(frame.frame_number, stamp_s):
+            self._rejected(frame.frame_number, stamp_s, data)
+            return None
+        self._accepted_packet(stamp_s, data, source)
+        if self.conflict is not None and stamp_s - self._conflict_s >= self.config.frame_reset_after_s:
+            self._rlog.log(logging.WARNING, "conflict-end", "Vicon conflict (%s) over after %.2f s without evidence",
+                           self.conflict, stamp_s - self._conflict_s)
+            self.conflict = None
+        if self.conflict is not None:
+            self.stats.conflicted += 1
             return None
         obj = frame.find(self.config.object_name)
         if obj is None:
@@ -432,6 +505,44 @@ class ViconReceiver(PoseSource):
         """Largest frame-number step accepted ``elapsed_s`` after the last in-sequence packet."""
         return self.config.frame_jump_margin + int(math.ceil(self.config.max_frame_rate_hz * max(0.0, elapsed_s)))
 
+    def _found_conflict(self, reason: str, stamp_s: float) -> None:
+        if self.conflict is None:
+            self.stats.conflicts += 1
+            log.warning("Vicon conflict: %s (object %r): no pose is published while it stands", reason, self.config.object_name)
+        self.conflict = self.conflict or reason
+        self._conflict_s = stamp_s
+
+    def _rejected(self, frame_number: int, stamp_s: float, data: bytes) -> None:
+        """A well-formed packet that the sequence refused: evidence of a second stream when such
+        packets advance like a stream, interleaved with accepted ones."""
+        if data == self._last_data:
+            return  # the network delivered the last packet twice
+        sh = self._shadow
+        if sh is not None:
+            step = (frame_number - sh[0]) % _FRAME_MODULO
+            elapsed = stamp_s - sh[1]
+            advancing = 0 < step <= self.max_frame_jump(elapsed) and elapsed < self.config.frame_reset_after_s
+        else:
+            advancing = False
+        if advancing:
+            self._shadow_run += 1
+        else:
+            self._shadow_run, self._interleaved = 1, 0
+        self._shadow = (frame_number, stamp_s)
+        if self._shadow_run >= self.config.conflict_after_packets and self._interleaved >= self.config.conflict_after_packets - 1:
+            self._found_conflict("two streams", stamp_s)
+
+    def _accepted_packet(self, stamp_s: float, data: bytes, source: Optional[tuple]) -> None:
+        """An in-sequence packet: sources that alternate are a conflict."""
+        host = source[0] if source else None
+        if self._last_source is not None and host != self._last_source:
+            self._source_changes = [t for t in self._source_changes if stamp_s - t < self.config.frame_reset_after_s] + [stamp_s]
+            if len(self._source_changes) >= 2:
+                self._found_conflict("two sources", stamp_s)
+        self._last_source = host
+        self._last_data = data
+        self._interleaved += 1
+
     def _in_sequence(self, frame_number: int, stamp_s: float) -> bool:
         """Frame-number check (module docstring); counts and logs a rejection, records an acceptance."""
         if self._last_frame is not None:
@@ -450,6 +561,19 @@ class ViconReceiver(PoseSource):
                 self._rlog.log(logging.WARNING, "jump", "Vicon frame %d dropped: %d frames ahead of %d within "
                                "%.3f s", frame_number, step, self._last_frame, elapsed)
                 return False
+        step = 0 if self._last_frame is None else (frame_number - self._last_frame) % _FRAME_MODULO
+        resync = self._last_frame is None or step >= _FRAME_MODULO // 2 or stamp_s - self._last_in_sequence_s >= self.config.frame_reset_after_s
+        # Since the last re-synchronisation the frames may advance at most frame_jump_margin +
+        # max_frame_rate_hz x elapsed between ANY two packets, not only successive ones: with
+        # g = frame - rate x stamp that is g_now - min(g) <= margin.
+        unwrapped = 0 if resync else self._unwrapped + step
+        g = unwrapped - self.config.max_frame_rate_hz * stamp_s
+        if not resync and g - self._rate_floor > self.config.frame_jump_margin:
+            self.stats.frame_jumps += 1  # each step within the bound, the sum not: a counter running ahead of the clock
+            self._found_conflict("frame counter ahead of the clock", stamp_s)
+            return False
+        self._unwrapped = unwrapped
+        self._rate_floor = g if resync else min(self._rate_floor, g)
         self._last_frame = frame_number
         self._last_in_sequence_s = stamp_s
         return True

@@ -160,19 +160,18 @@ class CycleIO:
     telemetry and actuator health into the core, each cycle's command out to the actuator, the
     run log."""
 
-    def __init__(self, config: RobotConfig, core: ControlCore, actuator, run_log: RunLog | None):
+    def __init__(self, config: RobotConfig, core: ControlCore, actuator, run_log: RunLog | None, pose_source=None):
         self.config = config
         self.core = core
         self.actuator = actuator
         self.run_log = run_log
+        self.pose_source = pose_source  # its ``conflict`` (drivers.vicon.ViconReceiver) latches "pose conflict"
         self.brakes = 0
         self.last_command = None
 
     def before(self, now_s: float) -> None:
         """Telemetry and actuator health into the core."""
-        telem = getattr(self.actuator, "telemetry", None)
-        if telem is not None and getattr(telem, "speed_mps", None) is not None:
-            self.core.on_telemetry(float(telem.speed_mps), float(telem.stamp_s))
+        self._telemetry()
         health = getattr(self.actuator, "health", None)
         if health is not None:
             h = health(now_s)
@@ -181,6 +180,13 @@ class CycleIO:
             # Before the core's source check (ControlCore.begin), which decides the arming: a
             # re-arm is only granted on a cycle whose health is known (SafetySupervisor.note_health).
             self.core.safety.note_health(now_s)
+        if getattr(self.pose_source, "conflict", None):  # two streams for one object: no source wins silently
+            self.core.on_fault("pose conflict")
+
+    def _telemetry(self) -> None:
+        telem = getattr(self.actuator, "telemetry", None)
+        if telem is not None and getattr(telem, "speed_mps", None) is not None:
+            self.core.on_telemetry(float(telem.speed_mps), float(telem.stamp_s))
 
     def held(self, now_s: float, inputs) -> CycleOutput:
         """A tick at ``now_s`` while the plan of ``inputs`` still computes: the core's held command
@@ -203,6 +209,7 @@ class CycleIO:
             accel = (cmd.speed_mps - speed) / self.config.period_s
             self.actuator.command(cmd.steer_rad, speed_mps=cmd.speed_mps, accel_mps2=accel)
         self.last_command = cmd
+        self._telemetry()  # the STATUS read with this command, at once: the wheel odometry holds its speed no longer than needed
         if self.run_log:
             if out.scan is not None and self.run_log.log_scans:
                 self.run_log.scan(out.scan, force=True)  # replay needs every scan a plan used
@@ -346,7 +353,7 @@ class Runtime:
         self.notifier = notifier or Notifier()
         self.run_log = run_log
         self.clock = clock
-        self.io = CycleIO(config, core, actuator, run_log)
+        self.io = CycleIO(config, core, actuator, run_log, pose_source)
         self.stop_event = asyncio.Event()
         self.summary = RunSummary("stopped")
         self.stats = LatencyStats()
