@@ -1,5 +1,6 @@
 """``cfu eval crowd``: episodes of the runtime among people, resumable, with paired tables."""
 
+import importlib.util
 import json
 
 import pytest
@@ -41,7 +42,9 @@ def test_a_small_run_writes_rows_tables_and_plots_and_resumes(tmp_path):
     for name in ("summary.json", "table.md", "rows.csv"):
         assert (folder / name).stat().st_size > 100
     plots = sorted((folder / "contacts").glob("*.png"))
-    assert len(plots) == sum(len(r["contacts"]) for r in rows) > 0
+    assert sum(len(r["contacts"]) for r in rows) > 0
+    if importlib.util.find_spec("matplotlib"):  # the viz extra (the robot install has none: no plots)
+        assert len(plots) == sum(len(r["contacts"]) for r in rows)
     # A rerun finds every episode done and runs none.
     keys2, summary2 = run_crowd(cfg, tmp_path)
     assert keys2 == keys and len((folder / "rows.jsonl").read_text().splitlines()) == len(rows)

@@ -235,6 +235,7 @@ def test_office_tasks_are_routed_and_reachable(office):
 
 
 def test_envs_cli_office_writes_loadable_seeded_maps(tmp_path):
+    pytest.importorskip("matplotlib", reason="not in the robot install")
     # The same seed twice (ROS files with a preview, then npz): the same floor and tasks.
     from cfu import envs_cli
 

@@ -66,6 +66,7 @@ def test_collision_and_goal_checks():
 
 def test_targets_sampler_is_more_uniform_than_mppi_on_a_small_scene():
     """The scene's own supervision, followed with the exact dynamics, beats Gaussian noise."""
+    pytest.importorskip("ortools", reason="supervision: the train extra (not in the robot install)")
     config = SupervisionConfig(steps=3)
     occ = np.zeros((121, 121), bool)
     occ[40:55, 72:80] = True  # a block ahead on the left
@@ -88,6 +89,7 @@ def test_targets_sampler_is_more_uniform_than_mppi_on_a_small_scene():
 def test_scene_samplers_supervise_the_scene_again_with_their_changes(monkeypatch):
     """targets-max / -states / -ref are the scene's supervision with the flow and the edge checks
     changed as named; targets reuses the table it is given."""
+    pytest.importorskip("ortools", reason="supervision: the train extra (not in the robot install)")
     import cfu.supervision.pipeline as pipeline
 
     seen = []

@@ -1,10 +1,14 @@
+import pytest
+
+pytest.importorskip("onnx", reason="the train extra (not in the robot install)")
+pytest.importorskip("torch", reason="the train extra (not in the robot install)")
+
 import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import onnx
-import pytest
 import torch
 
 from cfu.inference import ModelMismatch, OnnxSampler, SessionConfig, make_session, onnx_field_sampler

@@ -4,6 +4,7 @@ No test here reads a clock: time is the simulation's, and a plan's compute time 
 each outcome is the same on a fast, a slow or a loaded machine.
 """
 
+import importlib.util
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -59,7 +60,8 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
     assert s.outcome == "arrived" and s.cycles > 20 and s.deadline_misses == 0
     rows = read_log(tmp_path / "a" / "run.jsonl")
     assert {"config", "scan", "pose", "cycle", "summary"} <= {r["type"] for r in rows}
-    assert (tmp_path / "a" / "trajectory.png").stat().st_size > 10_000
+    if importlib.util.find_spec("matplotlib"):  # the viz extra (the robot install has none: no plot)
+        assert (tmp_path / "a" / "trajectory.png").stat().st_size > 10_000
 
     def strict(text):  # JSON as the standard has it: no NaN or Infinity
         return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in a JSON file"))

@@ -75,16 +75,57 @@ ARCS_MPPI = ControllerSpec("arcs", "gaussian")
 '''
 
 
+def _entry_points_txt() -> str:
+    """The [project.entry-points] tables of PYPROJECT in the entry_points.txt format."""
+    out, group = [], None
+    for line in PYPROJECT.splitlines():
+        if line.startswith('[project.entry-points."'):
+            group = line.split('"')[1]
+            out.append(f"[{group}]")
+        elif line.startswith("["):
+            group = None
+        elif group and "=" in line:
+            name, value = (part.strip().strip('"') for part in line.split("=", 1))
+            out.append(f"{name} = {value}")
+    return "\n".join(out) + "\n"
+
+
+def _wheel(folder):
+    """The throwaway package as a wheel (a zip of the module and its .dist-info with the entry
+    points), written here so that no build backend is needed: the robot's Python 3.10 venv has a
+    setuptools without bdist_wheel, and a test may not download one."""
+    import base64
+    import hashlib
+    import zipfile
+
+    name, version = "cfu_plugin_example", "0.1.0"
+    info = f"{name}-{version}.dist-info"
+    files = {f"{name}.py": textwrap.dedent(MODULE),
+             f"{info}/METADATA": f"Metadata-Version: 2.1\nName: cfu-plugin-example\nVersion: {version}\n",
+             f"{info}/WHEEL": "Wheel-Version: 1.0\nGenerator: tests/test_plugins.py\nRoot-Is-Purelib: true\nTag: py3-none-any\n",
+             f"{info}/entry_points.txt": _entry_points_txt()}
+    record = []
+    for path, text in files.items():
+        digest = base64.urlsafe_b64encode(hashlib.sha256(text.encode()).digest()).rstrip(b"=").decode()
+        record.append(f"{path},sha256={digest},{len(text.encode())}")
+    record.append(f"{info}/RECORD,,")
+    files[f"{info}/RECORD"] = "\n".join(record) + "\n"
+    wheel = folder / f"{name}-{version}-py3-none-any.whl"
+    with zipfile.ZipFile(wheel, "w") as z:
+        for path, text in files.items():
+            z.writestr(path, text)
+    return wheel
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
-    """The package built and installed by pip (no index: setuptools is already there) into a folder."""
-    src = tmp_path_factory.mktemp("src")
-    (src / "pyproject.toml").write_text(PYPROJECT)
-    (src / "cfu_plugin_example.py").write_text(textwrap.dedent(MODULE))
+    """The package's wheel installed by pip (no index, no build) into a folder."""
+    wheel = _wheel(tmp_path_factory.mktemp("dist"))
     site = tmp_path_factory.mktemp("site")
-    out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-build-isolation", "--no-deps", "--no-index",
-                          "--target", str(site), str(src)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site), str(wheel)],
+                         capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+    assert (site / "cfu_plugin_example-0.1.0.dist-info" / "entry_points.txt").exists()
     return site
 
 

@@ -19,6 +19,7 @@ SUP = SupervisionConfig()
 
 @pytest.fixture(scope="module")
 def cu_sampler(tmp_path_factory):
+    pytest.importorskip("ortools", reason="the C-Uniform supervision's max flow: the train extra (not in the robot install)")
     return cuniform_sampler(BicycleParams(), SUP, tmp_path_factory.mktemp("cache"))
 
 

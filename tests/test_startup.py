@@ -79,6 +79,7 @@ def test_check_config_names_the_world_run_folder_vicon_host_and_can_interface(tm
 
 def test_a_model_with_copied_metadata_but_other_inputs_is_refused(tmp_path, capsys, bus):
     """A valid ONNX graph carrying the shipped sampler's metadata, whose inputs are not the sampler's."""
+    pytest.importorskip("onnx", reason="not in the robot install")
     import onnx
     from onnx import TensorProto, helper
 
@@ -107,6 +108,7 @@ class _Payload:
 
 
 def test_export_model_never_runs_code_from_a_checkpoint(tmp_path):
+    pytest.importorskip("torch", reason="not in the robot install")
     import torch
 
     from export.cli import main as export_main

@@ -1,10 +1,13 @@
+import pytest
+
+pytest.importorskip("ortools", reason="the train extra (not in the robot install)")
+
 import itertools
 import math
 
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from cfu.dynamics import wrap_angle
 from cfu.maps import GridGeometry, bilinear, signed_distance

@@ -1,9 +1,13 @@
 """Data set -> training -> checkpoint -> export, on a tiny scale (seconds)."""
 
+import pytest
+
+pytest.importorskip("torch", reason="the train extra (not in the robot install)")
+pytest.importorskip("ortools", reason="the train extra (not in the robot install)")
+
 import json
 
 import numpy as np
-import pytest
 
 from cfu.dataset import build_dataset, load_split, split_of
 from cfu.scenes import SceneSpec
