@@ -1,7 +1,9 @@
 """RPLIDAR S2: protocol codec, asyncio driver and a protocol-exact fake on a pseudo-terminal.
 
-* :mod:`.protocol` - pure codec (requests, descriptors, info/health/sample rate, scan modes,
-  standard nodes, dense capsules with checksum, resync and one-capsule-late interpolation).
+* :mod:`.protocol` - pure codec of the conversation (requests, descriptors, info/health/sample
+  rate, scan modes).
+* :mod:`.capsules` - pure codec of the measurement stream (standard nodes, dense capsules with
+  checksum, resync and one-capsule-late interpolation).
 * :mod:`.scan` - revolution assembly with plausibility limits, and :class:`LidarScan` (CCW, REP-103,
   sensor frame).
 * :mod:`.transport` - the byte pipe under the session: pyserial, or an in-memory pipe to the fake.

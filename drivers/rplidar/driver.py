@@ -8,7 +8,7 @@ the mode id for dense modes (answer 0x85), plain SCAN for standard modes (0x81).
 hard-coded; ``RPLidarConfig.scan_mode`` names a mode, ``None`` takes the device's typical mode.
 
 Streaming: a background task reads what the port has every ``read_interval_s`` (woken early when the
-stream was idle), decodes it (:mod:`drivers.rplidar.protocol`), cuts revolutions
+stream was idle), decodes it (:mod:`drivers.rplidar.capsules`), cuts revolutions
 (:mod:`drivers.rplidar.scan`) and publishes :class:`LidarScan` objects: CCW (REP-103) angles in the
 sensor frame, ``angle_ccw = (2*pi - angle_cw) mod 2*pi``. Only complete, plausible revolutions are
 published: a revolution starts where the angle wraps near 0 deg (a backward step elsewhere is a misread
@@ -48,21 +48,19 @@ from dataclasses import dataclass, field
 from typing import AsyncIterator, Awaitable, Callable, Optional, Union
 
 from .._util import Fanout, RateLimitedLogger
+from .capsules import DENSE_POINTS_PER_CAPSULE, DenseCapsuleDecoder, StandardNodeDecoder
 from .protocol import (
-    DENSE_POINTS_PER_CAPSULE,
     AnswerType,
     Command,
     ConfType,
     DeviceHealth,
     DeviceInfo,
-    DenseCapsuleDecoder,
     HealthStatus,
     ProtocolError,
     ResponseDescriptor,
     SampleRate,
     ScanMode,
     SendMode,
-    StandardNodeDecoder,
     decode_lidar_conf_payload,
     encode_express_scan_request,
     encode_lidar_conf_request,

@@ -49,10 +49,14 @@ import numpy as np
 
 from .._util import name_os_thread
 from ..serial_pty import atomic_symlink, open_raw_pty, remove_symlink
-from .protocol import (
+from .capsules import (
     DENSE_CAPSULE_LEN,
     DENSE_POINTS_PER_CAPSULE,
     STANDARD_NODE_LEN,
+    encode_dense_capsules,
+    encode_standard_nodes,
+)
+from .protocol import (
     AnswerType,
     Command,
     ConfType,
@@ -64,9 +68,7 @@ from .protocol import (
     SampleRate,
     ScanMode,
     SendMode,
-    encode_dense_capsules,
     encode_lidar_conf_payload,
-    encode_standard_nodes,
 )
 
 __all__ = ["FakeS2Device", "FakeS2", "FakeS2Stats", "default_fake_modes"]

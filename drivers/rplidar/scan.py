@@ -14,7 +14,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from .protocol import PointBatch
+from .capsules import PointBatch
 
 __all__ = [
     "LidarScan",
