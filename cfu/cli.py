@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(args._module)
     from .errors import UserError
     from .configuration import ConfigError
-    from .maps import MapFormatError
+    from .map_files import MapFormatError
 
     try:
         return int(module.run(args) or 0)

@@ -25,7 +25,7 @@ import numpy as np
 from scipy import ndimage
 
 from .critics import DEFAULT_CRITICS, Critic, CriticConfig, CriticContext, build_critic
-from .maps import GridGeometry, footprint_points
+from .grid import GridGeometry, footprint_points
 
 __all__ = [
     "FootprintSpec",

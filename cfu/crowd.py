@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .costs import FootprintSpec
-from .maps import GridGeometry, MapTask, OccupancyGrid, bilinear
+from .grid import GridGeometry, MapTask, OccupancyGrid, bilinear
 
 log = logging.getLogger(__name__)
 

@@ -28,17 +28,8 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from .maps import (
-    BarnConversion,
-    GridGeometry,
-    MapTask,
-    OccupancyGrid,
-    barn_grid_to_map,
-    bilinear,
-    load_npz,
-    save_npz,
-    signed_distance,
-)
+from .grid import GridGeometry, MapTask, OccupancyGrid, bilinear, signed_distance
+from .map_files import BarnConversion, barn_grid_to_map, load_npz, save_npz
 
 __all__ = [
     "BarnSettings",

@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         env = environment(args.kind, i, args.seed, args.fill, args.smooth, indoor, office)
         if args.format == "ros":
-            from .maps import save_ros_map, write_tasks
+            from .map_files import save_ros_map, write_tasks
 
             save_ros_map(path, env.grid)
             write_tasks(path.with_suffix(".tasks"), env.tasks)

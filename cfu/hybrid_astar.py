@@ -58,7 +58,7 @@ import numpy as np
 from scipy import ndimage
 
 from .dynamics import wrap_angle
-from .maps import GridGeometry, bilinear
+from .grid import GridGeometry, bilinear
 
 __all__ = [
     "DUBINS_WORDS",

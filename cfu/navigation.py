@@ -25,7 +25,7 @@ import numpy as np
 
 from .controllers import Controller
 from .costs import FootprintTable
-from .maps import MapTask, OccupancyGrid
+from .grid import MapTask, OccupancyGrid
 from .mission import Mission, MissionConfig
 from .navigator import Navigator, NavigatorConfig, backup_command, plan_car_route, stopping_speed
 from .perception import LidarSpec, LocalMapSpec, local_map_from_scan, oracle_local_map, simulate_scan

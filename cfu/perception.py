@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .maps import GridGeometry, OccupancyGrid, signed_distance
+from .grid import GridGeometry, OccupancyGrid, signed_distance
 
 __all__ = [
     "LidarSpec",

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .grid import OccupancyGrid, bilinear
 from .hybrid_astar import HybridAStar, HybridAStarError, HybridAStarSettings, clearance_cost
-from .maps import OccupancyGrid, bilinear
 
 __all__ = ["PlannerConfig", "PlanningError", "GlobalPlanner", "Route", "geodesic_distance", "path_length"]
 

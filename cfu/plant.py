@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .dynamics import BicycleParams
-from .maps import OccupancyGrid
+from .grid import OccupancyGrid
 from .perception import transform_points
 
 __all__ = ["PlantConfig", "ActuatorInput", "Plant", "footprint_collides", "drivable_vehicle"]

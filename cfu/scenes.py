@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .envs import Environment
-from .maps import GridGeometry, signed_distance
+from .grid import GridGeometry, signed_distance
 from .perception import LidarSpec, LocalMapSpec, local_map_from_scan, oracle_local_map, simulate_scan
 
 __all__ = ["SceneSpec", "LocalScene", "sample_pose", "make_scene"]

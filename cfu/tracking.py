@@ -60,7 +60,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .maps import OccupancyGrid, bilinear
+from .grid import OccupancyGrid, bilinear
 
 __all__ = ["TRACK_FIELDS", "Track", "Tracker", "TrackerConfig", "disc_centre_offset"]
 

@@ -67,7 +67,7 @@ class SceneTensors:
     """Supervised scenes as flat arrays: SDFs ``(S, H, W)``, states ``(N, 3)``, targets ``(N, A)``."""
 
     def __init__(self, records: list[SceneRecord], supervision: SupervisionConfig, resolution_m: float = 0.05):
-        from .maps import signed_distance
+        from .grid import signed_distance
 
         if not records:
             raise ValueError("no scenes")

@@ -136,7 +136,7 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
     rng = np.random.default_rng(seed)
     cfg = model.config
     occ = rng.random((cfg.map_size, cfg.map_size)) < 0.02
-    from cfu.maps import signed_distance
+    from cfu.grid import signed_distance
 
     sdf = signed_distance(occ, cfg.map_resolution_m)[None].astype(np.float32)
     out: dict[str, dict] = {}

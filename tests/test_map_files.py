@@ -58,13 +58,13 @@ def test_pgm_with_a_trailing_newline_loads_without_a_warning(tmp_path, caplog):
 
 def test_pgm_with_data_after_a_complete_pixel_block_loads_with_a_warning(tmp_path, caplog):
     (tmp_path / "m.pgm").write_bytes(b"P5\n2 2\n255\n\x00\xfe\xfe\x00\x00junk")
-    with caplog.at_level(logging.WARNING, logger="cfu.maps"):
+    with caplog.at_level(logging.WARNING, logger="cfu.map_files"):
         grid = load_ros_map(_ros(tmp_path, "m.pgm"))
     np.testing.assert_array_equal(grid.occupied, [[True, False], [False, True]])
     assert "m.pgm: 5 bytes after the 2x2 pixels ignored" in caplog.text
     caplog.clear()
     (tmp_path / "m.pgm").write_bytes(b"P2\n2 1\n255\n0 254 7\n")
-    with caplog.at_level(logging.WARNING, logger="cfu.maps"):
+    with caplog.at_level(logging.WARNING, logger="cfu.map_files"):
         np.testing.assert_array_equal(load_ros_map(_ros(tmp_path, "m.pgm")).occupied, [[True, False]])
     assert "1 values after the 2x1 pixels ignored" in caplog.text
 

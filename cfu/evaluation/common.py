@@ -317,7 +317,7 @@ def rollout_collides(local_map: LocalMap, poses: np.ndarray, convention: str = "
     ``"paper"``: off the local map, or nearest-cell SDF < -0.051 m (the authors' script).
     ``"strict"``: off the local map, or bilinear SDF <= 0 (the robot's point touches an obstacle).
     """
-    from ..maps import bilinear, nearest
+    from ..grid import bilinear, nearest
 
     if convention not in COLLISION_CONVENTIONS:
         raise ValueError(f"unknown collision convention {convention!r}; choose from {COLLISION_CONVENTIONS}")

@@ -32,13 +32,11 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import EvaluationError
-from ..maps import (
+from ..grid import MapLayers, MapTask, OccupancyGrid
+from ..map_files import (
     SETTINGS_SUFFIX,
     MapFormatError,
-    MapLayers,
     MapSettings,
-    MapTask,
-    OccupancyGrid,
     map_settings_path,
     read_map,
     read_map_settings,

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from ..maps import GridGeometry, bilinear
+from ..grid import GridGeometry, bilinear
 
 SQRT2 = math.sqrt(2.0)
 F32 = np.float32

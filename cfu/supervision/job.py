@@ -17,7 +17,7 @@ import numpy as np
 
 from ..configuration import from_mapping, load_yaml
 from ..errors import DatasetError
-from ..maps import GridGeometry, signed_distance
+from ..grid import GridGeometry, signed_distance
 from ..parallel import default_workers, map_unordered
 from ..progress import progress
 from .config import SupervisionConfig

@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 
 from ..dynamics import wrap_angle
-from ..maps import GridGeometry
+from ..grid import GridGeometry
 from .collision import SdfChecker
 from .config import Discretisation, SupervisionConfig
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..maps import GridGeometry
+from ..grid import GridGeometry
 from .collision import SdfChecker
 from .config import SupervisionConfig
 from .graph import Arcs, build_arcs, prune
