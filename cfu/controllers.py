@@ -255,63 +255,20 @@ class Controller:
         budget = int(budget or cfg.budget)
         t0 = time.perf_counter()
         seconds: dict[str, float] = {}
-        sampler_map = local_map
-        if moving is not None and cfg.moving_in_map != "none" and map_spec is not None:
-            sampler_map = swept_occupancy(local_map, moving, map_spec, cfg.prediction.swept_horizon_s)
-            if cfg.moving_in_map == "all":
-                local_map = sampler_map
+        sampler_map, local_map = self._maps_with_moving(local_map, moving, map_spec)
         cost = self.cost_function(goal_xy, local_map, path_xy, goal_yaw_rad, moving)
         seconds["cost_table"] = time.perf_counter() - t0
         state0 = np.array([0.0, 0.0, 0.0, speed_mps], F32)
-        steps = cfg.steps
         k_init = int(round(cfg.split * budget)) if self.initialiser is not None else 0
-        k_mppi = max(budget - k_init, 2)
-        nominal = self.nominal
-        init_rollouts = init_costs = None
-        if self.initialiser is not None:
-            t1 = time.perf_counter()
-            # Steering sequences drawn at (nearly) zero speed would all be the same point.
-            request = SampleRequest(max(speed_mps, cfg.vehicle.min_speed_mps, cfg.initialiser_min_speed_mps), cfg.dt_s, steps, sampler_map)
-            init_rollouts = self.initialiser.sample(request, k_init, self.rng)
-            seconds["init_sample"] = time.perf_counter() - t1
-            t2 = time.perf_counter()
-            if cfg.warm_start_candidate:
-                # The shifted previous nominal is scored in the same call as the samples.
-                prev = rollout(state0, self.nominal[None], cfg.dt_s, cfg.vehicle)
-                both = cost(_stack_states(init_rollouts.states, prev)).total
-                init_costs, prev_cost = both[:-1], both[-1]
-            else:
-                init_costs, prev_cost = cost(init_rollouts.states).total, np.inf
-            best = int(np.argmin(init_costs))
-            nominal = init_rollouts.controls[best].copy()
-            if prev_cost < init_costs[best]:
-                nominal = self.nominal.copy()
-            seconds["init_cost"] = time.perf_counter() - t2
+        nominal, init_rollouts, init_costs = self._initialise(cost, state0, speed_mps, sampler_map, k_init, seconds)
         t3 = time.perf_counter()
-        n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
-        collision_free = np.nan
-        terms: CostTerms | None = None
-        slew = None if cfg.max_steer_rate_radps is None else cfg.max_steer_rate_radps * cfg.dt_s
-        steer0 = float(steer_rad or 0.0)
-        for _ in range(n_iter):
-            request = SampleRequest(speed_mps, cfg.dt_s, steps, local_map, nominal, steer0, slew)
-            samples = self.perturb.sample(request, k_mppi, self.normals)
-            terms = cost(samples.states)
-            w = mppi_weights(terms.total, cfg.temperature)
-            nominal = nominal + np.tensordot(w, samples.noise, axes=1)
-            nominal[:, 0] = np.clip(nominal[:, 0], -cfg.vehicle.max_accel_mps2, cfg.vehicle.max_accel_mps2)
-            nominal[:, 1] = np.clip(nominal[:, 1], -cfg.vehicle.max_steer_rad, cfg.vehicle.max_steer_rad)
-            collision_free = float(1.0 - terms.collided.mean())
-        if slew is not None:  # a weighted mean of slew-limited samples already is; an unrefined nominal may not be
-            limit_steer_rate(nominal[None, :, 1], steer0, slew)
+        k_mppi = max(budget - k_init, 2)
+        nominal, terms, collision_free = self._refine(cost, nominal, speed_mps, local_map, k_mppi, steer_rad)
         seconds["mppi"] = time.perf_counter() - t3
         best_states = rollout(state0, nominal[None], cfg.dt_s, cfg.vehicle)[0]
         chosen = cost(best_states[None])
-        self.nominal = self._shift(nominal)
+        self.nominal = self._shift(nominal)  # the warm start of the next cycle
         seconds["total"] = time.perf_counter() - t0
-        critics = {"chosen": {k: float(v[0]) for k, v in chosen.parts.items()}}
-        if terms is not None:
-            critics["batch_mean"] = {k: float(v.mean()) for k, v in terms.parts.items()}
         return ControlResult(
             float(nominal[0, 0]),
             float(nominal[0, 1]),
@@ -323,10 +280,87 @@ class Controller:
             collision_free,
             seconds,
             budget,
-            critics,
+            _critic_costs(chosen, terms),
             cost,
             int(chosen.first_collision[0]) if chosen.collided[0] else None,
         )
+
+    def _maps_with_moving(self, local_map: LocalMap, moving: MovingObstacles | None,
+                          map_spec: LocalMapSpec | None) -> tuple[LocalMap, LocalMap]:
+        """``(sampler_map, critics_map)``: the local map the initialiser samples on and the one the
+        critics score, each with the moving obstacles' swept space stamped in as ``moving_in_map`` says."""
+        cfg = self.config
+        sampler_map = local_map
+        if moving is not None and cfg.moving_in_map != "none" and map_spec is not None:
+            sampler_map = swept_occupancy(local_map, moving, map_spec, cfg.prediction.swept_horizon_s)
+            if cfg.moving_in_map == "all":
+                local_map = sampler_map
+        return sampler_map, local_map
+
+    def _initialise(self, cost: TrajectoryCost, state0: np.ndarray, speed_mps: float, sampler_map: LocalMap,
+                    k_init: int, seconds: dict[str, float]) -> tuple[np.ndarray, Rollouts | None, np.ndarray | None]:
+        """The nominal ``(T, 2)`` the refinement starts from: the cheapest of ``k_init`` initialiser
+        samples (or the shifted previous nominal, when it is cheaper still and
+        ``warm_start_candidate``); without an initialiser the shifted previous nominal itself.
+        Returns it with the initialiser's rollouts and their costs ``(k_init,)`` (None without one);
+        times ``init_sample`` and ``init_cost`` into ``seconds``."""
+        cfg = self.config
+        if self.initialiser is None:
+            return self.nominal, None, None
+        t1 = time.perf_counter()
+        # Steering sequences drawn at (nearly) zero speed would all be the same point.
+        speed = max(speed_mps, cfg.vehicle.min_speed_mps, cfg.initialiser_min_speed_mps)
+        request = SampleRequest(speed, cfg.dt_s, cfg.steps, sampler_map)
+        init_rollouts = self.initialiser.sample(request, k_init, self.rng)
+        seconds["init_sample"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        if cfg.warm_start_candidate:
+            # The shifted previous nominal is scored in the same call as the samples.
+            prev = rollout(state0, self.nominal[None], cfg.dt_s, cfg.vehicle)
+            both = cost(_stack_states(init_rollouts.states, prev)).total
+            init_costs, prev_cost = both[:-1], both[-1]
+        else:
+            init_costs, prev_cost = cost(init_rollouts.states).total, np.inf
+        best = int(np.argmin(init_costs))
+        nominal = init_rollouts.controls[best].copy()
+        if prev_cost < init_costs[best]:
+            nominal = self.nominal.copy()
+        seconds["init_cost"] = time.perf_counter() - t2
+        return nominal, init_rollouts, init_costs
+
+    def _refine(self, cost: TrajectoryCost, nominal: np.ndarray, speed_mps: float, local_map: LocalMap,
+                k_mppi: int, steer_rad: float | None) -> tuple[np.ndarray, CostTerms | None, float]:
+        """``n_opt`` MPPI iterations (at least one without an initialiser) of ``k_mppi`` perturbations
+        around ``nominal`` ``(T, 2)``, clamped to the vehicle's limits and, with
+        ``max_steer_rate_radps``, slew-limited from ``steer_rad``. Returns the new nominal, the last
+        batch's cost terms (None after no iteration) and its collision-free share (NaN after none)."""
+        cfg = self.config
+        n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
+        collision_free = np.nan
+        terms: CostTerms | None = None
+        slew = None if cfg.max_steer_rate_radps is None else cfg.max_steer_rate_radps * cfg.dt_s
+        steer0 = float(steer_rad or 0.0)
+        for _ in range(n_iter):
+            request = SampleRequest(speed_mps, cfg.dt_s, cfg.steps, local_map, nominal, steer0, slew)
+            samples = self.perturb.sample(request, k_mppi, self.normals)
+            terms = cost(samples.states)
+            w = mppi_weights(terms.total, cfg.temperature)
+            nominal = nominal + np.tensordot(w, samples.noise, axes=1)
+            nominal[:, 0] = np.clip(nominal[:, 0], -cfg.vehicle.max_accel_mps2, cfg.vehicle.max_accel_mps2)
+            nominal[:, 1] = np.clip(nominal[:, 1], -cfg.vehicle.max_steer_rad, cfg.vehicle.max_steer_rad)
+            collision_free = float(1.0 - terms.collided.mean())
+        if slew is not None:  # a weighted mean of slew-limited samples already is; an unrefined nominal may not be
+            limit_steer_rate(nominal[None, :, 1], steer0, slew)
+        return nominal, terms, collision_free
+
+
+def _critic_costs(chosen: CostTerms, batch: CostTerms | None) -> dict:
+    """Each critic's cost of the executed nominal's rollout (``chosen``) and, after a refinement,
+    its mean over the last batch (``batch_mean``): :attr:`ControlResult.critics`."""
+    critics = {"chosen": {k: float(v[0]) for k, v in chosen.parts.items()}}
+    if batch is not None:
+        critics["batch_mean"] = {k: float(v.mean()) for k, v in batch.parts.items()}
+    return critics
 
 
 def _stack_states(a: np.ndarray, b: np.ndarray) -> np.ndarray:
