@@ -30,6 +30,7 @@ import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +40,9 @@ from .machine import describe, git_commit
 from .progress import progress
 from .supervision.config import Discretisation, SupervisionConfig
 from .supervision.shards import SceneRecord
+
+if TYPE_CHECKING:
+    from .perception import LocalMapSpec
 
 __all__ = ["TrainConfig", "SceneTensors", "train", "load_checkpoint", "add_arguments", "run"]
 
@@ -215,21 +219,60 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
     """Train (or resume) into ``out`` on one or more data sets; returns the final metrics."""
     import torch
 
-    from .dataset import load_split
-    from .model import PRESETS, CFUSampler, count_parameters
-
     out.mkdir(parents=True, exist_ok=True)
     dirs, supervision, local_map, settings = data_sources(data_dir)
-    if cfg.preset not in PRESETS:
-        raise TrainingError(f"unknown preset {cfg.preset!r}; choose from {sorted(PRESETS)}")
-    mcfg = replace(PRESETS[cfg.preset], n_actions=supervision.n_actions, cell_xy_m=supervision.cell_xy_m,
-                   map_size=local_map.size_cells, map_resolution_m=local_map.resolution_m, **(model_overrides or {}))
+    mcfg = _model_config(cfg, supervision, local_map, model_overrides)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     # Weights that decay into the subnormal range slow CPU kernels ~30x (export zeroes any left).
     torch.set_flush_denormal(True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    train_data, val_data = _load_scenes(dirs, cfg, supervision, local_map.resolution_m, log)
+    run = _Run.start(cfg, mcfg, supervision, dirs, settings)
+    last = out / "last.pt"
+    if last.exists():
+        rng = run.resume(last, log)
+    elif cfg.init:
+        run.init_weights(log)
+
+    t_start = time.perf_counter() - run.state["seconds"]
+    stop_reason = None
+    while stop_reason is None and run.state["epoch"] < cfg.epochs:
+        epoch = run.state["epoch"]
+        train_loss = _train_epoch(run, train_data, rng)
+        val = evaluate_kl(run.model, val_data, leak_weight=cfg.leak_weight)
+        run.sched.step(val["objective"])
+        run.state["seconds"] = time.perf_counter() - t_start
+        record = {"epoch": epoch, "train_loss": train_loss, **val, "lr": run.opt.param_groups[0]["lr"],
+                  "seconds": round(run.state["seconds"], 1)}
+        run.state["history"].append(record)
+        log(f"epoch {epoch}: train {record['train_loss']:.4f}  val KL {val['kl']:.4f}  leak {val['leak']:.4f}  "
+            f"lr {record['lr']:.2e}  {record['seconds']:.0f} s")
+        run.state["epoch"] = epoch + 1
+        _keep_best(run, val["objective"], record, out / "best.pt")
+        run.save(last, record)
+        _write_metrics(out, run.state, mcfg, cfg)
+        stop_reason = _stop_reason(run.state, cfg)
+    summary = _summary(run, stop_reason or "epochs", train_data, val_data)
+    _write_card(out, summary)
+    return summary
+
+
+def _model_config(cfg: TrainConfig, supervision: SupervisionConfig, local_map: "LocalMapSpec", overrides: dict | None):
+    """The preset's model configuration with the data's actions, cells and local map (and ``overrides``)."""
+    from .model import PRESETS
+
+    if cfg.preset not in PRESETS:
+        raise TrainingError(f"unknown preset {cfg.preset!r}; choose from {sorted(PRESETS)}")
+    return replace(PRESETS[cfg.preset], n_actions=supervision.n_actions, cell_xy_m=supervision.cell_xy_m,
+                   map_size=local_map.size_cells, map_resolution_m=local_map.resolution_m, **(overrides or {}))
+
+
+def _load_scenes(dirs: list[Path], cfg: TrainConfig, supervision: SupervisionConfig, resolution_m: float,
+                 log) -> tuple[SceneTensors, SceneTensors]:
+    """The training scenes (at most ``max_train_scenes``) and the validation scenes of all data sets."""
+    from .dataset import load_split
 
     t_load = time.perf_counter()
     train_records = [r for d in dirs for r in load_split(d, "train")]
@@ -239,115 +282,165 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
     if not train_records or not val_records:
         raise TrainingError(f"{', '.join(map(str, dirs))}: {len(train_records)} training and {len(val_records)} validation scenes; "
                             "build more environments (the split is 80/10/10 by environment)")
-    train_data = SceneTensors(train_records, supervision, local_map.resolution_m)
-    val_data = SceneTensors(val_records, supervision, local_map.resolution_m)
-    log(f"data: {len(train_data)} train / {len(val_data)} val scenes, {len(train_data.states)} train states ({time.perf_counter() - t_load:.1f} s)")
+    train_data = SceneTensors(train_records, supervision, resolution_m)
+    val_data = SceneTensors(val_records, supervision, resolution_m)
+    log(f"data: {len(train_data)} train / {len(val_data)} val scenes, {len(train_data.states)} train states "
+        f"({time.perf_counter() - t_load:.1f} s)")
+    return train_data, val_data
 
-    model = CFUSampler(mcfg)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.plateau_factor, patience=cfg.plateau_patience)
-    state = {"epoch": 0, "best_kl": math.inf, "best_epoch": -1, "history": [], "seconds": 0.0, "bad_epochs": 0}
-    last = out / "last.pt"
-    if last.exists():
+
+@dataclass
+class _Run:
+    """One training run's model, optimiser, schedule and progress (``state``), and what a
+    checkpoint records with them: the steps of :func:`train` share it."""
+
+    cfg: TrainConfig
+    mcfg: object  # cfu.model.ModelConfig
+    supervision: SupervisionConfig
+    dirs: list[Path]
+    settings: list[dict]
+    model: object  # cfu.model.CFUSampler
+    opt: object  # torch.optim.Adam
+    sched: object  # torch.optim.lr_scheduler.ReduceLROnPlateau
+    state: dict
+
+    @staticmethod
+    def start(cfg: TrainConfig, mcfg, supervision: SupervisionConfig, dirs: list[Path], settings: list[dict]) -> "_Run":
+        """A fresh model (initialised from torch's generator), Adam and ReduceLROnPlateau, at epoch 0."""
+        import torch
+
+        from .model import CFUSampler
+
+        model = CFUSampler(mcfg)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.plateau_factor, patience=cfg.plateau_patience)
+        state = {"epoch": 0, "best_kl": math.inf, "best_epoch": -1, "history": [], "seconds": 0.0, "bad_epochs": 0}
+        return _Run(cfg, mcfg, supervision, dirs, settings, model, opt, sched, state)
+
+    def resume(self, last: Path, log) -> np.random.Generator:
+        """Continue from the checkpoint ``last`` of the same configuration (the budget aside);
+        returns the batch generator of the epoch it resumes at (torch's is reseeded the same way)."""
+        import torch
+
+        cfg = self.cfg
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
         budget = ("epochs", "max_minutes", "threads")  # may change between runs
         stored = {**asdict(TrainConfig()), **ckpt["train_config"]}  # fields added since take their defaults
         same = {k: v for k, v in asdict(cfg).items() if k not in budget} == {k: v for k, v in stored.items() if k not in budget}
-        if ckpt["model_config"] != mcfg.to_dict() or not same:
+        if ckpt["model_config"] != self.mcfg.to_dict() or not same:
             raise TrainingError(f"{last} was trained with another configuration; use another --out")
-        model.load_state_dict(ckpt["state_dict"])
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        state = ckpt["state"]
-        rng = np.random.default_rng(cfg.seed + 1000 * state["epoch"])
-        torch.manual_seed(cfg.seed + 1000 * state["epoch"])
-        log(f"resumed from {last} at epoch {state['epoch']}")
-    elif cfg.init:
+        self.model.load_state_dict(ckpt["state_dict"])
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.sched.load_state_dict(ckpt["scheduler"])
+        self.state = ckpt["state"]
+        rng = np.random.default_rng(cfg.seed + 1000 * self.state["epoch"])
+        torch.manual_seed(cfg.seed + 1000 * self.state["epoch"])
+        log(f"resumed from {last} at epoch {self.state['epoch']}")
+        return rng
+
+    def init_weights(self, log) -> None:
+        """Fine-tune: the weights of the checkpoint ``cfg.init`` (the same model); a fresh optimiser and schedule."""
+        import torch
+
+        cfg = self.cfg
         try:
             init = torch.load(cfg.init, map_location="cpu", weights_only=True)
         except (OSError, RuntimeError, pickle.UnpicklingError) as exc:
             raise TrainingError(f"--init {cfg.init}: not a readable checkpoint ({exc})") from exc
-        if init.get("model_config") != mcfg.to_dict():
+        if init.get("model_config") != self.mcfg.to_dict():
             raise TrainingError(f"--init {cfg.init}: its model configuration differs from this run's ({cfg.preset} with the data's settings)")
-        model.load_state_dict(init["state_dict"])
+        self.model.load_state_dict(init["state_dict"])
         log(f"initialised from {cfg.init} (weights only; a fresh optimiser and schedule)")
 
-    def checkpoint(path: Path, metrics: dict) -> None:
+    def save(self, path: Path, metrics: dict) -> None:
+        """A checkpoint at ``path``, written beside it and renamed into place (never half a file)."""
+        import torch
+
         torch.save(
             {
-                "model_config": mcfg.to_dict(),
-                "state_dict": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
-                "train_config": asdict(cfg),
-                "supervision": asdict(supervision),
-                "data": {"dirs": [str(d) for d in dirs], "settings": settings},
-                "state": state,
+                "model_config": self.mcfg.to_dict(),
+                "state_dict": self.model.state_dict(),
+                "optimizer": self.opt.state_dict(),
+                "scheduler": self.sched.state_dict(),
+                "train_config": asdict(self.cfg),
+                "supervision": asdict(self.supervision),
+                "data": {"dirs": [str(d) for d in self.dirs], "settings": self.settings},
+                "state": self.state,
                 "metrics": metrics,
             },
             path.with_suffix(".tmp"),
         )
         path.with_suffix(".tmp").replace(path)
 
-    t_start = time.perf_counter() - state["seconds"]
-    stop_reason = "epochs"
-    while state["epoch"] < cfg.epochs:
-        epoch = state["epoch"]
-        model.train()
-        order = rng.permutation(len(train_data))
-        batches = [order[i : i + cfg.scenes_per_batch] for i in range(0, len(order), cfg.scenes_per_batch)]
-        losses = []
-        for scenes in progress(batches, desc=f"epoch {epoch}", disable=None):
-            st, tg, w, b = _batch(train_data, scenes, cfg, mcfg.head, supervision.thresholds, rng)
-            ctx = model.encode(torch.from_numpy(train_data.sdf[scenes]))
-            logq = model.log_probs(ctx, torch.from_numpy(st), torch.from_numpy(b))
-            wt = torch.from_numpy(w)
-            target = torch.from_numpy(tg)
-            per_row = _kl_rows(logq, target)
-            if cfg.leak_weight:
-                per_row = per_row + cfg.leak_weight * _leak_rows(logq, target)
-            loss = (per_row * wt).sum() / wt.sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-        val = evaluate_kl(model, val_data, leak_weight=cfg.leak_weight)
-        sched.step(val["objective"])
-        state["seconds"] = time.perf_counter() - t_start
-        record = {"epoch": epoch, "train_loss": float(np.mean(losses)), **val, "lr": opt.param_groups[0]["lr"], "seconds": round(state["seconds"], 1)}
-        state["history"].append(record)
-        log(f"epoch {epoch}: train {record['train_loss']:.4f}  val KL {val['kl']:.4f}  leak {val['leak']:.4f}  lr {record['lr']:.2e}  {record['seconds']:.0f} s")
-        state["epoch"] = epoch + 1
-        # (``best_kl`` holds the best objective: the KL itself when the leak weight is 0; the key is kept so runs resume.)
-        if val["objective"] < state["best_kl"] - 1e-5:
-            state["best_kl"], state["best_epoch"], state["bad_epochs"] = val["objective"], epoch, 0
-            checkpoint(out / "best.pt", record)
-        else:
-            state["bad_epochs"] += 1
-        checkpoint(last, record)
-        _write_metrics(out, state, mcfg, cfg)
-        if state["bad_epochs"] >= cfg.patience:
-            stop_reason = "early stopping"
-            break
-        if cfg.max_minutes and state["seconds"] > 60 * cfg.max_minutes:
-            stop_reason = "time budget"
-            break
+
+def _train_epoch(run: _Run, data: SceneTensors, rng: np.random.Generator) -> float:
+    """One pass over the training scenes in a random order, ``scenes_per_batch`` per step; the mean
+    step loss (the row-weighted KL, plus ``leak_weight`` x the leak)."""
+    import torch
+
+    cfg, model = run.cfg, run.model
+    model.train()
+    order = rng.permutation(len(data))
+    batches = [order[i : i + cfg.scenes_per_batch] for i in range(0, len(order), cfg.scenes_per_batch)]
+    losses = []
+    for scenes in progress(batches, desc=f"epoch {run.state['epoch']}", disable=None):
+        st, tg, w, b = _batch(data, scenes, cfg, run.mcfg.head, run.supervision.thresholds, rng)
+        ctx = model.encode(torch.from_numpy(data.sdf[scenes]))
+        logq = model.log_probs(ctx, torch.from_numpy(st), torch.from_numpy(b))
+        wt = torch.from_numpy(w)
+        target = torch.from_numpy(tg)
+        per_row = _kl_rows(logq, target)
+        if cfg.leak_weight:
+            per_row = per_row + cfg.leak_weight * _leak_rows(logq, target)
+        loss = (per_row * wt).sum() / wt.sum()
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        run.opt.step()
+        losses.append(float(loss.detach()))
+    return float(np.mean(losses))
+
+
+def _keep_best(run: _Run, objective: float, record: dict, best_path: Path) -> None:
+    """Save ``best_path`` when the validation objective improved on the best by more than 1e-5;
+    otherwise count a bad epoch (for early stopping)."""
+    state = run.state
+    # (``best_kl`` holds the best objective: the KL itself when the leak weight is 0; the key is kept so runs resume.)
+    if objective < state["best_kl"] - 1e-5:
+        state["best_kl"], state["best_epoch"], state["bad_epochs"] = objective, record["epoch"], 0
+        run.save(best_path, record)
+    else:
+        state["bad_epochs"] += 1
+
+
+def _stop_reason(state: dict, cfg: TrainConfig) -> str | None:
+    """Why training stops after this epoch (None: it goes on, up to ``cfg.epochs``)."""
+    if state["bad_epochs"] >= cfg.patience:
+        return "early stopping"
+    if cfg.max_minutes and state["seconds"] > 60 * cfg.max_minutes:
+        return "time budget"
+    return None
+
+
+def _summary(run: _Run, stop_reason: str, train_data: SceneTensors, val_data: SceneTensors) -> dict:
+    """The run's card: how it stopped, its best validation metrics, its configuration, data, commit and machine."""
+    from .model import count_parameters
+
+    state = run.state
     best = state["history"][state["best_epoch"]] if state["best_epoch"] >= 0 else {}
-    summary = {
+    return {
         "stop_reason": stop_reason,
         "epochs": state["epoch"],
         "best_epoch": state["best_epoch"],
         "best_val": best,
         "train_seconds": round(state["seconds"], 1),
-        "parameters": count_parameters(model),
-        "model_config": mcfg.to_dict(),
-        "train_config": asdict(cfg),
-        "data": {"dirs": [str(d) for d in dirs], "train_scenes": len(train_data), "val_scenes": len(val_data), "settings": settings},
+        "parameters": count_parameters(run.model),
+        "model_config": run.mcfg.to_dict(),
+        "train_config": asdict(run.cfg),
+        "data": {"dirs": [str(d) for d in run.dirs], "train_scenes": len(train_data), "val_scenes": len(val_data),
+                 "settings": run.settings},
         **git_commit(),
         "machine": machine(),
     }
-    _write_card(out, summary)
-    return summary
 
 
 def _write_metrics(out: Path, state: dict, mcfg, cfg: TrainConfig) -> None:
