@@ -25,7 +25,7 @@ import numpy as np
 from .configuration import to_mapping
 from .errors import DatasetError
 from .envs import Environment, barn_env_from_grid
-from .parallel import default_workers, map_unordered
+from .parallel import Parallel
 from .perception import LidarSpec
 from .progress import progress
 from .scenes import SceneSpec, make_scene, sample_pose
@@ -95,13 +95,12 @@ def build_dataset(
     config: SupervisionConfig = SupervisionConfig(),
     spec: SceneSpec = SceneSpec(),
     barn_dir: Path | None = None,
-    workers: int | None = None,
-    backend: str = "local",
-    ray_address: str | None = None,
+    parallel: Parallel = Parallel(),
     scenes_per_shard: int = 50,
     max_attempts: int = 20,
 ) -> dict:
-    """Build (or resume) a data set; returns the manifest."""
+    """Build (or resume) a data set; returns the manifest. The scenes are made and supervised as
+    ``parallel`` says (local processes, or Ray tasks)."""
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     settings = {
@@ -129,7 +128,7 @@ def build_dataset(
     failed = []
     t0 = time.perf_counter()
     with ShardWriter(out, scenes_per_shard) as writer:
-        for _item, res in progress(map_unordered(_scene_item, items, workers, backend, ray_address), desc="dataset", total=len(items), disable=False):
+        for _item, res in progress(parallel.map(_scene_item, items), desc="dataset", total=len(items), disable=False):
             if "record" in res:
                 writer.add(res["record"])
             else:
@@ -140,7 +139,7 @@ def build_dataset(
 
     manifest = {"settings": settings, "complete": not failed, "failed": failed, **git_commit(), **_summarise(records, out)}
     if items:
-        manifest["last_run"] = {"scenes": len(items), "wall_s": round(wall, 1), "workers": workers or default_workers(), "backend": backend}
+        manifest["last_run"] = {"scenes": len(items), "wall_s": round(wall, 1), "workers": parallel.n_workers, "backend": parallel.backend}
     manifest_path.write_text(json.dumps(manifest, indent=1))
     return manifest
 
@@ -233,9 +232,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perception", choices=("lidar", "oracle"), default="lidar")
     p.add_argument("--beams", type=int, default=720, help="simulated LiDAR beams (reference training set-up: 180)")
     p.add_argument("--lidar-range", type=float, default=4.0, help="simulated LiDAR range [m] (reference: 3)")
-    p.add_argument("--workers", type=int, default=default_workers())
-    p.add_argument("--backend", choices=("local", "ray"), default="local")
-    p.add_argument("--ray-address", default=None)
+    Parallel.add_arguments(p)
     p.add_argument("--scenes-per-shard", type=int, default=50)
     add_supervision_arguments(p)
 
@@ -254,9 +251,7 @@ def run(args: argparse.Namespace) -> int:
         supervision_config_from_args(args),
         spec,
         args.barn_dir,
-        args.workers,
-        args.backend,
-        args.ray_address,
+        Parallel.from_args(args),
         args.scenes_per_shard,
     )
     print(json.dumps({k: manifest[k] for k in ("scenes", "splits", "supervision_seconds", "scene_seconds", "complete")}, indent=1))

@@ -1,17 +1,27 @@
 """Run independent work items on local cores, or on a Ray cluster when asked to.
 
-Both backends take a picklable module-level function and an iterable of items and yield
-``(item, result)`` pairs as they complete; callers make their jobs resumable by skipping items
-whose results are already on disk.
+:class:`Parallel` is the one description of how: the local worker count, the backend and the Ray
+cluster's address, given once on every command that fans out (``cfu dataset``, ``cfu supervise``,
+``cfu eval``: :meth:`Parallel.add_arguments`) and passed on as one value. :meth:`Parallel.map`
+takes a picklable module-level function and an iterable of items and yields ``(item, result)``
+pairs as they complete; callers make their jobs resumable by skipping items whose results are
+already on disk.
 """
 
 from __future__ import annotations
 
+import argparse
 import multiprocessing as mp
 import os
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
-__all__ = ["map_unordered", "default_workers"]
+from .errors import UserError
+
+__all__ = ["Parallel", "BACKENDS", "map_unordered", "default_workers"]
+
+#: ``local``: processes on this machine (multiprocessing); ``ray``: tasks on a Ray cluster.
+BACKENDS = ("local", "ray")
 
 
 def default_workers() -> int:
@@ -22,9 +32,59 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _call(args: tuple[Callable, Any]) -> tuple[Any, Any]:
-    fn, item = args
-    return item, fn(item)
+@dataclass(frozen=True)
+class Parallel:
+    """How a job's independent items run: on this machine's cores, or as tasks on a Ray cluster.
+
+    Ray is the distributed engine. Across machines the items go to Ray as one task each and Ray
+    schedules, places, retries and collects them; this module adds no scheduler, queue or wire
+    protocol of its own, and a need beyond what Ray offers is met by configuring Ray, not by
+    growing one here. On one machine a multiprocessing pool does the same without a cluster.
+
+    Attributes:
+        workers: local worker processes (``backend="local"``); 1 runs the items in this process,
+            in order (easiest to debug); None: the cores this process may use
+            (:func:`default_workers`). Ray sizes its own workers, so ``backend="ray"`` ignores it.
+        backend: one of :data:`BACKENDS`.
+        ray_address: the Ray cluster (``backend="ray"``): None starts or joins a local Ray
+            instance, ``"auto"`` joins the running cluster, or e.g. ``"ray://head:10001"``.
+    """
+
+    workers: int | None = None
+    backend: str = "local"
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
+            raise UserError(f"Parallel.workers (--workers): must be an integer >= 1 (or None: the cores available), got {self.workers!r}")
+        if self.backend not in BACKENDS:
+            raise UserError(f"Parallel.backend (--backend): unknown backend {self.backend!r} (use 'local' or 'ray')")
+        if self.ray_address is not None and (not isinstance(self.ray_address, str) or not self.ray_address):
+            raise UserError(f"Parallel.ray_address (--ray-address): must be a Ray address such as 'auto', got {self.ray_address!r}")
+
+    @property
+    def n_workers(self) -> int:
+        """The local worker processes this runs with: ``workers``, or the cores available."""
+        return default_workers() if self.workers is None else self.workers
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[tuple[Any, Any]]:
+        """Yield ``(item, fn(item))`` in completion order (``fn`` and the items must pickle)."""
+        return _map(fn, list(items), self)
+
+    @staticmethod
+    def add_arguments(p: argparse.ArgumentParser) -> None:
+        """The options ``--workers``, ``--backend`` and ``--ray-address`` (read with :meth:`from_args`)."""
+        p.add_argument("--workers", type=int, default=default_workers(),
+                       help="local worker processes, 1 = in this process (default: the cores available, %(default)s)")
+        p.add_argument("--backend", choices=BACKENDS, default="local",
+                       help="local processes, or Ray tasks on the cluster at --ray-address (default: %(default)s)")
+        p.add_argument("--ray-address", default=None,
+                       help="Ray cluster address ('auto': the running cluster; default: start or join a local one)")
+
+    @staticmethod
+    def from_args(args: argparse.Namespace) -> "Parallel":
+        """The settings given by :meth:`add_arguments`' options."""
+        return Parallel(args.workers, args.backend, args.ray_address)
 
 
 def map_unordered(
@@ -34,19 +94,15 @@ def map_unordered(
     backend: str = "local",
     ray_address: str | None = None,
 ) -> Iterator[tuple[Any, Any]]:
-    """Yield ``(item, fn(item))`` in completion order.
+    """``Parallel(workers, backend, ray_address).map(fn, items)``: the same, from the three settings."""
+    return Parallel(workers, backend, ray_address).map(fn, items)
 
-    ``backend="local"`` runs ``workers`` processes (1 = in this process, easiest to debug);
-    ``backend="ray"`` submits one Ray task per item to ``ray_address`` (``None`` = start or join a
-    local Ray instance; ``"auto"`` = the running cluster).
-    """
-    items = list(items)
-    if backend == "ray":
-        yield from _ray_map(fn, items, ray_address)
+
+def _map(fn: Callable[[Any], Any], items: list[Any], parallel: Parallel) -> Iterator[tuple[Any, Any]]:
+    if parallel.backend == "ray":
+        yield from _ray_map(fn, items, parallel.ray_address)
         return
-    if backend != "local":
-        raise ValueError(f"unknown backend {backend!r} (use 'local' or 'ray')")
-    workers = default_workers() if workers is None else workers
+    workers = parallel.n_workers
     if workers <= 1 or len(items) <= 1:
         for item in items:
             yield item, fn(item)
@@ -65,6 +121,11 @@ def map_unordered(
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def _call(args: tuple[Callable, Any]) -> tuple[Any, Any]:
+    fn, item = args
+    return item, fn(item)
 
 
 def _ray_map(fn: Callable[[Any], Any], items: list[Any], address: str | None) -> Iterator[tuple[Any, Any]]:

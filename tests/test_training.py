@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cfu.dataset import build_dataset, load_split, split_of
+from cfu.parallel import Parallel
 from cfu.scenes import SceneSpec
 from cfu.supervision.config import SupervisionConfig
 from cfu.errors import DatasetError, TrainingError
@@ -17,7 +18,7 @@ SUP = SupervisionConfig(steps=3)
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("ds")
-    manifest = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), workers=1, scenes_per_shard=4)
+    manifest = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), parallel=Parallel(workers=1), scenes_per_shard=4)
     return out, manifest
 
 
@@ -37,10 +38,10 @@ def test_dataset_is_split_by_environment_and_resumable(tiny_dataset):
     assert [split_of(i, 10, 3) for i in range(10)].count("train") == 8
     assert (out / "scenes.csv").exists() and (out / "summary.png").exists()
     # Re-running the same command does no new work.
-    again = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), workers=1, scenes_per_shard=4)
+    again = build_dataset(out, "barn", n_envs=10, poses_per_env=1, seed=3, config=SUP, spec=SceneSpec(), parallel=Parallel(workers=1), scenes_per_shard=4)
     assert "last_run" not in again or again["last_run"]["scenes"] == 0
     with pytest.raises(DatasetError, match="other settings"):
-        build_dataset(out, "barn", n_envs=11, poses_per_env=1, seed=3, config=SUP, workers=1)
+        build_dataset(out, "barn", n_envs=11, poses_per_env=1, seed=3, config=SUP, parallel=Parallel(workers=1))
 
 
 @pytest.mark.parametrize("preset", ["field-small", "mlp-small"])
@@ -136,7 +137,7 @@ def test_the_local_map_spec_travels_from_the_data_set_into_the_model_and_its_exp
 
     spec = SceneSpec(local_map=LocalMapSpec(size_cells=61, resolution_m=0.1, inflation_radius_cells=1))
     data = tmp_path / "ds"
-    build_dataset(data, "barn", n_envs=10, poses_per_env=1, seed=4, config=SUP, spec=spec, workers=1)
+    build_dataset(data, "barn", n_envs=10, poses_per_env=1, seed=4, config=SUP, spec=spec, parallel=Parallel(workers=1))
     dirs, sup, local_map, _ = data_sources([data])
     assert local_map.resolution_m == 0.1 and local_map.size_cells == 61
     records = load_split(data, "train")

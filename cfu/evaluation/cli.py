@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from ..errors import EvaluationError
-from ..parallel import default_workers, map_unordered
+from ..parallel import Parallel
 from ..progress import progress
 from .common import FAMILIES, LIDARS, SAMPLERS, SCENE_SAMPLERS, EVAL_SEED, ModelInfo, ResultStore, barn_grid_indices, resolve_model
 
@@ -60,9 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                            "families polygon,barn,indoor; budgets 256,1024,4096; LiDAR; cfu-mppi,cu-mppi,mppi,log-mppi)")
     p.add_argument("--model", default=None, help="CFU model: a checkpoint (.pt) or an exported folder (default: the shipped model)")
     p.add_argument("--out", type=Path, default=Path("results"), help="results folder (default: results; reruns resume)")
-    p.add_argument("--workers", type=int, default=default_workers(), help="local worker processes (default: the cores available)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local processes, or Ray tasks (--ray-address)")
-    p.add_argument("--ray-address", default=None, help="Ray cluster address ('auto': the running cluster; default: start or join a local one)")
+    Parallel.add_arguments(p)
     g = p.add_argument_group("scenes and maps")
     g.add_argument("--families", default=None, help=f"comma-separated map families of {','.join(FAMILIES)} (default: polygon; --standard: all three)")
     g.add_argument("--barn-dir", type=Path, default=None, help="the barn family from the real BARN grids in this folder (grid_*.npy; those held out of the model's training)")
@@ -191,7 +189,7 @@ def run_sampler_experiment(name: str, args, model: ModelInfo | None) -> tuple[li
     total = len(scenes)
     print(f"{name}: {total} scenes ({', '.join(families)} x {', '.join(lidars)} LiDAR) x {len(configs)} configuration(s) x "
           f"{len(samplers)} samplers x {scale['samples']} samples; {total - len(items)} done, {len(items)} to run")
-    for _item, rows in progress(map_unordered(scene_rows, items, args.workers, args.backend, args.ray_address), desc=name, total=len(items), disable=False):
+    for _item, rows in progress(Parallel.from_args(args).map(scene_rows, items), desc=name, total=len(items), disable=False):
         for row in rows:
             store.add(row)
     rejected = [k for sk in scenes for k in (f"{sk}|rejected", *(f"{sk}|{c}|rejected" for c in configs)) if k in store]
@@ -269,7 +267,7 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
     store = ResultStore(args.out / name / "rows.jsonl")
     from .navigation_eval import STANDARD_EPISODES
 
-    plan, keys = run_navigation(config, store, model, args.workers, args.backend, args.ray_address,
+    plan, keys = run_navigation(config, store, model, Parallel.from_args(args),
                                 target_episodes=STANDARD_EPISODES if args.standard else 0)
     fields = ("families", "barn_dir", "maps_dir", "envs", "tasks_per_family", "trials", "controllers", "budgets", "perceptions", "route", "arrival", "max_time_s", "robot_radius_m")
     meta = {
@@ -319,7 +317,8 @@ def run_crowd_experiment(args) -> None:
     cfg = CrowdEvalConfig(crossings=args.crossings, reactive=reactive, controllers=_csv(args.controllers) or ("cfu-mppi",), variants=variants,
                           blind=not args.no_blind, time_limit_s=args.time_limit, max_speed_mps=args.max_speed, budget=args.budget,
                           density_per_m2=args.density, plots=not args.no_plots)
-    run_crowd(cfg, args.out, args.workers, args.backend, args.ray_address)
+    parallel = Parallel.from_args(args)
+    run_crowd(cfg, args.out, parallel.workers, parallel.backend, parallel.ray_address)
     print((args.out / "crowd" / "table.md").read_text())
 
 

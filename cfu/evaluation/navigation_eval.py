@@ -31,7 +31,7 @@ from ..dynamics import BicycleParams
 from ..errors import EvaluationError
 from ..navigation import EpisodeConfig, run_episode, time_limit_for
 from ..navigator import NavigatorConfig
-from ..parallel import map_unordered
+from ..parallel import Parallel
 from ..planning import GlobalPlanner, PlannerConfig, PlanningError, path_length
 from ..progress import progress
 from ..samplers import PolicySampler, cuniform_sampler
@@ -385,10 +385,10 @@ def _estimate_seconds(store: ResultStore, todo: list[EpisodeItem], workers: int)
     return total / max(1, workers)
 
 
-def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo | None, workers: int = 1, backend: str = "local",
-                   ray_address: str | None = None, log: Callable[[str], None] = print, target_episodes: int = 0) -> tuple[NavPlan, list[str]]:
-    """Plan, record the rejected tasks, run what is not done yet (in parallel, with a progress bar);
-    returns the plan and the keys of this run's episodes (its tables use exactly these rows).
+def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo | None, parallel: Parallel = Parallel(workers=1),
+                   log: Callable[[str], None] = print, target_episodes: int = 0) -> tuple[NavPlan, list[str]]:
+    """Plan, record the rejected tasks, run what is not done yet as ``parallel`` says (default: one
+    by one, in this process) with a progress bar; returns the plan and the keys of this run's episodes (its tables use exactly these rows).
     ``target_episodes``: paired episodes per cell the run is meant to reach (a note when short)."""
     plan = plan_navigation(config, model)
     for s in plan.skipped_maps:
@@ -406,9 +406,9 @@ def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo |
         plan.notes.append(f"{len(plan.tasks) * config.trials} paired episodes per cell, fewer than the {target_episodes} of the standard run")
     for note in plan.notes:
         log(f"note: {note}")
-    eta = _estimate_seconds(store, todo, workers if backend == "local" else 1)
+    eta = _estimate_seconds(store, todo, parallel.n_workers if parallel.backend == "local" else 1)
     if eta is not None and todo:
-        log(f"estimated time from the stored episodes: {eta / 3600:.1f} h ({eta / 60:.0f} min) on {workers} worker(s)")
-    for _item, row in progress(map_unordered(run_episode_item, todo, workers, backend, ray_address), desc="navigation", total=len(todo), disable=False):
+        log(f"estimated time from the stored episodes: {eta / 3600:.1f} h ({eta / 60:.0f} min) on {parallel.n_workers} worker(s)")
+    for _item, row in progress(parallel.map(run_episode_item, todo), desc="navigation", total=len(todo), disable=False):
         store.add(row)
     return plan, [i.key for i in items]

@@ -18,7 +18,7 @@ import numpy as np
 from ..configuration import from_mapping, load_yaml
 from ..errors import DatasetError
 from ..grid import GridGeometry, signed_distance
-from ..parallel import default_workers, map_unordered
+from ..parallel import Parallel
 from ..progress import progress
 from .config import SupervisionConfig
 from .pipeline import Supervision, SupervisionRejected, open_space_table, peak_rss_mb, supervise
@@ -87,9 +87,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--open-space", action="store_true", help="compute/cache the open-space C-Uniform table")
     p.add_argument("--out", type=Path, help="output folder for shards (required with scenes)")
     p.add_argument("--resolution", type=float, default=0.05, help="local map resolution if the file has none [m]")
-    p.add_argument("--workers", type=int, default=default_workers(), help="local processes")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="local cores or a Ray cluster")
-    p.add_argument("--ray-address", default=None, help="Ray cluster address (e.g. 'auto')")
+    Parallel.add_arguments(p)
     p.add_argument("--scenes-per-shard", type=int, default=50)
     p.add_argument("--cache-dir", type=Path, default=None, help="where the open-space table is cached")
     add_supervision_arguments(p)
@@ -133,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     (args.out / "supervision_config.json").parent.mkdir(parents=True, exist_ok=True)
     (args.out / "supervision_config.json").write_text(json.dumps({f.name: getattr(config, f.name) for f in fields(config)}, indent=1))
     with ShardWriter(args.out, args.scenes_per_shard) as writer:
-        results = map_unordered(_supervise_item, items, args.workers, args.backend, args.ray_address)
+        results = Parallel.from_args(args).map(_supervise_item, items)
         for _item, result in progress(results, desc="supervise", total=len(items)):
             if "record" in result:
                 writer.add(result["record"])
