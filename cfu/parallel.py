@@ -55,12 +55,14 @@ class Parallel:
     ray_address: str | None = None
 
     def __post_init__(self) -> None:
-        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
-            raise UserError(f"Parallel.workers (--workers): must be an integer >= 1 (or None: the cores available), got {self.workers!r}")
+        w = self.workers
+        if w is not None and (isinstance(w, bool) or not isinstance(w, int) or w < 1):
+            raise UserError(f"Parallel.workers (--workers): must be an integer >= 1 (None: all cores), got {w!r}")
         if self.backend not in BACKENDS:
             raise UserError(f"Parallel.backend (--backend): unknown backend {self.backend!r} (use 'local' or 'ray')")
-        if self.ray_address is not None and (not isinstance(self.ray_address, str) or not self.ray_address):
-            raise UserError(f"Parallel.ray_address (--ray-address): must be a Ray address such as 'auto', got {self.ray_address!r}")
+        address = self.ray_address
+        if address is not None and (not isinstance(address, str) or not address):
+            raise UserError(f"Parallel.ray_address (--ray-address): must be a Ray address, got {address!r}")
 
     @property
     def n_workers(self) -> int:

@@ -313,7 +313,8 @@ class _Run:
 
         model = CFUSampler(mcfg)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.plateau_factor, patience=cfg.plateau_patience)
+        plateau = torch.optim.lr_scheduler.ReduceLROnPlateau
+        sched = plateau(opt, factor=cfg.plateau_factor, patience=cfg.plateau_patience)
         state = {"epoch": 0, "best_kl": math.inf, "best_epoch": -1, "history": [], "seconds": 0.0, "bad_epochs": 0}
         return _Run(cfg, mcfg, supervision, dirs, settings, model, opt, sched, state)
 

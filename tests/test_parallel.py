@@ -18,8 +18,9 @@ def test_every_item_comes_back_once_with_its_result(settings):
 
 
 def test_the_three_settings_are_checked_when_made():
-    for bad, what in ((dict(workers=0), "--workers"), (dict(workers=True), "--workers"), (dict(workers=1.5), "--workers"),
-                      (dict(backend="dask"), "unknown backend 'dask'"), (dict(ray_address=""), "--ray-address")):
+    for bad, what in ((dict(workers=0), "--workers"), (dict(workers=True), "--workers"),
+                      (dict(workers=1.5), "--workers"), (dict(backend="dask"), "unknown backend 'dask'"),
+                      (dict(ray_address=""), "--ray-address")):
         with pytest.raises(UserError, match=what):
             Parallel(**bad)
     with pytest.raises(UserError, match="unknown backend"):

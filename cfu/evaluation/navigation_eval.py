@@ -388,7 +388,8 @@ def _estimate_seconds(store: ResultStore, todo: list[EpisodeItem], workers: int)
 def run_navigation(config: NavEvalConfig, store: ResultStore, model: ModelInfo | None, parallel: Parallel = Parallel(workers=1),
                    log: Callable[[str], None] = print, target_episodes: int = 0) -> tuple[NavPlan, list[str]]:
     """Plan, record the rejected tasks, run what is not done yet as ``parallel`` says (default: one
-    by one, in this process) with a progress bar; returns the plan and the keys of this run's episodes (its tables use exactly these rows).
+    by one, in this process) with a progress bar; returns the plan and the keys of this run's
+    episodes (its tables use exactly these rows).
     ``target_episodes``: paired episodes per cell the run is meant to reach (a note when short)."""
     plan = plan_navigation(config, model)
     for s in plan.skipped_maps:
