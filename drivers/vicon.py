@@ -1,6 +1,6 @@
 """Vicon Tracker "UDP Object Stream": codec, asyncio receiver behind :class:`PoseSource`, fake sender.
 
-Wire format (``shared/spec/hardware.md`` section 2; third-party parsers agree, no official spec):
+Wire format (``docs/wire-formats.md`` section 2; third-party parsers agree, no official spec):
 ``<IB`` = u32 frame_number, u8 item count; then per item ``<BH`` = u8 item_id (0 = object), u16
 item_data_size, then item_data_size bytes. An object item (size 72) is ``<24s6d``: name (NUL padded),
 tx, ty, tz in mm, rx, ry, rz in rad ("Euler XYZ"). One object = 80 bytes with its item header.

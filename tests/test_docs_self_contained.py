@@ -35,12 +35,7 @@ TEXT_SUFFIXES = {".md", ".yaml", ".yml", ".toml"}
 #: Files another change is editing right now; their replacement lines are listed for the lead
 #: (issue 30, item 6). Apply them, then EMPTY THIS SET: a file listed here that no longer
 #: violates anything fails `test_pending_files_still_need_their_fix`.
-PENDING = {
-    "drivers/rplidar/protocol.py",  # cites shared/spec/hardware.md section 1, hardware.md
-    "drivers/vicon.py",  # cites shared/spec/hardware.md section 2
-    "drivers/can/vesc.py",  # cites shared/spec/hardware.md section 3
-    "tests/drivers/test_vicon_receiver.py",  # cites hardware.md's struct layout
-}
+PENDING: set[str] = set()  # files waiting for their fix (none)
 
 #: The only absolute paths docs may name: places of the installed robot product and of the
 #: operating system interfaces the code uses. Everything else absolute is one machine's.

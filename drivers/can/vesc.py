@@ -1,6 +1,6 @@
 """VESC CAN codec (pure: values <-> :class:`can.Message`).
 
-Per ``shared/spec/hardware.md`` section 3 [vendor]: 29-bit extended id ``controller_id | (command << 8)``
+Per ``docs/wire-formats.md`` section 3 [vendor]: 29-bit extended id ``controller_id | (command << 8)``
 (255 = broadcast); payloads big-endian. SET_DUTY 0 (duty x 1e5), SET_CURRENT 1 (A x 1e3, the 4-byte
 form only), SET_CURRENT_BRAKE 2 (A x 1e3), SET_RPM 3 (ERPM), SET_POS 4 (deg x 1e6), STATUS 9 (int32 ERPM,
 int16 current x 10, int16 duty x 1000), PING 17 / PONG 18. The steering servo has no CAN packet of its

@@ -31,7 +31,7 @@ HANG_S = 10.0
 
 
 def hand_packet(frame: int, objs) -> bytes:
-    """Built from hardware.md's struct layout, independently of the encoder."""
+    """Built from the struct layout of docs/wire-formats.md section 2, independently of the encoder."""
     out = struct.pack("<IB", frame, len(objs))
     for name, t, r in objs:
         out += struct.pack("<BH24s6d", 0, 72, name.encode(), *t, *r)
