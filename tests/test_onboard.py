@@ -191,12 +191,14 @@ def test_model_mismatch_is_refused_before_any_motion(tmp_path, capsys):
     try:
         cfg = tmp_path / "c.yaml"
         # The 12-step sampler graph with a 2.0 s (20-step) horizon: the metadata does not match.
-        cfg.write_text(f"model: {{path: {default_model_dir() / 'sampler_T12.onnx'}}}\ncontrol:\n  mpc: {{horizon_s: 2.0}}\n"
-                       "actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\npose:\n  vicon: {host: 127.0.0.1}\n")
+        # (The rest: a robot configuration the safety limits accept, onboard/limits.py.)
+        robot = ("actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n  actuator: {vesc: {timeout_brake_current_a: 20.0}}\n"
+                 "pose:\n  vicon: {host: 127.0.0.1, allowed_sources: [127.0.0.1]}\n")
+        cfg.write_text(f"model: {{path: {default_model_dir() / 'sampler_T12.onnx'}}}\ncontrol:\n  mpc: {{horizon_s: 2.0}}\n" + robot)
         assert main(["--config", str(cfg)]) == 2
         assert "sampler_steps" in capsys.readouterr().err
         # No shipped graph for a 1.5 s horizon.
-        cfg.write_text("control:\n  mpc: {horizon_s: 1.5}\nactuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\npose:\n  vicon: {host: 127.0.0.1}\n")
+        cfg.write_text("control:\n  mpc: {horizon_s: 1.5}\n" + robot)
         assert main(["--config", str(cfg)]) == 2
         err = capsys.readouterr().err
         assert "sampler_T15.onnx" in err and "sampler_T12.onnx (12 steps)" in err and "sampler_T20.onnx (20 steps)" in err  # what is shipped
