@@ -77,6 +77,13 @@ LIMITS: tuple[Limit, ...] = (
     Limit("control.tracker.enabled", "true", "false: no people tracks, so no separation monitor and no dynamic_obstacle critic"),
     Limit("control.collision_approach_decel_mps2", "> 0", "0 switches off the cap that stops short of a collision the best plan cannot avoid"),
     Limit("control.overload.max_latency_periods", "<= 3.0", "plans this many periods old are still executed"),
+    Limit("control.overload.latch_after_s", "<= 10.0", "a compute overload brakes (and plans at the floor) this long before it latches for a person"),
+    Limit("actuator.actuator.vesc.status_max_age_s", "> 0", "0 expects no STATUS: a VESC that stops reporting is no fault, and the pose has no wheels to be checked against"),
+    Limit("pose.jump_window_s", ">= 0.1", "0 compares each pose with the last one only: steps under the per-frame limit walk the pose anywhere"),
+    Limit("pose.wheels_check", "true", "false: a pose that drifts or walks within the per-frame jump limit drives the car (nothing compares it with the wheels)"),
+    Limit("pose.wheels_abs_m", "<= 0.2", "a pose may disagree with the wheels this far (plus the proportional term) unrefused"),
+    Limit("pose.wheels_fraction", "<= 0.25", "a pose may disagree with the wheels by this share of their path unrefused"),
+    Limit("safety.rearm_hold_s", ">= 0.5", "a re-arm may clear a fault whose cause was seen this recently (a flood of re-arms defeats latching)"),
 )
 # fmt: on
 
