@@ -73,6 +73,17 @@ class LidarSection:
     # The same ranges this many scans in a row while the robot moved frozen_motion_m: "lidar frozen".
     frozen_after_scans: int = field(default=3, metadata={"range": (1, 100)})
     frozen_motion_m: float = field(default=0.05, metadata={"range": (0.0, 10.0)})
+    # Each scan against its predecessor moved by the pose change (onboard/scancheck.py): "lidar frozen"
+    # (stays while the pose moves), "lidar motion mismatch" (moves otherwise than the pose),
+    # "lidar walls lost" / "lidar dark sector" (predicted walls seen through / without a return).
+    motion_check: bool = True
+    motion_tol_m: float = field(default=0.03, metadata={"range": (0.005, 0.5)})  # a bin matches within it (+0.5 % of the range)
+    motion_gain_fraction: float = field(default=0.2, metadata={"range": (0.05, 1.0)})  # of the paired bins, for a verdict
+    motion_alt_shift_m: float = field(default=0.1, metadata={"range": (0.02, 1.0)})  # the alternative hypotheses' steps
+    motion_alt_yaw_rad: float = field(default=0.1, metadata={"range": (0.05, 0.5)})
+    lost_fraction: float = field(default=0.25, metadata={"range": (0.05, 1.0)})  # of the bins with a predicted wall
+    lost_min_deg: float = field(default=45.0, metadata={"range": (5.0, 360.0)})
+    wall_lost_margin_m: float = field(default=0.5, metadata={"range": (0.05, 10.0)})  # a return this far beyond the wall
 
 
 @dataclass(frozen=True)

@@ -57,6 +57,7 @@ from .estimation import PoseBuffer, SpeedEstimator, StampedPose
 from .planner import Planner, PlanResult
 from .plausibility import LidarPlausibility, PosePlausibility
 from .safety import Command, SafetySupervisor
+from .scancheck import ScanMotionCheck
 from .separation import SeparationLimit, SeparationMonitor
 
 __all__ = ["BudgetGovernor", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
@@ -244,6 +245,10 @@ class ControlCore:
         self.speed = SpeedEstimator(config.pose.speed_filter_tau_s)
         lid = config.lidar
         self.lidar_check = LidarPlausibility(lid.min_valid_fraction, lid.frozen_after_scans, lid.frozen_motion_m, lid.min_range_m, lid.max_range_m)
+        m = lid.mount
+        self.scan_motion_check = ScanMotionCheck(
+            (m.x_m, m.y_m, m.yaw_rad), lid.min_range_m, lid.max_range_m, lid.motion_tol_m, lid.motion_gain_fraction, lid.motion_alt_shift_m,
+            lid.motion_alt_yaw_rad, lid.lost_fraction, lid.lost_min_deg, lid.wall_lost_margin_m, lid.stale_after_s) if lid.motion_check else None
         ps = config.pose
         self.pose_check = PosePlausibility(mpc.vehicle.max_speed_mps, ps.jump_speed_margin, ps.jump_margin_m, ps.relock_after_poses)
         self.scan = None
@@ -274,6 +279,9 @@ class ControlCore:
     def on_scan(self, scan) -> None:
         """A complete revolution from the LiDAR driver (``stamp_s`` on the core's clock)."""
         fault = self.lidar_check.check(scan.ranges_m, self.poses.latest)
+        if not fault and self.scan_motion_check is not None:
+            mid_s = scan.stamp_s - 0.5 * scan.duration_s
+            fault = self.scan_motion_check.check(scan.ranges_m, scan.angles_rad, mid_s, self.poses.at(mid_s))
         if fault:
             self.safety.latch(fault)
             return  # an implausible scan is not used

@@ -63,6 +63,15 @@ class Faults:
         lidar_frozen: the last revolution's ranges are sent again and again (with fresh stamps).
         lidar_stalled: no bytes at all (``sim.lidar.device`` has more: freeze_motor, set_byte_error_rate, ...).
         lidar_bytes: ``f(bytes) -> bytes`` applied to each chunk of the LiDAR stream (corruption).
+        lidar_stuck_jitter_m: > 0: the revolution before the fault again and again, each time with
+            Gaussian jitter of this standard deviation on every return (a stuck buffer that a
+            repeated-ranges test does not see; a real S2 resolves 0.25 mm).
+        lidar_constant_m: every beam reads this range (e.g. 7.9 m: plausible open space, no walls).
+        lidar_dark_sector_deg: the beams within this sector centred straight ahead (sensor frame)
+            read no return (180: the front half of the window).
+        lidar_rotate_deg, lidar_shift_m: each revolution is cast from a sensor pose turned (CCW) /
+            moved (forward) this much further than the last: the scene moves while the robot does
+            not (the offset is dropped when both are 0 again).
         vicon_paused: no packets.
         vicon_offset_m: added to every position sent (a jump that stays).
         vicon_packet: ``f(frame, packet) -> list of (packet, source address)`` (extra or replaced
@@ -78,6 +87,11 @@ class Faults:
     lidar_frozen: bool = False
     lidar_stalled: bool = False
     lidar_bytes: Callable[[bytes], bytes] | None = None
+    lidar_stuck_jitter_m: float = 0.0
+    lidar_constant_m: float | None = None
+    lidar_dark_sector_deg: float = 0.0
+    lidar_rotate_deg: float = 0.0
+    lidar_shift_m: float = 0.0
     vicon_paused: bool = False
     vicon_offset_m: tuple[float, float] = (0.0, 0.0)
     vicon_packet: Callable[[int, bytes], list[tuple[bytes, tuple]]] | None = None
@@ -142,6 +156,8 @@ class _LidarStream:
         self.spec = LidarSpec(n_beams=sim.lidar_points_per_rev, max_range_m=sim.lidar_max_range_m, range_noise_std_m=sim.lidar_noise_m)
         self.mount = np.array([config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad])
         self._last: np.ndarray | None = None
+        self._stuck: np.ndarray | None = None  # lidar_stuck_jitter_m's buffer
+        self._phantom = np.zeros(3)  # lidar_rotate_deg / lidar_shift_m: the offset cast from (sensor frame)
         self.device = FakeS2Device(self._ranges, sim.lidar_points_per_rev, config.lidar.driver.motor_rpm / 60.0,
                                    max_distance_m=sim.lidar_max_range_m, clock=clock)
         mode = next(m for m in self.device.modes if m.answer_type == AnswerType.MEASUREMENT_DENSE_CAPSULED)
@@ -154,15 +170,32 @@ class _LidarStream:
 
     def _ranges(self) -> np.ndarray:
         """One revolution's ranges (CCW angles 2 pi i / N) from the plant's pose, called by the device."""
-        if self.faults.lidar_frozen and self._last is not None:
+        f = self.faults
+        if f.lidar_frozen and self._last is not None:
             return self._last
+        if f.lidar_stuck_jitter_m > 0.0 and self._last is not None:
+            if self._stuck is None:
+                self._stuck = self._last
+            jitter = self.rng.normal(0.0, f.lidar_stuck_jitter_m, self._stuck.shape)
+            return np.where(np.isfinite(self._stuck), self._stuck + jitter, self._stuck).astype(self._stuck.dtype)
+        self._stuck = None
         sensor = compose_pose(np.array(self.plant.pose()), self.mount)
+        if f.lidar_rotate_deg or f.lidar_shift_m:
+            self._phantom = compose_pose(self._phantom, np.array([f.lidar_shift_m, 0.0, math.radians(f.lidar_rotate_deg)]))
+            sensor = compose_pose(sensor, self._phantom)
+        else:
+            self._phantom = np.zeros(3)
         ranges = simulate_scan(self.grid, sensor, self.spec, self.rng).ranges_m
         if self.crowd is not None and len(self.crowd.ids):
             angles = sensor[2] + self.spec.angles_rad
             ranges = cast_discs(sensor[:2], angles, self.crowd.positions, self.crowd.radii, ranges, self.spec.max_range_m)
-        if self.faults.lidar_blind:
+        if f.lidar_blind:
             ranges = np.full_like(ranges, np.inf)
+        if f.lidar_constant_m is not None:
+            ranges = np.full_like(ranges, f.lidar_constant_m)
+        if f.lidar_dark_sector_deg > 0.0:  # beam i at CCW 2 pi i / N, 0 straight ahead
+            off = np.abs((self.spec.angles_rad + np.pi) % (2 * np.pi) - np.pi)
+            ranges = np.where(off <= 0.5 * math.radians(f.lidar_dark_sector_deg), np.inf, ranges).astype(ranges.dtype)
         self._last = ranges
         return ranges
 

@@ -1,0 +1,177 @@
+"""The LiDAR against the pose: each scan must agree with its predecessor moved by the pose change.
+
+:class:`LidarPlausibility` looks at one scan at a time (enough returns, not the same ranges again),
+so a LiDAR that lies *plausibly* passes it: a stuck buffer with a few millimetres of jitter, a scan
+that reads 7.9 m everywhere (open space), a sector that goes dark, ranges that turn or shift while
+the robot stands. Each of these is a scan that does not follow the robot's motion, and the pose
+source (Vicon) is independent of the LiDAR. :class:`ScanMotionCheck` therefore predicts each scan
+from the previous one and the pose change between the two scans' mid-times (the sensor poses:
+the robot's pose at the mid-time composed with ``lidar.mount``) and compares per direction:
+
+* **the prediction**: the previous scan's returns, transformed into the new sensor frame, binned
+  by bearing into ``BINS`` (1 deg) bins, the nearest per bin (a z-buffer). O(N) for N beams, no
+  search: each hypothesis is one vectorised transform and one ``np.minimum.at``;
+* **matched bins**: a bin matches when the new scan's nearest return in it lies within
+  ``tol_m + TOL_PER_M * range`` of the prediction in that bin or either neighbour (the neighbours
+  absorb the 1 deg binning, the pose's timing error during a turn and the bins at an oblique wall,
+  where the range changes fast with the bearing);
+* **hypotheses**: the pose's motion ``D``, no motion at all, and ``D`` moved by +-``alt_shift_m``
+  along x and y and by +-``alt_yaw_rad``. A genuine scan matches ``D`` best: its matched bins are
+  those of the world. If another hypothesis explains ``gain_fraction`` of the paired bins more
+  than ``D`` does, the scan moved otherwise than the pose said: ``lidar frozen`` when the winner is
+  "no motion" (the scan stays while the pose moves: a stuck buffer, with or without jitter), else
+  ``lidar motion mismatch`` (the scan moves while the pose does not, or otherwise than it).
+  Comparing hypotheses, not an absolute residual, keeps people out of it: a person moving across
+  the scan mismatches every hypothesis alike, and the walls decide;
+* **lost structure**: bins where the prediction has a wall within ``max_range_m`` (every
+  neighbour) and the new scan has no return at all (``lidar dark sector``), or its return lies
+  more than ``wall_lost_margin_m`` beyond the prediction and both neighbours (``lidar walls lost``:
+  the scan sees through walls that were there 0.1 s ago). Either trips at ``lost_fraction`` of the
+  predicted bins and at least ``lost_min_deg`` of bins; people uncover a few bins at their edges
+  as they move, far fewer than that.
+
+One disagreeing pair latches (the fault names the pair's verdict): the next tick brakes, so a fault
+that starts in a revolution is caught by the end of the next one and a tick later, <= 0.1 + 0.1 +
+0.1 s at 10 Hz (docs/safety.md). A scan the check refuses does not become the reference: the next
+one is compared with the last scan that passed, while that is at most ``max_gap_s`` old (older, the
+new scan becomes the reference unchecked: after a gap or a fault the prediction is stale).
+
+What it cannot see: motion along a featureless corridor (every hypothesis along it matches alike:
+the gain test stays silent, as a scan matcher would), a stuck buffer while the robot moves less than
+about twice the tolerance per scan (``D`` and "no motion" predict the same), a scene that drifts
+slower than the hypotheses' steps per scan, and changes in a sector narrower than ``lost_min_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cfu.perception import compose_pose, relative_pose
+
+from .estimation import StampedPose
+
+__all__ = ["ScanMotionCheck"]
+
+#: Bearing bins of the per-direction comparison (1 deg; an S2 gives ~4.4 beams per bin at 1600).
+BINS = 360
+#: The tolerance grows with the range (S2: accuracy ~1 % of the range; scan-to-scan changes less).
+TOL_PER_M = 0.005
+#: A gain or mismatch verdict needs this many bins with a return in both scans (10 % of the circle):
+#: fewer (an open hall, returns beyond ``max_range_m``) constrain nothing.
+MIN_PAIRED_BINS = 36
+#: No comparison across a pose change larger than this between two scans (1 m, 0.5 rad in 0.1 s is
+#: no driving: a pose jump or a re-lock, which the pose check owns; the prediction would be noise).
+MAX_STEP_M, MAX_STEP_RAD = 1.0, 0.5
+#: The pose's motion is taken as D turned by up to this much (the best of D, D +- it): the scan's and
+#: the pose's clocks and the S2's sweep put the pose change 0.05 s apart in time at worst, 2 deg
+#: at a yaw rate changing by 0.7 rad/s within a scan (the simulator's scan is a snapshot at the
+#: revolution's start). A translation error of the same origin mismatches every hypothesis alike.
+POSE_YAW_TOL_RAD = 0.035
+CONSISTENT = 3
+
+
+class ScanMotionCheck:
+    """Successive scans against the pose change between them (see the module docstring).
+
+    Args:
+        mount: (3,) the LiDAR's pose in the robot frame (x_m, y_m, yaw_rad).
+        min_range_m, max_range_m: the returns compared (nearer: the body; farther: unmapped, and a
+            1 deg bin is wider than the tolerance there). Returns out to the driver's range still
+            count as "a return" for the dark-sector test.
+        tol_m: a bin matches within ``tol_m + TOL_PER_M * range``.
+        gain_fraction: an alternative hypothesis that matches this share of the paired bins more
+            than the pose's motion is a verdict.
+        alt_shift_m, alt_yaw_rad: the alternative hypotheses' steps from the pose's motion.
+        lost_fraction, lost_min_deg, wall_lost_margin_m: the lost-structure tests.
+        max_gap_s: the oldest reference a scan is compared with.
+    """
+
+    def __init__(self, mount, min_range_m: float, max_range_m: float, tol_m: float, gain_fraction: float, alt_shift_m: float,
+                 alt_yaw_rad: float, lost_fraction: float, lost_min_deg: float, wall_lost_margin_m: float, max_gap_s: float):
+        self.mount = np.asarray(mount, dtype=np.float64)
+        self.min_range_m, self.max_range_m = float(min_range_m), float(max_range_m)
+        self.tol_m, self.gain_fraction = float(tol_m), float(gain_fraction)
+        s, a, e = float(alt_shift_m), float(alt_yaw_rad), POSE_YAW_TOL_RAD
+        # D (+) each of these: the first CONSISTENT rows are the pose's motion within its timing error,
+        # the next is replaced by "no motion" in _compare, the rest are the alternatives.
+        self._steps = np.array([[0, 0, 0], [0, 0, e], [0, 0, -e],
+                                [0, 0, 0], [s, 0, 0], [-s, 0, 0], [0, s, 0], [0, -s, 0], [0, 0, a], [0, 0, -a]], np.float64)
+        self.lost_fraction = float(lost_fraction)
+        self.lost_min_bins = int(math.ceil(lost_min_deg * BINS / 360.0))
+        self.wall_lost_margin_m = float(wall_lost_margin_m)
+        self.max_gap_s = float(max_gap_s)
+        self._ref: tuple[float, np.ndarray, np.ndarray] | None = None  # (mid time, sensor pose (3,), points (M, 2) sensor frame)
+        self.checked = 0  # scans compared with a reference
+        self.stats: dict[str, float] = {}  # the last comparison's figures (diagnostics, the benchmark)
+
+    @staticmethod
+    def _bin(angles_rad: np.ndarray) -> np.ndarray:
+        return (np.floor(np.mod(angles_rad, 2 * np.pi) * (BINS / (2 * np.pi))).astype(np.int64)) % BINS
+
+    def check(self, ranges_m: np.ndarray, angles_rad: np.ndarray, mid_s: float, pose: StampedPose | None) -> str | None:
+        """The fault name (``lidar dark sector``, ``lidar walls lost``, ``lidar frozen``,
+        ``lidar motion mismatch``) for a scan whose mid-time is ``mid_s`` and the robot's pose
+        ``pose`` at that time, or None."""
+        r = np.asarray(ranges_m, dtype=np.float64)
+        a = np.asarray(angles_rad, dtype=np.float64)
+        if pose is None or r.shape != a.shape:
+            self._ref = None
+            return None
+        sensor = compose_pose(np.array([pose.x_m, pose.y_m, pose.yaw_rad]), self.mount)
+        returned = np.isfinite(r) & (r >= self.min_range_m)
+        near = returned & (r <= self.max_range_m)
+        pts = np.stack([r[near] * np.cos(a[near]), r[near] * np.sin(a[near])], axis=-1)
+        ref, self.stats = self._ref, {}
+        fault = None
+        if ref is not None and 0.0 < mid_s - ref[0] <= self.max_gap_s:
+            d = relative_pose(ref[1], sensor)  # the new sensor pose in the reference's frame
+            if math.hypot(d[0], d[1]) <= MAX_STEP_M and abs(d[2]) <= MAX_STEP_RAD:
+                fault = self._compare(ref[2], d, r, a, returned, near)
+                self.checked += 1
+        if fault is None:
+            self._ref = (mid_s, sensor, pts)
+        return fault
+
+    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, r, a, returned, near) -> str | None:
+        # The new scan per bin: its nearest compared return, and whether the bin has any return.
+        b = self._bin(a)
+        q = np.full(BINS, np.inf)
+        np.minimum.at(q, b[near], r[near])
+        q_any = np.full(BINS, np.inf)
+        np.minimum.at(q_any, b[returned], r[returned])
+        # The prediction under each hypothesis h: the reference's points in the frame D_h.
+        hyp = compose_pose(np.broadcast_to(d, self._steps.shape), self._steps)
+        hyp[CONSISTENT] = 0.0  # no motion
+        c, s = np.cos(hyp[:, 2:3]), np.sin(hyp[:, 2:3])
+        dx, dy = ref_pts[None, :, 0] - hyp[:, 0:1], ref_pts[None, :, 1] - hyp[:, 1:2]
+        x, y = c * dx + s * dy, -s * dx + c * dy
+        pr = np.hypot(x, y)
+        pb = self._bin(np.arctan2(y, x)) + BINS * np.arange(len(hyp))[:, None]
+        pred = np.full(len(hyp) * BINS, np.inf)
+        np.minimum.at(pred, pb.ravel(), pr.ravel())
+        pred = pred.reshape(len(hyp), BINS)
+        neigh = np.stack([np.roll(pred, 1, axis=1), pred, np.roll(pred, -1, axis=1)])  # (3, H, BINS)
+        with np.errstate(invalid="ignore"):
+            err = np.min(np.abs(neigh - q[None, None, :]), axis=0)  # (H, BINS); inf where either side is empty
+        matched = (err <= self.tol_m + TOL_PER_M * q).sum(axis=1)
+        paired = int((np.isfinite(q) & np.isfinite(pred[0])).sum())
+        consistent = int(matched[:CONSISTENT].max())
+        # Lost structure under D: a wall predicted in the bin and both neighbours.
+        walls = np.all(neigh[:, 0] <= self.max_range_m, axis=0)
+        n_walls = int(walls.sum())
+        dark = int((walls & ~np.isfinite(q_any)).sum())
+        beyond = int((walls & np.isfinite(q_any) & (q_any > neigh[:, 0].max(axis=0) + self.wall_lost_margin_m)).sum())
+        gain = (matched[CONSISTENT:] - consistent) / max(paired, 1)
+        best = int(np.argmax(gain))
+        self.stats = {"paired": paired, "matched_D": consistent, "matched_still": int(matched[CONSISTENT]), "gain": float(gain[best]),
+                      "best": best, "walls": n_walls, "dark": dark, "beyond": beyond}
+        lost = max(self.lost_min_bins, self.lost_fraction * n_walls)
+        if dark >= lost:
+            return "lidar dark sector"
+        if beyond >= lost:
+            return "lidar walls lost"
+        if paired >= MIN_PAIRED_BINS and gain[best] >= self.gain_fraction:
+            return "lidar frozen" if best == 0 else "lidar motion mismatch"
+        return None
