@@ -281,7 +281,7 @@ class ControlCore:
         fault = self.lidar_check.check(scan.ranges_m, self.poses.latest)
         if not fault and self.scan_motion_check is not None:
             mid_s = scan.stamp_s - 0.5 * scan.duration_s
-            fault = self.scan_motion_check.check(scan.ranges_m, scan.angles_rad, mid_s, self.poses.at(mid_s))
+            fault = self.scan_motion_check.check(scan.ranges_m, scan.angles_rad, mid_s, scan.duration_s, self.poses.at)
         if fault:
             self.safety.latch(fault)
             return  # an implausible scan is not used

@@ -45,6 +45,7 @@ slower than the hypotheses' steps per scan, and changes in a sector narrower tha
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -70,6 +71,15 @@ MAX_STEP_M, MAX_STEP_RAD = 1.0, 0.5
 #: revolution's start). A translation error of the same origin mismatches every hypothesis alike.
 POSE_YAW_TOL_RAD = 0.035
 CONSISTENT = 3
+#: A scan is compared only while the poses reach its end but for this (Vicon at 100 Hz and its
+#: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
+#: last pose held still would read as a scan that moves while the robot does not.
+POSE_LAG_S = 0.03
+#: Returns nearer than this are not compared, and a wall predicted nearer does not count for the
+#: lost-structure tests: what is that near is a person at the robot (at a robot's speed beside it,
+#: it matches "no motion"; at the window, nearer than the S2's 5 cm, it reads no return) or the
+#: robot's own cover, not the structure that the pose's motion must explain.
+STRUCTURE_MIN_M = 0.5
 
 
 class ScanMotionCheck:
@@ -102,54 +112,75 @@ class ScanMotionCheck:
         self.lost_min_bins = int(math.ceil(lost_min_deg * BINS / 360.0))
         self.wall_lost_margin_m = float(wall_lost_margin_m)
         self.max_gap_s = float(max_gap_s)
-        self._ref: tuple[float, np.ndarray, np.ndarray] | None = None  # (mid time, sensor pose (3,), points (M, 2) sensor frame)
+        # (mid time, sensor pose (3,), points (M, 2) sensor frame, velocity (vx, vy, yaw rate))
+        self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.checked = 0  # scans compared with a reference
+        self.uncovered = 0  # scans not compared: the poses did not reach their end (a stale pose source)
+        self.unsteady = 0  # of those, compared without the motion verdict (the velocity changed too fast)
         self.stats: dict[str, float] = {}  # the last comparison's figures (diagnostics, the benchmark)
 
     @staticmethod
     def _bin(angles_rad: np.ndarray) -> np.ndarray:
-        return (np.floor(np.mod(angles_rad, 2 * np.pi) * (BINS / (2 * np.pi))).astype(np.int64)) % BINS
+        """Bin indices of angles in [-pi, 3 pi) (float32: the hot path)."""
+        return (((angles_rad + np.float32(np.pi)) * np.float32(BINS / (2 * np.pi))).astype(np.int32)) % BINS
 
-    def check(self, ranges_m: np.ndarray, angles_rad: np.ndarray, mid_s: float, pose: StampedPose | None) -> str | None:
+    def check(self, ranges_m: np.ndarray, angles_rad: np.ndarray, mid_s: float, duration_s: float,
+              pose_at: Callable[[float], StampedPose | None]) -> str | None:
         """The fault name (``lidar dark sector``, ``lidar walls lost``, ``lidar frozen``,
-        ``lidar motion mismatch``) for a scan whose mid-time is ``mid_s`` and the robot's pose
-        ``pose`` at that time, or None."""
-        r = np.asarray(ranges_m, dtype=np.float64)
-        a = np.asarray(angles_rad, dtype=np.float64)
-        if pose is None or r.shape != a.shape:
+        ``lidar motion mismatch``) for a scan (``(N,)`` ranges and CCW angles, sensor frame) whose
+        mid-time is ``mid_s``, or None. ``pose_at(t)``: the robot's pose at ``t`` (the pose buffer's
+        interpolation), at the mid-time and half a scan either side (the velocity)."""
+        r = np.asarray(ranges_m, dtype=np.float32)
+        a = np.asarray(angles_rad, dtype=np.float32)
+        h = 0.5 * duration_s if duration_s > 0.0 else 0.05
+        pose, before, after = pose_at(mid_s), pose_at(mid_s - h), pose_at(mid_s + h)
+        if pose is None or before is None or after is None or r.shape != a.shape:
             self._ref = None
             return None
+        if after.stamp_s < mid_s + h - POSE_LAG_S or after.stamp_s - before.stamp_s <= 0.0:
+            self.uncovered += 1  # the pose there is not known (yet): no comparison, the reference stays
+            return None
         sensor = compose_pose(np.array([pose.x_m, pose.y_m, pose.yaw_rad]), self.mount)
-        returned = np.isfinite(r) & (r >= self.min_range_m)
-        near = returned & (r <= self.max_range_m)
-        pts = np.stack([r[near] * np.cos(a[near]), r[near] * np.sin(a[near])], axis=-1)
+        # the robot's velocity (world frame) and yaw rate at the mid-time
+        vel = np.array([after.x_m - before.x_m, after.y_m - before.y_m,
+                        (after.yaw_rad - before.yaw_rad + math.pi) % (2 * math.pi) - math.pi]) / (after.stamp_s - before.stamp_s)
+        returned = np.isfinite(r) & (r > 0.0)  # any return, the body's included: not dark
+        near = returned & (r >= self.min_range_m) & (r <= self.max_range_m)
+        pts = np.stack([r[near] * np.cos(a[near]), r[near] * np.sin(a[near])], axis=-1)  # (M, 2) float32
         ref, self.stats = self._ref, {}
         fault = None
         if ref is not None and 0.0 < mid_s - ref[0] <= self.max_gap_s:
             d = relative_pose(ref[1], sensor)  # the new sensor pose in the reference's frame
             if math.hypot(d[0], d[1]) <= MAX_STEP_M and abs(d[2]) <= MAX_STEP_RAD:
-                fault = self._compare(ref[2], d, r, a, returned, near)
+                # the pose change's error from the scans' timing: half a scan times the change of velocity
+                err_xy = h * math.hypot(vel[0] - ref[3][0], vel[1] - ref[3][1])
+                err_yaw = h * abs(vel[2] - ref[3][2])
+                steady = err_xy <= self.tol_m and err_yaw <= POSE_YAW_TOL_RAD
+                fault = self._compare(ref[2], d, r, a, returned, near, steady)
                 self.checked += 1
+                self.unsteady += not steady
         if fault is None:
-            self._ref = (mid_s, sensor, pts)
+            self._ref = (mid_s, sensor, pts, vel)
         return fault
 
-    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, r, a, returned, near) -> str | None:
+    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, r, a, returned, near, steady: bool) -> str | None:
         # The new scan per bin: its nearest compared return, and whether the bin has any return.
         b = self._bin(a)
-        q = np.full(BINS, np.inf)
+        q = np.full(BINS, np.inf, np.float32)
         np.minimum.at(q, b[near], r[near])
-        q_any = np.full(BINS, np.inf)
+        q_any = np.full(BINS, np.inf, np.float32)
         np.minimum.at(q_any, b[returned], r[returned])
+        q[q < STRUCTURE_MIN_M] = np.inf
         # The prediction under each hypothesis h: the reference's points in the frame D_h.
         hyp = compose_pose(np.broadcast_to(d, self._steps.shape), self._steps)
         hyp[CONSISTENT] = 0.0  # no motion
+        hyp = hyp.astype(np.float32)
         c, s = np.cos(hyp[:, 2:3]), np.sin(hyp[:, 2:3])
         dx, dy = ref_pts[None, :, 0] - hyp[:, 0:1], ref_pts[None, :, 1] - hyp[:, 1:2]
         x, y = c * dx + s * dy, -s * dx + c * dy
         pr = np.hypot(x, y)
         pb = self._bin(np.arctan2(y, x)) + BINS * np.arange(len(hyp))[:, None]
-        pred = np.full(len(hyp) * BINS, np.inf)
+        pred = np.full(len(hyp) * BINS, np.inf, np.float32)
         np.minimum.at(pred, pb.ravel(), pr.ravel())
         pred = pred.reshape(len(hyp), BINS)
         neigh = np.stack([np.roll(pred, 1, axis=1), pred, np.roll(pred, -1, axis=1)])  # (3, H, BINS)
@@ -159,19 +190,19 @@ class ScanMotionCheck:
         paired = int((np.isfinite(q) & np.isfinite(pred[0])).sum())
         consistent = int(matched[:CONSISTENT].max())
         # Lost structure under D: a wall predicted in the bin and both neighbours.
-        walls = np.all(neigh[:, 0] <= self.max_range_m, axis=0)
+        walls = np.all((neigh[:, 0] <= self.max_range_m) & (neigh[:, 0] >= STRUCTURE_MIN_M), axis=0)
         n_walls = int(walls.sum())
         dark = int((walls & ~np.isfinite(q_any)).sum())
         beyond = int((walls & np.isfinite(q_any) & (q_any > neigh[:, 0].max(axis=0) + self.wall_lost_margin_m)).sum())
         gain = (matched[CONSISTENT:] - consistent) / max(paired, 1)
         best = int(np.argmax(gain))
         self.stats = {"paired": paired, "matched_D": consistent, "matched_still": int(matched[CONSISTENT]), "gain": float(gain[best]),
-                      "best": best, "walls": n_walls, "dark": dark, "beyond": beyond}
+                      "best": best, "walls": n_walls, "dark": dark, "beyond": beyond, "steady": steady}
         lost = max(self.lost_min_bins, self.lost_fraction * n_walls)
         if dark >= lost:
             return "lidar dark sector"
         if beyond >= lost:
             return "lidar walls lost"
-        if paired >= MIN_PAIRED_BINS and gain[best] >= self.gain_fraction:
+        if steady and paired >= MIN_PAIRED_BINS and gain[best] >= self.gain_fraction:
             return "lidar frozen" if best == 0 else "lidar motion mismatch"
         return None
