@@ -75,6 +75,9 @@ CONSISTENT = 3
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
 POSE_LAG_S = 0.03
+#: A reference that the robot has not moved away from (2 x ``tol_m``, 2 x ``POSE_YAW_TOL_RAD``) is
+#: kept until it is this old (two scans at 10 Hz), and compared with the next scan.
+REF_HOLD_S = 0.15
 #: Returns nearer than this are not compared, and a wall predicted nearer does not count for the
 #: lost-structure tests: what is that near is a person at the robot (at a robot's speed beside it,
 #: it matches "no motion"; at the window, nearer than the S2's 5 cm, it reads no return) or the
@@ -148,7 +151,7 @@ class ScanMotionCheck:
         near = returned & (r >= self.min_range_m) & (r <= self.max_range_m)
         pts = np.stack([r[near] * np.cos(a[near]), r[near] * np.sin(a[near])], axis=-1)  # (M, 2) float32
         ref, self.stats = self._ref, {}
-        fault = None
+        fault, keep = None, False
         if ref is not None and 0.0 < mid_s - ref[0] <= self.max_gap_s:
             d = relative_pose(ref[1], sensor)  # the new sensor pose in the reference's frame
             if math.hypot(d[0], d[1]) <= MAX_STEP_M and abs(d[2]) <= MAX_STEP_RAD:
@@ -156,14 +159,18 @@ class ScanMotionCheck:
                 err_xy = h * math.hypot(vel[0] - ref[3][0], vel[1] - ref[3][1])
                 err_yaw = h * abs(vel[2] - ref[3][2])
                 steady = err_xy <= self.tol_m and err_yaw <= POSE_YAW_TOL_RAD
-                fault = self._compare(ref[2], d, r, a, returned, near, steady)
+                moved = math.hypot(d[0], d[1]) >= 2.0 * self.tol_m or abs(d[2]) >= 2.0 * POSE_YAW_TOL_RAD
+                fault = self._compare(ref[2], d, r, a, returned, near, steady, moved)
                 self.checked += 1
                 self.unsteady += not steady
-        if fault is None:
+                # creeping: keep the reference a scan longer, so that a stuck scan meets a pose change
+                # it can be told from (2 x tol_m in two scans: >= 0.3 m/s)
+                keep = not moved and mid_s - ref[0] < REF_HOLD_S
+        if fault is None and not keep:
             self._ref = (mid_s, sensor, pts, vel)
         return fault
 
-    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, r, a, returned, near, steady: bool) -> str | None:
+    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, r, a, returned, near, steady: bool, moved: bool) -> str | None:
         # The new scan per bin: its nearest compared return, and whether the bin has any return.
         b = self._bin(a)
         q = np.full(BINS, np.inf, np.float32)
@@ -188,7 +195,9 @@ class ScanMotionCheck:
             err = np.min(np.abs(neigh - q[None, None, :]), axis=0)  # (H, BINS); inf where either side is empty
         matched = (err <= self.tol_m + TOL_PER_M * q).sum(axis=1)
         paired = int((np.isfinite(q) & np.isfinite(pred[0])).sum())
-        consistent = int(matched[:CONSISTENT].max())
+        # "No motion" is an alternative only when the pose moved more than its noise: nearer, it is the
+        # pose's own hypothesis (and it would win on sampling alone: the same beams in the same bins).
+        consistent = int(matched[:CONSISTENT + (not moved)].max())
         # Lost structure under D: a wall predicted in the bin and both neighbours.
         walls = np.all((neigh[:, 0] <= self.max_range_m) & (neigh[:, 0] >= STRUCTURE_MIN_M), axis=0)
         n_walls = int(walls.sum())
