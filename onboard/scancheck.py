@@ -15,14 +15,18 @@ the robot's pose at the mid-time composed with ``lidar.mount``) and compares per
   ``tol_m + TOL_PER_M * range`` of the prediction in that bin or either neighbour (the neighbours
   absorb the 1 deg binning, the pose's timing error during a turn and the bins at an oblique wall,
   where the range changes fast with the bearing);
-* **hypotheses**: the pose's motion ``D``, no motion at all, and ``D`` moved by +-``alt_shift_m``
-  along x and y and by +-``alt_yaw_rad``. A genuine scan matches ``D`` best: its matched bins are
+* **hypotheses**: the pose's motion ``D`` (within its timing error: the best of ``D`` and ``D``
+  turned by +-``POSE_YAW_TOL_RAD``), no motion at all, and ``D`` moved by +-``alt_shift_m`` along x
+  and y and turned by +-``alt_yaw_rad``. A genuine scan matches ``D`` best: its matched bins are
   those of the world. If another hypothesis explains ``gain_fraction`` of the paired bins more
   than ``D`` does, the scan moved otherwise than the pose said: ``lidar frozen`` when the winner is
-  "no motion" (the scan stays while the pose moves: a stuck buffer, with or without jitter), else
-  ``lidar motion mismatch`` (the scan moves while the pose does not, or otherwise than it).
-  Comparing hypotheses, not an absolute residual, keeps people out of it: a person moving across
-  the scan mismatches every hypothesis alike, and the walls decide;
+  "no motion" (the scan stays while the pose moves: a stuck buffer, with or without jitter; "no
+  motion" is an alternative only once the pose moved 2 x ``tol_m`` or 2 x ``POSE_YAW_TOL_RAD``
+  from the reference, nearer it is the pose's own hypothesis), else ``lidar motion mismatch`` (the
+  scan moves while the pose does not, or otherwise than it). Comparing hypotheses, not an
+  absolute residual, keeps people out of it: a person moving across the scan mismatches every
+  hypothesis alike, and the walls decide. The verdict waits while the velocity changes faster than
+  the timing error allows (``steady``);
 * **lost structure**: bins where the prediction has a wall within ``max_range_m`` (every
   neighbour) and the new scan has no return at all (``lidar dark sector``), or its return lies
   more than ``wall_lost_margin_m`` beyond the prediction and both neighbours (``lidar walls lost``:
@@ -34,12 +38,16 @@ One disagreeing pair latches (the fault names the pair's verdict): the next tick
 that starts in a revolution is caught by the end of the next one and a tick later, <= 0.1 + 0.1 +
 0.1 s at 10 Hz (docs/safety.md). A scan the check refuses does not become the reference: the next
 one is compared with the last scan that passed, while that is at most ``max_gap_s`` old (older, the
-new scan becomes the reference unchecked: after a gap or a fault the prediction is stale).
+new scan becomes the reference unchecked: after a gap or a fault the prediction is stale). While
+the robot creeps, a reference it has not moved away from is kept a scan longer (``REF_HOLD_S``),
+so that a stuck buffer meets a pose change it can be told from. A scan whose end the poses do
+not reach (``POSE_LAG_S``: the pose source stopped) is not compared.
 
 What it cannot see: motion along a featureless corridor (every hypothesis along it matches alike:
 the gain test stays silent, as a scan matcher would), a stuck buffer while the robot moves less than
-about twice the tolerance per scan (``D`` and "no motion" predict the same), a scene that drifts
-slower than the hypotheses' steps per scan, and changes in a sector narrower than ``lost_min_deg``.
+2 x ``tol_m`` in two scans (below 0.3 m/s: ``D`` and "no motion" predict the same; the exact repeat
+is still :class:`LidarPlausibility`'s), a scene that drifts slower than the hypotheses' steps per
+scan, and changes in a sector narrower than ``lost_min_deg``.
 """
 
 from __future__ import annotations
@@ -70,7 +78,7 @@ MAX_STEP_M, MAX_STEP_RAD = 1.0, 0.5
 #: at a yaw rate changing by 0.7 rad/s within a scan (the simulator's scan is a snapshot at the
 #: revolution's start). A translation error of the same origin mismatches every hypothesis alike.
 POSE_YAW_TOL_RAD = 0.035
-CONSISTENT = 3
+CONSISTENT = 3  # the hypotheses of the pose's motion (the first rows); the next one is "no motion"
 #: A scan is compared only while the poses reach its end but for this (Vicon at 100 Hz and its
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
