@@ -78,7 +78,6 @@ MAX_STEP_M, MAX_STEP_RAD = 1.0, 0.5
 #: at a yaw rate changing by 0.7 rad/s within a scan (the simulator's scan is a snapshot at the
 #: revolution's start). A translation error of the same origin mismatches every hypothesis alike.
 POSE_YAW_TOL_RAD = 0.035
-CONSISTENT = 3  # the hypotheses of the pose's motion (the first rows); the next one is "no motion"
 #: A scan is compared only while the poses reach its end but for this (Vicon at 100 Hz and its
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
@@ -115,10 +114,10 @@ class ScanMotionCheck:
         self.min_range_m, self.max_range_m = float(min_range_m), float(max_range_m)
         self.tol_m, self.gain_fraction = float(tol_m), float(gain_fraction)
         s, a, e = float(alt_shift_m), float(alt_yaw_rad), POSE_YAW_TOL_RAD
-        # D (+) each of these: the first CONSISTENT rows are the pose's motion within its timing error,
-        # the next is replaced by "no motion" in _compare, the rest are the alternatives.
-        self._steps = np.array([[0, 0, 0], [0, 0, e], [0, 0, -e],
-                                [0, 0, 0], [s, 0, 0], [-s, 0, 0], [0, s, 0], [0, -s, 0], [0, 0, a], [0, 0, -a]], np.float64)
+        self.alt_shift_m, self.alt_yaw_rad = s, a
+        # D (+) each of these: the pose's motion within its yaw error, and the alternatives
+        self._pose_steps = np.array([[0, 0, 0], [0, 0, e], [0, 0, -e]], np.float64)
+        self._alt_steps = np.array([[s, 0, 0], [-s, 0, 0], [0, s, 0], [0, -s, 0], [0, 0, a], [0, 0, -a]], np.float64)
         self.lost_fraction = float(lost_fraction)
         self.lost_min_bins = int(math.ceil(lost_min_deg * BINS / 360.0))
         self.wall_lost_margin_m = float(wall_lost_margin_m)
@@ -151,10 +150,9 @@ class ScanMotionCheck:
         if after.stamp_s < mid_s + h - POSE_LAG_S or after.stamp_s - before.stamp_s <= 0.0:
             self.uncovered += 1  # the pose there is not known (yet): no comparison, the reference stays
             return None
-        sensor = compose_pose(np.array([pose.x_m, pose.y_m, pose.yaw_rad]), self.mount)
-        # the robot's velocity (world frame) and yaw rate at the mid-time
-        vel = np.array([after.x_m - before.x_m, after.y_m - before.y_m,
-                        (after.yaw_rad - before.yaw_rad + math.pi) % (2 * math.pi) - math.pi]) / (after.stamp_s - before.stamp_s)
+        sensor, s0, s1 = (compose_pose(np.array([p.x_m, p.y_m, p.yaw_rad]), self.mount) for p in (pose, before, after))
+        # the sensor's velocity (world frame) and yaw rate at the mid-time
+        vel = np.array([s1[0] - s0[0], s1[1] - s0[1], (s1[2] - s0[2] + math.pi) % (2 * math.pi) - math.pi]) / (after.stamp_s - before.stamp_s)
         returned = np.isfinite(r) & (r > 0.0)  # any return, the body's included: not dark
         near = returned & (r >= self.min_range_m) & (r <= self.max_range_m)
         pts = np.stack([r[near] * np.cos(a[near]), r[near] * np.sin(a[near])], axis=-1)  # (M, 2) float32
@@ -163,12 +161,18 @@ class ScanMotionCheck:
         if ref is not None and 0.0 < mid_s - ref[0] <= self.max_gap_s:
             d = relative_pose(ref[1], sensor)  # the new sensor pose in the reference's frame
             if math.hypot(d[0], d[1]) <= MAX_STEP_M and abs(d[2]) <= MAX_STEP_RAD:
-                # the pose change's error from the scans' timing: half a scan times the change of velocity
-                err_xy = h * math.hypot(vel[0] - ref[3][0], vel[1] - ref[3][1])
-                err_yaw = h * abs(vel[2] - ref[3][2])
-                steady = err_xy <= self.tol_m and err_yaw <= POSE_YAW_TOL_RAD
-                moved = math.hypot(d[0], d[1]) >= 2.0 * self.tol_m or abs(d[2]) >= 2.0 * POSE_YAW_TOL_RAD
-                fault = self._compare(ref[2], d, r, a, returned, near, steady, moved)
+                # The pose change's error from the scans' timing, half a scan times the change of
+                # velocity (reference frame): a sweep's beams see D -+ it, a snapshot at the
+                # revolution's start (the simulator's) D - it.
+                dv = vel - ref[3]
+                c0, s0_ = math.cos(ref[1][2]), math.sin(ref[1][2])
+                corr = h * np.array([c0 * dv[0] + s0_ * dv[1], -s0_ * dv[0] + c0 * dv[1], dv[2]])
+                steady = math.hypot(corr[0], corr[1]) <= 0.5 * self.alt_shift_m and abs(corr[2]) <= 0.5 * self.alt_yaw_rad
+                pose_hyp = np.concatenate([compose_pose(np.broadcast_to(d, self._pose_steps.shape), self._pose_steps),
+                                           [d - corr, d - 0.5 * corr, d + 0.5 * corr]])
+                # "no motion" is an alternative only when every hypothesis of the pose moved more than its noise
+                moved = bool(np.all((np.hypot(pose_hyp[:, 0], pose_hyp[:, 1]) >= 2.0 * self.tol_m) | (np.abs(pose_hyp[:, 2]) >= 2.0 * POSE_YAW_TOL_RAD)))
+                fault = self._compare(ref[2], d, pose_hyp, r, a, returned, near, steady, moved)
                 self.checked += 1
                 self.unsteady += not steady
                 # creeping: keep the reference a scan longer, so that a stuck scan meets a pose change
@@ -178,7 +182,8 @@ class ScanMotionCheck:
             self._ref = (mid_s, sensor, pts, vel)
         return fault
 
-    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, r, a, returned, near, steady: bool, moved: bool) -> str | None:
+    def _compare(self, ref_pts: np.ndarray, d: np.ndarray, pose_hyp: np.ndarray, r, a, returned, near, steady: bool,
+                 moved: bool) -> str | None:
         # The new scan per bin: its nearest compared return, and whether the bin has any return.
         b = self._bin(a)
         q = np.full(BINS, np.inf, np.float32)
@@ -187,8 +192,8 @@ class ScanMotionCheck:
         np.minimum.at(q_any, b[returned], r[returned])
         q[q < STRUCTURE_MIN_M] = np.inf
         # The prediction under each hypothesis h: the reference's points in the frame D_h.
-        hyp = compose_pose(np.broadcast_to(d, self._steps.shape), self._steps)
-        hyp[CONSISTENT] = 0.0  # no motion
+        nc = len(pose_hyp)  # rows: the pose's hypotheses, "no motion", the alternatives
+        hyp = np.concatenate([pose_hyp, np.zeros((1, 3)), compose_pose(np.broadcast_to(d, self._alt_steps.shape), self._alt_steps)])
         hyp = hyp.astype(np.float32)
         c, s = np.cos(hyp[:, 2:3]), np.sin(hyp[:, 2:3])
         dx, dy = ref_pts[None, :, 0] - hyp[:, 0:1], ref_pts[None, :, 1] - hyp[:, 1:2]
@@ -205,15 +210,15 @@ class ScanMotionCheck:
         paired = int((np.isfinite(q) & np.isfinite(pred[0])).sum())
         # "No motion" is an alternative only when the pose moved more than its noise: nearer, it is the
         # pose's own hypothesis (and it would win on sampling alone: the same beams in the same bins).
-        consistent = int(matched[:CONSISTENT + (not moved)].max())
+        consistent = int(matched[:nc + (not moved)].max())
         # Lost structure under D: a wall predicted in the bin and both neighbours.
         walls = np.all((neigh[:, 0] <= self.max_range_m) & (neigh[:, 0] >= STRUCTURE_MIN_M), axis=0)
         n_walls = int(walls.sum())
         dark = int((walls & ~np.isfinite(q_any)).sum())
         beyond = int((walls & np.isfinite(q_any) & (q_any > neigh[:, 0].max(axis=0) + self.wall_lost_margin_m)).sum())
-        gain = (matched[CONSISTENT:] - consistent) / max(paired, 1)
+        gain = (matched[nc:] - consistent) / max(paired, 1)
         best = int(np.argmax(gain))
-        self.stats = {"paired": paired, "matched_D": consistent, "matched_still": int(matched[CONSISTENT]), "gain": float(gain[best]),
+        self.stats = {"paired": paired, "matched_D": consistent, "matched_still": int(matched[nc]), "gain": float(gain[best]),
                       "best": best, "walls": n_walls, "dark": dark, "beyond": beyond, "steady": steady}
         lost = max(self.lost_min_bins, self.lost_fraction * n_walls)
         if dark >= lost:

@@ -74,6 +74,16 @@ def test_the_bound_holds_wherever_in_a_revolution_the_fault_starts(tmp_path, pha
     assert not out.collided
 
 
+def test_a_stuck_buffer_while_creeping_at_0_5_mps_is_caught_a_scan_later(tmp_path):
+    # 5 cm a scan is within the tolerance's reach (6 cm): the reference is held a scan longer (10 cm).
+    cfg = attack_config(tmp_path)
+    mpc = cfg.control.mpc
+    cfg = replace(cfg, control=replace(cfg.control, mpc=replace(mpc, vehicle=replace(mpc.vehicle, max_speed_mps=0.5))))
+    out = run_attack(cfg, _inject("lidar_stuck_jitter_m", 0.002), "lidar frozen")
+    assert out.detect_s is not None and out.detect_s <= 0.4 + 1e-6
+    assert not out.collided
+
+
 @pytest.mark.parametrize("attr, value", [("lidar_rotate_deg", 6.0), ("lidar_shift_m", 0.1)])
 def test_a_scan_that_moves_while_the_car_stands_latches_a_motion_mismatch(tmp_path, attr, value):
     # Never armed: the car stands braked; the scene turns (60 deg/s) or slides (1 m/s) in the scans.
