@@ -93,13 +93,16 @@ def run_one(name: str, t_fault_s: float, time_limit_s: float, run_dir: Path, mpc
             if "detect" not in marks and record["t"] >= inj.t_fault and record.get("brake") and expected in record.get("reason", ""):
                 marks["detect"] = record["t"] - inj.t_fault
         runtime.on_cycle = on_cycle
-        marks["plant"] = plant
+        marks["plant"], marks["check"] = plant, runtime.core.scan_motion_check
 
     res = asyncio.run(run_sim(cfg, run_dir, time_limit_s=t_fault_s + time_limit_s, hooks=hooks))
-    plant = marks["plant"]
+    plant, check = marks["plant"], marks["check"]
     return {"fault": name, "expected": expected, "detect_s": None if "detect" not in marks else round(marks["detect"], 3),
             "after_fault_m": round(plant.distance_m - marks.get("fault_m", plant.distance_m), 3), "collided": bool(plant.collided),
-            "faults": {k: v for k, v in res.summary.faults.items() if k.startswith("fault:")}}
+            "faults": {k: v for k, v in res.summary.faults.items() if k.startswith("fault:")},
+            # the scans compared, those whose end the poses did not reach, those without the motion verdict
+            "compared": None if check is None else check.checked, "uncovered": None if check is None else check.uncovered,
+            "unsteady": None if check is None else check.unsteady}
 
 
 def main() -> None:
@@ -133,7 +136,8 @@ def main() -> None:
                 row["os_threads"] = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else None
                 rows.append(row)
                 print(f"{name:9s} run {i}: detect {row['detect_s']} s ({row['expected']}), after the fault {row['after_fault_m']} m, "
-                      f"collided {row['collided']}, faults {row['faults']}", flush=True)
+                      f"collided {row['collided']}, faults {row['faults']}, scans compared {row['compared']} "
+                      f"(uncovered {row['uncovered']}, unsteady {row['unsteady']})", flush=True)
         m_end = machine()
     finally:
         for pr in procs:

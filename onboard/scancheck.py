@@ -25,7 +25,8 @@ the robot's pose at the mid-time composed with ``lidar.mount``) and compares per
   from the reference, nearer it is the pose's own hypothesis), else ``lidar motion mismatch`` (the
   scan moves while the pose does not, or otherwise than it). Comparing hypotheses, not an
   absolute residual, keeps people out of it: a person moving across the scan mismatches every
-  hypothesis alike, and the walls decide. The verdict waits while the velocity changes faster than
+  hypothesis alike, and the walls decide; and the winner must explain ``EXPLAINED_FRACTION`` of
+  what the pose's motion leaves unmatched (a dense crowd walking one way leaves most of it). The verdict waits while the velocity changes faster than
   the timing error allows (``steady``);
 * **lost structure**: bins where the prediction has a wall within ``max_range_m`` (every
   neighbour) and the new scan has no return at all (``lidar dark sector``), or its return lies
@@ -78,6 +79,13 @@ MAX_STEP_M, MAX_STEP_RAD = 1.0, 0.5
 #: at a yaw rate changing by 0.7 rad/s within a scan (the simulator's scan is a snapshot at the
 #: revolution's start). A translation error of the same origin mismatches every hypothesis alike.
 POSE_YAW_TOL_RAD = 0.035
+#: A verdict needs the winning alternative to explain this share of the bins that the pose's motion
+#: leaves unmatched, not only more bins: a scan that moved as a whole leaves little to either side
+#: (lockstep: stuck 100 %, turning 6 deg a scan 87-98 %, sliding 0.1 m a scan 87 %), while a dense
+#: crowd walking one way, which an alternative may follow in its bins, leaves the people's residual
+#: to every hypothesis (the crowd evaluation's 0.3 people/m^2 crossing: 41 % at the largest gain,
+#: 0.21; the largest share, 78 %, at a gain of 0.12).
+EXPLAINED_FRACTION = 0.7
 #: A scan is compared only while the poses reach its end but for this (Vicon at 100 Hz and its
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
@@ -225,6 +233,9 @@ class ScanMotionCheck:
             return "lidar dark sector"
         if beyond >= lost:
             return "lidar walls lost"
-        if steady and paired >= MIN_PAIRED_BINS and gain[best] >= self.gain_fraction:
+        residual_pose, residual_best = paired - consistent, paired - int(matched[nc + best])
+        self.stats["explained"] = 1.0 - residual_best / max(residual_pose, 1)
+        if (steady and paired >= MIN_PAIRED_BINS and gain[best] >= self.gain_fraction
+                and residual_best <= (1.0 - EXPLAINED_FRACTION) * residual_pose):
             return "lidar frozen" if best == 0 else "lidar motion mismatch"
         return None

@@ -136,6 +136,19 @@ def test_people_walking_around_a_driving_robot_raise_none_of_the_scan_faults(tmp
     assert sim.core.scan_motion_check.checked >= 100
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_dense_crowd_crossing_the_robot_s_path_raises_none_of_the_scan_faults(seed):
+    # The crowd evaluation's crossing (docs/people.md): 0.3 people/m^2 in two streams across the
+    # path, not avoiding the robot; people fill up to 40 % of the bins and walk one way (in these,
+    # the largest gain an alternative reached was 0.16 of the 0.2).
+    from onboard.crowd_eval import CrowdEvalConfig, episode
+
+    cfg = CrowdEvalConfig(crossings=1, reactive=(False,), controllers=("mppi",), variants=("people",), time_limit_s=6.0,
+                          budget=256, density_per_m2=0.3, plots=False)
+    row = episode(cfg, {"seed": seed, "controller": "mppi", "variant": "people", "reactive": False})
+    assert {k: v for k, v in row["faults"].items() if k.split(":", 1)[-1] in SCAN_FAULTS} == {}
+
+
 def _room_scan(x_m: float, people=(), n: int = 1600):
     """Ranges (n,) from (x_m, 0) inside a 10 x 6 m room centred on the origin, with discs (x, y, r)."""
     a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
