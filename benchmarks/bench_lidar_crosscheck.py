@@ -4,7 +4,8 @@
 Vicon over loopback UDP, the VESC on a virtual CAN bus) in the attack suite's set-up
 (tests/attack_helpers.py: no map, goal 9 m ahead, a block in the way, 1 m/s), with each lying
 LiDAR switched on ``--t-fault`` seconds after the first control cycle and ``--load`` busy-loop
-processes competing for the cores. Prints, per fault and run, the time from the fault's start to
+processes competing for the cores. The safety layer latches as on the robot (no automatic re-arm,
+which ``--sim`` otherwise has). Prints, per fault and run, the time from the fault's start to
 the first braking cycle that names the expected fault (None: not caught before the time limit),
 the distance driven after the fault and whether the car hit the block.
 
@@ -32,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks"), str(ROOT / "tests")]
 from attack_helpers import attack_config  # noqa: E402
 from common import dump, machine  # noqa: E402
 
@@ -79,6 +80,8 @@ def run_one(name: str, t_fault_s: float, time_limit_s: float, run_dir: Path, mpc
     injector: list[_Injector] = []
 
     def hooks(runtime, world):
+        # the robot's latching, as the attack suite's configuration has it (run_sim arms automatically)
+        runtime.core.safety.auto_rearm = False
         inj = _Injector(world["lidar"].ranges_provider, fn)
         world["lidar"].ranges_provider = inj
         injector.append(inj)
