@@ -15,8 +15,10 @@ the robot's pose at the mid-time composed with ``lidar.mount``) and compares per
   ``tol_m + TOL_PER_M * range`` of the prediction in that bin or either neighbour (the neighbours
   absorb the 1 deg binning, the pose's timing error during a turn and the bins at an oblique wall,
   where the range changes fast with the bearing);
-* **hypotheses**: the pose's motion ``D`` (within its timing error: the best of ``D`` and ``D``
-  turned by +-``POSE_YAW_TOL_RAD``), no motion at all, and ``D`` moved by +-``alt_shift_m`` along x
+* **hypotheses**: the pose's motion ``D`` (within its timing error: the best of ``D``, ``D``
+  turned by +-``POSE_YAW_TOL_RAD``, and ``D`` -+ half a scan times the change of velocity between
+  the scans, which a sweep's beams see and the simulator's snapshot at the revolution's start
+  sees fully), no motion at all, and ``D`` moved by +-``alt_shift_m`` along x
   and y and turned by +-``alt_yaw_rad``. A genuine scan matches ``D`` best: its matched bins are
   those of the world. If another hypothesis explains ``gain_fraction`` of the paired bins more
   than ``D`` does, the scan moved otherwise than the pose said: ``lidar frozen`` when the winner is
@@ -26,8 +28,9 @@ the robot's pose at the mid-time composed with ``lidar.mount``) and compares per
   scan moves while the pose does not, or otherwise than it). Comparing hypotheses, not an
   absolute residual, keeps people out of it: a person moving across the scan mismatches every
   hypothesis alike, and the walls decide; and the winner must explain ``EXPLAINED_FRACTION`` of
-  what the pose's motion leaves unmatched (a dense crowd walking one way leaves most of it). The verdict waits while the velocity changes faster than
-  the timing error allows (``steady``);
+  what the pose's motion leaves unmatched (a dense crowd walking one way leaves most of it).
+  The verdict waits (``steady`` false) while the velocity changes by more than 1 m/s or the yaw
+  rate by more than 0.7 rad/s between the scans: the timing hypotheses are first-order;
 * **lost structure**: bins where the prediction has a wall within ``max_range_m`` (every
   neighbour) and the new scan has no return at all (``lidar dark sector``), or its return lies
   more than ``wall_lost_margin_m`` beyond the prediction and both neighbours (``lidar walls lost``:
@@ -81,11 +84,11 @@ MAX_STEP_M, MAX_STEP_RAD = 1.0, 0.5
 POSE_YAW_TOL_RAD = 0.035
 #: A verdict needs the winning alternative to explain this share of the bins that the pose's motion
 #: leaves unmatched, not only more bins: a scan that moved as a whole leaves little to either side
-#: (lockstep: stuck 100 %, turning 6 deg a scan 87-98 %, sliding 0.1 m a scan 87 %), while a dense
+#: (lockstep: stuck 100 %, turning 6 deg a scan 63-98 %, sliding 0.1 m a scan 83-87 %), while a dense
 #: crowd walking one way, which an alternative may follow in its bins, leaves the people's residual
 #: to every hypothesis (the crowd evaluation's 0.3 people/m^2 crossing: 41 % at the largest gain,
 #: 0.21; the largest share, 78 %, at a gain of 0.12).
-EXPLAINED_FRACTION = 0.7
+EXPLAINED_FRACTION = 0.6
 #: A scan is compared only while the poses reach its end but for this (Vicon at 100 Hz and its
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
@@ -175,7 +178,7 @@ class ScanMotionCheck:
                 dv = vel - ref[3]
                 c0, s0_ = math.cos(ref[1][2]), math.sin(ref[1][2])
                 corr = h * np.array([c0 * dv[0] + s0_ * dv[1], -s0_ * dv[0] + c0 * dv[1], dv[2]])
-                steady = math.hypot(corr[0], corr[1]) <= 0.5 * self.alt_shift_m and abs(corr[2]) <= 0.5 * self.alt_yaw_rad
+                steady = math.hypot(corr[0], corr[1]) <= 0.5 * self.alt_shift_m and abs(corr[2]) <= POSE_YAW_TOL_RAD
                 pose_hyp = np.concatenate([compose_pose(np.broadcast_to(d, self._pose_steps.shape), self._pose_steps),
                                            [d - corr, d - 0.5 * corr, d + 0.5 * corr]])
                 # "no motion" is an alternative only when every hypothesis of the pose moved more than its noise
