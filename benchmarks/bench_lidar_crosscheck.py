@@ -34,10 +34,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks"), str(ROOT / "tests")]
-from attack_helpers import attack_config  # noqa: E402
-from common import dump, machine  # noqa: E402
+from attack_helpers import attack_config
+from common import dump, machine
 
-from onboard.sim import run_sim  # noqa: E402
+from onboard.sim import run_sim
 
 #: name -> (the fault it must latch, f(ranges (N,), revolutions since the fault, the last clean ranges, rng) -> ranges)
 FAULTS = {
@@ -45,7 +45,7 @@ FAULTS = {
     "frozen": ("lidar frozen", lambda r, k, last, rng: last),
     "constant": ("lidar walls lost", lambda r, k, last, rng: np.full_like(r, 7.9)),
     "dark": ("lidar dark sector", lambda r, k, last, rng: np.where(np.abs((np.arange(r.size) * 2 * np.pi / r.size + np.pi) % (2 * np.pi) - np.pi) <= np.pi / 2, np.inf, r)),
-    "rotate": ("lidar motion mismatch", lambda r, k, last, rng: np.roll(r, int(round(k * 6.0 / 360.0 * r.size)))),  # 6 deg a revolution
+    "rotate": ("lidar motion mismatch", lambda r, k, last, rng: np.roll(r, round(k * 6.0 / 360.0 * r.size))),  # 6 deg a revolution
 }
 
 

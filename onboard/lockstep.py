@@ -170,9 +170,9 @@ class _LidarStream:
 
     def _ranges(self) -> np.ndarray:
         """One revolution's ranges (CCW angles 2 pi i / N) from the plant's pose, called by the device."""
-        f = self.faults
-        if f.lidar_frozen and self._last is not None:
+        if self.faults.lidar_frozen and self._last is not None:
             return self._last
+        f = self.faults
         if f.lidar_stuck_jitter_m > 0.0 and self._last is not None:
             if self._stuck is None:
                 self._stuck = self._last
@@ -189,7 +189,7 @@ class _LidarStream:
         if self.crowd is not None and len(self.crowd.ids):
             angles = sensor[2] + self.spec.angles_rad
             ranges = cast_discs(sensor[:2], angles, self.crowd.positions, self.crowd.radii, ranges, self.spec.max_range_m)
-        if f.lidar_blind:
+        if self.faults.lidar_blind:
             ranges = np.full_like(ranges, np.inf)
         if f.lidar_constant_m is not None:
             ranges = np.full_like(ranges, f.lidar_constant_m)

@@ -57,7 +57,7 @@ scan, and changes in a sector narrower than ``lost_min_deg``.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -130,7 +130,7 @@ class ScanMotionCheck:
         self._pose_steps = np.array([[0, 0, 0], [0, 0, e], [0, 0, -e]], np.float64)
         self._alt_steps = np.array([[s, 0, 0], [-s, 0, 0], [0, s, 0], [0, -s, 0], [0, 0, a], [0, 0, -a]], np.float64)
         self.lost_fraction = float(lost_fraction)
-        self.lost_min_bins = int(math.ceil(lost_min_deg * BINS / 360.0))
+        self.lost_min_bins = math.ceil(lost_min_deg * BINS / 360.0)
         self.wall_lost_margin_m = float(wall_lost_margin_m)
         self.max_gap_s = float(max_gap_s)
         # (mid time, sensor pose (3,), points (M, 2) sensor frame, velocity (vx, vy, yaw rate))

@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from attack_helpers import BLOCK, T_FAULT_S, attack_config, run_attack
+from attack_helpers import T_FAULT_S, attack_config, run_attack
 from lockstep_helpers import box_world
 
 from cfu.crowd import CrowdConfig
