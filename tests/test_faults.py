@@ -69,7 +69,7 @@ def _drives_before_and_after(sim, t_after):
 
 @pytest.mark.parametrize("fault, name, within_s", [
     ("lidar_blind", "lidar blind", 0.25),  # the next scan (<= 0.1 s + its own 0.1 s) and the next tick
-    ("lidar_frozen", "lidar frozen", 0.45),  # three repeated scans while the robot moves
+    ("lidar_frozen", "lidar frozen", 0.35),  # the scan against the pose (onboard/scancheck.py): the next scan that repeats
 ])
 def test_lidar_content_faults_latch_brake_and_need_a_rearm(fault, name, within_s):
     def inject(sim, t):
