@@ -3,11 +3,12 @@
 automatic re-arm; armed at start) while busy-loop processes compete for the cores, and nothing
 injected. Every fault that latches in such a run stops a healthy robot until a person comes.
 
-Each run drives the shipped `config/sim.yaml` (CFU-MPPI, K 2048, the S-turn) to its goal. It
-prints one line per run (outcome, the faults that latched and when, the overload episodes and
-the cycles they braked) and writes JSON and CSV.
+Each run drives the shipped `config/sim.yaml` (CFU-MPPI, K 2048, the S-turn) to its goal, in a
+process of its own. With ``--compare OTHER_CHECKOUT`` every run is repeated on that checkout's code
+right after (paired, under the same load). It prints one line per run (outcome, the faults that
+latched and when) and writes JSON and CSV.
 
-    python benchmarks/availability.py --runs 25 --load 2 [--json out.json] [--csv out.csv]
+    python benchmarks/availability.py --runs 25 --load 2 [--compare ../before] [--json out.json] [--csv out.csv]
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import csv
 import json
 import multiprocessing as mp
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -34,14 +36,21 @@ def _spin() -> None:
         pass
 
 
-def _one(cfg, run_dir: Path) -> dict:
-    from onboard.sim import run_sim
+def _one(config: Path, time_limit_s: float, run_dir: Path) -> dict:
+    """One real-time run with the robot's latching (the simulator would re-arm by itself)."""
+    import onboard.sim
+    from onboard.config import load_config
 
+    cfg = load_config(config)
+    cfg = replace(cfg, safety=replace(cfg.safety, auto_rearm=False, arm_on_start=True), sim=replace(cfg.sim, time_limit_s=time_limit_s),
+                  log=replace(cfg.log, log_scans=False))
+    onboard.sim.sim_config = lambda c: c  # keep the latching above: a person re-arms
     t0 = time.monotonic()
-    res = asyncio.run(run_sim(cfg, run_dir))
+    res = asyncio.run(onboard.sim.run_sim(cfg, run_dir))
     s = res.summary
     latched = {k.split(":", 1)[1]: v for k, v in s.faults.items() if k.startswith("fault:")}
-    first = _first_fault(run_dir / "run.jsonl")
+    log_file = run_dir / "run.jsonl"
+    first = _first_fault(log_file.resolve() if log_file.is_symlink() else log_file)
     return {"success": res.success, "outcome": s.outcome, "time_s": round(res.time_s, 2), "wall_s": round(time.monotonic() - t0, 2),
             "latched": latched, "first_fault": first, "deadline_misses": s.deadline_misses, "cycles": s.cycles,
             "deadman_trips": s.deadman_trips}
@@ -65,50 +74,65 @@ def _first_fault(path: Path) -> str:
     return ""
 
 
+def _in_process(root: Path, config: Path, time_limit_s: float, run_dir: Path) -> dict:
+    """:func:`_one` in a fresh interpreter on the code of ``root``."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    out = subprocess.run([sys.executable, __file__, "--one", str(run_dir), "--config", str(config), "--time-limit", str(time_limit_s)],
+                         capture_output=True, text=True, env=env, cwd=root)
+    if out.returncode != 0:
+        return {"success": False, "outcome": "error", "error": out.stderr[-2000:]}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", type=int, default=25, help="real-time runs (default %(default)s)")
     p.add_argument("--load", type=int, default=2, help="busy-loop processes beside the robot (default %(default)s)")
     p.add_argument("--config", type=Path, default=ROOT / "config" / "sim.yaml", help="the robot (default %(default)s)")
     p.add_argument("--time-limit", type=float, default=20.0, help="seconds per run (default %(default)s)")
+    p.add_argument("--compare", type=Path, default=None, help="another checkout: each run again on its code, right after")
     p.add_argument("--json", default=None, help="write the runs and the summary here")
     p.add_argument("--csv", default=None, help="one row per run")
+    p.add_argument("--keep", type=Path, default=None, help="keep every run's folder (run log, summary) under this one")
+    p.add_argument("--one", type=Path, default=None, help=argparse.SUPPRESS)  # internal: one run into this folder, JSON on stdout
     args = p.parse_args()
-
-    from onboard.config import load_config
-
-    cfg = load_config(args.config)
-    cfg = replace(cfg, safety=replace(cfg.safety, auto_rearm=False, arm_on_start=True), sim=replace(cfg.sim, time_limit_s=args.time_limit),
-                  log=replace(cfg.log, log_scans=False))
+    if args.one is not None:
+        print(json.dumps(_one(args.config, args.time_limit, args.one)))
+        return
+    trees = {"this": ROOT, **({"compare": args.compare.resolve()} if args.compare else {})}
     procs = [mp.Process(target=_spin, daemon=True) for _ in range(args.load)]
     for pr in procs:
         pr.start()
-    info = {**machine(), "busy_loops": args.load, "loadavg_start": os.getloadavg()}
+    info = {**machine(), "busy_loops": args.load, "loadavg_start": os.getloadavg(), "trees": {k: str(v) for k, v in trees.items()}}
     print(json.dumps(info))
     rows = []
     try:
-        with tempfile.TemporaryDirectory(prefix="cfu-avail-") as tmp:
+        with tempfile.TemporaryDirectory(prefix="cfu-avail-") as scratch:
+            tmp = args.keep or scratch
             for i in range(args.runs):
-                row = {"run": i, **_one(cfg, Path(tmp) / f"run{i}")}
-                rows.append(row)
-                print(f"[{i + 1}/{args.runs}] {row['outcome']:10s} {row['time_s']:5.1f} s  latched {row['latched'] or '-'}  "
-                      f"first {row['first_fault'] or '-'}  misses {row['deadline_misses']}/{row['cycles']}  deadman {row['deadman_trips']}",
-                      flush=True)
+                for name, root in trees.items():
+                    row = {"run": i, "code": name, **_in_process(root, args.config.resolve(), args.time_limit, Path(tmp) / f"{name}{i}")}
+                    rows.append(row)
+                    print(f"[{i + 1}/{args.runs}] {name:8s} {row['outcome']:10s} {row.get('time_s', 0):5.1f} s  first {row.get('first_fault') or '-'}  "
+                          f"misses {row.get('deadline_misses')}/{row.get('cycles')}  deadman {row.get('deadman_trips')}", flush=True)
     finally:
         for pr in procs:
             pr.terminate()
     # (A run starts with `stale` latched until the first scan and pose: the start-up arming clears it.)
-    stopped = sum(bool(r["first_fault"]) for r in rows)
-    summary = {**info, "loadavg_end": os.getloadavg(), "runs": len(rows), "arrived": sum(r["success"] for r in rows),
-               "stopped_by_a_latched_fault": stopped}
+    summary = {**info, "loadavg_end": os.getloadavg(), "runs": args.runs}
+    for name in trees:
+        mine = [r for r in rows if r["code"] == name]
+        summary[name] = {"arrived": sum(bool(r["success"]) for r in mine), "stopped_by_a_latched_fault": sum(bool(r.get("first_fault")) for r in mine),
+                         "errors": sum(r["outcome"] == "error" for r in mine)}
     print(json.dumps(summary))
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
     if args.csv:
+        keys = sorted({k for r in rows for k in r})
         with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w = csv.DictWriter(f, fieldnames=keys)
             w.writeheader()
-            w.writerows({**r, "latched": json.dumps(r["latched"])} for r in rows)
+            w.writerows({**r, "latched": json.dumps(r.get("latched", {}))} for r in rows)
 
 
 if __name__ == "__main__":

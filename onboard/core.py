@@ -337,6 +337,8 @@ class ControlCore:
         if not fault and self.scan_motion_check is not None:
             mid_s = scan.stamp_s - 0.5 * scan.duration_s
             fault = self.scan_motion_check.check(scan.ranges_m, scan.angles_rad, mid_s, scan.duration_s, self.poses.at)
+            if fault and fault not in self.safety.faults:
+                log.warning("%s: scan %d against the pose: %s", fault, scan.sequence, self.scan_motion_check.stats)
         if fault:
             self.safety.latch(fault)
             return  # an implausible scan is not used
