@@ -82,6 +82,9 @@ class LidarSection:
     motion_gain_fraction: float = field(default=0.2, metadata={"range": (0.05, 1.0)})  # of the paired bins, for a verdict
     motion_alt_shift_m: float = field(default=0.1, metadata={"range": (0.02, 1.0)})  # the alternative hypotheses' steps
     motion_alt_yaw_rad: float = field(default=0.1, metadata={"range": (0.05, 0.5)})
+    # A scan's stamp may be off its sensing time by this much (a loaded CPU reads the serial late):
+    # while turning, the heading error it makes is no mismatch (onboard/scancheck.py).
+    motion_time_tol_s: float = field(default=0.1, metadata={"range": (0.0, 0.3)})
     lost_fraction: float = field(default=0.25, metadata={"range": (0.05, 1.0)})  # of the bins with a predicted wall
     lost_min_deg: float = field(default=45.0, metadata={"range": (5.0, 360.0)})
     wall_lost_margin_m: float = field(default=0.5, metadata={"range": (0.05, 10.0)})  # a return this far beyond the wall

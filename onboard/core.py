@@ -298,7 +298,8 @@ class ControlCore:
         m = lid.mount
         self.scan_motion_check = ScanMotionCheck(
             (m.x_m, m.y_m, m.yaw_rad), lid.min_range_m, lid.max_range_m, lid.motion_tol_m, lid.motion_gain_fraction, lid.motion_alt_shift_m,
-            lid.motion_alt_yaw_rad, lid.lost_fraction, lid.lost_min_deg, lid.wall_lost_margin_m, lid.stale_after_s) if lid.motion_check else None
+            lid.motion_alt_yaw_rad, lid.lost_fraction, lid.lost_min_deg, lid.wall_lost_margin_m, lid.stale_after_s,
+            lid.motion_time_tol_s) if lid.motion_check else None
         ps = config.pose
         self.pose_check = PosePlausibility(mpc.vehicle.max_speed_mps, ps.jump_speed_margin, ps.jump_margin_m, ps.relock_after_poses,
                                            ps.jump_window_s)

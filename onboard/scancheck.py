@@ -117,10 +117,18 @@ class ScanMotionCheck:
         alt_shift_m, alt_yaw_rad: the alternative hypotheses' steps from the pose's motion.
         lost_fraction, lost_min_deg, wall_lost_margin_m: the lost-structure tests.
         max_gap_s: the oldest reference a scan is compared with.
+        time_tol_s: how far a scan's stamp may be off its sensing time, relative to its reference's
+            (the driver stamps a revolution when its bytes are read: a reader thread that a loaded
+            CPU holds back stamps it late). While the robot turns at a yaw rate w the pose's
+            hypotheses include the heading error +-w time_tol_s: a real S-turn at 1.5 rad/s read
+            0.1 rad off its pose in real time beside two busy loops (2 of 3 runs latched
+            ``lidar motion mismatch``). A rotation of the scene faster than that turn's error is
+            still a mismatch; driving straight nothing changes.
     """
 
     def __init__(self, mount, min_range_m: float, max_range_m: float, tol_m: float, gain_fraction: float, alt_shift_m: float,
-                 alt_yaw_rad: float, lost_fraction: float, lost_min_deg: float, wall_lost_margin_m: float, max_gap_s: float):
+                 alt_yaw_rad: float, lost_fraction: float, lost_min_deg: float, wall_lost_margin_m: float, max_gap_s: float,
+                 time_tol_s: float = 0.1):
         self.mount = np.asarray(mount, dtype=np.float64)
         self.min_range_m, self.max_range_m = float(min_range_m), float(max_range_m)
         self.tol_m, self.gain_fraction = float(tol_m), float(gain_fraction)
@@ -133,6 +141,7 @@ class ScanMotionCheck:
         self.lost_min_bins = math.ceil(lost_min_deg * BINS / 360.0)
         self.wall_lost_margin_m = float(wall_lost_margin_m)
         self.max_gap_s = float(max_gap_s)
+        self.time_tol_s = float(time_tol_s)
         # (mid time, sensor pose (3,), points (M, 2) sensor frame, velocity (vx, vy, yaw rate))
         self._ref: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.checked = 0  # scans compared with a reference
@@ -179,11 +188,17 @@ class ScanMotionCheck:
                 c0, s0_ = math.cos(ref[1][2]), math.sin(ref[1][2])
                 corr = h * np.array([c0 * dv[0] + s0_ * dv[1], -s0_ * dv[0] + c0 * dv[1], dv[2]])
                 steady = math.hypot(corr[0], corr[1]) <= 0.5 * self.alt_shift_m and abs(corr[2]) <= POSE_YAW_TOL_RAD
+                # the stamps' error while turning: the heading off by the yaw rate times up to time_tol_s
+                turn = vel[2] * self.time_tol_s
+                late = np.array([[0, 0, turn], [0, 0, -turn], [0, 0, 0.5 * turn], [0, 0, -0.5 * turn]], np.float64)
                 pose_hyp = np.concatenate([compose_pose(np.broadcast_to(d, self._pose_steps.shape), self._pose_steps),
-                                           [d - corr, d - 0.5 * corr, d + 0.5 * corr]])
+                                           [d - corr, d - 0.5 * corr, d + 0.5 * corr],
+                                           compose_pose(np.broadcast_to(d, late.shape), late)])
                 # "no motion" is an alternative only when every hypothesis of the pose moved more than its noise
                 moved = bool(np.all((np.hypot(pose_hyp[:, 0], pose_hyp[:, 1]) >= 2.0 * self.tol_m) | (np.abs(pose_hyp[:, 2]) >= 2.0 * POSE_YAW_TOL_RAD)))
                 fault = self._compare(ref[2], d, pose_hyp, r, a, returned, near, steady, moved)
+                self.stats.update(yaw_rate_radps=round(float(vel[2]), 3), speed_mps=round(math.hypot(vel[0], vel[1]), 3),
+                                  dt_s=round(mid_s - ref[0], 4))
                 self.checked += 1
                 self.unsteady += not steady
                 # creeping: keep the reference a scan longer, so that a stuck scan meets a pose change
