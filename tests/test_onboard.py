@@ -192,7 +192,7 @@ def test_model_mismatch_is_refused_before_any_motion(tmp_path, capsys):
         cfg = tmp_path / "c.yaml"
         # The 12-step sampler graph with a 2.0 s (20-step) horizon: the metadata does not match.
         # (The rest: a robot configuration the safety limits accept, onboard/limits.py.)
-        robot = ("actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n  actuator: {vesc: {timeout_brake_current_a: 20.0}}\n"
+        robot = ("actuator:\n  bus: {interface: virtual, channel: cfu-test-mm}\n  actuator: {vesc: {timeout_brake_current_a: 20.0, status_max_age_s: 0.2}}\n"
                  "pose:\n  vicon: {host: 127.0.0.1, allowed_sources: [127.0.0.1]}\n")
         cfg.write_text(f"model: {{path: {default_model_dir() / 'sampler_T12.onnx'}}}\ncontrol:\n  mpc: {{horizon_s: 2.0}}\n" + robot)
         assert main(["--config", str(cfg)]) == 2
