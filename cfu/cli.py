@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(args._module)
-    from .errors import UserError
     from .configuration import ConfigError
+    from .errors import UserError
     from .map_files import MapFormatError
 
     try:

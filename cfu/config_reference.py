@@ -21,7 +21,7 @@ import tokenize
 import types
 import typing
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
@@ -41,7 +41,7 @@ def _is_config(tp) -> bool:
     return isinstance(tp, type) and dataclasses.is_dataclass(tp)
 
 
-@lru_cache(maxsize=None)
+@cache
 def field_meanings(cls: type) -> dict[str, str]:
     """``{field: meaning}`` from the comments of the class body (above a field, or beside it) and
     the class docstring's ``Args:``/``Attributes:`` entries."""

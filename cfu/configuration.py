@@ -21,9 +21,9 @@ import math
 import re
 import types
 import typing
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from pathlib import Path
-from typing import Any, Literal, Mapping, TypeVar, get_args, get_origin, get_type_hints
+from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -207,7 +207,7 @@ def from_mapping(cls: type[T], data: Any, where: str = "", base: T | None = None
     if not isinstance(data, Mapping):
         raise ConfigError(where, f"expected a mapping for {cls.__name__}, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted((str(k) for k in set(data) - set(fields)))
+    unknown = sorted(str(k) for k in set(data) - set(fields))
     if unknown:
         raise ConfigError(_join(where, unknown[0]), f"unknown key (expected one of {sorted(fields)})")
     hints = get_type_hints(cls)

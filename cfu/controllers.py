@@ -25,7 +25,15 @@ from .critics import build_critic
 from .dynamics import BicycleParams, limit_steer_rate, rollout
 from .moving import MovingObstacles, PredictionConfig, swept_occupancy
 from .perception import LocalMap, LocalMapSpec
-from .samplers import GaussianSampler, NLNSampler, PolicySampler, PrefetchedDraws, PrefetchedNormals, Rollouts, SampleRequest
+from .samplers import (
+    GaussianSampler,
+    NLNSampler,
+    PolicySampler,
+    PrefetchedDraws,
+    PrefetchedNormals,
+    Rollouts,
+    SampleRequest,
+)
 
 __all__ = [
     "ControllerConfig",

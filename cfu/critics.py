@@ -30,8 +30,9 @@ entry point (:mod:`cfu.plugins`); :func:`critic_classes` lists both.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -274,7 +275,7 @@ class GoalAngleCritic(CriticBase):
         return CriticScore(per_state=np.where(near, err, F32(0.0)).astype(F32))
 
 
-def _flat_penalty(critic: "CriticBase", raw: np.ndarray) -> np.ndarray:
+def _flat_penalty(critic: CriticBase, raw: np.ndarray) -> np.ndarray:
     """A collision critic's cost: a collision state (raw ``inf``) pays the flat ``params.penalty``;
     weight and power shape only the other states' raw scores."""
     collide = np.isinf(raw)

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from .configuration import to_mapping
-from .errors import DatasetError
 from .envs import Environment, barn_env_from_grid
+from .errors import DatasetError
 from .parallel import Parallel
 from .perception import LidarSpec
 from .progress import progress

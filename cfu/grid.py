@@ -56,7 +56,7 @@ class GridGeometry:
     origin_xy_m: tuple[float, float] = (0.0, 0.0)
 
     @staticmethod
-    def centred(size_cells: int, resolution_m: float) -> "GridGeometry":
+    def centred(size_cells: int, resolution_m: float) -> GridGeometry:
         """Square grid whose centre pixel's centre is the world origin (robot-centred map)."""
         if size_cells % 2 != 1:
             raise ValueError(f"a centred grid needs an odd size, got {size_cells}")
@@ -291,7 +291,7 @@ class MapLayers:
     geometry: GridGeometry
 
     @staticmethod
-    def known(grid: OccupancyGrid) -> "MapLayers":
+    def known(grid: OccupancyGrid) -> MapLayers:
         """A grid without unknown cells (MovingAI, BARN and ``.npz`` maps)."""
         return MapLayers(grid.occupied, np.zeros(grid.occupied.shape, dtype=bool), grid.geometry)
 

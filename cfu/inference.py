@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .samplers import FieldPolicy, PolicySampler, Rollouts, SampleRequest
 from .dynamics import BicycleParams
+from .samplers import FieldPolicy, PolicySampler, Rollouts, SampleRequest
 
 __all__ = [
     "SessionConfig",
@@ -98,7 +98,7 @@ class ModelMetadata:
         return out
 
     @classmethod
-    def from_props(cls, props: dict[str, str], source: str = "model") -> "ModelMetadata":
+    def from_props(cls, props: dict[str, str], source: str = "model") -> ModelMetadata:
         version = props.get("model_version")
         if version != MODEL_VERSION:
             raise ModelMismatch(f"{source}: model_version is {version!r}, this runtime runs {MODEL_VERSION!r} "

@@ -79,7 +79,7 @@ class ModelConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         d = dict(d)
         for key in ("sdf_clip_m", "field_x_range_m"):
             if key in d:

@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 from .errors import UserError
 
@@ -84,7 +85,7 @@ class Parallel:
                        help="Ray cluster address ('auto': the running cluster; default: start or join a local one)")
 
     @staticmethod
-    def from_args(args: argparse.Namespace) -> "Parallel":
+    def from_args(args: argparse.Namespace) -> Parallel:
         """The settings given by :meth:`add_arguments`' options."""
         return Parallel(args.workers, args.backend, args.ray_address)
 

@@ -46,7 +46,7 @@ class PlantConfig:
     steer_rate_radps: float = field(default=6.0, metadata={"range": (0.0, 1000.0)})  # the servo's slew rate
 
     @classmethod
-    def ideal(cls) -> "PlantConfig":
+    def ideal(cls) -> PlantConfig:
         """Speed and steering follow the command within one step (the evaluation's plant)."""
         return cls(speed_tau_s=0.0, max_accel_mps2=0.0, steer_rate_radps=0.0)
 

@@ -22,7 +22,7 @@ refused; a plugin that fails to import is reported when its name is asked for, w
 from __future__ import annotations
 
 import logging
-from functools import lru_cache
+from functools import cache
 from importlib.metadata import entry_points
 
 __all__ = ["GROUPS", "PluginError", "plugins", "merged", "refresh"]
@@ -37,7 +37,7 @@ class PluginError(ValueError):
     """A plugin that cannot be used (it does not import, or its name is taken)."""
 
 
-@lru_cache(maxsize=None)
+@cache
 def _declared(group: str) -> tuple:
     return tuple(entry_points(group=group))
 
@@ -47,7 +47,7 @@ def plugins(group: str) -> dict[str, object]:
     return {ep.name: _load(group, ep.name, ep.value) for ep in _declared(group)}
 
 
-@lru_cache(maxsize=None)
+@cache
 def _load(group: str, name: str, value: str):
     from importlib.metadata import EntryPoint
 

@@ -22,8 +22,9 @@ a few go much farther.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -77,7 +78,7 @@ class Rollouts:
         return len(self.controls)
 
     @classmethod
-    def from_graph(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> "Rollouts":
+    def from_graph(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> Rollouts:
         """Rollouts from the sampler graph's step-major outputs, ``steer (T, K)`` and ``poses
         (3, T + 1, K)``: views of ``(2, T, K)`` controls and ``(4, T + 1, K)`` states, the layout
         :func:`cfu.dynamics.rollout` returns and the costs read row by row."""
@@ -90,7 +91,7 @@ class Rollouts:
         return cls(controls.transpose(2, 1, 0), states.transpose(2, 1, 0))
 
     @classmethod
-    def from_steering(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> "Rollouts":
+    def from_steering(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> Rollouts:
         """Rollouts of steering sequences ``(K, T)`` driven at a constant speed (``accel = 0``)."""
         k, t = steer.shape
         controls = np.zeros((k, t, 2), F32)

@@ -187,7 +187,7 @@ def load_checkpoint(path: str | Path):
     return model, ckpt
 
 
-def data_sources(data_dirs) -> tuple[list[Path], SupervisionConfig, "LocalMapSpec", list[dict]]:
+def data_sources(data_dirs) -> tuple[list[Path], SupervisionConfig, LocalMapSpec, list[dict]]:
     """The data sets' folders, their (common) supervision settings and local-map spec, and their
     settings: one or more ``cfu dataset`` folders built with the same supervision and local map
     (their sources, LiDARs and maps may differ). The local map travels from the manifest into the
@@ -259,7 +259,7 @@ def train(data_dir, out: Path, cfg: TrainConfig, model_overrides: dict | None = 
     return summary
 
 
-def _model_config(cfg: TrainConfig, supervision: SupervisionConfig, local_map: "LocalMapSpec", overrides: dict | None):
+def _model_config(cfg: TrainConfig, supervision: SupervisionConfig, local_map: LocalMapSpec, overrides: dict | None):
     """The preset's model configuration with the data's actions, cells and local map (and ``overrides``)."""
     from .model import PRESETS
 
@@ -305,7 +305,7 @@ class _Run:
     state: dict
 
     @staticmethod
-    def start(cfg: TrainConfig, mcfg, supervision: SupervisionConfig, dirs: list[Path], settings: list[dict]) -> "_Run":
+    def start(cfg: TrainConfig, mcfg, supervision: SupervisionConfig, dirs: list[Path], settings: list[dict]) -> _Run:
         """A fresh model (initialised from torch's generator), Adam and ReduceLROnPlateau, at epoch 0."""
         import torch
 

@@ -11,7 +11,8 @@ import logging
 import sys
 import threading
 import time
-from typing import Any, AsyncIterator, Awaitable, Callable, Generic, Optional, TypeVar
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any, Generic, Optional, TypeVar
 
 __all__ = ["RateLimitedLogger", "Fanout", "VirtualClock", "name_os_thread"]
 

@@ -58,8 +58,9 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Callable, Literal, Optional, Sequence, Union
+from typing import Literal, Optional, Union
 
 from ._util import Fanout, RateLimitedLogger, name_os_thread
 
@@ -242,7 +243,7 @@ class PoseSource(abc.ABC):
                 yield p
             await asyncio.sleep(0.005)
 
-    async def __aenter__(self) -> "PoseSource":
+    async def __aenter__(self) -> PoseSource:
         await self.start()
         return self
 
@@ -669,7 +670,7 @@ class FakeViconSender:
     def resume(self) -> None:
         self._paused.clear()
 
-    def start(self) -> "FakeViconSender":
+    def start(self) -> FakeViconSender:
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="fake-vicon", daemon=True)
@@ -686,7 +687,7 @@ class FakeViconSender:
         self.stop()
         self._sock.close()
 
-    def __enter__(self) -> "FakeViconSender":
+    def __enter__(self) -> FakeViconSender:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

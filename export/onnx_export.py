@@ -106,7 +106,7 @@ def _export(
         )
     else:
         dim = torch.export.Dim("K", min=2, max=cfg.max_k)
-        shapes = {name: ({axis: dim for axis in dynamic[name]} if name in dynamic else None) for name in inputs}
+        shapes = {name: (dict.fromkeys(dynamic[name], dim) if name in dynamic else None) for name in inputs}
         torch.onnx.export(module, args, str(path), input_names=inputs, output_names=list(outputs), dynamic_shapes=shapes, opset_version=cfg.opset, dynamo=True)
     m = onnx.load(str(path))
     opset = onnx_opset(m)

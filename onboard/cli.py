@@ -380,8 +380,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if replay_ok(report) else 1
         config, path = _load(args.config, args.sim)
         if args.controller:
-            from .config import ConfigError, config_from_dict
             from cfu.configuration import to_mapping
+
+            from .config import ConfigError, config_from_dict
 
             data = to_mapping(config)
             data["control"]["controller"] = args.controller

@@ -44,9 +44,9 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -486,7 +486,7 @@ class CommandServer:
             fut.add_done_callback(lambda f: f.cancelled() or f.exception())  # its late result is dropped
             raise CommandError(f"planning took over {timeout:g} s (operator.plan_timeout_s): refused, nothing changed") from None
 
-    def _mission_for(self, goal: "GoalSpec | tuple[float, float] | None", raw_route):
+    def _mission_for(self, goal: GoalSpec | tuple[float, float] | None, raw_route):
         route = None
         if raw_route is not None:
             route = route_points(raw_route)

@@ -31,8 +31,9 @@ from __future__ import annotations
 import logging
 import math
 import uuid
-from dataclasses import dataclass, field, replace
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -291,7 +292,7 @@ class LockstepSim:
     """
 
     def __init__(self, config: RobotConfig, controller, grid: OccupancyGrid, mission: Mission | None, compute_time_s: float | Callable[[int], float] = 0.02,
-                 run_log: RunLog | None = None, hooks: Callable[["LockstepSim", float], None] | None = None, record: bool = True,
+                 run_log: RunLog | None = None, hooks: Callable[[LockstepSim, float], None] | None = None, record: bool = True,
                  replanner: Callable | None = None, crowd: Crowd | None = None):
         import can
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from cfu.controllers import Controller, ControllerConfig, ControlResult, controller_spec, make_controller
-from cfu.inference import OnnxSampler, SessionInfo, load_sampler
 from cfu.costs import FootprintTable
+from cfu.inference import OnnxSampler, SessionInfo, load_sampler
 from cfu.mission import route_blocked
 from cfu.moving import MovingObstacles, predict_local
 from cfu.navigator import approach_speed, backup_command, stopping_speed

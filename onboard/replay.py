@@ -25,8 +25,8 @@ from cfu.configuration import from_mapping
 from cfu.moving import predict_local
 
 from .config import RobotConfig
-from .estimation import StampedPose
 from .core import ControlCore
+from .estimation import StampedPose
 from .planner import build_controller
 from .runlog import scan_arrays
 

@@ -32,8 +32,8 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from drivers._util import name_os_thread
 
@@ -290,14 +290,14 @@ class Deadman:
 
     @classmethod
     def for_config(cls, safety, on_trip: Callable[[], None], on_refresh: Callable[[], None] | None,
-                   clock: Callable[[], float] = time.monotonic) -> "Deadman":
+                   clock: Callable[[], float] = time.monotonic) -> Deadman:
         """The deadman of a ``SafetySection``: ``deadman_timeout_s``; with ``deadman_refresh_s`` > 0 it
         refreshes (``on_refresh``, e.g. ``actuator.resend``) and repeats its brake that often."""
         refresh = safety.deadman_refresh_s
         return cls(safety.deadman_timeout_s, on_trip, clock=clock, repeat_s=refresh if refresh > 0 else 0.05,
                    on_refresh=on_refresh, refresh_s=refresh)
 
-    def start(self) -> "Deadman":
+    def start(self) -> Deadman:
         self._last = self.clock()
         self._thread.start()
         return self

@@ -50,7 +50,7 @@ from .config import RobotConfig
 from .core import ControlCore
 from .planner import build_controller
 from .planproc import start_planner
-from .runtime import RunLog, RunResult, Runtime, RunSummary
+from .runtime import RunLog, RunResult, RunSummary, Runtime
 from .sdnotify import Notifier
 
 __all__ = ["SimResult", "SimWorld", "load_world", "run_sim", "run_lockstep", "sim_config"]
@@ -90,8 +90,8 @@ def load_world(config: RobotConfig, goal_xy: tuple[float, float] | None = None, 
     """The world map, and the mission: the goal (argument, ``control.goal_xy_m`` or ``sim.goal_xy_m``)
     and the route (argument, ``control.route_xy_m``, or the global planner on the world when
     ``control.map`` names it). A start or goal inside an obstacle is refused (ValueError)."""
-    from cfu.plant import footprint_collides
     from cfu.planning import GlobalPlanner
+    from cfu.plant import footprint_collides
 
     sim = config.sim
     path = _resolve(sim.world, "sim.world")
@@ -206,7 +206,7 @@ class _PlantThread:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-plant", daemon=True)
 
-    def start(self) -> "_PlantThread":
+    def start(self) -> _PlantThread:
         self._thread.start()
         return self
 

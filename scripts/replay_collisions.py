@@ -28,8 +28,14 @@ from pathlib import Path
 import numpy as np
 
 from cfu.evaluation.common import ResultStore, resolve_model
-from cfu.evaluation.navigation_eval import (NavEvalConfig, controller_config_from_yaml, episode_controller, episode_items,
-                                           plan_navigation, run_item_episode)
+from cfu.evaluation.navigation_eval import (
+    NavEvalConfig,
+    controller_config_from_yaml,
+    episode_controller,
+    episode_items,
+    plan_navigation,
+    run_item_episode,
+)
 from cfu.progress import progress
 
 

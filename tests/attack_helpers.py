@@ -11,11 +11,12 @@ fault came, and how far the car went after the fault and after that brake.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
 from lockstep_helpers import box_world
+
 from onboard.config import load_config
 from onboard.lockstep import LockstepSim
 from onboard.planner import build_controller

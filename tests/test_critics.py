@@ -10,8 +10,7 @@ import pytest
 from cfu.configuration import ConfigError, from_mapping
 from cfu.controllers import ControllerConfig, make_controller
 from cfu.costs import CostConfig, FootprintTable, TrajectoryCost
-from cfu.critics import CRITICS, CriticConfig, CriticScore, build_critic, register_critic
-from cfu.critics import CriticBase
+from cfu.critics import CRITICS, CriticBase, CriticConfig, CriticScore, build_critic, register_critic
 from cfu.envs import BarnSettings, generate_barn_env
 from cfu.perception import LidarSpec, LocalMapSpec, build_local_map, local_map_from_scan, simulate_scan
 from cfu.samplers import SampleRequest, cuniform_sampler

@@ -8,9 +8,9 @@ from cfu.dynamics import (
     inverse_steering,
     rollout,
     rollout_fixed_speed,
+    steering_bins,
     step,
     step_fixed_speed,
-    steering_bins,
     wrap_angle,
 )
 

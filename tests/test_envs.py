@@ -1,15 +1,16 @@
-import numpy as np
-import pytest
-
 import argparse
 import math
 
+import numpy as np
+import pytest
 from scipy import ndimage
 
 from cfu.envs import (
     BarnSettings,
     OfficeSettings,
+    _cspace_free,
     _path_heading,
+    _segments_cross,
     astar,
     barn_setting_for_world,
     door_crossable,
@@ -20,8 +21,6 @@ from cfu.envs import (
     load_environment,
     save_environment,
     untangle_2opt,
-    _cspace_free,
-    _segments_cross,
 )
 from cfu.maps import GridGeometry, OccupancyGrid, load_map, read_tasks
 

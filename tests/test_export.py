@@ -11,9 +11,9 @@ import numpy as np
 import onnx
 import torch
 
-from cfu.inference import ModelMismatch, OnnxSampler, SessionConfig, make_session, onnx_field_sampler
 from cfu.dynamics import BicycleParams
-from cfu.model import CFUSampler, PRESETS
+from cfu.inference import ModelMismatch, OnnxSampler, SessionConfig, make_session, onnx_field_sampler
+from cfu.model import PRESETS, CFUSampler
 from cfu.samplers import FieldPolicy, SampleRequest, sample_steering
 from cfu.supervision.config import SupervisionConfig
 from export.onnx_export import ExportConfig, export_checkpoint
@@ -237,7 +237,7 @@ def test_the_sampler_graph_draws_in_float16_as_in_float32():
         sdf = local_map_from_scan(scan.ranges_m, scan.angles_rad, LocalMapSpec(), max_range_m=4.0).sdf
         with torch.no_grad():
             table = model.encode(torch.from_numpy(sdf.astype(np.float32))[None])
-            rows.append((graph.centred_decoder @ table.t() + graph.centred_bias))  # (A, rows): centred
+            rows.append(graph.centred_decoder @ table.t() + graph.centred_bias)  # (A, rows): centred
     centred = torch.cat(rows, dim=1)
     peaked = centred[:, centred.max(dim=0).values > 11.0]
     assert peaked.shape[1] >= 100  # the rows an unshifted fp16 exp would overflow

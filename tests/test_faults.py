@@ -9,7 +9,6 @@ The configuration is the robot's safety behaviour: a latched fault needs fresh d
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from drivers.vicon import ViconObject, encode_object_stream

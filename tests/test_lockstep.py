@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from cfu.navigator import NavigatorConfig
-
 from onboard.config import load_config
 from onboard.lockstep import LockstepSim
 from onboard.planner import build_controller

@@ -121,9 +121,9 @@ def test_a_lead_out_runs_the_lookahead_on_through_a_goal_with_a_heading():
 
 
 def test_among_people_recoveries_go_on_instead_of_latching_stuck():
+    from cfu.dynamics import BicycleParams
     from cfu.mission import Mission
     from cfu.navigator import Navigator, NavigatorConfig
-    from cfu.dynamics import BicycleParams
 
     cfg = NavigatorConfig(max_recoveries=1, stall_s=0.5)
     for near, expect in ((False, "stuck"), (True, "backup")):

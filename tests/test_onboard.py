@@ -1,7 +1,6 @@
 import math
 import os
 import socket
-import time
 
 import pytest
 

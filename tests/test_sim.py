@@ -46,7 +46,7 @@ class _Collector:
         try:
             while True:
                 msgs.append(self.sock.recv(512).decode())
-        except socket.timeout:
+        except TimeoutError:
             pass
         self.sock.close()
         return msgs

@@ -3,8 +3,8 @@ the fake S2 sees them. No durations are asserted: what happens is counted in pla
 time), and the real-time run is only asked for what any machine speed gives (people present, seen,
 reported)."""
 
-import importlib.util
 import asyncio
+import importlib.util
 import json
 import math
 import threading

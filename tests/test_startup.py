@@ -1,11 +1,9 @@
 """Start-up refuses what would go wrong later: every problem is named, the exit status is 2 and no
 CAN frame is ever sent (docs/safety.md, rows "configuration", "model", "storage")."""
 
-import pickle
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
 from onboard.cli import check_config, main

@@ -4,7 +4,6 @@ pytest.importorskip("ortools", reason="the train extra (not in the robot install
 
 import itertools
 import math
-
 from pathlib import Path
 
 import numpy as np

@@ -10,10 +10,10 @@ import json
 import numpy as np
 
 from cfu.dataset import build_dataset, load_split, split_of
+from cfu.errors import DatasetError, TrainingError
 from cfu.parallel import Parallel
 from cfu.scenes import SceneSpec
 from cfu.supervision.config import SupervisionConfig
-from cfu.errors import DatasetError, TrainingError
 from cfu.train import TrainConfig, evaluate_kl, load_checkpoint, train
 
 SUP = SupervisionConfig(steps=3)

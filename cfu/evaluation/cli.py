@@ -27,7 +27,17 @@ from pathlib import Path
 from ..errors import EvaluationError
 from ..parallel import Parallel
 from ..progress import progress
-from .common import FAMILIES, LIDARS, SAMPLERS, SCENE_SAMPLERS, EVAL_SEED, ModelInfo, ResultStore, barn_grid_indices, resolve_model
+from .common import (
+    EVAL_SEED,
+    FAMILIES,
+    LIDARS,
+    SAMPLERS,
+    SCENE_SAMPLERS,
+    ModelInfo,
+    ResultStore,
+    barn_grid_indices,
+    resolve_model,
+)
 
 EXPERIMENTS = ("uniformity", "scaling", "single-frame", "navigation", "figures", "report", "crowd")
 SAMPLER_EXPERIMENTS = ("uniformity", "scaling", "single-frame")

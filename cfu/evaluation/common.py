@@ -7,10 +7,10 @@ import hashlib
 import json
 import math
 import os
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -18,7 +18,16 @@ from ..dynamics import BicycleParams
 from ..envs import Environment
 from ..errors import EvaluationError
 from ..perception import LidarSpec, LocalMap, LocalMapSpec, build_local_map
-from ..samplers import CallablePolicy, FieldPolicy, GaussianSampler, NLNSampler, PolicySampler, SampleRequest, TablePolicy, cuniform_sampler
+from ..samplers import (
+    CallablePolicy,
+    FieldPolicy,
+    GaussianSampler,
+    NLNSampler,
+    PolicySampler,
+    SampleRequest,
+    TablePolicy,
+    cuniform_sampler,
+)
 from ..supervision.config import SupervisionConfig
 
 __all__ = [

@@ -19,9 +19,9 @@ import hashlib
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
-from typing import Callable
 
 import numpy as np
 
@@ -99,7 +99,7 @@ class NavEvalConfig:
             raise EvaluationError(f"budgets must be >= 2 samples, got {self.budgets}")
 
     @classmethod
-    def standard(cls, **overrides) -> "NavEvalConfig":
+    def standard(cls, **overrides) -> NavEvalConfig:
         """The run that settles whether CFU earns its cost: >= :data:`STANDARD_EPISODES` paired
         episodes per (controller, budget) cell over the three families, budgets 256 / 1024 /
         4096, LiDAR perception, CFU-MPPI against CU-MPPI, MPPI and Log-MPPI. ``overrides`` (any

@@ -22,9 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import ResultStore, nan_to_none
 from ..navigator import NavigatorConfig
-from .labels import CONTROLLER_LABEL, CONTROLLER_ORDER, LIDAR_LABEL, PAIRS_OF_INTEREST, ROUTE_LABEL, SAMPLER_LABEL, SAMPLER_ORDER
+from .common import ResultStore, nan_to_none
+from .labels import (
+    CONTROLLER_LABEL,
+    CONTROLLER_ORDER,
+    LIDAR_LABEL,
+    PAIRS_OF_INTEREST,
+    ROUTE_LABEL,
+    SAMPLER_LABEL,
+    SAMPLER_ORDER,
+)
 from .paired import navigation_summary
 
 __all__ = ["PAPER", "ACCEPTANCE", "write_tables", "write_report", "aggregate", "model_vs_targets"]

@@ -37,7 +37,16 @@ from ..scenes import LocalScene, SceneSpec, make_scene, sample_pose
 from ..supervision.config import Discretisation, SupervisionConfig
 from ..supervision.levelsets import open_space_level_sets
 from ..supervision.pipeline import Supervision, SupervisionRejected, supervise
-from .common import EVAL_SEED, LIDARS, SamplerSet, family_environment, family_label, rollout_collides, sample_poses, scene_local_map
+from .common import (
+    EVAL_SEED,
+    LIDARS,
+    SamplerSet,
+    family_environment,
+    family_label,
+    rollout_collides,
+    sample_poses,
+    scene_local_map,
+)
 
 __all__ = [
     "NOMINAL",
@@ -192,7 +201,7 @@ def evaluate_scene(
         }
         if single_frame:
             kmax = max(cfg.budgets)
-            success = {b: 0 for b in cfg.budgets}
+            success = dict.fromkeys(cfg.budgets, 0)
             for g in goals:
                 p = sample_poses(sampler, local_map, sup_cfg, kmax, rng)
                 ok = _reaches(p, rollout_collides(local_map, p, "paper"), g, cfg.goal_tolerance_m)

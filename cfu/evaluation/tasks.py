@@ -23,11 +23,11 @@ a failure.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import count
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 

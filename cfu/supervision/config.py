@@ -93,7 +93,7 @@ class Discretisation:
     radius_cells: int
 
     @classmethod
-    def for_config(cls, config: SupervisionConfig) -> "Discretisation":
+    def for_config(cls, config: SupervisionConfig) -> Discretisation:
         reach = config.steps * config.step_m
         return cls(config.cell_xy_m, config.n_headings, int(math.ceil(reach / config.cell_xy_m)) + 2)
 

@@ -131,7 +131,7 @@ class Arcs:
     def __len__(self) -> int:
         return len(self.src)
 
-    def select(self, keep: np.ndarray) -> "Arcs":
+    def select(self, keep: np.ndarray) -> Arcs:
         return Arcs(self.src[keep], self.dst[keep], self.action_bin[keep], None if self.miss is None else self.miss[keep])
 
 

@@ -101,7 +101,7 @@ class PolicyTable:
         )
 
     @classmethod
-    def load(cls, path: str | Path) -> "PolicyTable":
+    def load(cls, path: str | Path) -> PolicyTable:
         import json
 
         with np.load(path, allow_pickle=False) as z:

@@ -146,19 +146,19 @@ class PointBatch:
     def __len__(self) -> int:
         return int(self.angle_deg.shape[0])
 
-    def slice(self, i0: int, i1: int) -> "PointBatch":
+    def slice(self, i0: int, i1: int) -> PointBatch:
         """Points ``i0:i1`` (views, not copies)."""
         return PointBatch(self.angle_deg[i0:i1], self.distance_mm[i0:i1], self.stamp_s[i0:i1],
                           self.new_revolution[i0:i1], self.implausible_before[i0:i1])
 
     @staticmethod
-    def empty() -> "PointBatch":
+    def empty() -> PointBatch:
         return PointBatch(
             np.empty(0, np.float64), np.empty(0, np.float32), np.empty(0, np.float64), np.empty(0, bool)
         )
 
     @staticmethod
-    def concat(batches: list["PointBatch"]) -> "PointBatch":
+    def concat(batches: list[PointBatch]) -> PointBatch:
         batches = [b for b in batches if len(b)]
         if not batches:
             return PointBatch.empty()

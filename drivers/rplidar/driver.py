@@ -44,8 +44,9 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import AsyncIterator, Awaitable, Callable, Optional, Union
+from typing import Optional, Union
 
 from .._util import Fanout, RateLimitedLogger
 from .capsules import DENSE_POINTS_PER_CAPSULE, DenseCapsuleDecoder, StandardNodeDecoder
@@ -208,7 +209,7 @@ class RPLidarStats:
         """Scans published (= ``revolutions_published``)."""
         return self.revolutions_published
 
-    def copy(self) -> "RPLidarStats":
+    def copy(self) -> RPLidarStats:
         snap = RPLidarStats(**vars(self))
         snap.revolutions_rejected = dict(self.revolutions_rejected)
         return snap
@@ -353,7 +354,7 @@ class RPLidarS2:
         self._close_port(graceful=True)
         self.state = "stopped"
 
-    async def __aenter__(self) -> "RPLidarS2":
+    async def __aenter__(self) -> RPLidarS2:
         await self.start()
         return self
 

@@ -42,8 +42,9 @@ import select
 import struct
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -572,7 +573,7 @@ class FakeS2(FakeS2Device):
 
     # ------------------------------------------------------------------ lifecycle
 
-    def start(self) -> "FakeS2":
+    def start(self) -> FakeS2:
         if self._running:
             return self
         self._open_pty()
@@ -601,13 +602,13 @@ class FakeS2(FakeS2Device):
             except OSError:
                 pass
 
-    def __enter__(self) -> "FakeS2":
+    def __enter__(self) -> FakeS2:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    async def __aenter__(self) -> "FakeS2":
+    async def __aenter__(self) -> FakeS2:
         return self.start()
 
     async def __aexit__(self, *exc: object) -> None:

@@ -261,7 +261,7 @@ class ResponseDescriptor:
         return struct.pack("<BBIB", SYNC_BYTE, SYNC_BYTE2, word, self.data_type)
 
     @classmethod
-    def decode(cls, data: bytes) -> "ResponseDescriptor":
+    def decode(cls, data: bytes) -> ResponseDescriptor:
         if len(data) != DESCRIPTOR_LEN:
             raise ProtocolError(f"descriptor must be {DESCRIPTOR_LEN} bytes, got {len(data)}")
         s1, s2, word, dtype = struct.unpack("<BBIB", data)
@@ -297,7 +297,7 @@ class DeviceInfo:
         return struct.pack("<BBBB", self.model, self.firmware_minor, self.firmware_major, self.hardware) + serial
 
     @classmethod
-    def decode(cls, payload: bytes) -> "DeviceInfo":
+    def decode(cls, payload: bytes) -> DeviceInfo:
         if len(payload) != cls.PAYLOAD_LEN:
             raise ProtocolError(f"GET_INFO payload must be 20 bytes, got {len(payload)}")
         model, fw_minor, fw_major, hw = struct.unpack("<BBBB", payload[:4])
@@ -328,7 +328,7 @@ class DeviceHealth:
         return struct.pack("<BH", self.status, self.error_code)
 
     @classmethod
-    def decode(cls, payload: bytes) -> "DeviceHealth":
+    def decode(cls, payload: bytes) -> DeviceHealth:
         if len(payload) != cls.PAYLOAD_LEN:
             raise ProtocolError(f"GET_HEALTH payload must be 3 bytes, got {len(payload)}")
         status, code = struct.unpack("<BH", payload)
@@ -348,7 +348,7 @@ class SampleRate:
         return struct.pack("<HH", self.standard_us, self.express_us)
 
     @classmethod
-    def decode(cls, payload: bytes) -> "SampleRate":
+    def decode(cls, payload: bytes) -> SampleRate:
         if len(payload) != cls.PAYLOAD_LEN:
             raise ProtocolError(f"GET_SAMPLERATE payload must be 4 bytes, got {len(payload)}")
         return cls(*struct.unpack("<HH", payload))

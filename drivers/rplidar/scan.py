@@ -9,8 +9,9 @@ upside-down mount, which mirrors the angles once more) belongs to the consumer.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -107,7 +108,7 @@ class RevolutionLimits:
                              f"{self.min_points_fraction}, {self.max_points_fraction}")
 
     @classmethod
-    def from_rates(cls, sample_period_s: float, rotation_hz: float, **bounds: Any) -> "RevolutionLimits":
+    def from_rates(cls, sample_period_s: float, rotation_hz: float, **bounds: Any) -> RevolutionLimits:
         """Limits for a scan mode's sample period (s) and the motor's rotation rate (Hz); ``bounds`` are
         the other fields."""
         return cls(expected_points=1.0 / (sample_period_s * rotation_hz), **bounds)

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import asyncio
 import errno
-from typing import Awaitable, Callable, Optional, Protocol
+from collections.abc import Awaitable, Callable
+from typing import Optional, Protocol
 
 import serial
 
@@ -53,7 +54,7 @@ class SerialTransport:
         self._ser = ser
 
     @classmethod
-    def open(cls, port: str, baudrate: int, write_timeout_s: float) -> "SerialTransport":
+    def open(cls, port: str, baudrate: int, write_timeout_s: float) -> SerialTransport:
         """Open ``port``. Raises ``OSError`` (pyserial's ``SerialException``) or ``ValueError``."""
         return cls(serial.Serial(port=port, baudrate=baudrate, timeout=0, write_timeout=write_timeout_s,
                                  exclusive=True))
@@ -129,7 +130,7 @@ class MemoryTransport:
         self._closed = False
 
     @classmethod
-    def connect(cls, device: FakeDeviceEnd, sleep: Callable[[float], Awaitable[None]]) -> "MemoryTransport":
+    def connect(cls, device: FakeDeviceEnd, sleep: Callable[[float], Awaitable[None]]) -> MemoryTransport:
         """Open the pipe like a port: ``FileNotFoundError`` while the device is unplugged."""
         if not device.connected:
             raise FileNotFoundError(errno.ENOENT, "fake device unplugged")

@@ -6,6 +6,7 @@ import itertools
 import math
 
 import can
+
 # Subnormal floats are left out: an onnxruntime session earlier in the same test process
 # (session.set_denormal_as_zero) sets flush-to-zero, under which hypothesis refuses to generate them.
 from hypothesis import HealthCheck, given, settings
