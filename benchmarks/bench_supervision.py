@@ -34,7 +34,7 @@ def _scene(i: int) -> dict:
     rng = np.random.default_rng([42, i])
     env = generate_barn_env(rng, barn_setting_for_world(int(rng.integers(300))), f"barn_{i}")
     spec = SceneSpec()
-    for attempt in range(20):
+    for attempt in range(20):  # noqa: B007 (the count of attempts is reported after the loop)
         scene = make_scene(env, sample_pose(env, rng, spec), spec, rng)
         try:
             sup = supervise(cfg, scene.sdf, scene.geometry)

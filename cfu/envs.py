@@ -517,7 +517,7 @@ def generate_indoor_env(rng: np.random.Generator, settings: IndoorSettings = Ind
         walls = _shared_walls(rooms, door_w)
         parent = list(range(len(rooms)))
 
-        def find(i: int) -> int:
+        def find(i: int, parent: list[int] = parent) -> int:  # this attempt's forest (B023)
             while parent[i] != i:
                 parent[i] = parent[parent[i]]
                 i = parent[i]
@@ -1005,7 +1005,7 @@ def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = Off
                     room_walls.append((n, p, o0, o1, (a, b) if a_low else (b, a)))
         doors: list[_Door] = []
 
-        def place(wall: tuple) -> bool:
+        def place(wall: tuple, occ: np.ndarray = occ, doors: list[_Door] = doors) -> bool:  # this attempt's (B023)
             n, p, o0, o1, (lo_side, hi_side) = wall
             for _try in range(4):
                 d = cells(rng.uniform(*s.door_m))
@@ -1022,7 +1022,7 @@ def generate_office_env(rng: np.random.Generator, settings: OfficeSettings = Off
 
         parent = list(range(n_rooms + 1))  # node n_rooms: the corridor network
 
-        def find(i: int) -> int:
+        def find(i: int, parent: list[int] = parent) -> int:  # this attempt's forest (B023)
             while parent[i] != i:
                 parent[i] = parent[parent[i]]
                 i = parent[i]

@@ -302,13 +302,13 @@ def local_map_from_scan(
     ranges_m: np.ndarray,
     angles_rad: np.ndarray,
     spec: LocalMapSpec = LocalMapSpec(),
-    sensor_pose_in_robot: np.ndarray = np.zeros(3),
+    sensor_pose_in_robot: np.ndarray | None = None,
     min_range_m: float = 0.0,
     max_range_m: float = np.inf,
 ) -> LocalMap:
-    """Scan -> robot-frame points (through the mounting transform) -> local map."""
+    """Scan -> robot-frame points (through the mounting transform, none by default) -> local map."""
     pts = scan_points(ranges_m, angles_rad, min_range_m, max_range_m)
-    if np.any(np.asarray(sensor_pose_in_robot) != 0):
+    if sensor_pose_in_robot is not None and np.any(np.asarray(sensor_pose_in_robot) != 0):
         pts = transform_points(pts, np.asarray(sensor_pose_in_robot))
     return build_local_map(rasterise_points(pts, spec), spec)
 

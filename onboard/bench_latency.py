@@ -93,7 +93,7 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     ctrls = {name: make_controller(name, mpc, samplers, seed=0) for name in CONTROLLERS}
     times = {name: [] for name in ctrls}
     parts = {name: [] for name in ctrls}
-    for name, c in ctrls.items():
+    for c in ctrls.values():
         for _ in range(warmup):
             cycle(c, mpc.budget)
     for _ in range(iters):
@@ -120,7 +120,7 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
         row = {}
         pair = {"mppi": make_controller("mppi", mpc, samplers, seed=0), "cfu-mppi": make_controller("cfu-mppi", mpc, samplers, seed=0)}
         tt = {n: [] for n in pair}
-        for n, c in pair.items():
+        for c in pair.values():
             for _ in range(10):
                 cycle(c, k)
         for _ in range(sweep_iters):

@@ -283,7 +283,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
 
 async def _first_route(runtime, navigator, goal) -> None:
     """With a map and a goal at start: plan the route once the first pose is in."""
-    while runtime.core.poses.latest is None:
+    while runtime.core.poses.latest is None:  # noqa: ASYNC110 (the pose store has no event to wait on)
         await asyncio.sleep(0.1)
     try:
         mission = await asyncio.get_running_loop().run_in_executor(None, navigator, goal, None)

@@ -407,7 +407,8 @@ def test_connections_are_capped_and_idle_ones_closed(sock):
 
 def test_without_a_map_a_goal_is_bounded_by_its_distance_from_the_robot(sock):
     srv = sock()
-    call = lambda req: srv.run(lambda: send_command(srv.path, req))[0]
+    def call(req):
+        return srv.run(lambda: send_command(srv.path, req))[0]
     reply = call({"cmd": "goal", "x": 1e6, "y": 1e6})
     assert not reply["ok"] and "operator.max_goal_distance_m" in reply["message"] and srv.core.mission is None
     reply = call({"cmd": "route", "waypoints": [[2.0, 2.5], [40.0, 2.5], [3.0, 2.5]]})

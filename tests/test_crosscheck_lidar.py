@@ -193,5 +193,6 @@ def test_unit_a_stuck_scan_the_pose_s_motion_and_a_stale_pose():
     assert chk.check(*_room_scan(0.1), 0.1, 0.1, pose_at) is None  # it moved as the pose did
     assert chk.check(*_room_scan(0.1), 0.2, 0.1, pose_at) == "lidar frozen"  # it stayed
     # a pose source that stopped at 0.25 s: no comparison (the stale check's), the reference stays
-    stopped = lambda t: pose_at(min(t, 0.25))
+    def stopped(t):
+        return pose_at(min(t, 0.25))
     assert chk.check(*_room_scan(0.3), 0.3, 0.1, stopped) is None and chk.uncovered == 1

@@ -80,7 +80,7 @@ def _brute_force_length(start: np.ndarray, goal: np.ndarray) -> float:
     for signs in DUBINS_SIGNS:
         p_max = d + 4.0 * R if signs[1] == 0 else 2.0 * math.pi * R
 
-        def lengths(tp: np.ndarray) -> np.ndarray:
+        def lengths(tp: np.ndarray, signs: tuple = signs) -> np.ndarray:  # this word's (B023)
             t, p = tp[..., 0], tp[..., 1]
             heading = start[2] + signs[0] * t / R + signs[1] * p / R
             q = np.mod(signs[2] * (goal[2] - heading), 2.0 * math.pi) * R
@@ -91,7 +91,7 @@ def _brute_force_length(start: np.ndarray, goal: np.ndarray) -> float:
         err = np.hypot(*(_end_pose(start, signs, lengths(grid))[..., :2] - goal[:2]).transpose(2, 0, 1))
         minima = (err == ndimage.minimum_filter(err, size=3, mode="nearest")) & (err < 0.3)
         for i, j in np.argwhere(minima):
-            fit = least_squares(lambda v: _end_pose(start, signs, lengths(v[None]))[0, :2] - goal[:2], grid[i, j],
+            fit = least_squares(lambda v, signs=signs: _end_pose(start, signs, lengths(v[None]))[0, :2] - goal[:2], grid[i, j],
                                 bounds=([0, 0], [2 * math.pi * R, p_max]), xtol=1e-12, ftol=1e-12)
             if np.abs(fit.fun).max() < 1e-7:
                 best = min(best, float(lengths(fit.x).sum()))

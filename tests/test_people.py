@@ -97,7 +97,8 @@ def test_a_controller_yields_to_a_crossing_person():
 def test_swept_occupancy_marks_where_people_walk_soon():
     mv = predict_local(_track(2.0, 1.0, 0.0, -1.0), (0, 0, 0), 20, 0.1)
     lm = swept_occupancy(EMPTY, mv, SPEC, horizon_s=1.0)
-    occ = lambda x, y: lm.occupancy[SPEC.geometry.world_to_index(np.array([[x, y]]))[:2]][0]
+    def occ(x, y):
+        return lm.occupancy[SPEC.geometry.world_to_index(np.array([[x, y]]))[:2]][0]
     assert occ(2.0, 1.0) and occ(2.0, 0.0)  # now and after 1 s
     assert not occ(2.0, -1.5)  # beyond the swept horizon
     assert lm.sdf[SPEC.geometry.world_to_index(np.array([[2.0, 0.5]]))[:2]][0] < 0.0

@@ -65,7 +65,8 @@ def test_an_intermittent_cause_is_a_persisting_one():
     """A fault that comes back every 0.3 s (a flaky bus) is never cleared by a flood: its cause is
     never gone for the hold; the re-arm comes a hold after the last time it was seen."""
     s = _supervisor()
-    flaky = lambda t: 1.0 <= t < 5.0 and round(t * 10) % 3 == 0
+    def flaky(t):
+        return 1.0 <= t < 5.0 and round(t * 10) % 3 == 0
     cycles = _cycles(s, 8.0, bus_off=flaky)
     first, last = min(t for t, _, _ in cycles if flaky(t)), max(t for t, _, _ in cycles if flaky(t))
     assert not any(moved for t, _, moved in cycles if first <= t <= last + HOLD_S)

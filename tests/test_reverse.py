@@ -242,12 +242,12 @@ def test_the_deadman_and_the_vesc_timeout_stop_a_reversing_car(brake_a):
     the deadman gone, the VESC's own timeout (coasting at 0 A, braking with a timeout current)."""
     for deadman_on in (True, False):
         car = _Car(_vesc(timeout_brake_current_a=brake_a), _plant())
-        deadman = Deadman(0.2, car.actuator.brake, clock=lambda: car.t)
+        deadman = Deadman(0.2, car.actuator.brake, clock=lambda car=car: car.t)  # this run's car (B023)
         try:
-            car.run(1.0, _every(0.1, lambda t: (car.actuator.command(0.0, speed_mps=-0.5), deadman.feed_at(t))))
+            car.run(1.0, _every(0.1, lambda t, car=car, deadman=deadman: (car.actuator.command(0.0, speed_mps=-0.5), deadman.feed_at(t))))
             assert car.plant.v == pytest.approx(-0.5, abs=0.01)
             car.speeds.clear()
-            car.run(3.0, (lambda t: deadman.poll(t)) if deadman_on else None)  # silence
+            car.run(3.0, (lambda t, deadman=deadman: deadman.poll(t)) if deadman_on else None)  # silence
             assert all(v <= 0.0 for v in car.speeds) and car.plant.v == 0.0
             if deadman_on:  # trips 0.2 s after the last command, braked at 4 m/s^2
                 assert deadman.trips == 1 and car.ecu.state.braking and not car.ecu.state.throttle_released

@@ -169,7 +169,7 @@ def test_with_a_prior_map_its_returns_are_never_detections():
     walls = room_walls()
     config = TrackerConfig(static_threshold=1.0, max_range_m=12.0)  # the memory never calls a return static: only the prior can
     tr = Tracker(config, prior)
-    for t in run(tr, lambda t: ((-1.0 + t, -1.0), [pillar, bin_, (1.0 + 1.2 * t, -3.0, 0.25)], walls), 0.0, 3.0):
+    for t in run(tr, lambda t: ((-1.0 + t, -1.0), [pillar, bin_, (1.0 + 1.2 * t, -3.0, 0.25)], walls), 0.0, 3.0):  # noqa: B007 (the last t, after)
         d = tr.detections
         assert len(d) == 1 and abs(d[0, 1] + 3.0) < 0.05  # the person only
     assert len(tr.moving(t)) == 1
@@ -331,7 +331,7 @@ def test_bad_input_is_skipped_and_counted():
 
 def test_disabled_tracker_tracks_nothing():
     tr = Tracker(TrackerConfig(enabled=False))
-    for t in run(tr, lambda t: ((0.0, 0.0), [(4.0, -2.0 + 1.2 * t, 0.25)], None), 0.0, 1.0):
+    for _t in run(tr, lambda t: ((0.0, 0.0), [(4.0, -2.0 + 1.2 * t, 0.25)], None), 0.0, 1.0):
         pass
     assert tr.tracks == [] and tr.moving(1.0).shape == (0, 7)
 
@@ -349,7 +349,8 @@ def test_configuration_is_validated_with_the_key_named():
 
 def test_returns_beyond_the_tracking_range_are_never_detections():
     """Far returns carry the largest motion-compensation error: beyond ``max_range_m`` nobody is detected."""
-    person = lambda d: cast((0.0, 0.0), [(d, 0.0, 0.25)])
+    def person(d):
+        return cast((0.0, 0.0), [(d, 0.0, 0.25)])
     near, far = Tracker(), Tracker()
     near.update(person(5.0), 0.0, (0.0, 0.0))
     far.update(person(7.0), 0.0, (0.0, 0.0))

@@ -369,7 +369,7 @@ class Actuator(abc.ABC):
                 return
             self.handle_message(msg)
 
-    def handle_message(self, msg: can.Message) -> None:
+    def handle_message(self, msg: can.Message) -> None:  # noqa: B027 (a no-op default: optional, not abstract)
         """Process one received frame (usable as a ``can.Notifier`` listener callable)."""
 
     def __call__(self, msg: can.Message) -> None:

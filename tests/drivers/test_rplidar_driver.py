@@ -266,7 +266,7 @@ def test_disconnect_and_reconnect_at_the_same_path(tmp_path):
                 old_slave = fake.slave_path
                 fake.disconnect()
                 await wait_until(lambda: lidar.state == "reconnecting")
-                assert not os.path.exists(link)
+                assert not os.path.exists(link)  # noqa: ASYNC240 (one stat in a test)
                 await wait_until(lambda: lidar.stats.start_failures >= 2)  # failed attempts while unplugged
                 fake.reconnect()
                 after = await collect(lidar, 2)

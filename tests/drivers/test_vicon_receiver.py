@@ -138,7 +138,7 @@ def test_receiver_over_loopback_udp_with_the_fake_sender():
             sender.send_once()
             sender.send_once()
             deadline = time.monotonic() + HANG_S
-            while rx.stats.packets < 8 and time.monotonic() < deadline:
+            while rx.stats.packets < 8 and time.monotonic() < deadline:  # noqa: ASYNC110 (polls the receiver's counters, bounded)
                 await asyncio.sleep(0.005)
             await poses.aclose()
             return p1, p2, rx.stats, rx.latest()
@@ -162,7 +162,7 @@ def test_fake_sender_thread_delivers_poses_and_pause_stops_them():
 
     async def wait_for(rx, n):
         deadline = time.monotonic() + HANG_S
-        while rx.stats.accepted < n and time.monotonic() < deadline:
+        while rx.stats.accepted < n and time.monotonic() < deadline:  # noqa: ASYNC110 (polls the receiver's counters, bounded)
             await asyncio.sleep(0.01)
 
     async def main():
@@ -213,7 +213,7 @@ def test_packets_from_sources_outside_the_allow_list_are_dropped_over_loopback()
                     attacker.send_once()
                     genuine.send_once()
                 deadline = time.monotonic() + HANG_S
-                while rx.stats.packets < 40 and time.monotonic() < deadline:
+                while rx.stats.packets < 40 and time.monotonic() < deadline:  # noqa: ASYNC110 (polls the receiver's counters, bounded)
                     await asyncio.sleep(0.005)
             finally:
                 genuine.close()
