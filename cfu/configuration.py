@@ -56,7 +56,7 @@ class ConfigError(ValueError):
         """The message without the file: ``key: message``."""
         return f"{self.key}: {self.message}" if self.key else self.message
 
-    def in_file(self, path: str | Path) -> ConfigError:
+    def in_file(self, path: str | Path | None) -> ConfigError:
         """The same error, naming ``path``."""
         return ConfigError(self.key, self.message, path)
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -152,13 +153,13 @@ class GlobalPlanner:
             self._hybrid = HybridAStar(self.grid.geometry, self._clear, self.config.hybrid_settings())
         return self._hybrid
 
-    def check_inside(self, xy: tuple[float, float], what: str) -> None:
+    def check_inside(self, xy: Sequence[float], what: str) -> None:
         """A :class:`PlanningError` if ``xy`` is off the map."""
         _, _, inside = self.grid.geometry.world_to_index(np.array([xy], dtype=np.float64))
         if not inside[0]:
             raise PlanningError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is outside the map")
 
-    def check_free(self, xy: tuple[float, float], what: str) -> tuple[int, int]:
+    def check_free(self, xy: Sequence[float], what: str) -> tuple[int, int]:
         """The pixel of a start or goal, or a :class:`PlanningError` naming the problem."""
         r, c, inside = self.grid.geometry.world_to_index(np.array([xy], dtype=np.float64))
         if not inside[0]:

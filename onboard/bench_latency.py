@@ -25,6 +25,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -80,19 +81,19 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     scan = _scene()
     cfu = load_robot_sampler(cfg, mpc)
     session = cfu.info
-    samplers = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": cfu}
+    samplers: dict[str, Any] = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": cfu}  # a PolicySampler and an OnnxSampler
     goal = np.array([3.5, 0.8], F32)
 
     def cycle(ctrl, k):
         lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
         return ctrl.command(1.0, goal, lm, budget=k, steer_rad=0.0)
 
-    out = {"machine": machine_header(threads), "config": str(config_path), "budget": mpc.budget, "steps": mpc.steps, "dt_s": mpc.dt_s,
+    out: dict[str, Any] = {"machine": machine_header(threads), "config": str(config_path), "budget": mpc.budget, "steps": mpc.steps, "dt_s": mpc.dt_s,
            "model": str(session.path), "threads": threads, "iters": iters}
     # 1. The robot's budget: the three controllers interleaved, cycle by cycle.
     ctrls = {name: make_controller(name, mpc, samplers, seed=0) for name in CONTROLLERS}
-    times = {name: [] for name in ctrls}
-    parts = {name: [] for name in ctrls}
+    times: dict[str, list[float]] = {name: [] for name in ctrls}
+    parts: dict[str, list[dict]] = {name: [] for name in ctrls}
     for c in ctrls.values():
         for _ in range(warmup):
             cycle(c, mpc.budget)
@@ -117,9 +118,9 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     out["sweep"] = {}
     sweep_iters = max(50, iters // 4)
     for k in ks:
-        row = {}
+        row: dict[str, Any] = {}
         pair = {"mppi": make_controller("mppi", mpc, samplers, seed=0), "cfu-mppi": make_controller("cfu-mppi", mpc, samplers, seed=0)}
-        tt = {n: [] for n in pair}
+        tt: dict[str, list[float]] = {n: [] for n in pair}
         for c in pair.values():
             for _ in range(10):
                 cycle(c, k)
@@ -177,6 +178,7 @@ def measure_tracker(iters: int = 200, warmup: int = 20) -> dict:
 def _paper_row(paper_dir: Path, threads: int, iters: int, steps: int, k: int) -> dict:
     """The paper-size network's sampler graph (exported separately, untrained: latency only)."""
     info = make_session(paper_dir / "sampler.onnx", SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads))
+    assert info.metadata is not None, f"{paper_dir / 'sampler.onnx'}: no metadata"
     t = info.metadata.sampler_steps
     rng = np.random.default_rng(0)
     feeds = {"sdf": np.zeros((1, 121, 121), F32) + 1.0, "uniforms": rng.random((t, k), dtype=F32), "jitter": np.zeros((t, k), F32),

@@ -23,6 +23,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 __all__ = ["main"]
 
@@ -296,7 +297,7 @@ async def _first_route(runtime, navigator, goal) -> None:
 
 def _sim(args, config) -> int:
     sim = config.sim
-    updates = {}
+    updates: dict[str, Any] = {}
     if args.world is not None:
         updates["world"] = str(args.world)
         if args.cell_size is not None:
@@ -332,6 +333,7 @@ def _sim(args, config) -> int:
     if b:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
+    assert result.run_dir is not None  # a simulated run writes one
     print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
 

@@ -47,6 +47,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -589,7 +590,17 @@ def _check_within_reach(state: dict, goal_xy, route, max_m: float) -> None:
                            f"{max_m:g} m (operator.max_goal_distance_m)")
 
 
-def make_navigator(config, grid=None) -> Callable:
+class Navigator(Protocol):
+    """What :func:`make_navigator` returns: ``(goal, route) -> Mission`` with its ``state`` (the
+    pose and mission-goal callables the runtime fills in) and ``replan`` (None without a map)."""
+
+    state: dict[str, Any]
+    replan: Callable[..., Any] | None
+
+    def __call__(self, goal: Any, route: Any) -> Any: ...
+
+
+def make_navigator(config, grid=None) -> Navigator:
     """``(goal, route) -> Mission``: a given route is checked and used; a goal alone gets a route
     from the global planner on ``grid`` (the configured map) or none without a map. With a map
     the goal must be free and every waypoint inside it; without one the goal and every waypoint
@@ -602,7 +613,7 @@ def make_navigator(config, grid=None) -> Callable:
     ctl = config.control
     planner = GlobalPlanner(grid, ctl.planner) if grid is not None else None
     max_goal_m = config.operator.max_goal_distance_m
-    state = {"pose": None}
+    state: dict[str, Any] = {"pose": None}
 
     def navigate(goal, route):
         spec = goal if isinstance(goal, GoalSpec) else GoalSpec(tuple(goal))
@@ -628,6 +639,7 @@ def make_navigator(config, grid=None) -> Callable:
         target = mission_goal() if callable(mission_goal) and mission_goal() is not None else goal
         return replan_route(planner, pose, target, obstacles)
 
-    navigate.state = state
-    navigate.replan = replan if planner is not None else None
-    return navigate
+    nav = cast(Navigator, navigate)
+    nav.state = state
+    nav.replan = replan if planner is not None else None
+    return nav

@@ -49,12 +49,13 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cfu.mission import Mission
 from cfu.navigator import Navigator, NavStep
-from cfu.perception import compose_pose, scan_points, transform_points
+from cfu.perception import LocalMap, compose_pose, scan_points, transform_points
 
 from .config import RobotConfig
 from .estimation import PoseBuffer, SpeedEstimator, StampedPose
@@ -64,6 +65,10 @@ from .plausibility import LidarPlausibility, PosePlausibility
 from .safety import Command, SafetySupervisor
 from .scancheck import ScanMotionCheck
 from .separation import SeparationLimit, SeparationMonitor
+
+if TYPE_CHECKING:
+    from cfu.tracking import Tracker
+    from drivers.rplidar.scan import LidarScan
 
 __all__ = ["BudgetGovernor", "OverloadEpisodes", "CycleInputs", "CycleOutput", "ControlCore", "LidarPlausibility", "PosePlausibility"]
 
@@ -150,7 +155,7 @@ class OverloadEpisodes:
     """When a compute overload only brakes while it lasts, and when it latches for a person (see
     the module docstring). :meth:`observe` takes each plan's verdict from :class:`BudgetGovernor`."""
 
-    def __init__(self, config):
+    def __init__(self, config) -> None:
         self.config = config
         self.since_s: float | None = None  # the current episode's start (None: no overload now)
         self._calm = 0
@@ -193,7 +198,7 @@ class CycleInputs:
     """A snapshot of what one plan uses (taken by :meth:`ControlCore.begin`)."""
 
     now_s: float
-    scan: object
+    scan: LidarScan
     pose: StampedPose
     at_scan: StampedPose
     speed_mps: float
@@ -272,7 +277,7 @@ class ControlCore:
         self.planner = planner if planner is not None else Planner(config, controller)
         ctl = config.control
         mpc = ctl.mpc
-        self.mission = None
+        self.mission: Mission | None = None
         self.navigator: Navigator | None = None
         self._nav_config = dataclasses.replace(ctl.navigator, goal_xy_tolerance_m=ctl.goal_tolerance_m)
         self._set_navigator(mission)
@@ -306,7 +311,7 @@ class ControlCore:
         self.odometry = WheelOdometry(mpc.vehicle.wheelbase_m, 2.0 * ps.wheels_window_s + 0.5, ps.wheels_max_gap_s)
         self.wheel_check = PoseWheelCheck(ps.wheels_window_s, ps.wheels_abs_m, ps.wheels_fraction, ps.wheels_accel_mps2) if ps.wheels_check else None
         self._pose_resync = False  # poses were refused by the wheel check: the next accepted one starts the buffers again
-        self.scan = None
+        self.scan: LidarScan | None = None
         self.counters = _Counters()
         self.arrived = False
         self.path_length_m = 0.0
@@ -315,11 +320,11 @@ class ControlCore:
         self._last_replan_s = -math.inf
         self.replans = 0
         self._executed: tuple[float, PlanResult, Command] | None = None  # the last plan sent: (its time, result, command)
-        self._last_local_map = None  # the last plan's, for the obstacles of a navigator's re-plan
+        self._last_local_map: LocalMap | None = None  # the last plan's, for the obstacles of a navigator's re-plan
         self._now_s = 0.0  # the last cycle's time (re-plans arrive between cycles)
         # People: the tracker sees what moves in the scans; the separation monitor limits the
         # speed near them, whatever the planner does (onboard.separation).
-        self.tracker = None
+        self.tracker: Tracker | None = None
         if ctl.tracker.enabled:
             from cfu.tracking import Tracker
 
@@ -352,6 +357,7 @@ class ControlCore:
         lid = self.config.lidar
         sensor = compose_pose(np.array([at.x_m, at.y_m, at.yaw_rad]), self._mount)
         pts = transform_points(scan_points(scan.ranges_m, scan.angles_rad, lid.min_range_m, lid.max_range_m), sensor)
+        assert self.tracker is not None  # called with a tracker only
         self.tracker.update(pts, scan.stamp_s, (float(sensor[0]), float(sensor[1])))
 
     def moving_tracks(self, now_s: float) -> np.ndarray | None:
@@ -372,6 +378,7 @@ class ControlCore:
         if self.wheel_check is not None:
             agrees, mismatch = self.wheel_check.check(pose, self.odometry)
             if not agrees:
+                assert mismatch is not None  # a refusal names its fault
                 self.safety.latch(mismatch)
                 self._pose_resync = True
                 return False  # refused like a jump: the speed filter and the plans never see it
@@ -464,6 +471,7 @@ class ControlCore:
         record = {"t": now_s, "stale": stale}
         if stale:
             return self._brake(record, "stale: " + ", ".join(stale))
+        assert scan is not None and pose is not None  # neither is stale: both came in
         if self.mission is None or self.navigator is None:
             return self._brake(record, "no goal")
         speed = self.speed.estimate(now_s)
@@ -496,6 +504,7 @@ class ControlCore:
         if self.separation is not None and step.mode == "drive":
             # The plan's rollouts drive no faster than the safety layer will let the command go
             # (the cap is checked again, with fresher tracks, when the command goes out).
+            assert self.tracker is not None  # a separation monitor has one
             lim = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s,
                                         at_rest=abs(speed) <= AT_REST_MPS)
             if lim.forward_mps < step.speed_cap_mps:
@@ -541,6 +550,7 @@ class ControlCore:
         if self.overload.observe(done_s, overloaded, compute_s <= period):
             self.safety.latch("compute overload")  # (again each cycle while it lasts: its cause is still there)
         elif self.overload.active:
+            assert self.overload.since_s is not None  # active
             overload_brake = f"compute overload: braking while it lasts ({done_s - self.overload.since_s:.1f} s)"
         self.counters.plans += 1
         record.update(planned=[round(result.steer_rad, 6), round(result.speed_mps, 6)], speed=inputs.speed_mps,
@@ -581,6 +591,7 @@ class ControlCore:
         if self.separation is None:
             return speed_mps, ""
         pose = self.poses.latest
+        assert pose is not None and self.tracker is not None  # a cycle has a pose; a monitor, a tracker
         lim: SeparationLimit = self.separation.limit(now_s, (pose.x_m, pose.y_m, pose.yaw_rad), self.tracker.every(now_s), self.config.period_s,
                                                      at_rest=abs(measured_mps) <= AT_REST_MPS)
         c = self.counters
@@ -623,6 +634,7 @@ class ControlCore:
         if self._executed is None or self._executed[1].control is None:
             return self._brake(record, "held: no plan to hold")
         planned_s, result, last = self._executed
+        assert result.control is not None  # checked above
         nominal = result.control.nominal
         k = int(round((now_s - planned_s) / self.config.control.mpc.dt_s))
         if k >= nominal.shape[0]:

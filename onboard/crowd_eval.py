@@ -149,6 +149,7 @@ def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
     crowd = make_crowd(task.crowd, task.grid)
     t0 = time.perf_counter()
     frames: list = []
+    people: dict | None
     if item["controller"] == BLIND:
         outcome, t_end, path, monitor, stopped, traj = _blind(cfg, task, crowd, FootprintSpec())
         people = {**monitor.to_dict(), "stopped_s": round(stopped, 3)}
@@ -171,6 +172,7 @@ def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
                  "recoveries": sim.core.navigator.recoveries if sim.core.navigator else 0}
         if outcome == "arrived" and not res.success:
             outcome = "time limit"
+    assert people is not None  # a run with a crowd reports its people
     contacts = people["contacts"]
     row = {
         "key": cfg.key(item), **item, **cfg.settings(), "task": task.name, "density_per_m2": round(task.crowd.density_per_m2, 4),

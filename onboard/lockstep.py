@@ -45,6 +45,7 @@ from cfu.plant import ActuatorInput, Plant
 
 from .config import RobotConfig
 from .core import ControlCore, CycleInputs, CycleOutput
+from .planner import PlanResult
 from .runtime import CycleIO, LatencyStats, RunLog, RunResult, RunSummary
 from .safety import Deadman
 
@@ -272,7 +273,7 @@ class _InFlight(NamedTuple):
     done_s: float
     out: CycleOutput | None = None
     inputs: CycleInputs | None = None
-    result: object = None
+    result: PlanResult | BaseException | None = None
 
     @property
     def planning(self) -> bool:
@@ -312,7 +313,8 @@ class LockstepSim:
         act_cfg = config.actuator.actuator
         act_cfg = replace(act_cfg, vesc=replace(act_cfg.vesc, timeout_s=sim.ecu_timeout_s))
         self.ecu = FakeEcu(self._ecu_bus, act_cfg, timeout_s=sim.ecu_timeout_s, clock=lambda: self.t)
-        self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults), clock=lambda: self.t)
+        # _ErrorBus is duck-typed: the bus's send(), failing on demand (python-can's own fakes do the same).
+        self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults), clock=lambda: self.t)  # type: ignore[arg-type]
         self.core = ControlCore(config, controller, mission)
         self.run_log = run_log
         self.crowd = crowd if crowd is not None else (make_crowd(sim.crowd, grid) if sim.crowd.active else None)
@@ -358,6 +360,7 @@ class LockstepSim:
         if isinstance(inputs, CycleOutput):
             self._pending = _InFlight(now, out=inputs)
             return now
+        result: PlanResult | Exception
         try:
             result = self.core.compute(inputs)
         except Exception as exc:  # noqa: BLE001 - as the real runtime: a failing cycle brakes
@@ -368,16 +371,19 @@ class LockstepSim:
 
     def _hold(self, now: float) -> None:
         """A tick while the plan in flight still computes (``control.overload.hold_late_plans``)."""
+        assert self._pending is not None  # a plan in flight
         out = self.io.held(now, self._pending.inputs)
         self.deadman.feed_at(now)
         if self.records is not None:
             self.records.append(out.record)
 
     def _deliver(self) -> None:
+        assert self._pending is not None  # a cycle in flight
         done, out, inputs, result = self._pending
         self._pending = None
         self._loop_hung = False
         if out is None:
+            assert inputs is not None and result is not None  # a plan's
             out = self.core.finish(inputs, result, done)
         self.io.apply(out)
         self.deadman.feed_at(done)
@@ -490,6 +496,7 @@ class LockstepSim:
         """Contacts at this plant step; True when one happened with the robot moving (the run ends)."""
         pose = self.plant.pose()
         v = self.plant.v
+        assert self.contacts is not None and self.crowd is not None  # called with a crowd only
         onsets = self.contacts.update(self.t, pose, (v * math.cos(pose[2]), v * math.sin(pose[2])), self.crowd)
         if self.records is not None and step % max(1, int(round(0.1 * self.config.sim.plant_rate_hz))) == 0:
             c = self.crowd

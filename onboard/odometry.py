@@ -176,7 +176,9 @@ class PoseWheelCheck:
         dx, dy = o1.x_m - o0.x_m, o1.y_m - o0.y_m
         ox, oy = c * dx + s * dy, -s * dx + c * dy
         error = math.hypot(px - ox, py - oy)
-        held = max(0.0, pose.stamp_s - odometry.latest.stamp_s)
+        latest = odometry.latest
+        assert latest is not None  # o1 came from it
+        held = max(0.0, pose.stamp_s - latest.stamp_s)
         bound = self.abs_m + self.fraction * (o1.distance_m - o0.distance_m) + 0.5 * self.accel_mps2 * held * held
         self.checked += 1
         self.last_error_m, self.last_bound_m = error, bound

@@ -11,7 +11,9 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -51,7 +53,7 @@ def plugin_sampler(name: str, vehicle):
         raise ValueError(f"no sampler {name!r}: built-in are 'cfu' and 'c-uniform'; others come from cfu.samplers entry points")
     if isinstance(factory, PluginError):
         raise ValueError(str(factory))
-    return factory(vehicle)
+    return cast(Callable[[Any], Any], factory)(vehicle)  # an entry point's object: a sampler factory
 
 
 def planning_mpc(config: RobotConfig) -> ControllerConfig:
@@ -74,8 +76,8 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
     name = config.control.controller
     mpc = planning_mpc(config)
     spec = controller_spec(name)
-    session = None
-    samplers = {}
+    session: SessionInfo | None = None
+    samplers: dict[str, Any] = {}  # an OnnxSampler, a PolicySampler or a plugin's
     if spec.initialiser == "cfu":
         samplers["cfu"] = load_robot_sampler(config, mpc)
         session = samplers["cfu"].info
@@ -230,6 +232,7 @@ class Planner:
         elif drive is not None and vehicle.min_speed_mps < drive:
             # Rollouts that may slow below the floor (min_speed_mps <= 0): the rollout over the next
             # second tells going on (at the floor) from stopping (0), with hysteresis.
+            assert floor is not None  # drive is
             target = floor_command(target, speed_mps, res.best_states[1 : n + 1, 3], floor, drive)
         elif drive is not None and float(np.mean(res.nominal[:n, 0])) > 0.0:
             # A planning floor above the actuator's: the rollouts never slow below it, so only the
@@ -246,10 +249,14 @@ class Planner:
         ahead = stop_speed = None
         if res.collision_step is not None:
             ahead = res.collision_ahead_m
+            assert ahead is not None  # a collision step
             if ctl.collision_approach_decel_mps2 > 0.0:
                 stop_speed = stopping_speed(ahead - ctl.collision_margin_m, ctl.collision_approach_decel_mps2, ctl.collision_reaction_s)
                 target = min(target, stop_speed)
-        blocked = route_blocked(path_xy, res.cost.footprint.occupancy, ctl.mission) if path_xy is not None else False
+        blocked = False
+        if path_xy is not None:
+            assert res.cost is not None  # Controller.command always returns its cycle's critics
+            blocked = route_blocked(path_xy, res.cost.footprint.occupancy, ctl.mission)
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)

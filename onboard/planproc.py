@@ -27,8 +27,13 @@ import signal
 import threading
 import time
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 from .config import RobotConfig
+
+if TYPE_CHECKING:
+    from multiprocessing.connection import Connection
+    from multiprocessing.process import BaseProcess
 
 __all__ = ["PlanProcess", "PlanProcessError", "start_planner"]
 
@@ -113,8 +118,8 @@ class PlanProcess:
         self.restarts = 0
         self._send_lock = threading.Lock()  # reset() (event loop) and compute() (the plan thread) both send
         self._recv_lock = threading.Lock()
-        self._conn = None
-        self._proc = None
+        self._conn: Connection | None = None
+        self._proc: BaseProcess | None = None
         self._closed = False
         self._restarting: threading.Thread | None = None
         self._last_start = -float("inf")
@@ -145,6 +150,7 @@ class PlanProcess:
             proc.join(5.0)
             raise payload
         self._conn, self._proc, self.provider = parent, proc, payload
+        assert proc.pid is not None  # started
         self._cpu_s[proc.pid] = cpu_s[0]
         log.info("planner process %d ready (%s)", proc.pid, payload or "no model")
 

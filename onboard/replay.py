@@ -89,9 +89,9 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             max_diff = max(max_diff, diff)
             compared += 1
             agree += diff <= atol
-            chosen = (r.get("critics") or {}).get("chosen") or {}
+            chosen: dict[str, float] = (r.get("critics") or {}).get("chosen") or {}
             if chosen:
-                top = max(chosen, key=chosen.get)
+                top = max(chosen, key=chosen.__getitem__)
                 decided[top] = decided.get(top, 0) + 1
     return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff,
             "stopped_at_missing_scan_t": gap, "largest_critic_of_chosen": decided, "log": str(path),

@@ -120,7 +120,7 @@ def classify_run(last_part: Path) -> str:
     summary = next((r for r in reversed(rows) if r.get("type") == "summary"), None)
     if summary is None or summary.get("outcome") == "error":
         return "crash"
-    last_cycle = next((r for r in reversed(rows) if r.get("type") == "cycle"), {})
+    last_cycle: dict = next((r for r in reversed(rows) if r.get("type") == "cycle"), {})
     faults = summary.get("faults") or {}
     if str(last_cycle.get("reason", "")).startswith("not armed: ") or any(str(k).startswith("fault:") and k != "fault:stale" for k in faults):
         return "fault"

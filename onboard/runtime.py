@@ -39,6 +39,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,6 +50,10 @@ from .core import ControlCore, CycleOutput
 from .runlog import RunLog, scan_arrays  # re-exported: the run log lived here
 from .safety import Deadman
 from .sdnotify import Notifier
+
+if TYPE_CHECKING:
+    from .commands import CommandServer
+    from .safety import Command
 
 __all__ = ["Runtime", "RunSummary", "RunResult", "RunLog", "CycleIO", "LatencyStats", "Watchdog", "scan_arrays"]
 
@@ -165,7 +170,7 @@ class CycleIO:
         self.run_log = run_log
         self.pose_source = pose_source  # its ``conflict`` (drivers.vicon.ViconReceiver) latches "pose conflict"
         self.brakes = 0
-        self.last_command = None
+        self.last_command: Command | None = None
 
     def before(self, now_s: float) -> None:
         """Telemetry and actuator health into the core."""
@@ -237,7 +242,7 @@ class Watchdog:
 class _Worker:
     """One daemon thread that runs the plans: an interpreter exit never waits for a hung plan."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="plan", daemon=True)
         self._thread.start()
@@ -356,8 +361,8 @@ class Runtime:
         self.summary = RunSummary("stopped")
         self.stats = LatencyStats()
         self.watchdog = Watchdog(self.notifier)
-        self.on_cycle = None  # optional hook(runtime, cycle_record) for the simulator and tests
-        self.command_server = None  # onboard.commands.CommandServer, set by the CLI
+        self.on_cycle: Callable[[Runtime, dict], object] | None = None  # optional hook(runtime, cycle_record) for the simulator and tests
+        self.command_server: CommandServer | None = None  # set by the CLI
         self.background: list = []  # coroutines run beside the loop (e.g. the first route)
         # (pose, obstacle points, goal) -> a new route or None; set when a map is configured
         self.replanner: Callable | None = None
@@ -494,6 +499,7 @@ class Runtime:
         mission = self.core.mission
         if mission is None:
             return
+        assert self.replanner is not None  # a re-plan is started only with one
         try:
             route = await asyncio.get_running_loop().run_in_executor(None, self.replanner, pose, obstacles, mission.goal)
         except ValueError as exc:  # no way around: keep the old route, the local planner still tries
@@ -545,8 +551,8 @@ class Runtime:
             if not done:
                 self.summary.outcome = "time limit"
             for t in done:
-                if t is not stop and not t.cancelled() and t.exception() is not None:
-                    raise t.exception()
+                if t is not stop and not t.cancelled() and (exc := t.exception()) is not None:
+                    raise exc
                 if t is not stop and t.get_name() != "background":
                     if t.get_name() == "control" and self.summary.outcome == "arrived":
                         log.info("arrived: the control task stopped at the goal")

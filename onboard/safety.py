@@ -163,7 +163,7 @@ class SafetySupervisor:
 
         Call it after the cycle's actuator health check (:meth:`note_health`): the arming
         decision then knows this cycle's health."""
-        stale = [src for src, limit in self.stale_after_s.items() if stamps.get(src) is None or now_s - stamps[src] > limit]
+        stale = [src for src, limit in self.stale_after_s.items() if (stamp := stamps.get(src)) is None or now_s - stamp > limit]
         for src in stale:
             self.latch(f"stale:{src}")
         for reason in self._seen_since_check:

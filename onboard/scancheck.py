@@ -211,7 +211,7 @@ class ScanMotionCheck:
         x, y = c * dx + s * dy, -s * dx + c * dy
         pr = np.hypot(x, y)
         pb = self._bin(np.arctan2(y, x)) + BINS * np.arange(len(hyp))[:, None]
-        pred = np.full(len(hyp) * BINS, np.inf, np.float32)
+        pred: np.ndarray = np.full(len(hyp) * BINS, np.inf, np.float32)
         np.minimum.at(pred, pb.ravel(), pr.ravel())
         pred = pred.reshape(len(hyp), BINS)
         neigh = np.stack([np.roll(pred, 1, axis=1), pred, np.roll(pred, -1, axis=1)])  # (3, H, BINS)

@@ -40,6 +40,7 @@ class Notifier:
             return False
         msg = "\n".join(f"{k.upper()}={v}" for k, v in fields.items())
         addr = self.address
+        assert addr is not None  # enabled
         if addr.startswith("@"):
             addr = "\0" + addr[1:]
         try:

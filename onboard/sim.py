@@ -33,6 +33,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -318,7 +319,9 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     try:
         fake_lidar.start()
         await receiver.start()
-        host, port = receiver.local_address[:2]
+        address = receiver.local_address
+        assert address is not None  # started
+        host, port = address[:2]
         sender = FakeViconSender("127.0.0.1", port, vicon_pose, rate_hz=sim.vicon_rate_hz, object_name=cfg.pose.vicon.object_name)
         sender.start()
         plant_thread.start()
@@ -335,7 +338,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         runtime.on_cycle = watch
         if hooks is not None:
             hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender, "people": people})
-            hooked = runtime.on_cycle
+            hooked: Callable[[Runtime, dict], object] | None = runtime.on_cycle
             if hooked is not watch:  # a test's own hook: the world's watch still runs first
                 runtime.on_cycle = lambda rt, record: (watch(rt, record), hooked and hooked(rt, record))
         summary = await runtime.run(time_limit_s=time_limit_s or sim.time_limit_s, install_signals=threading.current_thread() is threading.main_thread())

@@ -42,7 +42,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Optional
+from typing import Any, Optional
 
 import can
 
@@ -95,7 +95,7 @@ class EcuState:
     releases: int = 0
 
 
-_RELEASED = dict(speed_mps=None, accel_mps2=None, current_a=None, erpm=None, duty=None, braking=False,
+_RELEASED: dict[str, Any] = dict(speed_mps=None, accel_mps2=None, current_a=None, erpm=None, duty=None, braking=False,
                  brake_current_a=0.0, low_erpm_brake=False)
 
 
@@ -159,7 +159,7 @@ class FakeEcu:
         self._state = replace(st, **self._timeout_brake())
         return self._state
 
-    def _timeout_brake(self) -> dict:
+    def _timeout_brake(self) -> dict[str, Any]:
         """What the VESC does on its timeout: ``mc_interface_set_brake_current(timeout_brake_current)``,
         whose sign does not matter (it brakes against the rotation); at 0 A (the firmware default)
         the motor is released and the car coasts."""
@@ -215,7 +215,7 @@ class FakeEcu:
         st = self._state
         ok = st.frames_ok + 1
         cmd = frame.command
-        throttle = dict(throttle_released=False, last_frame_s=now, frames_ok=ok)
+        throttle: dict[str, Any] = dict(throttle_released=False, last_frame_s=now, frames_ok=ok)
         if cmd == VescCommand.PROCESS_SHORT_BUFFER:
             pos = min(max(frame.value, 0.0), 1.0)
             self._state = replace(st, steer_rad=servo_to_steer(pos, self.config), last_steer_frame_s=now,
@@ -259,7 +259,7 @@ class FakeEcu:
         steer = -(cmd.steer_rad - self.config.steer_trim_rad) if self.config.invert_steering else \
             cmd.steer_rad - self.config.steer_trim_rad
         st = self._state
-        values = dict(speed_mps=cmd.throttle) if g.throttle_quantity == "speed" else dict(accel_mps2=cmd.throttle)
+        values: dict[str, Any] = dict(speed_mps=cmd.throttle) if g.throttle_quantity == "speed" else dict(accel_mps2=cmd.throttle)
         self._state = replace(st, **{**_RELEASED, **values}, steer_rad=steer, throttle_released=False,
                               last_frame_s=now, last_steer_frame_s=now, frames_ok=st.frames_ok + 1)
 

@@ -145,7 +145,7 @@ class GenericFrameCodec:
     def decode(self, msg: can.Message) -> GenericCommand:  # pragma: no cover
         raise NotImplementedError
 
-    def _crc(self, data: bytes) -> int:
+    def _crc(self, data: bytes | bytearray) -> int:
         """CRC8 of every payload byte but the CRC byte."""
         cfg = self.config
         i = self.crc_byte
@@ -194,7 +194,7 @@ class RawFrameCodec(GenericFrameCodec):
 
 def _import_cantools() -> Any:
     try:
-        import cantools  # type: ignore[import-not-found]
+        import cantools
     except ImportError as exc:
         raise ImportError(
             "a DBC-described CAN frame (generic.dbc_path) needs cantools: pip install cfu-onboard[dbc]"
