@@ -46,5 +46,10 @@ test-robot:
 	cd /tmp && $(CURDIR)/$(ROBOT_VENV)/bin/cfu-onboard --sim --lockstep --config $(CURDIR)/config/sim_route.yaml --run-dir $(CURDIR)/build/robot-sim
 	$(ROBOT_VENV)/bin/python -m pytest -q -p no:cacheprovider
 
+# The quality gate: ruff's rule set and mypy's type check (pyproject.toml says what each covers).
+lint: $(TEST_STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
+
 clean-venv:
 	rm -rf $(VENV)
