@@ -78,8 +78,8 @@ def field_meanings(cls: type) -> dict[str, str]:
         if stripped.startswith("#") and i in comments:
             pending.append(comments[i])
             continue
-        m = re.match(r"(\w+)\s*:", stripped)
-        if m and m.group(1) in names:
+        key = re.match(r"(\w+)\s*:", stripped)
+        if key and key.group(1) in names:
             if body_indent is None:
                 body_indent = indent
             if indent == body_indent:
@@ -88,7 +88,7 @@ def field_meanings(cls: type) -> dict[str, str]:
                 own = comments.get(i, "")
                 text = " ".join(t for t in (shared, own) if t)
                 if text:
-                    out[m.group(1)] = text
+                    out[key.group(1)] = text
         pending = []
     return out
 

@@ -23,13 +23,16 @@ import types
 import typing
 from collections.abc import Hashable, Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+from typing import TYPE_CHECKING, Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
 
 __all__ = ["ConfigError", "MAX_CONFIG_BYTES", "MAX_NESTING_DEPTH", "from_mapping", "to_mapping", "read_yaml", "load_yaml"]
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+T = TypeVar("T", bound="DataclassInstance")
 
 # A robot configuration is a few kB. The pure-Python YAML parser needs ~3 s per 256 KiB of
 # worst-case input (a 28 MB file took 200 s and 854 MB), so anything larger is refused unread.
@@ -106,7 +109,7 @@ def _convert(value: Any, tp: Any, where: str, finite: bool = True) -> Any:
         if not _is_one_of(value, get_args(tp)):
             raise ConfigError(where, f"must be one of {list(get_args(tp))}, got {value!r}")
         return value
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # a dataclass type (a hint is never an instance)
         if isinstance(value, tp):
             return value
         return from_mapping(tp, value, where)
@@ -189,8 +192,8 @@ def _field_base(f: dataclasses.Field, base: Any) -> Any:
         return getattr(base, f.name)
     if dataclasses.is_dataclass(f.default) and not isinstance(f.default, type):
         return f.default
-    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-        value = f.default_factory()  # type: ignore[misc]
+    if f.default_factory is not dataclasses.MISSING:
+        value = f.default_factory()
         return value if dataclasses.is_dataclass(value) else None
     return None
 
@@ -217,7 +220,7 @@ def from_mapping(cls: type[T], data: Any, where: str = "", base: T | None = None
         tp = hints[name]
         meta = fields[name].metadata
         nested_base = _field_base(fields[name], base)
-        if dataclasses.is_dataclass(tp) and isinstance(value, Mapping) and nested_base is not None:
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp) and isinstance(value, Mapping) and nested_base is not None:
             converted = from_mapping(tp, value, key, nested_base)
         else:
             converted = _convert(value, tp, key, finite=not meta.get("allow_nonfinite", False))

@@ -31,7 +31,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -614,7 +614,7 @@ class SocialForceCrowd(Crowd):
         centre = 0.5 * (self._area[:2] + self._area[2:])
         past_middle = ((p - centre) @ self._axis) * self._stream > 0
         for i in np.flatnonzero(outside & past_middle):
-            self._reenter(i, robot)
+            self._reenter(int(i), robot)
 
     def _reenter(self, i: int, robot: RobotState | None) -> None:
         """Put person ``i`` at the start of its stream: the best of a few candidates on the area's
@@ -832,7 +832,7 @@ def crossing_task(seed: int, density_per_m2: float | None = None, reactive: bool
     density = float(rng.uniform(*density_range_per_m2)) if density_per_m2 is None else float(density_per_m2)
     inner = half - 1.0
     crowd = CrowdConfig(
-        density_per_m2=density, speed_mps=tuple(speed_mps), reactive=reactive, area_m=(-inner, -inner, inner, inner),
+        density_per_m2=density, speed_mps=cast("tuple[float, float]", tuple(speed_mps)), reactive=reactive, area_m=(-inner, -inner, inner, inner),
         flow="crossing", flow_axis_deg=(axis_deg + 180.0) % 360.0 - 180.0, seed=int(rng.integers(0, 2**31 - 1)),
         spawn_exclusions=((float(start[0]), float(start[1]), keep_clear_m),
                           (float(goal[0]), float(goal[1]), keep_clear_m)),

@@ -53,6 +53,7 @@ def _environment(source: str, index: int, seed: int, barn_dir: str | None) -> En
     from .envs_cli import environment
 
     if source == "barn-dir":
+        assert barn_dir is not None, "source barn-dir needs barn_dir"
         return barn_env_from_grid(np.load(Path(barn_dir) / f"grid_{index}.npy"), f"barn_real_{index:03d}")
     return environment(source, index, seed)
 

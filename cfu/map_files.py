@@ -495,7 +495,7 @@ def save_npz(path: str | Path, grid: OccupancyGrid, **extra: np.ndarray) -> None
         shape=np.array(grid.geometry.shape),
         resolution_m=np.array(grid.geometry.resolution_m),
         origin_xy_m=np.array(grid.geometry.origin_xy_m),
-        **extra,
+        **extra,  # type: ignore[arg-type]  # numpy's stub matches a **dict against its allow_pickle flag
     )
 
 
@@ -604,6 +604,7 @@ def read_map(path: str | Path, cell_size_m: float | None = None) -> tuple[MapLay
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
         return read_ros_map(path), None
+    task: MapTask | None
     if suffix == ".npy":
         grid, task = load_barn_grid(path)
         return MapLayers.known(grid), task

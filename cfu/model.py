@@ -74,7 +74,7 @@ class UNet(nn.Module):
         keep = (min(2, c0), min(2, w - c1), min(2, r0), min(2, h - r1))
         y = y[:, :, r0 - keep[2] : r1 + keep[3], c0 - keep[0] : c1 + keep[1]]
         first = True
-        for layer in self.up_convs[-1]:
+        for layer in self.up_convs[-1]:  # type: ignore[attr-defined]  # a _DoubleConv (nn.Sequential); ModuleList[-1] is typed Module
             if isinstance(layer, nn.Conv2d):
                 pads = tuple(int(k < 2) if first else int(k == 0) for k in keep)
                 y = F.conv2d(F.pad(y, pads) if any(pads) else y, layer.weight, layer.bias)
@@ -162,7 +162,7 @@ class CFUSampler(nn.Module):
         base = config.unet_base
         if config.stem_stride > 1:
             s = config.stem_stride
-            self.stem = nn.Sequential(nn.Conv2d(1, base, 2 * s - 1, stride=s, padding=s - 1, bias=False), nn.BatchNorm2d(base), nn.ReLU(inplace=True))
+            self.stem: nn.Sequential | None = nn.Sequential(nn.Conv2d(1, base, 2 * s - 1, stride=s, padding=s - 1, bias=False), nn.BatchNorm2d(base), nn.ReLU(inplace=True))
             self.unet = UNet(base, config.unet_depth, config.feature_channels, in_channels=base)
         else:
             self.stem = None

@@ -292,6 +292,7 @@ class Navigator:
     def _start_backup(self, now_s: float, pose: np.ndarray, targets: LocalTargets, why: str, further: bool = False) -> NavStep:
         cfg = self.config
         if further:  # the same recovery, further back
+            assert self._after_backup is not None  # a recovery to go on with
             left = cfg.max_backup_m - self._backed_m
             self._backup = BackupPlan(None, self._after_backup.turn_sign, (float(pose[0]), float(pose[1])), now_s,
                                       min(cfg.backup_distance_m, left))

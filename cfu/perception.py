@@ -130,8 +130,9 @@ def _padded_occupancy(grid: OccupancyGrid) -> np.ndarray:
     cached = getattr(grid, "_padded_flat", None)
     if cached is None or cached.size != (grid.occupied.shape[0] + 2) * (grid.occupied.shape[1] + 2):
         cached = np.pad(grid.occupied, 1, constant_values=True).reshape(-1)
-        grid._padded_flat = cached
-        grid._ray_skips = {}
+        # Caches kept on the grid itself (the grid is immutable in use): not part of its type.
+        grid._padded_flat = cached  # type: ignore[attr-defined]
+        grid._ray_skips = {}  # type: ignore[attr-defined]
     return cached
 
 
@@ -144,7 +145,7 @@ def _ray_skips(grid: OccupancyGrid, step_px: float) -> np.ndarray:
     so the samples before ``floor((e - sqrt(2)) / step_px)`` steps ahead are all free. The
     border ring is occupied, so this holds for samples beyond the map too."""
     padded = _padded_occupancy(grid)
-    cache = grid._ray_skips
+    cache = grid._ray_skips  # type: ignore[attr-defined]  # set by _padded_occupancy
     if step_px not in cache:
         from scipy.ndimage import distance_transform_edt
 

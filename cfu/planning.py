@@ -161,10 +161,10 @@ class GlobalPlanner:
 
     def check_free(self, xy: Sequence[float], what: str) -> tuple[int, int]:
         """The pixel of a start or goal, or a :class:`PlanningError` naming the problem."""
-        r, c, inside = self.grid.geometry.world_to_index(np.array([xy], dtype=np.float64))
+        rows, cols, inside = self.grid.geometry.world_to_index(np.array([xy], dtype=np.float64))
         if not inside[0]:
             raise PlanningError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is outside the map")
-        r, c = int(r[0]), int(c[0])
+        r, c = int(rows[0]), int(cols[0])
         if self.grid.occupied[r, c]:
             raise PlanningError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is inside an obstacle")
         if not np.isfinite(self.cost[r, c]):

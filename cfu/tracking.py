@@ -194,6 +194,7 @@ class _StaticMemory:
     def cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat cell index of each point ``(N, 2)`` and whether it lies inside, off the border ring."""
         n = self.size
+        assert self.origin is not None, "follow() places the window first"
         ij = np.floor(xy * (1.0 / self.cell_m)).astype(np.int64)
         i = ij[:, 0] - self.origin[0]
         j = ij[:, 1] - self.origin[1]
@@ -292,6 +293,7 @@ class Tracker:
         flat, inside = memory.cells(pts)
         static = memory.static(flat, inside)
         if self._prior_clearance is not None and len(pts):
+            assert self.prior is not None  # the clearance is the prior's
             geometry = self.prior.geometry
             _, _, on_map = geometry.world_to_index(pts)
             static |= on_map & (bilinear(self._prior_clearance, geometry, pts) <= c.prior_clearance_m)
@@ -490,6 +492,7 @@ class Tracker:
         out = np.zeros((len(sel), len(TRACK_FIELDS)), F32)
         if not len(sel):
             return out
+        assert self._stamp_s is not None  # tracks come from an update
         dt = float(now_s) - self._stamp_s
         if not math.isfinite(dt):
             dt = 0.0

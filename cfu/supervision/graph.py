@@ -155,6 +155,7 @@ def build_arcs(
         slot = src_cells[:, 2] + (half - 1)
         valid = np.arange(table.offsets.shape[1])[None, :] < table.n_offsets[slot][:, None]
         if check:
+            assert checker is not None  # check needs one
             centres = disc.centre(src_cells)
             d_centre = checker.at(centres[:, :2])
             near = np.flatnonzero(~checker.clear_radius(d_centre, table.reach_m))

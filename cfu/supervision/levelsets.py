@@ -133,7 +133,7 @@ def compute_level_sets(
         for s in range(0, len(reps), per_chunk):
             r = reps[s : s + per_chunk]
             th = wrap_angle(r[:, 2:3] + dth[None, :])
-            nxt = np.empty((len(r), n_act, 3), dtype=F32)
+            nxt: np.ndarray = np.empty((len(r), n_act, 3), dtype=F32)
             nxt[..., 0] = r[:, 0:1] + vdt * np.cos(th)
             nxt[..., 1] = r[:, 1:2] + vdt * np.sin(th)
             nxt[..., 2] = th

@@ -27,7 +27,7 @@ SPREAD_UNIT = 16  # cost of one unit of flow per segment step; the miss penalty 
 MISS_WEIGHT = 6.0
 
 
-def _network(n_src: int, n_dst: int, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, ...]:
+def _network(n_src: int, n_dst: int, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Tails, heads and capacities of source -> L[t] -> L[t+1] -> sink (arcs in that order)."""
     source, sink = 0, n_src + n_dst + 1
     u = np.arange(n_src, dtype=np.int64) + 1

@@ -76,6 +76,7 @@ def supervise(
         raise SupervisionRejected(levels.rejected)
     checker = None
     if sdf is not None:
+        assert geometry is not None  # compute_level_sets refused an SDF without it
         checker = SdfChecker(sdf, geometry, config.inflation_m, config.segment_points, config.check_segments)
     t1 = time.perf_counter()
     arcs = build_arcs(levels, checker)
