@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -109,6 +110,7 @@ def controller_spec(name: str) -> ControllerSpec:
         raise ValueError(f"unknown controller {name!r}; choose from {', '.join(specs)}")
     if isinstance(spec, PluginError):
         raise ValueError(str(spec))
+    assert isinstance(spec, ControllerSpec)  # controller_specs maps anything else to a PluginError
     return spec
 NOISE_SAMPLERS = {"gaussian": GaussianSampler, "nln": NLNSampler}
 
@@ -353,6 +355,7 @@ class Controller:
             samples = self.perturb.sample(request, k_mppi, self.normals)
             terms = cost(samples.states)
             w = mppi_weights(terms.total, cfg.temperature)
+            assert samples.noise is not None  # a noise sampler's rollouts carry their noise
             nominal = nominal + np.tensordot(w, samples.noise, axes=1)
             nominal[:, 0] = np.clip(nominal[:, 0], -cfg.vehicle.max_accel_mps2, cfg.vehicle.max_accel_mps2)
             nominal[:, 1] = np.clip(nominal[:, 1], -cfg.vehicle.max_steer_rad, cfg.vehicle.max_steer_rad)
@@ -389,6 +392,6 @@ def make_controller(name: str, config: ControllerConfig, samplers: dict[str, Pol
         if init is None:
             raise ValueError(f"{name} needs the {spec.initialiser!r} sampler")
     noise_cls = NOISE_SAMPLERS[spec.noise]
-    kwargs = {"ln_mean": config.ln_mean, "ln_std": config.ln_std} if noise_cls is NLNSampler else {}
+    kwargs: dict[str, Any] = {"ln_mean": config.ln_mean, "ln_std": config.ln_std} if noise_cls is NLNSampler else {}
     noise = noise_cls(params=config.vehicle, sigma=config.sigma, **kwargs)
     return Controller(config, noise, init, np.random.default_rng(seed), name)

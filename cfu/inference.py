@@ -14,6 +14,7 @@ import math
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,7 +104,7 @@ class ModelMetadata:
         if version != MODEL_VERSION:
             raise ModelMismatch(f"{source}: model_version is {version!r}, this runtime runs {MODEL_VERSION!r} "
                                 "(re-export the checkpoint with this version's export-model)")
-        values = {}
+        values: dict[str, Any] = {}
         try:
             for f in fields(cls):
                 raw = props[f.name]
@@ -139,7 +140,7 @@ class ModelMetadata:
 
 @dataclass
 class SessionInfo:
-    session: object
+    session: Any  # an onnxruntime.InferenceSession (onnxruntime ships no types)
     provider: str
     providers_tried: tuple[str, ...]
     intra_op_threads: int
@@ -238,6 +239,7 @@ def check_sampler_interface(info: SessionInfo) -> None:
     """Refuse a graph whose inputs or outputs are not what :class:`OnnxSampler` feeds and reads
     (names, float32, ranks, the static sizes), even if its metadata was copied from a good one."""
     meta = info.metadata
+    assert meta is not None, f"{info.path}: no metadata"  # load_sampler checks it first
     dims = {"M": meta.map_size, "T": meta.sampler_steps, "T+1": meta.sampler_steps + 1}
     sess = info.session
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -149,6 +149,7 @@ class PrefetchedNormals:
                 if self._closed:
                     return
                 shape, self._want = self._want, None
+                assert shape is not None  # not closed: a request came
                 self._busy = True
             block = self._draw(shape)
             with self._cv:
@@ -222,7 +223,7 @@ class GaussianSampler:
     sigma: tuple[float, float] = (0.5, 0.1)
     name: str = "mppi"
 
-    def noise(self, k: int, t: int, rng: np.random.Generator) -> np.ndarray:
+    def noise(self, k: int, t: int, rng: np.random.Generator | PrefetchedNormals) -> np.ndarray:
         z = rng.standard_normal((k, t, 2), dtype=F32)
         z *= np.asarray(self.sigma, dtype=F32)
         return z
@@ -230,7 +231,7 @@ class GaussianSampler:
     def effective_std(self) -> np.ndarray:
         return np.asarray(self.sigma, dtype=np.float64)
 
-    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator | PrefetchedNormals) -> Rollouts:
         t = request.steps
         nominal = np.zeros((t, 2), F32) if request.nominal is None else np.asarray(request.nominal, F32)
         controls = self.noise(k, t, rng)
@@ -255,7 +256,7 @@ class NLNSampler(GaussianSampler):
         s2 = math.log(1.0 + (self.ln_std / self.ln_mean) ** 2)
         return math.log(self.ln_mean) - 0.5 * s2, math.sqrt(s2)
 
-    def noise(self, k: int, t: int, rng: np.random.Generator) -> np.ndarray:
+    def noise(self, k: int, t: int, rng: np.random.Generator | PrefetchedNormals) -> np.ndarray:
         mu, s = self._ln_params
         z = rng.standard_normal((k, t, 2), dtype=F32)
         ln = np.exp(F32(mu) + F32(s) * rng.standard_normal((k, t, 2), dtype=F32))
@@ -325,6 +326,7 @@ class FieldPolicy:
         return (row * k["coef"][1] + (col * k["coef"][0] + h)).astype(np.int64)
 
     def cdf(self, poses: np.ndarray, step: int) -> np.ndarray:
+        assert self._flat is not None, "prepare() first"
         logits = self._flat[self.rows(poses)]
         logits = logits - logits.max(axis=1, keepdims=True)
         p = np.exp(logits)
@@ -338,7 +340,7 @@ class CallablePolicy:
 
     def __init__(self, encode_fn: Callable[[np.ndarray], object], probs_fn: Callable[[object, np.ndarray], np.ndarray], n_actions: int):
         self.encode_fn, self.probs_fn, self.n_actions = encode_fn, probs_fn, n_actions
-        self._ctx = None
+        self._ctx: object = None
 
     def prepare(self, local_map: LocalMap | None) -> None:
         if local_map is None:
@@ -382,13 +384,13 @@ def sample_steering(
 class PolicySampler:
     """C-Uniform or CFU: steering sequences from a tabulated or learned policy at the current speed."""
 
-    policy: object
+    policy: Any  # a TablePolicy, FieldPolicy or CallablePolicy: prepare(local_map), cdf(poses, step)
     bins: np.ndarray
     params: BicycleParams = BicycleParams()
     name: str = "cfu"
     jitter_std_rad: float = math.radians(0.25)
 
-    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator | PrefetchedDraws) -> Rollouts:
         self.policy.prepare(request.local_map)
         t = request.steps
         uniforms = rng.random((k, t), dtype=F32)
