@@ -179,7 +179,7 @@ class TrajectoryCost:
         # The first state that collides or reaches the goal is counted; nothing after it is.
         first_stop = np.where(has_stop, stop.argmax(axis=1), t1) if cfg.early_exit else np.full(k, t1)
         active = np.arange(t1)[None, :] <= first_stop[:, None]
-        collided = (collide & active).any(axis=1)
+        collided: np.ndarray = (collide & active).any(axis=1)  # type: ignore[assignment]  # (K,): numpy's stub allows a scalar
         survived = ~has_stop if cfg.early_exit else np.ones(k, bool)
         held = cfg.early_exit and bool(collided.any())
         if held:

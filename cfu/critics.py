@@ -32,11 +32,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar, Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol, cast
 
 import numpy as np
 
 from .configuration import ConfigError, from_mapping
+
+if TYPE_CHECKING:
+    from .moving import MovingObstacles
 
 __all__ = [
     "CriticConfig",
@@ -97,13 +100,13 @@ class CriticContext:
     path_xy: np.ndarray | None = None
     dt_s: float = 0.1
     goal_yaw: float | None = None
-    moving: object | None = None
+    moving: MovingObstacles | None = None
     footprint_discs: np.ndarray | None = None
     footprint_radius_m: float = 0.15
     _d2_of: np.ndarray | None = field(default=None, repr=False)
     _d2: np.ndarray | None = field(default=None, repr=False)
     _near_of: tuple | None = field(default=None, repr=False)
-    _near: tuple | None = field(default=None, repr=False)
+    _near: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def goal_d2(self, states: np.ndarray) -> np.ndarray:
         """Squared distance ``(K, T + 1)`` of every state to the goal (computed once per batch)."""
@@ -111,6 +114,7 @@ class CriticContext:
             g = self.goal_xy
             self._d2 = (states[..., 0] - g[0]) ** 2 + (states[..., 1] - g[1]) ** 2
             self._d2_of = states
+        assert self._d2 is not None  # computed for this batch
         return self._d2
 
     def path_nearest(self, states: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -118,9 +122,11 @@ class CriticContext:
         each, for every ``step``-th state after the start (states 1, 1 + step, ...; computed once
         per batch and step: two critics read it)."""
         if self._near_of is None or self._near_of[0] is not states or self._near_of[1] != step:
+            assert self.path_xy is not None, "path critics run with a route only"
             dist, _, heading = _nearest_on_path(states[:, 1::step, 0], states[:, 1::step, 1], self.path_xy)
             self._near = dist, heading
             self._near_of = (states, step)
+        assert self._near is not None  # computed for this batch and step
         return self._near
 
 
@@ -142,7 +148,7 @@ class CriticScore:
 
 
 class Critic(Protocol):
-    """A configured critic: ``name``, ``enabled``, ``weight``, ``power`` and ``score``."""
+    """A configured critic: ``name``, ``enabled``, ``weight``, ``power``, ``score`` and ``scaled``."""
 
     name: str
     enabled: bool
@@ -154,6 +160,8 @@ class Critic(Protocol):
     hold_after_collision: bool
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore: ...
+
+    def scaled(self, raw: np.ndarray) -> np.ndarray: ...
 
 
 class CriticBase:
@@ -189,10 +197,10 @@ class CriticBase:
         return f"{type(self).__name__}(weight={self.weight}, power={self.power}, enabled={self.enabled}, {self.params})"
 
 
-CRITICS: dict[str, type] = {}
+CRITICS: dict[str, type[CriticBase]] = {}
 
 
-def register_critic(cls: type) -> type:
+def register_critic(cls: type[CriticBase]) -> type[CriticBase]:
     """Class decorator: make a critic available by its ``name`` in the ``critics`` list."""
     if not cls.name or cls.name in CRITICS:
         raise ValueError(f"critic name {cls.name!r} is empty or taken")
@@ -222,8 +230,9 @@ def build_critic(config: CriticConfig, where: str = "critics") -> Critic:
         raise ConfigError(f"{where}.name", f"unknown critic {config.name!r}; choose from {sorted(classes)}")
     if isinstance(cls, PluginError):
         raise ConfigError(f"{where}.name", str(cls))
+    assert isinstance(cls, type) and issubclass(cls, CriticBase)  # critic_classes maps anything else to a PluginError
     params = from_mapping(cls.Params, dict(config.params), f"{where}.params")
-    return cls(config, params)
+    return cast(Critic, cls(config, params))  # a subclass: it implements score
 
 
 # ----------------------------------------------------------------------------------------------
