@@ -42,6 +42,9 @@ from .supervision.config import Discretisation, SupervisionConfig
 from .supervision.shards import SceneRecord
 
 if TYPE_CHECKING:
+    import torch
+
+    from .model import CFUSampler, ModelConfig
     from .perception import LocalMapSpec
 
 __all__ = ["TrainConfig", "SceneTensors", "train", "load_checkpoint", "add_arguments", "run"]
@@ -295,13 +298,13 @@ class _Run:
     checkpoint records with them: the steps of :func:`train` share it."""
 
     cfg: TrainConfig
-    mcfg: object  # cfu.model.ModelConfig
+    mcfg: ModelConfig
     supervision: SupervisionConfig
     dirs: list[Path]
     settings: list[dict]
-    model: object  # cfu.model.CFUSampler
-    opt: object  # torch.optim.Adam
-    sched: object  # torch.optim.lr_scheduler.ReduceLROnPlateau
+    model: CFUSampler
+    opt: torch.optim.Adam
+    sched: torch.optim.lr_scheduler.ReduceLROnPlateau
     state: dict
 
     @staticmethod

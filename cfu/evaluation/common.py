@@ -11,6 +11,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -77,7 +78,7 @@ LIDARS: dict[str, LidarSpec] = {
 #: ``targets-max`` the reference's arbitrary max flow, ``targets-states`` graph arcs checked at
 #: their states only (no swept-segment edge checks), ``targets-ref`` both (the reference's own).
 SAMPLERS = ("cfu", "c-uniform", "mppi", "log-mppi")
-SCENE_SUPERVISION = {"targets": {}, "targets-max": {"flow": "max"}, "targets-states": {"check_edges": False},
+SCENE_SUPERVISION: dict[str, dict[str, Any]] = {"targets": {}, "targets-max": {"flow": "max"}, "targets-states": {"check_edges": False},
                      "targets-ref": {"flow": "max", "check_edges": False}}
 SCENE_SAMPLERS = tuple(SCENE_SUPERVISION)
 
@@ -140,6 +141,7 @@ def model_info(model: str) -> ModelInfo:
 def resolve_model(model: str | Path | None) -> ModelInfo | None:
     """The model under evaluation: ``model`` (a checkpoint or an exported folder), else the
     shipped one when it is there (None when it is not); its evaluation seed is checked."""
+    info: ModelInfo | None
     if model:
         info = model_info(str(model))
     else:
@@ -175,6 +177,7 @@ def barn_grid_indices(barn_dir: str, model: ModelInfo | None) -> list[int]:
     trained = model.real_barn_training() if model is not None else []
     held_out = [i for i in found if all(i >= n or split_of(i, n, seed) == "test" for n, seed in trained)]
     if not held_out:
+        assert model is not None  # without a model no grid was used
         raise EvaluationError(f"--barn-dir {barn_dir}: every grid was used to train {model.path}")
     return held_out
 
@@ -209,7 +212,9 @@ def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1)
             return onnx_field_sampler(make_session(model / "field.onnx", cfg), params)
         info = make_session(model / "policy.onnx", cfg)
         meta = info.metadata
-        policy = CallablePolicy(lambda sdf: np.ascontiguousarray(sdf, F32)[None], lambda s, poses: info.run({"sdf": s, "states": np.ascontiguousarray(poses, F32)})[0], len(meta.action_bins_rad))
+        assert meta is not None, f"{model / 'policy.onnx'}: no metadata"
+        # (s: the encoded map, an array here; CallablePolicy keeps it opaque)
+        policy = CallablePolicy(lambda sdf: np.ascontiguousarray(sdf, F32)[None], lambda s, poses: info.run({"sdf": s, "states": np.ascontiguousarray(poses, F32)})[0], len(meta.action_bins_rad))  # type: ignore[dict-item]
         return PolicySampler(policy, np.asarray(meta.action_bins_rad, F32), params, name="cfu")
     import torch
 
