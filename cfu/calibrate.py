@@ -63,7 +63,8 @@ def _scenes(data_dirs: list[Path], n: int) -> list:
     from .dataset import load_split
 
     per_dir = [load_split(d, "val") for d in data_dirs]
-    out, i = [], 0
+    out: list = []
+    i = 0
     while len(out) < n and any(i < len(r) for r in per_dir):
         out += [r[i] for r in per_dir if i < len(r)]
         i += 1
@@ -98,7 +99,7 @@ def calibrate(model_path: Path, data_dirs: list[Path], temperatures=DEFAULT_TEMP
     params = SamplerSet(sup, None).params
     disc = Discretisation.for_config(sup)
     domain = open_space_level_sets(sup).cells
-    results = {t: [] for t in temperatures}
+    results: dict[float, list[dict]] = {t: [] for t in temperatures}
     targets = []  # each scene's own supervision table followed continuously: what the network imitates
     t0 = time.perf_counter()
     for si, rec in enumerate(progress(records, desc="calibration scenes", disable=None)):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -172,7 +173,7 @@ def run_episode(
                 outcome = "success"
                 break
     traj = np.array(plant.trajectory)[:, 1:5] if config.record and plant.trajectory else None
-    extra = {} if navigator is None else {"recoveries": navigator.recoveries_total, "replans": navigator.replans,
+    extra: dict[str, Any] = {} if navigator is None else {"recoveries": navigator.recoveries_total, "replans": navigator.replans,
                                           "events": [f"{t:.1f}s {e}" for t, e in navigator.events]}
     return EpisodeResult(outcome, steps * dt, plant.distance_m, steps, float(np.median(cycle) * 1000.0) if cycle else 0.0, limit, traj,
                          **extra)
@@ -220,6 +221,7 @@ def _robot_command(step, navigator: Navigator, controller: Controller, lm, pose,
     cfg = navigator.config
     if result.collision_step is not None and cfg.collision_decel_mps2 > 0:
         # As the robot does: even the best plan collides, so slow to what can stop short of it.
+        assert result.collision_ahead_m is not None  # a collision step
         cap = min(cap, stopping_speed(result.collision_ahead_m - cfg.collision_margin_m, cfg.collision_decel_mps2, cfg.collision_reaction_s))
     speed = min(max(speed, -cap), cap)
     return speed, result.steer_rad

@@ -119,6 +119,21 @@ class SamplerGraph(nn.Module):
     #: another is near it; export reports the largest it sees (8.8 on its test map).
     FP16_SUM_MAX = 60000.0
 
+    # The buffers registered in __init__ (torch types a module's attributes as Tensor | Module).
+    bins: torch.Tensor
+    tri: torch.Tensor
+    tril: torch.Tensor
+    wrap_table: torch.Tensor
+    pos_offset: torch.Tensor
+    pos_scale: torch.Tensor
+    pos_hi: torch.Tensor
+    pos_coef: torch.Tensor
+    phase: torch.Tensor
+    centred_decoder: torch.Tensor
+    centred_bias: torch.Tensor
+    shifted_bias: torch.Tensor
+    step_row: torch.Tensor
+
     def __init__(self, model: CFUSampler, steps: int, bins: torch.Tensor, wheelbase_m: float, max_steer_rad: float):
         super().__init__()
         self.model = model.eval()

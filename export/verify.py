@@ -166,6 +166,7 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             compare("field", FieldGraph(model)(torch.from_numpy(sdf)).numpy(), onnx_run("field", {"sdf": sdf}))
         if "sampler" in paths:
             info = make_session(paths["sampler"], SessionConfig(providers=("CPUExecutionProvider",)))
+            assert info.metadata is not None, f"{paths['sampler']}: no metadata"
             steps = info.metadata.sampler_steps
             g = SamplerGraph.for_supervision(model, steps, supervision)
             u = rng.random((steps, k), dtype=np.float32)

@@ -242,7 +242,7 @@ def _plot_contacts(folder: Path, row: dict) -> int:
     return n
 
 
-def run_crowd(cfg: CrowdEvalConfig, out: Path, workers: int = 1, backend: str = "local", ray_address: str | None = None) -> tuple[list[str], dict]:
+def run_crowd(cfg: CrowdEvalConfig, out: Path, workers: int | None = 1, backend: str = "local", ray_address: str | None = None) -> tuple[list[str], dict]:
     """Run (or resume) the episodes; returns the run's keys and its summary (also written)."""
     from cfu.parallel import map_unordered
     from cfu.progress import progress

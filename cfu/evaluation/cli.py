@@ -23,6 +23,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 from ..errors import EvaluationError
 from ..parallel import Parallel
@@ -44,7 +45,7 @@ SAMPLER_EXPERIMENTS = ("uniformity", "scaling", "single-frame")
 DEFAULT_SAMPLERS = "cfu,targets,c-uniform,mppi,log-mppi"
 DEFAULT_LIDARS = {"uniformity": ("reference", "navigation"), "scaling": ("navigation",), "single-frame": ("navigation",)}
 
-SCALES = {
+SCALES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     # experiment -> (quick, full)
     "uniformity": ({"envs": 12, "poses": 2, "samples": 50_000}, {"envs": 150, "poses": 2, "samples": 50_000}),
     "scaling": ({"envs": 6, "poses": 2, "samples": 50_000}, {"envs": 150, "poses": 2, "samples": 50_000}),
@@ -211,7 +212,7 @@ def run_sampler_experiment(name: str, args, model: ModelInfo | None) -> tuple[li
 # -- navigation -------------------------------------------------------------------------------------
 
 
-def navigation_config(args):
+def navigation_config(args: argparse.Namespace):
     """The :class:`NavEvalConfig` of the command line: a scale (quick, full or standard) and overrides."""
     from dataclasses import replace
 
@@ -226,7 +227,7 @@ def navigation_config(args):
     if args.trials:
         overrides["trials"] = args.trials
     if args.budgets:
-        overrides["budgets"] = tuple(int(b) for b in _csv(args.budgets))
+        overrides["budgets"] = tuple(int(b) for b in _csv(args.budgets) or ())
     if args.perceptions:
         overrides["perceptions"] = _csv(args.perceptions)
     if args.controllers:

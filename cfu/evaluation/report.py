@@ -19,6 +19,7 @@ import json
 import math
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -42,7 +43,7 @@ SCALING_LABEL = {"scale_v": "Scale V (1.25 m/s)", "scale_dt": "Scale dt (0.1 s)"
 NAVIGATION_EXPERIMENTS = ("navigation", "navigation-maps")
 
 # The paper's numbers (its own data sets: compare orderings and margins, not values).
-PAPER = {
+PAPER: dict[str, dict[str, Any]] = {
     "uniformity": {"cfu": (4.72, 47.35, 90.73), "c-uniform": (8.67, 11.81, 90.63), "mppi": (11.74, 5.62, 37.66), "log-mppi": (9.03, 8.27, 88.52)},
     "scaling": {
         "cfu": (2.52, 4.92, 2.57, 7.33),
@@ -99,7 +100,7 @@ def _p(v: float) -> str:
 
 def _level_mean(rows: list[dict], field: str, scale: float) -> list[float]:
     """Mean over scenes per level (NaN-aware); rows whose level count differs are left out."""
-    lists = [r.get(field) for r in rows if r.get(field)]
+    lists = [v for r in rows if (v := r.get(field))]
     if not lists:
         return []
     n = max(len(v) for v in lists)
@@ -134,7 +135,7 @@ def model_vs_targets(per_sampler: dict, rows: list[dict] | None = None) -> dict 
     if "cfu" not in per_sampler or "targets" not in per_sampler:
         return None
     if rows is not None:  # restrict to the scenes both samplers ran
-        by = defaultdict(dict)
+        by: defaultdict[str, dict] = defaultdict(dict)
         for r in rows:
             by[r["scene"]][r["sampler"]] = r
         both = [v for v in by.values() if "cfu" in v and "targets" in v]

@@ -202,6 +202,7 @@ def evaluate_scene(
         if single_frame:
             kmax = max(cfg.budgets)
             success = dict.fromkeys(cfg.budgets, 0)
+            assert goals is not None  # drawn for single_frame
             for g in goals:
                 p = sample_poses(sampler, local_map, sup_cfg, kmax, rng)
                 ok = _reaches(p, rollout_collides(local_map, p, "paper"), g, cfg.goal_tolerance_m)
@@ -275,7 +276,7 @@ def scene_rows(item: SceneItem) -> list[dict]:
     except SupervisionRejected as exc:
         return [{"key": f"{item.scene_key}|rejected", **common, "rejected": str(exc)}]
     lm = scene_local_map(scene.occupancy, spec.local_map)
-    rows = []
+    rows: list[dict] = []
     for config_name in item.configs:
         config = SCALING_CONFIGS[config_name]
         try:
