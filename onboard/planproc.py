@@ -195,10 +195,11 @@ class PlanProcess:
         """The plan for ``inputs`` (blocks until the child answers; run it off the event loop)."""
         with self._recv_lock:
             conn, proc = self._conn, self._proc
-            if conn is None or not proc.is_alive():
+            if conn is None or proc is None or not proc.is_alive():  # (the two are set together)
                 code = None if proc is None else proc.exitcode
                 self._drop_child(conn)
                 raise PlanProcessError(f"the planner process is not running (exit code {code}); restarting")
+            assert proc.pid is not None  # alive
             try:
                 with self._send_lock:
                     conn.send(("plan", replace(inputs, record={})))
