@@ -130,8 +130,9 @@ def _padded_occupancy(grid: OccupancyGrid) -> np.ndarray:
     cached = getattr(grid, "_padded_flat", None)
     if cached is None or cached.size != (grid.occupied.shape[0] + 2) * (grid.occupied.shape[1] + 2):
         cached = np.pad(grid.occupied, 1, constant_values=True).reshape(-1)
-        grid._padded_flat = cached
-        grid._ray_skips = {}
+        # Caches kept on the grid itself (the grid is immutable in use): not part of its type.
+        grid._padded_flat = cached  # type: ignore[attr-defined]
+        grid._ray_skips = {}  # type: ignore[attr-defined]
     return cached
 
 
@@ -144,7 +145,7 @@ def _ray_skips(grid: OccupancyGrid, step_px: float) -> np.ndarray:
     so the samples before ``floor((e - sqrt(2)) / step_px)`` steps ahead are all free. The
     border ring is occupied, so this holds for samples beyond the map too."""
     padded = _padded_occupancy(grid)
-    cache = grid._ray_skips
+    cache = grid._ray_skips  # type: ignore[attr-defined]  # set by _padded_occupancy
     if step_px not in cache:
         from scipy.ndimage import distance_transform_edt
 
@@ -302,13 +303,13 @@ def local_map_from_scan(
     ranges_m: np.ndarray,
     angles_rad: np.ndarray,
     spec: LocalMapSpec = LocalMapSpec(),
-    sensor_pose_in_robot: np.ndarray = np.zeros(3),
+    sensor_pose_in_robot: np.ndarray | None = None,
     min_range_m: float = 0.0,
     max_range_m: float = np.inf,
 ) -> LocalMap:
-    """Scan -> robot-frame points (through the mounting transform) -> local map."""
+    """Scan -> robot-frame points (through the mounting transform, none by default) -> local map."""
     pts = scan_points(ranges_m, angles_rad, min_range_m, max_range_m)
-    if np.any(np.asarray(sensor_pose_in_robot) != 0):
+    if sensor_pose_in_robot is not None and np.any(np.asarray(sensor_pose_in_robot) != 0):
         pts = transform_points(pts, np.asarray(sensor_pose_in_robot))
     return build_local_map(rasterise_points(pts, spec), spec)
 

@@ -23,6 +23,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 __all__ = ["main"]
 
@@ -283,7 +284,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
 
 async def _first_route(runtime, navigator, goal) -> None:
     """With a map and a goal at start: plan the route once the first pose is in."""
-    while runtime.core.poses.latest is None:
+    while runtime.core.poses.latest is None:  # noqa: ASYNC110 (the pose store has no event to wait on)
         await asyncio.sleep(0.1)
     try:
         mission = await asyncio.get_running_loop().run_in_executor(None, navigator, goal, None)
@@ -296,7 +297,7 @@ async def _first_route(runtime, navigator, goal) -> None:
 
 def _sim(args, config) -> int:
     sim = config.sim
-    updates = {}
+    updates: dict[str, Any] = {}
     if args.world is not None:
         updates["world"] = str(args.world)
         if args.cell_size is not None:
@@ -332,6 +333,7 @@ def _sim(args, config) -> int:
     if b:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
+    assert result.run_dir is not None  # a simulated run writes one
     print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
 
@@ -380,8 +382,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0 if replay_ok(report) else 1
         config, path = _load(args.config, args.sim)
         if args.controller:
-            from .config import ConfigError, config_from_dict
             from cfu.configuration import to_mapping
+
+            from .config import ConfigError, config_from_dict
 
             data = to_mapping(config)
             data["control"]["controller"] = args.controller

@@ -29,8 +29,9 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Optional
+from typing import Literal, Optional
 
 import can
 
@@ -368,7 +369,7 @@ class Actuator(abc.ABC):
                 return
             self.handle_message(msg)
 
-    def handle_message(self, msg: can.Message) -> None:
+    def handle_message(self, msg: can.Message) -> None:  # noqa: B027 (a no-op default: optional, not abstract)
         """Process one received frame (usable as a ``can.Notifier`` listener callable)."""
 
     def __call__(self, msg: can.Message) -> None:
