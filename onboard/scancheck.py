@@ -93,10 +93,11 @@ EXPLAINED_FRACTION = 0.6
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
 POSE_LAG_S = 0.03
-#: Turning faster than this (rad/s), a late stamp's heading error looks like a rotated scene: a
-#: ``lidar motion mismatch`` there needs a second one in the next comparison (one scan later);
-#: driving straight (the attack suite's rows) the first one latches. In real time beside two busy
-#: loops, 1 of 11 S-turn runs still read one turning scan (1.8 rad/s, 1.5 m/s) as a mismatch.
+#: Turning faster than this (rad/s), a late stamp's heading error looks like a rotated scene, and
+#: the check gives no ``lidar motion mismatch`` verdict (the frozen and lost-structure tests still
+#: run): in real time beside two busy loops, the S-turn latched it in 5 of 25 runs with the timing
+#: hypotheses alone (yaw rates up to 1.8 rad/s at 1.5 m/s). Driving straight, standing, or turning
+#: slowly (the attack suite's rows), the first mismatch latches.
 TURNING_RADPS = 0.5
 #: A reference that the robot has not moved away from (2 x ``tol_m``, 2 x ``POSE_YAW_TOL_RAD``) is
 #: kept until it is this old (two scans at 10 Hz), and compared with the next scan.
@@ -153,8 +154,7 @@ class ScanMotionCheck:
         self.uncovered = 0  # scans not compared: the poses did not reach their end (a stale pose source)
         self.unsteady = 0  # of those, compared without the motion verdict (the velocity changed too fast)
         self.stats: dict[str, float] = {}  # the last comparison's figures (diagnostics, the benchmark)
-        self._pending_mismatch = False  # the last comparison, turning, read a mismatch (TURNING_RADPS)
-        self.unconfirmed = 0  # turning mismatches the next comparison did not confirm
+        self.turning_mismatches = 0  # mismatches read while turning, given no verdict (TURNING_RADPS)
 
     @staticmethod
     def _bin(angles_rad: np.ndarray) -> np.ndarray:
@@ -204,11 +204,9 @@ class ScanMotionCheck:
                 # "no motion" is an alternative only when every hypothesis of the pose moved more than its noise
                 moved = bool(np.all((np.hypot(pose_hyp[:, 0], pose_hyp[:, 1]) >= 2.0 * self.tol_m) | (np.abs(pose_hyp[:, 2]) >= 2.0 * POSE_YAW_TOL_RAD)))
                 fault = self._compare(ref[2], d, pose_hyp, r, a, returned, near, steady, moved)
-                if fault == "lidar motion mismatch" and abs(vel[2]) > TURNING_RADPS and not self._pending_mismatch:
-                    self._pending_mismatch, fault = True, None  # turning: confirm it with the next scan
-                elif self._pending_mismatch:
-                    self.unconfirmed += fault is None
-                    self._pending_mismatch = False
+                if fault == "lidar motion mismatch" and abs(vel[2]) > TURNING_RADPS:
+                    self.turning_mismatches += 1  # turning: no verdict (the stamps' timing, see TURNING_RADPS)
+                    fault = None
                 self.stats.update(yaw_rate_radps=round(float(vel[2]), 3), speed_mps=round(math.hypot(vel[0], vel[1]), 3),
                                   dt_s=round(mid_s - ref[0], 4))
                 self.checked += 1
