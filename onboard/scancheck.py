@@ -93,11 +93,12 @@ EXPLAINED_FRACTION = 0.6
 #: latency of a few ms): a pose source that stopped is the stale check's, and the pose buffer's
 #: last pose held still would read as a scan that moves while the robot does not.
 POSE_LAG_S = 0.03
-#: Turning faster than this (rad/s), a late stamp's heading error looks like a rotated scene, and
-#: the check gives no ``lidar motion mismatch`` verdict (the frozen and lost-structure tests still
-#: run): in real time beside two busy loops, the S-turn latched it in 5 of 25 runs with the timing
-#: hypotheses alone (yaw rates up to 1.8 rad/s at 1.5 m/s). Driving straight, standing, or turning
-#: slowly (the attack suite's rows), the first mismatch latches.
+#: Turning faster than this (rad/s) at either scan of a pair, a late stamp's heading error looks
+#: like a rotated scene, and the check gives no ``lidar motion mismatch`` verdict (the frozen and
+#: lost-structure tests still run): in real time beside two busy loops, the S-turn latched it in 5
+#: of 25 runs with the timing hypotheses alone (yaw rates up to 1.8 rad/s at 1.5 m/s), and in 2 of
+#: 19 with the gate on the newer scan's yaw rate alone (a turn ending between the two scans).
+#: Driving straight, standing, or turning slowly (the attack suite's rows), the first mismatch latches.
 TURNING_RADPS = 0.5
 #: A reference that the robot has not moved away from (2 x ``tol_m``, 2 x ``POSE_YAW_TOL_RAD``) is
 #: kept until it is this old (two scans at 10 Hz), and compared with the next scan.
@@ -196,7 +197,8 @@ class ScanMotionCheck:
                 corr = h * np.array([c0 * dv[0] + s0_ * dv[1], -s0_ * dv[0] + c0 * dv[1], dv[2]])
                 steady = math.hypot(corr[0], corr[1]) <= 0.5 * self.alt_shift_m and abs(corr[2]) <= POSE_YAW_TOL_RAD
                 # the stamps' error while turning: the heading off by the yaw rate times up to time_tol_s
-                turn = vel[2] * self.time_tol_s
+                yaw_rate = max(abs(vel[2]), abs(ref[3][2]))  # at either scan: the turn may end between them
+                turn = yaw_rate * self.time_tol_s
                 late = np.array([[0, 0, turn], [0, 0, -turn], [0, 0, 0.5 * turn], [0, 0, -0.5 * turn]], np.float64)
                 pose_hyp = np.concatenate([compose_pose(np.broadcast_to(d, self._pose_steps.shape), self._pose_steps),
                                            [d - corr, d - 0.5 * corr, d + 0.5 * corr],
@@ -204,7 +206,7 @@ class ScanMotionCheck:
                 # "no motion" is an alternative only when every hypothesis of the pose moved more than its noise
                 moved = bool(np.all((np.hypot(pose_hyp[:, 0], pose_hyp[:, 1]) >= 2.0 * self.tol_m) | (np.abs(pose_hyp[:, 2]) >= 2.0 * POSE_YAW_TOL_RAD)))
                 fault = self._compare(ref[2], d, pose_hyp, r, a, returned, near, steady, moved)
-                if fault == "lidar motion mismatch" and abs(vel[2]) > TURNING_RADPS:
+                if fault == "lidar motion mismatch" and yaw_rate > TURNING_RADPS:
                     self.turning_mismatches += 1  # turning: no verdict (the stamps' timing, see TURNING_RADPS)
                     fault = None
                 self.stats.update(yaw_rate_radps=round(float(vel[2]), 3), speed_mps=round(math.hypot(vel[0], vel[1]), 3),
