@@ -150,8 +150,10 @@ def _ctl(args) -> int:
 
 
 def check_config(path: Path, sim: bool) -> list[str]:
-    """Everything a start would trip over, named: the configuration, the model, the world, the
-    run folder, the Vicon address and the CAN interface. Returns the problems (empty: ok)."""
+    """Everything a start would trip over, named: the configuration and its safety limits,
+    onnxruntime and the model, the critics, the world (sim), the Vicon address, the CAN interface,
+    the LiDAR port, the map and its route planner, the TensorRT cache folder and the run folder.
+    Returns the problems (empty: ok)."""
     import os
     import socket
 
@@ -168,9 +170,16 @@ def check_config(path: Path, sim: bool) -> list[str]:
     from .planner import build_controller
 
     try:
-        build_controller(config)
-    except Exception as exc:  # noqa: BLE001 - reported, not raised
-        problems.append(f"model/controller: {exc}")
+        import onnxruntime  # noqa: F401 - the sampler's runtime: the robot has no other
+    except ImportError as exc:
+        problems.append(f"model.session: onnxruntime cannot be imported ({_why(exc)}): install NVIDIA's onnxruntime-gpu wheel with "
+                        "numpy<2 on a Jetson (docs/jetson.md), else the cpu extra (pip install 'cfu-onboard[cpu]')")
+    else:
+        try:
+            build_controller(config)
+        except Exception as exc:  # noqa: BLE001 - reported, not raised
+            problems.append(f"model/controller: {_why(exc)}")
+        problems += _trt_cache_problems(config)
     if sim:
         from .sim import load_world
 
@@ -188,13 +197,13 @@ def check_config(path: Path, sim: bool) -> list[str]:
         bus = config.actuator.bus
         if bus.interface == "socketcan" and not Path(f"/sys/class/net/{bus.channel}").exists():
             problems.append(f"actuator.bus.channel: no CAN interface {bus.channel!r} (is can-setup.service up?)")
-        if config.control.map:
-            from cfu.maps import load_map
-
-            try:
-                load_map(config.control.map, config.control.map_cell_size_m or None)
-            except Exception as exc:  # noqa: BLE001
-                problems.append(f"control.map: {exc}")
+        port = Path(config.lidar.driver.port)
+        if not port.exists():
+            problems.append(f"lidar.driver.port: {port} does not exist (is the S2 plugged in? the udev rule: docs/jetson.md)")
+        elif not os.access(port, os.R_OK | os.W_OK):
+            problems.append(f"lidar.driver.port: {port} is not readable and writable by this user (the dialout group: docs/jetson.md)")
+    if config.control.map:
+        problems += _map_problems(config)
     if config.log.run_dir:
         d = Path(config.log.run_dir)
         probe = d
@@ -205,6 +214,57 @@ def check_config(path: Path, sim: bool) -> list[str]:
         elif not os.access(probe, os.W_OK):
             problems.append(f"log.run_dir: {d} is not writable ({probe})")
     return problems
+
+
+def _why(exc: BaseException) -> str:
+    """An exception as a message that is never empty (``ImportError()`` has no text)."""
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _map_problems(config) -> list[str]:
+    """The map loads, and the route planner it needs is there (scikit-image; imported only where a
+    route is planned, so a missing one would surface at the first goal, not at start)."""
+    from cfu.maps import load_map
+
+    try:
+        grid, _ = load_map(config.control.map, config.control.map_cell_size_m or None)
+    except Exception as exc:  # noqa: BLE001
+        return [f"control.map: {_why(exc)}"]
+    try:
+        import skimage.graph  # noqa: F401 - the grid planner's minimum-cost path
+
+        from cfu.planning import GlobalPlanner
+
+        GlobalPlanner(grid, config.control.planner)
+    except Exception as exc:  # noqa: BLE001
+        return [f"control.planner: routes on control.map cannot be planned ({_why(exc)}): the robot install's dependencies "
+                "(docs/jetson.md) include scikit-image"]
+    return []
+
+
+def _trt_cache_problems(config) -> list[str]:
+    """The TensorRT engine cache folder, where the TensorRT provider will be used: it must exist or
+    be creatable, and be writable (systemd makes it only when the service starts)."""
+    import os
+
+    sess = config.model.session
+    try:
+        import onnxruntime as ort
+
+        available = set(ort.get_available_providers())
+    except ImportError:
+        return []
+    if "TensorrtExecutionProvider" not in sess.providers or "TensorrtExecutionProvider" not in available or not sess.trt_engine_cache_dir:
+        return []
+    d = Path(sess.trt_engine_cache_dir)
+    probe = d
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK):
+        return [f"model.session.trt_engine_cache_dir: {d} cannot be created or written by this user "
+                "(`sudo install -d -o cfu -g cfu /var/cache/cfu-onboard/trt`: docs/jetson.md)"]
+    return []
 
 
 async def _run_robot(config, goal, route, run_dir: Path | None, time_limit: float | None) -> int:

@@ -58,7 +58,9 @@ def test_an_empty_configuration_is_refused(tmp_path, capsys, bus):
 
 
 def test_check_config_names_the_world_run_folder_vicon_host_and_can_interface(tmp_path):
-    ok = _robot(tmp_path, {"    host: 0.0.0.0 ": "    host: 127.0.0.1 "})
+    port = tmp_path / "rplidar"
+    port.write_bytes(b"")  # stands for the S2's device node: it exists, this user may read and write it
+    ok = _robot(tmp_path, {"    host: 0.0.0.0 ": "    host: 127.0.0.1 ", "    port: /dev/rplidar": f"    port: {port}"})
     problems = check_config(ok, sim=False)
     assert problems == [] or all("actuator.bus" in p for p in problems), problems  # a virtual bus: nothing to check
     blocked = tmp_path / "blocked"
@@ -70,6 +72,7 @@ def test_check_config_names_the_world_run_folder_vicon_host_and_can_interface(tm
     problems = check_config(bad, sim=False)
     joined = "\n".join(problems)
     assert "pose.vicon.host" in joined and "log.run_dir" in joined and "actuator.bus.channel" in joined
+    assert "lidar.driver.port: /dev/rplidar does not exist" in joined
     sim = tmp_path / "sim.yaml"
     sim.write_text((ROOT / "config" / "sim.yaml").read_text().replace("config/worlds/s_turn.yaml", str(tmp_path / "nowhere.yaml")))
     assert any("sim.world" in p for p in check_config(sim, sim=True))
@@ -136,3 +139,20 @@ def test_check_config_of_a_simulator_file_without_sim_says_how_to_check_it(capsy
     assert main(["check-config", str(sim)]) == 2  # the robot's rules: Vicon on every interface
     assert f"check-config --sim {sim}" in capsys.readouterr().err
     assert main(["check-config", "--sim", str(sim)]) == 0
+
+
+def test_check_config_names_a_missing_onnxruntime_and_a_map_without_its_route_planner(tmp_path, monkeypatch):
+    """What the robot install could leave out fails check-config at once, with a message (it used
+    to pass, and to fail at the first route request, or to print an empty one)."""
+    import sys
+
+    port = tmp_path / "rplidar"
+    port.write_bytes(b"")
+    cfg = _robot(tmp_path, {"    host: 0.0.0.0 ": "    host: 127.0.0.1 ", "    port: /dev/rplidar": f"    port: {port}"})
+    cfg.write_text(cfg.read_text().replace("control:\n", f"control:\n  map: {ROOT / 'config' / 'worlds' / 's_turn.yaml'}\n", 1))
+    assert not [p for p in check_config(cfg, sim=False) if "actuator.bus" not in p]
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import fails with an empty-message ImportError's kin
+    monkeypatch.setitem(sys.modules, "skimage.graph", None)
+    problems = "\n".join(check_config(cfg, sim=False))
+    assert "model.session: onnxruntime cannot be imported (ModuleNotFoundError: import of onnxruntime halted" in problems
+    assert "control.planner: routes on control.map cannot be planned" in problems and "scikit-image" in problems
