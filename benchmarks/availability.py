@@ -128,7 +128,7 @@ def main() -> None:
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
     if args.csv:
-        keys = sorted({k for r in rows for k in r})
+        keys = sorted({"latched"} | {k for r in rows for k in r})
         with open(args.csv, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys)
             w.writeheader()
