@@ -51,7 +51,7 @@ def _one(config: Path, time_limit_s: float, run_dir: Path) -> dict:
     latched = {k.split(":", 1)[1]: v for k, v in s.faults.items() if k.startswith("fault:")}
     log_file = run_dir / "run.jsonl"
     first = _first_fault(log_file.resolve() if log_file.is_symlink() else log_file)
-    return {"success": res.success, "outcome": s.outcome, "time_s": round(res.time_s, 2), "wall_s": round(time.monotonic() - t0, 2),
+    return {"success": res.success, "outcome": "collision" if res.collided else s.outcome, "time_s": round(res.time_s, 2), "wall_s": round(time.monotonic() - t0, 2),
             "latched": latched, "first_fault": first, "deadline_misses": s.deadline_misses, "cycles": s.cycles,
             "deadman_trips": s.deadman_trips}
 

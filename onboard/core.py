@@ -382,6 +382,10 @@ class ControlCore:
             agrees, mismatch = self.wheel_check.check(pose, self.odometry)
             if not agrees:
                 assert mismatch is not None  # a refusal names its fault
+                if mismatch not in self.safety.faults:
+                    wc, last = self.wheel_check, self.odometry.latest
+                    log.warning("%s: pose at %.3f s off the wheels by %.3f m (bound %.3f m; last STATUS %.3f s before it)", mismatch,
+                                stamp_s, wc.last_error_m, wc.last_bound_m, math.nan if last is None else stamp_s - last.stamp_s)
                 self.safety.latch(mismatch)
                 self._pose_resync = True
                 return False  # refused like a jump: the speed filter and the plans never see it

@@ -210,7 +210,7 @@ class ScanMotionCheck:
                     self.turning_mismatches += 1  # turning: no verdict (the stamps' timing, see TURNING_RADPS)
                     fault = None
                 self.stats.update(yaw_rate_radps=round(float(vel[2]), 3), speed_mps=round(math.hypot(vel[0], vel[1]), 3),
-                                  dt_s=round(mid_s - ref[0], 4))
+                                  dt_s=round(mid_s - ref[0], 4), duration_s=round(float(duration_s), 4))
                 self.checked += 1
                 self.unsteady += not steady
                 # creeping: keep the reference a scan longer, so that a stuck scan meets a pose change

@@ -6,11 +6,16 @@ start (1, 2.5) to the goal (10, 2.5), so a car that believes a lying sensor driv
 something. A fault is switched on at ``t_fault_s`` (2 s: the car is at speed, ~1.5 m from the
 block's near side); :func:`run_attack` measures when the first brake that names the expected
 fault came, and how far the car went after the fault and after that brake.
+
+With ``CFU_ATTACK_TABLE=FILE`` in the environment every run appends its figures to FILE (JSON
+lines, the test's id first): ``benchmarks/attack_table.py FILE`` prints them as the note's table.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -80,5 +85,13 @@ def run_attack(cfg, hooks: Callable | None, fault: str, t_fault_s: float = T_FAU
     if brake is not None:
         pts = [(x, y) for (t, x, y, _, _) in traj if t >= brake["t"]]
         after_detect = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(pts, pts[1:]))
-    return AttackOutcome(sim, res, None if brake is None else brake["t"] - t_fault_s, sim.plant.distance_m - marks.get("fault", 0.0),
-                         after_detect, sim.plant.collided, brake)
+    out = AttackOutcome(sim, res, None if brake is None else brake["t"] - t_fault_s, sim.plant.distance_m - marks.get("fault", 0.0),
+                        after_detect, sim.plant.collided, brake)
+    table = os.environ.get("CFU_ATTACK_TABLE")
+    if table:
+        with open(table, "a") as f:
+            f.write(json.dumps({"test": os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0], "fault": fault,
+                                "detect_s": out.detect_s, "after_fault_m": round(out.travelled_after_fault_m, 3),
+                                "after_brake_m": None if after_detect is None else round(after_detect, 3),
+                                "reason": None if brake is None else brake["reason"], "collided": out.collided}) + "\n")
+    return out
