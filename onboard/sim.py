@@ -25,6 +25,8 @@ same plant, codecs and control core without a clock (``onboard.lockstep``). Both
 from __future__ import annotations
 
 import asyncio
+import bisect
+import collections
 import json
 import logging
 import math
@@ -200,14 +202,36 @@ def _people(config: RobotConfig, grid: OccupancyGrid) -> _People | None:
 class _PlantThread:
     """Steps the plant on the wall clock with what the fake ECU decoded (the VESC's STATUS at 50 Hz),
     and the people with it; after a contact with the robot moving, the world stands still (the run
-    ends there, as lockstep's does)."""
+    ends there, as lockstep's does).
 
-    def __init__(self, plant: Plant, ecu, rate_hz: float, people: _People | None = None):
-        self.plant, self.ecu, self.dt, self.people = plant, ecu, 1.0 / rate_hz, people
+    The world follows the clock, not this thread's schedule: :meth:`advance_to` steps the plant up
+    to a time in ``dt`` steps, from this thread every ``dt`` and from the fake sensors before they
+    read the world (:meth:`pose_at`), so a stall of any thread (two busy loops beside the robot
+    starve them for 0.1-0.3 s) neither freezes the car in the world while the clock goes on (which
+    the cross-checks rightly read as a pose that stands while the wheels turn) nor lets a late
+    sensor see the world of a later time: a revolution is cast from the pose of its own time
+    (:attr:`drivers.rplidar.fake.FakeS2Device.revolution_t_s`), as a real sensor measures in real
+    time whatever its host does."""
+
+    HISTORY_S = 2.0  # the poses kept for the sensors that read the world late
+    MAX_CATCH_UP_S = 0.5  # the longest stall made up for at once (the steps of one call are bounded)
+
+    def __init__(self, plant: Plant, ecu, rate_hz: float, people: _People | None = None, clock: Callable[[], float] = time.monotonic):
+        self.plant, self.ecu, self.dt, self.people, self.clock = plant, ecu, 1.0 / rate_hz, people, clock
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sim-plant", daemon=True)
+        self._lock = threading.RLock()
+        self._t: float | None = None  # the clock's time the plant is at (None: not started)
+        self._steps = 0
+        self._status_every = max(1, int(round(0.02 / self.dt)))
+        self._history: collections.deque[tuple[float, float, float, float]] = collections.deque()
+        self.catch_up_steps = 0  # steps taken after a stall, beyond one per wake-up (diagnostics)
+        self.lost_s = 0.0  # world time dropped after stalls longer than MAX_CATCH_UP_S
 
     def start(self) -> _PlantThread:
+        with self._lock:
+            self._t = self.clock()
+            self._history.append((self._t, *self.plant.pose()))
         self._thread.start()
         return self
 
@@ -215,34 +239,60 @@ class _PlantThread:
         self._stop.set()
         self._thread.join(timeout=2.0)
 
+    def advance_to(self, t_s: float) -> None:
+        """Step the world (ECU, people, plant, STATUS every 20 ms) up to ``t_s`` on the clock."""
+        with self._lock:
+            if self._t is None:
+                return
+            taken = 0
+            if t_s - self._t > self.MAX_CATCH_UP_S:  # longer stalls: that time is lost (a bounded burst of steps)
+                self.lost_s += t_s - self._t - self.MAX_CATCH_UP_S
+                self._t = t_s - self.MAX_CATCH_UP_S
+            while self._t + self.dt <= t_s:
+                self._t += self.dt
+                e = self.ecu.poll(self._t)
+                people = self.people
+                if people is None or people.ended is None:
+                    if people is not None:
+                        people.step(self.dt, self.plant)
+                    self.plant.step(self.dt, ActuatorInput(e.steer_rad, e.speed_mps, e.accel_mps2, e.braking, e.throttle_released))
+                    if people is not None:
+                        people.check(self.dt, self.plant)
+                self._steps += 1
+                taken += 1
+                if self._steps % self._status_every == 0:
+                    try:
+                        self.ecu.send_status(self.plant.v)
+                    except Exception:  # noqa: BLE001 - a protocol without STATUS frames
+                        pass
+                self._history.append((self._t, *self.plant.pose()))
+            while len(self._history) > 2 and self._history[1][0] < self._t - self.HISTORY_S:
+                self._history.popleft()
+            self.catch_up_steps += max(0, taken - 1)
+
+    def pose_at(self, t_s: float) -> tuple[float, float, float]:
+        """The plant's pose at ``t_s`` on the clock (stepped there first when it lies ahead;
+        interpolated between steps; the oldest kept pose before the history)."""
+        with self._lock:
+            if self._t is None:
+                return self.plant.pose()
+            self.advance_to(t_s)
+            h = self._history
+            if t_s >= h[-1][0]:
+                return h[-1][1:]
+            i = bisect.bisect_right(h, t_s, key=lambda r: r[0])
+            if i == 0:
+                return h[0][1:]
+            a, b = h[i - 1], h[i]
+            f = (t_s - a[0]) / (b[0] - a[0]) if b[0] > a[0] else 1.0
+            dth = (b[3] - a[3] + math.pi) % (2.0 * math.pi) - math.pi
+            return a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2]), a[3] + f * dth
+
     def _run(self) -> None:
         name_os_thread()
-        next_t = time.monotonic()
-        n = 0
-        status_every = max(1, int(round(0.02 / self.dt)))
         while not self._stop.is_set():
-            next_t += self.dt
-            e = self.ecu.poll(time.monotonic())
-            people = self.people
-            if people is None or people.ended is None:
-                if people is not None:
-                    people.step(self.dt, self.plant)
-                self.plant.step(self.dt, ActuatorInput(e.steer_rad, e.speed_mps, e.accel_mps2, e.braking, e.throttle_released))
-                if people is not None:
-                    people.check(self.dt, self.plant)
-            n += 1
-            if n % status_every == 0:
-                try:
-                    self.ecu.send_status(self.plant.v)
-                except Exception:  # noqa: BLE001 - a protocol without STATUS frames
-                    pass
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            elif delay < -0.1:  # a stall: that time is lost (no burst of steps)
-                next_t = time.monotonic()
-            # else a late wake-up: the next steps follow at once, so the car keeps the wall clock
-            # (dropping every late step ran the plant up to 9 % slow at load 8: poses that lag the wheels)
+            self.advance_to(self.clock())
+            self._stop.wait(self.dt)
 
 
 def _free_can_channel() -> str:
@@ -291,7 +341,8 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     rng = np.random.default_rng(config.control.seed)
 
     def ranges() -> np.ndarray:
-        sensor = compose_pose(np.array(plant.pose()), mount)
+        t = fake_lidar.revolution_t_s  # the revolution's own time (the device may run late)
+        sensor = compose_pose(np.array(plant_thread.pose_at(time.monotonic() if t is None else t)), mount)
         r = simulate_scan(grid, sensor, lidar_spec, rng).ranges_m
         if people is not None:
             centres, radii = people.seen()
@@ -303,7 +354,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0))
 
     def vicon_pose():
-        x, y, th = plant.pose()
+        x, y, th = plant_thread.pose_at(time.monotonic())
         n = sim.vicon_noise_m
         return (x + rng.normal(0, n), y + rng.normal(0, n), th + rng.normal(0, n))
 

@@ -188,6 +188,8 @@ class FakeS2Device:
         self._stream_t0 = 0.0
         self._stream_units = 0  # capsules (dense) or nodes (standard) sent since the scan started
         self._stream_cache: dict[int, bytes] = {}
+        #: the time (``clock``) of the revolution being cast: when its first unit is due
+        self.revolution_t_s: Optional[float] = None
         self._stall_until = -math.inf
         self._drop_left = 0
         self._corrupt_left = 0
@@ -449,6 +451,9 @@ class FakeS2Device:
         if cached is not None:
             return cached
         self.stats.revolutions_started += 1
+        # the revolution's own time: a provider that samples a moving world casts it from then, also
+        # when the device's thread runs late (a real sensor measures in real time)
+        self.revolution_t_s = self._stream_t0 + (rev_index * self._units_per_rev() - self._unit_offset() + 1) * self._unit_period_s()
         mm = self._device_distances_mm()
         n = self.points_per_rev
         if self._stream_kind == "dense":
@@ -465,14 +470,16 @@ class FakeS2Device:
         self._stream_cache = {rev_index: data}  # keep only the current revolution
         return data
 
+    def _unit_offset(self) -> int:
+        """The units of a revolution before the scan's first one (``start_capsule``)."""
+        if self._stream_kind == "dense":
+            return self.start_capsule
+        return self.start_capsule * DENSE_POINTS_PER_CAPSULE // self.standard_decimation
+
     def _unit_bytes(self, unit: int) -> bytes:
         per_rev = self._units_per_rev()
         size = DENSE_CAPSULE_LEN if self._stream_kind == "dense" else STANDARD_NODE_LEN
-        if self._stream_kind == "dense":
-            offset = self.start_capsule
-        else:
-            offset = self.start_capsule * DENSE_POINTS_PER_CAPSULE // self.standard_decimation
-        rev, idx = divmod(unit + offset, per_rev)
+        rev, idx = divmod(unit + self._unit_offset(), per_rev)
         data = self._revolution_bytes(rev)
         return data[idx * size : (idx + 1) * size]
 
