@@ -61,8 +61,11 @@ def weakened(limit) -> object:
 def _robot_yaml(tmp_path: Path, values: dict, overrides: dict | None = None) -> Path:
     """config/robot.yaml with ``values`` (dotted keys) set, the machine's things made local."""
     data = yaml.safe_load((ROOT / "config" / "robot.yaml").read_text())
+    port = tmp_path / "rplidar"  # check-config asks that the LiDAR's device exists
+    port.touch()
     values = {"actuator.bus.interface": "virtual", "actuator.bus.channel": CHANNEL, "pose.vicon.host": "127.0.0.1",
-              "log.run_dir": str(tmp_path / "run"), "model.session.trt_engine_cache_dir": str(tmp_path / "trt"), **values}
+              "log.run_dir": str(tmp_path / "run"), "model.session.trt_engine_cache_dir": str(tmp_path / "trt"),
+              "lidar.driver.port": str(port), **values}
     for key, value in values.items():
         node = data
         *parents, last = key.split(".")
