@@ -49,28 +49,29 @@ def _one(config: Path, time_limit_s: float, run_dir: Path) -> dict:
     res = asyncio.run(onboard.sim.run_sim(cfg, run_dir))
     s = res.summary
     latched = {k.split(":", 1)[1]: v for k, v in s.faults.items() if k.startswith("fault:")}
-    log_file = run_dir / "run.jsonl"
-    first = _first_fault(log_file.resolve() if log_file.is_symlink() else log_file)
+    first = _first_fault(run_dir)
     return {"success": res.success, "outcome": s.outcome, "time_s": round(res.time_s, 2), "wall_s": round(time.monotonic() - t0, 2),
             "latched": latched, "first_fault": first, "deadline_misses": s.deadline_misses, "cycles": s.cycles,
             "deadman_trips": s.deadman_trips}
 
 
-def _first_fault(path: Path) -> str:
+def _first_fault(run_dir: Path) -> str:
     """The first cycle after the start-up arming that braked for a latched fault, as
-    ``"t s: reason"`` ("" for none; t from the first cycle)."""
-    if not path.exists():
+    ``"t s: reason"`` ("" for none; t from the first cycle), from the run log in ``run_dir``."""
+    from onboard.replay import read_log
+
+    try:
+        records = read_log(run_dir)
+    except FileNotFoundError:
         return ""
     t0, armed_once = None, False
-    with path.open() as f:
-        for line in f:
-            rec = json.loads(line)
-            if rec.get("type") != "cycle":
-                continue
-            t0 = rec["t"] if t0 is None else t0
-            if armed_once and rec.get("armed") is False and rec.get("reason", "").startswith("not armed"):
-                return f"{rec['t'] - t0:.2f} s: {rec['reason']}"
-            armed_once = armed_once or rec.get("armed") is True
+    for rec in records:
+        if rec.get("type") != "cycle":
+            continue
+        t0 = rec["t"] if t0 is None else t0
+        if armed_once and rec.get("armed") is False and rec.get("reason", "").startswith("not armed"):
+            return f"{rec['t'] - t0:.2f} s: {rec['reason']}"
+        armed_once = armed_once or rec.get("armed") is True
     return ""
 
 

@@ -174,6 +174,8 @@ class ControlResult:
     critics: dict = field(default_factory=dict)
     cost: TrajectoryCost | None = field(default=None, repr=False)  # this cycle's critics (footprint table included)
     collision_step: int | None = None  # the executed nominal's rollout collides at this step (None: it does not)
+    samples: Rollouts | None = field(default=None, repr=False)  # the refinement's last batch (None after none)
+    sample_costs: np.ndarray | None = field(default=None, repr=False)  # (K_mppi,) its total costs
 
     @property
     def collision_ahead_m(self) -> float | None:
@@ -182,6 +184,26 @@ class ControlResult:
             return None
         xy = self.best_states[: self.collision_step + 1, :2]
         return float(np.hypot(*np.diff(xy, axis=0).T).sum())
+
+    def thinned(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """``n`` of this cycle's sampled rollouts for a viewer: ``(xy (n, T + 1, 2), costs (n,))``
+        float32, evenly spaced in cost rank over the initialiser's and the refinement's samples
+        (the cheapest first, the dearest last: the spread, which the cheapest alone would hide);
+        fewer where there were fewer samples, None where there were none."""
+        sets = [(r.states, c) for r, c in ((self.init_rollouts, self.init_costs), (self.samples, self.sample_costs))
+                if r is not None and c is not None and len(c)]
+        if not sets or n < 1:
+            return None
+        costs = np.concatenate([c for _, c in sets]).astype(F32)
+        order = np.argsort(costs, kind="stable")
+        pick = order[np.unique(np.round(np.linspace(0, len(order) - 1, min(n, len(order)))).astype(np.int64))]
+        xy = np.empty((len(pick), sets[0][0].shape[1], 2), F32)
+        start = 0
+        for states, c in sets:
+            mine = (pick >= start) & (pick < start + len(c))
+            xy[mine] = states[pick[mine] - start, :, :2]
+            start += len(c)
+        return xy, costs[pick]
 
     def speed_command(self, speed_mps: float, vehicle: BicycleParams, dt_s: float) -> float:
         """The speed to command [m/s]: ``v + a dt`` with the acceleration and speed in the vehicle's limits."""
@@ -273,7 +295,7 @@ class Controller:
         nominal, init_rollouts, init_costs = self._initialise(cost, state0, speed_mps, sampler_map, k_init, seconds)
         t3 = time.perf_counter()
         k_mppi = max(budget - k_init, 2)
-        nominal, terms, collision_free = self._refine(cost, nominal, speed_mps, local_map, k_mppi, steer_rad)
+        nominal, terms, collision_free, samples = self._refine(cost, nominal, speed_mps, local_map, k_mppi, steer_rad)
         seconds["mppi"] = time.perf_counter() - t3
         best_states = rollout(state0, nominal[None], cfg.dt_s, cfg.vehicle)[0]
         chosen = cost(best_states[None])
@@ -293,6 +315,8 @@ class Controller:
             _critic_costs(chosen, terms),
             cost,
             int(chosen.first_collision[0]) if chosen.collided[0] else None,
+            samples,
+            None if terms is None else terms.total,
         )
 
     def _maps_with_moving(self, local_map: LocalMap, moving: MovingObstacles | None,
@@ -339,15 +363,17 @@ class Controller:
         return nominal, init_rollouts, init_costs
 
     def _refine(self, cost: TrajectoryCost, nominal: np.ndarray, speed_mps: float, local_map: LocalMap,
-                k_mppi: int, steer_rad: float | None) -> tuple[np.ndarray, CostTerms | None, float]:
+                k_mppi: int, steer_rad: float | None) -> tuple[np.ndarray, CostTerms | None, float, Rollouts | None]:
         """``n_opt`` MPPI iterations (at least one without an initialiser) of ``k_mppi`` perturbations
         around ``nominal`` ``(T, 2)``, clamped to the vehicle's limits and, with
         ``max_steer_rate_radps``, slew-limited from ``steer_rad``. Returns the new nominal, the last
-        batch's cost terms (None after no iteration) and its collision-free share (NaN after none)."""
+        batch's cost terms (None after no iteration), its collision-free share (NaN after none) and
+        its rollouts (None after none)."""
         cfg = self.config
         n_iter = cfg.n_opt if self.initialiser is not None else max(cfg.n_opt, 1)
         collision_free = np.nan
         terms: CostTerms | None = None
+        samples: Rollouts | None = None
         slew = None if cfg.max_steer_rate_radps is None else cfg.max_steer_rate_radps * cfg.dt_s
         steer0 = float(steer_rad or 0.0)
         for _ in range(n_iter):
@@ -362,7 +388,7 @@ class Controller:
             collision_free = float(1.0 - terms.collided.mean())
         if slew is not None:  # a weighted mean of slew-limited samples already is; an unrefined nominal may not be
             limit_steer_rate(nominal[None, :, 1], steer0, slew)
-        return nominal, terms, collision_free
+        return nominal, terms, collision_free, samples
 
 
 def _critic_costs(chosen: CostTerms, batch: CostTerms | None) -> dict:

@@ -487,7 +487,9 @@ def _view_messages(view: dict, ns: int, local_ns: int) -> list:
             "origin": _pose(ox, oy, 0.0)}, "data": cells.reshape(-1)}))
     xy = view.get("rollouts_xy")
     if xy is not None:
-        xy = np.asarray(xy, np.float64)
+        # To 1/1024 m (~1 mm, more than a viewer shows): a binary fraction leaves most of each
+        # float64's mantissa zero, which halves the rollouts' share of the log after zstd.
+        xy = np.round(np.asarray(xy, np.float64) * 1024.0) / 1024.0
         n = len(xy)
         markers: list[dict[str, Any]] = [{"header": head, "ns": "rollouts", "id": 0, "action": 3}]  # DELETEALL: last cycle's go
         for i in range(n):

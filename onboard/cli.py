@@ -5,7 +5,8 @@
     cfu-onboard --sim --lockstep                           # ... in simulated time (deterministic)
     cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
     cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
-    cfu-onboard replay runs/sim/run.jsonl                  # feed a run log back through the controller
+    cfu-onboard replay runs/sim/run.mcap                   # feed a run log back through the controller
+    cfu-onboard log-to-jsonl runs/sim/run.mcap [OUT]       # a run log's records as JSON lines (the former form)
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
 
 Exit status: 0 done (arrived or stopped), 1 runtime error (or a simulated run that failed), 2 bad
@@ -60,7 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
-    r.add_argument("log", type=Path)
+    r.add_argument("log", type=Path, help="a run log: a run folder, its run.mcap link, or a part (.mcap, or .jsonl of earlier versions)")
+    lj = sub.add_parser("log-to-jsonl", help="write a run log's records as JSON lines (the form of earlier versions)")
+    lj.add_argument("log", type=Path, help="a run folder, its run.mcap link, or a part")
+    lj.add_argument("out", type=Path, nargs="?", help="the JSON-lines file (default: beside the part, <part>.records.jsonl)")
     c = sub.add_parser("check-config", help="validate a configuration file and what it names (model, world, run folder, Vicon, CAN)")
     c.add_argument("file", type=Path, nargs="?", help="the configuration (YAML) to check")
     c.add_argument("--sim", action="store_true", help="check it as a simulator configuration")
@@ -394,7 +398,7 @@ def _sim(args, config) -> int:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
     assert result.run_dir is not None  # a simulated run writes one
-    print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
+    print(f"run log {result.run_dir / 'run.mcap'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
 
 
@@ -408,6 +412,22 @@ def _route_arg(args) -> list | None:
         return read_route_file(args.route)
     except CommandError as exc:
         raise StartupError(str(exc)) from exc
+
+
+def _log_to_jsonl(log_path: Path, out: Path | None) -> int:
+    """``cfu-onboard log-to-jsonl``: the records of a run log, one JSON object a line."""
+    from .runlog import resolve_log, to_jsonl
+
+    try:
+        src = resolve_log(log_path)
+    except FileNotFoundError as exc:
+        raise StartupError(str(exc)) from exc
+    out = out or src.with_name(src.stem + ".records.jsonl")  # (not a run-*.jsonl name: retention would count it as a run)
+    if out.resolve() == src:
+        raise StartupError(f"log-to-jsonl: {src} is already JSON lines; name another OUT")
+    n = to_jsonl(src, out)
+    print(f"{out}: {n} records from {src}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -437,9 +457,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "replay":
             from .replay import replay, replay_ok
 
-            report = replay(args.log)
+            try:
+                report = replay(args.log)
+            except (FileNotFoundError, ValueError) as exc:  # no such log, or not a run log
+                raise StartupError(f"replay: {exc}") from exc
             print(json.dumps(report, indent=1))
             return 0 if replay_ok(report) else 1
+        if args.command == "log-to-jsonl":
+            return _log_to_jsonl(args.log, args.out)
         config, path = _load(args.config, args.sim)
         if args.controller:
             from cfu.configuration import to_mapping

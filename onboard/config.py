@@ -280,7 +280,7 @@ class LogSection:
     run_dir: str = ""  # "" = no run log
     log_scans: bool = True
     scan_decimation: int = field(default=1, metadata={"range": (1, 100)})
-    # Each run writes run-<start>-<stamp>-<part>.jsonl (run.jsonl links to the current one), a new
+    # Each run writes run-<start>-<stamp>-<part>.mcap (run.mcap links to the current one), a new
     # part at max_bytes, each beginning with the config record. The folder keeps max_total_bytes:
     # the oldest ordinary runs go first; a crash loop's first run and runs that latched a fault
     # stay longest (onboard.runlog).

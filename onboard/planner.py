@@ -26,6 +26,7 @@ from cfu.navigator import approach_speed, backup_command, stopping_speed
 from cfu.perception import LocalMap, build_local_map, rasterise_points, relative_pose, scan_points, transform_points
 from cfu.samplers import cuniform_sampler
 
+from .channels import ROLLOUTS_SHOWN
 from .config import RobotConfig
 from .estimation import StampedPose
 
@@ -136,6 +137,12 @@ class PlanResult:
     stop_speed_mps: float | None = None  # the highest speed that can still stop short of it
     collision_free_fraction: float | None = None  # of the refinement's samples (None: a backup, no samples)
     backup_blocked: bool = False  # a backup cycle found the reverse path occupied (speed 0)
+    # For the viewers (onboard.channels), small enough to come back from a plan process: the
+    # thinned sampled rollouts (n, T + 1, 2) [m] and their costs (n,), cheapest first
+    # (ControlResult.thinned), and the executed plan's states (T + 1, 4); robot frame. Replay never reads them.
+    rollouts_xy: np.ndarray | None = None
+    rollout_costs: np.ndarray | None = None
+    plan_states: np.ndarray | None = None
 
 
 class Planner:
@@ -260,5 +267,7 @@ class Planner:
         seconds = {**res.seconds, "plan": time.perf_counter() - t0}
         if not math.isfinite(res.steer_rad) or not math.isfinite(target):
             log.error("controller returned a non-finite command (%s, %s)", res.steer_rad, target)
+        thinned = res.thinned(ROLLOUTS_SHOWN)
         return PlanResult(res.steer_rad, target, res.accel_mps2, local_map, res, seconds, res.critics, blocked, ahead, stop_speed,
-                          res.collision_free_fraction)
+                          res.collision_free_fraction, rollouts_xy=None if thinned is None else thinned[0],
+                          rollout_costs=None if thinned is None else thinned[1], plan_states=np.ascontiguousarray(res.best_states, F32))

@@ -1,6 +1,7 @@
 """``cfu-onboard replay``: feed a run log's scans and poses back through the controller.
 
-The log holds the configuration, every scan, every pose and, per control cycle, the inputs the
+The log (``onboard.runlog``: an MCAP part, its ``run.mcap`` link or the run folder; or a JSON-lines
+log of earlier versions) holds, on its ``/cfu/record`` channel, the configuration, every scan, every pose and, per control cycle, the inputs the
 controller saw (pose now and at the scan's mid time, speed, scan sequence, the local goal and
 route, the budget K, the steering last sent) and the command it planned. Replaying rebuilds the same controller with
 the same seed and plans again from the logged inputs; with identical inputs and random draws the
@@ -16,7 +17,6 @@ only for a run's first part (``exact`` in the report).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -28,23 +28,22 @@ from .config import RobotConfig
 from .core import ControlCore
 from .estimation import StampedPose
 from .planner import build_controller
-from .runlog import scan_arrays
+from .runlog import read_records, resolve_log, scan_arrays
 
 __all__ = ["read_log", "replay", "replay_ok"]
 
 
 def read_log(path: str | Path) -> list[dict]:
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                break  # a torn last line
-    return rows
+    """The records of a run log in the order written (:func:`onboard.runlog.read_records`):
+    ``path`` a part (``.mcap`` or ``.jsonl``), the ``run.mcap`` link, or a run folder (its current
+    part). A file a crash tore is read up to the tear."""
+    return read_records(resolve_log(path))
 
 
 def replay(path: str | Path, atol: float = 1e-5) -> dict:
+    """Plan every logged cycle of the run log at ``path`` (as :func:`read_log` takes it) again and
+    compare the commands; the report (``agreement``: the share within ``atol``)."""
+    path = resolve_log(path)
     rows = read_log(path)
     header = next((r for r in rows if r["type"] == "config"), None)
     if header is None:

@@ -45,6 +45,7 @@ import numpy as np
 
 from drivers._util import name_os_thread
 
+from .channels import VIEW_KEY, cycle_view
 from .config import RobotConfig
 from .core import ControlCore, CycleOutput
 from .runlog import RunLog, scan_arrays  # re-exported: the run log lived here
@@ -216,7 +217,8 @@ class CycleIO:
         if self.run_log:
             if out.scan is not None and self.run_log.log_scans:
                 self.run_log.scan(out.scan, force=True)  # replay needs every scan a plan used
-            self.run_log.write(kind, **out.record)
+            view = cycle_view(out.result)  # the rollouts, plan and local map for the ROS 2 channels (never in the JSON record)
+            self.run_log.write(kind, **out.record, **({} if view is None else {VIEW_KEY: view}))
 
 
 class Watchdog:

@@ -19,7 +19,8 @@ Real time (:func:`run_sim`, the README's main job):
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
 channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
 same plant, codecs and control core without a clock (``onboard.lockstep``). Both write
-``run.jsonl`` (scans, poses, commands), ``summary.json`` and ``trajectory.png`` into the run folder.
+``run.mcap`` (the run log: scans, poses, commands, rollouts; :mod:`onboard.runlog`),
+``summary.json`` and ``trajectory.png`` into the run folder.
 """
 
 from __future__ import annotations

@@ -48,6 +48,7 @@ ALLOWED_ABSOLUTE = (
     "/var/lib/cfu-onboard",  # StateDirectory: run logs
     "/var/cache/cfu-onboard",  # CacheDirectory: C-Uniform tables, TensorRT engines
     "/run/cfu-onboard/",  # RuntimeDirectory: the command socket
+    "/cfu/",  # not a path: the run log's ROS 2 topics (onboard/channels.py)
     "/usr/local/sbin/cfu-can-setup",
     "/usr/src/tensorrt/",  # JetPack's trtexec
     "/usr/bin/env",  # shebangs

@@ -17,6 +17,7 @@ from onboard.config import load_config
 from onboard.lockstep import LockstepSim
 from onboard.planner import build_controller
 from onboard.replay import read_log, replay
+from onboard.runlog import iter_messages
 from onboard.runtime import RunLog
 from onboard.sim import load_world, run_lockstep, sim_config
 
@@ -57,7 +58,7 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
     assert res.success, res.to_dict()
     s = res.summary
     assert s.outcome == "arrived" and s.cycles > 20 and s.deadline_misses == 0
-    rows = read_log(tmp_path / "a" / "run.jsonl")
+    rows = read_log(tmp_path / "a" / "run.mcap")
     assert {"config", "scan", "pose", "cycle", "summary"} <= {r["type"] for r in rows}
     if importlib.util.find_spec("matplotlib"):  # the viz extra (the robot install has none: no plot)
         assert (tmp_path / "a" / "trajectory.png").stat().st_size > 10_000
@@ -66,14 +67,14 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
         return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in a JSON file"))
 
     assert strict((tmp_path / "a" / "summary.json").read_text())["success"] is True
-    for line in (tmp_path / "a" / "run.jsonl").read_text().splitlines():
-        strict(line)
-    report = replay(tmp_path / "a" / "run.jsonl")
+    for _, _, data in iter_messages((tmp_path / "a" / "run.mcap").resolve(), {"/cfu/record"}):
+        strict(data)
+    report = replay(tmp_path / "a" / "run.mcap")
     assert report["cycles_compared"] > 20 and report["agreement"] >= 0.99
     # The same seed gives the same run, command for command.
     again = run_lockstep(_config(), tmp_path / "b")
     first = [r["cmd"] for r in rows if r["type"] == "cycle"]
-    second = [r["cmd"] for r in read_log(tmp_path / "b" / "run.jsonl") if r["type"] == "cycle"]
+    second = [r["cmd"] for r in read_log(tmp_path / "b" / "run.mcap") if r["type"] == "cycle"]
     assert first == second and again.time_s == res.time_s
 
 
@@ -139,7 +140,7 @@ def test_a_robot_stopped_by_a_wall_drives_off_again_at_the_smallest_budget(tmp_p
     cfg = replace(cfg, control=replace(cfg.control, mpc=replace(cfg.control.mpc, budget=256)))
     res = run_lockstep(cfg, tmp_path, time_limit_s=20.0)
     assert res.success and not res.collided, res.to_dict()
-    rows = [r for r in read_log(tmp_path / "run.jsonl") if r["type"] == "cycle" and "planned" in r]
+    rows = [r for r in read_log(tmp_path / "run.mcap") if r["type"] == "cycle" and "planned" in r]
     # Planning within the steering rate, the first plans turn the wheels in place; the first that
     # speeds up drives off at the floor, not at v + a dt.
     first = next(r for r in rows if r["planned"][1] > max(r["speed"], 0.0))
@@ -393,24 +394,28 @@ def test_the_overload_report_stops_with_the_first_plan_that_keeps_up():
 
 
 def test_the_run_log_keeps_the_previous_runs_and_rolls_over(tmp_path):
-    """Each start writes its own files (run.jsonl links to the current one), a part rolls over at
+    """Each start writes its own files (run.mcap links to the current one), a part rolls over at
     max_bytes and begins with the config record again, and the folder keeps max_total_bytes."""
+    import base64
+
     from onboard.config import RobotConfig
     from onboard.runlog import run_files
 
-    path = tmp_path / "run.jsonl"
+    path = tmp_path / "run.mcap"
     max_bytes = 1 << 16
+    rng = np.random.default_rng(0)
     for i in range(3):
         log = RunLog(path, max_bytes=max_bytes, max_total_bytes=4 * max_bytes)
         log.header(RobotConfig(), None)
         log.write("marker", run=i)
         for j in range(100):
-            log.write("filler", j=j, pad="x" * 1000)
+            log.write("filler", j=j, pad=base64.b64encode(rng.bytes(750)).decode())  # ~1 kB that zstd cannot shrink
         log.write("summary", outcome="stopped", faults={})
         log.close()
     files = run_files(tmp_path)
     assert path.is_symlink() and path.resolve() == files[-1].path
-    assert sorted({f.run for f in files})[-1] == 3 and [f.part for f in files if f.run == 3] == [0, 1]
+    parts = [f.part for f in files if f.run == 3]
+    assert sorted({f.run for f in files})[-1] == 3 and len(parts) >= 2 and parts == list(range(len(parts)))
     assert all(f.size <= max_bytes for f in files)
     assert sum(f.size for f in files) <= 4 * max_bytes
     assert all(read_log(f.path)[0]["type"] == "config" for f in files)
@@ -429,10 +434,10 @@ def test_a_logged_scan_reads_back_exactly_and_old_logs_still_read(tmp_path):
     ranges = rng.uniform(0.05, 12.0, 1600).astype(np.float32)
     ranges[::9] = np.inf
     angles = np.sort(rng.uniform(0.0, 2 * np.pi, 1600)).astype(np.float32)
-    log = RunLog(tmp_path / "run.jsonl")
+    log = RunLog(tmp_path / "run.mcap")
     assert log.scan(SimpleNamespace(stamp_s=1.0, duration_s=0.1, sequence=7, ranges_m=ranges, angles_rad=angles))
     log.close()
-    (record,) = [r for r in read_log(tmp_path / "run.jsonl") if r["type"] == "scan"]
+    (record,) = [r for r in read_log(tmp_path / "run.mcap") if r["type"] == "scan"]
     got_ranges, got_angles = scan_arrays(record)
     np.testing.assert_array_equal(got_ranges, ranges)
     np.testing.assert_array_equal(got_angles, angles)

@@ -2,10 +2,12 @@
 loop's first run and every run that latched a fault outlive the ordinary runs in a folder of
 bounded size, and every file replays on its own. Lockstep runs: no clock is read."""
 
+import base64
 import json
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from onboard.config import RobotConfig, load_config
@@ -69,7 +71,7 @@ def test_seven_starts_keep_the_first_crash_and_the_fault_and_every_kept_file_rep
     assert sum(f.size for f in files) <= BUDGET_BYTES
     assert all(f.size <= PART_BYTES for f in files)
     assert rollovers >= 3
-    assert (folder / "run.jsonl").resolve() == files[-1].path and files[-1].run == 7
+    assert (folder / "run.mcap").resolve() == files[-1].path and files[-1].run == 7
     compared = {False: 0, True: 0}
     for f in files:
         rows = read_log(f.path)
@@ -85,15 +87,16 @@ def test_seven_starts_keep_the_first_crash_and_the_fault_and_every_kept_file_rep
 
 def test_retention_deletes_ordinary_runs_first_and_keeps_the_first_crash_and_the_faults(tmp_path):
     """Retention alone, with small synthetic runs: 1 crash, 2-3 its repeats, 4 a fault, 5-9 ordinary."""
-    path = tmp_path / "run.jsonl"
+    path = tmp_path / "run.mcap"
     part = 1 << 16
     budget = 5 * part
     cfg = RobotConfig()
+    rng = np.random.default_rng(0)
     for run in range(1, 10):
         log = RunLog(path, max_bytes=part, max_total_bytes=budget)
         log.header(cfg, None)
         for j in range(60):
-            log.write("filler", j=j, pad="x" * 1000)
+            log.write("filler", j=j, pad=base64.b64encode(rng.bytes(750)).decode())  # ~1 kB that zstd cannot shrink
         if run >= 4:
             log.write("summary", outcome="stopped", faults={"fault:pose jump": 1} if run == 4 else {"brake": 3})
         log.close()
@@ -109,8 +112,9 @@ def test_retention_deletes_ordinary_runs_first_and_keeps_the_first_crash_and_the
 def test_a_start_adopts_the_former_run_jsonl_files(tmp_path):
     for name, n in (("run.jsonl", 3), ("run.jsonl.1", 2), ("run.jsonl.2", 1)):
         (tmp_path / name).write_text(json.dumps({"type": "marker", "n": n}) + "\n")
-    log = RunLog(tmp_path / "run.jsonl")
+    log = RunLog(tmp_path / "run.mcap")
     log.close()
     files = run_files(tmp_path)
     assert [read_log(f.path)[0].get("n") for f in files[:3]] == [1, 2, 3]  # oldest first
-    assert files[-1].run == 4 and (tmp_path / "run.jsonl").is_symlink()
+    assert [f.path.suffix for f in files] == [".jsonl"] * 3 + [".mcap"]
+    assert files[-1].run == 4 and (tmp_path / "run.mcap").is_symlink()

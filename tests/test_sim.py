@@ -117,7 +117,7 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
     cmds = world["lidar"].commands()
     assert STOP in cmds[len(cmds) // 2 :] and world["lidar"].motor_rpm == 0
     assert any(m.startswith("READY=1") for m in msgs) and "STOPPING=1" in msgs
-    rows = read_log(tmp_path / "run.jsonl")
+    rows = read_log(tmp_path / "run.mcap")
     assert rows[-1]["type"] == "summary" and rows[-1]["outcome"] == s.outcome
     if how == "sigint-plan-process":
         assert s.failed_cycles == 0 and not seen["planner"].alive  # no plan lost to the signal; closed at the end

@@ -131,12 +131,12 @@ def test_a_start_with_an_override_prints_it_and_a_start_past_a_limit_is_refused(
     # ... and the run log's config record lists it
     from onboard.runlog import RunLog
 
-    log = RunLog(tmp_path / "log" / "run.jsonl")
+    log = RunLog(tmp_path / "log" / "run.mcap")
     log.header(config, None)
     log.close()
     from onboard.replay import read_log
 
-    (header,) = [r for r in read_log(tmp_path / "log" / "run.jsonl") if r["type"] == "config"]
+    (header,) = [r for r in read_log(tmp_path / "log" / "run.mcap") if r["type"] == "config"]
     assert header["unsafe_overrides"] == [{"key": "lidar.min_valid_fraction", "value": 0.0, "limit": ">= 0.02", "reason": "covered rig"}]
     weak = _robot_yaml(tmp_path, {"pose.jump_margin_m": 10.0})
     assert main(["--config", str(weak)]) == 2  # the start refuses before the bus is opened
