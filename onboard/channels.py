@@ -25,8 +25,9 @@ hold them as strings that no plot reads. Faults and brakes go to ``/diagnostics`
 Messages are plain dicts; :func:`encode` writes CDR with mcap-ros2-support's dynamic serializer,
 except where it would loop in Python per element on the control thread: the long primitive arrays
 at a message's end (a scan's 1600 ranges, a 121 x 121 grid's cells) are spliced in as bytes, and a
-MarkerArray (64 rollouts of 13 points) is laid out with ``struct`` and numpy. Both give the
-serializer's own bytes (``tests/test_channels.py`` compares them).
+MarkerArray (64 rollouts), a Path, and the pose and TF written at the pose source's rate are laid
+out with ``struct`` and numpy. Each gives the serializer's own bytes (``tests/test_channels.py``
+compares them).
 """
 
 from __future__ import annotations
@@ -162,7 +163,7 @@ CHANNELS: tuple[Channel, ...] = (
     _channel("/plan", "nav_msgs/Path"),  # map: the route (the global plan)
     _channel("/local_plan", "nav_msgs/Path"),  # base_link: the executed (optimal) plan's states
     _channel("/cfu/local_map", "nav_msgs/OccupancyGrid"),  # base_link: the local costmap (occupied 100)
-    _channel("/cfu/rollouts", "visualization_msgs/MarkerArray"),  # base_link: sampled rollouts, green (cheap) to red
+    _channel("/cfu/rollouts", "visualization_msgs/MarkerArray"),  # base_link: sampled rollouts (a LINE_LIST), green (cheap) to red
     _channel("/ackermann_cmd", "ackermann_msgs/AckermannDriveStamped"),  # base_link: the command sent
     _channel("/cfu/critics", "cfu_msgs/CriticCosts"),  # each critic's cost of the executed plan
     _channel("/cfu/cycle", "cfu_msgs/CycleStats"),  # budget K, compute and plan times, the command
@@ -239,15 +240,10 @@ def _marker_array(msg: dict) -> bytes | None:
     for m in markers:
         if m.get("uv_coordinates") or (m.get("texture") or {}).get("data") or (m.get("mesh_file") or {}).get("data"):
             return None
-        head = m.get("header") or {}
-        stamp = head.get("stamp") or {}
-        out.pack("iI", 4, int(stamp.get("sec") or 0), int(stamp.get("nanosec") or 0))
-        out.string(str(head.get("frame_id") or ""))
+        _header_cdr(out, m.get("header"))
         out.string(str(m.get("ns") or ""))
         out.pack("iii", 4, int(m.get("id") or 0), int(m.get("type") or 0), int(m.get("action") or 0))
-        pose = m.get("pose") or {}
-        q = pose.get("orientation") or {}
-        out.pack("7d", 8, *_xyz(pose.get("position")), *_xyz(q), float(q.get("w", 1.0)))
+        _pose_cdr(out, m.get("pose"))
         out.pack("3d", 8, *_xyz(m.get("scale")))
         c = m.get("color") or {}
         out.pack("4f", 4, *(float(c.get(k) or 0.0) for k in "rgba"))
@@ -258,10 +254,7 @@ def _marker_array(msg: dict) -> bytes | None:
         out.array(np.ascontiguousarray(_rows(m.get("colors"), "rgba"), "<f4"), 4)
         out.string(str(m.get("texture_resource") or ""))
         tex = m.get("texture") or {}
-        th = tex.get("header") or {}
-        ts = th.get("stamp") or {}
-        out.pack("iI", 4, int(ts.get("sec") or 0), int(ts.get("nanosec") or 0))
-        out.string(str(th.get("frame_id") or ""))
+        _header_cdr(out, tex.get("header"))
         out.string(str(tex.get("format") or ""))
         out.pack("I", 4, 0)  # texture data
         out.pack("I", 4, 0)  # uv_coordinates
@@ -271,6 +264,57 @@ def _marker_array(msg: dict) -> bytes | None:
         out.pack("I", 4, 0)  # mesh data
         out.pack("?", 1, bool(m.get("mesh_use_embedded_materials")))
     return bytes(out.buf)
+
+
+def _header_cdr(out: _Cdr, head: dict | None) -> None:
+    head = head or {}
+    stamp = head.get("stamp") or {}
+    out.pack("iI", 4, int(stamp.get("sec") or 0), int(stamp.get("nanosec") or 0))
+    out.string(str(head.get("frame_id") or ""))
+
+
+def _pose_cdr(out: _Cdr, pose: dict | None) -> None:
+    pose = pose or {}
+    q = pose.get("orientation") or {}
+    out.pack("7d", 8, *_xyz(pose.get("position")), *_xyz(q), float(q.get("w", 1.0)))
+
+
+def _path_cdr(msg: dict) -> bytes:
+    """``nav_msgs/Path`` in CDR (a 21-state plan through the dynamic serializer cost ~2 ms)."""
+    out = _Cdr()
+    _header_cdr(out, msg.get("header"))
+    poses = msg.get("poses") or []
+    out.pack("I", 4, len(poses))
+    for p in poses:
+        _header_cdr(out, p.get("header"))
+        _pose_cdr(out, p.get("pose"))
+    return bytes(out.buf)
+
+
+def _pose_stamped_cdr(msg: dict) -> bytes:
+    """``geometry_msgs/PoseStamped`` in CDR (one per pose: 100-200 Hz)."""
+    out = _Cdr()
+    _header_cdr(out, msg.get("header"))
+    _pose_cdr(out, msg.get("pose"))
+    return bytes(out.buf)
+
+
+def _tf_cdr(msg: dict) -> bytes:
+    """``tf2_msgs/TFMessage`` in CDR (one per pose)."""
+    out = _Cdr()
+    transforms = msg.get("transforms") or []
+    out.pack("I", 4, len(transforms))
+    for t in transforms:
+        _header_cdr(out, t.get("header"))
+        out.string(str(t.get("child_frame_id") or ""))
+        tr = t.get("transform") or {}
+        q = tr.get("rotation") or {}
+        out.pack("7d", 8, *_xyz(tr.get("translation")), *_xyz(q), float(q.get("w", 1.0)))
+    return bytes(out.buf)
+
+
+#: The types written without the dynamic serializer (each checked against it by tests/test_channels.py).
+_LAID_OUT = {"nav_msgs/msg/Path": _path_cdr, "geometry_msgs/msg/PoseStamped": _pose_stamped_cdr, "tf2_msgs/msg/TFMessage": _tf_cdr}
 
 
 @cache
@@ -287,6 +331,9 @@ def encode(topic: str, message: dict) -> bytes:
     The trailing arrays of :data:`_TAIL_ARRAYS` may be numpy arrays (or lists): they are appended
     as bytes after the serializer has written the rest with them empty."""
     schema = by_topic(topic).schema_name
+    laid_out = _LAID_OUT.get(schema)
+    if laid_out is not None:
+        return laid_out(message)
     if schema == "visualization_msgs/msg/MarkerArray":
         fast = _marker_array(message)
         if fast is not None:
@@ -321,7 +368,7 @@ def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
 
 
-def _header(ns: int, frame: str) -> dict:
+def _header(ns: int, frame: str) -> dict[str, Any]:
     return {"stamp": _stamp(ns), "frame_id": frame}
 
 
@@ -329,7 +376,7 @@ def _quat(yaw_rad: float) -> dict:
     return {"x": 0.0, "y": 0.0, "z": math.sin(0.5 * yaw_rad), "w": math.cos(0.5 * yaw_rad)}
 
 
-def _pose(x: float, y: float, yaw: float) -> dict:
+def _pose(x: float, y: float, yaw: float) -> dict[str, Any]:
     return {"position": {"x": float(x), "y": float(y), "z": 0.0}, "orientation": _quat(float(yaw))}
 
 
@@ -408,7 +455,7 @@ def _pose_record(r: dict, _default: int) -> list:
 
 def _config(r: dict, default: int) -> list:
     ns = default
-    out = []
+    out: list[tuple[str, int, dict[str, Any]]] = []
     mount = ((r.get("config") or {}).get("lidar") or {}).get("mount") or {}
     out.append(("/tf_static", ns, {"transforms": [_transform(ns, BASE_FRAME, LASER_FRAME, mount.get("x_m", 0.0), mount.get("y_m", 0.0),
                                                               mount.get("yaw_rad", 0.0))]}))
@@ -447,7 +494,7 @@ def _cycle(r: dict, _default: int, kind: str = "cycle") -> list:
         "reason": str(r.get("reason") or ""), "nav": str(r.get("nav") or "")}))
     reason = str(r.get("reason") or "")
     faults = reason[len("not armed: "):].split(", ") if reason.startswith("not armed: ") else []
-    values = {"armed": bool(r.get("armed", True)), "brake": brake}
+    values: dict[str, object] = {"armed": bool(r.get("armed", True)), "brake": brake}
     if r.get("stale"):
         values["stale"] = ", ".join(r["stale"])
     values.update({f"fault {i}": f for i, f in enumerate(faults)})
@@ -490,13 +537,17 @@ def _view_messages(view: dict, ns: int, local_ns: int) -> list:
         # To 1/1024 m (~1 mm, more than a viewer shows): a binary fraction leaves most of each
         # float64's mantissa zero, which halves the rollouts' share of the log after zstd.
         xy = np.round(np.asarray(xy, np.float64) * 1024.0) / 1024.0
-        n = len(xy)
-        markers: list[dict[str, Any]] = [{"header": head, "ns": "rollouts", "id": 0, "action": 3}]  # DELETEALL: last cycle's go
-        for i in range(n):
-            q = i / (n - 1) if n > 1 else 0.0  # cost rank: 0 the cheapest (green) .. 1 the dearest (red)
-            markers.append({"header": head, "ns": "rollouts", "id": i, "type": 4, "action": 0, "pose": _pose(0.0, 0.0, 0.0),
-                            "scale": {"x": 0.01}, "color": {"r": q, "g": 1.0 - q, "b": 0.0, "a": 0.6},
-                            "points": np.column_stack([xy[i], np.zeros(len(xy[i]))])})  # (T + 1, 3): x, y, z = 0
+        n, t = xy.shape[:2]
+        # One LINE_LIST of every rollout's segments, each vertex coloured by its rollout's cost rank:
+        # green the cheapest .. red the dearest (one marker: a per-rollout marker cost ~50 struct
+        # calls each on the control thread). A DELETEALL first: a cycle without a plan shows none.
+        seg = np.stack([xy[:, :-1], xy[:, 1:]], axis=2).reshape(-1, 2)  # (n * (t - 1) * 2, 2)
+        q = np.repeat(np.arange(n) / max(n - 1, 1), 2 * (t - 1))
+        colours = np.column_stack([q, 1.0 - q, np.zeros_like(q), np.full_like(q, 0.6)])
+        markers: list[dict[str, Any]] = [
+            {"header": head, "ns": "rollouts", "id": 0, "action": 3},
+            {"header": head, "ns": "rollouts", "id": 0, "type": 5, "action": 0, "pose": _pose(0.0, 0.0, 0.0), "scale": {"x": 0.01},
+             "color": {"r": 0.0, "g": 1.0, "b": 0.0, "a": 0.6}, "points": np.column_stack([seg, np.zeros(len(seg))]), "colors": colours}]
         out.append(("/cfu/rollouts", ns, {"markers": markers}))
     return out
 

@@ -13,6 +13,8 @@ from cfu.configuration import to_mapping
 from onboard import channels
 from onboard.config import RobotConfig
 
+_ROLLOUTS = np.random.default_rng(1).normal(size=(64, 13, 2)).astype(np.float32)
+
 
 def _records():
     rng = np.random.default_rng(0)
@@ -22,7 +24,7 @@ def _records():
     lm = SimpleNamespace(costmap=rng.uniform(0, 1, (121, 121)).astype(np.float32), occupancy=np.zeros((121, 121), bool),
                          geometry=SimpleNamespace(origin_xy_m=(-3.025, -3.025), resolution_m=0.05))
     lm.occupancy[0, :] = True  # the top row (highest y)
-    result = SimpleNamespace(rollouts_xy=rng.normal(size=(64, 13, 2)).astype(np.float32), rollout_costs=np.sort(rng.uniform(0, 9, 64)).astype(np.float32),
+    result = SimpleNamespace(rollouts_xy=_ROLLOUTS, rollout_costs=np.sort(rng.uniform(0, 9, 64)).astype(np.float32),
                              plan_states=rng.normal(size=(13, 4)).astype(np.float32), local_map=lm)
     cfg = to_mapping(RobotConfig())
     cfg["lidar"]["mount"] = {"x_m": 0.1, "y_m": 0.0, "yaw_rad": math.pi}
@@ -70,8 +72,10 @@ def test_every_channel_has_messages_that_both_decoders_read_back():
     assert grid.header.frame_id == "base_link" and grid.header.stamp.nanosec == 990_000_000  # the plan's pose
     np.testing.assert_array_equal(np.asarray(grid_rb.data, np.int8), np.asarray(grid.data, np.int8))
     (_, markers, _), = decoded["/cfu/rollouts"]
-    assert markers.markers[0].action == 3 and len(markers.markers) == 65 and len(markers.markers[1].points) == 13
-    assert markers.markers[1].color.g > markers.markers[-1].color.g  # the cheapest green, the dearest red
+    clear, lines = markers.markers
+    assert clear.action == 3 and lines.type == 5 and len(lines.points) == len(lines.colors) == 64 * 12 * 2  # 12 segments each
+    assert lines.colors[0].g == 1.0 and lines.colors[-1].r == 1.0  # the cheapest green, the dearest red
+    assert abs(lines.points[1].x - float(_ROLLOUTS[0, 1, 0])) <= 1 / 2048  # (to 1/1024 m)
     (_, tf_static, _), = decoded["/tf_static"]
     t = tf_static.transforms[0]
     assert (t.header.frame_id, t.child_frame_id) == ("base_link", "laser") and t.transform.rotation.z == pytest.approx(1.0)
@@ -115,12 +119,10 @@ def test_the_fast_paths_write_the_serializers_own_bytes():
     checked = set()
     for topic, _, msg in _all_messages() + [("/cfu/rollouts", 0, extra)]:
         ch = channels.by_topic(topic)
-        if ch.schema_name not in channels._TAIL_ARRAYS and topic != "/cfu/rollouts":
-            continue
         full = serialize_dynamic(ch.schema_name, ch.schema_text)[ch.schema_name](_as_lists(msg))
         assert channels.encode(topic, msg) == bytes(full), topic
         checked.add(topic)
-    assert checked == {"/scan", "/cfu/local_map", "/cfu/rollouts"}
+    assert checked == {c.topic for c in channels.CHANNELS}  # every channel: the fast paths and the serializer alike
 
 
 def test_an_unknown_topic_names_the_channels():

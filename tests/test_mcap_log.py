@@ -59,13 +59,15 @@ def test_mcaps_own_reader_finds_every_channel_with_its_schema_monotonic_times_an
             last[channel.topic] = message.log_time
         assert set(last) == {c.topic for c in channels.CHANNELS} | {"/cfu/record"}
         frames: dict[str, set] = {}
+        steps = _config().control.mpc.steps
         for _schema, channel, _message, decoded in reader.iter_decoded_messages(topics=[c.topic for c in channels.CHANNELS]):
             t = channel.topic
             if t in ("/tf", "/tf_static"):
                 frames.setdefault(t, set()).update((x.header.frame_id, x.child_frame_id) for x in decoded.transforms)
             elif t == "/cfu/rollouts":
                 frames.setdefault(t, set()).update(m.header.frame_id for m in decoded.markers)
-                assert len(decoded.markers) == 1 + channels.ROLLOUTS_SHOWN  # DELETEALL and the thinned rollouts (K = 512)
+                clear, lines = decoded.markers  # a DELETEALL, then the thinned rollouts (K = 512) as one LINE_LIST
+                assert (clear.action, lines.type) == (3, 5) and len(lines.points) == channels.ROLLOUTS_SHOWN * 2 * steps
             elif hasattr(decoded, "header"):
                 frames.setdefault(t, set()).add(decoded.header.frame_id)
     assert frames["/scan"] == {"laser"}

@@ -16,7 +16,7 @@ from onboard.runlog import RunLog, classify_run, run_files
 from onboard.sim import run_lockstep, sim_config
 
 ROOT = Path(__file__).resolve().parents[1]
-PART_BYTES = 1 << 17  # 128 KiB: a part every ~0.7 s of a 1600-beam LiDAR at 10 Hz
+PART_BYTES = 1 << 18  # 256 KiB: a part every ~0.8 s of a 1600-beam LiDAR at 10 Hz with the ROS 2 channels
 BUDGET_BYTES = 6 * PART_BYTES
 
 
