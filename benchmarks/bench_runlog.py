@@ -5,7 +5,7 @@ the JSON lines of the same records (the log of earlier versions, as ``cfu-onboar
 writes it). Prints bytes per simulated hour of each, and the time ``RunLog.write`` takes on the
 control loop's thread per record kind (p50 / p99 / max, ms; this machine's interpreter).
 
-    python benchmarks/bench_runlog.py [--time-limit 30] [--config config/sim.yaml] [--json out.json]
+    python benchmarks/bench_runlog.py [--time-limit 30] [--config config/sim.yaml] [--points 400] [--json out.json]
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, default=ROOT / "config" / "sim.yaml")
     p.add_argument("--time-limit", type=float, default=30.0, help="simulated seconds (the run also ends on arrival)")
+    p.add_argument("--points", type=int, default=None, help="the simulated LiDAR's beams per revolution (default: the config's, 1600)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = p.parse_args()
 
@@ -46,7 +48,10 @@ def main() -> None:
     RunLog.write = timed  # type: ignore[method-assign]
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp)
-        res = onboard.sim.run_lockstep(load_config(args.config), run_dir, time_limit_s=args.time_limit)
+        cfg = load_config(args.config)
+        if args.points:
+            cfg = replace(cfg, sim=replace(cfg.sim, lidar_points_per_rev=args.points))
+        res = onboard.sim.run_lockstep(cfg, run_dir, time_limit_s=args.time_limit)
         RunLog.write = write  # type: ignore[method-assign]
         parts = run_files(run_dir)
         mcap_bytes = sum(f.size for f in parts)
@@ -56,7 +61,7 @@ def main() -> None:
         assert (run_dir / LINK_NAME).exists()
     hours = res.time_s / 3600.0
     out = {
-        "machine": machine(), "simulated_s": round(res.time_s, 2), "outcome": res.summary.outcome, "records": records, "parts": len(parts),
+        "machine": machine(), "points_per_rev": args.points or cfg.sim.lidar_points_per_rev, "simulated_s": round(res.time_s, 2), "outcome": res.summary.outcome, "records": records, "parts": len(parts),
         "mcap_bytes": mcap_bytes, "jsonl_bytes": jsonl_bytes,
         "mcap_mb_per_h": round(mcap_bytes / hours / 1e6, 1), "jsonl_mb_per_h": round(jsonl_bytes / hours / 1e6, 1),
         "write_ms": {k: {"n": len(v), "p50": round(float(np.percentile(v, 50)), 3), "p99": round(float(np.percentile(v, 99)), 3),

@@ -286,6 +286,7 @@ class LogSection:
     # stay longest (onboard.runlog).
     max_bytes: int = field(default=64 * 1024 * 1024, metadata={"range": (1 << 16, 1 << 40)})  # the config record alone is ~8 KB
     max_total_bytes: int = field(default=384 * 1024 * 1024, metadata={"range": (3 << 16, 1 << 42)})
+    rollouts: bool = True  # each cycle's 64 sampled rollouts in the log (/cfu/rollouts: its largest channel); a live view gets them either way
 
     def __post_init__(self) -> None:
         if self.max_total_bytes < 3 * self.max_bytes:

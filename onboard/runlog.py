@@ -368,7 +368,7 @@ class RunLog:
     """
 
     def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1, max_bytes: int = 64 << 20, *,
-                 max_total_bytes: int = 384 << 20, clock=time.time):
+                 max_total_bytes: int = 384 << 20, clock=time.time, rollouts: bool = True):
         if max_total_bytes < 3 * max_bytes:  # as LogSection checks: the current part, a first crash, one more
             raise ValueError(f"max_total_bytes {max_total_bytes} must hold 3 parts of max_bytes {max_bytes}")
         self.path = Path(path)
@@ -378,6 +378,7 @@ class RunLog:
         self.max_total_bytes = max_total_bytes
         self.log_scans = log_scans
         self.scan_decimation = scan_decimation
+        self.rollouts = rollouts  # False: no /cfu/rollouts in the file (subscribers still get them)
         self._scan_count = 0
         self._logged_scans: deque[int] = deque(maxlen=64)
         self._last_scans: deque[dict] = deque(maxlen=_CARRIED_SCANS)
@@ -397,7 +398,8 @@ class RunLog:
     @classmethod
     def for_config(cls, run_dir: str | Path, section) -> RunLog:
         """The run log of a ``log:`` section (:class:`onboard.config.LogSection`) in ``run_dir``."""
-        return cls(Path(run_dir) / LINK_NAME, section.log_scans, section.scan_decimation, section.max_bytes, max_total_bytes=section.max_total_bytes)
+        return cls(Path(run_dir) / LINK_NAME, section.log_scans, section.scan_decimation, section.max_bytes, max_total_bytes=section.max_total_bytes,
+                   rollouts=section.rollouts)
 
     @property
     def current(self) -> Path:
@@ -512,6 +514,8 @@ class RunLog:
         t_ns = _record_time_ns(kind, fields)
         ns = self._last_ns if t_ns is None else t_ns
         self._last_ns = max(self._last_ns, ns)
+        if view is not None and not self.rollouts:
+            view = {k: v for k, v in view.items() if k not in ("rollouts_xy", "rollout_costs")}
         record = fields if view is None else {**fields, ch.VIEW_KEY: view}
         return [(ch.RECORD_CHANNEL.topic, ns, line)] + [(topic, stamp, ch.encode(topic, msg))
                                                          for topic, stamp, msg in ch.messages(kind, record, default_stamp_ns=ns)]

@@ -175,3 +175,20 @@ def test_a_crash_leaves_a_torn_mcap_that_classifies_and_replays_up_to_the_tear(t
         assert cut == size - 7 or len(got) < len(rows)
         assert classify_run(torn) == "crash"
         assert replay_ok(replay(torn))
+
+
+def test_without_log_rollouts_the_file_has_none_and_a_subscriber_still_gets_them(tmp_path):
+    import numpy as np
+
+    from onboard.runlog import RunLog, iter_messages
+
+    view = {"rollouts_xy": np.zeros((4, 3, 2), np.float32), "rollout_costs": np.arange(4.0), "plan_states": np.zeros((3, 4), np.float32)}
+    got = []
+    for rollouts in (True, False):
+        log = RunLog(tmp_path / str(rollouts) / LINK_NAME, rollouts=rollouts)
+        log.subscribe(lambda kind, record: got.append(record))
+        log.write("cycle", t=1.0, planned=[0.0, 1.0], cmd=[0.0, 1.0], brake=False, armed=True, reason="", **{channels.VIEW_KEY: view})
+        log.close()
+        topics = {t for t, _, _ in iter_messages((tmp_path / str(rollouts) / LINK_NAME).resolve())}
+        assert ("/cfu/rollouts" in topics) == rollouts and "/local_plan" in topics
+    assert all(r[channels.VIEW_KEY]["rollouts_xy"] is view["rollouts_xy"] for r in got)
