@@ -317,6 +317,8 @@ class LockstepSim:
         self.actuator = make_actuator(act_cfg, _ErrorBus(self._act_bus, self.faults), clock=lambda: self.t)  # type: ignore[arg-type]
         self.core = ControlCore(config, controller, mission)
         self.run_log = run_log
+        if run_log is not None:
+            run_log.clock_s = lambda: self.t  # the log time of its records without one (config, summary, ...)
         self.crowd = crowd if crowd is not None else (make_crowd(sim.crowd, grid) if sim.crowd.active else None)
         self.contacts = ContactMonitor(mpc.cost.footprint) if self.crowd is not None else None
         self.stopped_s = 0.0  # simulated time at |v| <= 0.1 m/s

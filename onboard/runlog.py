@@ -379,6 +379,10 @@ class RunLog:
         self.log_scans = log_scans
         self.scan_decimation = scan_decimation
         self.rollouts = rollouts  # False: no /cfu/rollouts in the file (subscribers still get them)
+        # The run's clock [s], for the log time of a record without a time of its own (config, warm-up,
+        # command, summary): set by the loop's owner (Runtime: monotonic; LockstepSim: simulated);
+        # None: the latest time written.
+        self.clock_s: Callable[[], float] | None = None
         self._scan_count = 0
         self._logged_scans: deque[int] = deque(maxlen=64)
         self._last_scans: deque[dict] = deque(maxlen=_CARRIED_SCANS)
@@ -512,6 +516,8 @@ class RunLog:
         """One record as the messages it becomes: its JSON on the record channel and its ROS 2 messages."""
         line = json.dumps({"type": kind, **fields}, separators=(",", ":")).encode()
         t_ns = _record_time_ns(kind, fields)
+        if t_ns is None and self.clock_s is not None:
+            t_ns = max(0, int(round(self.clock_s() * 1e9)))
         ns = self._last_ns if t_ns is None else t_ns
         self._last_ns = max(self._last_ns, ns)
         if view is not None and not self.rollouts:

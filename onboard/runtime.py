@@ -358,6 +358,8 @@ class Runtime:
         self.notifier = notifier or Notifier()
         self.run_log = run_log
         self.clock = clock
+        if run_log is not None:
+            run_log.clock_s = clock  # the log time of its records without one (config, summary, ...)
         self.io = CycleIO(config, core, actuator, run_log, pose_source)
         self.stop_event = asyncio.Event()
         self.summary = RunSummary("stopped")

@@ -310,6 +310,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
 
     actuator = make_actuator(act_cfg, act_bus)
     run_log = _run_log(cfg, run_dir)
+    run_log.clock_s = time.monotonic  # the runtime's clock (Runtime sets it too)
     run_log.write("sim", provider=provider, plan_process=cfg.control.plan_process, start_pose=list(sim.start_pose), world=str(world.path))
     core = ControlCore(cfg, None, world.mission, planner=planner)
     runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, core, Notifier(), run_log)

@@ -13,6 +13,7 @@ COMMANDS = [
     ["cfu", "eval", "--help"],
     ["cfu-onboard", "--help"],
     ["cfu-onboard", "replay", "--help"],
+    ["cfu-onboard", "log-to-jsonl", "--help"],
     ["export-model", "--help"],
     ["cfu-bench-latency", "--help"],
 ]

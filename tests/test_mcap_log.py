@@ -192,3 +192,25 @@ def test_without_log_rollouts_the_file_has_none_and_a_subscriber_still_gets_them
         topics = {t for t, _, _ in iter_messages((tmp_path / str(rollouts) / LINK_NAME).resolve())}
         assert ("/cfu/rollouts" in topics) == rollouts and "/local_plan" in topics
     assert all(r[channels.VIEW_KEY]["rollouts_xy"] is view["rollouts_xy"] for r in got)
+
+
+def test_records_without_a_time_are_logged_at_the_runs_clock(tmp_path):
+    # On the robot the clock is monotonic (hours since boot): the config record and the summary
+    # must sit at that time, or a viewer's timeline would run from 0 to the first scan.
+    from onboard.config import RobotConfig
+    from onboard.runlog import RunLog
+
+    log = RunLog(tmp_path / LINK_NAME)
+    now = [5000.0]
+    log.clock_s = lambda: now[0]
+    log.header(RobotConfig(), None)
+    log.write("pose", stamp_s=5000.05, x_m=0.0, y_m=0.0, yaw_rad=0.0, frame=1)
+    now[0] = 5001.0
+    log.write("summary", outcome="stopped", faults={})
+    log.close()
+    with open((tmp_path / LINK_NAME).resolve(), "rb") as f:
+        reader = make_reader(f)
+        stats = reader.get_summary().statistics
+        times = {c.topic: m.log_time for _, c, m in reader.iter_messages()}
+    assert stats.message_start_time == 5_000_000_000_000 and stats.message_end_time == 5_001_000_000_000
+    assert times["/tf_static"] == 5_000_000_000_000 and times["/diagnostics"] == 5_001_000_000_000
