@@ -5,7 +5,7 @@ the JSON lines of the same records (the log of earlier versions, as ``cfu-onboar
 writes it). Prints bytes per simulated hour of each, and the time ``RunLog.write`` takes on the
 control loop's thread per record kind (p50 / p99 / max, ms; this machine's interpreter).
 
-    python benchmarks/bench_runlog.py [--time-limit 30] [--config config/sim.yaml] [--points 400] [--json out.json]
+    python benchmarks/bench_runlog.py [--time-limit 30] [--config config/sim.yaml] [--points 400] [--no-rollouts] [--json out.json]
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ def main() -> None:
     p.add_argument("--config", type=Path, default=ROOT / "config" / "sim.yaml")
     p.add_argument("--time-limit", type=float, default=30.0, help="simulated seconds (the run also ends on arrival)")
     p.add_argument("--points", type=int, default=None, help="the simulated LiDAR's beams per revolution (default: the config's, 1600)")
+    p.add_argument("--no-rollouts", action="store_true", help="log.rollouts: false (the sampled rollouts stay out of the file)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = p.parse_args()
 
@@ -51,6 +52,8 @@ def main() -> None:
         cfg = load_config(args.config)
         if args.points:
             cfg = replace(cfg, sim=replace(cfg.sim, lidar_points_per_rev=args.points))
+        if args.no_rollouts:
+            cfg = replace(cfg, log=replace(cfg.log, rollouts=False))
         res = onboard.sim.run_lockstep(cfg, run_dir, time_limit_s=args.time_limit)
         RunLog.write = write  # type: ignore[method-assign]
         parts = run_files(run_dir)
@@ -61,7 +64,7 @@ def main() -> None:
         assert (run_dir / LINK_NAME).exists()
     hours = res.time_s / 3600.0
     out = {
-        "machine": machine(), "points_per_rev": args.points or cfg.sim.lidar_points_per_rev, "simulated_s": round(res.time_s, 2), "outcome": res.summary.outcome, "records": records, "parts": len(parts),
+        "machine": machine(), "points_per_rev": args.points or cfg.sim.lidar_points_per_rev, "rollouts": not args.no_rollouts, "simulated_s": round(res.time_s, 2), "outcome": res.summary.outcome, "records": records, "parts": len(parts),
         "mcap_bytes": mcap_bytes, "jsonl_bytes": jsonl_bytes,
         "mcap_mb_per_h": round(mcap_bytes / hours / 1e6, 1), "jsonl_mb_per_h": round(jsonl_bytes / hours / 1e6, 1),
         "write_ms": {k: {"n": len(v), "p50": round(float(np.percentile(v, 50)), 3), "p99": round(float(np.percentile(v, 99)), 3),
