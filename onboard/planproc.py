@@ -8,7 +8,8 @@ core it is the other way round: the lock had kept the other threads off the CPU 
 ran, and beside two busy loops on one core the child's plans took 67-75 ms (p50) against 61 ms
 in-process (``docs/design.md`` has the measurements). The event loop's worker thread hands the
 child each cycle's snapshot (:class:`onboard.core.CycleInputs`: a scan, three poses, the goal and
-the route: ~15 kB) and gets the :class:`onboard.planner.PlanResult` back, without the rollouts.
+the route: ~15 kB) and gets the :class:`onboard.planner.PlanResult` back, without the rollouts
+(the 64 thinned ones the run log and the live view draw come back: ~11 kB at a 2 s horizon).
 
 :class:`PlanProcess` has the in-process :class:`onboard.planner.Planner`'s interface
 (``compute``, ``reset``, ``close``), so :class:`onboard.core.ControlCore` does not know which it
