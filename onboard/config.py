@@ -280,12 +280,13 @@ class LogSection:
     run_dir: str = ""  # "" = no run log
     log_scans: bool = True
     scan_decimation: int = field(default=1, metadata={"range": (1, 100)})
-    # Each run writes run-<start>-<stamp>-<part>.jsonl (run.jsonl links to the current one), a new
+    # Each run writes run-<start>-<stamp>-<part>.mcap (run.mcap links to the current one), a new
     # part at max_bytes, each beginning with the config record. The folder keeps max_total_bytes:
     # the oldest ordinary runs go first; a crash loop's first run and runs that latched a fault
     # stay longest (onboard.runlog).
     max_bytes: int = field(default=64 * 1024 * 1024, metadata={"range": (1 << 16, 1 << 40)})  # the config record alone is ~8 KB
     max_total_bytes: int = field(default=384 * 1024 * 1024, metadata={"range": (3 << 16, 1 << 42)})
+    rollouts: bool = True  # each cycle's 64 sampled rollouts in the log (/cfu/rollouts: its largest channel); a live view gets them either way
 
     def __post_init__(self) -> None:
         if self.max_total_bytes < 3 * self.max_bytes:

@@ -19,7 +19,8 @@ Real time (:func:`run_sim`, the README's main job):
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
 channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
 same plant, codecs and control core without a clock (``onboard.lockstep``). Both write
-``run.jsonl`` (scans, poses, commands), ``summary.json`` and ``trajectory.png`` into the run folder.
+``run.mcap`` (the run log: scans, poses, commands, rollouts; :mod:`onboard.runlog`),
+``summary.json`` and ``trajectory.png`` into the run folder.
 """
 
 from __future__ import annotations
@@ -360,6 +361,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
 
     actuator = make_actuator(act_cfg, act_bus)
     run_log = _run_log(cfg, run_dir)
+    run_log.clock_s = time.monotonic  # the runtime's clock (Runtime sets it too)
     run_log.write("sim", provider=provider, plan_process=cfg.control.plan_process, start_pose=list(sim.start_pose), world=str(world.path))
     core = ControlCore(cfg, None, world.mission, planner=planner)
     runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, core, Notifier(), run_log)
