@@ -6,6 +6,7 @@
     cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
     cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
     cfu-onboard replay runs/sim/run.jsonl                  # feed a run log back through the controller
+    cfu-onboard replay BAG --scan-topic /scan --pose-topic /pose   # what it would command on a rosbag / MCAP
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
 
 Exit status: 0 done (arrived or stopped), 1 runtime error (or a simulated run that failed), 2 bad
@@ -59,8 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=None, help="stop after this many seconds")
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command")
-    r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
-    r.add_argument("log", type=Path)
+    r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands; "
+                       "or a recording's (a rosbag, an MCAP: onboard/bags.py), writing what it would command")
+    r.add_argument("log", type=Path, help="a run log (run.jsonl), or a recording: a rosbag2 folder, .db3, .mcap or ROS 1 .bag")
+    from .bags import add_bag_arguments
+
+    add_bag_arguments(r)
     c = sub.add_parser("check-config", help="validate a configuration file and what it names (model, world, run folder, Vicon, CAN)")
     c.add_argument("file", type=Path, nargs="?", help="the configuration (YAML) to check")
     c.add_argument("--sim", action="store_true", help="check it as a simulator configuration")
@@ -435,6 +440,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "ctl":
             return _ctl(args)
         if args.command == "replay":
+            from .bags import is_bag, main_bag
+
+            if is_bag(args.log, args.scan_topic):
+                return main_bag(args, _default_config(sim=False))
             from .replay import replay, replay_ok
 
             report = replay(args.log)
