@@ -428,6 +428,9 @@ def replay_recording(rec: Recording, config: RobotConfig, goal_xy: tuple[float, 
         "goal_xy_m": list(goal), "goal_from": "--goal" if goal_xy is not None else "the recording's last pose",
         "arrived_s": None if arrived_s is None else round(arrived_s, 3),
         "checks_off": list(CHECKS_OFF), "checks_on": list(CHECKS_ON),
+        # how many scans the scan-against-pose check compared, and could not (the poses did not reach the scan's end)
+        "scan_motion_check": None if core.scan_motion_check is None else {"compared": core.scan_motion_check.checked,
+                                                                           "not_covered_by_poses": core.scan_motion_check.uncovered},
         "auto_rearm": config.safety.auto_rearm,
     }
     if run_log is not None:
@@ -448,8 +451,8 @@ def add_bag_arguments(parser: argparse.ArgumentParser) -> None:
         "are no return) and the commands, their inputs and costs go to a run log in --out. The checks that need hardware a "
         "recording lacks (the wheels, CAN, the deadman) are off; stale data, pose jumps and the LiDAR checks stay. "
         "Needs the bags extra (pip install 'cfu-onboard[bags]').")
-    g.add_argument("--scan-topic", default=None, metavar="TOPIC", help="the sensor_msgs/msg/LaserScan topic (default /scan; giving it "
-                   "replays PATH as a recording)")
+    g.add_argument("--scan-topic", default=None, metavar="TOPIC", help="the sensor_msgs/msg/LaserScan topic (default /scan; given, LOG is "
+                   "read as a recording)")
     g.add_argument("--pose-topic", default="/pose", metavar="TOPIC", help="the pose: geometry_msgs/msg/PoseStamped, "
                    "PoseWithCovarianceStamped or nav_msgs/msg/Odometry (default /pose)")
     g.add_argument("--out", type=Path, default=None, metavar="DIR", help="the run log's folder (default runs/bag-<name>-<UTC time>)")

@@ -33,7 +33,8 @@ MOUNT_X_M = ROBOT.lidar.mount.x_m
 WALL_AHEAD_X_M = 4.5
 WALLS = np.array([[WALL_AHEAD_X_M, -1.5, WALL_AHEAD_X_M, 1.5], [-3.0, 1.5, 9.0, 1.5], [-3.0, -1.5, 9.0, -1.5]])
 SPEED_MPS = 1.0
-DRIVE_S = 3.0  # the car ends 1.3 m before the wall (the scanner 1.1 m)
+DRIVE_S = 3.9  # the car ends 0.6 m before the wall (the scanner 0.4 m)
+NEAR_M = 0.6  # the scanner this near the wall: too near to turn away at the recorded speed
 
 
 def _ray_cast(origin, angles, walls, max_m=30.0):
@@ -78,6 +79,7 @@ def _scan_msg(ts, t_s, fov_deg=360.0, beams=360, range_max=8.0, walls=WALLS, ros
     r[7::29] = np.nan  # no valid measurement
     r[11::53] = -np.inf  # too close to measure
     r[13::61] = 0.01  # below range_min: dropped
+    r[17::67] = range_max + 1.0  # above range_max: dropped
     return ts.types["sensor_msgs/msg/LaserScan"](
         header=_header(ts, t_s if header_t_s is ... else header_t_s, "laser", ros1), angle_min=a0, angle_max=a0 + inc * (beams - 1),
         angle_increment=inc, time_increment=0.0, scan_time=0.1, range_min=0.05, range_max=range_max, ranges=r,
@@ -113,6 +115,12 @@ def write_bag2(path, messages, storage="sqlite3", types=None):
     return path
 
 
+def _cycles(summary):
+    """The planned cycles of a replay's run log."""
+    rows = map(json.loads, Path(summary["out"]).read_text().splitlines())
+    return [r for r in rows if r["type"] == "cycle" and "pose" in r]
+
+
 def _replay(capsys, bag, out, *extra):
     rc = main(["replay", str(bag), "--scan-topic", "/scan", "--pose-topic", "/pose", "--out", str(out), *extra])
     captured = capsys.readouterr()
@@ -128,15 +136,15 @@ def ts2():
 
 
 def test_a_laserscan_becomes_the_drivers_scan_with_rep117_no_returns(ts2):
-    msg = _scan_msg(ts2, 0.0, fov_deg=180.0, beams=181)
+    msg = _scan_msg(ts2, 1.5, fov_deg=180.0, beams=181, range_max=3.0)
     msg.time_increment = 1e-4
     counts = bags.ScanBeams()
     scan = bags.laserscan_to_scan(msg, 2.0, 5, counts)
     r = np.asarray(msg.ranges)
-    assert counts.nan == np.isnan(r).sum() > 0 and counts.neg_inf == np.isneginf(r).sum() > 0
-    assert counts.pos_inf == np.isposinf(r).sum() > 0 and counts.out_of_range == (r == np.float32(0.01)).sum() > 0
+    assert counts.nan == np.isnan(r).sum() > 0 and counts.neg_inf == np.isneginf(r).sum() > 0 and counts.pos_inf == np.isposinf(r).sum() > 0
+    assert counts.out_of_range == ((r == np.float32(0.01)) | (r == np.float32(4.0))).sum() >= 4
     # every special value and every range outside [range_min, range_max] is "no return" (inf), the rest is kept
-    valid = np.isfinite(r) & (r >= 0.05) & (r <= 8.0)
+    valid = np.isfinite(r) & (r >= 0.05) & (r <= 3.0)
     assert np.isinf(scan.ranges_m).sum() == (~valid).sum() and not np.isnan(scan.ranges_m).any()
     assert np.allclose(np.sort(scan.ranges_m[np.isfinite(scan.ranges_m)]), np.sort(r[valid]))
     # CCW angles in [0, 2 pi), ascending; the front half only (no beam behind)
@@ -146,9 +154,9 @@ def test_a_laserscan_becomes_the_drivers_scan_with_rep117_no_returns(ts2):
     assert not behind.any() and scan.ranges_m.dtype == np.float32
     # stamped at the last ray: the header is the first ray's time
     assert scan.stamp_s == pytest.approx(2.0 + 1e-4 * 180) and scan.duration_s == pytest.approx(0.018) and scan.sequence == 5
-    # the beam straight ahead sees the wall at 4.5 m from the scanner at x = 0.2 m
+    # the beam straight ahead sees the wall at 4.5 m from the scanner at x = 1.7 m
     ahead = int(np.argmin(np.abs((a + np.pi) % (2 * np.pi) - np.pi)))
-    assert scan.ranges_m[ahead] == pytest.approx(WALL_AHEAD_X_M - MOUNT_X_M, abs=1e-4)
+    assert scan.ranges_m[ahead] == pytest.approx(WALL_AHEAD_X_M - 1.5 - MOUNT_X_M, abs=1e-4)
 
 
 # -- recordings that replay -----------------------------------------------------------------------
@@ -159,35 +167,31 @@ def test_a_rosbag2_drive_at_a_wall_replays_into_sane_commands_that_the_run_log_r
     bag = write_bag2(tmp_path / "drive", _messages(ts2), storage)
     rc, s, err = _replay(capsys, bag, tmp_path / "out", "--goal", "8.0", "0.0")
     assert rc == 0, err
-    assert s["scans"] == 31 and s["poses"] == 301 and s["time_base"] == "header" and s["frames"] == {"scan": "laser", "pose": "map"}
+    assert s["scans"] == 40 and s["poses"] == 391 and s["time_base"] == "header" and s["frames"] == {"scan": "laser", "pose": "map"}
     assert s["lidar"]["fov_deg"] == pytest.approx(360.0) and s["beams"]["nan_no_measurement"] > 0
-    assert s["cycles"] >= 29 and s["commands"] >= 20 and s["cycles_planned"] >= s["cycles"] - 2
+    assert s["cycles"] == 40 and s["cycles_planned"] == 40 and s["commands"] >= 30
     assert not any(k.startswith(("fault:lidar", "fault:pose")) for k in s["faults"]), s["faults"]
-    assert any("wheels" in c for c in s["checks_off"])
+    assert any("wheels" in c for c in s["checks_off"]) and s["scan_motion_check"]["compared"] >= 35
     lim = ROBOT.control.mpc.vehicle.max_steer_rad
-    cycles = [r for r in map(json.loads, Path(s["out"]).read_text().splitlines()) if r["type"] == "cycle"]
+    cycles = _cycles(s)
     for r in cycles:
         assert abs(r["cmd"][0]) <= lim + 1e-6 and 0.0 <= r["cmd"][1] <= ROBOT.control.mpc.vehicle.max_speed_mps + 1e-6
-    # Near the wall (the scanner within 1.6 m of it, at 1 m/s) no command drives on straight at speed:
-    # each brakes, slows to half the recorded speed or turns away.
-    near = [r for r in cycles if "pose" in r and WALL_AHEAD_X_M - (r["pose"][0] + MOUNT_X_M) < 1.6]
+    # Within NEAR_M of the wall, at the recorded 1 m/s, every command brakes: the best plan collides.
+    near = [r for r in cycles if WALL_AHEAD_X_M - (r["pose"][0] + MOUNT_X_M) <= NEAR_M + 1e-6]
     assert len(near) >= 3
-    for r in near:
-        assert r["brake"] or r["cmd"][1] <= 0.5 * SPEED_MPS or abs(r["cmd"][0]) >= 0.15, r
+    assert all(r["brake"] and r["reason"].startswith("collision ahead") for r in near), [r["reason"] for r in near]
     # The run log replays: the same commands from the logged inputs.
     report = replay(s["out"])
     assert report["cycles_compared"] == s["cycles_planned"] and replay_ok(report) and report["agreement"] == 1.0
 
 
 def test_without_the_wall_the_same_drive_gets_commands_to_go_on(tmp_path, capsys, ts2):
-    """The control for the test above: the car's commands near x = 3 m there come from the wall."""
-    open_corridor = WALLS[1:]
-    bag = write_bag2(tmp_path / "open", _messages(ts2, scan_kw={"walls": open_corridor}))
+    """The control for the test above: its brakes near x = 3.7 m come from the wall."""
+    bag = write_bag2(tmp_path / "open", _messages(ts2, scan_kw={"walls": WALLS[1:]}))
     rc, s, err = _replay(capsys, bag, tmp_path / "out", "--goal", "8.0", "0.0")
     assert rc == 0, err
-    cycles = [r for r in map(json.loads, Path(s["out"]).read_text().splitlines()) if r["type"] == "cycle" and "pose" in r]
-    late = [r for r in cycles if r["pose"][0] + MOUNT_X_M > WALL_AHEAD_X_M - 1.6]
-    assert late and all(not r["brake"] and r["cmd"][1] > 0.5 * SPEED_MPS and abs(r["cmd"][0]) < 0.15 for r in late)
+    late = [r for r in _cycles(s) if WALL_AHEAD_X_M - (r["pose"][0] + MOUNT_X_M) <= NEAR_M + 1e-6]
+    assert len(late) >= 3 and all(not r["brake"] and r["cmd"][1] > 0.5 * SPEED_MPS for r in late), late
 
 
 def test_a_180_degree_scanner_drives_without_a_fault_for_its_missing_rear_half(tmp_path, capsys, ts2):
