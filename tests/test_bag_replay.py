@@ -216,6 +216,40 @@ def test_a_ros1_bag_replays(tmp_path, capsys):
     assert s["scans"] == 16 and s["commands"] >= 10 and s["time_base"] == "header"
 
 
+def test_odometry_is_a_pose_topic_too(tmp_path, capsys, ts2):
+    T = ts2.types
+    msgs = []
+    for topic, t_s, msg in _messages(ts2, drive_s=1.0):
+        if topic == "/pose":  # the same pose as nav_msgs/Odometry on /odom
+            cov = T["geometry_msgs/msg/PoseWithCovariance"](pose=msg.pose, covariance=np.zeros(36))
+            twist = T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](
+                linear=T["geometry_msgs/msg/Vector3"](x=SPEED_MPS, y=0.0, z=0.0), angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)),
+                covariance=np.zeros(36))
+            topic, msg = "/odom", T["nav_msgs/msg/Odometry"](header=msg.header, child_frame_id="base_link", pose=cov, twist=twist)
+        msgs.append((topic, t_s, msg))
+    bag = write_bag2(tmp_path / "odom", msgs, types={"/scan": "sensor_msgs/msg/LaserScan", "/odom": "nav_msgs/msg/Odometry"})
+    rc = main(["replay", str(bag), "--scan-topic", "/scan", "--pose-topic", "/odom", "--out", str(tmp_path / "out"), "--goal", "8", "0"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    s = json.loads(out.out)
+    assert s["pose_type"] == "nav_msgs/msg/Odometry" and s["poses"] == 101 and s["commands"] >= 8
+    assert [r["pose"][0] for r in _cycles(s)][-1] == pytest.approx(1.0)
+
+
+def test_a_gap_in_the_scans_is_stale_data_latched_to_the_end_unless_auto_rearm(tmp_path, capsys, ts2):
+    scan_t = np.array([t for t in np.arange(0.0, 2.0 + 1e-9, 0.1) if not 0.55 < t < 1.05])  # 0.5 s without a scan
+    bag = write_bag2(tmp_path / "gap", _messages(ts2, drive_s=2.0, scan_t=scan_t))
+    rc, held, err = _replay(capsys, bag, tmp_path / "o1", "--goal", "8", "0")
+    assert rc == 0, err
+    assert held["faults"].get("fault:stale") == 1 and held["brake_reasons"].get("not armed: stale:lidar", 0) >= 9
+    after = [r for r in map(json.loads, Path(held["out"]).read_text().splitlines()) if r["type"] == "cycle" and r["t"] > 1.3]
+    assert after and all(r["brake"] for r in after)
+    rc, rearmed, err = _replay(capsys, bag, tmp_path / "o2", "--goal", "8", "0", "--auto-rearm")
+    assert rc == 0, err
+    after = [r for r in map(json.loads, Path(rearmed["out"]).read_text().splitlines()) if r["type"] == "cycle" and r["t"] > 1.3]
+    assert after and not any(r["brake"] for r in after) and rearmed["auto_rearm"]
+
+
 def test_stamps_a_transport_reordered_are_sorted_and_zero_header_stamps_fall_back_to_receive_time(tmp_path, capsys, ts2):
     swap = {0.5: 0.51, 0.51: 0.5}  # two poses swapped (10 ms): sorted
     msgs = _messages(ts2, drive_s=1.0, pose_stamp=lambda t: swap.get(round(t, 2), t))
