@@ -86,6 +86,8 @@ POSE_TYPES = {"geometry_msgs/msg/PoseStamped": ("pose",), "geometry_msgs/msg/Pos
 REORDER_TOLERANCE_S = 0.5
 #: A progress line every this many cycles (a plan takes tens of milliseconds: a long recording, minutes).
 PROGRESS_CYCLES = 600
+#: Ticks this close after the recording's end still run (float sums of the period).
+TICK_TOL_S = 1e-6
 #: The longest sweep (s) taken from a LaserScan's ``scan_time`` when it has no ``time_increment``.
 MAX_SWEEP_S = 0.5
 #: The checks that a recording cannot feed, off for a bag replay (printed in the summary).
@@ -183,8 +185,9 @@ def _own_mcap(path: Path) -> bool:
     return any(n.lower().lstrip("/").startswith(OWN_MCAP_MARKER) for n in names)
 
 
-def _stamp_s(header) -> float:
-    return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
+def _stamp_ns(header) -> int:
+    """A header's stamp in integer nanoseconds (exact: seconds since 1970 as a float64 resolve 0.24 us)."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
 def _yaw(q) -> float:
@@ -209,7 +212,7 @@ def laserscan_to_scan(msg, stamp_s: float, sequence: int, beams: ScanBeams | Non
     if n == 0:
         raise BagError(f"scan {sequence}: a LaserScan without ranges")
     if not (math.isfinite(inc) and inc != 0.0 and math.isfinite(a0)):
-        raise BagError(f"scan {sequence}: angle_min {a0} / angle_increment {inc}: the beams' directions are unknown")
+        raise BagError(f"scan {sequence}: angle_min {a0:.6g} / angle_increment {inc:.6g}: the beams' directions are unknown")
     if not (math.isfinite(lo) and lo >= 0.0 and hi > lo):
         raise BagError(f"scan {sequence}: range_min {lo} / range_max {hi}: not a range interval")
     finite = np.isfinite(r)
@@ -284,8 +287,8 @@ def _read(reader, path: Path, scan_topic: str, pose_topic: str) -> Recording:
             raise BagError(f"{path}: topic {topic} ({option}) has no messages")
     pose_type = topics[pose_topic].msgtype
     conns = [c for c in reader.connections if c.topic in (scan_topic, pose_topic)]
-    raw_scans: list[tuple[float, int, Any]] = []  # (header stamp, receive ns, message)
-    raw_poses: list[tuple[float, int, float, float, float]] = []
+    raw_scans: list[tuple[int, int, Any]] = []  # (header stamp ns, receive ns, message)
+    raw_poses: list[tuple[int, int, float, float, float]] = []  # (header stamp ns, receive ns, x, y, yaw)
     frames = {"scan": "", "pose": ""}
     for i, (conn, t_ns, data) in enumerate(reader.messages(connections=conns)):
         try:
@@ -294,40 +297,45 @@ def _read(reader, path: Path, scan_topic: str, pose_topic: str) -> Recording:
             raise BagError(f"{path}: message {i} on {conn.topic} cannot be decoded ({exc})") from None
         if conn.topic == scan_topic:
             frames["scan"] = frames["scan"] or msg.header.frame_id
-            raw_scans.append((_stamp_s(msg.header), t_ns, msg))
+            raw_scans.append((_stamp_ns(msg.header), t_ns, msg))
         else:
             frames["pose"] = frames["pose"] or msg.header.frame_id
             p = msg
             for attr in POSE_TYPES[pose_type]:
                 p = getattr(p, attr)
-            raw_poses.append((_stamp_s(msg.header), t_ns, float(p.position.x), float(p.position.y), _yaw(p.orientation)))
+            raw_poses.append((_stamp_ns(msg.header), t_ns, float(p.position.x), float(p.position.y), _yaw(p.orientation)))
     notes = []
     header_ok = all(s > 0.0 for s, *_ in raw_scans) and all(s > 0.0 for s, *_ in raw_poses)
     if header_ok:
-        scan_t = np.array([s for s, *_ in raw_scans])
-        pose_t = np.array([s for s, *_ in raw_poses])
+        scan_ns = np.array([s for s, *_ in raw_scans], np.int64)
+        pose_ns = np.array([s for s, *_ in raw_poses], np.int64)
         time_base = "header"
     else:
-        scan_t = 1e-9 * np.array([t for _, t, _ in raw_scans], np.float64)
-        pose_t = 1e-9 * np.array([t for _, t, *_ in raw_poses], np.float64)
+        scan_ns = np.array([t for _, t, _ in raw_scans], np.int64)
+        pose_ns = np.array([t for _, t, *_ in raw_poses], np.int64)
         time_base = "receive"
         notes.append("header stamps missing (zero) on the scan or pose topic: the bag's receive times are the time base")
         log.warning("%s: %s", path, notes[-1])
+    origin_ns = min(int(scan_ns.min()), int(pose_ns.min())) // 1_000_000_000 * 1_000_000_000
+    origin = origin_ns // 1_000_000_000
+    scan_t, pose_t = 1e-9 * (scan_ns - origin_ns), 1e-9 * (pose_ns - origin_ns)  # exact to well under a microsecond
     scan_order, scans_sorted = _order(scan_topic, scan_t)
     pose_order, poses_sorted = _order(pose_topic, pose_t)
-    origin = float(math.floor(min(scan_t.min(), pose_t.min())))
     beams = ScanBeams()
-    scans = [laserscan_to_scan(raw_scans[j][2], float(scan_t[j]) - origin, seq, beams) for seq, j in enumerate(scan_order)]
-    poses = [StampedPose(float(pose_t[j]) - origin, *raw_poses[j][2:]) for j in pose_order]
+    try:
+        scans = [laserscan_to_scan(raw_scans[j][2], float(scan_t[j]), seq, beams) for seq, j in enumerate(scan_order)]
+    except BagError as exc:
+        raise BagError(f"{path}: {scan_topic} {exc} (scans counted from 0 by stamp)") from None
+    poses = [StampedPose(float(pose_t[j]), *raw_poses[j][2:]) for j in pose_order]
     if poses[0].stamp_s > scans[-1].stamp_s:
         raise BagError(f"{path}: no pose at or before any scan: the poses ({pose_topic}) begin {poses[0].stamp_s:.3f} s and the "
-                       f"last scan ends {scans[-1].stamp_s:.3f} s after {origin:.0f} s ({time_base} stamps): different clocks?")
+                       f"last scan ends {scans[-1].stamp_s:.3f} s after {origin} s ({time_base} stamps): different clocks?")
     first = raw_scans[int(scan_order[0])][2]
     n = len(first.ranges)
     lidar = {"beams": n, "fov_deg": round(math.degrees(abs(float(first.angle_increment)) * n), 2),
              "angle_min_rad": round(float(first.angle_min), 6), "angle_increment_rad": float(first.angle_increment),
              "range_min_m": float(first.range_min), "range_max_m": float(first.range_max)}
-    return Recording(path, scan_topic, pose_topic, pose_type, scans, poses, origin, time_base, frames, lidar, beams,
+    return Recording(path, scan_topic, pose_topic, pose_type, scans, poses, float(origin), time_base, frames, lidar, beams,
                      {scan_topic: scans_sorted, pose_topic: poses_sorted}, notes)
 
 
@@ -380,7 +388,7 @@ def replay_recording(rec: Recording, config: RobotConfig, goal_xy: tuple[float, 
     planned_from: set[int] = set()
     arrived_s = None
     k = 0
-    while (now := start + k * period) <= end + 1e-9:
+    while (now := start + k * period) <= end + TICK_TOL_S:
         k += 1
         while i_pose < len(poses) and poses[i_pose].stamp_s <= now:
             p = poses[i_pose]

@@ -67,14 +67,16 @@ def _header(ts, t_s, frame, ros1=False):
 
 
 def _scan_msg(ts, t_s, fov_deg=360.0, beams=360, range_max=8.0, walls=WALLS, ros1=False, header_t_s=...):
-    """A LaserScan from the car's pose at ``t_s``: CCW beams over ``fov_deg`` centred ahead, with
-    REP-117's special values sprinkled in (NaN, -inf) beside the +inf of the open rear."""
+    """A LaserScan from the car's pose at ``t_s``: CCW beams over ``fov_deg`` centred ahead, 5 mm of
+    noise (a perfect corridor reads the same ranges at every step: a frozen LiDAR), and REP-117's
+    special values sprinkled in (NaN, -inf) beside the +inf of the open rear."""
     x, y, yaw = _pose_at(t_s)
     fov = math.radians(fov_deg)
     inc = fov / beams if fov_deg >= 360.0 else fov / (beams - 1)
     a0 = -math.pi if fov_deg >= 360.0 else -0.5 * fov
     local = a0 + inc * np.arange(beams)
-    r = _ray_cast((x + MOUNT_X_M, y), yaw + local, walls).astype(np.float32)
+    r = _ray_cast((x + MOUNT_X_M, y), yaw + local, walls)
+    r = (r + np.random.default_rng(int(round(1000 * t_s))).normal(0.0, 0.005, r.shape)).astype(np.float32)  # a real scanner's noise
     r[r > range_max] = np.inf  # nothing within range_max: +inf (REP-117)
     r[7::29] = np.nan  # no valid measurement
     r[11::53] = -np.inf  # too close to measure
@@ -156,7 +158,7 @@ def test_a_laserscan_becomes_the_drivers_scan_with_rep117_no_returns(ts2):
     assert scan.stamp_s == pytest.approx(2.0 + 1e-4 * 180) and scan.duration_s == pytest.approx(0.018) and scan.sequence == 5
     # the beam straight ahead sees the wall at 4.5 m from the scanner at x = 1.7 m
     ahead = int(np.argmin(np.abs((a + np.pi) % (2 * np.pi) - np.pi)))
-    assert scan.ranges_m[ahead] == pytest.approx(WALL_AHEAD_X_M - 1.5 - MOUNT_X_M, abs=1e-4)
+    assert scan.ranges_m[ahead] == pytest.approx(WALL_AHEAD_X_M - 1.5 - MOUNT_X_M, abs=0.03)  # (5 mm noise)
 
 
 # -- recordings that replay -----------------------------------------------------------------------
@@ -250,6 +252,14 @@ def test_a_gap_in_the_scans_is_stale_data_latched_to_the_end_unless_auto_rearm(t
     assert after and not any(r["brake"] for r in after) and rearmed["auto_rearm"]
 
 
+def test_scans_before_the_first_pose_wait_for_it_as_the_robot_would(tmp_path, capsys, ts2):
+    bag = write_bag2(tmp_path / "late-pose", _messages(ts2, drive_s=1.5, pose_t=np.arange(0.5, 1.5 + 1e-9, 0.01)))
+    rc, s, err = _replay(capsys, bag, tmp_path / "out", "--goal", "8", "0")
+    assert rc == 0, err
+    assert s["scans_before_first_pose"] == 4 and s["cycles"] == 12 and s["commands"] >= 8
+    assert _cycles(s)[0]["t"] == pytest.approx(0.5, abs=1e-6)  # the first tick: the first scan that ends at or after the first pose
+
+
 def test_stamps_a_transport_reordered_are_sorted_and_zero_header_stamps_fall_back_to_receive_time(tmp_path, capsys, ts2):
     swap = {0.5: 0.51, 0.51: 0.5}  # two poses swapped (10 ms): sorted
     msgs = _messages(ts2, drive_s=1.0, pose_stamp=lambda t: swap.get(round(t, 2), t))
@@ -313,7 +323,7 @@ def test_a_scan_without_beam_directions_is_named(tmp_path, capsys, ts2):
     for topic, _, msg in msgs:
         if topic == "/scan":
             msg.angle_increment = 0.0
-    assert "scan 0: angle_min" in _bad(capsys, tmp_path, write_bag2(tmp_path / "flat", msgs))
+    assert "/scan scan 0: angle_min -3.14159 / angle_increment 0: the beams' directions are unknown" in _bad(capsys, tmp_path, write_bag2(tmp_path / "flat", msgs))
 
 
 def test_what_replay_dispatches_to_the_bag_reader(tmp_path, ts2):
