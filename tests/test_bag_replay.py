@@ -182,9 +182,11 @@ def test_a_rosbag2_drive_at_a_wall_replays_into_sane_commands_that_the_run_log_r
     near = [r for r in cycles if WALL_AHEAD_X_M - (r["pose"][0] + MOUNT_X_M) <= NEAR_M + 1e-6]
     assert len(near) >= 3
     assert all(r["brake"] and r["reason"].startswith("collision ahead") for r in near), [r["reason"] for r in near]
-    # The run log replays: the same commands from the logged inputs.
-    report = replay(s["out"])
+    # The run log replays (`cfu-onboard replay` sends it to the run log replay): the same commands from the logged inputs.
+    assert main(["replay", s["out"]]) == 0
+    report = json.loads(capsys.readouterr().out)
     assert report["cycles_compared"] == s["cycles_planned"] and replay_ok(report) and report["agreement"] == 1.0
+    assert replay(s["out"])["max_abs_diff"] <= 1e-6  # the record rounds the planned command to 6 decimals
 
 
 def test_without_the_wall_the_same_drive_gets_commands_to_go_on(tmp_path, capsys, ts2):
