@@ -12,7 +12,7 @@ How the recording becomes the robot's inputs:
 * **Time**: the messages' header stamps (a LaserScan's is its first ray's acquisition time, REP-117's
   sensor_msgs convention), relative to the whole second before the first of them (``time_origin_s``
   in the summary: the controller's clocks are float seconds from a start, as on the robot). A topic
-  whose header stamps are all zero falls back, for both topics, to the bag's receive times (one
+  whose header stamps are all zero (a simulator's clock may start at 0: one zero is a time) falls back, for both topics, to the bag's receive times (one
   clock for both), and the summary says so. Stamps that go back in one topic by less than
   :data:`REORDER_TOLERANCE_S` are sorted (a transport's reordering); further back the replay
   refuses, naming the first message that does: a clock jump or two recordings in one bag would
@@ -305,7 +305,8 @@ def _read(reader, path: Path, scan_topic: str, pose_topic: str) -> Recording:
                 p = getattr(p, attr)
             raw_poses.append((_stamp_ns(msg.header), t_ns, float(p.position.x), float(p.position.y), _yaw(p.orientation)))
     notes = []
-    header_ok = all(s > 0.0 for s, *_ in raw_scans) and all(s > 0.0 for s, *_ in raw_poses)
+    # (a simulator's clock starts at 0: one zero stamp is a time, all of them are no stamps)
+    header_ok = any(s > 0 for s, *_ in raw_scans) and any(s > 0 for s, *_ in raw_poses)
     if header_ok:
         scan_ns = np.array([s for s, *_ in raw_scans], np.int64)
         pose_ns = np.array([s for s, *_ in raw_poses], np.int64)
@@ -314,7 +315,7 @@ def _read(reader, path: Path, scan_topic: str, pose_topic: str) -> Recording:
         scan_ns = np.array([t for _, t, _ in raw_scans], np.int64)
         pose_ns = np.array([t for _, t, *_ in raw_poses], np.int64)
         time_base = "receive"
-        notes.append("header stamps missing (zero) on the scan or pose topic: the bag's receive times are the time base")
+        notes.append("header stamps missing (all zero) on the scan or pose topic: the bag's receive times are the time base")
         log.warning("%s: %s", path, notes[-1])
     origin_ns = min(int(scan_ns.min()), int(pose_ns.min())) // 1_000_000_000 * 1_000_000_000
     origin = origin_ns // 1_000_000_000
@@ -361,6 +362,7 @@ def replay_recording(rec: Recording, config: RobotConfig, goal_xy: tuple[float, 
     where the records go (the runtime's shapes: config, scan, pose, cycle, summary)."""
     from cfu.mission import Mission
 
+    from .channels import VIEW_KEY, cycle_view
     from .core import ControlCore
     from .planner import build_controller
 
@@ -418,10 +420,11 @@ def replay_recording(rec: Recording, config: RobotConfig, goal_xy: tuple[float, 
             speed = [min(speed[0], cmd.speed_mps), max(speed[1], cmd.speed_mps)]
         if out.arrived and arrived_s is None:
             arrived_s = now
-        if run_log is not None:
+        if run_log is not None:  # as the runtime's CycleIO.apply logs a cycle
             if out.scan is not None and run_log.log_scans:
                 run_log.scan(out.scan, force=True)  # the replay needs every scan a plan used
-            run_log.write("cycle", **rec_)
+            view = cycle_view(out.result)  # the rollouts, plan and local map for the ROS 2 channels
+            run_log.write("cycle", **rec_, **({} if view is None else {VIEW_KEY: view}))
     core_summary = core.summary()
     summary = {
         "recording": str(rec.path), "scan_topic": rec.scan_topic, "pose_topic": rec.pose_topic, "pose_type": rec.pose_type,

@@ -23,7 +23,7 @@ from rosbags.typesys import Stores, get_typestore  # noqa: E402
 from onboard import bags  # noqa: E402
 from onboard.cli import main  # noqa: E402
 from onboard.config import load_config  # noqa: E402
-from onboard.replay import replay, replay_ok  # noqa: E402
+from onboard.replay import read_log, replay, replay_ok  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = load_config(ROOT / "config" / "robot.yaml")
@@ -117,10 +117,14 @@ def write_bag2(path, messages, storage="sqlite3", types=None):
     return path
 
 
+def _records(summary, kind="cycle"):
+    """The records of ``kind`` in a replay's run log."""
+    return [r for r in read_log(summary["out"]) if r["type"] == kind]
+
+
 def _cycles(summary):
     """The planned cycles of a replay's run log."""
-    rows = map(json.loads, Path(summary["out"]).read_text().splitlines())
-    return [r for r in rows if r["type"] == "cycle" and "pose" in r]
+    return [r for r in _records(summary) if "pose" in r]
 
 
 def _replay(capsys, bag, out, *extra):
@@ -189,6 +193,39 @@ def test_a_rosbag2_drive_at_a_wall_replays_into_sane_commands_that_the_run_log_r
     assert replay(s["out"])["max_abs_diff"] <= 1e-6  # the record rounds the planned command to 6 decimals
 
 
+def test_the_output_opens_in_rosbags_with_the_runs_channels(tmp_path, capsys, ts2):
+    """What the replay writes is a run log like a robot's: an MCAP that an independent reader opens,
+    with the would-be commands on the command channel beside the scans, rollouts and local maps."""
+    from rosbags.highlevel import AnyReader
+
+    bag = write_bag2(tmp_path / "drive", _messages(ts2, drive_s=1.0))
+    rc, s, err = _replay(capsys, bag, tmp_path / "out", "--goal", "8.0", "0.0")
+    assert rc == 0, err
+    out = Path(s["out"])
+    assert out.suffix == ".mcap"
+    with AnyReader([out]) as reader:
+        counts = {name: info.msgcount for name, info in reader.topics.items()}
+        for topic in ("/scan", "/pose", "/ackermann_cmd", "/cfu/rollouts", "/cfu/local_map", "/cfu/critics", "/cfu/cycle", "/diagnostics"):
+            assert counts.get(topic, 0) > 0, (topic, counts)
+        cmds = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages([c for c in reader.connections if c.topic == "/ackermann_cmd"])]
+    cycles = _records(s)
+    assert len(cmds) == len(cycles) == s["cycles"]
+    for msg, r in zip(cmds, cycles):
+        assert msg.drive.steering_angle == pytest.approx(r["cmd"][0], abs=1e-6) and msg.drive.speed == pytest.approx(r["cmd"][1], abs=1e-6)
+
+
+def test_a_run_log_of_ours_is_a_recording_too(tmp_path, capsys, ts2):
+    """Its MCAP's /scan and /pose (a simulator's clock: stamps from 0) replay as a user's bag would."""
+    bag = write_bag2(tmp_path / "drive", _messages(ts2, drive_s=1.0))
+    rc, first, err = _replay(capsys, bag, tmp_path / "o1", "--goal", "8.0", "0.0")
+    assert rc == 0, err
+    assert not bags.is_bag(Path(first["out"])) and not bags.is_bag(tmp_path / "o1" / "run.mcap") and not bags.is_bag(tmp_path / "o1")
+    rc, again, err = _replay(capsys, first["out"], tmp_path / "o2", "--goal", "8.0", "0.0")
+    assert rc == 0, err
+    assert again["time_base"] == "header" and again["time_origin_s"] == 0.0 and again["scans"] == first["scans"]
+    assert again["poses"] == first["poses"] and again["commands"] >= 8
+
+
 def test_without_the_wall_the_same_drive_gets_commands_to_go_on(tmp_path, capsys, ts2):
     """The control for the test above: its brakes near x = 3.7 m come from the wall."""
     bag = write_bag2(tmp_path / "open", _messages(ts2, scan_kw={"walls": WALLS[1:]}))
@@ -246,11 +283,11 @@ def test_a_gap_in_the_scans_is_stale_data_latched_to_the_end_unless_auto_rearm(t
     rc, held, err = _replay(capsys, bag, tmp_path / "o1", "--goal", "8", "0")
     assert rc == 0, err
     assert held["faults"].get("fault:stale") == 1 and held["brake_reasons"].get("not armed: stale:lidar", 0) >= 9
-    after = [r for r in map(json.loads, Path(held["out"]).read_text().splitlines()) if r["type"] == "cycle" and r["t"] > 1.3]
+    after = [r for r in _records(held) if r["t"] > 1.3]
     assert after and all(r["brake"] for r in after)
     rc, rearmed, err = _replay(capsys, bag, tmp_path / "o2", "--goal", "8", "0", "--auto-rearm")
     assert rc == 0, err
-    after = [r for r in map(json.loads, Path(rearmed["out"]).read_text().splitlines()) if r["type"] == "cycle" and r["t"] > 1.3]
+    after = [r for r in _records(rearmed) if r["t"] > 1.3]
     assert after and not any(r["brake"] for r in after) and rearmed["auto_rearm"]
 
 
