@@ -4,8 +4,9 @@ A recording with a LaserScan topic and a pose topic (a rosbag2 folder with sqlit
 storage, a bare ``.db3`` or ``.mcap`` file, a ROS 1 ``.bag``) is read through ``rosbags`` (no ROS
 install: the ``bags`` extra) and fed to :class:`onboard.core.ControlCore`, the runtime's own cycle,
 as the robot's drivers would feed it. Every record goes through :class:`onboard.runlog.RunLog` in
-the shapes the runtime writes, so the output is a run log like a robot's: ``cfu-onboard replay``
-on it gives the same commands again, and ``cfu-onboard report`` draws it.
+the shapes the runtime writes, so the output is a run log like a robot's (an MCAP with the run's
+ROS 2 channels: the would-be commands, the sampled rollouts, the local map, the critics' costs),
+and ``cfu-onboard replay`` on it gives the same commands again.
 
 How the recording becomes the robot's inputs:
 
