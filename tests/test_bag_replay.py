@@ -373,9 +373,11 @@ def test_what_replay_dispatches_to_the_bag_reader(tmp_path, ts2):
     assert not bags.is_bag(tmp_path / "run.jsonl") and bags.is_bag(tmp_path / "run.jsonl", "/scan")
 
 
-def test_a_bare_storage_file_replays_without_its_folder(tmp_path, capsys, ts2):
-    bag = write_bag2(tmp_path / "b", _messages(ts2, drive_s=0.5), "mcap")
-    rc, s, err = _replay(capsys, next(bag.glob("*.mcap")), tmp_path / "out", "--goal", "8.0", "0.0")
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_bare_storage_file_replays_without_its_folder(tmp_path, capsys, ts2, storage):
+    bag = write_bag2(tmp_path / "b", _messages(ts2, drive_s=0.5), storage)
+    (bag / "metadata.yaml").unlink()  # the file alone, as it is often passed around
+    rc, s, err = _replay(capsys, next(bag.glob("*.mcap" if storage == "mcap" else "*.db3")), tmp_path / "out", "--goal", "8.0", "0.0")
     assert rc == 0, err
     assert s["scans"] == 6
 
