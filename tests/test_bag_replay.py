@@ -269,10 +269,15 @@ def test_odometry_is_a_pose_topic_too(tmp_path, capsys, ts2):
             topic, msg = "/odom", T["nav_msgs/msg/Odometry"](header=msg.header, child_frame_id="base_link", pose=cov, twist=twist)
         msgs.append((topic, t_s, msg))
     bag = write_bag2(tmp_path / "odom", msgs, types={"/scan": "sensor_msgs/msg/LaserScan", "/odom": "nav_msgs/msg/Odometry"})
-    rc = main(["replay", str(bag), "--scan-topic", "/scan", "--pose-topic", "/odom", "--out", str(tmp_path / "out"), "--goal", "8", "0"])
+    rc = main(["replay", str(bag), "--scan-topic", "/scan", "--pose-topic", "/odom", "--out", str(tmp_path / "out"), "--goal", "8", "0",
+               "--mount", "0.21", "0.01", "0.02"])
     out = capsys.readouterr()
     assert rc == 0, out.err
     s = json.loads(out.out)
+    # the scanner's mount from --mount, its range within the LaserScan's [0.05, 8] m (the robot's own body: 0.15 m)
+    assert s["lidar_as_configured"] == {"min_range_m": ROBOT.lidar.min_range_m, "max_range_m": 8.0, "mount": [0.21, 0.01, 0.02]}
+    lidar = _records(s, "config")[0]["config"]["lidar"]
+    assert lidar["mount"] == {"x_m": 0.21, "y_m": 0.01, "yaw_rad": 0.02} and lidar["max_range_m"] == 8.0
     assert s["pose_type"] == "nav_msgs/msg/Odometry" and s["poses"] == 101 and s["commands"] >= 8
     assert [r["pose"][0] for r in _cycles(s)][-1] == pytest.approx(1.0)
 
