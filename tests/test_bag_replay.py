@@ -165,6 +165,17 @@ def test_a_laserscan_becomes_the_drivers_scan_with_rep117_no_returns(ts2):
     assert scan.ranges_m[ahead] == pytest.approx(WALL_AHEAD_X_M - 1.5 - MOUNT_X_M, abs=0.03)  # (5 mm noise)
 
 
+def test_a_clockwise_scanner_gives_the_same_scan(ts2):
+    """A scanner mounted upside down reports its beams clockwise (a negative angle_increment): the
+    same directions, the same scan."""
+    ccw = _scan_msg(ts2, 1.0)
+    cw = _scan_msg(ts2, 1.0)
+    cw.ranges = ccw.ranges[::-1].copy()
+    cw.angle_min, cw.angle_increment = ccw.angle_max, -ccw.angle_increment
+    a, b = bags.laserscan_to_scan(ccw, 0.0, 0), bags.laserscan_to_scan(cw, 0.0, 0)
+    assert np.allclose(a.angles_rad, b.angles_rad, atol=1e-5) and np.array_equal(a.ranges_m, b.ranges_m)
+
+
 # -- recordings that replay -----------------------------------------------------------------------
 
 
