@@ -427,13 +427,19 @@ def replay_recording(rec: Recording, config: RobotConfig, goal_xy: tuple[float, 
             view = cycle_view(out.result)  # the rollouts, plan and local map for the ROS 2 channels
             run_log.write("cycle", **rec_, **({} if view is None else {VIEW_KEY: view}))
     core_summary = core.summary()
+    notes = list(rec.notes)
+    rates = {"scan": _rate_hz([x.stamp_s for x in scans]), "pose": _rate_hz([p.stamp_s for p in poses])}
+    for src, limit in (("scan", config.lidar.stale_after_s), ("pose", config.pose.stale_after_s)):
+        if rates[src] * limit < 1.0:
+            notes.append(f"the {src} topic comes at {rates[src]:.1f} Hz: slower than one per {src.replace('scan', 'lidar')}.stale_after_s "
+                         f"({limit} s), so most cycles brake on stale data as the robot's would")
     summary = {
         "recording": str(rec.path), "scan_topic": rec.scan_topic, "pose_topic": rec.pose_topic, "pose_type": rec.pose_type,
-        "frames": rec.frames, "time_base": rec.time_base, "time_origin_s": rec.time_origin_s, "notes": rec.notes,
+        "frames": rec.frames, "time_base": rec.time_base, "time_origin_s": rec.time_origin_s, "notes": notes,
         "lidar": rec.lidar, "beams": rec.beams.to_dict(), "sorted_messages": rec.sorted_messages,
         "lidar_as_configured": {"min_range_m": config.lidar.min_range_m, "max_range_m": config.lidar.max_range_m,
                                 "mount": [config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad]},
-        "scans": len(scans), "poses": len(poses), "scans_before_first_pose": sum(s.stamp_s < poses[0].stamp_s for s in scans),
+        "scans": len(scans), "poses": len(poses), "rates_hz": {k: round(v, 2) for k, v in rates.items()}, "scans_before_first_pose": sum(s.stamp_s < poses[0].stamp_s for s in scans),
         "scans_planned_from": len(planned_from), "duration_s": round(end - start, 3),
         "cycles": cycles, "cycles_planned": planned, "commands": commands, "brakes": cycles - commands,
         "brake_reasons": dict(reasons.most_common()), "faults": core_summary["faults"],
@@ -454,6 +460,13 @@ def replay_recording(rec: Recording, config: RobotConfig, goal_xy: tuple[float, 
         run_log.close()
         summary["out"] = str(run_log.current)
     return summary
+
+
+def _rate_hz(stamps: list[float]) -> float:
+    """A topic's median rate (Hz) from its stamps (0 for fewer than two)."""
+    d = np.diff(np.asarray(stamps, np.float64))
+    d = d[d > 0]
+    return float(1.0 / np.median(d)) if d.size else 0.0
 
 
 def add_bag_arguments(parser: argparse.ArgumentParser) -> None:

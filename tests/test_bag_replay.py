@@ -186,7 +186,8 @@ def test_a_rosbag2_drive_at_a_wall_replays_into_sane_commands_that_the_run_log_r
     assert rc == 0, err
     assert s["scans"] == 40 and s["poses"] == 391 and s["time_base"] == "header" and s["frames"] == {"scan": "laser", "pose": "map"}
     assert s["lidar"]["fov_deg"] == pytest.approx(360.0) and s["beams"]["nan_no_measurement"] > 0
-    assert s["cycles"] == 40 and s["cycles_planned"] == 40 and s["commands"] >= 30
+    assert s["cycles"] == 40 and s["cycles_planned"] == 40 and s["commands"] >= 30 and s["notes"] == []
+    assert s["rates_hz"]["scan"] == pytest.approx(10.0, rel=1e-3) and s["rates_hz"]["pose"] == pytest.approx(100.0, rel=1e-3)
     assert not any(k.startswith(("fault:lidar", "fault:pose")) for k in s["faults"]), s["faults"]
     assert any("wheels" in c for c in s["checks_off"]) and s["scan_motion_check"]["compared"] >= 35
     lim = ROBOT.control.mpc.vehicle.max_steer_rad
@@ -305,6 +306,15 @@ def test_a_gap_in_the_scans_is_stale_data_latched_to_the_end_unless_auto_rearm(t
     assert rc == 0, err
     after = [r for r in _records(rearmed) if r["t"] > 1.3]
     assert after and not any(r["brake"] for r in after) and rearmed["auto_rearm"]
+
+
+def test_a_slow_pose_topic_brakes_on_stale_poses_and_says_why(tmp_path, capsys, ts2):
+    bag = write_bag2(tmp_path / "slow", _messages(ts2, drive_s=2.0, pose_t=np.arange(0.0, 2.0 + 1e-9, 0.5)))  # 2 Hz (an AMCL pose)
+    rc, s, err = _replay(capsys, bag, tmp_path / "out", "--goal", "8", "0")
+    assert rc == 0, err
+    stale = sum(n for reason, n in s["brake_reasons"].items() if "stale" in reason)  # stale, then latched: not armed
+    assert s["rates_hz"]["pose"] == pytest.approx(2.0) and stale >= s["cycles"] - 3
+    assert any("pose topic comes at 2.0 Hz" in n and "pose.stale_after_s (0.3 s)" in n for n in s["notes"]), s["notes"]
 
 
 def test_scans_before_the_first_pose_wait_for_it_as_the_robot_would(tmp_path, capsys, ts2):
