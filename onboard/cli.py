@@ -6,6 +6,7 @@
     cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
     cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
     cfu-onboard replay runs/sim/run.mcap                   # feed a run log back through the controller
+    cfu-onboard replay BAG --scan-topic /scan --pose-topic /pose   # what it would command on a rosbag / MCAP
     cfu-onboard log-to-jsonl runs/sim/run.mcap [OUT]       # a run log's records as JSON lines (the former form)
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
 
@@ -60,8 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=None, help="stop after this many seconds")
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command")
-    r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
-    r.add_argument("log", type=Path, help="a run log: a run folder, its run.mcap link, or a part (.mcap, or .jsonl of earlier versions)")
+    r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands; "
+                       "or a recording's (a rosbag, an MCAP: onboard/bags.py), writing what it would command")
+    r.add_argument("log", type=Path, help="a run log: a run folder, its run.mcap link, or a part (.mcap, or .jsonl of earlier versions); "
+                   "or a recording: a rosbag2 folder, .db3, .mcap or ROS 1 .bag")
+    from .bags import add_bag_arguments
+
+    add_bag_arguments(r)
     lj = sub.add_parser("log-to-jsonl", help="write a run log's records as JSON lines (the form of earlier versions)")
     lj.add_argument("log", type=Path, help="a run folder, its run.mcap link, or a part")
     lj.add_argument("out", type=Path, nargs="?", help="the JSON-lines file (default: beside the part, <part>.records.jsonl)")
@@ -455,6 +461,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "ctl":
             return _ctl(args)
         if args.command == "replay":
+            from .bags import is_bag, main_bag
+
+            if is_bag(args.log, args.scan_topic):
+                return main_bag(args, _default_config(sim=False))
             from .replay import replay, replay_ok
 
             try:
