@@ -6,6 +6,7 @@
     cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
     cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
     cfu-onboard replay runs/sim/run.jsonl                  # feed a run log back through the controller
+    cfu-onboard report runs/sim [--out DIR]                # the run's figure: map, speed, cycle time, faults, critics
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
 
 Exit status: 0 done (arrived or stopped), 1 runtime error (or a simulated run that failed), 2 bad
@@ -61,6 +62,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
     r.add_argument("log", type=Path)
+    rp = sub.add_parser("report", help="draw a run: trajectory over the map, speed and steering, cycle time and budget, faults, critics",
+                        description="Draw a run from its log: report.png (the trajectory over the map with the route and where brakes "
+                                    "and faults happened; speed, steering, cycle time and budget K, the fault timeline and the per-critic "
+                                    "costs over time), report.csv (the plotted series) and report.json (counts). Exit 2 when RUN is no "
+                                    "run log or holds no cycle.")
+    rp.add_argument("run", type=Path, help="a run folder (its current log), the run.* link, or one log file")
+    rp.add_argument("--out", type=Path, default=None,
+                    help="where the files go (default: the run folder; for a log file, report-<its name> beside it)")
     c = sub.add_parser("check-config", help="validate a configuration file and what it names (model, world, run folder, Vicon, CAN)")
     c.add_argument("file", type=Path, nargs="?", help="the configuration (YAML) to check")
     c.add_argument("--sim", action="store_true", help="check it as a simulator configuration")
@@ -394,7 +403,7 @@ def _sim(args, config) -> int:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
     assert result.run_dir is not None  # a simulated run writes one
-    print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
+    print(f"run log {result.run_dir / 'run.jsonl'}, report {result.run_dir / 'report.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
 
 
@@ -440,6 +449,10 @@ def main(argv: list[str] | None = None) -> int:
             report = replay(args.log)
             print(json.dumps(report, indent=1))
             return 0 if replay_ok(report) else 1
+        if args.command == "report":
+            from .report import main as draw_report
+
+            return draw_report(args.run, args.out)
         config, path = _load(args.config, args.sim)
         if args.controller:
             from cfu.configuration import to_mapping

@@ -102,7 +102,7 @@ class RunResult:
         final_distance_m: from the goal at the end; time_s: simulated (lockstep) or wall time.
         path_length_m: the plant's distance driven.
         people: ContactMonitor.to_dict() and the time stopped, when there were people.
-        run_dir: where the run log, summary.json and trajectory.png went (real time; lockstep: None).
+        run_dir: where the run log, summary.json and the report (report.png) went (real time; lockstep: None).
         records: every cycle's record; trajectory: the plant's ``(t, x, y, theta, v)`` rows;
         crowd_frames: ``(t, ids, positions, radii)`` every 0.1 s (lockstep, when recorded).
     """

@@ -19,7 +19,8 @@ Real time (:func:`run_sim`, the README's main job):
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
 channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
 same plant, codecs and control core without a clock (``onboard.lockstep``). Both write
-``run.jsonl`` (scans, poses, commands), ``summary.json`` and ``trajectory.png`` into the run folder.
+``run.jsonl`` (scans, poses, commands), ``summary.json`` and the report (``onboard.report``:
+``report.png``, ``report.csv``, ``report.json``) into the run folder.
 """
 
 from __future__ import annotations
@@ -386,8 +387,8 @@ def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_li
 
 def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSummary, elapsed: float, run_dir: Path,
             people: dict | None = None, crowd_frames=()) -> RunResult:
-    """summary.json and trajectory.png; ``people`` and ``crowd_frames`` ((t, ids, positions, radii)
-    every 0.1 s) when there were people."""
+    """summary.json and the report (``onboard.report``: report.png, .csv, .json); ``people`` and
+    ``crowd_frames`` ((t, ids, positions, radii) every 0.1 s) when there were people."""
     goal = world.mission.goal
     x, y, _ = plant.pose()
     dist = math.hypot(goal[0] - x, goal[1] - y)
@@ -395,11 +396,7 @@ def _finish(config: RobotConfig, world: SimWorld, plant: Plant, summary: RunSumm
     success = (not plant.collided) and dist <= config.control.goal_tolerance_m + 0.05 and summary.outcome == "arrived"
     result = RunResult(success, plant.collided, dist, elapsed, plant.distance_m, summary, people=people, run_dir=run_dir)
     (run_dir / "summary.json").write_text(json.dumps(result.to_dict(), indent=1))
-    try:
-        _plot(world.grid, traj, config.sim.start_pose, tuple(goal), run_dir / "trajectory.png", result, world.mission.route,
-              crowd_frames)
-    except ImportError:
-        log.info("matplotlib not installed: no trajectory plot")
+    _plot(run_dir, world, traj, result, crowd_frames)
     return result
 
 
@@ -419,37 +416,25 @@ def _person_paths(crowd_frames, jump_m: float = 1.0) -> list[np.ndarray]:
     return paths
 
 
-def _plot(grid: OccupancyGrid, traj: np.ndarray, start, goal, path: Path, result: RunResult, route=None, crowd_frames=()) -> None:
-    from cfu.plotting import _plt, grid_extent
+def _plot(run_dir: Path, world: SimWorld, traj: np.ndarray, result: RunResult, crowd_frames=()) -> None:
+    """The run's report from its log (``cfu-onboard report``'s figure), with what only the
+    simulator knows drawn over it: the world, the plant's true path, the people and their contacts."""
+    from .report import ReportError, SimTruth, write_report
 
-    plt = _plt()
-    h, w = grid.occupied.shape
-    fig, ax = plt.subplots(figsize=(8, 8 * h / w + 0.6))
-    ax.imshow(grid.occupied, cmap="Greys", extent=grid_extent(grid.geometry), origin="upper", interpolation="nearest")
-    if len(traj):
-        sc = ax.scatter(traj[:, 1], traj[:, 2], c=traj[:, 4], s=2, cmap="viridis", vmin=0)
-        fig.colorbar(sc, ax=ax, fraction=0.03, label="speed [m/s]")
-    if route is not None:
-        ax.plot(route[:, 0], route[:, 1], "--", color="tab:orange", lw=1, label="route")
-    for i, xy in enumerate(_person_paths(crowd_frames)):
-        ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:red", lw=0.8, alpha=0.6, label="people" if i == 0 else None)
-        ax.plot(xy[-1, 0], xy[-1, 1], "o", color="tab:red", markersize=3, alpha=0.6)
-    if result.people:
-        for c in result.people["contacts"]:
-            ax.plot(*c["person_xy_m"], "x", color="red" if c["robot_moving"] else "tab:purple", markersize=10, mew=2)
-    ax.plot(start[0], start[1], "o", color="tab:blue", label="start")
-    ax.plot(*goal, "*", color="gold", markeredgecolor="k", markersize=16, label="goal")
     s = result.summary
-    title = (f"{'success' if result.success else 'failure'}: {result.time_s:.1f} s, {result.path_length_m:.1f} m, "
-             f"loop p50 {s.latency_ms_p50:.1f} / p99 {s.latency_ms_p99:.1f} ms, misses {s.deadline_misses}")
+    headline = (f"{'success' if result.success else 'failure'}: {result.time_s:.1f} s, {result.path_length_m:.1f} m, "
+                f"loop p50 {s.latency_ms_p50:.1f} / p99 {s.latency_ms_p99:.1f} ms, misses {s.deadline_misses}")
+    contacts = []
     if result.people:
         p = result.people
         gap = "-" if p["min_gap_m"] is None else f"{p['min_gap_m']:.2f} m"
-        title += f"\npeople: {p['contact_count']} contacts ({p['contacts_robot_moving']} moving), min gap {gap}, stopped {p['stopped_s']:.1f} s"
-    ax.set_title(title)
-    ax.legend(loc="lower right")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        headline += f"; people: {p['contact_count']} contacts ({p['contacts_robot_moving']} moving), min gap {gap}, stopped {p['stopped_s']:.1f} s"
+        contacts = p["contacts"]
+    truth = SimTruth(world.grid, traj, _person_paths(crowd_frames), contacts, headline)
+    try:
+        written = write_report(run_dir, run_dir, truth)
+    except ReportError as exc:  # e.g. the run log could not be written (the run went on without one)
+        log.warning("no report: %s", exc)
+        return
+    if "figure_missing" in written:
+        log.info("no report figure: %s", written["figure_missing"])

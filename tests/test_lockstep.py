@@ -60,7 +60,7 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
     rows = read_log(tmp_path / "a" / "run.jsonl")
     assert {"config", "scan", "pose", "cycle", "summary"} <= {r["type"] for r in rows}
     if importlib.util.find_spec("matplotlib"):  # the viz extra (the robot install has none: no plot)
-        assert (tmp_path / "a" / "trajectory.png").stat().st_size > 10_000
+        assert (tmp_path / "a" / "report.png").stat().st_size > 10_000
 
     def strict(text):  # JSON as the standard has it: no NaN or Infinity
         return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in a JSON file"))

@@ -147,7 +147,7 @@ def test_the_real_time_sim_shows_people_to_the_lidar_and_reports_them(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["people"]["contact_count"] == 0 and summary["runtime_outcome"] != "contact"
     if importlib.util.find_spec("matplotlib"):  # the viz extra (the robot install has none: no plot)
-        assert (tmp_path / "trajectory.png").stat().st_size > 0
+        assert (tmp_path / "report.png").stat().st_size > 0
     # The tracker only knows what the fake S2's scans show: a moving track on the walker's line.
     tracks = [t for r in read_log(tmp_path / "run.jsonl") for t in r.get("tracks", [])]
     assert any(abs(t[1] - 4.2) < 0.4 and math.hypot(t[2], t[3]) > 0.5 for t in tracks), len(tracks)
