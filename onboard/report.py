@@ -488,7 +488,7 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
     if truth.trajectory is not None and len(truth.trajectory):
         tr = np.asarray(truth.trajectory)
         sc = ax_map.scatter(tr[:, 1], tr[:, 2], c=tr[:, 4], s=2, cmap="viridis", vmin=0)
-        fig.colorbar(sc, ax=ax_map, fraction=0.04, label="plant speed [m/s]")
+        fig.colorbar(sc, ax=ax_map, location="bottom", shrink=0.6, label="plant speed [m/s]")
     if len(s.poses):
         ax_map.plot(s.poses[:, 1], s.poses[:, 2], "-", color="tab:blue", lw=0.8, alpha=0.7, label="pose (logged)")
     for i, xy in enumerate(truth.people_paths):
@@ -511,7 +511,7 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
         ax_map.plot(*s.start_xy_m, "o", color="tab:blue", label="start")
     if s.goal_xy_m is not None:
         ax_map.plot(*s.goal_xy_m, "*", color="gold", markeredgecolor="k", markersize=16, label="goal")
-    ax_map.set_aspect("equal", adjustable="datalim")
+    ax_map.set_aspect("equal", adjustable="box")  # the axes fit the map: no empty band around it
     ax_map.set_xlabel("x [m]")
     ax_map.set_ylabel("y [m]")
     ax_map.legend(loc="best", fontsize=8)
@@ -527,6 +527,10 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
     ax_speed.plot(t, s.measured_speed_mps, ".", color="tab:blue", markersize=2, label="measured")
     if np.isfinite(s.speed_cap_mps).any():
         ax_speed.plot(t, s.speed_cap_mps, ":", color="0.4", lw=1, label="speed cap")
+    driven = np.abs(np.concatenate([s.cmd_speed_mps, s.measured_speed_mps]))
+    top = float(np.nanmax(driven)) if np.isfinite(driven).any() else 0.0
+    bottom = float(np.nanmin(np.concatenate([s.cmd_speed_mps, s.measured_speed_mps, [0.0]])))
+    ax_speed.set_ylim(1.3 * bottom - 0.05, 1.3 * top + 0.1)  # the cap shows where it bites, not at the vehicle's maximum
     ax_speed.set_ylabel("speed [m/s]")
     ax_speed.set_title("speed")
     ax_speed.legend(loc="upper right", fontsize=8)
@@ -543,14 +547,16 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
     if s.late_limit_ms is not None:
         ax_cycle.axhline(s.late_limit_ms, color="red", lw=0.8, ls="--", label=f"late limit {s.late_limit_ms:.0f} ms")
     ax_cycle.set_ylabel("[ms]")
-    ax_cycle.set_ylim(bottom=0)
+    ms = np.concatenate([s.compute_ms, s.plan_ms, [1000 * s.period_s, s.late_limit_ms or 0.0]])
+    ax_cycle.set_ylim(0, 1.15 * float(np.nanmax(ms)))
     ax_cycle.set_title("cycle time")
     ax_budget = ax_cycle.twinx()
     ax_budget.plot(t, s.budget, drawstyle="steps-post", color="tab:brown", lw=1, label="budget K")
     if s.max_budget:
         ax_budget.axhline(s.max_budget, color="tab:brown", lw=0.6, ls=":")
     ax_budget.set_ylabel("budget K [samples]", color="tab:brown")
-    ax_budget.set_ylim(bottom=0)
+    k_top = max(float(np.nanmax(s.budget)) if np.isfinite(s.budget).any() else 0.0, s.max_budget or 0, 1.0)
+    ax_budget.set_ylim(0, 1.6 * k_top)  # K sits below the late-plan line, not on it
     lines = ax_cycle.get_legend_handles_labels()
     more = ax_budget.get_legend_handles_labels()
     ax_cycle.legend(lines[0] + more[0], lines[1] + more[1], loc="upper right", fontsize=8)
@@ -579,7 +585,7 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
         ax.tick_params(labelbottom=False)
 
     title = truth.headline or _headline(s)
-    fig.suptitle(f"{title}\n{s.log.name}; map: {s.map_source or 'the simulated world'}", fontsize=11)
+    fig.suptitle(f"{title}\n{s.log.resolve().name}; map: {s.map_source}", fontsize=11)
     return fig
 
 
@@ -618,7 +624,7 @@ def _write_table(s: RunSeries, path: Path) -> None:
             "measured_speed_mps", "speed_cap_mps", "compute_ms", "plan_ms", "budget", "x_m", "y_m"] + [f"critic_{n}" for n in names]
 
     def cell(v) -> str:
-        return "" if isinstance(v, float) and not math.isfinite(v) else (f"{v:.6g}" if isinstance(v, float) else str(v))
+        return "" if isinstance(v, float) and not math.isfinite(v) else repr(v)  # floats round-trip: the log's values
 
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -637,6 +643,8 @@ def write_report(run: str | Path, out: str | Path | None = None, truth: SimTruth
     matplotlib, why there is no figure (``figure_missing``). :class:`ReportError` on bad input."""
     run = Path(run)
     s = load_run(run, load_map=truth is None or truth.grid is None)
+    if truth is not None and truth.grid is not None:
+        s.map_source = "the simulated world"
     if out is None:
         out = run if run.is_dir() else (run.parent if run.is_symlink() else run.parent / f"report-{s.log.stem}")
     out = Path(out)

@@ -26,18 +26,21 @@ pytest.importorskip("matplotlib", reason="the viz extra (not in the robot instal
 
 ROUTE = [(1.0, 2.5), (3.0, 1.0), (7.0, 1.0), (10.0, 2.5)]  # around the block in the middle of the room
 PAUSE_S = (1.5, 2.1)  # the Vicon sends nothing: the pose goes stale, the robot brakes, the fault latches
+FROZEN_S = (2.6, 3.0)  # the LiDAR repeats its last revolution: "lidar frozen" latches until the re-arm
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    """The run folder of a 4 s lockstep run whose pose source pauses during ``PAUSE_S``."""
+    """The run folder of a 4.5 s lockstep run whose pose source pauses during ``PAUSE_S`` and whose
+    LiDAR freezes during ``FROZEN_S`` (the sim re-arms by itself once each cause is gone)."""
     root = tmp_path_factory.mktemp("report")
     cfg = attack_config(root, budget=256)
 
     def hooks(sim, t):
         sim.faults.vicon_paused = PAUSE_S[0] <= t < PAUSE_S[1]
+        sim.faults.lidar_frozen = FROZEN_S[0] <= t < FROZEN_S[1]
 
-    run_lockstep(cfg, root / "run", time_limit_s=4.0, route_xy=np.array(ROUTE), hooks=hooks)
+    run_lockstep(cfg, root / "run", time_limit_s=4.5, route_xy=np.array(ROUTE), hooks=hooks)
     return root / "run"
 
 
@@ -53,13 +56,19 @@ def test_the_sims_end_writes_the_report_and_it_shows_the_fault(run):
     numbers = json.loads((run / "report.json").read_text())
     cycles = _cycles(run)
     assert numbers["cycles"] == len(cycles) > 30
-    stale = [f for f in numbers["faults"] if f["name"] == "stale:pose"]
-    t0 = cycles[0]["t"]
-    # The pose goes stale 0.25 s (pose.stale_after_s) after the pause starts, and stays latched
-    # until the sim's automatic re-arm, after the pose is back.
-    assert len(stale) == 1 and PAUSE_S[0] < stale[0]["start_s"] + t0 < PAUSE_S[0] + 0.25 + 0.15
-    assert stale[0]["end_s"] + t0 > PAUSE_S[1]
-    assert numbers["brakes_by_reason"].get("stale: pose", 0) >= 3
+    t0, period = cycles[0]["t"], 0.1
+    spans = {f["name"]: (f["start_s"] + t0, f["end_s"] + t0) for f in numbers["faults"]}
+    assert len(spans) == len(numbers["faults"])  # each fault latched once
+    # The pose is stale 0.25 s (pose.stale_after_s) into the pause, at the next cycle; the fault
+    # holds until the first cycle with the pose back (the sim re-arms at once).
+    start, end = spans["stale:pose"]
+    assert PAUSE_S[0] + 0.25 < start <= PAUSE_S[0] + 0.25 + period + 1e-6
+    assert PAUSE_S[1] - 1e-6 <= end <= PAUSE_S[1] + period + 1e-6
+    assert numbers["brakes_by_reason"]["stale: pose"] == sum(c["reason"] == "stale: pose" for c in cycles) >= 3
+    # A frozen LiDAR latches a fault that outlasts its cause: "not armed: lidar frozen" brakes.
+    start, end = spans["lidar frozen"]
+    assert FROZEN_S[0] < start < FROZEN_S[1] + period and end - start >= period - 1e-6
+    assert all(start - 1e-6 <= c["t"] < end for c in cycles if c["reason"] == "not armed: lidar frozen")
     with open(run / "report.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(cycles)
@@ -87,7 +96,8 @@ def test_the_figure_holds_the_logged_data(run):
     budget_ax = next(ax for ax in fig.axes if ax.get_ylabel().startswith("budget"))
     assert np.nanmax(budget_ax.get_lines()[0].get_ydata()) == max(c["budget"] for c in cycles if "budget" in c)
     labels = [tick.get_text() for tick in axes["faults and brakes"].get_yticklabels()]
-    assert "fault: stale:pose" in labels and "brake: stale: pose" in labels
+    assert {"fault: stale:pose", "fault: lidar frozen", "brake: stale: pose"} <= set(labels)
+    assert not any(label.startswith("brake: not armed") for label in labels)  # those are the fault rows
     critic_names = set(next(c for c in cycles if c.get("critics"))["critics"]["chosen"])
     critics = {ln.get_label(): ln for ln in axes["critics of the chosen rollout"].get_lines()}
     assert set(critics) == critic_names
@@ -142,12 +152,14 @@ def test_without_the_map_the_background_is_the_scans_in_the_world_frame(run, tmp
     assert s.grid is None and s.map_source == "scan returns" and any("gone.yaml not found" in n for n in s.notes)
     pts = s.scan_points_m
     assert pts is not None and len(pts) > 200
-    # Returns land on the room's walls (0.15 m thick at 0 and 14 x 5 m) and on the block, nowhere
-    # else: a wrong frame (the mount, the pose at the scan) would smear them across the floor.
-    on_wall = (pts[:, 0] < 0.3) | (pts[:, 0] > 13.7) | (pts[:, 1] < 0.3) | (pts[:, 1] > 4.7)
-    on_block = (pts[:, 0] > 4.85) & (pts[:, 0] < 5.65) & (pts[:, 1] > 1.6) & (pts[:, 1] < 3.4)
+    # Returns land on the room's walls (the inner faces at 0.15 m and 14 x 5 m less 0.15) and on the
+    # block, within 0.4 m (pose noise, motion within a revolution, the frozen revolutions): a wrong
+    # frame (the pose's heading, the pose at the scan) would smear them across the floor.
+    m = 0.4
+    on_wall = (pts[:, 0] < 0.15 + m) | (pts[:, 0] > 13.85 - m) | (pts[:, 1] < 0.15 + m) | (pts[:, 1] > 4.85 - m)
+    on_block = (pts[:, 0] > 5.0 - m) & (pts[:, 0] < 5.5 + m) & (pts[:, 1] > 1.75 - m) & (pts[:, 1] < 3.25 + m)
     assert on_block.sum() > 10
-    assert (on_wall | on_block).mean() > 0.97
+    assert (on_wall | on_block).mean() > 0.95
 
 
 def test_an_old_log_without_the_optional_fields_still_reports(run, tmp_path):
