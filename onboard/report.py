@@ -260,7 +260,7 @@ def _scan_cloud(rows: list[dict], config: dict, notes: list[str]) -> np.ndarray 
 
     from .runlog import scan_arrays
 
-    at_scan = {}
+    at_scan: dict[int, list] = {}
     for r in rows:
         if r["type"] == "cycle" and isinstance(r.get("scan_sequence"), int) and isinstance(r.get("pose_at_scan"), list):
             at_scan.setdefault(r["scan_sequence"], r["pose_at_scan"])
@@ -328,11 +328,10 @@ def load_run(path: str | Path, load_map: bool = True) -> RunSeries:
         raise ReportError(f"{log_path}: no part of this run holds a record ({'; '.join(notes)})")
     if len(files) > 1:
         notes.append(f"{len(files)} parts: {files[0].name} .. {files[-1].name}")
-    header = next((r for r in rows if r["type"] == "config"), None)
-    if header is None:
+    header: dict = next((r for r in rows if r["type"] == "config"), {})
+    if not header:
         notes.append("no config record (not the start of a run): period and limits at their defaults")
-        header = {}
-    config = header.get("config") if isinstance(header.get("config"), dict) else {}
+    config: dict = header["config"] if isinstance(header.get("config"), dict) else {}
     sim = next((r for r in rows if r["type"] == "sim"), None)
     cycles = [r for r in rows if r["type"] in ("cycle", "held") and math.isfinite(_num(r.get("t")))]
     if not cycles:
@@ -378,7 +377,7 @@ def load_run(path: str | Path, load_map: bool = True) -> RunSeries:
         if r["type"] in ("cycle", "held") and isinstance(r.get("t"), (int, float)):
             last_t = float(r["t"]) - t0
         elif r["type"] == "command":
-            req = r.get("request") if isinstance(r.get("request"), dict) else {}
+            req: dict = r["request"] if isinstance(r.get("request"), dict) else {}
             ok = r.get("ok", True)
             operator.append((last_t, f"{req.get('cmd', '?')}{'' if ok else ' (refused)'}"))
             if req.get("cmd") == "goal" and ok:
@@ -458,19 +457,53 @@ def _timeline_rows(s: RunSeries) -> list[tuple[str, str, list]]:
     return rows
 
 
+def _map_extent(s: RunSeries, truth: SimTruth, grid: OccupancyGrid | None) -> tuple[float, float, float, float]:
+    """``(x0, x1, y0, y1)`` [m] of what the map panel shows: the map, else the scans and the path."""
+    if grid is not None:
+        return grid.geometry.extent_m
+    pts = [s.poses[:, 1:3]] + ([s.scan_points_m] if s.scan_points_m is not None else [])
+    xy = np.concatenate([p for p in pts if len(p)] or [np.zeros((1, 2))])
+    (x0, y0), (x1, y1) = xy.min(axis=0), xy.max(axis=0)
+    return float(x0) - 0.5, float(x1) + 0.5, float(y0) - 0.5, float(y1) + 0.5
+
+
+def summary_text(n: dict, width: int = 88) -> str:
+    """The figure's summary panel: :func:`numbers` as lines a reader scans."""
+    def short(text: str) -> str:
+        return text if len(text) <= width else text[: width - 1] + "…"
+
+    c, b = n["compute_ms"], n["budget"]
+    lines = [f"outcome   {n['outcome'] or 'unknown (no summary record)'}",
+             f"cycles    {n['cycles']} in {n['duration_s']:.1f} s, held ticks {n['held_ticks']}",
+             f"compute   p50 {c['p50']} / p99 {c['p99']} / max {c['max']} ms (period {n['period_ms']:g} ms)",
+             f"budget K  {b['min']} .. {b['max']} (configured {b['configured']})",
+             f"brakes    {n['brakes']}"]
+    lines += [short(f"  {count:>4}x {reason}") for reason, count in list(n["brakes_by_reason"].items())[:6]]
+    lines.append(f"faults    {len(n['faults'])}")
+    lines += [short(f"  {f['start_s']:7.2f} .. {f['end_s']:7.2f} s  {f['name']}") for f in n["faults"][:6]]
+    if n["largest_critic_of_chosen"]:
+        lines.append(short("largest critic: " + ", ".join(f"{k} {v}x" for k, v in n["largest_critic_of_chosen"].items())))
+    lines += [short(f"note: {note}") for note in n["notes"][:4]]
+    return "\n".join(lines)
+
+
 def build_figure(s: RunSeries, truth: SimTruth | None = None):
     """The report's figure (a :class:`matplotlib.figure.Figure`, no pyplot state): the map on the
     left, the time panels on the right. Axes titles: "trajectory", "speed", "steering", "cycle time",
     "faults and brakes", "critics of the chosen rollout"."""
     from matplotlib.figure import Figure
 
-    from cfu.plotting import grid_extent
-
     truth = truth or SimTruth()
     rows = _timeline_rows(s)
     fig = Figure(figsize=(18, 11), layout="constrained")
     outer = fig.add_gridspec(1, 2, width_ratios=(1.0, 1.35))
-    ax_map = fig.add_subplot(outer[0])
+    # The map keeps its aspect: a wide one leaves room below it, where the counts go.
+    grid = truth.grid if truth.grid is not None else s.grid
+    x0, x1, y0, y1 = _map_extent(s, truth, grid)
+    map_share = min(0.85, max(0.4, 7.0 * (y1 - y0) / max(x1 - x0, 1e-6) / 11.0 + 0.12))
+    left = outer[0].subgridspec(2, 1, height_ratios=(map_share, 1.0 - map_share))
+    ax_map = fig.add_subplot(left[0])
+    ax_text = fig.add_subplot(left[1])
     heights = (1.0, 0.8, 1.0, max(0.6, 0.14 * len(rows) + 0.3), 1.0)
     right = outer[1].subgridspec(5, 1, height_ratios=heights)
     ax_speed = fig.add_subplot(right[0])
@@ -478,11 +511,10 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
     _, ax_steer, ax_cycle, ax_faults, ax_critics = axes
 
     # -- the map --
-    grid = truth.grid if truth.grid is not None else s.grid
     if grid is not None:
-        ax_map.imshow(grid.occupied, cmap="Greys", extent=grid_extent(grid.geometry), origin="upper", interpolation="nearest")
+        ax_map.imshow(grid.occupied, cmap="Greys", extent=grid.geometry.extent_m, origin="upper", interpolation="nearest")
     elif s.scan_points_m is not None and len(s.scan_points_m):
-        ax_map.scatter(s.scan_points_m[:, 0], s.scan_points_m[:, 1], s=0.5, color="0.45", marker=".", linewidths=0, label="scan returns")
+        ax_map.scatter(s.scan_points_m[:, 0], s.scan_points_m[:, 1], s=3, color="0.35", marker=".", linewidths=0, label="scan returns")
     if s.route_xy_m is not None:
         ax_map.plot(s.route_xy_m[:, 0], s.route_xy_m[:, 1], "--", color="tab:orange", lw=1, label="route")
     if truth.trajectory is not None and len(truth.trajectory):
@@ -511,11 +543,17 @@ def build_figure(s: RunSeries, truth: SimTruth | None = None):
         ax_map.plot(*s.start_xy_m, "o", color="tab:blue", label="start")
     if s.goal_xy_m is not None:
         ax_map.plot(*s.goal_xy_m, "*", color="gold", markeredgecolor="k", markersize=16, label="goal")
+    ax_map.set_xlim(x0, x1)
+    ax_map.set_ylim(y0, y1)
     ax_map.set_aspect("equal", adjustable="box")  # the axes fit the map: no empty band around it
     ax_map.set_xlabel("x [m]")
     ax_map.set_ylabel("y [m]")
     ax_map.legend(loc="best", fontsize=8)
     ax_map.set_title("trajectory")
+
+    ax_text.axis("off")
+    ax_text.set_title("summary", loc="left")
+    ax_text.text(0.0, 1.0, summary_text(numbers(s)), va="top", ha="left", family="monospace", fontsize=8, transform=ax_text.transAxes)
 
     # -- time panels --
     t = s.t_s
@@ -594,6 +632,10 @@ def _percentile(values: np.ndarray, q: float) -> float | None:
     return round(float(np.percentile(v, q)), 3) if len(v) else None
 
 
+def _int(value: float | None) -> int | None:
+    return None if value is None else int(value)
+
+
 def numbers(s: RunSeries) -> dict:
     """``report.json``: what the figure shows, counted."""
     brakes = Counter(reason_kind(s.reason[i]) for i in np.flatnonzero(s.brake))
@@ -609,7 +651,7 @@ def numbers(s: RunSeries) -> dict:
         "compute_ms": {"p50": _percentile(s.compute_ms, 50), "p99": _percentile(s.compute_ms, 99), "max": _percentile(s.compute_ms, 100)},
         "plan_ms": {"p50": _percentile(s.plan_ms, 50), "p99": _percentile(s.plan_ms, 99)},
         "period_ms": round(1000 * s.period_s, 3),
-        "budget": {"min": _percentile(s.budget, 0), "max": _percentile(s.budget, 100), "configured": s.max_budget},
+        "budget": {"min": _int(_percentile(s.budget, 0)), "max": _int(_percentile(s.budget, 100)), "configured": s.max_budget},
         "brakes": int(s.brake.sum()), "brakes_by_reason": dict(brakes.most_common()),
         "faults": [{"name": f.name, "start_s": round(f.start_s, 3), "end_s": round(f.end_s, 3)} for f in s.faults],
         "operator_commands": [{"t_s": round(t, 3), "command": c} for t, c in s.operator],
