@@ -19,7 +19,7 @@ from attack_helpers import attack_config
 
 from onboard.cli import main
 from onboard.replay import read_log
-from onboard.report import ReportError, build_figure, load_run, reason_kind, write_report
+from onboard.report import ReportError, build_figure, find_log, load_run, reason_kind, write_report
 from onboard.sim import run_lockstep
 
 pytest.importorskip("matplotlib", reason="the viz extra (not in the robot install)")
@@ -44,8 +44,18 @@ def run(tmp_path_factory) -> Path:
     return root / "run"
 
 
+def _rows(folder: Path) -> list[dict]:
+    """The run's records, whatever form its log has (find_log: the folder's ``run.*`` link)."""
+    return read_log(find_log(folder))
+
+
 def _cycles(folder: Path) -> list[dict]:
-    return [r for r in read_log(folder / "run.jsonl") if r["type"] in ("cycle", "held")]
+    return [r for r in _rows(folder) if r["type"] in ("cycle", "held")]
+
+
+def _jsonl(rows: list[dict]) -> str:
+    """Records as a JSON-lines log (the form every version of read_log reads)."""
+    return "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in rows)
 
 
 def test_the_sims_end_writes_the_report_and_it_shows_the_fault(run):
@@ -113,7 +123,7 @@ def test_the_figure_holds_the_logged_data(run):
 def test_the_cli_writes_into_out_and_a_log_file_gets_its_own_folder(run, tmp_path, capsys):
     assert main(["report", str(run), "--out", str(tmp_path / "out")]) == 0
     assert {p.name for p in (tmp_path / "out").iterdir()} == {"report.png", "report.csv", "report.json"}
-    part = next(p for p in run.iterdir() if p.name.startswith("run-") and p.suffix == ".jsonl")
+    part = find_log(run).resolve()  # the part the link names
     copy = tmp_path / part.name
     shutil.copy(part, copy)
     assert main(["report", str(copy)]) == 0
@@ -123,14 +133,14 @@ def test_the_cli_writes_into_out_and_a_log_file_gets_its_own_folder(run, tmp_pat
 
 
 def test_a_folder_reports_every_part_of_its_current_run_and_a_file_itself(run, tmp_path):
-    rows = read_log(run / "run.jsonl")
+    rows = _rows(run)
     cut = [i for i, r in enumerate(rows) if r["type"] == "cycle"][20]
     header = next(r for r in rows if r["type"] == "config")
     stamp = "run-00003-20260101T000000Z"
     parts = [rows[:cut], [{**header, "part": 1, "continues": f"{stamp}-000.jsonl"}] + rows[cut:]]
     (tmp_path / "run-00002-20251231T000000Z-000.jsonl").write_text(json.dumps(header) + "\n")  # an earlier run: not this one
     for i, part in enumerate(parts):
-        (tmp_path / f"{stamp}-{i:03d}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in part))
+        (tmp_path / f"{stamp}-{i:03d}.jsonl").write_text(_jsonl(part))
     (tmp_path / "run.jsonl").symlink_to(f"{stamp}-001.jsonl")
     whole = load_run(tmp_path, load_map=False)
     assert len(whole.t_s) == len(_cycles(run)) and any("2 parts" in n for n in whole.notes)
@@ -141,13 +151,13 @@ def test_a_folder_reports_every_part_of_its_current_run_and_a_file_itself(run, t
 
 def test_without_the_map_the_background_is_the_scans_in_the_world_frame(run, tmp_path):
     log = tmp_path / "run-00001-20260101T000000Z-000.jsonl"
-    rows = read_log(run / "run.jsonl")
+    rows = _rows(run)
     for r in rows:  # the world moved away: the log names a map that is not there
         if r["type"] == "sim":
             r["world"] = str(tmp_path / "gone.yaml")
         if r["type"] == "config":
             r["config"]["sim"]["world"] = str(tmp_path / "gone.yaml")
-    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    log.write_text(_jsonl(rows))
     s = load_run(log)
     assert s.grid is None and s.map_source == "scan returns" and any("gone.yaml not found" in n for n in s.notes)
     pts = s.scan_points_m
@@ -165,9 +175,9 @@ def test_without_the_map_the_background_is_the_scans_in_the_world_frame(run, tmp
 def test_an_old_log_without_the_optional_fields_still_reports(run, tmp_path):
     log = tmp_path / "old.jsonl"
     dropped = ("critics", "compute_ms", "plan_ms", "budget", "speed_cap", "pose")
-    rows = [{k: v for k, v in r.items() if k not in dropped} for r in read_log(run / "run.jsonl")
+    rows = [{k: v for k, v in r.items() if k not in dropped} for r in _rows(run)
             if r["type"] in ("cycle", "pose")]  # no config, sim, scans or summary either
-    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    log.write_text(_jsonl(rows))
     result = write_report(log, tmp_path / "out")
     assert (tmp_path / "out" / "report.png").stat().st_size > 50_000
     notes = " ".join(result["notes"])
@@ -177,7 +187,7 @@ def test_an_old_log_without_the_optional_fields_still_reports(run, tmp_path):
 
 
 def test_a_torn_log_reports_the_cycles_before_the_tear(run, tmp_path):
-    text = (run / "run.jsonl").read_text()
+    text = _jsonl(_rows(run))
     cut = text.index('"type":"cycle"', len(text) // 2)
     (tmp_path / "torn.jsonl").write_text(text[: cut + 40])  # a cycle record cut half-way (a crash)
     result = write_report(tmp_path / "torn.jsonl", tmp_path / "out")
@@ -190,7 +200,7 @@ def test_bad_input_is_one_line_naming_the_problem_and_exit_2(case, run, tmp_path
     path = tmp_path / "log.jsonl"
     expected = {"missing": "no such file", "empty": "empty file", "binary": "not a run log", "other-json": "not a run log",
                 "no-cycles": "no control cycle", "torn-header": "not a run log, or torn", "empty-folder": "no run log in this folder"}[case]
-    text = (run / "run.jsonl").read_text()
+    text = _jsonl(_rows(run))
     if case == "empty":
         path.write_text("")
     elif case == "binary":
