@@ -6,8 +6,8 @@
     cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
     cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
     cfu-onboard replay runs/sim/run.jsonl                  # feed a run log back through the controller
-    cfu-onboard report runs/sim [--out DIR]                # the run's figure: map, speed, cycle time, faults, critics
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
+    cfu-onboard report runs/sim [--out DIR]                # the run's figure: map, speed, cycle time, faults, critics
 
 Exit status: 0 done (arrived or stopped), 1 runtime error (or a simulated run that failed), 2 bad
 configuration, model, map or command line (the actuator is never enabled then).
@@ -62,14 +62,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
     r.add_argument("log", type=Path)
-    rp = sub.add_parser("report", help="draw a run: trajectory over the map, speed and steering, cycle time and budget, faults, critics",
-                        description="Draw a run from its log: report.png (the trajectory over the map with the route and where brakes "
-                                    "and faults happened; speed, steering, cycle time and budget K, the fault timeline and the per-critic "
-                                    "costs over time), report.csv (the plotted series) and report.json (counts). Exit 2 when RUN is no "
-                                    "run log or holds no cycle.")
-    rp.add_argument("run", type=Path, help="a run folder (its current log), the run.* link, or one log file")
-    rp.add_argument("--out", type=Path, default=None,
-                    help="where the files go (default: the run folder; for a log file, report-<its name> beside it)")
     c = sub.add_parser("check-config", help="validate a configuration file and what it names (model, world, run folder, Vicon, CAN)")
     c.add_argument("file", type=Path, nargs="?", help="the configuration (YAML) to check")
     c.add_argument("--sim", action="store_true", help="check it as a simulator configuration")
@@ -88,6 +80,14 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_parser("rearm", help="clear latched faults once every source is fresh (a person decides)")
     ts.add_parser("cancel", help="drop the goal: brake and wait")
     ts.add_parser("status", help="faults, budget, pose, goal")
+    rp = sub.add_parser("report", help="draw a run: trajectory over the map, speed and steering, cycle time and budget, faults, critics",
+                        description="Draw a run from its log: report.png (the trajectory over the map with the route and where brakes "
+                                    "and faults happened; speed, steering, cycle time and budget K, the fault timeline and the per-critic "
+                                    "costs over time), report.csv (the plotted series) and report.json (counts). Exit 2 when RUN is no "
+                                    "run log or holds no cycle.")
+    rp.add_argument("run", type=Path, help="a run folder (its current log), the run.* link, or one log file")
+    rp.add_argument("--out", type=Path, default=None,
+                    help="where the files go (default: the run folder; for a log file, report-<its name> beside it)")
     return p
 
 
@@ -441,6 +441,10 @@ def main(argv: list[str] | None = None) -> int:
             if not problems:
                 print(f"{args.file}: ok")
             return 2 if problems else 0
+        if args.command == "report":
+            from .report import main as draw_report
+
+            return draw_report(args.run, args.out)
         if args.command == "ctl":
             return _ctl(args)
         if args.command == "replay":
@@ -449,10 +453,6 @@ def main(argv: list[str] | None = None) -> int:
             report = replay(args.log)
             print(json.dumps(report, indent=1))
             return 0 if replay_ok(report) else 1
-        if args.command == "report":
-            from .report import main as draw_report
-
-            return draw_report(args.run, args.out)
         config, path = _load(args.config, args.sim)
         if args.controller:
             from cfu.configuration import to_mapping
