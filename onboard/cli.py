@@ -84,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Draw a run from its log: report.png (the trajectory over the map with the route and where brakes "
                                     "and faults happened; speed, steering, cycle time and budget K, the fault timeline and the per-critic "
                                     "costs over time), report.csv (the plotted series) and report.json (counts). Exit 2 when RUN is no "
-                                    "run log or holds no cycle.")
+                                    "run log or holds no cycle, or without matplotlib (the viz extra: then only the CSV and JSON).")
     rp.add_argument("run", type=Path, help="a run folder (its current log), the run.* link, or one log file")
     rp.add_argument("--out", type=Path, default=None,
                     help="where the files go (default: the run folder; for a log file, report-<its name> beside it)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -220,6 +221,14 @@ def test_bad_input_is_one_line_naming_the_problem_and_exit_2(case, run, tmp_path
     assert len(err.strip().splitlines()) == 1
     with pytest.raises(ReportError, match=expected):
         write_report(path, tmp_path / "out")
+
+
+def test_without_matplotlib_the_numbers_are_written_and_the_missing_extra_named(run, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # the robot's install: no viz extra
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
+    assert main(["report", str(run), "--out", str(tmp_path)]) == 2
+    assert "cfu-onboard[viz]" in capsys.readouterr().err
+    assert {p.name for p in tmp_path.iterdir()} == {"report.csv", "report.json"}
 
 
 def test_report_has_help(capsys):
