@@ -1,7 +1,7 @@
 """``cfu-onboard report RUN``: the figure people look at after a run, drawn from its run log.
 
-RUN is a run folder (its current log: the ``run.*`` link, else the newest ``run-*`` file), that
-link, or one log file. The records come through :func:`onboard.replay.read_log` and nothing
+RUN is a run folder or its ``run.*`` link (the run being written there, every part of it the
+folder still holds), or one log file (that part alone). The records come through :func:`onboard.replay.read_log` and nothing
 else, so a report reads every log that replay reads (JSON lines, MCAP) and any field a log lacks
 (an old log, the robot's against the simulator's) leaves its curve out rather than failing.
 
@@ -15,7 +15,8 @@ budget step and the critic that rose before it, and one file answers "what happe
 * speed: measured (the core's estimate), commanded and the speed cap; steering: commanded and planned;
 * cycle time: compute and plan [ms] against the period and the late-plan limit, and the budget K;
 * the fault timeline: latched faults as spans, brakes as ticks, one row per reason;
-* the per-critic cost of the chosen rollout (symmetric log scale: the terms differ by decades).
+* the per-critic cost of the chosen rollout (symmetric log scale: the terms differ by decades);
+* under the map, a summary: the counts of ``report.json``.
 
 Beside it, ``report.csv`` holds the plotted series (one row per logged cycle, for pandas or
 PlotJuggler) and ``report.json`` the numbers a reader would otherwise count off the figure: fault
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import csv
 import json
-import logging
 import math
 import re
 from collections import Counter
@@ -38,9 +38,9 @@ import numpy as np
 
 from cfu.maps import OccupancyGrid
 
-__all__ = ["ReportError", "RunSeries", "SimTruth", "build_figure", "find_log", "load_run", "main", "write_report"]
+__all__ = ["ReportError", "RunSeries", "SimTruth", "build_figure", "find_log", "load_run", "main", "numbers", "reason_kind", "run_parts",
+           "summary_text", "write_report"]
 
-log = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[1]
 
 FIGURE, TABLE, NUMBERS = "report.png", "report.csv", "report.json"
