@@ -9,6 +9,7 @@
     cfu-onboard replay BAG --scan-topic /scan --pose-topic /pose   # what it would command on a rosbag / MCAP
     cfu-onboard log-to-jsonl runs/sim/run.mcap [OUT]       # a run log's records as JSON lines (the former form)
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
+    cfu-onboard report runs/sim [--out DIR]                # the run's figure: map, speed, cycle time, faults, critics
 
 Exit status: 0 done (arrived or stopped), 1 runtime error (or a simulated run that failed), 2 bad
 configuration, model, map or command line (the actuator is never enabled then).
@@ -89,6 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_parser("rearm", help="clear latched faults once every source is fresh (a person decides)")
     ts.add_parser("cancel", help="drop the goal: brake and wait")
     ts.add_parser("status", help="faults, budget, pose, goal")
+    rp = sub.add_parser("report", help="draw a run: trajectory over the map, speed and steering, cycle time and budget, faults, critics",
+                        description="Draw a run from its log: report.png (the trajectory over the map with the route and where brakes "
+                                    "and faults happened; speed, steering, cycle time and budget K, the fault timeline and the per-critic "
+                                    "costs over time), report.csv (the plotted series) and report.json (counts). Exit 2 when RUN is no "
+                                    "run log or holds no cycle, or without matplotlib (the viz extra: then only the CSV and JSON).")
+    rp.add_argument("run", type=Path, help="a run folder (its current log), the run.* link, or one log file")
+    rp.add_argument("--out", type=Path, default=None,
+                    help="where the files go (default: the run folder; for a log file, report-<its name> beside it)")
     return p
 
 
@@ -404,7 +413,7 @@ def _sim(args, config) -> int:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
     assert result.run_dir is not None  # a simulated run writes one
-    print(f"run log {result.run_dir / 'run.mcap'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
+    print(f"run log {result.run_dir / 'run.mcap'}, report {result.run_dir / 'report.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
 
 
@@ -458,6 +467,10 @@ def main(argv: list[str] | None = None) -> int:
             if not problems:
                 print(f"{args.file}: ok")
             return 2 if problems else 0
+        if args.command == "report":
+            from .report import main as draw_report
+
+            return draw_report(args.run, args.out)
         if args.command == "ctl":
             return _ctl(args)
         if args.command == "replay":
