@@ -49,7 +49,7 @@ def test_the_simulated_plant_and_the_plan_worker_name_their_os_threads():
 
     idle = SimpleNamespace(steer_rad=0.0, speed_mps=0.0, accel_mps2=0.0, braking=True, throttle_released=False)
     ecu = SimpleNamespace(poll=lambda now: idle, send_status=lambda v: None)
-    plant = SimpleNamespace(step=lambda dt, cmd: None, v=0.0)
+    plant = SimpleNamespace(step=lambda dt, cmd: None, v=0.0, pose=lambda: (0.0, 0.0, 0.0))
     thread = _PlantThread(plant, ecu, 100.0).start()
     try:
         assert "sim-plant" in wait_for_name("sim-plant")  # the world: out of robot-quota
