@@ -42,8 +42,9 @@ test-robot:
 	$(ROBOT_VENV)/bin/pip install -q --upgrade pip
 	$(ROBOT_VENV)/bin/pip wheel -q --no-deps -w build/robot-wheel .
 	$(ROBOT_VENV)/bin/pip install -q "numpy<2" onnxruntime "$$(ls build/robot-wheel/cfu_onboard-*.whl)[dev]"
-	cd /tmp && $(CURDIR)/$(ROBOT_VENV)/bin/cfu-onboard check-config --sim $(CURDIR)/config/sim_route.yaml
-	cd /tmp && $(CURDIR)/$(ROBOT_VENV)/bin/cfu-onboard --sim --lockstep --config $(CURDIR)/config/sim_route.yaml --run-dir $(CURDIR)/build/robot-sim
+	# (the console script imports the installed wheel, not this checkout; the configuration's paths are the checkout's)
+	$(ROBOT_VENV)/bin/cfu-onboard check-config --sim config/sim_route.yaml
+	$(ROBOT_VENV)/bin/cfu-onboard --sim --lockstep --config config/sim_route.yaml --run-dir build/robot-sim
 	$(ROBOT_VENV)/bin/python -m pytest -q -p no:cacheprovider
 
 # The quality gate: ruff's rule set and mypy's type check (pyproject.toml says what each covers).

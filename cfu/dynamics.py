@@ -58,8 +58,10 @@ class BicycleParams:
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
     """Wrap angles to [-pi, pi)."""
     theta = np.asarray(theta)
-    two_pi = theta.dtype.type(2.0 * np.pi) if theta.dtype.kind == "f" else 2.0 * np.pi
-    return (theta + np.pi) % two_pi - np.pi
+    # pi in the angles' own type: numpy 1.x (the Jetson's) promotes float32 + a Python float to float64
+    # by value, and float32 pi wrapped in float64 stays pi (numpy 2 keeps float32: -pi)
+    pi = theta.dtype.type(np.pi) if theta.dtype.kind == "f" else np.pi
+    return (theta + pi) % (2 * pi) - pi
 
 
 def step(states: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams) -> np.ndarray:

@@ -413,7 +413,9 @@ def _sim(args, config) -> int:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
     assert result.run_dir is not None  # a simulated run writes one
-    print(f"run log {result.run_dir / 'run.mcap'}, report {result.run_dir / 'report.png'}, summary {result.run_dir / 'summary.json'}")
+    figure = result.run_dir / "report.png"
+    report = figure if figure.exists() else result.run_dir / "report.csv"  # no figure without matplotlib (the viz extra)
+    print(f"run log {result.run_dir / 'run.mcap'}, report {report}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
 
 
