@@ -21,7 +21,7 @@ $(SIM_STAMP): pyproject.toml | $(PY)
 
 $(TEST_STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[train,dev,bench]'
+	$(PY) -m pip install -q -e '.[train,dev,bench,live]'
 	touch $@
 
 setup: $(TEST_STAMP)

@@ -4,6 +4,7 @@
     cfu-onboard --sim [--config config/sim.yaml]           # the simulated robot, in real time
     cfu-onboard --sim --lockstep                           # ... in simulated time (deterministic)
     cfu-onboard --sim --world MAP.yaml --start X Y YAW --goal X Y [--route FILE | --plan]
+    cfu-onboard --sim --live [PORT]                        # ... watched in Foxglove (ws://127.0.0.1:8765)
     cfu-onboard ctl goal X Y | route FILE | rearm | cancel | status   # talk to the running service
     cfu-onboard replay runs/sim/run.jsonl                  # feed a run log back through the controller
     cfu-onboard check-config config/robot.yaml             # validate a configuration and what it names
@@ -57,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default=None, help="override control.controller (mppi, log-mppi, cu-mppi, cu-logmppi, cfu-mppi, cfu-logmppi)")
     p.add_argument("--run-dir", type=Path, default=None, help="where the run log, summary and plot go (default: runs/<time>)")
     p.add_argument("--time-limit", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--live", type=int, nargs="?", const=-1, default=None, metavar="PORT",
+                   help="serve the live view: a Foxglove WebSocket server on 127.0.0.1 (PORT, default live.port 8765; "
+                        "the layout: config/foxglove-layout.json; the live: section for more)")
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("replay", help="feed a run log's scans and poses back through the controller and compare the commands")
@@ -293,6 +297,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
 
     from .commands import CommandServer, default_socket_path, make_navigator
     from .core import ControlCore
+    from .live import LiveUnavailable, start_live
     from .runtime import RunLog, Runtime
     from .sdnotify import Notifier
 
@@ -317,6 +322,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
     except (can.CanError, OSError, ValueError) as exc:
         raise StartupError(f"actuator.bus: cannot open {bus_cfg.interface} {bus_cfg.channel!r} ({exc})") from exc
     actuator = make_actuator(config.actuator.actuator, bus)
+    live = None
     try:
         run_log = None
         if run_dir:
@@ -325,6 +331,10 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
                 run_log = RunLog.for_config(run_dir, lg)
             except OSError as exc:
                 raise StartupError(f"log.run_dir: {run_dir}: {exc.strerror or exc}") from exc
+        try:
+            live = start_live(config.live, run_log.subscribe if run_log is not None else None)
+        except LiveUnavailable as exc:
+            raise StartupError(str(exc)) from exc
         core = ControlCore(config, None, mission, planner=planner)
         runtime = Runtime(config, RPLidarS2(config.lidar.driver), ViconReceiver(config.pose.vicon), actuator, core, Notifier(), run_log)
         navigator.state["pose"] = lambda: None if core.poses.latest is None else (core.poses.latest.x_m, core.poses.latest.y_m, core.poses.latest.yaw_rad)
@@ -336,6 +346,8 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
             runtime.background.append(_first_route(runtime, navigator, goal))
         summary = await runtime.run(time_limit_s=time_limit)
     finally:
+        if live is not None:
+            live.close()
         actuator.close()
         bus.shutdown()
     print(json.dumps(summary.to_dict(), indent=1))
@@ -371,6 +383,8 @@ def _sim(args, config) -> int:
     route = _route_arg(args)
     goal = tuple(args.goal) if args.goal else None
     run_dir = args.run_dir or Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
+    from .live import LiveUnavailable
+
     try:
         if args.lockstep:
             from .sim import run_lockstep
@@ -380,7 +394,7 @@ def _sim(args, config) -> int:
             from .sim import run_sim
 
             result = asyncio.run(run_sim(config, run_dir, goal, args.time_limit, route_xy=route))
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, LiveUnavailable) as exc:
         raise StartupError(str(exc)) from exc
     s = result.summary
     b = s.budget
@@ -396,6 +410,21 @@ def _sim(args, config) -> int:
     assert result.run_dir is not None  # a simulated run writes one
     print(f"run log {result.run_dir / 'run.jsonl'}, plot {result.run_dir / 'trajectory.png'}, summary {result.run_dir / 'summary.json'}")
     return 0 if result.success else 1
+
+
+def _with_live(config, port: int):
+    """``--live [PORT]``: the live view on (at PORT, -1 = ``live.port``), foxglove-sdk checked now
+    (exit 2 with the extra to install, before anything starts)."""
+    from .live import INSTALL_HINT
+
+    if port != -1 and not 0 <= port <= 65535:
+        raise StartupError(f"--live: port must be in [0, 65535], got {port}")
+    try:
+        import foxglove  # noqa: F401 - the live extra
+    except ImportError as exc:
+        raise StartupError(f"--live: foxglove-sdk cannot be imported ({_why(exc)}): {INSTALL_HINT}") from exc
+    live = replace(config.live, enabled=True, port=config.live.port if port == -1 else port)
+    return replace(config, live=live)
 
 
 def _route_arg(args) -> list | None:
@@ -452,6 +481,8 @@ def main(argv: list[str] | None = None) -> int:
                 config = config_from_dict(data)
             except ConfigError as exc:
                 raise StartupError(f"--controller: {exc}") from exc
+        if args.live is not None:
+            config = _with_live(config, args.live)
         if args.sim:
             return _sim(args, config)
         route = _route_arg(args)

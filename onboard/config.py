@@ -38,6 +38,7 @@ __all__ = [
     "SafetySection",
     "OperatorSection",
     "LogSection",
+    "LiveSection",
     "SimSection",
     "OverloadConfig",
     "RobotConfig",
@@ -294,6 +295,32 @@ class LogSection:
 
 
 @dataclass(frozen=True)
+class LiveSection:
+    """The live view (onboard.live): a Foxglove WebSocket server with the run log's channels,
+    published off the control loop's thread (a slow viewer loses messages, never the loop's time)."""
+
+    enabled: bool = False  # or --live [PORT] on the command line
+    # Loopback only unless allow_remote: the protocol has no authentication (the server is read-only).
+    host: str = "127.0.0.1"
+    port: int = field(default=8765, metadata={"range": (0, 65535)})  # 0 = any free port (logged)
+    allow_remote: bool = False
+    # The publisher takes the newest record of each kind at most this often (a 100 Hz pose is thinned).
+    max_rate_hz: float = field(default=20.0, metadata={"range": (1.0, 200.0)})
+    # The server's queue per viewer [messages]; a slow viewer loses its oldest messages.
+    backlog_messages: int = field(default=256, metadata={"range": (16, 65536)})
+    # The simulators (--sim, --sim --lockstep) wait this long for a viewer before the run starts (0 = no
+    # wait); the robot never waits.
+    wait_for_viewer_s: float = field(default=0.0, metadata={"range": (0.0, 3600.0)})
+
+    def __post_init__(self) -> None:
+        from .live import is_loopback
+
+        if not self.allow_remote and not is_loopback(self.host):
+            raise ConfigError("live.host", f"{self.host!r} is not a loopback address: the live view has no authentication; "
+                              "set live.allow_remote: true to serve it on the network")
+
+
+@dataclass(frozen=True)
 class SimSection:
     """The simulated robot (``cfu-onboard --sim``)."""
 
@@ -331,6 +358,7 @@ class RobotConfig:
     safety: SafetySection = SafetySection()
     operator: OperatorSection = OperatorSection()
     log: LogSection = LogSection()
+    live: LiveSection = LiveSection()
     sim: SimSection = SimSection()
     # Keys allowed to break their safety limit (onboard.limits), each with a reason: refused
     # outside this list on the robot, printed at every start and by check-config.

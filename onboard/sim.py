@@ -18,7 +18,8 @@ Real time (:func:`run_sim`, the README's main job):
 
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
 channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
-same plant, codecs and control core without a clock (``onboard.lockstep``). Both write
+same plant, codecs and control core without a clock (``onboard.lockstep``). Either serves the live
+view (``live:``, ``--live``: :mod:`onboard.live`) from its run log's records. Both write
 ``run.jsonl`` (scans, poses, commands), ``summary.json`` and ``trajectory.png`` into the run folder.
 """
 
@@ -254,6 +255,23 @@ def _run_log(config: RobotConfig, run_dir: Path) -> RunLog:
     return RunLog.for_config(run_dir, lg)
 
 
+def _start_live(config: RobotConfig, run_log: RunLog):
+    """The live view (``live:``, ``--live``) on the run log's records, or None."""
+    from .live import start_live
+
+    return start_live(config.live, run_log.subscribe)
+
+
+def _wait_for_viewer(config: RobotConfig, live) -> None:
+    """``live.wait_for_viewer_s``: the simulated run starts once a viewer looks (or the time is up)."""
+    wait = config.live.wait_for_viewer_s
+    if live is None or wait <= 0:
+        return
+    log.info("live view %s: waiting up to %.0f s for a viewer (live.wait_for_viewer_s)", live.url, wait)
+    if not live.wait_for_viewer(wait):
+        log.warning("live view: no viewer within %.0f s; the run starts", wait)
+
+
 async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float, float] | None = None, time_limit_s: float | None = None,
                   hooks=None, route_xy=None) -> RunResult:
     """Run the simulated robot in real time to the goal (or the time limit); ``hooks(runtime, world)``
@@ -316,7 +334,10 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     sender = None
     summary = None
     t0 = time.monotonic()
+    live = None
     try:
+        live = _start_live(cfg, run_log)
+        await asyncio.to_thread(_wait_for_viewer, cfg, live)
         fake_lidar.start()
         await receiver.start()
         address = receiver.local_address
@@ -337,7 +358,7 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
 
         runtime.on_cycle = watch
         if hooks is not None:
-            hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender, "people": people})
+            hooks(runtime, {"plant": plant, "ecu": ecu, "lidar": fake_lidar, "vicon": sender, "people": people, "live": live})
             hooked: Callable[[Runtime, dict], object] | None = runtime.on_cycle
             if hooked is not watch:  # a test's own hook: the world's watch still runs first
                 runtime.on_cycle = lambda rt, record: (watch(rt, record), hooked and hooked(rt, record))
@@ -349,6 +370,8 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
             run_log.close()
         if sender is not None:
             sender.close()
+        if live is not None:
+            live.close()
         # Let the plant coast to a stop under the brake before stopping it.
         await asyncio.sleep(0.2)
         plant_thread.stop()
@@ -377,10 +400,15 @@ def run_lockstep(config: RobotConfig, run_dir: str | Path, goal_xy=None, time_li
     run_log = _run_log(config, run_dir)
     run_log.write("sim", provider="lockstep", start_pose=list(config.sim.start_pose), world=str(world.path))
     sim = LockstepSim(config, controller, world.grid, world.mission, compute_time_s, run_log, hooks, replanner=world.replanner())
+    live = None
     try:
+        live = _start_live(config, run_log)
+        _wait_for_viewer(config, live)
         res = sim.run(time_limit_s)
     finally:
         sim.close()
+        if live is not None:
+            live.close()
     return _finish(config, world, sim.plant, res.summary, res.time_s, run_dir, res.people, res.crowd_frames)
 
 

@@ -1,0 +1,321 @@
+"""The live view (onboard/live.py): a Foxglove WebSocket server with the run log's channels, fed off
+the control loop's thread. Real sockets, the real foxglove-sdk server, a real WebSocket client
+(onboard/live_client.py), the lockstep simulator through the CLI, and mcap_ros2's decoder on the
+bytes that arrive."""
+
+import json
+import socket
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("foxglove", reason="the live extra (foxglove-sdk) is not installed")
+
+from mcap_ros2._dynamic import generate_dynamic
+
+from onboard import channels
+from onboard.cli import main
+from onboard.config import ConfigError, config_from_dict, load_config
+from onboard.live import LiveUnavailable, LiveView
+from onboard.live_client import FoxgloveClient, Message
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = ROOT / "config" / "sim.yaml"
+LAYOUT = ROOT / "config" / "foxglove-layout.json"
+TIMEOUT_S = 180.0  # generous bounds on a slow, shared CPU: never timing assertions
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def sim_config_file(tmp_path: Path, **live) -> Path:
+    """config/sim.yaml with a ``live:`` section."""
+    import yaml
+
+    data = yaml.safe_load(SIM.read_text())
+    data["live"] = live
+    path = tmp_path / "sim.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def topics() -> set[str]:
+    return {c.topic for c in channels.CHANNELS}
+
+
+def test_the_lockstep_sim_with_live_serves_every_channel_with_the_logs_schemas_and_bytes(tmp_path, capsys):
+    """`cfu-onboard --sim --lockstep --live PORT`: a WebSocket client sees every channel advertised
+    with its ROS 2 schema (ros2msg, cdr), subscribes to all, and receives messages on each that
+    mcap_ros2 decodes; the run waits for it (live.wait_for_viewer_s)."""
+    port = free_port()
+    cfg = sim_config_file(tmp_path, wait_for_viewer_s=TIMEOUT_S, max_rate_hz=50.0)
+    result: dict = {}
+    run = threading.Thread(target=lambda: result.setdefault("rc", main(["--sim", "--lockstep", "--config", str(cfg), "--live", str(port),
+                                                                         "--run-dir", str(tmp_path / "run"), "--time-limit", "20"])))
+    run.start()
+    got: dict[str, list[Message]] = {}
+    try:
+        with FoxgloveClient.connect("127.0.0.1", port, timeout_s=TIMEOUT_S) as client:
+            advertised = client.wait_for_channels(topics(), timeout_s=TIMEOUT_S)
+            by_topic = {c["topic"]: c for c in advertised.values()}
+            for spec in channels.CHANNELS:
+                ch = by_topic[spec.topic]
+                assert (ch["schemaName"], ch["schemaEncoding"], ch["encoding"]) == (spec.schema_name, "ros2msg", "cdr")
+                assert ch["schema"] == spec.schema_text
+            client.subscribe(advertised)
+            deadline = time.monotonic() + TIMEOUT_S
+            while set(got) < topics() and time.monotonic() < deadline:
+                try:
+                    m = client.receive(timeout_s=5.0)
+                except TimeoutError:
+                    continue
+                if isinstance(m, Message):
+                    got.setdefault(m.topic, []).append(m)
+    finally:
+        run.join(TIMEOUT_S)
+    assert not run.is_alive() and result.get("rc") in (0, 1), result
+    assert set(got) == topics(), f"no message on {sorted(topics() - set(got))}"
+    for spec in channels.CHANNELS:
+        decode = generate_dynamic(spec.schema_name, spec.schema_text)[spec.schema_name]
+        msg = decode(got[spec.topic][-1].data)  # the bytes are the log's CDR, not a lookalike
+        assert channels.encode(spec.topic, _as_dict(msg)) == got[spec.topic][-1].data
+
+
+def _as_dict(msg):
+    """A decoded mcap_ros2 message as the nested dicts and lists that ``channels.encode`` takes."""
+    if hasattr(msg, "__slots__"):
+        return {name: _as_dict(getattr(msg, name)) for name in msg.__slots__}
+    if isinstance(msg, list):
+        return [_as_dict(v) for v in msg]
+    return msg
+
+
+def lockstep_records(tmp_path: Path, name: str, live: LiveView | None = None, time_limit_s: float = 20.0) -> list[dict]:
+    """A lockstep run of config/sim.yaml with a run log (its records offered to ``live``); the
+    commands it sent, cycle by cycle."""
+    from onboard.lockstep import LockstepSim
+    from onboard.planner import build_controller
+    from onboard.runlog import RunLog
+    from onboard.sim import load_world, sim_config
+
+    cfg = sim_config(load_config(SIM))
+    world = load_world(cfg)
+    controller, _ = build_controller(cfg)
+    run_log = RunLog.for_config(tmp_path / name, cfg.log)
+    if live is not None:
+        run_log.subscribe(live.offer)
+    sim = LockstepSim(cfg, controller, world.grid, world.mission, 0.02, run_log)
+    try:
+        res = sim.run(time_limit_s)
+    finally:
+        sim.close()
+    return [{k: r[k] for k in ("t", "steer_rad", "speed_mps") if k in r} for r in res.records]
+
+
+class _Stuck:
+    """Channels whose conversion never returns (until released): a publisher that cannot keep up."""
+
+    def __init__(self):
+        self.release = threading.Event()
+        self.entered = threading.Event()
+
+    def messages(self, kind, record):
+        self.entered.set()
+        self.release.wait(TIMEOUT_S)
+        return []
+
+    def as_channels(self):
+        return channels.CHANNELS, self.messages, channels.encode
+
+
+@pytest.fixture(scope="module")
+def plain_commands(tmp_path_factory) -> list[dict]:
+    """The commands of the lockstep run without a live view."""
+    return lockstep_records(tmp_path_factory.mktemp("plain"), "plain")
+
+
+def test_a_publisher_that_cannot_keep_up_never_slows_or_changes_the_lockstep_loop(tmp_path, plain_commands):
+    """The hand-off is one slot per record kind, newest wins: with the publisher stuck in its first
+    conversion the run still ends, sends the commands a run without the view sends, and every
+    record after the first batch but the newest of each kind is counted as dropped."""
+    stuck = _Stuck()
+    with LiveView("127.0.0.1", 0, channels=stuck.as_channels()) as live, FoxgloveClient.connect("127.0.0.1", live.port) as client:
+        client.subscribe(client.wait_for_channels(topics()))
+        assert live.wait_for_viewer(TIMEOUT_S, settle_s=0.2)
+        commands = lockstep_records(tmp_path, "live", live)
+        stats = live.stats()
+        assert stuck.entered.is_set()  # the publisher did take a batch, and is stuck in it
+        stuck.release.set()
+    assert commands == plain_commands
+    kinds = stats["offered_by_kind"]
+    assert stats["offered"] > 500 and {"scan", "pose", "cycle"} <= set(kinds)
+    assert stats["dropped"] >= stats["offered"] - 2 * len(kinds)  # at most a first batch and one pending per kind got through
+    assert stats["dropped_by_kind"]["pose"] > 0 and stats["dropped_by_kind"]["cycle"] > 0
+
+
+def test_a_viewer_that_stops_reading_does_not_hold_the_publisher_or_the_loop(tmp_path, plain_commands):
+    """A viewer with a tiny receive window subscribes to everything and never reads: the server
+    drops its backlog (foxglove-sdk), the publisher keeps publishing far more than the socket
+    buffers hold, and the run's commands are those of a run without the view."""
+    with LiveView("127.0.0.1", 0, max_rate_hz=200.0, backlog_messages=16) as live:
+        client = FoxgloveClient.connect("127.0.0.1", live.port, receive_buffer_bytes=4096)
+        try:
+            client.subscribe(client.wait_for_channels(topics()))
+            assert live.wait_for_viewer(TIMEOUT_S, settle_s=0.2)
+            commands = lockstep_records(tmp_path, "live", live)
+            live.close(linger_s=0.0)
+            stats = live.stats()
+        finally:
+            client.sock.close()
+    assert commands == plain_commands
+    assert stats["errors"] == 0
+    assert stats["published_bytes"] > 8 << 20, stats  # well past a 4 KB window and the kernel's send buffer
+
+
+def test_the_live_section_refuses_a_network_host_unless_allowed():
+    with pytest.raises(ConfigError, match=r"live\.host: '0\.0\.0\.0' is not a loopback address.*live\.allow_remote"):
+        config_from_dict({"live": {"host": "0.0.0.0"}})
+    assert config_from_dict({"live": {"host": "0.0.0.0", "allow_remote": True}}).live.host == "0.0.0.0"
+    assert config_from_dict({"live": {"host": "::1"}}).live.host == "::1"
+    with pytest.raises(ConfigError, match=r"live\.port: must be <= 65535"):
+        config_from_dict({"live": {"port": 70000}})
+    with pytest.raises(LiveUnavailable, match="allow_remote"):
+        LiveView("192.168.1.10")
+
+
+def test_a_port_in_use_is_a_clear_startup_error(tmp_path, capsys):
+    with LiveView("127.0.0.1", 0) as first:
+        with pytest.raises(LiveUnavailable, match=rf"live\.port: cannot serve ws://127\.0\.0\.1:{first.port}"):
+            LiveView("127.0.0.1", first.port).start()
+        cfg = sim_config_file(tmp_path, port=first.port)
+        assert main(["--sim", "--lockstep", "--config", str(cfg), "--live", "--run-dir", str(tmp_path / "run"), "--time-limit", "1"]) == 2
+        assert f"live.port: cannot serve ws://127.0.0.1:{first.port}" in capsys.readouterr().err
+
+
+def test_live_without_foxglove_sdk_names_the_extra(monkeypatch, capsys, tmp_path):
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # import foxglove raises ImportError
+    assert main(["--sim", "--lockstep", "--live", "--run-dir", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "--live: foxglove-sdk cannot be imported" in err and "pip install 'cfu-onboard[live]'" in err
+    with pytest.raises(LiveUnavailable, match=r"cfu-onboard\[live\]"):
+        LiveView("127.0.0.1", 0).start()
+    assert main(["--sim", "--lockstep", "--live", "70000"]) == 2
+    assert "--live: port must be in [0, 65535], got 70000" in capsys.readouterr().err
+
+
+def test_a_late_viewer_gets_the_latest_of_each_kind_like_a_latched_topic():
+    """Records offered before anyone looked (the route and the map are written once) reach a
+    viewer that subscribes afterwards."""
+    sent = []
+
+    def messages(kind, record):
+        sent.append(kind)
+        return [(spec.topic, 1, {}) for spec in channels.CHANNELS[:1]] if kind == "config" else []
+
+    first = channels.CHANNELS[0]
+    with LiveView("127.0.0.1", 0, channels=(channels.CHANNELS, messages, lambda topic, msg: b"\x00\x01\x00\x00route")) as live:
+        live.offer("config", {"route": 1})
+        time.sleep(0.2)  # nobody subscribed: nothing converted
+        assert sent == []
+        with FoxgloveClient.connect("127.0.0.1", live.port) as client:
+            chans = client.wait_for_channels(topics())
+            client.subscribe([cid for cid, c in chans.items() if c["topic"] == first.topic])
+            m = client.receive(TIMEOUT_S)
+            while not isinstance(m, Message):
+                m = client.receive(TIMEOUT_S)
+    assert (m.topic, m.data) == (first.topic, b"\x00\x01\x00\x00route")
+    assert sent == ["config"]
+
+
+def _schema_fields(schema_name: str, schema_text: str) -> dict[str, dict[str, str]]:
+    """``{type: {field: field type}}`` of a ros2msg definition and the definitions it carries."""
+    sections = {schema_name.replace("/msg/", "/"): []}
+    current = sections[schema_name.replace("/msg/", "/")]
+    for line in schema_text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line or line.startswith("==="):
+            continue
+        if line.startswith("MSG: "):
+            current = sections.setdefault(line[5:].strip().replace("/msg/", "/"), [])
+            continue
+        parts = line.split()
+        if len(parts) >= 2 and "=" not in parts[1]:  # a constant is "type NAME=value"
+            current.append((parts[1], parts[0]))
+    return {t: dict(fields) for t, fields in sections.items()}
+
+
+def _resolve(path: str, schema_name: str, schema_text: str) -> None:
+    """Raise AssertionError unless the message path's fields (``drive.speed``, ``status[0].level``) exist."""
+    import re
+
+    types = _schema_fields(schema_name, schema_text)
+    here = schema_name.replace("/msg/", "/")
+    package = here.split("/")[0]
+    for name in filter(None, re.sub(r"\[[^\]]*\]|\{[^}]*\}|@\w+", "", path).split(".")):
+        fields = types.get(here)
+        assert fields is not None and name in fields, f"{path}: no field {name!r} in {here} ({sorted(fields or {})})"
+        t = re.sub(r"\[.*\]|<=\d+", "", fields[name])
+        here = t.replace("/msg/", "/") if "/" in t else (f"{package}/{t}" if f"{package}/{t}" in types else t)
+        if here == "Header":
+            here = "std_msgs/Header"
+        package = here.split("/")[0]
+
+
+def layout_topics(layout: dict) -> dict[str, list[str]]:
+    """``{topic: [message paths]}`` of every panel in a Foxglove layout (3D topics, plot series,
+    raw messages, diagnostics, state transitions)."""
+    out: dict[str, list[str]] = {}
+
+    def add(message_path: str) -> None:
+        topic, _, rest = message_path.partition(".")
+        out.setdefault(topic, []).append(rest)
+
+    for panel_id, cfg in layout["configById"].items():
+        kind = panel_id.split("!")[0]
+        if kind == "3D":
+            for topic, settings in cfg.get("topics", {}).items():
+                if settings.get("visible", True):
+                    add(topic)
+        for series in cfg.get("paths", []):
+            add(series["value"])
+        for key in ("topicPath", "topicToRender"):
+            if key in cfg:
+                add(cfg[key])
+    return out
+
+
+def test_the_foxglove_layout_shows_the_channels_it_names(tmp_path):
+    """config/foxglove-layout.json: a layout Foxglove imports (configById + a mosaic of its panels),
+    whose every topic is a live channel and every message path a field of that channel's schema;
+    the 3D panel shows the scan, pose, route, executed plan, rollouts and local map."""
+    layout = json.loads(LAYOUT.read_text())
+    assert {"configById", "globalVariables", "userNodes", "layout"} <= set(layout)
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(layout["configById"])
+    specs = {c.topic: c for c in channels.CHANNELS}
+    named = layout_topics(layout)
+    assert set(named) <= set(specs), f"the layout names topics that are no channel: {sorted(set(named) - set(specs))}"
+    for topic, paths in named.items():
+        for path in paths:
+            _resolve(path, specs[topic].schema_name, specs[topic].schema_text)
+    three_d = next(cfg for pid, cfg in layout["configById"].items() if pid.startswith("3D!"))
+    shown = {specs[t].schema_name for t, s in three_d["topics"].items() if s.get("visible", True)}
+    assert {"sensor_msgs/msg/LaserScan", "nav_msgs/msg/OccupancyGrid", "nav_msgs/msg/Path", "visualization_msgs/msg/MarkerArray"} <= shown
+    paths_shown = [t for t, s in three_d["topics"].items() if specs[t].schema_name == "nav_msgs/msg/Path"]
+    assert len(paths_shown) >= 2  # the route and the executed plan
+    kinds = {pid.split("!")[0] for pid in layout["configById"]}
+    assert {"3D", "Plot", "RawMessages"} <= kinds and kinds & {"DiagnosticSummary", "DiagnosticStatusPanel"}
+    # The check itself catches a wrong field.
+    with pytest.raises(AssertionError, match="no field 'speeed'"):
+        cmd = next(c for c in channels.CHANNELS if c.schema_name.endswith("AckermannDriveStamped"))
+        _resolve("drive.speeed", cmd.schema_name, cmd.schema_text)
