@@ -296,13 +296,15 @@ class LogSection:
 
 @dataclass(frozen=True)
 class LiveSection:
-    """The live view (onboard.live): a Foxglove WebSocket server with the run log's channels,
-    published off the control loop's thread (a slow viewer loses messages, never the loop's time)."""
+    """The live view (onboard.live, --live [PORT]): the run log's channels on a Foxglove WebSocket server.
+
+    Published off the control loop's thread: a slow viewer loses messages, never the loop's time.
+    """
 
     enabled: bool = False  # or --live [PORT] on the command line
-    # Loopback only unless allow_remote: the protocol has no authentication (the server is read-only).
-    host: str = "127.0.0.1"
+    host: str = "127.0.0.1"  # the address served: a loopback one unless allow_remote
     port: int = field(default=8765, metadata={"range": (0, 65535)})  # 0 = any free port (logged)
+    # Serve a host that is not a loopback address: the protocol has no authentication (the server is read-only).
     allow_remote: bool = False
     # The publisher takes the newest record of each kind at most this often (a 100 Hz pose is thinned).
     max_rate_hz: float = field(default=20.0, metadata={"range": (1.0, 200.0)})

@@ -100,6 +100,7 @@ class LiveView:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._server: Any = None
+        self._context: Any = None
         self._channels: dict[str, Any] = {}
         self._errors = RateLimitedLogger(log, 10.0)
         self.offered = 0
@@ -125,10 +126,11 @@ class LiveView:
         except ImportError as exc:
             raise LiveUnavailable(f"--live / live.enabled: foxglove-sdk cannot be imported ({exc}): {INSTALL_HINT}") from exc
         specs, self._messages, self._encode = self._channel_specs or _default_channels()
-        context = foxglove.Context()  # this view's own channels: two views (tests) never share one
+        # This view's own channels (two views never share one), kept: a dropped context unbinds them from the server.
+        self._context = context = foxglove.Context()
         try:
             self._server = foxglove.start_server(name=self.name, host=self.host, port=self.requested_port, context=context,
-                                                 server_listener=self, message_backlog_size=self.backlog_messages)
+                                                 server_listener=_listener(self), message_backlog_size=self.backlog_messages)
         except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types (an address in use, a bad host)
             raise LiveUnavailable(f"live.port: cannot serve ws://{self.host}:{self.requested_port} ({exc})") from exc
         for spec in specs:
@@ -168,7 +170,7 @@ class LiveView:
             if self._subscriptions and linger_s > 0:
                 time.sleep(linger_s)
             self._server.stop()
-            self._server = None
+            self._server = self._context = None
             log.info("live view closed: %s", self.stats())
 
     def __enter__(self) -> LiveView:
@@ -214,17 +216,17 @@ class LiveView:
                 wait = deadline - now if not self._subscriptions else min(deadline - now, settle_s - (now - self._changed_at))
                 self._subscribed.wait(max(wait, 0.01))
 
-    # -- the server's callbacks (foxglove.websocket.ServerListener; on the server's thread) -----------
+    # -- the server's callbacks (through _listener, on the server's thread) --------------------------
 
-    def on_subscribe(self, client, channel) -> None:
+    def _on_subscribe(self, topic: str) -> None:
         with self._subscribed:
             self._subscriptions += 1
             self._changed_at = time.monotonic()
-            self._fresh.add(channel.topic)
+            self._fresh.add(topic)
             self._subscribed.notify_all()
         self._wake.set()
 
-    def on_unsubscribe(self, client, channel) -> None:
+    def _on_unsubscribe(self) -> None:
         with self._subscribed:
             self._subscriptions = max(0, self._subscriptions - 1)
             self._changed_at = time.monotonic()
@@ -274,6 +276,20 @@ class LiveView:
         with self._lock:
             self.published += len(out)
             self.published_bytes += sum(len(data) for _, _, data in out)
+
+
+def _listener(view: LiveView):
+    """A foxglove-sdk ServerListener telling ``view`` of subscriptions (the SDK imported here only)."""
+    from foxglove.websocket import ServerListener
+
+    class Listener(ServerListener):
+        def on_subscribe(self, client, channel) -> None:
+            view._on_subscribe(channel.topic)
+
+        def on_unsubscribe(self, client, channel) -> None:
+            view._on_unsubscribe()
+
+    return Listener()
 
 
 def start_live(section, subscribe: Callable[[Callable[[str, dict], None]], object] | None = None) -> LiveView | None:

@@ -1,4 +1,5 @@
-"""A minimal Foxglove WebSocket client (protocol ``foxglove.websocket.v1``) on a plain socket: the
+"""A minimal Foxglove WebSocket client on a plain socket (subprotocol ``foxglove.sdk.v1``, the name
+foxglove-sdk's server takes; ``foxglove.websocket.v1``, the older servers'): the
 viewer of the tests and benchmarks/bench_live.py, and a headless check of a live view::
 
     python -m onboard.live_client ws://127.0.0.1:8765     # the channels, then a count per topic
@@ -23,9 +24,10 @@ import time
 from dataclasses import dataclass
 from urllib.parse import urlparse
 
-__all__ = ["FoxgloveClient", "Message", "ConnectionClosed", "SUBPROTOCOL"]
+__all__ = ["FoxgloveClient", "Message", "ConnectionClosed", "SUBPROTOCOLS"]
 
-SUBPROTOCOL = "foxglove.websocket.v1"
+#: offered in this order; the server picks one (foxglove-sdk 0.30 takes only the first)
+SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 _GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"  # RFC 6455's handshake constant
 _MESSAGE_DATA = 0x01
 
@@ -80,7 +82,7 @@ class FoxgloveClient:
     def _handshake(self, host: str, port: int) -> None:
         key = base64.b64encode(os.urandom(16)).decode()
         request = (f"GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                   f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {SUBPROTOCOL}\r\n\r\n")
+                   f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {', '.join(SUBPROTOCOLS)}\r\n\r\n")
         self.sock.sendall(request.encode())
         while b"\r\n\r\n" not in self._buf:
             self._fill()
@@ -93,9 +95,9 @@ class FoxgloveClient:
         accept = base64.b64encode(hashlib.sha1((key + _GUID).encode()).digest()).decode()
         if headers.get("sec-websocket-accept") != accept:
             raise ConnectionError("the server's Sec-WebSocket-Accept does not match the key")
-        if headers.get("sec-websocket-protocol") != SUBPROTOCOL:
-            raise ConnectionError(f"the server did not take the subprotocol {SUBPROTOCOL} "
-                                  f"(got {headers.get('sec-websocket-protocol')!r})")
+        self.subprotocol = headers.get("sec-websocket-protocol")
+        if self.subprotocol not in SUBPROTOCOLS:
+            raise ConnectionError(f"the server took none of the subprotocols {', '.join(SUBPROTOCOLS)} (got {self.subprotocol!r})")
 
     # -- framing ------------------------------------------------------------------------------------
 

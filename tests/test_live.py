@@ -8,7 +8,6 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -161,22 +160,26 @@ def test_a_publisher_that_cannot_keep_up_never_slows_or_changes_the_lockstep_loo
 
 
 def test_a_viewer_that_stops_reading_does_not_hold_the_publisher_or_the_loop(tmp_path, plain_commands):
-    """A viewer with a tiny receive window subscribes to everything and never reads: the server
-    drops its backlog (foxglove-sdk), the publisher keeps publishing far more than the socket
-    buffers hold, and the run's commands are those of a run without the view."""
+    """A viewer with a tiny receive window subscribes to everything and stops reading: the
+    publisher goes on publishing (the server drops the viewer's backlog: when it reads again it
+    gets a fraction of what was published), and the run's commands are those of a run without the
+    view."""
     with LiveView("127.0.0.1", 0, max_rate_hz=200.0, backlog_messages=16) as live:
-        client = FoxgloveClient.connect("127.0.0.1", live.port, receive_buffer_bytes=4096)
-        try:
+        with FoxgloveClient.connect("127.0.0.1", live.port, receive_buffer_bytes=4096) as client:
             client.subscribe(client.wait_for_channels(topics()))
             assert live.wait_for_viewer(TIMEOUT_S, settle_s=0.2)
-            commands = lockstep_records(tmp_path, "live", live)
-            live.close(linger_s=0.0)
+            commands = lockstep_records(tmp_path, "live", live)  # the viewer reads nothing meanwhile
+            time.sleep(0.5)  # the publisher's last batch
             stats = live.stats()
-        finally:
-            client.sock.close()
+            received = 0
+            try:
+                while True:  # what reaches the viewer now: its socket buffers and the server's backlog
+                    received += isinstance(client.receive(timeout_s=2.0), Message)
+            except TimeoutError:
+                pass
     assert commands == plain_commands
-    assert stats["errors"] == 0
-    assert stats["published_bytes"] > 8 << 20, stats  # well past a 4 KB window and the kernel's send buffer
+    assert stats["errors"] == 0 and stats["published"] > 100, stats
+    assert received < stats["published"] / 2, (received, stats)
 
 
 def test_the_live_section_refuses_a_network_host_unless_allowed():
