@@ -75,7 +75,8 @@ class LiveView:
         max_rate_hz: how often the publisher takes the slots (per record kind at most this rate).
         allow_remote: serve a host that is not a loopback address.
         backlog_messages: the server's queue per client (its oldest data is dropped when full).
-        channels: ``(CHANNELS, messages, encode)`` of :mod:`onboard.channels` (tests pass others).
+        channels: ``(CHANNELS, messages, encode)`` of :mod:`onboard.channels` (tests pass others;
+            ``messages(kind, record, default_stamp_ns=...)``).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8765, max_rate_hz: float = 20.0, *, allow_remote: bool = False,
@@ -92,6 +93,7 @@ class LiveView:
         self._lock = threading.Lock()
         self._pending: dict[str, dict] = {}  # kind -> the newest record not yet published
         self._latest: dict[str, dict] = {}  # kind -> the last record taken (for late subscribers); publisher thread only
+        self._last_ns = 0  # the latest log time published: a record without a time of its own (config, summary) gets it
         self._fresh: set[str] = set()  # topics subscribed since the last batch
         self._subscriptions = 0
         self._changed_at = time.monotonic()
@@ -264,7 +266,7 @@ class LiveView:
         if not wanted:
             return
         try:
-            messages = self._messages(kind, record)
+            messages = self._messages(kind, record, default_stamp_ns=self._last_ns)
             out = [(self._channels[topic], stamp_ns, self._encode(topic, msg)) for topic, stamp_ns, msg in messages if topic in wanted]
         except Exception as exc:  # noqa: BLE001 - a record the channels cannot convert costs the view, never the robot
             with self._lock:
@@ -273,6 +275,7 @@ class LiveView:
             return
         for channel, stamp_ns, data in out:
             channel.log(data, log_time=int(stamp_ns))
+            self._last_ns = max(self._last_ns, int(stamp_ns))
         with self._lock:
             self.published += len(out)
             self.published_bytes += sum(len(data) for _, _, data in out)

@@ -20,7 +20,7 @@ from onboard import channels
 from onboard.cli import main
 from onboard.config import ConfigError, config_from_dict, load_config
 from onboard.live import LiveUnavailable, LiveView
-from onboard.live_client import FoxgloveClient, Message
+from onboard.live_client import ConnectionClosed, FoxgloveClient, Message
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.yaml"
@@ -75,6 +75,8 @@ def test_the_lockstep_sim_with_live_serves_every_channel_with_the_logs_schemas_a
                     m = client.receive(timeout_s=5.0)
                 except TimeoutError:
                     continue
+                except ConnectionClosed:  # the run ended, and the server with it
+                    break
                 if isinstance(m, Message):
                     got.setdefault(m.topic, []).append(m)
     finally:
@@ -96,9 +98,9 @@ def _as_dict(msg):
     return msg
 
 
-def lockstep_records(tmp_path: Path, name: str, live: LiveView | None = None, time_limit_s: float = 20.0) -> list[dict]:
-    """A lockstep run of config/sim.yaml with a run log (its records offered to ``live``); the
-    commands it sent, cycle by cycle."""
+def lockstep_records(tmp_path: Path, name: str, live: LiveView | None = None, time_limit_s: float = 30.0) -> list[dict]:
+    """A lockstep run of config/sim.yaml with a run log (its records offered to ``live``), on past
+    the arrival (7.5 s) to ``time_limit_s``; the commands it sent, cycle by cycle."""
     from onboard.lockstep import LockstepSim
     from onboard.planner import build_controller
     from onboard.runlog import RunLog
@@ -112,7 +114,7 @@ def lockstep_records(tmp_path: Path, name: str, live: LiveView | None = None, ti
         run_log.subscribe(live.offer)
     sim = LockstepSim(cfg, controller, world.grid, world.mission, 0.02, run_log)
     try:
-        res = sim.run(time_limit_s)
+        res = sim.run(time_limit_s, stop_on_arrival=False)
     finally:
         sim.close()
     return [{k: r[k] for k in ("t", "steer_rad", "speed_mps") if k in r} for r in res.records]
@@ -125,7 +127,7 @@ class _Stuck:
         self.release = threading.Event()
         self.entered = threading.Event()
 
-    def messages(self, kind, record):
+    def messages(self, kind, record, default_stamp_ns=0):
         self.entered.set()
         self.release.wait(TIMEOUT_S)
         return []
@@ -178,7 +180,9 @@ def test_a_viewer_that_stops_reading_does_not_hold_the_publisher_or_the_loop(tmp
             except TimeoutError:
                 pass
     assert commands == plain_commands
-    assert stats["errors"] == 0 and stats["published"] > 100, stats
+    assert stats["errors"] == 0
+    # The premise: more than the kernel's socket buffers hold (loopback: a few MB) was published.
+    assert stats["published_bytes"] > 12 << 20, stats
     assert received < stats["published"] / 2, (received, stats)
 
 
@@ -218,7 +222,7 @@ def test_a_late_viewer_gets_the_latest_of_each_kind_like_a_latched_topic():
     viewer that subscribes afterwards."""
     sent = []
 
-    def messages(kind, record):
+    def messages(kind, record, default_stamp_ns=0):
         sent.append(kind)
         return [(spec.topic, 1, {}) for spec in channels.CHANNELS[:1]] if kind == "config" else []
 
