@@ -335,6 +335,8 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
                 run_log = RunLog.for_config(run_dir, lg)
             except OSError as exc:
                 raise StartupError(f"log.run_dir: {run_dir}: {exc.strerror or exc}") from exc
+        if run_log is None and config.live.enabled:  # no run folder: the live view still gets the records
+            run_log = RunLog.records_only(config.log)
         try:
             live = start_live(config.live, run_log.subscribe if run_log is not None else None)
         except LiveUnavailable as exc:

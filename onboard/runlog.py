@@ -368,12 +368,11 @@ class RunLog:
     """
 
     def __init__(self, path: str | Path, log_scans: bool = True, scan_decimation: int = 1, max_bytes: int = 64 << 20, *,
-                 max_total_bytes: int = 384 << 20, clock=time.time):
+                 max_total_bytes: int = 384 << 20, clock=time.time, files: bool = True):
         if max_total_bytes < 3 * max_bytes:  # as LogSection checks: the current part, a first crash, one more
             raise ValueError(f"max_total_bytes {max_total_bytes} must hold 3 parts of max_bytes {max_bytes}")
         self.path = Path(path)
         self.folder = self.path.parent
-        self.folder.mkdir(parents=True, exist_ok=True)
         self.max_bytes = max_bytes
         self.max_total_bytes = max_total_bytes
         self.log_scans = log_scans
@@ -386,6 +385,11 @@ class RunLog:
         self._last_ns = 0
         self.failed = False
         self._outcomes: dict[Path, tuple[str, dict | None]] = {}
+        if not files:  # records_only: nothing on the disk, the records reach the subscribers
+            self.previous_outcome, self.run, self.part, self._part = None, 0, 0, None
+            self.stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock()))
+            return
+        self.folder.mkdir(parents=True, exist_ok=True)
         self._adopt_legacy()
         existing = run_files(self.folder)
         self.previous_outcome = self._judged(existing[-1].path)[0] if existing else None
@@ -398,6 +402,13 @@ class RunLog:
     def for_config(cls, run_dir: str | Path, section) -> RunLog:
         """The run log of a ``log:`` section (:class:`onboard.config.LogSection`) in ``run_dir``."""
         return cls(Path(run_dir) / LINK_NAME, section.log_scans, section.scan_decimation, section.max_bytes, max_total_bytes=section.max_total_bytes)
+
+    @classmethod
+    def records_only(cls, section) -> RunLog:
+        """A run log that writes no file (``log.run_dir`` empty): the same records reach its
+        subscribers (the live view, ``--live``) and nothing else."""
+        return cls(LINK_NAME, section.log_scans, section.scan_decimation, section.max_bytes, max_total_bytes=section.max_total_bytes,
+                   files=False)
 
     @property
     def current(self) -> Path:

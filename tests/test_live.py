@@ -83,19 +83,41 @@ def test_the_lockstep_sim_with_live_serves_every_channel_with_the_logs_schemas_a
         run.join(TIMEOUT_S)
     assert not run.is_alive() and result.get("rc") in (0, 1), result
     assert set(got) == topics(), f"no message on {sorted(topics() - set(got))}"
+    # The bytes are the run log's: the MCAP holds each message the viewer got (same topic, log
+    # time and CDR bytes; a config message, stamped with the latest time each had written, may differ
+    # in log time), and mcap_ros2 decodes it with the advertised schema.
+    logged = logged_messages(tmp_path / "run")
     for spec in channels.CHANNELS:
         decode = generate_dynamic(spec.schema_name, spec.schema_text)[spec.schema_name]
-        msg = decode(got[spec.topic][-1].data)  # the bytes are the log's CDR, not a lookalike
-        assert channels.encode(spec.topic, _as_dict(msg)) == got[spec.topic][-1].data
+        for m in got[spec.topic]:
+            decode(m.data)
+        same = [m for m in got[spec.topic] if logged.get((spec.topic, m.log_time_ns)) == m.data]
+        assert same or spec.topic in CONFIG_TOPICS, f"{spec.topic}: none of {len(got[spec.topic])} messages is in the MCAP"
+        assert spec.topic not in CONFIG_TOPICS or any(m.data in logged.values() for m in got[spec.topic])
+    frames = {decode_frame(spec, got[spec.topic][-1].data) for spec in channels.CHANNELS} - {None}
+    assert frames <= {"map", "base_link", "laser", ""}, frames  # REP-105's names
 
 
-def _as_dict(msg):
-    """A decoded mcap_ros2 message as the nested dicts and lists that ``channels.encode`` takes."""
-    if hasattr(msg, "__slots__"):
-        return {name: _as_dict(getattr(msg, name)) for name in msg.__slots__}
-    if isinstance(msg, list):
-        return [_as_dict(v) for v in msg]
-    return msg
+CONFIG_TOPICS = {"/tf_static", "/plan", "/goal_pose"}
+
+
+def logged_messages(run_dir: Path) -> dict[tuple[str, int], bytes]:
+    """``{(topic, log time): bytes}`` of a run folder's MCAP (mcap's own reader)."""
+    from mcap.reader import make_reader
+
+    out = {}
+    for part in sorted(run_dir.glob("run-*.mcap")):
+        with open(part, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages():
+                out[(channel.topic, message.log_time)] = message.data
+    return out
+
+
+def decode_frame(spec, data: bytes) -> str | None:
+    """The message's ``header.frame_id`` (None for a type without a header)."""
+    msg = generate_dynamic(spec.schema_name, spec.schema_text)[spec.schema_name](data)
+    header = getattr(msg, "header", None)
+    return None if header is None else header.frame_id
 
 
 def lockstep_records(tmp_path: Path, name: str, live: LiveView | None = None, time_limit_s: float = 30.0) -> list[dict]:
@@ -181,9 +203,42 @@ def test_a_viewer_that_stops_reading_does_not_hold_the_publisher_or_the_loop(tmp
                 pass
     assert commands == plain_commands
     assert stats["errors"] == 0
-    # The premise: more than the kernel's socket buffers hold (loopback: a few MB) was published.
-    assert stats["published_bytes"] > 12 << 20, stats
+    # The premise: more was published than a socket's send buffer takes (Linux: tcp_wmem's 4 MB at most).
+    assert stats["published_bytes"] > 4 << 20, (received, stats)
     assert received < stats["published"] / 2, (received, stats)
+
+
+def test_without_a_run_folder_the_live_view_still_gets_the_records(tmp_path, monkeypatch):
+    """The robot with ``log.run_dir`` empty and ``--live``: a run log of records only
+    (``RunLog.records_only``) feeds the view and writes nothing."""
+    from onboard.lockstep import LockstepSim
+    from onboard.planner import build_controller
+    from onboard.runlog import RunLog
+    from onboard.sim import load_world, sim_config
+
+    monkeypatch.chdir(tmp_path)
+    cfg = sim_config(load_config(SIM))
+    world = load_world(cfg)
+    controller, _ = build_controller(cfg)
+    run_log = RunLog.records_only(cfg.log)
+    with LiveView("127.0.0.1", 0) as live, FoxgloveClient.connect("127.0.0.1", live.port) as client:
+        wanted = {cid for cid, c in client.wait_for_channels(topics()).items() if c["topic"] in {"/ackermann_cmd", "/cfu/rollouts"}}
+        client.subscribe(wanted)
+        assert live.wait_for_viewer(TIMEOUT_S, settle_s=0.2)
+        run_log.subscribe(live.offer)
+        sim = LockstepSim(cfg, controller, world.grid, world.mission, 0.02, run_log)
+        try:
+            sim.run(3.0)
+        finally:
+            sim.close()
+        seen = set()
+        while seen != {"/ackermann_cmd", "/cfu/rollouts"}:
+            m = client.receive(TIMEOUT_S)
+            if isinstance(m, Message):
+                seen.add(m.topic)
+        kinds = live.stats()["offered_by_kind"]
+    assert {"config", "scan", "pose", "cycle", "summary"} <= set(kinds)
+    assert list(tmp_path.iterdir()) == []  # no file, no folder
 
 
 def test_the_live_section_refuses_a_network_host_unless_allowed():
