@@ -385,8 +385,9 @@ class RunLog:
         self._last_ns = 0
         self.failed = False
         self._outcomes: dict[Path, tuple[str, dict | None]] = {}
+        self._part: _Part | None = None
         if not files:  # records_only: nothing on the disk, the records reach the subscribers
-            self.previous_outcome, self.run, self.part, self._part = None, 0, 0, None
+            self.previous_outcome, self.run, self.part = None, 0, 0
             self.stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock()))
             return
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -421,7 +422,7 @@ class RunLog:
 
     def _open_part(self) -> None:
         try:
-            self._part: _Part | None = _Part(self.current)
+            self._part = _Part(self.current)
         except OSError as exc:
             self._part = None
             self.failed = True
