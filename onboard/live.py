@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 
 #: the live view's extra (foxglove-sdk), named in the error when it is missing
 INSTALL_HINT = "pip install 'cfu-onboard[live]' (foxglove-sdk)"
-_NICE = 10  # the publisher's OS priority below the loop's: on a saturated CPU the viewer starves first
+_NICE = 10  # the publisher's OS priority this much below the loop's: on a saturated CPU the viewer starves first
 
 
 class LiveUnavailable(RuntimeError):
@@ -238,8 +238,9 @@ class LiveView:
 
     def _run(self) -> None:
         name_os_thread()
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), _NICE)  # Linux: this thread only
+        try:  # Linux: this thread only, relative to the process (a niced process stays niced)
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + _NICE))
         except (AttributeError, OSError):
             pass
         while True:

@@ -241,6 +241,29 @@ def test_without_a_run_folder_the_live_view_still_gets_the_records(tmp_path, mon
     assert list(tmp_path.iterdir()) == []  # no file, no folder
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="OS thread names and priorities are read from /proc")
+def test_the_publisher_is_a_named_thread_below_the_loops_priority():
+    """``top -H`` shows it as "live"; nice 10 more than the process (the loop's threads)."""
+    import os
+
+    def nice_of(stat: str) -> int:
+        return int(stat.rsplit(")", 1)[1].split()[16])  # field 19 of /proc/<pid>/task/<tid>/stat
+
+    base = nice_of(Path("/proc/self/stat").read_text())
+    with LiveView("127.0.0.1", 0):
+        deadline = time.monotonic() + TIMEOUT_S
+        while True:
+            tasks = {(t / "comm").read_text().strip(): t for t in Path(f"/proc/{os.getpid()}/task").iterdir()}
+            if "live" in tasks or time.monotonic() > deadline:
+                break
+            time.sleep(0.01)
+        assert "live" in tasks
+        want = min(19, base + 10)
+        while nice_of((tasks["live"] / "stat").read_text()) != want and time.monotonic() < deadline:
+            time.sleep(0.01)  # it names itself first, then lowers its priority
+        assert nice_of((tasks["live"] / "stat").read_text()) == want
+
+
 def test_the_live_section_refuses_a_network_host_unless_allowed():
     with pytest.raises(ConfigError, match=r"live\.host: '0\.0\.0\.0' is not a loopback address.*live\.allow_remote"):
         config_from_dict({"live": {"host": "0.0.0.0"}})
