@@ -160,7 +160,8 @@ def _ctl(args) -> int:
 def check_config(path: Path, sim: bool) -> list[str]:
     """Everything a start would trip over, named: the configuration and its safety limits,
     onnxruntime and the model, the critics, the world (sim), the Vicon address, the CAN interface,
-    the LiDAR port, the map and its route planner, the TensorRT cache folder and the run folder.
+    the LiDAR port, the map and its route planner, the TensorRT cache folder, the run folder and
+    the live view (foxglove-sdk, its port).
     Returns the problems (empty: ok)."""
     import os
     import socket
@@ -212,6 +213,8 @@ def check_config(path: Path, sim: bool) -> list[str]:
             problems.append(f"lidar.driver.port: {port} is not readable and writable by this user (the dialout group: docs/jetson.md)")
     if config.control.map:
         problems += _map_problems(config)
+    if config.live.enabled:
+        problems += _live_problems(config.live)
     if config.log.run_dir:
         d = Path(config.log.run_dir)
         probe = d
@@ -248,6 +251,24 @@ def _map_problems(config) -> list[str]:
     except Exception as exc:  # noqa: BLE001
         return [f"control.planner: routes on control.map cannot be planned ({_why(exc)}): the robot install's dependencies "
                 "(docs/jetson.md) include scikit-image"]
+    return []
+
+
+def _live_problems(live) -> list[str]:
+    """``live.enabled``: foxglove-sdk is installed and ``live.host``:``live.port`` can be bound."""
+    import socket
+
+    from .live import INSTALL_HINT
+
+    try:
+        import foxglove  # noqa: F401 - the live extra
+    except ImportError as exc:
+        return [f"live.enabled: foxglove-sdk cannot be imported ({_why(exc)}): {INSTALL_HINT}"]
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in live.host else socket.AF_INET) as s:
+            s.bind((live.host, live.port))
+    except OSError as exc:
+        return [f"live.port: cannot bind {live.host}:{live.port} ({exc.strerror or exc})"]
     return []
 
 

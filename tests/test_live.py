@@ -284,6 +284,20 @@ def test_a_port_in_use_is_a_clear_startup_error(tmp_path, capsys):
         assert f"live.port: cannot serve ws://127.0.0.1:{first.port}" in capsys.readouterr().err
 
 
+def test_check_config_names_a_live_port_in_use_and_a_missing_sdk(tmp_path, monkeypatch):
+    from onboard.cli import check_config
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cfg = sim_config_file(tmp_path, enabled=True, port=port)
+        assert any(p.startswith(f"live.port: cannot bind 127.0.0.1:{port}") for p in check_config(cfg, sim=True))
+    assert not [p for p in check_config(cfg, sim=True) if p.startswith("live.")]  # free again
+    monkeypatch.setitem(sys.modules, "foxglove", None)
+    assert any(p.startswith("live.enabled: foxglove-sdk cannot be imported") and "cfu-onboard[live]" in p for p in check_config(cfg, sim=True))
+
+
 def test_live_without_foxglove_sdk_names_the_extra(monkeypatch, capsys, tmp_path):
     monkeypatch.setitem(sys.modules, "foxglove", None)  # import foxglove raises ImportError
     assert main(["--sim", "--lockstep", "--live", "--run-dir", str(tmp_path / "run")]) == 2
