@@ -140,8 +140,8 @@ class LiveView:
             self._channels[spec.topic] = foxglove.Channel(spec.topic, schema=schema, message_encoding="cdr", context=context)
         self._thread = threading.Thread(target=self._run, name="live", daemon=True)
         self._thread.start()
-        log.info("live view on %s (%d channels; Foxglove: Open connection > Foxglove WebSocket, layout config/foxglove-layout.json)",
-                 self.url, len(self._channels))
+        log.info("live view on %s (%d channels): Foxglove > Open connection > Foxglove WebSocket (or %s), then Import layout "
+                 "config/foxglove-layout.json", self.url, len(self._channels), self._server.app_url() or "-")
         return self
 
     @property
