@@ -359,7 +359,7 @@ async def _run_robot_with(config, planner, goal, route, run_dir, time_limit) -> 
         if run_log is None and config.live.enabled:  # no run folder: the live view still gets the records
             run_log = RunLog.records_only(config.log)
         try:
-            live = start_live(config.live, run_log.subscribe if run_log is not None else None)
+            live = start_live(config.live, run_log)
         except LiveUnavailable as exc:
             raise StartupError(str(exc)) from exc
         core = ControlCore(config, None, mission, planner=planner)

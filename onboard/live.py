@@ -32,7 +32,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any
 
 from drivers._util import RateLimitedLogger, name_os_thread
@@ -91,8 +91,9 @@ class LiveView:
         self.backlog_messages = backlog_messages
         self._channel_specs = channels
         self._lock = threading.Lock()
-        self._pending: dict[str, dict] = {}  # kind -> the newest record not yet published
-        self._latest: dict[str, dict] = {}  # kind -> the last record taken (for late subscribers); publisher thread only
+        # kind -> (the newest record not yet published, its log time [ns] if the run log gave one)
+        self._pending: dict[str, tuple[dict, int | None]] = {}
+        self._latest: dict[str, tuple[dict, int | None]] = {}  # kind -> the last taken (late subscribers); publisher thread only
         self._last_ns = 0  # the latest log time published: a record without a time of its own (config, summary) gets it
         self._fresh: set[str] = set()  # topics subscribed since the last batch
         self._subscriptions = 0
@@ -191,16 +192,18 @@ class LiveView:
 
     # -- the control loop's side --------------------------------------------------------------------
 
-    def offer(self, kind: str, record: dict) -> None:
+    def offer(self, kind: str, record: dict, stamp_ns: int | None = None) -> None:
         """Hand a run-log record over (the run log's subscriber, on the loop's thread): O(1), never
-        blocks on the publisher or a viewer; an unpublished record of the same kind is dropped."""
+        blocks on the publisher or a viewer; an unpublished record of the same kind is dropped.
+        ``stamp_ns``: the log time of a record without a time of its own (config, summary), as the
+        run log gives it (else the latest time published)."""
         with self._lock:
             self.offered += 1
             self.offered_by_kind[kind] = self.offered_by_kind.get(kind, 0) + 1
             if kind in self._pending:
                 self.dropped += 1
                 self.dropped_by_kind[kind] = self.dropped_by_kind.get(kind, 0) + 1
-            self._pending[kind] = record
+            self._pending[kind] = (record, stamp_ns)
         self._wake.set()
 
     def wait_for_viewer(self, timeout_s: float, settle_s: float = 0.5) -> bool:
@@ -251,23 +254,23 @@ class LiveView:
                 pending, self._pending = self._pending, {}
                 fresh, self._fresh = self._fresh, set()
             if fresh:  # a late viewer: the latest of each kind again, on the topics it just took
-                for kind, record in self._latest.items():
+                for kind, (record, stamp_ns) in self._latest.items():
                     if kind not in pending:
-                        self._publish(kind, record, only=fresh)
-            for kind, record in pending.items():
-                self._latest[kind] = record
-                self._publish(kind, record)
+                        self._publish(kind, record, stamp_ns, only=fresh)
+            for kind, (record, stamp_ns) in pending.items():
+                self._latest[kind] = (record, stamp_ns)
+                self._publish(kind, record, stamp_ns)
             if stopping:
                 return
             self._stop.wait(self.min_interval_s)  # the rate bound: records arriving meanwhile replace each other
 
-    def _publish(self, kind: str, record: dict, only: Iterable[str] | None = None) -> None:
+    def _publish(self, kind: str, record: dict, stamp_ns: int | None, only: Iterable[str] | None = None) -> None:
         """Convert one record and log each of its messages that a viewer subscribes to."""
         wanted = {t for t, ch in self._channels.items() if ch.has_sinks() and (only is None or t in only)}
         if not wanted:
             return
         try:
-            messages = self._messages(kind, record, default_stamp_ns=self._last_ns)
+            messages = self._messages(kind, record, default_stamp_ns=self._last_ns if stamp_ns is None else stamp_ns)
             out = [(self._channels[topic], stamp_ns, self._encode(topic, msg)) for topic, stamp_ns, msg in messages if topic in wanted]
         except Exception as exc:  # noqa: BLE001 - a record the channels cannot convert costs the view, never the robot
             with self._lock:
@@ -296,12 +299,17 @@ def _listener(view: LiveView):
     return Listener()
 
 
-def start_live(section, subscribe: Callable[[Callable[[str, dict], None]], object] | None = None) -> LiveView | None:
-    """The live view of ``section`` (``live:``) started, its :meth:`LiveView.offer` given to
-    ``subscribe`` (a run log's ``subscribe``); None when ``live.enabled`` is false."""
+def start_live(section, run_log=None) -> LiveView | None:
+    """The live view of ``section`` (``live:``) started and subscribed to ``run_log``
+    (:class:`onboard.runlog.RunLog`: each record with the log time the run log gives a record
+    without one, its ``clock_s``); None when ``live.enabled`` is false."""
     if not section.enabled:
         return None
     view = LiveView.for_config(section).start()
-    if subscribe is not None:
-        subscribe(view.offer)
+    if run_log is not None:
+        def offer(kind: str, record: dict) -> None:
+            clock = run_log.clock_s  # set by the loop's owner (Runtime, LockstepSim) after the run log is made
+            view.offer(kind, record, None if clock is None else max(0, int(round(clock() * 1e9))))
+
+        run_log.subscribe(offer)
     return view

@@ -260,7 +260,7 @@ def _start_live(config: RobotConfig, run_log: RunLog):
     """The live view (``live:``, ``--live``) on the run log's records, or None."""
     from .live import start_live
 
-    return start_live(config.live, run_log.subscribe)
+    return start_live(config.live, run_log)
 
 
 def _wait_for_viewer(config: RobotConfig, live) -> None:

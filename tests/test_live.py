@@ -83,22 +83,17 @@ def test_the_lockstep_sim_with_live_serves_every_channel_with_the_logs_schemas_a
         run.join(TIMEOUT_S)
     assert not run.is_alive() and result.get("rc") in (0, 1), result
     assert set(got) == topics(), f"no message on {sorted(topics() - set(got))}"
-    # The bytes are the run log's: the MCAP holds each message the viewer got (same topic, log
-    # time and CDR bytes; a config message, stamped with the latest time each had written, may differ
-    # in log time), and mcap_ros2 decodes it with the advertised schema.
+    # The bytes are the run log's: the MCAP holds messages the viewer got (same topic, log time and
+    # CDR bytes) on every channel, and mcap_ros2 decodes each with the advertised schema.
     logged = logged_messages(tmp_path / "run")
     for spec in channels.CHANNELS:
         decode = generate_dynamic(spec.schema_name, spec.schema_text)[spec.schema_name]
         for m in got[spec.topic]:
             decode(m.data)
         same = [m for m in got[spec.topic] if logged.get((spec.topic, m.log_time_ns)) == m.data]
-        assert same or spec.topic in CONFIG_TOPICS, f"{spec.topic}: none of {len(got[spec.topic])} messages is in the MCAP"
-        assert spec.topic not in CONFIG_TOPICS or any(m.data in logged.values() for m in got[spec.topic])
+        assert same, f"{spec.topic}: none of {len(got[spec.topic])} messages is in the MCAP"
     frames = {decode_frame(spec, got[spec.topic][-1].data) for spec in channels.CHANNELS} - {None}
     assert frames <= {"map", "base_link", "laser", ""}, frames  # REP-105's names
-
-
-CONFIG_TOPICS = {"/tf_static", "/plan", "/goal_pose"}
 
 
 def logged_messages(run_dir: Path) -> dict[tuple[str, int], bytes]:
