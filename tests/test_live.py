@@ -18,8 +18,8 @@ from mcap_ros2._dynamic import generate_dynamic
 
 from onboard import channels
 from onboard.cli import main
-from onboard.config import ConfigError, config_from_dict, load_config
-from onboard.live import LiveUnavailable, LiveView
+from onboard.config import ConfigError, LiveSection, config_from_dict, load_config
+from onboard.live import LiveUnavailable, LiveView, start_live
 from onboard.live_client import ConnectionClosed, FoxgloveClient, Message
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -216,11 +216,12 @@ def test_without_a_run_folder_the_live_view_still_gets_the_records(tmp_path, mon
     world = load_world(cfg)
     controller, _ = build_controller(cfg)
     run_log = RunLog.records_only(cfg.log)
-    with LiveView("127.0.0.1", 0) as live, FoxgloveClient.connect("127.0.0.1", live.port) as client:
+    live = start_live(LiveSection(enabled=True, port=0), run_log)  # as the robot's CLI does
+    assert live is not None
+    with live, FoxgloveClient.connect("127.0.0.1", live.port) as client:
         wanted = {cid for cid, c in client.wait_for_channels(topics()).items() if c["topic"] in {"/ackermann_cmd", "/cfu/rollouts"}}
         client.subscribe(wanted)
         assert live.wait_for_viewer(TIMEOUT_S, settle_s=0.2)
-        run_log.subscribe(live.offer)
         sim = LockstepSim(cfg, controller, world.grid, world.mission, 0.02, run_log)
         try:
             sim.run(3.0)
