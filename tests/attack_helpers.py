@@ -89,9 +89,15 @@ def run_attack(cfg, hooks: Callable | None, fault: str, t_fault_s: float = T_FAU
                         after_detect, sim.plant.collided, brake)
     table = os.environ.get("CFU_ATTACK_TABLE")
     if table:
+        # from the fault (and from the brake) to where the car first stood still after the brake
+        stop_t = None if brake is None else next((t for (t, _, _, _, v) in traj if t >= brake["t"] and abs(v) < 0.01), None)
+        to_stop = None if stop_t is None else [(x, y) for (t, x, y, _, _) in traj if t_fault_s <= t <= stop_t]
+        to_stop_m = None if to_stop is None else sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(to_stop, to_stop[1:]))
         with open(table, "a") as f:
             f.write(json.dumps({"test": os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0], "fault": fault,
                                 "detect_s": out.detect_s, "after_fault_m": round(out.travelled_after_fault_m, 3),
                                 "after_brake_m": None if after_detect is None else round(after_detect, 3),
+                                "fault_to_stop_m": None if to_stop_m is None else round(to_stop_m, 3),
+                                "stop_s": None if stop_t is None else round(stop_t - t_fault_s, 3),
                                 "reason": None if brake is None else brake["reason"], "collided": out.collided}) + "\n")
     return out
