@@ -62,6 +62,9 @@ def _first_fault(run_dir: Path) -> str:
 
     try:
         records = read_log(run_dir)
+    except IsADirectoryError:  # a checkout from before the MCAP log (--compare): its read_log takes the file
+        link = run_dir / "run.jsonl"
+        records = read_log(link.resolve()) if link.exists() else []
     except FileNotFoundError:
         return ""
     t0, armed_once = None, False
