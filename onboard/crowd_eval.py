@@ -41,6 +41,7 @@ from cfu.crowd import ContactMonitor, RobotState, crossing_task, make_crowd
 from cfu.evaluation.common import EVAL_SEED, ResultStore
 from cfu.evaluation.paired import paired_counts
 from cfu.mission import Mission
+from cfu.parallel import Parallel
 
 from .lockstep import LockstepSim
 from .planner import build_controller
@@ -242,10 +243,12 @@ def _plot_contacts(folder: Path, row: dict) -> int:
     return n
 
 
-def run_crowd(cfg: CrowdEvalConfig, out: Path, workers: int | None = 1, backend: str = "local", ray_address: str | None = None) -> tuple[list[str], dict]:
-    """Run (or resume) the episodes; returns the run's keys and its summary (also written)."""
-    from cfu.parallel import map_unordered
+def run_crowd(cfg: CrowdEvalConfig, out: Path, parallel: Parallel | None = None) -> tuple[list[str], dict]:
+    """Run (or resume) the episodes (``parallel``: where; default one at a time in this process);
+    returns the run's keys and its summary (also written)."""
     from cfu.progress import progress
+
+    parallel = Parallel(workers=1) if parallel is None else parallel
 
     folder = Path(out) / "crowd"
     store = ResultStore(folder / "rows.jsonl")
@@ -254,7 +257,7 @@ def run_crowd(cfg: CrowdEvalConfig, out: Path, workers: int | None = 1, backend:
     todo = [it for it in items if not store.done(cfg.key(it), cfg.settings())]
     print(f"crowd: {len(items)} episodes, {len(items) - len(todo)} done, {len(todo)} to run")
     done = 0
-    for _, row in progress(map_unordered(_episode_job, [(cfg, it) for it in todo], workers, backend, ray_address),
+    for _, row in progress(parallel.map(_episode_job, [(cfg, it) for it in todo]),
                            desc="crowd", total=len(todo), disable=False):
         if "_plot" in row:
             try:

@@ -329,7 +329,7 @@ def run_crowd_experiment(args) -> None:
                           blind=not args.no_blind, time_limit_s=args.time_limit, max_speed_mps=args.max_speed, budget=args.budget,
                           density_per_m2=args.density, plots=not args.no_plots)
     parallel = Parallel.from_args(args)
-    run_crowd(cfg, args.out, parallel.workers, parallel.backend, parallel.ray_address)
+    run_crowd(cfg, args.out, parallel)
     print((args.out / "crowd" / "table.md").read_text())
 
 
