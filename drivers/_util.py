@@ -14,12 +14,23 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, Generic, Optional, TypeVar
 
-__all__ = ["RateLimitedLogger", "Fanout", "VirtualClock", "name_os_thread"]
+__all__ = ["RateLimitedLogger", "Fanout", "VirtualClock", "name_os_thread", "settle_future"]
 
 T = TypeVar("T")
 
 _PR_SET_NAME = 15
 _libc = None
+
+
+def settle_future(fut: asyncio.Future, result: Any, exc: BaseException | None) -> None:
+    """Set ``fut``'s result or exception unless it is already done (cancelled by a waiter that gave
+    up): the event loop's end of ``loop.call_soon_threadsafe`` from a worker thread."""
+    if fut.done():
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
 
 
 def name_os_thread() -> None:

@@ -51,6 +51,8 @@ from typing import Any, Protocol, cast
 
 import numpy as np
 
+from drivers._util import settle_future
+
 from .config import OperatorSection
 
 __all__ = ["CommandServer", "CommandError", "default_socket_path", "send_command", "read_route_file", "parse_request", "route_points", "MAX_WAYPOINTS"]
@@ -475,7 +477,7 @@ class CommandServer:
             except BaseException as e:  # noqa: BLE001 - handed to the awaiting coroutine
                 res, exc = None, e
             try:
-                loop.call_soon_threadsafe(_settle, fut, res, exc)
+                loop.call_soon_threadsafe(settle_future, fut, res, exc)
             except RuntimeError:  # the loop is gone (the service stopped meanwhile)
                 pass
 
@@ -552,14 +554,6 @@ def send_command(path: str | Path, request: dict, timeout_s: float = 30.0) -> di
     except json.JSONDecodeError as exc:
         raise CommandError(f"{path}: unreadable reply {buf[:200]!r}") from exc
 
-
-def _settle(fut: asyncio.Future, result, exc) -> None:
-    if fut.done():
-        return
-    if exc is not None:
-        fut.set_exception(exc)
-    else:
-        fut.set_result(result)
 
 
 def replan_route(planner, pose, goal, obstacles) -> np.ndarray:

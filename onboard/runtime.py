@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers._util import name_os_thread
+from drivers._util import name_os_thread, settle_future
 
 from .channels import VIEW_KEY, cycle_view
 from .config import RobotConfig
@@ -259,9 +259,9 @@ class _Worker:
             try:
                 res = fn(*args)
             except BaseException as exc:  # noqa: BLE001 - handed to the awaiting coroutine
-                loop.call_soon_threadsafe(_settle, fut, None, exc)
+                loop.call_soon_threadsafe(settle_future, fut, None, exc)
             else:
-                loop.call_soon_threadsafe(_settle, fut, res, None)
+                loop.call_soon_threadsafe(settle_future, fut, res, None)
 
     def run(self, fn: Callable, *args) -> asyncio.Future:
         loop = asyncio.get_running_loop()
@@ -335,14 +335,6 @@ class _DaemonExecutor(concurrent.futures.ThreadPoolExecutor):
         for _ in range(workers):
             self._jobs.put(None)
 
-
-def _settle(fut: asyncio.Future, result, exc) -> None:
-    if fut.done():
-        return
-    if exc is not None:
-        fut.set_exception(exc)
-    else:
-        fut.set_result(result)
 
 
 class Runtime:
