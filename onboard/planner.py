@@ -197,7 +197,11 @@ class Planner:
         self.controller.reset()
 
     def close(self) -> None:
-        """Nothing to release in-process (:class:`onboard.planproc.PlanProcess` stops its process)."""
+        """Release the controller's background threads (its prefetched random draws; a
+        :class:`onboard.planproc.PlanProcess` stops its process instead)."""
+        close = getattr(self.controller, "close", None)
+        if close is not None:
+            close()
 
     def cpu_time_s(self) -> float:
         """CPU time used outside this process: none (a :class:`onboard.planproc.PlanProcess` has its own)."""
