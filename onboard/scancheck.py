@@ -32,7 +32,8 @@ the robot's pose at the mid-time composed with ``lidar.mount``) and compares per
   The verdict waits (``steady`` false) while the velocity changes by more than 1 m/s or the yaw
   rate by more than 0.7 rad/s between the scans: the timing hypotheses are first-order;
 * **lost structure**: bins where the prediction has a wall within ``max_range_m`` (every
-  neighbour) and the new scan has no return at all (``lidar dark sector``), or its return lies
+  neighbour) and the new scan has beams there but no return at all (``lidar dark sector``; a
+  scanner with less than 360 deg has no sector behind it to go dark), or its return lies
   more than ``wall_lost_margin_m`` beyond the prediction and both neighbours (``lidar walls lost``:
   the scan sees through walls that were there 0.1 s ago). Either trips at ``lost_fraction`` of the
   predicted bins and at least ``lost_min_deg`` of bins; people uncover a few bins at their edges
@@ -228,6 +229,8 @@ class ScanMotionCheck:
         np.minimum.at(q, b[near], r[near])
         q_any = np.full(BINS, np.inf, np.float32)
         np.minimum.at(q_any, b[returned], r[returned])
+        beams = np.zeros(BINS, bool)  # bearings this scanner has beams at (an S2: all; a 180-degree one: half)
+        beams[b] = True
         q[q < STRUCTURE_MIN_M] = np.inf
         # The prediction under each hypothesis h: the reference's points in the frame D_h.
         nc = len(pose_hyp)  # rows: the pose's hypotheses, "no motion", the alternatives
@@ -252,7 +255,7 @@ class ScanMotionCheck:
         # Lost structure under D: a wall predicted in the bin and both neighbours.
         walls = np.all((neigh[:, 0] <= self.max_range_m) & (neigh[:, 0] >= STRUCTURE_MIN_M), axis=0)
         n_walls = int(walls.sum())
-        dark = int((walls & ~np.isfinite(q_any)).sum())
+        dark = int((walls & beams & ~np.isfinite(q_any)).sum())  # no beams there is no sector gone dark
         beyond = int((walls & np.isfinite(q_any) & (q_any > neigh[:, 0].max(axis=0) + self.wall_lost_margin_m)).sum())
         gain = (matched[nc:] - consistent) / max(paired, 1)
         best = int(np.argmax(gain))

@@ -196,3 +196,28 @@ def test_unit_a_stuck_scan_the_pose_s_motion_and_a_stale_pose():
     def stopped(t):
         return pose_at(min(t, 0.25))
     assert chk.check(*_room_scan(0.3), 0.3, 0.1, stopped) is None and chk.uncovered == 1
+
+
+def _corridor_scan(x_m: float, fov_deg: float = 180.0, n: int = 720, half_width_m: float = 0.5):
+    """Ranges (n,) from (x_m, 0) in a corridor along x (walls at y = +-half_width_m), over a field of
+    view centred ahead (a 180-degree scanner's beams cover the front half only)."""
+    half = np.radians(fov_deg) / 2
+    a = np.linspace(-half, half, n, endpoint=fov_deg < 360.0)
+    s = np.sin(a)
+    with np.errstate(divide="ignore"):
+        r = np.where(np.abs(s) > 1e-9, half_width_m / np.abs(s), np.inf)
+    return r.astype(np.float32), (a % (2 * np.pi)).astype(np.float32)
+
+
+def test_unit_bearings_without_beams_are_not_a_dark_sector():
+    # A 5 Hz 180-degree scanner (a recording's, cfu-onboard replay BAG) at 1.5 m/s, 0.5 m from both
+    # walls: the walls it saw beside it are behind it a scan later, where it has no beams. That is
+    # no sector gone dark (before: 'lidar dark sector', 59 bins, at the second scan); a sector of
+    # its own beams that reads no return still is.
+    chk, pose_at = _check(), _pose_at(1.5)
+    for k in range(5):
+        t = 0.2 * k
+        assert chk.check(*_corridor_scan(1.5 * t), t, 0.2, pose_at) is None, (k, chk.stats)
+    r, a = _corridor_scan(1.5 * 1.0)
+    ahead = np.abs(((a + np.pi) % (2 * np.pi)) - np.pi) <= np.radians(60)
+    assert chk.check(np.where(ahead, np.inf, r).astype(np.float32), a, 1.0, 0.2, pose_at) == "lidar dark sector"
