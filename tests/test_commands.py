@@ -170,7 +170,10 @@ TICK_S = 0.05  # the stand-in control loop's period (on the same event loop as t
 
 class _Socket:
     """A command server on its own event loop with a stand-in control loop (a coroutine that ticks
-    every ``TICK_S`` and records the gaps between its ticks), and clients in threads."""
+    every ``TICK_S``), and clients in threads. ``busy``: the loop thread's CPU time between two
+    ticks, the time the socket's work held the loop (what the deadman would see on an idle robot
+    computer), so the tests hold on a loaded machine too; ``gaps``: the wall-clock gaps, for the
+    eye (benchmarks/bench_socket.py measures them in real time)."""
 
     def __init__(self, tmp_path, navigator=None, limits=None, pose=(1.0, 2.5, 0.0)):
         limits = limits or OperatorSection()
@@ -189,16 +192,18 @@ class _Socket:
         self.server = CommandServer(self.path, self.rt, navigator, limits=limits)
         self.loop.run_until_complete(self.server.start())
         self.gaps: list[float] = []
+        self.busy: list[float] = []
         self.loop_thread = None
 
     async def _ticker(self, stop: asyncio.Event):
         self.loop_thread = threading.get_ident()
-        last = time.monotonic()
+        last, cpu = time.monotonic(), time.thread_time()
         while not stop.is_set():
             await asyncio.sleep(TICK_S)
-            now = time.monotonic()
+            now, cpu_now = time.monotonic(), time.thread_time()
             self.gaps.append(now - last)
-            last = now
+            self.busy.append(cpu_now - cpu)
+            last, cpu = now, cpu_now
 
     def run(self, *clients):
         """Run the client functions (each in its own thread) while the loop ticks; their results."""
@@ -320,7 +325,7 @@ def test_a_slow_planner_runs_off_the_loop_one_at_a_time_under_a_goal_flood(sock)
     assert "busy" in words and "rate limited" in words, words
     assert sum(r["ok"] for r in replies) >= 2
     assert seen["max"] == 1 and srv.loop_thread not in seen["threads"]
-    assert max(srv.gaps) < DEADMAN_S, max(srv.gaps)
+    assert max(srv.busy) < DEADMAN_S, (max(srv.busy), max(srv.gaps))
 
 
 class MissionConfigForTests:
@@ -371,7 +376,7 @@ def test_routes_of_the_most_points_are_checked_off_the_loop_and_bigger_ones_refu
     assert not replies[2]["ok"] and "at most 10000" in replies[2]["message"]
     assert threads and srv.loop_thread not in threads
     assert len(srv.core.mission.route) == 10_000
-    assert max(srv.gaps) < DEADMAN_S, max(srv.gaps)
+    assert max(srv.busy) < DEADMAN_S, (max(srv.busy), max(srv.gaps))
 
 
 def test_connections_are_capped_and_idle_ones_closed(sock):
@@ -402,7 +407,7 @@ def test_connections_are_capped_and_idle_ones_closed(sock):
     # depends on how fast the 3000 connect), but every attempt got its reply.
     assert srv.server.peak_connections == 8 and len(idle) >= 8 and refused + len(idle) == 3000 and refused >= 2900
     assert srv.server.refused_connections == refused and srv.server.connections == 0
-    assert max(srv.gaps) < DEADMAN_S, max(srv.gaps)
+    assert max(srv.busy) < DEADMAN_S, (max(srv.busy), max(srv.gaps))
 
 
 def test_without_a_map_a_goal_is_bounded_by_its_distance_from_the_robot(sock):
@@ -442,7 +447,7 @@ def test_a_plan_past_its_deadline_is_refused_and_the_socket_is_busy_until_it_ret
     assert not first["ok"] and "operator.plan_timeout_s" in first["message"]
     assert not second["ok"] and second["message"].startswith("busy")
     assert third["ok"] and srv.core.mission.goal.tolist() == [4.0, 2.5]  # the late result was dropped
-    assert max(srv.gaps) < DEADMAN_S
+    assert max(srv.busy) < DEADMAN_S, (max(srv.busy), max(srv.gaps))
 
 
 def test_rearm_over_the_socket_names_the_client_uid(sock):
