@@ -243,6 +243,14 @@ class SafetySupervisor:
         return Command(self._last_steer, 0.0, brake=True, reason=reason)
 
 
+def _survive(fn: Callable[[], object], what: str) -> None:
+    """Call ``fn``, logging instead of raising: the deadman must survive a failing actuator."""
+    try:
+        fn()
+    except Exception:  # noqa: BLE001 - logged, never raised
+        log.exception(what)
+
+
 class Deadman:
     """Calls ``on_trip`` when :meth:`feed` has not been called for ``timeout_s``, and again every
     ``repeat_s`` while the stall lasts (a motor controller releases a brake it is not told again
@@ -323,10 +331,7 @@ class Deadman:
             if self.on_refresh is not None and now_s - self._last_refresh >= self.refresh_s - 1e-9:
                 self._last_refresh = now_s
                 self.refreshes += 1
-                try:
-                    self.on_refresh()
-                except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
-                    log.exception("deadman refresh failed")
+                _survive(self.on_refresh, "deadman refresh failed")
             return False
         if not self._tripped:
             self._tripped = True
@@ -337,10 +342,7 @@ class Deadman:
             return False
         self._last_call = now_s
         self.calls += 1
-        try:
-            self.on_trip()
-        except Exception:  # noqa: BLE001 - the deadman must survive a failing actuator
-            log.exception("deadman brake failed")
+        _survive(self.on_trip, "deadman brake failed")
         return True
 
     def next_due(self, now_s: float) -> float:
