@@ -342,7 +342,8 @@ class ControlCore:
         fault = self.lidar_check.check(scan.ranges_m, self.poses.latest)
         if not fault and self.scan_motion_check is not None:
             mid_s = scan.stamp_s - 0.5 * scan.duration_s
-            fault = self.scan_motion_check.check(scan.ranges_m, scan.angles_rad, mid_s, scan.duration_s, self.poses.at)
+            people = None if self.tracker is None else self.tracker.every(mid_s)
+            fault = self.scan_motion_check.check(scan.ranges_m, scan.angles_rad, mid_s, scan.duration_s, self.poses.at, people)
             if fault and fault not in self.safety.faults:
                 log.warning("%s: scan %d against the pose: %s", fault, scan.sequence, self.scan_motion_check.stats)
         if fault:

@@ -29,6 +29,12 @@ the robot's pose at the mid-time composed with ``lidar.mount``) and compares per
   absolute residual, keeps people out of it: a person moving across the scan mismatches every
   hypothesis alike, and the walls decide; and the winner must explain ``EXPLAINED_FRACTION`` of
   what the pose's motion leaves unmatched (a dense crowd walking one way leaves most of it).
+  Where the people tracker runs, the bearings of its tracks (each disc, at both scans' times, with
+  ``PEOPLE_MARGIN_M``) are left out of every test: a dense crowd that walks one way could otherwise
+  follow an alternative hypothesis in enough bins (the crowd evaluation's non-reactive crossings at
+  0.2-0.3 people per m^2 latched ``lidar motion mismatch`` at a standing robot), and a person who
+  steps aside uncovers the wall behind them (``lidar walls lost``). The tracker drops segments too
+  big or flat to be a person, so a wall that moves with a lying sensor is never masked;
   The verdict waits (``steady`` false) while the velocity changes by more than 1 m/s or the yaw
   rate by more than 0.7 rad/s between the scans: the timing hypotheses are first-order;
 * **lost structure**: bins where the prediction has a wall within ``max_range_m`` (every
@@ -109,6 +115,9 @@ REF_HOLD_S = 0.15
 #: it matches "no motion"; at the window, nearer than the S2's 5 cm, it reads no return) or the
 #: robot's own cover, not the structure that the pose's motion must explain.
 STRUCTURE_MIN_M = 0.5
+#: A tracked person's bearings are masked out to their disc's radius, their position's 2 sigma and
+#: this (the disc's edge beams and the person's motion within a scan's timing error).
+PEOPLE_MARGIN_M = 0.25
 
 
 class ScanMotionCheck:
@@ -164,11 +173,13 @@ class ScanMotionCheck:
         return (((angles_rad + np.float32(np.pi)) * np.float32(BINS / (2 * np.pi))).astype(np.int32)) % BINS
 
     def check(self, ranges_m: np.ndarray, angles_rad: np.ndarray, mid_s: float, duration_s: float,
-              pose_at: Callable[[float], StampedPose | None]) -> str | None:
+              pose_at: Callable[[float], StampedPose | None], people: np.ndarray | None = None) -> str | None:
         """The fault name (``lidar dark sector``, ``lidar walls lost``, ``lidar frozen``,
         ``lidar motion mismatch``) for a scan (``(N,)`` ranges and CCW angles, sensor frame) whose
         mid-time is ``mid_s``, or None. ``pose_at(t)``: the robot's pose at ``t`` (the pose buffer's
-        interpolation), at the mid-time and half a scan either side (the velocity)."""
+        interpolation), at the mid-time and half a scan either side (the velocity). ``people``: the
+        tracker's tracks ``(M, 7)`` at ``mid_s`` (map frame, :data:`cfu.moving.TRACK_COLUMNS`),
+        whose bearings no test uses (the module docstring)."""
         r = np.asarray(ranges_m, dtype=np.float32)
         a = np.asarray(angles_rad, dtype=np.float32)
         h = 0.5 * duration_s if duration_s > 0.0 else 0.05
@@ -206,7 +217,8 @@ class ScanMotionCheck:
                                            compose_pose(np.broadcast_to(d, late.shape), late)])
                 # "no motion" is an alternative only when every hypothesis of the pose moved more than its noise
                 moved = bool(np.all((np.hypot(pose_hyp[:, 0], pose_hyp[:, 1]) >= 2.0 * self.tol_m) | (np.abs(pose_hyp[:, 2]) >= 2.0 * POSE_YAW_TOL_RAD)))
-                fault = self._compare(ref[2], d, pose_hyp, r, a, returned, near, steady, moved)
+                masked = self._people_bins(people, sensor, mid_s - ref[0])
+                fault = self._compare(ref[2], d, pose_hyp, r, a, returned, near, steady, moved, masked)
                 if fault == "lidar motion mismatch" and yaw_rate > TURNING_RADPS:
                     self.turning_mismatches += 1  # turning: no verdict (the stamps' timing, see TURNING_RADPS)
                     fault = None
@@ -221,12 +233,37 @@ class ScanMotionCheck:
             self._ref = (mid_s, sensor, pts, vel)
         return fault
 
+    @classmethod
+    def _people_bins(cls, people: np.ndarray | None, sensor: np.ndarray, dt_s: float) -> np.ndarray | None:
+        """``(BINS,)`` True at the bearings (from the new sensor pose) of each track's disc, where it
+        is now and where it was ``dt_s`` earlier; None without tracks."""
+        if people is None or len(people) == 0:
+            return None
+        tr = np.asarray(people, np.float64)
+        tr = tr[np.all(np.isfinite(tr), axis=1)]
+        if len(tr) == 0:
+            return None
+        centres = np.concatenate([tr[:, :2], tr[:, :2] - tr[:, 2:4] * dt_s])
+        reach = np.tile(tr[:, 6] + 2.0 * tr[:, 4] + PEOPLE_MARGIN_M, 2)
+        dx, dy = centres[:, 0] - sensor[0], centres[:, 1] - sensor[1]
+        rho = np.hypot(dx, dy)
+        bearing = np.arctan2(dy, dx) - sensor[2]
+        half = np.arcsin(np.clip(reach / np.maximum(rho, 1e-9), 0.0, 1.0))  # a disc over the sensor: every bearing
+        lo = np.floor((bearing - half + np.pi) * (BINS / (2 * np.pi))).astype(np.int64)
+        hi = np.floor((bearing + half + np.pi) * (BINS / (2 * np.pi))).astype(np.int64)
+        mask = np.zeros(BINS, bool)
+        for first, last in zip(lo, hi):
+            mask[np.arange(first, last + 1) % BINS] = True
+        return mask
+
     def _compare(self, ref_pts: np.ndarray, d: np.ndarray, pose_hyp: np.ndarray, r, a, returned, near, steady: bool,
-                 moved: bool) -> str | None:
+                 moved: bool, masked: np.ndarray | None = None) -> str | None:
         # The new scan per bin: its nearest compared return, and whether the bin has any return.
         b = self._bin(a)
         q = np.full(BINS, np.inf, np.float32)
         np.minimum.at(q, b[near], r[near])
+        if masked is not None:
+            q[masked] = np.inf  # people's bearings: neither matched nor paired
         q_any = np.full(BINS, np.inf, np.float32)
         np.minimum.at(q_any, b[returned], r[returned])
         beams = np.zeros(BINS, bool)  # bearings this scanner has beams at (an S2: all; a 180-degree one: half)
@@ -247,20 +284,26 @@ class ScanMotionCheck:
         neigh = np.stack([np.roll(pred, 1, axis=1), pred, np.roll(pred, -1, axis=1)])  # (3, H, BINS)
         with np.errstate(invalid="ignore"):
             err = np.min(np.abs(neigh - q[None, None, :]), axis=0)  # (H, BINS); inf where either side is empty
-        matched = (err <= self.tol_m + TOL_PER_M * q).sum(axis=1)
+        ok = err <= self.tol_m + TOL_PER_M * q
+        if masked is not None:
+            ok[:, masked] = False  # (a bin with no return "matches" any prediction: not these)
+        matched = ok.sum(axis=1)
         paired = int((np.isfinite(q) & np.isfinite(pred[0])).sum())
         # "No motion" is an alternative only when the pose moved more than its noise: nearer, it is the
         # pose's own hypothesis (and it would win on sampling alone: the same beams in the same bins).
         consistent = int(matched[:nc + (not moved)].max())
         # Lost structure under D: a wall predicted in the bin and both neighbours.
         walls = np.all((neigh[:, 0] <= self.max_range_m) & (neigh[:, 0] >= STRUCTURE_MIN_M), axis=0)
+        if masked is not None:
+            walls &= ~masked  # what a person hid or uncovers is no lost structure
         n_walls = int(walls.sum())
         dark = int((walls & beams & ~np.isfinite(q_any)).sum())  # no beams there is no sector gone dark
         beyond = int((walls & np.isfinite(q_any) & (q_any > neigh[:, 0].max(axis=0) + self.wall_lost_margin_m)).sum())
         gain = (matched[nc:] - consistent) / max(paired, 1)
         best = int(np.argmax(gain))
         self.stats = {"paired": paired, "matched_D": consistent, "matched_still": int(matched[nc]), "gain": float(gain[best]),
-                      "best": best, "walls": n_walls, "dark": dark, "beyond": beyond, "steady": steady}
+                      "best": best, "walls": n_walls, "dark": dark, "beyond": beyond, "steady": steady,
+                      "masked": 0 if masked is None else int(masked.sum())}
         lost = max(self.lost_min_bins, self.lost_fraction * n_walls)
         if dark >= lost:
             return "lidar dark sector"

@@ -10,6 +10,7 @@ and the dark front half give no fault at all and the car hits the block about 2 
 (issue 28's table); the exact frozen scan takes the plausibility check's 3 identical scans.
 """
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -221,3 +222,43 @@ def test_unit_bearings_without_beams_are_not_a_dark_sector():
     r, a = _corridor_scan(1.5 * 1.0)
     ahead = np.abs(((a + np.pi) % (2 * np.pi)) - np.pi) <= np.radians(60)
     assert chk.check(np.where(ahead, np.inf, r).astype(np.float32), a, 1.0, 0.2, pose_at) == "lidar dark sector"
+
+
+def _ring(t_s: float, n: int = 6, radius_m: float = 1.0, speed_mps: float = 1.0):
+    """``n`` people on a ring around the origin, all walking +x at ``speed_mps``: discs (x, y, r)."""
+    return [(radius_m * math.cos(2 * math.pi * i / n) + speed_mps * t_s, radius_m * math.sin(2 * math.pi * i / n), 0.3) for i in range(n)]
+
+
+def _tracks(people, speed_mps: float = 1.0) -> np.ndarray:
+    return np.array([[x, y, speed_mps, 0.0, 0.05, 0.1, r] for x, y, r in people], np.float32)
+
+
+def test_unit_a_crowd_walking_one_way_past_a_standing_robot_is_no_motion_mismatch_when_tracked():
+    # Six people 1 m around a standing robot, all walking one way at 1 m/s: the alternative "moved
+    # 0.1 m" follows them in enough bins to latch (found in the crowd evaluation at 0.24 people/m^2,
+    # 34 s into a crossing). With the tracker's tracks their bearings are left out: the walls decide.
+    verdicts = {}
+    for tracked in (False, True):
+        chk, pose_at = _check(), _pose_at(0.0)
+        out = []
+        for k in range(10):
+            t = 0.1 * k
+            people = _ring(t)
+            out.append(chk.check(*_room_scan(0.0, people), t, 0.1, pose_at, _tracks(people) if tracked else None))
+        verdicts[tracked] = out
+    assert "lidar motion mismatch" in verdicts[False]
+    assert verdicts[True] == [None] * 10
+
+
+def test_unit_a_scene_that_turns_still_latches_with_people_tracked():
+    # The walls turn 6 degrees a scan while the pose stands; two tracked people mask their bearings,
+    # the rest of the room still shows the turn.
+    chk, pose_at = _check(), _pose_at(0.0)
+    people = [(1.5, 1.0, 0.25), (-2.0, -1.0, 0.25)]
+    out = []
+    for k in range(4):
+        r, a = _room_scan(0.0, people)
+        out.append(chk.check(r, (a + np.float32(math.radians(6.0) * k)) % np.float32(2 * np.pi), 0.1 * k, 0.1, pose_at,
+                             _tracks(people, 0.0)))
+    assert "lidar motion mismatch" in out, (out, chk.stats)
+    assert chk.stats["masked"] > 0
