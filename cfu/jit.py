@@ -75,7 +75,8 @@ def describe() -> str:
     """One line for benchmarks and logs: which path runs, and numba's version and threads."""
     if not _enabled:
         return f"numpy path ({REASON or 'switched off'})"
-    return f"numba {_numba.__version__} (threading layer {_numba.config.THREADING_LAYER}, {_numba.get_num_threads()} threads)"
+    layer = getattr(_numba.config, "THREADING_LAYER", "default")
+    return f"numba {_numba.__version__} (threading layer {layer}, {_numba.get_num_threads()} threads)"
 
 
 def njit(*args: Any, **kwargs: Any) -> Any:
@@ -90,7 +91,4 @@ def njit(*args: Any, **kwargs: Any) -> Any:
     return lambda f: f
 
 
-if AVAILABLE:
-    prange = _numba.prange
-else:
-    prange = range
+prange: Any = _numba.prange if AVAILABLE else range
