@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Controller cycle times against a peer: our MPPI and CFU-MPPI (the shipped model) and pytorch-mppi
-(from the package index) on the same bicycle dynamics, cost terms, K and T = 12 (the paper's 1.2 s).
+(from the package index) on the same bicycle dynamics, cost terms, K and T (12 by default, the paper's 1.2 s; the robot's 20: --horizon-s 2.0).
 
-    python benchmarks/bench_controllers.py [--iters 200] [--threads 1,2] [--json out.json]
+    python benchmarks/bench_controllers.py [--iters 200] [--threads 1,2] [--horizon-s 1.2] [--json out.json]
 
 Every measurement runs in its own fresh process, one thread setting at a time: on a busy 2-core
 machine torch's and onnxruntime's thread pools spin against each other when they share a process
@@ -10,6 +10,15 @@ machine torch's and onnxruntime's thread pools spin against each other when they
 setting. pytorch-mppi's cost is per step, so it gets the same distance, footprint-occupancy,
 collision penalty and terminal terms but no early exit (its interface cannot see a rollout's
 history); its "disc" row is the cheap two-disc obstacle cost, a machine calibration.
+
+Every row also gives nanoseconds per sample-step: its p50 / (K x T). For the "ours-rollout-critics"
+row that is the issue's figure: the rollout of K clamped control sequences plus the critics on
+them (``cfu.dynamics.rollout`` and the cycle's ``TrajectoryCost``, exactly the calls of the MPPI
+refinement, without the noise draw and the weighted update). For the controllers it is the whole
+command over the same K x T (noise, update, sampler included), so the peer's figure is an upper
+bound of its rollout + costs.
+
+    python benchmarks/bench_controllers.py --iters 30 --threads 1 --ks 2048 --horizon-s 2.0   # the robot's K and T
 """
 
 import argparse
@@ -24,10 +33,12 @@ from common import dump, machine, stats, timeit  # noqa: E402
 
 from cfu.controllers import ControllerConfig, make_controller  # noqa: E402
 from cfu.costs import FootprintTable  # noqa: E402
+from cfu.dynamics import rollout  # noqa: E402
 from cfu.envs import BarnSettings, generate_barn_env  # noqa: E402
 from cfu.inference import SessionConfig, load_sampler  # noqa: E402
 from cfu.machine import in_fresh_process  # noqa: E402
 from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan  # noqa: E402
+from cfu.samplers import SampleRequest  # noqa: E402
 
 
 def scene():
@@ -112,13 +123,34 @@ def pytorch_mppi_disc_cycle(k: int, threads: int):
     return lambda: m.command(state)
 
 
+def rollout_critics_cycle(lm, goal, cfg: ControllerConfig, k: int):
+    """The refinement's rollout + critics alone: K clamped perturbed control sequences (drawn
+    once) rolled out from the robot's state and scored by this cycle's critics."""
+    ctrl = make_controller("mppi", cfg, seed=0)
+    cost = ctrl.cost_function(goal, lm)
+    speed = 1.5
+    controls = ctrl.perturb.sample(SampleRequest(speed, cfg.dt_s, cfg.steps, lm), k, np.random.default_rng(0)).controls
+    state0 = np.array([0.0, 0.0, 0.0, speed], np.float32)
+    return lambda: cost(rollout(state0, controls, cfg.dt_s, cfg.vehicle, clamped=True))
+
+
+def ns_per_sample_step(p50_ms: float, k: int, steps: int) -> float:
+    """A p50 [ms] spread over ``k`` samples of ``steps`` steps: nanoseconds per sample-step."""
+    if k < 1 or steps < 1:
+        raise ValueError(f"k and steps must be >= 1, got k={k}, steps={steps}")
+    return round(p50_ms * 1e6 / (k * steps), 1)
+
+
 def _measure(job: tuple) -> dict:
-    """One row, in this (fresh) process: ``(kind, k, threads, iters, model)``."""
-    kind, k, threads, iters, model = job
+    """One row, in this (fresh) process: ``(kind, k, threads, iters, model, horizon_s)``."""
+    kind, k, threads, iters, model, horizon_s = job
     os.environ["OMP_NUM_THREADS"] = str(threads)
     lm, goal = scene()
-    cfg = ControllerConfig(budget=k)
-    if kind == "ours-mppi":
+    cfg = ControllerConfig(budget=k) if horizon_s is None else ControllerConfig(budget=k, horizon_s=horizon_s)
+    steps = 12 if kind == "pytorch-mppi-disc" else cfg.steps
+    if kind == "ours-rollout-critics":
+        fn = rollout_critics_cycle(lm, goal, cfg, k)
+    elif kind == "ours-mppi":
         c = make_controller("mppi", cfg, seed=0)
         fn = lambda: c.command(1.5, goal, lm)  # noqa: E731
     elif kind == "ours-cfu-mppi":
@@ -132,7 +164,8 @@ def _measure(job: tuple) -> dict:
     else:
         raise ValueError(kind)
     row = stats(timeit(fn, iters, warmup=10))
-    row.update(kind=kind, k=k, threads=threads, load_avg=[round(v, 2) for v in os.getloadavg()])
+    row.update(kind=kind, k=k, steps=steps, threads=threads, ns_per_sample_step=ns_per_sample_step(row["p50_ms"], k, steps),
+               load_avg=[round(v, 2) for v in os.getloadavg()])
     return row
 
 
@@ -150,20 +183,25 @@ def main() -> None:
     p.add_argument("--threads", default="1,2", help="intra-op thread settings (onnxruntime, torch), each in its own process")
     p.add_argument("--ks", default="128,1024,4096")
     p.add_argument("--model", default="", help="a sampler graph (default: the shipped one for the 12-step horizon)")
+    p.add_argument("--horizon-s", type=float, default=None, help="horizon [s] (default: ControllerConfig's, 1.2 s = 12 steps; the robot's 2.0 s = 20)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
     ks = [int(k) for k in args.ks.split(",")]
+    steps = (ControllerConfig() if args.horizon_s is None else ControllerConfig(horizon_s=args.horizon_s)).steps
     head = machine()
-    print(f"machine: {head['cpu']}, {head['cores']} cores, load {head['load_avg']}, threads {threads} (each in its own process)", flush=True)
+    print(f"machine: {head['cpu']}, {head['cores']} cores, load {head['load_avg']}, threads {threads} (each in its own process), "
+          f"T = {steps} steps", flush=True)
     rows = []
     for k in ks:
         for t in threads:
-            for kind in ("ours-mppi", "ours-cfu-mppi", "pytorch-mppi") + (("pytorch-mppi-disc",) if k == max(ks) else ()):
+            for kind in ("ours-rollout-critics", "ours-mppi", "ours-cfu-mppi", "pytorch-mppi") + (("pytorch-mppi-disc",) if k == max(ks) else ()):
                 iters = args.iters if kind.startswith("ours") else max(30, args.iters // 4)
-                rows.append(in_fresh_process(_measure_job, (kind, k, t, iters, args.model)))
-                print(f"  {kind:18s} K={k:5d} threads={t}: " + (f"p50 {rows[-1]['p50_ms']:.2f} ms, p99 {rows[-1]['p99_ms']:.2f} ms" if "p50_ms" in rows[-1] else rows[-1]["error"]), flush=True)
-    best = {}
+                rows.append(in_fresh_process(_measure_job, (kind, k, t, iters, args.model, args.horizon_s)))
+                r = rows[-1]
+                print(f"  {kind:20s} K={k:5d} threads={t}: " + (f"p50 {r['p50_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms, {r['ns_per_sample_step']:.0f} ns per sample-step "
+                      f"(T={r['steps']}), load {r['load_avg'][0]}" if "p50_ms" in r else r["error"]), flush=True)
+    best: dict[tuple[str, int], dict] = {}
     for r in rows:
         if "p50_ms" in r:
             key = (r["kind"], r["k"])
@@ -175,7 +213,12 @@ def main() -> None:
         if ours and peer:
             ratios[f"K{k}"] = {"peer_best_p50_over_ours_best_p50": round(peer["p50_ms"] / ours["p50_ms"], 2),
                                "peer_threads": peer["threads"], "ours_threads": ours["threads"]}
-    dump({"machine": head, "iters": args.iters, "horizon_steps": 12, "rows": rows, "ratio_to_peer_best": ratios}, args.json)
+    per_step = {f"K{k}": {kind: best[(kind, k)]["ns_per_sample_step"] for kind in ("ours-rollout-critics", "ours-mppi", "pytorch-mppi") if (kind, k) in best}
+                for k in ks}
+    for label, figures in per_step.items():
+        print(f"ns per sample-step at {label}, T={steps}: " + ", ".join(f"{kind} {v:.0f}" for kind, v in figures.items()), flush=True)
+    dump({"machine": head, "iters": args.iters, "horizon_steps": steps, "rows": rows, "ratio_to_peer_best": ratios,
+          "ns_per_sample_step_best": per_step}, args.json)
 
 
 if __name__ == "__main__":

@@ -439,8 +439,8 @@ class TrtEngineRunner:
             opt = min(hi, max(lo, ROBOT_K))
             for name, shape, _ in graph.inputs:
                 if None in shape:
-                    dims = lambda k: tuple(k if d is None else d for d in shape)  # noqa: E731
-                    profile.set_shape(name, dims(lo), dims(opt), dims(hi))
+                    lo_s, opt_s, hi_s = (tuple(k if d is None else d for d in shape) for k in (lo, opt, hi))
+                    profile.set_shape(name, lo_s, opt_s, hi_s)
             config.add_optimization_profile(profile)
         plan = builder.build_serialized_network(network, config)
         if plan is None:
@@ -539,12 +539,13 @@ def check_graph(graph: Graph, args: argparse.Namespace, cache_root: Path, cuda: 
     rows.append(base)
     paths: list[tuple[str, str, Callable[[], Runner]]] = [("cpu-ep-unoptimised", "fp32", lambda: cpu_runner(graph, 1, optimised=False))]
     if not args.cpu_only:
-        for precision in ("fp32", "fp16"):
-            fp16 = precision == "fp16"
-            paths.append(("ort-trt-ep", precision, lambda fp16=fp16, p=precision: ort_trt_runner(graph, fp16, cache_root / graph.name / p, args.ks)))
-        for precision in ("fp32", "fp16"):
-            fp16 = precision == "fp16"
-            paths.append(("trt-builder", precision, lambda fp16=fp16: _trt_runner(graph, fp16, args.ks, cuda, timing_cache)))
+        def ort_trt(precision: str) -> Callable[[], Runner]:
+            return lambda: ort_trt_runner(graph, precision == "fp16", cache_root / graph.name / precision, args.ks)
+
+        def trt_builder(precision: str) -> Callable[[], Runner]:
+            return lambda: _trt_runner(graph, precision == "fp16", args.ks, cuda, timing_cache)
+
+        paths += [("ort-trt-ep", p, ort_trt(p)) for p in ("fp32", "fp16")] + [("trt-builder", p, trt_builder(p)) for p in ("fp32", "fp16")]
     for path, precision, make in paths:
         row = Row(graph.name, path, precision)
         rows.append(row)

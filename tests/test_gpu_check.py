@@ -45,7 +45,7 @@ def test_every_shipped_graph_is_found_with_its_interface(graphs):
 
 def test_feeds_are_the_robots_and_fixed(gc, graphs):
     g = next(g for g in graphs.values() if g.is_sampler)
-    steps = dict((n, s) for n, s, _ in g.inputs)["uniforms"][0]
+    steps = {n: s for n, s, _ in g.inputs}["uniforms"][0]
     a, b, c = gc.build_feeds(g, 300), gc.build_feeds(g, 300), gc.build_feeds(g, 301)
     assert a.keys() == {"sdf", "uniforms", "jitter", "speed", "dt"}
     for name, arr in a.items():
@@ -169,3 +169,22 @@ def test_cpu_only_writes_the_report_with_every_graph(tmp_path, graphs):
     assert report["exit_status"] == 0 and report["gpus"] == []
     md = (tmp_path / "gpu_check.md").read_text()
     assert "| cpu-ep | fp32 |" in md and "K=64 p50 / p99 [ms]" in md
+
+
+def test_gpu_rows_without_the_libraries_are_skipped_with_the_reason(gc, graphs, tmp_path):
+    """The GPU paths on a machine whose onnxruntime has no TensorRT provider and no CUDA runtime:
+    each row says why it did not run, and a skip does not fail the check."""
+    import onnxruntime as ort
+
+    if "TensorrtExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has the TensorRT provider")
+    args = gc.parse_args(["--ks", "16,32", "--iters", "1", "--warmup", "0"])
+    lines = []
+    rows = gc.check_graph(graphs["field"], args, tmp_path, None, float("inf"), None, lines.append)
+    gpu = {(r.path, r.precision): r for r in rows if r.path in ("ort-trt-ep", "trt-builder")}
+    assert set(gpu) == {(p, q) for p in ("ort-trt-ep", "trt-builder") for q in ("fp32", "fp16")}
+    assert all("TensorrtExecutionProvider" in gpu["ort-trt-ep", q].skipped for q in ("fp32", "fp16"))
+    assert all("CUDA runtime" in gpu["trt-builder", q].skipped for q in ("fp32", "fp16"))
+    assert gc.exit_status(rows) == 0 and any("skipped" in ln for ln in lines)
+    late = gc.check_graph(graphs["field"], args, tmp_path, None, 0.0, None, lines.append)  # the time bound already spent
+    assert all("time budget" in r.skipped for r in late if r.path != "cpu-ep")
