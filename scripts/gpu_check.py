@@ -23,6 +23,7 @@ import argparse
 import ctypes
 import glob
 import json
+import logging
 import math
 import os
 import platform
@@ -169,7 +170,7 @@ def build_feeds(graph: Graph, k: int, seed: int = 0) -> dict[str, np.ndarray]:
     for name, shape, onnx_type in graph.inputs:
         dims = tuple(k if d is None else d for d in shape)
         if name == "sdf":
-            feeds[name] = scene_sdf(dims[-2:]).reshape(dims)
+            feeds[name] = scene_sdf((dims[-2], dims[-1])).reshape(dims)
         elif name == "uniforms":
             feeds[name] = rng.random(dims, dtype=F32)
         elif name == "jitter":
@@ -396,16 +397,46 @@ def ort_trt_runner(graph: Graph, fp16: bool, cache_dir: Path, ks: list[int]) -> 
     profile conventions (min/opt/max K) and an engine cache in ``cache_dir``."""
     import onnxruntime as ort
 
-    from cfu.inference import SessionConfig, make_session
+    from cfu.inference import ModelMismatch, SessionConfig, make_session
 
     if "TensorrtExecutionProvider" not in ort.get_available_providers():
         raise Skipped(f"onnxruntime {ort.__version__} has no TensorrtExecutionProvider (providers: {ort.get_available_providers()}; pip install onnxruntime-gpu)")
     cfg = SessionConfig(providers=("TensorrtExecutionProvider",), trt_fp16=fp16, trt_engine_cache_dir=str(cache_dir),
                         min_k=min(ks), opt_k=min(max(ks), max(min(ks), ROBOT_K)), max_k=max(ks))
-    info = make_session(graph.path, cfg)
+    # make_session logs why a provider failed and then refuses (only this provider was offered):
+    # keep that message for the row.
+    handler = _Collect()
+    warnings = handler.messages
+    log = logging.getLogger("cfu.inference")
+    log.addHandler(handler)
+    try:
+        info = make_session(graph.path, cfg)
+    except ModelMismatch as exc:
+        reason = " ".join(warnings) or str(exc)
+        if any(s in reason for s in MISSING_LIBRARY):  # the provider is compiled in, its libraries are not here
+            raise Skipped(f"the TensorRT provider cannot load its libraries: {reason}") from exc
+        raise RuntimeError(f"the TensorRT provider failed on {graph.path.name}: {reason}") from exc
+    finally:
+        log.removeHandler(handler)
     if info.provider != "TensorrtExecutionProvider":
-        raise Skipped(f"the TensorRT provider did not run the graph (make_session fell back to {info.provider}; its warning above says why)")
+        raise RuntimeError(f"make_session ran {graph.path.name} on {info.provider}, not the TensorRT provider ({' '.join(warnings)})")
     return lambda feeds: info.run(feeds)
+
+
+class _Collect(logging.Handler):
+    """Keeps the messages of the warnings it sees."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+#: What onnxruntime says when the TensorRT provider's shared libraries (libnvinfer, CUDA) are
+#: missing: the provider list is fixed at compile time, so only loading it tells.
+MISSING_LIBRARY = ("Failed to load", "cannot open shared object", "libnvinfer", "libcudart", "libcudnn", "libcublas")
 
 
 class TrtEngineRunner:

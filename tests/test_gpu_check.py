@@ -188,3 +188,17 @@ def test_gpu_rows_without_the_libraries_are_skipped_with_the_reason(gc, graphs, 
     assert gc.exit_status(rows) == 0 and any("skipped" in ln for ln in lines)
     late = gc.check_graph(graphs["field"], args, tmp_path, None, 0.0, None, lines.append)  # the time bound already spent
     assert all("time budget" in r.skipped for r in late if r.path != "cpu-ep")
+
+
+def test_a_provider_that_fails_is_a_failed_row_with_onnxruntimes_reason(gc, graphs, tmp_path, monkeypatch):
+    """The provider list is fixed at compile time: a TensorRT provider that is listed but does not
+    run the graph (onnxruntime then runs it on the CPU with a Python warning) is a failed row,
+    not a CPU row passed off as TensorRT's."""
+    import onnxruntime as ort
+
+    if "TensorrtExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has the TensorRT provider")
+    listed = [*ort.get_available_providers(), "TensorrtExecutionProvider"]
+    monkeypatch.setattr(ort, "get_available_providers", lambda: listed)
+    with pytest.warns(UserWarning), pytest.raises(RuntimeError, match=r"ran field.onnx on CPUExecutionProvider, not the TensorRT provider"):
+        gc.ort_trt_runner(graphs["field"], True, tmp_path, [16, 32])
