@@ -13,7 +13,9 @@
 # links TensorRT 10 (libnvinfer.so.10, libcudart.so.13, libcudnn.so.9), so TensorRT is
 # tensorrt-cu13 10.16 (TensorRT 11 has another soname). A driver older than CUDA 13's (< 580)
 # gets the CUDA 12 pair: onnxruntime-gpu 1.26.0 (the last CUDA 12 build on the index) and
-# tensorrt-cu12 10.16. Offline: PIP_NO_INDEX=1 PIP_FIND_LINKS=WHEELDIR, as for any pip.
+# tensorrt-cu12 10.16. The TensorRT libraries' wheels live on NVIDIA's package index only (PyPI's
+# tensorrt-cu*-libs is a stub that fetches them from there at build time), so pip is given it as an
+# extra index (GPU_CHECK_NVIDIA_INDEX; empty: none). Offline: PIP_NO_INDEX=1 PIP_FIND_LINKS=WHEELDIR.
 # Exit status: gpu_check.py's (0 pass, 1 a parity check or a build failed), 2 no GPU, 3 install failed.
 set -euo pipefail
 BOUND_S=300
@@ -39,7 +41,8 @@ PYTHON=${PYTHON:-python3}
 if [ ! -x "$VENV/bin/python" ]; then
     "$PYTHON" -m venv "$VENV"
 fi
-pip_install() { "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check "$@"; }
+NVIDIA_INDEX=${GPU_CHECK_NVIDIA_INDEX-https://pypi.nvidia.com}
+pip_install() { "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check ${NVIDIA_INDEX:+--extra-index-url "$NVIDIA_INDEX"} "$@"; }
 # The CPU onnxruntime would shadow the GPU build (both are the module onnxruntime).
 "$VENV/bin/python" -m pip uninstall --quiet --yes onnxruntime >/dev/null 2>&1 || true
 if ! pip_install "${pins[@]}" || ! pip_install -e .; then
