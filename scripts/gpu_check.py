@@ -330,7 +330,7 @@ class CudaRuntime:
     H2D, D2H = 1, 2
 
     def __init__(self) -> None:
-        candidates = ["libcudart.so", *_site_libs("libcudart.so*")]
+        candidates = [*_site_libs("libcudart.so.*"), "libcudart.so"]  # the wheel's (the one onnxruntime loaded) first
         for name in candidates:
             try:
                 self.lib = ctypes.CDLL(name)

@@ -202,3 +202,34 @@ def test_a_provider_that_fails_is_a_failed_row_with_onnxruntimes_reason(gc, grap
     monkeypatch.setattr(ort, "get_available_providers", lambda: listed)
     with pytest.warns(UserWarning), pytest.raises(RuntimeError, match=r"ran field.onnx on CPUExecutionProvider, not the TensorRT provider"):
         gc.ort_trt_runner(graphs["field"], True, tmp_path, [16, 32])
+
+
+def _shell(tmp_path, fake_smi: bool):
+    """scripts/gpu_check.sh with PATH holding only the tools it needs (and a fake nvidia-smi that
+    reports a CUDA 13 driver), pip kept off every index."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for tool in ("bash", "sed", "head", "find", "sort", "paste", "dirname", "cat"):
+        path = next((Path(d) / tool for d in os.environ["PATH"].split(os.pathsep) if (Path(d) / tool).is_file()), None)
+        if path is not None:
+            (bin_dir / tool).symlink_to(path)
+    if fake_smi:
+        smi = bin_dir / "nvidia-smi"
+        smi.write_text("#!/bin/sh\necho '| NVIDIA-SMI 580.65   Driver Version: 580.65   CUDA Version: 13.0 |'\n")
+        smi.chmod(0o755)
+    env = {"PATH": str(bin_dir), "HOME": str(tmp_path), "PYTHON": sys.executable, "GPU_CHECK_VENV": str(tmp_path / "venv"),
+           "PIP_NO_INDEX": "1", "GPU_CHECK_NVIDIA_INDEX": ""}
+    return subprocess.run([str(bin_dir / "bash"), str(ROOT / "scripts" / "gpu_check.sh")], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
+
+
+def test_the_shell_script_without_a_gpu_says_so_and_exits_2(tmp_path):
+    res = _shell(tmp_path, fake_smi=False)
+    assert res.returncode == 2 and "no NVIDIA GPU" in res.stderr and "--cpu-only" in res.stderr
+    assert not (tmp_path / "venv").exists()  # nothing installed
+
+
+def test_the_shell_script_picks_the_cuda_13_pins_and_reports_a_failed_install(tmp_path):
+    res = _shell(tmp_path, fake_smi=True)
+    assert "driver's CUDA: 13; installing onnxruntime-gpu[cuda,cudnn]==1.32.0 tensorrt-cu13==10.16.1.11" in res.stdout
+    assert res.returncode == 3 and "installing" in res.stderr and "failed" in res.stderr
+    assert (tmp_path / "venv" / "bin" / "python").exists()
