@@ -1,4 +1,4 @@
-"""The real runtime over real transports: a pseudo-terminal LiDAR, loopback UDP, the virtual CAN bus.
+"""The real runtime over real transports: a pseudo-terminal LiDAR, loopback UDP, the simulator's CAN cable.
 
 These tests exercise what only the real shell has (signals, sockets, threads, the systemd
 protocol) and assert no durations but one, the exit within 2 s of a stop signal (the requirement
@@ -112,10 +112,10 @@ def test_every_shutdown_path_brakes_stops_the_lidar_and_tells_systemd(tmp_path, 
     msgs = col.drain()
     s = result.summary
     assert s.outcome == ("error" if how == "exception" else "stopped")
-    world = seen["world"]
-    assert world["ecu"].state.braking or world["ecu"].state.speed_mps == 0.0
-    cmds = world["lidar"].commands()
-    assert STOP in cmds[len(cmds) // 2 :] and world["lidar"].motor_rpm == 0
+    truth = seen["world"]["process"].truth  # what the world's process saw, sent back at its end
+    assert truth.ecu.braking or truth.ecu.speed_mps == 0.0
+    cmds = truth.lidar_commands
+    assert STOP in cmds[len(cmds) // 2 :] and truth.motor_rpm == 0
     assert any(m.startswith("READY=1") for m in msgs) and "STOPPING=1" in msgs
     rows = read_log(tmp_path / "run.mcap")
     assert rows[-1]["type"] == "summary" and rows[-1]["outcome"] == s.outcome
@@ -147,7 +147,7 @@ def hooks(runtime, world):
     seen["world"] = world
 
     def braked():
-        st = world["ecu"].state
+        st = world["process"].snapshot()["ecu"]
         print("BRAKED", st.braking or st.speed_mps == 0.0, flush=True)
     runtime.request_stop = (lambda stop: lambda: (stop(), braked()))(runtime.request_stop)
 

@@ -23,7 +23,8 @@ from cfu.maps import GridGeometry, OccupancyGrid, save_ros_map
 from cfu.plant import Plant
 from onboard.config import load_config
 from onboard.replay import read_log
-from onboard.sim import _People, _PlantThread, run_sim
+from onboard.sim import run_sim
+from onboard.sim_world import _People, _PlantThread
 
 ROOT = Path(__file__).resolve().parents[1]
 RES = 0.05

@@ -1,4 +1,4 @@
-"""The real-time simulator's world follows the clock, not its thread's schedule (onboard.sim._PlantThread):
+"""The real-time simulator's world follows the clock, not its thread's schedule (onboard.sim_world._PlantThread):
 a stall of the plant thread must neither freeze the car in the world while the clock goes on, nor
 let a late sensor see the world of a later time. Virtual time: the clock is a variable."""
 
@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from onboard.sim import _PlantThread
+from onboard.sim_world import _PlantThread
 
 
 class _Car:
