@@ -16,9 +16,9 @@ import pytest
 from drivers.can import FakeEcu, make_actuator
 from onboard.config import load_config
 from onboard.replay import read_log
-from onboard.sim import run_sim
+from onboard.sim import run_sim, sim_config
 from onboard.sim_can import FRAME, SimCanBus
-from onboard.sim_world import actuator_config
+from onboard.sim_world import WorldProcess, WorldSpec, actuator_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -135,7 +135,32 @@ def test_a_world_that_dies_is_a_sensor_loss_the_robot_brakes_and_the_run_ends(tm
 
     result = asyncio.run(run_sim(replace(_config(), sim=replace(_config().sim, time_limit_s=30.0)), tmp_path, hooks=hooks))
     s = result.summary
-    assert s.outcome == "error" and "world" in s.error
+    assert s.outcome == "error" and f"exited (code {-signal.SIGKILL})" in s.error, s.error  # the run ended on the loss, not at its limit
     after = seen["records"][15:]
     assert after and after[-1]["brake"] and after[-1]["stale"]  # the fault handling latched: stale sensors, brake
     assert s.faults.get("fault:stale", 0) >= 1
+
+
+def test_the_world_stops_when_the_robots_process_is_gone(tmp_path):
+    """End of file on its connection (the robot's process killed, say) ends the world's process."""
+    cfg = load_config(ROOT / "config" / "sim.yaml")
+    vicon = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vicon.bind(("127.0.0.1", 0))
+    robot_end = SimCanBus(str(tmp_path / "can-robot"), str(tmp_path / "can-world"))
+    spec = WorldSpec(sim_config(cfg), str(ROOT / cfg.sim.world), str(tmp_path / "rplidar"), vicon.getsockname()[1],
+                     str(tmp_path / "can-world"), str(tmp_path / "can-robot"))
+    process = WorldProcess(spec)
+    try:
+        assert process.pid != os.getpid() and process.alive
+        process.start()
+        assert os.path.islink(tmp_path / "rplidar")  # the fake S2's pseudo-terminal, where the driver opens it
+        vicon.settimeout(10.0)
+        assert len(vicon.recv(4096)) > 0  # the fake Vicon's datagrams
+        assert robot_end.recv(timeout=10.0) is not None  # the fake VESC's STATUS frames
+        process._conn.close()  # what the robot's death looks like from the world
+        assert process.proc.wait(timeout=30.0) == 0
+    finally:
+        if process.alive:
+            process.proc.kill()
+        robot_end.shutdown()
+        vicon.close()
