@@ -1,13 +1,18 @@
 """The simulated robot: the real runtime against the in-package fakes, closing the loop here.
 
-Real time (:func:`run_sim`, the README's main job):
+Real time (:func:`run_sim`, the README's main job): the fake world runs in a process of its own
+(:mod:`onboard.sim_world`, started and stopped here), so its threads never hold the robot's
+interpreter lock and the runtime's cycle costs what it costs on the robot. The robot's process
+reaches it only through the robot's interfaces:
 
 * LiDAR: :class:`drivers.rplidar.FakeS2` on a pseudo-terminal, fed by ray casting in the world
   map from the plant's current pose (through the mounting transform), read by the real driver.
 * Pose: :class:`drivers.vicon.FakeViconSender` over loopback UDP into the real receiver.
-* Actuation: the real actuator on python-can's virtual bus into :class:`drivers.can.FakeEcu`,
-  whose decoded commands drive the plant (:class:`cfu.plant.Plant`) stepped by a thread at
-  ``sim.plant_rate_hz`` on the wall clock.
+* Actuation: the real actuator on a CAN cable between the two processes
+  (:class:`onboard.sim_can.SimCanBus`: python-can's bus, SocketCAN's frame bytes) into
+  :class:`drivers.can.FakeEcu`, whose decoded commands drive the plant (:class:`cfu.plant.Plant`)
+  stepped by a thread at ``sim.plant_rate_hz`` on the wall clock (both processes read the same
+  monotonic clock).
 * People (``sim.crowd``: a track file replayed, or the social force generator): stepped in the
   plant thread at the plant rate (reactive people see the plant's pose and speed), ray-cast into
   the fake S2's ranges (:func:`cfu.crowd.cast_discs`) and checked against the footprint after every
@@ -16,11 +21,17 @@ Real time (:func:`run_sim`, the README's main job):
   contact with the robot moving (> 0.1 m/s) ends the run like a collision (``outcome`` "contact"),
   one with the robot at rest is counted and the run goes on.
 
+At the end the world sends back what only it knows (the true path, contacts, people, the fakes'
+last state: :class:`onboard.sim_world.WorldTruth`) for ``summary.json`` and the report. A stop
+signal reaches the robot, which brakes with the world still running and then stops it; a world
+that dies is a sensor loss (the runtime brakes on its own) and ends the run a second later with
+outcome "error".
+
 Nothing in the runtime knows it is simulated: only the configuration's port, address and
 channel differ. Simulated time (:func:`run_lockstep`, ``cfu-onboard --sim --lockstep``) drives the
-same plant, codecs and control core without a clock (``onboard.lockstep``). Either serves the live
-view (``live:``, ``--live``: :mod:`onboard.live`) from its run log's records. Both write
-``run.mcap`` (the run log: scans, poses, commands, rollouts; :mod:`onboard.runlog`),
+same plant, codecs and control core without a clock, in one process (``onboard.lockstep``). Either
+serves the live view (``live:``, ``--live``: :mod:`onboard.live`) from its run log's records. Both
+write ``run.mcap`` (the run log: scans, poses, commands, rollouts; :mod:`onboard.runlog`),
 ``summary.json`` and the report (``onboard.report``: ``report.png``, ``report.csv``,
 ``report.json``) into the run folder.
 """

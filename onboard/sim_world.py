@@ -376,6 +376,8 @@ class _World:
 def main(argv: list[str] | None = None) -> int:
     """``python -m onboard.sim_world FD``: the world on the connection at file descriptor FD."""
     argv = sys.argv[1:] if argv is None else argv
+    threading.current_thread().name = "sim-world"  # every thread of the world is a fake-* or sim-* one (scripts/slowdown.sh robot-quota)
+    name_os_thread()
     conn = Connection(int(argv[0]))
     _, spec = conn.recv()
     logging.basicConfig(level=spec.log_level, format="%(asctime)s %(levelname)s [sim-world] %(name)s: %(message)s")
