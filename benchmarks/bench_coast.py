@@ -78,7 +78,7 @@ def one_run(cfg, for_s: float) -> dict:
 
         threading.Thread(target=watch, name="bench-watch", daemon=True).start()
 
-    asyncio.run(run_sim(cfg, tempfile.mkdtemp(prefix="bench-coast-"), hooks=hooks))
+    asyncio.run(run_sim(cfg, tempfile.mkdtemp(prefix="bench-coast-"), hooks=hooks, world_process=False))  # reads the plant as it moves
     out.setdefault("stop", None)
     return out
 

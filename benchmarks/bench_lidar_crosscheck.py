@@ -98,7 +98,7 @@ def run_one(name: str, t_fault_s: float, time_limit_s: float, run_dir: Path, mpc
         runtime.on_cycle = on_cycle
         marks["plant"], marks["check"] = plant, runtime.core.scan_motion_check
 
-    res = asyncio.run(run_sim(cfg, run_dir, time_limit_s=t_fault_s + time_limit_s, hooks=hooks))
+    res = asyncio.run(run_sim(cfg, run_dir, time_limit_s=t_fault_s + time_limit_s, hooks=hooks, world_process=False))  # injects into the fake S2
     plant, check = marks["plant"], marks["check"]
     return {"fault": name, "expected": expected, "detect_s": None if "detect" not in marks else round(marks["detect"], 3),
             "after_fault_m": round(plant.distance_m - marks.get("fault_m", plant.distance_m), 3), "collided": bool(plant.collided),

@@ -62,7 +62,7 @@ def main() -> None:
         runtime.goal_xy = goals[0]
 
     t0 = time.monotonic()
-    result = asyncio.run(run_sim(cfg, args.run_dir, goal_xy=goals[0], hooks=hooks))
+    result = asyncio.run(run_sim(cfg, args.run_dir, goal_xy=goals[0], hooks=hooks, world_process=False))  # moves the plant
     s = result.summary
     out = {
         "machine": machine(),

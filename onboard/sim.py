@@ -63,6 +63,7 @@ from .planproc import start_planner
 from .runtime import RunLog, RunResult, RunSummary, Runtime
 from .sdnotify import Notifier
 from .sim_world import (
+    LocalWorld,
     WorldProcess,
     WorldSpec,
     WorldTruth,
@@ -167,10 +168,13 @@ def _wait_for_viewer(config: RobotConfig, live) -> None:
 
 
 async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float, float] | None = None, time_limit_s: float | None = None,
-                  hooks=None, route_xy=None) -> RunResult:
+                  hooks=None, route_xy=None, world_process: bool = True) -> RunResult:
     """Run the simulated robot in real time to the goal (or the time limit), the world in its own
-    process (:mod:`onboard.sim_world`); ``hooks(runtime, world)`` lets tests inject faults (``world``:
-    ``{"process": WorldProcess, "live": the live view or None}``)."""
+    process (:mod:`onboard.sim_world`), or in this one with ``world_process=False`` (for benchmarks
+    that inject faults into the fakes: the robot's timings then include the world's);
+    ``hooks(runtime, world)`` lets tests inject faults (``world``: ``{"process": the world's handle,
+    "live": the live view or None}``, and in this process the fakes too: ``plant``, ``ecu``,
+    ``lidar``, ``vicon``, ``people``)."""
     from drivers.can import make_actuator
     from drivers.rplidar import RPLidarS2
     from drivers.vicon import ViconReceiver
@@ -188,7 +192,8 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
     cfg = replace(config, lidar=replace(config.lidar, driver=replace(config.lidar.driver, port=link)))
     act_bus = SimCanBus(str(tmp / "can-robot"), str(tmp / "can-world"))
     receiver = ViconReceiver(replace(config.pose.vicon, host="127.0.0.1", port=0))
-    planner = process = run_log = live = summary = None
+    planner = run_log = live = summary = None
+    process: WorldProcess | LocalWorld | None = None
     t0 = time.monotonic()
     try:
         planner, provider = start_planner(cfg)  # refuses a mismatched model before anything starts
@@ -197,25 +202,31 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         assert address is not None  # started
         spec = WorldSpec(config, str(world.path), link, int(address[1]), str(tmp / "can-world"), str(tmp / "can-robot"),
                          logging.getLogger().getEffectiveLevel())
-        process = await asyncio.to_thread(WorldProcess, spec)
+        world_handle: WorldProcess | LocalWorld = await (asyncio.to_thread(WorldProcess, spec) if world_process else asyncio.to_thread(LocalWorld, spec))
+        process = world_handle
         actuator = make_actuator(actuator_config(config), act_bus)
         run_log = _run_log(cfg, run_dir)
         run_log.clock_s = time.monotonic  # the runtime's clock (Runtime sets it too)
         run_log.write("sim", provider=provider, plan_process=cfg.control.plan_process, start_pose=list(sim.start_pose), world=str(world.path),
-                      world_pid=process.pid)
+                      world_pid=world_handle.pid)
         core = ControlCore(cfg, None, world.mission, planner=planner)
         runtime = Runtime(cfg, RPLidarS2(cfg.lidar.driver), receiver, actuator, core, Notifier(), run_log)
         runtime.replanner = world.replanner()
         live = _start_live(cfg, run_log)
         await asyncio.to_thread(_wait_for_viewer, cfg, live)
-        await asyncio.to_thread(process.start)
-        watch = _Watch(process)
+        await asyncio.to_thread(world_handle.start)
+        watch = _Watch(world_handle)
         runtime.on_cycle = watch
         if hooks is not None:
-            hooks(runtime, {"process": process, "live": live})
+            hooks(runtime, {"process": world_handle, "live": live, **(world_handle.objects if isinstance(world_handle, LocalWorld) else {})})
             hooked: Callable[[Runtime, dict], object] | None = runtime.on_cycle
-            if hooked is not watch:  # a test's own hook: the world's watch still runs first
-                runtime.on_cycle = lambda rt, record: (watch(rt, record), hooked and hooked(rt, record))
+            if hooked is not None and hooked is not watch:  # a test's own hook: the world's watch still runs first
+
+                def both(rt: Runtime, record: dict, hooked: Callable[[Runtime, dict], object] = hooked) -> None:
+                    watch(rt, record)
+                    hooked(rt, record)
+
+                runtime.on_cycle = both
         summary = await runtime.run(time_limit_s=time_limit_s or sim.time_limit_s, install_signals=threading.current_thread() is threading.main_thread())
     finally:
         elapsed = time.monotonic() - t0
@@ -231,7 +242,8 @@ async def run_sim(config: RobotConfig, run_dir: str | Path, goal_xy: tuple[float
         act_bus.shutdown()
         shutil.rmtree(tmp, ignore_errors=True)
     if truth is None:  # the world died: what it knew is lost; the run's own record still tells what the robot did
-        truth = WorldTruth(tuple(sim.start_pose))
+        x0, y0, th0 = sim.start_pose
+        truth = WorldTruth((x0, y0, th0))
         summary.outcome = "error"
         summary.error = summary.error or "the simulated world's process exited during the run"
     elif truth.people is not None and truth.people.get("contacts_robot_moving"):
@@ -244,7 +256,7 @@ class _Watch:
     contact with the robot moving ends the run; so does a world that has died, a second after (time
     for the robot's own fault handling, which sees a sensor loss, to brake first: the run log shows it)."""
 
-    def __init__(self, process: WorldProcess):
+    def __init__(self, process: WorldProcess | LocalWorld):
         self.process = process
         self._started = False
         self._lost_at: float | None = None
@@ -262,12 +274,13 @@ class _Watch:
             rt.request_stop()
         if not process.alive:
             now = time.monotonic()
+            code = process.proc.returncode if isinstance(process, WorldProcess) else None
             if self._lost_at is None:
                 self._lost_at = now
-                log.error("the simulated world's process exited (code %s): the robot has lost its sensors", process.proc.returncode)
+                log.error("the simulated world's process exited (code %s): the robot has lost its sensors", code)
             elif now - self._lost_at >= 1.0:
                 rt.summary.outcome = "error"
-                rt.summary.error = f"the simulated world's process exited (code {process.proc.returncode})"
+                rt.summary.error = f"the simulated world's process exited (code {code})"
                 rt.request_stop()
 
 

@@ -39,7 +39,7 @@ class SimCanBus(can.BusABC):
         peer: the other end's socket path.
     """
 
-    def __init__(self, channel: str, peer: str, **kwargs: object):
+    def __init__(self, channel: str, peer: str):
         if len(os.fsencode(channel)) >= 108 or len(os.fsencode(peer)) >= 108:
             raise can.CanInitializationError(f"socket path too long (a Unix socket's is < 108 bytes): {channel}, {peer}")
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -47,7 +47,7 @@ class SimCanBus(can.BusABC):
         self._sock.setblocking(False)
         self._path, self._peer = channel, peer
         self.channel_info = f"simulator CAN cable {channel} -> {peer}"
-        super().__init__(channel=channel, **kwargs)
+        super().__init__(channel=channel)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.dlc > 8 or len(msg.data) > 8:

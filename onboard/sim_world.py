@@ -48,7 +48,7 @@ from drivers._util import name_os_thread
 
 from .config import RobotConfig
 
-__all__ = ["WorldError", "WorldProcess", "WorldSpec", "WorldTruth", "actuator_config"]
+__all__ = ["LocalWorld", "WorldError", "WorldProcess", "WorldSpec", "WorldTruth", "actuator_config"]
 
 log = logging.getLogger(__name__)
 
@@ -496,6 +496,52 @@ class WorldProcess:
             self.proc.kill()
             self.proc.wait()
         self._conn.close()
+
+
+class LocalWorld:
+    """The world in the robot's process (``run_sim(world_process=False)``), with
+    :class:`WorldProcess`'s interface: for the benchmarks that inject faults into the fakes or read
+    the plant as it moves (:attr:`objects`). The robot still reaches it only through its interfaces,
+    but the fakes' threads share its interpreter lock, so its timings are not the robot's."""
+
+    def __init__(self, spec: WorldSpec):
+        self.world = _World(spec)
+        self.pid = os.getpid()
+        self.alive = True
+        self.truth: WorldTruth | None = None
+
+    @property
+    def objects(self) -> dict:
+        """The fakes and the plant: ``plant``, ``ecu``, ``lidar``, ``vicon``, ``people``."""
+        w = self.world
+        return {"plant": w.plant, "ecu": w.ecu, "lidar": w.lidar, "vicon": w.sender, "people": w.people}
+
+    @property
+    def collided(self) -> bool:
+        return self.world.plant.collided
+
+    @property
+    def contact(self) -> bool:
+        return self.world.people is not None and self.world.people.ended is not None
+
+    def poll_events(self) -> None:
+        """Nothing to receive: :attr:`collided` and :attr:`contact` read the world."""
+
+    def start(self) -> None:
+        self.world.start()
+
+    def start_people(self) -> None:
+        if self.world.people is not None:
+            self.world.people.started.set()
+
+    def snapshot(self) -> dict:
+        return self.world.snapshot()
+
+    def stop(self, coast_s: float = 0.2) -> WorldTruth:
+        time.sleep(coast_s)  # the plant coasts to a stop under the brake
+        self.world.close()
+        self.truth = self.world.truth()
+        return self.truth
 
 
 if __name__ == "__main__":  # run as the package's module, so what it pickles is onboard.sim_world's (not __main__'s)

@@ -164,3 +164,24 @@ def test_the_world_stops_when_the_robots_process_is_gone(tmp_path):
             process.proc.kill()
         robot_end.shutdown()
         vicon.close()
+
+
+@pytest.mark.slow
+def test_the_world_in_the_robots_process_gives_the_hooks_its_fakes(tmp_path):
+    """``world_process=False`` (benchmarks that inject faults into the fakes): the same world and
+    interfaces, its objects handed to the hooks."""
+    seen = {}
+
+    def hooks(runtime, world):
+        seen.update(world)
+
+        def after_a_while(rt, record):
+            seen["cycles"] = seen.get("cycles", 0) + 1
+            if seen["cycles"] == 15:
+                rt.request_stop()
+
+        runtime.on_cycle = after_a_while
+
+    result = asyncio.run(run_sim(_config(), tmp_path, hooks=hooks, world_process=False))
+    assert seen["process"].pid == os.getpid() and {"plant", "ecu", "lidar", "vicon", "people"} <= set(seen)
+    assert seen["ecu"].state.frames_ok > 0 and seen["plant"].distance_m == pytest.approx(result.path_length_m)
