@@ -211,9 +211,10 @@ class ControlSection:
     tracker: TrackerConfig = TrackerConfig()
     overload: OverloadConfig = OverloadConfig()
     # The plan in a process of its own (onboard.planproc), so it never waits for the interpreter
-    # lock that the drivers, the run log and (simulated) the fakes hold; real time only. Faster
-    # with spare cores, slower on a saturated CPU (docs/design.md).
+    # lock that the drivers and the run log hold; real time only. Faster with spare cores, slower
+    # on a saturated CPU (docs/design.md).
     plan_process: bool = False
+    # The controllers' random stream (sampler uniforms, perturbations): a run is reproducible for it.
     seed: int = 0
 
     def __post_init__(self) -> None:
