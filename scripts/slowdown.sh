@@ -7,14 +7,13 @@
 #   scripts/slowdown.sh share 2 make sim        # pinned to one core beside a busy loop (~1/2 of it)
 #   scripts/slowdown.sh robot-quota 3 make sim  # 1/3 of one core for the robot's computer only
 #
-# `quota` throttles the simulated world too: in `make sim` the fake LiDAR, the fake Vicon and the
-# plant are threads of the runtime's process, and under 1/3 of a core they fall behind (partial
-# LiDAR revolutions, Vicon below its rate), which a slower computer on the robot would not do.
-# `robot-quota` (cgroup v1, where threads can be placed one by one) moves the threads named
-# fake-* and sim-* (see drivers._util.name_os_thread) back out of the quota as they appear; what
-# stays throttled is what runs on the robot: the event loop with the drivers, the plan and the
-# deadman. They share the interpreter lock with the world's threads, so a throttled thread that
-# holds it still stalls the world for the rest of the quota period.
+# `quota` throttles the simulated world too: in `make sim` the fake LiDAR, the fake Vicon, the fake
+# ECU and the plant run in a process of their own (onboard.sim_world), but in the same cgroup, and
+# under 1/3 of a core they fall behind (partial LiDAR revolutions, Vicon below its rate), which a
+# slower computer on the robot would not do. `robot-quota` (cgroup v1, where threads can be placed
+# one by one) moves the threads named fake-* and sim-* (the world's main thread is sim-world; see
+# drivers._util.name_os_thread) back out of the quota as they appear; what stays throttled is what
+# runs on the robot: the event loop with the drivers, the plan and the deadman.
 set -euo pipefail
 mode=$1; factor=$2; shift 2
 period=100000
