@@ -219,8 +219,9 @@ class Navigator:
         checker runs (mode ``held``), and the car's progress is not judged meanwhile.
         ``waiting``: people are close (the safety layer slows or stops the car for them): it drives,
         but standing still or slow progress is waiting for them, no reason to back up.
-        ``people_near``: people are around: recoveries go on past ``max_recoveries`` instead of
-        latching ``stuck`` (among people, no progress is rarely for good)."""
+        ``people_near``: people are around: no collision-free sample is waiting for them too, and
+        recoveries go on past ``max_recoveries`` instead of latching ``stuck`` (among people, no
+        progress is rarely for good)."""
         self._people_near = people_near
         cfg = self.config
         pose = np.asarray(pose, dtype=np.float64)
@@ -254,7 +255,11 @@ class Navigator:
             replan = "off route"
         if replan is not None:
             self._last_replan_s = now_s
-        if waiting:
+        if waiting or (people_near and self._blocked >= cfg.blocked_cycles):
+            # No collision-free sample with someone beside the car is a way blocked by people: a
+            # backup (on reverse, into them) would not open it, waiting does (the crowd evaluation's
+            # reactive crossings: a car backing up whenever a stream crossed in front of its goal
+            # orbited the goal for 90 s).
             self._reset_progress(now_s)
             return NavStep("drive", targets, cap, replan=replan, reason="waiting for people")
         # Progress along the route (or towards the goal).

@@ -62,6 +62,19 @@ def test_no_collision_free_sample_for_a_while_starts_a_backup():
     assert modes == ["drive", "drive", "drive", "backup", "backup"]
 
 
+def test_no_collision_free_sample_with_people_beside_the_car_is_waiting_not_a_backup():
+    # A stream of people crossing in front of the goal leaves no free sample: backing up into the
+    # people behind would not open the way. Without them, the same cycles back up (the test above).
+    nav = Navigator(Mission((5.0, 0.0)), NavigatorConfig(blocked_cycles=3, stall_s=1.0), VEHICLE)
+    steps = []
+    for i in range(60):
+        step = nav.begin(0.1 * i, (0.0, 0.0, 0.0), 0.0, people_near=True)
+        steps.append(step)
+        nav.finish(step, 0.0, now_s=0.1 * i)
+    assert {s.mode for s in steps} == {"drive"} and nav.recoveries_total == 0
+    assert sum(s.reason == "waiting for people" for s in steps) >= 60 // 4
+
+
 def test_leaving_the_route_asks_for_a_replan():
     route = np.array([[0.0, 0.0], [10.0, 0.0]])
     nav = Navigator(Mission((10.0, 0.0), route), NavigatorConfig(off_route_m=0.7), VEHICLE)
