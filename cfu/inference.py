@@ -12,13 +12,15 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from . import jit
 from .dynamics import BicycleParams
+from .kernels.sampling import FieldTableKernel, warm_up
 from .samplers import FieldPolicy, PolicySampler, Rollouts, SampleRequest
 
 __all__ = [
@@ -29,6 +31,8 @@ __all__ = [
     "MODEL_VERSION",
     "make_session",
     "OnnxSampler",
+    "TableSampler",
+    "TABLE_FILE",
     "onnx_field_sampler",
     "default_model_dir",
 ]
@@ -90,6 +94,9 @@ class ModelMetadata:
     field_rank: int
     model_config: str  # JSON of cfu.model.ModelConfig
     model_version: str = MODEL_VERSION
+    #: The field head's decoder, JSON ``{"weight": (A, rank), "bias": (A,)}``: the table graph's only
+    #: (its kernel decodes the rows); "" in the other graphs, and absent from graphs written before it.
+    decoder: str = ""
 
     def to_props(self) -> dict[str, str]:
         out = {}
@@ -107,6 +114,8 @@ class ModelMetadata:
         values: dict[str, Any] = {}
         try:
             for f in fields(cls):
+                if f.name not in props and f.default is not MISSING:
+                    continue  # a field added later, with a default
                 raw = props[f.name]
                 kind = str(f.type)
                 if kind.startswith("tuple"):
@@ -296,6 +305,69 @@ class OnnxSampler:
         return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
+#: The field table graph (:class:`TableSampler`): one file for every horizon.
+TABLE_FILE = "table.onnx"
+
+
+class TableSampler:
+    """CFU sampling as :class:`OnnxSampler` does (the same feeds, drawn in the same order, and the
+    same outputs), with onnxruntime running only the U-Net and the field table (``table.onnx``)
+    and the compiled kernel (:class:`cfu.kernels.sampling.FieldTableKernel`) the K x T loop: the
+    per-step graph nodes were most of the unrolled graph's time on a CPU.
+
+    ``steps`` is the horizon it serves (the kernel runs any; the request must ask for this one,
+    as :class:`OnnxSampler`'s): ``meta`` is the table graph's metadata with ``sampler_steps`` set to
+    it. Compiles the kernel at construction (start-up, never in a cycle)."""
+
+    name = "cfu"
+
+    def __init__(self, info: SessionInfo, params: BicycleParams, steps: int, jitter_std_rad: float = math.radians(0.25)):
+        from .modelconfig import ModelConfig, field_constants
+
+        meta = info.metadata
+        if meta is None or meta.graph != "table":
+            raise ModelMismatch(f"{info.path}: not a field table graph (export it with export-model --graphs table)")
+        if not jit.enabled():
+            raise ModelMismatch(f"{info.path}: the field table sampler needs the compiled path ({jit.describe()}); load the unrolled sampler graph")
+        meta.check(str(info.path), max_steer_rad=params.max_steer_rad, wheelbase_m=params.wheelbase_m)
+        try:
+            decoder = json.loads(meta.decoder)
+            weight, bias = np.asarray(decoder["weight"], F32), np.asarray(decoder["bias"], F32)
+            config = ModelConfig.from_dict(json.loads(meta.model_config))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ModelMismatch(f"{info.path}: metadata field 'decoder' or 'model_config' is malformed ({exc})") from exc
+        _, nr, _, nc = config.field_crop
+        n_rows = nr * nc * config.field_headings
+        outputs = info.session.get_outputs()
+        want = [n_rows, config.field_rank]
+        if [o.name for o in outputs] != ["table"] or list(outputs[0].shape) != want or [i.name for i in info.session.get_inputs()] != ["sdf"]:
+            raise ModelMismatch(f"{info.path}: the table graph must map 'sdf' to one output 'table' of shape {want}, "
+                                f"it has {[(o.name, o.shape) for o in outputs]}")
+        try:
+            self.kernel = FieldTableKernel(weight, bias, field_constants(config), n_rows, np.asarray(meta.action_bins_rad, F32),
+                                           params.max_steer_rad, params.wheelbase_m)
+        except ValueError as exc:
+            raise ModelMismatch(f"{info.path}: {exc}") from exc
+        self.info = info
+        self.meta = replace(meta, sampler_steps=int(steps))
+        self.params = params
+        self.jitter_std_rad = jitter_std_rad
+        warm_up()
+
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+        if request.steps != self.meta.sampler_steps:
+            raise ModelMismatch(f"{self.info.path}: metadata field 'sampler_steps' is {self.meta.sampler_steps}, the request needs {request.steps}")
+        if request.local_map is None:
+            raise ValueError("the CFU sampler needs a local map")
+        t = request.steps
+        # Drawn as OnnxSampler draws them: the same samples for the same generator.
+        uniforms = rng.random((t, k), dtype=F32)
+        jitter = rng.standard_normal((t, k), dtype=F32) * F32(self.jitter_std_rad)
+        table = self.info.run({"sdf": np.ascontiguousarray(request.local_map.sdf, dtype=F32)[None]})[0]
+        steer, poses = self.kernel.sample(table, uniforms, jitter, request.speed_mps, request.dt_s)
+        return Rollouts.from_graph(steer, poses, request.speed_mps)
+
+
 def sampler_file_name(steps: int) -> str:
     """The one naming rule of the unrolled sampler graphs: ``sampler_T<steps>.onnx`` (one graph per
     horizon in steps; :func:`load_sampler` finds the shipped ones by it, ``scripts/ship_model.py``
@@ -315,13 +387,19 @@ def shipped_sampler_steps(model_dir: str | Path | None = None) -> list[int]:
 
 
 def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = SessionConfig(), path: str | Path | None = None,
-                 model_dir: str | Path | None = None, map_size: int | None = None, map_resolution_m: float | None = None) -> OnnxSampler:
+                 model_dir: str | Path | None = None, map_size: int | None = None, map_resolution_m: float | None = None) -> OnnxSampler | TableSampler:
     """The CFU sampler for a horizon of ``steps``: the graph at ``path``, else the one of
     ``model_dir`` (default: the shipped model) named by :func:`sampler_file_name`; an onnxruntime
     session (:func:`make_session`), its metadata checked against the horizon, the vehicle and, when
     given, the local map; wrapped in :class:`OnnxSampler` (which checks the graph's interface).
 
+    Where the compiled path runs (:func:`cfu.jit.enabled`) and the folder also has the field table
+    graph (:data:`TABLE_FILE`), a :class:`TableSampler` on it instead, checked the same way; the
+    unrolled graph stays the fallback (no numba; and the TensorRT path) and must be there either
+    way. A ``path`` to a table graph gives a :class:`TableSampler`.
+
     Raises FileNotFoundError (naming the horizons that are there) and :class:`ModelMismatch`."""
+    table_path = None
     if path is None:
         folder = Path(model_dir) if model_dir is not None else default_model_dir()
         path = folder / sampler_file_name(steps)
@@ -331,17 +409,22 @@ def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = Sess
             raise FileNotFoundError(f"model not found: {path}: no sampler graph for a {steps}-step horizon; {folder} has {listed}. "
                                     f"Set the horizon to one of those, point model.path at a graph, or export one with "
                                     f"`export-model CHECKPOINT --graphs sampler --steps {steps}`")
-    info = make_session(path, config)
+        if jit.enabled() and (folder / TABLE_FILE).is_file():
+            table_path = folder / TABLE_FILE
+    info = make_session(table_path or path, config)
     meta = info.metadata
     if meta is None:
         raise ModelMismatch(f"{info.path}: no metadata (export it with export-model)")
-    expected = {"graph": "sampler", "sampler_steps": int(steps), "wheelbase_m": params.wheelbase_m, "max_steer_rad": params.max_steer_rad}
+    table = meta.graph == "table"
+    expected: dict[str, Any] = {"graph": meta.graph if table else "sampler", "wheelbase_m": params.wheelbase_m, "max_steer_rad": params.max_steer_rad}
+    if not table:
+        expected["sampler_steps"] = int(steps)
     if map_size is not None:
         expected["map_size"] = int(map_size)
     if map_resolution_m is not None:
         expected["map_resolution_m"] = float(map_resolution_m)
     meta.check(str(info.path), **expected)
-    return OnnxSampler(info, params)
+    return TableSampler(info, params, steps) if table else OnnxSampler(info, params)
 
 
 def onnx_field_sampler(info: SessionInfo, params: BicycleParams) -> PolicySampler:

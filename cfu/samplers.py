@@ -28,7 +28,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from . import jit
 from .dynamics import BicycleParams, limit_steer_rate, rollout, step_fixed_speed
+from .kernels import sampling as sampling_kernels
 from .perception import LocalMap
 from .supervision.config import SupervisionConfig
 from .supervision.policy import PolicyTable
@@ -272,11 +274,25 @@ class NLNSampler(GaussianSampler):
 
 
 class TablePolicy:
-    """C-Uniform: the open-space policy table, looked up by cell (see :meth:`cdf`)."""
+    """C-Uniform: the open-space policy table, looked up by cell (see :meth:`cdf`).
+
+    :func:`sample_steering` runs the whole loop in a compiled kernel when :func:`cfu.jit.enabled`
+    (:func:`cfu.kernels.sampling.table_steering`, compiled here, at construction); :meth:`cdf` is
+    its numpy reference.
+    """
 
     def __init__(self, table: PolicyTable):
         self.table = table
         self.n_actions = table.config.n_actions
+        sampling_kernels.warm_up()
+
+    def steering(self, params: BicycleParams, bins: np.ndarray, speed_mps: float, dt_s: float,
+                 uniforms: np.ndarray, jitter: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`sample_steering` of this policy in the compiled kernel (the same draws)."""
+        disc = self.table.disc
+        return sampling_kernels.table_steering(self.table._row_of, self.table._cdf, disc.cell_xy_m, disc.cell_theta_rad, disc.n_headings,
+                                               disc.radius_cells, bins, params.max_steer_rad, speed_mps, dt_s, params.wheelbase_m,
+                                               uniforms, jitter)
 
     def prepare(self, local_map: LocalMap | None) -> None:  # map-independent
         pass
@@ -367,8 +383,13 @@ def sample_steering(
 
     ``uniforms`` ``(K, T)`` in [0, 1) drive the inverse-CDF draws; ``jitter`` ``(K, T)`` [rad] is
     added to the drawn bin before clamping. Fixed ``uniforms`` give the same samples on every
-    backend (numpy here, onnxruntime or TensorRT for the exported graph).
+    backend (numpy here, onnxruntime or TensorRT for the exported graph, the compiled kernel for a
+    :class:`TablePolicy` when :func:`cfu.jit.enabled`: the loop below is its reference).
     """
+    if isinstance(policy, TablePolicy) and jit.enabled():
+        if np.shape(uniforms) != (k, steps):
+            raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs {(k, steps)}")
+        return policy.steering(params, bins, speed_mps, dt_s, uniforms, jitter)
     poses = np.zeros((k, steps + 1, 3), dtype=F32)
     steer = np.empty((k, steps), dtype=F32)
     a = len(bins) - 1

@@ -3,6 +3,10 @@
 * :class:`PolicyGraph` - ``(sdf, states) -> probs``: the per-state policy (U-Net included).
 * :class:`FieldGraph` - ``sdf -> logits (n, n, Hb, A)``: the whole policy field (field head only;
   for evaluation in map space, never on the robot's path).
+* :class:`TableGraph` - ``sdf -> table (rows * cols * Hb, rank)``: the field head's embedding table
+  (U-Net and table layer, what TensorRT accelerates); the robot's compiled kernel
+  (:mod:`cfu.kernels.sampling`) decodes the rows it visits and samples, with the decoder, the
+  action bins and the field's geometry read from the graph's metadata.
 * :class:`SamplerGraph` - ``(sdf, uniforms, jitter, speed, dt) -> (steer, poses)``: the whole
   T-step sampler unrolled: inverse-CDF sampling from given uniforms and fixed-speed bicycle
   propagation in the graph, so a rollout is one engine call and every backend draws the same
@@ -24,7 +28,7 @@ from torch import nn
 from cfu.model import CFUSampler
 from cfu.modelconfig import field_constants
 
-__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "SamplerGraph", "wrap_pi"]
+__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "TableGraph", "SamplerGraph", "wrap_pi"]
 
 TWO_PI = 2.0 * math.pi
 
@@ -79,6 +83,19 @@ class FieldGraph(nn.Module):
         cfg = self.model.config
         _, nr, _, nc = cfg.field_crop
         return self.model.field_table(self.model.encode(sdf)).reshape(nr, nc, cfg.field_headings, cfg.n_actions)
+
+
+class TableGraph(nn.Module):
+    """``sdf (1, H, W) -> table (rows * cols * Hb, rank)``: :meth:`CFUSampler.encode` of the field head."""
+
+    def __init__(self, model: CFUSampler):
+        super().__init__()
+        if model.config.head != "field":
+            raise ValueError("the table graph needs a model with the field head")
+        self.model = model.eval()
+
+    def forward(self, sdf: torch.Tensor) -> torch.Tensor:
+        return self.model.encode(sdf)
 
 
 class SamplerGraph(nn.Module):

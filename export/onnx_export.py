@@ -1,4 +1,4 @@
-"""Checkpoint -> ONNX (policy, unrolled sampler, policy field), with metadata, then verification.
+"""Checkpoint -> ONNX (policy, unrolled sampler, policy field, field table), with metadata, then verification.
 
 The TorchScript exporter (``dynamo=False``) writes opset 17 directly (TensorRT 8.6 / JetPack
 6.0). torch 2.13's dynamo exporter has no opset-17 implementations and its down-conversion
@@ -22,7 +22,7 @@ from cfu.inference import ModelMetadata
 from cfu.model import CFUSampler
 from cfu.supervision.config import SupervisionConfig
 
-from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph
+from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph, TableGraph
 from .verify import onnx_opset
 
 __all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "zero_subnormals"]
@@ -39,8 +39,15 @@ class ExportConfig:
 
 
 def model_metadata(model: CFUSampler, supervision: SupervisionConfig, steps: int, graph: str) -> dict[str, str]:
-    """The key/value pairs written to ``metadata_props`` (:class:`cfu.inference.ModelMetadata`)."""
+    """The key/value pairs written to ``metadata_props`` (:class:`cfu.inference.ModelMetadata`); the
+    table graph also carries the field head's decoder (float32 values written exactly)."""
     cfg = model.config
+    decoder = ""
+    if graph == "table":
+        w = model.decoder.weight.detach().float().numpy()
+        b = model.decoder.bias.detach().float().numpy()
+        # repr of each float32 as a float64: parses back to the same float32.
+        decoder = json.dumps({"weight": [[float(v) for v in r] for r in w], "bias": [float(v) for v in b]})
     return ModelMetadata(
         graph=graph,
         head=cfg.head,
@@ -58,6 +65,7 @@ def model_metadata(model: CFUSampler, supervision: SupervisionConfig, steps: int
         field_headings=cfg.field_headings,
         field_rank=cfg.field_rank,
         model_config=json.dumps(cfg.to_dict()),
+        decoder=decoder,
     ).to_props()
 
 
@@ -175,13 +183,19 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
                 states = torch.rand(k, 3) * 2.0
                 _export(HeadGraph(model), (feats, states), path, ["features", "states"], {"probs": ("K", a)},
                         {"states": {0: "K"}, "probs": {0: "K"}}, cfg, meta)
+            elif graph == "table":
+                if cfgm.head != "field":
+                    continue
+                _, nr, _, nc = cfgm.field_crop
+                meta = model_metadata(model, supervision, 0, graph)  # any horizon: the kernel loops
+                _export(TableGraph(model), (sdf,), path, ["sdf"], {"table": (nr * nc * cfgm.field_headings, cfgm.field_rank)}, {}, cfg, meta)
             elif graph == "field":
                 if cfgm.head != "field":
                     continue
                 _, nr, _, nc = cfgm.field_crop
                 _export(FieldGraph(model), (sdf,), path, ["sdf"], {"logits": (nr, nc, cfgm.field_headings, a)}, {}, cfg, meta)
             else:
-                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, encoder, head)")
+                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, table, encoder, head)")
             written[graph] = path
     return written
 

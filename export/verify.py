@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,7 +132,7 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
 
     from cfu.inference import SessionConfig, make_session
 
-    from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph
+    from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph, TableGraph
 
     rng = np.random.default_rng(seed)
     cfg = model.config
@@ -162,6 +163,16 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             if "head" in paths:
                 st = states()
                 compare("head", HeadGraph(model)(torch.from_numpy(ref), torch.from_numpy(st)).numpy(), onnx_run("head", {"features": ref, "states": st}))
+        if "table" in paths:
+            ref = TableGraph(model)(torch.from_numpy(sdf)).numpy()
+            # Embeddings are unnormalised: the tolerance scales with their magnitude.
+            compare("table", ref, onnx_run("table", {"sdf": sdf}), atol * max(1.0, float(np.abs(ref).max())))
+            info = make_session(paths["table"], SessionConfig(providers=("CPUExecutionProvider",)))
+            assert info.metadata is not None, f"{paths['table']}: no metadata"
+            dec = json.loads(info.metadata.decoder)
+            exact = (np.array_equal(np.asarray(dec["weight"], np.float32), model.decoder.weight.numpy())
+                     and np.array_equal(np.asarray(dec["bias"], np.float32), model.decoder.bias.numpy()))
+            out["table"].update(decoder_exact=exact, ok=out["table"]["ok"] and exact)
         if "field" in paths:
             compare("field", FieldGraph(model)(torch.from_numpy(sdf)).numpy(), onnx_run("field", {"sdf": sdf}))
         if "sampler" in paths:

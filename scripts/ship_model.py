@@ -5,6 +5,7 @@ metrics and loss curve, and the export report. Run from the repository root.
 
     python scripts/ship_model.py runs/field_small_h16 [--notes notes.md]   # notes: why this head and size
     python scripts/ship_model.py --reexport   # the shipped checkpoint's graphs again (after an export change)
+    python scripts/ship_model.py --add table  # one graph of the shipped checkpoint, the others' files untouched
 """
 
 import argparse
@@ -12,6 +13,7 @@ import json
 import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import torch
@@ -19,6 +21,45 @@ import torch
 from cfu.inference import sampler_file_name
 
 DEST = Path("cfu/models/default")
+#: The horizon-free graphs, exported with the 12-step sampler: the policy field (evaluation) and the
+#: field table (the robot's compiled sampler, cfu.inference.TableSampler).
+SHARED_GRAPHS = ("field", "table")
+
+
+def export(graphs: str, steps: int, out: Path) -> dict:
+    """``export-model`` of the shipped checkpoint into ``out``; its report."""
+    run = subprocess.run(
+        [sys.executable, "-m", "export.cli", str(DEST / "checkpoint.pt"), "--out", str(out), "--graphs", graphs, "--steps", str(steps)],
+        capture_output=True, text=True,
+    )
+    if run.returncode != 0:
+        sys.exit(f"export failed:\n{run.stdout}\n{run.stderr}")
+    return json.loads((out / "report.json").read_text())
+
+
+def record(graph: str, report: dict) -> None:
+    """The graph's entry in card.json (``graphs``): its file, opset, checks and parity."""
+    card_path = DEST / "card.json"
+    card = json.loads(card_path.read_text())
+    card.setdefault("graphs", {})[graph] = {"file": f"{graph}.onnx", "opset": report["opset"], "checks_ok": report["checks"][graph]["ok"],
+                                            "parity": report["parity"][graph]}
+    card_path.write_text(json.dumps(card, indent=1))
+
+
+def add_graph(graph: str) -> None:
+    """Export one horizon-free graph of the shipped checkpoint next to the others (their files stay
+    byte for byte) and record it in report.json and card.json."""
+    if graph not in SHARED_GRAPHS:
+        sys.exit(f"--add: one of {SHARED_GRAPHS} (the samplers are per horizon: --reexport)")
+    with tempfile.TemporaryDirectory() as tmp:
+        report = export(graph, 12, Path(tmp))
+        shutil.copy(Path(tmp) / f"{graph}.onnx", DEST / f"{graph}.onnx")
+    report["files"] = {graph: str(DEST / f"{graph}.onnx")}
+    reports = json.loads((DEST / "report.json").read_text())
+    reports[graph] = report
+    (DEST / "report.json").write_text(json.dumps(reports, indent=1))
+    record(graph, report)
+    print(json.dumps({"ok": report["ok"], "parity": report["parity"], "size_mb": round((DEST / f"{graph}.onnx").stat().st_size / 1e6, 2)}, indent=1))
 
 
 def main() -> None:
@@ -26,7 +67,11 @@ def main() -> None:
     p.add_argument("run", type=Path, nargs="?", help="a training run folder (best.pt, card.md, ...)")
     p.add_argument("--notes", type=Path, default=None, help="Markdown appended to the card (why this head and size)")
     p.add_argument("--reexport", action="store_true", help="keep the shipped checkpoint and card; export its graphs again")
+    p.add_argument("--add", metavar="GRAPH", default=None, help=f"export only this graph ({', '.join(SHARED_GRAPHS)}) of the shipped checkpoint")
     args = p.parse_args()
+    if args.add:
+        add_graph(args.add)
+        return
     if args.reexport == (args.run is not None):
         p.error("give a run folder, or --reexport")
     if not args.reexport:
@@ -41,18 +86,13 @@ def main() -> None:
     reports = {}
     # (The U-Net-only encoder graph is left out to stay under 10 MB; cfu-bench-latency exports it
     # from checkpoint.pt when torch is there, else times the field graph.)
-    for steps, graphs in ((12, "sampler,field"), (20, "sampler")):
-        out = subprocess.run(
-            [sys.executable, "-m", "export.cli", str(DEST / "checkpoint.pt"), "--out", str(DEST), "--graphs", graphs, "--steps", str(steps)],
-            capture_output=True, text=True,
-        )
-        if out.returncode != 0:
-            sys.exit(f"export failed:\n{out.stdout}\n{out.stderr}")
+    for steps, graphs in ((12, ",".join(("sampler",) + SHARED_GRAPHS)), (20, "sampler")):
+        reports[f"T{steps}"] = export(graphs, steps, DEST)
         (DEST / "sampler.onnx").rename(DEST / sampler_file_name(steps))
-        reports[f"T{steps}"] = json.loads((DEST / "report.json").read_text())
     (DEST / "report.json").write_text(json.dumps(reports, indent=1))
     for name in ("card.md", "card.json", "metrics.json", "loss.png") if args.run else ():
         shutil.copy(args.run / name, DEST / name)
+    record("table", reports["T12"])
     if args.notes:
         with open(DEST / "card.md", "a") as f:
             f.write("\n" + args.notes.read_text())

@@ -39,7 +39,7 @@ def _tiny(head: str) -> CFUSampler:
 def exported(request, tmp_path_factory):
     model = _tiny(request.param)
     out = tmp_path_factory.mktemp(f"export_{request.param}")
-    graphs = ("policy", "sampler", "field", "encoder") if request.param == "field" else ("policy", "sampler", "encoder", "head")
+    graphs = ("policy", "sampler", "field", "table", "encoder") if request.param == "field" else ("policy", "sampler", "encoder", "head")
     paths = export_checkpoint(model, SUP, out, ExportConfig(steps=12, graphs=graphs))
     return model, paths
 

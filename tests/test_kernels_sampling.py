@@ -1,0 +1,236 @@
+"""The compiled C-Uniform and CFU sampling loops (cfu.kernels.sampling) against their numpy
+references, and the CFU table sampler against the robot's unrolled graph.
+
+Tolerance (the kernel module's docstring): at least 99.9 % of the sequences draw the same bins
+(a pose an ulp away from numpy's can cross a cell border, a uniform within ulps of a CDF edge can
+flip), and the poses of those agree within 1e-5 m / 1e-5 rad (1e-4 m against the unrolled graph,
+which propagates in cell units).
+"""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cfu import jit
+from cfu.dynamics import BicycleParams
+from cfu.kernels.sampling import FieldTableKernel, table_steering
+from cfu.modelconfig import ModelConfig, field_constants
+from cfu.samplers import FieldPolicy, TablePolicy, sample_steering
+from cfu.supervision.config import SupervisionConfig
+from cfu.supervision.policy import PolicyTable
+
+pytestmark = pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed")
+
+SUP = SupervisionConfig()
+PARAMS = BicycleParams()
+
+
+@pytest.fixture
+def numpy_path():
+    previous = jit.set_enabled(False)
+    yield
+    jit.set_enabled(previous)
+
+
+def _random_table(seed: int, n_rows: int = 4000) -> PolicyTable:
+    """A policy table over random cells of the discretisation (peaked rows, so that bins matter)."""
+    rng = np.random.default_rng(seed)
+    table = PolicyTable(SUP, np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((0, SUP.n_actions)))
+    d = table.disc
+    flat = rng.choice(d.volume_size, n_rows, replace=False)
+    probs = rng.dirichlet(np.full(SUP.n_actions, 0.3), n_rows)
+    return PolicyTable(SUP, d.unflat(flat), rng.integers(0, SUP.steps, n_rows), probs)
+
+
+def _agree(steer_a: np.ndarray, steer_b: np.ndarray) -> np.ndarray:
+    """Which sequences ``(K, T)`` drew the same bins; asserts that at least 99.9 % did."""
+    same = np.isclose(steer_a, steer_b, atol=1e-6, rtol=0).all(axis=1)
+    assert same.mean() >= 0.999, same.mean()
+    return same
+
+
+def _both_paths(fn):
+    steer_c, poses_c = fn()
+    previous = jit.set_enabled(False)
+    try:
+        steer_n, poses_n = fn()
+    finally:
+        jit.set_enabled(previous)
+    return steer_c, poses_c, steer_n, poses_n
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 10_000), speed=st.floats(0.3, 3.0), dt=st.sampled_from([0.05, 0.1, 0.2]), steps=st.integers(1, 25))
+def test_cuniform_kernel_draws_what_the_numpy_table_lookup_draws(seed, speed, dt, steps):
+    policy = TablePolicy(_random_table(seed % 7))
+    rng = np.random.default_rng(seed)
+    k = 512
+    u = rng.random((k, steps), dtype=np.float32)
+    j = (rng.standard_normal((k, steps)) * 0.02).astype(np.float32)  # some draws clamp at the limits
+    steer_c, poses_c, steer_n, poses_n = _both_paths(lambda: sample_steering(policy, k, steps, speed, dt, PARAMS, SUP.actions_rad, u, j))
+    assert steer_c.shape == (k, steps) and poses_c.shape == (k, steps + 1, 3) and steer_c.dtype == np.float32
+    same = _agree(steer_c, steer_n)
+    np.testing.assert_allclose(poses_c[same], poses_n[same], atol=1e-5, rtol=0)
+    assert (np.abs(steer_c) <= PARAMS.max_steer_rad).all()
+
+
+def test_cuniform_kernel_steers_uniformly_outside_the_table():
+    """No stored cell (an empty table): every state uses the sentinel's uniform row."""
+    policy = TablePolicy(PolicyTable(SUP, np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((0, SUP.n_actions))))
+    u = np.random.default_rng(0).random((4096, 3), dtype=np.float32)
+    steer, _ = sample_steering(policy, 4096, 3, 1.0, 0.1, PARAMS, SUP.actions_rad, u, np.zeros_like(u))
+    idx = np.rint((steer + PARAMS.max_steer_rad) / (2 * PARAMS.max_steer_rad) * (SUP.n_actions - 1)).astype(int)
+    np.testing.assert_array_equal(idx, np.minimum((u * SUP.n_actions).astype(int), SUP.n_actions - 1))
+
+
+def test_cuniform_kernel_refuses_bad_input():
+    policy = TablePolicy(_random_table(0, 50))
+    u = np.zeros((8, 4), np.float32)
+    with pytest.raises(ValueError, match="uniforms has shape"):
+        sample_steering(policy, 8, 5, 1.0, 0.1, PARAMS, SUP.actions_rad, u, u)
+    with pytest.raises(ValueError, match="jitter has shape"):
+        sample_steering(policy, 8, 4, 1.0, 0.1, PARAMS, SUP.actions_rad, u, u[:, :2])
+    with pytest.raises(ValueError, match="non-finite"):
+        sample_steering(policy, 8, 4, 1.0, 0.1, PARAMS, SUP.actions_rad, u, np.full_like(u, np.nan))
+    t = policy.table
+    with pytest.raises(ValueError, match="bins"):
+        table_steering(t._row_of, t._cdf, 0.1, 0.1, 60, t.disc.radius_cells, SUP.actions_rad[:5], 0.5, 1.0, 0.1, 0.3, u, u)
+
+
+# -- CFU ---------------------------------------------------------------------------------------
+
+
+CONFIG = ModelConfig(field_headings=32, field_rank=8, n_actions=SUP.n_actions, field_x_range_m=(-1.4, 3.0), field_y_half_m=2.6)
+
+
+def _policy(table: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> FieldPolicy:
+    """The numpy reference: FieldPolicy on the decoded logits of ``table``."""
+    _, nr, _, nc = CONFIG.field_crop
+    policy = FieldPolicy(lambda sdf: (table @ weight.T + bias).reshape(nr, nc, CONFIG.field_headings, SUP.n_actions), CONFIG)
+    policy.prepare(SimpleNamespace(sdf=None))
+    return policy
+
+
+def _field(seed: int):
+    """A random low-rank field on the shipped model's geometry: table, decoder, kernel."""
+    _, nr, _, nc = CONFIG.field_crop
+    rng = np.random.default_rng(seed)
+    table = rng.normal(0, 1.0, (nr * nc * CONFIG.field_headings, CONFIG.field_rank)).astype(np.float32)
+    weight = rng.normal(0, 1.0, (SUP.n_actions, CONFIG.field_rank)).astype(np.float32)
+    bias = rng.normal(0, 0.5, SUP.n_actions).astype(np.float32)
+    kernel = FieldTableKernel(weight, bias, field_constants(CONFIG), len(table), SUP.actions_rad, PARAMS.max_steer_rad, PARAMS.wheelbase_m)
+    return table, weight, bias, kernel
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 10_000), speed=st.floats(0.3, 3.0), dt=st.sampled_from([0.05, 0.1, 0.2]), steps=st.integers(1, 25))
+def test_field_kernel_draws_what_the_numpy_field_policy_draws(seed, speed, dt, steps):
+    table, weight, bias, kernel = _field(seed % 5)
+    rng = np.random.default_rng(seed)
+    k = 512
+    u = rng.random((steps, k), dtype=np.float32)
+    j = (rng.standard_normal((steps, k)) * 0.02).astype(np.float32)
+    # Twice: the second cycle (another map's table) must decode its own rows, not reuse the first's.
+    for tab in (table, table[::-1].copy()):
+        steer, poses = kernel.sample(tab, u, j, speed, dt)
+        assert steer.shape == (steps, k) and poses.shape == (3, steps + 1, k)
+        steer_n, poses_n = sample_steering(_policy(tab, weight, bias), k, steps, speed, dt, PARAMS, SUP.actions_rad, u.T, j.T)
+        same = _agree(steer.T, steer_n)
+        np.testing.assert_allclose(poses.transpose(2, 1, 0)[same], poses_n[same], atol=1e-5, rtol=0)
+
+
+def test_field_kernel_refuses_bad_input():
+    table, _, _, kernel = _field(0)
+    u = np.zeros((4, 8), np.float32)
+    with pytest.raises(ValueError, match="field table has shape"):
+        kernel.sample(table[:-1], u, u, 1.0, 0.1)
+    with pytest.raises(ValueError, match="jitter has shape"):
+        kernel.sample(table, u, u.T, 1.0, 0.1)
+    with pytest.raises(ValueError, match="table rows"):
+        FieldTableKernel(np.zeros((31, 8)), np.zeros(31), field_constants(ModelConfig()), 10, SUP.actions_rad, 0.5, 0.3)
+
+
+# -- the shipped model: the table sampler against the robot's unrolled graph --------------------
+
+
+@pytest.fixture(scope="module")
+def local_map():
+    pytest.importorskip("onnxruntime")
+    from cfu.envs import BarnSettings, generate_barn_env
+    from cfu.perception import LidarSpec, LocalMapSpec, local_map_from_scan, simulate_scan
+
+    env = generate_barn_env(np.random.default_rng(3), BarnSettings(0.3, 3))
+    scan = simulate_scan(env.grid, np.array([2.5, 0.3, 0.2]), LidarSpec(n_beams=720, max_range_m=4.0))
+    return local_map_from_scan(scan.ranges_m, scan.angles_rad, LocalMapSpec(), max_range_m=4.0)
+
+
+CPU_KW = {"providers": ("CPUExecutionProvider",), "intra_op_threads": 1}
+
+
+@pytest.mark.parametrize("steps, speed", [(20, 1.5), (12, 2.5)])
+def test_table_sampler_draws_what_the_unrolled_graph_draws(local_map, steps, speed):
+    from cfu.inference import OnnxSampler, SessionConfig, TableSampler, default_model_dir, load_sampler, sampler_file_name
+    from cfu.samplers import SampleRequest
+
+    cfg = SessionConfig(**CPU_KW)
+    new = load_sampler(steps, PARAMS, cfg)
+    old = load_sampler(steps, PARAMS, cfg, path=default_model_dir() / sampler_file_name(steps))
+    assert isinstance(new, TableSampler) and isinstance(old, OnnxSampler)
+    assert new.meta.sampler_steps == steps and new.info.metadata.graph == "table"
+    request = SampleRequest(speed, 0.1, steps, local_map)
+    a, b = old.sample(request, 2048, np.random.default_rng(5)), new.sample(request, 2048, np.random.default_rng(5))
+    assert a.controls.shape == b.controls.shape and a.states.shape == b.states.shape
+    same = np.isclose(a.controls[..., 1], b.controls[..., 1], atol=1e-5, rtol=0).all(axis=1)
+    assert same.mean() >= 0.999, same.mean()
+    assert len(np.unique(b.controls[:, 0, 1].round(3))) > 5  # a real distribution, not one action
+    np.testing.assert_allclose(b.states[same], a.states[same], atol=1e-4, rtol=0)
+    assert 0 < new.kernel.rows_decoded < 2048 * steps  # the memo decoded each visited row once
+
+
+def test_table_sampler_draws_what_the_numpy_field_policy_draws(local_map):
+    from cfu.inference import SessionConfig, default_model_dir, load_sampler, make_session, onnx_field_sampler
+
+    cfg = SessionConfig(**CPU_KW)
+    new = load_sampler(20, PARAMS, cfg)
+    field = onnx_field_sampler(make_session(default_model_dir() / "field.onnx", cfg), PARAMS)
+    rng = np.random.default_rng(1)
+    u = rng.random((20, 1024), dtype=np.float32)
+    j = (rng.standard_normal((20, 1024)) * 0.004).astype(np.float32)
+    table = new.info.run({"sdf": local_map.sdf.astype(np.float32)[None]})[0]
+    steer, poses = new.kernel.sample(table, u, j, 1.5, 0.1)
+    field.policy.prepare(local_map)
+    steer_n, poses_n = sample_steering(field.policy, 1024, 20, 1.5, 0.1, PARAMS, SUP.actions_rad, u.T, j.T)
+    same = np.isclose(steer.T, steer_n, atol=1e-5, rtol=0).all(axis=1)
+    assert same.mean() >= 0.999, same.mean()
+    np.testing.assert_allclose(poses.transpose(2, 1, 0)[same], poses_n[same], atol=1e-5, rtol=0)
+
+
+def test_without_the_compiled_path_the_unrolled_graph_runs(local_map, numpy_path):
+    from cfu.inference import ModelMismatch, OnnxSampler, SessionConfig, TableSampler, default_model_dir, load_sampler, make_session
+
+    cfg = SessionConfig(**CPU_KW)
+    assert type(load_sampler(20, PARAMS, cfg)) is OnnxSampler
+    with pytest.raises(ModelMismatch, match="compiled path"):
+        TableSampler(make_session(default_model_dir() / "table.onnx", cfg), PARAMS, 20)
+
+
+def test_table_sampler_refuses_what_does_not_match(local_map):
+    from cfu.inference import ModelMismatch, SessionConfig, TableSampler, default_model_dir, make_session
+    from cfu.samplers import SampleRequest
+
+    cfg = SessionConfig(**CPU_KW)
+    info = make_session(default_model_dir() / "table.onnx", cfg)
+    with pytest.raises(ModelMismatch, match="max_steer_rad"):
+        TableSampler(info, BicycleParams(max_steer_rad=0.4), 20)
+    with pytest.raises(ModelMismatch, match="not a field table graph"):
+        TableSampler(make_session(default_model_dir() / "field.onnx", cfg), PARAMS, 20)
+    sampler = TableSampler(info, PARAMS, 20)
+    with pytest.raises(ModelMismatch, match="sampler_steps"):
+        sampler.sample(SampleRequest(1.0, 0.1, 12, local_map), 8, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="local map"):
+        sampler.sample(SampleRequest(1.0, 0.1, 20, None), 8, np.random.default_rng(0))
+    assert math.isclose(sampler.meta.max_steer_rad, PARAMS.max_steer_rad, rel_tol=1e-6)
