@@ -63,6 +63,33 @@ def _both_paths(fn):
     return steer_c, poses_c, steer_n, poses_n
 
 
+def _ulps(got: np.ndarray, want: np.ndarray) -> np.ndarray:
+    return np.abs(got.astype(np.float64) - want.astype(np.float64)) / np.spacing(np.maximum(np.abs(want), np.float32(1e-30)))
+
+
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_the_kernels_elementary_functions_are_within_one_ulp_of_numpy(seed):
+    """tan (steering angles), sin and cos (wrapped headings, one turn either side) and the softmax
+    CDF's exp: the vectorisable polynomials the propagation and the decoder use."""
+    from cfu.kernels.sampling import _sincos, _softmax_cdf, _tan
+
+    rng = np.random.default_rng(seed)
+    steer = np.r_[rng.uniform(-math.pi / 4, math.pi / 4, 300), 0.0, -0.0, 1e-8].astype(np.float32)
+    wide = rng.uniform(-1.4, 1.4, 300).astype(np.float32)  # beyond pi / 4 (tan = -1 / tan(x -+ pi / 2)): 2 ulps
+    theta = np.r_[rng.uniform(-2 * math.pi, 2 * math.pi, 300), 0.0, np.pi, -np.pi].astype(np.float32)
+    assert _ulps(np.array([_tan(v) for v in steer], np.float32), np.tan(steer)).max() <= 1.0
+    assert _ulps(np.array([_tan(v) for v in wide], np.float32), np.tan(wide)).max() <= 2.0
+    sc = np.array([_sincos(v) for v in theta], np.float32)
+    assert _ulps(sc[:, 0], np.sin(theta)).max() <= 1.0 and _ulps(sc[:, 1], np.cos(theta)).max() <= 1.0
+    logits = (rng.normal(0, 4, 31) + rng.choice([0, 60])).astype(np.float32)
+    logits[rng.integers(31)] -= 200  # exp far below float32's range: clamped, a CDF step of 0
+    out = np.empty(31, np.float32)
+    _softmax_cdf(logits, np.empty(31, np.int32), out)
+    e = np.exp(logits - logits.max())
+    np.testing.assert_allclose(out, np.cumsum(e, dtype=np.float32) / e.sum(dtype=np.float32), rtol=1e-6, atol=1e-7)
+
+
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 10_000), speed=st.floats(0.3, 3.0), dt=st.sampled_from([0.05, 0.1, 0.2]), steps=st.integers(1, 25))
 def test_cuniform_kernel_draws_what_the_numpy_table_lookup_draws(seed, speed, dt, steps):
@@ -96,6 +123,8 @@ def test_cuniform_kernel_refuses_bad_input():
         sample_steering(policy, 8, 4, 1.0, 0.1, PARAMS, SUP.actions_rad, u, u[:, :2])
     with pytest.raises(ValueError, match="non-finite"):
         sample_steering(policy, 8, 4, 1.0, 0.1, PARAMS, SUP.actions_rad, u, np.full_like(u, np.nan))
+    with pytest.raises(ValueError, match="half a turn"):
+        sample_steering(policy, 8, 4, 30.0, 0.5, PARAMS, SUP.actions_rad, u, u)
     t = policy.table
     with pytest.raises(ValueError, match="bins"):
         table_steering(t._row_of, t._cdf, 0.1, 0.1, 60, t.disc.radius_cells, SUP.actions_rad[:5], 0.5, 1.0, 0.1, 0.3, u, u)
@@ -150,6 +179,8 @@ def test_field_kernel_refuses_bad_input():
         kernel.sample(table[:-1], u, u, 1.0, 0.1)
     with pytest.raises(ValueError, match="jitter has shape"):
         kernel.sample(table, u, u.T, 1.0, 0.1)
+    with pytest.raises(ValueError, match="half a turn"):
+        kernel.sample(table, u, u, 1.0, 5.0)
     with pytest.raises(ValueError, match="table rows"):
         FieldTableKernel(np.zeros((31, 8)), np.zeros(31), field_constants(ModelConfig()), 10, SUP.actions_rad, 0.5, 0.3)
 

@@ -1,5 +1,9 @@
-"""The C-Uniform and CFU initialisers' K x T sampling loop, compiled: one pass per sample, the state
-in registers, each policy row's CDF found (C-Uniform: stored; CFU: decoded once per cycle).
+"""The C-Uniform and CFU initialisers' K x T sampling loop, compiled, on one thread.
+
+Each step runs in two passes over the K samples: a scalar one that looks each state's policy
+row up (C-Uniform: the stored CDF; CFU: the table row, decoded once per cycle) and draws its bin,
+then a vectorised one that propagates all K states (``tan``, wrap, ``sin``/``cos``: Cephes'
+float32 polynomials, which the compiler vectorises where a libm call per sample cannot be).
 
 Numpy references (what the tests compare with):
 
@@ -10,13 +14,12 @@ Numpy references (what the tests compare with):
   the decoded table (the nearest cell and heading bin of :meth:`FieldPolicy.rows`, the shared decoder
   ``rank -> A``, softmax CDF), in the exported sampler graph's step-major layout.
 
-Tolerance (``tests/test_kernels_sampling.py``): the same float32 operations in the same order, so
-the same action bin wherever a uniform is not within a few float32 ulps of a CDF edge (the
-kernel's ``tan``/``cos``/``sin``/``exp`` are libm's, numpy's its own, up to 1 ulp apart, and a
-pose that moves by an ulp can cross a cell border): at least 99.9 % of the sequences identical,
-and their poses within 1e-5 m (C-Uniform) / 1e-4 m (CFU, 20 steps) and 1e-5 rad.
+Tolerance (``tests/test_kernels_sampling.py``): the references' float32 operations in their
+order, with ``tan``, ``sin``, ``cos`` and ``exp`` within 1 ulp of numpy's (not always the same
+ulp; ``tan`` 2 ulps beyond pi / 4 of steering): the same bin wherever a uniform is not within ulps of a CDF edge and a pose not within ulps
+of a cell border, which makes at least 99.9 % of the sequences identical, and their poses agree
+within 1e-5 m and 1e-5 rad (1e-4 m against the unrolled graph, which propagates in cell units).
 
-Both kernels run on one thread (no ``prange``): the controller shares its cores with the drivers.
 Call :func:`warm_up` at start-up (the samplers' constructors do): numba compiles on first use.
 """
 
@@ -31,27 +34,61 @@ from cfu import jit
 __all__ = ["table_steering", "FieldTableKernel", "warm_up"]
 
 F32 = np.float32
+#: numba's numpy error model: no zero-division check per float division, which would keep the
+#: propagation pass from vectorising (the divisors here are never zero).
+_KW = {"error_model": "numpy"}
+_INLINE = {"error_model": "numpy", "inline": "always"}
+#: pi/2 in three parts (Cody-Waite), for the reductions of tan, sin and cos.
+_PIO2 = (1.5703125, 4.837512969970703e-4, 7.549789954891882e-8)
 
 
-@jit.njit
+@jit.njit(**_INLINE)
+def _reduce(x):
+    """``(q, r)``: ``x = q pi/2 + r``, ``|r| <= pi/4``."""
+    q = np.rint(x * np.float32(2.0 / math.pi))
+    r = ((x - q * np.float32(_PIO2[0])) - q * np.float32(_PIO2[1])) - q * np.float32(_PIO2[2])
+    return q, r
+
+
+@jit.njit(**_INLINE)
+def _tan(x):
+    """Cephes' tanf (|x| < 3 pi / 4; steering angles are within pi / 2): within 1 ulp of np.tan for
+    |x| <= pi / 4 (the steering of every vehicle here), 2 ulps beyond."""
+    q, r = _reduce(x)
+    z = r * r
+    t = (((((np.float32(9.38540185543e-3) * z + np.float32(3.11992232697e-3)) * z + np.float32(2.44301354525e-2)) * z
+           + np.float32(5.34112807005e-2)) * z + np.float32(1.33387994085e-1)) * z + np.float32(3.33331568548e-1)) * z * r + r
+    return -np.float32(1.0) / t if np.int32(q) & 1 else t
+
+
+@jit.njit(**_INLINE)
+def _sincos(x):
+    """Cephes' sinf and cosf of one reduction (|x| <= 2 pi): within 1 ulp of np.sin, np.cos."""
+    q, r = _reduce(x)
+    z = r * r
+    s = ((np.float32(-1.9515295891e-4) * z + np.float32(8.3321608736e-3)) * z - np.float32(1.6666654611e-1)) * z * r + r
+    c = ((np.float32(2.443315711809948e-5) * z - np.float32(1.388731625493765e-3)) * z + np.float32(4.166664568298827e-2)) * z * z \
+        - np.float32(0.5) * z + np.float32(1.0)
+    n = np.int32(q)
+    sv = c if n & 1 else s
+    cv = s if n & 1 else c
+    return (-sv if n & 2 else sv), (-cv if (n + 1) & 2 else cv)
+
+
+@jit.njit(**_INLINE)
 def _wrap(theta):
-    """cfu.dynamics.wrap_angle in float32, ``(theta + pi) % (2 pi) - pi``, to the bit: within one
-    period either side the remainder is one exact add or subtract (what numpy's float ``%``, an
-    exact fmod and a sign fix, gives there); the general ``%`` (a libm call) only beyond."""
+    """cfu.dynamics.wrap_angle in float32, ``(theta + pi) % (2 pi) - pi``, to the bit for
+    ``|theta| < 3 pi`` (the callers check that a step turns less than pi): there numpy's float
+    ``%`` (an exact fmod and a sign fix) is one exact add or subtract of the period."""
     pi = np.float32(math.pi)
     period = np.float32(2.0) * pi
     v = theta + pi
-    if v < np.float32(0.0):
-        if v >= -period:
-            return (v + period) - pi
-    elif v < period:
-        return v - pi
-    elif v < np.float32(2.0) * period:
-        return (v - period) - pi
-    return v % period - pi
+    v = v + period if v < np.float32(0.0) else v
+    v = v - period if v >= period else v
+    return v - pi
 
 
-@jit.njit
+@jit.njit(**_INLINE)
 def _draw(cdf, row, u):
     """``min(count(cdf[row] < u), A - 1)``: the numpy reference's count, branch-free (a bisection's
     unpredictable branches cost more than the 31 comparisons, which vectorise)."""
@@ -62,24 +99,36 @@ def _draw(cdf, row, u):
     return min(n, a - 1)
 
 
-@jit.njit
+@jit.njit(**_KW)
+def _propagate(steer, x0, y0, th0, x1, y1, th1, speed, dt, turn):
+    """:func:`cfu.dynamics.step_fixed_speed` of K states, operation for operation (vectorised)."""
+    for i in range(steer.shape[0]):
+        th = _wrap(th0[i] + turn * _tan(steer[i]) * dt)
+        s, c = _sincos(th)
+        x1[i] = x0[i] + speed * c * dt
+        y1[i] = y0[i] + speed * s * dt
+        th1[i] = th
+
+
+@jit.njit(**_KW)
 def _table_loop(row_of, cdf, cell_xy, cell_theta, n_headings, radius, bins, max_steer, speed, dt, wheelbase, uniforms, jitter, steer, poses):
     k, t = uniforms.shape
     side = 2 * radius + 1
     sentinel = cdf.shape[0] - 1
     shift = n_headings // 2 - 1
     turn = speed / wheelbase
-    # Step-major: the K samples of a step are independent, so the CPU overlaps their lookups and
-    # trigonometry (one sample's steps form a dependency chain ~3x slower to run alone).
-    for i in range(k):
-        poses[i, 0, 0] = 0.0
-        poses[i, 0, 1] = 0.0
-        poses[i, 0, 2] = 0.0
+    # The states of this step and the next, alternating (the propagation must not write its
+    # input: overlapping arrays keep the compiler from vectorising it).
+    state = np.zeros((2, 3, k), np.float32)
+    st = np.empty(k, np.float32)
     for s in range(t):
+        now, nxt = state[s & 1], state[(s + 1) & 1]
+        xs, ys, ths = now[0], now[1], now[2]
         for i in range(k):
-            x = poses[i, s, 0]
-            y = poses[i, s, 1]
-            th = poses[i, s, 2]
+            x, y, th = xs[i], ys[i], ths[i]
+            poses[i, s, 0] = x
+            poses[i, s, 1] = y
+            poses[i, s, 2] = th
             # PolicyTable.lookup: rint(x / cell) in float32, the heading in float64, wrapped.
             ix = int(np.rint(x / cell_xy)) + radius
             iy = int(np.rint(y / cell_xy)) + radius
@@ -89,14 +138,24 @@ def _table_loop(row_of, cdf, cell_xy, cell_theta, n_headings, radius, bins, max_
                 r = row_of[(ix * side + iy) * n_headings + ih]
                 if r >= 0:
                     row = r
-            st = bins[_draw(cdf, row, uniforms[i, s])] + jitter[i, s]
-            st = min(max(st, -max_steer), max_steer)
-            steer[i, s] = st
-            # cfu.dynamics.step_fixed_speed, operation for operation.
-            th = _wrap(th + turn * np.tan(st) * dt)
-            poses[i, s + 1, 0] = x + speed * np.cos(th) * dt
-            poses[i, s + 1, 1] = y + speed * np.sin(th) * dt
-            poses[i, s + 1, 2] = th
+            v = bins[_draw(cdf, row, uniforms[i, s])] + jitter[i, s]
+            v = min(max(v, -max_steer), max_steer)
+            st[i] = v
+            steer[i, s] = v
+        _propagate(st, xs, ys, ths, nxt[0], nxt[1], nxt[2], speed, dt, turn)
+    last = state[t & 1]
+    for i in range(k):
+        poses[i, t, 0] = last[0, i]
+        poses[i, t, 1] = last[1, i]
+        poses[i, t, 2] = last[2, i]
+
+
+def _check_turn(speed_mps: float, dt_s: float, wheelbase_m: float, max_steer_rad: float) -> None:
+    """The kernels' wrap assumes a step turns by less than half a turn."""
+    if not 0.0 < max_steer_rad < math.pi / 2 or wheelbase_m <= 0.0 or dt_s <= 0.0:
+        raise ValueError(f"max_steer_rad {max_steer_rad} must be in (0, pi/2), wheelbase_m {wheelbase_m} and dt_s {dt_s} positive")
+    if abs(speed_mps) / wheelbase_m * math.tan(max_steer_rad) * dt_s >= 0.99 * math.pi:
+        raise ValueError(f"speed {speed_mps} m/s over dt {dt_s} s turns up to half a turn per step: the sampler needs less")
 
 
 def _float32_matrix(name: str, a, shape: tuple) -> np.ndarray:
@@ -128,6 +187,7 @@ def table_steering(row_of: np.ndarray, cdf: np.ndarray, cell_xy_m: float, cell_t
     k, t = np.shape(uniforms) if np.ndim(uniforms) == 2 else (-1, -1)
     if k < 1 or t < 1:
         raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs (K, T)")
+    _check_turn(speed_mps, dt_s, wheelbase_m, max_steer_rad)
     u = _float32_matrix("uniforms", uniforms, (k, t))
     j = _float32_matrix("jitter", jitter, (k, t))
     steer = np.empty((k, t), F32)
@@ -138,23 +198,54 @@ def table_steering(row_of: np.ndarray, cdf: np.ndarray, cell_xy_m: float, cell_t
     return steer, poses
 
 
-@jit.njit
-def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbase, uniforms, jitter, stamp, slot, cache, cycle, steer, poses):
+#: Cephes' expf (range reduction by ln 2 in two parts, a degree-6 polynomial): within 1 ulp of
+#: numpy's float32 exp, and written in arithmetic the compiler vectorises over the actions (a libm
+#: call per action was a third of the kernel's time).
+_EXP_LO = -87.33654  # below, exp is under float32's smallest normal: clamped (a CDF step < 1e-37)
+_LOG2E = 1.44269504088896341
+_LN2_HI = 0.693359375
+_LN2_LO = -2.12194440e-4
+_EXP_POLY = (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1)
+
+
+@jit.njit(**_INLINE)
+def _softmax_cdf(logits, scale_bits, out):
+    """``out = cumsum(exp(logits - max)) / total`` in float32, as :meth:`cfu.samplers.FieldPolicy.cdf`."""
+    a = logits.shape[0]
+    top = logits[0]
+    for c in range(1, a):
+        top = max(top, logits[c])
+    p0, p1, p2, p3, p4, p5 = _EXP_POLY
+    for c in range(a):
+        x = max(logits[c] - top, np.float32(_EXP_LO))
+        n = np.floor(x * np.float32(_LOG2E) + np.float32(0.5))
+        x = x - n * np.float32(_LN2_HI) - n * np.float32(_LN2_LO)
+        z = x * x
+        y = (((((np.float32(p0) * x + np.float32(p1)) * x + np.float32(p2)) * x + np.float32(p3)) * x + np.float32(p4)) * x + np.float32(p5)) * z + x + np.float32(1.0)
+        out[c] = y
+        scale_bits[c] = (np.int32(n) + np.int32(127)) << np.int32(23)
+    scale = scale_bits.view(np.float32)  # 2^n
+    total = np.float32(0.0)
+    for c in range(a):
+        total += out[c] * scale[c]
+        out[c] = total
+    for c in range(a):
+        out[c] = out[c] / total
+
+
+@jit.njit(**_KW)
+def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbase, uniforms, jitter, slot, visited, cache, steer, poses):
     t, k = uniforms.shape
     rank, a = weight_t.shape
     sx, ox, sy, oy, sh, oh, wrap_h, period_h, hi_c, hi_r, hi_h, coef_c, coef_r = geo
     turn = speed / wheelbase
     used = 0
     logits = np.empty(a, np.float32)
-    for i in range(k):
-        poses[0, 0, i] = 0.0
-        poses[1, 0, i] = 0.0
-        poses[2, 0, i] = 0.0
+    scale_bits = np.empty(a, np.int32)
+    poses[:, 0] = 0.0
     for s in range(t):
         for i in range(k):
-            x = poses[0, s, i]
-            y = poses[1, s, i]
-            th = poses[2, s, i]
+            x, y, th = poses[0, s, i], poses[1, s, i], poses[2, s, i]
             # FieldPolicy.rows: the nearest cell (clamped to the crop) and heading bin, in float32.
             col = min(max(np.floor(x * sx + ox), np.float32(0.0)), hi_c)
             rw = min(max(np.floor(y * sy + oy), np.float32(0.0)), hi_r)
@@ -162,34 +253,25 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
             v = v - np.floor(v * wrap_h) * period_h
             h = min(max(np.floor(v), np.float32(0.0)), hi_h)
             row = int(rw * coef_r + (col * coef_c + h))
-            if stamp[row] != cycle:
-                # First visit this cycle: decode (rank -> A), softmax CDF as FieldPolicy.cdf does.
-                stamp[row] = cycle
-                slot[row] = used
-                # Each logit summed bias first, then rank by rank; the loop over the actions
-                # vectorises (the order of each sum is kept).
+            at = slot[row]
+            if at < 0:
+                # First visit this cycle: decode (rank -> A), each logit summed bias first, then
+                # rank by rank (the loop over the actions vectorises), and its softmax CDF.
+                at = used
+                slot[row] = at
+                visited[at] = row
+                used += 1
                 logits[:] = bias
                 for r in range(rank):
                     e = table[row, r]
                     for c in range(a):
                         logits[c] += weight_t[r, c] * e
-                top = logits[0]
-                for c in range(1, a):
-                    top = max(top, logits[c])
-                total = np.float32(0.0)
-                for c in range(a):
-                    total += np.exp(logits[c] - top)
-                    cache[used, c] = total
-                for c in range(a):
-                    cache[used, c] = cache[used, c] / total
-                used += 1
-            st = bins[_draw(cache, slot[row], uniforms[s, i])] + jitter[s, i]
-            st = min(max(st, -max_steer), max_steer)
-            steer[s, i] = st
-            th = _wrap(th + turn * np.tan(st) * dt)
-            poses[0, s + 1, i] = x + speed * np.cos(th) * dt
-            poses[1, s + 1, i] = y + speed * np.sin(th) * dt
-            poses[2, s + 1, i] = th
+                _softmax_cdf(logits, scale_bits, cache[at])
+            v = bins[_draw(cache, at, uniforms[s, i])] + jitter[s, i]
+            steer[s, i] = min(max(v, -max_steer), max_steer)
+        _propagate(steer[s], poses[0, s], poses[1, s], poses[2, s], poses[0, s + 1], poses[1, s + 1], poses[2, s + 1], speed, dt, turn)
+    for n in range(used):  # the next cycle's table is another map's: forget this one's rows
+        slot[visited[n]] = -1
     return used
 
 
@@ -197,9 +279,9 @@ class FieldTableKernel:
     """CFU sampling from a field table ``(rows * cols * Hb, rank)`` (the exported ``table`` graph's
     output), the decoder ``rank -> A`` and the field's geometry (:func:`cfu.modelconfig.field_constants`).
 
-    Each table row visited in a cycle is decoded once (a stamp per row says whether this cycle has
-    its CDF; the CDFs of the visited rows sit side by side). Not for concurrent calls: one kernel
-    per sampler. ``sample`` takes and returns the unrolled sampler graph's layout:
+    Each table row visited in a cycle is decoded once: ``slot`` says where its CDF is (-1: not yet),
+    the CDFs of the visited rows sit side by side, and the visited rows' slots are cleared at the
+    end. Not for concurrent calls: one kernel per sampler. ``sample`` takes and returns the unrolled sampler graph's layout:
     ``uniforms``, ``jitter`` ``(T, K)``; ``steer (T, K)``, ``poses (3, T + 1, K)``.
     """
 
@@ -221,27 +303,27 @@ class FieldTableKernel:
         self.n_rows = int(n_rows)
         self.max_steer = F32(max_steer_rad)
         self.wheelbase = F32(wheelbase_m)
-        self.stamp = np.zeros(self.n_rows, np.int64)
-        self.slot = np.zeros(self.n_rows, np.int64)
+        self.slot = np.full(self.n_rows, -1, np.int32)
+        self.visited = np.empty(0, np.int32)
         self.cache = np.empty((0, self.n_actions), F32)
-        self.cycle = 0
         self.rows_decoded = 0  # in the last call (a measure of how much the memo saves)
 
     def sample(self, table: np.ndarray, uniforms: np.ndarray, jitter: np.ndarray, speed_mps: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         t, k = np.shape(uniforms) if np.ndim(uniforms) == 2 else (-1, -1)
         if t < 1 or k < 1:
             raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs (T, K)")
+        _check_turn(speed_mps, dt_s, float(self.wheelbase), float(self.max_steer))
         tab = _float32_matrix("field table", table, (self.n_rows, self.rank))
         u = _float32_matrix("uniforms", uniforms, (t, k))
         j = _float32_matrix("jitter", jitter, (t, k))
         need = min(self.n_rows, t * k)
         if len(self.cache) < need:
             self.cache = np.empty((need, self.n_actions), F32)
-        self.cycle += 1
+            self.visited = np.empty(need, np.int32)
         steer = np.empty((t, k), F32)
         poses = np.empty((3, t + 1, k), F32)
         self.rows_decoded = _field_loop(tab, self.weight_t, self.bias, self.geo, self.bins, self.max_steer, F32(speed_mps), F32(dt_s),
-                                        self.wheelbase, u, j, self.stamp, self.slot, self.cache, self.cycle, steer, poses)
+                                        self.wheelbase, u, j, self.slot, self.visited, self.cache, steer, poses)
         return steer, poses
 
 
