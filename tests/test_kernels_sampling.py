@@ -3,8 +3,9 @@ references, and the CFU table sampler against the robot's unrolled graph.
 
 Tolerance (the kernel module's docstring): at least 99.9 % of the sequences draw the same bins
 (a pose an ulp away from numpy's can cross a cell border, a uniform within ulps of a CDF edge can
-flip), and the poses of those agree within 1e-5 m / 1e-5 rad (1e-4 m against the unrolled graph,
-which propagates in cell units).
+flip), and the poses of those agree within 1e-5 m per 5 m of path (an ulp of heading per step
+grows with the distance) and 1e-5 rad; 1e-4 m against the unrolled graph, which propagates in
+cell units.
 """
 
 import math
@@ -63,6 +64,10 @@ def _both_paths(fn):
     return steer_c, poses_c, steer_n, poses_n
 
 
+def _pose_atol(speed: float, dt: float, steps: int) -> float:
+    return 1e-5 * max(1.0, speed * dt * steps / 5.0)
+
+
 def _ulps(got: np.ndarray, want: np.ndarray) -> np.ndarray:
     return np.abs(got.astype(np.float64) - want.astype(np.float64)) / np.spacing(np.maximum(np.abs(want), np.float32(1e-30)))
 
@@ -72,9 +77,13 @@ def _ulps(got: np.ndarray, want: np.ndarray) -> np.ndarray:
 def test_the_kernels_elementary_functions_are_within_one_ulp_of_numpy(seed):
     """tan (steering angles), sin and cos (wrapped headings, one turn either side) and the softmax
     CDF's exp: the vectorisable polynomials the propagation and the decoder use."""
-    from cfu.kernels.sampling import _sincos, _softmax_cdf, _tan
+    from cfu.dynamics import wrap_angle
+    from cfu.kernels.sampling import _sincos, _softmax_cdf, _tan, _wrap
 
     rng = np.random.default_rng(seed)
+    # The wrap is numpy's to the bit within the range a step can reach (pi itself wraps to -pi).
+    raw = np.r_[rng.uniform(-2.9 * math.pi, 2.9 * math.pi, 300), np.pi, -np.pi, 2 * np.pi, 0.0, -1e-9].astype(np.float32)
+    np.testing.assert_array_equal(np.array([_wrap(v) for v in raw], np.float32), wrap_angle(raw))
     steer = np.r_[rng.uniform(-math.pi / 4, math.pi / 4, 300), 0.0, -0.0, 1e-8].astype(np.float32)
     wide = rng.uniform(-1.4, 1.4, 300).astype(np.float32)  # beyond pi / 4 (tan = -1 / tan(x -+ pi / 2)): 2 ulps
     theta = np.r_[rng.uniform(-2 * math.pi, 2 * math.pi, 300), 0.0, np.pi, -np.pi].astype(np.float32)
@@ -95,13 +104,14 @@ def test_the_kernels_elementary_functions_are_within_one_ulp_of_numpy(seed):
 def test_cuniform_kernel_draws_what_the_numpy_table_lookup_draws(seed, speed, dt, steps):
     policy = TablePolicy(_random_table(seed % 7))
     rng = np.random.default_rng(seed)
-    k = 512
+    k = 4096  # 99.9 % leaves 4 sequences to an ulp at a CDF edge or a cell border
     u = rng.random((k, steps), dtype=np.float32)
     j = (rng.standard_normal((k, steps)) * 0.02).astype(np.float32)  # some draws clamp at the limits
     steer_c, poses_c, steer_n, poses_n = _both_paths(lambda: sample_steering(policy, k, steps, speed, dt, PARAMS, SUP.actions_rad, u, j))
     assert steer_c.shape == (k, steps) and poses_c.shape == (k, steps + 1, 3) and steer_c.dtype == np.float32
     same = _agree(steer_c, steer_n)
-    np.testing.assert_allclose(poses_c[same], poses_n[same], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(poses_c[same][..., :2], poses_n[same][..., :2], atol=_pose_atol(speed, dt, steps), rtol=0)
+    np.testing.assert_allclose(poses_c[same][..., 2], poses_n[same][..., 2], atol=1e-5, rtol=0)
     assert (np.abs(steer_c) <= PARAMS.max_steer_rad).all()
 
 
@@ -160,7 +170,7 @@ def _field(seed: int):
 def test_field_kernel_draws_what_the_numpy_field_policy_draws(seed, speed, dt, steps):
     table, weight, bias, kernel = _field(seed % 5)
     rng = np.random.default_rng(seed)
-    k = 512
+    k = 4096  # 99.9 % leaves 4 sequences to an ulp at a CDF edge or a cell border
     u = rng.random((steps, k), dtype=np.float32)
     j = (rng.standard_normal((steps, k)) * 0.02).astype(np.float32)
     # Twice: the second cycle (another map's table) must decode its own rows, not reuse the first's.
@@ -169,7 +179,9 @@ def test_field_kernel_draws_what_the_numpy_field_policy_draws(seed, speed, dt, s
         assert steer.shape == (steps, k) and poses.shape == (3, steps + 1, k)
         steer_n, poses_n = sample_steering(_policy(tab, weight, bias), k, steps, speed, dt, PARAMS, SUP.actions_rad, u.T, j.T)
         same = _agree(steer.T, steer_n)
-        np.testing.assert_allclose(poses.transpose(2, 1, 0)[same], poses_n[same], atol=1e-5, rtol=0)
+        got = poses.transpose(2, 1, 0)[same]
+        np.testing.assert_allclose(got[..., :2], poses_n[same][..., :2], atol=_pose_atol(speed, dt, steps), rtol=0)
+        np.testing.assert_allclose(got[..., 2], poses_n[same][..., 2], atol=1e-5, rtol=0)
 
 
 def test_field_kernel_refuses_bad_input():

@@ -18,7 +18,8 @@ Tolerance (``tests/test_kernels_sampling.py``): the references' float32 operatio
 order, with ``tan``, ``sin``, ``cos`` and ``exp`` within 1 ulp of numpy's (not always the same
 ulp; ``tan`` 2 ulps beyond pi / 4 of steering): the same bin wherever a uniform is not within ulps of a CDF edge and a pose not within ulps
 of a cell border, which makes at least 99.9 % of the sequences identical, and their poses agree
-within 1e-5 m and 1e-5 rad (1e-4 m against the unrolled graph, which propagates in cell units).
+within 1e-5 rad and 1e-5 m per 5 m of path (an ulp of heading per step grows with the distance;
+1e-4 m against the unrolled graph, which propagates in cell units).
 
 Call :func:`warm_up` at start-up (the samplers' constructors do): numba compiles on first use.
 """
@@ -78,7 +79,7 @@ def _sincos(x):
 @jit.njit(**_INLINE)
 def _wrap(theta):
     """cfu.dynamics.wrap_angle in float32, ``(theta + pi) % (2 pi) - pi``, to the bit for
-    ``|theta| < 3 pi`` (the callers check that a step turns less than pi): there numpy's float
+    ``|theta| < 2.9 pi`` (the callers check that a step turns less than pi): there numpy's float
     ``%`` (an exact fmod and a sign fix) is one exact add or subtract of the period."""
     pi = np.float32(math.pi)
     period = np.float32(2.0) * pi
