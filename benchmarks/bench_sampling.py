@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """The initialisers' sampling (init_sample) before and after the compiled kernels, in one process:
 C-Uniform (the numpy table lookup per step vs cfu.kernels.sampling.table_steering) and CFU (the
-unrolled sampler graph in onnxruntime vs the field table graph + the memoised kernel), with the
-CFU split into the table graph and the kernel. The variants alternate call by call, so machine
+unrolled sampler graph in onnxruntime vs the field table graph + the memoised kernel). A
+sampler's call includes drawing its uniforms and jitter; the "alone" rows are the kernels on
+fixed draws (and the CFU table graph by itself). The variants alternate call by call, so machine
 load hits them alike; medians and tails, never assertions.
 
     PYTHONPATH=. python benchmarks/bench_sampling.py [--k 1024] [--steps 20] [--iters 200] [--json out.json]
@@ -69,9 +70,15 @@ def main() -> None:
         finally:
             jit.set_enabled(previous)
 
+    u_kt, j_kt = u.T.copy(), j.T.copy()
+
+    def cu_kernel():
+        cu.policy.steering(params, cu.bins, args.speed, args.dt, u_kt, j_kt)
+
     variants = {
         "c-uniform numpy (before)": cu_numpy,
         "c-uniform kernel (after)": lambda: cu.sample(request, args.k, rng),
+        "  c-uniform kernel alone": cu_kernel,
         "cfu unrolled graph (before)": lambda: graph.sample(request, args.k, rng),
         "cfu table graph + kernel (after)": lambda: table.sample(request, args.k, rng),
         "  cfu table graph alone": lambda: table.info.run({"sdf": sdf}),

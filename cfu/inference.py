@@ -288,20 +288,24 @@ class OnnxSampler:
         self.meta.check(str(info.path), max_steer_rad=params.max_steer_rad, wheelbase_m=params.wheelbase_m)
         check_sampler_interface(info)
 
-    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+    def feeds(self, request: SampleRequest, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """The request checked and the graph's inputs drawn: ``uniforms``, then ``jitter``, both
+        ``(T, K)`` (one method, so that :class:`TableSampler` draws the same samples)."""
         if request.steps != self.meta.sampler_steps:
             raise ModelMismatch(f"{self.info.path}: metadata field 'sampler_steps' is {self.meta.sampler_steps}, the request needs {request.steps}")
         if request.local_map is None:
             raise ValueError("the CFU sampler needs a local map")
         t = request.steps
-        feeds = {
+        return {
             "sdf": np.ascontiguousarray(request.local_map.sdf, dtype=F32)[None],
             "uniforms": rng.random((t, k), dtype=F32),
             "jitter": rng.standard_normal((t, k), dtype=F32) * F32(self.jitter_std_rad),
             "speed": np.array([request.speed_mps], F32),
             "dt": np.array([request.dt_s], F32),
         }
-        steer, poses = self.info.run(feeds)
+
+    def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
+        steer, poses = self.info.run(self.feeds(request, k, rng))
         return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
@@ -309,9 +313,9 @@ class OnnxSampler:
 TABLE_FILE = "table.onnx"
 
 
-class TableSampler:
-    """CFU sampling as :class:`OnnxSampler` does (the same feeds, drawn in the same order, and the
-    same outputs), with onnxruntime running only the U-Net and the field table (``table.onnx``)
+class TableSampler(OnnxSampler):
+    """CFU sampling as :class:`OnnxSampler` does (the same feeds, drawn by its :meth:`feeds`, and
+    the same outputs), with onnxruntime running only the U-Net and the field table (``table.onnx``)
     and the compiled kernel (:class:`cfu.kernels.sampling.FieldTableKernel`) the K x T loop: the
     per-step graph nodes were most of the unrolled graph's time on a CPU.
 
@@ -322,6 +326,7 @@ class TableSampler:
     name = "cfu"
 
     def __init__(self, info: SessionInfo, params: BicycleParams, steps: int, jitter_std_rad: float = math.radians(0.25)):
+        # Not OnnxSampler.__init__: its checks are the unrolled graph's interface.
         from .modelconfig import ModelConfig, field_constants
 
         meta = info.metadata
@@ -355,16 +360,9 @@ class TableSampler:
         warm_up()
 
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
-        if request.steps != self.meta.sampler_steps:
-            raise ModelMismatch(f"{self.info.path}: metadata field 'sampler_steps' is {self.meta.sampler_steps}, the request needs {request.steps}")
-        if request.local_map is None:
-            raise ValueError("the CFU sampler needs a local map")
-        t = request.steps
-        # Drawn as OnnxSampler draws them: the same samples for the same generator.
-        uniforms = rng.random((t, k), dtype=F32)
-        jitter = rng.standard_normal((t, k), dtype=F32) * F32(self.jitter_std_rad)
-        table = self.info.run({"sdf": np.ascontiguousarray(request.local_map.sdf, dtype=F32)[None]})[0]
-        steer, poses = self.kernel.sample(table, uniforms, jitter, request.speed_mps, request.dt_s)
+        feeds = self.feeds(request, k, rng)
+        table = self.info.run({"sdf": feeds["sdf"]})[0]
+        steer, poses = self.kernel.sample(table, feeds["uniforms"], feeds["jitter"], request.speed_mps, request.dt_s)
         return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
@@ -387,7 +385,7 @@ def shipped_sampler_steps(model_dir: str | Path | None = None) -> list[int]:
 
 
 def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = SessionConfig(), path: str | Path | None = None,
-                 model_dir: str | Path | None = None, map_size: int | None = None, map_resolution_m: float | None = None) -> OnnxSampler | TableSampler:
+                 model_dir: str | Path | None = None, map_size: int | None = None, map_resolution_m: float | None = None) -> OnnxSampler:
     """The CFU sampler for a horizon of ``steps``: the graph at ``path``, else the one of
     ``model_dir`` (default: the shipped model) named by :func:`sampler_file_name`; an onnxruntime
     session (:func:`make_session`), its metadata checked against the horizon, the vehicle and, when

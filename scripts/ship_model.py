@@ -24,6 +24,11 @@ DEST = Path("cfu/models/default")
 #: The horizon-free graphs, exported with the 12-step sampler: the policy field (evaluation) and the
 #: field table (the robot's compiled sampler, cfu.inference.TableSampler).
 SHARED_GRAPHS = ("field", "table")
+CARD_SECTION = "## Exported graphs"
+GRAPH_NOTES = ("`table.onnx` is the U-Net and the field table, `sdf (1, 121, 121) -> table (rows * cols * Hb, rank)`, with the "
+               "decoder, action bins and field geometry in its metadata: the robot's CFU sampler runs it in onnxruntime (or "
+               "TensorRT) and samples K x T from it in a compiled kernel (cfu.inference.TableSampler); without numba the "
+               "unrolled `sampler_T<steps>.onnx` runs.")
 
 
 def export(graphs: str, steps: int, out: Path) -> dict:
@@ -38,12 +43,17 @@ def export(graphs: str, steps: int, out: Path) -> dict:
 
 
 def record(graph: str, report: dict) -> None:
-    """The graph's entry in card.json (``graphs``): its file, opset, checks and parity."""
+    """The graph's entry in card.json (``graphs``: its file, opset, checks and parity) and the card's
+    "Exported graphs" section (written again from card.json, the card's last section)."""
     card_path = DEST / "card.json"
     card = json.loads(card_path.read_text())
     card.setdefault("graphs", {})[graph] = {"file": f"{graph}.onnx", "opset": report["opset"], "checks_ok": report["checks"][graph]["ok"],
                                             "parity": report["parity"][graph]}
     card_path.write_text(json.dumps(card, indent=1))
+    md = (DEST / "card.md").read_text().split(CARD_SECTION)[0].rstrip("\n")
+    lines = [f"- `{g['file']}` (opset {g['opset']}): TensorRT checks {'passed' if g['checks_ok'] else 'FAILED'}; "
+             f"onnxruntime vs PyTorch {json.dumps(g['parity'])}" for g in card["graphs"].values()]
+    (DEST / "card.md").write_text(md + "\n\n" + CARD_SECTION + "\n\n" + GRAPH_NOTES + "\n\n" + "\n".join(lines) + "\n")
 
 
 def add_graph(graph: str) -> None:

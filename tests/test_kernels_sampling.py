@@ -115,6 +115,19 @@ def test_cuniform_kernel_draws_what_the_numpy_table_lookup_draws(seed, speed, dt
     assert (np.abs(steer_c) <= PARAMS.max_steer_rad).all()
 
 
+def test_without_the_compiled_path_cuniform_runs_the_numpy_loop(numpy_path, monkeypatch):
+    import cfu.kernels.sampling as kernels
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the kernel ran with the compiled path off")
+
+    monkeypatch.setattr(kernels, "table_steering", fail)
+    policy = TablePolicy(_random_table(0, 50))
+    u = np.random.default_rng(0).random((16, 4), dtype=np.float32)
+    steer, poses = sample_steering(policy, 16, 4, 1.0, 0.1, PARAMS, SUP.actions_rad, u, np.zeros_like(u))
+    assert steer.shape == (16, 4) and poses.shape == (16, 5, 3)
+
+
 def test_cuniform_kernel_steers_uniformly_outside_the_table():
     """No stored cell (an empty table): every state uses the sentinel's uniform row."""
     policy = TablePolicy(PolicyTable(SUP, np.zeros((0, 3), np.int64), np.zeros(0), np.zeros((0, SUP.n_actions))))
@@ -216,7 +229,14 @@ CPU_KW = {"providers": ("CPUExecutionProvider",), "intra_op_threads": 1}
 
 @pytest.mark.parametrize("steps, speed", [(20, 1.5), (12, 2.5)])
 def test_table_sampler_draws_what_the_unrolled_graph_draws(local_map, steps, speed):
-    from cfu.inference import OnnxSampler, SessionConfig, TableSampler, default_model_dir, load_sampler, sampler_file_name
+    from cfu.inference import (
+        OnnxSampler,
+        SessionConfig,
+        TableSampler,
+        default_model_dir,
+        load_sampler,
+        sampler_file_name,
+    )
     from cfu.samplers import SampleRequest
 
     cfg = SessionConfig(**CPU_KW)
@@ -253,7 +273,15 @@ def test_table_sampler_draws_what_the_numpy_field_policy_draws(local_map):
 
 
 def test_without_the_compiled_path_the_unrolled_graph_runs(local_map, numpy_path):
-    from cfu.inference import ModelMismatch, OnnxSampler, SessionConfig, TableSampler, default_model_dir, load_sampler, make_session
+    from cfu.inference import (
+        ModelMismatch,
+        OnnxSampler,
+        SessionConfig,
+        TableSampler,
+        default_model_dir,
+        load_sampler,
+        make_session,
+    )
 
     cfg = SessionConfig(**CPU_KW)
     assert type(load_sampler(20, PARAMS, cfg)) is OnnxSampler
