@@ -206,6 +206,11 @@ def test_field_kernel_refuses_bad_input():
         kernel.sample(table, u, u.T, 1.0, 0.1)
     with pytest.raises(ValueError, match="half a turn"):
         kernel.sample(table, u, u, 1.0, 5.0)
+    bad = table.copy()
+    bad[:] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        kernel.sample(bad, u, u, 1.0, 0.1)
+    kernel.sample(table, u, u, 1.0, 0.1)  # and the next cycle runs
     with pytest.raises(ValueError, match="table rows"):
         FieldTableKernel(np.zeros((31, 8)), np.zeros(31), field_constants(ModelConfig()), 10, SUP.actions_rad, 0.5, 0.3)
 
@@ -305,3 +310,23 @@ def test_table_sampler_refuses_what_does_not_match(local_map):
     with pytest.raises(ValueError, match="local map"):
         sampler.sample(SampleRequest(1.0, 0.1, 20, None), 8, np.random.default_rng(0))
     assert math.isclose(sampler.meta.max_steer_rad, PARAMS.max_steer_rad, rel_tol=1e-6)
+
+
+def test_warm_up_compiles_what_the_samplers_call(local_map):
+    """No compilation inside a control cycle: after warm_up, the shipped samplers' calls add no
+    signature to the kernels (a float64 or read-only array would compile a new one)."""
+    from cfu.dynamics import BicycleParams as Params
+    from cfu.inference import SessionConfig, load_sampler
+    from cfu.kernels import sampling
+    from cfu.samplers import PolicySampler, SampleRequest
+
+    sampling.warm_up()
+    kernels = (sampling._table_loop, sampling._field_loop, sampling._propagate)
+    before = [len(k.signatures) for k in kernels]
+    cfu_sampler = load_sampler(20, Params(), SessionConfig(**CPU_KW))
+    cu_sampler = PolicySampler(TablePolicy(_random_table(1, 200)), SUP.actions_rad, Params(), name="c-uniform")
+    request = SampleRequest(1.2, 0.1, 20, local_map)
+    rng = np.random.default_rng(0)
+    cfu_sampler.sample(request, 256, rng)
+    cu_sampler.sample(request, 256, rng)
+    assert [len(k.signatures) for k in kernels] == before

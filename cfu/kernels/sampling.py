@@ -243,6 +243,7 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
     used = 0
     logits = np.empty(a, np.float32)
     scale_bits = np.empty(a, np.int32)
+    finite = True  # every visited table row (checked here: the whole table's check cost 0.08 ms)
     poses[:, 0] = 0.0
     for s in range(t):
         for i in range(k):
@@ -265,6 +266,7 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
                 logits[:] = bias
                 for r in range(rank):
                     e = table[row, r]
+                    finite &= np.isfinite(e)
                     for c in range(a):
                         logits[c] += weight_t[r, c] * e
                 _softmax_cdf(logits, scale_bits, cache[at])
@@ -273,7 +275,7 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
         _propagate(steer[s], poses[0, s], poses[1, s], poses[2, s], poses[0, s + 1], poses[1, s + 1], poses[2, s + 1], speed, dt, turn)
     for n in range(used):  # the next cycle's table is another map's: forget this one's rows
         slot[visited[n]] = -1
-    return used
+    return used if finite else -1
 
 
 class FieldTableKernel:
@@ -314,7 +316,9 @@ class FieldTableKernel:
         if t < 1 or k < 1:
             raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs (T, K)")
         _check_turn(speed_mps, dt_s, float(self.wheelbase), float(self.max_steer))
-        tab = _float32_matrix("field table", table, (self.n_rows, self.rank))
+        tab = np.ascontiguousarray(table, dtype=F32)
+        if tab.shape != (self.n_rows, self.rank):
+            raise ValueError(f"field table has shape {tab.shape}, the sampler needs {(self.n_rows, self.rank)}")
         u = _float32_matrix("uniforms", uniforms, (t, k))
         j = _float32_matrix("jitter", jitter, (t, k))
         need = min(self.n_rows, t * k)
@@ -325,6 +329,8 @@ class FieldTableKernel:
         poses = np.empty((3, t + 1, k), F32)
         self.rows_decoded = _field_loop(tab, self.weight_t, self.bias, self.geo, self.bins, self.max_steer, F32(speed_mps), F32(dt_s),
                                         self.wheelbase, u, j, self.slot, self.visited, self.cache, steer, poses)
+        if self.rows_decoded < 0:
+            raise ValueError("field table has non-finite values in the rows the samples visited (a diverged model?)")
         return steer, poses
 
 
