@@ -244,17 +244,20 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
     logits = np.empty(a, np.float32)
     scale_bits = np.empty(a, np.int32)
     finite = True  # every visited table row (checked here: the whole table's check cost 0.08 ms)
+    rows = np.empty(k, np.int32)
     poses[:, 0] = 0.0
     for s in range(t):
-        for i in range(k):
-            x, y, th = poses[0, s, i], poses[1, s, i], poses[2, s, i]
+        xs, ys, ths = poses[0, s], poses[1, s], poses[2, s]
+        for i in range(k):  # vectorised
             # FieldPolicy.rows: the nearest cell (clamped to the crop) and heading bin, in float32.
-            col = min(max(np.floor(x * sx + ox), np.float32(0.0)), hi_c)
-            rw = min(max(np.floor(y * sy + oy), np.float32(0.0)), hi_r)
-            v = th * sh + oh
+            col = min(max(np.floor(xs[i] * sx + ox), np.float32(0.0)), hi_c)
+            rw = min(max(np.floor(ys[i] * sy + oy), np.float32(0.0)), hi_r)
+            v = ths[i] * sh + oh
             v = v - np.floor(v * wrap_h) * period_h
             h = min(max(np.floor(v), np.float32(0.0)), hi_h)
-            row = int(rw * coef_r + (col * coef_c + h))
+            rows[i] = np.int32(rw * coef_r + (col * coef_c + h))
+        for i in range(k):
+            row = rows[i]
             at = slot[row]
             if at < 0:
                 # First visit this cycle: decode (rank -> A), each logit summed bias first, then
