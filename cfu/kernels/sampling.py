@@ -1,9 +1,10 @@
 """The C-Uniform and CFU initialisers' K x T sampling loop, compiled, on one thread.
 
-Each step runs in two passes over the K samples: a scalar one that looks each state's policy
-row up (C-Uniform: the stored CDF; CFU: the table row, decoded once per cycle) and draws its bin,
-then a vectorised one that propagates all K states (``tan``, wrap, ``sin``/``cos``: Cephes'
-float32 polynomials, which the compiler vectorises where a libm call per sample cannot be).
+Each step runs in three passes over the K samples: a vectorised one that finds each state's
+policy row (its cell and heading bin), a scalar one that looks the row's CDF up (C-Uniform: the
+stored CDF; CFU: the table row, decoded once per cycle) and draws its bin, and a vectorised one
+that propagates all K states (``tan``, wrap, ``sin``/``cos``: Cephes' float32 polynomials, which
+the compiler vectorises where a libm call per sample cannot be).
 
 Numpy references (what the tests compare with):
 
@@ -122,21 +123,27 @@ def _table_loop(row_of, cdf, cell_xy, cell_theta, n_headings, radius, bins, max_
     # input: overlapping arrays keep the compiler from vectorising it).
     state = np.zeros((2, 3, k), np.float32)
     st = np.empty(k, np.float32)
+    flat = np.empty(k, np.int64)
     for s in range(t):
         now, nxt = state[s & 1], state[(s + 1) & 1]
         xs, ys, ths = now[0], now[1], now[2]
+        for i in range(k):  # vectorised: each state's cell in the dense volume (-1: outside it)
+            # PolicyTable.lookup: rint(x / cell) in float32, the heading in float64, wrapped (the
+            # index of a wrapped heading is within one period of the range: a select, not a modulo).
+            ix = np.int64(np.rint(xs[i] / cell_xy)) + radius
+            iy = np.int64(np.rint(ys[i] / cell_xy)) + radius
+            ih = np.int64(np.rint(np.float64(ths[i]) / cell_theta)) + shift
+            ih = ih + n_headings if ih < 0 else ih
+            ih = ih - n_headings if ih >= n_headings else ih
+            inside = (ix >= 0) & (ix < side) & (iy >= 0) & (iy < side)
+            flat[i] = (ix * side + iy) * n_headings + ih if inside else -1
         for i in range(k):
-            x, y, th = xs[i], ys[i], ths[i]
-            poses[i, s, 0] = x
-            poses[i, s, 1] = y
-            poses[i, s, 2] = th
-            # PolicyTable.lookup: rint(x / cell) in float32, the heading in float64, wrapped.
-            ix = int(np.rint(x / cell_xy)) + radius
-            iy = int(np.rint(y / cell_xy)) + radius
-            ih = (int(np.rint(np.float64(th) / cell_theta)) + shift) % n_headings
+            poses[i, s, 0] = xs[i]
+            poses[i, s, 1] = ys[i]
+            poses[i, s, 2] = ths[i]
             row = sentinel
-            if 0 <= ix < side and 0 <= iy < side:
-                r = row_of[(ix * side + iy) * n_headings + ih]
+            if flat[i] >= 0:
+                r = row_of[flat[i]]
                 if r >= 0:
                     row = r
             v = bins[_draw(cdf, row, uniforms[i, s])] + jitter[i, s]
