@@ -291,7 +291,7 @@ class OnnxSampler:
     def feeds(self, request: SampleRequest, k: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """The request checked and the graph's inputs drawn: ``uniforms``, then ``jitter``, both
         ``(T, K)`` (one method, so that :class:`TableSampler` draws the same samples)."""
-        if request.steps != self.meta.sampler_steps:
+        if self.meta.sampler_steps and request.steps != self.meta.sampler_steps:
             raise ModelMismatch(f"{self.info.path}: metadata field 'sampler_steps' is {self.meta.sampler_steps}, the request needs {request.steps}")
         if request.local_map is None:
             raise ValueError("the CFU sampler needs a local map")
@@ -320,8 +320,9 @@ class TableSampler(OnnxSampler):
     per-step graph nodes were most of the unrolled graph's time on a CPU.
 
     ``steps`` is the horizon it serves (the kernel runs any; the request must ask for this one,
-    as :class:`OnnxSampler`'s): ``meta`` is the table graph's metadata with ``sampler_steps`` set to
-    it. Compiles the kernel at construction (start-up, never in a cycle)."""
+    as :class:`OnnxSampler`'s; 0: any, as the evaluation's sweeps use it): ``meta`` is the table
+    graph's metadata with ``sampler_steps`` set to it. Compiles the kernel at construction
+    (start-up, never in a cycle)."""
 
     name = "cfu"
 

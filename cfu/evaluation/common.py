@@ -200,14 +200,21 @@ def family_environment(family: str, index: int, barn_dir: str | None = None) -> 
 # -- samplers ----------------------------------------------------------------------------------
 
 
-def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1) -> PolicySampler:
+def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1, fast: bool = False) -> Any:
     """The CFU sampler from a checkpoint (``.pt``, torch) or an exported model folder
-    (``field.onnx`` via onnxruntime; else ``policy.onnx``)."""
+    (``field.onnx`` via onnxruntime; else ``policy.onnx``): a :class:`PolicySampler`. ``fast``
+    (the navigation sweeps): where the folder has the field table graph and the compiled path runs,
+    the robot's :class:`cfu.inference.TableSampler` instead (the same network and distribution;
+    only ``sample`` is used)."""
+    from .. import jit
+
     model = Path(model)
     if model.is_dir():
-        from ..inference import SessionConfig, make_session, onnx_field_sampler
+        from ..inference import TABLE_FILE, SessionConfig, TableSampler, make_session, onnx_field_sampler
 
         cfg = SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads)
+        if fast and jit.enabled() and (model / TABLE_FILE).exists():
+            return TableSampler(make_session(model / TABLE_FILE, cfg), params, 0)
         if (model / "field.onnx").exists():
             return onnx_field_sampler(make_session(model / "field.onnx", cfg), params)
         info = make_session(model / "policy.onnx", cfg)

@@ -303,7 +303,7 @@ def _policy_sampler(name: str, model: str | None, vehicle: BicycleParams) -> Pol
     if name == "c-uniform":
         return cuniform_sampler(vehicle)
     if name == "cfu" and model:
-        return load_cfu_sampler(model, vehicle)
+        return load_cfu_sampler(model, vehicle, fast=True)
     raise EvaluationError(f"no {name!r} sampler (model {model!r})")
 
 
