@@ -29,11 +29,13 @@ from typing import Any
 
 import numpy as np
 
+from cfu import jit
 from cfu.controllers import make_controller
+from cfu.dynamics import rollout
 from cfu.inference import SessionConfig, make_session
 from cfu.machine import describe, in_fresh_process
 from cfu.perception import LidarSpec, local_map_from_scan, simulate_scan
-from cfu.samplers import cuniform_sampler
+from cfu.samplers import SampleRequest, cuniform_sampler
 
 __all__ = ["main", "measure", "measure_tracker", "machine_header"]
 
@@ -89,7 +91,7 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
         return ctrl.command(1.0, goal, lm, budget=k, steer_rad=0.0)
 
     out: dict[str, Any] = {"machine": machine_header(threads), "config": str(config_path), "budget": mpc.budget, "steps": mpc.steps, "dt_s": mpc.dt_s,
-           "model": str(session.path), "threads": threads, "iters": iters}
+           "model": str(session.path), "threads": threads, "iters": iters, "kernels": jit.describe()}
     # 1. The robot's budget: the three controllers interleaved, cycle by cycle.
     ctrls = {name: make_controller(name, mpc, samplers, seed=0) for name in CONTROLLERS}
     times: dict[str, list[float]] = {name: [] for name in ctrls}
@@ -107,6 +109,28 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     out["parts_p50_ms"] = {name: {k: round(1000 * float(np.median([p[k] for p in ps])), 3) for k in ps[0]} for name, ps in parts.items()}
     base = out["cycle"]["mppi"]
     out["ratio_to_mppi"] = {name: {q: round(s[q] / base[q], 3) for q in ("p50", "p99")} for name, s in out["cycle"].items()}
+    # 1b. Rollout + critics alone (the refinement's two calls on K perturbations, no noise draw or
+    # update), per sample-step (K x T bicycle steps, each scored by every critic): the robot's
+    # critics, and with a route ahead the route critics of config/sim_route.yaml as well.
+    lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
+    controls = ctrls["mppi"].perturb.sample(SampleRequest(1.0, mpc.dt_s, mpc.steps, lm), mpc.budget, np.random.default_rng(0)).controls
+    state0 = np.array([0.0, 0.0, 0.0, 1.0], F32)
+    route = np.column_stack([np.linspace(0.0, 3.5, 36), np.linspace(0.0, 0.8, 36)]).astype(F32)
+    per_step = 1e6 / (mpc.budget * mpc.steps)  # ms -> ns per sample-step
+    out["rollout_critics"], out["ns_per_sample_step"] = {}, {}
+    for label, critics, path in (("robot critics", mpc.cost.critics, None), ("route critics", _route_critics(mpc), route)):
+        ctrl = make_controller("mppi", replace(mpc, cost=replace(mpc.cost, critics=critics)), samplers, seed=0)
+        cost = ctrl.cost_function(goal, lm, path)
+        rc = []
+        for i in range(warmup + iters):
+            t0 = time.perf_counter()
+            cost(rollout(state0, controls, mpc.dt_s, mpc.vehicle, clamped=True))
+            if i >= warmup:
+                rc.append((time.perf_counter() - t0) * 1000.0)
+        ctrl.close()
+        out["rollout_critics"][label] = _stats(rc)
+        out["ns_per_sample_step"][label] = round(out["rollout_critics"][label]["p50"] * per_step, 1)
+    out["ns_per_sample_step"]["cycles"] = {name: round(s["p50"] * per_step, 1) for name, s in out["cycle"].items()}
     # 2. Perception alone.
     per = []
     for _ in range(iters):
@@ -134,6 +158,15 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
         row["ratio_p50"] = round(row["cfu-mppi"]["p50"] / row["mppi"]["p50"], 3)
         out["sweep"][str(k)] = row
     return out
+
+
+def _route_critics(mpc):
+    """The robot's critics plus config/sim_route.yaml's route critics (path_align, path_angle)."""
+    from cfu.critics import CriticConfig
+
+    have = {c.name for c in mpc.cost.critics}
+    extra = (CriticConfig("path_align", weight=5.0, params={"point_step": 4}), CriticConfig("path_angle", weight=2.0, params={"point_step": 4}))
+    return tuple(mpc.cost.critics) + tuple(c for c in extra if c.name not in have)
 
 
 def _people_scans(n_scans: int, n_people: int = 20, n_beams: int = 1600) -> tuple[list[np.ndarray], tuple[float, float]]:
@@ -214,6 +247,10 @@ def _markdown(report: dict) -> str:
         for k, row in r["sweep"].items():
             lines.append(f"| {k} | {row['mppi']['p50']:.2f} / {row['mppi']['p99']:.2f} | {row['cfu-mppi']['p50']:.2f} / {row['cfu-mppi']['p99']:.2f} | {row['ratio_p50']:.2f} |")
         lines.append("")
+        ns = r["ns_per_sample_step"]
+        lines += [f"Rollout + critics alone (K = {r['budget']}, T = {r['steps']}, {r['kernels']}): "
+                  + "; ".join(f"{label} p50 {s['p50']:.2f} ms = {ns[label]:.0f} ns per sample-step" for label, s in r["rollout_critics"].items())
+                  + ". Whole cycles over the same K x T: " + ", ".join(f"{n} {v:.0f}" for n, v in ns["cycles"].items()) + " ns.", ""]
     if report.get("paper"):
         pp = report["paper"]
         lines += ["## Paper-size network (untrained; latency only)", "", f"Sampler graph, K = {pp['k']}, {pp['steps']} steps: p50 {pp['sampler_graph']['p50']:.1f} ms, "
