@@ -14,6 +14,10 @@ multi-circle footprint of TEB and other planners): the costmap is box-averaged o
 (an ``O(HW)`` filter whose box has the disc's area) and a state's occupancy is the mean of ``n``
 gathers. That is one filter plus ``3 K T`` gathers per cycle instead of ``K T P`` point lookups
 (``maps.footprint_occupancy``, the exact point-sampled value, which the tests compare it with).
+
+With :func:`cfu.jit.enabled` and only built-in critics, the composition runs as one compiled pass
+(:mod:`cfu.kernels.cost`); :meth:`TrajectoryCost.reference` is its numpy reference, and the path
+for a critic list with a plugin in it.
 """
 
 from __future__ import annotations
@@ -24,7 +28,24 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from .critics import DEFAULT_CRITICS, Critic, CriticConfig, CriticContext, build_critic
+from . import jit
+from .critics import (
+    DEFAULT_CRITICS,
+    Critic,
+    CriticConfig,
+    CriticContext,
+    DynamicObstacleCritic,
+    GoalAngleCritic,
+    GoalDistanceCritic,
+    ObstacleCritic,
+    PathAlignCritic,
+    PathAngleCritic,
+    PathFollowCritic,
+    TerminalCritic,
+    _route_active,
+    build_critic,
+    path_segments,
+)
 from .grid import GridGeometry, footprint_points
 
 __all__ = [
@@ -155,9 +176,38 @@ class TrajectoryCost:
         self.context = CriticContext(self.goal, config.goal_tolerance_m, footprint.occupancy,
                                      None if path_xy is None else np.asarray(path_xy, F32), dt_s, goal_yaw, moving,
                                      footprint.centres, footprint.disc_radius_m)
+        self.threads = 1  # the compiled pass's threads (ControllerConfig.kernel_threads)
+        self._plan: object | None = None
+        self._plan_built = False
+
+    def kernel_plan(self):
+        """The compiled pass's inputs (:class:`cfu.kernels.cost.CostPlan`) for these critics, or
+        None where a critic is not a built-in one (a plugin: the numpy path scores them all)."""
+        if not self._plan_built:
+            self._plan = _kernel_plan(self)
+            self._plan_built = True
+        return self._plan
 
     def __call__(self, states: np.ndarray) -> CostTerms:
-        """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum).
+        """Cost of rollouts ``(K, T + 1, >= 3)``: the compiled pass when :func:`cfu.jit.enabled`
+        and every critic is a built-in one, else :meth:`reference` (the same numbers: the
+        tolerance is in :mod:`cfu.kernels.cost`)."""
+        if states.ndim != 3 or states.shape[2] < 3:
+            raise ValueError(f"states must be (K, T + 1, >= 3), got {states.shape}")
+        plan = self.kernel_plan() if jit.enabled() else None
+        if plan is None:
+            return self.reference(states)
+        from .kernels.cost import evaluate
+
+        # The component-major block behind a rollout's view (a copy only for another layout).
+        block = np.ascontiguousarray(states.transpose(2, 1, 0)[:3], dtype=F32)
+        total, parts, collided, reached, first = evaluate(plan, block, self.threads)
+        critics = [c for c in self.critics if c.enabled]
+        return CostTerms(total, collided, reached, first, {c.name: parts[i] for i, c in enumerate(critics)})
+
+    def reference(self, states: np.ndarray) -> CostTerms:
+        """Cost of rollouts ``(K, T + 1, >= 3)`` (the start state included, as in the paper's sum)
+        in numpy: the compiled pass's reference.
 
         Two choices beyond the paper's text: the start state is no collision (the obstacle critic
         clears it: it is not a decision, and counting it would make every rollout cost the same
@@ -206,3 +256,68 @@ class TrajectoryCost:
             total += part
         reached = (at_goal & active).any(axis=1) & ~collided
         return CostTerms(total, collided, reached, np.where(collided, first_stop, t1), parts)
+
+
+def _kernel_plan(cost: TrajectoryCost):
+    """See :meth:`TrajectoryCost.kernel_plan`."""
+    from .kernels import cost as kc
+
+    ctx = cost.context
+    fp = cost.footprint
+    if type(fp) is not FootprintTable:
+        return None
+    critics = [c for c in cost.critics if c.enabled]
+    codes = np.full(len(critics), kc.INACTIVE, np.int64)
+    params = np.zeros((len(critics), 4), F32)
+    moving = ctx.moving if ctx.moving is not None and len(ctx.moving) else None
+    margin = 0.0
+    for i, c in enumerate(critics):
+        kind = type(c)
+        if kind is GoalDistanceCritic:
+            codes[i] = kc.GOAL_DISTANCE
+        elif kind is TerminalCritic:
+            codes[i] = kc.TERMINAL
+        elif kind is GoalAngleCritic:
+            if ctx.goal_yaw is not None:
+                codes[i] = kc.GOAL_ANGLE
+                params[i, :2] = F32(c.params.threshold_m) ** 2, F32(ctx.goal_yaw)
+        elif kind is ObstacleCritic:
+            codes[i] = kc.OBSTACLE
+            params[i, :3] = c.params.threshold, c.params.penalty, c.params.escape_margin
+        elif kind is DynamicObstacleCritic:
+            if moving is not None:
+                codes[i] = kc.DYNAMIC_OBSTACLE
+                late = int(math.floor(c.params.collision_horizon_s / ctx.dt_s + 1e-9)) + 1
+                params[i, :3] = max(c.params.margin_m, 1e-6), c.params.penalty, late
+                margin = max(margin, c.params.margin_m)
+        elif kind is PathFollowCritic:
+            if _route_active(ctx, c.params.goal_radius_m):
+                codes[i] = kc.PATH_FOLLOW
+                params[i, :2] = c.carrot(ctx)
+        elif kind in (PathAlignCritic, PathAngleCritic):
+            if _route_active(ctx, c.params.goal_radius_m):
+                codes[i] = kc.PATH_ALIGN if kind is PathAlignCritic else kc.PATH_ANGLE
+                params[i, 0] = c.params.point_step
+                params[i, 2] = getattr(c.params, "tolerance_rad", 0.0)
+        else:  # a plugin (or a subclass that may score differently)
+            return None
+    g = fp.geometry
+    h, w = g.shape
+    geo = np.array([h, w + 2, 1.0 / g.resolution_m, 1.5 - g.origin_xy_m[0] / g.resolution_m - 0.5,
+                    (h - 1) + g.origin_xy_m[1] / g.resolution_m + 0.5 + 1.5], np.float64).astype(F32)
+    if moving is not None:
+        tracks = np.ascontiguousarray(moving.centres, F32)
+        radii = np.ascontiguousarray(moving.radii, F32)
+    else:
+        tracks, radii = np.zeros((0, 1, 2), F32), np.zeros((0, 1), F32)
+    discs = np.ascontiguousarray(fp.centres, F32)
+    # A track nearer than this to the pose may be within a dynamic critic's margin of a disc.
+    reach = float(np.hypot(discs[:, 0], discs[:, 1]).max()) + fp.disc_radius_m + margin + 0.01
+    if ctx.path_xy is not None and len(ctx.path_xy) >= 2:
+        a, ab, _, inv_len2, _, heading = path_segments(ctx.path_xy)
+    else:
+        a, ab, inv_len2, heading = np.zeros((0, 2), F32), np.zeros((0, 2), F32), np.zeros(0, F32), np.zeros(0, F32)
+    return kc.CostPlan(codes, np.array([c.weight for c in critics], F32), np.array([c.power for c in critics], F32),
+                       params, np.ascontiguousarray(cost.goal[:2], F32), F32(cost.config.goal_tolerance_m) ** 2,
+                       fp._flat, geo, discs, tracks, radii, F32(fp.disc_radius_m), F32(reach),
+                       np.ascontiguousarray(a), np.ascontiguousarray(ab), inv_len2, heading, cost.config.early_exit)

@@ -60,6 +60,7 @@ __all__ = [
     "PathAlignCritic",
     "PathAngleCritic",
     "DynamicObstacleCritic",
+    "path_segments",
 ]
 
 F32 = np.float32
@@ -415,6 +416,19 @@ DEFAULT_CRITICS: tuple[CriticConfig, ...] = (
 # ----------------------------------------------------------------------------------------------
 
 
+def path_segments(path: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The polyline ``path (N, 2)`` as segments, float32: starts ``(S, 2)``, vectors ``(S, 2)``,
+    lengths, inverse squared lengths, arc length at each start and direction [rad] ``(S,)``
+    (what the nearest-point search reads; the compiled cost, :mod:`cfu.kernels.cost`, too)."""
+    path = np.asarray(path, F32)
+    a, ab = path[:-1], np.diff(path, axis=0)
+    seg_len = np.sqrt(np.maximum((ab**2).sum(-1), F32(1e-12))).astype(F32)
+    inv_len2 = (1.0 / seg_len**2).astype(F32)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]).astype(F32)
+    heading = np.arctan2(ab[:, 1], ab[:, 0]).astype(F32)
+    return a, ab, seg_len, inv_len2, cum, heading
+
+
 def _nearest_on_path(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For points ``x, y`` (same shapes): distance to the polyline ``path (N, 2)``, the arc length
     of the nearest point and the path's direction there (radians).
@@ -424,12 +438,7 @@ def _nearest_on_path(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np
     rollout layout and 19 segments, against 6 ms here). Ties go to the first segment."""
     if x.ndim == 2 and not x.flags.c_contiguous and x.T.flags.c_contiguous:  # a rollout's transposed view
         return tuple(v.T for v in _nearest_on_path(x.T, y.T, path))
-    path = np.asarray(path, F32)
-    a, ab = path[:-1], np.diff(path, axis=0)
-    seg_len = np.sqrt(np.maximum((ab**2).sum(-1), F32(1e-12))).astype(F32)
-    inv_len2 = (1.0 / seg_len**2).astype(F32)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]).astype(F32)
-    heading = np.arctan2(ab[:, 1], ab[:, 0]).astype(F32)
+    a, ab, seg_len, inv_len2, cum, heading = path_segments(path)
     best = np.full(x.shape, np.inf, F32)
     seg = np.zeros(x.shape, np.int32)
     t_best = np.zeros(x.shape, F32)
@@ -459,6 +468,13 @@ def _nearest_on_path(x: np.ndarray, y: np.ndarray, path: np.ndarray) -> tuple[np
     return np.sqrt(best, out=best), s.astype(F32), heading[seg]
 
 
+def _route_active(context: CriticContext, goal_radius_m: float) -> bool:
+    """Whether the path critics score this cycle: a route of at least one segment, and the goal
+    farther than ``goal_radius_m`` (nearer, the goal critics take over)."""
+    path = context.path_xy
+    return path is not None and len(path) >= 2 and float(np.hypot(*context.goal_xy)) > goal_radius_m
+
+
 def _point_at(path: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Points ``(..., 2)`` at arc lengths ``s`` along the polyline (clamped to its ends)."""
     seg_len = np.hypot(*np.diff(path, axis=0).T)
@@ -481,12 +497,16 @@ class PathFollowCritic(CriticBase):
         lookahead_m: float = field(default=1.5, metadata={"range": (0.0, 100.0)})
         goal_radius_m: float = field(default=1.0, metadata={"range": (0.0, 100.0)})
 
+    def carrot(self, context: CriticContext) -> np.ndarray:
+        """``(2,)`` the route point ``lookahead_m`` ahead of the robot's projection onto the route."""
+        assert context.path_xy is not None  # the critic is active
+        _, s0, _ = _nearest_on_path(np.zeros(1, F32), np.zeros(1, F32), context.path_xy)
+        return _point_at(context.path_xy, s0 + self.params.lookahead_m)[0]
+
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
-        path = context.path_xy
-        if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
+        if not _route_active(context, self.params.goal_radius_m):
             return CriticScore()
-        _, s0, _ = _nearest_on_path(np.zeros(1, F32), np.zeros(1, F32), path)
-        carrot = _point_at(path, s0 + self.params.lookahead_m)[0]
+        carrot = self.carrot(context)
         d = np.sqrt((states[..., 0] - carrot[0]) ** 2 + (states[..., 1] - carrot[1]) ** 2)
         return CriticScore(final=d.astype(F32))
 
@@ -507,8 +527,7 @@ class PathAlignCritic(CriticBase):
         point_step: int = field(default=1, metadata={"range": (1, 20)})
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
-        path = context.path_xy
-        if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
+        if not _route_active(context, self.params.goal_radius_m):
             return CriticScore()
         step = int(self.params.point_step)
         dist, _ = context.path_nearest(states, step)
@@ -533,8 +552,7 @@ class PathAngleCritic(CriticBase):
         point_step: int = field(default=1, metadata={"range": (1, 20)})
 
     def score(self, states: np.ndarray, context: CriticContext) -> CriticScore:
-        path = context.path_xy
-        if path is None or len(path) < 2 or float(np.hypot(*context.goal_xy)) <= self.params.goal_radius_m:
+        if not _route_active(context, self.params.goal_radius_m):
             return CriticScore()
         step = int(self.params.point_step)
         _, heading = context.path_nearest(states, step)

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import jit
+
 __all__ = [
     "BicycleParams",
     "wrap_angle",
@@ -31,6 +33,9 @@ __all__ = [
     "step_fixed_speed",
     "rollout",
     "rollout_fixed_speed",
+    "rollout_numpy",
+    "limit_steer_rate_numpy",
+    "limit_steer_rate",
     "inverse_steering",
     "steering_bins",
 ]
@@ -122,7 +127,26 @@ def rollout(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: Bicyc
     Returns:
         ``(K, T + 1, 4)`` states including the start: a view of a ``(4, T + 1, K)`` array (one
         contiguous row per state component and step, which is how the loop and the cost read it).
+
+    With :func:`cfu.jit.enabled` the compiled loop (:mod:`cfu.kernels.rollout`) runs; this
+    function's numpy body is its reference (:func:`rollout_numpy`).
     """
+    controls = np.asarray(controls, dtype=F32)
+    if controls.ndim != 3 or controls.shape[2] != 2:
+        raise ValueError(f"controls must be (K, T, 2), got {controls.shape}")
+    if not jit.enabled():
+        return rollout_numpy(state0, controls, dt_s, params, clamped)
+    from .kernels.rollout import rollout_into
+
+    s0 = np.ascontiguousarray(np.broadcast_to(np.asarray(state0, dtype=F32), (controls.shape[0], 4)))
+    p = params
+    out = rollout_into(s0, controls, dt_s, p.wheelbase_m, p.max_accel_mps2, p.max_steer_rad, p.min_speed_mps,
+                       p.max_speed_mps, not clamped)
+    return out.transpose(2, 1, 0)
+
+
+def rollout_numpy(state0: np.ndarray, controls: np.ndarray, dt_s: float, params: BicycleParams, clamped: bool = False) -> np.ndarray:
+    """:func:`rollout` in numpy (the compiled loop's reference and the path without numba)."""
     controls = np.asarray(controls, dtype=F32)
     k, t = controls.shape[:2]
     dt = F32(dt_s)
@@ -155,7 +179,19 @@ def limit_steer_rate(steer_rad: np.ndarray, steer0_rad: float, max_step_rad: flo
     """Steering sequences ``(K, T)`` held to a slew limit: each step within ``max_step_rad`` of the one
     before, the first within it of ``steer0_rad`` (the steering the actuator holds now). In place,
     and returned. The sequences that satisfy it form a convex set, so a weighted mean of them (the
-    MPPI update) does too."""
+    MPPI update) does too. Compiled (:mod:`cfu.kernels.rollout`) when :func:`cfu.jit.enabled`."""
+    if steer_rad.ndim != 2:
+        raise ValueError(f"steer_rad must be (K, T), got {steer_rad.shape}")
+    if jit.enabled() and steer_rad.dtype == F32:
+        from .kernels.rollout import limit_steer_rate_inplace
+
+        limit_steer_rate_inplace(steer_rad, steer0_rad, max_step_rad)
+        return steer_rad
+    return limit_steer_rate_numpy(steer_rad, steer0_rad, max_step_rad)
+
+
+def limit_steer_rate_numpy(steer_rad: np.ndarray, steer0_rad: float, max_step_rad: float) -> np.ndarray:
+    """:func:`limit_steer_rate` in numpy (the compiled loop's reference)."""
     rows = np.ascontiguousarray(steer_rad.T)  # (T, K): one contiguous row per step
     prev = np.full(rows.shape[1], steer0_rad, dtype=rows.dtype)
     step = rows.dtype.type(max_step_rad)

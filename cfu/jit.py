@@ -17,11 +17,12 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["AVAILABLE", "REASON", "enabled", "njit", "prange", "set_enabled", "describe"]
+__all__ = ["AVAILABLE", "REASON", "enabled", "njit", "prange", "set_enabled", "describe", "threads"]
 
 log = logging.getLogger(__name__)
 F = TypeVar("F", bound=Callable[..., Any])
@@ -88,6 +89,22 @@ def njit(*args: Any, **kwargs: Any) -> Any:
     if len(args) == 1 and callable(args[0]) and not kwargs.get("_signature"):
         return args[0]
     return lambda f: f
+
+
+@contextmanager
+def threads(n: int) -> Iterator[int]:
+    """Run the ``parallel=True`` kernels called inside on up to ``n`` threads (numba's pool is
+    started at most once, with ``NUMBA_NUM_THREADS`` threads); yields the count used."""
+    if not AVAILABLE:
+        yield 1
+        return
+    previous = _numba.get_num_threads()
+    used = max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS))
+    _numba.set_num_threads(used)
+    try:
+        yield used
+    finally:
+        _numba.set_num_threads(previous)
 
 
 if AVAILABLE:

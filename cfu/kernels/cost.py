@@ -1,0 +1,360 @@
+"""The trajectory cost over the built-in critics as one fused, compiled pass over ``K x (T + 1)``.
+
+Numpy reference: :meth:`cfu.costs.TrajectoryCost.reference` (the critics of :mod:`cfu.critics`
+composed as that method does; :meth:`cfu.costs.TrajectoryCost.__call__` runs this kernel when
+:func:`cfu.jit.enabled` and every enabled critic is a built-in one, see :func:`plan_for`).
+
+One sample at a time, state by state: the goal distance, the footprint occupancy (the discs'
+lookups in the filtered costmap), the gap to the moving obstacles' predicted discs and the nearest
+route point are computed once per state and shared by the critics that read them; accumulation
+stops at the first collision or goal state (the states after it are not scored at all), and the
+held critics pay their collision-state value for the remaining steps, exactly the reference's
+semantics. Nothing of size ``(K, T + 1)`` is built.
+
+Tolerance against the reference (``tests/test_kernels_cost.py``): totals and parts to a relative
+1e-4 (float32 sums of up to ``T + 1`` terms, a few ulp each where numpy's order differs, and
+``cos``/``sin`` from :func:`cfu.kernels.rollout.sincos`, ``hypot`` from libm, instead of numpy's
+SIMD float32 routines: 1 ulp each);
+``collided``, ``reached`` and ``first_collision`` exactly, except for a sample where some state's
+value lies within float eps of a discrete decision (a costmap cell edge under a footprint disc,
+an occupancy or gap threshold, the goal tolerance): there 1 ulp of ``cos`` may flip it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cfu import jit
+from cfu.kernels.rollout import sincos
+
+__all__ = ["CostPlan", "GOAL_DISTANCE", "TERMINAL", "GOAL_ANGLE", "OBSTACLE", "DYNAMIC_OBSTACLE", "PATH_FOLLOW",
+           "PATH_ALIGN", "PATH_ANGLE", "INACTIVE", "evaluate", "warm_up"]
+
+F32 = np.float32
+
+#: Critic kinds the kernel knows (``CostPlan.codes``); INACTIVE: a critic that scores nothing this
+#: cycle (a path critic without a route, the goal angle without a goal heading): its part is 0.
+INACTIVE, GOAL_DISTANCE, TERMINAL, GOAL_ANGLE, OBSTACLE, DYNAMIC_OBSTACLE, PATH_FOLLOW, PATH_ALIGN, PATH_ANGLE = range(-1, 8)
+
+
+@dataclass
+class CostPlan:
+    """The kernel's inputs for one cycle's critics (built by :meth:`cfu.costs.TrajectoryCost`).
+
+    Attributes:
+        codes: ``(C,)`` int64 kind of each enabled critic, in the configured order.
+        weight, power: ``(C,)`` float32.
+        params: ``(C, 4)`` float32, per kind (see :func:`_score`): goal angle (threshold^2, goal yaw);
+            obstacle (threshold, penalty, escape margin); dynamic obstacle (margin, penalty, first
+            late step); path follow (carrot x, y); path align (step, states measured); path angle
+            (step, states measured, tolerance).
+        goal: ``(2,)``; goal_tol2: the goal tolerance squared (float32, as the reference squares it).
+        table: the footprint table's padded filtered costmap, flat; table_geo: ``(5,)`` float32
+            ``(h, w + 2, 1 / resolution, column offset, row offset)``; discs: ``(n, 2)`` body-frame centres.
+        tracks: ``(M, >= T + 1, 2)`` predicted centres, radii ``(M, >= T + 1)``, disc_radius the
+            footprint discs' radius, track_reach the farthest a disc centre lies from the origin.
+        seg_a, seg_ab: ``(S, 2)`` the route's segments (start, vector), seg_inv_len2 and seg_heading ``(S,)``.
+        early_exit: the cost configuration's.
+    """
+
+    codes: np.ndarray
+    weight: np.ndarray
+    power: np.ndarray
+    params: np.ndarray
+    goal: np.ndarray
+    goal_tol2: np.float32
+    table: np.ndarray
+    table_geo: np.ndarray
+    discs: np.ndarray
+    tracks: np.ndarray
+    radii: np.ndarray
+    disc_radius: np.float32
+    track_reach: np.float32
+    seg_a: np.ndarray
+    seg_ab: np.ndarray
+    seg_inv_len2: np.ndarray
+    seg_heading: np.ndarray
+    early_exit: bool
+
+
+@jit.njit(inline="always")
+def _occupancy(x, y, c, s, table, geo, discs):  # pragma: no cover - compiled
+    """:meth:`cfu.costs.FootprintTable.occupancy` of one pose (the same float32 steps)."""
+    h = np.int64(geo[0])
+    wp = np.int64(geo[1])
+    inv = geo[2]
+    ci = c * inv
+    si = s * inv
+    col0 = x * inv + geo[3]
+    row0 = y * -inv + geo[4]
+    total = np.float32(0.0)
+    for d in range(discs.shape[0]):
+        cx = discs[d, 0]
+        cy = discs[d, 1]
+        fc = ci * cx
+        fr = si * cx
+        if cy != 0:
+            fc -= si * cy
+            fr += ci * cy
+        fc += col0
+        fr = row0 - fr
+        fc = min(max(fc, np.float32(0.0)), np.float32(wp - 1))
+        fr = min(max(fr, np.float32(0.0)), np.float32(h + 1))
+        total += table[np.int64(fr) * wp + np.int64(fc)]
+    return total / np.float32(discs.shape[0])
+
+
+@jit.njit(inline="always")
+def _gap(t, x, y, c, s, discs, tracks, radii, disc_radius, reach):  # pragma: no cover - compiled
+    """The smallest gap [m] from the footprint to a predicted disc at step ``t``; inf where every
+    disc is beyond ``reach`` of the pose (those cannot be within the margin: the reference skips
+    them too, and a gap beyond the margin scores as inf does)."""
+    best = np.float32(np.inf)
+    for m in range(tracks.shape[0]):
+        cx = tracks[m, t, 0]
+        cy = tracks[m, t, 1]
+        r = radii[m, t]
+        dx = x - cx
+        dy = y - cy
+        lim = reach + r
+        if dx * dx + dy * dy > lim * lim:
+            continue
+        for d in range(discs.shape[0]):
+            bx = discs[d, 0]
+            by = discs[d, 1]
+            px = x + bx * c - by * s
+            py = y + bx * s + by * c
+            g = np.float32(math.hypot(px - cx, py - cy)) - r
+            if g < best:
+                best = g
+    return best - disc_radius
+
+
+@jit.njit(inline="always")
+def _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading):  # pragma: no cover - compiled
+    """Distance to the route and its heading at the nearest point (``cfu.critics._nearest_on_path``:
+    the first of equally near segments)."""
+    best = np.float32(np.inf)
+    heading = np.float32(0.0)
+    for j in range(seg_a.shape[0]):
+        bx = seg_ab[j, 0]
+        by = seg_ab[j, 1]
+        rx = x - seg_a[j, 0]
+        ry = y - seg_a[j, 1]
+        u = (rx * bx + ry * by) * seg_inv_len2[j]
+        u = min(max(u, np.float32(0.0)), np.float32(1.0))
+        rx = rx - u * bx
+        ry = ry - u * by
+        d2 = rx * rx + ry * ry
+        if d2 < best:
+            best = d2
+            heading = seg_heading[j]
+    return np.float32(math.sqrt(best)), heading
+
+
+@jit.njit(inline="always")
+def _scaled(raw, weight, power):  # pragma: no cover - compiled
+    if power != 1.0:
+        raw = max(raw, np.float32(0.0)) ** power
+    return weight * raw
+
+
+@jit.njit(inline="always")
+def _wrap_abs(a):  # pragma: no cover - compiled
+    pi = np.float32(math.pi)
+    return abs((a + pi) % np.float32(2.0 * math.pi) - pi)
+
+
+#: Samples scored together, step by step: rows of a block stay in L1 (a sample's own states lie
+#: 4 K bytes apart, a power of two that maps them all to the same cache sets).
+BLOCK = 64
+
+
+@jit.njit
+def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo, discs, tracks, radii, disc_radius,
+              reach, seg_a, seg_ab, seg_inv_len2, seg_heading, early_exit, need_occ, need_gap, need_path,
+              total, parts, val, occ0, gap0, stop_at, any_collide, any_goal):  # pragma: no cover - compiled
+    n_c = codes.shape[0]
+    t1 = states.shape[1]
+    k = states.shape[2]
+    n_blocks = (k + BLOCK - 1) // BLOCK
+    for b in jit.prange(n_blocks):
+        lo = b * BLOCK
+        hi = min(lo + BLOCK, k)
+        for j in range(lo, hi):
+            stop_at[j] = t1
+            any_collide[j] = False
+            any_goal[j] = False
+            for i in range(n_c):
+                parts[i, j] = 0.0
+        for t in range(t1):
+            for j in range(lo, hi):
+                if stop_at[j] < t1:  # stopped earlier (early exit): nothing after it counts
+                    continue
+                # Every critic's cost of this state into val[:, j] (the shared values computed once).
+                x = states[0, t, j]
+                y = states[1, t, j]
+                th = states[2, t, j]
+                dgx = x - goal[0]
+                dgy = y - goal[1]
+                d2 = dgx * dgx + dgy * dgy
+                c = np.float32(0.0)
+                s = np.float32(0.0)
+                if need_occ or need_gap:
+                    s, c = sincos(th)
+                occ = np.float32(0.0)
+                if need_occ:
+                    occ = _occupancy(x, y, c, s, table, geo, discs)
+                    if t == 0:
+                        occ0[j] = occ
+                gap = np.float32(np.inf)
+                if need_gap:
+                    gap = _gap(t, x, y, c, s, discs, tracks, radii, disc_radius, reach)
+                    if t == 0:
+                        gap0[j] = gap
+                near_d = np.float32(0.0)
+                near_h = np.float32(0.0)
+                if need_path and t > 0:
+                    near_d, near_h = _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading)
+                collide = False
+                for i in range(codes.shape[0]):
+                    code = codes[i]
+                    v = np.float32(0.0)
+                    if code == GOAL_DISTANCE:
+                        v = _scaled(d2, weight[i], power[i])
+                    elif code == GOAL_ANGLE:
+                        raw = _wrap_abs(th - params[i, 1]) if d2 <= params[i, 0] else np.float32(0.0)
+                        v = _scaled(raw, weight[i], power[i])
+                    elif code == OBSTACLE:
+                        if t > 0 and occ > max(params[i, 0], occ0[j] + params[i, 2]):
+                            collide = True
+                            v = params[i, 1]
+                        else:
+                            v = _scaled(occ, weight[i], power[i])
+                    elif code == DYNAMIC_OBSTACLE:
+                        if t > 0 and t < params[i, 2] and gap < np.float32(0.0) and gap < gap0[j] - np.float32(1e-3):
+                            collide = True
+                            v = params[i, 1]
+                        else:
+                            near = min(max(np.float32(1.0) - gap / params[i, 0], np.float32(0.0)), np.float32(1.0))
+                            v = _scaled(near, weight[i], power[i])
+                    elif code == PATH_ALIGN or code == PATH_ANGLE:
+                        raw = np.float32(0.0)
+                        if t > 0 and (t - 1) % np.int64(params[i, 0]) == 0:
+                            if code == PATH_ALIGN:
+                                raw = near_d / params[i, 1]
+                            else:
+                                raw = max(_wrap_abs(th - near_h) - params[i, 2], np.float32(0.0)) / params[i, 1]
+                        v = _scaled(raw, weight[i], power[i])
+                    val[i, j] = v
+                at_goal = d2 <= goal_tol2
+                any_collide[j] |= collide
+                any_goal[j] |= at_goal
+                for i in range(n_c):
+                    parts[i, j] += val[i, j]
+                if early_exit and (collide or at_goal):
+                    stop_at[j] = t
+        # Terminal costs: at the last state of a rollout that ran to the end, at the collision
+        # state of one that collided (with the held per-state values, ``val`` still holding that
+        # state's, for the remaining steps), none for one that reached the goal.
+        for j in range(lo, hi):
+            hit = early_exit and stop_at[j] < t1 and any_collide[j]
+            survived = stop_at[j] == t1
+            if survived or hit:
+                at = t1 - 1 if survived else stop_at[j]
+                x = states[0, at, j]
+                y = states[1, at, j]
+                dgx = x - goal[0]
+                dgy = y - goal[1]
+                d2 = dgx * dgx + dgy * dgy
+                remaining = np.float32(t1 - 1 - at)
+                for i in range(n_c):
+                    code = codes[i]
+                    if code == TERMINAL:
+                        parts[i, j] += _scaled(d2, weight[i], power[i])
+                    elif code == PATH_FOLLOW:
+                        fx = x - params[i, 0]
+                        fy = y - params[i, 1]
+                        parts[i, j] += _scaled(np.float32(math.sqrt(fx * fx + fy * fy)), weight[i], power[i])
+                    if hit and (code == GOAL_DISTANCE or code == GOAL_ANGLE):
+                        parts[i, j] += val[i, j] * remaining
+            tot = np.float32(0.0)
+            for i in range(n_c):
+                tot += parts[i, j]
+            total[j] = tot
+
+
+# The same loop over a thread pool (``prange`` over K). Not cached on disk: numba's cache keys a
+# function by its source, so two variants of one function would overwrite each other's entries.
+_evaluate_parallel = jit.njit(parallel=True, cache=False)(_evaluate.py_func) if jit.AVAILABLE else _evaluate
+
+
+def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cost of rollouts ``states (3 or 4, T + 1, K)`` (component-major, float32) under ``plan``:
+    ``(total (K,), parts (C, K), collided (K,), reached (K,), first_collision (K,))``.
+    ``threads`` > 1 runs the samples in parallel (numba's ``prange``, up to that many threads)."""
+    if states.ndim != 3 or states.shape[0] < 3 or states.dtype != F32:
+        raise ValueError(f"states must be float32 (>= 3, T + 1, K), got {states.dtype} {states.shape}")
+    t1, k = states.shape[1:]
+    if plan.tracks.shape[0] and plan.tracks.shape[1] < t1:
+        raise ValueError(f"the moving obstacles are predicted for {plan.tracks.shape[1]} states, the rollouts have {t1}")
+    # Only the critics that score this cycle enter the loop (a critic costs ~2.5 ns per state there).
+    active = plan.codes != INACTIVE
+    codes, weight, power, params = plan.codes[active], plan.weight[active], plan.power[active], plan.params[active]
+    n_a = len(codes)
+    total = np.empty(k, F32)
+    acc, val = np.empty((n_a, k), F32), np.empty((n_a, k), F32)
+    occ0, gap0 = np.empty(k, F32), np.empty(k, F32)
+    stop_at = np.empty(k, np.int64)
+    any_collide, any_goal = np.empty(k, np.bool_), np.empty(k, np.bool_)
+    path = (codes == PATH_ALIGN) | (codes == PATH_ANGLE)
+    if path.any():  # their per-state cost is a mean over the measured states 1, 1 + step, ...
+        params = params.copy()
+        params[path, 1] = [max(1, len(range(1, t1, int(step)))) for step in params[path, 0]]
+    need_occ = bool(np.any(codes == OBSTACLE))
+    need_gap = bool(np.any(codes == DYNAMIC_OBSTACLE)) and plan.tracks.shape[0] > 0
+    need_path = bool(path.any())
+    args = (states, codes, weight, power, params, plan.goal, plan.goal_tol2, plan.table, plan.table_geo,
+            plan.discs, plan.tracks, plan.radii, plan.disc_radius, plan.track_reach, plan.seg_a, plan.seg_ab,
+            plan.seg_inv_len2, plan.seg_heading, plan.early_exit, need_occ, need_gap, need_path,
+            total, acc, val, occ0, gap0, stop_at, any_collide, any_goal)
+    if threads > 1:
+        with jit.threads(threads):
+            _evaluate_parallel(*args)
+    else:
+        _evaluate(*args)
+    if plan.early_exit:
+        stopped = stop_at < t1
+        collided = stopped & any_collide
+        reached = stopped & ~any_collide
+        first = np.where(collided, stop_at, t1)
+    else:
+        collided = any_collide
+        reached = any_goal & ~any_collide
+        first = np.full(k, t1, np.int64)
+    if n_a == len(plan.codes):
+        return total, acc, collided, reached, first
+    parts = np.zeros((len(plan.codes), k), F32)
+    parts[active] = acc
+    return total, parts, collided, reached, first
+
+def warm_up(threads: int = 1) -> None:
+    """Compile the pass (and its parallel variant when ``threads`` > 1) at a small size: every
+    critic kind, a track and a route, so no control cycle compiles."""
+    codes = np.arange(GOAL_DISTANCE, PATH_ANGLE + 1, dtype=np.int64)
+    n = len(codes)
+    params = np.zeros((n, 4), F32)
+    params[codes == DYNAMIC_OBSTACLE, :3] = 0.5, 2000.0, 11
+    params[codes == PATH_ALIGN, 0] = 1
+    params[codes == PATH_ANGLE, 0] = 1
+    plan = CostPlan(codes, np.ones(n, F32), np.ones(n, F32), params, np.ones(2, F32), F32(0.01),
+                    np.zeros(16, F32), np.array([2, 4, 10, 1, 2], F32), np.zeros((1, 2), F32),
+                    np.zeros((1, 3, 2), F32), np.ones((1, 3), F32), F32(0.1), F32(1.0),
+                    np.zeros((1, 2), F32), np.ones((1, 2), F32), np.ones(1, F32), np.zeros(1, F32), True)
+    states = np.zeros((3, 3, 2), F32)
+    evaluate(plan, states)
+    if threads > 1:
+        evaluate(plan, states, threads)
