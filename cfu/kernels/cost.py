@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cfu import jit
-from cfu.kernels.rollout import sincos
+from cfu.kernels.rollout import sincos, wrap, wrap_far
 
 __all__ = ["CostPlan", "GOAL_DISTANCE", "TERMINAL", "GOAL_ANGLE", "OBSTACLE", "DYNAMIC_OBSTACLE", "PATH_FOLLOW",
            "PATH_ALIGN", "PATH_ANGLE", "INACTIVE", "evaluate", "warm_up"]
@@ -157,6 +157,7 @@ def _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading):  # pragma: no cove
 
 @jit.njit(inline="always")
 def _scaled(raw, weight, power):  # pragma: no cover - compiled
+    """``weight * max(raw, 0) ** power`` (``power`` 1: ``weight * raw``), as ``CriticBase.scaled``."""
     if power != 1.0:
         raw = max(raw, np.float32(0.0)) ** power
     return weight * raw
@@ -164,102 +165,140 @@ def _scaled(raw, weight, power):  # pragma: no cover - compiled
 
 @jit.njit(inline="always")
 def _wrap_abs(a):  # pragma: no cover - compiled
-    pi = np.float32(math.pi)
-    return abs((a + pi) % np.float32(2.0 * math.pi) - pi)
+    """``|(a + pi) % 2 pi - pi|`` in float32 (numpy's remainder; see :func:`cfu.kernels.rollout.wrap`)."""
+    if a < np.float32(-2.0 * math.pi) or a >= np.float32(2.0 * math.pi):
+        return abs(wrap_far(a))
+    return abs(wrap(a))
 
 
-#: Samples scored together, step by step: rows of a block stay in L1 (a sample's own states lie
-#: 4 K bytes apart, a power of two that maps them all to the same cache sets).
-BLOCK = 64
+@jit.njit(inline="always")
+def _add_scaled(acc, raw, live, n, weight, power):  # pragma: no cover - compiled
+    """``acc += scaled(raw)`` for the live samples of a block (a loop without calls for power 1)."""
+    if power == 1.0:
+        for jj in range(n):
+            acc[jj] += weight * raw[jj] if live[jj] else np.float32(0.0)
+    else:
+        for jj in range(n):
+            acc[jj] += _scaled(raw[jj], weight, power) if live[jj] else np.float32(0.0)
+
+
+#: Samples scored together, step by step: each step's values of a block are short rows that stay
+#: in L1 and each critic's loop over them has no branches (a sample's own states lie 4 K bytes
+#: apart, a power of two that maps them all to the same cache sets: a sample-by-sample loop thrashes).
+BLOCK = 128
 
 
 @jit.njit
 def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo, discs, tracks, radii, disc_radius,
               reach, seg_a, seg_ab, seg_inv_len2, seg_heading, early_exit, need_occ, need_gap, need_path,
-              total, parts, val, occ0, gap0, stop_at, any_collide, any_goal):  # pragma: no cover - compiled
+              total, acc, stop_at, any_collide, any_goal):  # pragma: no cover - compiled
     n_c = codes.shape[0]
     t1 = states.shape[1]
     k = states.shape[2]
+    g0 = goal[0]
+    g1 = goal[1]
+    zero = np.float32(0.0)
     n_blocks = (k + BLOCK - 1) // BLOCK
     for b in jit.prange(n_blocks):
         lo = b * BLOCK
-        hi = min(lo + BLOCK, k)
-        for j in range(lo, hi):
-            stop_at[j] = t1
-            any_collide[j] = False
-            any_goal[j] = False
-            for i in range(n_c):
-                parts[i, j] = 0.0
+        n = min(BLOCK, k - lo)
+        hi = lo + n
+        live = np.empty(BLOCK, np.bool_)  # the state is counted (no stop before it)
+        collide = np.empty(BLOCK, np.bool_)
+        d2 = np.empty(BLOCK, np.float32)
+        sn = np.zeros(BLOCK, np.float32)
+        cs = np.zeros(BLOCK, np.float32)
+        occ = np.zeros(BLOCK, np.float32)
+        occ0 = np.zeros(BLOCK, np.float32)
+        gap = np.full(BLOCK, np.inf, np.float32)
+        gap0 = np.full(BLOCK, np.inf, np.float32)
+        near_d = np.zeros(BLOCK, np.float32)
+        near_h = np.zeros(BLOCK, np.float32)
+        raw = np.empty(BLOCK, np.float32)
+        stop = stop_at[lo:hi]
+        stop[:] = t1
+        acc[:, lo:hi] = 0.0
         for t in range(t1):
-            for j in range(lo, hi):
-                if stop_at[j] < t1:  # stopped earlier (early exit): nothing after it counts
-                    continue
-                # Every critic's cost of this state into val[:, j] (the shared values computed once).
-                x = states[0, t, j]
-                y = states[1, t, j]
-                th = states[2, t, j]
-                dgx = x - goal[0]
-                dgy = y - goal[1]
-                d2 = dgx * dgx + dgy * dgy
-                c = np.float32(0.0)
-                s = np.float32(0.0)
-                if need_occ or need_gap:
-                    s, c = sincos(th)
-                occ = np.float32(0.0)
-                if need_occ:
-                    occ = _occupancy(x, y, c, s, table, geo, discs)
-                    if t == 0:
-                        occ0[j] = occ
-                gap = np.float32(np.inf)
-                if need_gap:
-                    gap = _gap(t, x, y, c, s, discs, tracks, radii, disc_radius, reach)
-                    if t == 0:
-                        gap0[j] = gap
-                near_d = np.float32(0.0)
-                near_h = np.float32(0.0)
-                if need_path and t > 0:
-                    near_d, near_h = _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading)
-                collide = False
-                for i in range(codes.shape[0]):
-                    code = codes[i]
-                    v = np.float32(0.0)
-                    if code == GOAL_DISTANCE:
-                        v = _scaled(d2, weight[i], power[i])
-                    elif code == GOAL_ANGLE:
-                        raw = _wrap_abs(th - params[i, 1]) if d2 <= params[i, 0] else np.float32(0.0)
-                        v = _scaled(raw, weight[i], power[i])
-                    elif code == OBSTACLE:
-                        if t > 0 and occ > max(params[i, 0], occ0[j] + params[i, 2]):
-                            collide = True
-                            v = params[i, 1]
-                        else:
-                            v = _scaled(occ, weight[i], power[i])
-                    elif code == DYNAMIC_OBSTACLE:
-                        if t > 0 and t < params[i, 2] and gap < np.float32(0.0) and gap < gap0[j] - np.float32(1e-3):
-                            collide = True
-                            v = params[i, 1]
-                        else:
-                            near = min(max(np.float32(1.0) - gap / params[i, 0], np.float32(0.0)), np.float32(1.0))
-                            v = _scaled(near, weight[i], power[i])
-                    elif code == PATH_ALIGN or code == PATH_ANGLE:
-                        raw = np.float32(0.0)
-                        if t > 0 and (t - 1) % np.int64(params[i, 0]) == 0:
+            xs = states[0, t, lo:hi]
+            ys = states[1, t, lo:hi]
+            ths = states[2, t, lo:hi]
+            n_live = 0
+            for jj in range(n):
+                live[jj] = stop[jj] >= t
+                n_live += live[jj]
+                collide[jj] = False
+                dx = xs[jj] - g0
+                dy = ys[jj] - g1
+                d2[jj] = dx * dx + dy * dy
+            if n_live == 0:
+                break
+            # The values several critics share, once per state.
+            if need_occ or need_gap:
+                for jj in range(n):
+                    sn[jj], cs[jj] = sincos(ths[jj])
+            if need_occ:
+                for jj in range(n):
+                    occ[jj] = _occupancy(xs[jj], ys[jj], cs[jj], sn[jj], table, geo, discs)
+                if t == 0:
+                    occ0[:] = occ
+            if need_gap:
+                for jj in range(n):
+                    gap[jj] = _gap(t, xs[jj], ys[jj], cs[jj], sn[jj], discs, tracks, radii, disc_radius, reach)
+                if t == 0:
+                    gap0[:] = gap
+            if need_path and t > 0:
+                for jj in range(n):
+                    near_d[jj], near_h[jj] = _nearest(xs[jj], ys[jj], seg_a, seg_ab, seg_inv_len2, seg_heading)
+            for i in range(n_c):
+                code = codes[i]
+                w = weight[i]
+                p = power[i]
+                a = acc[i, lo:hi]
+                if code == GOAL_DISTANCE:
+                    _add_scaled(a, d2, live, n, w, p)
+                elif code == GOAL_ANGLE:
+                    for jj in range(n):
+                        raw[jj] = _wrap_abs(ths[jj] - params[i, 1]) if d2[jj] <= params[i, 0] else zero
+                    _add_scaled(a, raw, live, n, w, p)
+                elif code == OBSTACLE:
+                    for jj in range(n):
+                        hit = t > 0 and occ[jj] > max(params[i, 0], occ0[jj] + params[i, 2])
+                        collide[jj] |= hit
+                        raw[jj] = zero if hit else occ[jj]
+                    _add_scaled(a, raw, live, n, w, p)
+                    for jj in range(n):  # a collision state pays the flat penalty instead
+                        if live[jj] and t > 0 and occ[jj] > max(params[i, 0], occ0[jj] + params[i, 2]):
+                            a[jj] += params[i, 1] - _scaled(zero, w, p)
+                elif code == DYNAMIC_OBSTACLE:
+                    scored = t > 0 and t < params[i, 2]
+                    for jj in range(n):
+                        hit = scored and gap[jj] < zero and gap[jj] < gap0[jj] - np.float32(1e-3)
+                        collide[jj] |= hit
+                        raw[jj] = zero if hit else min(max(np.float32(1.0) - gap[jj] / params[i, 0], zero), np.float32(1.0))
+                    _add_scaled(a, raw, live, n, w, p)
+                    for jj in range(n):
+                        if live[jj] and scored and gap[jj] < zero and gap[jj] < gap0[jj] - np.float32(1e-3):
+                            a[jj] += params[i, 1] - _scaled(zero, w, p)
+                elif code == PATH_ALIGN or code == PATH_ANGLE:
+                    if t > 0 and (t - 1) % np.int64(params[i, 0]) == 0:
+                        for jj in range(n):
                             if code == PATH_ALIGN:
-                                raw = near_d / params[i, 1]
+                                raw[jj] = near_d[jj] / params[i, 1]
                             else:
-                                raw = max(_wrap_abs(th - near_h) - params[i, 2], np.float32(0.0)) / params[i, 1]
-                        v = _scaled(raw, weight[i], power[i])
-                    val[i, j] = v
-                at_goal = d2 <= goal_tol2
-                any_collide[j] |= collide
-                any_goal[j] |= at_goal
-                for i in range(n_c):
-                    parts[i, j] += val[i, j]
-                if early_exit and (collide or at_goal):
-                    stop_at[j] = t
+                                raw[jj] = max(_wrap_abs(ths[jj] - near_h[jj]) - params[i, 2], zero) / params[i, 1]
+                    else:
+                        raw[:n] = zero
+                    _add_scaled(a, raw, live, n, w, p)
+            for jj in range(n):
+                if live[jj]:
+                    at_goal = d2[jj] <= goal_tol2
+                    any_collide[lo + jj] |= collide[jj]
+                    any_goal[lo + jj] |= at_goal
+                    if early_exit and (collide[jj] or at_goal):
+                        stop[jj] = t
         # Terminal costs: at the last state of a rollout that ran to the end, at the collision
-        # state of one that collided (with the held per-state values, ``val`` still holding that
-        # state's, for the remaining steps), none for one that reached the goal.
+        # state of one that collided (with the held per-state critics' value there for the
+        # remaining steps), none for one that reached the goal.
         for j in range(lo, hi):
             hit = early_exit and stop_at[j] < t1 and any_collide[j]
             survived = stop_at[j] == t1
@@ -267,23 +306,26 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
                 at = t1 - 1 if survived else stop_at[j]
                 x = states[0, at, j]
                 y = states[1, at, j]
-                dgx = x - goal[0]
-                dgy = y - goal[1]
-                d2 = dgx * dgx + dgy * dgy
+                dgx = x - g0
+                dgy = y - g1
+                dd = dgx * dgx + dgy * dgy
                 remaining = np.float32(t1 - 1 - at)
                 for i in range(n_c):
                     code = codes[i]
                     if code == TERMINAL:
-                        parts[i, j] += _scaled(d2, weight[i], power[i])
+                        acc[i, j] += _scaled(dd, weight[i], power[i])
                     elif code == PATH_FOLLOW:
                         fx = x - params[i, 0]
                         fy = y - params[i, 1]
-                        parts[i, j] += _scaled(np.float32(math.sqrt(fx * fx + fy * fy)), weight[i], power[i])
-                    if hit and (code == GOAL_DISTANCE or code == GOAL_ANGLE):
-                        parts[i, j] += val[i, j] * remaining
+                        acc[i, j] += _scaled(np.float32(math.sqrt(fx * fx + fy * fy)), weight[i], power[i])
+                    elif hit and code == GOAL_DISTANCE:
+                        acc[i, j] += _scaled(dd, weight[i], power[i]) * remaining
+                    elif hit and code == GOAL_ANGLE:
+                        r = _wrap_abs(states[2, at, j] - params[i, 1]) if dd <= params[i, 0] else zero
+                        acc[i, j] += _scaled(r, weight[i], power[i]) * remaining
             tot = np.float32(0.0)
             for i in range(n_c):
-                tot += parts[i, j]
+                tot += acc[i, j]
             total[j] = tot
 
 
@@ -306,10 +348,9 @@ def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.n
     codes, weight, power, params = plan.codes[active], plan.weight[active], plan.power[active], plan.params[active]
     n_a = len(codes)
     total = np.empty(k, F32)
-    acc, val = np.empty((n_a, k), F32), np.empty((n_a, k), F32)
-    occ0, gap0 = np.empty(k, F32), np.empty(k, F32)
+    acc = np.empty((n_a, k), F32)
     stop_at = np.empty(k, np.int64)
-    any_collide, any_goal = np.empty(k, np.bool_), np.empty(k, np.bool_)
+    any_collide, any_goal = np.zeros(k, np.bool_), np.zeros(k, np.bool_)
     path = (codes == PATH_ALIGN) | (codes == PATH_ANGLE)
     if path.any():  # their per-state cost is a mean over the measured states 1, 1 + step, ...
         params = params.copy()
@@ -320,7 +361,7 @@ def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.n
     args = (states, codes, weight, power, params, plan.goal, plan.goal_tol2, plan.table, plan.table_geo,
             plan.discs, plan.tracks, plan.radii, plan.disc_radius, plan.track_reach, plan.seg_a, plan.seg_ab,
             plan.seg_inv_len2, plan.seg_heading, plan.early_exit, need_occ, need_gap, need_path,
-            total, acc, val, occ0, gap0, stop_at, any_collide, any_goal)
+            total, acc, stop_at, any_collide, any_goal)
     if threads > 1:
         with jit.threads(threads):
             _evaluate_parallel(*args)
