@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from . import jit
 from .costs import CostConfig, CostTerms, FootprintTable, TrajectoryCost
 from .critics import build_critic
 from .dynamics import BicycleParams, limit_steer_rate, rollout
@@ -48,6 +49,8 @@ __all__ = [
     "Controller",
     "ControlResult",
     "mppi_weights",
+    "mppi_update_numpy",
+    "warm_up",
     "make_controller",
 ]
 
@@ -134,6 +137,7 @@ class ControllerConfig:
     #: rollout is what the rate-limited actuator will drive. None: steering jumps (the paper's model).
     max_steer_rate_radps: float | None = field(default=None, metadata={"range": (1e-3, None)})
     prefetch_noise: bool = True  # draw the next perturbations in a background thread (same values)
+    kernel_threads: int = field(default=1, metadata={"range": (1, 256)})  # threads of the compiled trajectory cost (cfu.kernels.cost: its samples in parallel); 1: the calling thread only
     #: The C-Uniform and CFU initialisers sample forward steering sequences at the current speed,
     #: but at no less than this (at ~0 m/s every sequence would be the same point). With the
     #: paper's speed range [0.5, 2.5] m/s this is its minimum, so nothing changes there; a robot
@@ -218,6 +222,32 @@ def mppi_weights(costs: np.ndarray, temperature: float) -> np.ndarray:
     return (w / w.sum()).astype(F32)
 
 
+def mppi_update_numpy(costs: np.ndarray, temperature: float, noise: np.ndarray, nominal: np.ndarray,
+                      vehicle: BicycleParams) -> np.ndarray:
+    """``clamp(nominal + sum_k w_k noise_k)`` with ``w = softmax(-S / lambda)``: costs ``(K,)``, noise
+    ``(K, T, 2)`` (the perturbations applied), nominal ``(T, 2)``; the reference of
+    :func:`cfu.kernels.mppi.mppi_update`."""
+    w = mppi_weights(costs, temperature)
+    nominal = nominal + np.tensordot(w, noise, axes=1)
+    nominal[:, 0] = np.clip(nominal[:, 0], -vehicle.max_accel_mps2, vehicle.max_accel_mps2)
+    nominal[:, 1] = np.clip(nominal[:, 1], -vehicle.max_steer_rad, vehicle.max_steer_rad)
+    return nominal
+
+
+def warm_up(config: ControllerConfig | None = None) -> str:
+    """Compile every kernel a controller runs (:mod:`cfu.kernels`) at small sizes, so that no
+    control cycle compiles (numba caches them on disk: later processes load them). Call it once at
+    start-up, before the first cycle; returns :func:`cfu.jit.describe`'s line (logs the numpy path's
+    line when the compiled path is off, and compiles nothing then)."""
+    if jit.enabled():
+        from .kernels import cost, mppi, rollout
+
+        rollout.warm_up()
+        cost.warm_up(config.kernel_threads if config is not None else 1)
+        mppi.warm_up()
+    return jit.describe()
+
+
 class Controller:
     """A sampling-based MPC step; see the module docstring.
 
@@ -244,6 +274,9 @@ class Controller:
         self.normals = PrefetchedNormals(stream) if config.prefetch_noise else stream
         self.rng = PrefetchedDraws(rng) if config.prefetch_noise and initialiser is not None else rng
         self.nominal = np.zeros((config.steps, 2), F32)
+        # Whether the compiled kernels run (rollout, cost, update): asked once here, so an install
+        # without them says so (one log line) when its controller is built, not in a cycle.
+        self.compiled = jit.enabled()
 
     def reset(self) -> None:
         self.nominal = np.zeros((self.config.steps, 2), F32)
@@ -264,7 +297,9 @@ class Controller:
         map's footprint table, the moving obstacles' predictions."""
         cfg = self.config
         table = FootprintTable(local_map.costmap, local_map.geometry, cfg.cost.footprint)
-        return TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s, goal_yaw_rad, moving)
+        cost = TrajectoryCost(cfg.cost, table, goal_xy, path_xy, self.critics, cfg.dt_s, goal_yaw_rad, moving)
+        cost.threads = cfg.kernel_threads
+        return cost
 
     def command(self, speed_mps: float, goal_xy: np.ndarray, local_map: LocalMap, path_xy: np.ndarray | None = None,
                 budget: int | None = None, steer_rad: float | None = None, goal_yaw_rad: float | None = None,
@@ -351,8 +386,11 @@ class Controller:
         if cfg.warm_start_candidate:
             # The shifted previous nominal is scored in the same call as the samples.
             prev = rollout(state0, self.nominal[None], cfg.dt_s, cfg.vehicle)
-            both = cost(_stack_states(init_rollouts.states, prev)).total
-            init_costs, prev_cost = both[:-1], both[-1]
+            if self.compiled:  # a rollout's cost is its own: two calls, no (K + 1)-row copy
+                init_costs, prev_cost = cost(init_rollouts.states).total, cost(prev).total[0]
+            else:
+                both = cost(_stack_states(init_rollouts.states, prev)).total
+                init_costs, prev_cost = both[:-1], both[-1]
         else:
             init_costs, prev_cost = cost(init_rollouts.states).total, np.inf
         best = int(np.argmin(init_costs))
@@ -380,11 +418,14 @@ class Controller:
             request = SampleRequest(speed_mps, cfg.dt_s, cfg.steps, local_map, nominal, steer0, slew)
             samples = self.perturb.sample(request, k_mppi, self.normals)
             terms = cost(samples.states)
-            w = mppi_weights(terms.total, cfg.temperature)
             assert samples.noise is not None  # a noise sampler's rollouts carry their noise
-            nominal = nominal + np.tensordot(w, samples.noise, axes=1)
-            nominal[:, 0] = np.clip(nominal[:, 0], -cfg.vehicle.max_accel_mps2, cfg.vehicle.max_accel_mps2)
-            nominal[:, 1] = np.clip(nominal[:, 1], -cfg.vehicle.max_steer_rad, cfg.vehicle.max_steer_rad)
+            if self.compiled:
+                from .kernels.mppi import mppi_update
+
+                nominal = mppi_update(terms.total, cfg.temperature, samples.noise, nominal,
+                                      cfg.vehicle.max_accel_mps2, cfg.vehicle.max_steer_rad)
+            else:
+                nominal = mppi_update_numpy(terms.total, cfg.temperature, samples.noise, nominal, cfg.vehicle)
             collision_free = float(1.0 - terms.collided.mean())
         if slew is not None:  # a weighted mean of slew-limited samples already is; an unrefined nominal may not be
             limit_steer_rate(nominal[None, :, 1], steer0, slew)

@@ -80,7 +80,7 @@ class CostPlan:
     early_exit: bool
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def _occupancy(x, y, c, s, table, geo, discs):  # pragma: no cover - compiled
     """:meth:`cfu.costs.FootprintTable.occupancy` of one pose (the same float32 steps)."""
     h = np.int64(geo[0])
@@ -107,7 +107,7 @@ def _occupancy(x, y, c, s, table, geo, discs):  # pragma: no cover - compiled
     return total / np.float32(discs.shape[0])
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def _gap(t, x, y, c, s, discs, tracks, radii, disc_radius, reach):  # pragma: no cover - compiled
     """The smallest gap [m] from the footprint to a predicted disc at step ``t``; inf where every
     disc is beyond ``reach`` of the pose (those cannot be within the margin: the reference skips
@@ -133,7 +133,7 @@ def _gap(t, x, y, c, s, discs, tracks, radii, disc_radius, reach):  # pragma: no
     return best - disc_radius
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading):  # pragma: no cover - compiled
     """Distance to the route and its heading at the nearest point (``cfu.critics._nearest_on_path``:
     the first of equally near segments)."""
@@ -155,7 +155,7 @@ def _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading):  # pragma: no cove
     return np.float32(math.sqrt(best)), heading
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def _scaled(raw, weight, power):  # pragma: no cover - compiled
     """``weight * max(raw, 0) ** power`` (``power`` 1: ``weight * raw``), as ``CriticBase.scaled``."""
     if power != 1.0:
@@ -163,7 +163,7 @@ def _scaled(raw, weight, power):  # pragma: no cover - compiled
     return weight * raw
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def _wrap_abs(a):  # pragma: no cover - compiled
     """``|(a + pi) % 2 pi - pi|`` in float32 (numpy's remainder; see :func:`cfu.kernels.rollout.wrap`)."""
     if a < np.float32(-2.0 * math.pi) or a >= np.float32(2.0 * math.pi):
@@ -171,7 +171,7 @@ def _wrap_abs(a):  # pragma: no cover - compiled
     return abs(wrap(a))
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def _add_scaled(acc, raw, live, n, weight, power):  # pragma: no cover - compiled
     """``acc += scaled(raw)`` for the live samples of a block (a loop without calls for power 1)."""
     if power == 1.0:
@@ -188,7 +188,7 @@ def _add_scaled(acc, raw, live, n, weight, power):  # pragma: no cover - compile
 BLOCK = 128
 
 
-@jit.njit
+@jit.njit(error_model="numpy")
 def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo, discs, tracks, radii, disc_radius,
               reach, seg_a, seg_ab, seg_inv_len2, seg_heading, early_exit, need_occ, need_gap, need_path,
               total, acc, stop_at, any_collide, any_goal):  # pragma: no cover - compiled
@@ -331,7 +331,7 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
 
 # The same loop over a thread pool (``prange`` over K). Not cached on disk: numba's cache keys a
 # function by its source, so two variants of one function would overwrite each other's entries.
-_evaluate_parallel = jit.njit(parallel=True, cache=False)(_evaluate.py_func) if jit.AVAILABLE else _evaluate
+_evaluate_parallel = jit.njit(parallel=True, cache=False, error_model="numpy")(_evaluate.py_func) if jit.AVAILABLE else _evaluate
 
 
 def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

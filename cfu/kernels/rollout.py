@@ -25,7 +25,7 @@ __all__ = ["sincos", "wrap", "wrap_far", "rollout_into", "limit_steer_rate_inpla
 F32 = np.float32
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def sincos(x):  # pragma: no cover - compiled
     """``(sin x, cos x)`` of a float32 angle as float32, from a quadrant reduction and cephes'
     minimax polynomials evaluated in float64: within 1 ulp of the rounded true value (like
@@ -41,16 +41,16 @@ def sincos(x):  # pragma: no cover - compiled
     cs = 1.0 - 0.5 * r2 + r2 * r2 * ((2.443315711809948e-5 * r2 - 1.388731625493765e-3) * r2 + 4.166664568298827e-2)
     # The quadrant's swap and signs as selects in float64, not branches or integer casts, so a
     # loop over K vectorises (AVX2 has no float64 -> int64 conversion).
-    quadrant = q - 4.0 * math.floor(q * 0.25)  # 0, 1, 2 or 3
-    odd = quadrant == 1.0 or quadrant == 3.0
+    quadrant = q - 4.0 * np.floor(q * 0.25)  # 0, 1, 2 or 3 (np.floor: a float; math.floor is an int)
+    odd = (quadrant == 1.0) | (quadrant == 3.0)
     a = cs if odd else sn
     b = sn if odd else cs
     sign_s = -1.0 if quadrant >= 2.0 else 1.0
-    sign_c = -1.0 if quadrant == 1.0 or quadrant == 2.0 else 1.0
+    sign_c = -1.0 if (quadrant == 1.0) | (quadrant == 2.0) else 1.0
     return np.float32(a * sign_s), np.float32(b * sign_c)
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def wrap(theta):  # pragma: no cover - compiled
     """``(theta + pi) % 2 pi - pi`` in float32 for an angle within a turn of [-pi, pi), bit for
     bit numpy's ``remainder`` there (fmod is then exact: ``y - 2 pi`` above, ``y + 2 pi`` below 0);
@@ -63,7 +63,7 @@ def wrap(theta):  # pragma: no cover - compiled
     return y - pi
 
 
-@jit.njit(inline="always")
+@jit.njit(inline="always", error_model="numpy")
 def wrap_far(theta):  # pragma: no cover - compiled
     """:func:`wrap` for any angle (fmod, then ``+ 2 pi`` for a negative remainder, as numpy)."""
     pi = np.float32(math.pi)
@@ -74,7 +74,7 @@ def wrap_far(theta):  # pragma: no cover - compiled
     return y - pi
 
 
-@jit.njit
+@jit.njit(error_model="numpy")
 def _rollout(state0, controls, dt, inv_wheelbase_dt, max_accel, max_steer, v_min, v_max, clamp, out):  # pragma: no cover - compiled
     k, t = controls.shape[0], controls.shape[1]
     pi = np.float32(math.pi)
@@ -97,35 +97,39 @@ def _rollout(state0, controls, dt, inv_wheelbase_dt, max_accel, max_steer, v_min
     for j in range(k):
         for c in range(4):
             out[c, 0, j] = state0[j, c]
+    x, y, th, v = state0[:, 0].copy(), state0[:, 1].copy(), state0[:, 2].copy(), state0[:, 3].copy()
     far = False
     for j in range(k):
-        far |= not (-pi <= state0[j, 2] < pi)
-    # Step-major: the K samples of a step are independent, each store a contiguous row, and the
-    # loop free of calls and branches (it vectorises). A heading step of more than a turn
-    # (|v tan(steer) dt / L| > pi: not a car's) or a start outside [-pi, pi) takes the general wrap.
+        far |= not (-pi <= th[j] < pi)
+    # Step-major: the K samples of a step are independent, and the loops free of calls and
+    # branches over a few separate rows (they vectorise; views of ``out`` would alias for the
+    # compiler). A heading step of more than a turn (|v tan(steer) dt / L| > pi: not a car's)
+    # or a start outside [-pi, pi) takes the general wrap.
     for i in range(t):
-        x, y, th, v = out[0, i], out[1, i], out[2, i], out[3, i]
-        xn, yn, thn, vn = out[0, i + 1], out[1, i + 1], out[2, i + 1], out[3, i + 1]
         tu, adt = turn[i], accel_dt[i]
         for j in range(k):
-            thn[j] = th[j] + v[j] * tu[j]
+            th[j] = th[j] + v[j] * tu[j]
         for j in range(k):
-            far |= not (-pi - pi <= thn[j] < pi + pi)
+            far |= not (-pi - pi <= th[j] < pi + pi)
         if far:
             for j in range(k):
-                thn[j] = wrap_far(thn[j])
+                th[j] = wrap_far(th[j])
         else:
             for j in range(k):
-                thn[j] = wrap(thn[j])
+                th[j] = wrap(th[j])
         for j in range(k):
-            st, ct = sincos(thn[j])
+            st, ct = sincos(th[j])
             vdt = v[j] * dt
-            xn[j] = x[j] + vdt * ct
-            yn[j] = y[j] + vdt * st
-            vn[j] = min(max(v[j] + adt[j], v_min), v_max)
+            x[j] = x[j] + vdt * ct
+            y[j] = y[j] + vdt * st
+            v[j] = min(max(v[j] + adt[j], v_min), v_max)
+        out[0, i + 1] = x
+        out[1, i + 1] = y
+        out[2, i + 1] = th
+        out[3, i + 1] = v
 
 
-@jit.njit
+@jit.njit(error_model="numpy")
 def _limit_steer_rate(steer, steer0, max_step):  # pragma: no cover - compiled
     for j in range(steer.shape[0]):
         prev = steer0
