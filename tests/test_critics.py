@@ -190,11 +190,11 @@ def test_the_path_critics_measure_every_point_step_th_state_with_one_search():
     states = np.stack([t * 0.9 + rng.normal(0, 0.1, (64, 21)), t * 0.3 + rng.normal(0, 0.2, (64, 21)),
                        rng.normal(0.3, 0.3, (64, 21)), np.ones((64, 21))], -1).astype(F32)
 
-    def parts(step, rollouts):
+    def parts(step, rollouts, reference=False):
         cost = replace(CostConfig(), critics=(CriticConfig("path_align", params={"point_step": step}),
                                               CriticConfig("path_angle", params={"point_step": step})))
         tc = TrajectoryCost(cost, FootprintTable(lm.costmap, lm.geometry, cost.footprint), np.array([3.0, 1.5], F32), path)
-        return tc(rollouts).parts
+        return (tc.reference if reference else tc)(rollouts).parts
 
     strided = parts(4, states)
     sub = parts(1, states[:, ::4])  # states 0, 4, ..., 20: the start, then 4, 8, ... (not 1, 5, ...)
@@ -213,7 +213,7 @@ def test_the_path_critics_measure_every_point_step_th_state_with_one_search():
     original = critics_module._nearest_on_path
     try:
         critics_module._nearest_on_path = lambda *a: calls.append(1) or original(*a)
-        parts(4, states)
+        parts(4, states, reference=True)  # the numpy path (the compiled pass has its own search)
     finally:
         critics_module._nearest_on_path = original
     assert len(calls) == 1
