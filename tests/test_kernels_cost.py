@@ -256,6 +256,23 @@ def test_held_critics_and_the_goal_stop_are_the_references():
     _assert_same_terms(cost, states, max_near_share=0.0)
 
 
+def test_a_start_inside_a_prediction_collides_only_when_closing_in():
+    """The dynamic obstacle's start rule (gap below the start's by more than 1e-3 m), at its edge."""
+    geometry = GridGeometry((40, 40), 0.05, (-1.0, -1.0))
+    config = CostConfig(critics=ALL_CRITICS[:4])
+    t1 = 21
+    person = MovingObstacles(np.tile(np.array([0.5, 0.0], F32), (1, t1, 1)), np.full((1, t1), 0.3, F32), 0.1)
+    cost = TrajectoryCost(config, FootprintTable(np.zeros(geometry.shape, F32), geometry, config.footprint),
+                          np.array([-2.0, 0.0], F32), moving=person)
+    closing = np.array([0.0, 0.00004, 0.0002, 0.01], F32)  # metres towards the person per step (20 steps)
+    x = closing[:, None] * np.arange(t1, dtype=F32)[None]
+    states = np.stack([x, np.zeros_like(x), np.zeros_like(x), np.ones_like(x)], -1)
+    states = np.ascontiguousarray(states.transpose(2, 1, 0)).transpose(2, 1, 0)
+    want = cost.reference(states)
+    assert want.collided.tolist() == [False, False, True, True]
+    _assert_same_terms(cost, states, max_near_share=0.25)
+
+
 def test_a_plugin_critic_falls_back_to_the_numpy_path(compiled):
     @register_critic
     class SpeedCritic(CriticBase):
