@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -95,14 +94,14 @@ def main(argv: list[str] | None = None) -> int:
         cfg = CostConfig(critics=critics, goal_tolerance_m=0.3)
         ctrl = make_controller("mppi", ControllerConfig(cost=cfg, prefetch_noise=False), seed=0)
         cost = TrajectoryCost(cfg, table, goal, critics=ctrl.critics, **kw)
-        both(f"cost: {label}", lambda: cost(states), lambda: cost(states))
+        both(f"cost: {label}", lambda c=cost: c(states), lambda c=cost: c(states))
         for n in [int(x) for x in args.threads.split(",") if int(x) > 1]:
             cost.threads = n
             jit.set_enabled(True)
-            rows.append((f"cost: {label}, {n} threads", _timed(lambda: cost(states), args.iters, args.wall), float("nan")))
+            rows.append((f"cost: {label}, {n} threads", _timed(lambda c=cost: c(states), args.iters, args.wall), float("nan")))
             cost.threads = 1
-        both(f"rollout + cost: {label}", lambda: cost(rollout(state0, controls, 0.1, vehicle, clamped=True)),
-             lambda: cost(rollout(state0, controls, 0.1, vehicle, clamped=True)))
+        both(f"rollout + cost: {label}", lambda c=cost: c(rollout(state0, controls, 0.1, vehicle, clamped=True)),
+             lambda c=cost: c(rollout(state0, controls, 0.1, vehicle, clamped=True)))
     costs = rng.uniform(0, 50, k).astype(F32)
     noise = (controls - nominal).astype(F32)
     from cfu.kernels.mppi import mppi_update

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -266,7 +267,7 @@ def _kernel_plan(cost: TrajectoryCost):
     fp = cost.footprint
     if type(fp) is not FootprintTable:
         return None
-    critics = [c for c in cost.critics if c.enabled]
+    critics: list[Any] = [c for c in cost.critics if c.enabled]  # built-ins: their params are known below
     codes = np.full(len(critics), kc.INACTIVE, np.int64)
     params = np.zeros((len(critics), 4), F32)
     moving = ctx.moving if ctx.moving is not None and len(ctx.moving) else None

@@ -76,7 +76,7 @@ def describe() -> str:
     """One line for benchmarks and logs: which path runs, and numba's version and threads."""
     if not _enabled:
         return f"numpy path ({REASON or 'switched off'})"
-    return f"numba {_numba.__version__} (threading layer {_numba.config.THREADING_LAYER}, {_numba.get_num_threads()} threads)"
+    return f"numba {_numba.__version__} (threading layer {_numba.config.THREADING_LAYER}, {_numba.get_num_threads()} threads)"  # type: ignore[attr-defined]
 
 
 def njit(*args: Any, **kwargs: Any) -> Any:
@@ -99,7 +99,7 @@ def threads(n: int) -> Iterator[int]:
         yield 1
         return
     previous = _numba.get_num_threads()
-    used = max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS))
+    used = max(1, min(int(n), _numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]  # numba has no stubs
     _numba.set_num_threads(used)
     try:
         yield used
@@ -110,4 +110,4 @@ def threads(n: int) -> Iterator[int]:
 if AVAILABLE:
     prange = _numba.prange
 else:
-    prange = range
+    prange = range  # type: ignore[misc]  # the same loop, serial
