@@ -17,7 +17,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from cfu.controllers import Controller, ControllerConfig, ControlResult, controller_spec, make_controller
+from cfu.controllers import Controller, ControllerConfig, ControlResult, controller_spec, make_controller, warm_up
 from cfu.costs import FootprintTable
 from cfu.inference import OnnxSampler, SessionInfo, load_sampler
 from cfu.mission import route_blocked
@@ -86,6 +86,8 @@ def build_controller(config: RobotConfig) -> tuple[Controller, SessionInfo | Non
         samplers["c-uniform"] = cuniform_sampler(mpc.vehicle)
     elif spec.initialiser is not None:
         samplers[spec.initialiser] = plugin_sampler(spec.initialiser, mpc.vehicle)
+    # Compile (or load from numba's cache) the rollout, cost and update kernels now, not in the first cycle.
+    log.info("control kernels: %s", warm_up(mpc))
     return make_controller(name, mpc, samplers, seed=config.control.seed), session
 
 
