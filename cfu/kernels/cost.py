@@ -23,6 +23,7 @@ an occupancy or gap threshold, the goal tolerance): there 1 ulp of ``cos`` may f
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -329,9 +330,19 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
             total[j] = tot
 
 
-# The same loop over a thread pool (``prange`` over K). Not cached on disk: numba's cache keys a
-# function by its source, so two variants of one function would overwrite each other's entries.
-_evaluate_parallel = jit.njit(parallel=True, cache=False, error_model="numpy")(_evaluate.py_func) if jit.AVAILABLE else _evaluate
+def _renamed(func, name: str):
+    """``func`` under another name: numba's disk cache keys a function by its name and line, so the
+    parallel variant of one source needs a name of its own (else the two overwrite each other)."""
+    code = func.__code__
+    changes = {"co_name": name, **({"co_qualname": name} if hasattr(code, "co_qualname") else {})}
+    renamed = types.FunctionType(code.replace(**changes), func.__globals__, name, func.__defaults__, func.__closure__)
+    renamed.__qualname__ = name
+    return renamed
+
+
+# The same loop over a thread pool (``prange`` over the blocks of K).
+_evaluate_parallel = (jit.njit(parallel=True, error_model="numpy")(_renamed(_evaluate.py_func, "_evaluate_parallel"))
+                      if jit.AVAILABLE else _evaluate)
 
 
 def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
