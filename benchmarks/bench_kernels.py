@@ -2,8 +2,9 @@
 
 Per sample-step figures count ``K x T`` steps (T = 20 at the robot's 2.0 s / 0.1 s horizon; the
 cost also scores the start state, which the count leaves out). Scenes: the robot's critics
-(config/robot.yaml: goal distance, obstacle, terminal, dynamic obstacle) without and with 8 moving
-tracks near the robot, and the routed ones (config/sim_route.yaml: + path_align, path_angle every
+(config/robot.yaml: goal distance, obstacle, terminal, dynamic obstacle) in open space (every
+rollout scores all its states) and in the benchmark's BARN scene (cfu-bench-latency's; many
+rollouts stop early at a collision) without and with 8 moving tracks near the robot, and the routed ones (config/sim_route.yaml: + path_align, path_angle every
 4th state). Rollouts are the MPPI refinement's: Gaussian perturbations around a gentle nominal,
 slew-limited as the robot plans. Times are CPU seconds of this process (``time.process_time``)
 unless ``--wall``: on a shared machine they move less with the load.
@@ -88,12 +89,15 @@ def main(argv: list[str] | None = None) -> int:
     both("rollout", lambda: rollout(state0, controls, 0.1, vehicle, clamped=True),
          lambda: rollout(state0, controls, 0.1, vehicle, clamped=True))
     states = rollout(state0, controls, 0.1, vehicle, clamped=True)
-    scenes = {"robot critics, no tracks": (ROBOT, {}), "robot critics, 8 tracks": (ROBOT, {"moving": moving}),
+    free = FootprintTable(np.zeros_like(lm.costmap), lm.geometry, CostConfig().footprint)
+    scenes = {"robot critics, open space (no early exit)": (ROBOT, {"table": free}),
+              "robot critics, no tracks": (ROBOT, {}), "robot critics, 8 tracks": (ROBOT, {"moving": moving}),
               "route critics, 8 tracks": (ROUTE, {"moving": moving, "path_xy": path})}
     for label, (critics, kw) in scenes.items():
         cfg = CostConfig(critics=critics, goal_tolerance_m=0.3)
         ctrl = make_controller("mppi", ControllerConfig(cost=cfg, prefetch_noise=False), seed=0)
-        cost = TrajectoryCost(cfg, table, goal, critics=ctrl.critics, **kw)
+        kw = dict(kw)
+        cost = TrajectoryCost(cfg, kw.pop("table", table), goal, critics=ctrl.critics, **kw)
         both(f"cost: {label}", lambda c=cost: c(states), lambda c=cost: c(states))
         for n in [int(x) for x in args.threads.split(",") if int(x) > 1]:
             cost.threads = n

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import types
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -79,6 +79,7 @@ class CostPlan:
     seg_inv_len2: np.ndarray
     seg_heading: np.ndarray
     early_exit: bool
+    prepared: dict = field(default_factory=dict, repr=False)  # rollout length -> the loop's critic arrays
 
 
 @jit.njit(inline="always", error_model="numpy")
@@ -345,6 +346,19 @@ _evaluate_parallel = (jit.njit(parallel=True, error_model="numpy")(_renamed(_eva
                       if jit.AVAILABLE else _evaluate)
 
 
+def _prepare(plan: CostPlan, t1: int) -> tuple:
+    """The loop's critic arrays for rollouts of ``t1`` states (once per plan and length: a cycle
+    scores several batches)."""
+    # Only the critics that score this cycle enter the loop (a critic costs ~2.5 ns per state there).
+    active = plan.codes != INACTIVE
+    codes, weight, power, params = plan.codes[active], plan.weight[active], plan.power[active], plan.params[active].copy()
+    path = (codes == PATH_ALIGN) | (codes == PATH_ANGLE)
+    # Their per-state cost is a mean over the measured states 1, 1 + step, ...
+    params[path, 1] = [max(1, len(range(1, t1, int(step)))) for step in params[path, 0]]
+    need_gap = bool(np.any(codes == DYNAMIC_OBSTACLE)) and plan.tracks.shape[0] > 0
+    return active, codes, weight, power, params, bool(np.any(codes == OBSTACLE)), need_gap, bool(path.any())
+
+
 def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The cost of rollouts ``states (3 or 4, T + 1, K)`` (component-major, float32) under ``plan``:
     ``(total (K,), parts (C, K), collided (K,), reached (K,), first_collision (K,))``.
@@ -354,21 +368,15 @@ def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.n
     t1, k = states.shape[1:]
     if plan.tracks.shape[0] and plan.tracks.shape[1] < t1:
         raise ValueError(f"the moving obstacles are predicted for {plan.tracks.shape[1]} states, the rollouts have {t1}")
-    # Only the critics that score this cycle enter the loop (a critic costs ~2.5 ns per state there).
-    active = plan.codes != INACTIVE
-    codes, weight, power, params = plan.codes[active], plan.weight[active], plan.power[active], plan.params[active]
+    prepared = plan.prepared.get(t1)
+    if prepared is None:
+        prepared = plan.prepared[t1] = _prepare(plan, t1)
+    active, codes, weight, power, params, need_occ, need_gap, need_path = prepared
     n_a = len(codes)
     total = np.empty(k, F32)
     acc = np.empty((n_a, k), F32)
     stop_at = np.empty(k, np.int64)
     any_collide, any_goal = np.zeros(k, np.bool_), np.zeros(k, np.bool_)
-    path = (codes == PATH_ALIGN) | (codes == PATH_ANGLE)
-    if path.any():  # their per-state cost is a mean over the measured states 1, 1 + step, ...
-        params = params.copy()
-        params[path, 1] = [max(1, len(range(1, t1, int(step)))) for step in params[path, 0]]
-    need_occ = bool(np.any(codes == OBSTACLE))
-    need_gap = bool(np.any(codes == DYNAMIC_OBSTACLE)) and plan.tracks.shape[0] > 0
-    need_path = bool(path.any())
     args = (states, codes, weight, power, params, plan.goal, plan.goal_tol2, plan.table, plan.table_geo,
             plan.discs, plan.tracks, plan.radii, plan.disc_radius, plan.track_reach, plan.seg_a, plan.seg_ab,
             plan.seg_inv_len2, plan.seg_heading, plan.early_exit, need_occ, need_gap, need_path,
@@ -392,6 +400,7 @@ def evaluate(plan: CostPlan, states: np.ndarray, threads: int = 1) -> tuple[np.n
     parts = np.zeros((len(plan.codes), k), F32)
     parts[active] = acc
     return total, parts, collided, reached, first
+
 
 def warm_up(threads: int = 1) -> None:
     """Compile the pass (and its parallel variant when ``threads`` > 1) at a small size: every
