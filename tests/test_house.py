@@ -30,7 +30,8 @@ def test_the_one_loader_lists_the_shipped_horizons_when_one_is_missing():
 #: Import names of the robot's third-party packages -> their distributions (pyproject dependencies).
 ROBOT_IMPORTS = {"numpy": "numpy", "scipy": "scipy", "skimage": "scikit-image", "serial": "pyserial", "can": "python-can",
                  "yaml": "pyyaml", "PIL": "pillow", "onnxruntime": None,  # onnxruntime: NVIDIA's wheel or the cpu extra
-                 "mcap": "mcap", "mcap_ros2": "mcap-ros2-support"}  # the run log (imported where it is written and read)
+                 "mcap": "mcap", "mcap_ros2": "mcap-ros2-support",  # the run log (imported where it is written and read)
+                 "numba": "numba"}  # the compiled kernels (cfu.jit imports it, in a try: a missing numba falls back)
 
 
 def _module_level_imports(path: Path) -> tuple[set, list]:
