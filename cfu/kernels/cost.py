@@ -4,12 +4,14 @@ Numpy reference: :meth:`cfu.costs.TrajectoryCost.reference` (the critics of :mod
 composed as that method does; :meth:`cfu.costs.TrajectoryCost.__call__` runs this kernel when
 :func:`cfu.jit.enabled` and every enabled critic is a built-in one, see :func:`plan_for`).
 
-One sample at a time, state by state: the goal distance, the footprint occupancy (the discs'
-lookups in the filtered costmap), the gap to the moving obstacles' predicted discs and the nearest
-route point are computed once per state and shared by the critics that read them; accumulation
-stops at the first collision or goal state (the states after it are not scored at all), and the
-held critics pay their collision-state value for the remaining steps, exactly the reference's
-semantics. Nothing of size ``(K, T + 1)`` is built.
+Blocks of :data:`BLOCK` samples, step by step: the goal distance, the footprint occupancy (the
+discs' lookups in the filtered costmap), the gap to the moving obstacles' predicted discs and the
+nearest route point are computed once per state and shared by the critics that read them; each
+critic is then one loop over the block without calls or branches. A sample stops accumulating at
+its first collision or goal state (a block stops when all of its samples have), and the held
+critics pay their collision-state value for the remaining steps, exactly the reference's
+semantics. Nothing of size ``(K, T + 1)`` is built. Fusing the rollout in would save only the
+cost's own ``sin``/``cos`` (~3 of ~21 ns per sample-step, measured), so the two stay apart.
 
 Tolerance against the reference (``tests/test_kernels_cost.py``): totals and parts to a relative
 1e-4 (float32 sums of up to ``T + 1`` terms, a few ulp each where numpy's order differs, and
