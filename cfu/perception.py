@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import jit
 from .grid import GridGeometry, OccupancyGrid, signed_distance
 
 __all__ = [
@@ -233,7 +234,11 @@ def simulate_scan(
     row0 = F32(h - (pose[1] - geom.origin_xy_m[1]) / geom.resolution_m + 1.0)
     k = t * inv
     occupied = _padded_occupancy(grid)
-    if len(phi) * len(t) <= DENSE_MAX_SAMPLES:
+    if jit.enabled():  # the traced march compiled (cfu.kernels.raycast): the same first hits
+        from .kernels.raycast import first_hits
+
+        first = first_hits(occupied, _ray_skips(grid, float(step_m * inv)), phi, k, col0, row0, h, w)
+    elif len(phi) * len(t) <= DENSE_MAX_SAMPLES:
         first = _first_hits_dense(occupied, phi, k, col0, row0, h, w)
     else:
         first = _first_hits_traced(occupied, _ray_skips(grid, float(step_m * inv)), phi, k, col0, row0, h, w)
