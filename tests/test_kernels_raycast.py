@@ -33,7 +33,9 @@ def _both(grid, pose, spec):
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000), x=st.floats(-0.9, 6.9), y=st.floats(-1.9, 3.9), yaw=st.floats(-7.0, 7.0),
+# (No subnormal floats: an onnxruntime session made earlier in the process flushes them, session.set_denormal_as_zero.)
+@given(seed=st.integers(0, 10_000), x=st.floats(-0.9, 6.9, allow_subnormal=False), y=st.floats(-1.9, 3.9, allow_subnormal=False),
+       yaw=st.floats(-7.0, 7.0, allow_subnormal=False),
        beams=st.sampled_from([90, 720, 1600]), max_range=st.sampled_from([2.0, 4.0, 12.0]))
 def test_the_compiled_march_gives_the_reference_s_ranges_exactly(seed, x, y, yaw, beams, max_range):
     # Both references: the dense march (small scans) and the sphere tracing (large ones) agree with it.
