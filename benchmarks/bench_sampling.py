@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The initialisers' sampling (init_sample) before and after the compiled kernels, in one process:
 C-Uniform (the numpy table lookup per step vs cfu.kernels.sampling.table_steering) and CFU (the
-unrolled sampler graph in onnxruntime vs the field table graph + the memoised kernel). A
+unrolled sampler graph in onnxruntime vs the field table graph + the memoised kernel vs the field
+cells graph + the kernel computing the visited table rows). A
 sampler's call includes drawing its uniforms and jitter; the "alone" rows are the kernels on
 fixed draws (and the CFU table graph by itself). The variants alternate call by call, so machine
 load hits them alike; medians and tails, never assertions.
@@ -24,7 +25,7 @@ from common import dump, machine, stats  # noqa: E402
 
 from cfu import jit  # noqa: E402
 from cfu.dynamics import BicycleParams  # noqa: E402
-from cfu.inference import SessionConfig, default_model_dir, load_sampler, sampler_file_name  # noqa: E402
+from cfu.inference import TABLE_FILE, SessionConfig, TableSampler, default_model_dir, load_sampler, make_session, sampler_file_name  # noqa: E402
 from cfu.samplers import SampleRequest, cuniform_sampler  # noqa: E402
 
 
@@ -56,9 +57,11 @@ def main() -> None:
     request = SampleRequest(args.speed, args.dt, args.steps, lm)
     cu = cuniform_sampler(params)
     graph = load_sampler(args.steps, params, cfg, path=default_model_dir() / sampler_file_name(args.steps))
-    table = load_sampler(args.steps, params, cfg)
+    table = TableSampler(make_session(default_model_dir() / TABLE_FILE, cfg), params, args.steps)
+    cells = load_sampler(args.steps, params, cfg)  # the cells graph where shipped
     sdf = np.ascontiguousarray(lm.sdf, dtype=np.float32)[None]
     tab = table.info.run({"sdf": sdf})[0]
+    feats = cells.info.run({"sdf": sdf})[0]
     rng = np.random.default_rng(0)
     u = rng.random((args.steps, args.k), dtype=np.float32)
     j = (rng.standard_normal((args.steps, args.k)) * 0.004).astype(np.float32)
@@ -83,6 +86,9 @@ def main() -> None:
         "cfu table graph + kernel (after)": lambda: table.sample(request, args.k, rng),
         "  cfu table graph alone": lambda: table.info.run({"sdf": sdf}),
         "  cfu kernel alone": lambda: table.kernel.sample(tab, u, j, args.speed, args.dt),
+        f"cfu {cells.info.path.stem} graph + kernel (after)": lambda: cells.sample(request, args.k, rng),
+        f"  cfu {cells.info.path.stem} graph alone": lambda: cells.info.run({"sdf": sdf}),
+        f"  cfu {cells.info.path.stem} kernel alone": lambda: cells.kernel.sample(feats, u, j, args.speed, args.dt),
     }
     times: dict[str, list[float]] = {name: [] for name in variants}
     for i in range(args.warmup + args.iters):
@@ -97,11 +103,14 @@ def main() -> None:
         "onnxruntime": {"provider": table.info.provider, "intra_op_threads": 1},
         "k": args.k, "steps": args.steps, "dt_s": args.dt, "speed_mps": args.speed, "iters": args.iters,
         "cfu_rows_decoded": table.kernel.rows_decoded,
+        "cfu_graph": cells.info.path.name,
         "init_sample": {name: stats(np.asarray(v)) for name, v in times.items()},
     }
     med = {name: s["p50_ms"] for name, s in result["init_sample"].items()}
     result["speedup_p50"] = {"c-uniform": round(med["c-uniform numpy (before)"] / med["c-uniform kernel (after)"], 2),
-                             "cfu": round(med["cfu unrolled graph (before)"] / med["cfu table graph + kernel (after)"], 2)}
+                             "cfu": round(med["cfu unrolled graph (before)"] / med["cfu table graph + kernel (after)"], 2),
+                             f"cfu {cells.info.path.stem} vs table": round(med["cfu table graph + kernel (after)"]
+                                                                     / med[f"cfu {cells.info.path.stem} graph + kernel (after)"], 2)}
     m = result["machine"]
     print(f"{m['cpu']}, {m['cores']} cores, load {m['load_avg']}; {result['jit']}; onnxruntime {result['onnxruntime']}")
     print(f"K = {args.k}, T = {args.steps}, {args.iters} calls each, interleaved")

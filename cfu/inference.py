@@ -311,13 +311,18 @@ class OnnxSampler:
 
 #: The field table graph (:class:`TableSampler`): one file for every horizon.
 TABLE_FILE = "table.onnx"
+#: The field cells graph (:class:`TableSampler` computing the table rows it visits): one file for every horizon.
+CELLS_FILE = "cells.onnx"
 
 
 class TableSampler(OnnxSampler):
     """CFU sampling as :class:`OnnxSampler` does (the same feeds, drawn by its :meth:`feeds`, and
     the same outputs), with onnxruntime running only the U-Net and the field table (``table.onnx``)
     and the compiled kernel (:class:`cfu.kernels.sampling.FieldTableKernel`) the K x T loop: the
-    per-step graph nodes were most of the unrolled graph's time on a CPU.
+    per-step graph nodes were most of the unrolled graph's time on a CPU. On the cells graph
+    (``cells.onnx``: the U-Net's features of the field's cells, the table layer in its metadata)
+    the kernel also computes the table rows it visits (a few thousand of the 76k), which saves
+    onnxruntime's Gemm over all of them.
 
     ``steps`` is the horizon it serves (the kernel runs any; the request must ask for this one,
     as :class:`OnnxSampler`'s; 0: any, as the evaluation's sweeps use it): ``meta`` is the table
@@ -331,27 +336,29 @@ class TableSampler(OnnxSampler):
         from .modelconfig import ModelConfig, field_constants
 
         meta = info.metadata
-        if meta is None or meta.graph != "table":
-            raise ModelMismatch(f"{info.path}: not a field table graph (export it with export-model --graphs table)")
+        if meta is None or meta.graph not in ("table", "cells"):
+            raise ModelMismatch(f"{info.path}: not a field table graph (export it with export-model --graphs table or cells)")
         if not jit.enabled():
             raise ModelMismatch(f"{info.path}: the field table sampler needs the compiled path ({jit.describe()}); load the unrolled sampler graph")
         meta.check(str(info.path), max_steer_rad=params.max_steer_rad, wheelbase_m=params.wheelbase_m)
+        cells = meta.graph == "cells"
         try:
             decoder = json.loads(meta.decoder)
             weight, bias = np.asarray(decoder["weight"], F32), np.asarray(decoder["bias"], F32)
+            layer = (np.asarray(decoder["table_weight"], F32), np.asarray(decoder["table_bias"], F32)) if cells else None
             config = ModelConfig.from_dict(json.loads(meta.model_config))
         except (ValueError, KeyError, TypeError) as exc:
             raise ModelMismatch(f"{info.path}: metadata field 'decoder' or 'model_config' is malformed ({exc})") from exc
         _, nr, _, nc = config.field_crop
         n_rows = nr * nc * config.field_headings
         outputs = info.session.get_outputs()
-        want = [n_rows, config.field_rank]
-        if [o.name for o in outputs] != ["table"] or list(outputs[0].shape) != want or [i.name for i in info.session.get_inputs()] != ["sdf"]:
-            raise ModelMismatch(f"{info.path}: the table graph must map 'sdf' to one output 'table' of shape {want}, "
+        name, want = ("cells", [nr * nc, config.feature_channels]) if cells else ("table", [n_rows, config.field_rank])
+        if [o.name for o in outputs] != [name] or list(outputs[0].shape) != want or [i.name for i in info.session.get_inputs()] != ["sdf"]:
+            raise ModelMismatch(f"{info.path}: the {name} graph must map 'sdf' to one output '{name}' of shape {want}, "
                                 f"it has {[(o.name, o.shape) for o in outputs]}")
         try:
             self.kernel = FieldTableKernel(weight, bias, field_constants(config), n_rows, np.asarray(meta.action_bins_rad, F32),
-                                           params.max_steer_rad, params.wheelbase_m)
+                                           params.max_steer_rad, params.wheelbase_m, layer)
         except ValueError as exc:
             raise ModelMismatch(f"{info.path}: {exc}") from exc
         self.info = info
@@ -362,8 +369,8 @@ class TableSampler(OnnxSampler):
 
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
         feeds = self.feeds(request, k, rng)
-        table = self.info.run({"sdf": feeds["sdf"]})[0]
-        steer, poses = self.kernel.sample(table, feeds["uniforms"], feeds["jitter"], request.speed_mps, request.dt_s)
+        source = self.info.run({"sdf": feeds["sdf"]})[0]  # the table, or the cells
+        steer, poses = self.kernel.sample(source, feeds["uniforms"], feeds["jitter"], request.speed_mps, request.dt_s)
         return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
@@ -392,10 +399,11 @@ def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = Sess
     session (:func:`make_session`), its metadata checked against the horizon, the vehicle and, when
     given, the local map; wrapped in :class:`OnnxSampler` (which checks the graph's interface).
 
-    Where the compiled path runs (:func:`cfu.jit.enabled`) and the folder also has the field table
-    graph (:data:`TABLE_FILE`), a :class:`TableSampler` on it instead, checked the same way; the
-    unrolled graph stays the fallback (no numba; and the TensorRT path) and must be there either
-    way. A ``path`` to a table graph gives a :class:`TableSampler`.
+    Where the compiled path runs (:func:`cfu.jit.enabled`) and the folder also has the field cells
+    graph (:data:`CELLS_FILE`) or else the field table graph (:data:`TABLE_FILE`), a
+    :class:`TableSampler` on it instead, checked the same way; the unrolled graph stays the
+    fallback (no numba; and the TensorRT path) and must be there either way. A ``path`` to a
+    table or cells graph gives a :class:`TableSampler`.
 
     Raises FileNotFoundError (naming the horizons that are there) and :class:`ModelMismatch`."""
     table_path = None
@@ -408,13 +416,13 @@ def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = Sess
             raise FileNotFoundError(f"model not found: {path}: no sampler graph for a {steps}-step horizon; {folder} has {listed}. "
                                     f"Set the horizon to one of those, point model.path at a graph, or export one with "
                                     f"`export-model CHECKPOINT --graphs sampler --steps {steps}`")
-        if jit.enabled() and (folder / TABLE_FILE).is_file():
-            table_path = folder / TABLE_FILE
+        if jit.enabled():
+            table_path = next((folder / f for f in (CELLS_FILE, TABLE_FILE) if (folder / f).is_file()), None)
     info = make_session(table_path or path, config)
     meta = info.metadata
     if meta is None:
         raise ModelMismatch(f"{info.path}: no metadata (export it with export-model)")
-    table = meta.graph == "table"
+    table = meta.graph in ("table", "cells")
     expected: dict[str, Any] = {"graph": meta.graph if table else "sampler", "wheelbase_m": params.wheelbase_m, "max_steer_rad": params.max_steer_rad}
     if not table:
         expected["sampler_steps"] = int(steps)

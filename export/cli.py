@@ -11,7 +11,7 @@ from pathlib import Path
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="export-model",
-        description="Export a CFU checkpoint to ONNX (policy, unrolled sampler, policy field, field table), "
+        description="Export a CFU checkpoint to ONNX (policy, unrolled sampler, policy field, field table, field cells), "
         "check it for TensorRT and compare onnxruntime with PyTorch.",
     )
     p.add_argument("checkpoint", type=Path, nargs="?", help="a .pt checkpoint written by `cfu train`")
@@ -20,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder for the .onnx files and report.json")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset, 13 to 19 (17: TensorRT 8.6 / JetPack 6.0; 18: TensorRT 10)")
     p.add_argument("--steps", type=int, default=12, help="steps of the unrolled sampler (horizon / dt; default 12)")
-    p.add_argument("--graphs", default="policy,sampler,field,encoder,head", help="comma-separated: policy, sampler, field, table, encoder, head")
+    p.add_argument("--graphs", default="policy,sampler,field,encoder,head", help="comma-separated: policy, sampler, field, table, cells, encoder, head")
     p.add_argument("--exporter", choices=("auto", "torchscript", "dynamo"), default="auto")
     p.add_argument("--max-opset", type=int, default=18, help="highest opset the TensorRT check accepts")
     p.add_argument("--no-verify", action="store_true", help="skip the checks and the parity run")

@@ -7,6 +7,10 @@
   (U-Net and table layer, what TensorRT accelerates); the robot's compiled kernel
   (:mod:`cfu.kernels.sampling`) decodes the rows it visits and samples, with the decoder, the
   action bins and the field's geometry read from the graph's metadata.
+* :class:`CellsGraph` - ``sdf -> cells (rows * cols, C)``: the U-Net's features of the field's cells,
+  what feeds the table layer; the robot's kernel computes the table rows it visits
+  (``cells @ table_weight + table_bias``, the layer in the metadata with the decoder), so the
+  graph skips the Gemm over all the field's cells and headings.
 * :class:`SamplerGraph` - ``(sdf, uniforms, jitter, speed, dt) -> (steer, poses)``: the whole
   T-step sampler unrolled: inverse-CDF sampling from given uniforms and fixed-speed bicycle
   propagation in the graph, so a rollout is one engine call and every backend draws the same
@@ -28,7 +32,7 @@ from torch import nn
 from cfu.model import CFUSampler
 from cfu.modelconfig import field_constants
 
-__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "TableGraph", "SamplerGraph", "wrap_pi"]
+__all__ = ["EncoderGraph", "HeadGraph", "PolicyGraph", "FieldGraph", "TableGraph", "CellsGraph", "SamplerGraph", "wrap_pi"]
 
 TWO_PI = 2.0 * math.pi
 
@@ -96,6 +100,20 @@ class TableGraph(nn.Module):
 
     def forward(self, sdf: torch.Tensor) -> torch.Tensor:
         return self.model.encode(sdf)
+
+
+class CellsGraph(nn.Module):
+    """``sdf (1, H, W) -> cells (rows * cols, C)``: :meth:`CFUSampler.field_cells` of the field
+    crop's features, the input of the table layer (:meth:`CFUSampler.encode` without its product)."""
+
+    def __init__(self, model: CFUSampler):
+        super().__init__()
+        if model.config.head != "field":
+            raise ValueError("the cells graph needs a model with the field head")
+        self.model = model.eval()
+
+    def forward(self, sdf: torch.Tensor) -> torch.Tensor:
+        return self.model.field_cells(self.model.field_features(sdf)).reshape(-1, self.model.config.feature_channels)
 
 
 class SamplerGraph(nn.Module):

@@ -1,4 +1,4 @@
-"""Checkpoint -> ONNX (policy, unrolled sampler, policy field, field table), with metadata, then verification.
+"""Checkpoint -> ONNX (policy, unrolled sampler, policy field, field table, field cells), with metadata, then verification.
 
 The TorchScript exporter (``dynamo=False``) writes opset 17 directly (TensorRT 8.6 / JetPack
 6.0). torch 2.13's dynamo exporter has no opset-17 implementations and its down-conversion
@@ -22,7 +22,7 @@ from cfu.inference import ModelMetadata
 from cfu.model import CFUSampler
 from cfu.supervision.config import SupervisionConfig
 
-from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph, TableGraph
+from .graphs import CellsGraph, EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph, TableGraph
 from .verify import onnx_opset
 
 __all__ = ["ExportConfig", "export_checkpoint", "model_metadata", "zero_subnormals"]
@@ -40,14 +40,20 @@ class ExportConfig:
 
 def model_metadata(model: CFUSampler, supervision: SupervisionConfig, steps: int, graph: str) -> dict[str, str]:
     """The key/value pairs written to ``metadata_props`` (:class:`cfu.inference.ModelMetadata`); the
-    table graph also carries the field head's decoder (float32 values written exactly)."""
+    table graph also carries the field head's decoder, the cells graph the decoder and the table
+    layer (``table_weight (C, Hb * rank)``, ``table_bias (Hb * rank,)``), float32 values written exactly."""
     cfg = model.config
-    decoder = ""
-    if graph == "table":
-        w = model.decoder.weight.detach().float().numpy()
-        b = model.decoder.bias.detach().float().numpy()
+
+    def values(t: torch.Tensor) -> list:
         # repr of each float32 as a float64: parses back to the same float32.
-        decoder = json.dumps({"weight": [[float(v) for v in r] for r in w], "bias": [float(v) for v in b]})
+        return t.detach().float().numpy().tolist()
+
+    decoder = ""
+    if graph in ("table", "cells"):
+        layers = {"weight": values(model.decoder.weight), "bias": values(model.decoder.bias)}
+        if graph == "cells":
+            layers.update(table_weight=values(model.table_weight), table_bias=values(model.table_bias))
+        decoder = json.dumps(layers)
     return ModelMetadata(
         graph=graph,
         head=cfg.head,
@@ -189,13 +195,19 @@ def export_checkpoint(model: CFUSampler, supervision: SupervisionConfig, out_dir
                 _, nr, _, nc = cfgm.field_crop
                 meta = model_metadata(model, supervision, 0, graph)  # any horizon: the kernel loops
                 _export(TableGraph(model), (sdf,), path, ["sdf"], {"table": (nr * nc * cfgm.field_headings, cfgm.field_rank)}, {}, cfg, meta)
+            elif graph == "cells":
+                if cfgm.head != "field":
+                    continue
+                _, nr, _, nc = cfgm.field_crop
+                meta = model_metadata(model, supervision, 0, graph)  # any horizon: the kernel loops
+                _export(CellsGraph(model), (sdf,), path, ["sdf"], {"cells": (nr * nc, cfgm.feature_channels)}, {}, cfg, meta)
             elif graph == "field":
                 if cfgm.head != "field":
                     continue
                 _, nr, _, nc = cfgm.field_crop
                 _export(FieldGraph(model), (sdf,), path, ["sdf"], {"logits": (nr, nc, cfgm.field_headings, a)}, {}, cfg, meta)
             else:
-                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, table, encoder, head)")
+                raise ValueError(f"unknown graph {graph!r} (policy, sampler, field, table, cells, encoder, head)")
             written[graph] = path
     return written
 

@@ -132,7 +132,7 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
 
     from cfu.inference import SessionConfig, make_session
 
-    from .graphs import EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph, TableGraph
+    from .graphs import CellsGraph, EncoderGraph, FieldGraph, HeadGraph, PolicyGraph, SamplerGraph, TableGraph
 
     rng = np.random.default_rng(seed)
     cfg = model.config
@@ -173,6 +173,16 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             exact = (np.array_equal(np.asarray(dec["weight"], np.float32), model.decoder.weight.numpy())
                      and np.array_equal(np.asarray(dec["bias"], np.float32), model.decoder.bias.numpy()))
             out["table"].update(decoder_exact=exact, ok=out["table"]["ok"] and exact)
+        if "cells" in paths:
+            ref = CellsGraph(model)(torch.from_numpy(sdf)).numpy()
+            # Features are unnormalised: the tolerance scales with their magnitude.
+            compare("cells", ref, onnx_run("cells", {"sdf": sdf}), atol * max(1.0, float(np.abs(ref).max())))
+            info = make_session(paths["cells"], SessionConfig(providers=("CPUExecutionProvider",)))
+            assert info.metadata is not None, f"{paths['cells']}: no metadata"
+            layers = json.loads(info.metadata.decoder)
+            exact = all(np.array_equal(np.asarray(layers[key], np.float32), t.numpy()) for key, t in
+                        (("weight", model.decoder.weight), ("bias", model.decoder.bias), ("table_weight", model.table_weight), ("table_bias", model.table_bias)))
+            out["cells"].update(layers_exact=exact, ok=out["cells"]["ok"] and exact)
         if "field" in paths:
             compare("field", FieldGraph(model)(torch.from_numpy(sdf)).numpy(), onnx_run("field", {"sdf": sdf}))
         if "sampler" in paths:

@@ -5,7 +5,7 @@ metrics and loss curve, and the export report. Run from the repository root.
 
     python scripts/ship_model.py runs/field_small_h16 [--notes notes.md]   # notes: why this head and size
     python scripts/ship_model.py --reexport   # the shipped checkpoint's graphs again (after an export change)
-    python scripts/ship_model.py --add table  # one graph of the shipped checkpoint, the others' files untouched
+    python scripts/ship_model.py --add cells  # one graph of the shipped checkpoint, the others' files untouched
 """
 
 import argparse
@@ -21,14 +21,16 @@ import torch
 from cfu.inference import sampler_file_name
 
 DEST = Path("cfu/models/default")
-#: The horizon-free graphs, exported with the 12-step sampler: the policy field (evaluation) and the
-#: field table (the robot's compiled sampler, cfu.inference.TableSampler).
-SHARED_GRAPHS = ("field", "table")
+#: The horizon-free graphs, exported with the 12-step sampler: the policy field (evaluation), the
+#: field table and the field cells (the robot's compiled sampler, cfu.inference.TableSampler).
+SHARED_GRAPHS = ("field", "table", "cells")
 CARD_SECTION = "## Exported graphs"
 GRAPH_NOTES = ("`table.onnx` is the U-Net and the field table, `sdf (1, 121, 121) -> table (rows * cols * Hb, rank)`, with the "
                "decoder, action bins and field geometry in its metadata: the robot's CFU sampler runs it in onnxruntime (or "
-               "TensorRT) and samples K x T from it in a compiled kernel (cfu.inference.TableSampler); without numba the "
-               "unrolled `sampler_T<steps>.onnx` runs.")
+               "TensorRT) and samples K x T from it in a compiled kernel (cfu.inference.TableSampler). `cells.onnx` stops before the "
+               "table layer, `sdf (1, 121, 121) -> cells (rows * cols, C)`, the layer's weight and bias in its metadata with the "
+               "decoder: the kernel computes only the table rows the samples visit; the runtime prefers it to `table.onnx`. "
+               "Without numba the unrolled `sampler_T<steps>.onnx` runs.")
 
 
 def export(graphs: str, steps: int, out: Path) -> dict:
@@ -102,7 +104,8 @@ def main() -> None:
     (DEST / "report.json").write_text(json.dumps(reports, indent=1))
     for name in ("card.md", "card.json", "metrics.json", "loss.png") if args.run else ():
         shutil.copy(args.run / name, DEST / name)
-    record("table", reports["T12"])
+    for graph in ("table", "cells"):
+        record(graph, reports["T12"])
     if args.notes:
         with open(DEST / "card.md", "a") as f:
             f.write("\n" + args.notes.read_text())

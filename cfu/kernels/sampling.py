@@ -13,7 +13,10 @@ Numpy references (what the tests compare with):
   the stored CDF row, inverse CDF, jitter, clamp, :func:`cfu.dynamics.step_fixed_speed`);
 * :class:`FieldTableKernel` - the same loop over a :class:`cfu.samplers.FieldPolicy` whose field is
   the decoded table (the nearest cell and heading bin of :meth:`FieldPolicy.rows`, the shared decoder
-  ``rank -> A``, softmax CDF), in the exported sampler graph's step-major layout.
+  ``rank -> A``, softmax CDF), in the exported sampler graph's step-major layout; given the table
+  layer, the same loop over the table that ``cells @ weight + bias`` makes (each visited row
+  computed on its first visit, channels in order: within ulps of onnxruntime's Gemm, not bit for
+  bit, so a bin can flip where a uniform is within ulps of a CDF edge, the same tolerance).
 
 Tolerance (``tests/test_kernels_sampling.py``): the references' float32 operations in their
 order, with ``tan``, ``sin``, ``cos`` and ``exp`` within 1 ulp of numpy's (not always the same
@@ -242,9 +245,12 @@ def _softmax_cdf(logits, scale_bits, out):
 
 
 @jit.njit(**_KW)
-def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbase, uniforms, jitter, slot, visited, cache, steer, poses):
+def _field_loop(source, layer_w, layer_b, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbase, uniforms, jitter, slot, visited, cache,
+                steer, poses):
     t, k = uniforms.shape
     rank, a = weight_t.shape
+    hb = layer_w.shape[0]  # 0: ``source`` is the table itself
+    emb = np.empty(rank, np.float32)
     sx, ox, sy, oy, sh, oh, wrap_h, period_h, hi_c, hi_r, hi_h, coef_c, coef_r = geo
     turn = speed / wheelbase
     used = 0
@@ -273,9 +279,21 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
                 slot[row] = at
                 visited[at] = row
                 used += 1
+                if hb == 0:
+                    emb[:] = source[row]
+                else:
+                    # The row of the table layer: cell features (C,) @ the heading's (C, rank)
+                    # block, bias first, then channel by channel (the loop over the rank vectorises).
+                    cell = row // hb
+                    h = row - cell * hb
+                    emb[:] = layer_b[h]
+                    for ch in range(layer_w.shape[1]):
+                        f = source[cell, ch]
+                        for r in range(rank):
+                            emb[r] += f * layer_w[h, ch, r]
                 logits[:] = bias
                 for r in range(rank):
-                    e = table[row, r]
+                    e = emb[r]
                     finite &= np.isfinite(e)
                     for c in range(a):
                         logits[c] += weight_t[r, c] * e
@@ -290,16 +308,23 @@ def _field_loop(table, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbas
 
 class FieldTableKernel:
     """CFU sampling from a field table ``(rows * cols * Hb, rank)`` (the exported ``table`` graph's
-    output), the decoder ``rank -> A`` and the field's geometry (:func:`cfu.modelconfig.field_constants`).
+    output), the decoder ``rank -> A`` and the field's geometry (:func:`cfu.modelconfig.field_constants`);
+    or, given the field head's table layer (``table_layer``: weight ``(C, Hb * rank)``, bias
+    ``(Hb * rank,)``), from the cell features ``(rows * cols, C)`` that feed it (the ``cells``
+    graph's output): then each visited row is ``cells[row // Hb] @ weight[:, h * rank:(h + 1) * rank]
+    + bias[h * rank:(h + 1) * rank]`` with ``h = row % Hb``, computed here (a few thousand of the
+    table's rows are visited per cycle; onnxruntime's Gemm for all of them was a quarter of the
+    sampler's time).
 
-    Each table row visited in a cycle is decoded once: ``slot`` says where its CDF is (-1: not yet),
-    the CDFs of the visited rows sit side by side, and the visited rows' slots are cleared at the
-    end. Not for concurrent calls: one kernel per sampler. ``sample`` takes and returns the unrolled sampler graph's layout:
-    ``uniforms``, ``jitter`` ``(T, K)``; ``steer (T, K)``, ``poses (3, T + 1, K)``.
+    Each table row visited in a cycle is computed (from the cells) and decoded once: ``slot`` says
+    where its CDF is (-1: not yet), the CDFs of the visited rows sit side by side, and the visited
+    rows' slots are cleared at the end. Not for concurrent calls: one kernel per sampler. ``sample``
+    takes and returns the unrolled sampler graph's layout: ``uniforms``, ``jitter`` ``(T, K)``;
+    ``steer (T, K)``, ``poses (3, T + 1, K)``.
     """
 
     def __init__(self, decoder_weight: np.ndarray, decoder_bias: np.ndarray, constants: dict, n_rows: int, bins: np.ndarray,
-                 max_steer_rad: float, wheelbase_m: float):
+                 max_steer_rad: float, wheelbase_m: float, table_layer: tuple[np.ndarray, np.ndarray] | None = None):
         w = np.ascontiguousarray(decoder_weight, dtype=F32)
         if w.ndim != 2 or w.shape[0] < 2:
             raise ValueError(f"decoder weight has shape {w.shape}, the sampler needs (A, rank)")
@@ -314,6 +339,20 @@ class FieldTableKernel:
         if int((k["hi"][1] + 1) * reach) != int(n_rows):
             raise ValueError(f"the field constants index {int((k['hi'][1] + 1) * reach)} table rows, the table has {n_rows}")
         self.n_rows = int(n_rows)
+        hb = int(k["hi"][2]) + 1
+        if table_layer is None:
+            self.source_shape = (self.n_rows, self.rank)
+            self.layer_w = np.zeros((0, 0, self.rank), F32)
+            self.layer_b = np.zeros((0, self.rank), F32)
+        else:
+            lw = np.asarray(table_layer[0], dtype=F32)
+            if lw.ndim != 2 or lw.shape[1] != hb * self.rank or lw.shape[0] < 1 or self.n_rows % hb:
+                raise ValueError(f"table layer weight has shape {lw.shape}, the sampler needs (C, {hb} headings * rank {self.rank})")
+            lw = _float32_matrix("table layer weight", lw, lw.shape)
+            # (Hb, C, rank): a heading's block contiguous, the rank innermost (the loop that vectorises).
+            self.layer_w = np.ascontiguousarray(lw.reshape(lw.shape[0], hb, self.rank).transpose(1, 0, 2))
+            self.layer_b = _float32_matrix("table layer bias", table_layer[1], (hb * self.rank,)).reshape(hb, self.rank)
+            self.source_shape = (self.n_rows // hb, lw.shape[0])
         self.max_steer = F32(max_steer_rad)
         self.wheelbase = F32(wheelbase_m)
         self.slot = np.full(self.n_rows, -1, np.int32)
@@ -321,14 +360,17 @@ class FieldTableKernel:
         self.cache = np.empty((0, self.n_actions), F32)
         self.rows_decoded = 0  # in the last call (a measure of how much the memo saves)
 
-    def sample(self, table: np.ndarray, uniforms: np.ndarray, jitter: np.ndarray, speed_mps: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, source: np.ndarray, uniforms: np.ndarray, jitter: np.ndarray, speed_mps: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``source``: the field table ``(rows * cols * Hb, rank)``, or with a table layer the cell
+        features ``(rows * cols, C)``."""
         t, k = np.shape(uniforms) if np.ndim(uniforms) == 2 else (-1, -1)
         if t < 1 or k < 1:
             raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs (T, K)")
         _check_turn(speed_mps, dt_s, float(self.wheelbase), float(self.max_steer))
-        tab = np.ascontiguousarray(table, dtype=F32)
-        if tab.shape != (self.n_rows, self.rank):
-            raise ValueError(f"field table has shape {tab.shape}, the sampler needs {(self.n_rows, self.rank)}")
+        src = np.ascontiguousarray(source, dtype=F32)
+        what = "cell features" if len(self.layer_w) else "field table"
+        if src.shape != self.source_shape:
+            raise ValueError(f"{what} has shape {src.shape}, the sampler needs {self.source_shape}")
         u = _float32_matrix("uniforms", uniforms, (t, k))
         j = _float32_matrix("jitter", jitter, (t, k))
         need = min(self.n_rows, t * k)
@@ -337,15 +379,15 @@ class FieldTableKernel:
             self.visited = np.empty(need, np.int32)
         steer = np.empty((t, k), F32)
         poses = np.empty((3, t + 1, k), F32)
-        self.rows_decoded = _field_loop(tab, self.weight_t, self.bias, self.geo, self.bins, self.max_steer, F32(speed_mps), F32(dt_s),
-                                        self.wheelbase, u, j, self.slot, self.visited, self.cache, steer, poses)
+        self.rows_decoded = _field_loop(src, self.layer_w, self.layer_b, self.weight_t, self.bias, self.geo, self.bins, self.max_steer,
+                                        F32(speed_mps), F32(dt_s), self.wheelbase, u, j, self.slot, self.visited, self.cache, steer, poses)
         if self.rows_decoded < 0:
-            raise ValueError("field table has non-finite values in the rows the samples visited (a diverged model?)")
+            raise ValueError(f"{what} has non-finite values in the rows the samples visited (a diverged model?)")
         return steer, poses
 
 
 def warm_up() -> None:
-    """Compile both kernels (or load them from numba's cache) at a tiny size, with the argument
+    """Compile the kernels (or load them from numba's cache; the CFU one from a table and from cells) at a tiny size, with the argument
     types the samplers pass; a no-op when the compiled path is off."""
     if not jit.enabled():
         return
@@ -357,3 +399,5 @@ def warm_up() -> None:
               "hi": [1, 1, 3], "coef": [4, 8, 1]}
     kernel = FieldTableKernel(np.zeros((3, 2), F32), np.zeros(3, F32), consts, 16, bins, 0.5, 0.3)
     kernel.sample(np.zeros((16, 2), F32), u.T, np.zeros_like(u.T), 1.0, 0.1)
+    kernel = FieldTableKernel(np.zeros((3, 2), F32), np.zeros(3, F32), consts, 16, bins, 0.5, 0.3, (np.zeros((5, 8), F32), np.zeros(8, F32)))
+    kernel.sample(np.zeros((4, 5), F32), u.T, np.zeros_like(u.T), 1.0, 0.1)
