@@ -39,7 +39,7 @@ def _tiny(head: str) -> CFUSampler:
 def exported(request, tmp_path_factory):
     model = _tiny(request.param)
     out = tmp_path_factory.mktemp(f"export_{request.param}")
-    graphs = ("policy", "sampler", "field", "table", "encoder") if request.param == "field" else ("policy", "sampler", "encoder", "head")
+    graphs = ("policy", "sampler", "field", "table", "cells", "encoder") if request.param == "field" else ("policy", "sampler", "encoder", "head")
     paths = export_checkpoint(model, SUP, out, ExportConfig(steps=12, graphs=graphs))
     return model, paths
 
@@ -76,6 +76,26 @@ def test_onnxruntime_matches_pytorch(exported):
     for name, r in report.items():
         assert r["ok"], (name, r)
     assert report["sampler"]["sequence_agreement"] >= 0.999
+
+
+def test_the_cells_graph_and_its_table_layer_give_the_table_graph(exported):
+    """cells.onnx stops before the table layer, which its metadata carries exactly: the cells times
+    the layer are the table graph's output (within float32 rounding of a 1e-4-relative Gemm)."""
+    model, paths = exported
+    if "cells" not in paths:
+        pytest.skip("the MLP head has no field cells")
+    sdf = (np.random.default_rng(0).random((1, 121, 121)) * 2.0).astype(np.float32)
+    cells_info, table_info = make_session(paths["cells"], CPU), make_session(paths["table"], CPU)
+    assert cells_info.metadata.graph == "cells" and cells_info.metadata.sampler_steps == 0
+    layers = json.loads(cells_info.metadata.decoder)
+    for key, t in (("weight", model.decoder.weight), ("bias", model.decoder.bias), ("table_weight", model.table_weight), ("table_bias", model.table_bias)):
+        np.testing.assert_array_equal(np.asarray(layers[key], np.float32), t.detach().numpy())
+    cells = cells_info.run({"sdf": sdf})[0]
+    _, nr, _, nc = model.config.field_crop
+    assert cells.shape == (nr * nc, model.config.feature_channels) and (cells >= 0).all()  # after the ReLU
+    table = table_info.run({"sdf": sdf})[0]
+    rows = (cells @ np.asarray(layers["table_weight"], np.float32) + np.asarray(layers["table_bias"], np.float32)).reshape(table.shape)
+    np.testing.assert_allclose(rows, table, atol=1e-4 * max(1.0, float(np.abs(table).max())), rtol=0)
 
 
 def test_onnx_sampler_equals_the_numpy_field_sampler(exported):

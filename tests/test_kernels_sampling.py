@@ -9,6 +9,7 @@ cell units.
 """
 
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -197,6 +198,67 @@ def test_field_kernel_draws_what_the_numpy_field_policy_draws(seed, speed, dt, s
         np.testing.assert_allclose(got[..., 2], poses_n[same][..., 2], atol=1e-5, rtol=0)
 
 
+def _cells_field(seed: int, channels: int = 32):
+    """Random non-negative cell features and a table layer on the shipped geometry, the table they
+    make (numpy, float32) and the kernel that computes the rows it visits from them."""
+    _, nr, _, nc = CONFIG.field_crop
+    rng = np.random.default_rng(seed)
+    cells = np.maximum(rng.normal(0, 1.0, (nr * nc, channels)), 0).astype(np.float32)
+    layer_w = rng.normal(0, 0.3, (channels, CONFIG.field_headings * CONFIG.field_rank)).astype(np.float32)
+    layer_b = rng.normal(0, 0.3, CONFIG.field_headings * CONFIG.field_rank).astype(np.float32)
+    table = (cells @ layer_w + layer_b).reshape(-1, CONFIG.field_rank)
+    _, weight, bias, table_kernel = _field(seed)
+    kernel = FieldTableKernel(weight, bias, field_constants(CONFIG), len(table), SUP.actions_rad, PARAMS.max_steer_rad, PARAMS.wheelbase_m,
+                              (layer_w, layer_b))
+    return cells, table, weight, bias, kernel, table_kernel
+
+
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 10_000), speed=st.floats(0.3, 3.0), dt=st.sampled_from([0.05, 0.1, 0.2]), steps=st.integers(1, 25))
+def test_field_kernel_on_cells_draws_what_it_draws_on_their_table(seed, speed, dt, steps):
+    """The rows computed from the cells (on first visit) against the table of the same layer
+    (numpy's Gemm), through the table kernel and the numpy field policy."""
+    cells, table, weight, bias, kernel, table_kernel = _cells_field(seed % 5)
+    rng = np.random.default_rng(seed)
+    k = 4096
+    u = rng.random((steps, k), dtype=np.float32)
+    j = (rng.standard_normal((steps, k)) * 0.02).astype(np.float32)
+    # Twice: the second cycle's cells must give their own rows, not the first's.
+    w, b = kernel_layer(kernel)
+    flipped = cells[::-1].copy()
+    for c, tab in ((cells, table), (flipped, (flipped @ w + b).reshape(-1, CONFIG.field_rank))):
+        steer, poses = kernel.sample(c, u, j, speed, dt)
+        steer_t, poses_t = table_kernel.sample(tab, u, j, speed, dt)
+        same = _agree(steer.T, steer_t.T)
+        np.testing.assert_allclose(poses.transpose(2, 1, 0)[same], poses_t.transpose(2, 1, 0)[same], atol=_pose_atol(speed, dt, steps), rtol=0)
+        assert kernel.rows_decoded == table_kernel.rows_decoded or not same.all()  # the same rows visited, each computed once
+        steer_n, _ = sample_steering(_policy(tab, weight, bias), k, steps, speed, dt, PARAMS, SUP.actions_rad, u.T, j.T)
+        _agree(steer.T, steer_n)
+
+
+def kernel_layer(kernel: FieldTableKernel) -> tuple[np.ndarray, np.ndarray]:
+    """The table layer back in the model's layout, ``(C, Hb * rank)`` and ``(Hb * rank,)``."""
+    hb, rank, c = kernel.layer_w.shape
+    return kernel.layer_w.transpose(2, 0, 1).reshape(c, hb * rank), kernel.layer_b.reshape(-1)
+
+
+def test_the_layer_rows_are_within_ulps_of_a_float64_product():
+    """Each computed row against the exact product: the reassociated channel sums stay within a
+    few float32 ulps of the sum's magnitude (the tolerance the bins' agreement rests on)."""
+    from cfu.kernels.sampling import _layer_row
+
+    rng = np.random.default_rng(0)
+    for channels in (1, 7, 32, 33):
+        feats = np.maximum(rng.normal(0, 1, channels), 0).astype(np.float32)
+        block = rng.normal(0, 1, (8, channels)).astype(np.float32)
+        bias = rng.normal(0, 1, 8).astype(np.float32)
+        out = np.empty(8, np.float32)
+        _layer_row(feats, block, bias, out)
+        exact = block.astype(np.float64) @ feats + bias
+        scale = np.abs(block.astype(np.float64)) @ feats + np.abs(bias)
+        assert (np.abs(out - exact) <= 4 * channels * np.finfo(np.float32).eps * scale).all(), channels
+
+
 def test_field_kernel_refuses_bad_input():
     table, _, _, kernel = _field(0)
     u = np.zeros((4, 8), np.float32)
@@ -213,6 +275,21 @@ def test_field_kernel_refuses_bad_input():
     kernel.sample(table, u, u, 1.0, 0.1)  # and the next cycle runs
     with pytest.raises(ValueError, match="table rows"):
         FieldTableKernel(np.zeros((31, 8)), np.zeros(31), field_constants(ModelConfig()), 10, SUP.actions_rad, 0.5, 0.3)
+    cells, table, _, _, kernel, _ = _cells_field(0)
+    with pytest.raises(ValueError, match="cell features has shape"):
+        kernel.sample(table, u, u, 1.0, 0.1)
+    bad = cells.copy()
+    bad[:] = np.inf
+    with pytest.raises(ValueError, match="cell features has non-finite"):
+        kernel.sample(bad, u, u, 1.0, 0.1)
+    w, b = kernel_layer(kernel)
+    args = (np.zeros((31, 8)), np.zeros(31), field_constants(CONFIG), len(table), SUP.actions_rad, 0.5, 0.3)
+    with pytest.raises(ValueError, match="table layer weight has shape"):
+        FieldTableKernel(*args, (w[:, :-8], b))
+    with pytest.raises(ValueError, match="table layer bias has shape"):
+        FieldTableKernel(*args, (w, b[:-1]))
+    with pytest.raises(ValueError, match="table layer weight has non-finite"):
+        FieldTableKernel(*args, (np.full_like(w, np.nan), b))
 
 
 # -- the shipped model: the table sampler against the robot's unrolled graph --------------------
@@ -232,8 +309,8 @@ def local_map():
 CPU_KW = {"providers": ("CPUExecutionProvider",), "intra_op_threads": 1}
 
 
-@pytest.mark.parametrize("steps, speed", [(20, 1.5), (12, 2.5)])
-def test_table_sampler_draws_what_the_unrolled_graph_draws(local_map, steps, speed):
+@pytest.mark.parametrize("steps, speed, graph", [(20, 1.5, "cells"), (12, 2.5, "cells"), (20, 1.5, "table"), (12, 2.5, "table")])
+def test_table_sampler_draws_what_the_unrolled_graph_draws(local_map, steps, speed, graph):
     from cfu.inference import (
         OnnxSampler,
         SessionConfig,
@@ -245,10 +322,10 @@ def test_table_sampler_draws_what_the_unrolled_graph_draws(local_map, steps, spe
     from cfu.samplers import SampleRequest
 
     cfg = SessionConfig(**CPU_KW)
-    new = load_sampler(steps, PARAMS, cfg)
+    new = load_sampler(steps, PARAMS, cfg, path=default_model_dir() / f"{graph}.onnx")
     old = load_sampler(steps, PARAMS, cfg, path=default_model_dir() / sampler_file_name(steps))
     assert isinstance(new, TableSampler) and isinstance(old, OnnxSampler)
-    assert new.meta.sampler_steps == steps and new.info.metadata.graph == "table"
+    assert new.meta.sampler_steps == steps and new.info.metadata.graph == graph
     request = SampleRequest(speed, 0.1, steps, local_map)
     a, b = old.sample(request, 2048, np.random.default_rng(5)), new.sample(request, 2048, np.random.default_rng(5))
     assert a.controls.shape == b.controls.shape and a.states.shape == b.states.shape
@@ -257,6 +334,25 @@ def test_table_sampler_draws_what_the_unrolled_graph_draws(local_map, steps, spe
     assert len(np.unique(b.controls[:, 0, 1].round(3))) > 5  # a real distribution, not one action
     np.testing.assert_allclose(b.states[same], a.states[same], atol=1e-4, rtol=0)
     assert 0 < new.kernel.rows_decoded < 2048 * steps  # the memo decoded each visited row once
+
+
+def test_the_shipped_cells_sampler_is_the_default_and_draws_what_the_table_sampler_draws(local_map):
+    """load_sampler prefers cells.onnx where the compiled path runs; on the same uniforms and
+    jitter it draws the table sampler's bins (poses: the same propagation kernel, 1e-5 m)."""
+    from cfu.inference import SessionConfig, default_model_dir, load_sampler
+    from cfu.samplers import SampleRequest
+
+    cfg = SessionConfig(**CPU_KW)
+    cells = load_sampler(20, PARAMS, cfg)
+    table = load_sampler(20, PARAMS, cfg, path=default_model_dir() / "table.onnx")
+    assert cells.info.path.name == "cells.onnx" and table.info.metadata.graph == "table"
+    for seed, speed in ((5, 1.5), (6, 0.8)):
+        request = SampleRequest(speed, 0.1, 20, local_map)
+        a, b = table.sample(request, 2048, np.random.default_rng(seed)), cells.sample(request, 2048, np.random.default_rng(seed))
+        same = np.isclose(a.controls[..., 1], b.controls[..., 1], atol=1e-6, rtol=0).all(axis=1)
+        assert same.mean() >= 0.999, same.mean()
+        np.testing.assert_allclose(b.states[same], a.states[same], atol=_pose_atol(speed, 0.1, 20), rtol=0)
+        assert cells.kernel.rows_decoded == table.kernel.rows_decoded or not same.all()
 
 
 def test_table_sampler_draws_what_the_numpy_field_policy_draws(local_map):
@@ -290,8 +386,9 @@ def test_without_the_compiled_path_the_unrolled_graph_runs(local_map, numpy_path
 
     cfg = SessionConfig(**CPU_KW)
     assert type(load_sampler(20, PARAMS, cfg)) is OnnxSampler
-    with pytest.raises(ModelMismatch, match="compiled path"):
-        TableSampler(make_session(default_model_dir() / "table.onnx", cfg), PARAMS, 20)
+    for graph in ("table.onnx", "cells.onnx"):
+        with pytest.raises(ModelMismatch, match="compiled path"):
+            TableSampler(make_session(default_model_dir() / graph, cfg), PARAMS, 20)
 
 
 def test_table_sampler_refuses_what_does_not_match(local_map):
@@ -304,6 +401,11 @@ def test_table_sampler_refuses_what_does_not_match(local_map):
         TableSampler(info, BicycleParams(max_steer_rad=0.4), 20)
     with pytest.raises(ModelMismatch, match="not a field table graph"):
         TableSampler(make_session(default_model_dir() / "field.onnx", cfg), PARAMS, 20)
+    cells = make_session(default_model_dir() / "cells.onnx", cfg)
+    with pytest.raises(ModelMismatch, match="'decoder' or 'model_config' is malformed"):
+        TableSampler(replace(cells, metadata=replace(cells.metadata, decoder=info.metadata.decoder)), PARAMS, 20)  # no table layer
+    with pytest.raises(ModelMismatch, match="the table graph must map 'sdf' to one output 'table'"):
+        TableSampler(replace(cells, metadata=replace(cells.metadata, graph="table")), PARAMS, 20)
     sampler = TableSampler(info, PARAMS, 20)
     with pytest.raises(ModelMismatch, match="sampler_steps"):
         sampler.sample(SampleRequest(1.0, 0.1, 12, local_map), 8, np.random.default_rng(0))
@@ -321,7 +423,7 @@ def test_warm_up_compiles_what_the_samplers_call(local_map):
     from cfu.samplers import PolicySampler, SampleRequest
 
     sampling.warm_up()
-    kernels = (sampling._table_loop, sampling._field_loop, sampling._propagate)
+    kernels = (sampling._table_loop, sampling._field_loop, sampling._layer_row, sampling._propagate)
     before = [len(k.signatures) for k in kernels]
     cfu_sampler = load_sampler(20, Params(), SessionConfig(**CPU_KW))
     cu_sampler = PolicySampler(TablePolicy(_random_table(1, 200)), SUP.actions_rad, Params(), name="c-uniform")

@@ -15,8 +15,9 @@ Numpy references (what the tests compare with):
   the decoded table (the nearest cell and heading bin of :meth:`FieldPolicy.rows`, the shared decoder
   ``rank -> A``, softmax CDF), in the exported sampler graph's step-major layout; given the table
   layer, the same loop over the table that ``cells @ weight + bias`` makes (each visited row
-  computed on its first visit, channels in order: within ulps of onnxruntime's Gemm, not bit for
-  bit, so a bin can flip where a uniform is within ulps of a CDF edge, the same tolerance).
+  computed on its first visit, its channel sums reassociated so that they vectorise: within ulps
+  of onnxruntime's Gemm, whose order is its own, not bit for bit, so a bin can flip where a
+  uniform is within ulps of a CDF edge: the same tolerance).
 
 Tolerance (``tests/test_kernels_sampling.py``): the references' float32 operations in their
 order, with ``tan``, ``sin``, ``cos`` and ``exp`` within 1 ulp of numpy's (not always the same
@@ -244,6 +245,23 @@ def _softmax_cdf(logits, scale_bits, out):
         out[c] = out[c] / total
 
 
+#: The table layer's dot products may be reassociated (and fused) so that they vectorise: with a
+#: trip count of the rank (8) the compiler's vectorised loops ran the scalar remainder, ~140 ns a row.
+_REASSOC = {"error_model": "numpy", "fastmath": {"reassoc", "contract"}}
+
+
+@jit.njit(**_REASSOC)
+def _layer_row(feats, block, bias, out):
+    """``out = feats (C,) @ block (rank, C).T + bias``: one table row from its cell's features and
+    its heading's block of the table layer, each channel sum in the order the compiler vectorises
+    it (not inlined: the caller's arithmetic keeps numpy's order)."""
+    for r in range(out.shape[0]):
+        acc = np.float32(0.0)
+        for c in range(feats.shape[0]):
+            acc += feats[c] * block[r, c]
+        out[r] = acc + bias[r]
+
+
 @jit.njit(**_KW)
 def _field_loop(source, layer_w, layer_b, weight_t, bias, geo, bins, max_steer, speed, dt, wheelbase, uniforms, jitter, slot, visited, cache,
                 steer, poses):
@@ -282,15 +300,10 @@ def _field_loop(source, layer_w, layer_b, weight_t, bias, geo, bins, max_steer, 
                 if hb == 0:
                     emb[:] = source[row]
                 else:
-                    # The row of the table layer: cell features (C,) @ the heading's (C, rank)
-                    # block, bias first, then channel by channel (the loop over the rank vectorises).
+                    # The table layer's row of this cell and heading.
                     cell = row // hb
                     h = row - cell * hb
-                    emb[:] = layer_b[h]
-                    for ch in range(layer_w.shape[1]):
-                        f = source[cell, ch]
-                        for r in range(rank):
-                            emb[r] += f * layer_w[h, ch, r]
+                    _layer_row(source[cell], layer_w[h], layer_b[h], emb)
                 logits[:] = bias
                 for r in range(rank):
                     e = emb[r]
@@ -342,15 +355,15 @@ class FieldTableKernel:
         hb = int(k["hi"][2]) + 1
         if table_layer is None:
             self.source_shape = (self.n_rows, self.rank)
-            self.layer_w = np.zeros((0, 0, self.rank), F32)
+            self.layer_w = np.zeros((0, self.rank, 0), F32)
             self.layer_b = np.zeros((0, self.rank), F32)
         else:
             lw = np.asarray(table_layer[0], dtype=F32)
             if lw.ndim != 2 or lw.shape[1] != hb * self.rank or lw.shape[0] < 1 or self.n_rows % hb:
                 raise ValueError(f"table layer weight has shape {lw.shape}, the sampler needs (C, {hb} headings * rank {self.rank})")
             lw = _float32_matrix("table layer weight", lw, lw.shape)
-            # (Hb, C, rank): a heading's block contiguous, the rank innermost (the loop that vectorises).
-            self.layer_w = np.ascontiguousarray(lw.reshape(lw.shape[0], hb, self.rank).transpose(1, 0, 2))
+            # (Hb, rank, C): a heading's block contiguous, the channels innermost (the sum that vectorises).
+            self.layer_w = np.ascontiguousarray(lw.reshape(lw.shape[0], hb, self.rank).transpose(1, 2, 0))
             self.layer_b = _float32_matrix("table layer bias", table_layer[1], (hb * self.rank,)).reshape(hb, self.rank)
             self.source_shape = (self.n_rows // hb, lw.shape[0])
         self.max_steer = F32(max_steer_rad)
