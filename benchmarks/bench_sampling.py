@@ -25,7 +25,15 @@ from common import dump, machine, stats  # noqa: E402
 
 from cfu import jit  # noqa: E402
 from cfu.dynamics import BicycleParams  # noqa: E402
-from cfu.inference import TABLE_FILE, SessionConfig, TableSampler, default_model_dir, load_sampler, make_session, sampler_file_name  # noqa: E402
+from cfu.inference import (  # noqa: E402
+    TABLE_FILE,
+    SessionConfig,
+    TableSampler,
+    default_model_dir,
+    load_sampler,
+    make_session,
+    sampler_file_name,
+)
 from cfu.samplers import SampleRequest, cuniform_sampler  # noqa: E402
 
 
