@@ -33,6 +33,7 @@ __all__ = [
     "OnnxSampler",
     "TableSampler",
     "TABLE_FILE",
+    "CELLS_FILE",
     "onnx_field_sampler",
     "default_model_dir",
 ]
@@ -94,8 +95,9 @@ class ModelMetadata:
     field_rank: int
     model_config: str  # JSON of cfu.model.ModelConfig
     model_version: str = MODEL_VERSION
-    #: The field head's decoder, JSON ``{"weight": (A, rank), "bias": (A,)}``: the table graph's only
-    #: (its kernel decodes the rows); "" in the other graphs, and absent from graphs written before it.
+    #: The field head's decoder, JSON ``{"weight": (A, rank), "bias": (A,)}``, and in the cells graph
+    #: also its table layer (``table_weight``, ``table_bias``): the table and cells graphs' only (their
+    #: kernel computes and decodes the rows); "" in the other graphs, absent from graphs written before.
     decoder: str = ""
 
     def to_props(self) -> dict[str, str]:

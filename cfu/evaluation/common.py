@@ -210,11 +210,12 @@ def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1,
 
     model = Path(model)
     if model.is_dir():
-        from ..inference import TABLE_FILE, SessionConfig, TableSampler, make_session, onnx_field_sampler
+        from ..inference import CELLS_FILE, TABLE_FILE, SessionConfig, TableSampler, make_session, onnx_field_sampler
 
         cfg = SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads)
-        if fast and jit.enabled() and (model / TABLE_FILE).exists():
-            return TableSampler(make_session(model / TABLE_FILE, cfg), params, 0)
+        graph = next((model / f for f in (CELLS_FILE, TABLE_FILE) if (model / f).exists()), None)
+        if fast and jit.enabled() and graph is not None:
+            return TableSampler(make_session(graph, cfg), params, 0)
         if (model / "field.onnx").exists():
             return onnx_field_sampler(make_session(model / "field.onnx", cfg), params)
         info = make_session(model / "policy.onnx", cfg)
