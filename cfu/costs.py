@@ -95,6 +95,16 @@ class CostConfig:
             build_critic(c, f"critics[{i}]")  # unknown names and parameters fail at load
 
 
+def _box_mean(image: np.ndarray, size: int) -> np.ndarray:
+    """The box filter of a footprint table (zeros beyond the map): the compiled one
+    (:func:`cfu.kernels.perception.box_mean`, the same float32 values) when :func:`cfu.jit.enabled`."""
+    if jit.enabled():
+        from .kernels.perception import box_mean
+
+        return box_mean(image, size)
+    return ndimage.uniform_filter(image, size=size, mode="constant", cval=0.0)
+
+
 class FootprintTable:
     """Footprint occupancy for one local costmap (see the module docstring)."""
 
@@ -105,7 +115,7 @@ class FootprintTable:
         box = max(1, int(round(diameter * math.sqrt(math.pi) / 2.0 / res)))  # box of the disc's area
         # Outside the local map counts as free (the local map is all the robot knows): a zero
         # border lets clipped indices of off-map points read 0 without a mask.
-        filtered = ndimage.uniform_filter(costmap.astype(F32), size=box, mode="constant", cval=0.0)
+        filtered = _box_mean(costmap.astype(F32), box)
         self.table = np.pad(filtered, 1)
         self._flat = self.table.reshape(-1)
         self.centres = spec.disc_centres()

@@ -4,7 +4,9 @@ The same functions take real scans: :func:`scan_points` turns ``(ranges, angles)
 source (the simulated LiDAR here, the RPLIDAR driver on the robot) into points, and
 :func:`build_local_map` turns points in the robot frame into the local map the sampler and the
 controller use: ``121 x 121`` cells at 0.05 m, robot at the centre facing +x, hits rasterised
-and dilated by one cell, SDF by Euclidean distance transform, costmap by inflation.
+and dilated by one cell, SDF by Euclidean distance transform, costmap by inflation. The local map
+is built every control cycle: :mod:`cfu.kernels.perception` compiles it (the same values), and
+:func:`warm_up` compiles those kernels at start-up.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import jit
 from .grid import GridGeometry, OccupancyGrid, signed_distance
 
 __all__ = [
@@ -29,9 +32,12 @@ __all__ = [
     "relative_pose",
     "compose_pose",
     "rasterise_points",
+    "rasterise_points_numpy",
     "build_local_map",
+    "build_local_map_numpy",
     "local_map_from_scan",
     "oracle_local_map",
+    "warm_up",
 ]
 
 F32 = np.float32
@@ -266,7 +272,19 @@ def scan_points(ranges_m: np.ndarray, angles_rad: np.ndarray, min_range_m: float
 
 
 def rasterise_points(points: np.ndarray, spec: LocalMapSpec) -> np.ndarray:
-    """Occupancy of the local map from robot-frame points, dilated by ``hit_dilation_cells``."""
+    """Occupancy of the local map from robot-frame points ``(N, 2)``, dilated by
+    ``hit_dilation_cells``: :func:`cfu.kernels.perception.mark_cells` when :func:`cfu.jit.enabled`,
+    else :func:`rasterise_points_numpy` (the same cells)."""
+    if not jit.enabled():
+        return rasterise_points_numpy(points, spec)
+    from .kernels.perception import mark_cells
+
+    geom = spec.geometry
+    return mark_cells(points, geom.shape, geom.resolution_m, geom.origin_xy_m, spec.hit_dilation_cells)
+
+
+def rasterise_points_numpy(points: np.ndarray, spec: LocalMapSpec) -> np.ndarray:
+    """:func:`rasterise_points` in numpy: the compiled pass's reference."""
     geom = spec.geometry
     occ = np.zeros(geom.shape, dtype=bool)
     if len(points):
@@ -292,10 +310,29 @@ def _dilate_square(occ: np.ndarray, d: int) -> np.ndarray:
 
 
 def build_local_map(occupancy: np.ndarray, spec: LocalMapSpec) -> LocalMap:
-    """SDF and costmap (pixels within the inflation radius of an obstacle cost 1) of a local occupancy."""
+    """SDF and costmap (pixels within the inflation radius of an obstacle cost 1) of a local
+    occupancy: :func:`cfu.kernels.perception.signed_distance_costmap` when :func:`cfu.jit.enabled`
+    (and the map has free and occupied pixels), else :func:`build_local_map_numpy` (the same
+    values to the bit: scipy's distance transform is exact, and so is the kernel's)."""
+    occupancy = np.asarray(occupancy, dtype=bool)
+    if occupancy.ndim != 2:
+        raise ValueError(f"occupancy must be 2-D, got {occupancy.shape}")
+    if not jit.enabled() or not occupancy.any() or occupancy.all():
+        return build_local_map_numpy(occupancy, spec)
+    from .kernels.perception import signed_distance_costmap
+
+    sdf, costmap = signed_distance_costmap(occupancy, spec.resolution_m, _inflation_m(spec))
+    return LocalMap(occupancy, sdf, costmap, spec.geometry)
+
+
+def _inflation_m(spec: LocalMapSpec) -> float:
+    return spec.inflation_radius_cells * spec.resolution_m + 1e-6
+
+
+def build_local_map_numpy(occupancy: np.ndarray, spec: LocalMapSpec) -> LocalMap:
+    """:func:`build_local_map` in numpy and scipy: the compiled pass's reference."""
     sdf = signed_distance(occupancy, spec.resolution_m)
-    inflation_m = spec.inflation_radius_cells * spec.resolution_m + 1e-6
-    costmap = (sdf <= inflation_m).astype(F32)
+    costmap = (sdf <= _inflation_m(spec)).astype(F32)
     return LocalMap(occupancy, sdf, costmap, spec.geometry)
 
 
@@ -329,3 +366,13 @@ def oracle_local_map(grid: OccupancyGrid, pose: np.ndarray, spec: LocalMapSpec =
     world = transform_points(_local_pixel_centres(spec), np.asarray(pose))
     occ = grid.occupied_at(world, outside=True).reshape(spec.geometry.shape)
     return build_local_map(occ, spec)
+
+
+def warm_up() -> None:
+    """Compile the local map's kernels (:mod:`cfu.kernels.perception`, also the footprint table's
+    box filter) at a tiny size, so that no control cycle compiles; a no-op on the numpy path.
+    Call it once at start-up, where the controller's kernels are warmed up."""
+    if jit.enabled():
+        from .kernels import perception
+
+        perception.warm_up()

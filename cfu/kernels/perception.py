@@ -1,0 +1,226 @@
+"""The per-cycle local map: the scan's cells, the signed distance field and the costmap, and the
+footprint table's box filter, compiled.
+
+Numpy references: :func:`cfu.perception.rasterise_points` (hits marked through
+:meth:`cfu.grid.GridGeometry.world_to_index`, dilated by a square), :func:`cfu.grid.signed_distance`
+(two of scipy's exact Euclidean distance transforms) with the costmap of
+:func:`cfu.perception.build_local_map`, and :class:`cfu.costs.FootprintTable`'s
+``scipy.ndimage.uniform_filter`` (mode ``constant``). The callers run these kernels when
+:func:`cfu.jit.enabled`.
+
+Why they are exact, not merely close (``tests/test_kernels_perception.py`` asserts equality):
+
+- the cells: the point-to-pixel arithmetic is the reference's, in the points' dtype (float32 for
+  scans: numpy 2 computes ``float32 array - python float`` in float32), so a point on a cell edge
+  lands where the reference puts it; the dilation marks each hit's square, the same set as the
+  reference's shifted ORs;
+- the SDF: squared distances between pixel centres are integers, found exactly by Felzenszwalb and
+  Huttenlocher's separable lower envelope of parabolas (integer values; the float64 breakpoints
+  only choose among parabolas and a wrong choice at a tie gives the same minimum); scipy computes
+  ``sqrt`` of the same integer in float64, and ``(outside - inside) * resolution`` has one of the
+  two terms 0, so ``float32(sqrt(d2) * resolution)`` (negated inside obstacles) is its value to the
+  bit. The costmap compares that float32 SDF with the inflation radius in float32, as numpy does;
+- the box filter: scipy's running sum per axis (axis 0, then axis 1; in float64, the window's sum
+  divided by the size at each pixel, each pass rounded to float32), in the same order.
+  A summed-area table would be cheaper by a few additions but rounds differently (1 ulp), and the
+  obstacle critic's thresholds on the table must decide as the reference does.
+
+The SDF's two transforms were ~90% of a cycle's perception (1.1 of 1.2 ms at 1600 beams on a
+121 x 121 map); these kernels take ~0.05 ms.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cfu import jit
+
+__all__ = ["mark_cells", "signed_distance_costmap", "box_mean", "warm_up"]
+
+F32 = np.float32
+
+
+@jit.njit
+def _mark(points, occ, origin_x, origin_y, inv, half, top, dilation):  # pragma: no cover - compiled
+    h, w = occ.shape
+    for i in range(points.shape[0]):
+        # world_to_pixel then world_to_index, operation by operation in the points' dtype.
+        col = (points[i, 0] - origin_x) * inv - half
+        row = top - ((points[i, 1] - origin_y) * inv - half)
+        fr = math.floor(row + half)
+        fc = math.floor(col + half)
+        if not (fr >= 0 and fr <= h - 1 and fc >= 0 and fc <= w - 1):  # also NaN
+            continue
+        r, c = int(fr), int(fc)
+        for rr in range(max(r - dilation, 0), min(r + dilation, h - 1) + 1):
+            for cc in range(max(c - dilation, 0), min(c + dilation, w - 1) + 1):
+                occ[rr, cc] = True
+
+
+def mark_cells(points: np.ndarray, shape: tuple[int, int], resolution_m: float, origin_xy_m: tuple[float, float], dilation_cells: int) -> np.ndarray:
+    """Occupancy ``shape`` (bool) of the cells holding ``points (N, 2)`` (world frame of the grid),
+    each hit dilated by a ``(2 d + 1)^2`` square; off-grid and non-finite points are dropped."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"points must be (N, 2), got {pts.shape}")
+    if pts.dtype not in (np.float32, np.float64):
+        pts = pts.astype(np.float64)  # what numpy's arithmetic with python floats makes of them
+    t = pts.dtype.type
+    occ = np.zeros(shape, dtype=bool)
+    # A read-only or strided array would compile another signature (warm_up compiles these).
+    _mark(np.require(pts, requirements=["C", "W"]), occ, t(origin_xy_m[0]), t(origin_xy_m[1]), t(1.0 / resolution_m), t(0.5), t(shape[0] - 1), int(dilation_cells))
+    return occ
+
+
+@jit.njit
+def _envelope(f, out, v, z):  # pragma: no cover - compiled
+    """``out[q] = min_p (q - p)^2 + f[p]`` (int64): the lower envelope of parabolas."""
+    n = f.shape[0]
+    k = 0
+    v[0] = 0
+    z[0] = -np.inf
+    z[1] = np.inf
+    for q in range(1, n):
+        p = v[k]
+        s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+        while s <= z[k]:  # never at k = 0: z[0] is -inf
+            k -= 1
+            p = v[k]
+            s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+        k += 1
+        v[k] = q
+        z[k] = s
+        z[k + 1] = np.inf
+    k = 0
+    for q in range(n):
+        while z[k + 1] < q:
+            k += 1
+        p = v[k]
+        out[q] = (q - p) * (q - p) + f[p]
+
+
+@jit.njit
+def _squared_distance(occ, site, d2):  # pragma: no cover - compiled
+    """``d2``: the squared distance (pixels, int64) from each pixel to the nearest pixel with
+    ``occ == site`` (0 on them); at least one such pixel must exist."""
+    h, w = occ.shape
+    far = 2 * (h * h + w * w) + 1  # above any real squared distance
+    g = np.empty((h, w), np.int64)
+    for c in range(w):  # per column: the distance to the nearest site above or below, squared
+        run = -1
+        for r in range(h):
+            if occ[r, c] == site:
+                run = 0
+            elif run >= 0:
+                run += 1
+            g[r, c] = run
+        run = -1
+        for r in range(h - 1, -1, -1):
+            if occ[r, c] == site:
+                run = 0
+            elif run >= 0:
+                run += 1
+            if run >= 0 and (g[r, c] < 0 or run < g[r, c]):
+                g[r, c] = run
+        for r in range(h):
+            g[r, c] = far if g[r, c] < 0 else g[r, c] * g[r, c]
+    v = np.empty(w, np.int64)
+    z = np.empty(w + 1, np.float64)
+    for r in range(h):
+        _envelope(g[r], d2[r], v, z)
+
+
+@jit.njit
+def _sdf_costmap(occ, resolution, inflation, sdf, costmap):  # pragma: no cover - compiled
+    h, w = occ.shape
+    outside = np.empty((h, w), np.int64)
+    inside = np.empty((h, w), np.int64)
+    _squared_distance(occ, True, outside)
+    _squared_distance(occ, False, inside)
+    for r in range(h):
+        for c in range(w):
+            if occ[r, c]:
+                d = np.float32(-(math.sqrt(inside[r, c]) * resolution))
+            else:
+                d = np.float32(math.sqrt(outside[r, c]) * resolution)
+            sdf[r, c] = d
+            costmap[r, c] = np.float32(1.0) if d <= inflation else np.float32(0.0)
+
+
+def signed_distance_costmap(occupancy: np.ndarray, resolution_m: float, inflation_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(sdf, costmap)`` float32 of a 2-D occupancy with free and occupied pixels both present
+    (the caller handles the uniform grids, as :func:`cfu.grid.signed_distance` does): the SDF in
+    metres, > 0 free; the costmap 1 where the SDF <= ``inflation_m`` (compared in float32)."""
+    occ = np.require(occupancy, dtype=bool, requirements=["C", "W"])
+    if occ.ndim != 2:
+        raise ValueError(f"occupancy must be 2-D, got {occ.shape}")
+    if not occ.any() or occ.all():
+        raise ValueError("occupancy must hold free and occupied pixels (a uniform grid has no distance field)")
+    sdf = np.empty(occ.shape, F32)
+    costmap = np.empty(occ.shape, F32)
+    _sdf_costmap(occ, float(resolution_m), F32(inflation_m), sdf, costmap)
+    return sdf, costmap
+
+
+@jit.njit
+def _box_line(src, dst, size):  # pragma: no cover - compiled
+    """scipy's uniform_filter1d over one line, zeros beyond its ends (cval 0), origin 0."""
+    n = src.shape[0]
+    before = size // 2
+    after = size - before - 1
+    total = 0.0
+    for j in range(-before, after + 1):
+        if 0 <= j < n:
+            total += src[j]
+    dst[0] = np.float32(total / size)
+    for i in range(1, n):
+        hi = i + after
+        lo = i - before - 1
+        a = np.float64(src[hi]) if hi < n else 0.0
+        b = np.float64(src[lo]) if lo >= 0 else 0.0
+        total += a - b  # scipy's order: the difference first
+        dst[i] = np.float32(total / size)
+
+
+@jit.njit
+def _box_mean(image, size, out):  # pragma: no cover - compiled
+    h, w = image.shape
+    first = np.empty((h, w), np.float32)
+    col = np.empty(h, np.float32)
+    res = np.empty(h, np.float32)
+    for c in range(w):  # axis 0 first, as scipy filters axis by axis
+        for r in range(h):
+            col[r] = image[r, c]
+        _box_line(col, res, size)
+        for r in range(h):
+            first[r, c] = res[r]
+    for r in range(h):
+        _box_line(first[r], out[r], size)
+
+
+def box_mean(image: np.ndarray, size: int) -> np.ndarray:
+    """``scipy.ndimage.uniform_filter(image, size, mode="constant", cval=0)`` of a 2-D float32
+    image (float32, to the bit)."""
+    img = np.require(image, dtype=F32, requirements=["C", "W"])
+    if img.ndim != 2:
+        raise ValueError(f"image must be 2-D, got {img.shape}")
+    if int(size) < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    out = np.empty(img.shape, F32)
+    _box_mean(img, int(size), out)
+    return out
+
+
+def warm_up() -> None:
+    """Compile the kernels (or load them from numba's cache) at a tiny size, with the argument
+    types the callers pass (float32 and float64 points); a no-op when the compiled path is off."""
+    if not jit.enabled():
+        return
+    for dtype in (np.float32, np.float64):
+        mark_cells(np.zeros((1, 2), dtype), (3, 3), 0.1, (-0.15, -0.15), 1)
+    occ = np.zeros((3, 3), bool)
+    occ[1, 1] = True
+    signed_distance_costmap(occ, 0.1, 0.1)
+    box_mean(np.zeros((3, 3), F32), 2)
