@@ -15,8 +15,8 @@ Why they are exact, not merely close (``tests/test_kernels_perception.py`` asser
   lands where the reference puts it; the dilation marks each hit's square, the same set as the
   reference's shifted ORs;
 - the SDF: squared distances between pixel centres are integers, found exactly by Felzenszwalb and
-  Huttenlocher's separable lower envelope of parabolas (integer values; the float64 breakpoints
-  only choose among parabolas and a wrong choice at a tie gives the same minimum); scipy computes
+  Huttenlocher's separable lower envelope of parabolas, in integers only (the breakpoints are
+  rationals compared by cross-multiplying: no division, no rounding); scipy computes
   ``sqrt`` of the same integer in float64, and ``(outside - inside) * resolution`` has one of the
   two terms 0, so ``float32(sqrt(d2) * resolution)`` (negated inside obstacles) is its value to the
   bit. The costmap compares that float32 SDF with the inflation radius in float32, as numpy does;
@@ -40,6 +40,13 @@ from cfu import jit
 __all__ = ["mark_cells", "signed_distance_costmap", "box_mean", "warm_up"]
 
 F32 = np.float32
+#: A row where fewer than one pixel in this many wants a distance searches outwards from each of
+#: them instead of building the row's envelope (~8 ns a pixel): the SDF inside the scan's thin,
+#: dilated hits costs a few pixels' search each.
+SPARSE_ROW = 8
+#: The envelope's end breakpoints (beyond any ``|num / den|`` of a map up to 4001 cells wide, and
+#: ``FAR * den`` far inside int64).
+FAR = 1 << 40
 
 
 @jit.njit
@@ -75,27 +82,32 @@ def mark_cells(points: np.ndarray, shape: tuple[int, int], resolution_m: float, 
 
 
 @jit.njit
-def _envelope(f, out, v, z):  # pragma: no cover - compiled
-    """``out[q] = min_p (q - p)^2 + f[p]`` (int64): the lower envelope of parabolas."""
+def _envelope(f, out, fp, v, zn, zd):  # pragma: no cover - compiled
+    """``out[q] = min_p (q - p)^2 + f[p]`` (int64): the lower envelope of the parabolas, in
+    integers. Parabola ``v[k]`` is the lowest from the breakpoint ``zn[k] / zd[k]`` on (compared
+    by cross-multiplying, ``zd > 0``; sentinels +-``FAR`` at both ends); ``fp``, ``v`` and the
+    breakpoints are scratch of ``>= n + 1`` entries."""
     n = f.shape[0]
+    for p in range(n):
+        fp[p] = f[p] + p * p
     k = 0
     v[0] = 0
-    z[0] = -np.inf
-    z[1] = np.inf
+    zn[0], zd[0], zn[1], zd[1] = -FAR, 1, FAR, 1
     for q in range(1, n):
         p = v[k]
-        s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
-        while s <= z[k]:  # never at k = 0: z[0] is -inf
+        num = fp[q] - fp[p]  # q's parabola lies below p's right of num / den
+        den = 2 * (q - p)
+        while num * zd[k] <= zn[k] * den:  # ... before p's own start: p is hidden
             k -= 1
             p = v[k]
-            s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+            num = fp[q] - fp[p]
+            den = 2 * (q - p)
         k += 1
         v[k] = q
-        z[k] = s
-        z[k + 1] = np.inf
+        zn[k], zd[k], zn[k + 1], zd[k + 1] = num, den, FAR, 1
     k = 0
     for q in range(n):
-        while z[k + 1] < q:
+        while zn[k + 1] < q * zd[k + 1]:  # q lies right of where parabola k + 1 takes over
             k += 1
         p = v[k]
         out[q] = (q - p) * (q - p) + f[p]
@@ -104,32 +116,44 @@ def _envelope(f, out, v, z):  # pragma: no cover - compiled
 @jit.njit
 def _squared_distance(occ, site, d2):  # pragma: no cover - compiled
     """``d2``: the squared distance (pixels, int64) from each pixel to the nearest pixel with
-    ``occ == site`` (0 on them); at least one such pixel must exist."""
+    ``occ == site`` (0 on them); at least one site must exist. Separable: the distance along each
+    column, squared, then per row the lower envelope of ``(q - p)^2 + g[p]``."""
     h, w = occ.shape
-    far = 2 * (h * h + w * w) + 1  # above any real squared distance
+    big = 2 * (h + w)  # a run above any real distance: its square beats no real candidate
     g = np.empty((h, w), np.int64)
-    for c in range(w):  # per column: the distance to the nearest site above or below, squared
-        run = -1
-        for r in range(h):
-            if occ[r, c] == site:
-                run = 0
-            elif run >= 0:
-                run += 1
-            g[r, c] = run
-        run = -1
-        for r in range(h - 1, -1, -1):
-            if occ[r, c] == site:
-                run = 0
-            elif run >= 0:
-                run += 1
-            if run >= 0 and (g[r, c] < 0 or run < g[r, c]):
-                g[r, c] = run
-        for r in range(h):
-            g[r, c] = far if g[r, c] < 0 else g[r, c] * g[r, c]
-    v = np.empty(w, np.int64)
-    z = np.empty(w + 1, np.float64)
+    for c in range(w):  # the distance along the column to the nearest site above, then below
+        g[0, c] = 0 if occ[0, c] == site else big
+    for r in range(1, h):
+        for c in range(w):
+            g[r, c] = 0 if occ[r, c] == site else g[r - 1, c] + 1
+    for r in range(h - 2, -1, -1):
+        for c in range(w):
+            g[r, c] = min(g[r, c], g[r + 1, c] + 1)
+    fp, v, zn, zd = np.empty(w + 1, np.int64), np.empty(w + 1, np.int64), np.empty(w + 1, np.int64), np.empty(w + 1, np.int64)
     for r in range(h):
-        _envelope(g[r], d2[r], v, z)
+        row = g[r]
+        wanted = 0
+        for c in range(w):
+            row[c] *= row[c]
+            wanted += occ[r, c] != site
+        if SPARSE_ROW * wanted < w:
+            # Few pixels want a distance (the inside of thin obstacles): search outwards from
+            # each, up to the best squared distance found (exact; others get 0).
+            for q in range(w):
+                if occ[r, q] == site:
+                    d2[r, q] = 0
+                    continue
+                best = row[q]
+                d = 1
+                while d * d < best:
+                    if q >= d:
+                        best = min(best, row[q - d] + d * d)
+                    if q + d < w:
+                        best = min(best, row[q + d] + d * d)
+                    d += 1
+                d2[r, q] = best
+        else:
+            _envelope(row, d2[r], fp, v, zn, zd)
 
 
 @jit.njit
