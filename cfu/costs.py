@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -95,14 +96,20 @@ class CostConfig:
             build_critic(c, f"critics[{i}]")  # unknown names and parameters fail at load
 
 
-def _box_mean(image: np.ndarray, size: int) -> np.ndarray:
-    """The box filter of a footprint table (zeros beyond the map): the compiled one
-    (:func:`cfu.kernels.perception.box_mean`, the same float32 values) when :func:`cfu.jit.enabled`."""
+def _padded_box_mean(image: np.ndarray, size: int) -> np.ndarray:
+    """The box filter of a footprint table (zeros beyond the map) in a border of one zero: the
+    compiled one (:func:`cfu.kernels.perception.box_mean`, the same float32 values) when
+    :func:`cfu.jit.enabled`."""
     if jit.enabled():
         from .kernels.perception import box_mean
 
-        return box_mean(image, size)
-    return ndimage.uniform_filter(image, size=size, mode="constant", cval=0.0)
+        return box_mean(image, size, pad=1)
+    return np.pad(ndimage.uniform_filter(image, size=size, mode="constant", cval=0.0), 1)
+
+
+@lru_cache(maxsize=8)
+def _disc_centres(spec: FootprintSpec) -> np.ndarray:
+    return spec.disc_centres()
 
 
 class FootprintTable:
@@ -115,10 +122,9 @@ class FootprintTable:
         box = max(1, int(round(diameter * math.sqrt(math.pi) / 2.0 / res)))  # box of the disc's area
         # Outside the local map counts as free (the local map is all the robot knows): a zero
         # border lets clipped indices of off-map points read 0 without a mask.
-        filtered = _box_mean(costmap.astype(F32), box)
-        self.table = np.pad(filtered, 1)
+        self.table = _padded_box_mean(costmap.astype(F32), box)
         self._flat = self.table.reshape(-1)
-        self.centres = spec.disc_centres()
+        self.centres = _disc_centres(spec).copy()  # built once per footprint, not per cycle
         self.disc_radius_m = diameter / 2.0
 
     def occupancy(self, poses: np.ndarray) -> np.ndarray:

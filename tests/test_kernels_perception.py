@@ -182,6 +182,8 @@ def test_bad_input_is_refused():
         kernels.signed_distance_costmap(np.zeros((2, 4, 4), bool), 0.05, 0.1)
     with pytest.raises(ValueError, match="size"):
         kernels.box_mean(np.zeros((4, 4), F32), 0)
+    with pytest.raises(ValueError, match="pad"):
+        kernels.box_mean(np.zeros((4, 4), F32), 2, -1)
     with _path(True), pytest.raises(ValueError, match="2-D"):
         build_local_map(np.zeros(9, bool), LocalMapSpec())
 

@@ -189,51 +189,62 @@ def signed_distance_costmap(occupancy: np.ndarray, resolution_m: float, inflatio
 
 
 @jit.njit
-def _box_line(src, dst, size):  # pragma: no cover - compiled
-    """scipy's uniform_filter1d over one line, zeros beyond its ends (cval 0), origin 0."""
-    n = src.shape[0]
+def _box_columns(src, size, dst):  # pragma: no cover - compiled
+    """scipy's uniform_filter1d along axis 0 (zeros beyond the ends, origin 0): per column a
+    running float64 sum of the window (``+= entering - leaving``, scipy's order), divided by the
+    size and rounded to float32. The columns run side by side (the inner loop), so the sums and
+    divisions vectorise instead of waiting on one chain."""
+    h, w = src.shape
     before = size // 2
     after = size - before - 1
-    total = 0.0
-    for j in range(-before, after + 1):
-        if 0 <= j < n:
-            total += src[j]
-    dst[0] = np.float32(total / size)
-    for i in range(1, n):
-        hi = i + after
-        lo = i - before - 1
-        a = np.float64(src[hi]) if hi < n else 0.0
-        b = np.float64(src[lo]) if lo >= 0 else 0.0
-        total += a - b  # scipy's order: the difference first
-        dst[i] = np.float32(total / size)
+    total = np.zeros(w, np.float64)
+    for j in range(0, min(after + 1, h)):
+        for c in range(w):
+            total[c] += src[j, c]
+    for c in range(w):
+        dst[0, c] = np.float32(total[c] / size)
+    for r in range(1, h):
+        hi = r + after
+        lo = r - before - 1
+        if hi < h and lo >= 0:
+            for c in range(w):
+                total[c] += np.float64(src[hi, c]) - np.float64(src[lo, c])
+        elif hi < h:
+            for c in range(w):
+                total[c] += np.float64(src[hi, c]) - 0.0
+        elif lo >= 0:
+            for c in range(w):
+                total[c] += 0.0 - np.float64(src[lo, c])
+        else:
+            for c in range(w):
+                total[c] += 0.0
+        for c in range(w):
+            dst[r, c] = np.float32(total[c] / size)
 
 
 @jit.njit
-def _box_mean(image, size, out):  # pragma: no cover - compiled
+def _box_mean(image, size, out, pad):  # pragma: no cover - compiled
     h, w = image.shape
     first = np.empty((h, w), np.float32)
-    col = np.empty(h, np.float32)
-    res = np.empty(h, np.float32)
-    for c in range(w):  # axis 0 first, as scipy filters axis by axis
-        for r in range(h):
-            col[r] = image[r, c]
-        _box_line(col, res, size)
-        for r in range(h):
-            first[r, c] = res[r]
+    _box_columns(image, size, first)  # axis 0 first, as scipy filters axis by axis
+    across = np.ascontiguousarray(first.T)
+    second = np.empty((w, h), np.float32)
+    _box_columns(across, size, second)
     for r in range(h):
-        _box_line(first[r], out[r], size)
+        for c in range(w):
+            out[r + pad, c + pad] = second[c, r]
 
 
-def box_mean(image: np.ndarray, size: int) -> np.ndarray:
+def box_mean(image: np.ndarray, size: int, pad: int = 0) -> np.ndarray:
     """``scipy.ndimage.uniform_filter(image, size, mode="constant", cval=0)`` of a 2-D float32
-    image (float32, to the bit)."""
+    image (float32, to the bit), inside a border of ``pad`` zeros."""
     img = np.require(image, dtype=F32, requirements=["C", "W"])
     if img.ndim != 2:
         raise ValueError(f"image must be 2-D, got {img.shape}")
-    if int(size) < 1:
-        raise ValueError(f"size must be >= 1, got {size}")
-    out = np.empty(img.shape, F32)
-    _box_mean(img, int(size), out)
+    if int(size) < 1 or int(pad) < 0:
+        raise ValueError(f"size must be >= 1 and pad >= 0, got {size} and {pad}")
+    out = np.zeros((img.shape[0] + 2 * pad, img.shape[1] + 2 * pad), F32)
+    _box_mean(img, int(size), out, int(pad))
     return out
 
 
@@ -247,4 +258,4 @@ def warm_up() -> None:
     occ = np.zeros((3, 3), bool)
     occ[1, 1] = True
     signed_distance_costmap(occ, 0.1, 0.1)
-    box_mean(np.zeros((3, 3), F32), 2)
+    box_mean(np.zeros((3, 3), F32), 2, 1)
