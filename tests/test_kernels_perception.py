@@ -113,8 +113,8 @@ def test_random_scans_give_the_references_map(seed, n_beams, size_cells, resolut
 
 def test_points_on_cell_edges_land_in_the_references_cells():
     """Points within 3 ulp of every cell edge of the robot's map (float32, as scans give them: the
-    reference's float32 arithmetic puts ~30% of them in another cell than float64 would), and
-    float64 points."""
+    reference's float32 arithmetic puts ~30% of them in another cell than float64 would), float64
+    points, and non-finite or huge ones (in no cell)."""
     spec = LocalMapSpec(hit_dilation_cells=0)
     geom = spec.geometry
     edges = (geom.origin_xy_m[0] + np.arange(geom.shape[0] + 1) * geom.resolution_m).astype(F32)
@@ -126,11 +126,13 @@ def test_points_on_cell_edges_land_in_the_references_cells():
             near.append(x)
     xs = np.concatenate(near)
     ys = np.random.default_rng(0).permutation(xs)
-    pts = np.concatenate([np.column_stack([xs, ys]), np.column_stack([ys, xs])])
+    odd = np.array([[np.nan, 0.0], [0.0, np.inf], [-np.inf, 0.0], [1e30, 0.0], [0.0, -1e30]], F32)  # no cell
+    pts = np.concatenate([np.column_stack([xs, ys]), np.column_stack([ys, xs]), odd])
     for points in (pts, pts.astype(np.float64), transform_points(pts, np.array([0.01, -0.02, 0.3]))):
         with _path(True):
             new = rasterise_points(points, spec)
-        assert np.array_equal(new, rasterise_points_numpy(points, spec))
+        with np.errstate(invalid="ignore"):  # numpy's cast of NaN and inf to a cell index
+            assert np.array_equal(new, rasterise_points_numpy(points, spec))
     assert 0 < new.sum() < new.size
 
 

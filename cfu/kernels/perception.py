@@ -56,8 +56,8 @@ def _mark(points, occ, origin_x, origin_y, inv, half, top, dilation):  # pragma:
         # world_to_pixel then world_to_index, operation by operation in the points' dtype.
         col = (points[i, 0] - origin_x) * inv - half
         row = top - ((points[i, 1] - origin_y) * inv - half)
-        fr = math.floor(row + half)
-        fc = math.floor(col + half)
+        fr = np.floor(row + half)  # a float: NaN and overflow fail the test below on any CPU
+        fc = np.floor(col + half)
         if not (fr >= 0 and fr <= h - 1 and fc >= 0 and fc <= w - 1):  # also NaN
             continue
         r, c = int(fr), int(fc)
@@ -198,7 +198,7 @@ def _box_columns(src, size, dst):  # pragma: no cover - compiled
     before = size // 2
     after = size - before - 1
     total = np.zeros(w, np.float64)
-    for j in range(0, min(after + 1, h)):
+    for j in range(min(after + 1, h)):
         for c in range(w):
             total[c] += src[j, c]
     for c in range(w):
