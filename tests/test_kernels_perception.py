@@ -154,6 +154,17 @@ def test_the_sdf_is_scipys_exact_edt(seed, h, w, density):
         assert np.array_equal(costmap, (sdf <= inflation).astype(F32))
 
 
+def test_the_sdf_across_walls_is_scipys():
+    """Walls through the whole map (oracle maps of corridors): columns without a free pixel, rows
+    without one, a thin wall's inside next to a thick one's."""
+    occ = np.zeros((50, 61), bool)
+    occ[:, 30] = occ[10, :] = True
+    occ[:, :4] = occ[-6:, :] = True
+    sdf, _ = kernels.signed_distance_costmap(occ, 0.05, 0.15)
+    assert np.array_equal(sdf, signed_distance(occ, 0.05))
+    assert np.array_equal(kernels.signed_distance_costmap(~occ, 0.05, 0.15)[0], signed_distance(~occ, 0.05))
+
+
 @SETTINGS
 @given(seed=st.integers(0, 2**31 - 1), h=st.integers(1, 40), w=st.integers(1, 40), size=st.integers(1, 12), binary=st.booleans())
 def test_the_box_filter_is_scipys(seed, h, w, size, binary):

@@ -25,8 +25,10 @@ Why they are exact, not merely close (``tests/test_kernels_perception.py`` asser
   A summed-area table would be cheaper by a few additions but rounds differently (1 ulp), and the
   obstacle critic's thresholds on the table must decide as the reference does.
 
-The SDF's two transforms were ~90% of a cycle's perception (1.1 of 1.2 ms at 1600 beams on a
-121 x 121 map); these kernels take ~0.05 ms.
+The SDF's two transforms were ~90% of a cycle's perception at 1600 beams on the robot's
+121 x 121 map (scipy's 1.13 ms of 1.26; this pass 0.27 ms, most of it the envelope of the free
+space's transform, ~7 ns a pixel); the box filter 0.08 ms, here 0.03 (one core of the benchmark
+machine, numba 0.68).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def _mark(points, occ, origin_x, origin_y, inv, half, top, dilation):  # pragma:
         row = top - ((points[i, 1] - origin_y) * inv - half)
         fr = np.floor(row + half)  # a float: NaN and overflow fail the test below on any CPU
         fc = np.floor(col + half)
-        if not (fr >= 0 and fr <= h - 1 and fc >= 0 and fc <= w - 1):  # also NaN
+        if not (fr >= 0 and fr <= h - 1 and fc >= 0 and fc <= w - 1):
             continue
         r, c = int(fr), int(fc)
         for rr in range(max(r - dilation, 0), min(r + dilation, h - 1) + 1):
@@ -145,7 +147,7 @@ def _squared_distance(occ, site, d2):  # pragma: no cover - compiled
                     continue
                 best = row[q]
                 d = 1
-                while d * d < best:
+                while d * d < best and (q >= d or q + d < w):
                     if q >= d:
                         best = min(best, row[q - d] + d * d)
                     if q + d < w:
