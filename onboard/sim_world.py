@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cfu import jit
 from cfu.costs import FootprintSpec
 from cfu.crowd import Contact, ContactMonitor, Crowd, RobotState, cast_discs, make_crowd
 from cfu.maps import OccupancyGrid, load_map
@@ -285,6 +286,10 @@ class _World:
 
         config = spec.config
         sim = config.sim
+        if jit.enabled():  # the fake S2's ray march, compiled before the first revolution is due
+            from cfu.kernels.raycast import warm_up
+
+            warm_up()
         grid, _ = load_map(Path(spec.world_path), sim.world_cell_size_m or None)
         mount = np.array([config.lidar.mount.x_m, config.lidar.mount.y_m, config.lidar.mount.yaw_rad])
         self.bus = SimCanBus(spec.can_path, spec.can_peer)
