@@ -62,20 +62,28 @@ def field_meanings(cls: type) -> dict[str, str]:
     body_indent = None
     line_of: dict[int, str] = {}
     comments: dict[int, str] = {}
+    own_block: set[int] = set()  # lines of "#:" comments: they document the next field alone
     for tok in tokenize.generate_tokens(io.StringIO(source).readline):
         if tok.type == tokenize.COMMENT:
             comments[tok.start[0]] = tok.string.lstrip("#:").strip()
+            if tok.string.startswith("#:"):
+                own_block.add(tok.start[0])
     for i, line in enumerate(source.splitlines(), start=1):
         line_of[i] = line
-    shared = ""  # a comment block above a group of fields (no blank line between) covers the group
+    # A "#" comment block above a group of fields (no blank line between) covers the group; a "#:"
+    # block (Sphinx's attribute docs) documents the field right below it only.
+    shared = ""
+    pending_own = False
     for i in sorted(line_of):
         line = line_of[i]
         stripped = line.strip()
         indent = len(line) - len(line.lstrip())
         if not stripped:
-            pending, shared = [], ""
+            pending, shared, pending_own = [], "", False
             continue
         if stripped.startswith("#") and i in comments:
+            if not pending:
+                pending_own = i in own_block
             pending.append(comments[i])
             continue
         key = re.match(r"(\w+)\s*:", stripped)
@@ -83,13 +91,15 @@ def field_meanings(cls: type) -> dict[str, str]:
             if body_indent is None:
                 body_indent = indent
             if indent == body_indent:
+                above = shared
                 if pending:
-                    shared = " ".join(pending)
+                    above = " ".join(pending)
+                    shared = "" if pending_own else above
                 own = comments.get(i, "")
-                text = " ".join(t for t in (shared, own) if t)
+                text = " ".join(t for t in (above, own) if t)
                 if text:
                     out[key.group(1)] = text
-        pending = []
+        pending, pending_own = [], False
     return out
 
 

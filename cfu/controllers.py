@@ -136,6 +136,7 @@ class ControllerConfig:
     #: plan) turn at most this fast from the steering held now (``command(steer_rad=...)``), so a
     #: rollout is what the rate-limited actuator will drive. None: steering jumps (the paper's model).
     max_steer_rate_radps: float | None = field(default=None, metadata={"range": (1e-3, None)})
+
     prefetch_noise: bool = True  # draw the next perturbations in a background thread (same values)
     kernel_threads: int = field(default=1, metadata={"range": (1, 256)})  # threads of the compiled trajectory cost (cfu.kernels.cost: its samples in parallel); 1: the calling thread only
     #: The C-Uniform and CFU initialisers sample forward steering sequences at the current speed,

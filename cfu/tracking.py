@@ -84,18 +84,18 @@ class TrackerConfig:
     segment_gap_m: float = field(default=0.3, metadata={"range": (0.01, 5.0)})  # neighbouring returns farther apart start a new segment
     min_points: int = field(default=3, metadata={"range": (1, 10_000)})  # segments with fewer returns are noise
     max_object_size_m: float = field(default=1.2, metadata={"range": (0.05, 20.0)})  # segments larger than this are structure, not people
-    # How far a segment bulges towards the sensor from its chord, as a share of the chord: about
-    # 0.5 for the near side of a disc (0.2 for a quarter of it), 0 for a straight piece of wall.
+    #: How far a segment bulges towards the sensor from its chord, as a share of the chord: about
+    #: 0.5 for the near side of a disc (0.2 for a quarter of it), 0 for a straight piece of wall.
     min_bulge_ratio: float = field(default=0.1, metadata={"range": (0.0, 1.0)})
     prior_clearance_m: float = field(default=0.25, metadata={"range": (0.0, 5.0)})
-    # Returns farther than this from the sensor are never detections (they still teach the memory):
-    # far returns carry the scan's motion-compensation error (a turn of 1 rad/s mis-stamped by
-    # 50 ms moves a return 6 m away by 0.3 m), which walls then show as motion; at 6 m a person
-    # closing at 2.6 m/s is still 2.3 s away.
+    #: Returns farther than this from the sensor are never detections (they still teach the memory):
+    #: far returns carry the scan's motion-compensation error (a turn of 1 rad/s mis-stamped by
+    #: 50 ms moves a return 6 m away by 0.3 m), which walls then show as motion; at 6 m a person
+    #: closing at 2.6 m/s is still 2.3 s away.
     max_range_m: float = field(default=6.0, metadata={"range": (0.1, 100.0)})
     static_cell_m: float = field(default=0.1, metadata={"range": (0.01, 2.0)})
-    # Side of the memory's square window, centred near the sensor: at least twice the LiDAR's range
-    # (12 m) plus the re-centring slack (a quarter of the window).
+    #: Side of the memory's square window, centred near the sensor: at least twice the LiDAR's range
+    #: (12 m) plus the re-centring slack (a quarter of the window).
     static_window_m: float = field(default=32.0, metadata={"range": (1.0, 500.0)})
     static_tau_s: float = field(default=2.0, metadata={"range": (0.01, 600.0)})
     static_threshold: float = field(default=0.5, metadata={"range": (0.01, 1.0)})

@@ -75,19 +75,19 @@ class LidarSection:
     # The same ranges this many scans in a row while the robot moved frozen_motion_m: "lidar frozen".
     frozen_after_scans: int = field(default=3, metadata={"range": (1, 100)})
     frozen_motion_m: float = field(default=0.05, metadata={"range": (0.0, 10.0)})
-    # Each scan against its predecessor moved by the pose change (onboard/scancheck.py): "lidar frozen"
-    # (stays while the pose moves), "lidar motion mismatch" (moves otherwise than the pose),
-    # "lidar walls lost" / "lidar dark sector" (predicted walls seen through / without a return).
+    #: Each scan against its predecessor moved by the pose change (onboard/scancheck.py): "lidar frozen"
+    #: (stays while the pose moves), "lidar motion mismatch" (moves otherwise than the pose),
+    #: "lidar walls lost" / "lidar dark sector" (predicted walls seen through / without a return).
     motion_check: bool = True
     motion_tol_m: float = field(default=0.03, metadata={"range": (0.005, 0.5)})  # a bin matches within it (+0.5 % of the range)
     motion_gain_fraction: float = field(default=0.2, metadata={"range": (0.05, 1.0)})  # of the paired bins, for a verdict
     motion_alt_shift_m: float = field(default=0.1, metadata={"range": (0.02, 1.0)})  # the alternative hypotheses' steps
-    motion_alt_yaw_rad: float = field(default=0.1, metadata={"range": (0.05, 0.5)})
-    # A scan's stamp may be off its sensing time by this much (a loaded CPU reads the serial late):
-    # while turning, the heading error it makes is no mismatch (onboard/scancheck.py).
+    motion_alt_yaw_rad: float = field(default=0.1, metadata={"range": (0.05, 0.5)})  # and their turns
+    #: A scan's stamp may be off its sensing time by this much (a loaded CPU reads the serial late):
+    #: while turning, the heading error it makes is no mismatch (onboard/scancheck.py).
     motion_time_tol_s: float = field(default=0.1, metadata={"range": (0.0, 0.3)})
     lost_fraction: float = field(default=0.25, metadata={"range": (0.05, 1.0)})  # of the bins with a predicted wall
-    lost_min_deg: float = field(default=45.0, metadata={"range": (5.0, 360.0)})
+    lost_min_deg: float = field(default=45.0, metadata={"range": (5.0, 360.0)})  # and at least this many degrees of bins
     wall_lost_margin_m: float = field(default=0.5, metadata={"range": (0.05, 10.0)})  # a return this far beyond the wall
 
 
@@ -156,10 +156,10 @@ class OverloadConfig:
     grow_after_cycles: int = field(default=5, metadata={"range": (1, 10000)})
     grow_factor: float = field(default=1.5, metadata={"range": (1.0, 4.0)})
     max_latency_periods: float = field(default=2.0, metadata={"range": (1.0, 10.0)})  # later plans brake
-    # A tick that comes while the plan still computes sends a held command (ControlCore.hold)
-    # instead of nothing: the actuator's timeout and the deadman hear from the loop every period.
+    #: A tick that comes while the plan still computes sends a held command (ControlCore.hold)
+    #: instead of nothing: the actuator's timeout and the deadman hear from the loop every period.
     hold_late_plans: bool = True
-    overload_after_cycles: int = field(default=5, metadata={"range": (1, 1000)})
+    overload_after_cycles: int = field(default=5, metadata={"range": (1, 1000)})  # plans over the period at the smallest budget, of the last twice as many: an overload
     # An overload (the line above) brakes while it lasts: it is over after recover_after_cycles plans
     # in a row that fit the period, and the robot drives on by itself. It latches the fault for a
     # person when one episode lasts latch_after_s, or when latch_after_episodes begin within
@@ -185,6 +185,7 @@ class ControlSection:
     # then get a route from the global planner.
     map: str = ""
     map_cell_size_m: float = field(default=0.0, metadata={"range": (0.0, 10.0)})
+
     planner: PlannerConfig = PlannerConfig()
     mission: MissionConfig = MissionConfig()
     # Goal checking (yaw, stopped), progress checks and recoveries (cfu.navigator); its xy
@@ -200,14 +201,16 @@ class ControlSection:
     collision_approach_decel_mps2: float = field(default=2.0, metadata={"range": (0.0, 20.0)})
     collision_reaction_s: float = field(default=0.25, metadata={"range": (0.0, 2.0)})
     collision_margin_m: float = field(default=0.05, metadata={"range": (0.0, 2.0)})
+
     mpc: ControllerConfig = ControllerConfig()
     # The controller plans within the safety layer's steering rate (safety.max_steer_rate_radps,
     # or mpc.max_steer_rate_radps where lower), from the steering last sent: what it rolls out is
     # what the rate-limited actuator drives. False: plans jump, and the safety layer cuts them.
     plan_steer_rate: bool = True
+
     local_map: LocalMapSpec = LocalMapSpec()
-    # What moves in the scans (people): cfu.tracking; its moving tracks go to the dynamic_obstacle
-    # critic (mpc.prediction) and the safety layer's speed and separation monitor.
+    #: What moves in the scans (people): cfu.tracking; its moving tracks go to the dynamic_obstacle
+    #: critic (mpc.prediction) and the safety layer's speed and separation monitor.
     tracker: TrackerConfig = TrackerConfig()
     overload: OverloadConfig = OverloadConfig()
     # The plan in a process of its own (onboard.planproc), so it never waits for the interpreter
@@ -246,10 +249,10 @@ class SafetySection:
     auto_rearm: bool = False  # True: fresh data alone clears a latched fault (refused outside --sim)
     arm_on_start: bool = False  # True: the first arming after start is automatic (refused outside --sim)
     max_failed_cycles: int = field(default=5, metadata={"range": (1, 1000)})  # in a row: "cycle errors"
-    # A re-arm request clears the latched faults only once each one's cause has been gone this long,
-    # and at most once per this time (SafetySupervisor.request_rearm).
+    #: A re-arm request clears the latched faults only once each one's cause has been gone this long,
+    #: and at most once per this time (SafetySupervisor.request_rearm).
     rearm_hold_s: float = field(default=1.0, metadata={"range": (0.2, 60.0)})
-    brake_on_arrival: bool = True
+    brake_on_arrival: bool = True  # at the goal (the navigator's arrived) the command is a brake, whatever the plan
     # Speed and separation near people (onboard.separation): needs control.tracker.
     separation: SeparationConfig = SeparationConfig()
 
@@ -335,14 +338,14 @@ class SimSection:
     plant_rate_hz: float = field(default=100.0, metadata={"range": (10.0, 2000.0)})
     plant: PlantConfig = PlantConfig()
     lidar_points_per_rev: int = field(default=1600, metadata={"range": (80, 4000)})
-    # The fake S2's reach: ray-cast this far, farther is sent as no return (distance 0), as the S2
-    # does in DenseBoost beyond its 30 m. Shorter ranges make an open hall look blind.
+    #: The fake S2's reach: ray-cast this far, farther is sent as no return (distance 0), as the S2
+    #: does in DenseBoost beyond its 30 m. Shorter ranges make an open hall look blind.
     lidar_max_range_m: float = field(default=30.0, metadata={"range": (0.5, 40.0)})
-    lidar_noise_m: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
-    vicon_rate_hz: float = field(default=100.0, metadata={"range": (1.0, 1000.0)})
-    vicon_noise_m: float = field(default=0.002, metadata={"range": (0.0, 1.0)})
-    ecu_timeout_s: float = field(default=0.25, metadata={"range": (0.01, 10.0)})
-    time_limit_s: float = field(default=60.0, metadata={"range": (1.0, 3600.0)})
+    lidar_noise_m: float = field(default=0.0, metadata={"range": (0.0, 1.0)})  # Gaussian range noise of the fake S2 (std)
+    vicon_rate_hz: float = field(default=100.0, metadata={"range": (1.0, 1000.0)})  # the fake Vicon's frame rate
+    vicon_noise_m: float = field(default=0.002, metadata={"range": (0.0, 1.0)})  # its position noise (std)
+    ecu_timeout_s: float = field(default=0.25, metadata={"range": (0.01, 10.0)})  # the fake VESC brakes after this without a command
+    time_limit_s: float = field(default=60.0, metadata={"range": (1.0, 3600.0)})  # a run that has not arrived by then ends ("time limit")
     # People (cfu.crowd, docs/crowds.md): a track file to replay, or a social force crowd
     # (density_per_m2 > 0); seen by the fake S2, checked against the footprint at the plant rate.
     crowd: CrowdConfig = CrowdConfig()
