@@ -98,7 +98,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--max-speed", type=float, default=1.0, help="crowd: the robot's top speed [m/s] (default 1.0)")
     c.add_argument("--budget", type=int, default=2048, help="crowd: samples K per plan (default 2048)")
     c.add_argument("--no-blind", action="store_true", help="crowd: without the blind straight-line reference")
-    c.add_argument("--no-plots", action="store_true", help="crowd: no plot per contact")
+    c.add_argument("--no-plots", action="store_true", help="no plot per contact (crowd) or per failed episode (navigation)")
     n.add_argument("--controllers", default=None, help="comma-separated controllers (default: all six; --standard: cfu-mppi,cu-mppi,mppi,log-mppi)")
     n.add_argument("--route", choices=("none", "plan"), default="none", help="none: goal only, as the paper; plan: follow a GlobalPlanner route")
     n.add_argument("--arrival", choices=("paper", "robot"), default="paper",
@@ -296,7 +296,10 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
         "skipped_maps": plan.skipped_maps,
         "task_shortfalls": plan.task_shortfalls,
     }
-    plotted, why_not = failure_plots(args.out / name / "failures", store.select(keys), plan.tasks)
+    if args.no_plots:
+        plotted, why_not = [], "--no-plots"
+    else:
+        plotted, why_not = failure_plots(args.out / name / "failures", store.select(keys), plan.tasks)
     meta["failure_plots"] = len(plotted) if why_not is None else why_not
     if why_not is not None:
         print(f"failures: no plots ({why_not})")
