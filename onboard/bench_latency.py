@@ -69,7 +69,8 @@ def _stats(ms: list[float]) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99)), "max": float(a.max()), "n": len(a)}
 
 
-def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ...], model: str | None, warmup: int = 30) -> dict:
+def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ...], model: str | None, warmup: int = 30,
+            route: bool = False) -> dict:
     """All measurements at one thread count, in this process (see the module docstring)."""
     from dataclasses import replace
 
@@ -86,12 +87,19 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     samplers: dict[str, Any] = {"c-uniform": cuniform_sampler(mpc.vehicle), "cfu": cfu}  # a PolicySampler and an OnnxSampler
     goal = np.array([3.5, 0.8], F32)
 
+    # --route: every cycle follows a route to the goal (the route critics of config/sim_route.yaml
+    # added where the configuration has none), as a robot on a mapped floor plans.
+    path = np.column_stack([np.linspace(0.0, 3.5, 36), np.linspace(0.0, 0.8, 36)]).astype(F32)
+    robot_critics = mpc.cost.critics
+    if route:
+        mpc = replace(mpc, cost=replace(mpc.cost, critics=_route_critics(mpc)))
+
     def cycle(ctrl, k):
         lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
-        return ctrl.command(1.0, goal, lm, budget=k, steer_rad=0.0)
+        return ctrl.command(1.0, goal, lm, path_xy=path if route else None, budget=k, steer_rad=0.0)
 
     out: dict[str, Any] = {"machine": machine_header(threads), "config": str(config_path), "budget": mpc.budget, "steps": mpc.steps, "dt_s": mpc.dt_s,
-           "model": str(session.path), "threads": threads, "iters": iters, "kernels": jit.describe()}
+           "model": str(session.path), "threads": threads, "iters": iters, "kernels": jit.describe(), "route": route}
     # 1. The robot's budget: the three controllers interleaved, cycle by cycle.
     ctrls = {name: make_controller(name, mpc, samplers, seed=0) for name in CONTROLLERS}
     times: dict[str, list[float]] = {name: [] for name in ctrls}
@@ -115,12 +123,11 @@ def measure(config_path: str | None, threads: int, iters: int, ks: tuple[int, ..
     lm = local_map_from_scan(scan.ranges_m, scan.angles_rad, spec, max_range_m=cfg.lidar.max_range_m)
     controls = ctrls["mppi"].perturb.sample(SampleRequest(1.0, mpc.dt_s, mpc.steps, lm), mpc.budget, np.random.default_rng(0)).controls
     state0 = np.array([0.0, 0.0, 0.0, 1.0], F32)
-    route = np.column_stack([np.linspace(0.0, 3.5, 36), np.linspace(0.0, 0.8, 36)]).astype(F32)
     per_step = 1e6 / (mpc.budget * mpc.steps)  # ms -> ns per sample-step
     out["rollout_critics"], out["ns_per_sample_step"] = {}, {}
-    for label, critics, path in (("robot critics", mpc.cost.critics, None), ("route critics", _route_critics(mpc), route)):
+    for label, critics, route_xy in (("robot critics", robot_critics, None), ("route critics", _route_critics(mpc), path)):
         ctrl = make_controller("mppi", replace(mpc, cost=replace(mpc.cost, critics=critics)), samplers, seed=0)
-        cost = ctrl.cost_function(goal, lm, path)
+        cost = ctrl.cost_function(goal, lm, route_xy)
         rc = []
         for i in range(warmup + iters):
             t0 = time.perf_counter()
@@ -235,7 +242,7 @@ def _markdown(report: dict) -> str:
         if "error" in r:
             lines += [f"## {r.get('threads')} thread(s): failed ({r['error']})", ""]
             continue
-        lines += [f"## {r['threads']} intra-op thread(s), {r['iters']} interleaved cycles each", "",
+        lines += [f"## {r['threads']} intra-op thread(s), {r['iters']} interleaved cycles each" + (", on a route (route critics on)" if r.get("route") else ""), "",
                   "| controller | cycle p50 | p90 | p99 | max | ratio to MPPI (p50 / p99) |", "|---|---|---|---|---|---|"]
         for name, s in r["cycle"].items():
             ratio = r["ratio_to_mppi"][name]
@@ -279,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", default="1,2", help="intra-op thread counts, each in its own process (default 1,2)")
     p.add_argument("--ks", default="256,1024,2048,4096", help="budgets of the K sweep")
     p.add_argument("--iters", type=int, default=500)
+    p.add_argument("--route", action="store_true", help="every cycle follows a route to the goal, with the route critics (path_align, path_angle)")
     p.add_argument("--out", type=Path, default=Path("results/latency"))
     args = p.parse_args(argv)
     from .cli import _default_config
@@ -294,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     for threads in (int(t) for t in args.threads.split(",")):
         print(f"measuring at {threads} intra-op thread(s) in a fresh process ...", file=sys.stderr)
-        runs.append(in_fresh_process(measure, config, threads, args.iters, ks, args.model))
+        runs.append(in_fresh_process(measure, config, threads, args.iters, ks, args.model, 30, args.route))
     report = {"config": config, "runs": runs}
     failed = [r["error"] for r in runs if "error" in r]
     if failed:
