@@ -251,8 +251,14 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
                 if t == 0:
                     gap0[:] = gap
             if need_path and t > 0:
-                for jj in range(n):
-                    near_d[jj], near_h[jj] = _nearest(xs[jj], ys[jj], seg_a, seg_ab, seg_inv_len2, seg_heading)
+                # only at the states a route critic reads (every point_step-th: Nav2's trajectory_point_step)
+                read = False
+                for i in range(n_c):
+                    if (codes[i] == PATH_ALIGN or codes[i] == PATH_ANGLE) and (t - 1) % np.int64(params[i, 0]) == 0:
+                        read = True
+                if read:
+                    for jj in range(n):
+                        near_d[jj], near_h[jj] = _nearest(xs[jj], ys[jj], seg_a, seg_ab, seg_inv_len2, seg_heading)
             for i in range(n_c):
                 code = codes[i]
                 w = weight[i]
