@@ -69,9 +69,10 @@ def compiled():
 # ----------------------------------------------------------------------------------------------
 
 
+# (allow_subnormal=False: an onnxruntime session made earlier in the process flushes subnormals, session.set_denormal_as_zero.)
 @SETTINGS
 @given(seed=st.integers(0, 2**31), k=st.integers(1, 40), t=st.integers(1, 25), clamped=st.booleans(),
-       theta0=st.floats(-20.0, 20.0), wheelbase=st.floats(0.05, 1.0))
+       theta0=st.floats(-20.0, 20.0, allow_subnormal=False), wheelbase=st.floats(0.05, 1.0))
 def test_the_rollout_kernel_is_the_numpy_rollout(seed, k, t, clamped, theta0, wheelbase):
     rng = np.random.default_rng(seed)
     params = BicycleParams(wheelbase_m=wheelbase, min_speed_mps=-0.5, max_speed_mps=2.5)
@@ -217,7 +218,7 @@ def _assert_same_terms(cost: TrajectoryCost, states: np.ndarray, max_near_share:
 
 @SETTINGS
 @given(seed=st.integers(0, 2**31), n_tracks=st.sampled_from([0, 1, 6]), route=st.booleans(),
-       goal_yaw=st.one_of(st.none(), st.floats(-math.pi, math.pi)), early_exit=st.booleans(),
+       goal_yaw=st.one_of(st.none(), st.floats(-math.pi, math.pi, allow_subnormal=False)), early_exit=st.booleans(),
        subset=st.lists(st.integers(0, len(ALL_CRITICS) - 1), min_size=1, max_size=8),
        power=st.sampled_from([1.0, 1.0, 2.0, 0.5]))
 def test_the_fused_cost_is_the_numpy_cost(seed, n_tracks, route, goal_yaw, early_exit, subset, power):

@@ -92,6 +92,7 @@ def test_the_robots_scan_gives_the_references_map():
         _assert_same(*_both(scan.ranges_m, scan.angles_rad, spec, sensor_pose_in_robot=mount, max_range_m=lid.max_range_m))
 
 
+# (allow_subnormal=False: an onnxruntime session made earlier in the process flushes subnormals, session.set_denormal_as_zero.)
 @SETTINGS
 @given(
     seed=st.integers(0, 2**31 - 1),
@@ -137,7 +138,7 @@ def test_points_on_cell_edges_land_in_the_references_cells():
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**31 - 1), h=st.integers(1, 60), w=st.integers(1, 60), density=st.floats(0.0, 1.0))
+@given(seed=st.integers(0, 2**31 - 1), h=st.integers(1, 60), w=st.integers(1, 60), density=st.floats(0.0, 1.0, allow_subnormal=False))
 def test_the_sdf_is_scipys_exact_edt(seed, h, w, density):
     """Any occupancy (single rows and columns, empty columns, nearly full grids) against
     :func:`cfu.grid.signed_distance` (two of scipy's exact EDTs)."""
