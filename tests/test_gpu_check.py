@@ -37,10 +37,12 @@ def _run(*args, env=None):
 
 
 def test_every_shipped_graph_is_found_with_its_interface(graphs):
-    assert {"field"} | {n for n in graphs if n.startswith("sampler")} == set(graphs)
+    # the network-only graphs (the policy field, the field table, the cells the compiled sampler reads) and the unrolled samplers
+    assert {"field", "table", "cells"} | {n for n in graphs if n.startswith("sampler")} == set(graphs)
     samplers = [g for g in graphs.values() if g.kind == "sampler"]
     assert len(samplers) >= 2 and all(g.is_sampler and g.dynamic and len(g.bins_rad) > 1 for g in samplers)
-    assert not graphs["field"].dynamic and not graphs["field"].is_sampler
+    for name in ("field", "table", "cells"):
+        assert not graphs[name].dynamic and not graphs[name].is_sampler
 
 
 def test_feeds_are_the_robots_and_fixed(gc, graphs):
