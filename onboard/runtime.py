@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import gc
 import logging
 import math
 import queue
@@ -539,6 +540,11 @@ class Runtime:
             tasks += [asyncio.create_task(c, name="background") for c in self.background]
             stop = asyncio.create_task(self.stop_event.wait(), name="stop")
             await self._warm_up()
+            # Everything built so far (the models, the compiled kernels, numba's and onnxruntime's
+            # objects: ~0.4 M) lives as long as the process: out of the collector's reach, a full
+            # collection in the loop no longer walks them (0.19 s for 430k objects here, longer than
+            # the deadman's 0.2 s with more; after it, ~0).
+            gc.freeze()
             self.notifier.ready(self.status_text())
             timeout = None if time_limit_s is None else max(0.0, time_limit_s)
             waited = [t for t in tasks if t.get_name() != "background"] + [stop]

@@ -206,7 +206,13 @@ class _Socket:
             last, cpu = now, cpu_now
 
     def run(self, *clients):
-        """Run the client functions (each in its own thread) while the loop ticks; their results."""
+        """Run the client functions (each in its own thread) while the loop ticks; their results.
+        What exists now is frozen out of the collector, as the runtime does after its warm-up: a
+        full collection of the whole test session's objects in the loop thread is not the socket's
+        work (0.33 s of loop CPU once in the whole suite)."""
+        import gc
+
+        gc.freeze()
         async def main():
             stop = asyncio.Event()
             tick = asyncio.ensure_future(self._ticker(stop))
