@@ -296,6 +296,8 @@ def run_navigation_experiment(args, model: ModelInfo | None) -> tuple[str, list[
         "skipped_maps": plan.skipped_maps,
         "task_shortfalls": plan.task_shortfalls,
     }
+    plotted: list
+    why_not: str | None
     if args.no_plots:
         plotted, why_not = [], "--no-plots"
     else:
