@@ -376,6 +376,14 @@ class TableSampler(OnnxSampler):
         return Rollouts.from_graph(steer, poses, request.speed_mps)
 
 
+def compiled_sampler_graph(folder: str | Path) -> Path | None:
+    """The graph :class:`TableSampler` samples from in ``folder`` where the compiled path runs:
+    :data:`CELLS_FILE`, else :data:`TABLE_FILE`; None without either or without the compiled path."""
+    if not jit.enabled():
+        return None
+    return next((Path(folder) / f for f in (CELLS_FILE, TABLE_FILE) if (Path(folder) / f).is_file()), None)
+
+
 def sampler_file_name(steps: int) -> str:
     """The one naming rule of the unrolled sampler graphs: ``sampler_T<steps>.onnx`` (one graph per
     horizon in steps; :func:`load_sampler` finds the shipped ones by it, ``scripts/ship_model.py``
@@ -418,8 +426,7 @@ def load_sampler(steps: int, params: BicycleParams, config: SessionConfig = Sess
             raise FileNotFoundError(f"model not found: {path}: no sampler graph for a {steps}-step horizon; {folder} has {listed}. "
                                     f"Set the horizon to one of those, point model.path at a graph, or export one with "
                                     f"`export-model CHECKPOINT --graphs sampler --steps {steps}`")
-        if jit.enabled():
-            table_path = next((folder / f for f in (CELLS_FILE, TABLE_FILE) if (folder / f).is_file()), None)
+        table_path = compiled_sampler_graph(folder)
     info = make_session(table_path or path, config)
     meta = info.metadata
     if meta is None:

@@ -72,6 +72,17 @@ def set_enabled(flag: bool) -> bool:
     return previous
 
 
+@contextmanager
+def use(flag: bool) -> Iterator[None]:
+    """The compiled path on (True) or off (False) inside the block, the previous setting after it
+    (tests and benchmarks compare both paths)."""
+    previous = set_enabled(flag)
+    try:
+        yield
+    finally:
+        set_enabled(previous)
+
+
 def describe() -> str:
     """One line for benchmarks and logs: which path runs, and numba's version and threads."""
     if not _enabled:

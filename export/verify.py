@@ -163,26 +163,20 @@ def parity(model, supervision, paths: dict[str, Path], k: int = 2048, seed: int 
             if "head" in paths:
                 st = states()
                 compare("head", HeadGraph(model)(torch.from_numpy(ref), torch.from_numpy(st)).numpy(), onnx_run("head", {"features": ref, "states": st}))
-        if "table" in paths:
-            ref = TableGraph(model)(torch.from_numpy(sdf)).numpy()
-            # Embeddings are unnormalised: the tolerance scales with their magnitude.
-            compare("table", ref, onnx_run("table", {"sdf": sdf}), atol * max(1.0, float(np.abs(ref).max())))
-            info = make_session(paths["table"], SessionConfig(providers=("CPUExecutionProvider",)))
-            assert info.metadata is not None, f"{paths['table']}: no metadata"
-            dec = json.loads(info.metadata.decoder)
-            exact = (np.array_equal(np.asarray(dec["weight"], np.float32), model.decoder.weight.numpy())
-                     and np.array_equal(np.asarray(dec["bias"], np.float32), model.decoder.bias.numpy()))
-            out["table"].update(decoder_exact=exact, ok=out["table"]["ok"] and exact)
-        if "cells" in paths:
-            ref = CellsGraph(model)(torch.from_numpy(sdf)).numpy()
-            # Features are unnormalised: the tolerance scales with their magnitude.
-            compare("cells", ref, onnx_run("cells", {"sdf": sdf}), atol * max(1.0, float(np.abs(ref).max())))
-            info = make_session(paths["cells"], SessionConfig(providers=("CPUExecutionProvider",)))
-            assert info.metadata is not None, f"{paths['cells']}: no metadata"
-            layers = json.loads(info.metadata.decoder)
-            exact = all(np.array_equal(np.asarray(layers[key], np.float32), t.numpy()) for key, t in
-                        (("weight", model.decoder.weight), ("bias", model.decoder.bias), ("table_weight", model.table_weight), ("table_bias", model.table_bias)))
-            out["cells"].update(layers_exact=exact, ok=out["cells"]["ok"] and exact)
+        # The graphs the compiled sampler reads: their output (unnormalised: the tolerance scales
+        # with its magnitude) and the layers their metadata carries for the kernel, exactly.
+        for name, graph, keys, flag in (("table", TableGraph, ("weight", "bias"), "decoder_exact"),
+                                        ("cells", CellsGraph, ("weight", "bias", "table_weight", "table_bias"), "layers_exact")):
+            if name not in paths:
+                continue
+            layers = [(key, getattr(model.decoder, key) if key in ("weight", "bias") else getattr(model, key)) for key in keys]
+            ref = graph(model)(torch.from_numpy(sdf)).numpy()
+            compare(name, ref, onnx_run(name, {"sdf": sdf}), atol * max(1.0, float(np.abs(ref).max())))
+            info = make_session(paths[name], SessionConfig(providers=("CPUExecutionProvider",)))
+            assert info.metadata is not None, f"{paths[name]}: no metadata"
+            meta = json.loads(info.metadata.decoder)
+            exact = all(np.array_equal(np.asarray(meta[key], np.float32), v.detach().numpy()) for key, v in layers)
+            out[name].update({flag: exact, "ok": out[name]["ok"] and exact})
         if "field" in paths:
             compare("field", FieldGraph(model)(torch.from_numpy(sdf)).numpy(), onnx_run("field", {"sdf": sdf}))
         if "sampler" in paths:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import math
-from contextlib import contextmanager
 from dataclasses import replace
 
 import numpy as np
@@ -49,13 +48,7 @@ ALL_CRITICS = (
 )
 
 
-@contextmanager
-def _path(flag: bool):
-    previous = jit.set_enabled(flag)
-    try:
-        yield
-    finally:
-        jit.set_enabled(previous)
+_path = jit.use
 
 
 @pytest.fixture

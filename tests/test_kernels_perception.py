@@ -8,7 +8,6 @@ in scipy's exact EDT, and the arithmetic around them is the reference's). That i
 
 from __future__ import annotations
 
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -41,13 +40,7 @@ SETTINGS = settings(max_examples=15, deadline=None, suppress_health_check=[Healt
 ROBOT_YAML = Path(__file__).resolve().parents[1] / "config" / "robot.yaml"
 
 
-@contextmanager
-def _path(flag: bool):
-    previous = jit.set_enabled(flag)
-    try:
-        yield
-    finally:
-        jit.set_enabled(previous)
+_path = jit.use
 
 
 def _both(ranges, angles, spec, **kw):

@@ -22,13 +22,10 @@ def _random_grid(seed: int, shape=(120, 160), res=0.05, fill=0.02) -> OccupancyG
 
 
 def _both(grid, pose, spec):
-    previous = jit.set_enabled(True)
-    try:
+    with jit.use(True):
         fast = simulate_scan(grid, pose, spec).ranges_m
-        jit.set_enabled(False)
+    with jit.use(False):
         ref = simulate_scan(grid, pose, spec).ranges_m
-    finally:
-        jit.set_enabled(previous)
     return fast, ref
 
 

@@ -206,15 +206,13 @@ def load_cfu_sampler(model: str | Path, params: BicycleParams, threads: int = 1,
     (the navigation sweeps): where the folder has the field table graph and the compiled path runs,
     the robot's :class:`cfu.inference.TableSampler` instead (the same network and distribution;
     only ``sample`` is used)."""
-    from .. import jit
-
     model = Path(model)
     if model.is_dir():
-        from ..inference import CELLS_FILE, TABLE_FILE, SessionConfig, TableSampler, make_session, onnx_field_sampler
+        from ..inference import SessionConfig, TableSampler, compiled_sampler_graph, make_session, onnx_field_sampler
 
         cfg = SessionConfig(providers=("CPUExecutionProvider",), intra_op_threads=threads)
-        graph = next((model / f for f in (CELLS_FILE, TABLE_FILE) if (model / f).exists()), None)
-        if fast and jit.enabled() and graph is not None:
+        graph = compiled_sampler_graph(model) if fast else None
+        if graph is not None:
             return TableSampler(make_session(graph, cfg), params, 0)
         if (model / "field.onnx").exists():
             return onnx_field_sampler(make_session(model / "field.onnx", cfg), params)
