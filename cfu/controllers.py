@@ -241,9 +241,10 @@ def warm_up(config: ControllerConfig | None = None) -> str:
     start-up, before the first cycle; returns :func:`cfu.jit.describe`'s line (logs the numpy path's
     line when the compiled path is off, and compiles nothing then)."""
     if jit.enabled():
-        from .kernels import cost, mppi, perception, rollout
+        from .kernels import cost, mppi, noise, perception, rollout
 
         perception.warm_up()  # the local map and the footprint table of every cycle
+        noise.warm_up()
         rollout.warm_up()
         cost.warm_up(config.kernel_threads if config is not None else 1)
         mppi.warm_up()

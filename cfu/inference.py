@@ -21,7 +21,7 @@ import numpy as np
 from . import jit
 from .dynamics import BicycleParams
 from .kernels.sampling import FieldTableKernel, warm_up
-from .samplers import FieldPolicy, PolicySampler, Rollouts, SampleRequest
+from .samplers import FieldPolicy, PolicySampler, Rollouts, SampleRequest, standard_normal
 
 __all__ = [
     "SessionConfig",
@@ -301,7 +301,7 @@ class OnnxSampler:
         return {
             "sdf": np.ascontiguousarray(request.local_map.sdf, dtype=F32)[None],
             "uniforms": rng.random((t, k), dtype=F32),
-            "jitter": rng.standard_normal((t, k), dtype=F32) * F32(self.jitter_std_rad),
+            "jitter": standard_normal(rng, (t, k)) * F32(self.jitter_std_rad),
             "speed": np.array([request.speed_mps], F32),
             "dt": np.array([request.dt_s], F32),
         }
@@ -372,8 +372,9 @@ class TableSampler(OnnxSampler):
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts:
         feeds = self.feeds(request, k, rng)
         source = self.info.run({"sdf": feeds["sdf"]})[0]  # the table, or the cells
-        steer, poses = self.kernel.sample(source, feeds["uniforms"], feeds["jitter"], request.speed_mps, request.dt_s)
-        return Rollouts.from_graph(steer, poses, request.speed_mps)
+        rollouts, steer_rows, pose_rows = Rollouts.step_major(k, request.steps, request.speed_mps)
+        self.kernel.sample(source, feeds["uniforms"], feeds["jitter"], request.speed_mps, request.dt_s, out=(steer_rows, pose_rows))
+        return rollouts
 
 
 def compiled_sampler_graph(folder: str | Path) -> Path | None:

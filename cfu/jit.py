@@ -22,6 +22,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
+from .memory import keep_freed_memory
+
 __all__ = ["AVAILABLE", "REASON", "enabled", "njit", "prange", "set_enabled", "describe", "threads"]
 
 log = logging.getLogger(__name__)
@@ -35,6 +37,7 @@ def _cache_dir() -> str:
 
 
 os.environ.setdefault("NUMBA_CACHE_DIR", _cache_dir())
+keep_freed_memory()  # the kernels' loops allocate the same large arrays every cycle (cfu.memory)
 
 REASON = ""
 if os.environ.get("CFU_JIT", "1").strip().lower() in ("0", "off", "false", "no"):

@@ -11,6 +11,7 @@ already on disk.
 from __future__ import annotations
 
 import argparse
+import gc
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable, Iterator
@@ -114,11 +115,16 @@ def _map(fn: Callable[[Any], Any], items: list[Any], parallel: Parallel) -> Iter
     env_backup = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     for k in env_backup:
         os.environ[k] = "1"
+    # The parent's objects (modules, maps, models: hundreds of thousands) are never garbage in a
+    # worker: frozen before the fork, no collection in a worker walks them (or touches their
+    # copy-on-write pages), which took a third of an episode's time (the ``gc.freeze`` docs' advice).
+    gc.freeze()
     try:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         with ctx.Pool(workers, maxtasksperchild=200) as pool:
             yield from pool.imap_unordered(_call, [(fn, item) for item in items], chunksize=1)
     finally:
+        gc.unfreeze()
         for k, v in env_backup.items():
             if v is None:
                 os.environ.pop(k, None)

@@ -30,6 +30,7 @@ import numpy as np
 
 from . import jit
 from .dynamics import BicycleParams, limit_steer_rate, rollout, step_fixed_speed
+from .kernels import noise as noise_kernels
 from .kernels import sampling as sampling_kernels
 from .perception import LocalMap
 from .supervision.config import SupervisionConfig
@@ -80,17 +81,25 @@ class Rollouts:
         return len(self.controls)
 
     @classmethod
+    def step_major(cls, k: int, t: int, speed_mps: float) -> tuple[Rollouts, np.ndarray, np.ndarray]:
+        """Rollouts at a constant speed (``accel = 0``) whose steering and poses are still to be
+        written: views of ``(2, T, K)`` controls and ``(4, T + 1, K)`` states, the layout
+        :func:`cfu.dynamics.rollout` returns and the costs read row by row. Returns them with the
+        step-major rows a sampler writes, ``steer (T, K)`` and ``poses (3, T + 1, K)``."""
+        controls = np.zeros((2, t, k), F32)
+        states = np.empty((4, t + 1, k), F32)
+        states[3] = speed_mps
+        return cls(controls.transpose(2, 1, 0), states.transpose(2, 1, 0)), controls[1], states[:3]
+
+    @classmethod
     def from_graph(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> Rollouts:
         """Rollouts from the sampler graph's step-major outputs, ``steer (T, K)`` and ``poses
-        (3, T + 1, K)``: views of ``(2, T, K)`` controls and ``(4, T + 1, K)`` states, the layout
-        :func:`cfu.dynamics.rollout` returns and the costs read row by row."""
+        (3, T + 1, K)`` (copied into :meth:`step_major`'s layout)."""
         t, k = steer.shape
-        controls = np.zeros((2, t, k), F32)
-        controls[1] = steer
-        states = np.empty((4, t + 1, k), F32)
-        states[:3] = poses
-        states[3] = speed_mps
-        return cls(controls.transpose(2, 1, 0), states.transpose(2, 1, 0))
+        rollouts, steer_out, poses_out = cls.step_major(k, t, speed_mps)
+        steer_out[:] = steer
+        poses_out[:] = poses
+        return rollouts
 
     @classmethod
     def from_steering(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> Rollouts:
@@ -108,6 +117,14 @@ class Sampler(Protocol):
     name: str
 
     def sample(self, request: SampleRequest, k: int, rng: np.random.Generator) -> Rollouts: ...
+
+
+def standard_normal(rng: np.random.Generator | PrefetchedNormals | PrefetchedDraws, shape: tuple) -> np.ndarray:
+    """Float32 standard normals: a generator's through :func:`cfu.kernels.noise.standard_normal`
+    (its raw words, Box-Muller, compiled), a prefetching stream's next block (drawn the same way)."""
+    if isinstance(rng, np.random.Generator):
+        return noise_kernels.standard_normal(rng, shape)
+    return rng.standard_normal(shape, dtype=F32)
 
 
 class PrefetchedNormals:
@@ -141,6 +158,8 @@ class PrefetchedNormals:
         self._thread.join(timeout=1.0)
 
     def _draw(self, shape: tuple) -> np.ndarray:
+        if self._method == "standard_normal":
+            return noise_kernels.standard_normal(self._rng, shape)
         return getattr(self._rng, self._method)(shape, dtype=F32)
 
     def _run(self) -> None:
@@ -226,7 +245,7 @@ class GaussianSampler:
     name: str = "mppi"
 
     def noise(self, k: int, t: int, rng: np.random.Generator | PrefetchedNormals) -> np.ndarray:
-        z = rng.standard_normal((k, t, 2), dtype=F32)
+        z = standard_normal(rng, (k, t, 2))
         z *= np.asarray(self.sigma, dtype=F32)
         return z
 
@@ -260,8 +279,8 @@ class NLNSampler(GaussianSampler):
 
     def noise(self, k: int, t: int, rng: np.random.Generator | PrefetchedNormals) -> np.ndarray:
         mu, s = self._ln_params
-        z = rng.standard_normal((k, t, 2), dtype=F32)
-        ln = np.exp(F32(mu) + F32(s) * rng.standard_normal((k, t, 2), dtype=F32))
+        z = standard_normal(rng, (k, t, 2))
+        ln = np.exp(F32(mu) + F32(s) * standard_normal(rng, (k, t, 2)))
         return z * ln * np.asarray(self.sigma, dtype=F32)
 
     def effective_std(self) -> np.ndarray:
@@ -287,12 +306,13 @@ class TablePolicy:
         sampling_kernels.warm_up()
 
     def steering(self, params: BicycleParams, bins: np.ndarray, speed_mps: float, dt_s: float,
-                 uniforms: np.ndarray, jitter: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`sample_steering` of this policy in the compiled kernel (the same draws)."""
+                 uniforms: np.ndarray, jitter: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`sample_steering` of this policy in the compiled kernel (the same draws; ``out``: see
+        :func:`cfu.kernels.sampling.table_steering`)."""
         disc = self.table.disc
         return sampling_kernels.table_steering(self.table._row_of, self.table._cdf, disc.cell_xy_m, disc.cell_theta_rad, disc.n_headings,
                                                disc.radius_cells, bins, params.max_steer_rad, speed_mps, dt_s, params.wheelbase_m,
-                                               uniforms, jitter)
+                                               uniforms, jitter, out)
 
     def prepare(self, local_map: LocalMap | None) -> None:  # map-independent
         pass
@@ -415,7 +435,12 @@ class PolicySampler:
         self.policy.prepare(request.local_map)
         t = request.steps
         uniforms = rng.random((k, t), dtype=F32)
-        jitter = rng.standard_normal((k, t), dtype=F32) * F32(self.jitter_std_rad)
+        jitter = standard_normal(rng, (k, t)) * F32(self.jitter_std_rad)
+        if isinstance(self.policy, TablePolicy) and jit.enabled():
+            # The kernel writes the rollouts' step-major rows: the costs read them without a copy.
+            rollouts, steer_rows, pose_rows = Rollouts.step_major(k, t, request.speed_mps)
+            self.policy.steering(self.params, self.bins, request.speed_mps, request.dt_s, uniforms, jitter, out=(steer_rows, pose_rows))
+            return rollouts
         steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter)
         return Rollouts.from_steering(steer, poses, request.speed_mps)
 

@@ -14,6 +14,11 @@ actuator:
 control:
   rate_hz: 10.0
   controller: cfu-mppi
+  # The plan in its own process, polling between plans (onboard/planproc.py): the world's fakes run
+  # in a third process, and the plan's core never idles, so the cycle measures the robot's plans
+  # (the summary compares them with the same plans replayed back to back).
+  plan_process: true
+  plan_busy_wait: true
   goal_tolerance_m: 0.3
   # The robot's map: the goal gets a route from the global planner, as on a mapped floor. Routed,
   # 16 of 16 lockstep seeds arrive (6.8-7.3 s); towards the goal alone too (6.3-7.6 s), where the

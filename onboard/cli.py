@@ -409,6 +409,29 @@ async def _first_route(runtime, navigator, goal) -> None:
     log.info("route to %s: %.1f m", goal, mission.length_m)
 
 
+def _replayed_line(run_dir: Path) -> str:
+    """The run's plans replayed back to back in this process (the benchmark of its own cycles,
+    :func:`onboard.replay.replay`'s ``timing``) against the run's compute; also into summary.json."""
+    from .replay import replay
+
+    try:
+        rep = replay(run_dir)
+    except (ValueError, OSError) as exc:
+        return f"replay of the run's plans failed: {exc}"
+    timing = rep["timing"]
+    summary = run_dir / "summary.json"
+    if summary.exists():
+        data = json.loads(summary.read_text())
+        data["replay"] = {"cycles": rep["cycles_compared"], "agreement": rep["agreement"], **timing}
+        summary.write_text(json.dumps(data, indent=1))
+    if not timing.get("replayed_planner_ms"):
+        return "replay of the run's plans: no plan to time"
+    ratio = timing["ratio_p50"]
+    return (f"the same {rep['cycles_compared']} plans replayed back to back (agreement {rep['agreement']:.2f}): planner p50 "
+            f"{timing['replayed_planner_ms']['p50']:.1f} ms; the run's planner {ratio.get('planner', math.nan):.2f}x that, "
+            f"its compute {ratio['compute']:.2f}x")
+
+
 def _sim(args, config) -> int:
     sim = config.sim
     updates: dict[str, Any] = {}
@@ -450,6 +473,8 @@ def _sim(args, config) -> int:
         print(f"budget: {b['budget']} of {b['max_budget']} at the end, lowest {b['lowest']}, {b['changes']} changes, "
               f"{b['cycles_degraded']} cycles degraded; faults {s.faults or 'none'}")
     assert result.run_dir is not None  # a simulated run writes one
+    if not args.lockstep:
+        print(_replayed_line(result.run_dir))
     figure = result.run_dir / "report.png"
     report = figure if figure.exists() else result.run_dir / "report.csv"  # no figure without matplotlib (the viz extra)
     print(f"run log {result.run_dir / 'run.mcap'}, report {report}, summary {result.run_dir / 'summary.json'}")

@@ -217,6 +217,11 @@ class ControlSection:
     # lock that the drivers and the run log hold; real time only. Faster with spare cores, slower
     # on a saturated CPU (docs/design.md).
     plan_process: bool = False
+    # With plan_process: the planner process polls for its next plan instead of sleeping in the
+    # kernel, so its core never idles between plans. On the 2-core VM a plan that followed 90 ms of
+    # sleep took 1.6x the same plan run back to back (10.9 against 6.8 ms), 7.9 ms when the 90 ms
+    # were spent polling: a halted core wakes cold. Costs one core at 100 % (docs/design.md).
+    plan_busy_wait: bool = False
     # The controllers' random stream (sampler uniforms, perturbations): a run is reproducible for it.
     seed: int = 0
 
@@ -225,6 +230,9 @@ class ControlSection:
             controller_spec(self.controller)
         except ValueError as exc:
             raise ConfigError("control.controller", str(exc)) from None
+        if self.plan_busy_wait and not self.plan_process:
+            raise ConfigError("control.plan_busy_wait", "needs control.plan_process: true (the planner's own process polls; "
+                              "the robot's process must never spin on the interpreter lock)")
 
 
 @dataclass(frozen=True)

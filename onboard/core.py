@@ -562,7 +562,8 @@ class ControlCore:
             overload_brake = f"compute overload: braking while it lasts ({done_s - self.overload.since_s:.1f} s)"
         self.counters.plans += 1
         record.update(planned=[round(result.steer_rad, 6), round(result.speed_mps, 6)], speed=inputs.speed_mps,
-                      plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3), pose=[inputs.pose.x_m, inputs.pose.y_m, inputs.pose.yaw_rad],
+                      plan_ms=round(1000 * result.seconds.get("plan", 0.0), 3),
+                      parts_ms={name: round(1000 * v, 3) for name, v in result.seconds.items() if name != "plan"}, pose=[inputs.pose.x_m, inputs.pose.y_m, inputs.pose.yaw_rad],
                       pose_stamp_s=inputs.pose.stamp_s, pose_at_scan=[inputs.at_scan.x_m, inputs.at_scan.y_m, inputs.at_scan.yaw_rad],
                       scan_stamp_s=inputs.scan.stamp_s, scan_sequence=inputs.scan.sequence, goal_local=[float(v) for v in inputs.goal_xy],
                       path_local=None if inputs.path_xy is None else np.asarray(inputs.path_xy, np.float32).tolist(), remaining_m=inputs.remaining_m,

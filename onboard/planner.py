@@ -167,17 +167,24 @@ class Planner:
 
     def compute(self, inputs) -> PlanResult:
         """Perception and the controller for one cycle's snapshot (:class:`onboard.core.CycleInputs`)."""
+        t0 = time.perf_counter()
         scan = inputs.scan
         lm = self.local_map(scan.ranges_m, scan.angles_rad, inputs.at_scan, inputs.pose)
+        t1 = time.perf_counter()
         nav = inputs.nav
         if nav is not None and nav.mode == "backup":
-            return self.backup(lm, inputs)
-        cap = None if nav is None else nav.speed_cap_mps
-        mpc = self.config.control.mpc
-        p = inputs.pose
-        moving = predict_local(getattr(inputs, "tracks", None), (p.x_m, p.y_m, p.yaw_rad), mpc.steps, mpc.dt_s, mpc.prediction)
-        return self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad, cap,
-                         inputs.goal_yaw_rad, moving)
+            result = self.backup(lm, inputs)
+        else:
+            cap = None if nav is None else nav.speed_cap_mps
+            mpc = self.config.control.mpc
+            p = inputs.pose
+            moving = predict_local(getattr(inputs, "tracks", None), (p.x_m, p.y_m, p.yaw_rad), mpc.steps, mpc.dt_s, mpc.prediction)
+            result = self.plan(lm, inputs.speed_mps, inputs.goal_xy, inputs.path_xy, inputs.budget, inputs.remaining_m, inputs.steer_rad, cap,
+                               inputs.goal_yaw_rad, moving)
+        # The planner's own time, by part (the cycle record's ``parts_ms``): what the compute cost,
+        # against which the cycle's wall time (``compute_ms``) shows the waiting.
+        result.seconds.update(local_map=t1 - t0, planner=time.perf_counter() - t0)
+        return result
 
     def backup(self, local_map: LocalMap, inputs) -> PlanResult:
         """One cycle of a recovery's backup (:func:`cfu.navigator.backup_command`): reverse along

@@ -18,6 +18,13 @@ before the robot starts, as in-process). If the child dies, each plan fails at o
 :class:`PlanProcessError` (the core brakes and, after ``safety.max_failed_cycles``, latches a
 fault) while a new child starts in the background. The lockstep simulation never uses this: it
 runs the plan in its own thread of simulated time.
+
+With ``control.plan_busy_wait`` the child polls its pipe between plans instead of sleeping in
+the kernel: a core that halted for the 90 ms between two plans wakes cold (on the 2-core VM the
+same plans took 10.9 ms p50 after a sleep, 6.8 ms back to back and 7.9 ms after polling), and the
+poll keeps it warm for the price of that core. ``cfu-onboard --sim`` runs so (``config/sim.yaml``),
+which is what lets its compute match the benchmark of its own plans (``cfu-onboard replay``'s
+``timing``).
 """
 
 from __future__ import annotations
@@ -72,8 +79,11 @@ def _serve(conn, config: RobotConfig, log_level: int) -> None:
         conn.send(("error", _picklable(exc), time.process_time()))
         return
     conn.send(("ready", session.provider if session is not None else None, time.process_time()))
+    busy_wait = config.control.plan_busy_wait
     while True:
         try:
+            while busy_wait and not conn.poll():
+                time.sleep(0)  # the interpreter lock to the prefetch threads, the core kept (control.plan_busy_wait)
             msg = conn.recv()
         except (EOFError, OSError):
             return

@@ -17,6 +17,8 @@ only for a run's first part (``exact`` in the report).
 
 from __future__ import annotations
 
+import gc
+import time
 from pathlib import Path
 
 import numpy as np
@@ -58,10 +60,13 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
         core.compute(core.warm_up_inputs(0.0))
     if warm:
         core.calibrate(0.0)
+    gc.freeze()  # as the runtime does after its warm-up (the start-up's objects are never collected)
     scans: dict[int, dict] = {}
     compared, agree, max_diff = 0, 0, 0.0
     gap = None
     decided: dict[str, int] = {}
+    replayed_ms: list[float] = []  # the planner's time per cycle here, as the cycle record's parts_ms["planner"]
+    logged_ms: dict[str, list[float]] = {"compute": [], "planner": []}
     for r in rows:
         if r["type"] == "scan":
             scans[r["sequence"]] = r
@@ -75,6 +80,7 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
                 gap = r["t"]
                 break
             ranges, angles = scan_arrays(scan)
+            t0 = time.perf_counter()
             now = StampedPose(r["pose_stamp_s"], *r["pose"])
             at_scan = StampedPose(scan["stamp_s"], *r["pose_at_scan"])
             lm = planner.local_map(ranges, angles, at_scan, now)
@@ -84,6 +90,10 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
             moving = predict_local(tracks, r["pose"], mpc.steps, mpc.dt_s, mpc.prediction)
             res = planner.plan(lm, r["speed"], np.asarray(r["goal_local"], np.float32), path_local, r.get("budget"), r.get("remaining_m"),
                                r.get("steer_last"), r.get("speed_cap"), r.get("goal_yaw_local"), moving)
+            replayed_ms.append(1000.0 * (time.perf_counter() - t0))
+            logged_ms["compute"].append(r["compute_ms"])
+            if "parts_ms" in r:
+                logged_ms["planner"].append(r["parts_ms"]["planner"])
             diff = max(abs(res.steer_rad - r["planned"][0]), abs(res.speed_mps - r["planned"][1]))
             max_diff = max(max_diff, diff)
             compared += 1
@@ -95,7 +105,21 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
     return {"cycles_compared": compared, "agreement": agree / compared if compared else 0.0, "max_abs_diff": max_diff,
             "stopped_at_missing_scan_t": gap, "largest_critic_of_chosen": decided, "log": str(path),
             "part": part, "continues": header.get("continues"), "exact": part == 0,
-            "unsafe_overrides": header.get("unsafe_overrides") or []}
+            "unsafe_overrides": header.get("unsafe_overrides") or [], "timing": _timing(replayed_ms, logged_ms)}
+
+
+def _timing(replayed_ms: list[float], logged_ms: dict[str, list[float]]) -> dict:
+    """The same plans' cost here (one process, back to back: the benchmark of this run's own
+    cycles) against the run's: its planner time (``parts_ms``) and its cycle's compute, which
+    adds the wait for the CPU and the hand-over to the planner."""
+    def pct(v: list[float]) -> dict:
+        return {"p50": round(float(np.percentile(v, 50)), 3), "p99": round(float(np.percentile(v, 99)), 3)} if v else {}
+
+    out = {"replayed_planner_ms": pct(replayed_ms), "logged_planner_ms": pct(logged_ms["planner"]), "logged_compute_ms": pct(logged_ms["compute"])}
+    if replayed_ms:
+        base = float(np.percentile(replayed_ms, 50))
+        out["ratio_p50"] = {name: round(float(np.percentile(v, 50)) / base, 3) for name, v in logged_ms.items() if v}
+    return out
 
 
 def replay_ok(report: dict) -> bool:

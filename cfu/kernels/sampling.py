@@ -123,14 +123,10 @@ def _table_loop(row_of, cdf, cell_xy, cell_theta, n_headings, radius, bins, max_
     sentinel = cdf.shape[0] - 1
     shift = n_headings // 2 - 1
     turn = speed / wheelbase
-    # The states of this step and the next, alternating (the propagation must not write its
-    # input: overlapping arrays keep the compiler from vectorising it).
-    state = np.zeros((2, 3, k), np.float32)
-    st = np.empty(k, np.float32)
     flat = np.empty(k, np.int64)
+    poses[:, 0] = 0.0
     for s in range(t):
-        now, nxt = state[s & 1], state[(s + 1) & 1]
-        xs, ys, ths = now[0], now[1], now[2]
+        xs, ys, ths = poses[0, s], poses[1, s], poses[2, s]
         for i in range(k):  # vectorised: each state's cell in the dense volume (-1: outside it)
             # PolicyTable.lookup: rint(x / cell) in float32, the heading in float64, wrapped (the
             # index of a wrapped heading is within one period of the range: a select, not a modulo).
@@ -141,25 +137,16 @@ def _table_loop(row_of, cdf, cell_xy, cell_theta, n_headings, radius, bins, max_
             ih = ih - n_headings if ih >= n_headings else ih
             inside = (ix >= 0) & (ix < side) & (iy >= 0) & (iy < side)
             flat[i] = (ix * side + iy) * n_headings + ih if inside else -1
+        st = steer[s]
         for i in range(k):
-            poses[i, s, 0] = xs[i]
-            poses[i, s, 1] = ys[i]
-            poses[i, s, 2] = ths[i]
             row = sentinel
             if flat[i] >= 0:
                 r = row_of[flat[i]]
                 if r >= 0:
                     row = r
             v = bins[_draw(cdf, row, uniforms[i, s])] + jitter[i, s]
-            v = min(max(v, -max_steer), max_steer)
-            st[i] = v
-            steer[i, s] = v
-        _propagate(st, xs, ys, ths, nxt[0], nxt[1], nxt[2], speed, dt, turn)
-    last = state[t & 1]
-    for i in range(k):
-        poses[i, t, 0] = last[0, i]
-        poses[i, t, 1] = last[1, i]
-        poses[i, t, 2] = last[2, i]
+            st[i] = min(max(v, -max_steer), max_steer)
+        _propagate(st, xs, ys, ths, poses[0, s + 1], poses[1, s + 1], poses[2, s + 1], speed, dt, turn)
 
 
 def _check_turn(speed_mps: float, dt_s: float, wheelbase_m: float, max_steer_rad: float) -> None:
@@ -179,16 +166,31 @@ def _float32_matrix(name: str, a, shape: tuple) -> np.ndarray:
     return arr
 
 
+def _outputs(out: tuple[np.ndarray, np.ndarray] | None, t: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The step-major ``steer (T, K)`` and ``poses (3, T + 1, K)`` a kernel writes: ``out``, checked, or new ones."""
+    if out is None:
+        return np.empty((t, k), F32), np.empty((3, t + 1, k), F32)
+    for name, a, shape in zip(("steer", "poses"), out, ((t, k), (3, t + 1, k))):
+        if a.shape != shape or a.dtype != F32 or not a.flags.c_contiguous:
+            raise ValueError(f"out {name} is {a.dtype} {a.shape} (contiguous: {a.flags.c_contiguous}), the kernel writes float32 {shape}")
+    return out
+
+
 def table_steering(row_of: np.ndarray, cdf: np.ndarray, cell_xy_m: float, cell_theta_rad: float, n_headings: int, radius_cells: int,
                    bins: np.ndarray, max_steer_rad: float, speed_mps: float, dt_s: float, wheelbase_m: float,
-                   uniforms: np.ndarray, jitter: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """C-Uniform steering ``(K, T)`` and poses ``(K, T + 1, 3)`` (see the module docstring).
+                   uniforms: np.ndarray, jitter: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """C-Uniform steering ``(K, T)`` and poses ``(K, T + 1, 3)`` (see the module docstring): views
+    of the step-major arrays the kernel writes, ``steer (T, K)`` and ``poses (3, T + 1, K)``.
 
     Args:
         row_of: ``(side^2 * n_headings,)`` int32 row of each cell of the dense volume (-1: none), the
             :class:`cfu.supervision.config.Discretisation`'s layout.
         cdf: ``(N + 1, A)`` float32 CDF rows, the last the uniform sentinel.
         bins: ``(A,)`` steering angles [rad]; ``uniforms``, ``jitter``: ``(K, T)``.
+        out: the step-major ``steer (T, K)`` and ``poses (3, T + 1, K)`` to write (C-contiguous
+            float32; the rows of a :meth:`cfu.samplers.Rollouts.step_major` pair, so that the costs
+            read them without a copy), or None for new ones.
     """
     a = cdf.shape[1] if np.ndim(cdf) == 2 else -1
     if a < 2 or len(bins) != a:
@@ -202,12 +204,11 @@ def table_steering(row_of: np.ndarray, cdf: np.ndarray, cell_xy_m: float, cell_t
     _check_turn(speed_mps, dt_s, wheelbase_m, max_steer_rad)
     u = _float32_matrix("uniforms", uniforms, (k, t))
     j = _float32_matrix("jitter", jitter, (k, t))
-    steer = np.empty((k, t), F32)
-    poses = np.empty((k, t + 1, 3), F32)
+    steer, poses = _outputs(out, t, k)
     _table_loop(np.ascontiguousarray(row_of, dtype=np.int32), np.ascontiguousarray(cdf, dtype=F32), F32(cell_xy_m), float(cell_theta_rad),
                 int(n_headings), int(radius_cells), np.ascontiguousarray(bins, dtype=F32), F32(max_steer_rad), F32(speed_mps), F32(dt_s),
                 F32(wheelbase_m), u, j, steer, poses)
-    return steer, poses
+    return steer.T, poses.transpose(2, 1, 0)
 
 
 #: Cephes' expf (range reduction by ln 2 in two parts, a degree-6 polynomial): within 1 ulp of
@@ -373,9 +374,11 @@ class FieldTableKernel:
         self.cache = np.empty((0, self.n_actions), F32)
         self.rows_decoded = 0  # in the last call (a measure of how much the memo saves)
 
-    def sample(self, source: np.ndarray, uniforms: np.ndarray, jitter: np.ndarray, speed_mps: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, source: np.ndarray, uniforms: np.ndarray, jitter: np.ndarray, speed_mps: float, dt_s: float,
+               out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``source``: the field table ``(rows * cols * Hb, rank)``, or with a table layer the cell
-        features ``(rows * cols, C)``."""
+        features ``(rows * cols, C)``; ``out``: the ``steer (T, K)`` and ``poses (3, T + 1, K)`` to
+        write (as :func:`table_steering`'s), or None for new ones."""
         t, k = np.shape(uniforms) if np.ndim(uniforms) == 2 else (-1, -1)
         if t < 1 or k < 1:
             raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs (T, K)")
@@ -390,8 +393,7 @@ class FieldTableKernel:
         if len(self.cache) < need:
             self.cache = np.empty((need, self.n_actions), F32)
             self.visited = np.empty(need, np.int32)
-        steer = np.empty((t, k), F32)
-        poses = np.empty((3, t + 1, k), F32)
+        steer, poses = _outputs(out, t, k)
         self.rows_decoded = _field_loop(src, self.layer_w, self.layer_b, self.weight_t, self.bias, self.geo, self.bins, self.max_steer,
                                         F32(speed_mps), F32(dt_s), self.wheelbase, u, j, self.slot, self.visited, self.cache, steer, poses)
         if self.rows_decoded < 0:
