@@ -414,10 +414,15 @@ def _replayed_line(run_dir: Path) -> str:
     :func:`onboard.replay.replay`'s ``timing``) against the run's compute; also into summary.json."""
     from .replay import replay
 
+    quiet = logging.getLogger("onboard")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)  # the replay's controller start-up lines are the run's again
     try:
         rep = replay(run_dir)
     except (ValueError, OSError) as exc:
         return f"replay of the run's plans failed: {exc}"
+    finally:
+        quiet.setLevel(level)
     timing = rep["timing"]
     summary = run_dir / "summary.json"
     if summary.exists():

@@ -34,7 +34,7 @@ WALL_AHEAD_X_M = 4.5
 WALLS = np.array([[WALL_AHEAD_X_M, -1.5, WALL_AHEAD_X_M, 1.5], [-3.0, 1.5, 9.0, 1.5], [-3.0, -1.5, 9.0, -1.5]])
 SPEED_MPS = 1.0
 DRIVE_S = 3.9  # the car ends 0.6 m before the wall (the scanner 0.4 m)
-NEAR_M = 0.6  # the scanner this near the wall: too near to turn away at the recorded speed
+NEAR_M = 0.55  # the scanner this near the wall: too near to turn away at the recorded speed (at 0.6 m a full-lock turn can still be free)
 
 
 def _ray_cast(origin, angles, walls, max_m=30.0):

@@ -66,7 +66,8 @@ def test_default_critics_are_the_papers_cost():
 
 def test_default_configuration_gives_the_recorded_cycle_outputs():
     """Commands of 5 warm-started cycles per controller, recorded before critics became parts
-    (tests/fixtures/make_controller_regression.py): the refactor changed no number."""
+    (tests/fixtures/make_controller_regression.py): the refactor changed no number. Re-recorded
+    when the normals moved to cfu.kernels.noise (a new stream for the same seed)."""
     recorded = json.loads((DATA / "controller_regression.json").read_text())
     lm = _scene()
     sup = SupervisionConfig()

@@ -71,6 +71,14 @@ def test_lockstep_run_reaches_the_goal_is_deterministic_and_replays(tmp_path):
         strict(data)
     report = replay(tmp_path / "a" / "run.mcap")
     assert report["cycles_compared"] > 20 and report["agreement"] >= 0.99
+    # Each cycle says what its planner's time went to, and the replay times the same plans.
+    planned = [r for r in rows if r["type"] == "cycle" and "planned" in r]
+    parts = planned[-1]["parts_ms"]
+    assert {"local_map", "cost_table", "init_sample", "init_cost", "mppi", "planner"} <= set(parts)
+    assert 0.0 < parts["local_map"] + parts["init_sample"] + parts["mppi"] < parts["planner"]
+    timing = report["timing"]
+    assert timing["replayed_planner_ms"]["p50"] > 0.0 and timing["logged_planner_ms"]["p50"] > 0.0
+    assert timing["ratio_p50"]["compute"] > 0.0
     # The same seed gives the same run, command for command.
     again = run_lockstep(_config(), tmp_path / "b")
     first = [r["cmd"] for r in rows if r["type"] == "cycle"]
@@ -90,14 +98,15 @@ def _goal_only(seed: int, **control):
 @pytest.mark.slow
 @pytest.mark.parametrize("guard", [False, True])
 def test_when_even_the_best_plan_collides_the_robot_stops_short_of_the_wall(guard):
-    # From (1.5, 1.5) facing the S-turn's first wall, seed 6 heads for the goal straight into it:
+    # From (1.5, 1.5) facing the S-turn's first wall, seed 10 heads for the goal straight into it:
     # MPPI alone drives the best of its colliding plans into it; the collision-ahead cap and brake
     # stop the robot first. (From the world's start pose no goal-only seed 0-15 reaches that wall
     # any more since plans that speed up drive off at the VESC's slowest speed. From here seed 0 did
-    # until plans kept to the steering rate; of seeds 0-7, 2 and 6 still do.)
+    # until plans kept to the steering rate; of seeds 0-7, 2 and 6 still did until the normals came
+    # from cfu.kernels.noise, a new stream: of seeds 0-15, only 10 does now.)
     # The navigator's recoveries off: this is the collision guard alone (a blocked car would back up).
     no_recovery = NavigatorConfig(recovery=False)
-    cfg = _goal_only(6, navigator=no_recovery, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
+    cfg = _goal_only(10, navigator=no_recovery, **({} if guard else {"collision_approach_decel_mps2": 0.0}))
     cfg = replace(cfg, sim=replace(cfg.sim, start_pose=(1.5, 1.5, 0.8)))
     sim, res = _run(cfg, 6.0)
     cycles = [r for r in res.records if r.get("collision_ahead_m") is not None]

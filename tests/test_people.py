@@ -83,15 +83,18 @@ def test_a_controller_yields_to_a_crossing_person():
     crit = DEFAULT_CRITICS + (DYNAMIC,)
     cfg = ControllerConfig(budget=1024, horizon_s=2.0, cost=CostConfig(critics=crit), vehicle=BicycleParams(min_speed_mps=0.0, max_speed_mps=1.5))
     mv = predict_local(_track(2.0, 2.0, 0.0, -1.5), (0, 0, 0), cfg.steps, 0.1)
-    accel = {}
-    for name, moving in (("ignored", None), ("predicted", mv)):
-        ctl = make_controller("mppi", cfg, seed=1)
-        for _ in range(4):
-            res = ctl.command(1.2, np.array([6.0, 0.0], F32), EMPTY, moving=moving)
-        accel[name] = res.accel_mps2
-        ctl.close()
-    assert accel["ignored"] > 0.0  # towards the goal, through where the person will be
-    assert accel["predicted"] < -0.5  # slows down to let the person pass
+    accel: dict[str, list[float]] = {"ignored": [], "predicted": []}
+    for seed in range(10):  # one MPPI cycle is one noisy weighted mean: paired over seeds
+        for name, moving in (("ignored", None), ("predicted", mv)):
+            ctl = make_controller("mppi", cfg, seed=seed)
+            for _ in range(4):
+                res = ctl.command(1.2, np.array([6.0, 0.0], F32), EMPTY, moving=moving)
+            accel[name].append(res.accel_mps2)
+            ctl.close()
+    ignored, predicted = np.array(accel["ignored"]), np.array(accel["predicted"])
+    assert (ignored > 0.0).all()  # towards the goal, through where the person will be
+    assert (predicted < ignored).all()  # with the prediction, slower on every seed
+    assert predicted.mean() < -0.3 and (predicted < 0.0).mean() >= 0.6  # most slow down to let the person pass
 
 
 def test_swept_occupancy_marks_where_people_walk_soon():

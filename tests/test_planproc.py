@@ -105,3 +105,30 @@ def test_a_failing_plan_is_the_parents_exception_and_the_child_stays(proc):
     with pytest.raises(ValueError):
         proc.compute(bad)
     assert proc.pid == pid and np.isfinite(proc.compute(_inputs(1)).steer_rad)
+
+
+def test_busy_wait_needs_the_plan_process():
+    from onboard.config import ConfigError
+
+    cfg = load_config(ROOT / "config" / "robot.yaml")
+    with pytest.raises(ConfigError, match="plan_busy_wait"):
+        replace(cfg.control, plan_process=False, plan_busy_wait=True)
+
+
+def test_a_busy_waiting_plan_process_plans_the_same_and_keeps_its_core_between_plans(proc):
+    busy = PlanProcess(_config(plan_busy_wait=True))
+    try:
+        for p in (proc, busy):
+            p.reset()
+        _same(busy.compute(_inputs(0)), proc.compute(_inputs(0)))
+        used = {}
+        for name, p in (("busy", busy), ("sleeping", proc)):
+            before = p.cpu_time_s()
+            time.sleep(1.0)  # no plan asked: the busy child polls, the other sleeps in recv
+            p.compute(_inputs(1))
+            used[name] = p.cpu_time_s() - before
+        # The busy child spent the second polling (a core's worth where one is free, at least a
+        # third of one on a loaded machine); the sleeping one only its plan.
+        assert used["busy"] > 0.3 and used["busy"] > used["sleeping"] + 0.2, used
+    finally:
+        busy.close()

@@ -7,6 +7,7 @@ import pytest
 from cfu.controllers import CONTROLLER_NAMES, ControllerConfig, make_controller, mppi_weights
 from cfu.costs import CostConfig, FootprintTable, TrajectoryCost
 from cfu.dynamics import BicycleParams, limit_steer_rate
+from cfu.kernels import noise
 from cfu.maps import GridGeometry, MapTask, OccupancyGrid, footprint_occupancy
 from cfu.navigation import EpisodeConfig, run_episode
 from cfu.perception import LocalMapSpec, build_local_map
@@ -52,7 +53,7 @@ def test_prefetched_normals_are_the_same_stream():
     pool = PrefetchedNormals(np.random.default_rng(5))
     ref = np.random.default_rng(5)
     for _ in range(4):
-        np.testing.assert_array_equal(pool.standard_normal((64, 3, 2)), ref.standard_normal((64, 3, 2), dtype=np.float32))
+        np.testing.assert_array_equal(pool.standard_normal((64, 3, 2)), noise.standard_normal(ref, (64, 3, 2)))
     pool.close()
 
 
@@ -73,7 +74,7 @@ def test_prefetched_draws_are_one_stream_per_kind_and_reproducible():
         np.testing.assert_array_equal(x, y)
     uniforms, normals = np.random.default_rng(7).spawn(2)
     np.testing.assert_array_equal(a[0], uniforms.random((64, 2), dtype=np.float32))
-    np.testing.assert_array_equal(a[1], normals.standard_normal((64, 2), dtype=np.float32))
+    np.testing.assert_array_equal(a[1], noise.standard_normal(normals, (64, 2)))
     np.testing.assert_array_equal(a[2], uniforms.random((64, 2), dtype=np.float32))
     assert 0.0 <= min(x.min() for x in a[0::2]) and max(x.max() for x in a[0::2]) < 1.0
 
@@ -82,7 +83,11 @@ def test_nln_noise_has_the_documented_moments():
     s = NLNSampler(sigma=(0.5, 0.1))
     eps = s.noise(200_000, 1, np.random.default_rng(0)).reshape(-1, 2)
     assert (np.abs(eps.mean(axis=0)) < 0.03 * s.effective_std()).all()
-    np.testing.assert_allclose(eps.std(axis=0), s.effective_std(), rtol=0.06)
+    # E|eps| = sigma E|z| E[ln] = sigma sqrt(2 / pi) ln_mean (relative standard error 0.6 % here);
+    # the sample std of a lognormal product is far noisier (4.8 %: its fourth moment is 1900x the
+    # variance squared), so it gets three of those.
+    np.testing.assert_allclose(np.abs(eps).mean(axis=0), np.array(s.sigma) * math.sqrt(2 / math.pi) * s.ln_mean, rtol=0.025)
+    np.testing.assert_allclose(eps.std(axis=0), s.effective_std(), rtol=0.15)
     assert s.effective_std()[1] == pytest.approx(0.1 * math.sqrt(5.0))
     g = GaussianSampler(sigma=(0.5, 0.1)).noise(200_000, 1, np.random.default_rng(0)).reshape(-1, 2)
     np.testing.assert_allclose(g.std(axis=0), [0.5, 0.1], rtol=0.01)
@@ -255,8 +260,11 @@ def test_a_robot_in_the_inflated_zone_steers_out_instead_of_towards_the_goal():
     cfg = ControllerConfig(budget=512, horizon_s=2.0, prefetch_noise=False)
     table = FootprintTable(lm.costmap, lm.geometry, cfg.cost.footprint)
     assert table.occupancy(np.zeros((1, 1, 3), np.float32))[0, 0] > 0.35
-    ctrl = make_controller("mppi", cfg, seed=3)
-    r = ctrl.command(0.5, np.array([2.0, -1.5], np.float32), lm)
-    assert r.collision_free_fraction > 0.0
-    assert r.critics["chosen"]["obstacle"] < 2000.0  # the executed rollout is no collision
-    assert r.steer_rad > 0.0  # left, away from the wall; not right, towards the goal
+    for seed in range(5):
+        ctrl = make_controller("mppi", cfg, seed=seed)
+        r = ctrl.command(0.5, np.array([2.0, -1.5], np.float32), lm)
+        assert r.collision_free_fraction > 0.0
+        assert r.critics["chosen"]["obstacle"] < 2000.0  # the executed rollout is no collision
+        # Left over the next half second, away from the wall; not right, towards the goal. (The
+        # first step alone is one noisy weighted mean: within +-0.03 rad of straight for some seeds.)
+        assert r.nominal[:5, 1].mean() > 0.03, seed

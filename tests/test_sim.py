@@ -32,7 +32,8 @@ def _fault_config(**sim):
     cfg = replace(cfg, sim=replace(cfg.sim, world=str(ROOT / "config" / "worlds" / "s_turn.yaml"), goal_xy_m=(3.0, 5.4), **sim))
     mpc = cfg.control.mpc
     mpc = replace(mpc, budget=1024, vehicle=replace(mpc.vehicle, max_speed_mps=1.0))
-    return replace(cfg, control=replace(cfg.control, controller="mppi", mpc=mpc))
+    # The plan in this process (the plan thread these tests hang and signal), not sim.yaml's plan process.
+    return replace(cfg, control=replace(cfg.control, controller="mppi", mpc=mpc, plan_process=False, plan_busy_wait=False))
 
 
 class _Collector:
