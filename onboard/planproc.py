@@ -82,8 +82,11 @@ def _serve(conn, config: RobotConfig, log_level: int) -> None:
     busy_wait = config.control.plan_busy_wait
     while True:
         try:
+            # control.plan_busy_wait: poll without sleeping (even a zero sleep halts the core for the
+            # timer slack); each poll is a select() that drops the interpreter lock, so the
+            # prefetch threads still get it.
             while busy_wait and not conn.poll():
-                time.sleep(0)  # the interpreter lock to the prefetch threads, the core kept (control.plan_busy_wait)
+                pass
             msg = conn.recv()
         except (EOFError, OSError):
             return

@@ -116,11 +116,11 @@ def test_busy_wait_needs_the_plan_process():
 
 
 def test_a_busy_waiting_plan_process_plans_the_same_and_keeps_its_core_between_plans(proc):
-    busy = PlanProcess(_config(plan_busy_wait=True))
+    cfg = _config(plan_busy_wait=True)
+    busy = PlanProcess(cfg)
     try:
-        for p in (proc, busy):
-            p.reset()
-        _same(busy.compute(_inputs(0)), proc.compute(_inputs(0)))
+        here = Planner(cfg, build_controller(cfg)[0])  # fresh, as the child: the same stream
+        _same(busy.compute(_inputs(0)), here.compute(_inputs(0)))
         used = {}
         for name, p in (("busy", busy), ("sleeping", proc)):
             before = p.cpu_time_s()
