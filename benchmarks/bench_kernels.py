@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     free = FootprintTable(np.zeros_like(lm.costmap), lm.geometry, CostConfig().footprint)
     scenes = {"robot critics, open space (no early exit)": (ROBOT, {"table": free}),
               "robot critics, no tracks": (ROBOT, {}), "robot critics, 8 tracks": (ROBOT, {"moving": moving}),
-              "route critics, 8 tracks": (ROUTE, {"moving": moving, "path_xy": path})}
+              "route critics, 8 tracks": (ROUTE, {"moving": moving, "path_xy": path}),
+              "route critics, 8 tracks, open space (no early exit)": (ROUTE, {"moving": moving, "path_xy": path, "table": free})}
     for label, (critics, kw) in scenes.items():
         cfg = CostConfig(critics=critics, goal_tolerance_m=0.3)
         ctrl = make_controller("mppi", ControllerConfig(cost=cfg, prefetch_noise=False), seed=0)

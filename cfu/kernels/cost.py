@@ -112,51 +112,64 @@ def _occupancy(x, y, c, s, table, geo, discs):  # pragma: no cover - compiled
 
 
 @jit.njit(inline="always", error_model="numpy")
-def _gap(t, x, y, c, s, discs, tracks, radii, disc_radius, reach):  # pragma: no cover - compiled
-    """The smallest gap [m] from the footprint to a predicted disc at step ``t``; inf where every
-    disc is beyond ``reach`` of the pose (those cannot be within the margin: the reference skips
-    them too, and a gap beyond the margin scores as inf does)."""
-    best = np.float32(np.inf)
+def _gap_block(t, xs, ys, cs, sn, n, discs, tracks, radii, disc_radius, reach, out):  # pragma: no cover - compiled
+    """The smallest gap [m] from the footprint to a predicted disc at step ``t`` of ``n`` states;
+    inf where every disc is beyond ``reach`` of the pose (those cannot be within the margin: the
+    reference skips them too, and a gap beyond the margin scores as inf does). Track by track and
+    disc by disc, so that the loop over the states vectorises."""
+    for jj in range(n):
+        out[jj] = np.float32(np.inf)
     for m in range(tracks.shape[0]):
         cx = tracks[m, t, 0]
         cy = tracks[m, t, 1]
         r = radii[m, t]
-        dx = x - cx
-        dy = y - cy
         lim = reach + r
-        if dx * dx + dy * dy > lim * lim:
-            continue
+        lim2 = lim * lim
         for d in range(discs.shape[0]):
             bx = discs[d, 0]
             by = discs[d, 1]
-            px = x + bx * c - by * s
-            py = y + bx * s + by * c
-            g = np.float32(math.hypot(px - cx, py - cy)) - r
-            if g < best:
-                best = g
-    return best - disc_radius
+            for jj in range(n):
+                x = xs[jj]
+                y = ys[jj]
+                dx = x - cx
+                dy = y - cy
+                px = x + bx * cs[jj] - by * sn[jj] - cx
+                py = y + bx * sn[jj] + by * cs[jj] - cy
+                g = np.float32(math.sqrt(px * px + py * py)) - r
+                g = g if dx * dx + dy * dy <= lim2 else np.float32(np.inf)
+                out[jj] = min(out[jj], g)
+    for jj in range(n):
+        out[jj] = out[jj] - disc_radius
 
 
 @jit.njit(inline="always", error_model="numpy")
-def _nearest(x, y, seg_a, seg_ab, seg_inv_len2, seg_heading):  # pragma: no cover - compiled
-    """Distance to the route and its heading at the nearest point (``cfu.critics._nearest_on_path``:
-    the first of equally near segments)."""
-    best = np.float32(np.inf)
-    heading = np.float32(0.0)
+def _nearest_block(xs, ys, n, seg_a, seg_ab, seg_inv_len2, seg_heading, best, dist, heading):  # pragma: no cover - compiled
+    """Distance to the route and its heading at the nearest point of ``n`` states
+    (``cfu.critics._nearest_on_path``: the first of equally near segments), segment by segment, so
+    that the loop over the states vectorises (a state's arithmetic is the same, in the same order)."""
+    for jj in range(n):
+        best[jj] = np.float32(np.inf)
+        heading[jj] = np.float32(0.0)
     for j in range(seg_a.shape[0]):
+        ax = seg_a[j, 0]
+        ay = seg_a[j, 1]
         bx = seg_ab[j, 0]
         by = seg_ab[j, 1]
-        rx = x - seg_a[j, 0]
-        ry = y - seg_a[j, 1]
-        u = (rx * bx + ry * by) * seg_inv_len2[j]
-        u = min(max(u, np.float32(0.0)), np.float32(1.0))
-        rx = rx - u * bx
-        ry = ry - u * by
-        d2 = rx * rx + ry * ry
-        if d2 < best:
-            best = d2
-            heading = seg_heading[j]
-    return np.float32(math.sqrt(best)), heading
+        il = seg_inv_len2[j]
+        hd = seg_heading[j]
+        for jj in range(n):
+            rx = xs[jj] - ax
+            ry = ys[jj] - ay
+            u = (rx * bx + ry * by) * il
+            u = min(max(u, np.float32(0.0)), np.float32(1.0))
+            rx = rx - u * bx
+            ry = ry - u * by
+            d2 = rx * rx + ry * ry
+            closer = d2 < best[jj]
+            best[jj] = d2 if closer else best[jj]
+            heading[jj] = hd if closer else heading[jj]
+    for jj in range(n):
+        dist[jj] = np.float32(math.sqrt(best[jj]))
 
 
 @jit.njit(inline="always", error_model="numpy")
@@ -218,6 +231,7 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
         gap0 = np.full(BLOCK, np.inf, np.float32)
         near_d = np.zeros(BLOCK, np.float32)
         near_h = np.zeros(BLOCK, np.float32)
+        near_d2 = np.empty(BLOCK, np.float32)
         raw = np.empty(BLOCK, np.float32)
         stop = stop_at[lo:hi]
         stop[:] = t1
@@ -246,8 +260,7 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
                 if t == 0:
                     occ0[:] = occ
             if need_gap:
-                for jj in range(n):
-                    gap[jj] = _gap(t, xs[jj], ys[jj], cs[jj], sn[jj], discs, tracks, radii, disc_radius, reach)
+                _gap_block(t, xs, ys, cs, sn, n, discs, tracks, radii, disc_radius, reach, gap)
                 if t == 0:
                     gap0[:] = gap
             if need_path and t > 0:
@@ -257,8 +270,7 @@ def _evaluate(states, codes, weight, power, params, goal, goal_tol2, table, geo,
                     if (codes[i] == PATH_ALIGN or codes[i] == PATH_ANGLE) and (t - 1) % np.int64(params[i, 0]) == 0:
                         read = True
                 if read:
-                    for jj in range(n):
-                        near_d[jj], near_h[jj] = _nearest(xs[jj], ys[jj], seg_a, seg_ab, seg_inv_len2, seg_heading)
+                    _nearest_block(xs, ys, n, seg_a, seg_ab, seg_inv_len2, seg_heading, near_d2, near_d, near_h)
             for i in range(n_c):
                 code = codes[i]
                 w = weight[i]
