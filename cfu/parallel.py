@@ -116,8 +116,9 @@ def _map(fn: Callable[[Any], Any], items: list[Any], parallel: Parallel) -> Iter
     for k in env_backup:
         os.environ[k] = "1"
     # The parent's objects (modules, maps, models: hundreds of thousands) are never garbage in a
-    # worker: frozen before the fork, no collection in a worker walks them (or touches their
-    # copy-on-write pages), which took a third of an episode's time (the ``gc.freeze`` docs' advice).
+    # worker: frozen before the fork, no collection in a worker walks them or touches their
+    # copy-on-write pages (the ``gc.freeze`` docs' advice; a process that had not frozen them spent
+    # 3 ms of a 7.8 ms CFU-MPPI cycle in collections).
     gc.freeze()
     try:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")

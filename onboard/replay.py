@@ -54,13 +54,21 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
     part = int(header.get("part") or 0)
     controller, _ = build_controller(config)
     core = ControlCore(config, controller)
-    planner = core.planner
     warm = next((r for r in rows if r["type"] == "warmup"), None)
     for _ in range(warm["plans"] if warm else 0):  # the run's warm-up plans drew random numbers too
         core.compute(core.warm_up_inputs(0.0))
     if warm:
         core.calibrate(0.0)
-    gc.freeze()  # as the runtime does after its warm-up (the start-up's objects are never collected)
+    gc.freeze()  # as the runtime does after its warm-up (the start-up's objects are never collected): the same cost per plan
+    try:
+        return _replay_rows(rows, path, header, config, part, core, atol)
+    finally:
+        gc.unfreeze()  # the caller's objects are its own business again
+
+
+def _replay_rows(rows: list[dict], path: Path, header: dict, config: RobotConfig, part: int, core: ControlCore, atol: float) -> dict:
+    """:func:`replay`'s loop over the logged cycles, with the controller built and warmed up."""
+    planner = core.planner
     scans: dict[int, dict] = {}
     compared, agree, max_diff = 0, 0, 0.0
     gap = None

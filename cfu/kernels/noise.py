@@ -5,8 +5,9 @@ normals of one MPPI cycle, 14 % of a navigation episode's time). :func:`standard
 the same distribution from the generator's raw 64-bit words instead: each word gives two 24-bit
 uniforms, ``u1`` in (0, 1) and ``u2`` in [0, 1), and the Box-Muller pair ``sqrt(-2 ln u1) (cos,
 sin)(2 pi u2)``, in float32. The compiled loop (Cephes' ``logf`` and the sampling kernels'
-``sincos``, polynomials the compiler vectorises) runs at ~1 ns a normal; with the raw words
-(~1.5 ns a pair) a cycle's normals cost ~0.2 ms.
+``sincos``, polynomials the compiler vectorises) takes 0.13 ms for those 81,920 normals and the
+generator 0.12 ms for their 40,960 raw words: 0.24 ms a cycle (with :mod:`cfu.memory`'s reused
+pages; 1.08 ms into fresh ones).
 
 The stream is the generator's own (a seed gives the same normals on every run), the same on the
 compiled and the numpy path: :func:`standard_normal_numpy` is the reference (numpy's float32
@@ -112,20 +113,6 @@ def standard_normal(rng: np.random.Generator, shape, dtype=F32) -> np.ndarray:
     out = np.empty(2 * len(words), F32)
     _normals(words, np.empty(len(words), np.int32), out)
     return out[:n].reshape(shape)
-
-
-class Normals:
-    """A :class:`numpy.random.Generator` whose ``standard_normal`` is :func:`standard_normal`
-    (``random`` and everything else are the generator's own): what the samplers draw from."""
-
-    def __init__(self, rng: np.random.Generator):
-        self.rng = rng
-
-    def standard_normal(self, shape, dtype=F32) -> np.ndarray:
-        return standard_normal(self.rng, shape, dtype)
-
-    def __getattr__(self, name):
-        return getattr(self.rng, name)
 
 
 def warm_up() -> None:
