@@ -12,15 +12,22 @@ reused ones (:mod:`cfu.kernels.noise`, AMD EPYC, 2 cores, a VM where a page faul
 the next cycle: the process keeps its peak heap (a few hundred MiB here) instead of returning it.
 :mod:`cfu.jit` applies it on import (every process that runs the kernels); ``CFU_MALLOC_TUNE=0``
 leaves the allocator as it is. A no-op where the C library is not glibc.
+
+:func:`collector_frozen` keeps the objects alive at its start out of the garbage collector's
+reach for a block of work that never frees them (an evaluation pool's forked workers, a replay's
+plans), so no collection in it walks them again.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
-__all__ = ["keep_freed_memory", "MMAP_THRESHOLD", "TRIM_THRESHOLD"]
+__all__ = ["keep_freed_memory", "collector_frozen", "MMAP_THRESHOLD", "TRIM_THRESHOLD"]
 
 #: Blocks below this come from the heap (reused when freed): 64 MiB, above any array of a cycle.
 MMAP_THRESHOLD = 64 << 20
@@ -49,3 +56,15 @@ def keep_freed_memory() -> bool:
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     _applied = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     return _applied
+
+
+@contextmanager
+def collector_frozen() -> Iterator[None]:
+    """Inside the block, every object alive at its start is out of the collector's reach
+    (``gc.freeze``: a collection walks only what the block creates); after it, back in
+    (``gc.unfreeze``: the caller's garbage is collected again)."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()

@@ -11,7 +11,6 @@ already on disk.
 from __future__ import annotations
 
 import argparse
-import gc
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Iterable, Iterator
@@ -19,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import UserError
+from .memory import collector_frozen
 
 __all__ = ["Parallel", "BACKENDS", "map_unordered", "default_workers"]
 
@@ -119,13 +119,11 @@ def _map(fn: Callable[[Any], Any], items: list[Any], parallel: Parallel) -> Iter
     # worker: frozen before the fork, no collection in a worker walks them or touches their
     # copy-on-write pages (the ``gc.freeze`` docs' advice; a process that had not frozen them spent
     # 3 ms of a 7.8 ms CFU-MPPI cycle in collections).
-    gc.freeze()
     try:
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with ctx.Pool(workers, maxtasksperchild=200) as pool:
+        with collector_frozen(), ctx.Pool(workers, maxtasksperchild=200) as pool:
             yield from pool.imap_unordered(_call, [(fn, item) for item in items], chunksize=1)
     finally:
-        gc.unfreeze()
         for k, v in env_backup.items():
             if v is None:
                 os.environ.pop(k, None)

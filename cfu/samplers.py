@@ -101,17 +101,6 @@ class Rollouts:
         poses_out[:] = poses
         return rollouts
 
-    @classmethod
-    def from_steering(cls, steer: np.ndarray, poses: np.ndarray, speed_mps: float) -> Rollouts:
-        """Rollouts of steering sequences ``(K, T)`` driven at a constant speed (``accel = 0``)."""
-        k, t = steer.shape
-        controls = np.zeros((k, t, 2), F32)
-        controls[..., 1] = steer
-        states = np.empty((k, t + 1, 4), F32)
-        states[..., :3] = poses
-        states[..., 3] = speed_mps
-        return cls(controls, states)
-
 
 class Sampler(Protocol):
     name: str
@@ -133,10 +122,9 @@ class PrefetchedNormals:
     ``standard_normal(shape)`` returns the next block of its own generator's stream (the same
     values, in the same order, as drawing them when asked) and starts drawing the next block of
     that shape while the caller rolls out and scores the current one. The generator is used by
-    nothing else, so results stay reproducible; numpy releases the GIL while it fills the array.
+    nothing else, so results stay reproducible; the draws (:func:`cfu.kernels.noise.standard_normal`)
+    release the GIL while they fill the array.
     """
-
-    _method = "standard_normal"
 
     def __init__(self, rng: np.random.Generator):
         import threading
@@ -158,9 +146,7 @@ class PrefetchedNormals:
         self._thread.join(timeout=1.0)
 
     def _draw(self, shape: tuple) -> np.ndarray:
-        if self._method == "standard_normal":
-            return noise_kernels.standard_normal(self._rng, shape)
-        return getattr(self._rng, self._method)(shape, dtype=F32)
+        return noise_kernels.standard_normal(self._rng, shape)
 
     def _run(self) -> None:
         while True:
@@ -199,7 +185,8 @@ class PrefetchedNormals:
 
 
 class _PrefetchedUniforms(PrefetchedNormals):
-    _method = "random"
+    def _draw(self, shape: tuple) -> np.ndarray:
+        return self._rng.random(shape, dtype=F32)
 
     def random(self, shape, dtype=F32) -> np.ndarray:
         return self._take(shape).astype(dtype, copy=False)
@@ -398,6 +385,7 @@ def sample_steering(
     bins: np.ndarray,
     uniforms: np.ndarray,
     jitter: np.ndarray,
+    out: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Draw steering sequences ``(K, T)`` and poses ``(K, T + 1, 3)`` from a policy.
 
@@ -405,11 +393,13 @@ def sample_steering(
     added to the drawn bin before clamping. Fixed ``uniforms`` give the same samples on every
     backend (numpy here, onnxruntime or TensorRT for the exported graph, the compiled kernel for a
     :class:`TablePolicy` when :func:`cfu.jit.enabled`: the loop below is its reference).
+    ``out``: the step-major ``steer (T, K)`` and ``poses (3, T + 1, K)`` to write (a
+    :meth:`Rollouts.step_major` pair); the results are then views of them.
     """
     if isinstance(policy, TablePolicy) and jit.enabled():
         if np.shape(uniforms) != (k, steps):
             raise ValueError(f"uniforms has shape {np.shape(uniforms)}, the sampler needs {(k, steps)}")
-        return policy.steering(params, bins, speed_mps, dt_s, uniforms, jitter)
+        return policy.steering(params, bins, speed_mps, dt_s, uniforms, jitter, out)
     poses = np.zeros((k, steps + 1, 3), dtype=F32)
     steer = np.empty((k, steps), dtype=F32)
     a = len(bins) - 1
@@ -418,7 +408,11 @@ def sample_steering(
         idx = np.minimum((cdf < uniforms[:, t : t + 1]).sum(axis=1), a)
         steer[:, t] = np.clip(bins[idx] + jitter[:, t], -params.max_steer_rad, params.max_steer_rad)
         poses[:, t + 1] = step_fixed_speed(poses[:, t], steer[:, t], speed_mps, dt_s, params.wheelbase_m)
-    return steer, poses
+    if out is None:
+        return steer, poses
+    out[0][:] = steer.T
+    out[1][:] = poses.transpose(2, 1, 0)
+    return out[0].T, out[1].transpose(2, 1, 0)
 
 
 @dataclass
@@ -436,13 +430,10 @@ class PolicySampler:
         t = request.steps
         uniforms = rng.random((k, t), dtype=F32)
         jitter = standard_normal(rng, (k, t)) * F32(self.jitter_std_rad)
-        if isinstance(self.policy, TablePolicy) and jit.enabled():
-            # The kernel writes the rollouts' step-major rows: the costs read them without a copy.
-            rollouts, steer_rows, pose_rows = Rollouts.step_major(k, t, request.speed_mps)
-            self.policy.steering(self.params, self.bins, request.speed_mps, request.dt_s, uniforms, jitter, out=(steer_rows, pose_rows))
-            return rollouts
-        steer, poses = sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter)
-        return Rollouts.from_steering(steer, poses, request.speed_mps)
+        # Written into the rollouts' step-major rows (the compiled kernel directly): the costs read them without a copy.
+        rollouts, steer_rows, pose_rows = Rollouts.step_major(k, t, request.speed_mps)
+        sample_steering(self.policy, k, t, request.speed_mps, request.dt_s, self.params, self.bins, uniforms, jitter, out=(steer_rows, pose_rows))
+        return rollouts
 
 
 def cuniform_sampler(vehicle: BicycleParams, supervision: SupervisionConfig | None = None, cache_dir=None) -> PolicySampler:

@@ -17,13 +17,13 @@ only for a run's first part (``exact`` in the report).
 
 from __future__ import annotations
 
-import gc
 import time
 from pathlib import Path
 
 import numpy as np
 
 from cfu.configuration import from_mapping
+from cfu.memory import collector_frozen
 from cfu.moving import predict_local
 
 from .config import RobotConfig
@@ -59,11 +59,8 @@ def replay(path: str | Path, atol: float = 1e-5) -> dict:
         core.compute(core.warm_up_inputs(0.0))
     if warm:
         core.calibrate(0.0)
-    gc.freeze()  # as the runtime does after its warm-up (the start-up's objects are never collected): the same cost per plan
-    try:
+    with collector_frozen():  # as the runtime after its warm-up (gc.freeze): the same cost per plan
         return _replay_rows(rows, path, header, config, part, core, atol)
-    finally:
-        gc.unfreeze()  # the caller's objects are its own business again
 
 
 def _replay_rows(rows: list[dict], path: Path, header: dict, config: RobotConfig, part: int, core: ControlCore, atol: float) -> dict:
