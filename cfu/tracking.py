@@ -39,8 +39,14 @@ limit. One update is:
    are predicted to the scan's stamp, those not seen for more than ``delete_after_s`` deleted,
    and the detections assigned to tracks by :func:`scipy.optimize.linear_sum_assignment`
    minimising the negative log-likelihood ``d^2 / S + 2 ln S`` over the pairs within the gate.
-   **The gate is in metres**: a detection farther than ``gate_m`` from a track's predicted
-   position is never that track's. A detection no track takes starts a track. A track is
+   **The gate is in metres and in standard deviations**: a detection farther than ``gate_m``
+   from a track's predicted position, or more than ``gate_sigma`` of the innovation's standard
+   deviations (``d^2 / S > gate_sigma^2``), is never that track's: a well-tracked person does
+   not jump 0.8 m against its own velocity in a scan, however near another person's return is
+   (in a crowd, the track of a person walking through a standing robot, unseen from inside,
+   would otherwise take the next person's return and its velocity with it). A track not
+   seen for a while has a wider gate (its covariance grew). A detection no track takes starts
+   a track. A track is
    confirmed after ``confirm_hits`` detections; faster than ``max_speed_mps`` it is no person
    (a wrong association) and is re-initialised at its detection.
 5. **Moving.** A confirmed track becomes moving at ``min_moving_speed_mps`` and stops being
@@ -100,6 +106,7 @@ class TrackerConfig:
     static_tau_s: float = field(default=2.0, metadata={"range": (0.01, 600.0)})
     static_threshold: float = field(default=0.5, metadata={"range": (0.01, 1.0)})
     gate_m: float = field(default=1.0, metadata={"range": (0.01, 20.0)})
+    gate_sigma: float = field(default=4.0, metadata={"range": (0.5, 100.0)})  # innovation gate [std]: 4 = chi2(2) 99.97 %
     confirm_hits: int = field(default=3, metadata={"range": (1, 1000)})
     delete_after_s: float = field(default=0.6, metadata={"range": (0.0, 60.0)})
     accel_std_mps2: float = field(default=2.0, metadata={"range": (0.0, 100.0)})
@@ -390,7 +397,7 @@ class Tracker:
             d2 = ((self._x[:, None, :2] - z[None, :, :]) ** 2).sum(axis=2)
             s = self._p[:, 0] + r2
             cost = d2 / s[:, None] + 2.0 * np.log(s)[:, None]
-            gated = d2 <= c.gate_m**2
+            gated = (d2 <= c.gate_m**2) & (d2 <= c.gate_sigma**2 * s[:, None])
             cost = np.where(gated, cost, _INFEASIBLE)
             rows, cols = linear_sum_assignment(cost)
             ok = gated[rows, cols]

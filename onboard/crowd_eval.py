@@ -144,6 +144,35 @@ def _blind(cfg: CrowdEvalConfig, task, crowd, footprint, rate_hz: float = 100.0)
     return outcome, t, path, monitor, stopped, np.array(traj)
 
 
+def standing_blocked(cfg: CrowdEvalConfig, task, crowd, separation, footprint, rate_hz: float = 100.0, settle_s: float = 5.0,
+                     duration_s: float = 60.0) -> float:
+    """How much of the time a robot standing at the crossing's midpoint, facing the goal, would
+    be held by the speed and separation monitor (``separation``, the configuration's) if it knew
+    every person exactly (true positions and velocities, radii): a bound on how much of a
+    crossing any passively safe robot can spend moving, from the crowd alone. People pass the
+    standing robot (reactive ones avoid it); the first ``settle_s`` of ``duration_s`` (at most the
+    time limit) are left out."""
+    from .separation import SeparationMonitor
+
+    pose = (0.5 * (task.start[0] + task.goal[0]), 0.5 * (task.start[1] + task.goal[1]), task.start[2])
+    monitor = SeparationMonitor(separation, footprint)
+    dt = 1.0 / rate_hz
+    every = max(1, int(round(0.1 * rate_hz)))  # one check a control period
+    held = checks = 0
+    t, step = 0.0, 0
+    while t < min(duration_s, cfg.time_limit_s):
+        crowd.step(t, dt, RobotState(pose, 0.0, footprint))
+        t += dt
+        step += 1
+        if step % every or t < settle_s:
+            continue
+        r = crowd.radii
+        tracks = np.column_stack([crowd.positions, crowd.velocities, np.zeros(len(r)), np.zeros(len(r)), r])
+        held += monitor.limit(t, pose, tracks, 0.1, at_rest=True).stop
+        checks += 1
+    return held / max(checks, 1)
+
+
 def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
     """One crossing for one controller and variant: its row (and, for contacts, plot data)."""
     task = crossing_task(int(item["seed"]), density_per_m2=cfg.density_per_m2, reactive=bool(item["reactive"]))
@@ -154,7 +183,9 @@ def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
     if item["controller"] == BLIND:
         outcome, t_end, path, monitor, stopped, traj = _blind(cfg, task, crowd, FootprintSpec())
         people = {**monitor.to_dict(), "stopped_s": round(stopped, 3)}
-        extra = {}
+        rc = _robot_config(cfg, {**item, "controller": "cfu-mppi", "variant": "people"}, task)
+        extra = {"standing_blocked": round(standing_blocked(cfg, task, make_crowd(task.crowd, task.grid), rc.safety.separation,
+                                                            rc.control.mpc.cost.footprint), 4)}
     else:
         rc = _robot_config(cfg, item, task)
         controller, _ = build_controller(rc)
@@ -294,6 +325,8 @@ def _median(values) -> float | None:
 
 
 DENSITY_BINS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
+#: Arrivals counted within each of these times (those within every episode's time limit).
+ARRIVAL_TIMES_S = (30, 60, 90, 120, 180, 300)
 
 
 def _by_density(rows: list[dict]) -> list[dict]:
@@ -302,8 +335,10 @@ def _by_density(rows: list[dict]) -> list[dict]:
     for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:]):
         rs = [r for r in rows if lo <= r["density_per_m2"] < hi or (hi == DENSITY_BINS[-1] and r["density_per_m2"] == hi)]
         if rs:
+            held = [r["standing_blocked"] for r in rs if r.get("standing_blocked") is not None]
             out.append({"density": f"{lo:.2f}-{hi:.2f}", "n": len(rs), "arrived": sum(r["arrived"] for r in rs),
-                        "contacts_moving": sum(r["contacts_moving"] for r in rs)})
+                        "contacts_moving": sum(r["contacts_moving"] for r in rs),
+                        "standing_blocked_mean": float(np.mean(held)) if held else None})
     return out
 
 
@@ -326,6 +361,8 @@ def crowd_summary(rows: list[dict]) -> dict:
             "min_gap_m_median": _median(r["min_gap_m"] for r in rs), "min_gap_m_min": min((r["min_gap_m"] for r in rs if r["min_gap_m"] is not None), default=None),
             "stopped_s_median": _median(r["stopped_s"] for r in rs), "time_to_goal_s_median": _median(r["time_to_goal_s"] for r in rs),
             "arrived_within_60s": sum(r["arrived"] and r["time_s"] <= 60.0 for r in rs),
+            "arrived_by_s": {str(t): sum(r["arrived"] and r["time_s"] <= t for r in rs) for t in ARRIVAL_TIMES_S
+                             if all(t <= r.get("time_limit_s", math.inf) + 1e-9 for r in rs)},
             "outcomes": {o: sum(r["outcome"] == o for r in rs) for o in sorted({r["outcome"] for r in rs})},
             "by_density": _by_density(rs),
         })
@@ -366,6 +403,24 @@ def crowd_table(summary: dict) -> str:
         cells = {b["density"]: f"{b['arrived']}/{b['n']} ({b['contacts_moving']})" for b in g.get("by_density", [])}
         lines.append(f"| {'reactive' if g['reactive'] else 'non-reactive'} | {g['controller']} | {g['variant']} | "
                      + " | ".join(cells.get(f"{lo:.2f}-{hi:.2f}", "-") for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:])) + " |")
+    times = sorted({int(t) for g in summary["groups"] for t in g.get("arrived_by_s", {})})
+    if times:
+        lines += ["", "Arrived within a time [s] (of the crossings):", "",
+                  "| people | controller | variant | " + " | ".join(f"{t} s" for t in times) + " |", "|---|---|---|" + "---|" * len(times)]
+        for g in summary["groups"]:
+            by = g.get("arrived_by_s", {})
+            lines.append(f"| {'reactive' if g['reactive'] else 'non-reactive'} | {g['controller']} | {g['variant']} | "
+                         + " | ".join(str(by[str(t)]) if str(t) in by else "-" for t in times) + " |")
+    held = [(g, {b["density"]: b["standing_blocked_mean"] for b in g.get("by_density", []) if b.get("standing_blocked_mean") is not None})
+            for g in summary["groups"] if g["controller"] == BLIND]
+    if any(h for _, h in held):
+        lines += ["", "A robot standing at the crossing's midpoint, people known exactly: the share of the time the speed and separation "
+                  "monitor holds it (what any passively safe robot must spend waiting there):", "",
+                  "| people | " + " | ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:])) + " |",
+                  "|---|" + "---|" * (len(DENSITY_BINS) - 1)]
+        for g, h in held:
+            lines.append(f"| {'reactive' if g['reactive'] else 'non-reactive'} | "
+                         + " | ".join(f"{100 * h[k]:.0f} %" if k in h else "-" for k in (f"{lo:.2f}-{hi:.2f}" for lo, hi in zip(DENSITY_BINS[:-1], DENSITY_BINS[1:]))) + " |")
     lines += ["", "Paired on the same crossings (sign test, two-sided):", "",
               "| people | a | b | n | arrived a / b | only a / only b | p | no moving contact a / b | p |", "|---|---|---|---|---|---|---|---|---|"]
     for p in summary["pairs"]:

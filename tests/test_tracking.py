@@ -227,6 +227,34 @@ def test_occluded_for_0_4_s_keeps_its_track_gone_longer_is_deleted():
     assert tr.counters["deletions"] == 1
 
 
+@pytest.mark.parametrize("gate_sigma", [4.0, 100.0])
+def test_a_track_unseen_for_a_scan_does_not_take_another_persons_return(gate_sigma):
+    """A crowd walks through a standing robot: person A (walking -y at 1 m/s) is unseen for a
+    scan, and person B, walking -y 0.8 m behind it, is within the metre gate of A's track. A's
+    track must not take B's return (it would have A's position jump back against its velocity and
+    its velocity swing towards +y, a person walking away where one walks at the robot): B starts
+    its own, still unsettled, track and A's coasts. Without the innovation gate it does not."""
+    walls = room_walls()
+    tr = Tracker(TrackerConfig(gate_sigma=gate_sigma))
+
+    def a(t):
+        return (4.0, 2.0 - 1.0 * t, 0.25)
+
+    list(run(tr, lambda t: ((0.0, 0.0), [a(t)], walls), 0.0, 1.5))
+    (first,) = confirmed_moving(tr)
+    b = lambda t: (4.0, 2.8 - 1.0 * t, 0.25)  # noqa: E731  B appears 0.8 m behind A, A unseen
+    list(run(tr, lambda t: ((0.0, 0.0), [b(t)], walls), 1.5, 1.6))
+    ids = {x.id: x for x in tr.tracks}
+    if gate_sigma > 50.0:
+        assert list(ids) == [first.id]  # the swap: A's track took B's return
+        assert ids[first.id].state[3] > -0.6  # and its velocity swung from -1 m/s towards +y
+        return
+    assert first.id in ids and len(ids) == 2
+    assert ids[first.id].state[3] == pytest.approx(-1.0, abs=0.15)  # A coasts at its velocity
+    newer = next(x for i, x in ids.items() if i != first.id)
+    assert np.sqrt(newer.covariance[2, 2]) > 0.6  # B: a velocity not known yet (the safety layer takes 1.6 m/s)
+
+
 @pytest.mark.parametrize("start_s", [1.0, 3.0])
 def test_a_standing_person_is_not_moving_and_is_as_soon_as_it_walks(start_s):
     """Standing 1 s, it is a standing track that starts moving; standing 3 s (past the memory's
