@@ -105,8 +105,9 @@ class TrackerConfig:
     static_window_m: float = field(default=32.0, metadata={"range": (1.0, 500.0)})
     static_tau_s: float = field(default=2.0, metadata={"range": (0.01, 600.0)})
     static_threshold: float = field(default=0.5, metadata={"range": (0.01, 1.0)})
-    gate_m: float = field(default=1.0, metadata={"range": (0.01, 20.0)})
-    gate_sigma: float = field(default=4.0, metadata={"range": (0.5, 100.0)})  # innovation gate [std]: 4 = chi2(2) 99.97 %
+    gate_m: float = field(default=1.0, metadata={"range": (0.01, 20.0)})  # a detection farther from a track's prediction is never its
+    #: and none farther than this many of the innovation's standard deviations (4: 99.97 % of a chi^2 with 2 degrees of freedom)
+    gate_sigma: float = field(default=4.0, metadata={"range": (0.5, 100.0)})
     confirm_hits: int = field(default=3, metadata={"range": (1, 1000)})
     delete_after_s: float = field(default=0.6, metadata={"range": (0.0, 60.0)})
     accel_std_mps2: float = field(default=2.0, metadata={"range": (0.0, 100.0)})

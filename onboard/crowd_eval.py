@@ -19,7 +19,11 @@ at the top speed and stops at the goal. A contact with the robot moving (> 0.1 m
 episode (outcome ``contact``); contacts with the robot at rest are counted and it goes on.
 
 Per episode: outcome, time to the goal, contacts by class (robot moving or at rest; who closed
-the gap), the minimum separation to anyone, the time stopped. Results go to ``<out>/crowd/``:
+the gap), the minimum separation to anyone, the time stopped; the tables count arrivals within
+30-300 s too. Per crossing (with the blind reference): :func:`standing_blocked`, the share of
+the time the speed and separation monitor would hold a robot standing at the crossing's midpoint
+if it knew every person exactly, a bound from the crowd alone on how much of the crossing any
+passively safe robot can spend moving. Results go to ``<out>/crowd/``:
 ``rows.jsonl`` (a rerun skips finished episodes), ``summary.json``, ``table.md``, ``rows.csv``
 and ``contacts/`` (a plot of every contact: the hall, the robot's path, the people then).
 """
@@ -62,7 +66,7 @@ class CrowdEvalConfig:
     controllers: tuple[str, ...] = ("cfu-mppi",)
     variants: tuple[str, ...] = ("people", "static")
     blind: bool = True
-    time_limit_s: float = 90.0
+    time_limit_s: float = 180.0  # dense crowds that do not react hold a passively safe robot most of the time (standing_blocked)
     max_speed_mps: float = 1.0
     budget: int = 2048
     compute_time_s: float = 0.04  # modelled per plan (lockstep): deterministic for a seed
@@ -184,7 +188,7 @@ def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
         outcome, t_end, path, monitor, stopped, traj = _blind(cfg, task, crowd, FootprintSpec())
         people = {**monitor.to_dict(), "stopped_s": round(stopped, 3)}
         rc = _robot_config(cfg, {**item, "controller": "cfu-mppi", "variant": "people"}, task)
-        extra = {"standing_blocked": round(standing_blocked(cfg, task, make_crowd(task.crowd, task.grid), rc.safety.separation,
+        extra: dict = {"standing_blocked": round(standing_blocked(cfg, task, make_crowd(task.crowd, task.grid), rc.safety.separation,
                                                             rc.control.mpc.cost.footprint), 4)}
     else:
         rc = _robot_config(cfg, item, task)

@@ -49,3 +49,30 @@ def test_a_small_run_writes_rows_tables_and_plots_and_resumes(tmp_path):
     keys2, summary2 = run_crowd(cfg, tmp_path)
     assert keys2 == keys and len((folder / "rows.jsonl").read_text().splitlines()) == len(rows)
     assert summary2["groups"] == summary["groups"]
+
+
+def test_the_tables_count_arrivals_within_each_time():
+    rows = [_row(s, "cfu-mppi", "people", True) | {"time_s": t, "time_limit_s": 180.0} for s, t in enumerate([25.0, 50.0, 100.0, 170.0])]
+    rows += [_row(9, "cfu-mppi", "people", False) | {"time_s": 180.0, "time_limit_s": 180.0}]
+    (g,) = crowd_summary(rows)["groups"]
+    assert g["arrived_by_s"] == {"30": 1, "60": 2, "90": 2, "120": 3, "180": 4}  # 300 s is past the limit: not counted
+    assert "| non-reactive | cfu-mppi | people | 1 | 2 | 2 | 3 | 4 |" in crowd_table(crowd_summary(rows))
+
+
+def test_a_standing_robot_is_held_most_of_the_time_in_a_dense_crowd_that_does_not_react():
+    """The feasibility bound the crowd tables print: the same crossing's crowd holds a robot
+    standing at its midpoint (people known exactly) far longer when dense and non-reactive than when
+    sparse, and hardly at all when people avoid it."""
+    from cfu.costs import FootprintSpec
+    from cfu.crowd import crossing_task, make_crowd
+    from onboard.crowd_eval import standing_blocked
+    from onboard.separation import SeparationConfig
+
+    cfg = CrowdEvalConfig(time_limit_s=25.0)
+
+    def held(density, reactive):
+        task = crossing_task(1000, density_per_m2=density, reactive=reactive)
+        return standing_blocked(cfg, task, make_crowd(task.crowd, task.grid), SeparationConfig(), FootprintSpec())
+
+    dense, sparse, avoiding = held(0.3, False), held(0.05, False), held(0.3, True)
+    assert dense > 0.6 and sparse < 0.35 and avoiding < 0.15

@@ -93,7 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--variants", default="people,static",
                    help="crowd: people (tracker, dynamic critic, speed and separation: as shipped), static (none of them), "
                         "sampler (people, and their swept space in the sampler's map) (default: people,static)")
-    c.add_argument("--time-limit", type=float, default=90.0, help="crowd: seconds per crossing (default 90)")
+    c.add_argument("--time-limit", type=float, default=180.0, help="crowd: seconds per crossing (default 180; the tables count arrivals within 30-180 s too)")
     c.add_argument("--density", type=float, default=None, help="crowd: people per m^2 (default: drawn per crossing in 0.05-0.3)")
     c.add_argument("--max-speed", type=float, default=1.0, help="crowd: the robot's top speed [m/s] (default 1.0)")
     c.add_argument("--budget", type=int, default=2048, help="crowd: samples K per plan (default 2048)")
