@@ -46,9 +46,9 @@ limit. One update is:
    (in a crowd, the track of a person walking through a standing robot, unseen from inside,
    would otherwise take the next person's return and its velocity with it). A track not
    seen for a while has a wider gate (its covariance grew). A detection no track takes starts
-   a track. A track is
-   confirmed after ``confirm_hits`` detections; faster than ``max_speed_mps`` it is no person
-   (a wrong association) and is re-initialised at its detection.
+   a track. A track is confirmed after ``confirm_hits`` detections; faster than
+   ``max_speed_mps`` it is no person (a wrong association) and is re-initialised at its
+   detection.
 5. **Moving.** A confirmed track becomes moving at ``min_moving_speed_mps`` and stops being
    moving below ``stop_speed_mps`` (hysteresis: the speed estimate of a walking person wobbles).
 

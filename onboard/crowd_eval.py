@@ -20,7 +20,7 @@ episode (outcome ``contact``); contacts with the robot at rest are counted and i
 
 Per episode: outcome, time to the goal, contacts by class (robot moving or at rest; who closed
 the gap), the minimum separation to anyone, the time stopped; the tables count arrivals within
-30-300 s too. Per crossing (with the blind reference): :func:`standing_blocked`, the share of
+30-300 s too (the times within the limit). Per crossing (with the blind reference): :func:`standing_blocked`, the share of
 the time the speed and separation monitor would hold a robot standing at the crossing's midpoint
 if it knew every person exactly, a bound from the crowd alone on how much of the crossing any
 passively safe robot can spend moving. Results go to ``<out>/crowd/``:

@@ -240,10 +240,12 @@ def test_a_track_unseen_for_a_scan_does_not_take_another_persons_return(gate_sig
     def a(t):
         return (4.0, 2.0 - 1.0 * t, 0.25)
 
+    def b(t):  # 0.8 m behind A
+        return (4.0, 2.8 - 1.0 * t, 0.25)
+
     list(run(tr, lambda t: ((0.0, 0.0), [a(t)], walls), 0.0, 1.5))
     (first,) = confirmed_moving(tr)
-    b = lambda t: (4.0, 2.8 - 1.0 * t, 0.25)  # noqa: E731  B appears 0.8 m behind A, A unseen
-    list(run(tr, lambda t: ((0.0, 0.0), [b(t)], walls), 1.5, 1.6))
+    list(run(tr, lambda t: ((0.0, 0.0), [b(t)], walls), 1.5, 1.6))  # B seen, A not
     ids = {x.id: x for x in tr.tracks}
     if gate_sigma > 50.0:
         assert list(ids) == [first.id]  # the swap: A's track took B's return
