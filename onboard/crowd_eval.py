@@ -96,12 +96,19 @@ class CrowdEvalConfig:
                 "compute_time_s": self.compute_time_s, "config": self.config, "density": self.density_per_m2}
 
 
-def _robot_config(cfg: CrowdEvalConfig, item: dict, task):
+def _load_config(cfg: CrowdEvalConfig):
+    """The robot configuration the episodes start from (``cfg.config``, relative to the repository
+    where it is not a path from here)."""
     from onboard.config import load_config
-    from onboard.sim import sim_config
 
     path = Path(cfg.config)
-    rc = load_config(path if path.exists() else REPO / path)
+    return load_config(path if path.exists() else REPO / path)
+
+
+def _robot_config(cfg: CrowdEvalConfig, item: dict, task):
+    from onboard.sim import sim_config
+
+    rc = _load_config(cfg)
     ctl = rc.control
     mpc = ctl.mpc
     variant = item["variant"]
@@ -187,9 +194,9 @@ def episode(cfg: CrowdEvalConfig, item: dict) -> dict:
     if item["controller"] == BLIND:
         outcome, t_end, path, monitor, stopped, traj = _blind(cfg, task, crowd, FootprintSpec())
         people = {**monitor.to_dict(), "stopped_s": round(stopped, 3)}
-        rc = _robot_config(cfg, {**item, "controller": "cfu-mppi", "variant": "people"}, task)
-        extra: dict = {"standing_blocked": round(standing_blocked(cfg, task, make_crowd(task.crowd, task.grid), rc.safety.separation,
-                                                            rc.control.mpc.cost.footprint), 4)}
+        shipped = _load_config(cfg)
+        extra: dict = {"standing_blocked": round(standing_blocked(cfg, task, make_crowd(task.crowd, task.grid), shipped.safety.separation,
+                                                            shipped.control.mpc.cost.footprint), 4)}
     else:
         rc = _robot_config(cfg, item, task)
         controller, _ = build_controller(rc)
@@ -364,7 +371,6 @@ def crowd_summary(rows: list[dict]) -> dict:
             "closer_robot": int(sum(r["closer_robot"] for r in rs)), "closer_person": int(sum(r["closer_person"] for r in rs)),
             "min_gap_m_median": _median(r["min_gap_m"] for r in rs), "min_gap_m_min": min((r["min_gap_m"] for r in rs if r["min_gap_m"] is not None), default=None),
             "stopped_s_median": _median(r["stopped_s"] for r in rs), "time_to_goal_s_median": _median(r["time_to_goal_s"] for r in rs),
-            "arrived_within_60s": sum(r["arrived"] and r["time_s"] <= 60.0 for r in rs),
             "arrived_by_s": {str(t): sum(r["arrived"] and r["time_s"] <= t for r in rs) for t in ARRIVAL_TIMES_S
                              if all(t <= r.get("time_limit_s", math.inf) + 1e-9 for r in rs)},
             "outcomes": {o: sum(r["outcome"] == o for r in rs) for o in sorted({r["outcome"] for r in rs})},
